@@ -1,0 +1,119 @@
+"""Command line: argument parsing and the mapping of errors to messages and exit codes only.
+
+Exit codes: 0 success, 1 a run failed (solver/internal), 2 bad input, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from .errors import InputError, ObsError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error message (no usage dump) and exit code 2."""
+
+    def error(self, message):
+        raise InputError(f"{self.prog}: {message}")
+
+
+def _add_derive(sub):
+    p = sub.add_parser("derive", help="observability matrix, rank, rank-loss conditions, metrics")
+    p.add_argument("model", help="catalogue name (unicycle, relative, fish) or a .toml model file")
+    p.add_argument("--order", type=int, default=None,
+                   help="largest Lie derivative order l of eq. (7) (default: the model's)")
+    p.add_argument("--at", default=None, help="point for rank and singular values, "
+                   "e.g. x_r=1,y_r=0,psi=0,u1=0.2,u2=0")
+    p.add_argument("--when", default=None, help="restriction, e.g. u2=0 (comma-separated)")
+    p.add_argument("--input-derivatives", action="store_true",
+                   help="treat inputs as time-varying (their derivatives become symbols)")
+    p.add_argument("--range-output", choices=["half_squared", "range"], default=None,
+                   help="catalogue models: measure ||tau||^2/2 (paper) or the range itself")
+    p.add_argument("--format", choices=["text", "latex", "markdown", "json"], default="text")
+    p.add_argument("--out", default=None, help="write to this file instead of stdout")
+    p.add_argument("--emit", default=None, metavar="DIR",
+                   help="also save the CasADi functions (Function.save) and C source to DIR")
+
+
+def _add_run_options(p, *, single: bool):
+    if single:
+        p.add_argument("--model", required=True, help="unicycle or fish")
+        p.add_argument("--target", required=True, help="static or moving")
+        p.add_argument("--metric", required=True, help="O1, O2 or O3")
+        p.add_argument("--alpha", required=True, type=float, help="tracking weight in [0, 1]")
+        p.add_argument("--seed", type=int, default=None, help="noise seed (default from config)")
+        p.add_argument("--duration", type=float, default=None, help="simulated seconds")
+    p.add_argument("--config", default=None, help="TOML file overriding the default settings")
+
+
+def _add_study_options(p):
+    p.add_argument("--tables", default="all", help="all, a range such as I-VI, or a list I,III")
+    p.add_argument("--quick", action="store_true", help="short runs, for a fast look and tests")
+    p.add_argument("--jobs", type=int, default=None, help="local worker processes (default: cores)")
+    p.add_argument("--scheduler", default=None, help="Dask distributed scheduler address")
+    p.add_argument("--seeds", type=int, default=1, help="noise realisations per table cell")
+    p.add_argument("--cache", default=None, help="run cache directory (default: OUT/cache)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="obsanalysis", description=__doc__.splitlines()[0])
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"obsanalysis {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    _add_derive(sub)
+
+    p = sub.add_parser("simulate", help="one closed-loop NMPC + EKF run")
+    _add_run_options(p, single=True)
+    p.add_argument("--out", required=True, help="output directory (summary.json, trajectory.npz)")
+
+    p = sub.add_parser("study", help="the paper's tables as runs, compared with the paper")
+    _add_study_options(p)
+    _add_run_options(p, single=False)
+    p.add_argument("--out", required=True, help="output directory")
+
+    p = sub.add_parser("report", help="run the study and render it as HTML and PDF")
+    _add_study_options(p)
+    _add_run_options(p, single=False)
+    p.add_argument("--out", default="reports", help="output directory (default: reports/)")
+    p.add_argument("--format", default="html,pdf", help="html, pdf or html,pdf")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; return the exit code (never raises for expected errors)."""
+    try:
+        args = build_parser().parse_args(argv)
+        if args.command == "derive":
+            from .derive import run_cli
+        elif args.command == "simulate":
+            from .closed_loop import run_cli
+        elif args.command == "study":
+            from .study import run_cli
+        else:
+            from .report.render import run_cli
+        return int(run_cli(args) or 0)
+    except SystemExit as e:  # --help and --version
+        return int(e.code or 0)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except ObsError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - the CLI must never show a traceback by default
+        if os.environ.get("OBSANALYSIS_DEBUG"):
+            raise
+        print(f"internal error: {type(e).__name__}: {e} (set OBSANALYSIS_DEBUG=1 for a traceback)",
+              file=sys.stderr)
+        return 1
+
+
+def entry() -> None:
+    """Console-script entry point."""
+    sys.exit(main())

@@ -1,0 +1,95 @@
+"""Lie derivatives of the outputs along the dynamics, eq. (6).
+
+The heavy differentiation runs in SymEngine (SymPy-compatible, much faster on the
+fish's large Jacobians); SymPy objects are what goes in and comes out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import symengine as se
+import sympy as sp
+
+from .errors import InputError
+from .model import Model
+
+MAX_ORDER = 12  # beyond this the expressions explode and nothing new is learnt in practice
+
+
+@dataclass(frozen=True)
+class LieResult:
+    """``L_f^k h`` (o x 1) and ``grad_x L_f^k h`` (o x n) for k = 0..order (eqs. 6-7).
+
+    ``input_derivatives`` lists, per input, the symbols of its time derivatives that
+    appear (empty when inputs are held constant, as in the paper).
+    """
+
+    order: int
+    derivatives: tuple
+    gradients: tuple
+    input_derivatives: tuple
+
+
+def check_order(order) -> int:
+    """Validate the Lie order ``l`` of eq. (7)."""
+    if isinstance(order, bool) or not isinstance(order, int):
+        raise InputError(f"order must be an integer, not {order!r}")
+    if not 0 <= order <= MAX_ORDER:
+        raise InputError(f"order must be between 0 and {MAX_ORDER}, not {order}")
+    return order
+
+
+def input_derivative_symbols(model: Model, order: int) -> list[list[sp.Symbol]]:
+    """Symbols ``u_d1, u_d2, ...`` for the time derivatives of each input, up to ``order``."""
+    return [[sp.Symbol(f"{u.name}_d{j}", real=True) for j in range(1, order + 1)]
+            for u in model.inputs]
+
+
+def _to_se(expr):
+    return se.Matrix(sp.Matrix(expr).tolist())
+
+
+def _from_se(matrix, symbols) -> sp.Matrix:
+    back = {sp.Symbol(s.name): s for s in symbols}  # SymEngine drops assumptions
+    return sp.Matrix(matrix._sympy_()).xreplace(back)
+
+
+def lie_derivatives(model: Model, order: int, input_derivatives: bool = False) -> LieResult:
+    """Compute ``L_f^0 h, ..., L_f^order h`` (eq. 6) and their state gradients (rows of eq. 7).
+
+    Parameters
+    ----------
+    model : Model
+    order : int
+        The largest k (the paper's l in eq. 7).
+    input_derivatives : bool
+        If False, inputs are held constant (the paper). If True, inputs are time-varying:
+        ``L^{k+1} h = d(L^k h)/dx f + sum_j d(L^k h)/du^(j) u^(j+1)`` with the input
+        derivatives as extra symbols (the extended system STRIKE-GOLDD uses); the
+        highest derivative is taken as constant.
+    """
+    order = check_order(order)
+    ud = input_derivative_symbols(model, order) if input_derivatives else []
+    x = se.Matrix([se.Symbol(s.name) for s in model.states])
+    f = _to_se(model.f)
+    # chain u -> u_d1 -> u_d2 ...: each symbol's time derivative is the next one
+    chain = [(se.Symbol(a.name), se.Symbol(b.name))
+             for u, ds in zip(model.inputs, ud) for a, b in zip([u, *ds][:-1], ds)]
+    z = se.Matrix([a for a, _ in chain]) if chain else None
+    zdot = se.Matrix([b for _, b in chain]) if chain else None
+    L = _to_se(model.h)
+    values, grads = [L], [L.jacobian(x)]
+    for _ in range(order):
+        L = grads[-1] * f
+        if z is not None:
+            L = L + values[-1].jacobian(z) * zdot
+        values.append(L)
+        grads.append(L.jacobian(x))
+    symbols = [*model.states, *model.inputs, *model.parameters, *(s for ds in ud for s in ds)]
+    return LieResult(
+        order=order,
+        derivatives=tuple(_from_se(v, symbols) for v in values),
+        gradients=tuple(_from_se(g, symbols) for g in grads),
+        input_derivatives=tuple(tuple(ds) for ds in ud),
+    )
