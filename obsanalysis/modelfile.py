@@ -1,0 +1,584 @@
+"""User models from TOML files, parsed through a whitelisted AST into SymPy (no ``eval``).
+
+A model file declares states, inputs and parameters (with values), the dynamics f as one
+expression string per state and the outputs h as named expression strings::
+
+    name = "unicycle"
+    states = ["x_r", "y_r", "psi"]
+    inputs = ["u1", "u2"]
+    [parameters]
+    v_xta = 0.0
+    v_yta = 0.0
+    [dynamics]            # one entry per state, in any order
+    x_r = "u1*cos(psi) - v_xta"
+    y_r = "u1*sin(psi) - v_yta"
+    psi = "u2"
+    [outputs]             # named outputs, in order
+    range_sq = "(x_r**2 + y_r**2)/2"
+    heading = "psi"
+
+Optional keys: ``description`` (str), ``order`` (int, the default Lie order),
+``position = ["x_r", "y_r"]`` (two states), ``range_output = "range_sq"`` (an output), and
+the tables ``[units]``, ``[latex]`` (symbol or output name -> str), ``[input_limits]`` and
+``[input_rate_limits]`` (input name -> ``[lo, hi]``). ``inputs`` and ``[parameters]`` may
+be left out for an autonomous, parameter-free model.
+
+Expressions are read with :func:`ast.parse` in ``"eval"`` mode and translated node by node;
+only numbers, declared names, ``pi``, unary ``+``/``-``, binary ``+ - * / **``, parentheses
+and calls of :data:`FUNCTIONS` by bare name are accepted. The text is never evaluated,
+compiled to code, or handed to ``sympify``/``parse_expr``. Anything else raises
+:class:`~obsanalysis.errors.ModelError` with a one-line message naming the TOML field and
+the offending fragment.
+
+Number convention: integer literals become :class:`sympy.Integer`; float literals become the
+exact rational of their shortest decimal representation, ``sympy.Rational(repr(value))``
+(``0.1`` -> ``1/10``), the same convention as :meth:`Model.parameter_substitution`, so that
+ranks computed at exact points stay exact.
+"""
+
+from __future__ import annotations
+
+import ast
+import keyword
+import math
+import unicodedata
+from collections.abc import Mapping
+from pathlib import Path
+
+import sympy as sp
+
+from .errors import ModelError
+from .model import Model
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10 only
+    import tomli as tomllib
+
+#: Functions callable by bare name: name -> (SymPy callable, min arity, max arity or None).
+FUNCTIONS: dict[str, tuple] = {
+    "sin": (sp.sin, 1, 1),
+    "cos": (sp.cos, 1, 1),
+    "tan": (sp.tan, 1, 1),
+    "exp": (sp.exp, 1, 1),
+    "log": (sp.log, 1, 1),
+    "sqrt": (sp.sqrt, 1, 1),
+    "atan2": (sp.atan2, 2, 2),
+    "asin": (sp.asin, 1, 1),
+    "acos": (sp.acos, 1, 1),
+    "atan": (sp.atan, 1, 1),
+    "sinh": (sp.sinh, 1, 1),
+    "cosh": (sp.cosh, 1, 1),
+    "tanh": (sp.tanh, 1, 1),
+    "abs": (sp.Abs, 1, 1),
+    "sign": (sp.sign, 1, 1),
+    "min": (sp.Min, 2, None),
+    "max": (sp.Max, 2, None),
+}
+
+#: Named constants usable in expressions.
+CONSTANTS: dict[str, sp.Expr] = {"pi": sp.pi}
+
+#: Names a model file may not declare as a symbol.
+RESERVED = frozenset(FUNCTIONS) | frozenset(CONSTANTS)
+
+MAX_EXPRESSION_LENGTH = 10_000  #: characters in one expression string
+MAX_DEPTH = 100  #: nesting of the expression tree (chains of + - and * / count once)
+MAX_EXPONENT = 1_000  #: largest |numeric exponent| accepted in ``**``
+MAX_NUMBER_BITS = 2_048  #: largest numerator/denominator of any numeric (sub)result
+MAX_FILE_BYTES = 1_000_000  #: largest model file read
+
+_TOP_KEYS = {
+    "name", "description", "states", "inputs", "parameters", "dynamics", "outputs",
+    "order", "position", "range_output", "units", "latex", "input_limits",
+    "input_rate_limits",
+}
+_REQUIRED = ("name", "states", "dynamics", "outputs")
+
+_BINOPS = {ast.Add: "+", ast.Sub: "-", ast.Mult: "*", ast.Div: "/", ast.Pow: "**"}
+_OTHER_BINOPS = {
+    ast.Mod: "%", ast.FloorDiv: "//", ast.MatMult: "@", ast.LShift: "<<", ast.RShift: ">>",
+    ast.BitOr: "|", ast.BitXor: "^", ast.BitAnd: "&",
+}
+_REFUSED_NODES = {
+    ast.Attribute: "attribute access is not allowed",
+    ast.Subscript: "subscripts are not allowed",
+    ast.Lambda: "lambdas are not allowed",
+    ast.ListComp: "comprehensions are not allowed",
+    ast.SetComp: "comprehensions are not allowed",
+    ast.DictComp: "comprehensions are not allowed",
+    ast.GeneratorExp: "comprehensions are not allowed",
+    ast.Compare: "comparisons are not allowed",
+    ast.BoolOp: "boolean operators are not allowed",
+    ast.IfExp: "conditional expressions are not allowed",
+    ast.NamedExpr: "assignment expressions are not allowed",
+    ast.Starred: "starred arguments are not allowed",
+    ast.Tuple: "tuples are not allowed",
+    ast.List: "lists are not allowed",
+    ast.Set: "sets are not allowed",
+    ast.Dict: "dicts are not allowed",
+    ast.JoinedStr: "f-strings are not allowed",
+    ast.FormattedValue: "f-strings are not allowed",
+    ast.Await: "await is not allowed",
+    ast.Yield: "yield is not allowed",
+    ast.YieldFrom: "yield is not allowed",
+    ast.Slice: "slices are not allowed",
+}
+
+
+# -- expressions ---------------------------------------------------------------------
+
+
+def _fragment(text: str, node: ast.AST | None) -> str:
+    """The source of ``node`` on one line, shortened, quoted."""
+    seg = ast.get_source_segment(text, node) if node is not None else None
+    seg = " ".join((seg if seg is not None else text).split())
+    if len(seg) > 60:
+        seg = seg[:57] + "..."
+    return repr(seg)
+
+
+def _number_too_large(value: sp.Expr) -> bool:
+    if isinstance(value, sp.Rational):
+        return max(int(value.p).bit_length(), int(value.q).bit_length()) > MAX_NUMBER_BITS
+    return False
+
+
+class _Translator:
+    """One expression's AST -> SymPy walk; every refusal names the field and the fragment."""
+
+    def __init__(self, text: str, symbols: Mapping[str, sp.Symbol], field: str):
+        self.text = text
+        self.symbols = symbols
+        self.field = field
+
+    def fail(self, reason: str, node: ast.AST | None = None) -> ModelError:
+        return ModelError(f"{self.field}: {reason}: {_fragment(self.text, node)}")
+
+    def checked(self, value: sp.Expr, node: ast.AST) -> sp.Expr:
+        if value in (sp.zoo, sp.nan, sp.oo, -sp.oo):
+            raise self.fail("expression is infinite or undefined", node)
+        if _number_too_large(value):
+            raise self.fail(f"number too large (more than {MAX_NUMBER_BITS} bits)", node)
+        return value
+
+    def visit(self, node: ast.AST, depth: int = 0) -> sp.Expr:
+        if depth > MAX_DEPTH:
+            raise self.fail(f"expression nested more than {MAX_DEPTH} levels deep", node)
+        if isinstance(node, ast.Constant):
+            return self.checked(self.constant(node), node)
+        if isinstance(node, ast.Name):
+            return self.name(node)
+        if isinstance(node, ast.UnaryOp):
+            if isinstance(node.op, ast.USub):
+                return -self.visit(node.operand, depth + 1)
+            if isinstance(node.op, ast.UAdd):
+                return self.visit(node.operand, depth + 1)
+            op = "not" if isinstance(node.op, ast.Not) else "~"
+            raise self.fail(f"operator {op!r} is not allowed", node)
+        if isinstance(node, ast.BinOp):
+            return self.checked(self.binop(node, depth), node)
+        if isinstance(node, ast.Call):
+            return self.checked(self.call(node, depth), node)
+        reason = _REFUSED_NODES.get(type(node), f"{type(node).__name__} nodes are not allowed")
+        raise self.fail(reason, node)
+
+    def constant(self, node: ast.Constant) -> sp.Expr:
+        v = node.value
+        if isinstance(v, bool) or v is None or v is Ellipsis:
+            raise self.fail(f"constant {v!r} is not allowed", node)
+        if isinstance(v, int):
+            return sp.Integer(v)
+        if isinstance(v, float):
+            if not math.isfinite(v):
+                raise self.fail("number is not finite", node)
+            return sp.Rational(repr(v))
+        if isinstance(v, complex):
+            raise self.fail("complex numbers are not allowed", node)
+        if isinstance(v, (str, bytes)):
+            raise self.fail("strings are not allowed", node)
+        raise self.fail(f"constant of type {type(v).__name__} is not allowed", node)
+
+    def name(self, node: ast.Name) -> sp.Expr:
+        if node.id in self.symbols:
+            return self.symbols[node.id]
+        if node.id in CONSTANTS:
+            return CONSTANTS[node.id]
+        if node.id in FUNCTIONS:
+            raise self.fail(f"function {node.id!r} used without arguments", node)
+        raise self.fail(f"undeclared name {node.id!r}", node)
+
+    def binop(self, node: ast.BinOp, depth: int) -> sp.Expr:
+        op = type(node.op)
+        if op not in _BINOPS:
+            sym = _OTHER_BINOPS.get(op, op.__name__)
+            raise self.fail(f"operator {sym!r} is not allowed", node)
+        if op is ast.Pow:
+            return self.power(node, depth)
+        # Flatten left-nested chains (a + b - c + ..., a * b / c * ...) so that long sums and
+        # products do not count as deep nesting.
+        group = (ast.Add, ast.Sub) if op in (ast.Add, ast.Sub) else (ast.Mult, ast.Div)
+        chain = []
+        cur: ast.AST = node
+        while isinstance(cur, ast.BinOp) and isinstance(cur.op, group):
+            chain.append((cur.op, cur.right))
+            cur = cur.left
+        terms = [self.visit(cur, depth + 1)]
+        for bop, right in reversed(chain):
+            r = self.visit(right, depth + 1)
+            if isinstance(bop, ast.Sub):
+                r = -r
+            elif isinstance(bop, ast.Div):
+                if r.is_Number and r.is_zero:
+                    raise self.fail("division by zero", node)
+                r = sp.Pow(r, -1)
+            terms.append(r)
+        return sp.Add(*terms) if group[0] is ast.Add else sp.Mul(*terms)
+
+    def power(self, node: ast.BinOp, depth: int) -> sp.Expr:
+        base = self.visit(node.left, depth + 1)
+        expo = self.visit(node.right, depth + 1)
+        if expo.is_Number:
+            if abs(expo) > MAX_EXPONENT:
+                raise self.fail(f"exponent larger than {MAX_EXPONENT} in magnitude", node)
+            if isinstance(base, sp.Rational) and base not in (0, 1, -1):
+                bits = max(int(base.p).bit_length(), int(base.q).bit_length())
+                if abs(expo) * bits > MAX_NUMBER_BITS:
+                    raise self.fail(f"number too large (more than {MAX_NUMBER_BITS} bits)", node)
+            if base == 0 and expo.is_negative:
+                raise self.fail("division by zero", node)
+        return base**expo
+
+    def call(self, node: ast.Call, depth: int) -> sp.Expr:
+        func = node.func
+        if not isinstance(func, ast.Name):
+            if isinstance(func, ast.Attribute):
+                raise self.fail("attribute access is not allowed", func)
+            raise self.fail("only named functions may be called", node)
+        if func.id not in FUNCTIONS:
+            if func.id in self.symbols:
+                raise self.fail(f"{func.id!r} is a symbol, not a function", node)
+            allowed = ", ".join(FUNCTIONS)
+            raise self.fail(f"call of undeclared function {func.id!r} (allowed: {allowed})", node)
+        if node.keywords:
+            raise self.fail("keyword arguments are not allowed", node)
+        for a in node.args:
+            if isinstance(a, ast.Starred):
+                raise self.fail("starred arguments are not allowed", a)
+        fn, lo, hi = FUNCTIONS[func.id]
+        n = len(node.args)
+        if n < lo or (hi is not None and n > hi):
+            want = f"{lo}" if lo == hi else (f"at least {lo}" if hi is None else f"{lo} to {hi}")
+            plural = "" if lo == hi == 1 else "s"
+            raise self.fail(f"{func.id}() takes {want} argument{plural}, got {n}", node)
+        args = [self.visit(a, depth + 1) for a in node.args]
+        return fn(*args)
+
+
+def parse_expression(text: str, symbols: Mapping[str, sp.Symbol], field: str) -> sp.Expr:
+    """Translate one expression string into SymPy through a whitelisted AST walk.
+
+    Parameters
+    ----------
+    text : str
+        The expression, in Python syntax restricted to numbers, the names in ``symbols``,
+        ``pi``, unary ``+``/``-``, binary ``+ - * / **``, parentheses and calls of
+        :data:`FUNCTIONS` by bare name (e.g. ``"u1*cos(psi) - v_xta"``). Line breaks are
+        allowed inside parentheses, as in Python.
+    symbols : Mapping[str, sympy.Symbol]
+        The declared names and their symbols; no other name is accepted.
+    field : str
+        The TOML field the text comes from (e.g. ``"dynamics.x_r"``), used in messages.
+
+    Returns
+    -------
+    sympy.Expr
+        The expression. Integer literals are exact integers; float literals are the exact
+        rationals of their decimal representation (``0.1`` -> ``1/10``).
+
+    Raises
+    ------
+    ModelError
+        For anything outside the whitelist, undeclared names, wrong arities, texts longer
+        than :data:`MAX_EXPRESSION_LENGTH` characters, nesting deeper than
+        :data:`MAX_DEPTH`, exponents larger than :data:`MAX_EXPONENT`, numbers larger than
+        :data:`MAX_NUMBER_BITS` bits, division by zero and syntax errors. The one-line
+        message names ``field`` and the offending fragment.
+    """
+    if not isinstance(text, str):
+        raise ModelError(f"{field}: expected an expression string, got {type(text).__name__}")
+    if len(text) > MAX_EXPRESSION_LENGTH:
+        raise ModelError(
+            f"{field}: expression longer than {MAX_EXPRESSION_LENGTH} characters "
+            f"({len(text)}): {_fragment(text, None)}"
+        )
+    src = text.strip()
+    if not src:
+        raise ModelError(f"{field}: empty expression")
+    try:
+        tree = ast.parse(src, mode="eval")
+    except SyntaxError as e:
+        msg = " ".join(str(e.msg).split())
+        where = f" at column {e.offset}" if e.offset and "\n" not in src else ""
+        raise ModelError(f"{field}: invalid expression ({msg}{where}): "
+                         f"{_fragment(src, None)}") from None
+    except (RecursionError, MemoryError, ValueError):
+        raise ModelError(f"{field}: expression nested too deeply: {_fragment(src, None)}") from None
+    tr = _Translator(src, symbols, field)
+    try:
+        expr = tr.visit(tree.body)
+    except RecursionError:  # pragma: no cover - MAX_DEPTH keeps the walk shallow
+        raise tr.fail("expression nested too deeply") from None
+    if expr.has(sp.zoo, sp.nan, sp.oo):
+        raise tr.fail("expression is infinite or undefined")
+    for pw in expr.atoms(sp.Pow):  # products such as x*x**1000*x**1000 combine exponents
+        if pw.exp.is_Number and abs(pw.exp) > MAX_EXPONENT:
+            raise tr.fail(f"exponent larger than {MAX_EXPONENT} in magnitude once combined")
+    return expr
+
+
+# -- the file ------------------------------------------------------------------------
+
+
+def _read(path: Path) -> dict:
+    try:
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ModelError(f"{path}: model file too large ({size} bytes, at most "
+                             f"{MAX_FILE_BYTES})")
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise ModelError(f"model file not found: {path}") from None
+    except IsADirectoryError:
+        raise ModelError(f"model file is a directory: {path}") from None
+    except OSError as e:
+        raise ModelError(f"cannot read model file {path}: {e.strerror or e}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ModelError(f"{path}: not UTF-8 text (byte {e.start})") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        msg = " ".join(str(e).split())
+        raise ModelError(f"{path}: malformed TOML: {msg}") from None
+
+
+def _type_name(v) -> str:
+    return {dict: "table", list: "array", str: "string", bool: "boolean", int: "integer",
+            float: "float"}.get(type(v), type(v).__name__)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _want(data: Mapping, key: str, kind: type, label: str | None = None):
+    v = data[key]
+    if not isinstance(v, kind) or (isinstance(v, bool) and kind is not bool):
+        names = {str: "a string", list: "an array", dict: "a table", int: "an integer"}
+        raise ModelError(f"{label or key}: expected {names.get(kind, kind.__name__)}, "
+                         f"got {_type_name(v)}")
+    return v
+
+
+def _check_name(name, label: str) -> str:
+    if not isinstance(name, str):
+        raise ModelError(f"{label}: names must be strings, got {_type_name(name)} {name!r}")
+    if (not name.isidentifier() or keyword.iskeyword(name)
+            or unicodedata.normalize("NFKC", name) != name):
+        raise ModelError(f"{label}: {name!r} is not a valid name (letters, digits and _, "
+                         "not starting with a digit, not a Python keyword)")
+    if name in RESERVED:
+        raise ModelError(f"{label}: {name!r} is reserved for a function or constant")
+    return name
+
+
+def _names(data: Mapping, key: str) -> list[str]:
+    if key not in data:
+        return []
+    items = _want(data, key, list)
+    return [_check_name(n, f"{key}[{i}]") for i, n in enumerate(items)]
+
+
+def _string_table(data: Mapping, key: str, known: set[str]) -> dict[str, str]:
+    if key not in data:
+        return {}
+    table = _want(data, key, dict)
+    out = {}
+    for k, v in table.items():
+        if k not in known:
+            raise ModelError(f"{key}.{k}: {k!r} is not a declared symbol or output")
+        if not isinstance(v, str):
+            raise ModelError(f"{key}.{k}: expected a string, got {_type_name(v)}")
+        out[k] = v
+    return out
+
+
+def _limits(data: Mapping, key: str, inputs: set[str]) -> dict[str, tuple[float, float]]:
+    if key not in data:
+        return {}
+    table = _want(data, key, dict)
+    out = {}
+    for k, v in table.items():
+        label = f"{key}.{k}"
+        if k not in inputs:
+            raise ModelError(f"{label}: {k!r} is not a declared input")
+        if not (isinstance(v, list) and len(v) == 2 and all(_is_number(x) for x in v)):
+            raise ModelError(f"{label}: expected [lower, upper] numbers, got {v!r}")
+        lo, hi = (float(x) for x in v)
+        if math.isnan(lo) or math.isnan(hi):
+            raise ModelError(f"{label}: limits must not be nan")
+        if lo > hi:
+            raise ModelError(f"{label}: lower limit {lo} is above upper limit {hi}")
+        out[k] = (lo, hi)
+    return out
+
+
+def _expression(value, symbols: Mapping[str, sp.Symbol], label: str) -> sp.Expr:
+    if _is_number(value):
+        if not math.isfinite(value):
+            raise ModelError(f"{label}: {value!r} is not a finite number")
+        value = repr(value)
+    elif not isinstance(value, str):
+        raise ModelError(f"{label}: expected an expression string, got {_type_name(value)}")
+    return parse_expression(value, symbols, label)
+
+
+def _build(data: dict) -> Model:
+    unknown = sorted(set(data) - _TOP_KEYS)
+    if unknown:
+        raise ModelError(f"unknown key(s) {', '.join(unknown)} (allowed: "
+                         f"{', '.join(sorted(_TOP_KEYS))})")
+    missing = [k for k in _REQUIRED if k not in data]
+    if missing:
+        raise ModelError(f"missing required key(s): {', '.join(missing)}")
+
+    name = _want(data, "name", str)
+    if not name.strip():
+        raise ModelError("name: must not be empty")
+    description = _want(data, "description", str) if "description" in data else ""
+
+    states = _names(data, "states")
+    if not states:
+        raise ModelError("states: at least one state is needed")
+    inputs = _names(data, "inputs")
+    params_raw = _want(data, "parameters", dict) if "parameters" in data else {}
+    params = {}
+    for k, v in params_raw.items():
+        _check_name(k, f"parameters.{k}")
+        if not _is_number(v):
+            raise ModelError(f"parameters.{k}: expected a number, got {_type_name(v)} {v!r}")
+        if not math.isfinite(v):
+            raise ModelError(f"parameters.{k}: {v!r} is not a finite number")
+        params[k] = float(v)
+
+    kinds: dict[str, str] = {}
+    for kind, names in (("state", states), ("input", inputs), ("parameter", list(params))):
+        for n in names:
+            if n in kinds:
+                if kinds[n] == kind:
+                    raise ModelError(f"{kind}s: {n!r} is declared twice")
+                raise ModelError(f"{n!r} is declared both as {kinds[n]} and as {kind}")
+            kinds[n] = kind
+    symbols = {n: sp.Symbol(n, real=True) for n in kinds}
+
+    dyn = _want(data, "dynamics", dict)
+    for k in dyn:
+        if k not in states:
+            what = f"a declared {kinds[k]}, not a state" if k in kinds else "not a declared state"
+            raise ModelError(f"dynamics.{k}: {k!r} is {what}")
+    absent = [s for s in states if s not in dyn]
+    if absent:
+        raise ModelError(f"dynamics: no entry for state(s) {', '.join(absent)}")
+    f = [_expression(dyn[s], symbols, f"dynamics.{s}") for s in states]
+
+    outs = _want(data, "outputs", dict)
+    if not outs:
+        raise ModelError("outputs: at least one output is needed")
+    input_syms = {symbols[u] for u in inputs}
+    h = []
+    for k, v in outs.items():
+        label = f"outputs.{k}"
+        if not k.strip():
+            raise ModelError(f"{label}: output names must not be empty")
+        e = _expression(v, symbols, label)
+        used = sorted(s.name for s in e.free_symbols & input_syms)
+        if used:
+            raise ModelError(f"{label}: outputs must not depend on inputs ({', '.join(used)}): "
+                             f"{_fragment(str(v), None)}")
+        h.append(e)
+    output_names = list(outs)
+
+    order = 1
+    if "order" in data:
+        order = _want(data, "order", int)
+        if not 0 <= order <= 50:
+            raise ModelError(f"order: must be between 0 and 50, got {order}")
+
+    position = None
+    if "position" in data:
+        pos = _want(data, "position", list)
+        if len(pos) != 2 or not all(isinstance(p, str) and p in states for p in pos):
+            raise ModelError(f"position: expected two state names, got {pos!r}")
+        if pos[0] == pos[1]:
+            raise ModelError(f"position: the two states must differ, got {pos!r}")
+        position = tuple(states.index(p) for p in pos)
+
+    range_output = None
+    if "range_output" in data:
+        ro = _want(data, "range_output", str)
+        if ro not in output_names:
+            raise ModelError(f"range_output: {ro!r} is not an output "
+                             f"(outputs: {', '.join(output_names)})")
+        range_output = output_names.index(ro)
+
+    known = set(kinds) | set(output_names)
+    return Model(
+        name=name,
+        states=tuple(symbols[s] for s in states),
+        inputs=tuple(symbols[u] for u in inputs),
+        parameters={symbols[p]: v for p, v in params.items()},
+        f=sp.Matrix(f),
+        h=sp.Matrix(h),
+        output_names=tuple(output_names),
+        units=_string_table(data, "units", known),
+        latex=_string_table(data, "latex", known),
+        position=position,
+        range_output=range_output,
+        input_limits=_limits(data, "input_limits", set(inputs)),
+        input_rate_limits=_limits(data, "input_rate_limits", set(inputs)),
+        default_order=order,
+        description=description,
+    )
+
+
+def load_toml(path: str | Path) -> Model:
+    """Read a TOML model file into a :class:`~obsanalysis.model.Model`.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The ``.toml`` file (format in the module docstring and ``examples/README.md``).
+
+    Returns
+    -------
+    Model
+        States, inputs and parameters as real SymPy symbols named as in the file, f in the
+        order of ``states``, h in the order of ``[outputs]``.
+
+    Raises
+    ------
+    ModelError
+        File missing or unreadable, malformed TOML, missing or unknown keys, wrong types,
+        bad or duplicate names, dynamics entries for unknown or missing states,
+        non-numeric parameters, empty outputs, unsafe or invalid expressions, and anything
+        :class:`Model` itself rejects. The message is one line, starts with the file name
+        and names the offending field.
+    """
+    path = Path(path)
+    data = _read(path)
+    try:
+        return _build(data)
+    except ModelError as e:
+        raise ModelError(f"{path}: {e}") from None
