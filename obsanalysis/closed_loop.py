@@ -1,0 +1,321 @@
+"""The one time loop: plant, measurement noise, EKF, NMPC -> results.
+
+Per control step k (``t_k = k dt``):
+
+1. measure the range to the target and the other states, with noise drawn up front
+   from the seeded generator (same seed, same noise, whatever alpha or metric);
+2. EKF update with that measurement;
+3. NMPC from the estimate (position from the EKF, other states as measured);
+4. apply the input for one step to the plant, integrated in absolute coordinates with
+   finer RK4 sub-steps (relative state = absolute - target, exact for any target);
+5. EKF prediction with the applied input and the target's mean velocity over the step.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from . import SCHEMA_VERSION, __version__
+from .codegen import ModelFunctions, model_functions
+from .config import ASSUMPTIONS, RunConfig
+from .dynamics import rk4_step
+from .ekf import EKF, ekf_functions, nees
+from .errors import ConfigError
+from .models import load_model
+from .nmpc import NMPC
+from .scenarios import Target
+
+TARGET_VELOCITY = ("v_xta", "v_yta")
+
+
+@dataclass
+class Built:
+    """Everything built once per (model, metric, step, horizon, bounds) and reused."""
+
+    mf: ModelFunctions
+    F_pred: ca.Function
+    F_plant: ca.Function
+    h_range: ca.Function
+    ekf: object
+    nmpc: NMPC
+    model: object
+    vel_idx: tuple
+
+
+_BUILT: dict = {}
+
+
+def _plant_hook(model_name: str):
+    """Post-step correction of the plant state (the fish re-orthonormalises R)."""
+    if model_name == "fish":
+        from .models.fish import reorthonormalise
+
+        def hook(x):
+            x = x.copy()
+            x[9:18] = reorthonormalise(x[9:18].reshape(3, 3)).ravel()
+            return x
+
+        return hook
+    return None
+
+
+def _supervisor(c: RunConfig):
+    """Extra per-step input bounds from a supervisor (the fish's depth band), or None."""
+    if c.model == "fish":
+        from .depth import DepthSupervisor
+
+        return DepthSupervisor.from_config(c)
+    return None
+
+
+def resolve(config: RunConfig):
+    """The config with model-dependent blanks (bounds, x0, u0) filled, and the model."""
+    model = load_model(config.model, **config.model_options)
+    names = model.input_names
+    lo = [model.input_limits.get(n, (-np.inf, np.inf))[0] for n in names]
+    hi = [model.input_limits.get(n, (-np.inf, np.inf))[1] for n in names]
+    du = [model.input_rate_limits.get(n, (-np.inf, np.inf))[1] for n in names]
+    changes = {}
+    for key, val in (("u_min", lo), ("u_max", hi), ("du_max", du)):
+        if getattr(config, key) is None:
+            changes[key] = tuple(float(v) for v in val)
+    if config.u0 is None:
+        changes["u0"] = tuple(0.0 for _ in names)
+    if config.x0 is None:
+        raise ConfigError(f"no initial state x0 given for model {config.model!r}")
+    c = config.replace(**changes)
+    _check_against_model(c, model)
+    return c, model
+
+
+def _check_against_model(c: RunConfig, model):
+    m, n = model.m, model.n
+    for key in ("u_min", "u_max", "du_max", "u0"):
+        if len(getattr(c, key)) != m:
+            raise ConfigError(f"{key} needs {m} entries ({', '.join(model.input_names)})")
+    if len(c.x0) != n:
+        raise ConfigError(f"x0 needs {n} entries ({', '.join(model.state_names)})")
+    for k, name in enumerate(model.input_names):
+        lim = model.input_limits.get(name)
+        if lim and (c.u_min[k] < lim[0] - 1e-12 or c.u_max[k] > lim[1] + 1e-12):
+            raise ConfigError(f"bounds of {name} [{c.u_min[k]}, {c.u_max[k]}] exceed its "
+                              f"physical limits [{lim[0]}, {lim[1]}]")
+        if c.u_min[k] > c.u_max[k]:
+            raise ConfigError(f"u_min of {name} is above u_max")
+        if not c.du_max[k] > 0:
+            raise ConfigError(f"du_max of {name} must be positive")
+        rl = model.input_rate_limits.get(name)
+        if rl and c.du_max[k] > rl[1] + 1e-12:
+            raise ConfigError(f"rate bound of {name} {c.du_max[k]} exceeds its limit {rl[1]}")
+        if not c.u_min[k] - 1e-12 <= c.u0[k] <= c.u_max[k] + 1e-12:
+            raise ConfigError(f"initial input u0 of {name} is outside its bounds")
+    unknown = set(c.state_std) - set(model.state_names)
+    if unknown:
+        raise ConfigError(f"state_std names unknown state(s): {', '.join(sorted(unknown))}")
+    missing = [v for v in TARGET_VELOCITY if v not in model.parameter_names]
+    if missing or model.position is None:
+        raise ConfigError(f"model {model.name!r} is not a relative-position tracker "
+                          f"(needs position states and parameters {', '.join(TARGET_VELOCITY)})")
+
+
+def build(c: RunConfig, model) -> Built:
+    """Build (or reuse) the CasADi functions, filter and NLP for this configuration."""
+    key = (c.model, repr(sorted(c.model_options.items())), c.metric, c.dt, c.N,
+           c.plant_substeps, c.predict_substeps, c.u_min, c.u_max, c.du_max, c.process_std,
+           c.range_std, c.max_iter, c.tol, c.solver)
+    if key in _BUILT:
+        b = _BUILT[key]
+        b.nmpc.reset()
+        return b
+    mf = model_functions(model)
+    meas = load_model(c.model, **{**c.model_options, "range_output": "range"})
+    mfm = model_functions(meas)
+    x, p = ca.SX.sym("x", mf.nx), ca.SX.sym("p", mf.np)
+    h_range = ca.Function("h_range", [x, p], [mfm.h(x, p)[model.range_output]], ["x", "p"],
+                          ["range"])
+    F_pred = rk4_step(mf.f, c.dt, c.predict_substeps, "F_pred")
+    F_plant = rk4_step(mf.f, c.dt, c.plant_substeps, "F_plant")
+    ekf = ekf_functions(F_pred, h_range, model.position)
+    Q = np.eye(2) * c.process_std**2
+    R = np.array([[c.range_std**2]])
+    nmpc = NMPC(F_pred, mf, c.metric, c.N, c.dt, c.u_min, c.u_max, c.du_max, ekf=ekf, Q=Q,
+                R=R, max_iter=c.max_iter, tol=c.tol)
+    vel_idx = tuple(mf.parameter_names.index(v) for v in TARGET_VELOCITY)
+    b = Built(mf, F_pred, F_plant, h_range, ekf, nmpc, model, vel_idx)
+    _BUILT[key] = b
+    return b
+
+
+def _stats(values) -> dict:
+    v = np.asarray(values, float)
+    return {"max": float(v.max()), "mean": float(v.mean()), "min": float(v.min()),
+            "final": float(v[-1])}
+
+
+def simulate(config: RunConfig) -> tuple[dict, dict]:
+    """Run one closed loop; returns ``(summary, arrays)`` (docs/CONTRACTS.md)."""
+    wall0 = time.perf_counter()
+    c, model = resolve(config)
+    b = build(c, model)
+    mf, pos = b.mf, model.position
+    other = b.ekf.other
+    K, N, dt = c.steps, c.N, c.dt
+    target = Target(c.target, c.target_speed, c.target_radius)
+    p_default = np.asarray(mf.p_default, float)
+    rng = np.random.default_rng(c.seed)
+    # all noise drawn up front, in a fixed order, so it depends on the seed only
+    init_err = rng.normal(0.0, c.est_init_std, 2)
+    range_noise = rng.normal(0.0, c.range_std, K + 1)
+    std_other = np.array([c.state_std.get(model.state_names[i], 0.0) for i in other])
+    state_noise = rng.normal(0.0, 1.0, (K + 1, len(other))) * std_other
+
+    x = np.asarray(c.x0, float)
+    z0 = x[list(pos)] + init_err
+    filt = EKF(b.ekf, z0, np.eye(2) * max(c.est_init_std, 1e-3) ** 2,
+               np.eye(2) * c.process_std**2, [[c.range_std**2]])
+    hook = _plant_hook(c.model)
+    supervisor = _supervisor(c)
+
+    t = np.arange(K + 1) * dt
+    tgt = target.position(t)
+    X, Z, P = np.zeros((K + 1, model.n)), np.zeros((K + 1, 2)), np.zeros((K + 1, 2, 2))
+    U = np.zeros((K, model.m))
+    innov, nees_k = np.zeros(K + 1), np.zeros(K + 1)
+    solve_ms, solver_ok, iters = np.zeros(K), np.zeros(K, bool), np.zeros(K, int)
+    u_prev = np.asarray(c.u0, float)
+    healthy = True
+
+    def p_with_velocity(v):
+        p = p_default.copy()
+        p[list(b.vel_idx)] = v
+        return p
+
+    p_plant = p_with_velocity([0.0, 0.0])  # the plant integrates absolute coordinates
+    for k in range(K + 1):
+        y = float(b.h_range(x, p_default)) + range_noise[k]
+        xo = x[list(other)] + state_noise[k]
+        if healthy:
+            nu, _ = filt.update(xo, [y], p_default)
+            innov[k] = nu[0]
+            healthy = filt.healthy
+        X[k], Z[k], P[k] = x, filt.z, filt.P
+        nees_k[k] = nees(x[list(pos)] - filt.z, filt.P) if healthy else np.inf
+        if k == K:
+            break
+        x_hat = x.copy()
+        x_hat[list(pos)] = filt.z
+        x_hat[list(other)] = xo
+        v_stage = target.mean_velocity(t[k] + dt * np.arange(N), dt)  # (N, 2)
+        p_stage = np.stack([p_with_velocity(v) for v in v_stage], axis=1)
+        lo = hi = None
+        if supervisor is not None:
+            lo, hi = supervisor.bounds(t[k], x_hat, u_prev)
+        res = b.nmpc.solve(x_hat, u_prev, c.alpha, p_stage, filt.P, lo, hi)
+        du = np.asarray(c.du_max) * dt
+        u = np.clip(np.clip(res.u, u_prev - du, u_prev + du), c.u_min, c.u_max)
+        if lo is not None:  # the supervisor's bounds, as far as the rate bounds allow
+            u = np.clip(u, np.minimum(lo, u_prev + du), np.maximum(hi, u_prev - du))
+        U[k], solve_ms[k], solver_ok[k], iters[k] = u, res.solve_ms, res.ok, res.iterations
+        # plant, in absolute coordinates
+        xa = x.copy()
+        xa[list(pos)] += tgt[k]
+        xa = np.asarray(b.F_plant(xa, u, p_plant)).ravel()
+        if hook is not None:
+            xa = hook(xa)
+        xa[list(pos)] -= tgt[k + 1]
+        x = xa
+        if healthy:
+            filt.predict(xo, u, p_with_velocity(target.mean_velocity(t[k], dt)))
+            healthy = filt.healthy
+        u_prev = u
+
+    est_err = np.linalg.norm(X[:, list(pos)] - Z, axis=1)
+    track_err = np.linalg.norm(X[:, list(pos)], axis=1)
+    U_ext = np.vstack([U, U[-1:]]) if K else np.tile(c.u0, (1, 1))
+    Pm = np.repeat(p_default[:, None], K + 1, axis=1)
+    met = np.asarray(mf.metrics.map(K + 1)(X.T, U_ext.T, Pm))
+    inconsistent, t_inc = _divergence(nees_k, c.nees_bound, c.divergence_window, t)
+    diverged, t_div = _divergence(np.where(est_err > c.divergence_error, nees_k, 0.0),
+                                  c.nees_bound, c.divergence_window, t)
+    if not healthy:
+        diverged, t_div = True, t_div if t_div is not None else float(t[-1])
+    summary = {
+        "schema_version": SCHEMA_VERSION,
+        "package_version": __version__,
+        "key": c.key(__version__),
+        "config": {**c.to_dict(), "target_trajectory": target.describe(),
+                   "state_names": model.state_names, "input_names": model.input_names,
+                   "assumptions": ASSUMPTIONS},
+        "estimation_error": _pick(_stats(est_err), "max", "mean", "final"),
+        "tracking_error": _pick(_stats(track_err), "min", "mean", "final"),
+        "solver": {"name": c.solver,
+                   "median_ms": float(np.median(solve_ms)) if K else 0.0,
+                   "p95_ms": float(np.percentile(solve_ms, 95)) if K else 0.0,
+                   "failures": int((~solver_ok).sum()),
+                   "mean_iterations": float(iters.mean()) if K else 0.0,
+                   "n_solves": int(K)},
+        "ekf": {"diverged": bool(diverged), "divergence_time": t_div,
+                "inconsistent": bool(inconsistent), "inconsistency_time": t_inc,
+                "filter_failed": not healthy,
+                "nees_mean": float(np.mean(nees_k[np.isfinite(nees_k)])) if healthy else None,
+                "nees_max": float(np.max(nees_k)) if healthy else None,
+                "nees_bound": c.nees_bound,
+                "fraction_above_bound": float(np.mean(nees_k > c.nees_bound))},
+        "wall_time_s": time.perf_counter() - wall0,
+    }
+    arrays = {
+        "t": t, "x_true": X, "x_est": Z, "P": P, "u": U, "target": tgt,
+        "tracker": X[:, list(pos)] + tgt, "est_error": est_err, "track_error": track_err,
+        "O1": met[0], "O2": met[1], "sigma_min": met[2], "nees": nees_k, "innovation": innov,
+        "u_lo": np.asarray(c.u_min), "u_hi": np.asarray(c.u_max), "solve_ms": solve_ms,
+        "solver_ok": solver_ok,
+    }
+    return summary, arrays
+
+
+def _pick(d: dict, *keys) -> dict:
+    return {k: d[k] for k in keys}
+
+
+def _divergence(nees_k, bound, window, t):
+    """First time the NEES stays above its chi-square bound for ``window`` steps.
+
+    Used twice: "inconsistent" (the covariance understates the error) on the NEES alone,
+    and "diverged" where, in addition, the error exceeds ``divergence_error`` metres.
+    """
+    run = 0
+    for k, v in enumerate(nees_k):
+        run = run + 1 if v > bound else 0
+        if run >= window:
+            return True, float(t[k - window + 1])
+    return False, None
+
+
+def run_cli(args) -> int:
+    """``obsanalysis simulate``: validate everything, run, then write atomically."""
+    from .config import load_config_file, make_config
+    from .results import check_writable, write_run
+
+    values = load_config_file(args.config) if args.config else {}
+    values.update({"model": args.model, "target": args.target, "metric": args.metric,
+                   "alpha": args.alpha})
+    if args.seed is not None:
+        values["seed"] = args.seed
+    if args.duration is not None:
+        values["duration"] = args.duration
+    config = make_config(values)
+    resolve(config)  # model-dependent checks before anything is written
+    check_writable(args.out)
+    summary, arrays = simulate(config)
+    write_run(args.out, summary, arrays)
+    e, tr, s = summary["estimation_error"], summary["tracking_error"], summary["solver"]
+    print(f"{config.model} {config.target} {config.metric} alpha={config.alpha}: "
+          f"estimation error max {e['max']:.4f} mean {e['mean']:.4f} m, tracking error "
+          f"min {tr['min']:.4f} mean {tr['mean']:.4f} m, solve median {s['median_ms']:.2f} ms, "
+          f"{s['failures']} failures, EKF {'DIVERGED' if summary['ekf']['diverged'] else 'ok'}"
+          f" -> {args.out}")
+    return 0

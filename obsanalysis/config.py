@@ -1,0 +1,192 @@
+"""Run configuration: explicit, typed, validated, with every choice the paper leaves open.
+
+The paper does not give the simulation duration, initial states, noise levels, the
+moving-target trajectory, the EKF process noise or the fish's target
+(``setup_from_paper.not_given``). Our choices are the defaults below; each is recorded in
+every results file (``config``) and listed in :data:`ASSUMPTIONS`. Nothing is tuned per
+table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import ConfigError
+
+METRICS = ("O1", "O2", "O3")
+MODELS = ("unicycle", "fish")
+SOLVERS = ("ipopt",)
+
+ASSUMPTIONS = {
+    "duration": "simulated time per run (paper: not given)",
+    "x0": "initial relative state of the tracker (paper: not given)",
+    "est_init_std": "std of the initial position-estimate error, drawn once per seed "
+                    "(paper: 'a good estimate of initial relative position is given')",
+    "range_std": "std of the additive Gaussian range noise (paper: not given)",
+    "state_std": "std of the noise on the other measured states (paper: not given)",
+    "process_std": "EKF process noise std per step on each position coordinate (not given)",
+    "target": "moving-target trajectory: slow circular arc (paper: not given)",
+    "stage_cost": "sum over k = 1..N of alpha ||tau_e(x_k)||^2 + (1 - alpha) O(x_k, u_k-1)",
+}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One closed-loop run. Units: SI (m, s, rad, kg)."""
+
+    model: str = "unicycle"
+    target: str = "static"
+    metric: str = "O1"
+    alpha: float = 0.5
+    seed: int = 0
+    duration: float = 120.0
+    dt: float = 0.2
+    horizon: float = 1.0
+    plant_substeps: int = 10
+    predict_substeps: int = 1
+    target_speed: float = 0.1
+    target_radius: float = 10.0
+    x0: tuple | None = None
+    u0: tuple | None = None
+    est_init_std: float = 0.3
+    range_std: float = 0.1
+    state_std: dict = field(default_factory=dict)
+    process_std: float = 0.02
+    u_min: tuple | None = None
+    u_max: tuple | None = None
+    du_max: tuple | None = None
+    solver: str = "ipopt"
+    max_iter: int = 100
+    tol: float = 1e-6
+    nees_bound: float = 13.816   # chi-square, 2 dof, 99.9 %
+    divergence_window: int = 10  # consecutive filter steps above the bound
+    divergence_error: float = 1.0  # m; "diverged" also needs an error this large
+    model_options: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        _check(self)
+
+    @property
+    def N(self) -> int:
+        """Horizon in control steps."""
+        return int(round(self.horizon / self.dt))
+
+    @property
+    def steps(self) -> int:
+        """Number of control steps in the run."""
+        return int(math.floor(self.duration / self.dt + 1e-9))
+
+    def replace(self, **changes) -> RunConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
+        return d
+
+    def key(self, version: str) -> str:
+        """Cache key: hash of the resolved configuration and the package version."""
+        text = json.dumps({"config": self.to_dict(), "version": version}, sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def _check(c: RunConfig):
+    if c.model not in MODELS:
+        raise ConfigError(f"unknown model {c.model!r}: choose {' or '.join(MODELS)}")
+    if c.metric not in METRICS:
+        raise ConfigError(f"unknown metric {c.metric!r}: choose O1, O2 or O3")
+    if c.target not in ("static", "moving"):
+        raise ConfigError(f"unknown target {c.target!r}: choose static or moving")
+    if not isinstance(c.alpha, (int, float)) or not 0.0 <= c.alpha <= 1.0:
+        raise ConfigError(f"alpha must be in [0, 1], not {c.alpha}")
+    if not isinstance(c.seed, int) or isinstance(c.seed, bool) or c.seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, not {c.seed!r}")
+    for name in ("duration", "dt", "horizon", "tol"):
+        v = getattr(c, name)
+        if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise ConfigError(f"{name} must be a positive number, not {v!r}")
+    if c.duration < c.dt:
+        raise ConfigError(f"duration {c.duration} is shorter than one step {c.dt}")
+    if abs(c.horizon / c.dt - round(c.horizon / c.dt)) > 1e-9:
+        raise ConfigError(f"horizon {c.horizon} s is not a multiple of the step {c.dt} s")
+    for name in ("plant_substeps", "predict_substeps", "max_iter", "divergence_window"):
+        v = getattr(c, name)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ConfigError(f"{name} must be a positive integer, not {v!r}")
+    for name in ("est_init_std", "range_std", "process_std", "target_speed", "target_radius",
+                 "nees_bound", "divergence_error"):
+        v = getattr(c, name)
+        if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise ConfigError(f"{name} must be a non-negative number, not {v!r}")
+    if c.range_std <= 0:
+        raise ConfigError("range_std must be positive (the EKF divides by it)")
+    if c.solver not in SOLVERS:
+        raise ConfigError(f"unknown solver {c.solver!r}: choose {', '.join(SOLVERS)}")
+    for k, v in c.state_std.items():
+        if not isinstance(v, (int, float)) or v < 0:
+            raise ConfigError(f"state_std.{k} must be a non-negative number, not {v!r}")
+
+
+_FIELDS = {f.name: f for f in dataclasses.fields(RunConfig)}
+
+# Per-model defaults applied before the user's values (documented in the README).
+MODEL_DEFAULTS = {
+    "unicycle": {"x0": (-5.0, -5.0, 0.0), "u0": (0.0, 0.0), "state_std": {"psi": 0.01},
+                 "duration": 120.0},
+}
+
+
+def make_config(values: dict) -> RunConfig:
+    """Defaults, then the model's defaults, then ``values`` (validated)."""
+    model = values.get("model", RunConfig.model)
+    if model not in MODELS:
+        raise ConfigError(f"unknown model {model!r}: choose {' or '.join(MODELS)}")
+    base = from_mapping({"model": model, **MODEL_DEFAULTS.get(model, {})})
+    return from_mapping(values, base)
+
+
+def from_mapping(values: dict, base: RunConfig | None = None) -> RunConfig:
+    """A config from plain values (e.g. a TOML table), refusing unknown keys and bad types."""
+    unknown = sorted(set(values) - set(_FIELDS))
+    if unknown:
+        raise ConfigError(f"unknown configuration key(s): {', '.join(unknown)}")
+    clean = {}
+    for k, v in values.items():
+        if k in ("x0", "u0", "u_min", "u_max", "du_max"):
+            if not isinstance(v, (list, tuple)) or not all(
+                    isinstance(a, (int, float)) and not isinstance(a, bool) for a in v):
+                raise ConfigError(f"{k} must be a list of numbers")
+            v = tuple(float(a) for a in v)
+        elif k in ("state_std", "model_options"):
+            if not isinstance(v, dict):
+                raise ConfigError(f"{k} must be a table")
+        elif _FIELDS[k].type in ("float",) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        clean[k] = v
+    try:
+        return dataclasses.replace(base or RunConfig(), **clean)
+    except TypeError as e:
+        raise ConfigError(f"bad configuration: {e}") from None
+
+
+def load_config_file(path) -> dict:
+    """Read a TOML configuration file into plain values (no code is evaluated)."""
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {p} does not exist") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"config file {p} is not valid TOML: {e}") from None
+    except OSError as e:
+        raise ConfigError(f"cannot read config file {p}: {e.strerror}") from None
+    return data

@@ -1,0 +1,73 @@
+"""LaTeX to inline SVG with ziamath: real mathematics offline, in the browser and the PDF.
+
+No JavaScript and no fonts are needed to view the result (glyphs are SVG paths). An
+expression ziamath cannot typeset falls back to its LaTeX source as escaped ``<code>``;
+every fallback is recorded in :attr:`MathRenderer.failures` and listed in the report,
+never hidden.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+from markupsafe import Markup, escape
+
+_XML_DECL = re.compile(r"^\s*<\?xml[^>]*>\s*")
+
+
+@dataclass
+class MathRenderer:
+    """Typesets LaTeX strings, caching by source and recording what could not be typeset.
+
+    Parameters
+    ----------
+    size : float
+        Base font size in points.
+
+    Attributes
+    ----------
+    failures : list of (str, str)
+        ``(latex, reason)`` for each distinct expression shown as text instead.
+    """
+
+    size: float = 13.0
+    failures: list = field(default_factory=list)
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def __call__(self, latex: str | None, display: bool = False) -> Markup:
+        """HTML for ``latex``: an ``<svg class="math">`` or, failing that, a ``<code>``."""
+        if latex is None or str(latex).strip() == "":
+            return Markup("")
+        latex = str(latex)
+        key = (latex, display)
+        if key not in self._cache:
+            self._cache[key] = self._render(latex, display)
+        return self._cache[key]
+
+    def _render(self, latex: str, display: bool) -> Markup:
+        try:
+            svg = _typeset(latex, self.size, display)
+        except Exception as exc:  # noqa: BLE001 - any ziamath failure becomes a recorded fallback
+            reason = f"{type(exc).__name__}: {exc}".strip()
+            if (latex, reason) not in self.failures:
+                self.failures.append((latex, reason))
+            return Markup('<code class="math-fallback" title="not typeset: {}">{}</code>').format(
+                reason, latex)
+        cls = "math display" if display else "math inline"
+        return Markup(f'<span class="{cls}" role="img" aria-label="{escape(latex)}">{svg}</span>')
+
+
+def _typeset(latex: str, size: float, display: bool) -> str:
+    """ziamath SVG text for ``latex`` with plain paths (no ``<symbol>`` ids to collide)."""
+    import ziamath
+
+    saved = ziamath.config.svg2
+    ziamath.config.svg2 = False  # ids of shared glyph symbols would collide across inline SVGs
+    try:
+        svg = ziamath.Latex(latex, size=size, inline=not display).svg()
+    finally:
+        ziamath.config.svg2 = saved
+    if "<svg" not in svg:
+        raise ValueError("ziamath returned no SVG")
+    return _XML_DECL.sub("", svg)

@@ -1,0 +1,205 @@
+"""A small, realistic study directory for the report tests, independent of the simulator.
+
+:func:`make_study` writes ``study.json`` with the paper's eight tables and, per table and
+alpha, ``runs/<key>/summary.json`` and ``trajectory.npz`` following docs/CONTRACTS.md.
+Trajectories come from a crude kinematic tracker (a unicycle that turns towards the
+target, spiralling more for small alpha) and a synthetic EKF error; every number is made
+up but of the right size, and reproducible from the seed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+ROW_KEYS = ("estimation_error_max", "estimation_error_mean",
+            "tracking_error_min", "tracking_error_mean")
+
+# (id, model, target, metric, paper figure, alphas, paper rows in ROW_KEYS order)
+PAPER = [
+    ("I", "unicycle", "static", "O1", 1, [0.02, 0.05, 0.5],
+     [[0.6366, 0.4996, 0.3530], [0.1413, 0.1492, 0.0518],
+      [0.3012, 0.2979, 0.2557], [2.0173, 2.2304, 0.9942]]),
+    ("II", "unicycle", "static", "O2", 2, [0.3, 0.4, 0.5],
+     [[0.6783, 0.7746, 1.5059], [0.2230, 0.2391, 0.2808],
+      [0.0594, 0.0055, 0.0039], [3.3466, 2.1224, 1.8357]]),
+    ("III", "unicycle", "static", "O3", 3, [0.02, 0.05, 0.5],
+     [[0.3664, 0.5093, 0.9413], [0.1197, 0.0954, 0.0812],
+      [0.6909, 0.5119, 0.3233], [2.3329, 1.5494, 1.0285]]),
+    ("IV", "unicycle", "moving", "O1", 4, [0.02, 0.05, 0.5],
+     [[1.6683, 0.9789, 0.9435], [0.6362, 0.2265, 0.1590],
+      [3.1623, 0.1418, 0.027], [5.4270, 2.4693, 0.9526]]),
+    ("V", "unicycle", "moving", "O2", 5, [0.3, 0.4, 0.5],
+     [[1.4734, 2.2962, 6.9132], [0.3542, 0.5762, 2.2937],
+      [0.0827, 0.3646, 0.2188], [3.5718, 1.7745, 4.12]]),
+    ("VI", "unicycle", "moving", "O3", 6, [0.02, 0.05, 0.5],
+     [[0.6449, 0.4694, 35.9], [0.1641, 0.1277, 16.49],
+      [0.4182, 0.3646, 0.0827], [2.6441, 1.8114, 11.22]]),
+    ("VII", "fish", "static", "O1", 8, [0.4, 0.6, 0.7],
+     [[0.4116, 0.4730, 0.3709], [0.1734, 0.1012, 0.1758],
+      [0.1475, 0.8437, 0.5170], [4.1080, 3.4323, 2.8236]]),
+    ("VIII", "fish", "static", "O2", 7, [0.2, 0.4, 0.5],
+     [[0.6353, 0.3757, 0.6091], [0.1204, 0.1337, 0.1092],
+      [3.9519, 2.3574, 1.1152], [6.8256, 3.6380, 2.4190]]),
+]
+
+NOT_GIVEN = ["simulation duration", "initial states", "noise standard deviations",
+             "moving-target trajectory", "EKF process noise", "target trajectory in fish runs"]
+
+EVIL = "<script>alert(1)</script>"
+
+
+def _trajectory(rng, model, target, alpha, k, dt):
+    """One made-up closed-loop run: arrays named and shaped as in docs/CONTRACTS.md."""
+    t = np.arange(k + 1) * dt
+    v_ta = np.array([0.08, 0.04]) if target == "moving" else np.zeros(2)
+    tgt = np.outer(t, v_ta)
+    pos = np.array([-6.0, -4.0])
+    psi = 0.3
+    spiral = 1.3 * (1.0 - alpha) ** 2
+    tracker, rel_v, inputs = [pos.copy()], [], []
+    u_prev = np.zeros(2)
+    for i in range(k):
+        rel = pos - tgt[i]
+        want = math.atan2(-rel[1], -rel[0]) + spiral * math.tanh(np.linalg.norm(rel) / 2)
+        turn = (want - psi + math.pi) % (2 * math.pi) - math.pi
+        u = np.array([min(0.3, 0.15 + 0.1 * np.linalg.norm(rel)), np.clip(turn / dt, -0.785, 0.785)])
+        u = u_prev + np.clip(u - u_prev, [-0.1 * dt, -0.52 * dt], [0.1 * dt, 0.52 * dt])
+        u_prev = u
+        psi += u[1] * dt
+        vel = u[0] * np.array([math.cos(psi), math.sin(psi)])
+        pos = pos + vel * dt
+        tracker.append(pos.copy())
+        rel_v.append(vel - v_ta)
+        inputs.append(u)
+    tracker = np.array(tracker)
+    rel = tracker - tgt
+    rel_v = np.array(rel_v + [rel_v[-1]])
+    P = np.empty((k + 1, 2, 2))
+    P[0] = np.diag([0.09, 0.09])
+    for i in range(k):
+        P[i + 1] = 0.96 * P[i] + np.diag([2e-4, 1e-4]) + 2e-5
+    e = np.zeros((k + 1, 2))
+    for i in range(k):
+        e[i + 1] = 0.9 * e[i] + rng.multivariate_normal(np.zeros(2), 0.19 * P[i + 1])
+    x, y, vx, vy = rel[:, 0], rel[:, 1], rel_v[:, 0], rel_v[:, 1]
+    det = x * vy - y * vx
+    s = np.array([np.linalg.svd(np.array([[a, b], [c, d]]), compute_uv=False)
+                  for a, b, c, d in zip(x, y, vx, vy)])
+    n = 18 if model == "fish" else 3
+    x_true = np.zeros((k + 1, n))
+    x_true[:, :2] = rel
+    m = 3 if model == "fish" else 2
+    u = np.zeros((k, m))
+    u[:, :2] = np.array(inputs)
+    if model == "fish":
+        u_lo, u_hi = np.array([-0.095, -0.02, -0.785]), np.array([0.095, 0.02, 0.785])
+        u = np.clip(u * np.array([0.3, 0.06, 1.0]), u_lo, u_hi)
+    else:
+        u_lo, u_hi = np.array([0.0, -math.pi / 4]), np.array([0.3, math.pi / 4])
+    solve_ms = rng.lognormal(math.log(12.0), 0.35, k)
+    ok = rng.random(k) > 0.01
+    nees = np.einsum("ki,kij,kj->k", e, np.linalg.inv(P), e)
+    return {
+        "t": t, "x_true": x_true, "x_est": rel + e, "P": P, "u": u, "target": tgt,
+        "tracker": tracker, "est_error": np.linalg.norm(e, axis=1),
+        "track_error": np.linalg.norm(rel, axis=1), "O1": -s[:, 1] / s[:, 0], "O2": -det**2,
+        "sigma_min": s[:, 1], "nees": nees, "u_lo": u_lo, "u_hi": u_hi,
+        "solve_ms": solve_ms, "solver_ok": ok,
+    }
+
+
+def _summary(traj, config, key):
+    ms = traj["solve_ms"]
+    return {
+        "schema_version": 1, "package_version": "0.1.0", "key": key, "config": config,
+        "estimation_error": {"max": float(traj["est_error"].max()),
+                             "mean": float(traj["est_error"].mean()),
+                             "final": float(traj["est_error"][-1])},
+        "tracking_error": {"min": float(traj["track_error"].min()),
+                           "mean": float(traj["track_error"].mean()),
+                           "final": float(traj["track_error"][-1])},
+        "solver": {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
+                   "failures": int((~traj["solver_ok"]).sum()), "mean_iterations": 14.2,
+                   "n_solves": int(ms.size), "name": "ipopt"},
+        "ekf": {"diverged": False, "divergence_time": None,
+                "nees_mean": float(traj["nees"].mean()), "nees_max": float(traj["nees"].max())},
+        "wall_time_s": float(ms.sum() / 1000 + 0.4),
+    }
+
+
+def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
+               missing: tuple = (("VI", 2),), evil: bool = False) -> Path:
+    """Write a study directory under ``root`` and return the path of its ``study.json``.
+
+    Parameters
+    ----------
+    root : path-like
+        Directory to create (parents too).
+    seed : int
+        Seed of the ``numpy.random.Generator`` behind every made-up number.
+    k : int
+        Control steps per run.
+    dt : float
+        Control step, seconds.
+    missing : tuple of (table id, alpha index)
+        Runs listed in study.json whose directories are not written (a failed run).
+    evil : bool
+        Put ``<script>alert(1)</script>`` into a model name and a configuration string,
+        to test that the report escapes them.
+    """
+    root = Path(root)
+    (root / "runs").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    base = {"duration": k * dt, "dt": dt, "horizon": 5, "substeps": 4,
+            "x0": [-6.0, -4.0, 0.3], "x0_est": [-6.0, -4.0], "P0": [[0.09, 0], [0, 0.09]],
+            "noise": {"range_std": 0.1, "heading_std": 0.01}, "Q": [[1e-4, 0], [0, 1e-4]],
+            "solver": {"name": "ipopt", "max_iter": 100},
+            "assumptions": ["duration 24 s (the paper gives none)",
+                            "range noise 0.1 m, heading noise 0.01 rad"]}
+    tables, claims = [], []
+    for tid, model, target, metric, fig, alphas, rows in PAPER:
+        label = f"{model} {EVIL}" if (evil and tid == "I") else model
+        run_names, ours = [], {r: [] for r in ROW_KEYS}
+        for j, alpha in enumerate(alphas):
+            config = dict(base, model=label, target=target, metric=metric, alpha=alpha, seed=seed,
+                          bounds={"u_lo": [0.0, -0.785], "u_hi": [0.3, 0.785],
+                                  "du_lo": [-0.1, -0.52], "du_hi": [0.1, 0.52]},
+                          target_trajectory={"kind": target, "velocity": [0.08, 0.04]
+                                             if target == "moving" else [0.0, 0.0]})
+            key = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
+            run_names.append(key)
+            traj = _trajectory(rng, model, target, alpha, k, dt)
+            summary = _summary(traj, config, key)
+            for r in ROW_KEYS:
+                block, stat = r.rsplit("_", 1)
+                ours[r].append(summary[block][stat])
+            if (tid, j) in missing:
+                for r in ROW_KEYS:
+                    ours[r][-1] = None
+                continue
+            run_dir = root / "runs" / key
+            run_dir.mkdir(exist_ok=True)
+            (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+            np.savez(run_dir / "trajectory.npz", **traj)
+        tables.append({"id": tid, "model": label, "target": target, "metric": metric,
+                       "figure": fig, "alphas": alphas, "runs": run_names, "ours": ours,
+                       "paper": dict(zip(ROW_KEYS, rows))})
+    verdicts = [True, False, None, True, False, True, True, False, True]
+    for i, (tid, holds) in enumerate(zip(["I", "I", "II", "II", "III", "VI", "IV", "VIII", "VII"],
+                                         verdicts)):
+        claims.append({"id": f"C{i + 1}", "table": tid, "text": f"Claim {i + 1} about Table {tid}.",
+                       "holds": holds, "evidence": "mean tracking error 1.2 m < 2.0 m"
+                       if holds is not None else "a run is missing"})
+    study = {"schema_version": 1, "tables": tables, "claims": claims,
+             "config": dict(base, quick=True, seeds=1,
+                            note=f"fixture {EVIL}" if evil else "fixture"),
+             "versions": {"obsanalysis": "0.1.0", "numpy": np.__version__, "casadi": "3.6.7"},
+             "setup_from_paper": {"not_given": NOT_GIVEN}}
+    path = root / "study.json"
+    path.write_text(json.dumps(study, indent=1))
+    return path
