@@ -66,7 +66,7 @@ def _plant_hook(model_name: str):
 def _supervisor(c: RunConfig):
     """Extra per-step input bounds from a supervisor (the fish's depth band), or None."""
     if c.model == "fish":
-        from .depth import DepthSupervisor
+        from .glider import DepthSupervisor
 
         return DepthSupervisor.from_config(c)
     return None

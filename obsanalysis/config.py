@@ -137,11 +137,20 @@ def _check(c: RunConfig):
 
 _FIELDS = {f.name: f for f in dataclasses.fields(RunConfig)}
 
-# Per-model defaults applied before the user's values (documented in the README).
+# Per-model defaults applied before the user's values (documented in the README); the
+# fish's live in obsanalysis.glider.FISH_RUN_DEFAULTS.
 MODEL_DEFAULTS = {
     "unicycle": {"x0": (-5.0, -5.0, 0.0), "u0": (0.0, 0.0), "state_std": {"psi": 0.01},
                  "duration": 120.0},
 }
+
+
+def _model_defaults(model: str) -> dict:
+    if model == "fish":
+        from .glider import FISH_RUN_DEFAULTS  # plain data; kept beside the depth supervisor
+
+        return dict(FISH_RUN_DEFAULTS)
+    return dict(MODEL_DEFAULTS.get(model, {}))
 
 
 def make_config(values: dict) -> RunConfig:
@@ -149,7 +158,7 @@ def make_config(values: dict) -> RunConfig:
     model = values.get("model", RunConfig.model)
     if model not in MODELS:
         raise ConfigError(f"unknown model {model!r}: choose {' or '.join(MODELS)}")
-    base = from_mapping({"model": model, **MODEL_DEFAULTS.get(model, {})})
+    base = from_mapping({"model": model, **_model_defaults(model)})
     return from_mapping(values, base)
 
 
