@@ -1,0 +1,115 @@
+"""Where runs execute: serially, on a local process pool, or on a Dask distributed cluster.
+
+Workers only compute: each returns ``(summary, arrays)`` for one configuration and the
+calling process writes the cache, so a cluster needs no shared file system. Solvers run
+in processes, never threads (IPOPT with MUMPS is not thread-safe). A run is a pure
+function of its configuration, so every executor gives identical numbers.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from collections.abc import Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+from .config import RunConfig
+from .errors import InputError
+
+RETRIES = 1  # a run whose worker died is retried this many times
+
+
+def run_one(config: RunConfig):
+    """Worker entry point: one closed-loop run (imports inside: cheap to ship)."""
+    from .closed_loop import simulate
+
+    return simulate(config)
+
+
+def default_jobs() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+               else (os.cpu_count() or 1))
+
+
+def _serial(configs) -> Iterator:
+    for i, c in enumerate(configs):
+        yield i, run_one(c), None
+
+
+def _pool(configs, jobs: int) -> Iterator:
+    """A spawn-context process pool; a pool broken by a dying worker is rebuilt and only
+    the runs it lost are retried (up to :data:`RETRIES` times each)."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    ctx = mp.get_context("spawn")  # no forked CasADi/IPOPT state
+    todo, attempts = list(range(len(configs))), dict.fromkeys(range(len(configs)), 0)
+    while todo:
+        lost = []
+        with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as ex:
+            pending = {ex.submit(run_one, configs[i]): i for i in todo}
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    i = pending.pop(fut)
+                    try:
+                        yield i, fut.result(), None
+                    except BrokenProcessPool as e:
+                        if attempts[i] < RETRIES:
+                            attempts[i] += 1
+                            lost.append(i)
+                        else:
+                            yield i, None, f"worker died: {e}"
+                    except Exception as e:  # noqa: BLE001 - recorded per run, the rest go on
+                        yield i, None, f"{type(e).__name__}: {e}"
+        todo = lost
+
+
+def connect(address: str):
+    """A Dask ``Client`` for ``address``; an unreachable scheduler is a clear InputError."""
+    try:
+        from distributed import Client
+    except ImportError:  # pragma: no cover - a core dependency
+        raise InputError("--scheduler needs the 'distributed' package") from None
+    try:
+        return Client(address, timeout="10s", set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as e:
+        raise InputError(f"cannot reach the Dask scheduler at {address}: {e}") from None
+
+
+def _dask(configs, client) -> Iterator:
+    from distributed import as_completed
+
+    configs = list(configs)
+    futures = {client.submit(run_one, c, pure=False, retries=RETRIES): i
+               for i, c in enumerate(configs)}
+    for fut in as_completed(list(futures)):
+        i = futures[fut]
+        try:
+            yield i, fut.result(), None
+        except Exception as e:  # noqa: BLE001 - recorded per run, the sweep goes on
+            yield i, None, f"{type(e).__name__}: {e}"
+
+
+def execute(configs: Iterable[RunConfig], jobs: int | None = None,
+            scheduler: str | None = None, client=None) -> Iterator:
+    """Yield ``(index, (summary, arrays) or None, error or None)`` as runs finish.
+
+    ``scheduler`` (an address) or ``client`` (a ``distributed.Client``) selects Dask;
+    otherwise ``jobs`` local processes (1: in this process).
+    """
+    configs = list(configs)
+    if not configs:
+        return iter(())
+    if client is None and scheduler:
+        client = connect(scheduler)
+    if client is not None:
+        return _dask(configs, client)
+    jobs = default_jobs() if jobs is None else jobs
+    if jobs < 1:
+        raise InputError(f"--jobs must be at least 1, not {jobs}")
+    if jobs == 1 or len(configs) == 1:
+        return _serial(configs)
+    return _pool(configs, min(jobs, len(configs)))
+
+
+__all__ = ["execute", "connect", "run_one", "default_jobs"]
