@@ -32,7 +32,7 @@ def _assemble(nx: int, est, other, z, xo):
 
 @dataclass
 class EKFFunctions:
-    """``predict(z, P, xo, u, p, Q) -> (z, P)`` and ``update(z, P, xo, y, p, R) -> (z, P, nu, S)``."""
+    """``predict(z, P, xo, u, p, Q) -> (z, P)``; ``update(z, P, xo, y, p, R) -> (z, P, nu, S)``."""
 
     predict: ca.Function
     update: ca.Function

@@ -166,7 +166,8 @@ class Model:
         """A copy whose parameter defaults are replaced by ``values`` (by name)."""
         unknown = set(values) - set(self.parameter_names)
         if unknown:
-            raise ModelError(f"model {self.name!r} has no parameter(s) {', '.join(sorted(unknown))}")
+            names = ", ".join(sorted(unknown))
+            raise ModelError(f"model {self.name!r} has no parameter(s) {names}")
         params = {p: values.get(p.name, v) for p, v in self.parameters.items()}
         return replace(self, parameters=params)
 

@@ -23,8 +23,14 @@ from .claims import ROWS, check, path_deviation
 from .config import ASSUMPTIONS, RunConfig, load_config_file, make_config
 from .errors import InputError
 from .executor import execute
-from .results import (CorruptResult, atomic_write_text, check_writable, read_summary,
-                      read_trajectory, write_run)
+from .results import (
+    CorruptResult,
+    atomic_write_text,
+    check_writable,
+    read_summary,
+    read_trajectory,
+    write_run,
+)
 from .stats import mean_ci
 
 TABLE_IDS = ("I", "II", "III", "IV", "V", "VI", "VII", "VIII")
@@ -324,7 +330,8 @@ def format_tables(study: dict) -> str:
             cells = []
             for i in range(len(t["alphas"])):
                 o = t["ours"][r][i]
-                cells.append(f"{'  missing' if o is None else f'{o:9.4f}'} / {t['paper'][r][i]:<9.4f}")
+                ours = "  missing" if o is None else f"{o:9.4f}"
+                cells.append(f"{ours} / {t['paper'][r][i]:<9.4f}")
             lines.append(f"{r:24}" + "   ".join(cells))
         for c in t["claims"]:
             verdict = {True: "holds", False: "does not hold", None: "not evaluated"}[c["holds"]]

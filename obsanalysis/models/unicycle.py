@@ -33,7 +33,8 @@ def unicycle(range_output: str = "half_squared") -> Model:
     else:
         from ..errors import ModelError
 
-        raise ModelError(f"unicycle: range_output must be 'half_squared' or 'range', not {range_output!r}")
+        raise ModelError(
+            f"unicycle: range_output must be 'half_squared' or 'range', not {range_output!r}")
     return Model(
         name="unicycle",
         states=(x_r, y_r, psi),
