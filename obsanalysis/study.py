@@ -201,7 +201,7 @@ def summarise_table(table: dict, configs, ex: dict, out_dir: Path, seeds: int) -
             ours[r].append(m)
             ci[r].append([lo, hi])
         f = [_run_facts(r) for r in ok]
-        facts.append({"diverged": np.mean([x["diverged"] for x in f]) > 0.5,
+        facts.append({"diverged": bool(np.mean([x["diverged"] for x in f]) > 0.5),
                       "path_deviation": float(np.mean([x["path_deviation"] for x in f]))})
         div_frac.append(float(np.mean([x["diverged"] for x in f])))
         sv = [r["summary"]["solver"] for r in ok]
