@@ -87,6 +87,13 @@ def resolve(config: RunConfig):
         changes["u0"] = tuple(0.0 for _ in names)
     if config.x0 is None:
         raise ConfigError(f"no initial state x0 given for model {config.model!r}")
+    if config.initial_range is not None and model.position is not None:
+        x0 = np.asarray(config.x0, float)
+        p = x0[list(model.position)]
+        if not np.linalg.norm(p) > 0:
+            raise ConfigError("initial_range needs a non-zero initial position direction")
+        x0[list(model.position)] = p / np.linalg.norm(p) * config.initial_range
+        changes["x0"], changes["initial_range"] = tuple(float(v) for v in x0), None
     c = config.replace(**changes)
     _check_against_model(c, model)
     return c, model
@@ -174,6 +181,9 @@ def simulate(config: RunConfig) -> tuple[dict, dict]:
     state_noise = rng.normal(0.0, 1.0, (K + 1, len(other))) * std_other
 
     x = np.asarray(c.x0, float)
+    if c.x0_spread > 0:  # its own stream, so the noise sequence stays that of the seed
+        x[list(pos)] += np.random.default_rng([c.seed, 1]).uniform(-c.x0_spread,
+                                                                    c.x0_spread, 2)
     z0 = x[list(pos)] + init_err
     filt = EKF(b.ekf, z0, np.eye(2) * max(c.est_init_std, 1e-3) ** 2,
                np.eye(2) * c.process_std**2, [[c.range_std**2]])
@@ -246,7 +256,7 @@ def simulate(config: RunConfig) -> tuple[dict, dict]:
     summary = {
         "schema_version": SCHEMA_VERSION,
         "package_version": __version__,
-        "key": c.key(__version__),
+        "key": config.key(__version__),  # of the requested config: the cache looks it up
         "config": {**c.to_dict(), "target_trajectory": target.describe(),
                    "state_names": model.state_names, "input_names": model.input_names,
                    "assumptions": ASSUMPTIONS},

@@ -32,6 +32,7 @@ ASSUMPTIONS = {
     "state_std": "std of the noise on the other measured states (paper: not given)",
     "process_std": "EKF process noise std per step on each position coordinate (not given)",
     "target": "moving-target trajectory: slow circular arc (paper: not given)",
+    "x0_spread": "ensembles may offset the initial position per seed, uniform in a square",
     "stage_cost": "sum over k = 1..N of alpha ||tau_e(x_k)||^2 + (1 - alpha) O(x_k, u_k-1)",
 }
 
@@ -68,6 +69,9 @@ class RunConfig:
     divergence_window: int = 10  # consecutive filter steps above the bound
     divergence_error: float = 1.0  # m; "diverged" also needs an error this large
     model_options: dict = field(default_factory=dict)
+    initial_range: float | None = None  # m; rescales the position part of x0 (sweeps)
+    x0_spread: float = 0.0  # m; per-seed uniform offset of the initial position (ensembles)
+    supervisor: dict = field(default_factory=dict)  # fish depth supervisor (obsanalysis.glider)
 
     def __post_init__(self):
         _check(self)
@@ -133,6 +137,13 @@ def _check(c: RunConfig):
     for k, v in c.state_std.items():
         if not isinstance(v, (int, float)) or v < 0:
             raise ConfigError(f"state_std.{k} must be a non-negative number, not {v!r}")
+    if c.initial_range is not None and not (isinstance(c.initial_range, (int, float))
+                                            and c.initial_range > 0):
+        raise ConfigError(f"initial_range must be a positive number, not {c.initial_range!r}")
+    if not isinstance(c.x0_spread, (int, float)) or not c.x0_spread >= 0:
+        raise ConfigError(f"x0_spread must be a non-negative number, not {c.x0_spread!r}")
+    if not isinstance(c.supervisor, dict):
+        raise ConfigError("supervisor must be a table")
 
 
 _FIELDS = {f.name: f for f in dataclasses.fields(RunConfig)}
@@ -174,7 +185,7 @@ def from_mapping(values: dict, base: RunConfig | None = None) -> RunConfig:
                     isinstance(a, (int, float)) and not isinstance(a, bool) for a in v):
                 raise ConfigError(f"{k} must be a list of numbers")
             v = tuple(float(a) for a in v)
-        elif k in ("state_std", "model_options"):
+        elif k in ("state_std", "model_options", "supervisor"):
             if not isinstance(v, dict):
                 raise ConfigError(f"{k} must be a table")
         elif _FIELDS[k].type in ("float",) and isinstance(v, int) and not isinstance(v, bool):
