@@ -49,7 +49,9 @@ def _add_run_options(p, *, single: bool):
 
 
 def _add_study_options(p):
-    p.add_argument("--tables", default="all", help="all, a range such as I-VI, or a list I,III")
+    if p.prog.split()[-1] != "sweep":
+        p.add_argument("--tables", default="all",
+                       help="all, a range such as I-VI, or a list I,III")
     p.add_argument("--quick", action="store_true", help="short runs, for a fast look and tests")
     p.add_argument("--jobs", type=int, default=None, help="local worker processes (default: cores)")
     p.add_argument("--scheduler", default=None, help="Dask distributed scheduler address")
@@ -58,7 +60,8 @@ def _add_study_options(p):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="obsanalysis", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="obsanalysis", description="Observability-aware NMPC and EKF for "
+                     "range-only target tracking: derive, simulate, study, sweep, report.")
     from . import __version__
 
     parser.add_argument("--version", action="version", version=f"obsanalysis {__version__}")
@@ -70,6 +73,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output directory (summary.json, trajectory.npz)")
 
     p = sub.add_parser("study", help="the paper's tables as runs, compared with the paper")
+    _add_study_options(p)
+    _add_run_options(p, single=False)
+    p.add_argument("--out", required=True, help="output directory")
+
+    p = sub.add_parser("sweep", help="dense alpha sweep: trade-off front, divergence map")
+    p.add_argument("--model", required=True, help="unicycle or fish")
+    p.add_argument("--target", required=True, help="static or moving")
+    p.add_argument("--metric", required=True, help="O1, O2 or O3")
+    p.add_argument("--alphas", default="0:1:21", help="start:stop:count or a list (0:1:21)")
+    p.add_argument("--ranges", default=None, help="initial ranges in m, e.g. 3,7,12")
+    p.add_argument("--noise", default=None, help="range-noise std levels in m, e.g. 0.05,0.1")
+    p.add_argument("--weights", default=None,
+                   help="minimise tracking=W1,estimation=W2 (weighted mean errors)")
+    p.add_argument("--duration", type=float, default=None, help="simulated seconds per run")
     _add_study_options(p)
     _add_run_options(p, single=False)
     p.add_argument("--out", required=True, help="output directory")
@@ -92,6 +109,8 @@ def main(argv: list[str] | None = None) -> int:
             from .closed_loop import run_cli
         elif args.command == "study":
             from .study import run_cli
+        elif args.command == "sweep":
+            from .sweep import run_cli
         else:
             from .report.render import run_cli
         return int(run_cli(args) or 0)
