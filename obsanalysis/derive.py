@@ -1,0 +1,572 @@
+"""``obsanalysis derive``: the symbolic analysis of Secs. III-A to III-E in one result object.
+
+:func:`derive` runs Lie derivatives (eq. 6), the observability matrix (eq. 7), its generic
+rank, rank-loss conditions, an optional point (``at``) and restriction (``when``), the
+position block O_p (eqs. 10, 21) with its metrics (eqs. 12-16) and the verification of
+their identities. :func:`render` formats a :class:`Derivation` as text, LaTeX, Markdown or
+the JSON contract of ``docs/CONTRACTS.md``; :func:`run_cli` is the command.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import sympy as sp
+
+from . import SCHEMA_VERSION
+from . import metrics as M
+from . import observability as ob
+from .errors import InputError, ModelError
+from .lie import check_order, lie_derivatives
+from .model import Model
+
+FORMATS = ("text", "latex", "markdown", "json")
+PRETTY_LIMIT = 6000     # characters of str(O) beyond which text output shows structure only
+IDENTITY_POINTS = 20    # random 50-digit points for the identity checks inside derive
+
+
+# -- result objects ----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Restriction:
+    """The observability matrix under ``when`` (symbol name -> value), eq. (7) restricted."""
+
+    values: dict
+    matrix: sp.Matrix
+    rank: ob.RankResult
+    loss: ob.RankLoss
+    explained: tuple
+    det: sp.Expr | None
+    equals_det: bool | None
+
+
+@dataclass(frozen=True)
+class PointResult:
+    """Rank and singular values of O at ``at`` and the metrics of O_p there."""
+
+    rank: ob.PointRank
+    metrics: dict
+
+
+@dataclass(frozen=True)
+class Derivation:
+    """Everything ``derive`` computes; expressions are SymPy objects, parameters symbolic
+    in ``O``/``position_block``/``metrics`` and substituted (exact rationals) in the ranks
+    and conditions."""
+
+    model: Model
+    order: int
+    input_derivatives: bool
+    input_derivative_symbols: tuple
+    O: sp.Matrix
+    O_numeric: sp.Matrix
+    rank: ob.RankResult
+    loss: ob.RankLoss
+    explained: tuple
+    position_block: sp.Matrix | None
+    metrics: dict
+    identities: M.IdentityReport | None
+    at: PointResult | None
+    when: Restriction | None
+    timing: dict = field(default_factory=dict)
+
+    @property
+    def generic_rank(self) -> int:
+        return self.rank.rank
+
+    @property
+    def full_rank(self) -> bool:
+        return self.rank.full_rank
+
+
+# -- explanations --------------------------------------------------------------------------
+
+def _divides(f, e, symbols) -> bool:
+    if e == 0:
+        return True
+    fs = ob.factor_set(e, symbols)
+    return fs is not None and sp.expand(f) in fs
+
+
+def explain_condition(f, model: Model, Op: sp.Matrix | None, symbols=()) -> str:
+    """``"<f> = 0: <words>"`` for one rank-loss factor ``f``.
+
+    The words say which symbol vanishes and, when the model has a position block O_p
+    (eq. 10, parameters substituted), whether ``f`` makes the relative position or the
+    relative velocity vanish or is a factor of ``det(O_p)`` (eq. 13), i.e. makes the
+    relative velocity parallel to the relative position (eq. 15, sin(theta) = 0).
+    """
+    words = []
+    if f.is_Symbol:
+        role = ("input" if f in model.inputs else "state" if f in model.states
+                else "input derivative" if f not in model.parameters else "parameter")
+        unit = model.units.get(f.name)
+        words.append(f"the {role} {f.name}{f' [{unit}]' if unit else ''} is zero")
+    if Op is not None:
+        det = sp.expand(M.det_Op(Op))
+        if _divides(f, Op[0, 0], symbols) and _divides(f, Op[0, 1], symbols):
+            words.append("the relative position X_r vanishes (the robot is at the target)")
+        elif _divides(f, Op[1, 0], symbols) and _divides(f, Op[1, 1], symbols):
+            words.append("so the relative velocity V_r vanishes")
+        elif _divides(f, det, symbols):
+            words.append("a factor of det(O_p) (eq. 13): the relative velocity V_r is "
+                         "parallel to the relative position X_r, i.e. moving straight toward "
+                         "or away from the target (sin(theta) = 0 in eq. 15)")
+    if not words:
+        words.append("a condition on the state and inputs")
+    return f"{f} = 0: " + "; ".join(words)
+
+
+def _explain_all(loss: ob.RankLoss, rank: ob.RankResult, model, Op, symbols,
+                 equals_det=None) -> tuple:
+    if rank.reduced_rank == 0:
+        return ("the rank does not depend on the point (the remaining block is zero or "
+                "absent)",)
+    out = [] if rank.full_rank else [
+        f"generically rank {rank.rank} < {rank.n}: not locally weakly observable at any "
+        "generic point with this order (try a larger --order)"]
+    out += [explain_condition(c, model, Op, symbols) for c in loss.conditions]
+    if not loss.conditions:
+        out.append("no factor is shared by all maximal minors: the rank can drop only on "
+                   "lower-dimensional sets, if at all")
+    elif not loss.complete:
+        out.append("the rank may also drop on lower-dimensional sets where all remaining "
+                   "cofactors vanish (explore them with --when)")
+    if not loss.exhaustive:
+        out.append(f"only {loss.minors_examined} of {loss.minors_total} maximal minors were "
+                   "examined: the conditions are candidates")
+    if equals_det:
+        out.append("rank is lost exactly when det(O_p) = 0 (eq. 13): the relative velocity "
+                   "is parallel to the relative position")
+    return tuple(out)
+
+
+# -- derive ------------------------------------------------------------------------------
+
+def _as_values(spec, option: str) -> dict[str, float] | None:
+    if spec is None:
+        return None
+    if isinstance(spec, str):
+        return ob.parse_assignments(spec, option)
+    if isinstance(spec, Mapping):
+        text = ",".join(f"{k}={v}" for k, v in spec.items())
+        return ob.parse_assignments(text, option)
+    raise InputError(f"{option}: expected 'name=value,...' or a mapping, not {spec!r}")
+
+
+def _position_block(model: Model, lie):
+    if model.position is None or model.range_output is None:
+        return None
+    if lie.order < 1:  # O_p needs L^0 and L^1 (eq. 10) whatever order was asked for
+        return M.position_block(model)
+    return M.position_block_from_lie(model, lie)
+
+
+def _restriction(model, O_num, values, Op_num, symbols, rng) -> Restriction:
+    sym_values = ob.resolve_names(values, symbols, "--when")
+    Rm = ob.restrict(O_num, sym_values)
+    rank = ob.generic_rank(Rm, symbols, rng=rng)
+    loss = ob.rank_loss_conditions(rank, symbols, rng=rng)
+    det = equals = None
+    Op_r = None
+    if Op_num is not None:
+        Op_r = ob.restrict(Op_num, sym_values)
+        det = sp.expand(M.det_Op(Op_r))
+        det_f = ob.factor_set(det, symbols) or frozenset()
+        conds = frozenset(sp.expand(c) for c in loss.conditions)
+        equals = bool(loss.complete and rank.full_rank and det_f and conds == det_f)
+    explained = _explain_all(loss, rank, model, Op_r, symbols, equals)
+    return Restriction({s.name: v for s, v in sym_values.items()}, Rm, rank, loss,
+                       explained, det, equals)
+
+
+def _at_point(model, O_num, values, Op, symbols, ud_syms) -> PointResult:
+    params = {p.name: p for p in model.parameters}
+    known = [*model.states, *model.inputs, *ud_syms, *model.parameters]
+    sym_values = ob.resolve_names(values, known, "--at")
+    required = [*model.states, *model.inputs,
+                *(s for s in ud_syms if s in O_num.free_symbols)]
+    missing = [s.name for s in required if s not in sym_values]
+    if missing:
+        raise InputError(f"--at: missing value(s) for {', '.join(missing)}")
+    overrides = {s: v for s, v in sym_values.items() if s.name in params}
+    O_at = ob.restrict(O_num, overrides) if overrides else O_num
+    point = {s: v for s, v in sym_values.items() if s.name not in params}
+    point = {s: v for s, v in point.items() if s in O_at.free_symbols or s in required}
+    pr = ob.rank_at(O_at, point)
+    mets = {}
+    if Op is not None:
+        sub = model.parameter_substitution()
+        sub.update({s: sp.Rational(repr(v)) for s, v in overrides.items()})
+        vals = {s: sp.Rational(repr(v)) for s, v in point.items()}
+        Opv = sp.Matrix(Op).xreplace(sub).xreplace(vals)
+        mets = {"det": float(M.det_Op(Opv)), "inv_cond": float(sp.N(M.inv_cond(Opv), 30)),
+                "O_p": [[float(e) for e in Opv.row(i)] for i in range(2)]}
+        mets["O1"], mets["O2"] = -mets["inv_cond"], -mets["det"] ** 2
+    return PointResult(pr, mets)
+
+
+def derive(model: Model, order: int | None = None, at=None, when=None,
+           input_derivatives: bool = False, *, seed: int = 0,
+           identity_points: int = IDENTITY_POINTS) -> Derivation:
+    """The observability analysis of Secs. III-A to III-E for ``model``.
+
+    Parameters
+    ----------
+    model : Model
+    order : int, optional
+        Largest Lie order l of eq. (7) (default ``model.default_order``).
+    at : str or Mapping[str, float], optional
+        A point (``"x_r=1,y_r=0,psi=0,u1=0.2,u2=0"``): every state and input (and input
+        derivative that appears), optionally parameter overrides.
+    when : str or Mapping[str, float], optional
+        A restriction (``"u2=0"``): values of some states, inputs or parameters.
+    input_derivatives : bool
+        Treat inputs as time-varying (their derivatives become symbols).
+    seed : int
+        Seed of the random points (generic rank, zero tests, identity checks).
+    identity_points : int
+        Number of 50-digit random points for the identity checks.
+
+    Returns
+    -------
+    Derivation
+    """
+    t0 = time.perf_counter()
+    timing = {}
+    if not isinstance(model, Model):
+        raise InputError(f"derive needs a Model, not {type(model).__name__}")
+    order = check_order(model.default_order if order is None else order)
+    at_values, when_values = _as_values(at, "--at"), _as_values(when, "--when")
+    rng = np.random.default_rng(seed)
+
+    lie = lie_derivatives(model, order, input_derivatives)
+    ud_syms = tuple(s for ds in lie.input_derivatives for s in ds)
+    O = ob.stack_gradients(lie)
+    timing["lie_s"] = time.perf_counter() - t0
+
+    O_num = ob.substitute_parameters(model, O)
+    symbols = ob.ordered_symbols(model, O_num, ud_syms)
+    all_syms = [*model.states, *model.inputs, *ud_syms, *model.parameters]
+    rank = ob.generic_rank(O_num, symbols, rng=rng)
+    timing["rank_s"] = time.perf_counter() - t0 - timing["lie_s"]
+    Op = _position_block(model, lie)
+    Op_num = ob.substitute_parameters(model, Op) if Op is not None else None
+    loss = ob.rank_loss_conditions(rank, symbols, rng=rng)
+    explained = _explain_all(loss, rank, model, Op_num, symbols)
+    t1 = time.perf_counter()
+    timing["conditions_s"] = t1 - t0 - timing["lie_s"] - timing["rank_s"]
+
+    metrics, identities = {}, None
+    if Op is not None:
+        metrics = {"det": M.det_Op(Op), "inv_cond": M.inv_cond(Op),
+                   **M.cost_metrics(Op)}
+        try:
+            identities = M.verify_identities(Op_num, n_points=identity_points, seed=seed)
+        except ModelError:
+            identities = None
+    t2 = time.perf_counter()
+    timing["metrics_s"] = t2 - t1
+
+    restriction = None
+    if when_values is not None:
+        restriction = _restriction(model, O_num, when_values, Op_num, all_syms, rng)
+    point = None
+    if at_values is not None:
+        point = _at_point(model, O_num, at_values, Op, symbols, ud_syms)
+    timing["at_when_s"] = time.perf_counter() - t2
+    timing["total_s"] = time.perf_counter() - t0
+    return Derivation(model=model, order=order, input_derivatives=bool(input_derivatives),
+                      input_derivative_symbols=ud_syms, O=O, O_numeric=O_num, rank=rank,
+                      loss=loss, explained=explained, position_block=Op, metrics=metrics,
+                      identities=identities, at=point, when=restriction, timing=timing)
+
+
+# -- JSON ----------------------------------------------------------------------------------
+
+def _s(e) -> str:
+    return str(e)
+
+
+def _matrix_str(Mx) -> list:
+    return [[_s(e) for e in Mx.row(i)] for i in range(Mx.rows)]
+
+
+def _rank_dict(rank: ob.RankResult) -> dict:
+    red = rank.reduction
+    return {"generic_rank": rank.rank, "full_rank": rank.full_rank, "method": rank.method,
+            "statement": rank.statement, "points": rank.points, "tolerance": rank.tolerance,
+            "margin": rank.margin, "pivot_columns": [c for _, c in red.pivots],
+            "reduced_shape": list(red.matrix.shape)}
+
+
+def to_dict(d: Derivation) -> dict:
+    """The derivation JSON contract (``docs/CONTRACTS.md``); expressions as SymPy ``str()``."""
+    m = d.model
+    out = {
+        "schema_version": SCHEMA_VERSION,
+        "model": m.name,
+        "states": m.state_names,
+        "inputs": m.input_names,
+        "parameters": m.parameter_values,
+        "outputs": [_s(e) for e in m.h],
+        "output_names": list(m.output_names),
+        "order": d.order,
+        "input_derivatives": d.input_derivatives,
+        "input_derivative_symbols": [s.name for s in d.input_derivative_symbols],
+        "observability_matrix": _matrix_str(d.O),
+        "shape": list(d.O.shape),
+        "generic_rank": d.rank.rank,
+        "full_rank": d.rank.full_rank,
+        "rank_method": d.rank.method,
+        "rank": _rank_dict(d.rank),
+        "rank_loss_conditions": [_s(c) for c in d.loss.conditions],
+        "rank_loss_explained": list(d.explained),
+        "rank_loss_complete": d.loss.complete,
+        "position_block": _matrix_str(d.position_block) if d.position_block is not None else None,
+        "metrics": {k: _s(v) for k, v in d.metrics.items()},
+        "identities": d.identities.as_dict() if d.identities is not None else {},
+    }
+    if d.at is not None:
+        pr = d.at.rank
+        out["at"] = {"values": pr.values, "rank": pr.rank, "full_rank": pr.full_rank,
+                     "singular_values": list(pr.singular_values), "method": pr.method,
+                     "tolerance": pr.tolerance, "metrics": d.at.metrics}
+    if d.when is not None:
+        w = d.when
+        out["when"] = {"values": w.values, "observability_matrix": _matrix_str(w.matrix),
+                       "generic_rank": w.rank.rank, "full_rank": w.rank.full_rank,
+                       "rank_method": w.rank.method,
+                       "rank_loss_conditions": [_s(c) for c in w.loss.conditions],
+                       "rank_loss_explained": list(w.explained),
+                       "rank_loss_complete": w.loss.complete,
+                       "det": _s(w.det) if w.det is not None else None,
+                       "rank_lost_exactly_when_det_zero": w.equals_det}
+    out["timing_s"] = round(d.timing.get("total_s", 0.0), 6)
+    out["timing_detail_s"] = {k: round(v, 6) for k, v in d.timing.items()}
+    return out
+
+
+# -- text, LaTeX, Markdown -----------------------------------------------------------------
+
+def _grid(Mx) -> str:
+    """A bracketed, column-aligned matrix of ``str()`` entries (fast, unlike sp.pretty)."""
+    cells = [[str(e) for e in Mx.row(i)] for i in range(Mx.rows)]
+    widths = [max(len(r[j]) for r in cells) for j in range(Mx.cols)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in cells]
+    if len(lines) == 1:
+        return f"[ {lines[0]} ]"
+    out = []
+    for k, line in enumerate(lines):
+        left, right = ("⎡", "⎤") if k == 0 else ("⎣", "⎦") if k == len(lines) - 1 else ("⎢", "⎥")
+        out.append(f"{left} {line.ljust(max(map(len, lines)))} {right}")
+    return "\n".join(out)
+
+
+def _structure(Mx) -> str:
+    """One line per row: ``.`` zero, ``1`` a constant, ``*`` an expression."""
+    def mark(e):
+        return "." if e == 0 else "1" if e.is_number else "*"
+    return "\n".join("  " + " ".join(mark(e) for e in Mx.row(i)) for i in range(Mx.rows))
+
+
+def _matrix_text(Mx, label: str) -> list[str]:
+    if sum(len(str(e)) for e in Mx) <= PRETTY_LIMIT:
+        return [f"{label} =", _grid(Mx)]
+    return [f"{label}: {Mx.rows} x {Mx.cols}, too large to print ('.' zero, '1' constant, "
+            "'*' expression; --format json has every entry):", _structure(Mx)]
+
+
+def _rank_line(rank: ob.RankResult, n_states: int) -> str:
+    verdict = "full rank: locally weakly observable" if rank.full_rank else "rank deficient"
+    return (f"generic rank {rank.rank} of {n_states} ({verdict}); method: {rank.method} "
+            f"({rank.statement})")
+
+
+def render_text(d: Derivation) -> str:
+    """Human-readable report: matrices, rank, conditions in words and formulas."""
+    m = d.model
+    L = [f"model {m.name}: {m.description}".rstrip(": "),
+         f"states x = [{', '.join(m.state_names)}]; inputs u = [{', '.join(m.input_names)}]",
+         "parameters: " + (", ".join(f"{k} = {v:g}" for k, v in m.parameter_values.items())
+                           or "none"),
+         "outputs h = [" + ", ".join(f"{n}: {e}" for n, e in zip(m.output_names, m.h)) + "]",
+         f"Lie order l = {d.order}" + (" (inputs time-varying: "
+                                       + ", ".join(s.name for s in d.input_derivative_symbols)
+                                       + ")" if d.input_derivatives else
+                                       " (inputs held constant)"), ""]
+    L += _matrix_text(d.O, f"observability matrix O (eq. 7), {d.O.rows} x {d.O.cols}")
+    red = d.rank.reduction
+    if red.pivots:
+        piv = ", ".join(m.state_names[c] if c < m.n else str(c) for _, c in red.pivots)
+        L += ["", f"directly measured (pivot) columns eliminated: {piv}; "
+              f"reduced matrix {red.matrix.rows} x {red.matrix.cols}"]
+    L += ["", _rank_line(d.rank, m.n), "", "rank-loss conditions:"]
+    L += [f"  - {e}" for e in d.explained]
+    if d.position_block is not None:
+        L += [""] + _matrix_text(d.position_block, "position block O_p (eqs. 10, 21)")
+        L += ["", f"det(O_p) (eq. 13) = {d.metrics['det']}",
+              f"C^-1 (eq. 16, Cartesian) = {d.metrics['inv_cond']}",
+              f"O1 = -C^-1, O2 = {d.metrics['O2']} (eq. 14)"]
+    if d.identities is not None:
+        L += ["", "identities:"]
+        L += [f"  - {c.equation}: {'holds' if c.holds else 'FAILS'} ({c.method}; max "
+              f"discrepancy {c.max_discrepancy:.1e} at {c.points} points, 50 digits)"
+              for c in d.identities.checks]
+    if d.when is not None:
+        w = d.when
+        L += ["", "restriction " + ", ".join(f"{k} = {v:g}" for k, v in w.values.items()) + ":"]
+        L += _matrix_text(w.matrix, "  restricted O")
+        L += ["  " + _rank_line(w.rank, m.n), "  rank-loss conditions:"]
+        L += [f"    - {e}" for e in w.explained]
+    if d.at is not None:
+        pr = d.at.rank
+        L += ["", "at " + ", ".join(f"{k} = {v:g}" for k, v in pr.values.items()) + ":",
+              f"  rank {pr.rank} of {pr.n} ({pr.method}); singular values: "
+              + ", ".join(f"{s:.6g}" for s in pr.singular_values)]
+        if d.at.metrics:
+            L.append(f"  det(O_p) = {d.at.metrics['det']:.6g}, "
+                     f"C^-1 = {d.at.metrics['inv_cond']:.6g}")
+    L += ["", f"time: {d.timing.get('total_s', 0.0):.3f} s"]
+    return "\n".join(L) + "\n"
+
+
+def _latex_names(m: Model) -> dict:
+    names = {}
+    for s in (*m.states, *m.inputs, *m.parameters):
+        if s.name in m.latex:
+            names[s] = m.latex[s.name]
+    return names
+
+
+def _tex(e, m) -> str:
+    return sp.latex(e, symbol_names=_latex_names(m))
+
+
+def render_latex(d: Derivation) -> str:
+    """A LaTeX fragment (amsmath) with O, rank, conditions, O_p and metrics."""
+    m = d.model
+    L = [f"% obsanalysis derive {m.name}, order {d.order}",
+         r"\begin{equation}", r"\mathcal{O} = " + _tex(d.O, m), r"\end{equation}",
+         f"Generic rank ${d.rank.rank}$ of ${m.n}$ ({d.rank.method}).", ""]
+    if d.loss.conditions:
+        L.append("Rank is lost when")
+        L += [r"\begin{itemize}"] + [rf"\item ${_tex(c, m)} = 0$" for c in d.loss.conditions]
+        L.append(r"\end{itemize}")
+    if d.when is not None and d.when.loss.conditions:
+        vals = ", ".join(f"{_tex(sp.Symbol(k), m)} = {v:g}" for k, v in d.when.values.items())
+        L.append(f"With ${vals}$ rank {d.when.rank.rank} is lost when")
+        L += [r"\begin{itemize}"] + [rf"\item ${_tex(c, m)} = 0$"
+                                     for c in d.when.loss.conditions] + [r"\end{itemize}"]
+    if d.position_block is not None:
+        L += [r"\begin{equation}", r"\mathcal{O}_p = " + _tex(d.position_block, m),
+              r"\end{equation}", r"\begin{equation}",
+              r"\det(\mathcal{O}_p) = " + _tex(d.metrics["det"], m), r"\end{equation}",
+              r"\begin{equation}", r"C^{-1} = " + _tex(d.metrics["inv_cond"], m),
+              r"\end{equation}"]
+    return "\n".join(L) + "\n"
+
+
+def _md(text: str) -> str:
+    """Escape the pipes of a Markdown table cell."""
+    return text.replace("|", "\\|")
+
+
+def render_markdown(d: Derivation) -> str:
+    """Markdown with inline LaTeX math; tables for the rank and the identities."""
+    m = d.model
+    L = [f"## Observability of `{m.name}` (order {d.order})", "",
+         f"States ${', '.join(_tex(s, m) for s in m.states)}$; "
+         f"inputs ${', '.join(_tex(s, m) for s in m.inputs) or '-'}$.", "",
+         "$$\\mathcal{O} = " + _tex(d.O, m) + "$$", "",
+         "| quantity | value |", "|---|---|",
+         f"| generic rank | {d.rank.rank} of {m.n} |",
+         f"| full rank | {'yes' if d.rank.full_rank else 'no'} |",
+         f"| method | {d.rank.method} |", "", "**Rank-loss conditions**", ""]
+    L += [f"- {e}" for e in d.explained]
+    if d.when is not None:
+        L += ["", "**Restriction** " + ", ".join(f"`{k} = {v:g}`"
+                                                for k, v in d.when.values.items()), ""]
+        L += [f"- rank {d.when.rank.rank} of {m.n}"] + [f"- {e}" for e in d.when.explained]
+    if d.at is not None:
+        pr = d.at.rank
+        L += ["", f"**At the point**: rank {pr.rank} of {pr.n}; singular values "
+              + ", ".join(f"{s:.6g}" for s in pr.singular_values)]
+    if d.position_block is not None:
+        L += ["", "$$\\mathcal{O}_p = " + _tex(d.position_block, m) + "$$", "",
+              "$$\\det(\\mathcal{O}_p) = " + _tex(d.metrics["det"], m) + "$$"]
+    if d.identities is not None:
+        L += ["", "| identity | method | max discrepancy | holds |", "|---|---|---|---|"]
+        L += [f"| {_md(c.equation)} | {c.method} | {c.max_discrepancy:.1e} | "
+              f"{'yes' if c.holds else 'no'} |" for c in d.identities.checks]
+    return "\n".join(L) + "\n"
+
+
+def render(d: Derivation, fmt: str = "text") -> str:
+    """Format ``d`` as ``text``, ``latex``, ``markdown`` or ``json``."""
+    if fmt == "json":
+        return json.dumps(to_dict(d), indent=2) + "\n"
+    if fmt == "text":
+        return render_text(d)
+    if fmt == "latex":
+        return render_latex(d)
+    if fmt == "markdown":
+        return render_markdown(d)
+    raise InputError(f"unknown format {fmt!r}: choose one of {', '.join(FORMATS)}")
+
+
+# -- command line --------------------------------------------------------------------------
+
+def write_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file in the same directory and os.replace."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"--out: {path} is a directory")
+    if not path.parent.is_dir():
+        raise InputError(f"--out: directory {path.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_cli_model(spec: str, range_output: str | None) -> Model:
+    """The model named on the command line; ``--range-output`` for unicycle and fish only."""
+    from .models import load_model
+
+    if range_output is None:
+        return load_model(spec)
+    if spec not in ("unicycle", "fish"):
+        raise InputError(f"--range-output applies to the catalogue models unicycle and fish, "
+                         f"not {spec!r}")
+    return load_model(spec, range_output=range_output)
+
+
+def run_cli(args) -> int:
+    """``obsanalysis derive``: load, derive, render, optionally emit code, write."""
+    if args.order is not None and not 0 <= args.order <= 12:
+        check_order(args.order)
+    model = load_cli_model(args.model, getattr(args, "range_output", None))
+    d = derive(model, order=args.order, at=args.at, when=args.when,
+               input_derivatives=args.input_derivatives)
+    text = render(d, args.format)
+    if getattr(args, "emit", None):
+        from .codegen import emit
+
+        emit(model, args.emit)
+    if args.out:
+        write_atomic(args.out, text)
+    else:
+        print(text, end="")
+    return 0
