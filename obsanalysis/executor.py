@@ -71,7 +71,7 @@ def connect(address: str):
     except ImportError:  # pragma: no cover - a core dependency
         raise InputError("--scheduler needs the 'distributed' package") from None
     try:
-        return Client(address, timeout="10s", set_as_default=False)
+        return Client(address, timeout="5s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as e:
         raise InputError(f"cannot reach the Dask scheduler at {address}: {e}") from None
 

@@ -1,0 +1,208 @@
+"""Study, sweep, cache, executors and ensemble statistics."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from obsanalysis import __version__
+from obsanalysis.cli import main
+from obsanalysis.errors import InputError
+from obsanalysis.stats import mean_ci, t975
+from obsanalysis.study import TABLE_IDS, parse_tables, run_study
+from obsanalysis.sweep import pareto, parse_grid, parse_weights, run_sweep, sweep_configs
+
+SHORT = {"duration": 4.0}
+
+
+def _config_file(tmp_path, text="duration = 4.0\n"):
+    p = tmp_path / "short.toml"
+    p.write_text(text)
+    return p
+
+
+# -- statistics ------------------------------------------------------------------------
+def test_t_quantiles_match_known_values():
+    assert t975(1) == pytest.approx(12.7062)
+    assert t975(10) == pytest.approx(2.2281)
+    assert 2.0211 > t975(50) > 2.0003          # interpolated between 40 and 60
+    assert t975(10**6) == pytest.approx(1.95996, abs=1e-3)
+
+
+def test_confidence_interval_covers_known_mean_at_95_percent():
+    """Synthetic case with a known answer: N(3, 2^2) samples of size 8."""
+    rng = np.random.default_rng(42)
+    trials, hits = 4000, 0
+    for _ in range(trials):
+        m, lo, hi = mean_ci(rng.normal(3.0, 2.0, 8))
+        hits += lo <= 3.0 <= hi
+    assert abs(hits / trials - 0.95) < 0.015
+
+
+def test_confidence_interval_closed_form():
+    v = [1.0, 2.0, 3.0, 4.0]
+    m, lo, hi = mean_ci(v)
+    half = t975(3) * np.std(v, ddof=1) / 2
+    assert (m, lo, hi) == pytest.approx((2.5, 2.5 - half, 2.5 + half))
+    assert mean_ci([5.0]) == (5.0, 5.0, 5.0)
+    assert all(math.isnan(x) for x in mean_ci([]))
+
+
+# -- parsing ---------------------------------------------------------------------------
+def test_parse_tables():
+    assert parse_tables("all") == list(TABLE_IDS)
+    assert parse_tables("I-VI") == ["I", "II", "III", "IV", "V", "VI"]
+    assert parse_tables("iii,I") == ["I", "III"]
+    for bad, msg in [("IX", "unknown table 'IX'"), ("VI-I", "backwards"), ("", "needs a value"),
+                     ("I-II-III", "unknown table")]:
+        with pytest.raises(InputError, match=msg):
+            parse_tables(bad)
+
+
+def test_parse_grid_and_weights():
+    assert parse_grid("0:1:5", "a", 0, 1) == [0.0, 0.25, 0.5, 0.75, 1.0]
+    assert parse_grid("0.1,0.3", "a", 0, 1) == [0.1, 0.3]
+    for bad, msg in [("0:1", "start:stop:count"), ("0:1:x", "not an integer"),
+                     ("0:2:3", "outside"), ("a,b", "not a number"), ("0.1,,0.2", "empty"),
+                     ("0:1:0", "between 1"), ("0.1,0.1", "repeats")]:
+        with pytest.raises(InputError, match=msg):
+            parse_grid(bad, "--alphas", 0, 1)
+    assert parse_weights("estimation=4") == {"tracking": 1.0, "estimation": 4.0}
+    with pytest.raises(InputError, match="not tracking=W"):
+        parse_weights("speed=2")
+    with pytest.raises(InputError, match="non-negative"):
+        parse_weights("tracking=-1")
+
+
+def test_pareto():
+    assert pareto([(1, 5), (2, 2), (3, 3), (5, 1)]) == [True, True, False, True]
+
+
+def test_sweep_refuses_bad_seed_count():
+    with pytest.raises(InputError, match="positive integer"):
+        sweep_configs("unicycle", "static", "O1", [0.5], 0, {})
+
+
+def test_cli_bad_study_input(tmp_path, capsys):
+    assert main(["study", "--tables", "IX", "--out", str(tmp_path / "s")]) == 2
+    assert "unknown table" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
+    assert main(["sweep", "--model", "unicycle", "--target", "static", "--metric", "O1",
+                 "--alphas", "0:1:x", "--out", str(tmp_path / "w")]) == 2
+    assert not (tmp_path / "w").exists()
+
+
+# -- study: cache, resume, corruption, executors ---------------------------------------
+def _numbers(study_path):
+    s = json.loads(Path(study_path).read_text())
+    return [(t["id"], t["ours"]) for t in s["tables"]]
+
+
+def test_study_cache_hit_and_corruption(tmp_path, capsys):
+    cfg = _config_file(tmp_path)
+    p1 = run_study("I", tmp_path / "s", config_path=cfg, jobs=1, progress=False)
+    s1 = json.loads(p1.read_text())
+    assert s1["cache"]["computed"] == 3 and s1["cache"]["hits"] == 0
+    t = s1["tables"][0]
+    assert t["paper"]["tracking_error_mean"] == [2.0173, 2.2304, 0.9942]
+    assert all(v is not None for v in t["ours"]["estimation_error_mean"])
+    assert {c["id"] for c in t["claims"]} == {"C1", "C2"}
+    assert all(c["holds"] in (True, False) for c in t["claims"])
+    # second time: everything from the cache, same numbers
+    p2 = run_study("I", tmp_path / "s", config_path=cfg, jobs=1, progress=False)
+    s2 = json.loads(p2.read_text())
+    assert s2["cache"]["hits"] == 3 and s2["cache"]["computed"] == 0
+    assert _numbers(p1) == _numbers(p2)
+    # corrupt one entry: detected, reported, recomputed
+    run_dir = tmp_path / "s" / t["runs"][0][0]
+    (run_dir / "trajectory.npz").write_bytes(b"not a zip")
+    p3 = run_study("I", tmp_path / "s", config_path=cfg, jobs=1, progress=False)
+    s3 = json.loads(p3.read_text())
+    assert s3["cache"]["computed"] == 1 and len(s3["cache"]["corrupt"]) == 1
+    assert "corrupted cache entry" in capsys.readouterr().err
+    assert _numbers(p3) == _numbers(p1)
+
+
+def test_pool_equals_serial(tmp_path):
+    cfg = _config_file(tmp_path)
+    serial = run_study("II", tmp_path / "a", config_path=cfg, jobs=1, progress=False)
+    pooled = run_study("II", tmp_path / "b", config_path=cfg, jobs=2, progress=False)
+    assert _numbers(serial) == _numbers(pooled)
+
+
+def test_dask_local_cluster_equals_serial(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    cfg = _config_file(tmp_path)
+    serial = run_study("I", tmp_path / "a", config_path=cfg, jobs=1, progress=False)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        viadask = run_study("I", tmp_path / "b", config_path=cfg, client=client,
+                            progress=False)
+    assert _numbers(serial) == _numbers(viadask)
+
+
+def test_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
+    cfg = _config_file(tmp_path)
+    rc = main(["study", "--tables", "I", "--config", str(cfg), "--scheduler",
+               "tcp://127.0.0.1:1", "--out", str(tmp_path / "s")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot reach the Dask scheduler" in err and "Traceback" not in err
+
+
+def test_sweep_two_workers_equals_serial(tmp_path):
+    kw = dict(model="unicycle", target="static", metric="O2", alphas="0.2,0.6",
+              seeds=2, duration=4.0, progress=False)
+    a = json.loads(run_sweep(out_dir=tmp_path / "a", jobs=1, **kw).read_text())
+    b = json.loads(run_sweep(out_dir=tmp_path / "b", jobs=2, **kw).read_text())
+    assert a["points"] == b["points"] and a["divergence_map"] == b["divergence_map"]
+    assert [p["runs"] for p in a["points"]] == [2, 2]
+    assert a["best"]["alpha"] in (0.2, 0.6)
+
+
+def test_sweep_divergence_map_grid(tmp_path):
+    res = json.loads(run_sweep("unicycle", "static", "O1", "0.5", tmp_path / "m",
+                               ranges="3,6", noises="0.05,0.2", duration=4.0, jobs=1,
+                               progress=False).read_text())
+    cells = {(c["initial_range"], c["range_std"]) for c in res["divergence_map"]}
+    assert cells == {(3.0, 0.05), (3.0, 0.2), (6.0, 0.05), (6.0, 0.2)}
+    assert all(0.0 <= c["divergence_fraction"] <= 1.0 for c in res["divergence_map"])
+
+
+def test_killed_sweep_resumes_only_unfinished_runs(tmp_path):
+    out = tmp_path / "sw"
+    cmd = [sys.executable, "-m", "obsanalysis", "sweep", "--model", "unicycle", "--target",
+           "static", "--metric", "O1", "--alphas", "0:1:6", "--duration", "6", "--jobs", "1",
+           "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 120
+    runs = out / "runs"
+    while time.time() < deadline:
+        done = list(runs.glob("*/summary.json")) if runs.exists() else []
+        if len(done) >= 2 or proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    finished = len(list(runs.glob("*/summary.json")))
+    assert 1 <= finished, "the sweep was killed before any run finished"
+    res = json.loads(run_sweep("unicycle", "static", "O1", "0:1:6", out, duration=6,
+                               jobs=1, progress=False).read_text())
+    assert res["cache"]["hits"] == finished
+    assert res["cache"]["computed"] == 6 - finished
+
+
+def test_version_in_cache_key():
+    c = sweep_configs("unicycle", "static", "O1", [0.5], 1, {})[0]
+    assert c.key(__version__) != c.key(__version__ + "x")
+    assert c.key(__version__) == c.replace().key(__version__)
