@@ -187,7 +187,7 @@ def _restriction(model, O_num, values, Op_num, symbols, rng) -> Restriction:
                        explained, det, equals)
 
 
-def _at_point(model, O_num, values, Op, symbols, ud_syms) -> PointResult:
+def _at_point(model, O, O_num, values, Op, ud_syms) -> PointResult:
     params = {p.name: p for p in model.parameters}
     known = [*model.states, *model.inputs, *ud_syms, *model.parameters]
     sym_values = ob.resolve_names(values, known, "--at")
@@ -197,14 +197,14 @@ def _at_point(model, O_num, values, Op, symbols, ud_syms) -> PointResult:
     if missing:
         raise InputError(f"--at: missing value(s) for {', '.join(missing)}")
     overrides = {s: v for s, v in sym_values.items() if s.name in params}
-    O_at = ob.restrict(O_num, overrides) if overrides else O_num
+    sub = model.parameter_substitution()
+    sub.update({s: sp.Rational(repr(v)) for s, v in overrides.items()})
+    O_at = ob.rationalise(sp.Matrix(O).xreplace(sub)) if overrides else O_num
     point = {s: v for s, v in sym_values.items() if s.name not in params}
     point = {s: v for s, v in point.items() if s in O_at.free_symbols or s in required}
     pr = ob.rank_at(O_at, point)
     mets = {}
     if Op is not None:
-        sub = model.parameter_substitution()
-        sub.update({s: sp.Rational(repr(v)) for s, v in overrides.items()})
         vals = {s: sp.Rational(repr(v)) for s, v in point.items()}
         Opv = sp.Matrix(Op).xreplace(sub).xreplace(vals)
         mets = {"det": float(M.det_Op(Opv)), "inv_cond": float(sp.N(M.inv_cond(Opv), 30)),
@@ -280,7 +280,7 @@ def derive(model: Model, order: int | None = None, at=None, when=None,
         restriction = _restriction(model, O_num, when_values, Op_num, all_syms, rng)
     point = None
     if at_values is not None:
-        point = _at_point(model, O_num, at_values, Op, symbols, ud_syms)
+        point = _at_point(model, O, O_num, at_values, Op, ud_syms)
     timing["at_when_s"] = time.perf_counter() - t2
     timing["total_s"] = time.perf_counter() - t0
     return Derivation(model=model, order=order, input_derivatives=bool(input_derivatives),
@@ -555,8 +555,8 @@ def load_cli_model(spec: str, range_output: str | None) -> Model:
 
 def run_cli(args) -> int:
     """``obsanalysis derive``: load, derive, render, optionally emit code, write."""
-    if args.order is not None and not 0 <= args.order <= 12:
-        check_order(args.order)
+    if args.order is not None:
+        check_order(args.order)  # before building a (possibly large) model
     model = load_cli_model(args.model, getattr(args, "range_output", None))
     d = derive(model, order=args.order, at=args.at, when=args.when,
                input_derivatives=args.input_derivatives)

@@ -1,0 +1,69 @@
+"""Lie derivatives (eq. 6): the linear-system oracle and the input-derivative mode."""
+
+import numpy as np
+import pytest
+import sympy as sp
+
+from obsanalysis.errors import InputError
+from obsanalysis.lie import lie_derivatives
+from obsanalysis.model import Model
+from obsanalysis.models import load_model
+
+
+def linear_model(A, C, name="linear"):
+    """``xdot = A x``, ``y = C x`` as a Model (no inputs)."""
+    n = A.shape[0]
+    x = sp.symbols(f"x0:{n}", real=True)
+    X = sp.Matrix(x)
+    return Model(name=name, states=x, inputs=(), parameters={}, f=sp.Matrix(A) * X,
+                 h=sp.Matrix(C) * X, output_names=tuple(f"y{i}" for i in range(C.shape[0]))), X
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_linear_lie_derivatives_are_C_A_power_k_x(seed):
+    rng = np.random.default_rng(seed)
+    n, o, order = 4, 2, 4
+    A = sp.Matrix(rng.integers(-3, 4, size=(n, n)).tolist())
+    C = sp.Matrix(rng.integers(-2, 3, size=(o, n)).tolist())
+    model, X = linear_model(A, C)
+    lie = lie_derivatives(model, order)
+    for k in range(order + 1):
+        assert sp.expand(lie.derivatives[k] - C * A**k * X) == sp.zeros(o, 1)
+        assert lie.gradients[k] == C * A**k
+
+
+def test_unicycle_first_derivatives():
+    m = load_model("unicycle")
+    x, y, psi = m.states
+    u1, u2 = m.inputs
+    vx, vy = m.parameters
+    lie = lie_derivatives(m, 2)
+    assert sp.expand(lie.derivatives[1][0] - (x * (u1 * sp.cos(psi) - vx)
+                                             + y * (u1 * sp.sin(psi) - vy))) == 0
+    assert lie.derivatives[1][1] == u2
+    assert lie.derivatives[2][1] == 0
+
+
+def test_input_derivative_mode_adds_the_chain_rule_terms():
+    m = load_model("unicycle")
+    x, y, psi = m.states
+    u1, u2 = m.inputs
+    lie = lie_derivatives(m, 2, input_derivatives=True)
+    names = [[s.name for s in ds] for ds in lie.input_derivatives]
+    assert names == [["u1_d1", "u1_d2"], ["u2_d1", "u2_d2"]]
+    u1d1 = lie.input_derivatives[0][0]
+    u2d1 = lie.input_derivatives[1][0]
+    # L^2 of psi: d(u2)/dt = u2_d1 (zero with constant inputs)
+    assert lie.derivatives[2][1] == u2d1
+    # L^2 of the range gains u1_d1 * d(L^1)/du1 = u1_d1 (x cos psi + y sin psi)
+    const = lie_derivatives(m, 2).derivatives[2][0]
+    extra = sp.expand(lie.derivatives[2][0] - const)
+    assert sp.expand(extra - u1d1 * (x * sp.cos(psi) + y * sp.sin(psi))) == 0
+
+
+@pytest.mark.parametrize("order, message", [(-1, "between 0 and 12, not -1"),
+                                            (99, "between 0 and 12, not 99"),
+                                            (1.5, "must be an integer")])
+def test_bad_orders(order, message):
+    with pytest.raises(InputError, match=message):
+        lie_derivatives(load_model("unicycle"), order)
