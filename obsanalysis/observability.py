@@ -549,6 +549,12 @@ class _Factoring:
                 f = sp.expand(sp.rem(sp.expand(f), C**2 + S**2 - 1, C))
         return f
 
+    def normal_form(self, expr, polynomial: bool = False):
+        """Expanded numerator of ``expr``, reduced modulo ``sin^2 + cos^2 = 1`` (degree in
+        each cos generator at most one, a canonical form); 0 if ``expr`` vanishes."""
+        num = expr if polynomial else sp.fraction(sp.together(expr))[0]
+        return self._reduce_trig(sp.expand(num))
+
     def factors(self, expr, depth: int = 0, polynomial: bool = False):
         """frozenset of sign-normalised non-constant factors of ``expr``'s numerator,
         or None when ``expr`` is identically zero (modulo sin^2 + cos^2 = 1).
@@ -598,9 +604,94 @@ def _unique_rows(R: sp.Matrix):
     return rows
 
 
+def _atomise(M: sp.Matrix):
+    """Replace non-rational subexpressions (fractional powers, functions) by generator
+    symbols ``__g0, __g1, ...``, so that factoring is polynomial algebra; and the way back.
+
+    Relations among the generators (e.g. ``sqrt(a)**2 = a`` after multiplication) are
+    not used, which is why minors of such matrices are also tested for zero numerically.
+    """
+    atoms = [a for a in M.atoms(sp.Pow) if not a.exp.is_Integer]
+    atoms += [a for a in M.atoms(sp.Function)]
+    atoms = sorted(set(atoms), key=sp.default_sort_key)
+    rep = {a: sp.Symbol(f"__g{k}", real=True) for k, a in enumerate(atoms)}
+    if not rep:
+        return M, {}
+    return M.xreplace(rep), {v: k for k, v in rep.items()}
+
+
+def _minor(A: sp.Matrix):
+    """Determinant by Laplace expansion for r <= 4 (no ``dotprodsimp``), else Berkowitz."""
+    r = A.rows
+    if r == 1:
+        return A[0, 0]
+    if r == 2:
+        return A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+    if r <= 4:
+        return sp.Add(*[(-1) ** j * A[0, j] * _minor(A.minor_submatrix(0, j))
+                        for j in range(r) if A[0, j] != 0])
+    return A.det(method="berkowitz")
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """A matrix in polynomial-friendly form: trig generators, then other atoms replaced."""
+
+    matrix: sp.Matrix
+    back: dict
+    fac: _Factoring
+    exact: bool
+    polynomial: bool
+
+
+def _prepare(M: sp.Matrix, symbols) -> _Prepared:
+    tf = _trig_form(M)
+    G, gback = _atomise(tf.matrix)
+    order = list(symbols) + sorted(M.free_symbols - set(symbols), key=lambda s: s.name)
+    order += [g for s in tf.trig for g in tf.trig[s]] + sorted(gback, key=lambda s: s.name)
+    exact = not gback and exact_form(M) is not None
+    gens = sorted(G.free_symbols, key=lambda s: s.name)
+    polynomial = all(e.is_polynomial(*gens) for e in G)
+    back = {k: v.xreplace(tf.back) for k, v in gback.items()}
+    back.update(tf.back)
+    return _Prepared(G, back, _Factoring(order), exact, polynomial)
+
+
+def _back(e, prep: _Prepared):
+    return sp.expand(e.xreplace(prep.back).xreplace(prep.back))
+
+
+def _divides(f, p) -> bool:
+    """Whether polynomial ``f`` divides polynomial ``p`` (exact: one divisor is a Groebner
+    basis of the ideal it generates, so the remainder is zero iff it divides)."""
+    gens = sorted(f.free_symbols | p.free_symbols, key=lambda s: s.name)
+    return sp.div(p, f, *gens)[1] == 0
+
+
+def _minors(prep: _Prepared, R: sp.Matrix, r: int, rows, max_minors: int):
+    """Up to ``max_minors`` r x r minors as expanded numerators; and how many were taken."""
+    out, examined = [], 0
+    for rs in combinations(rows, r):
+        for cs in combinations(range(R.cols), r):
+            if examined >= max_minors:
+                return out, examined
+            examined += 1
+            minor = _minor(prep.matrix.extract(list(rs), list(cs)))
+            num = minor if prep.polynomial else sp.fraction(sp.together(minor))[0]
+            out.append((sp.expand(num), minor))
+    return out, examined
+
+
 def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
                          max_minors: int = MAX_MINORS) -> RankLoss:
     """Rank-loss conditions: factors common to all maximal minors of the reduced matrix.
+
+    The smallest nonzero minor is factored (``factor_list``, sin/cos of a symbol as
+    generators, each factor reduced modulo ``sin^2 + cos^2 = 1``, signs normalised); a
+    factor is kept when it divides every other nonzero minor exactly (polynomial
+    division, far cheaper than factoring each). Every reported factor therefore makes
+    every maximal minor vanish. ``complete`` holds when the factored minor has no other
+    non-constant factor, so the conditions describe the whole rank-loss set.
 
     Parameters
     ----------
@@ -608,54 +699,57 @@ def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
         From :func:`generic_rank` (gives the reduced matrix and its generic rank r).
     symbols : sequence of Symbol
         Preferred variable order (states first) for sign normalisation.
+    rng : numpy.random.Generator, optional
+        For the numeric zero test of minors that are not rational functions.
+    max_minors : int
+        At most this many maximal minors are examined.
     """
     rng = np.random.default_rng(1) if rng is None else rng
     R, r = rank.reduction.matrix, rank.reduced_rank
     if r == 0:
         return RankLoss((), 0, 0, 0, True, True)
-    tf = _trig_form(R)
-    order = list(symbols) + sorted(R.free_symbols - set(symbols), key=lambda s: s.name)
-    fac = _Factoring([*order, *(g for s in tf.trig for g in tf.trig[s])])
-    exact = exact_form(R) is not None
-    gens = sorted(tf.matrix.free_symbols, key=lambda s: s.name)
-    polynomial = exact and all(e.is_polynomial(*gens) for e in tf.matrix)
-    rows = _unique_rows(tf.matrix)
+    prep = _prepare(R, symbols)
+    order = [s for s in prep.fac.order if s in R.free_symbols]
+    rows = _unique_rows(prep.matrix)
     total = math.comb(len(rows), r) * math.comb(R.cols, r)
-    common, examined, nonzero, sets = None, 0, 0, []
-    for rs in combinations(rows, r):
-        for cs in combinations(range(R.cols), r):
-            if examined >= max_minors:
-                break
-            examined += 1
-            minor = tf.matrix.extract(list(rs), list(cs)).det(method="berkowitz")
-            fs = fac.factors(minor, polynomial=polynomial)
-            if fs is None:
-                continue
-            if not exact and _numerically_zero(minor.xreplace(tf.back), order, rng):
-                continue
-            nonzero += 1
-            sets.append(fs)
-            common = fs if common is None else common & fs
-        if examined >= max_minors:
+    minors, examined = _minors(prep, R, r, rows, max_minors)
+    nonzero = []
+    for num, minor in minors:
+        if prep.fac.normal_form(num, polynomial=True) == 0:
+            continue
+        if not prep.exact and _numerically_zero(minor.xreplace(prep.back), order, rng):
+            continue
+        nonzero.append(num)
+    if not nonzero:
+        return RankLoss((), total, examined, 0, False, examined == total)
+    nonzero.sort(key=lambda e: (len(e.args) if e.is_Add else 1, sp.count_ops(e)))
+    first = nonzero[0]
+    _, flist = sp.factor_list(first)
+    raw = {}   # display factor (reduced, normalised) -> raw factor for division tests
+    for f, _k in flist:
+        fs = prep.fac.factors(f, polynomial=True) if f.free_symbols else frozenset()
+        for c in fs or ():
+            raw.setdefault(c, f)
+    for num in nonzero[1:]:
+        raw = {c: f for c, f in raw.items() if _divides(f, num)}
+        if not raw:
             break
-    common = common or frozenset()
-    complete = any(s <= common for s in sets)
-    conds = sorted((c.xreplace(tf.back) for c in common), key=sp.default_sort_key)
-    return RankLoss(tuple(conds), total, examined, nonzero, complete and examined == total,
-                    examined == total)
+    complete = len(raw) == len({c for f, _ in flist if f.free_symbols
+                               for c in (prep.fac.factors(f, polynomial=True) or ())})
+    conds = sorted((_back(c, prep) for c in raw), key=sp.default_sort_key)
+    exhaustive = examined == total
+    return RankLoss(tuple(conds), total, examined, len(nonzero),
+                    bool(complete and exhaustive), exhaustive)
 
 
 def factor_set(expr, symbols=()):
     """Sign-normalised non-constant factors of ``expr`` (sin/cos of symbols as generators);
     None if ``expr`` is identically zero."""
-    tf = _trig_form(sp.Matrix([expr]))
-    free = tf.matrix.free_symbols
-    order = list(symbols) + sorted(free - set(symbols), key=lambda s: s.name)
-    fac = _Factoring([*order, *(g for s in tf.trig for g in tf.trig[s])])
-    fs = fac.factors(tf.matrix[0])
+    prep = _prepare(sp.Matrix([expr]), symbols)
+    fs = prep.fac.factors(prep.matrix[0], polynomial=prep.polynomial)
     if fs is None:
         return None
-    return frozenset(sp.expand(f.xreplace(tf.back)) for f in fs)
+    return frozenset(_back(f, prep) for f in fs)
 
 
 # -- user points and restrictions ----------------------------------------------------------
