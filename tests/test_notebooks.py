@@ -1,0 +1,33 @@
+"""The derivation notebooks run top to bottom (their cells assert the paper's results)."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+
+NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
+
+
+def _has_fish() -> bool:
+    try:
+        return importlib.util.find_spec("obsanalysis.models.fish") is not None
+    except ModuleNotFoundError:
+        return False
+
+
+@pytest.mark.parametrize("name", ["unicycle_derivation", "fish_derivation",
+                                  "metric_identities"])
+def test_notebook_runs(name):
+    if name == "fish_derivation" and not _has_fish():
+        pytest.skip("obsanalysis.models.fish is not available")
+    path = NOTEBOOKS / f"{name}.ipynb"
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(nb, kernel_name="python3", timeout=300,
+                                     resources={"metadata": {"path": str(NOTEBOOKS)}})
+    client.execute()
+    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+              if o.get("output_type") == "error"]
+    assert not errors
