@@ -169,15 +169,24 @@ def _position_block(model: Model, lie):
     return M.position_block_from_lie(model, lie)
 
 
-def _restriction(model, O_num, values, Op_num, symbols, rng) -> Restriction:
+def _substituted(model: Model, M_sym, overrides: dict):
+    """``M_sym`` with parameters at their values, ``overrides`` (symbol -> value) first."""
+    sub = model.parameter_substitution()
+    sub.update({s: sp.Rational(repr(float(v))) for s, v in overrides.items()})
+    return ob.rationalise(sp.Matrix(M_sym).xreplace(sub))
+
+
+def _restriction(model, O, values, Op, symbols, rng) -> Restriction:
+    """O (and O_p) restricted to ``values``; parameters among them replace their defaults."""
     sym_values = ob.resolve_names(values, symbols, "--when")
-    Rm = ob.restrict(O_num, sym_values)
+    R_all = _substituted(model, O, sym_values)
+    Rm = ob.restrict(R_all, sym_values)
     rank = ob.generic_rank(Rm, symbols, rng=rng)
     loss = ob.rank_loss_conditions(rank, symbols, rng=rng)
     det = equals = None
     Op_r = None
-    if Op_num is not None:
-        Op_r = ob.restrict(Op_num, sym_values)
+    if Op is not None:
+        Op_r = ob.restrict(_substituted(model, Op, sym_values), sym_values)
         det = sp.expand(M.det_Op(Op_r))
         det_f = ob.factor_set(det, symbols) or frozenset()
         conds = frozenset(sp.expand(c) for c in loss.conditions)
@@ -197,9 +206,9 @@ def _at_point(model, O, O_num, values, Op, ud_syms) -> PointResult:
     if missing:
         raise InputError(f"--at: missing value(s) for {', '.join(missing)}")
     overrides = {s: v for s, v in sym_values.items() if s.name in params}
+    O_at = _substituted(model, O, overrides) if overrides else O_num
     sub = model.parameter_substitution()
     sub.update({s: sp.Rational(repr(v)) for s, v in overrides.items()})
-    O_at = ob.rationalise(sp.Matrix(O).xreplace(sub)) if overrides else O_num
     point = {s: v for s, v in sym_values.items() if s.name not in params}
     point = {s: v for s, v in point.items() if s in O_at.free_symbols or s in required}
     pr = ob.rank_at(O_at, point)
@@ -277,7 +286,7 @@ def derive(model: Model, order: int | None = None, at=None, when=None,
 
     restriction = None
     if when_values is not None:
-        restriction = _restriction(model, O_num, when_values, Op_num, all_syms, rng)
+        restriction = _restriction(model, O, when_values, Op, all_syms, rng)
     point = None
     if at_values is not None:
         point = _at_point(model, O, O_num, at_values, Op, ud_syms)

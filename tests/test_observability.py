@@ -270,3 +270,13 @@ def test_fish_generic_rank_18_lost_exactly_when_det_zero(fish_derivation):
     assert {sp.expand(c) for c in d.loss.conditions} == ob.factor_set(det, d.model.states)
     assert d.loss.complete
     assert "parallel to the relative position" in d.explained[0]
+
+
+def test_when_may_set_parameters_moving_target():
+    d = derive(load_model("unicycle"), order=3, when="u2=0,v_xta=0.1")
+    x, y, psi = d.model.states
+    u1 = d.model.inputs[0]
+    det = u1 * (x * sp.sin(psi) - y * sp.cos(psi)) + y / 10
+    assert sp.expand(d.when.det - det) == 0
+    assert [sp.expand(c) for c in d.when.loss.conditions] == [sp.expand(10 * det)]
+    assert d.when.equals_det is True
