@@ -35,12 +35,14 @@ whether symbolic pivots vanish). Instead:
   columns]``, identically in the symbols. Pivoting is repeated until no constant unit
   row remains. The fish's 34 x 18 matrix reduces to its two position columns, i.e. O_p.
 
-* **Rank-loss conditions.** On the reduced matrix R of generic rank r, every r x r minor
-  is factored (``factor_list``; ``sin``/``cos`` of a symbol are treated as generators
-  tied by ``sin^2 + cos^2 = 1``). A factor shared by all nonzero maximal minors makes all
-  of them vanish, so the rank drops where it is zero; these factors (sign-normalised)
-  are the rank-loss conditions. They describe the rank-loss set completely (``complete``)
-  when some minor has no other non-constant factor; otherwise the rank may also drop on
+* **Rank-loss conditions.** On the reduced matrix R of generic rank r, a factor shared
+  by all nonzero r x r minors makes all of them vanish, so the rank drops where it is
+  zero. The smallest nonzero minor is factored (``factor_list``; ``sin``/``cos`` of a
+  symbol are generators tied by ``sin^2 + cos^2 = 1``; other non-rational subexpressions
+  become generators too) and a factor is kept when it divides every other nonzero minor
+  exactly (polynomial division). The kept factors, sign-normalised, are the rank-loss
+  conditions. They describe the rank-loss set completely (``complete``) when the
+  factored minor has no other non-constant factor; otherwise the rank may also drop on
   lower-dimensional sets where all the remaining cofactors vanish, which a restriction
   (``--when``) explores.
 """
