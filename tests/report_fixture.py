@@ -2,9 +2,11 @@
 
 :func:`make_study` writes ``study.json`` with the paper's eight tables and, per table and
 alpha, ``runs/<key>/summary.json`` and ``trajectory.npz`` following docs/CONTRACTS.md.
-Trajectories come from a crude kinematic tracker (a unicycle that turns towards the
-target, spiralling more for small alpha) and a synthetic EKF error; every number is made
-up but of the right size, and reproducible from the seed.
+The layout is that of :func:`obsanalysis.study.run_study`: ``runs`` holds, per alpha, a
+list of run directories (one per seed) relative to the study directory, and claims sit
+with their table. Trajectories come from a crude kinematic tracker (a unicycle that turns
+towards the target, spiralling more for small alpha) and a synthetic EKF error; every
+number is made up but of the right size, and reproducible from the seed.
 """
 
 from __future__ import annotations
@@ -67,7 +69,8 @@ def _trajectory(rng, model, target, alpha, k, dt):
         rel = pos - tgt[i]
         want = math.atan2(-rel[1], -rel[0]) + spiral * math.tanh(np.linalg.norm(rel) / 2)
         turn = (want - psi + math.pi) % (2 * math.pi) - math.pi
-        u = np.array([min(0.3, 0.15 + 0.1 * np.linalg.norm(rel)), np.clip(turn / dt, -0.785, 0.785)])
+        dist = np.linalg.norm(rel)
+        u = np.array([min(0.3, 0.15 + 0.1 * dist), np.clip(turn / dt, -0.785, 0.785)])
         u = u_prev + np.clip(u - u_prev, [-0.1 * dt, -0.52 * dt], [0.1 * dt, 0.52 * dt])
         u_prev = u
         psi += u[1] * dt
@@ -147,7 +150,7 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
     dt : float
         Control step, seconds.
     missing : tuple of (table id, alpha index)
-        Runs listed in study.json whose directories are not written (a failed run).
+        Runs that produced nothing: ``None`` in study.json and no directory.
     evil : bool
         Put ``<script>alert(1)</script>`` into a model name and a configuration string,
         to test that the report escapes them.
@@ -161,7 +164,7 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
             "solver": {"name": "ipopt", "max_iter": 100},
             "assumptions": ["duration 24 s (the paper gives none)",
                             "range noise 0.1 m, heading noise 0.01 rad"]}
-    tables, claims = [], []
+    tables = []
     for tid, model, target, metric, fig, alphas, rows in PAPER:
         label = f"{model} {EVIL}" if (evil and tid == "I") else model
         run_names, ours = [], {r: [] for r in ROW_KEYS}
@@ -172,15 +175,16 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
                           target_trajectory={"kind": target, "velocity": [0.08, 0.04]
                                              if target == "moving" else [0.0, 0.0]})
             key = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
-            run_names.append(key)
+            run_names.append([f"runs/{key}"])
             traj = _trajectory(rng, model, target, alpha, k, dt)
             summary = _summary(traj, config, key)
             for r in ROW_KEYS:
                 block, stat = r.rsplit("_", 1)
                 ours[r].append(summary[block][stat])
-            if (tid, j) in missing:
+            if (tid, j) in missing:  # as run_study records a run that produced nothing
                 for r in ROW_KEYS:
                     ours[r][-1] = None
+                run_names[-1] = [None]
                 continue
             run_dir = root / "runs" / key
             run_dir.mkdir(exist_ok=True)
@@ -188,18 +192,25 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
             np.savez(run_dir / "trajectory.npz", **traj)
         tables.append({"id": tid, "model": label, "target": target, "metric": metric,
                        "figure": fig, "alphas": alphas, "runs": run_names, "ours": ours,
-                       "paper": dict(zip(ROW_KEYS, rows))})
+                       "paper": dict(zip(ROW_KEYS, rows)), "claims": []})
     verdicts = [True, False, None, True, False, True, True, False, True]
+    by_id = {t["id"]: t for t in tables}
     for i, (tid, holds) in enumerate(zip(["I", "I", "II", "II", "III", "VI", "IV", "VIII", "VII"],
                                          verdicts)):
-        claims.append({"id": f"C{i + 1}", "table": tid, "text": f"Claim {i + 1} about Table {tid}.",
-                       "holds": holds, "evidence": "mean tracking error 1.2 m < 2.0 m"
-                       if holds is not None else "a run is missing"})
-    study = {"schema_version": 1, "tables": tables, "claims": claims,
-             "config": dict(base, quick=True, seeds=1,
-                            note=f"fixture {EVIL}" if evil else "fixture"),
-             "versions": {"obsanalysis": "0.1.0", "numpy": np.__version__, "casadi": "3.6.7"},
-             "setup_from_paper": {"not_given": NOT_GIVEN}}
+        by_id[tid]["claims"].append({
+            "id": f"C{i + 1}", "table": tid, "text": f"Claim {i + 1} about Table {tid}.",
+            "holds": holds, "evidence": "mean tracking error 1.2 m < 2.0 m"
+            if holds is not None else "missing runs"})
+    study = {"schema_version": 1, "tables": tables, "quick": True, "seeds": 1,
+             "base_config": {"note": f"fixture {EVIL}" if evil else "fixture"},
+             "default_configs": {"unicycle": base, "fish": base},
+             "assumptions": {"duration": "simulated time per run (paper: not given)",
+                             "range_std": "std of the range noise (paper: not given)"},
+             "not_given": NOT_GIVEN,
+             "fish_assumptions": {"assumed_parameters": ["m_h", "K_D0"],
+                                  "provenance": {"m_h": ["A", "hull mass, Grace-class"],
+                                                 "K_D0": ["A", "drag coefficient guess"]}},
+             "versions": {"obsanalysis": "0.1.0", "numpy": np.__version__, "casadi": "3.6.7"}}
     path = root / "study.json"
     path.write_text(json.dumps(study, indent=1))
     return path

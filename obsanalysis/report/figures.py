@@ -3,7 +3,7 @@
 Every function takes plain arrays (the ``trajectory.npz`` fields of docs/CONTRACTS.md)
 and returns a new Figure; nothing touches pyplot or its global state, so figures can be
 made in any thread or process. :func:`to_svg` serialises a Figure to standalone SVG text
-(vector, glyphs as paths so no font is needed to view it) and :func:`svg_data_uri` wraps
+(vector, with labels as SVG text) and :func:`svg_data_uri` wraps
 it for an ``<img>`` that works offline in a browser and in WeasyPrint alike.
 
 A *trace* is a pair ``(label, arrays)`` where ``arrays`` maps the contract's names
@@ -39,9 +39,12 @@ def style(i: int) -> dict:
     return dict(STYLES[i % len(STYLES)])
 
 
-def _figure(width: float, height: float) -> Figure:
-    fig = Figure(figsize=(width, height), layout="constrained")
-    fig.set_dpi(100)
+def _figure(width: float, height: float, **margins) -> Figure:
+    """A Figure with fixed margins (constrained layout would double the drawing time)."""
+    fig = Figure(figsize=(width, height), dpi=100)
+    adjust = {"left": 0.11, "right": 0.97, "bottom": 0.1, "top": 0.93, "hspace": 0.3,
+              "wspace": 0.28}
+    fig.subplots_adjust(**(adjust | margins))
     return fig
 
 
@@ -51,7 +54,7 @@ def paths_figure(traces: Sequence[Trace], title: str | None = None) -> Figure:
     Start of each path is a circle, end a square; a static target is a star, a moving
     target a thick orange line from a hollow to a filled star. Axes are equal.
     """
-    fig = _figure(6.4, 5.0)
+    fig = _figure(6.4, 5.0, left=0.1, bottom=0.1, top=0.95)
     ax = fig.add_subplot()
     target_drawn = False
     for i, (label, tr) in enumerate(traces):
@@ -89,7 +92,7 @@ def two_sigma(P: np.ndarray) -> np.ndarray:
 
 def errors_figure(traces: Sequence[Trace]) -> Figure:
     """Estimation error with the EKF's bound ``2 sqrt(tr P)`` (top) and tracking error (bottom)."""
-    fig = _figure(6.4, 4.6)
+    fig = _figure(6.4, 4.6, top=0.94, bottom=0.11, hspace=0.28)
     top, bottom = fig.subplots(2, 1, sharex=True)
     for i, (label, tr) in enumerate(traces):
         st = style(i)
@@ -122,7 +125,7 @@ def observability_figure(traces: Sequence[Trace]) -> Figure:
     Panels: ``C^-1 = -O1``, ``det(O_p)^2 = -O2`` (log), ``tr P`` (the O3 cost, log) and
     ``sigma_min(O_p)`` at the true state (log; zero means O_p lost rank).
     """
-    fig = _figure(6.4, 5.0)
+    fig = _figure(6.4, 5.0, left=0.1, top=0.94, hspace=0.25, wspace=0.3)
     axes = fig.subplots(2, 2, sharex=True).ravel()
     panels = [("C⁻¹ = −O₁", lambda tr: -np.asarray(tr["O1"]), False),
               ("det(Oₚ)² = −O₂", lambda tr: _positive(-np.asarray(tr["O2"])), True),
@@ -147,7 +150,8 @@ def inputs_figure(traces: Sequence[Trace], input_names: Sequence[str] | None = N
     """Applied inputs (held over each step) against their bounds ``u_lo``, ``u_hi`` (grey)."""
     m = max(np.asarray(tr["u"]).shape[1] for _, tr in traces)
     names = list(input_names or []) + [f"u{j + 1}" for j in range(m)]
-    fig = _figure(6.4, 1.5 + 1.35 * m)
+    height = 1.0 + 1.4 * m
+    fig = _figure(6.4, height, top=1 - 0.35 / height, bottom=0.5 / height, left=0.12)
     axes = np.atleast_1d(fig.subplots(m, 1, sharex=True))
     for i, (label, tr) in enumerate(traces):
         u = np.asarray(tr["u"])
@@ -179,7 +183,7 @@ def tradeoff_figure(ours: Mapping[str, Sequence[tuple]],
         Points with a ``None`` coordinate are skipped. The paper's points are hollow
         markers joined by a thin dotted line, ours filled markers on a solid line.
     """
-    fig = _figure(6.0, 4.4)
+    fig = _figure(6.0, 4.4, left=0.12, bottom=0.12)
     ax = fig.add_subplot()
     for source, filled, ls in ((paper or {}, False, ":"), (ours, True, "-")):
         for metric, pts in source.items():
@@ -205,9 +209,14 @@ def tradeoff_figure(ours: Mapping[str, Sequence[tuple]],
 
 
 def to_svg(fig: Figure, salt: str) -> str:
-    """Standalone SVG text of ``fig``; ``salt`` makes its internal ids reproducible and unique."""
+    """Standalone SVG text of ``fig``; ``salt`` makes its internal ids reproducible and unique.
+
+    Text stays ``<text>`` (``svg.fonttype = "none"``, DejaVu Sans first): smaller files,
+    selectable labels, and both browsers and WeasyPrint draw it with the system font.
+    """
     buf = io.StringIO()
-    with matplotlib.rc_context({"svg.hashsalt": salt, "svg.fonttype": "path"}):
+    with matplotlib.rc_context({"svg.hashsalt": salt, "svg.fonttype": "none",
+                                "font.family": ["DejaVu Sans", "sans-serif"]}):
         fig.savefig(buf, format="svg", metadata={"Date": None})
     return buf.getvalue()
 

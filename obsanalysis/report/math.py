@@ -24,15 +24,23 @@ class MathRenderer:
     ----------
     size : float
         Base font size in points.
+    max_chars : int
+        Longer expressions are not typeset (ziamath's time grows steeply with nesting; the
+        fish's 18-state dynamics would take minutes) but summarised, and listed in
+        :attr:`skipped`.
 
     Attributes
     ----------
     failures : list of (str, str)
         ``(latex, reason)`` for each distinct expression shown as text instead.
+    skipped : list of int
+        Lengths of the expressions left out for their size.
     """
 
     size: float = 13.0
+    max_chars: int = 2000
     failures: list = field(default_factory=list)
+    skipped: list = field(default_factory=list)
     _cache: dict = field(default_factory=dict, repr=False)
 
     def __call__(self, latex: str | None, display: bool = False) -> Markup:
@@ -46,6 +54,11 @@ class MathRenderer:
         return self._cache[key]
 
     def _render(self, latex: str, display: bool) -> Markup:
+        if len(latex) > self.max_chars:
+            self.skipped.append(len(latex))
+            return Markup('<span class="math-skipped">(an expression of {} characters of LaTeX, '
+                          'too long to typeset here; <code>obsanalysis derive --format latex'
+                          '</code> prints it)</span>').format(len(latex))
         try:
             svg = _typeset(latex, self.size, display)
         except Exception as exc:  # noqa: BLE001 - any ziamath failure becomes a recorded fallback

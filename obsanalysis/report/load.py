@@ -1,0 +1,193 @@
+"""Reading a study directory (docs/CONTRACTS.md) into small objects the report sections use.
+
+Nothing here computes results: it reads ``study.json``, each run's ``summary.json`` and,
+on demand, its ``trajectory.npz``. A run listed in ``study.json`` whose files are absent
+or unreadable is kept, with ``status`` ``"missing"`` or ``"corrupt"``, so the report can
+say so instead of silently dropping it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import SCHEMA_VERSION
+from ..errors import InputError
+
+ROW_KEYS = ("estimation_error_max", "estimation_error_mean",
+            "tracking_error_min", "tracking_error_mean")
+
+
+@dataclass
+class Run:
+    """One closed-loop run of a table cell.
+
+    ``status`` is ``"ok"``, ``"missing"`` (no summary.json) or ``"corrupt"`` (unreadable).
+    """
+
+    key: str
+    path: Path
+    alpha: float | None
+    seed: int | None
+    status: str
+    summary: dict | None = None
+    problem: str = ""
+    _trajectory: dict | None = field(default=None, repr=False)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    def trajectory(self) -> dict | None:
+        """The run's arrays (``trajectory.npz``), or None if absent or unreadable."""
+        if self._trajectory is None and self.ok:
+            try:
+                with np.load(self.path / "trajectory.npz", allow_pickle=False) as npz:
+                    self._trajectory = {k: npz[k] for k in npz.files}
+            except (OSError, ValueError) as exc:
+                self.problem = f"trajectory.npz unreadable: {exc}"
+                return None
+        return self._trajectory
+
+
+@dataclass
+class Table:
+    """One paper table: its scenario, alphas, our rows, the paper's rows and its runs."""
+
+    id: str
+    model: str
+    target: str
+    metric: str
+    alphas: list
+    ours: dict
+    paper: dict
+    runs: list
+    figure: int | None = None
+    raw: dict = field(default_factory=dict, repr=False)
+
+    def run_for(self, alpha) -> Run | None:
+        """The first usable run (lowest seed) of ``alpha``, else None."""
+        cands = [r for r in self.runs if r.ok and r.alpha is not None
+                 and abs(r.alpha - alpha) < 1e-12]
+        return min(cands, key=lambda r: r.seed or 0) if cands else None
+
+
+@dataclass
+class Study:
+    """A loaded study directory."""
+
+    path: Path
+    raw: dict
+    tables: list
+    claims: list
+    config: dict
+    versions: dict
+
+
+def _read_json(path: Path) -> dict:
+    with open(path, encoding="utf-8") as fh:
+        return json.load(fh)
+
+
+def _run_path(study_dir: Path, key: str) -> Path:
+    """A run reference as written in study.json: absolute, relative to the study, or a bare key."""
+    p = Path(key)
+    if p.is_absolute():
+        return p
+    return next((c for c in (study_dir / p, study_dir / "runs" / p) if c.is_dir()), study_dir / p)
+
+
+def _load_run(study_dir: Path, ref, alpha, seed=None) -> Run:
+    if isinstance(ref, dict):
+        key = str(ref.get("key") or ref.get("dir") or ref.get("name") or "")
+        alpha = ref.get("alpha", alpha)
+        seed = ref.get("seed", seed)
+    else:
+        key = "" if ref is None else str(ref)
+    path = _run_path(study_dir, key)
+    if not key or not (path / "summary.json").is_file():
+        return Run(key, path, alpha, seed, "missing", problem="no summary.json")
+    try:
+        summary = _read_json(path / "summary.json")
+        cfg = summary.get("config", {})
+    except (OSError, ValueError, AttributeError) as exc:
+        return Run(key, path, alpha, seed, "corrupt", problem=f"summary.json unreadable: {exc}")
+    alpha = cfg.get("alpha", alpha)
+    seed = cfg.get("seed", seed)
+    return Run(key, path, None if alpha is None else float(alpha), seed, "ok", summary)
+
+
+def _rows_from_runs(runs: list, alphas: list) -> dict:
+    rows = {}
+    for key in ROW_KEYS:
+        block, stat = key.rsplit("_", 1)
+        vals = []
+        for a in alphas:
+            got = [r.summary[block][stat] for r in runs if r.ok and r.alpha is not None
+                   and abs(r.alpha - a) < 1e-12 and block in r.summary]
+            vals.append(float(np.mean(got)) if got else None)
+        rows[key] = vals
+    return rows
+
+
+def _runs(study_dir: Path, refs: list, alphas: list) -> list:
+    """Runs of a table; ``refs`` is one entry per alpha (a run, or a list of runs per seed),
+    or a flat list of runs whose alphas are read from their summaries."""
+    aligned = len(refs) == len(alphas)
+    runs = []
+    for i, ref in enumerate(refs):
+        alpha = alphas[i] if aligned else None
+        if isinstance(ref, list):
+            runs += [_load_run(study_dir, r, alpha, seed=j) for j, r in enumerate(ref)]
+        else:
+            runs.append(_load_run(study_dir, ref, alpha))
+    return runs
+
+
+def _table(raw: dict, study_dir: Path) -> Table:
+    for name in ("id", "model", "target", "metric", "alphas"):
+        if name not in raw:
+            raise InputError(f"study.json: a table has no {name!r} field")
+    alphas = [float(a) for a in raw["alphas"]]
+    runs = _runs(study_dir, list(raw.get("runs") or []), alphas)
+    ours = dict(raw.get("ours") or {})
+    from_runs = _rows_from_runs(runs, alphas)
+    for key in ROW_KEYS:
+        ours.setdefault(key, from_runs[key])
+    return Table(id=str(raw["id"]), model=str(raw["model"]), target=str(raw["target"]),
+                 metric=str(raw["metric"]), alphas=alphas, ours=ours,
+                 paper=dict(raw.get("paper") or {}), runs=runs, figure=raw.get("figure"),
+                 raw=raw)
+
+
+def load_study(study_dir) -> Study:
+    """Read ``study_dir/study.json`` and the summaries of its runs.
+
+    Raises
+    ------
+    InputError
+        No study.json, unreadable JSON, another schema version or a malformed table.
+    """
+    path = Path(study_dir)
+    file = path / "study.json"
+    if not file.is_file():
+        raise InputError(f"no study.json in {path}")
+    try:
+        raw = _read_json(file)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{file}: unreadable study file ({exc})") from exc
+    if raw.get("schema_version") != SCHEMA_VERSION:
+        raise InputError(f"{file}: schema_version {raw.get('schema_version')!r}, "
+                         f"this report reads {SCHEMA_VERSION}")
+    tables = [_table(t, path) for t in raw.get("tables", [])]
+    claims = list(raw.get("claims") or [])
+    for t in raw.get("tables", []):  # claims may also sit with their table
+        claims += [dict(c, table=c.get("table", t["id"])) for c in t.get("claims") or []]
+    config = raw.get("config")
+    if config is None:  # everything but the per-table results is configuration
+        config = {k: v for k, v in raw.items() if k not in ("tables", "claims", "versions")}
+    return Study(path=path, raw=raw, tables=tables, claims=claims, config=dict(config),
+                 versions=dict(raw.get("versions") or {}))

@@ -1,0 +1,186 @@
+"""Study directory -> HTML report -> PDF of that same HTML; and the ``obsanalysis report`` command.
+
+Writes are atomic: the HTML goes to a temporary file, the PDF is made from that file
+(WeasyPrint), then the PDF and finally the HTML are moved into place with
+:func:`os.replace`. If anything fails, the temporary files and any stale report of
+the requested formats are removed and the error is raised, so a partial or out-of-date
+report never looks complete.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import os
+import tempfile
+from pathlib import Path
+
+import jinja2
+
+from .. import __version__
+from ..errors import InputError, ObsError
+from .load import load_study
+from .sections import SECTIONS, Context
+
+TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
+FORMATS = ("html", "pdf")
+
+
+class ReportError(ObsError, RuntimeError):
+    """The report could not be rendered (template, figure or PDF failure)."""
+
+
+def _fmt(value, digits: int = 4) -> str:
+    """A table number as the paper prints it (4 decimals; fewer above 100); None -> missing."""
+    if value is None:
+        return "missing"
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    if v != v:
+        return "nan"
+    return f"{v:.1f}" if abs(v) >= 100 else f"{v:.{digits}f}"
+
+
+def _ratio(r) -> str:
+    """``×17``, ``×3.4``, ``×0.26``: how many times the paper's value ours is."""
+    if r is None:
+        return ""
+    return f"×{r:.0f}" if abs(r) >= 10 else f"×{r:.2g}"
+
+
+def environment(templates_dir: Path = TEMPLATES) -> jinja2.Environment:
+    """The report's jinja2 environment: autoescape on, strict undefined, number filters."""
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_dir)), autoescape=True,
+                             undefined=jinja2.StrictUndefined, trim_blocks=True,
+                             lstrip_blocks=True)
+    env.filters["num"] = _fmt
+    env.filters["ratio"] = _ratio
+    return env
+
+
+def render_html(study_dir, derivations: dict | None = None, sections=None,
+                templates_dir: Path = TEMPLATES) -> str:
+    """The report as an HTML string (self-contained: CSS inline, figures as data: URIs)."""
+    ctx = Context(study=load_study(study_dir), derivations=dict(derivations or {}))
+    built = []
+    for sec in sections or SECTIONS:
+        data = sec.build(ctx)
+        if data is not None:
+            built.append({"id": sec.id, "title": sec.title, "template": sec.template,
+                          "data": data})
+    env = environment(templates_dir)
+    return env.get_template("report.html.j2").render(
+        sections=built, study=ctx.study, version=__version__, n_figures=len(ctx.figures),
+        generated=_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"))
+
+
+def _write_pdf(html_file: Path, pdf_file: Path) -> None:
+    import weasyprint
+
+    logger = logging.getLogger("weasyprint")
+    level = logger.level
+    logger.setLevel(logging.ERROR)  # its CSS warnings about SVG presentation attributes are noise
+    try:
+        weasyprint.HTML(filename=str(html_file)).write_pdf(str(pdf_file))
+    finally:
+        logger.setLevel(level)
+
+
+def _remove(*paths) -> None:
+    for p in paths:
+        if p is not None:
+            try:
+                os.unlink(p)
+            except FileNotFoundError:
+                pass
+
+
+def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None = None,
+                  basename: str = "report", sections=None) -> dict:
+    """Render the study in ``study_dir`` into ``out_dir``; return ``{format: path}`` written.
+
+    Parameters
+    ----------
+    study_dir : path-like
+        A study directory (``study.json`` and ``runs/``, docs/CONTRACTS.md).
+    out_dir : path-like
+        Where ``<basename>.html`` and ``<basename>.pdf`` go (created if needed).
+    formats : iterable of {"html", "pdf"}
+    derivations : dict, optional
+        ``{model name: derivation dict}`` in the derivation-JSON format, optionally with a
+        ``"latex"`` entry of ready LaTeX strings (``f``, ``h``, ``observability_matrix``,
+        ``position_block``, ``metrics``, ``rank_loss_conditions``). Without it the
+        observability section is left out.
+    basename : str
+        File name stem of the outputs.
+    sections : list of Section, optional
+        Overrides :data:`obsanalysis.report.sections.SECTIONS`.
+
+    Raises
+    ------
+    InputError
+        Unknown format, or an unreadable study directory.
+    ReportError
+        Rendering failed; no report of the requested formats is left behind.
+    """
+    formats = tuple(dict.fromkeys(formats))
+    bad = [f for f in formats if f not in FORMATS]
+    if bad or not formats:
+        raise InputError(f"unknown report format {','.join(bad) or '(none)'}: "
+                         "use html, pdf or html,pdf")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    targets = {f: out / f"{basename}.{f}" for f in formats}
+    html = render_html(study_dir, derivations, sections)  # InputError for a bad study passes up
+    tmp_html = tmp_pdf = None
+    try:
+        fd, tmp_html = tempfile.mkstemp(prefix=f".{basename}.", suffix=".html", dir=out)
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(html)
+        if "pdf" in targets:
+            fd, tmp_pdf = tempfile.mkstemp(prefix=f".{basename}.", suffix=".pdf", dir=out)
+            os.close(fd)
+            _write_pdf(Path(tmp_html), Path(tmp_pdf))
+            os.replace(tmp_pdf, targets["pdf"])
+            tmp_pdf = None
+        if "html" in targets:
+            os.replace(tmp_html, targets["html"])
+            tmp_html = None
+    except BaseException as exc:
+        _remove(tmp_html, tmp_pdf, *targets.values())
+        if isinstance(exc, Exception) and not isinstance(exc, ObsError):
+            raise ReportError(f"report rendering failed: {type(exc).__name__}: {exc}") from exc
+        raise
+    _remove(tmp_html)
+    return {f: str(p) for f, p in targets.items()}
+
+
+def parse_formats(spec: str) -> tuple:
+    """``"html"``, ``"pdf"`` or ``"html,pdf"`` -> tuple of formats; anything else InputError."""
+    parts = tuple(p.strip().lower() for p in str(spec).split(","))
+    if not parts or any(p not in FORMATS for p in parts) or len(set(parts)) != len(parts):
+        raise InputError(f"--format {spec!r}: use html, pdf or html,pdf")
+    return parts
+
+
+def run_cli(args) -> int:
+    """``obsanalysis report``: run (or resume) the study, then render HTML and/or PDF."""
+    from ..results import check_writable
+    from ..study import parse_tables, run_study
+
+    formats = parse_formats(args.format)
+    tables = parse_tables(args.tables)
+    out = check_writable(args.out)
+    study_json = run_study(tables, out / "study", quick=bool(args.quick), jobs=args.jobs,
+                           scheduler=args.scheduler, seeds=args.seeds, config_path=args.config,
+                           cache_dir=args.cache, progress=True)
+    study_dir = Path(study_json).parent
+    from .derivations import derivations_for
+
+    derivations = derivations_for(study_dir)
+    written = render_report(study_dir, out, formats, derivations=derivations)
+    for fmt, path in written.items():
+        print(f"{fmt}: {path}")
+    return 0

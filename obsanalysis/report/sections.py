@@ -1,0 +1,403 @@
+"""The report's sections: each a builder (study in, template data out) and a partial template.
+
+To add a section (e.g. the seed ensembles or alpha sweeps of issue 7) write a builder
+``def build(ctx: Context) -> dict | None`` and a partial ``templates/partials/<id>.html.j2``,
+and append a :class:`Section` to :data:`SECTIONS` (or pass your own list to
+:func:`obsanalysis.report.render.render_report`). A builder returning None leaves its
+section out (e.g. no derivations given). Builders run in document order, so figure
+numbers follow the page; they never see SymPy or CasADi, only files and dicts.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import figures as F
+from .compare import RATIO, compare_table
+from .load import Study, Table
+from .math import MathRenderer
+
+METRIC_NAMES = {"O1": r"O_1 = -C^{-1}", "O2": r"O_2 = -\det(\mathcal{O}_p)^2",
+                "O3": r"O_3 = \operatorname{tr} P"}
+METRIC_WORDS = {"O1": "inverse condition number", "O2": "determinant squared",
+                "O3": "trace of the EKF covariance"}
+# the paper's setup_from_paper.not_given (used when study.json does not carry it)
+NOT_GIVEN = ["simulation duration", "initial states", "noise standard deviations",
+             "moving-target trajectory", "EKF process noise", "target trajectory in fish runs"]
+# where each open assumption lives in a run's resolved configuration
+NOT_GIVEN_KEYS = {
+    "simulation duration": (None, ("duration", "dt")),
+    "initial states": (None, ("x0", "u0", "x0_est", "P0", "est_init_std", "x0_spread")),
+    "noise standard deviations": (None, ("range_std", "state_std", "noise")),
+    "moving-target trajectory": ("moving", ("target_speed", "target_radius",
+                                            "target_trajectory")),
+    "EKF process noise": (None, ("process_std", "Q")),
+    "target trajectory in fish runs": ("fish", ("target", "target_trajectory")),
+}
+
+
+@dataclass
+class Context:
+    """What builders share: the study, the math typesetter and the figure counter."""
+
+    study: Study
+    derivations: dict = field(default_factory=dict)
+    math: MathRenderer = field(default_factory=MathRenderer)
+    figures: list = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+
+    def figure(self, fig, caption: str) -> dict:
+        """Number ``fig``, serialise it to SVG and return ``{number, caption, src, id}``."""
+        n = len(self.figures) + 1
+        svg = F.to_svg(fig, salt=f"fig{n}")
+        item = {"number": n, "caption": caption, "src": F.svg_data_uri(svg), "id": f"figure-{n}"}
+        self.figures.append(item)
+        return item
+
+
+@dataclass(frozen=True)
+class Section:
+    """A report section: its anchor id, heading, partial template and builder."""
+
+    id: str
+    title: str
+    template: str
+    build: Callable[[Context], dict | None]
+
+
+def scenario(t: Table) -> str:
+    """Words for a table's scenario, e.g. ``unicycle, static target, O1``."""
+    return f"{t.model}, {t.target} target, {t.metric} ({METRIC_WORDS.get(t.metric, t.metric)})"
+
+
+def verdict(holds) -> str:
+    """``holds``, ``does not hold`` or ``not evaluated`` for a claim's ``holds`` field."""
+    return {True: "holds", False: "does not hold"}.get(holds, "not evaluated")
+
+
+def _traces(t: Table):
+    traces, missing = [], []
+    for a in t.alphas:
+        run = t.run_for(a)
+        tr = run.trajectory() if run else None
+        if tr is None:
+            missing.append(a)
+        else:
+            traces.append((f"α = {a:g}", tr))
+    return traces, missing
+
+
+def _missing_note(missing) -> str:
+    return (" Missing runs (not drawn): " + ", ".join(f"α = {a:g}" for a in missing) + "."
+            if missing else "")
+
+
+def _table_figures(ctx: Context, t: Table) -> list:
+    traces, missing = _traces(t)
+    if not traces:
+        return []
+    note = _missing_note(missing)
+    paper_fig = f" (the paper's Fig. {t.figure})" if t.figure else ""
+    where = f"Table {t.id}: {scenario(t)}"
+    names = (t.raw.get("input_names") or None)
+    return [
+        ctx.figure(F.paths_figure(traces), f"Paths of the tracker for each α, {where}{paper_fig}; "
+                   f"circles mark the start, squares the end, the star the target; equal axes."
+                   + note),
+        ctx.figure(F.errors_figure(traces), f"Estimation error ‖p − p̂‖ with the EKF's bound "
+                   f"2√(tr P) (shaded; tr P is the expected squared error norm, so this is twice "
+                   f"its RMS) and tracking error ‖τₑ‖ over time, {where}." + note),
+        ctx.figure(F.observability_figure(traces), f"Observability along the path, {where}: the "
+                   f"three metrics C⁻¹, det(Oₚ)², tr P and the rank margin σ_min(Oₚ) at the true "
+                   f"state (zero means Oₚ has lost rank)." + note),
+        ctx.figure(F.inputs_figure(traces, names), f"Applied inputs against their bounds, {where}."
+                   + note),
+    ]
+
+
+def build_summary(ctx: Context) -> dict:
+    """Headline numbers: claims that hold, cells that differ, runs missing."""
+    claims = ctx.study.claims
+    n_cells = n_diff = n_order = 0
+    for t in ctx.study.tables:
+        for row in compare_table(t.ours, t.paper, len(t.alphas)):
+            n_cells += sum(c.ours is not None and c.paper is not None for c in row.cells)
+            n_diff += sum(c.differs for c in row.cells)
+            n_order += bool(row.order_differs)
+    runs = [r for t in ctx.study.tables for r in t.runs]
+    return {
+        "claims_total": len(claims),
+        "claims_hold": sum(c.get("holds") is True for c in claims),
+        "claims_fail": sum(c.get("holds") is False for c in claims),
+        "claims_open": sum(c.get("holds") is None for c in claims),
+        "cells": n_cells, "cells_differ": n_diff, "orders_differ": n_order,
+        "runs": len(runs), "runs_bad": [r for r in runs if not r.ok],
+        "tables": [{"id": t.id, "scenario": scenario(t)} for t in ctx.study.tables],
+        "ratio": RATIO,
+    }
+
+
+def _code_matrix(rows) -> list:
+    return [[str(e) for e in row] for row in rows or []]
+
+
+def _identity(name, value, math: MathRenderer) -> dict:
+    if isinstance(value, dict):
+        holds = value.get("holds", value.get("verified", value.get("ok")))
+        text = value.get("statement") or value.get("text") or ""
+        formula = math(value["latex"]) if value.get("latex") else None
+    else:
+        holds, text, formula = (value if isinstance(value, bool) else None), "", None
+        if not isinstance(value, bool):
+            text = str(value)
+    return {"name": str(name), "holds": holds, "text": text, "formula": formula}
+
+
+def _derivation(name: str, d: dict, math: MathRenderer) -> dict:
+    tex = d.get("latex") or {}
+    big = len(d.get("states", [])) > 6
+    eqs = []
+    if tex.get("f"):
+        eqs.append(("dynamics", math(r"\dot{x} = f(x,u) = " + tex["f"], display=True)))
+    if tex.get("h"):
+        eqs.append(("outputs", math(r"y = h(x) = " + tex["h"], display=True)))
+    if tex.get("observability_matrix") and not big:
+        eqs.append((f"observability matrix, eq. (7) with l = {d.get('order', '?')} "
+                    "(the paper's eq. 18 for the unicycle)",
+                    math(r"\mathcal{O} = " + tex["observability_matrix"], display=True)))
+    if tex.get("position_block"):
+        eqs.append(("position block Oₚ (eq. 10; eq. 21 for the fish)",
+                    math(r"\mathcal{O}_p = " + tex["position_block"], display=True)))
+    metrics = [(k, math(v, display=True)) for k, v in (tex.get("metrics") or {}).items()]
+    formulas = tex.get("rank_loss_conditions") or []
+    words = d.get("rank_loss_explained") or []
+    plain = d.get("rank_loss_conditions") or []
+    conditions = []
+    for i in range(max(len(words), len(plain), len(formulas))):
+        conditions.append({
+            "words": words[i] if i < len(words) else "",
+            "formula": math(formulas[i]) if i < len(formulas) else None,
+            "text": plain[i] if i < len(plain) else "",
+        })
+    O = d.get("observability_matrix") or []
+    return {
+        "name": name, "equations": eqs, "metrics": metrics, "conditions": conditions,
+        "states": d.get("states", []), "inputs": d.get("inputs", []),
+        "outputs": d.get("outputs", []), "output_names": d.get("output_names", []),
+        "order": d.get("order"), "generic_rank": d.get("generic_rank"),
+        "full_rank": d.get("full_rank"), "rank_method": d.get("rank_method"),
+        "shape": f"{len(O)} × {len(O[0]) if O else 0}" if O else None,
+        "matrix_text": None if tex.get("observability_matrix") or big else _code_matrix(O),
+        "position_text": None if tex.get("position_block")
+        else _code_matrix(d.get("position_block")),
+        "metrics_text": None if tex.get("metrics") else
+        {k: str(v) for k, v in (d.get("metrics") or {}).items()},
+        "identities": [_identity(k, v, math) for k, v in (d.get("identities") or {}).items()],
+        "big": big,
+    }
+
+
+def build_derivations(ctx: Context) -> dict | None:
+    """Each model's equations, observability matrix, rank, rank-loss conditions and metrics."""
+    if not ctx.derivations:
+        return None
+    defs = [(k, ctx.math(v, display=True)) for k, v in (
+        ("O1", r"O_1 = -C^{-1}, \quad C^{-1} = \frac{\sigma_{\min}(\mathcal{O}_p)}"
+               r"{\sigma_{\max}(\mathcal{O}_p)} = \frac{2\gamma|\sin\theta|}{\gamma^2 + 1 + "
+               r"\sqrt{\gamma^4 + 2\gamma^2\cos 2\theta + 1}}"),
+        ("O2", r"O_2 = -\det(\mathcal{O}_p)^2, \quad \det(\mathcal{O}_p) = x_r v_{yr} - y_r v_{xr}"
+               r" = \|V_r\|\,\|X_r\|\sin\theta"),
+        ("O3", r"O_3 = \operatorname{tr} P"),
+        ("cost", r"J = \int_{T_0}^{T_1} \alpha\,\|\tau_e\|^2 + (1-\alpha)\,O \,\mathrm{d}t"))]
+    return {"models": [_derivation(k, v, ctx.math) for k, v in ctx.derivations.items()],
+            "definitions": defs}
+
+
+def build_tables(ctx: Context) -> dict:
+    """Per paper table: the comparison, the claims about it and its figures."""
+    claims_by_table = {}
+    for c in ctx.study.claims:
+        claims_by_table.setdefault(str(c.get("table")), []).append(
+            dict(c, verdict=verdict(c.get("holds"))))
+    items = []
+    for t in ctx.study.tables:
+        bad = [r for r in t.runs if not r.ok]
+        items.append({
+            "id": t.id, "table": t, "scenario": scenario(t),
+            "metric_tex": ctx.math(METRIC_NAMES.get(t.metric, t.metric)),
+            "rows": compare_table(t.ours, t.paper, len(t.alphas)),
+            "claims": claims_by_table.get(t.id, []),
+            "bad_runs": bad,
+            "missing_alphas": [a for a in t.alphas if t.run_for(a) is None],
+            "figures": _table_figures(ctx, t),
+        })
+    return {"items": items, "ratio": RATIO}
+
+
+def build_tradeoff(ctx: Context) -> dict | None:
+    """Per scenario (model, target): mean tracking vs mean estimation error per metric."""
+    groups: dict = {}
+    for t in ctx.study.tables:
+        groups.setdefault((t.model, t.target), []).append(t)
+    out = []
+    for (model, target), tables in groups.items():
+        def pts(rows, tables=tables):
+            return {t.metric: list(zip(t.alphas, (getattr(t, rows).get("estimation_error_mean")
+                                                  or [None] * len(t.alphas)),
+                                       (getattr(t, rows).get("tracking_error_mean")
+                                        or [None] * len(t.alphas))))
+                    for t in tables}
+        ids = ", ".join(f"Table {t.id}" for t in tables)
+        fig = F.tradeoff_figure(pts("ours"), pts("paper"))
+        out.append(ctx.figure(fig, f"Trade-off, {model}, {target} target ({ids}): mean tracking "
+                              f"error against mean estimation error, one point per α, one curve "
+                              f"per metric; filled: ours, hollow: the paper."))
+    return {"figures": out} if out else None
+
+
+def _pct(values, q):
+    return float(np.percentile(values, q)) if len(values) else None
+
+
+def build_solver(ctx: Context) -> dict:
+    """Solve times (median, p95), failures and EKF health per run, and pooled over all runs."""
+    rows, pooled, fails, solves = [], [], 0, 0
+    for t in ctx.study.tables:
+        for r in t.runs:
+            s = (r.summary or {}).get("solver", {}) if r.ok else {}
+            e = (r.summary or {}).get("ekf", {}) if r.ok else {}
+            tr = r.trajectory() if r.ok else None
+            if tr is not None and "solve_ms" in tr:
+                pooled.append(np.asarray(tr["solve_ms"], dtype=float))
+            fails += int(s.get("failures") or 0)
+            solves += int(s.get("n_solves") or 0)
+            rows.append({"table": t.id, "alpha": r.alpha, "seed": r.seed, "status": r.status,
+                         "solver": s, "ekf": e,
+                         "wall": (r.summary or {}).get("wall_time_s") if r.ok else None})
+    allms = np.concatenate(pooled) if pooled else np.array([])
+    return {"rows": rows, "median_ms": _pct(allms, 50), "p95_ms": _pct(allms, 95),
+            "failures": fails, "n_solves": solves}
+
+
+def _find_key(obj, names):
+    """First value under any of ``names`` anywhere in a nested dict (depth-first)."""
+    if isinstance(obj, dict):
+        for n in names:
+            if n in obj:
+                return obj[n]
+        for v in obj.values():
+            got = _find_key(v, names)
+            if got is not None:
+                return got
+    return None
+
+
+def _fish_parameters(config: dict) -> list | None:
+    """``[{name, value, provenance}]`` of the fish's assumed parameters, study first."""
+    config = config.get("fish_assumptions") or config
+    assumed = _find_key(config, ("assumed_parameters", "ASSUMED_PARAMETERS"))
+    prov = _find_key(config, ("parameter_provenance", "PARAMETER_PROVENANCE", "provenance"))
+    if assumed is None and prov is None:
+        try:
+            from ..models import fish as fish_module
+        except ImportError:
+            return None
+        assumed = getattr(fish_module, "ASSUMED_PARAMETERS", None)
+        prov = getattr(fish_module, "PARAMETER_PROVENANCE", None)
+    if assumed is None and prov is None:
+        return None
+    prov = prov if isinstance(prov, dict) else {}
+    if isinstance(assumed, dict):
+        items = list(assumed.items())
+    else:
+        items = [(k, None) for k in (assumed or prov)]
+
+    def words(p):  # a Provenance(tag, reason) arrives as a pair
+        return " ".join(f"[{p[0]}]" if i == 0 else str(x) for i, x in enumerate(p)) \
+            if isinstance(p, (list, tuple)) else str(p)
+    return [{"name": str(k), "value": v, "provenance": words(prov.get(k, ""))} for k, v in items]
+
+
+def _representative(study: Study, want: str | None) -> dict:
+    """A resolved run configuration of a table matching ``want`` (a target or a model)."""
+    for t in study.tables:
+        if want in (None, t.target, t.model):
+            for r in t.runs:
+                if r.ok:
+                    return r.summary.get("config", {})
+            default = (study.raw.get("default_configs") or {}).get(t.model)
+            if default:
+                return default
+    return {}
+
+
+def _assumptions(study: Study) -> list:
+    """Each setting the paper leaves open, with our value and what the study says about it."""
+    setup = study.raw.get("setup_from_paper") or study.raw.get("paper_setup") or {}
+    notes = study.raw.get("assumptions")
+    notes = notes if isinstance(notes, dict) else {}
+    out = []
+    for item in study.raw.get("not_given") or setup.get("not_given") or NOT_GIVEN:
+        want, keys = NOT_GIVEN_KEYS.get(item, (None, ()))
+        cfg = _representative(study, want)
+        value = {k: cfg[k] for k in keys if k in cfg}
+        out.append({"item": item, "value": value or None,
+                    "notes": [notes[k] for k in keys if k in notes],
+                    "source": "run configuration" if value else "not recorded"})
+    return out
+
+
+def _toolchain() -> dict:
+    from importlib import metadata
+
+    out = {}
+    for name in ("jinja2", "matplotlib", "weasyprint", "ziamath", "numpy"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def build_configuration(ctx: Context) -> dict:
+    """The resolved configuration, the paper's open assumptions, fish parameters, versions."""
+    study = ctx.study
+    run_assumptions = [] if isinstance(study.raw.get("assumptions"), dict) else \
+        [str(a) for a in study.raw.get("assumptions") or []]
+    for t in study.tables:
+        for r in t.runs:
+            for a in (r.summary or {}).get("config", {}).get("assumptions", []) if r.ok else []:
+                if a not in run_assumptions:
+                    run_assumptions.append(a)
+    return {
+        "config_json": json.dumps(study.config, indent=2, sort_keys=True, default=str),
+        "assumptions": _assumptions(study),
+        "run_assumptions": run_assumptions,
+        "fish": _fish_parameters(study.config)
+        if any(t.model == "fish" for t in study.tables) else None,
+        "versions": study.versions, "toolchain": _toolchain(),
+    }
+
+
+def build_notes(ctx: Context) -> dict:
+    """How to read the report, and what could not be rendered (math shown as text, bad runs)."""
+    bad = [(t.id, r) for t in ctx.study.tables for r in t.runs if not r.ok or r.problem]
+    return {"math_failures": list(ctx.math.failures), "bad_runs": bad, "ratio": RATIO}
+
+
+SECTIONS = [
+    Section("summary", "Summary", "partials/summary.html.j2", build_summary),
+    Section("derivations", "Observability analysis", "partials/derivations.html.j2",
+            build_derivations),
+    Section("tables", "The paper's tables, reproduced", "partials/tables.html.j2", build_tables),
+    Section("tradeoff", "Trade-off between tracking and estimation", "partials/tradeoff.html.j2",
+            build_tradeoff),
+    Section("solver", "Solver statistics", "partials/solver.html.j2", build_solver),
+    Section("configuration", "Configuration and assumptions", "partials/configuration.html.j2",
+            build_configuration),
+    Section("notes", "Notes on this report", "partials/notes.html.j2", build_notes),
+]
