@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -534,20 +533,15 @@ def render(d: Derivation, fmt: str = "text") -> str:
 # -- command line --------------------------------------------------------------------------
 
 def write_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same directory and os.replace."""
+    """Write ``text`` to ``path`` atomically, refusing a directory or a missing parent."""
+    from .results import atomic_write_text
+
     path = Path(path)
     if path.is_dir():
         raise InputError(f"--out: {path} is a directory")
     if not path.parent.is_dir():
         raise InputError(f"--out: directory {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(path, text)
 
 
 def load_cli_model(spec: str, range_output: str | None) -> Model:
