@@ -165,9 +165,21 @@ def parse_formats(spec: str) -> tuple:
     return parts
 
 
+def check_writable(out_dir) -> Path:
+    """Create ``out_dir`` if needed and prove it writable; InputError naming it otherwise."""
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as exc:
+        raise InputError(f"output directory {str(out)!r} is not writable "
+                         f"({exc.strerror or exc})") from exc
+    return out
+
+
 def run_cli(args) -> int:
     """``obsanalysis report``: run (or resume) the study, then render HTML and/or PDF."""
-    from ..results import check_writable
     from ..study import parse_tables, run_study
 
     formats = parse_formats(args.format)
