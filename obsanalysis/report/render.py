@@ -24,6 +24,9 @@ from .sections import SECTIONS, Context
 
 TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
 FORMATS = ("html", "pdf")
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+_MODE = 0o666 & ~_UMASK  # mkstemp makes 0600 files; a report is for reading
 
 
 class ReportError(ObsError, RuntimeError):
@@ -139,10 +142,12 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
         fd, tmp_html = tempfile.mkstemp(prefix=f".{basename}.", suffix=".html", dir=out)
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(html)
+        os.chmod(tmp_html, _MODE)
         if "pdf" in targets:
             fd, tmp_pdf = tempfile.mkstemp(prefix=f".{basename}.", suffix=".pdf", dir=out)
             os.close(fd)
             _write_pdf(Path(tmp_html), Path(tmp_pdf))
+            os.chmod(tmp_pdf, _MODE)
             os.replace(tmp_pdf, targets["pdf"])
             tmp_pdf = None
         if "html" in targets:
