@@ -56,7 +56,8 @@ def _add_study_options(p):
     p.add_argument("--jobs", type=int, default=None, help="local worker processes (default: cores)")
     p.add_argument("--scheduler", default=None, help="Dask distributed scheduler address")
     p.add_argument("--seeds", type=int, default=1, help="noise realisations per table cell")
-    p.add_argument("--cache", default=None, help="run cache directory (default: OUT/cache)")
+    p.add_argument("--cache", default=None,
+                   help="run cache directory (default: runs/ inside the output directory)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -96,6 +97,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(p, single=False)
     p.add_argument("--out", default="reports", help="output directory (default: reports/)")
     p.add_argument("--format", default="html,pdf", help="html, pdf or html,pdf")
+    p.add_argument("--fronts", action="store_true",
+                   help="add dense alpha sweeps (trade-off fronts, recommendations) and "
+                        "divergence maps for every metric and scenario")
+    p.add_argument("--alphas", default=None, help="alpha grid of the fronts (start:stop:count)")
+    p.add_argument("--ranges", default=None, help="initial ranges of the divergence map, m")
+    p.add_argument("--noise", default=None, help="range-noise levels of the divergence map, m")
+    p.add_argument("--weights", default=None,
+                   help="recommendation minimises tracking=W1,estimation=W2")
     return parser
 
 
