@@ -96,6 +96,7 @@ def resolve(config: RunConfig):
         changes["x0"], changes["initial_range"] = tuple(float(v) for v in x0), None
     c = config.replace(**changes)
     _check_against_model(c, model)
+    _supervisor(c)  # validates model-specific settings (fish: rotation in x0, depth band)
     return c, model
 
 
@@ -150,7 +151,7 @@ def build(c: RunConfig, model) -> Built:
     Q = np.eye(2) * c.process_std**2
     R = np.array([[c.range_std**2]])
     nmpc = NMPC(F_pred, mf, c.metric, c.N, c.dt, c.u_min, c.u_max, c.du_max, ekf=ekf, Q=Q,
-                R=R, max_iter=c.max_iter, tol=c.tol)
+                R=R, max_iter=c.max_iter, tol=c.tol, solver=c.solver)
     vel_idx = tuple(mf.parameter_names.index(v) for v in TARGET_VELOCITY)
     b = Built(mf, F_pred, F_plant, h_range, ekf, nmpc, model, vel_idx)
     _BUILT[key] = b
