@@ -21,7 +21,7 @@ from .errors import ConfigError
 
 METRICS = ("O1", "O2", "O3")
 MODELS = ("unicycle", "fish")
-SOLVERS = ("ipopt",)
+SOLVERS = ("fatrop", "ipopt")  # obsanalysis.nmpc.SOLVERS; the first is the default
 
 ASSUMPTIONS = {
     "duration": "simulated time per run (paper: not given)",
@@ -62,7 +62,7 @@ class RunConfig:
     u_min: tuple | None = None
     u_max: tuple | None = None
     du_max: tuple | None = None
-    solver: str = "ipopt"
+    solver: str = SOLVERS[0]
     max_iter: int = 100
     tol: float = 1e-6
     nees_bound: float = 13.816   # chi-square, 2 dof, 99.9 %

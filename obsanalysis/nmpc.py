@@ -9,6 +9,23 @@ EKF covariance propagated along the plan (predict + range update with the predic
 Jacobian). Alpha, the initial state, the previous input, the per-stage model parameters
 (target velocity) and, for O3, the current covariance are NLP parameters, so one solver
 serves the whole run and every alpha.
+
+Two formulations of the same problem are built:
+
+``"ipopt"`` (the robust one)
+    Single shooting in the inputs U only, IPOPT with exact Hessian, warm-started from the
+    shifted previous plan and multipliers.
+``"fatrop"`` (the default, fast)
+    The same cost, dynamics and bounds in a stage-ordered multiple-shooting form that
+    FATROP's Riccati-based interior point exploits: the stage state is
+    ``s_k = (x_k, u_{k-1}[, P_k])`` (the previous input and, for O3, the three entries of
+    the symmetric covariance are carried as states), so the rate bounds and the stage
+    cost depend on one stage only. ``s_0`` is fixed through its bounds. The initial guess
+    is the shifted previous plan rolled out from the new state (one compiled call), the
+    multipliers are the shifted previous ones. A failed fast solve is retried with the
+    IPOPT formulation before the shifted plan is used (both are counted).
+
+Solvers are not thread-safe (IPOPT with MUMPS): run closed loops in processes.
 """
 
 from __future__ import annotations
@@ -33,6 +50,13 @@ class SolveResult:
     iterations: int
     solve_ms: float
     status: str
+    retried: bool = False  # the fast solver failed and IPOPT was tried
+
+
+SOLVERS = ("fatrop", "ipopt")
+"""NMPC solvers: the fast stage-wise FATROP formulation (default) and the robust IPOPT one."""
+
+DEFAULT_SOLVER = "fatrop"
 
 
 class NMPC:
@@ -40,7 +64,9 @@ class NMPC:
 
     def __init__(self, F: ca.Function, mf: ModelFunctions, metric: str, N: int, dt: float,
                  u_lo, u_hi, du_max, ekf: EKFFunctions | None = None, Q=None, R=None,
-                 max_iter: int = 100, tol: float = 1e-6):
+                 max_iter: int = 100, tol: float = 1e-6, solver: str = DEFAULT_SOLVER):
+        if solver not in SOLVERS:
+            raise ValueError(f"unknown NMPC solver {solver!r}: choose {', '.join(SOLVERS)}")
         nx, nu, npar = mf.nx, mf.nu, mf.np
         self.nx, self.nu, self.np, self.N, self.dt = nx, nu, npar, N, dt
         self.metric = metric
@@ -82,7 +108,15 @@ class NMPC:
                       "warm_start_init_point": "yes", "mu_init": 1e-3,
                       "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6},
         }
-        self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+        self.ipopt = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+        self.solver_name = solver
+        self._cascade = None
+        if solver == "ipopt":
+            self.solver = self.ipopt
+        else:
+            self._cascade = _Cascade(_StageNLP(F, mf, metric, N, self.du, ekf, Q, R,
+                                               max_iter, tol), self.ipopt)
+            self.solver = self._cascade
         self.lbx = np.tile(self.u_lo, N)
         self.ubx = np.tile(self.u_hi, N)
         self.lbg = np.tile(-self.du, N)
@@ -96,6 +130,8 @@ class NMPC:
         self._plan = None
         self._lam_x[:] = 0
         self._lam_g[:] = 0
+        if self._cascade is not None:
+            self._cascade.forget()
 
     def _shift(self, a: np.ndarray) -> np.ndarray:
         m = a.reshape(self.N, self.nu)
@@ -138,12 +174,13 @@ class NMPC:
                               lbg=self.lbg, ubg=self.ubg, lam_x0=self._shift(self._lam_x),
                               lam_g0=self._shift(self._lam_g))
             stats = self.solver.stats()
+            retried = bool(stats.get("retried", False))
             ok, status = bool(stats.get("success")), str(stats.get("return_status"))
             iters = int(stats.get("iter_count", 0))
             w = np.asarray(sol["x"]).ravel()
             ok = ok and bool(np.all(np.isfinite(w)))
         except RuntimeError as e:  # CasADi raises on evaluation errors (NaN in the model)
-            ok, status, iters, w = False, f"exception: {e}", 0, None
+            ok, status, iters, w, retried = False, f"exception: {e}", 0, None, False
         ms = (time.perf_counter() - t0) * 1e3
         if ok:
             self._plan = w
@@ -155,5 +192,161 @@ class NMPC:
             self._plan = plan.ravel()
             self._lam_x[:] = 0
             self._lam_g[:] = 0
+            if self._cascade is not None:
+                self._cascade.forget()
         return SolveResult(u=plan[0].copy(), plan=plan, ok=ok, iterations=iters, solve_ms=ms,
-                           status=status)
+                           status=status, retried=retried)
+
+
+
+class _StageNLP:
+    """Problem (4) in stage-ordered multiple shooting, solved by FATROP.
+
+    Decision vector ``w = (s_0, u_0, s_1, u_1, ..., s_{N-1}, u_{N-1}, s_N)`` with stage
+    state ``s_k = (x_k, u_{k-1}[, P_k])``; constraints, per stage ``k``: the gap
+    ``s_{k+1} - Phi(s_k, u_k, p_k) = 0``, then the rate bound ``-du <= u_k - u_{k-1} <= du``.
+    Parameters: ``(alpha, vec(p_stage))``; ``x_0``, ``u_{-1}`` and ``P_0`` enter as the
+    (equal) bounds of ``s_0``.
+    """
+
+    def __init__(self, F, mf, metric, N, du, ekf, Q, R, max_iter, tol, mu_init=1e-3,
+                 bound_push=1e-6):
+        nx, nu, npar = mf.nx, mf.nu, mf.np
+        o3 = metric == "O3"
+        nP = 3 if o3 else 0
+        ns = nx + nu + nP
+        self.nx, self.nu, self.N, self.ns, self.nP = nx, nu, N, ns, nP
+        i, j = mf.position
+        s, u, p = ca.SX.sym("s", ns), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
+        x = s[:nx]
+        xn = F(x, u, p)
+        parts = [xn, u]
+        if o3:
+            est, other = list(ekf.est), list(ekf.other)
+            P = ca.vertcat(ca.horzcat(s[nx + nu], s[nx + nu + 1]),
+                           ca.horzcat(s[nx + nu + 1], s[nx + nu + 2]))
+            _, P = ekf.predict(x[est], P, x[other], u, p, Q)
+            Rm = np.atleast_2d(R)
+            _, P, _, _ = ekf.update(xn[est], P, xn[other], ca.DM.zeros(Rm.shape[0]), p, Rm)
+            parts.append(ca.vertcat(P[0, 0], P[0, 1], P[1, 1]))
+        phi = ca.Function("phi", [s, u, p], [ca.vertcat(*parts)])
+        alpha = ca.SX.sym("alpha")
+        if o3:
+            O = s[nx + nu] + s[nx + nu + 2]
+        else:
+            O = (mf.O1 if metric == "O1" else mf.O2)(x, s[nx:nx + nu], p)
+        stage_cost = ca.Function("L", [s, p, alpha],
+                                 [alpha * (x[i] ** 2 + x[j] ** 2) + (1 - alpha) * O])
+
+        Pm = ca.SX.sym("p_stage", npar, N)
+        S = [ca.SX.sym(f"s{k}", ns) for k in range(N + 1)]
+        U = [ca.SX.sym(f"u{k}", nu) for k in range(N)]
+        w, g, cost = [S[0]], [], 0
+        for k in range(N):
+            w += [U[k], S[k + 1]]
+            g += [S[k + 1] - phi(S[k], U[k], Pm[:, k]), U[k] - S[k][nx:nx + nu]]
+            cost = cost + stage_cost(S[k + 1], Pm[:, k], alpha)
+        nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(alpha, ca.vec(Pm)), "f": cost,
+               "g": ca.vertcat(*g)}
+        equality = ([True] * ns + [False] * nu) * N
+        opts = {"expand": True, "print_time": False, "error_on_fail": False,
+                "structure_detection": "auto", "equality": equality,
+                "fatrop": {"print_level": 0, "max_iter": int(max_iter), "tol": tol,
+                           "mu_init": mu_init, "bound_push": bound_push}}
+        self.solver = ca.nlpsol("nmpc_fatrop", "fatrop", nlp, opts)
+        # the initial guess: inputs rolled out from s_0 (one call per solve)
+        s0, Uin = ca.SX.sym("s0", ns), ca.SX.sym("U", nu, N)
+        sk, ws = s0, [s0]
+        for k in range(N):
+            sk = phi(sk, Uin[:, k], Pm[:, k])
+            ws += [Uin[:, k], sk]
+        self.rollout = ca.Function("rollout", [s0, Uin, Pm], [ca.vertcat(*ws)])
+        stride = ns + nu
+        self.nw = (N + 1) * ns + N * nu
+        self.iu = np.concatenate([k * stride + ns + np.arange(nu) for k in range(N)])
+        self.ig_rate = np.concatenate([k * stride + ns + np.arange(nu) for k in range(N)])
+        self.lbg = np.tile(np.concatenate([np.zeros(ns), -du]), N)
+        self.ubg = np.tile(np.concatenate([np.zeros(ns), du]), N)
+        self.lbx = np.full(self.nw, -np.inf)
+        self.ubx = np.full(self.nw, np.inf)
+        self.stride = stride
+
+    def shift(self, a: np.ndarray) -> np.ndarray:
+        """Shift a stage-ordered vector by one stage (the last stage repeated)."""
+        st = self.stride
+        head, tail = a[: self.N * st], a[self.N * st:]
+        m = head.reshape(self.N, st)
+        shifted = np.vstack([m[1:], m[-1:]]).ravel()
+        return np.concatenate([shifted, tail])
+
+
+class _Cascade:
+    """The fast solver with IPOPT behind it, called like the single-shooting IPOPT solver.
+
+    ``__call__`` takes and returns the IPOPT formulation's arguments (``x0`` = the input
+    plan, ``p``, bounds, multipliers), so :class:`NMPC` and the tests see one interface.
+    The fast solver keeps its own shifted warm start; when it fails (or returns a
+    non-finite point) the same call is passed to IPOPT, and :meth:`stats` says so.
+    """
+
+    def __init__(self, fast: _StageNLP, ipopt: ca.Function):
+        self.fast, self.ipopt = fast, ipopt
+        self._stats: dict = {}
+        self.forget()
+
+    def forget(self):
+        """Drop the warm start (a new run, or the previous solve failed)."""
+        self._w = self._lam_x = self._lam_g = None
+
+    def get_function(self, name):
+        """The IPOPT formulation's functions (``nlp_f``, ``nlp_g``...): problem (4) in U."""
+        return self.ipopt.get_function(name)
+
+    def stats(self) -> dict:
+        return self._stats
+
+    def __call__(self, *, x0, p, lbx, ubx, lbg, ubg, lam_x0=None, lam_g0=None):
+        fs, nx, nu, N = self.fast, self.fast.nx, self.fast.nu, self.fast.N
+        p = np.asarray(p, float).ravel()
+        npm = p.size - nx - nu - 1 - (4 if fs.nP else 0)
+        x_0, u_prev, alpha = p[:nx], p[nx:nx + nu], p[nx + nu]
+        pm = p[nx + nu + 1: nx + nu + 1 + npm]
+        s0 = [x_0, u_prev]
+        if fs.nP:
+            P0 = p[nx + nu + 1 + npm:].reshape(2, 2)
+            s0.append([P0[0, 0], 0.5 * (P0[0, 1] + P0[1, 0]), P0[1, 1]])
+        s0 = np.concatenate(s0)
+        U = np.asarray(x0, float).reshape(N, nu).T
+        w0 = np.asarray(fs.rollout(s0, U, pm.reshape(N, -1).T)).ravel()
+        lbw, ubw = fs.lbx.copy(), fs.ubx.copy()
+        lbw[: fs.ns] = ubw[: fs.ns] = s0
+        lbw[fs.iu], ubw[fs.iu] = np.asarray(lbx, float), np.asarray(ubx, float)
+        args = {"x0": w0, "p": np.concatenate([[alpha], pm]), "lbx": lbw, "ubx": ubw,
+                "lbg": fs.lbg, "ubg": fs.ubg}
+        if self._lam_g is not None:
+            args["lam_g0"], args["lam_x0"] = fs.shift(self._lam_g), fs.shift(self._lam_x)
+        ok = bool(np.all(np.isfinite(w0)))  # FATROP must never start from a NaN point
+        if ok:
+            sol = fs.solver(**args)
+            st = fs.solver.stats()
+            w = np.asarray(sol["x"]).ravel()
+            ok = bool(st.get("success")) and bool(np.all(np.isfinite(w)))
+        if ok:
+            self._w = w
+            self._lam_x = np.asarray(sol["lam_x"]).ravel()
+            self._lam_g = np.asarray(sol["lam_g"]).ravel()
+            self._stats = {"success": True, "return_status": str(st.get("return_status")),
+                           "iter_count": int(st.get("iter_count", 0)), "retried": False,
+                           "solver": "fatrop"}
+            return {"x": w[fs.iu], "lam_x": self._lam_x[fs.iu],
+                    "lam_g": self._lam_g[fs.ig_rate]}
+        self.forget()
+        fast_iters = int(fs.solver.stats().get("iter_count", 0)) if np.all(np.isfinite(w0)) else 0
+        sol = self.ipopt(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, lam_x0=lam_x0,
+                         lam_g0=lam_g0)
+        st = self.ipopt.stats()
+        self._stats = {"success": bool(st.get("success")),
+                       "return_status": f"ipopt retry: {st.get('return_status')}",
+                       "iter_count": fast_iters + int(st.get("iter_count", 0)),
+                       "retried": True, "solver": "ipopt"}
+        return sol
