@@ -21,7 +21,7 @@ from .errors import ConfigError
 
 METRICS = ("O1", "O2", "O3")
 MODELS = ("unicycle", "fish")
-SOLVERS = ("fatrop", "ipopt")  # obsanalysis.nmpc.SOLVERS; the first is the default
+SOLVERS = ("auto", "fatrop", "ipopt")  # obsanalysis.nmpc.SOLVERS; first = default
 
 ASSUMPTIONS = {
     "duration": "simulated time per run (paper: not given)",

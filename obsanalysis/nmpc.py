@@ -15,14 +15,15 @@ Two formulations of the same problem are built:
 ``"ipopt"`` (the robust one)
     Single shooting in the inputs U only, IPOPT with exact Hessian, warm-started from the
     shifted previous plan and multipliers.
-``"fatrop"`` (the default, fast)
+``"fatrop"`` (the fast one; the default ``"auto"`` picks it for small models)
     The same cost, dynamics and bounds in a stage-ordered multiple-shooting form that
     FATROP's Riccati-based interior point exploits: the stage state is
     ``s_k = (x_k, u_{k-1}[, P_k])`` (the previous input and, for O3, the three entries of
     the symmetric covariance are carried as states), so the rate bounds and the stage
     cost depend on one stage only. ``s_0`` is fixed through its bounds. The initial guess
-    is the shifted previous plan rolled out from the new state (one compiled call), the
-    multipliers are the shifted previous ones. A failed fast solve is retried with the
+    is the previous solution (states and inputs) shifted by one stage with ``s_0`` the new
+    state (the first solve rolls the input guess out); the multipliers are the shifted
+    previous ones. A failed fast solve is retried with the
     IPOPT formulation before the shifted plan is used (both are counted).
 
 Solvers are not thread-safe (IPOPT with MUMPS): run closed loops in processes.
@@ -53,10 +54,16 @@ class SolveResult:
     retried: bool = False  # the fast solver failed and IPOPT was tried
 
 
-SOLVERS = ("fatrop", "ipopt")
-"""NMPC solvers: the fast stage-wise FATROP formulation (default) and the robust IPOPT one."""
+SOLVERS = ("auto", "fatrop", "ipopt")
+"""NMPC solvers: ``"auto"`` (default), the stage-wise FATROP formulation, robust IPOPT."""
 
-DEFAULT_SOLVER = "fatrop"
+DEFAULT_SOLVER = "auto"
+
+AUTO_MAX_NX = 8
+"""``"auto"`` uses FATROP up to this many states and IPOPT above. Measured (benchmarks/):
+on the 3-state unicycle FATROP is 2-3x faster than IPOPT; on the 18-state fish the
+evaluation of the exact Hessian of the RK4 dynamics dominates (73 % of a FATROP solve)
+and the single-shooting IPOPT formulation is about 2x faster."""
 
 
 class NMPC:
@@ -109,6 +116,8 @@ class NMPC:
                       "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6},
         }
         self.ipopt = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+        if solver == "auto":
+            solver = "fatrop" if nx <= AUTO_MAX_NX else "ipopt"
         self.solver_name = solver
         self._cascade = None
         if solver == "ipopt":
@@ -316,8 +325,13 @@ class _Cascade:
             P0 = p[nx + nu + 1 + npm:].reshape(2, 2)
             s0.append([P0[0, 0], 0.5 * (P0[0, 1] + P0[1, 0]), P0[1, 1]])
         s0 = np.concatenate(s0)
-        U = np.asarray(x0, float).reshape(N, nu).T
-        w0 = np.asarray(fs.rollout(s0, U, pm.reshape(N, -1).T)).ravel()
+        if self._w is None:  # cold: roll the input guess out from s_0
+            U = np.asarray(x0, float).reshape(N, nu).T
+            w0 = np.asarray(fs.rollout(s0, U, pm.reshape(N, -1).T)).ravel()
+        else:  # warm: the previous solution shifted by one stage (gaps are allowed)
+            w0 = fs.shift(self._w)
+            w0[: fs.ns] = s0
+            w0[fs.iu] = np.asarray(x0, float)
         lbw, ubw = fs.lbx.copy(), fs.ubx.copy()
         lbw[: fs.ns] = ubw[: fs.ns] = s0
         lbw[fs.iu], ubw[fs.iu] = np.asarray(lbx, float), np.asarray(ubx, float)

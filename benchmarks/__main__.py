@@ -1,0 +1,161 @@
+"""``python -m benchmarks [--quick] [--json FILE]``: every case in one process, one table."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import inspect
+import json
+import os
+import platform
+import sys
+import time
+import warnings
+
+from . import bench_codegen, bench_nmpc, bench_runs
+from .common import QUALITY_NOTE
+
+
+def machine() -> dict:
+    """Where the figures were measured."""
+    import casadi
+
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next(line.split(":", 1)[1].strip() for line in fh
+                       if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "casadi": casadi.__version__, "platform": platform.platform(),
+            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+
+
+def derive_case(quick: bool) -> dict:
+    """``benchmarks/bench_derive.py`` (another author's) if present."""
+    try:
+        mod = importlib.import_module("benchmarks.bench_derive")
+    except ImportError:
+        return {"skipped": "benchmarks/bench_derive.py not present"}
+    kwargs = {}
+    if "baseline" in inspect.signature(mod.run).parameters:
+        kwargs["baseline"] = not quick  # the naive SymPy baseline takes minutes
+    return mod.run(1 if quick else 3, **kwargs)
+
+
+def run_all(quick: bool = False) -> dict:
+    """Run every case; returns the results dict (what ``--json`` writes)."""
+    repeats = 1 if quick else 3
+    t0 = time.perf_counter()
+    res = {"machine": machine(), "quick": quick, "repeats": repeats,
+           "quality_tolerance": QUALITY_NOTE}
+    res["derive"] = derive_case(quick)
+    res["codegen"] = bench_codegen.run(repeats, quick)
+    res["nmpc"] = bench_nmpc.run(repeats, quick)
+    res["closed_loop"] = bench_runs.closed_loop_run(repeats, quick)
+    res["study"] = ({"skipped": "--quick"} if quick else bench_runs.full_study(jobs=2))
+    res["total_wall_s"] = time.perf_counter() - t0
+    return res
+
+
+def _f(v, fmt="{:.2f}"):
+    return "-" if v is None else fmt.format(v)
+
+
+def rows(res: dict) -> list[tuple]:
+    """Table rows: case, configuration, median, p95, unit, ratio, quality."""
+    out = []
+    d = res["derive"]
+    for name, r in d.get("commands", {}).items():
+        out.append(("derive", name, _f(r["wall_median_s"]), "-", "s", "-",
+                    f"target {r['target_s']} s (CPU {r['cpu_median_s']} s)"))
+    for name, r in d.get("baseline", {}).items():
+        note = "finished" if r["finished"] else f"timed out at {r['timeout_s']} s"
+        out.append(("derive", f"naive SymPy simplify, {name}", _f(r["wall_s"]), "-", "s",
+                    "-", note))
+    if "skipped" in d:
+        out.append(("derive", d["skipped"], "-", "-", "-", "-", ""))
+    for name, r in res["codegen"]["model_functions"].items():
+        out.append(("codegen", f"model_functions {name}", _f(r["median_ms"], "{:.0f}"),
+                    _f(r["p95_ms"], "{:.0f}"), "ms", "-", ""))
+    for name, r in res["codegen"]["build"].items():
+        out.append(("codegen", f"build {name}", _f(r["median_ms"], "{:.0f}"),
+                    _f(r["p95_ms"], "{:.0f}"), "ms", "-", ""))
+    for model in ("unicycle", "fish"):
+        for metric, row in res["nmpc"][model].items():
+            if not isinstance(row, dict) or "default" not in row:
+                continue
+            case = f"NMPC {model} {metric} a={row['alpha']}"
+            for key, label in (("default", "default (auto)"), ("ipopt", "solver=ipopt"),
+                               ("fatrop", "solver=fatrop"),
+                               ("naive_ipopt", "(a) nlpsol IPOPT defaults"),
+                               ("do_mpc", "(b) do-mpc make_step")):
+                r = row.get(key)
+                if r is None:
+                    continue
+                if "skipped" in r:
+                    out.append((case, label, "-", "-", "ms", "-", r["skipped"]))
+                    continue
+                q = r.get("quality_check")
+                qtxt = "" if q is None else ("quality ok" if q["passes"] else "QUALITY DIFFERS")
+                extra = f"it {r['mean_iterations']:.1f}, fail {r['failures']}"
+                rt = "-"
+                if key == "default":
+                    parts = [f"{row[k]:.1f}x {n}" for k, n in
+                             (("ratio_vs_naive", "(a)"), ("ratio_vs_do_mpc", "(b)"),
+                              ("ratio_vs_ipopt", "ipopt")) if row.get(k)]
+                    rt = ", ".join(parts)
+                out.append((case, label, _f(r["median_ms"]), _f(r["p95_ms"]), "ms", rt,
+                            f"{extra}; {qtxt}".strip("; ")))
+    cl = res["closed_loop"]
+    for solver in ("auto", "ipopt"):
+        r = cl[solver]
+        rt = f"{cl['ratio_vs_ipopt']:.1f}x ipopt" if solver == "auto" else "-"
+        out.append(("closed loop", f"{cl['case']}, {solver}", _f(r["median_ms"] / 1e3),
+                    _f(r["p95_ms"] / 1e3), "s", rt, ""))
+    st = res["study"]
+    if "skipped" in st:
+        out.append(("study all", "skipped (--quick)", "-", "-", "-", "-", ""))
+    else:
+        for solver in ("auto", "ipopt"):
+            rt = f"{st['ratio_vs_ipopt']:.1f}x ipopt" if solver == "auto" else "-"
+            out.append(("study all, jobs=2, cold", solver, _f(st[solver]["wall_s"], "{:.0f}"),
+                        "-", "s", rt, f"target {st['target_s']:.0f} s"))
+    return out
+
+
+def table(res: dict) -> str:
+    head = ("case", "configuration", "median", "p95", "unit", "ratio (x faster)", "notes")
+    body = rows(res)
+    w = [max(len(str(r[i])) for r in [head, *body]) for i in range(len(head))]
+    line = "| " + " | ".join(h.ljust(w[i]) for i, h in enumerate(head)) + " |"
+    sep = "|" + "|".join("-" * (x + 2) for x in w) + "|"
+    lines = [line, sep]
+    lines += ["| " + " | ".join(str(c).ljust(w[i]) for i, c in enumerate(r)) + " |"
+              for r in body]
+    m = res["machine"]
+    lines.append("")
+    lines.append(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, "
+                 f"CasADi {m['casadi']}; load average at start {m['load_average']}")
+    lines.append(f"quality check: {res['quality_tolerance']}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
+    ap.add_argument("--quick", action="store_true",
+                    help="tiny durations, one repeat, no full study (smoke test)")
+    ap.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    args = ap.parse_args(argv)
+    warnings.simplefilter("ignore")
+    res = run_all(quick=args.quick)
+    print(table(res))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(res, fh, indent=2, default=float)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
