@@ -5,12 +5,23 @@ itself (:func:`obsanalysis.report.render.render_report`) takes plain dicts. The 
 are :func:`obsanalysis.derive.to_dict` (the derivation JSON contract) plus a ``latex``
 entry made with :func:`sympy.latex` from the :class:`~obsanalysis.derive.Derivation`
 object's expressions, never by parsing text.
+
+Deriving takes seconds, so each result is kept in the study's report cache
+(:mod:`obsanalysis.report.cache`) under a hash of the model (:func:`model_hash`), the
+package version and the source of the derivation code; a re-render only loads the
+model to compute that hash.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
+
+from .cache import DiskCache, digest
+
+# what a derivation is computed by: editing any of these invalidates cached derivations
+_CODE = ("derive.py", "lie.py", "observability.py", "metrics.py", "report/derivations.py")
 
 MAX_ENTRIES = 60  # larger observability matrices are summarised, not printed
 
@@ -38,30 +49,85 @@ def latex_of(d) -> dict:
     return out
 
 
-def derivation_for(name: str) -> dict:
-    """The derivation JSON dict of catalogue model ``name`` with its ``latex`` entry."""
-    from ..derive import derive, to_dict
+def model_hash(model) -> str:
+    """A stable hash of what a model is: names, f, h, parameter values, LaTeX names.
+
+    Two models with equal hashes give the same derivation (with the same code). Only
+    ``str`` of SymPy expressions is used, nothing is parsed back.
+    """
+    parts = {
+        "name": model.name,
+        "states": [s.name for s in model.states],
+        "inputs": [s.name for s in model.inputs],
+        "parameters": {p.name: float(v) for p, v in model.parameters.items()},
+        "f": [str(e) for e in model.f], "h": [str(e) for e in model.h],
+        "output_names": list(model.output_names),
+        "latex": {str(k): str(v) for k, v in dict(model.latex).items()},
+        "position": None if model.position is None else list(model.position),
+        "default_order": model.default_order,
+    }
+    text = json.dumps(parts, sort_keys=True)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:24]
+
+
+def _code_hash() -> str:
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for name in _CODE:
+        try:
+            h.update((root / name).read_bytes())
+        except OSError:
+            h.update(name.encode())
+    return h.hexdigest()[:16]
+
+
+def derivation_for(name: str, cache: DiskCache | None = None) -> dict:
+    """The derivation JSON dict of catalogue model ``name`` with its ``latex`` entry.
+
+    With ``cache``, a derivation of the same model (by :func:`model_hash`) and code is
+    read from it instead of derived, and a new one is written to it.
+    """
     from ..models import load_model
 
-    d = derive(load_model(name))
-    return {**to_dict(d), "latex": latex_of(d)}
+    model = load_model(name)
+    cache = cache or DiskCache()
+    key = digest("derivation", model_hash(model), _code_hash())
+    got = cache.get_json("derivations", key)
+    if isinstance(got, dict) and got.get("model") == model.name and "latex" in got:
+        return got
+    from ..derive import derive, to_dict
+
+    d = derive(model)
+    out = json.loads(json.dumps({**to_dict(d), "latex": latex_of(d)}, default=_plain))
+    cache.put_json("derivations", key, out)
+    return out
 
 
-def derivations_for(study_dir) -> dict:
+def _plain(o):
+    """JSON for the odd non-JSON value of a derivation dict (numpy scalars, SymPy numbers)."""
+    try:
+        return float(o)
+    except (TypeError, ValueError):
+        return str(o)
+
+
+def derivations_for(study_dir, cache: bool = True) -> dict:
     """``{model: derivation}`` for each catalogue model of the study.
 
     A model whose derivation fails gets a stub whose explanation says so, so the
-    report shows the failure instead of leaving the model out.
+    report shows the failure instead of leaving the model out (and nothing is cached).
+    With ``cache`` derivations are kept in ``<study_dir>/report-cache``.
     """
     from ..models import REGISTRY
 
     study = json.loads((Path(study_dir) / "study.json").read_text(encoding="utf-8"))
+    store = DiskCache.for_study(study_dir) if cache else DiskCache()
     out = {}
     for name in dict.fromkeys(str(t.get("model")) for t in study.get("tables", [])):
         if name not in REGISTRY:
             continue
         try:
-            out[name] = derivation_for(name)
+            out[name] = derivation_for(name, store)
         except Exception as exc:  # noqa: BLE001 - a failed derivation must not sink the report
             out[name] = {"model": name, "rank_loss_explained": [
                 f"derivation failed: {type(exc).__name__}: {exc}"]}

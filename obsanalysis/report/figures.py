@@ -3,8 +3,15 @@
 Every function takes plain arrays (the ``trajectory.npz`` fields of docs/CONTRACTS.md)
 and returns a new Figure; nothing touches pyplot or its global state, so figures can be
 made in any thread or process. :func:`to_svg` serialises a Figure to standalone SVG text
-(vector, with labels as SVG text) and :func:`svg_data_uri` wraps
-it for an ``<img>`` that works offline in a browser and in WeasyPrint alike.
+(vector, with labels as SVG text), :func:`lighten` strips what neither a browser nor
+WeasyPrint needs from it, and :func:`svg_data_uri` wraps it for an ``<img>`` that works
+offline in a browser and in WeasyPrint alike. :func:`render_svg` does all three from a
+figure function's name and arguments, so it can run in a worker process.
+
+Lines are drawn from at most :data:`MAX_POINTS` samples (:func:`thin`): a figure is a few
+hundred points wide, and the first and last sample and each bucket's minimum and maximum
+are always kept, so start, end and extrema are drawn where they are. No markers are
+drawn per sample and nothing is rasterised.
 
 A *trace* is a pair ``(label, arrays)`` where ``arrays`` maps the contract's names
 (``t``, ``tracker``, ``target``, ``est_error``, ``P``, ...) to numpy arrays.
@@ -14,11 +21,18 @@ from __future__ import annotations
 
 import base64
 import io
+import math
+import re
+import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
 
-import matplotlib
 import numpy as np
-from matplotlib.figure import Figure
+
+if TYPE_CHECKING:  # matplotlib is imported when a figure is drawn, not when the report starts
+    from matplotlib.figure import Figure
+
+MAX_POINTS = 400
 
 # smallest alpha first: blue dashed, red dash-dot, black solid, as in the paper's figures
 STYLES = [
@@ -39,8 +53,43 @@ def style(i: int) -> dict:
     return dict(STYLES[i % len(STYLES)])
 
 
+def thin(*columns, max_points: int = MAX_POINTS) -> np.ndarray:
+    """Indices of the samples worth drawing of equally long ``columns`` (sorted, unique).
+
+    All indices when there are at most ``max_points`` samples; otherwise the first and the
+    last, and in each of about ``max_points / (2 * len(columns))`` equal buckets the
+    minimum and the maximum of every column, plus both sides of every NaN gap (a gap in a
+    log plot stays a gap). A line through these samples has the same start, end, extrema
+    and envelope as the full line at any resolution a report figure has.
+    """
+    cols = [np.asarray(c, dtype=float).reshape(len(c), -1) for c in columns]
+    n = len(cols[0]) if cols else 0
+    if n <= max_points:
+        return np.arange(n)
+    cols = np.concatenate(cols, axis=1)
+    buckets = max(1, (max_points - 2) // (2 * cols.shape[1]))
+    size = math.ceil(n / buckets)
+    buckets = math.ceil(n / size)
+    keep = [np.array([0, n - 1])]
+    offsets = np.arange(buckets) * size
+    for v in cols.T:
+        w = np.full(buckets * size, np.nan)
+        w[:n] = v
+        w = w.reshape(buckets, size)
+        finite = np.isfinite(w)
+        some = finite.any(axis=1)
+        lo = np.where(finite, w, np.inf).argmin(axis=1) + offsets
+        hi = np.where(finite, w, -np.inf).argmax(axis=1) + offsets
+        keep += [lo[some], hi[some]]
+        edges = np.flatnonzero(np.diff(np.isfinite(v)))
+        keep += [edges, edges + 1]
+    return np.unique(np.concatenate(keep))
+
+
 def _figure(width: float, height: float, **margins) -> Figure:
     """A Figure with fixed margins (constrained layout would double the drawing time)."""
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(width, height), dpi=100)
     adjust = {"left": 0.11, "right": 0.97, "bottom": 0.1, "top": 0.93, "hspace": 0.3,
               "wspace": 0.28}
@@ -60,13 +109,15 @@ def paths_figure(traces: Sequence[Trace], title: str | None = None) -> Figure:
     for i, (label, tr) in enumerate(traces):
         p = np.asarray(tr["tracker"])
         st = style(i)
-        ax.plot(p[:, 0], p[:, 1], lw=1.6, label=label, **st)
+        k = thin(p[:, 0], p[:, 1])
+        ax.plot(p[k, 0], p[k, 1], lw=1.6, label=label, **st)
         ax.plot(*p[0], "o", color=st["color"], ms=6, mfc="white")
         ax.plot(*p[-1], "s", color=st["color"], ms=6)
         if not target_drawn and "target" in tr:
             g = np.asarray(tr["target"])
             if np.ptp(g, axis=0).max() > 1e-9:
-                ax.plot(g[:, 0], g[:, 1], color=TARGET_COLOUR, lw=3.5, alpha=0.55, label="target")
+                k = thin(g[:, 0], g[:, 1])
+                ax.plot(g[k, 0], g[k, 1], color=TARGET_COLOUR, lw=3.5, alpha=0.55, label="target")
                 ax.plot(*g[0], "*", color=TARGET_COLOUR, ms=13, mfc="white")
                 ax.plot(*g[-1], "*", color=TARGET_COLOUR, ms=13)
             else:
@@ -96,12 +147,20 @@ def errors_figure(traces: Sequence[Trace]) -> Figure:
     top, bottom = fig.subplots(2, 1, sharex=True)
     for i, (label, tr) in enumerate(traces):
         st = style(i)
-        t = np.asarray(tr["t"])
-        top.plot(t, tr["est_error"], lw=1.3, label=label, **st)
+        t = np.asarray(tr["t"], dtype=float)
+        e = np.asarray(tr["est_error"], dtype=float)
+        k = thin(e)
+        top.plot(t[k], e[k], lw=1.3, label=label, **st)
         if "P" in tr:
-            top.fill_between(t, 0, two_sigma(tr["P"]), color=st["color"], alpha=0.10, lw=0)
-            top.plot(t, two_sigma(tr["P"]), color=st["color"], lw=0.8, alpha=0.7)
-        bottom.plot(t, tr["track_error"], lw=1.3, label=label, **st)
+            b = two_sigma(tr["P"])
+            k = thin(b)
+            # one polygon: the bound, then back along zero (two corners, not a second line)
+            top.fill(np.r_[t[k], t[-1], t[0]], np.r_[b[k], 0.0, 0.0], color=st["color"],
+                     alpha=0.10, lw=0)
+            top.plot(t[k], b[k], color=st["color"], lw=0.8, alpha=0.7)
+        d = np.asarray(tr["track_error"], dtype=float)
+        k = thin(d)
+        bottom.plot(t[k], d[k], lw=1.3, label=label, **st)
     top.set_ylabel("‖p − p̂‖ (m)")
     top.set_title("estimation error; shaded: EKF bound 2√tr P", fontsize=9)
     bottom.set_ylabel("‖τₑ‖ (m)")
@@ -135,7 +194,9 @@ def observability_figure(traces: Sequence[Trace]) -> Figure:
     for k, (ax, (name, get, log)) in enumerate(zip(axes, panels)):
         for i, (label, tr) in enumerate(traces):
             if needed[k] in tr:
-                ax.plot(tr["t"], get(tr), lw=1.2, label=label, **style(i))
+                y = np.asarray(get(tr), dtype=float)
+                j = thin(y)
+                ax.plot(np.asarray(tr["t"])[j], y[j], lw=1.2, label=label, **style(i))
         ax.set_title(name, fontsize=9)
         if log and ax.lines:
             ax.set_yscale("log")
@@ -154,11 +215,16 @@ def inputs_figure(traces: Sequence[Trace], input_names: Sequence[str] | None = N
     fig = _figure(6.4, height, top=1 - 0.35 / height, bottom=0.5 / height, left=0.12)
     axes = np.atleast_1d(fig.subplots(m, 1, sharex=True))
     for i, (label, tr) in enumerate(traces):
-        u = np.asarray(tr["u"])
-        t = np.asarray(tr["t"])[: u.shape[0] + 1]
+        u = np.asarray(tr["u"], dtype=float)
+        t = np.asarray(tr["t"], dtype=float)[: u.shape[0] + 1]
         for j in range(u.shape[1]):
-            axes[j].stairs(u[:, j], t[: u.shape[0] + 1], lw=1.2, label=label, baseline=None,
-                           **style(i))
+            if u.shape[0] <= MAX_POINTS:
+                axes[j].stairs(u[:, j], t[: u.shape[0] + 1], lw=1.2, label=label,
+                               baseline=None, **style(i))
+            else:  # held values of the kept steps, so each bucket's extremes stay drawn
+                k = thin(u[:, j])
+                axes[j].plot(np.r_[t[k], t[-1]], np.r_[u[k, j], u[k[-1], j]], lw=1.2,
+                             label=label, drawstyle="steps-post", **style(i))
     first = traces[0][1]
     for j, ax in enumerate(axes):
         for key in ("u_lo", "u_hi"):
@@ -208,12 +274,137 @@ def tradeoff_figure(ours: Mapping[str, Sequence[tuple]],
     return fig
 
 
+def _ci_err(points, mean: str, ci: str) -> np.ndarray:
+    """Asymmetric error bars ``[[below], [above]]`` from ``[lo, hi]`` intervals (0 if absent)."""
+    lo, hi = [], []
+    for p in points:
+        m, c = p[mean], p.get(ci) or [None, None]
+        lo.append(m - c[0] if c[0] is not None and np.isfinite(c[0]) else 0.0)
+        hi.append(c[1] - m if c[1] is not None and np.isfinite(c[1]) else 0.0)
+    return np.clip(np.array([lo, hi], dtype=float), 0.0, None)
+
+
+def front_figure(fronts: Mapping[str, Sequence[Mapping]], overall: Sequence | None = None,
+                 best: tuple | None = None, title: str | None = None) -> Figure:
+    """Trade-off fronts of one scenario: mean tracking error against mean estimation error.
+
+    Parameters
+    ----------
+    fronts : mapping metric -> sequence of sweep points
+        ``sweep.json`` ``points`` entries (``alpha``, ``tracking_mean``, ``tracking_ci95``,
+        ``estimation_mean``, ``estimation_ci95``, ``pareto``); points without runs are
+        skipped. One curve per metric through its alphas, each point labelled with its
+        alpha, 95 % intervals as error bars in both directions; points Pareto-optimal
+        within their metric are filled, the others hollow.
+    overall : sequence of (metric, alpha), optional
+        Points Pareto-optimal over all metrics of the scenario: drawn with a black ring.
+    best : (metric, alpha), optional
+        The recommended point: a large black square around it.
+    """
+    fig = _figure(6.4, 4.8, left=0.12, bottom=0.11, top=0.93)
+    ax = fig.add_subplot()
+    overall = {(m, float(a)) for m, a in overall or []}
+    for metric, pts in fronts.items():
+        pts = sorted((p for p in pts if p.get("runs") and p.get("tracking_mean") is not None
+                      and p.get("estimation_mean") is not None), key=lambda p: p["alpha"])
+        if not pts:
+            continue
+        colour = METRIC_COLOURS.get(metric, "0.3")
+        e = np.array([p["estimation_mean"] for p in pts], dtype=float)
+        t = np.array([p["tracking_mean"] for p in pts], dtype=float)
+        ax.errorbar(e, t, xerr=_ci_err(pts, "estimation_mean", "estimation_ci95"),
+                    yerr=_ci_err(pts, "tracking_mean", "tracking_ci95"), color=colour,
+                    lw=1.3, elinewidth=0.7, capsize=2, label=metric, marker="none")
+        par = np.array([bool(p.get("pareto")) for p in pts])
+        ax.plot(e[par], t[par], "o", color=colour, ms=6, ls="none")
+        ax.plot(e[~par], t[~par], "o", color=colour, mfc="white", ms=6, ls="none")
+        for p, ei, ti in zip(pts, e, t):
+            ax.annotate(f"{p['alpha']:g}", (ei, ti), textcoords="offset points", xytext=(4, 4),
+                        fontsize=7, color=colour)
+            if (metric, float(p["alpha"])) in overall:
+                ax.plot(ei, ti, "o", mfc="none", mec="black", mew=1.1, ms=10)
+            if best is not None and (metric, float(p["alpha"])) == (best[0], float(best[1])):
+                ax.plot(ei, ti, "s", mfc="none", mec="black", mew=1.6, ms=15)
+    if ax.lines:
+        ax.plot([], [], "o", color="0.3", label="Pareto-optimal within its metric")
+        ax.plot([], [], "o", color="0.3", mfc="white", label="dominated within its metric")
+        if overall:
+            ax.plot([], [], "o", mfc="none", mec="black", ms=10, label="Pareto-optimal overall")
+        if best is not None:
+            ax.plot([], [], "s", mfc="none", mec="black", mew=1.6, ms=12, label="recommended")
+        ax.legend(fontsize=7, loc="best", framealpha=0.85)
+    ax.set_xlabel("mean estimation error (m)")
+    ax.set_ylabel("mean tracking error (m)")
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title, fontsize=10)
+    return fig
+
+
+def _level(v) -> str:
+    return "default" if v is None else f"{v:g}"
+
+
+def divergence_figure(cells: Sequence[Mapping], title: str | None = None) -> Figure:
+    """Heat map of the fraction of runs whose EKF diverged over alpha x initial range.
+
+    Parameters
+    ----------
+    cells : sequence of mappings
+        ``sweep.json`` ``divergence_map`` entries (``alpha``, ``initial_range``,
+        ``range_std``, ``runs``, ``divergence_fraction``). One panel per range-noise level;
+        each cell is annotated with its percentage ("–" where no run finished). Colours
+        come in 10 % steps, so the colour bar is vector too (nothing is rasterised).
+    """
+    from matplotlib.colors import BoundaryNorm
+
+    noises = sorted({c.get("range_std") for c in cells}, key=lambda v: -1 if v is None else v)
+    alphas = sorted({float(c["alpha"]) for c in cells})
+    ranges = sorted({c.get("initial_range") for c in cells}, key=lambda v: -1 if v is None else v)
+    k = max(1, len(noises))
+    fig = _figure(min(3.4 * k + 1.2, 10.0), 1.6 + 0.45 * max(len(ranges), 2), left=0.1,
+                  right=0.88, bottom=0.2, top=0.85, wspace=0.15)
+    axes = np.atleast_1d(fig.subplots(1, k, sharey=True, squeeze=False)[0])
+    norm = BoundaryNorm(np.linspace(0.0, 1.0, 11), 256)
+    mesh = None
+    for ax, sd in zip(axes, noises):
+        z = np.full((len(ranges), len(alphas)), np.nan)
+        for c in cells:
+            if c.get("range_std") == sd and c.get("divergence_fraction") is not None:
+                z[ranges.index(c.get("initial_range")), alphas.index(float(c["alpha"]))] = \
+                    c["divergence_fraction"]
+        mesh = ax.pcolormesh(np.arange(len(alphas) + 1) - 0.5, np.arange(len(ranges) + 1) - 0.5,
+                             np.ma.masked_invalid(z), cmap="Reds", norm=norm,
+                             edgecolors="white", linewidth=0.6)
+        for i in range(len(ranges)):
+            for j in range(len(alphas)):
+                v = z[i, j]
+                ax.text(j, i, "–" if not np.isfinite(v) else f"{100 * v:.0f}", ha="center",
+                        va="center", fontsize=7, color="white" if v > 0.6 else "black")
+        ax.set_xticks(range(len(alphas)), [f"{a:g}" for a in alphas], fontsize=7)
+        ax.set_xlabel("α")
+        ax.set_title(f"range noise {_level(sd)} m" if sd is not None else "default range noise",
+                     fontsize=9)
+    axes[0].set_yticks(range(len(ranges)), [_level(r) for r in ranges], fontsize=7)
+    axes[0].set_ylabel("initial range (m)")
+    if mesh is not None:
+        cax = fig.add_axes([0.9, 0.2, 0.015, 0.65])
+        bar = fig.colorbar(mesh, cax=cax, ticks=[0, 0.5, 1.0])
+        bar.set_ticklabels(["0 %", "50 %", "100 %"], fontsize=7)
+        bar.set_label("runs diverged", fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return fig
+
+
 def to_svg(fig: Figure, salt: str) -> str:
     """Standalone SVG text of ``fig``; ``salt`` makes its internal ids reproducible and unique.
 
     Text stays ``<text>`` (``svg.fonttype = "none"``, DejaVu Sans first): smaller files,
     selectable labels, and both browsers and WeasyPrint draw it with the system font.
     """
+    import matplotlib
+
     buf = io.StringIO()
     with matplotlib.rc_context({"svg.hashsalt": salt, "svg.fonttype": "none",
                                 "font.family": ["DejaVu Sans", "sans-serif"]}):
@@ -224,3 +415,99 @@ def to_svg(fig: Figure, salt: str) -> str:
 def svg_data_uri(svg: str) -> str:
     """``data:image/svg+xml;base64,...``: an image source that needs no file and no network."""
     return "data:image/svg+xml;base64," + base64.b64encode(svg.encode("utf-8")).decode("ascii")
+
+
+SVG_NS, XLINK_NS = "http://www.w3.org/2000/svg", "http://www.w3.org/1999/xlink"
+ET.register_namespace("xlink", XLINK_NS)
+# CSS properties matplotlib writes in style="" that are also SVG presentation attributes
+PRESENTATION = frozenset((
+    "fill", "fill-opacity", "fill-rule", "stroke", "stroke-width", "stroke-opacity",
+    "stroke-linecap", "stroke-linejoin", "stroke-miterlimit", "stroke-dasharray",
+    "stroke-dashoffset", "opacity", "font-size", "font-family", "font-style", "font-weight",
+    "font-variant", "font-stretch", "text-anchor", "dominant-baseline", "clip-path"))
+_LONG = re.compile(r"(-?\d+\.\d\d)\d+")
+_ROUNDED = ("d", "points", "x", "y", "width", "height", "transform")
+_ROOT_STYLE = re.compile(r"\*\s*\{([^}]*)\}")
+
+
+def _attributes(style: str) -> dict | None:
+    """``"a: b; c: d"`` as ``{a: b, c: d}``, or None if any property is not a presentation one."""
+    out = {}
+    for part in style.split(";"):
+        if not part.strip():
+            continue
+        name, sep, value = part.partition(":")
+        name = name.strip()
+        if not sep or name not in PRESENTATION:
+            return None
+        out[name] = value.strip()
+    return out
+
+
+def lighten(svg: str) -> str:
+    """The same drawing in fewer, smaller SVG nodes (what WeasyPrint's time grows with).
+
+    Drops the metadata block, unwraps groups that only carry an ``id``, turns ``style``
+    attributes into presentation attributes (the CSS parse of each is WeasyPrint's most
+    expensive step per node), moves the global ``* {...}`` rule onto the root as inherited
+    attributes, and rounds coordinates to 0.01 pt. Browsers and WeasyPrint draw the
+    result identically.
+    """
+    root = ET.fromstring(svg.encode("utf-8"))
+    g, q = f"{{{SVG_NS}}}g", f"{{{SVG_NS}}}"
+    for el in root.findall(f"{q}metadata"):
+        root.remove(el)
+    for defs in root.findall(f"{q}defs"):
+        for st in defs.findall(f"{q}style"):
+            m = _ROOT_STYLE.search(st.text or "")
+            attrs = _attributes(m.group(1)) if m else None
+            if attrs is not None and _ROOT_STYLE.sub("", st.text or "").strip() == "":
+                for k, v in attrs.items():
+                    root.set(k, v)
+                defs.remove(st)
+        if len(defs) == 0:
+            root.remove(defs)
+
+    def walk(el):
+        kids = []
+        for ch in el:
+            walk(ch)
+            if ch.tag == g and set(ch.attrib) <= {"id"} and not (ch.text or "").strip():
+                kids.extend(ch)
+            else:
+                kids.append(ch)
+        el[:] = kids
+        style = el.get("style")
+        if style is not None:
+            attrs = _attributes(style)
+            if attrs is not None:
+                del el.attrib["style"]
+                for k, v in attrs.items():
+                    el.set(k, v)
+        for k in _ROUNDED:
+            v = el.get(k)
+            if v is not None:
+                el.set(k, " ".join(_LONG.sub(r"\1", v).split()))
+
+    walk(root)
+    for el in root.iter():  # plain tag names under one xmlns (ElementTree cannot do
+        if el.tag.startswith(q):  # a default namespace with unqualified attributes)
+            el.tag = el.tag[len(q):]
+    root.set("xmlns", SVG_NS)
+    return ET.tostring(root, encoding="unicode")
+
+
+def render_svg(kind: str, args: tuple = (), kwargs: dict | None = None,
+               salt: str = "fig") -> str:
+    """SVG text of ``kind(*args, **kwargs)`` (a figure function of this module), lightened.
+
+    A plain function of picklable arguments, so report figures can be drawn in worker
+    processes.
+    """
+    fn = FIGURES[kind]
+    return lighten(to_svg(fn(*args, **(kwargs or {})), salt=salt))
+
+
+FIGURES = {f.__name__: f for f in (paths_figure, errors_figure, observability_figure,
+                                   inputs_figure, tradeoff_figure, front_figure,
+                                   divergence_figure)}

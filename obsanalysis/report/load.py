@@ -1,7 +1,8 @@
 """Reading a study directory (docs/CONTRACTS.md) into small objects the report sections use.
 
 Nothing here computes results: it reads ``study.json``, each run's ``summary.json`` and,
-on demand, its ``trajectory.npz``. A run listed in ``study.json`` whose files are absent
+on demand, its ``trajectory.npz``; and the ``sweep.json`` files of alpha sweeps
+(:func:`obsanalysis.sweep.run_sweep`). A run listed in ``study.json`` whose files are absent
 or unreadable is kept, with ``status`` ``"missing"`` or ``"corrupt"``, so the report can
 say so instead of silently dropping it.
 """
@@ -191,3 +192,65 @@ def load_study(study_dir) -> Study:
         config = {k: v for k, v in raw.items() if k not in ("tables", "claims", "versions")}
     return Study(path=path, raw=raw, tables=tables, claims=claims, config=dict(config),
                  versions=dict(raw.get("versions") or {}))
+
+
+@dataclass
+class Sweep:
+    """One alpha sweep (``sweep.json``): a scenario and metric, its front and divergence map."""
+
+    path: Path
+    model: str
+    target: str
+    metric: str
+    seeds: int
+    alphas: list
+    ranges: list | None
+    noises: list | None
+    points: list
+    best: dict | None
+    weights: dict
+    divergence_map: list
+    raw: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def runs(self) -> int:
+        """Runs that finished, over the whole grid."""
+        return int(sum(c.get("runs") or 0 for c in self.divergence_map))
+
+    @property
+    def has_grid(self) -> bool:
+        """True when the sweep varied the initial range or the range noise."""
+        return bool(self.ranges) or bool(self.noises)
+
+
+def load_sweep(path) -> Sweep:
+    """Read a sweep directory's ``sweep.json`` (or that file itself).
+
+    Raises
+    ------
+    InputError
+        No such file, unreadable JSON, another schema version or a missing field.
+    """
+    p = Path(path)
+    file = p / "sweep.json" if p.is_dir() else p
+    try:
+        raw = _read_json(file)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{file}: unreadable sweep file ({exc})") from exc
+    if not isinstance(raw, dict) or raw.get("schema_version") != SCHEMA_VERSION:
+        raise InputError(f"{file}: not a sweep file of schema_version {SCHEMA_VERSION}")
+    for name in ("model", "target", "metric", "points"):
+        if name not in raw:
+            raise InputError(f"{file}: no {name!r} field")
+    return Sweep(path=file.parent, model=str(raw["model"]), target=str(raw["target"]),
+                 metric=str(raw["metric"]), seeds=int(raw.get("seeds") or 1),
+                 alphas=[float(a) for a in raw.get("alphas") or []],
+                 ranges=raw.get("ranges"), noises=raw.get("noises"),
+                 points=list(raw["points"]), best=raw.get("best"),
+                 weights=dict(raw.get("weights") or {"tracking": 1.0, "estimation": 1.0}),
+                 divergence_map=list(raw.get("divergence_map") or []), raw=raw)
+
+
+def load_sweeps(paths) -> list:
+    """:func:`load_sweep` of each path, in order."""
+    return [load_sweep(p) for p in paths]

@@ -3,7 +3,9 @@
 No JavaScript and no fonts are needed to view the result (glyphs are SVG paths). An
 expression ziamath cannot typeset falls back to its LaTeX source as escaped ``<code>``;
 every fallback is recorded in :attr:`MathRenderer.failures` and listed in the report,
-never hidden.
+never hidden. Typeset SVGs are kept in an optional on-disk cache keyed by the LaTeX, the
+size, display mode and the ziamath and package versions (typesetting is most of the
+time of a re-render otherwise); failures are not cached.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ import re
 from dataclasses import dataclass, field
 
 from markupsafe import Markup, escape
+
+from .cache import DiskCache, digest
 
 _XML_DECL = re.compile(r"^\s*<\?xml[^>]*>\s*")
 
@@ -35,12 +39,15 @@ class MathRenderer:
         ``(latex, reason)`` for each distinct expression shown as text instead.
     skipped : list of int
         Lengths of the expressions left out for their size.
+    cache : DiskCache
+        Where typeset SVGs are kept between renders (default: nowhere).
     """
 
     size: float = 13.0
     max_chars: int = 2000
     failures: list = field(default_factory=list)
     skipped: list = field(default_factory=list)
+    cache: DiskCache = field(default_factory=DiskCache, repr=False)
     _cache: dict = field(default_factory=dict, repr=False)
 
     def __call__(self, latex: str | None, display: bool = False) -> Markup:
@@ -59,8 +66,12 @@ class MathRenderer:
             return Markup('<span class="math-skipped">(an expression of {} characters of LaTeX, '
                           'too long to typeset here; <code>obsanalysis derive --format latex'
                           '</code> prints it)</span>').format(len(latex))
+        key = digest("math", latex, display, self.size, _ziamath_version())
+        svg = self.cache.get("math", key, "svg")
         try:
-            svg = _typeset(latex, self.size, display)
+            if svg is None or "<svg" not in svg:
+                svg = _typeset(latex, self.size, display)
+                self.cache.put("math", key, svg, "svg")
         except Exception as exc:  # noqa: BLE001 - any ziamath failure becomes a recorded fallback
             reason = f"{type(exc).__name__}: {exc}".strip()
             if (latex, reason) not in self.failures:
@@ -69,6 +80,20 @@ class MathRenderer:
                 reason, latex)
         cls = "math display" if display else "math inline"
         return Markup(f'<span class="{cls}" role="img" aria-label="{escape(latex)}">{svg}</span>')
+
+
+_VERSION: list = []
+
+
+def _ziamath_version() -> str:
+    if not _VERSION:
+        from importlib import metadata
+
+        try:
+            _VERSION.append(metadata.version("ziamath"))
+        except metadata.PackageNotFoundError:
+            _VERSION.append("?")
+    return _VERSION[0]
 
 
 def _typeset(latex: str, size: float, display: bool) -> str:

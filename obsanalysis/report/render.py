@@ -19,7 +19,9 @@ import jinja2
 
 from .. import __version__
 from ..errors import InputError, ObsError
-from .load import load_study
+from .cache import DiskCache
+from .load import load_study, load_sweeps
+from .math import MathRenderer
 from .sections import SECTIONS, Context
 
 TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
@@ -64,15 +66,27 @@ def environment(templates_dir: Path = TEMPLATES) -> jinja2.Environment:
 
 
 def render_html(study_dir, derivations: dict | None = None, sections=None,
-                templates_dir: Path = TEMPLATES) -> str:
-    """The report as an HTML string (self-contained: CSS inline, figures as data: URIs)."""
-    ctx = Context(study=load_study(study_dir), derivations=dict(derivations or {}))
+                templates_dir: Path = TEMPLATES, *, sweeps=None, cache: bool = True,
+                jobs: int | None = None) -> str:
+    """The report as an HTML string (self-contained: CSS inline, figures as data: URIs).
+
+    ``sweeps`` are sweep directories or ``sweep.json`` paths for the fronts and divergence
+    sections (none by default). With ``cache`` figures and equations are read from, and
+    written to, ``<study>/report-cache`` (:mod:`obsanalysis.report.cache`); figures not
+    cached are drawn in up to ``jobs`` worker processes.
+    """
+    store = DiskCache.for_study(study_dir) if cache else DiskCache()
+    ctx = Context(study=load_study(study_dir), derivations=dict(derivations or {}),
+                  math=MathRenderer(cache=store), cache=store)
+    if sweeps:
+        ctx.extra["sweeps"] = load_sweeps(sweeps)
     built = []
-    for sec in sections or SECTIONS:
+    for sec in SECTIONS if sections is None else sections:
         data = sec.build(ctx)
         if data is not None:
             built.append({"id": sec.id, "title": sec.title, "template": sec.template,
                           "data": data})
+    ctx.draw_figures(jobs)
     env = environment(templates_dir)
     return env.get_template("report.html.j2").render(
         sections=built, study=ctx.study, version=__version__, n_figures=len(ctx.figures),
@@ -101,7 +115,8 @@ def _remove(*paths) -> None:
 
 
 def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None = None,
-                  basename: str = "report", sections=None) -> dict:
+                  basename: str = "report", sections=None, *, sweeps=None, cache: bool = True,
+                  jobs: int | None = None) -> dict:
     """Render the study in ``study_dir`` into ``out_dir``; return ``{format: path}`` written.
 
     Parameters
@@ -120,6 +135,14 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
         File name stem of the outputs.
     sections : list of Section, optional
         Overrides :data:`obsanalysis.report.sections.SECTIONS`.
+    sweeps : list of path-like, optional
+        Sweep directories (or their ``sweep.json``) of :func:`obsanalysis.sweep.run_sweep`:
+        with them the report gains the trade-off fronts, recommendations and divergence
+        maps; without, those sections are left out.
+    cache : bool
+        Reuse and keep rendered figures and equations in ``<study_dir>/report-cache``.
+    jobs : int, optional
+        Worker processes for figures not in the cache (default: the number of cores).
 
     Raises
     ------
@@ -136,7 +159,8 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     targets = {f: out / f"{basename}.{f}" for f in formats}
-    html = render_html(study_dir, derivations, sections)  # InputError for a bad study passes up
+    html = render_html(study_dir, derivations, sections, sweeps=sweeps, cache=cache,
+                       jobs=jobs)  # InputError for a bad study passes up
     tmp_html = tmp_pdf = None
     try:
         fd, tmp_html = tempfile.mkstemp(prefix=f".{basename}.", suffix=".html", dir=out)

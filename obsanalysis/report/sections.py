@@ -10,13 +10,16 @@ numbers follow the page; they never see SymPy or CasADi, only files and dicts.
 
 from __future__ import annotations
 
+import hashlib
 import json
-from collections.abc import Callable
+import os
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from . import figures as F
+from .cache import DiskCache, digest, source_hash
 from .compare import RATIO, compare_table
 from .load import Study, Table
 from .math import MathRenderer
@@ -40,23 +43,116 @@ NOT_GIVEN_KEYS = {
 }
 
 
+def _hashable(obj):
+    """``obj`` with numpy arrays replaced by a digest of their bytes (for cache keys)."""
+    if isinstance(obj, np.ndarray):
+        a = np.ascontiguousarray(obj)
+        return ["ndarray", a.dtype.str, list(a.shape),
+                hashlib.sha256(a.tobytes()).hexdigest()]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Mapping):
+        return {str(k): _hashable(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(obj, (list, tuple)):
+        return [_hashable(v) for v in obj]
+    if isinstance(obj, (set, frozenset)):
+        return sorted((_hashable(v) for v in obj), key=repr)
+    return obj
+
+
 @dataclass
 class Context:
-    """What builders share: the study, the math typesetter and the figure counter."""
+    """What builders share: the study, the math typesetter, the figures and the caches.
+
+    Figures are drawn after all builders ran (:meth:`draw_figures`): a builder asks for
+    one with :meth:`figure`, gets its number and caption at once and its ``src`` filled
+    in later, from the on-disk cache when the same inputs were drawn before, else in
+    worker processes when there are several to draw.
+    """
 
     study: Study
     derivations: dict = field(default_factory=dict)
     math: MathRenderer = field(default_factory=MathRenderer)
     figures: list = field(default_factory=list)
     extra: dict = field(default_factory=dict)
+    cache: DiskCache = field(default_factory=DiskCache)
+    _pending: list = field(default_factory=list, repr=False)
 
-    def figure(self, fig, caption: str) -> dict:
-        """Number ``fig``, serialise it to SVG and return ``{number, caption, src, id}``."""
+    def figure(self, caption: str, kind: str, *args, key=None, **kwargs) -> dict:
+        """Number a figure ``kind(*args, **kwargs)`` (a function of :mod:`.figures`).
+
+        ``key`` is what the drawing depends on beyond the arguments' values; by default
+        the arguments themselves (arrays by the digest of their bytes). Returns
+        ``{number, caption, src, id}``; ``src`` is set by :meth:`draw_figures`.
+        """
         n = len(self.figures) + 1
-        svg = F.to_svg(fig, salt=f"fig{n}")
-        item = {"number": n, "caption": caption, "src": F.svg_data_uri(svg), "id": f"figure-{n}"}
+        item = {"number": n, "caption": caption, "src": None, "id": f"figure-{n}"}
         self.figures.append(item)
+        parts = _hashable([kind, args, kwargs] if key is None else [kind, key, kwargs])
+        cache_key = digest("figure", parts, _FIGURE_CODE, _mpl_version())
+        self._pending.append((item, kind, args, kwargs, cache_key))
         return item
+
+    def draw_figures(self, jobs: int | None = None) -> dict:
+        """Fill in every pending figure's ``src``; returns ``{"cached", "drawn"}`` counts.
+
+        Figures not in the cache are drawn in up to ``jobs`` worker processes (default:
+        the number of cores) when there are at least :data:`PARALLEL_MIN` of them, else
+        here; each drawn SVG is written to the cache.
+        """
+        todo = []
+        for item, kind, args, kwargs, key in self._pending:
+            svg = self.cache.get("figures", key, "svg")
+            if svg is not None and "<svg" in svg:
+                item["src"] = F.svg_data_uri(svg)
+            else:
+                todo.append((item, kind, args, kwargs, key))
+        self._pending = []
+        for (item, *_rest, key), svg in zip(todo, _draw_all(todo, jobs)):
+            self.cache.put("figures", key, svg, "svg")
+            item["src"] = F.svg_data_uri(svg)
+        return {"cached": len(self.figures) - len(todo), "drawn": len(todo)}
+
+
+PARALLEL_MIN = 4  # fewer figures than this are drawn here
+
+
+def _draw_all(todo: list, jobs: int | None) -> list:
+    """SVG text of each ``(item, kind, args, kwargs, key)``, in order, in parallel if worth it.
+
+    Workers are forked (they start in milliseconds and need no importable ``__main__``),
+    and only from a single-threaded process, where forking is safe; otherwise, or if
+    no pool can be made, the figures are drawn here.
+    """
+    import multiprocessing as mp
+    import threading
+
+    jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
+    calls = [(kind, args, kwargs, key[:16]) for _item, kind, args, kwargs, key in todo]
+    if (jobs > 1 and len(calls) >= PARALLEL_MIN and threading.active_count() == 1
+            and "fork" in mp.get_all_start_methods()):
+        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            with ProcessPoolExecutor(max_workers=min(jobs, len(calls)),
+                                     mp_context=mp.get_context("fork")) as ex:
+                return list(ex.map(F.render_svg, *zip(*calls)))
+        except (OSError, BrokenProcessPool):  # no pool here: draw serially
+            pass
+    return [F.render_svg(*c) for c in calls]
+
+
+def _mpl_version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("matplotlib")
+    except metadata.PackageNotFoundError:
+        return "?"
+
+
+_FIGURE_CODE = source_hash(F)
 
 
 @dataclass(frozen=True)
@@ -105,17 +201,17 @@ def _table_figures(ctx: Context, t: Table) -> list:
     where = f"Table {t.id}: {scenario(t)}"
     names = (t.raw.get("input_names") or None)
     return [
-        ctx.figure(F.paths_figure(traces), f"Paths of the tracker for each α, {where}{paper_fig}; "
-                   f"circles mark the start, squares the end, the star the target; equal axes."
-                   + note),
-        ctx.figure(F.errors_figure(traces), f"Estimation error ‖p − p̂‖ with the EKF's bound "
-                   f"2√(tr P) (shaded; tr P is the expected squared error norm, so this is twice "
-                   f"its RMS) and tracking error ‖τₑ‖ over time, {where}." + note),
-        ctx.figure(F.observability_figure(traces), f"Observability along the path, {where}: the "
-                   f"three metrics C⁻¹, det(Oₚ)², tr P and the rank margin σ_min(Oₚ) at the true "
-                   f"state (zero means Oₚ has lost rank)." + note),
-        ctx.figure(F.inputs_figure(traces, names), f"Applied inputs against their bounds, {where}."
-                   + note),
+        ctx.figure(f"Paths of the tracker for each α, {where}{paper_fig}; circles mark the "
+                   f"start, squares the end, the star the target; equal axes." + note,
+                   "paths_figure", traces),
+        ctx.figure(f"Estimation error ‖p − p̂‖ with the EKF's bound 2√(tr P) (shaded; tr P is "
+                   f"the expected squared error norm, so this is twice its RMS) and tracking "
+                   f"error ‖τₑ‖ over time, {where}." + note, "errors_figure", traces),
+        ctx.figure(f"Observability along the path, {where}: the three metrics C⁻¹, det(Oₚ)², "
+                   f"tr P and the rank margin σ_min(Oₚ) at the true state (zero means Oₚ has "
+                   f"lost rank)." + note, "observability_figure", traces),
+        ctx.figure(f"Applied inputs against their bounds, {where}." + note, "inputs_figure",
+                   traces, names),
     ]
 
 
@@ -252,10 +348,10 @@ def build_tradeoff(ctx: Context) -> dict | None:
                                         or [None] * len(t.alphas))))
                     for t in tables}
         ids = ", ".join(f"Table {t.id}" for t in tables)
-        fig = F.tradeoff_figure(pts("ours"), pts("paper"))
-        out.append(ctx.figure(fig, f"Trade-off, {model}, {target} target ({ids}): mean tracking "
+        out.append(ctx.figure(f"Trade-off, {model}, {target} target ({ids}): mean tracking "
                               f"error against mean estimation error, one point per α, one curve "
-                              f"per metric; filled: ours, hollow: the paper."))
+                              f"per metric; filled: ours, hollow: the paper.",
+                              "tradeoff_figure", pts("ours"), pts("paper")))
     return {"figures": out} if out else None
 
 

@@ -1,0 +1,110 @@
+"""A small on-disk cache of rendered report pieces (figure SVGs, typeset equations, derivations).
+
+Re-rendering a report from cached runs should take seconds, so what is expensive and
+depends only on its inputs is kept under ``<study>/report-cache/<kind>/<key>.<ext>``:
+``key`` is a SHA-256 of everything the piece depends on (input run keys and file stamps,
+the piece's kind and arguments, the package version and the source of the module that
+draws it). Entries are written atomically (temporary file, then :func:`os.replace`), so
+an interrupted render leaves either a whole entry or none; an unreadable entry is a
+miss and is rewritten. Nothing here ever evaluates what it reads: entries are SVG text
+or JSON.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from .. import __version__
+from ..results import atomic_write_text
+
+DIRNAME = "report-cache"
+
+
+def digest(*parts) -> str:
+    """A hex SHA-256 of ``parts`` serialised as canonical JSON (``str`` for the rest)."""
+    text = json.dumps([__version__, *parts], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:32]
+
+
+def source_hash(*modules) -> str:
+    """A hash of the source files of ``modules``: editing how a piece is drawn invalidates it."""
+    h = hashlib.sha256()
+    for m in modules:
+        try:
+            h.update(Path(m.__file__).read_bytes())
+        except (OSError, TypeError, AttributeError):
+            h.update(repr(m).encode())
+    return h.hexdigest()[:16]
+
+
+def file_stamp(path) -> list:
+    """``[size, mtime_ns]`` of a file (``[None, None]`` if absent): a changed file is a miss."""
+    try:
+        st = Path(path).stat()
+    except OSError:
+        return [None, None]
+    return [st.st_size, st.st_mtime_ns]
+
+
+class DiskCache:
+    """Text entries under ``root/<kind>/<key>.<ext>``; ``root=None`` disables caching.
+
+    Attributes
+    ----------
+    hits, misses : int
+        Counts of :meth:`get` calls that found, or did not find, an entry.
+    """
+
+    def __init__(self, root=None):
+        self.root = None if root is None else Path(root)
+        self.hits = 0
+        self.misses = 0
+
+    @classmethod
+    def for_study(cls, study_dir) -> DiskCache:
+        """The cache of a study directory (``<study>/report-cache``)."""
+        return cls(Path(study_dir) / DIRNAME)
+
+    def _path(self, kind: str, key: str, ext: str) -> Path:
+        return self.root / kind / f"{key}.{ext}"
+
+    def get(self, kind: str, key: str, ext: str = "txt") -> str | None:
+        """The entry's text, or None when caching is off or there is no readable entry."""
+        if self.root is None:
+            return None
+        try:
+            text = self._path(kind, key, ext).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError):
+            self.misses += 1
+            return None
+        self.hits += 1
+        return text
+
+    def put(self, kind: str, key: str, text: str, ext: str = "txt") -> None:
+        """Write an entry atomically; a cache that cannot be written is silently skipped."""
+        if self.root is None:
+            return
+        path = self._path(kind, key, ext)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(path, text)
+        except OSError:
+            pass
+
+    def get_json(self, kind: str, key: str):
+        """A JSON entry, or None when absent or unreadable (then it counts as a miss)."""
+        text = self.get(kind, key, "json")
+        if text is None:
+            return None
+        try:
+            return json.loads(text)
+        except ValueError:
+            self.hits -= 1
+            self.misses += 1
+            return None
+
+    def put_json(self, kind: str, key: str, value) -> None:
+        """Write a JSON entry atomically."""
+        self.put(kind, key, json.dumps(value, sort_keys=True), "json")
