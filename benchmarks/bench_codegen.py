@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 import time
 
 import numpy as np
@@ -16,14 +18,24 @@ CASES = (("unicycle", "O1"), ("unicycle", "O2"), ("unicycle", "O3"), ("fish", "O
          ("fish", "O2"))
 
 
-def _build_once(model: str, metric: str, solver: str) -> float:
+def _build_once(model: str, metric: str, solver: str, compile_cache=None) -> float:
     from obsanalysis import closed_loop
 
     c, m = resolve(config(model=model, metric=metric, solver=solver))
-    closed_loop._BUILT.clear()  # time a cold build, not the cache
-    t0 = time.perf_counter()
-    build(c, m)
-    return (time.perf_counter() - t0) * 1e3
+    closed_loop._BUILT.clear()  # time a cold build, not the in-process cache
+    saved = os.environ.get("OBSANALYSIS_CACHE")
+    if compile_cache is not None:
+        os.environ["OBSANALYSIS_CACHE"] = str(compile_cache)
+    try:
+        t0 = time.perf_counter()
+        build(c, m)
+        return (time.perf_counter() - t0) * 1e3
+    finally:
+        if compile_cache is not None:
+            if saved is None:
+                os.environ.pop("OBSANALYSIS_CACHE", None)
+            else:
+                os.environ["OBSANALYSIS_CACHE"] = saved
 
 
 def run(repeats: int = 3, quick: bool = False) -> dict:
@@ -31,7 +43,8 @@ def run(repeats: int = 3, quick: bool = False) -> dict:
 
     ``build`` is everything :func:`obsanalysis.closed_loop.build` makes: model functions,
     RK4 steps, EKF functions and the NMPC (for the fast solver, both NLPs: FATROP's and
-    the IPOPT one it falls back on).
+    the IPOPT one it falls back on). ``auto`` loads the compiled NLP from the cache;
+    ``auto, cold C cache`` includes generating the C source and compiling it.
     """
     from obsanalysis import closed_loop
 
@@ -49,10 +62,14 @@ def run(repeats: int = 3, quick: bool = False) -> dict:
                 times.append((time.perf_counter() - t0) * 1e3)
             out["model_functions"][name] = stats_ms(times)
         for model, metric in cases:
-            for solver in ("fatrop", "ipopt"):
-                _build_once(model, metric, solver)  # warm-up (imports, first JIT of SymPy)
+            for solver in ("auto", "fatrop", "ipopt"):
+                _build_once(model, metric, solver)  # warm-up (imports; fills the C cache)
                 times = [_build_once(model, metric, solver) for _ in range(repeats)]
                 out["build"][f"{model} {metric} {solver}"] = stats_ms(np.asarray(times))
+            if model == "unicycle":  # "auto" with an empty compile cache: C generated + gcc
+                with tempfile.TemporaryDirectory() as tmp:
+                    t = _build_once(model, metric, "auto", compile_cache=tmp)
+                out["build"][f"{model} {metric} auto, cold C cache"] = stats_ms([t])
     finally:
         closed_loop._BUILT.clear()
         closed_loop._BUILT.update(saved)

@@ -1,7 +1,8 @@
 """NMPC per-step solve over real closed-loop runs, against the baselines, with quality check.
 
 Unicycle, static target, O1 (alpha 0.05), O2 (alpha 0.4), O3 (alpha 0.05): the package's
-default (fast) configuration, the robust one (``solver = "ipopt"``), baseline (a) the
+default configuration (``"auto"``: FATROP, NLP compiled and cached), FATROP interpreted
+(``"fatrop"``), the robust one (``solver = "ipopt"``), baseline (a) the
 plain ``nlpsol``/IPOPT transcription and, for O1, baseline (b) do-mpc. All in the same
 closed loop (plant, noise, EKF, start), pooled over several runs after a warm-up.
 Fish O1/O2: :func:`benchmarks.bench_fish.run` (default configuration) if present, and
@@ -36,9 +37,10 @@ def run(repeats: int = 3, quick: bool = False) -> dict:
                    duration=duration)
         ref = closed_loop_stats(c.replace(solver="ipopt"), repeats)
         fast = closed_loop_stats(c, repeats)
+        fat = closed_loop_stats(c.replace(solver="fatrop"), repeats)
         naive = closed_loop_stats(c.replace(solver="ipopt"), repeats, make=NaiveNMPC)
         row = {"alpha": alpha, "default": _row(fast, ref), "ipopt": ref,
-               "naive_ipopt": _row(naive, ref)}
+               "fatrop": _row(fat, ref), "naive_ipopt": _row(naive, ref)}
         row["ratio_vs_naive"] = ratio(naive["median_ms"], fast["median_ms"])
         row["ratio_vs_ipopt"] = ratio(ref["median_ms"], fast["median_ms"])
         if metric == "O1":

@@ -15,7 +15,7 @@ Two formulations of the same problem are built:
 ``"ipopt"`` (the robust one)
     Single shooting in the inputs U only, IPOPT with exact Hessian, warm-started from the
     shifted previous plan and multipliers.
-``"fatrop"`` (the fast one; the default ``"auto"`` picks it for small models)
+``"fatrop"`` (the fast one; the default ``"auto"`` picks it for small models, compiled)
     The same cost, dynamics and bounds in a stage-ordered multiple-shooting form that
     FATROP's Riccati-based interior point exploits: the stage state is
     ``s_k = (x_k, u_{k-1}[, P_k])`` (the previous input and, for O3, the three entries of
@@ -26,13 +26,25 @@ Two formulations of the same problem are built:
     previous ones. A failed fast solve is retried with the
     IPOPT formulation before the shifted plan is used (both are counted).
 
+``"auto"`` (the default)
+    FATROP for models of at most :data:`AUTO_MAX_NX` states, with the NLP functions
+    compiled to C once and cached by a hash of their source (a C compiler is optional:
+    without one they stay interpreted); IPOPT for larger models (the fish), where it is
+    the faster of the two.
+
 Solvers are not thread-safe (IPOPT with MUMPS): run closed loops in processes.
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -60,7 +72,8 @@ SOLVERS = ("auto", "fatrop", "ipopt")
 DEFAULT_SOLVER = "auto"
 
 AUTO_MAX_NX = 8
-"""``"auto"`` uses FATROP up to this many states and IPOPT above. Measured (benchmarks/):
+"""``"auto"`` uses FATROP up to this many states, with its NLP functions compiled to C and
+cached (:func:`compiled_nlp`; interpreted if no C compiler), and IPOPT above. Measured:
 on the 3-state unicycle FATROP is 2-3x faster than IPOPT; on the 18-state fish the
 evaluation of the exact Hessian of the RK4 dynamics dominates (73 % of a FATROP solve)
 and the single-shooting IPOPT formulation is about 2x faster."""
@@ -110,12 +123,13 @@ class NMPC:
         g = ca.vec(ca.horzcat(U[:, 0] - up, U[:, 1:] - U[:, :-1]))
         nlp = {"x": ca.vec(U), "p": ca.vertcat(*params), "f": cost, "g": g}
         opts = {
-            "expand": True, "print_time": False, "error_on_fail": False,
+            "expand": True, "print_time": False, "error_on_fail": False, "calc_lam_p": False,
             "ipopt": {"print_level": 0, "sb": "yes", "max_iter": int(max_iter), "tol": tol,
                       "warm_start_init_point": "yes", "mu_init": 1e-3,
                       "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6},
         }
         self.ipopt = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+        compile_fast = solver == "auto"
         if solver == "auto":
             solver = "fatrop" if nx <= AUTO_MAX_NX else "ipopt"
         self.solver_name = solver
@@ -123,8 +137,9 @@ class NMPC:
         if solver == "ipopt":
             self.solver = self.ipopt
         else:
-            self._cascade = _Cascade(_StageNLP(F, mf, metric, N, self.du, ekf, Q, R,
-                                               max_iter, tol), self.ipopt)
+            fast = _StageNLP(F, mf, metric, N, self.du, ekf, Q, R, max_iter, tol,
+                             compile_nlp=compile_fast)
+            self._cascade = _Cascade(fast, self.ipopt)
             self.solver = self._cascade
         self.lbx = np.tile(self.u_lo, N)
         self.ubx = np.tile(self.u_hi, N)
@@ -219,7 +234,7 @@ class _StageNLP:
     """
 
     def __init__(self, F, mf, metric, N, du, ekf, Q, R, max_iter, tol, mu_init=1e-3,
-                 bound_push=1e-6):
+                 bound_push=1e-6, compile_nlp=False):
         nx, nu, npar = mf.nx, mf.nu, mf.np
         o3 = metric == "O3"
         nP = 3 if o3 else 0
@@ -259,10 +274,19 @@ class _StageNLP:
                "g": ca.vertcat(*g)}
         equality = ([True] * ns + [False] * nu) * N
         opts = {"expand": True, "print_time": False, "error_on_fail": False,
+                "calc_lam_p": False,  # unused; computing it costs a third of a solve
                 "structure_detection": "auto", "equality": equality,
                 "fatrop": {"print_level": 0, "max_iter": int(max_iter), "tol": tol,
                            "mu_init": mu_init, "bound_push": bound_push}}
-        self.solver = ca.nlpsol("nmpc_fatrop", "fatrop", nlp, opts)
+        solver = ca.nlpsol("nmpc_fatrop", "fatrop", nlp, opts)
+        self.compiled = False
+        if compile_nlp:
+            so = compiled_nlp(solver)
+            if so is not None:
+                solver = ca.nlpsol("nmpc_fatrop_c", "fatrop", str(so),
+                                   {k: v for k, v in opts.items() if k != "expand"})
+                self.compiled = True
+        self.solver = solver
         # the initial guess: inputs rolled out from s_0 (one call per solve)
         s0, Uin = ca.SX.sym("s0", ns), ca.SX.sym("U", nu, N)
         sk, ws = s0, [s0]
@@ -287,6 +311,47 @@ class _StageNLP:
         m = head.reshape(self.N, st)
         shifted = np.vstack([m[1:], m[-1:]]).ravel()
         return np.concatenate([shifted, tail])
+
+
+def cache_dir() -> Path:
+    """Compiled NLPs: ``$OBSANALYSIS_CACHE/nmpc``, else ``~/.cache/obsanalysis/nmpc``."""
+    root = os.environ.get("OBSANALYSIS_CACHE") or Path.home() / ".cache" / "obsanalysis"
+    return Path(root) / "nmpc"
+
+
+def compiled_nlp(solver: ca.Function, flags=("-O1",)) -> Path | None:
+    """The NLP functions of ``solver`` compiled to a shared library, cached by a hash.
+
+    The C source CasADi generates for the NLP (objective, constraints and their
+    derivatives) is hashed with the compiler flags and the CasADi version, so the library
+    is rebuilt exactly when the model, metric, horizon, step or bounds structure change.
+    Returns ``None`` (and the caller keeps the interpreted functions) when no C compiler
+    is found, the cache is not writable or compilation fails: never a prerequisite.
+    """
+    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    if cc is None:
+        return None
+    try:
+        d = cache_dir()
+        d.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=d) as tmp:
+            cwd = os.getcwd()
+            try:  # CasADi writes generated code into the working directory only
+                os.chdir(tmp)
+                solver.generate_dependencies("nlp.c")
+            finally:
+                os.chdir(cwd)
+            src = Path(tmp) / "nlp.c"
+            key = hashlib.sha256(src.read_bytes() + repr((flags, ca.__version__)).encode())
+            so = d / f"nlp_{key.hexdigest()[:20]}.so"
+            if not so.exists():
+                out = Path(tmp) / "nlp.so"
+                subprocess.run([cc, "-fPIC", "-shared", *flags, str(src), "-o", str(out)],
+                               check=True, capture_output=True, timeout=600)
+                os.replace(out, so)  # atomic: concurrent builders never see half a file
+        return so
+    except (OSError, subprocess.SubprocessError, RuntimeError):
+        return None
 
 
 class _Cascade:
