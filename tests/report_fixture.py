@@ -135,8 +135,20 @@ def _summary(traj, config, key):
     }
 
 
+def _mean_ci(values):
+    """Mean and 95 % t interval, as obsanalysis.stats.mean_ci (t quantiles for n <= 6)."""
+    t975 = {1: 12.7062, 2: 4.3027, 3: 3.1824, 4: 2.7764, 5: 2.5706}
+    v = np.asarray(values, dtype=float)
+    m = float(v.mean())
+    if v.size < 2:
+        return m, m, m
+    half = t975[v.size - 1] * float(v.std(ddof=1)) / math.sqrt(v.size)
+    return m, m - half, m + half
+
+
 def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
-               missing: tuple = (("VI", 2),), evil: bool = False) -> Path:
+               missing: tuple = (("VI", 2),), evil: bool = False, seeds: int = 1,
+               tables: tuple | None = None, diverged: tuple = ()) -> Path:
     """Write a study directory under ``root`` and return the path of its ``study.json``.
 
     Parameters
@@ -154,6 +166,14 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
     evil : bool
         Put ``<script>alert(1)</script>`` into a model name and a configuration string,
         to test that the report escapes them.
+    seeds : int
+        Noise realisations per cell. With more than one, each table carries
+        ``ours_ci95`` (95 % t interval over the seeds), ``divergence_fraction`` and claims
+        with ``robustness``, as :func:`obsanalysis.study.run_study` writes them.
+    tables : tuple of str, optional
+        Only these paper tables (default: all eight).
+    diverged : tuple of (table id, alpha index, seed index)
+        Runs whose EKF is recorded as diverged.
     """
     root = Path(root)
     (root / "runs").mkdir(parents=True, exist_ok=True)
@@ -164,44 +184,67 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
             "solver": {"name": "ipopt", "max_iter": 100},
             "assumptions": ["duration 24 s (the paper gives none)",
                             "range noise 0.1 m, heading noise 0.01 rad"]}
-    tables = []
+    out_tables = []
     for tid, model, target, metric, fig, alphas, rows in PAPER:
+        if tables is not None and tid not in tables:
+            continue
         label = f"{model} {EVIL}" if (evil and tid == "I") else model
-        run_names, ours = [], {r: [] for r in ROW_KEYS}
+        run_names, ours, ci = [], {r: [] for r in ROW_KEYS}, {r: [] for r in ROW_KEYS}
+        div_frac = []
         for j, alpha in enumerate(alphas):
-            config = dict(base, model=label, target=target, metric=metric, alpha=alpha, seed=seed,
-                          bounds={"u_lo": [0.0, -0.785], "u_hi": [0.3, 0.785],
-                                  "du_lo": [-0.1, -0.52], "du_hi": [0.1, 0.52]},
-                          target_trajectory={"kind": target, "velocity": [0.08, 0.04]
-                                             if target == "moving" else [0.0, 0.0]})
-            key = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
-            run_names.append([f"runs/{key}"])
-            traj = _trajectory(rng, model, target, alpha, k, dt)
-            summary = _summary(traj, config, key)
-            for r in ROW_KEYS:
-                block, stat = r.rsplit("_", 1)
-                ours[r].append(summary[block][stat])
-            if (tid, j) in missing:  # as run_study records a run that produced nothing
+            names, per_seed, div = [], {r: [] for r in ROW_KEYS}, []
+            for sd in range(seeds):
+                config = dict(base, model=label, target=target, metric=metric, alpha=alpha,
+                              seed=seed + sd,
+                              bounds={"u_lo": [0.0, -0.785], "u_hi": [0.3, 0.785],
+                                      "du_lo": [-0.1, -0.52], "du_hi": [0.1, 0.52]},
+                              target_trajectory={"kind": target, "velocity": [0.08, 0.04]
+                                                 if target == "moving" else [0.0, 0.0]})
+                key = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
+                traj = _trajectory(rng, model, target, alpha, k, dt)
+                summary = _summary(traj, config, key)
+                if (tid, j, sd) in diverged:
+                    summary["ekf"].update(diverged=True, divergence_time=float(traj["t"][-1]))
+                if (tid, j) in missing:  # as run_study records a run that produced nothing
+                    names.append(None)
+                    continue
                 for r in ROW_KEYS:
-                    ours[r][-1] = None
-                run_names[-1] = [None]
-                continue
-            run_dir = root / "runs" / key
-            run_dir.mkdir(exist_ok=True)
-            (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
-            np.savez(run_dir / "trajectory.npz", **traj)
-        tables.append({"id": tid, "model": label, "target": target, "metric": metric,
-                       "figure": fig, "alphas": alphas, "runs": run_names, "ours": ours,
-                       "paper": dict(zip(ROW_KEYS, rows)), "claims": []})
+                    block, stat = r.rsplit("_", 1)
+                    per_seed[r].append(summary[block][stat])
+                div.append(summary["ekf"]["diverged"])
+                names.append(f"runs/{key}")
+                run_dir = root / "runs" / key
+                run_dir.mkdir(exist_ok=True)
+                (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+                np.savez(run_dir / "trajectory.npz", **traj)
+            run_names.append(names)
+            for r in ROW_KEYS:
+                if per_seed[r]:
+                    m, lo, hi = _mean_ci(per_seed[r])
+                    ours[r].append(m)
+                    ci[r].append([lo, hi])
+                else:
+                    ours[r].append(None)
+                    ci[r].append(None)
+            div_frac.append(float(np.mean(div)) if div else None)
+        out_tables.append({"id": tid, "model": label, "target": target, "metric": metric,
+                           "figure": fig, "alphas": alphas, "runs": run_names, "ours": ours,
+                           "ours_ci95": ci if seeds > 1 else None,
+                           "divergence_fraction": div_frac,
+                           "paper": dict(zip(ROW_KEYS, rows)), "claims": []})
+    tables = out_tables
     verdicts = [True, False, None, True, False, True, True, False, True]
     by_id = {t["id"]: t for t in tables}
     for i, (tid, holds) in enumerate(zip(["I", "I", "II", "II", "III", "VI", "IV", "VIII", "VII"],
                                          verdicts)):
+        if tid not in by_id:
+            continue
+        robustness = None if holds is None else (i % (seeds + 1)) / seeds
         by_id[tid]["claims"].append({
             "id": f"C{i + 1}", "table": tid, "text": f"Claim {i + 1} about Table {tid}.",
             "holds": holds, "evidence": "mean tracking error 1.2 m < 2.0 m"
-            if holds is not None else "missing runs"})
-    study = {"schema_version": 1, "tables": tables, "quick": True, "seeds": 1,
+            if holds is not None else "missing runs", "robustness": robustness})
+    study = {"schema_version": 1, "tables": tables, "quick": True, "seeds": seeds,
              "base_config": {"note": f"fixture {EVIL}" if evil else "fixture"},
              "default_configs": {"unicycle": base, "fish": base},
              "assumptions": {"duration": "simulated time per run (paper: not given)",
@@ -214,3 +257,82 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
     path = root / "study.json"
     path.write_text(json.dumps(study, indent=1))
     return path
+
+
+FRONT_METRICS = {"unicycle": ("O1", "O2", "O3"), "fish": ("O1", "O2")}
+
+
+def _pareto(points):
+    return [not any(c <= a and d <= b and (c < a or d < b) for j, (c, d) in enumerate(points)
+                    if j != i) for i, (a, b) in enumerate(points)]
+
+
+def make_sweeps(root, scenarios=(("unicycle", "static"), ("fish", "static")), *,
+                alphas=(0.0, 0.25, 0.5, 0.75, 1.0), seeds: int = 3, ranges=(3.0, 7.0),
+                noises=(0.1, 0.2), weights=None, seed: int = 0, missing: tuple = (),
+                evil: bool = False) -> list:
+    """Write one ``sweep.json`` per scenario and metric under ``root``; return their dirs.
+
+    The layout is that of :func:`obsanalysis.sweep.run_sweep` (``points`` with means and
+    95 % intervals, Pareto flags and objectives, ``best``, ``divergence_map`` over
+    alpha x initial range x range noise). Numbers are made up but shaped like a real
+    trade-off: tracking error grows and estimation error shrinks as alpha falls, and
+    divergence is likelier at large alpha, long range and high noise.
+
+    Parameters
+    ----------
+    missing : tuple of (metric, alpha)
+        Grid points whose runs all failed (``runs`` 0, no means).
+    evil : bool
+        Put ``<script>alert(1)</script>`` into the first scenario's model name.
+    """
+    root = Path(root)
+    rng = np.random.default_rng(seed)
+    w = dict(weights or {"tracking": 1.0, "estimation": 1.0})
+    out = []
+    for si, (model, target) in enumerate(scenarios):
+        label = f"{model} {EVIL}" if (evil and si == 0) else model
+        for mi, metric in enumerate(FRONT_METRICS[model]):
+            pts = []
+            for a in alphas:
+                if (metric, a) in missing:
+                    pts.append({"alpha": a, "runs": 0, "missing": seeds})
+                    continue
+                tm = 0.6 + 0.3 * mi + 2.5 * (1 - a) ** 2 + rng.uniform(0, 0.15)
+                em = 0.05 + 0.04 * mi + 0.3 * a ** 2 + rng.uniform(0, 0.03)
+                pts.append({"alpha": a, "runs": seeds * len(ranges or [None])
+                            * len(noises or [None]), "missing": 0,
+                            "tracking_mean": tm, "tracking_ci95": [0.9 * tm, 1.1 * tm],
+                            "estimation_mean": em, "estimation_ci95": [0.85 * em, 1.15 * em],
+                            "divergence_fraction": float(a > 0.7 and metric == "O3") / 3})
+            ok = [p for p in pts if p["runs"]]
+            for p, f in zip(ok, _pareto([(p["tracking_mean"], p["estimation_mean"])
+                                         for p in ok])):
+                p["pareto"] = f
+                p["objective"] = w["tracking"] * p["tracking_mean"] \
+                    + w["estimation"] * p["estimation_mean"]
+            dmap = []
+            for a in alphas:
+                for r in ranges or [None]:
+                    for sd in noises or [None]:
+                        p = a * (r or 5.0) / 10 * (sd or 0.1) / 0.1 * (1 + mi) / 3
+                        frac = float(np.clip(np.round(p * seeds) / seeds, 0, 1))
+                        dmap.append({"alpha": a, "initial_range": r, "range_std": sd,
+                                     "runs": 0 if (metric, a) in missing else seeds,
+                                     "divergence_fraction": None if (metric, a) in missing
+                                     else frac})
+            d = root / f"{model}_{target}_{metric}"
+            d.mkdir(parents=True, exist_ok=True)
+            sweep = {"schema_version": 1, "package_version": "0.1.0", "model": label,
+                     "target": target, "metric": metric, "seeds": seeds,
+                     "alphas": list(alphas), "ranges": list(ranges) if ranges else None,
+                     "noises": list(noises) if noises else None, "points": pts,
+                     "best": min(ok, key=lambda p: p["objective"]) if ok else None,
+                     "weights": w, "divergence_map": dmap,
+                     "cache": {"dir": "runs", "hits": 0, "computed": 0, "corrupt": []},
+                     "failed": [], "elapsed_s": 1.0,
+                     "base_config": {"nees_bound": 13.816, "divergence_window": 10,
+                                     "divergence_error": 1.0}}
+            (d / "sweep.json").write_text(json.dumps(sweep, indent=1))
+            out.append(d)
+    return out

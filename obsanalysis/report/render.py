@@ -55,6 +55,17 @@ def _ratio(r) -> str:
     return f"×{r:.0f}" if abs(r) >= 10 else f"×{r:.2g}"
 
 
+def _pct(value) -> str:
+    """A fraction as a percentage (``0.25`` -> ``25 %``); None -> ``–``."""
+    if value is None:
+        return "–"
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    return "nan" if v != v else f"{100 * v:.0f} %"
+
+
 def environment(templates_dir: Path = TEMPLATES) -> jinja2.Environment:
     """The report's jinja2 environment: autoescape on, strict undefined, number filters."""
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_dir)), autoescape=True,
@@ -62,6 +73,7 @@ def environment(templates_dir: Path = TEMPLATES) -> jinja2.Environment:
                              lstrip_blocks=True)
     env.filters["num"] = _fmt
     env.filters["ratio"] = _ratio
+    env.filters["pct"] = _pct
     return env
 
 
@@ -207,21 +219,79 @@ def check_writable(out_dir) -> Path:
     return out
 
 
+# metrics whose fronts are swept per model (the fish's O3 is not part of the study)
+FRONT_METRICS = {"unicycle": ("O1", "O2", "O3"), "fish": ("O1", "O2")}
+FRONT_DEFAULTS = {"alphas": "0:1:11", "ranges": "3,7,12", "noise": "0.1"}
+FRONT_QUICK = {"alphas": "0:1:5", "ranges": "3,7", "noise": "0.1"}
+
+
+def front_plan(args, tables) -> dict | None:
+    """What ``--fronts`` sweeps: grids (validated) and the scenarios of the chosen tables.
+
+    Returns None without ``--fronts``. Bad grids or weights raise InputError here, before
+    any run starts. The divergence map's ranges and noise default to
+    :data:`FRONT_DEFAULTS` (:data:`FRONT_QUICK` with ``--quick``).
+    """
+    if not getattr(args, "fronts", False):
+        return None
+    from ..study import paper
+    from ..sweep import parse_grid, parse_weights
+
+    dflt = FRONT_QUICK if getattr(args, "quick", False) else FRONT_DEFAULTS
+    grid = {k: getattr(args, k, None) or v for k, v in dflt.items()}
+    parse_grid(grid["alphas"], "--alphas", 0.0, 1.0)
+    parse_grid(grid["ranges"], "--ranges", 1e-9)
+    parse_grid(grid["noise"], "--noise", 1e-9)
+    weights = parse_weights(getattr(args, "weights", None))
+    by_id = {t["id"]: t for t in paper()["tables"]}
+    scenarios = list(dict.fromkeys((by_id[t]["model"], by_id[t]["target"]) for t in tables))
+    return {**grid, "weights": weights, "scenarios": scenarios}
+
+
+def run_fronts(plan: dict, study_dir: Path, cache_dir: Path, args) -> list:
+    """Run (or resume) one sweep per scenario and metric; returns the sweep directories."""
+    from ..study import QUICK_DURATION
+    from ..sweep import run_sweep
+
+    quick = bool(getattr(args, "quick", False))
+    out = []
+    for model, target in plan["scenarios"]:
+        for metric in FRONT_METRICS.get(model, ()):
+            d = study_dir / "sweeps" / f"{model}_{target}_{metric}"
+            run_sweep(model, target, metric, plan["alphas"], d, seeds=args.seeds,
+                      ranges=plan["ranges"], noises=plan["noise"], weights=plan["weights"],
+                      jobs=args.jobs, scheduler=args.scheduler, config_path=args.config,
+                      cache_dir=cache_dir, duration=QUICK_DURATION[model] if quick else None,
+                      progress=True)
+            out.append(d)
+    return out
+
+
 def run_cli(args) -> int:
-    """``obsanalysis report``: run (or resume) the study, then render HTML and/or PDF."""
+    """``obsanalysis report``: run (or resume) the study, then render HTML and/or PDF.
+
+    With ``--fronts`` also one α sweep per scenario and metric (sharing the study's run
+    cache) for the fronts, recommendations and divergence maps.
+    """
     from ..study import parse_tables, run_study
 
     formats = parse_formats(args.format)
     tables = parse_tables(args.tables)
+    plan = front_plan(args, tables)
     out = check_writable(args.out)
     study_json = run_study(tables, out / "study", quick=bool(args.quick), jobs=args.jobs,
                            scheduler=args.scheduler, seeds=args.seeds, config_path=args.config,
                            cache_dir=args.cache, progress=True)
     study_dir = Path(study_json).parent
+    sweeps = None
+    if plan is not None:
+        cache_dir = Path(args.cache) if args.cache else study_dir / "runs"
+        sweeps = run_fronts(plan, study_dir, cache_dir, args)
     from .derivations import derivations_for
 
     derivations = derivations_for(study_dir)
-    written = render_report(study_dir, out, formats, derivations=derivations)
+    written = render_report(study_dir, out, formats, derivations=derivations, sweeps=sweeps,
+                            jobs=args.jobs)
     for fmt, path in written.items():
         print(f"{fmt}: {path}")
     return 0

@@ -20,8 +20,8 @@ import numpy as np
 
 from . import figures as F
 from .cache import DiskCache, digest, source_hash
-from .compare import RATIO, compare_table
-from .load import Study, Table
+from .compare import RATIO, ROW_LABELS, compare_table
+from .load import Study, Sweep, Table
 from .math import MathRenderer
 
 METRIC_NAMES = {"O1": r"O_1 = -C^{-1}", "O2": r"O_2 = -\det(\mathcal{O}_p)^2",
@@ -355,6 +355,287 @@ def build_tradeoff(ctx: Context) -> dict | None:
     return {"figures": out} if out else None
 
 
+def _num(v):
+    try:
+        v = None if v is None else float(v)
+    except (TypeError, ValueError):
+        return None
+    return v if v is not None and np.isfinite(v) else None
+
+
+def _interval_cell(mean, ci, paper) -> dict:
+    """A table cell of an ensemble: mean, 95 % interval and where the paper's value falls."""
+    mean, paper = _num(mean), _num(paper)
+    lo, hi = (_num(ci[0]), _num(ci[1])) if isinstance(ci, (list, tuple)) and len(ci) == 2 \
+        else (None, None)
+    inside = None
+    if paper is not None and lo is not None and hi is not None:
+        inside = lo <= paper <= hi
+    return {"mean": mean, "lo": lo, "hi": hi, "paper": paper, "inside": inside,
+            "missing": mean is None}
+
+
+def _seeds(study: Study) -> int:
+    try:
+        return max(1, int(study.raw.get("seeds") or 1))
+    except (TypeError, ValueError):
+        return 1
+
+
+def build_ensembles(ctx: Context) -> dict | None:
+    """Per table: mean and 95 % CI over the seeds, EKF divergence, the paper inside or not.
+
+    Left out (None) for a single-seed study: there is no interval to place the paper in.
+    """
+    seeds = _seeds(ctx.study)
+    tables = [t for t in ctx.study.tables if t.raw.get("ours_ci95")]
+    if seeds <= 1 or not tables:
+        return None
+    items, n_in, n_cmp = [], 0, 0
+    for t in tables:
+        ci = t.raw.get("ours_ci95") or {}
+        rows = []
+        for key, (quantity, stat) in ROW_LABELS.items():
+            means = list(t.ours.get(key) or []) + [None] * len(t.alphas)
+            cis = list(ci.get(key) or []) + [None] * len(t.alphas)
+            paper = list(t.paper.get(key) or []) + [None] * len(t.alphas)
+            cells = [_interval_cell(means[i], cis[i], paper[i]) for i in range(len(t.alphas))]
+            n_cmp += sum(c["inside"] is not None for c in cells)
+            n_in += sum(c["inside"] is True for c in cells)
+            rows.append({"quantity": quantity, "stat": stat, "cells": cells})
+        div = list(t.raw.get("divergence_fraction") or []) + [None] * len(t.alphas)
+        runs = [sum(r.ok and r.alpha is not None and abs(r.alpha - a) < 1e-12 for r in t.runs)
+                for a in t.alphas]
+        items.append({"id": t.id, "table": t, "scenario": scenario(t), "rows": rows,
+                      "diverged": [_num(d) for d in div[:len(t.alphas)]], "runs": runs})
+    claims = []
+    for c in ctx.study.claims:
+        rob = _num(c.get("robustness"))
+        claims.append(dict(c, verdict=verdict(c.get("holds")), robustness=rob,
+                           held_in=None if rob is None else int(round(rob * seeds))))
+    return {"items": items, "seeds": seeds, "inside": n_in, "compared": n_cmp,
+            "claims": claims}
+
+
+def pareto_set(points) -> list:
+    """Indices of the points ``(tracking, estimation)`` no other point beats in both."""
+    out = []
+    for i, (a, b) in enumerate(points):
+        if not any(c <= a and d <= b and (c < a or d < b)
+                   for j, (c, d) in enumerate(points) if j != i):
+            out.append(i)
+    return out
+
+
+def _scenarios(sweeps) -> dict:
+    groups: dict = {}
+    for sw in sweeps:
+        groups.setdefault((sw.model, sw.target), []).append(sw)
+    return groups
+
+
+def _usable(p) -> bool:
+    return bool(p.get("runs")) and _num(p.get("tracking_mean")) is not None \
+        and _num(p.get("estimation_mean")) is not None
+
+
+def objective(p, weights) -> float:
+    """``w_t * mean tracking error + w_e * mean estimation error`` of a sweep point."""
+    return (float(weights.get("tracking", 1.0)) * float(p["tracking_mean"])
+            + float(weights.get("estimation", 1.0)) * float(p["estimation_mean"]))
+
+
+def _ci_words(mean, ci) -> str:
+    lo, hi = (ci or [None, None])[:2] if isinstance(ci, (list, tuple)) else (None, None)
+    if _num(lo) is None or _num(hi) is None or lo == hi:
+        return f"{mean:.3f} m"
+    return f"{mean:.3f} m (95 % CI {lo:.3f} to {hi:.3f})"
+
+
+def _alpha_list(alphas) -> str:
+    return ", ".join(f"{a:g}" for a in alphas)
+
+
+def recommend(model: str, target: str, sweeps, weights: dict) -> dict | None:
+    """The (metric, alpha) minimising the weighted objective over a scenario's sweeps.
+
+    Returns ``{"metric", "alpha", "objective", "point", "pareto": [(metric, alpha)],
+    "runner_up", "text"}``, the sentence generated from these numbers alone; None when
+    no point of any sweep has finished runs.
+    """
+    cands = [(sw.metric, p) for sw in sweeps for p in sw.points if _usable(p)]
+    if not cands:
+        return None
+    order = {sw.metric: i for i, sw in enumerate(sweeps)}
+    scored = sorted(cands, key=lambda mp: (objective(mp[1], weights), order[mp[0]],
+                                           mp[1]["alpha"]))
+    metric, best = scored[0]
+    obj = objective(best, weights)
+    front = pareto_set([(p["tracking_mean"], p["estimation_mean"]) for _m, p in cands])
+    par = sorted(((cands[i][0], float(cands[i][1]["alpha"])) for i in front),
+                 key=lambda ma: (order[ma[0]], ma[1]))
+    runner = next(((m, p) for m, p in scored if m != metric), None)
+    wt, we = float(weights.get("tracking", 1.0)), float(weights.get("estimation", 1.0))
+    seeds = sorted({sw.seeds for sw in sweeps})
+    n_runs = sum(int(p.get("runs") or 0) for _m, p in cands)
+    text = (f"For the {model} with a {target} target, {metric} "
+            f"({METRIC_WORDS.get(metric, metric)}) at α = {best['alpha']:g} minimises "
+            f"{wt:g} × mean tracking error + {we:g} × mean estimation error over the "
+            f"{len(cands)} (metric, α) points swept ({n_runs} runs, "
+            f"{'/'.join(str(s) for s in seeds)} seed{'s' if seeds != [1] else ''} per grid "
+            f"cell): {obj:.3f} m, with mean tracking error "
+            f"{_ci_words(best['tracking_mean'], best.get('tracking_ci95'))} and mean "
+            f"estimation error {_ci_words(best['estimation_mean'], best.get('estimation_ci95'))}.")
+    div = _num(best.get("divergence_fraction"))
+    if div:
+        text += f" Its EKF diverged in {100 * div:.0f} % of the runs."
+    if runner is not None:
+        r_obj = objective(runner[1], weights)
+        rel = (r_obj - obj) / obj if obj else None
+        text += (f" The best of another metric, {runner[0]} at α = {runner[1]['alpha']:g}, "
+                 f"reaches {r_obj:.3f} m" + (f" ({100 * rel:.0f} % more)." if rel is not None
+                                             else "."))
+    by_metric = {}
+    for m, a in par:
+        by_metric.setdefault(m, []).append(a)
+    text += (" Pareto-optimal (no other point has both a lower mean tracking and a lower mean "
+             "estimation error): " + "; ".join(f"{m} at α = {_alpha_list(a)}"
+                                               for m, a in by_metric.items()) + ".")
+    return {"metric": metric, "alpha": float(best["alpha"]), "objective": obj, "point": best,
+            "pareto": par, "runner_up": runner, "text": text, "weights": {"tracking": wt,
+                                                                          "estimation": we}}
+
+
+def _grid_words(sw: Sweep) -> str:
+    parts = [f"{sw.seeds} seed{'s' if sw.seeds != 1 else ''}"]
+    if sw.ranges:
+        parts.append(f"initial ranges {_alpha_list(sw.ranges)} m")
+    if sw.noises:
+        parts.append(f"range noise {_alpha_list(sw.noises)} m")
+    return " × ".join(parts)
+
+
+def build_fronts(ctx: Context) -> dict | None:
+    """Per scenario: the trade-off fronts of all its metrics and a generated recommendation.
+
+    Left out (None) unless the report was given sweeps (``obsanalysis report --fronts``).
+    """
+    sweeps = ctx.extra.get("sweeps") or []
+    if not sweeps:
+        return None
+    items = []
+    for (model, target), group in _scenarios(sweeps).items():
+        weights = group[0].weights
+        mixed = any(sw.weights != weights for sw in group)
+        rec = recommend(model, target, group, weights)
+        rows = []
+        for sw in group:
+            ok = [p for p in sw.points if _usable(p)]
+            b = min(ok, key=lambda p: objective(p, weights)) if ok else None
+            rows.append({"metric": sw.metric, "words": METRIC_WORDS.get(sw.metric, sw.metric),
+                         "best": b, "objective": objective(b, weights) if b else None,
+                         "missing": [p["alpha"] for p in sw.points if not _usable(p)],
+                         "pareto": [p["alpha"] for p in ok if p.get("pareto")],
+                         "grid": _grid_words(sw), "n_alphas": len(sw.points)})
+        metrics = ", ".join(sw.metric for sw in group)
+        ensemble = "; ".join(dict.fromkeys(_grid_words(sw) for sw in group))
+        fig = ctx.figure(
+            f"Trade-off fronts, {model}, {target} target ({metrics}): mean tracking error "
+            f"against mean estimation error over {ensemble} per α (labelled), bars the 95 % "
+            f"intervals; filled points are Pareto-optimal within their metric, ringed ones "
+            f"over all metrics, the square is the recommendation.",
+            "front_figure", {sw.metric: sw.points for sw in group},
+            overall=rec["pareto"] if rec else None,
+            best=(rec["metric"], rec["alpha"]) if rec else None)
+        items.append({"model": model, "target": target, "recommendation": rec, "rows": rows,
+                      "figure": fig, "weights": weights, "mixed_weights": mixed})
+    return {"items": items}
+
+
+def _runs_of_alphas(alphas, alive) -> str:
+    """``0–0.5, 1`` for the alphas (sorted grid) whose flag in ``alive`` is set."""
+    spans, start = [], None
+    for i, ok in enumerate(list(alive) + [False]):
+        if ok and start is None:
+            start = i
+        elif not ok and start is not None:
+            a, b = alphas[start], alphas[i - 1]
+            spans.append(f"{a:g}" if start == i - 1 else f"{a:g}–{b:g}")
+            start = None
+    return ", ".join(spans)
+
+
+def _none_first(v):
+    return -1.0 if v is None else float(v)
+
+
+def alive_sentence(sw: Sweep) -> str:
+    """Where the sweep's metric keeps the EKF estimate alive, in words, from its map."""
+    cells = [c for c in sw.divergence_map if _num(c.get("divergence_fraction")) is not None]
+    name = f"{sw.metric} ({METRIC_WORDS.get(sw.metric, sw.metric)})"
+    if not cells:
+        return f"{name}: no finished runs to judge."
+    alphas = sorted({float(c["alpha"]) for c in sw.divergence_map})  # gaps break the spans
+    n_runs = sum(int(c.get("runs") or 0) for c in cells)
+
+    def lvl(v, unit=" m"):
+        return "the default" if v is None else f"{v:g}{unit}"
+    worst = max(cells, key=lambda c: c["divergence_fraction"])
+    if worst["divergence_fraction"] == 0:
+        return (f"{name}: the EKF kept the estimate in all {n_runs} runs, over α "
+                f"{alphas[0]:g}–{alphas[-1]:g}" + (f", initial ranges {_alpha_list(sw.ranges)} m"
+                                                   if sw.ranges else "")
+                + (f" and range noise {_alpha_list(sw.noises)} m" if sw.noises else "") + ".")
+    alive = sum(c["divergence_fraction"] == 0 for c in cells)
+    parts = []
+    for sd in sorted({c.get("range_std") for c in cells}, key=_none_first):
+        for r in sorted({c.get("initial_range") for c in cells}, key=_none_first):
+            row = {float(c["alpha"]): c["divergence_fraction"] == 0 for c in cells
+                   if c.get("range_std") == sd and c.get("initial_range") == r}
+            ok = _runs_of_alphas(alphas, [row.get(a, False) for a in alphas])
+            where = f"starting {lvl(r)} away" + (f" with range noise {lvl(sd)}"
+                                                 if sw.noises else "")
+            parts.append(f"{where}, for {'α = ' + ok if ok else 'no α'}")
+    return (f"{name}: no run diverged in {alive} of {len(cells)} grid cells ({n_runs} runs). "
+            f"The EKF kept the estimate in every run " + "; ".join(parts) + ". The worst "
+            f"cell is α = {worst['alpha']:g}, initial range {lvl(worst.get('initial_range'))}, "
+            f"range noise {lvl(worst.get('range_std'))}, where "
+            f"{100 * worst['divergence_fraction']:.0f} % of its {worst.get('runs')} runs "
+            f"diverged.")
+
+
+def build_divergence(ctx: Context) -> dict | None:
+    """Per sweep that varied initial range or noise: a heat map of EKF divergence, in words too.
+
+    Left out (None) unless the report was given such sweeps.
+    """
+    sweeps = [sw for sw in ctx.extra.get("sweeps") or [] if sw.has_grid and sw.divergence_map]
+    if not sweeps:
+        return None
+    items = []
+    for (model, target), group in _scenarios(sweeps).items():
+        for sw in group:
+            fig = ctx.figure(
+                f"Where the estimate survives, {model}, {target} target, {sw.metric}: the "
+                f"percentage of runs whose EKF diverged ({_grid_words(sw)}) for each α and "
+                f"initial range; one panel per range-noise level; “–”: no finished run.",
+                "divergence_figure", sw.divergence_map)
+            items.append({"model": model, "target": target, "metric": sw.metric,
+                          "sentence": alive_sentence(sw), "figure": fig})
+    return {"items": items, "criterion": _criterion(sweeps[0].raw.get("base_config") or {})}
+
+
+def _criterion(config: dict) -> str | None:
+    """The divergence test of a run configuration in words, if it records one."""
+    try:
+        bound, window = float(config["nees_bound"]), int(config["divergence_window"])
+        err = float(config["divergence_error"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    return (f"NEES above {bound:g} for {window} consecutive steps while the position error "
+            f"exceeds {err:g} m")
+
+
 def _pct(values, q):
     return float(np.percentile(values, q)) if len(values) else None
 
@@ -490,8 +771,14 @@ SECTIONS = [
     Section("derivations", "Observability analysis", "partials/derivations.html.j2",
             build_derivations),
     Section("tables", "The paper's tables, reproduced", "partials/tables.html.j2", build_tables),
+    Section("ensembles", "Robustness over noise realisations", "partials/ensembles.html.j2",
+            build_ensembles),
     Section("tradeoff", "Trade-off between tracking and estimation", "partials/tradeoff.html.j2",
             build_tradeoff),
+    Section("fronts", "Dense α sweeps: trade-off fronts and recommendations",
+            "partials/fronts.html.j2", build_fronts),
+    Section("divergence", "Where estimation breaks down", "partials/divergence.html.j2",
+            build_divergence),
     Section("solver", "Solver statistics", "partials/solver.html.j2", build_solver),
     Section("configuration", "Configuration and assumptions", "partials/configuration.html.j2",
             build_configuration),
