@@ -279,6 +279,10 @@ class _StageNLP:
                 "fatrop": {"print_level": 0, "max_iter": int(max_iter), "tol": tol,
                            "mu_init": mu_init, "bound_push": bound_push}}
         solver = ca.nlpsol("nmpc_fatrop", "fatrop", nlp, opts)
+        wv, pv = nlp["x"], nlp["p"]
+        jac = ca.jacobian(nlp["g"], wv)
+        self.check = ca.Function("check", [wv, pv], [ca.sum1(ca.gradient(cost, wv))
+                                                     + ca.sum1(ca.sum2(jac))])
         self.compiled = False
         if compile_nlp:
             so = compiled_nlp(solver)
@@ -404,12 +408,19 @@ class _Cascade:
                 "lbg": fs.lbg, "ubg": fs.ubg}
         if self._lam_g is not None:
             args["lam_g0"], args["lam_x0"] = fs.shift(self._lam_g), fs.shift(self._lam_x)
-        ok = bool(np.all(np.isfinite(w0)))  # FATROP must never start from a NaN point
+        # FATROP must never start where the functions or their derivatives are not finite
+        # (it does not recover from that); IPOPT does, so such a start goes to IPOPT.
+        ok = bool(np.all(np.isfinite(w0))) and bool(np.isfinite(
+            float(fs.check(w0, args["p"]))))
+        tried = ok
         if ok:
-            sol = fs.solver(**args)
-            st = fs.solver.stats()
-            w = np.asarray(sol["x"]).ravel()
-            ok = bool(st.get("success")) and bool(np.all(np.isfinite(w)))
+            try:
+                sol = fs.solver(**args)
+                st = fs.solver.stats()
+                w = np.asarray(sol["x"]).ravel()
+                ok = bool(st.get("success")) and bool(np.all(np.isfinite(w)))
+            except RuntimeError:  # an evaluation error inside the solver
+                ok = False
         if ok:
             self._w = w
             self._lam_x = np.asarray(sol["lam_x"]).ravel()
@@ -420,7 +431,7 @@ class _Cascade:
             return {"x": w[fs.iu], "lam_x": self._lam_x[fs.iu],
                     "lam_g": self._lam_g[fs.ig_rate]}
         self.forget()
-        fast_iters = int(fs.solver.stats().get("iter_count", 0)) if np.all(np.isfinite(w0)) else 0
+        fast_iters = int(fs.solver.stats().get("iter_count", 0)) if tried else 0
         sol = self.ipopt(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, lam_x0=lam_x0,
                          lam_g0=lam_g0)
         st = self.ipopt.stats()
