@@ -1,17 +1,22 @@
 """The report: renders, escapes, HTML and PDF agree, nothing remote, loads in Chromium.
 
-Everything runs on a synthetic study directory (tests/report_fixture.py), so these tests
-do not depend on the simulator; the report is rendered once per module.
+Everything runs on synthetic study and sweep directories (tests/report_fixture.py), so
+these tests do not depend on the simulator. Two reports are rendered once per module: the
+default one (one seed, no sweeps) and an extended one (three seeds, sweeps) with the
+ensemble, trade-off-front and divergence-map sections of issue 7.
 """
 
 from __future__ import annotations
 
 import argparse
+import base64
+import dataclasses
 import json
 import re
 import shutil
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -20,13 +25,15 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from report_fixture import EVIL, make_study  # noqa: E402
+from report_fixture import EVIL, FRONT_METRICS, make_study, make_sweeps  # noqa: E402
 
 from obsanalysis.errors import InputError  # noqa: E402
 from obsanalysis.report import figures as F  # noqa: E402
+from obsanalysis.report import math as M  # noqa: E402
 from obsanalysis.report import render as R  # noqa: E402
+from obsanalysis.report import sections as S  # noqa: E402
 from obsanalysis.report.compare import compare_cell, order_differs  # noqa: E402
-from obsanalysis.report.load import load_study  # noqa: E402
+from obsanalysis.report.load import load_study, load_sweep  # noqa: E402
 from obsanalysis.report.math import MathRenderer  # noqa: E402
 
 TABLES = ["I", "II", "III", "IV", "V", "VI", "VII", "VIII"]
@@ -247,3 +254,331 @@ def test_chromium_loads_and_draws(report, tmp_path):
     dom = subprocess.run(flags + ["--dump-dom", html.as_uri()], check=True, capture_output=True,
                          timeout=60, text=True).stdout
     assert "Table VIII" in dom and dom.count("<img") >= 34
+
+
+# ---------------------------------------------------------------- issue 7 sections
+
+WEIGHTS = {"tracking": 1.0, "estimation": 4.0}
+SCENARIOS = (("unicycle", "static"), ("unicycle", "moving"), ("fish", "static"))
+
+
+@pytest.fixture(scope="module")
+def extended(tmp_path_factory):
+    root = tmp_path_factory.mktemp("extended")
+    study = root / "study"
+    make_study(study, seeds=3, tables=("I", "IV", "VII"), k=40, evil=True, missing=(),
+               diverged=(("IV", 2, 1),))
+    raw = json.loads((study / "study.json").read_text())
+    t = raw["tables"][0]  # one paper value surely inside our interval
+    t["paper"]["estimation_error_mean"][0] = t["ours"]["estimation_error_mean"][0]
+    (study / "study.json").write_text(json.dumps(raw))
+    sweeps = make_sweeps(study / "sweeps", SCENARIOS, weights=WEIGHTS, evil=True,
+                         missing=(("O2", 0.5),))
+    paths = R.render_report(study, root / "out", sweeps=sweeps, jobs=2)
+    html = Path(paths["html"]).read_text(encoding="utf-8")
+    from pypdf import PdfReader
+
+    text = " ".join(p.extract_text() or "" for p in PdfReader(paths["pdf"]).pages)
+    return {"root": root, "study": raw, "sweeps": [load_sweep(d) for d in sweeps],
+            "html": html, "pdf_text": re.sub(r"\s+", " ", text)}
+
+
+def _section(html, sid):
+    start = html.index(f'<section id="{sid}"')
+    return html[start:html.index("</section>", start)]
+
+
+def test_default_report_has_no_issue7_sections(report):
+    for sid in ("ensembles", "fronts", "divergence"):
+        assert f'id="{sid}"' not in report["html"]
+
+
+def test_ensemble_cells_show_intervals_and_where_the_paper_falls(extended):
+    sec = _section(extended["html"], "ensembles")
+    inside = outside = 0
+    for t in extended["study"]["tables"]:
+        for key, means in t["ours"].items():
+            for i, m in enumerate(means):
+                lo, hi = t["ours_ci95"][key][i]
+                p = t["paper"][key][i]
+                inside += lo <= p <= hi
+                outside += not lo <= p <= hi
+                assert f"{m:.4f}<span class=\"interval\">[{lo:.4f}, {hi:.4f}]</span>" in sec
+    assert inside >= 1 and outside >= 1
+    assert sec.count("✓ inside</span></td>") == inside
+    assert sec.count("✗ outside</span></td>") == outside
+    assert f"{inside} of {inside + outside} of the paper" in sec
+    # Table IV, alpha = 0.5: one of three seeds diverged
+    iv = sec[sec.index("Table IV over 3 seeds"):]
+    assert re.search(r'<td class="differs">33 % of 3</td>', iv)
+
+
+def test_claims_carry_their_robustness(extended):
+    sec = _section(extended["html"], "ensembles")
+    claims = [c for t in extended["study"]["tables"] for c in t["claims"]]
+    assert claims
+    for c in claims:
+        if c["robustness"] is None:
+            assert "robustness not evaluated" in sec
+        else:
+            k = round(c["robustness"] * 3)
+            assert f"holds in {k} of 3 realisations ({100 * c['robustness']:.0f} %)" in sec
+
+
+def _argmin(sweeps, weights):
+    pts = [(weights["tracking"] * p["tracking_mean"] + weights["estimation"]
+            * p["estimation_mean"], sw.metric, p["alpha"])
+           for sw in sweeps for p in sw.points if p["runs"]]
+    return min(pts)
+
+
+def test_recommendation_is_the_weighted_argmin(extended):
+    sec = _section(extended["html"], "fronts")
+    recs = re.findall(r'<p class="recommendation">(.*?)</p>', sec, re.S)
+    assert len(recs) == len(SCENARIOS)
+    for (model, target), rec in zip(SCENARIOS, recs):
+        group = [sw for sw in extended["sweeps"] if sw.model.startswith(model)
+                 and sw.target == target]
+        assert len(group) == len(FRONT_METRICS[model])
+        obj, metric, alpha = _argmin(group, WEIGHTS)
+        assert f", {metric} (" in rec and f"at α = {alpha:g} minimises 1 × mean tracking " \
+            "error + 4 × mean estimation error" in rec
+        assert f": {obj:.3f} m, with" in rec
+        got = S.recommend(model, target, group, WEIGHTS)
+        assert (got["metric"], got["alpha"]) == (metric, alpha)
+        # the default weights give another answer on this data: the weights are used
+        assert _argmin(group, {"tracking": 1.0, "estimation": 1.0})[1:] != (metric, alpha) \
+            or model == "fish"
+
+
+def test_pareto_set_over_all_metrics_of_a_scenario(extended):
+    group = [sw for sw in extended["sweeps"] if sw.target == "moving"]
+    pts = [(sw.metric, p) for sw in group for p in sw.points if p["runs"]]
+    front = {(m, p["alpha"]) for m, p in pts
+             if not any(q["tracking_mean"] <= p["tracking_mean"]
+                        and q["estimation_mean"] <= p["estimation_mean"] and q is not p
+                        and (q["tracking_mean"], q["estimation_mean"])
+                        != (p["tracking_mean"], p["estimation_mean"]) for _n, q in pts)}
+    got = S.recommend("unicycle", "moving", group, WEIGHTS)
+    assert set(got["pareto"]) == front and front
+
+
+def _figures(html, caption_start):
+    out = []
+    for src, cap in re.findall(r'<img src="data:image/svg\+xml;base64,([^"]+)"[^>]*>\s*'
+                               r"<figcaption>Figure \d+: ([^<]*)", html):
+        if cap.startswith(caption_start):
+            out.append(base64.b64decode(src).decode("utf-8"))
+    return out
+
+
+def test_fronts_figures_one_per_scenario(extended):
+    sec = _section(extended["html"], "fronts")
+    figs = _figures(sec, "Trade-off fronts")
+    assert len(figs) == len(SCENARIOS)
+    for svg in figs:
+        ET.fromstring(svg)
+        assert "<image" not in svg
+    assert "O2: no finished runs for α = 0.5" in sec  # missing sweep points are said
+
+
+def test_divergence_heat_maps_and_sentences(extended):
+    sec = _section(extended["html"], "divergence")
+    figs = _figures(sec, "Where the estimate survives")
+    assert len(figs) == len(extended["sweeps"]) == 8
+    for svg in figs:
+        assert "<image" not in svg and "range noise 0.2 m" in svg  # vector, one panel per noise
+    sentences = re.findall(r'<p class="alive">(.*?)</p>', sec, re.S)
+    assert len(sentences) == 8
+    for sw, text in zip(extended["sweeps"], sentences):
+        cells = [c for c in sw.divergence_map if c["divergence_fraction"] is not None]
+        worst = max(cells, key=lambda c: c["divergence_fraction"])
+        assert text.startswith(sw.metric)
+        assert (f"The worst cell is α = {worst['alpha']:g}, initial range "
+                f"{worst['initial_range']:g} m, range noise {worst['range_std']:g} m") in text
+        assert f"no run diverged in {sum(c['divergence_fraction'] == 0 for c in cells)} of " \
+            f"{len(cells)} grid cells" in text
+
+
+def test_extended_report_escapes_and_has_every_caption(extended):
+    html, pdf = extended["html"], extended["pdf_text"]
+    assert EVIL not in html and "<script" not in html.lower()
+    assert "unicycle &lt;script&gt;alert(1)&lt;/script&gt;, static target" in html
+    n = len(re.findall(r"Figure\s+(\d+):", html))
+    assert n == 3 * 4 + 3 + 3 + 8  # tables, trade-off, fronts, maps
+    for i in range(1, n + 1):
+        assert re.search(rf"Figure\s+{i}:", pdf), f"Figure {i} missing from the PDF"
+    for t in ("I", "IV", "VII"):
+        assert re.search(rf"Table\s+{t}\s+over\s+3\s+seeds", pdf)
+    assert "Recommendation." in pdf and "Where estimation breaks down" in pdf
+    assert not re.findall(r'(?:src|href)\s*=\s*["\']?\s*(?:https?:)?//', html)
+
+
+# ---------------------------------------------------------------- report --fronts
+
+
+def _namespace(out, **kw):
+    base = dict(tables="I,VII", quick=True, jobs=1, scheduler=None, seeds=2, cache=None,
+                config=None, out=str(out), format="html", fronts=True, alphas=None,
+                ranges=None, noise=None, weights="tracking=1,estimation=2")
+    return argparse.Namespace(**(base | kw))
+
+
+def test_report_fronts_runs_one_sweep_per_scenario_and_metric(tmp_path, monkeypatch):
+    import obsanalysis.report.derivations as D
+    import obsanalysis.study as study_mod
+    import obsanalysis.sweep as sweep_mod
+
+    calls = []
+
+    def fake_study(tables, out_dir, **kw):
+        assert tables == ["I", "VII"]
+        return make_study(out_dir, tables=("I", "VII"), k=20, missing=())
+
+    def fake_sweep(model, target, metric, alphas, out_dir, **kw):
+        calls.append(dict(kw, model=model, target=target, metric=metric, alphas=alphas,
+                          out_dir=Path(out_dir)))
+        made = make_sweeps(tmp_path / "made" / str(len(calls)), ((model, target),),
+                           weights=kw["weights"])
+        src = next(d for d in made if d.name.endswith(metric))
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        (Path(out_dir) / "sweep.json").write_text((src / "sweep.json").read_text())
+        return Path(out_dir) / "sweep.json"
+
+    monkeypatch.setattr(study_mod, "run_study", fake_study)
+    monkeypatch.setattr(sweep_mod, "run_sweep", fake_sweep)
+    monkeypatch.setattr(D, "derivations_for", lambda study_dir: {})
+    out = tmp_path / "rep"
+    assert R.run_cli(_namespace(out)) == 0
+    got = [(c["model"], c["target"], c["metric"]) for c in calls]
+    assert got == [("unicycle", "static", m) for m in ("O1", "O2", "O3")] + \
+        [("fish", "static", m) for m in ("O1", "O2")]
+    for c in calls:
+        assert c["out_dir"] == out / "study" / "sweeps" / f"{c['model']}_static_{c['metric']}"
+        assert Path(c["cache_dir"]) == out / "study" / "runs"
+        assert (c["alphas"], c["ranges"], c["noises"], c["seeds"]) == ("0:1:5", "3,7", "0.1", 2)
+        assert c["duration"] == study_mod.QUICK_DURATION[c["model"]]
+        assert c["weights"] == {"tracking": 1.0, "estimation": 2.0}
+    html = (out / "report.html").read_text(encoding="utf-8")
+    assert 'id="fronts"' in html and 'id="divergence"' in html
+    assert 'id="ensembles"' not in html  # one seed in this study
+
+
+def test_report_fronts_refuses_bad_grids_before_running(tmp_path, monkeypatch):
+    import obsanalysis.study as study_mod
+
+    def never(*a, **kw):
+        raise AssertionError("the study must not start")
+
+    monkeypatch.setattr(study_mod, "run_study", never)
+    for kw, what in (({"alphas": "0:2:3"}, "--alphas"), ({"ranges": "3,,7"}, "--ranges"),
+                     ({"noise": "x"}, "--noise"), ({"weights": "speed=1"}, "--weights")):
+        with pytest.raises(InputError, match=what):
+            R.run_cli(_namespace(tmp_path / "r", **kw))
+    plan = R.front_plan(_namespace(tmp_path, quick=False, tables="all"), ["I", "IV", "VII"])
+    assert plan["scenarios"] == list(SCENARIOS)
+    assert (plan["alphas"], plan["ranges"], plan["noise"]) == ("0:1:11", "3,7,12", "0.1")
+    assert R.front_plan(_namespace(tmp_path, fronts=False), ["I"]) is None
+
+
+# ---------------------------------------------------------------- caches and thinning
+
+
+def _strip_time(html):
+    return re.sub(r"generated by obsanalysis \S+ on [^.]+\.", "", html)
+
+
+def test_figure_and_math_caches_are_used_and_survive_corruption(tmp_path, monkeypatch):
+    make_study(tmp_path / "s", tables=("I", "II"), k=20, missing=())
+    drawn, typeset = [], []
+    real_svg, real_tex = F.render_svg, M._typeset
+    monkeypatch.setattr(F, "render_svg", lambda *a: drawn.append(a[0]) or real_svg(*a))
+    monkeypatch.setattr(M, "_typeset", lambda *a: typeset.append(a[0]) or real_tex(*a))
+    first = R.render_html(tmp_path / "s", DERIVATIONS, jobs=1)
+    assert len(drawn) == 2 * 4 + 1 and typeset
+    n_tex = len(typeset)
+    second = R.render_html(tmp_path / "s", DERIVATIONS, jobs=1)
+    assert len(drawn) == 9  # every figure from the cache, every equation but the broken one
+    assert typeset[n_tex:] == ["x^"]
+    assert _strip_time(second) == _strip_time(first)
+    svgs = sorted((tmp_path / "s" / "report-cache" / "figures").glob("*.svg"))
+    assert len(svgs) == 9
+    svgs[0].write_text("not an svg")  # a damaged entry is redrawn, not shown
+    third = R.render_html(tmp_path / "s", DERIVATIONS, jobs=1)
+    assert len(drawn) == 10 and _strip_time(third) == _strip_time(first)
+    off = R.render_html(tmp_path / "s", DERIVATIONS, jobs=1, cache=False)
+    assert len(drawn) == 19 and _strip_time(off) == _strip_time(first)
+
+
+def test_figure_cache_follows_the_run_data(tmp_path, monkeypatch):
+    make_study(tmp_path / "s", tables=("I", "II"), k=20, missing=())
+    R.render_html(tmp_path / "s", jobs=1)
+    drawn = []
+    real = F.render_svg
+    monkeypatch.setattr(F, "render_svg", lambda *a: drawn.append(a[0]) or real(*a))
+    study = load_study(tmp_path / "s")
+    run = study.tables[1].runs[0]
+    z = dict(run.trajectory())
+    z["tracker"] = z["tracker"] + 0.5
+    np.savez(run.path / "trajectory.npz", **z)
+    R.render_html(tmp_path / "s", jobs=1)
+    assert sorted(drawn) == sorted(["paths_figure", "errors_figure", "observability_figure",
+                                    "inputs_figure"])  # only Table II's figures
+
+
+def test_derivations_are_cached_by_model_hash(tmp_path, monkeypatch):
+    import obsanalysis.derive as derive_mod
+    from obsanalysis.models import load_model
+    from obsanalysis.report import derivations as D
+
+    make_study(tmp_path, tables=("I",), k=10, missing=())
+    calls = []
+    real = derive_mod.derive
+    monkeypatch.setattr(derive_mod, "derive", lambda m, *a, **k: calls.append(m.name)
+                        or real(m, *a, **k))
+    def untimed(ds):
+        return {k: {f: v for f, v in d.items() if not f.startswith("timing")}
+                for k, d in ds.items()}
+
+    first = D.derivations_for(tmp_path)
+    assert calls == ["unicycle"] and first["unicycle"]["generic_rank"] == 3
+    assert D.derivations_for(tmp_path) == first and calls == ["unicycle"]
+    assert untimed(D.derivations_for(tmp_path, cache=False)) == untimed(first)
+    assert len(calls) == 2
+    m = load_model("unicycle")
+    assert D.model_hash(m) == D.model_hash(load_model("unicycle"))
+    other = dataclasses.replace(m, parameters={**m.parameters, next(iter(m.parameters)): 0.5})
+    assert D.model_hash(other) != D.model_hash(m)
+
+
+def test_thin_keeps_ends_extrema_and_gaps():
+    t = np.linspace(0, 10, 5001)
+    y = np.sin(t)
+    y[1234] = 7.0
+    y[4321] = -9.0
+    y[2000:2100] = np.nan
+    k = F.thin(y, max_points=200)
+    assert len(k) <= 200 + 4 and k[0] == 0 and k[-1] == len(y) - 1
+    assert {1234, 4321, 1999, 2000, 2099, 2100} <= set(k.tolist())
+    assert np.all(np.diff(k) > 0)
+    xy = np.c_[np.cos(t), np.sin(3 * t)]
+    k2 = F.thin(xy[:, 0], xy[:, 1], max_points=300)
+    for col in xy.T:
+        assert col.argmax() in k2 and col.argmin() in k2
+    assert np.array_equal(F.thin(np.arange(50.0)), np.arange(50))
+
+
+def test_lighten_keeps_the_drawing():
+    t = np.linspace(0, 10, 51)
+    fig = F.tradeoff_figure({"O1": [(0.5, 0.1, 1.0), (0.2, 0.3, 0.6)]})
+    raw = F.to_svg(fig, salt="x")
+    light = F.lighten(raw)
+    assert len(light) < len(raw) and "<metadata" not in light and "style=" not in light
+
+    def count(svg):
+        root = ET.fromstring(svg)
+        tags = [el.tag.split("}")[-1] for el in root.iter()]
+        return {k: tags.count(k) for k in ("path", "text", "use", "clipPath")}
+    assert count(light) == count(raw)
+    assert ET.fromstring(light).get("stroke-linejoin") == "round"
+    assert t.size == 51
