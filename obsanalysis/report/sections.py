@@ -492,9 +492,17 @@ def recommend(model: str, target: str, sweeps, weights: dict) -> dict | None:
     if runner is not None:
         r_obj = objective(runner[1], weights)
         rel = (r_obj - obj) / obj if obj else None
+        how = ("." if rel is None else " (a tie: within 1 %)." if rel < 0.01
+               else f" ({100 * rel:.0f} % more).")
         text += (f" The best of another metric, {runner[0]} at α = {runner[1]['alpha']:g}, "
-                 f"reaches {r_obj:.3f} m" + (f" ({100 * rel:.0f} % more)." if rel is not None
-                                             else "."))
+                 f"reaches {r_obj:.3f} m" + how)
+    if float(best["alpha"]) == 1.0:
+        text += (" At α = 1 the cost has no observability term (pure tracking), so there the "
+                 "metric makes no difference.")
+        below = next(((m, p) for m, p in scored if float(p["alpha"]) < 1.0), None)
+        if below is not None:
+            text += (f" The best point that does weigh observability is {below[0]} at "
+                     f"α = {below[1]['alpha']:g}, with {objective(below[1], weights):.3f} m.")
     by_metric = {}
     for m, a in par:
         by_metric.setdefault(m, []).append(a)
