@@ -173,6 +173,28 @@ def errors_figure(traces: Sequence[Trace]) -> Figure:
     return fig
 
 
+_SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+def _log_label(v, _pos=None) -> str:
+    """``10⁻³`` for a power of ten, else ``%g``: plain text, no mathtext (4x faster to draw,
+    and one SVG text node per label)."""
+    if not np.isfinite(v) or v <= 0:
+        return ""
+    e = np.log10(v)
+    if abs(e - round(e)) < 1e-9:
+        return "10" + str(int(round(e))).translate(_SUPERSCRIPT)
+    return f"{v:g}"
+
+
+def _log_axis(ax) -> None:
+    from matplotlib.ticker import FuncFormatter, NullFormatter
+
+    ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(FuncFormatter(_log_label))
+    ax.yaxis.set_minor_formatter(NullFormatter())
+
+
 def _positive(a) -> np.ndarray:
     a = np.asarray(a, dtype=float)
     return np.where(a > 0, a, np.nan)
@@ -199,7 +221,7 @@ def observability_figure(traces: Sequence[Trace]) -> Figure:
                 ax.plot(np.asarray(tr["t"])[j], y[j], lw=1.2, label=label, **style(i))
         ax.set_title(name, fontsize=9)
         if log and ax.lines:
-            ax.set_yscale("log")
+            _log_axis(ax)
         ax.grid(alpha=0.3)
     for ax in axes[2:]:
         ax.set_xlabel("t (s)")
@@ -362,7 +384,7 @@ def divergence_figure(cells: Sequence[Mapping], title: str | None = None) -> Fig
     alphas = sorted({float(c["alpha"]) for c in cells})
     ranges = sorted({c.get("initial_range") for c in cells}, key=lambda v: -1 if v is None else v)
     k = max(1, len(noises))
-    fig = _figure(min(3.4 * k + 1.2, 10.0), 1.6 + 0.45 * max(len(ranges), 2), left=0.1,
+    fig = _figure(max(6.4, min(3.4 * k + 1.2, 10.0)), 1.6 + 0.45 * max(len(ranges), 2), left=0.1,
                   right=0.88, bottom=0.2, top=0.85, wspace=0.15)
     axes = np.atleast_1d(fig.subplots(1, k, sharey=True, squeeze=False)[0])
     norm = BoundaryNorm(np.linspace(0.0, 1.0, 11), 256)

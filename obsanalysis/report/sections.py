@@ -1,11 +1,19 @@
 """The report's sections: each a builder (study in, template data out) and a partial template.
 
-To add a section (e.g. the seed ensembles or alpha sweeps of issue 7) write a builder
-``def build(ctx: Context) -> dict | None`` and a partial ``templates/partials/<id>.html.j2``,
-and append a :class:`Section` to :data:`SECTIONS` (or pass your own list to
-:func:`obsanalysis.report.render.render_report`). A builder returning None leaves its
-section out (e.g. no derivations given). Builders run in document order, so figure
-numbers follow the page; they never see SymPy or CasADi, only files and dicts.
+To add a section write a builder ``def build(ctx: Context) -> dict | None`` and a partial
+``templates/partials/<id>.html.j2``, and append a :class:`Section` to :data:`SECTIONS` (or
+pass your own list to :func:`obsanalysis.report.render.render_report`). A builder
+returning None leaves its section out (e.g. no derivations given, a single-seed study, no
+sweeps), so the default report only grows when asked to. Builders run in document
+order, so figure numbers follow the page; they never see SymPy or CasADi, only files and
+dicts. Figures are requested by name (:meth:`Context.figure`) and drawn afterwards, from
+the cache or in worker processes.
+
+Beyond the paper (issue 7): :func:`build_ensembles` (mean and 95 % CI per cell over the
+seeds, EKF divergence, the paper's number inside or outside, claim robustness),
+:func:`build_fronts` (trade-off fronts of every metric per scenario and a recommendation
+generated from the numbers, :func:`recommend`) and :func:`build_divergence` (heat maps of
+EKF divergence over alpha x initial range per noise level, :func:`alive_sentence`).
 """
 
 from __future__ import annotations
