@@ -508,6 +508,12 @@ def test_figure_and_math_caches_are_used_and_survive_corruption(tmp_path, monkey
     assert len(drawn) == 10 and _strip_time(third) == _strip_time(first)
     off = R.render_html(tmp_path / "s", DERIVATIONS, jobs=1, cache=False)
     assert len(drawn) == 19 and _strip_time(off) == _strip_time(first)
+    n_tex = len(typeset)
+    for f in (tmp_path / "s" / "report-cache" / "math").glob("*.svg"):  # equations go inline:
+        f.write_text('<svg onload="alert(1)"><script>alert(2)</script></svg>')  # no injection
+    tampered = R.render_html(tmp_path / "s", DERIVATIONS, jobs=1)
+    assert "alert(" not in tampered and _strip_time(tampered) == _strip_time(first)
+    assert len(typeset) > n_tex + 1
 
 
 def test_figure_cache_follows_the_run_data(tmp_path, monkeypatch):

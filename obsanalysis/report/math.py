@@ -69,7 +69,7 @@ class MathRenderer:
         key = digest("math", latex, display, self.size, _ziamath_version())
         svg = self.cache.get("math", key, "svg")
         try:
-            if svg is None or "<svg" not in svg:
+            if svg is None or not _plain_svg(svg):
                 svg = _typeset(latex, self.size, display)
                 self.cache.put("math", key, svg, "svg")
         except Exception as exc:  # noqa: BLE001 - any ziamath failure becomes a recorded fallback
@@ -83,6 +83,17 @@ class MathRenderer:
 
 
 _VERSION: list = []
+# what ziamath never writes: a cached equation containing any of it is typeset again
+# (the SVG goes into the page inline, so the cache must not be a way to inject markup)
+_UNSAFE = re.compile(r"<\s*(?:script|foreignObject|iframe|object|embed|image|use)\b|"
+                     r"\son\w+\s*=|javascript:|\bhref\s*=", re.IGNORECASE)
+
+
+def _plain_svg(svg: str) -> bool:
+    """True for a single inline ``<svg>`` made of shapes only (what ziamath produces)."""
+    s = svg.strip()
+    return s.startswith("<svg") and s.endswith("</svg>") and s.count("<svg") == 1 \
+        and not _UNSAFE.search(s)
 
 
 def _ziamath_version() -> str:
