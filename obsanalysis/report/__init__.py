@@ -1,8 +1,10 @@
 """The report stage: study directory (JSON + NPZ) in, HTML and PDF out.
 
 ``figures`` (data in, Figure out), ``math`` (LaTeX to SVG), ``load`` (study files),
-``compare`` (ours vs the paper), ``sections`` (one builder per report section) and
-``render`` (jinja2 -> HTML, WeasyPrint -> PDF, the ``obsanalysis report`` command).
+``compare`` (ours vs the paper), ``sections`` (one builder per report section),
+``cache`` (rendered figures, equations and derivations kept in ``<study>/report-cache``)
+and ``render`` (jinja2 -> HTML, WeasyPrint -> PDF, the ``obsanalysis report`` command,
+with ``--fronts`` the alpha sweeps under ``<study>/sweeps/``).
 """
 
 from .render import render_report

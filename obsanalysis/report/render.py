@@ -5,6 +5,10 @@ Writes are atomic: the HTML goes to a temporary file, the PDF is made from that 
 :func:`os.replace`. If anything fails, the temporary files and any stale report of
 the requested formats are removed and the error is raised, so a partial or out-of-date
 report never looks complete.
+
+A re-render from cached runs is fast because figures, typeset equations and derivations
+are cached too (``<study>/report-cache``, :mod:`obsanalysis.report.cache`); what remains
+is mostly WeasyPrint laying out and drawing the PDF.
 """
 
 from __future__ import annotations
