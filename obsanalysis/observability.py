@@ -61,6 +61,7 @@ import sympy as sp
 from .errors import InputError, ObsError
 from .lie import LieResult, lie_derivatives
 from .model import Model
+from .textvalues import parse_assignments  # noqa: F401 - part of this API
 
 DPS = 50                # mpmath precision (significant digits) for numeric ranks
 RANK_RTOL = 1e-30       # relative singular-value threshold at DPS digits
@@ -755,38 +756,6 @@ def factor_set(expr, symbols=()):
 
 
 # -- user points and restrictions ----------------------------------------------------------
-
-def parse_assignments(text: str, option: str) -> dict[str, float]:
-    """Parse ``"name=number,name=number"`` with ``float()`` only (no eval of any kind).
-
-    Raises
-    ------
-    InputError
-        On empty text, a pair without ``=``, an empty name, a name given twice, or a
-        value that is not a finite number.
-    """
-    if not isinstance(text, str) or not text.strip():
-        raise InputError(f"{option}: expected name=value pairs, e.g. u2=0")
-    out: dict[str, float] = {}
-    for part in text.split(","):
-        part = part.strip()
-        name, sep, value = part.partition("=")
-        name, value = name.strip(), value.strip()
-        if not sep or not name or not value:
-            raise InputError(f"{option}: {part!r} is not of the form name=value")
-        if not name.isidentifier():
-            raise InputError(f"{option}: {name!r} is not a valid symbol name")
-        if name in out:
-            raise InputError(f"{option}: {name} is given twice")
-        try:
-            v = float(value)
-        except ValueError:
-            raise InputError(f"{option}: value {value!r} of {name} is not a number") from None
-        if not math.isfinite(v):
-            raise InputError(f"{option}: value of {name} must be finite, not {value}")
-        out[name] = v
-    return out
-
 
 def resolve_names(values: dict[str, float], symbols, option: str) -> dict:
     """Map names to the given symbols; unknown names are an InputError naming them."""

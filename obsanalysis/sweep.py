@@ -24,18 +24,9 @@ from .config import RunConfig, load_config_file, make_config
 from .errors import InputError
 from .results import atomic_write_text, check_writable
 from .stats import mean_ci
+from .textvalues import parse_assignments, parse_number
 
 MAX_POINTS = 1001
-
-
-def _number(text: str, what: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise InputError(f"{what}: {text!r} is not a number") from None
-    if not np.isfinite(v):
-        raise InputError(f"{what}: {text!r} is not finite")
-    return v
 
 
 def parse_grid(spec: str, what: str, lo: float | None = None, hi: float | None = None):
@@ -47,7 +38,7 @@ def parse_grid(spec: str, what: str, lo: float | None = None, hi: float | None =
         parts = s.split(":")
         if len(parts) != 3:
             raise InputError(f"{what}: {spec!r} is not start:stop:count")
-        a, b = _number(parts[0], what), _number(parts[1], what)
+        a, b = parse_number(parts[0], what), parse_number(parts[1], what)
         try:
             n = int(parts[2])
         except ValueError:
@@ -58,7 +49,7 @@ def parse_grid(spec: str, what: str, lo: float | None = None, hi: float | None =
             raise InputError(f"{what}: a single point needs start == stop")
         values = list(np.linspace(a, b, n))
     else:
-        values = [_number(p, what) for p in s.split(",") if p != ""]
+        values = [parse_number(p, what) for p in s.split(",") if p != ""]
         if not values or len(values) != len(s.split(",")):
             raise InputError(f"{what}: {spec!r} has an empty entry")
     values = [round(float(v), 12) for v in values]
@@ -75,14 +66,13 @@ def parse_weights(spec: str | None) -> dict:
     w = {"tracking": 1.0, "estimation": 1.0}
     if not spec:
         return w
-    for part in spec.split(","):
-        name, sep, val = part.partition("=")
-        if not sep or name.strip() not in w:
-            raise InputError(f"--weights: {part!r} is not tracking=W or estimation=W")
-        v = _number(val, "--weights")
-        if v < 0:
-            raise InputError("--weights must be non-negative")
-        w[name.strip()] = v
+    given = parse_assignments(spec, "--weights")
+    unknown = sorted(set(given) - set(w))
+    if unknown:
+        raise InputError(f"--weights: {', '.join(unknown)} is not tracking=W or estimation=W")
+    if any(v < 0 for v in given.values()):
+        raise InputError("--weights must be non-negative")
+    w.update(given)
     if w["tracking"] == 0 and w["estimation"] == 0:
         raise InputError("--weights: at least one weight must be positive")
     return w
