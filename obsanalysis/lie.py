@@ -52,7 +52,11 @@ def _to_se(expr):
 
 def _from_se(matrix, symbols) -> sp.Matrix:
     back = {sp.Symbol(s.name): s for s in symbols}  # SymEngine drops assumptions
-    return sp.Matrix(matrix._sympy_()).xreplace(back)
+    M = sp.Matrix(matrix._sympy_()).xreplace(back)
+    # SymEngine leaves d|x|/dx, d max(a, b)/da unevaluated; SymPy knows them (sign, Heaviside)
+    if M.has(sp.Derivative):
+        M = M.replace(lambda e: isinstance(e, sp.Derivative), lambda e: e.doit())
+    return M
 
 
 def lie_derivatives(model: Model, order: int, input_derivatives: bool = False) -> LieResult:

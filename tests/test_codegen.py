@@ -186,7 +186,8 @@ def test_all_functions_model_matches_sympy():
 
 
 def test_non_smooth_function_in_position_dynamics_is_refused_not_guessed():
-    """d max(a, b)/da (a step) has no table entry: O_p of such a model is an error naming it."""
+    """d max(a, b)/da is a step (Heaviside), which the table leaves out on purpose: O_p of
+    such a model is an error naming it, not a guessed smoothing."""
     a, b = sp.symbols("a b", real=True)
     model = Model(name="kink", states=(a, b), inputs=(), parameters={},
                   f=sp.Matrix([sp.Max(a, b), 1]), h=sp.Matrix([(a**2 + b**2) / 2]),
