@@ -12,7 +12,7 @@ import sys
 import time
 import warnings
 
-from . import bench_codegen, bench_nmpc, bench_runs
+from . import bench_codegen, bench_nmpc, bench_report, bench_runs, bench_scaling
 from .common import QUALITY_NOTE
 
 
@@ -55,6 +55,8 @@ def run_all(quick: bool = False) -> dict:
     res["nmpc"] = bench_nmpc.run(repeats, quick)
     res["closed_loop"] = bench_runs.closed_loop_run(repeats, quick)
     res["study"] = ({"skipped": "--quick"} if quick else bench_runs.full_study(jobs=2))
+    res["scaling"] = bench_scaling.run(quick)
+    res["report"] = ({"skipped": "--quick"} if quick else bench_report.run(quick=True))
     res["total_wall_s"] = time.perf_counter() - t0
     return res
 
@@ -122,6 +124,28 @@ def rows(res: dict) -> list[tuple]:
             rt = f"{st['ratio_vs_ipopt']:.1f}x ipopt" if solver == "auto" else "-"
             out.append(("study all, jobs=2, cold", solver, _f(st[solver]["wall_s"], "{:.0f}"),
                         "-", "s", rt, f"target {st['target_s']:.0f} s"))
+    sc = res.get("scaling", {})
+    if "serial" in sc:
+        n = sc["runs"]
+        for key, label in (("serial", "1 worker"), ("pool_2", "2-process pool, cold"),
+                           ("pool_2_warm", "2-process pool, warm"), ("dask_2", "Dask 2 workers")):
+            r = sc.get(key, {})
+            if "wall_s" in r:
+                rt = (f"{sc['scaling_2_over_1']:.2f}x 1 worker" if key == "pool_2_warm"
+                      else "-")
+                out.append((f"executor, {n} runs", label, _f(r["wall_s"]), "-", "s", rt,
+                            f"{r['runs_per_s']:.2f} runs/s"))
+        if "dask_overhead_per_run_s" in sc:
+            out.append((f"executor, {n} runs", "Dask overhead per run vs warm pool",
+                        _f(sc["dask_overhead_per_run_s"] * 1e3, "{:.0f}"), "-", "ms", "-", ""))
+    rp = res.get("report", {})
+    if "cached" in rp:
+        out.append(("report --quick", "first (runs computed)", _f(rp["first"]["wall_s"]), "-",
+                    "s", "-", f"{rp['runs_computed']} runs"))
+        out.append(("report --quick", "cold render (runs cached)",
+                    _f(rp["cold_render"]["wall_s"]), "-", "s", "-", ""))
+        out.append(("report --quick", "re-render from the cache", _f(rp["cached"]["wall_s"]),
+                    "-", "s", "-", f"target {rp['target_cached_s']} s"))
     return out
 
 
