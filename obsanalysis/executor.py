@@ -36,9 +36,10 @@ def _serial(configs) -> Iterator:
         yield i, run_one(c), None
 
 
-def _pool(configs, jobs: int) -> Iterator:
+def _pool(configs, jobs: int, fn=run_one) -> Iterator:
     """A spawn-context process pool; a pool broken by a dying worker is rebuilt and only
-    the runs it lost are retried (up to :data:`RETRIES` times each)."""
+    the runs it lost are retried (up to :data:`RETRIES` times each). ``fn`` (a picklable
+    top-level function of one config) is what each worker runs."""
     from concurrent.futures.process import BrokenProcessPool
 
     ctx = mp.get_context("spawn")  # no forked CasADi/IPOPT state
@@ -46,7 +47,7 @@ def _pool(configs, jobs: int) -> Iterator:
     while todo:
         lost = []
         with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as ex:
-            pending = {ex.submit(run_one, configs[i]): i for i in todo}
+            pending = {ex.submit(fn, configs[i]): i for i in todo}
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:

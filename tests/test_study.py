@@ -202,6 +202,37 @@ def test_killed_sweep_resumes_only_unfinished_runs(tmp_path):
     assert res["cache"]["computed"] == 6 - finished
 
 
+def _die_once(config):
+    """Worker function for the test below: the first call kills its worker process."""
+    from obsanalysis.executor import run_one
+
+    marker = Path(os.environ["OBS_TEST_DIE_MARKER"])
+    try:
+        marker.touch(exist_ok=False)
+    except FileExistsError:
+        return run_one(config)
+    os._exit(17)
+
+
+def test_dying_worker_loses_only_its_run_which_is_retried(tmp_path, monkeypatch):
+    from obsanalysis.executor import _pool
+
+    monkeypatch.setenv("OBS_TEST_DIE_MARKER", str(tmp_path / "died"))
+    configs = sweep_configs("unicycle", "static", "O1", [0.2, 0.8], 1, {}, duration=2.0)
+    out = sorted(_pool(configs, 2, fn=_die_once), key=lambda r: r[0])
+    assert (tmp_path / "died").exists()          # a worker really died
+    assert [i for i, _, _ in out] == [0, 1]      # every run came back once
+    assert all(err is None and res is not None for _, res, err in out)
+    serial = [run_one_direct(c) for c in configs]
+    assert [r[1][0]["tracking_error"] for r in out] == [s["tracking_error"] for s in serial]
+
+
+def run_one_direct(config):
+    from obsanalysis.closed_loop import simulate
+
+    return simulate(config)[0]
+
+
 def test_version_in_cache_key():
     c = sweep_configs("unicycle", "static", "O1", [0.5], 1, {})[0]
     assert c.key(__version__) != c.key(__version__ + "x")
