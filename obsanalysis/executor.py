@@ -91,6 +91,23 @@ def _dask(configs, client) -> Iterator:
             yield i, None, f"{type(e).__name__}: {e}"
 
 
+def check_jobs(jobs) -> None:
+    """Refuse a bad ``--jobs`` before anything is created."""
+    if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
+        raise InputError(f"--jobs must be at least 1, not {jobs}")
+
+
+def prepare(jobs=None, scheduler: str | None = None, client=None):
+    """Validate the executor choice up front: ``--jobs``, and a reachable scheduler.
+
+    Returns the Dask client to use (``None`` for the local pool).
+    """
+    check_jobs(jobs)
+    if client is None and scheduler:
+        client = connect(scheduler)
+    return client
+
+
 def execute(configs: Iterable[RunConfig], jobs: int | None = None,
             scheduler: str | None = None, client=None) -> Iterator:
     """Yield ``(index, (summary, arrays) or None, error or None)`` as runs finish.
@@ -105,12 +122,11 @@ def execute(configs: Iterable[RunConfig], jobs: int | None = None,
         client = connect(scheduler)
     if client is not None:
         return _dask(configs, client)
+    check_jobs(jobs)
     jobs = default_jobs() if jobs is None else jobs
-    if jobs < 1:
-        raise InputError(f"--jobs must be at least 1, not {jobs}")
     if jobs == 1 or len(configs) == 1:
         return _serial(configs)
     return _pool(configs, min(jobs, len(configs)))
 
 
-__all__ = ["execute", "connect", "run_one", "default_jobs"]
+__all__ = ["execute", "prepare", "check_jobs", "connect", "run_one", "default_jobs"]

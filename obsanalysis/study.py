@@ -22,7 +22,7 @@ from . import SCHEMA_VERSION, __version__
 from .claims import ROWS, check, path_deviation
 from .config import ASSUMPTIONS, RunConfig, load_config_file, make_config
 from .errors import InputError
-from .executor import execute
+from .executor import execute, prepare
 from .results import (
     CorruptResult,
     atomic_write_text,
@@ -278,12 +278,11 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=1,
     data = paper()
     by_id = {t["id"]: t for t in data["tables"]}
     plan = {t: table_configs(by_id[t], seeds, quick, base) for t in ids}
+    cache = check_writable(Path(cache_dir) if cache_dir else out / "runs")
+    client = prepare(jobs, scheduler, client)  # all input checked: now create things
     out.mkdir(parents=True, exist_ok=True)
-    cache = Path(cache_dir) if cache_dir else out / "runs"
-    check_writable(cache)
     configs = [c for t in ids for c in plan[t]]
-    ex = execute_cached(configs, cache, jobs=jobs, scheduler=scheduler, client=client,
-                        progress=progress)
+    ex = execute_cached(configs, cache, jobs=jobs, client=client, progress=progress)
     result = {
         "schema_version": SCHEMA_VERSION, "package_version": __version__,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

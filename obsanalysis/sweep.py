@@ -22,6 +22,7 @@ import numpy as np
 from . import SCHEMA_VERSION, __version__
 from .config import RunConfig, load_config_file, make_config
 from .errors import InputError
+from .executor import prepare
 from .results import atomic_write_text, check_writable
 from .stats import mean_ci
 from .textvalues import parse_assignments, parse_number
@@ -161,10 +162,10 @@ def run_sweep(model, target, metric, alphas, out_dir, seeds=1, ranges=None, nois
     configs = sweep_configs(model, target, metric, alphas, seeds, base, ranges, noises,
                             duration)
     out = check_writable(out_dir)
+    cache = check_writable(Path(cache_dir) if cache_dir else out / "runs")
+    client = prepare(jobs, scheduler, client)  # all input checked: now create things
     out.mkdir(parents=True, exist_ok=True)
-    cache = Path(cache_dir) if cache_dir else out / "runs"
-    ex = execute_cached(configs, cache, jobs=jobs, scheduler=scheduler, client=client,
-                        progress=progress)
+    ex = execute_cached(configs, cache, jobs=jobs, client=client, progress=progress)
     result = {"schema_version": SCHEMA_VERSION, "package_version": __version__,
               "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
               "model": model, "target": target, "metric": metric, "seeds": seeds,

@@ -210,19 +210,6 @@ def parse_formats(spec: str) -> tuple:
     return parts
 
 
-def check_writable(out_dir) -> Path:
-    """Create ``out_dir`` if needed and prove it writable; InputError naming it otherwise."""
-    out = Path(out_dir)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=out):
-            pass
-    except OSError as exc:
-        raise InputError(f"output directory {str(out)!r} is not writable "
-                         f"({exc.strerror or exc})") from exc
-    return out
-
-
 # metrics whose fronts are swept per model (the fish's O3 is not part of the study)
 FRONT_METRICS = {"unicycle": ("O1", "O2", "O3"), "fish": ("O1", "O2")}
 FRONT_DEFAULTS = {"alphas": "0:1:11", "ranges": "3,7,12", "noise": "0.1"}
@@ -277,12 +264,16 @@ def run_cli(args) -> int:
     With ``--fronts`` also one α sweep per scenario and metric (sharing the study's run
     cache) for the fronts, recommendations and divergence maps.
     """
+    from ..executor import check_jobs
+    from ..results import check_writable
     from ..study import parse_tables, run_study
 
     formats = parse_formats(args.format)
     tables = parse_tables(args.tables)
     plan = front_plan(args, tables)
-    out = check_writable(args.out)
+    check_jobs(args.jobs)
+    check_writable(args.out)  # the study checks the rest before creating anything
+    out = Path(args.out)
     study_json = run_study(tables, out / "study", quick=bool(args.quick), jobs=args.jobs,
                            scheduler=args.scheduler, seeds=args.seeds, config_path=args.config,
                            cache_dir=args.cache, progress=True)
