@@ -66,10 +66,15 @@ class SolveResult:
     retried: bool = False  # the fast solver failed and IPOPT was tried
 
 
-SOLVERS = ("auto", "fatrop", "ipopt")
-"""NMPC solvers: ``"auto"`` (default), the stage-wise FATROP formulation, robust IPOPT."""
+SOLVERS = ("auto", "fatrop", "ipopt", "ipopt-stages", "ipopt-gn")
+"""NMPC solvers: ``"auto"`` (default), the stage-wise FATROP formulation, robust IPOPT
+(exact Hessian), IPOPT with the same exact Hessian assembled from compiled per-stage
+functions, IPOPT with the generalized Gauss-Newton Hessian (:func:`gauss_newton`)."""
 
 DEFAULT_SOLVER = "auto"
+
+GN_METRICS = ("O1", "O2")
+"""Metrics with a Gauss-Newton formulation (a stage cost of ``(x_k, u_k)``; O3 is not)."""
 
 AUTO_MAX_NX = 8
 """``"auto"`` uses FATROP up to this many states, with its NLP functions compiled to C and
@@ -87,6 +92,9 @@ class NMPC:
                  max_iter: int = 100, tol: float = 1e-6, solver: str = DEFAULT_SOLVER):
         if solver not in SOLVERS:
             raise ValueError(f"unknown NMPC solver {solver!r}: choose {', '.join(SOLVERS)}")
+        if solver in ("ipopt-gn", "ipopt-stages") and metric not in GN_METRICS:
+            raise ValueError(f"solver {solver!r} supports the metrics {', '.join(GN_METRICS)}"
+                             f", not {metric!r}: use 'ipopt'")
         nx, nu, npar = mf.nx, mf.nu, mf.np
         self.nx, self.nu, self.np, self.N, self.dt = nx, nu, npar, N, dt
         self.metric = metric
@@ -131,11 +139,26 @@ class NMPC:
         self.ipopt = ca.nlpsol("nmpc", "ipopt", nlp, opts)
         compile_fast = solver == "auto"
         if solver == "auto":
-            solver = "fatrop" if nx <= AUTO_MAX_NX else "ipopt"
+            solver = ("fatrop" if nx <= AUTO_MAX_NX
+                      else "ipopt-stages" if metric in GN_METRICS else "ipopt")
         self.solver_name = solver
         self._cascade = None
+        self.gn_compiled = False
         if solver == "ipopt":
             self.solver = self.ipopt
+        elif solver in ("ipopt-gn", "ipopt-stages"):
+            xs, us, ps, a = (ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", npar),
+                             ca.SX.sym("alpha"))
+            Om = mf.O1 if metric == "O1" else mf.O2
+            stage_cost = ca.Function("stage_cost", [xs, us, ps, a],
+                                     [a * (xs[i] ** 2 + xs[j] ** 2) + (1 - a) * Om(xs, us, ps)])
+            gn = gauss_newton(F, stage_cost, N, compile_stages=True,
+                              exact=solver == "ipopt-stages")
+            self.gn_compiled = gn.compiled
+            staged = ca.nlpsol(f"nmpc_{solver.split('-')[1]}", "ipopt", nlp,
+                               dict(opts, grad_f=gn.grad_f, hess_lag=gn.hess_lag))
+            self._cascade = _Retry(staged, self.ipopt)
+            self.solver = self._cascade
         else:
             fast = _StageNLP(F, mf, metric, N, self.du, ekf, Q, R, max_iter, tol,
                              compile_nlp=compile_fast)
@@ -438,5 +461,210 @@ class _Cascade:
         self._stats = {"success": bool(st.get("success")),
                        "return_status": f"ipopt retry: {st.get('return_status')}",
                        "iter_count": fast_iters + int(st.get("iter_count", 0)),
+                       "retried": True, "solver": "ipopt"}
+        return sol
+
+
+def compiled_functions(functions, flags=("-O1",)) -> dict | None:
+    """``functions`` (small CasADi Functions) compiled to C, one cached library each.
+
+    Like :func:`compiled_nlp`, each library is keyed by a hash of its generated C, the
+    flags and the CasADi version, so functions shared between NLPs (the dynamics of the
+    O1 and the O2 problem) are built once. Missing ones are compiled in parallel, one
+    job per core (gcc's time grows faster than linearly with the size of a function).
+    Returns ``{name: casadi.external}``, or ``None`` (the caller keeps the interpreted
+    functions) when there is no C compiler or a build fails.
+    """
+    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    if cc is None:
+        return None
+    try:
+        d = cache_dir()
+        d.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=d) as tmp:
+            cwd = os.getcwd()
+            libs, todo = {}, []
+            try:  # CasADi writes generated code into the working directory only
+                os.chdir(tmp)
+                for fn in functions:
+                    fn.generate(f"{fn.name()}.c")
+                    src = Path(tmp) / f"{fn.name()}.c"
+                    key = hashlib.sha256(src.read_bytes()
+                                         + repr((flags, ca.__version__)).encode())
+                    so = d / f"{fn.name()}_{key.hexdigest()[:20]}.so"
+                    libs[fn.name()] = so
+                    if not so.exists():
+                        todo.append((src, so))
+            finally:
+                os.chdir(cwd)
+            jobs, running = max(1, os.cpu_count() or 1), []
+            while todo or running:
+                while todo and len(running) < jobs:
+                    src, so = todo.pop(0)
+                    out = src.with_suffix(".so")
+                    running.append((subprocess.Popen(
+                        [cc, "-fPIC", "-shared", *flags, str(src), "-o", str(out)],
+                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL), out, so))
+                proc, out, so = running.pop(0)
+                if proc.wait(timeout=600) != 0:
+                    for other, _, _ in running:
+                        other.kill()
+                    return None
+                os.replace(out, so)  # atomic: concurrent builders never see half a file
+        return {name: ca.external(name, str(so)) for name, so in libs.items()}
+    except (OSError, subprocess.SubprocessError, RuntimeError):
+        return None
+
+
+@dataclass
+class GaussNewton:
+    """The oracles of :func:`gauss_newton`; ``hessian(x, p)`` is the full (symmetric) H."""
+
+    grad_f: ca.Function
+    hess_lag: ca.Function
+    hessian: ca.Function
+    compiled: bool
+
+
+def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
+                 compile_stages: bool = False, exact: bool = False,
+                 split: int = 7) -> GaussNewton:
+    """Exact gradient and a stage-wise Hessian of the single-shooting cost.
+
+    The cost of the IPOPT formulation is ``sum_k l(x_{k+1}, u_k, p_k, alpha)`` with
+    ``x_{k+1} = F(x_k, u_k, p_k)`` and the decision vector ``U = (u_0, ..., u_{N-1})``;
+    the parameter vector is ``(x_0, u_prev, alpha, vec(p_stage))`` as in :class:`NMPC`.
+    With the rollout sensitivities ``J_k = d x_{k+1} / d U`` (forward recursion
+    ``J_k = A_k J_{k-1} + B_k E_k`` on the stage Jacobians ``A_k = dF/dx``,
+    ``B_k = dF/du``), ``G_k = [J_k; E_k]`` (``E_k`` selects ``u_k``) and
+    ``S_k = [J_{k-1}; E_k]`` (``J_{-1} = 0``):
+
+        grad = sum_k G_k^T grad_z l_k                                  (exact)
+        H    = sum_k G_k^T Hess_z l_k G_k                              (GGN)
+             [ + sum_k S_k^T Hess_(x_k,u_k) (lambda_{k+1}^T F_k) S_k ]  (exact=True)
+
+    ``z = (x_{k+1}, u_k)``; ``lambda`` are the costates of the backward recursion
+    ``lambda_N = grad_x l_{N-1}``, ``lambda_{k+1} = grad_x l_k + A_{k+1}^T lambda_{k+2}``.
+    The generalized Gauss-Newton H (``exact=False``) drops the second derivatives of the
+    dynamics; for a linear ``F`` it is the exact Hessian of the cost. With ``exact`` the
+    bracketed term adds them back (second-order adjoints), giving the exact Hessian
+    from per-stage functions small enough to compile. The constraints of problem (4)
+    are linear in U, so H is also the Hessian of the Lagrangian. ``Hess_z l_k`` is not
+    projected: the metrics are non-convex, and IPOPT's inertia correction (which the
+    exact-Hessian formulation relies on as well) regularises an indefinite H.
+
+    The stage functions (``F`` with its Jacobians; ``l`` with its gradient and Hessian;
+    with ``exact``, the Hessian of ``lambda^T F`` in ``split`` column blocks so that
+    each compiles quickly: on the fish 7 blocks of about 33 000 operations, 148 000 in
+    all against 127 000 for one block, which gcc -O1 takes minutes to compile) are small; with ``compile_stages`` they are compiled to C
+    and cached (:func:`compiled_functions`), and the sums above are assembled in an MX
+    graph calling them ``N`` times. Returns a :class:`GaussNewton` whose ``grad_f`` and
+    ``hess_lag`` have the signatures ``nlpsol`` (CasADi 3.8) expects for its options of
+    those names, those of the ``nlp_grad_f`` and ``nlp_hess_l`` it would generate:
+    ``(x, p) -> (f, grad_f_x)`` and ``(x, p, lam_f, lam_g) -> triu_hess_gamma_x_x`` (the
+    upper triangle, scaled by the objective factor ``lam_f``).
+    """
+    nx, nu, npar = F.size1_in(0), F.size1_in(1), F.size1_in(2)
+    x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
+    a = ca.SX.sym("alpha")
+    xn = F(x, u, p)
+    stage = ca.Function("gn_stage", [x, u, p],
+                        [xn, ca.jacobian(xn, x), ca.jacobian(xn, u)])
+    z = ca.vertcat(x, u)
+    lz = stage_cost(x, u, p, a)
+    hz, gz = ca.hessian(lz, z)
+    cost = ca.Function("gn_cost", [x, u, p, a], [lz, gz, hz])
+    fns = [stage, cost]
+    if exact:  # Hessian of lambda^T F in (x, u), by column blocks (forward over adjoint)
+        lam = ca.SX.sym("lam", nx)
+        gl = ca.gradient(ca.dot(lam, xn), z)
+        cols = np.array_split(np.arange(nx + nu), max(1, min(int(split), nx + nu)))
+        fns += [ca.Function(f"gn_stage_hess{b}", [x, u, p, lam],
+                            [ca.jacobian(gl, z[[int(c) for c in cb]])])
+                for b, cb in enumerate(cols)]
+    compiled = False
+    if compile_stages:
+        ext = compiled_functions(fns)
+        if ext is not None:
+            fns, compiled = [ext[fn.name()] for fn in fns], True
+    stage, cost, hblocks = fns[0], fns[1], fns[2:]
+
+    Uv = ca.MX.sym("x", nu * N)
+    P = ca.MX.sym("p", nx + nu + 1 + npar * N)
+    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", nu * N)
+    xk, alpha = P[:nx], P[nx + nu]
+    pm = ca.reshape(P[nx + nu + 1:], npar, N)
+    J = ca.MX(nx, nu * N)
+    f, grad, H = 0, ca.MX(nu * N, 1), ca.MX(nu * N, nu * N)
+    xs, As, Ss, gxs = [], [], [], []
+    for k in range(N):
+        uk = Uv[k * nu:(k + 1) * nu]
+        E = ca.DM(ca.Sparsity.triplet(nu, nu * N, list(range(nu)),
+                                      list(range(k * nu, (k + 1) * nu))), 1.0)
+        xs.append(xk)
+        Ss.append(ca.vertcat(J, E))  # d(x_k, u_k)/dU
+        xk, A, B = stage(xk, uk, pm[:, k])
+        As.append(A)
+        J = ca.mtimes(A, J) + ca.mtimes(B, E)
+        lk, g, h = cost(xk, uk, pm[:, k], alpha)
+        G = ca.vertcat(J, E)
+        f = f + lk
+        grad = grad + ca.mtimes(G.T, g)
+        H = H + ca.mtimes([G.T, h, G])
+        gxs.append(g[:nx])
+    if exact:
+        lam_next = ca.MX(nx, 1)
+        for k in reversed(range(N)):
+            # lambda_{k+1} = grad_x l_k + A_{k+1}^T lambda_{k+2}
+            lam_k1 = gxs[k] + (ca.mtimes(As[k + 1].T, lam_next) if k + 1 < N else 0)
+            uk = Uv[k * nu:(k + 1) * nu]
+            M = ca.horzcat(*[hb(xs[k], uk, pm[:, k], lam_k1) for hb in hblocks])
+            H = H + ca.mtimes([Ss[k].T, M, Ss[k]])
+            lam_next = lam_k1
+    grad_f = ca.Function("gn_grad_f", [Uv, P], [f, grad], ["x", "p"], ["f", "grad_f_x"])
+    hess = ca.Function("gn_hess_lag", [Uv, P, lam_f, lam_g], [ca.triu(lam_f * H)],
+                       ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+    full = ca.Function("gn_hessian", [Uv, P], [H], ["x", "p"], ["hess_f_x_x"])
+    return GaussNewton(grad_f, hess, full, compiled)
+
+
+class _Retry:
+    """A solver with exact-Hessian IPOPT behind it, called like the IPOPT solver.
+
+    When the first solver fails (or returns a non-finite point) the same call, with the
+    same warm start, is passed to IPOPT, and :meth:`stats` says so.
+    """
+
+    def __init__(self, first: ca.Function, ipopt: ca.Function):
+        self.first, self.ipopt = first, ipopt
+        self._stats: dict = {}
+
+    def forget(self):
+        """Nothing to forget: both solvers take the warm start of the caller."""
+
+    def get_function(self, name):
+        return self.first.get_function(name)
+
+    def stats(self) -> dict:
+        return self._stats
+
+    def __call__(self, **args):
+        sol, ok = None, False
+        try:
+            sol = self.first(**args)
+            st = self.first.stats()
+            ok = bool(st.get("success")) and bool(np.all(np.isfinite(np.asarray(sol["x"]))))
+        except RuntimeError:
+            st = {}
+        iters = int(st.get("iter_count", 0))
+        if ok:
+            self._stats = {"success": True, "return_status": str(st.get("return_status")),
+                           "iter_count": iters, "retried": False, "solver": "ipopt-gn"}
+            return sol
+        sol = self.ipopt(**args)
+        st = self.ipopt.stats()
+        self._stats = {"success": bool(st.get("success")),
+                       "return_status": f"ipopt retry: {st.get('return_status')}",
+                       "iter_count": iters + int(st.get("iter_count", 0)),
                        "retried": True, "solver": "ipopt"}
         return sol

@@ -1,0 +1,154 @@
+"""Stage-wise Hessians of the NMPC cost (``solver = "ipopt-gn"`` and ``"ipopt-stages"``).
+
+For a LINEAR prediction model the dynamics have no curvature, so the generalized
+Gauss-Newton (GGN) Hessian ``sum_k G_k^T Hess l_k G_k`` must equal the exact Hessian of
+the single-shooting cost. With the second-order adjoint term (``exact=True``, what the
+fish's default uses) it equals the exact Hessian for a nonlinear model too.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from obsanalysis.codegen import model_functions
+from obsanalysis.models import load_model
+from obsanalysis.nmpc import NMPC, gauss_newton
+
+N = 6
+
+
+def linear_model(nx, nu, npar, seed=0):
+    """``F(x, u, p) = A x + B u + C p``: no curvature."""
+    rng = np.random.default_rng(seed)
+    A = np.eye(nx) + 0.1 * rng.normal(size=(nx, nx))
+    B = 0.3 * rng.normal(size=(nx, nu))
+    C = 0.05 * rng.normal(size=(nx, npar))
+    x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
+    return ca.Function("F_lin", [x, u, p], [A @ x + B @ u + C @ p])
+
+
+def point(mf, rng):
+    nx, nu, npar = mf.nx, mf.nu, mf.np
+    x0 = np.zeros(nx)
+    x0[list(mf.position)] = (2.0, -1.5)
+    x0 += 0.1 * rng.normal(size=nx)
+    p_stage = np.tile(np.asarray(mf.p_default, float)[:, None], (1, N))
+    p = np.concatenate([x0, np.zeros(nu), [0.4], p_stage.T.ravel()])
+    U = 0.2 * rng.normal(size=nu * N)
+    return U, p
+
+
+@pytest.fixture(scope="module")
+def unicycle():
+    return model_functions(load_model("unicycle"))
+
+
+@pytest.mark.parametrize("metric", ["O1", "O2"])
+def test_ggn_equals_exact_hessian_for_a_linear_model(unicycle, metric):
+    mf = unicycle
+    F = linear_model(mf.nx, mf.nu, mf.np)
+    nm = NMPC(F, mf, metric, N, 0.2, [-1.0] * mf.nu, [1.0] * mf.nu, [1.0] * mf.nu,
+              solver="ipopt-gn")
+    gn_hess = nm.solver.first.get_function("nlp_hess_l")   # the option handed to IPOPT
+    exact_hess = nm.ipopt.get_function("nlp_hess_l")       # CasADi's exact Hessian
+    gn_grad = nm.solver.first.get_function("nlp_grad_f")
+    exact_grad = nm.ipopt.get_function("nlp_grad_f")
+    rng = np.random.default_rng(1)
+    lam_g = np.zeros(mf.nu * N)
+    for _ in range(3):
+        U, p = point(mf, rng)
+        for lam_f in (1.0, 0.37):
+            Hg = np.array(ca.densify(gn_hess(U, p, lam_f, lam_g)))
+            He = np.array(ca.densify(exact_hess(U, p, lam_f, lam_g)))
+            scale = max(1.0, np.abs(He).max())
+            assert np.abs(Hg - He).max() <= 1e-8 * scale
+        fg, gg = gn_grad(U, p)
+        fe, ge = exact_grad(U, p)
+        assert abs(float(fg) - float(fe)) <= 1e-10 * max(1.0, abs(float(fe)))
+        np.testing.assert_allclose(np.array(gg), np.array(ge), rtol=1e-9, atol=1e-10)
+
+
+@pytest.mark.parametrize("metric", ["O1", "O2"])
+def test_ggn_hessian_is_symmetric_and_matches_the_cost(unicycle, metric):
+    mf = unicycle
+    F = linear_model(mf.nx, mf.nu, mf.np, seed=3)
+    i, j = mf.position
+    xs, us, ps, a = (ca.SX.sym("x", mf.nx), ca.SX.sym("u", mf.nu), ca.SX.sym("p", mf.np),
+                     ca.SX.sym("a"))
+    Om = mf.O1 if metric == "O1" else mf.O2
+    l = ca.Function("l", [xs, us, ps, a], [a * (xs[i] ** 2 + xs[j] ** 2) + (1 - a) * Om(xs, us, ps)])
+    gn = gauss_newton(F, l, N)
+    exact = exact_cost_hessian(F, l, mf)  # the same single-shooting cost, on the rollout
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        Uv, p = point(mf, rng)
+        H = np.array(ca.densify(gn.hessian(Uv, p)))
+        np.testing.assert_allclose(H, H.T, rtol=0, atol=1e-12 * max(1.0, np.abs(H).max()))
+        He = np.array(exact(Uv, p))
+        assert np.abs(H - He).max() <= 1e-8 * max(1.0, np.abs(He).max())
+
+
+def test_ggn_is_not_offered_for_O3(unicycle):
+    F = linear_model(unicycle.nx, unicycle.nu, unicycle.np)
+    with pytest.raises(ValueError, match="ipopt-gn"):
+        NMPC(F, unicycle, "O3", N, 0.2, [-1.0] * 2, [1.0] * 2, [1.0] * 2, solver="ipopt-gn")
+
+
+def exact_cost_hessian(F, l, mf):
+    """The exact Hessian in U of the single-shooting cost, by CasADi on the whole rollout."""
+    U = ca.SX.sym("U", mf.nu * N)
+    P = ca.SX.sym("P", mf.nx + mf.nu + 1 + mf.np * N)
+    x, cost = P[:mf.nx], 0
+    pm = ca.reshape(P[mf.nx + mf.nu + 1:], mf.np, N)
+    for k in range(N):
+        uk = U[k * mf.nu:(k + 1) * mf.nu]
+        x = F(x, uk, pm[:, k])
+        cost = cost + l(x, uk, pm[:, k], P[mf.nx + mf.nu])
+    return ca.Function("exact", [U, P], [ca.hessian(cost, U)[0]])
+
+
+@pytest.mark.parametrize("metric", ["O1", "O2"])
+def test_stagewise_exact_hessian_of_a_nonlinear_model(unicycle, metric):
+    """``exact=True`` adds the dynamics' curvature back: the exact Hessian (nonlinear F)."""
+    from obsanalysis.dynamics import rk4_step
+
+    mf = unicycle
+    F = rk4_step(mf.f, 0.2, 2)
+    i, j = mf.position
+    xs, us, ps, a = (ca.SX.sym("x", mf.nx), ca.SX.sym("u", mf.nu), ca.SX.sym("p", mf.np),
+                     ca.SX.sym("a"))
+    Om = mf.O1 if metric == "O1" else mf.O2
+    l = ca.Function("l", [xs, us, ps, a], [a * (xs[i] ** 2 + xs[j] ** 2) + (1 - a) * Om(xs, us, ps)])
+    exact = exact_cost_hessian(F, l, mf)
+    st = gauss_newton(F, l, N, exact=True, split=2)
+    ggn = gauss_newton(F, l, N)
+    rng = np.random.default_rng(4)
+    Uv, p = point(mf, rng)
+    He = np.array(exact(Uv, p))
+    H = np.array(ca.densify(st.hessian(Uv, p)))
+    assert np.abs(H - He).max() <= 1e-8 * max(1.0, np.abs(He).max())
+    np.testing.assert_allclose(H, H.T, rtol=0, atol=1e-12 * max(1.0, np.abs(H).max()))
+    # the GGN differs here: it drops exactly that curvature
+    assert np.abs(np.array(ca.densify(ggn.hessian(Uv, p))) - He).max() > 1e-6
+
+
+def test_fish_auto_uses_the_stagewise_exact_hessian():
+    from obsanalysis.closed_loop import build, resolve
+    from obsanalysis.config import make_config
+
+    c, model = resolve(make_config({"model": "fish", "target": "static", "metric": "O1",
+                                    "alpha": 0.6, "duration": 3.0}))
+    b = build(c, model)
+    assert b.nmpc.solver_name == "ipopt-stages"
+    rng = np.random.default_rng(5)
+    U = np.tile(c.u0, c.N) + 1e-3 * rng.normal(size=3 * c.N)
+    p = np.concatenate([c.x0, c.u0, [0.6], np.tile(b.mf.p_default, c.N)])
+    args = (U, p, 0.7, np.zeros(3 * c.N))
+    H = np.array(ca.densify(b.nmpc.solver.first.get_function("nlp_hess_l")(*args)))
+    He = np.array(ca.densify(b.nmpc.ipopt.get_function("nlp_hess_l")(*args)))
+    assert np.abs(H - He).max() <= 1e-8 * np.abs(He).max()
+    g = np.array(b.nmpc.solver.first.get_function("nlp_grad_f")(U, p)[1])
+    ge = np.array(b.nmpc.ipopt.get_function("nlp_grad_f")(U, p)[1])
+    np.testing.assert_allclose(g, ge, rtol=1e-9, atol=1e-12 * np.abs(ge).max())
