@@ -10,12 +10,29 @@ Jacobian). Alpha, the initial state, the previous input, the per-stage model par
 (target velocity) and, for O3, the current covariance are NLP parameters, so one solver
 serves the whole run and every alpha.
 
-Two formulations of the same problem are built:
+Formulations of the same problem:
 
 ``"ipopt"`` (the robust one)
-    Single shooting in the inputs U only, IPOPT with exact Hessian, warm-started from the
-    shifted previous plan and multipliers.
-``"fatrop"`` (the fast one; the default ``"auto"`` picks it for small models, compiled)
+    Single shooting in the inputs U only, IPOPT with exact Hessian (CasADi's, on the
+    whole rollout), warm-started from the shifted previous plan and multipliers.
+``"ipopt-stages"`` (the fish's default)
+    The same NLP, IPOPT options and warm start, with the gradient and the exact Hessian
+    supplied through ``nlpsol``'s ``grad_f`` and ``hess_lag`` options and assembled by
+    :func:`gauss_newton` (``exact=True``) from per-stage functions compiled to C and
+    cached: the stage Jacobians of the RK4 step, the gradient and Hessian of the stage
+    cost, and the Hessian of ``lambda^T F`` (second-order adjoints on the costates).
+    It equals ``"ipopt"``'s Hessian to rounding (tested), so the iterates are the same;
+    the whole-rollout Hessian of the 18-state fish cannot be compiled (40-60 MB of C),
+    while these pieces compile in under a minute (once, cached; interpreted without a C
+    compiler). O1 and O2 only.
+``"ipopt-gn"``
+    As ``"ipopt-stages"`` with the generalized Gauss-Newton Hessian
+    ``sum_k G_k^T Hess l_k G_k`` (no curvature of the dynamics; exact for a linear
+    model). Cheaper per iteration, but on the fish the dropped curvature dominates
+    (the costates stay large: a large-residual problem): IPOPT needed 60-70 iterations
+    a step, often hit ``max_iter`` and the O1 closed loop fails the benchmark quality
+    check, so it is not a default. O1 and O2 only.
+``"fatrop"`` (the fast one for small models; ``"auto"`` picks it, compiled)
     The same cost, dynamics and bounds in a stage-ordered multiple-shooting form that
     FATROP's Riccati-based interior point exploits: the stage state is
     ``s_k = (x_k, u_{k-1}[, P_k])`` (the previous input and, for O3, the three entries of
@@ -23,14 +40,19 @@ Two formulations of the same problem are built:
     cost depend on one stage only. ``s_0`` is fixed through its bounds. The initial guess
     is the previous solution (states and inputs) shifted by one stage with ``s_0`` the new
     state (the first solve rolls the input guess out); the multipliers are the shifted
-    previous ones. A failed fast solve is retried with the
-    IPOPT formulation before the shifted plan is used (both are counted).
+    previous ones.
+
+A failed solve of ``"fatrop"``, ``"ipopt-stages"`` or ``"ipopt-gn"`` is retried with the
+``"ipopt"`` formulation before the shifted plan is used (both are counted).
 
 ``"auto"`` (the default)
     FATROP for models of at most :data:`AUTO_MAX_NX` states, with the NLP functions
     compiled to C once and cached by a hash of their source (a C compiler is optional:
-    without one they stay interpreted); IPOPT for larger models (the fish), where it is
-    the faster of the two.
+    without one they stay interpreted). Larger models (the fish) use ``"ipopt-stages"``
+    for O1 and O2 and ``"ipopt"`` for O3. Measured on the fish (300 s closed loops):
+    about 4-6x faster per step than ``"ipopt"`` with the same closed loop (quality
+    check passed), but still 30-50 ms a step, above the 10 ms target: the exact
+    Hessian still takes about 2.5 ms per evaluation and IPOPT about 13-20 iterations.
 
 Solvers are not thread-safe (IPOPT with MUMPS): run closed loops in processes.
 """
@@ -78,10 +100,11 @@ GN_METRICS = ("O1", "O2")
 
 AUTO_MAX_NX = 8
 """``"auto"`` uses FATROP up to this many states, with its NLP functions compiled to C and
-cached (:func:`compiled_nlp`; interpreted if no C compiler), and IPOPT above. Measured:
-on the 3-state unicycle FATROP is 2-3x faster than IPOPT; on the 18-state fish the
-evaluation of the exact Hessian of the RK4 dynamics dominates (73 % of a FATROP solve)
-and the single-shooting IPOPT formulation is about 2x faster."""
+cached (:func:`compiled_nlp`; interpreted if no C compiler), and single-shooting IPOPT
+above (``"ipopt-stages"`` for O1/O2). Measured: on the 3-state unicycle FATROP is 2-3x
+faster than IPOPT; on the 18-state fish the evaluation of the exact Hessian of the RK4
+dynamics dominates (73 % of a FATROP solve), so the fish keeps single shooting and gets
+that Hessian from compiled per-stage pieces instead."""
 
 
 class NMPC:
