@@ -579,9 +579,10 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
     The stage functions (``F`` with its Jacobians; ``l`` with its gradient and Hessian;
     with ``exact``, the Hessian of ``lambda^T F`` in ``split`` column blocks so that
     each compiles quickly: on the fish 7 blocks of about 33 000 operations, 148 000 in
-    all against 127 000 for one block, which gcc -O1 takes minutes to compile) are small; with ``compile_stages`` they are compiled to C
-    and cached (:func:`compiled_functions`), and the sums above are assembled in an MX
-    graph calling them ``N`` times. Returns a :class:`GaussNewton` whose ``grad_f`` and
+    all against 127 000 for one block, which gcc -O1 takes minutes to compile) are
+    small; with ``compile_stages`` they are compiled to C and cached
+    (:func:`compiled_functions`), and the sums above are assembled in an MX graph calling
+    them ``N`` times. Returns a :class:`GaussNewton` whose ``grad_f`` and
     ``hess_lag`` have the signatures ``nlpsol`` (CasADi 3.8) expects for its options of
     those names, those of the ``nlp_grad_f`` and ``nlp_hess_l`` it would generate:
     ``(x, p) -> (f, grad_f_x)`` and ``(x, p, lam_f, lam_g) -> triu_hess_gamma_x_x`` (the

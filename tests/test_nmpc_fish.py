@@ -30,7 +30,7 @@ def linear_model(nx, nu, npar, seed=0):
 
 
 def point(mf, rng):
-    nx, nu, npar = mf.nx, mf.nu, mf.np
+    nx, nu = mf.nx, mf.nu
     x0 = np.zeros(nx)
     x0[list(mf.position)] = (2.0, -1.5)
     x0 += 0.1 * rng.normal(size=nx)
@@ -78,7 +78,8 @@ def test_ggn_hessian_is_symmetric_and_matches_the_cost(unicycle, metric):
     xs, us, ps, a = (ca.SX.sym("x", mf.nx), ca.SX.sym("u", mf.nu), ca.SX.sym("p", mf.np),
                      ca.SX.sym("a"))
     Om = mf.O1 if metric == "O1" else mf.O2
-    l = ca.Function("l", [xs, us, ps, a], [a * (xs[i] ** 2 + xs[j] ** 2) + (1 - a) * Om(xs, us, ps)])
+    l = ca.Function("l", [xs, us, ps, a],
+                    [a * (xs[i] ** 2 + xs[j] ** 2) + (1 - a) * Om(xs, us, ps)])
     gn = gauss_newton(F, l, N)
     exact = exact_cost_hessian(F, l, mf)  # the same single-shooting cost, on the rollout
     rng = np.random.default_rng(2)
@@ -120,7 +121,8 @@ def test_stagewise_exact_hessian_of_a_nonlinear_model(unicycle, metric):
     xs, us, ps, a = (ca.SX.sym("x", mf.nx), ca.SX.sym("u", mf.nu), ca.SX.sym("p", mf.np),
                      ca.SX.sym("a"))
     Om = mf.O1 if metric == "O1" else mf.O2
-    l = ca.Function("l", [xs, us, ps, a], [a * (xs[i] ** 2 + xs[j] ** 2) + (1 - a) * Om(xs, us, ps)])
+    l = ca.Function("l", [xs, us, ps, a],
+                    [a * (xs[i] ** 2 + xs[j] ** 2) + (1 - a) * Om(xs, us, ps)])
     exact = exact_cost_hessian(F, l, mf)
     st = gauss_newton(F, l, N, exact=True, split=2)
     ggn = gauss_newton(F, l, N)
