@@ -21,7 +21,8 @@ from .errors import ConfigError
 
 METRICS = ("O1", "O2", "O3")
 MODELS = ("unicycle", "fish")
-SOLVERS = ("auto", "fatrop", "ipopt")  # obsanalysis.nmpc.SOLVERS; first = default
+# NMPC solvers (obsanalysis.nmpc); the first is the default
+SOLVERS = ("auto", "fatrop", "ipopt", "ipopt-stages", "ipopt-gn")
 
 ASSUMPTIONS = {
     "duration": "simulated time per run (paper: not given)",

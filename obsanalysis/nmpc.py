@@ -72,7 +72,9 @@ import casadi as ca
 import numpy as np
 
 from .codegen import ModelFunctions
+from .config import SOLVERS
 from .ekf import EKFFunctions
+from .errors import ConfigError
 
 
 @dataclass
@@ -88,10 +90,10 @@ class SolveResult:
     retried: bool = False  # the fast solver failed and IPOPT was tried
 
 
-SOLVERS = ("auto", "fatrop", "ipopt", "ipopt-stages", "ipopt-gn")
-"""NMPC solvers: ``"auto"`` (default), the stage-wise FATROP formulation, robust IPOPT
-(exact Hessian), IPOPT with the same exact Hessian assembled from compiled per-stage
-functions, IPOPT with the generalized Gauss-Newton Hessian (:func:`gauss_newton`)."""
+# SOLVERS (config.py, validated with the rest of a config): "auto" (default), the
+# stage-wise FATROP formulation, robust IPOPT (exact Hessian), IPOPT with the same exact
+# Hessian assembled from compiled per-stage functions ("ipopt-stages"), IPOPT with the
+# generalized Gauss-Newton Hessian ("ipopt-gn", see gauss_newton).
 
 DEFAULT_SOLVER = "auto"
 
@@ -114,9 +116,9 @@ class NMPC:
                  u_lo, u_hi, du_max, ekf: EKFFunctions | None = None, Q=None, R=None,
                  max_iter: int = 100, tol: float = 1e-6, solver: str = DEFAULT_SOLVER):
         if solver not in SOLVERS:
-            raise ValueError(f"unknown NMPC solver {solver!r}: choose {', '.join(SOLVERS)}")
+            raise ConfigError(f"unknown NMPC solver {solver!r}: choose {', '.join(SOLVERS)}")
         if solver in ("ipopt-gn", "ipopt-stages") and metric not in GN_METRICS:
-            raise ValueError(f"solver {solver!r} supports the metrics {', '.join(GN_METRICS)}"
+            raise ConfigError(f"solver {solver!r} supports the metrics {', '.join(GN_METRICS)}"
                              f", not {metric!r}: use 'ipopt'")
         nx, nu, npar = mf.nx, mf.nu, mf.np
         self.nx, self.nu, self.np, self.N, self.dt = nx, nu, npar, N, dt
