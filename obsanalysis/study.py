@@ -327,14 +327,20 @@ def format_tables(study: dict) -> str:
         lines.append(f"{'':24}{head}")
         for r in ROWS:
             cells = []
+            ci = (t.get("ours_ci95") or {}).get(r)
             for i in range(len(t["alphas"])):
                 o = t["ours"][r][i]
                 ours = "  missing" if o is None else f"{o:9.4f}"
+                if ci and ci[i] and o is not None:  # seeds > 1: mean +- 95 % half-width
+                    ours += f" +-{(ci[i][1] - ci[i][0]) / 2:.4f}"
                 cells.append(f"{ours} / {t['paper'][r][i]:<9.4f}")
             lines.append(f"{r:24}" + "   ".join(cells))
         for c in t["claims"]:
             verdict = {True: "holds", False: "does not hold", None: "not evaluated"}[c["holds"]]
-            lines.append(f"  {c['id']}: {verdict}: {c['evidence']}")
+            rob = c.get("robustness")
+            rob = "" if rob is None or study.get("seeds", 1) < 2 else (
+                f" [holds in {rob:.0%} of {study['seeds']} realisations]")
+            lines.append(f"  {c['id']}: {verdict}{rob}: {c['evidence']}")
         lines.append("")
     if study["failed"]:
         lines.append(f"{len(study['failed'])} run(s) failed: "
