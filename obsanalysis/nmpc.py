@@ -371,6 +371,58 @@ def cache_dir() -> Path:
     return Path(root) / "nmpc"
 
 
+def _compile_cached(sources, flags) -> dict | None:
+    """C sources compiled to shared libraries in :func:`cache_dir`, cached by a hash.
+
+    ``sources`` lists ``(stem, generate)`` pairs; ``generate(filename)`` writes C into the
+    working directory (CasADi writes generated code nowhere else). Each library is keyed by
+    a hash of its C, the flags and the CasADi version; missing ones are compiled in
+    parallel, one job per core, and moved into place atomically. Returns ``{stem: path}``,
+    or ``None`` when there is no C compiler, the cache is not writable or a build fails.
+    """
+    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    if cc is None:
+        return None
+    running = []
+    try:
+        d = cache_dir()
+        d.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=d) as tmp:
+            cwd = os.getcwd()
+            libs, todo = {}, []
+            try:
+                os.chdir(tmp)
+                for stem, generate in sources:
+                    generate(f"{stem}.c")
+                    src = Path(tmp) / f"{stem}.c"
+                    key = hashlib.sha256(src.read_bytes()
+                                         + repr((flags, ca.__version__)).encode())
+                    so = d / f"{stem}_{key.hexdigest()[:20]}.so"
+                    libs[stem] = so
+                    if not so.exists():
+                        todo.append((src, so))
+            finally:
+                os.chdir(cwd)
+            jobs = max(1, os.cpu_count() or 1)
+            while todo or running:
+                while todo and len(running) < jobs:
+                    src, so = todo.pop(0)
+                    out = src.with_suffix(".so")
+                    running.append((subprocess.Popen(
+                        [cc, "-fPIC", "-shared", *flags, str(src), "-o", str(out)],
+                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL), out, so))
+                proc, out, so = running.pop(0)
+                if proc.wait(timeout=600) != 0:
+                    return None
+                os.replace(out, so)  # atomic: concurrent builders never see half a file
+        return libs
+    except (OSError, subprocess.SubprocessError, RuntimeError):
+        return None
+    finally:
+        for proc, _, _ in running:  # a failed or timed-out build stops the others
+            proc.kill()
+
+
 def compiled_nlp(solver: ca.Function, flags=("-O1",)) -> Path | None:
     """The NLP functions of ``solver`` compiled to a shared library, cached by a hash.
 
@@ -380,30 +432,8 @@ def compiled_nlp(solver: ca.Function, flags=("-O1",)) -> Path | None:
     Returns ``None`` (and the caller keeps the interpreted functions) when no C compiler
     is found, the cache is not writable or compilation fails: never a prerequisite.
     """
-    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    if cc is None:
-        return None
-    try:
-        d = cache_dir()
-        d.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=d) as tmp:
-            cwd = os.getcwd()
-            try:  # CasADi writes generated code into the working directory only
-                os.chdir(tmp)
-                solver.generate_dependencies("nlp.c")
-            finally:
-                os.chdir(cwd)
-            src = Path(tmp) / "nlp.c"
-            key = hashlib.sha256(src.read_bytes() + repr((flags, ca.__version__)).encode())
-            so = d / f"nlp_{key.hexdigest()[:20]}.so"
-            if not so.exists():
-                out = Path(tmp) / "nlp.so"
-                subprocess.run([cc, "-fPIC", "-shared", *flags, str(src), "-o", str(out)],
-                               check=True, capture_output=True, timeout=600)
-                os.replace(out, so)  # atomic: concurrent builders never see half a file
-        return so
-    except (OSError, subprocess.SubprocessError, RuntimeError):
-        return None
+    libs = _compile_cached([("nlp", solver.generate_dependencies)], flags)
+    return None if libs is None else libs["nlp"]
 
 
 class _Cascade:
@@ -500,44 +530,12 @@ def compiled_functions(functions, flags=("-O1",)) -> dict | None:
     Returns ``{name: casadi.external}``, or ``None`` (the caller keeps the interpreted
     functions) when there is no C compiler or a build fails.
     """
-    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    if cc is None:
+    libs = _compile_cached([(fn.name(), fn.generate) for fn in functions], flags)
+    if libs is None:
         return None
     try:
-        d = cache_dir()
-        d.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=d) as tmp:
-            cwd = os.getcwd()
-            libs, todo = {}, []
-            try:  # CasADi writes generated code into the working directory only
-                os.chdir(tmp)
-                for fn in functions:
-                    fn.generate(f"{fn.name()}.c")
-                    src = Path(tmp) / f"{fn.name()}.c"
-                    key = hashlib.sha256(src.read_bytes()
-                                         + repr((flags, ca.__version__)).encode())
-                    so = d / f"{fn.name()}_{key.hexdigest()[:20]}.so"
-                    libs[fn.name()] = so
-                    if not so.exists():
-                        todo.append((src, so))
-            finally:
-                os.chdir(cwd)
-            jobs, running = max(1, os.cpu_count() or 1), []
-            while todo or running:
-                while todo and len(running) < jobs:
-                    src, so = todo.pop(0)
-                    out = src.with_suffix(".so")
-                    running.append((subprocess.Popen(
-                        [cc, "-fPIC", "-shared", *flags, str(src), "-o", str(out)],
-                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL), out, so))
-                proc, out, so = running.pop(0)
-                if proc.wait(timeout=600) != 0:
-                    for other, _, _ in running:
-                        other.kill()
-                    return None
-                os.replace(out, so)  # atomic: concurrent builders never see half a file
         return {name: ca.external(name, str(so)) for name, so in libs.items()}
-    except (OSError, subprocess.SubprocessError, RuntimeError):
+    except RuntimeError:
         return None
 
 
