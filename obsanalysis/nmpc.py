@@ -77,6 +77,22 @@ from .ekf import EKFFunctions
 from .errors import ConfigError
 
 
+def weighted_cost(alpha, x, position, O):
+    """The stage cost of problem (4): ``alpha ||tau_e(x)||^2 + (1 - alpha) O``."""
+    i, j = position
+    return alpha * (x[i] ** 2 + x[j] ** 2) + (1 - alpha) * O
+
+
+def planned_covariance(ekf: EKFFunctions, x, xn, P, u, p, Q, R):
+    """O3's covariance one stage along the plan: EKF predict from ``x``, then the range
+    update at the predicted ``xn`` with the predicted Jacobian (no measurement needed)."""
+    est, other = list(ekf.est), list(ekf.other)
+    _, P = ekf.predict(x[est], P, x[other], u, p, Q)
+    Rm = np.atleast_2d(R)
+    _, P, _, _ = ekf.update(xn[est], P, xn[other], ca.DM.zeros(Rm.shape[0]), p, Rm)
+    return P
+
+
 @dataclass
 class SolveResult:
     """One NMPC solve: the input to apply, the plan, and how the solver fared."""
@@ -125,7 +141,6 @@ class NMPC:
         self.metric = metric
         self.u_lo, self.u_hi = np.asarray(u_lo, float), np.asarray(u_hi, float)
         self.du = np.asarray(du_max, float) * dt
-        i, j = mf.position
 
         U = ca.SX.sym("U", nu, N)
         x0, up, alpha = ca.SX.sym("x0", nx), ca.SX.sym("u_prev", nu), ca.SX.sym("alpha")
@@ -136,23 +151,19 @@ class NMPC:
             P0 = ca.SX.sym("P0", ne, ne)
             params.append(ca.vec(P0))
             P = P0
-            Rm = np.atleast_2d(R)
         cost, x = 0, x0
         for k in range(N):
             uk, pk = U[:, k], Pm[:, k]
+            xn = F(x, uk, pk)
             if metric == "O3":
-                xo = x[list(ekf.other)]
-                _, P = ekf.predict(x[list(ekf.est)], P, xo, uk, pk, Q)
-            x = F(x, uk, pk)
-            if metric == "O3":
-                xo = x[list(ekf.other)]
-                _, P, _, _ = ekf.update(x[list(ekf.est)], P, xo, ca.DM.zeros(Rm.shape[0]), pk, Rm)
+                P = planned_covariance(ekf, x, xn, P, uk, pk, Q, R)
                 O = ca.trace(P)
             elif metric == "O1":
-                O = mf.O1(x, uk, pk)
+                O = mf.O1(xn, uk, pk)
             else:
-                O = mf.O2(x, uk, pk)
-            cost = cost + alpha * (x[i] ** 2 + x[j] ** 2) + (1 - alpha) * O
+                O = mf.O2(xn, uk, pk)
+            x = xn
+            cost = cost + weighted_cost(alpha, x, mf.position, O)
         g = ca.vec(ca.horzcat(U[:, 0] - up, U[:, 1:] - U[:, :-1]))
         nlp = {"x": ca.vec(U), "p": ca.vertcat(*params), "f": cost, "g": g}
         opts = {
@@ -176,7 +187,7 @@ class NMPC:
                              ca.SX.sym("alpha"))
             Om = mf.O1 if metric == "O1" else mf.O2
             stage_cost = ca.Function("stage_cost", [xs, us, ps, a],
-                                     [a * (xs[i] ** 2 + xs[j] ** 2) + (1 - a) * Om(xs, us, ps)])
+                                     [weighted_cost(a, xs, mf.position, Om(xs, us, ps))])
             gn = gauss_newton(F, stage_cost, N, compile_stages=True,
                               exact=solver == "ipopt-stages")
             self.gn_compiled = gn.compiled
@@ -288,18 +299,14 @@ class _StageNLP:
         nP = 3 if o3 else 0
         ns = nx + nu + nP
         self.nx, self.nu, self.N, self.ns, self.nP = nx, nu, N, ns, nP
-        i, j = mf.position
         s, u, p = ca.SX.sym("s", ns), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
         x = s[:nx]
         xn = F(x, u, p)
         parts = [xn, u]
         if o3:
-            est, other = list(ekf.est), list(ekf.other)
             P = ca.vertcat(ca.horzcat(s[nx + nu], s[nx + nu + 1]),
                            ca.horzcat(s[nx + nu + 1], s[nx + nu + 2]))
-            _, P = ekf.predict(x[est], P, x[other], u, p, Q)
-            Rm = np.atleast_2d(R)
-            _, P, _, _ = ekf.update(xn[est], P, xn[other], ca.DM.zeros(Rm.shape[0]), p, Rm)
+            P = planned_covariance(ekf, x, xn, P, u, p, Q, R)
             parts.append(ca.vertcat(P[0, 0], P[0, 1], P[1, 1]))
         phi = ca.Function("phi", [s, u, p], [ca.vertcat(*parts)])
         alpha = ca.SX.sym("alpha")
@@ -307,8 +314,7 @@ class _StageNLP:
             O = s[nx + nu] + s[nx + nu + 2]
         else:
             O = (mf.O1 if metric == "O1" else mf.O2)(x, s[nx:nx + nu], p)
-        stage_cost = ca.Function("L", [s, p, alpha],
-                                 [alpha * (x[i] ** 2 + x[j] ** 2) + (1 - alpha) * O])
+        stage_cost = ca.Function("L", [s, p, alpha], [weighted_cost(alpha, x, mf.position, O)])
 
         Pm = ca.SX.sym("p_stage", npar, N)
         S = [ca.SX.sym(f"s{k}", ns) for k in range(N + 1)]
