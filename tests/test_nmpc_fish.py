@@ -74,12 +74,7 @@ def test_ggn_equals_exact_hessian_for_a_linear_model(unicycle, metric):
 def test_ggn_hessian_is_symmetric_and_matches_the_cost(unicycle, metric):
     mf = unicycle
     F = linear_model(mf.nx, mf.nu, mf.np, seed=3)
-    i, j = mf.position
-    xs, us, ps, a = (ca.SX.sym("x", mf.nx), ca.SX.sym("u", mf.nu), ca.SX.sym("p", mf.np),
-                     ca.SX.sym("a"))
-    Om = mf.O1 if metric == "O1" else mf.O2
-    l = ca.Function("l", [xs, us, ps, a],
-                    [a * (xs[i] ** 2 + xs[j] ** 2) + (1 - a) * Om(xs, us, ps)])
+    l = stage_cost(mf, metric)
     gn = gauss_newton(F, l, N)
     exact = exact_cost_hessian(F, l, mf)  # the same single-shooting cost, on the rollout
     rng = np.random.default_rng(2)
@@ -95,6 +90,16 @@ def test_ggn_is_not_offered_for_O3(unicycle):
     F = linear_model(unicycle.nx, unicycle.nu, unicycle.np)
     with pytest.raises(ValueError, match="ipopt-gn"):
         NMPC(F, unicycle, "O3", N, 0.2, [-1.0] * 2, [1.0] * 2, [1.0] * 2, solver="ipopt-gn")
+
+
+def stage_cost(mf, metric):
+    """``l(x, u, p, alpha) = alpha ||tau_e||^2 + (1 - alpha) O`` written out independently."""
+    i, j = mf.position
+    xs, us, ps, a = (ca.SX.sym("x", mf.nx), ca.SX.sym("u", mf.nu), ca.SX.sym("p", mf.np),
+                     ca.SX.sym("a"))
+    Om = mf.O1 if metric == "O1" else mf.O2
+    return ca.Function("l", [xs, us, ps, a],
+                       [a * (xs[i] ** 2 + xs[j] ** 2) + (1 - a) * Om(xs, us, ps)])
 
 
 def exact_cost_hessian(F, l, mf):
@@ -117,12 +122,7 @@ def test_stagewise_exact_hessian_of_a_nonlinear_model(unicycle, metric):
 
     mf = unicycle
     F = rk4_step(mf.f, 0.2, 2)
-    i, j = mf.position
-    xs, us, ps, a = (ca.SX.sym("x", mf.nx), ca.SX.sym("u", mf.nu), ca.SX.sym("p", mf.np),
-                     ca.SX.sym("a"))
-    Om = mf.O1 if metric == "O1" else mf.O2
-    l = ca.Function("l", [xs, us, ps, a],
-                    [a * (xs[i] ** 2 + xs[j] ** 2) + (1 - a) * Om(xs, us, ps)])
+    l = stage_cost(mf, metric)
     exact = exact_cost_hessian(F, l, mf)
     st = gauss_newton(F, l, N, exact=True, split=2)
     ggn = gauss_newton(F, l, N)
