@@ -55,11 +55,14 @@ def atomic_write_text(path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def _json_default(o):
+def json_default(o):
+    """``json.dumps`` fallback for the results files: numpy scalars and arrays, paths."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
         return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
@@ -72,7 +75,7 @@ def write_run(directory, summary: dict, arrays: dict) -> Path:
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     atomic_write_bytes(d / TRAJECTORY, buf.getvalue())
-    atomic_write_text(d / SUMMARY, json.dumps(summary, indent=1, default=_json_default,
+    atomic_write_text(d / SUMMARY, json.dumps(summary, indent=1, default=json_default,
                                               allow_nan=True))
     return d
 

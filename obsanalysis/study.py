@@ -27,6 +27,7 @@ from .results import (
     CorruptResult,
     atomic_write_text,
     check_writable,
+    json_default,
     read_summary,
     read_trajectory,
     write_run,
@@ -306,16 +307,8 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=1,
                            fish_mod.PARAMETER_PROVENANCE.items()},
         }
     path = out / "study.json"
-    atomic_write_text(path, json.dumps(result, indent=1, default=_plain))
+    atomic_write_text(path, json.dumps(result, indent=1, default=json_default))
     return path
-
-
-def _plain(o):
-    if isinstance(o, (np.generic,)):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(type(o).__name__)
 
 
 def format_tables(study: dict) -> str:
