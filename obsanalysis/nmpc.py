@@ -293,7 +293,7 @@ class _StageNLP:
     """
 
     def __init__(self, F, mf, metric, N, du, ekf, Q, R, max_iter, tol, mu_init=1e-3,
-                 bound_push=1e-6, compile_nlp=False):
+                 bound_push=1e-6, compile_nlp=False, expand=True):
         nx, nu, npar = mf.nx, mf.nu, mf.np
         o3 = metric == "O3"
         nP = 3 if o3 else 0
@@ -327,7 +327,7 @@ class _StageNLP:
         nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(alpha, ca.vec(Pm)), "f": cost,
                "g": ca.vertcat(*g)}
         equality = ([True] * ns + [False] * nu) * N
-        opts = {"expand": True, "print_time": False, "error_on_fail": False,
+        opts = {"expand": expand, "print_time": False, "error_on_fail": False,
                 "calc_lam_p": False,  # unused; computing it costs a third of a solve
                 "structure_detection": "auto", "equality": equality,
                 "fatrop": {"print_level": 0, "max_iter": int(max_iter), "tol": tol,
@@ -556,8 +556,7 @@ class GaussNewton:
 
 
 def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
-                 compile_stages: bool = False, exact: bool = False,
-                 split: int = 7) -> GaussNewton:
+                 compile_stages: bool = False, exact: bool = False) -> GaussNewton:
     """Exact gradient and a stage-wise Hessian of the single-shooting cost.
 
     The cost of the IPOPT formulation is ``sum_k l(x_{k+1}, u_k, p_k, alpha)`` with
@@ -577,22 +576,24 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
     The generalized Gauss-Newton H (``exact=False``) drops the second derivatives of the
     dynamics; for a linear ``F`` it is the exact Hessian of the cost. With ``exact`` the
     bracketed term adds them back (second-order adjoints), giving the exact Hessian
-    from per-stage functions small enough to compile. The constraints of problem (4)
-    are linear in U, so H is also the Hessian of the Lagrangian. ``Hess_z l_k`` is not
-    projected: the metrics are non-convex, and IPOPT's inertia correction (which the
-    exact-Hessian formulation relies on as well) regularises an indefinite H.
+    from per-stage functions. The constraints of problem (4) are linear in U, so H is
+    also the Hessian of the Lagrangian. ``Hess_z l_k`` is not projected: the metrics are
+    non-convex, and IPOPT's inertia correction (which the exact-Hessian formulation
+    relies on as well) regularises an indefinite H.
 
     The stage functions (``F`` with its Jacobians; ``l`` with its gradient and Hessian;
-    with ``exact``, the Hessian of ``lambda^T F`` in ``split`` column blocks so that
-    each compiles quickly: on the fish 7 blocks of about 33 000 operations, 148 000 in
-    all against 127 000 for one block, which gcc -O1 takes minutes to compile) are
-    small; with ``compile_stages`` they are compiled to C and cached
-    (:func:`compiled_functions`), and the sums above are assembled in an MX graph calling
-    them ``N`` times. Returns a :class:`GaussNewton` whose ``grad_f`` and
-    ``hess_lag`` have the signatures ``nlpsol`` (CasADi 3.8) expects for its options of
-    those names, those of the ``nlp_grad_f`` and ``nlp_hess_l`` it would generate:
-    ``(x, p) -> (f, grad_f_x)`` and ``(x, p, lam_f, lam_g) -> triu_hess_gamma_x_x`` (the
-    upper triangle, scaled by the objective factor ``lam_f``).
+    with ``exact``, the Hessian of ``lambda^T F`` as the Jacobian of its gradient: on the
+    fish 127 000 operations; CasADi's symmetric ``hessian`` needs 12 % fewer and runs
+    12 % faster, but gcc takes 7 times as long to compile it, 84 s) are SX, and the sums
+    above are assembled in an MX graph calling each of them ``N`` times. With
+    ``compile_stages`` that graph is generated as C, the stage functions once each, and
+    compiled and cached (:func:`compiled_functions`): no interpreted MX operation remains
+    between them.
+    Returns a :class:`GaussNewton` whose ``grad_f`` and ``hess_lag`` have the signatures
+    ``nlpsol`` (CasADi 3.8) expects for its options of those names, those of the
+    ``nlp_grad_f`` and ``nlp_hess_l`` it would generate: ``(x, p) -> (f, grad_f_x)`` and
+    ``(x, p, lam_f, lam_g) -> triu_hess_gamma_x_x`` (the upper triangle, scaled by the
+    objective factor ``lam_f``).
     """
     nx, nu, npar = F.size1_in(0), F.size1_in(1), F.size1_in(2)
     x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
@@ -604,20 +605,10 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
     lz = stage_cost(x, u, p, a)
     hz, gz = ca.hessian(lz, z)
     cost = ca.Function("gn_cost", [x, u, p, a], [lz, gz, hz])
-    fns = [stage, cost]
-    if exact:  # Hessian of lambda^T F in (x, u), by column blocks (forward over adjoint)
+    if exact:  # Hessian of lambda^T F in (x, u): forward over adjoint
         lam = ca.SX.sym("lam", nx)
-        gl = ca.gradient(ca.dot(lam, xn), z)
-        cols = np.array_split(np.arange(nx + nu), max(1, min(int(split), nx + nu)))
-        fns += [ca.Function(f"gn_stage_hess{b}", [x, u, p, lam],
-                            [ca.jacobian(gl, z[[int(c) for c in cb]])])
-                for b, cb in enumerate(cols)]
-    compiled = False
-    if compile_stages:
-        ext = compiled_functions(fns)
-        if ext is not None:
-            fns, compiled = [ext[fn.name()] for fn in fns], True
-    stage, cost, hblocks = fns[0], fns[1], fns[2:]
+        hess_dyn = ca.Function("gn_stage_hess", [x, u, p, lam],
+                               [ca.jacobian(ca.gradient(ca.dot(lam, xn), z), z)])
 
     Uv = ca.MX.sym("x", nu * N)
     P = ca.MX.sym("p", nx + nu + 1 + npar * N)
@@ -648,13 +639,17 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
             # lambda_{k+1} = grad_x l_k + A_{k+1}^T lambda_{k+2}
             lam_k1 = gxs[k] + (ca.mtimes(As[k + 1].T, lam_next) if k + 1 < N else 0)
             uk = Uv[k * nu:(k + 1) * nu]
-            M = ca.horzcat(*[hb(xs[k], uk, pm[:, k], lam_k1) for hb in hblocks])
-            H = H + ca.mtimes([Ss[k].T, M, Ss[k]])
+            H = H + ca.mtimes([Ss[k].T, hess_dyn(xs[k], uk, pm[:, k], lam_k1), Ss[k]])
             lam_next = lam_k1
     grad_f = ca.Function("gn_grad_f", [Uv, P], [f, grad], ["x", "p"], ["f", "grad_f_x"])
     hess = ca.Function("gn_hess_lag", [Uv, P, lam_f, lam_g], [ca.triu(lam_f * H)],
                        ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
     full = ca.Function("gn_hessian", [Uv, P], [H], ["x", "p"], ["hess_f_x_x"])
+    compiled = False
+    if compile_stages:
+        ext = compiled_functions([grad_f, hess])
+        if ext is not None:
+            grad_f, hess, compiled = ext["gn_grad_f"], ext["gn_hess_lag"], True
     return GaussNewton(grad_f, hess, full, compiled)
 
 

@@ -124,7 +124,7 @@ def test_stagewise_exact_hessian_of_a_nonlinear_model(unicycle, metric):
     F = rk4_step(mf.f, 0.2, 2)
     l = stage_cost(mf, metric)
     exact = exact_cost_hessian(F, l, mf)
-    st = gauss_newton(F, l, N, exact=True, split=2)
+    st = gauss_newton(F, l, N, exact=True)
     ggn = gauss_newton(F, l, N)
     rng = np.random.default_rng(4)
     Uv, p = point(mf, rng)
