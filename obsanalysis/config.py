@@ -22,7 +22,7 @@ from .errors import ConfigError
 METRICS = ("O1", "O2", "O3")
 MODELS = ("unicycle", "fish")
 # NMPC solvers (obsanalysis.nmpc); the first is the default
-SOLVERS = ("auto", "fatrop", "ipopt", "ipopt-stages", "ipopt-gn")
+SOLVERS = ("auto", "fatrop", "fatrop-stages", "ipopt", "ipopt-stages", "ipopt-gn")
 
 ASSUMPTIONS = {
     "duration": "simulated time per run (paper: not given)",

@@ -42,17 +42,28 @@ Formulations of the same problem:
     state (the first solve rolls the input guess out); the multipliers are the shifted
     previous ones.
 
-A failed solve of ``"fatrop"``, ``"ipopt-stages"`` or ``"ipopt-gn"`` is retried with the
-``"ipopt"`` formulation before the shifted plan is used (both are counted).
+``"fatrop-stages"`` (the fish's default; needs a C compiler)
+    The ``"fatrop"`` NLP, with its functions written out by :func:`staged_nlp_library`
+    instead of derived by CasADi: the constraint Jacobian and the Hessian of the
+    Lagrangian are assembled from per-stage SX functions (the stage Jacobians of
+    ``Phi``, the Hessian of ``lambda_k^T Phi`` and of the stage cost), generated as C
+    with each stage function once and compiled and cached. CasADi's own Hessian of this
+    NLP is exact too but, on the 18-state fish, too large to compile. The initial barrier
+    parameter is :data:`STAGED_MU_INIT`. All metrics.
+
+A failed solve of ``"fatrop"``, ``"fatrop-stages"``, ``"ipopt-stages"`` or ``"ipopt-gn"``
+is retried with the ``"ipopt"`` formulation before the shifted plan is used (both are
+counted).
 
 ``"auto"`` (the default)
     FATROP for models of at most :data:`AUTO_MAX_NX` states, with the NLP functions
     compiled to C once and cached by a hash of their source (a C compiler is optional:
-    without one they stay interpreted). Larger models (the fish) use ``"ipopt-stages"``
-    for O1 and O2 and ``"ipopt"`` for O3. Measured on the fish (300 s closed loops):
-    about 4-6x faster per step than ``"ipopt"`` with the same closed loop (quality
-    check passed), but still 30-50 ms a step, above the 10 ms target: the exact
-    Hessian still takes about 2.5 ms per evaluation and IPOPT about 13-20 iterations.
+    without one they stay interpreted). Larger models (the fish) use
+    ``"fatrop-stages"``; without a C compiler, ``"ipopt-stages"`` (O1, O2) or
+    ``"ipopt"`` (O3), interpreted. Per step on the fish, against ``"ipopt-stages"``:
+    about 1.2 ms against 1.8 ms an iteration (no Hessian products across stages, a
+    Riccati recursion instead of a sparse LDL^T with inertia correction), and about
+    11.5 against 12.8 iterations; see ``benchmarks/bench_fish.py`` for the figures.
 
 Solvers are not thread-safe (IPOPT with MUMPS): run closed loops in processes.
 """
@@ -125,6 +136,12 @@ dynamics dominates (73 % of a FATROP solve), so the fish keeps single shooting a
 that Hessian from compiled per-stage pieces instead."""
 
 
+STAGED_MU_INIT = 1e-5
+"""FATROP's initial barrier parameter in ``"fatrop-stages"``: the warm start is the
+shifted previous solution, already close to the new one; measured on the fish (O1, 60 s),
+1e-3 took 13.0 FATROP iterations a step on average, 1e-4 12.5 and 1e-5 11.5."""
+
+
 class NMPC:
     """Problem (4) as a CasADi NLP with parameters; :meth:`solve` per control step."""
 
@@ -173,10 +190,19 @@ class NMPC:
                       "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6},
         }
         self.ipopt = ca.nlpsol("nmpc", "ipopt", nlp, opts)
-        compile_fast = solver == "auto"
-        if solver == "auto":
-            solver = ("fatrop" if nx <= AUTO_MAX_NX
-                      else "ipopt-stages" if metric in GN_METRICS else "ipopt")
+        auto = solver == "auto"
+        if auto:
+            solver = "fatrop" if nx <= AUTO_MAX_NX else "fatrop-stages"
+        fast = None
+        if solver == "fatrop-stages":
+            try:
+                fast = _StageNLP(F, mf, metric, N, self.du, ekf, Q, R, max_iter, tol,
+                                 mu_init=STAGED_MU_INIT, staged=True)
+            except ConfigError:
+                if not auto:
+                    raise
+                # no C compiler: the stage-wise IPOPT works interpreted (slowly)
+                solver = "ipopt-stages" if metric in GN_METRICS else "ipopt"
         self.solver_name = solver
         self._cascade = None
         self.gn_compiled = False
@@ -196,8 +222,9 @@ class NMPC:
             self._cascade = _Retry(staged, self.ipopt)
             self.solver = self._cascade
         else:
-            fast = _StageNLP(F, mf, metric, N, self.du, ekf, Q, R, max_iter, tol,
-                             compile_nlp=compile_fast)
+            if fast is None:
+                fast = _StageNLP(F, mf, metric, N, self.du, ekf, Q, R, max_iter, tol,
+                                 compile_nlp=auto)
             self._cascade = _Cascade(fast, self.ipopt)
             self.solver = self._cascade
         self.lbx = np.tile(self.u_lo, N)
@@ -293,7 +320,7 @@ class _StageNLP:
     """
 
     def __init__(self, F, mf, metric, N, du, ekf, Q, R, max_iter, tol, mu_init=1e-3,
-                 bound_push=1e-6, compile_nlp=False, expand=True):
+                 bound_push=1e-6, compile_nlp=False, staged=False):
         nx, nu, npar = mf.nx, mf.nu, mf.np
         o3 = metric == "O3"
         nP = 3 if o3 else 0
@@ -327,24 +354,33 @@ class _StageNLP:
         nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(alpha, ca.vec(Pm)), "f": cost,
                "g": ca.vertcat(*g)}
         equality = ([True] * ns + [False] * nu) * N
-        opts = {"expand": expand, "print_time": False, "error_on_fail": False,
+        opts = {"expand": True, "print_time": False, "error_on_fail": False,
                 "calc_lam_p": False,  # unused; computing it costs a third of a solve
                 "structure_detection": "auto", "equality": equality,
                 "fatrop": {"print_level": 0, "max_iter": int(max_iter), "tol": tol,
                            "mu_init": mu_init, "bound_push": bound_push}}
-        solver = ca.nlpsol("nmpc_fatrop", "fatrop", nlp, opts)
-        wv, pv = nlp["x"], nlp["p"]
-        jac = ca.jacobian(nlp["g"], wv)
-        self.check = ca.Function("check", [wv, pv], [ca.sum1(ca.gradient(cost, wv))
-                                                     + ca.sum1(ca.sum2(jac))])
         self.compiled = False
-        if compile_nlp:
+        if staged:
+            so = staged_nlp_library(phi, stage_cost, N, nx, nu, npar)
+            if so is None:
+                raise ConfigError("the stage-assembled FATROP NLP needs a C compiler")
+            solver = ca.nlpsol("nmpc_fatrop_staged", "fatrop", str(so),
+                               {k: v for k, v in opts.items() if k != "expand"})
+            self.compiled = True
+        else:
+            solver = ca.nlpsol("nmpc_fatrop", "fatrop", nlp, opts)
+        if compile_nlp and not staged:
             so = compiled_nlp(solver)
             if so is not None:
                 solver = ca.nlpsol("nmpc_fatrop_c", "fatrop", str(so),
                                    {k: v for k, v in opts.items() if k != "expand"})
                 self.compiled = True
         self.solver = solver
+        # finite gradient and constraint Jacobian at the start (the solver's own functions)
+        wv, pv = ca.MX.sym("w", nlp["x"].numel()), ca.MX.sym("p", nlp["p"].numel())
+        jac = solver.get_function("nlp_jac_g")(wv, pv)[1]
+        self.check = ca.Function("check", [wv, pv], [
+            ca.sum1(solver.get_function("nlp_grad_f")(wv, pv)) + ca.sum1(ca.sum2(jac))])
         # the initial guess: inputs rolled out from s_0 (one call per solve)
         s0, Uin = ca.SX.sym("s0", ns), ca.SX.sym("U", nu, N)
         sk, ws = s0, [s0]
@@ -440,6 +476,89 @@ def compiled_nlp(solver: ca.Function, flags=("-O1",)) -> Path | None:
     """
     libs = _compile_cached([("nlp", solver.generate_dependencies)], flags)
     return None if libs is None else libs["nlp"]
+
+
+def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: int,
+                       nu: int, npar: int, flags=("-O1",)) -> Path | None:
+    """The stage-ordered NLP of :class:`_StageNLP` as a compiled library for ``nlpsol``.
+
+    CasADi's own second derivatives of an NLP that calls ``phi`` ``N`` times are, on the
+    18-state fish, too large to compile (gcc had not finished after 10 minutes) and slow
+    interpreted (137 ms a solve), and FATROP takes no ``hess_lag`` option. So the
+    functions ``nlpsol`` loads from a library (``nlp_f``, ``nlp_g``, ``nlp_grad_f``,
+    ``nlp_jac_g``, ``nlp_hess_l``, ``nlp_grad``, ``nlp``, with CasADi 3.8's signatures)
+    are written here: first derivatives by CasADi on the MX graph, and the Hessian of the
+    Lagrangian ``lam_f f + lam_g^T g`` assembled from two per-stage SX functions as the
+    block diagonal over ``(s_k, u_k)``:
+
+        B_k = lam_f (Hess_s L(s_k) (+) 0_u) - Hess_(s,u) (lambda_k^T phi)(s_k, u_k, p_k)
+
+    (``g_k = (s_{k+1} - phi(s_k, u_k, p_k), u_k - u_{k-1})`` with multipliers
+    ``(lambda_k, mu_k)``; the rate constraints are linear, the cost has no ``L(s_0)``
+    term, and ``B_N = lam_f Hess_s L(s_N)``). Each stage function is emitted once and
+    called ``N`` times. Returns the cached library's path, or ``None`` without a C
+    compiler.
+    """
+    ns = phi.size1_out(0)
+    s, u, p, a = ca.SX.sym("s", ns), ca.SX.sym("u", nu), ca.SX.sym("p", npar), ca.SX.sym("a")
+    lam = ca.SX.sym("lam", ns)
+    su = ca.vertcat(s, u)
+    hess_phi = ca.Function("stage_hess_phi", [s, u, p, lam],
+                           [ca.jacobian(ca.gradient(ca.dot(lam, phi(s, u, p)), su), su)])
+    hess_cost = ca.Function("stage_hess_cost", [s, p, a],
+                            [ca.hessian(stage_cost(s, p, a), s)[0]])
+    sn = phi(s, u, p)
+    jac_phi = ca.Function("stage_jac_phi", [s, u, p],
+                          [sn, ca.jacobian(sn, s), ca.jacobian(sn, u)])
+    st = ns + nu
+    nw = (N + 1) * ns + N * nu
+    W, P = ca.MX.sym("x", nw), ca.MX.sym("p", 1 + npar * N)
+    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", N * st)
+    alpha, pm = P[0], ca.reshape(P[1:], npar, N)
+    S = [W[k * st:k * st + ns] for k in range(N + 1)]
+    U = [W[k * st + ns:(k + 1) * st] for k in range(N)]
+    f, g, blocks, jac = 0, [], [], []
+    zero_u = ca.MX(nu, nu)
+    I_s, I_u = ca.MX(ca.DM.eye(ns)), ca.MX(ca.DM.eye(nu))
+    for k in range(N):
+        _, A, B = jac_phi(S[k], U[k], pm[:, k])
+        g += [S[k + 1] - phi(S[k], U[k], pm[:, k]), U[k] - S[k][nx:nx + nu]]
+        # d g_k / d w, written by blocks: CasADi's MX Jacobian of g sweeps all stages
+        left, right = k * st, nw - (k + 1) * st - ns
+        jac += [ca.horzcat(ca.MX(ns, left), -A, -B, I_s, ca.MX(ns, right)),
+                ca.horzcat(ca.MX(nu, left + nx), -I_u, ca.MX(nu, ns - nx - nu), I_u,
+                           ca.MX(nu, right + ns))]
+        f = f + stage_cost(S[k + 1], pm[:, k], alpha)
+        B = -hess_phi(S[k], U[k], pm[:, k], lam_g[k * st:k * st + ns])
+        if k > 0:
+            B = B + ca.diagcat(lam_f * hess_cost(S[k], pm[:, k - 1], alpha), zero_u)
+        blocks.append(B)
+    blocks.append(lam_f * hess_cost(S[N], pm[:, N - 1], alpha))
+    g, jac = ca.vertcat(*g), ca.vertcat(*jac)
+    lag = lam_f * f + ca.dot(lam_g, g)
+    xp, lp = ["x", "p"], ["x", "p", "lam_f", "lam_g"]
+    fns = [
+        ca.Function("nlp", [W, P], [f, g], xp, ["f", "g"]),
+        ca.Function("nlp_f", [W, P], [f], xp, ["f"]),
+        ca.Function("nlp_g", [W, P], [g], xp, ["g"]),
+        ca.Function("nlp_grad_f", [W, P], [ca.gradient(f, W)], xp, ["grad_f_x"]),
+        ca.Function("nlp_jac_g", [W, P], [g, jac], xp, ["g", "jac_g_x"]),
+        ca.Function("nlp_hess_l", [W, P, lam_f, lam_g],
+                    [ca.gradient(lag, W), ca.diagcat(*blocks)], lp,
+                    ["grad_gamma_x", "hess_gamma_x_x"]),
+        ca.Function("nlp_grad", [W, P, lam_f, lam_g],
+                    [f, g, ca.gradient(lag, W), ca.gradient(lag, P)], lp,
+                    ["f", "g", "grad_gamma_x", "grad_gamma_p"]),
+    ]
+
+    def generate(filename):
+        cg = ca.CodeGenerator(filename)
+        for fn in fns:
+            cg.add(fn)
+        cg.generate()
+
+    libs = _compile_cached([("nlp_staged", generate)], flags)
+    return None if libs is None else libs["nlp_staged"]
 
 
 class _Cascade:

@@ -136,12 +136,12 @@ def test_stagewise_exact_hessian_of_a_nonlinear_model(unicycle, metric):
     assert np.abs(np.array(ca.densify(ggn.hessian(Uv, p))) - He).max() > 1e-6
 
 
-def test_fish_auto_uses_the_stagewise_exact_hessian():
+def test_fish_stagewise_ipopt_has_the_exact_hessian():
     from obsanalysis.closed_loop import build, resolve
     from obsanalysis.config import make_config
 
     c, model = resolve(make_config({"model": "fish", "target": "static", "metric": "O1",
-                                    "alpha": 0.6, "duration": 3.0}))
+                                    "alpha": 0.6, "duration": 3.0, "solver": "ipopt-stages"}))
     b = build(c, model)
     assert b.nmpc.solver_name == "ipopt-stages"
     rng = np.random.default_rng(5)
@@ -154,3 +154,71 @@ def test_fish_auto_uses_the_stagewise_exact_hessian():
     g = np.array(b.nmpc.solver.first.get_function("nlp_grad_f")(U, p)[1])
     ge = np.array(b.nmpc.ipopt.get_function("nlp_grad_f")(U, p)[1])
     np.testing.assert_allclose(g, ge, rtol=1e-9, atol=1e-12 * np.abs(ge).max())
+
+
+# -- "fatrop-stages": the stage-ordered NLP with derivatives assembled per stage ----------
+
+@pytest.mark.parametrize("metric", ["O1", "O2", "O3"])
+def test_staged_library_equals_casadis_own_nlp_functions(metric):
+    """Every function of the compiled library (f, g, gradient, Jacobian, Hessian of the
+    Lagrangian) equals CasADi's own on the same stage-ordered NLP, at random points and
+    multipliers (unicycle: CasADi's expanded Hessian is small there)."""
+    from obsanalysis.closed_loop import build, resolve
+    from obsanalysis.config import make_config
+    from obsanalysis.nmpc import _StageNLP
+
+    c, model = resolve(make_config({"model": "unicycle", "target": "static",
+                                    "metric": metric, "alpha": 0.3, "duration": 1.0}))
+    b = build(c, model)
+    nm = b.nmpc
+    Q, R = np.eye(2) * c.process_std**2, np.array([[c.range_std**2]])
+    args = (b.F_pred, b.mf, metric, c.N, nm.du, b.ekf, Q, R, 50, 1e-6)
+    ref = _StageNLP(*args).solver          # CasADi's derivatives of the expanded NLP
+    staged = _StageNLP(*args, staged=True)
+    assert staged.compiled
+    rng = np.random.default_rng(7)
+    nw, ng = ref.size1_in(0), ref.size1_out(2)
+    for _ in range(3):
+        w = rng.normal(size=nw) * 0.5
+        if metric == "O3":  # keep the covariance states positive definite
+            for k in range(c.N + 1):
+                i = k * (staged.ns + staged.nu) + staged.nx + staged.nu
+                w[i:i + 3] = [0.3, 0.05, 0.2]
+        p = np.concatenate([[0.3], rng.normal(size=b.mf.np * c.N) * 0.05])
+        lam_f, lam_g = 0.7, rng.normal(size=ng)
+        for name, extra in (("nlp_f", ()), ("nlp_g", ()), ("nlp_grad_f", ()),
+                            ("nlp_jac_g", ()), ("nlp_hess_l", (lam_f, lam_g))):
+            mine = staged.solver.get_function(name)(w, p, *extra)
+            theirs = ref.get_function(name)(w, p, *extra)
+            mine = mine if isinstance(mine, tuple) else (mine,)
+            theirs = theirs if isinstance(theirs, tuple) else (theirs,)
+            for a, e in zip(mine, theirs):
+                a, e = np.array(ca.densify(a)), np.array(ca.densify(e))
+                assert a.shape == e.shape, name
+                assert np.abs(a - e).max() <= 1e-9 * max(1.0, np.abs(e).max()), name
+
+
+def test_fish_auto_is_fatrop_on_stages_and_agrees_with_ipopt():
+    """The fish's default solver: the first solve from the reference start gives the
+    same plan as the robust single-shooting IPOPT (same problem, both at tol 1e-6)."""
+    from obsanalysis.closed_loop import build, resolve
+    from obsanalysis.config import make_config
+
+    c, model = resolve(make_config({"model": "fish", "target": "static", "metric": "O1",
+                                    "alpha": 0.6, "duration": 3.0}))
+    b = build(c, model)
+    if not b.nmpc._cascade.fast.compiled:
+        pytest.skip("no C compiler: auto falls back to ipopt-stages")
+    assert b.nmpc.solver_name == "fatrop-stages"
+    p_stage = np.tile(np.asarray(b.mf.p_default, float)[:, None], (1, c.N))
+    fast = b.nmpc.solve(np.asarray(c.x0), np.asarray(c.u0), 0.6, p_stage)
+    assert fast.ok and not fast.retried, fast.status
+    b.nmpc.reset()
+    robust = b.nmpc.ipopt
+    sol = robust(x0=np.tile(c.u0, c.N), p=np.concatenate([c.x0, c.u0, [0.6],
+                                                           p_stage.T.ravel()]),
+                 lbx=b.nmpc.lbx, ubx=b.nmpc.ubx, lbg=b.nmpc.lbg, ubg=b.nmpc.ubg)
+    assert robust.stats()["success"]
+    plan = np.asarray(sol["x"]).reshape(c.N, 3)
+    scale = np.asarray(c.u_max) - np.asarray(c.u_min)
+    assert np.abs((fast.plan - plan) / scale).max() < 1e-3
