@@ -150,9 +150,11 @@ def build(c: RunConfig, model) -> Built:
     ekf = ekf_functions(F_pred, h_range, model.position)
     Q = np.eye(2) * c.process_std**2
     R = np.array([[c.range_std**2]])
-    nmpc = NMPC(F_pred, mf, c.metric, c.N, c.dt, c.u_min, c.u_max, c.du_max, ekf=ekf, Q=Q,
-                R=R, max_iter=c.max_iter, tol=c.tol, solver=c.solver)
     vel_idx = tuple(mf.parameter_names.index(v) for v in TARGET_VELOCITY)
+    fixed_p = np.asarray(mf.p_default, float).copy()
+    fixed_p[list(vel_idx)] = np.nan  # the target velocity is set per stage
+    nmpc = NMPC(F_pred, mf, c.metric, c.N, c.dt, c.u_min, c.u_max, c.du_max, ekf=ekf, Q=Q,
+                R=R, max_iter=c.max_iter, tol=c.tol, solver=c.solver, fixed_p=fixed_p)
     b = Built(mf, F_pred, F_plant, h_range, ekf, nmpc, model, vel_idx)
     _BUILT[key] = b
     return b

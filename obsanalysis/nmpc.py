@@ -147,7 +147,8 @@ class NMPC:
 
     def __init__(self, F: ca.Function, mf: ModelFunctions, metric: str, N: int, dt: float,
                  u_lo, u_hi, du_max, ekf: EKFFunctions | None = None, Q=None, R=None,
-                 max_iter: int = 100, tol: float = 1e-6, solver: str = DEFAULT_SOLVER):
+                 max_iter: int = 100, tol: float = 1e-6, solver: str = DEFAULT_SOLVER,
+                 fixed_p=None):
         if solver not in SOLVERS:
             raise ConfigError(f"unknown NMPC solver {solver!r}: choose {', '.join(SOLVERS)}")
         if solver in ("ipopt-gn", "ipopt-stages") and metric not in GN_METRICS:
@@ -155,6 +156,8 @@ class NMPC:
                              f", not {metric!r}: use 'ipopt'")
         nx, nu, npar = mf.nx, mf.nu, mf.np
         self.nx, self.nu, self.np, self.N, self.dt = nx, nu, npar, N, dt
+        # model parameters constant over the run (NaN: set per stage, e.g. target velocity)
+        self.fixed_p = None if fixed_p is None else np.asarray(fixed_p, float)
         self.metric = metric
         self.u_lo, self.u_hi = np.asarray(u_lo, float), np.asarray(u_hi, float)
         self.du = np.asarray(du_max, float) * dt
@@ -197,7 +200,8 @@ class NMPC:
         if solver == "fatrop-stages":
             try:
                 fast = _StageNLP(F, mf, metric, N, self.du, ekf, Q, R, max_iter, tol,
-                                 mu_init=STAGED_MU_INIT, staged=True)
+                                 mu_init=STAGED_MU_INIT, staged=True,
+                                 fixed_p=self.fixed_p)
             except ConfigError:
                 if not auto:
                     raise
@@ -266,6 +270,11 @@ class NMPC:
         ``u_lo``/``u_hi`` tighten the input bounds for this solve (e.g. a depth supervisor).
         """
         u_prev = np.asarray(u_prev, float)
+        if self.fixed_p is not None:
+            const = ~np.isnan(self.fixed_p)
+            if not np.array_equal(np.asarray(p_stage, float)[const],
+                                  np.repeat(self.fixed_p[const][:, None], self.N, 1)):
+                raise ValueError("p_stage changes parameters this NMPC was built constant")
         lo = self.u_lo if u_lo is None else np.maximum(self.u_lo, u_lo)
         hi = self.u_hi if u_hi is None else np.minimum(self.u_hi, u_hi)
         # never tighter than what the rate bounds let the first input reach (feasibility)
@@ -320,7 +329,7 @@ class _StageNLP:
     """
 
     def __init__(self, F, mf, metric, N, du, ekf, Q, R, max_iter, tol, mu_init=1e-3,
-                 bound_push=1e-6, compile_nlp=False, staged=False):
+                 bound_push=1e-6, compile_nlp=False, staged=False, fixed_p=None):
         nx, nu, npar = mf.nx, mf.nu, mf.np
         o3 = metric == "O3"
         nP = 3 if o3 else 0
@@ -361,6 +370,8 @@ class _StageNLP:
                            "mu_init": mu_init, "bound_push": bound_push}}
         self.compiled = False
         if staged:
+            if fixed_p is not None:  # fold the constant parameters into the stage functions
+                phi, stage_cost = _fold(phi, 2, fixed_p), _fold(stage_cost, 1, fixed_p)
             so = staged_nlp_library(phi, stage_cost, N, nx, nu, npar)
             if so is None:
                 raise ConfigError("the stage-assembled FATROP NLP needs a C compiler")
@@ -476,6 +487,19 @@ def compiled_nlp(solver: ca.Function, flags=("-O1",)) -> Path | None:
     """
     libs = _compile_cached([("nlp", solver.generate_dependencies)], flags)
     return None if libs is None else libs["nlp"]
+
+
+def _fold(fn: ca.Function, i: int, values) -> ca.Function:
+    """``fn`` with the entries of its input ``i`` that are not NaN in ``values`` replaced by
+    those constants (the input keeps its size; SX folds the arithmetic on constants), and
+    common subexpressions merged."""
+    args = [ca.SX.sym(fn.name_in(j), fn.sparsity_in(j)) for j in range(fn.n_in())]
+    v = np.asarray(values, float)
+    args_c = list(args)
+    args_c[i] = ca.vertcat(*[args[i][j] if np.isnan(v[j]) else ca.SX(float(v[j]))
+                             for j in range(v.size)])
+    return ca.Function(fn.name(), args, [ca.cse(o) for o in fn.call(args_c)],
+                       fn.name_in(), fn.name_out())
 
 
 def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: int,

@@ -222,3 +222,37 @@ def test_fish_auto_is_fatrop_on_stages_and_agrees_with_ipopt():
     plan = np.asarray(sol["x"]).reshape(c.N, 3)
     scale = np.asarray(c.u_max) - np.asarray(c.u_min)
     assert np.abs((fast.plan - plan) / scale).max() < 1e-3
+
+
+def test_folded_parameters_give_the_same_function():
+    from obsanalysis.nmpc import _fold
+
+    x, p = ca.SX.sym("x", 2), ca.SX.sym("p", 3)
+    fn = ca.Function("fn", [x, p], [ca.vertcat(p[0] * ca.sin(x[0]) + p[1] * x[1] ** 2,
+                                               p[2] * x[0] + p[0] * p[1])])
+    values = np.array([2.0, np.nan, -0.5])
+    folded = _fold(fn, 1, values)
+    xv, pv = np.array([0.3, -1.2]), np.array([2.0, 0.7, -0.5])
+    np.testing.assert_allclose(np.array(folded(xv, pv)), np.array(fn(xv, pv)), rtol=1e-15)
+    # the folded entries are constants now: other values there are ignored
+    np.testing.assert_allclose(np.array(folded(xv, [9.0, 0.7, 9.0])), np.array(fn(xv, pv)),
+                               rtol=1e-15)
+
+
+def test_nmpc_refuses_to_change_a_parameter_it_folded():
+    from obsanalysis.closed_loop import build, resolve
+    from obsanalysis.config import make_config
+
+    c, model = resolve(make_config({"model": "unicycle", "metric": "O1", "duration": 1.0}))
+    b = build(c, model)
+    nm = b.nmpc
+    assert nm.fixed_p is not None and np.isnan(nm.fixed_p).all()  # velocity only
+    p_stage = np.zeros((b.mf.np, c.N))
+    assert nm.solve(np.asarray(c.x0), np.asarray(c.u0), 0.5, p_stage).ok
+    saved, nm.fixed_p = nm.fixed_p, np.array([0.0, np.nan])  # as if v_xta were folded
+    try:
+        p_stage[0, 3] = 0.1
+        with pytest.raises(ValueError, match="constant"):
+            nm.solve(np.asarray(c.x0), np.asarray(c.u0), 0.5, p_stage)
+    finally:
+        nm.fixed_p = saved
