@@ -13,7 +13,7 @@ import time
 import warnings
 
 from . import bench_codegen, bench_nmpc, bench_report, bench_runs, bench_scaling
-from .common import QUALITY_NOTE
+from .common import ENSEMBLE_NOTE, QUALITY_NOTE, quality_label
 
 
 def machine() -> dict:
@@ -49,7 +49,7 @@ def run_all(quick: bool = False) -> dict:
     repeats = 1 if quick else 3
     t0 = time.perf_counter()
     res = {"machine": machine(), "quick": quick, "repeats": repeats,
-           "quality_tolerance": QUALITY_NOTE}
+           "quality_tolerance": QUALITY_NOTE, "quality_fish": ENSEMBLE_NOTE}
     res["derive"] = derive_case(quick)
     res["codegen"] = bench_codegen.run(repeats, quick)
     res["nmpc"] = bench_nmpc.run(repeats, quick)
@@ -99,8 +99,7 @@ def rows(res: dict) -> list[tuple]:
                 if "skipped" in r:
                     out.append((case, label, "-", "-", "ms", "-", r["skipped"]))
                     continue
-                q = r.get("quality_check")
-                qtxt = "" if q is None else ("quality ok" if q["passes"] else "QUALITY DIFFERS")
+                qtxt = quality_label(r.get("quality_check"))
                 extra = f"it {r['mean_iterations']:.1f}, fail {r['failures']}"
                 rt = "-"
                 if key == "default":
@@ -162,7 +161,9 @@ def table(res: dict) -> str:
     lines.append("")
     lines.append(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, "
                  f"CasADi {m['casadi']}; load average at start {m['load_average']}")
-    lines.append(f"quality check: {res['quality_tolerance']}")
+    lines.append(f"quality check: unicycle, per run: {res['quality_tolerance']}")
+    if "quality_fish" in res:
+        lines.append(f"quality check, {res['quality_fish']}")
     return "\n".join(lines)
 
 

@@ -1,20 +1,33 @@
 """Fish NMPC per-step solve time over real closed-loop runs (O1 and O2, static target).
 
-Run ``python benchmarks/bench_fish.py [--quick] [--solver auto|ipopt|fatrop] [--check]``.
-Reports, for each metric, the median and 95th percentile of the NMPC solve time per
-control step, the mean iteration count and the number of failed solves, using the fish
-defaults of ``obsanalysis.glider`` (1 s steps, 10 s horizon, 2 RK4 sub-steps per step in
-the prediction). The default configuration (``"auto"``) is, on the fish, IPOPT with the
-exact Hessian assembled from per-stage functions compiled to C (``"ipopt-stages"`` in
-:mod:`obsanalysis.nmpc`); ``--solver ipopt`` measures the robust single-shooting IPOPT
-whose exact Hessian CasADi evaluates on the whole rollout. The first call also builds
-(and, on a cold cache, compiles) the NLP: a 5-step warm-up run precedes each timed run,
-and ``wall_s`` includes it.
+Run ``python benchmarks/bench_fish.py [--quick] [--solver auto|ipopt|fatrop] [--check]
+[--calibrate] [--seeds S] [--json FILE]``. Reports, for each metric, the median and 95th
+percentile of the NMPC solve time per control step, the mean iteration count and the
+number of failed solves, using the fish defaults of ``obsanalysis.glider`` (1 s steps,
+10 s horizon, 2 RK4 sub-steps per step in the prediction). The default configuration
+(``"auto"``) is, on the fish, IPOPT with the exact Hessian assembled from per-stage
+functions compiled to C (``"ipopt-stages"`` in :mod:`obsanalysis.nmpc`); ``--solver
+ipopt`` measures the robust single-shooting IPOPT whose exact Hessian CasADi evaluates on
+the whole rollout. The first call also builds (and, on a cold cache, compiles) the NLP: a
+5-step warm-up run precedes the timed runs, and ``wall_s`` includes it.
 
-``--check`` also runs ``solver = "ipopt"`` on the same closed loops (same seed, noise and
-start) and applies the quality check of :mod:`benchmarks.common`: estimation-error
-mean/max and tracking-error mean/final within 10 % or 0.02 m, EKF divergence in both or
-neither.
+``--check`` runs the configuration (the fish's default tolerance, 1e-4) and the
+reference, ``solver = "ipopt"`` at ``tol = 1e-6``, over seeds ``0 .. S-1``
+(``--seeds``, default 8) and applies the ensemble non-inferiority check of
+:func:`benchmarks.common.ensemble_quality_check` (paired per-seed differences, upper 95 %
+t limit of their mean within 10 % or 0.02 m of the IPOPT mean; see
+:data:`benchmarks.common.ENSEMBLE_NOTE` for why one run is not enough on the fish). The
+per-run check of seed 0 (:func:`benchmarks.common.quality_check`) is reported beside it
+for contrast only. The configuration's runs are timed one after the other in this
+process; IPOPT's seed 0 runs alone for the ratio and its other seeds on a 2-process pool
+(:func:`benchmarks.common.seed_runs`).
+
+``--calibrate`` applies the same check to two correct solvers, IPOPT ``tol = 1e-9``
+against IPOPT ``tol = 1e-6``, to show how the check (and the per-run one) behave when
+nothing is wrong.
+
+``--quick`` (60 s runs, 2 seeds unless ``--seeds``) is a smoke test: its checks are
+reported but marked not conclusive.
 """
 
 from __future__ import annotations
@@ -31,78 +44,179 @@ if __package__ in (None, ""):  # run as a script: make ``benchmarks.common`` imp
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 RUNS = (("O1", 0.6), ("O2", 0.4))
+QUICK_SEEDS = 2
+REF_TOL = 1e-6  # the reference: solver = "ipopt" at this tolerance (the fish default: 1e-4)
+CALIBRATE_TOL = 1e-9  # --calibrate: IPOPT at this tolerance against the reference
 
 
-def run(quick: bool = False, solver: str = "auto", check: bool = False) -> dict:
+def _ensemble(c, seeds: int, jobs: int = 1) -> dict:
+    """:func:`benchmarks.common.seed_runs`, with progress lines on stderr (runs are long)."""
+    from benchmarks.common import seed_runs
+
+    def log(rec):
+        print(f"  fish {c.metric} {c.solver} tol {c.tol:g} seed {rec['seed']}: median "
+              f"{rec['median_ms']:.1f} ms, failures {rec['failures']}", file=sys.stderr,
+              flush=True)
+
+    r = seed_runs(c, seeds, jobs, log=log)
+    print(f"fish {c.metric} {c.solver} tol {c.tol:g}: {seeds} seeds in {r['wall_s']:.0f} s, "
+          f"median {r['median_ms']:.1f} ms", file=sys.stderr, flush=True)
+    return r
+
+
+def run(quick: bool = False, solver: str = "auto", check: bool = False,
+        seeds: int | None = None, calibrate: bool = False, duration: float | None = None,
+        jobs: int = 2) -> dict:
     """Benchmark the fish NMPC in closed loop.
 
     Parameters
     ----------
     quick : bool
-        60 s of simulated time per metric instead of the default 300 s.
+        60 s of simulated time per run instead of 300 s, and :data:`QUICK_SEEDS` seeds:
+        a smoke test whose checks are marked not conclusive.
     solver : str
-        The NMPC solver of the runs (``"auto"``, the default configuration).
+        The NMPC solver of the benchmarked configuration (``"auto"``, the default).
     check : bool
-        Also run ``solver = "ipopt"`` and compare the closed loops (quality check).
+        Also run the reference, ``solver = "ipopt"`` at ``tol =`` :data:`REF_TOL`, over
+        the same seeds and apply the ensemble check.
+    seeds : int, optional
+        Seeds ``0 .. seeds-1``. Default: 1 without a check, else
+        :data:`benchmarks.common.ENSEMBLE_SEEDS` (8), or :data:`QUICK_SEEDS` with ``quick``.
+    calibrate : bool
+        Also compare IPOPT ``tol = 1e-9`` with IPOPT ``tol = 1e-6`` by the same checks.
+    duration : float, optional
+        Simulated seconds per run, overriding ``quick``'s 60 s and the default 300 s.
+    jobs : int
+        Pool processes for the IPOPT ensembles (seeds ``1 ..``; their seed 0 is timed alone).
 
     Returns
     -------
     dict
         ``{metric: {"alpha", "median_ms", "p95_ms", "mean_iterations", "failures",
-        "n_solves", "wall_s"[, "ipopt", "quality_check", "ratio_vs_ipopt"]}}`` plus
-        ``"settings"`` (step, horizon, sub-steps, solver).
+        "n_solves", "wall_s", "seeds", "timing", "runs"[, "ipopt", "quality_check",
+        "per_run_check_seed0", "ratio_vs_ipopt"]}}``, ``"calibrate"`` (with
+        ``calibrate``: per metric ``"tol_1e-09"``, ``"tol_1e-06"`` and both checks) and
+        ``"settings"`` (step, horizon, sub-steps, solver, duration, seeds, conclusive).
     """
-    from benchmarks.common import closed_loop_stats, quality_check, ratio
+    from benchmarks.common import ENSEMBLE_SEEDS, compare_runs, ratio
 
-    out = {}
+    if seeds is None:
+        seeds = 1 if not (check or calibrate) else QUICK_SEEDS if quick else ENSEMBLE_SEEDS
+    if (check or calibrate) and seeds < 2:
+        raise ValueError("--check and --calibrate need at least 2 seeds")
+    if duration is None:
+        duration = 60.0 if quick else 300.0
+    conclusive = not quick and duration >= 300.0 and seeds >= ENSEMBLE_SEEDS
+    out: dict = {}
     config = None
     for metric, alpha in RUNS:
-        values = {"model": "fish", "target": "static", "metric": metric, "alpha": alpha,
-                  "solver": solver}
-        if quick:
-            values["duration"] = 60.0
-        config = make_config(values)
-        t0 = time.perf_counter()
-        fast = closed_loop_stats(config, 1)  # a 5-step warm-up (build, compile), one run
-        row = {"alpha": alpha, "median_ms": fast["median_ms"], "p95_ms": fast["p95_ms"],
-               "mean_iterations": fast["mean_iterations"], "failures": fast["failures"],
-               "n_solves": fast["steps_per_run"], "wall_s": time.perf_counter() - t0}
+        config = make_config({"model": "fish", "target": "static", "metric": metric,
+                              "alpha": alpha, "solver": solver, "duration": duration})
+        fast = _ensemble(config, seeds)  # serial, after a 5-step warm-up: the timed figures
+        row = {"alpha": alpha, **{k: fast[k] for k in (
+            "median_ms", "p95_ms", "mean_iterations", "failures", "wall_s", "timing",
+            "runs")}, "n_solves": fast["steps_per_run"], "seeds": seeds}
+        ref = None
+        if check or calibrate:
+            ref = _ensemble(config.replace(solver="ipopt", tol=REF_TOL), seeds, jobs=jobs)
         if check:
-            ref = closed_loop_stats(config.replace(solver="ipopt"), 1)
             row["ipopt"] = ref
-            row["quality_check"] = quality_check(fast, ref)
-            row["ratio_vs_ipopt"] = ratio(ref["median_ms"], row["median_ms"])
+            row.update(compare_runs(fast, ref, conclusive))
+            row["ratio_vs_ipopt"] = ratio(ref["median_ms"], fast["median_ms"])
+        if calibrate:
+            tight = _ensemble(config.replace(solver="ipopt", tol=CALIBRATE_TOL), seeds,
+                              jobs=jobs)
+            out.setdefault("calibrate", {})[metric] = {
+                "alpha": alpha, f"tol_{CALIBRATE_TOL:.0e}": tight,
+                f"tol_{REF_TOL:.0e}": ref, **compare_runs(tight, ref, conclusive)}
         out[metric] = row
     out["settings"] = {"dt": config.dt, "horizon": config.horizon, "N": config.N,
                        "predict_substeps": config.predict_substeps,
-                       "plant_substeps": config.plant_substeps, "solver": config.solver}
+                       "plant_substeps": config.plant_substeps, "solver": config.solver,
+                       "tol": config.tol, "ipopt_tol": REF_TOL,
+                       "duration_s": duration, "seeds": seeds, "conclusive": conclusive,
+                       "ipopt_jobs": jobs}
     return out
+
+
+def _check_lines(names: tuple[str, str], q: dict, q0: dict) -> list[str]:
+    """A readable table of one ensemble check and the per-run check of seed 0 beside it."""
+    from benchmarks.common import quality_label
+
+    head = ("statistic", f"mean {names[0]}", f"mean {names[1]}", "mean diff",
+            "upper 95%", "margin", "ensemble", "seed 0 only")
+    body = []
+    for key, st in q["stats"].items():
+        s0 = q0["stats"][key]
+        body.append((key, f"{st['mean_fast']:.4f}", f"{st['mean_ref']:.4f}",
+                     f"{st['mean_difference']:+.4f}", f"{st['upper_bound']:+.4f}",
+                     f"{st['margin']:.4f}", "ok" if st["ok"] else "WORSE",
+                     f"{s0['value']:.4f} vs {s0['reference']:.4f} "
+                     f"{'ok' if s0['ok'] else 'FAIL'}"))
+    w = [max(len(r[i]) for r in [head, *body]) for i in range(len(head))]
+    lines = ["  " + "  ".join(c.ljust(w[i]) for i, c in enumerate(r)).rstrip()
+             for r in [head, *body]]
+    d = q["diverged"]
+    lines.append(f"  EKF diverged: {d['fast']} vs {d['ref']} "
+                 f"({'ok' if d['ok'] else 'TOO MANY'})")
+    lines.append(f"  ensemble check: {quality_label(q)};  per-run check (seed 0): "
+                 f"{'passes' if q0['passes'] else 'FAILS'}")
+    return lines
+
+
+def report(res: dict) -> str:
+    """The printed form of :func:`run`'s result."""
+    st = res["settings"]
+    lines = [f"fish, static target, {st['duration_s']:.0f} s runs, seeds 0..{st['seeds'] - 1}"
+             f"{'' if st['conclusive'] else ' (smoke test: checks not conclusive)'}"]
+    for metric, _ in RUNS:
+        r = res[metric]
+        lines.append(f"fish {metric} alpha={r['alpha']} ({st['solver']}, tol {st['tol']:g}): "
+                     f"median {r['median_ms']:.1f} ms, p95 {r['p95_ms']:.1f} ms, mean iterations "
+                     f"{r['mean_iterations']:.1f}, failures {r['failures']}/"
+                     f"{r['n_solves'] * r['seeds']}, wall {r['wall_s']:.1f} s "
+                     f"({r['timing']})")
+        if "quality_check" in r:
+            ref = r["ipopt"]
+            lines.append(f"  ipopt tol {REF_TOL:g}: median {ref['median_ms']:.1f} ms, p95 "
+                         f"{ref['p95_ms']:.1f} ms (seed 0 alone), mean iterations "
+                         f"{ref['mean_iterations']:.1f}, failures {ref['failures']}; "
+                         f"{r['ratio_vs_ipopt']:.1f}x faster")
+            lines += _check_lines((st["solver"], "ipopt"), r["quality_check"],
+                                  r["per_run_check_seed0"])
+    for metric, c in res.get("calibrate", {}).items():
+        lines.append(f"calibration, fish {metric} alpha={c['alpha']}: ipopt tol "
+                     f"{CALIBRATE_TOL:g} against ipopt tol {REF_TOL:g} (two correct solvers)")
+        lines += _check_lines((f"tol {CALIBRATE_TOL:g}", f"tol {REF_TOL:g}"), c["quality_check"],
+                              c["per_run_check_seed0"])
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="60 s runs instead of 300 s")
+    ap.add_argument("--quick", action="store_true",
+                    help=f"60 s runs, {QUICK_SEEDS} seeds: a smoke test (not conclusive)")
     ap.add_argument("--solver", default="auto", help="NMPC solver (default: auto)")
     ap.add_argument("--check", action="store_true",
-                    help="also run solver=ipopt and apply the quality check")
+                    help="also run solver=ipopt, tol 1e-6 over the seeds; ensemble check")
+    ap.add_argument("--calibrate", action="store_true",
+                    help="apply the same check to ipopt tol 1e-9 against ipopt tol 1e-6")
+    ap.add_argument("--seeds", type=int,
+                    help=f"seeds 0..S-1 (default: 8 with --check/--calibrate, "
+                         f"{QUICK_SEEDS} with --quick, else 1)")
     ap.add_argument("--json", help="write the results to this file")
     a = ap.parse_args()
-    res = run(quick=a.quick, solver=a.solver, check=a.check)
-    for metric, _ in RUNS:
-        r = res[metric]
-        print(f"fish {metric} alpha={r['alpha']} ({a.solver}): median {r['median_ms']:.1f} ms, "
-              f"p95 {r['p95_ms']:.1f} ms, mean iterations {r['mean_iterations']:.1f}, "
-              f"failures {r['failures']}/{r['n_solves']}, wall {r['wall_s']:.1f} s")
-        if a.check:
-            q, ref = r["quality_check"], r["ipopt"]
-            print(f"  ipopt: median {ref['median_ms']:.1f} ms, p95 {ref['p95_ms']:.1f} ms, "
-                  f"mean iterations {ref['mean_iterations']:.1f}; "
-                  f"{r['ratio_vs_ipopt']:.1f}x faster; quality check "
-                  f"{'passes' if q['passes'] else 'FAILS'}")
-            for key, st in q["stats"].items():
-                print(f"    {key}: {st['value']:.4f} vs {st['reference']:.4f} "
-                      f"(tol {st['tolerance']:.4f}) {'ok' if st['ok'] else 'FAIL'}")
+    t0 = time.perf_counter()
+    res = run(quick=a.quick, solver=a.solver, check=a.check, seeds=a.seeds,
+              calibrate=a.calibrate)
+    res["total_wall_s"] = time.perf_counter() - t0
+    print(report(res))
     print(json.dumps(res["settings"]))
+    if a.check or a.calibrate:
+        from benchmarks.common import ENSEMBLE_NOTE
+
+        print(f"quality check: {ENSEMBLE_NOTE}")
+    print(f"total wall {res['total_wall_s']:.0f} s")
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(res, fh, indent=1)

@@ -5,17 +5,25 @@ default configuration (``"auto"``: FATROP, NLP compiled and cached), FATROP inte
 (``"fatrop"``), the robust one (``solver = "ipopt"``), baseline (a) the
 plain ``nlpsol``/IPOPT transcription and, for O1, baseline (b) do-mpc. All in the same
 closed loop (plant, noise, EKF, start), pooled over several runs after a warm-up.
-Fish O1/O2: :func:`benchmarks.bench_fish.run` (default configuration) if present, and
-the same runs with ``solver = "ipopt"`` for the ratio and the quality check.
+Fish O1/O2: :func:`benchmarks.bench_fish.run` with ``check``, i.e. the default
+configuration and ``solver = "ipopt"`` at ``tol = 1e-6`` over seeds 0..7 with the ensemble
+non-inferiority check (:func:`benchmarks.common.ensemble_quality_check`; one run proves
+nothing on the fish, see :data:`benchmarks.common.ENSEMBLE_NOTE`), plus
+``solver = "fatrop"`` over the same seeds against the same IPOPT ensemble.
 """
 
 from __future__ import annotations
 
-import importlib
-import time
-
-from . import dompc
-from .common import closed_loop_stats, config, quality_check, ratio
+from . import bench_fish, dompc
+from .common import (
+    ENSEMBLE_SEEDS,
+    closed_loop_stats,
+    compare_runs,
+    config,
+    quality_check,
+    ratio,
+    seed_runs,
+)
 from .naive import NaiveNMPC
 
 UNICYCLE = (("O1", 0.05), ("O2", 0.4), ("O3", 0.05))
@@ -57,28 +65,37 @@ def run(repeats: int = 3, quick: bool = False) -> dict:
 
 
 def run_fish(quick: bool = False) -> dict:
-    """The fish: bench_fish (if present) for the default, and IPOPT on the same runs."""
-    try:
-        bench_fish = importlib.import_module("benchmarks.bench_fish")
-    except ImportError:
-        bench_fish = None
+    """The fish: ensembles of the default, IPOPT and FATROP, with the ensemble check.
+
+    Parameters
+    ----------
+    quick : bool
+        10 s runs and :data:`benchmarks.bench_fish.QUICK_SEEDS` seeds: a smoke test whose
+        checks are marked not conclusive. Otherwise 300 s runs, 8 seeds.
+
+    Returns
+    -------
+    dict
+        ``{"duration_s", "seeds", metric: {"alpha", "default", "ipopt", "fatrop",
+        "ratio_vs_ipopt", "ratio_fatrop_vs_ipopt"}}``; ``"default"`` and ``"fatrop"``
+        carry ``"quality_check"`` (the ensemble check) and ``"per_run_check_seed0"``.
+        The default's runs are timed serially in this process, IPOPT's and FATROP's
+        seed 0 alone in this process and their other seeds on a 2-process pool.
+    """
     duration = 10.0 if quick else 300.0
-    out: dict = {"duration_s": duration}
-    fast_runs = None
-    if bench_fish is not None and not quick:  # its quick mode is 60 s: too long for a smoke test
-        t0 = time.perf_counter()
-        fast_runs = bench_fish.run(quick=False)
-        out["bench_fish"] = {"wall_s": time.perf_counter() - t0, "result": fast_runs}
+    seeds = bench_fish.QUICK_SEEDS if quick else ENSEMBLE_SEEDS
+    res = bench_fish.run(check=True, seeds=seeds, duration=duration)
+    out: dict = {"duration_s": duration, "seeds": seeds}
     for metric, alpha in FISH:
+        r = res[metric]
+        ref = r["ipopt"]
+        fast = {k: v for k, v in r.items()
+                if k not in ("ipopt", "alpha", "ratio_vs_ipopt", "seeds")}
         c = config(model="fish", target="static", metric=metric, alpha=alpha,
-                   duration=duration)
-        ref = closed_loop_stats(c.replace(solver="ipopt"), 1)
-        fast = closed_loop_stats(c, 1)
-        fat = closed_loop_stats(c.replace(solver="fatrop"), 1)
-        row = {"alpha": alpha, "default": _row(fast, ref), "ipopt": ref,
-               "fatrop": _row(fat, ref),
-               "ratio_vs_ipopt": ratio(ref["median_ms"], fast["median_ms"])}
-        if fast_runs is not None and metric in fast_runs:
-            row["bench_fish_median_ms"] = fast_runs[metric]["median_ms"]
-        out[metric] = row
+                   duration=duration, solver="fatrop")
+        fat = seed_runs(c, seeds, jobs=2)
+        fat.update(compare_runs(fat, ref, res["settings"]["conclusive"]))
+        out[metric] = {"alpha": alpha, "default": fast, "ipopt": ref, "fatrop": fat,
+                       "ratio_vs_ipopt": r["ratio_vs_ipopt"],
+                       "ratio_fatrop_vs_ipopt": ratio(ref["median_ms"], fat["median_ms"])}
     return out
