@@ -19,14 +19,6 @@ Step and horizon: 1 s steps, 10 s horizon (the paper: 0.2 s steps, 1 s horizon)
     steps diverge, 0.5 s steps are stable (|lambda h| = 2.0 < 2.79). The plant takes 10
     sub-steps (0.1 s) and re-orthonormalises R after every step.
 
-Solver tolerance: ``tol = 1e-4`` (the unicycle: 1e-6)
-    The NMPC's KKT tolerance. The fish's cost is about 3-30 and its inputs are held for
-    1 s, so 1e-4 is far below anything the closed loop can feel; the last barrier
-    reductions down to 1e-6 cost about a third of the solver iterations (O1, 300 s: 10.4
-    instead of 15.4 FATROP iterations a step). Two solvers that are both correct still
-    send this closed loop onto different paths (see ``benchmarks/bench_fish.py``), so the
-    benchmarks judge the fast configuration against IPOPT at 1e-6 over several seeds.
-
 Depth: a sawtooth between ``z_min`` and ``z_max`` (:class:`DepthSupervisor`)
     A heavy glider sinks while it glides; without propulsion the only way back up is to
     pump water out. The supervisor keeps a mode, dive or climb. In the dive mode the net
@@ -115,7 +107,6 @@ FISH_RUN_DEFAULTS: dict = {
     "horizon": 10.0,
     "plant_substeps": 10,
     "predict_substeps": 2,
-    "tol": 1e-4,
     "state_std": dict(STATE_STD),
     "supervisor": {k: (list(v) if isinstance(v, list) else v)
                    for k, v in SUPERVISOR_DEFAULTS.items()},

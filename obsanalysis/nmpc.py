@@ -42,14 +42,19 @@ Formulations of the same problem:
     state (the first solve rolls the input guess out); the multipliers are the shifted
     previous ones.
 
-``"fatrop-stages"`` (the fish's default; needs a C compiler)
+``"fatrop-stages"`` (opt-in, experimental; needs a C compiler)
     The ``"fatrop"`` NLP, with its functions written out by :func:`staged_nlp_library`
     instead of derived by CasADi: the constraint Jacobian and the Hessian of the
     Lagrangian are assembled from per-stage SX functions (the stage Jacobians of
     ``Phi``, the Hessian of ``lambda_k^T Phi`` and of the stage cost), generated as C
     with each stage function once and compiled and cached. CasADi's own Hessian of this
     NLP is exact too but, on the 18-state fish, too large to compile. The initial barrier
-    parameter is :data:`STAGED_MU_INIT`. All metrics.
+    parameter is :data:`STAGED_MU_INIT`. All metrics. About 1.0 ms an iteration on the
+    fish against 1.8 ms for ``"ipopt-stages"``, but NOT the default: on some fish steps
+    where the glider has almost stopped (the buoyancy reversal of the depth sawtooth)
+    FATROP 1.1.8 never returns from its search-direction computation (seen for 10+ minutes
+    on O1 seed 3 step 259 and O2 seed 1), and a call into C cannot be interrupted. Use
+    it only for runs you can watch.
 
 A failed solve of ``"fatrop"``, ``"fatrop-stages"``, ``"ipopt-stages"`` or ``"ipopt-gn"``
 is retried with the ``"ipopt"`` formulation before the shifted plan is used (both are
@@ -58,12 +63,11 @@ counted).
 ``"auto"`` (the default)
     FATROP for models of at most :data:`AUTO_MAX_NX` states, with the NLP functions
     compiled to C once and cached by a hash of their source (a C compiler is optional:
-    without one they stay interpreted). Larger models (the fish) use
-    ``"fatrop-stages"``; without a C compiler, ``"ipopt-stages"`` (O1, O2) or
-    ``"ipopt"`` (O3), interpreted. Per step on the fish, against ``"ipopt-stages"``:
-    about 1.2 ms against 1.8 ms an iteration (no Hessian products across stages, a
-    Riccati recursion instead of a sparse LDL^T with inertia correction), and about
-    11.5 against 12.8 iterations; see ``benchmarks/bench_fish.py`` for the figures.
+    without one they stay interpreted). Larger models (the fish) use ``"ipopt-stages"``
+    for O1 and O2 and ``"ipopt"`` for O3 (``"fatrop-stages"`` is faster but can hang,
+    see above). Measured on the fish (60 s, loaded machine): about 20 ms a step for O1
+    and O2, against 29 / 45 ms before the whole gradient and Hessian assembly was
+    compiled, and against 137 / 208 ms for ``"ipopt"``; above the 10 ms target.
 
 Solvers are not thread-safe (IPOPT with MUMPS): run closed loops in processes.
 """
@@ -195,7 +199,8 @@ class NMPC:
         self.ipopt = ca.nlpsol("nmpc", "ipopt", nlp, opts)
         auto = solver == "auto"
         if auto:
-            solver = "fatrop" if nx <= AUTO_MAX_NX else "fatrop-stages"
+            solver = ("fatrop" if nx <= AUTO_MAX_NX
+                      else "ipopt-stages" if metric in GN_METRICS else "ipopt")
         fast = None
         if solver == "fatrop-stages":
             try:

@@ -198,18 +198,17 @@ def test_staged_library_equals_casadis_own_nlp_functions(metric):
                 assert np.abs(a - e).max() <= 1e-9 * max(1.0, np.abs(e).max()), name
 
 
-def test_fish_auto_is_fatrop_on_stages_and_agrees_with_ipopt():
-    """The fish's default solver: the first solve from the reference start gives the
-    same plan as the robust single-shooting IPOPT (same problem, both at tol 1e-6)."""
+def test_fish_fatrop_on_stages_agrees_with_ipopt():
+    """``"fatrop-stages"``: the first solve from the reference start gives the same plan
+    as the robust single-shooting IPOPT (same problem, both at tol 1e-6)."""
     from obsanalysis.closed_loop import build, resolve
     from obsanalysis.config import make_config
 
     c, model = resolve(make_config({"model": "fish", "target": "static", "metric": "O1",
-                                    "alpha": 0.6, "duration": 3.0}))
+                                    "alpha": 0.6, "duration": 3.0,
+                                    "solver": "fatrop-stages"}))
     b = build(c, model)
-    if not b.nmpc._cascade.fast.compiled:
-        pytest.skip("no C compiler: auto falls back to ipopt-stages")
-    assert b.nmpc.solver_name == "fatrop-stages"
+    assert b.nmpc.solver_name == "fatrop-stages" and b.nmpc._cascade.fast.compiled
     p_stage = np.tile(np.asarray(b.mf.p_default, float)[:, None], (1, c.N))
     fast = b.nmpc.solve(np.asarray(c.x0), np.asarray(c.u0), 0.6, p_stage)
     assert fast.ok and not fast.retried, fast.status
