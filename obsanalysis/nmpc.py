@@ -590,6 +590,17 @@ def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: in
     return None if libs is None else libs["nlp_staged"]
 
 
+def _ipopt_retry(ipopt: ca.Function, prior_iters: int, **args) -> tuple[dict, dict]:
+    """The robust IPOPT solve after a fast solver failed: ``(solution, stats)``, the
+    iteration count including the failed attempt's."""
+    sol = ipopt(**args)
+    st = ipopt.stats()
+    return sol, {"success": bool(st.get("success")),
+                 "return_status": f"ipopt retry: {st.get('return_status')}",
+                 "iter_count": prior_iters + int(st.get("iter_count", 0)),
+                 "retried": True, "solver": "ipopt"}
+
+
 class _Cascade:
     """The fast solver with IPOPT behind it, called like the single-shooting IPOPT solver.
 
@@ -664,13 +675,9 @@ class _Cascade:
                     "lam_g": self._lam_g[fs.ig_rate]}
         self.forget()
         fast_iters = int(fs.solver.stats().get("iter_count", 0)) if tried else 0
-        sol = self.ipopt(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, lam_x0=lam_x0,
-                         lam_g0=lam_g0)
-        st = self.ipopt.stats()
-        self._stats = {"success": bool(st.get("success")),
-                       "return_status": f"ipopt retry: {st.get('return_status')}",
-                       "iter_count": fast_iters + int(st.get("iter_count", 0)),
-                       "retried": True, "solver": "ipopt"}
+        sol, self._stats = _ipopt_retry(self.ipopt, fast_iters, x0=x0, p=p, lbx=lbx,
+                                        ubx=ubx, lbg=lbg, ubg=ubg, lam_x0=lam_x0,
+                                        lam_g0=lam_g0)
         return sol
 
 
@@ -834,10 +841,5 @@ class _Retry:
             self._stats = {"success": True, "return_status": str(st.get("return_status")),
                            "iter_count": iters, "retried": False, "solver": "ipopt-gn"}
             return sol
-        sol = self.ipopt(**args)
-        st = self.ipopt.stats()
-        self._stats = {"success": bool(st.get("success")),
-                       "return_status": f"ipopt retry: {st.get('return_status')}",
-                       "iter_count": iters + int(st.get("iter_count", 0)),
-                       "retried": True, "solver": "ipopt"}
+        sol, self._stats = _ipopt_retry(self.ipopt, iters, **args)
         return sol
