@@ -537,8 +537,7 @@ def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: in
     hess_cost = ca.Function("stage_hess_cost", [s, p, a],
                             [ca.hessian(stage_cost(s, p, a), s)[0]])
     sn = phi(s, u, p)
-    jac_phi = ca.Function("stage_jac_phi", [s, u, p],
-                          [sn, ca.jacobian(sn, s), ca.jacobian(sn, u)])
+    jac_phi = ca.Function("stage_jac_phi", [s, u, p], [ca.jacobian(sn, s), ca.jacobian(sn, u)])
     st = ns + nu
     nw = (N + 1) * ns + N * nu
     W, P = ca.MX.sym("x", nw), ca.MX.sym("p", 1 + npar * N)
@@ -550,7 +549,7 @@ def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: in
     zero_u = ca.MX(nu, nu)
     I_s, I_u = ca.MX(ca.DM.eye(ns)), ca.MX(ca.DM.eye(nu))
     for k in range(N):
-        _, A, B = jac_phi(S[k], U[k], pm[:, k])
+        A, B = jac_phi(S[k], U[k], pm[:, k])
         g += [S[k + 1] - phi(S[k], U[k], pm[:, k]), U[k] - S[k][nx:nx + nu]]
         # d g_k / d w, written by blocks: CasADi's MX Jacobian of g sweeps all stages
         left, right = k * st, nw - (k + 1) * st - ns
