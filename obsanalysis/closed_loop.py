@@ -199,6 +199,7 @@ def simulate(config: RunConfig) -> tuple[dict, dict]:
     U = np.zeros((K, model.m))
     innov, nees_k = np.zeros(K + 1), np.zeros(K + 1)
     solve_ms, solver_ok, iters = np.zeros(K), np.zeros(K, bool), np.zeros(K, int)
+    retried, killed = np.zeros(K, bool), np.zeros(K, bool)
     u_prev = np.asarray(c.u0, float)
     healthy = True
 
@@ -233,6 +234,7 @@ def simulate(config: RunConfig) -> tuple[dict, dict]:
         if lo is not None:  # the supervisor's bounds, as far as the rate bounds allow
             u = np.clip(u, np.minimum(lo, u_prev + du), np.maximum(hi, u_prev - du))
         U[k], solve_ms[k], solver_ok[k], iters[k] = u, res.solve_ms, res.ok, res.iterations
+        retried[k], killed[k] = res.retried, res.killed
         # plant, in absolute coordinates
         xa = x.copy()
         xa[list(pos)] += tgt[k]
@@ -269,6 +271,9 @@ def simulate(config: RunConfig) -> tuple[dict, dict]:
                    "median_ms": float(np.median(solve_ms)) if K else 0.0,
                    "p95_ms": float(np.percentile(solve_ms, 95)) if K else 0.0,
                    "failures": int((~solver_ok).sum()),
+                   # steps where the fast solver failed and IPOPT solved instead; of
+                   # them, those stopped at the time limit (nmpc.STAGED_TIMEOUT)
+                   "retries": int(retried.sum()), "killed": int(killed.sum()),
                    "mean_iterations": float(iters.mean()) if K else 0.0,
                    "n_solves": int(K)},
         "ekf": {"diverged": bool(diverged), "divergence_time": t_div,

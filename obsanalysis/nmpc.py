@@ -90,6 +90,7 @@ from .codegen import ModelFunctions
 from .config import SOLVERS
 from .ekf import EKFFunctions
 from .errors import ConfigError
+from .isolated import IsolatedSolver, SolverTimeout
 
 
 def weighted_cost(alpha, x, position, O):
@@ -119,6 +120,7 @@ class SolveResult:
     solve_ms: float
     status: str
     retried: bool = False  # the fast solver failed and IPOPT was tried
+    killed: bool = False  # ... because the fast solve was stopped at its time limit
 
 
 # SOLVERS (config.py, validated with the rest of a config): "auto" (default), the
@@ -139,6 +141,12 @@ faster than IPOPT; on the 18-state fish the evaluation of the exact Hessian of t
 dynamics dominates (73 % of a FATROP solve), so the fish keeps single shooting and gets
 that Hessian from compiled per-stage pieces instead."""
 
+
+STAGED_TIMEOUT = 10.0
+"""Seconds a ``"fatrop-stages"`` solve may take before its process is killed and the step
+goes to IPOPT (see :mod:`obsanalysis.isolated`): normal fish solves take 5-50 ms, up to
+about 1 s on a loaded machine at ``max_iter``, so only a solve that would never return
+is cut and the runs stay deterministic."""
 
 STAGED_MU_INIT = 1e-5
 """FATROP's initial barrier parameter in ``"fatrop-stages"``: the warm start is the
@@ -206,7 +214,7 @@ class NMPC:
             try:
                 fast = _StageNLP(F, mf, metric, N, self.du, ekf, Q, R, max_iter, tol,
                                  mu_init=STAGED_MU_INIT, staged=True,
-                                 fixed_p=self.fixed_p)
+                                 fixed_p=self.fixed_p, timeout=STAGED_TIMEOUT)
             except ConfigError:
                 if not auto:
                     raise
@@ -299,12 +307,14 @@ class NMPC:
                               lam_g0=self._shift(self._lam_g))
             stats = self.solver.stats()
             retried = bool(stats.get("retried", False))
+            killed = bool(stats.get("killed", False))
             ok, status = bool(stats.get("success")), str(stats.get("return_status"))
             iters = int(stats.get("iter_count", 0))
             w = np.asarray(sol["x"]).ravel()
             ok = ok and bool(np.all(np.isfinite(w)))
         except RuntimeError as e:  # CasADi raises on evaluation errors (NaN in the model)
-            ok, status, iters, w, retried = False, f"exception: {e}", 0, None, False
+            ok, status, iters, w = False, f"exception: {e}", 0, None
+            retried = killed = False
         ms = (time.perf_counter() - t0) * 1e3
         if ok:
             self._plan = w
@@ -319,7 +329,7 @@ class NMPC:
             if self._cascade is not None:
                 self._cascade.forget()
         return SolveResult(u=plan[0].copy(), plan=plan, ok=ok, iterations=iters, solve_ms=ms,
-                           status=status, retried=retried)
+                           status=status, retried=retried, killed=killed)
 
 
 
@@ -334,7 +344,8 @@ class _StageNLP:
     """
 
     def __init__(self, F, mf, metric, N, du, ekf, Q, R, max_iter, tol, mu_init=1e-3,
-                 bound_push=1e-6, compile_nlp=False, staged=False, fixed_p=None):
+                 bound_push=1e-6, compile_nlp=False, staged=False, fixed_p=None,
+                 timeout=None):
         nx, nu, npar = mf.nx, mf.nu, mf.np
         o3 = metric == "O3"
         nP = 3 if o3 else 0
@@ -374,15 +385,19 @@ class _StageNLP:
                 "fatrop": {"print_level": 0, "max_iter": int(max_iter), "tol": tol,
                            "mu_init": mu_init, "bound_push": bound_push}}
         self.compiled = False
+        self.isolated = None
         if staged:
             if fixed_p is not None:  # fold the constant parameters into the stage functions
                 phi, stage_cost = _fold(phi, 2, fixed_p), _fold(stage_cost, 1, fixed_p)
             so = staged_nlp_library(phi, stage_cost, N, nx, nu, npar)
             if so is None:
                 raise ConfigError("the stage-assembled FATROP NLP needs a C compiler")
-            solver = ca.nlpsol("nmpc_fatrop_staged", "fatrop", str(so),
-                               {k: v for k, v in opts.items() if k != "expand"})
+            lib_opts = {k: v for k, v in opts.items() if k != "expand"}
+            solver = ca.nlpsol("nmpc_fatrop_staged", "fatrop", str(so), lib_opts)
             self.compiled = True
+            if timeout is not None:  # solves run in a child process, stopped past timeout
+                self.isolated = IsolatedSolver("nmpc_fatrop_staged", "fatrop", so,
+                                               lib_opts, timeout)
         else:
             solver = ca.nlpsol("nmpc_fatrop", "fatrop", nlp, opts)
         if compile_nlp and not staged:
@@ -391,7 +406,7 @@ class _StageNLP:
                 solver = ca.nlpsol("nmpc_fatrop_c", "fatrop", str(so),
                                    {k: v for k, v in opts.items() if k != "expand"})
                 self.compiled = True
-        self.solver = solver
+        self.solver = solver if self.isolated is None else self.isolated
         # finite gradient and constraint Jacobian at the start (the solver's own functions)
         wv, pv = ca.MX.sym("w", nlp["x"].numel()), ca.MX.sym("p", nlp["p"].numel())
         jac = solver.get_function("nlp_jac_g")(wv, pv)[1]
@@ -589,15 +604,18 @@ def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: in
     return None if libs is None else libs["nlp_staged"]
 
 
-def _ipopt_retry(ipopt: ca.Function, prior_iters: int, **args) -> tuple[dict, dict]:
+def _ipopt_retry(ipopt: ca.Function, prior_iters: int, killed: bool = False,
+                 **args) -> tuple[dict, dict]:
     """The robust IPOPT solve after a fast solver failed: ``(solution, stats)``, the
-    iteration count including the failed attempt's."""
+    iteration count including the failed attempt's; ``killed``: the fast solve was
+    stopped at its time limit."""
     sol = ipopt(**args)
     st = ipopt.stats()
+    why = "fast solver killed at its time limit; " if killed else ""
     return sol, {"success": bool(st.get("success")),
-                 "return_status": f"ipopt retry: {st.get('return_status')}",
+                 "return_status": f"ipopt retry ({why}{st.get('return_status')})",
                  "iter_count": prior_iters + int(st.get("iter_count", 0)),
-                 "retried": True, "solver": "ipopt"}
+                 "retried": True, "killed": killed, "solver": "ipopt"}
 
 
 class _Cascade:
@@ -654,13 +672,15 @@ class _Cascade:
         # (it does not recover from that); IPOPT does, so such a start goes to IPOPT.
         ok = bool(np.all(np.isfinite(w0))) and bool(np.isfinite(
             float(fs.check(w0, args["p"]))))
-        tried = ok
+        tried, killed = ok, False
         if ok:
             try:
                 sol = fs.solver(**args)
                 st = fs.solver.stats()
                 w = np.asarray(sol["x"]).ravel()
                 ok = bool(st.get("success")) and bool(np.all(np.isfinite(w)))
+            except SolverTimeout:  # never returned: its process was killed (isolated.py)
+                ok, killed = False, True
             except RuntimeError:  # an evaluation error inside the solver
                 ok = False
         if ok:
@@ -674,9 +694,9 @@ class _Cascade:
                     "lam_g": self._lam_g[fs.ig_rate]}
         self.forget()
         fast_iters = int(fs.solver.stats().get("iter_count", 0)) if tried else 0
-        sol, self._stats = _ipopt_retry(self.ipopt, fast_iters, x0=x0, p=p, lbx=lbx,
-                                        ubx=ubx, lbg=lbg, ubg=ubg, lam_x0=lam_x0,
-                                        lam_g0=lam_g0)
+        sol, self._stats = _ipopt_retry(self.ipopt, fast_iters, killed, x0=x0, p=p,
+                                        lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg,
+                                        lam_x0=lam_x0, lam_g0=lam_g0)
         return sol
 
 

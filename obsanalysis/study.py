@@ -209,6 +209,9 @@ def summarise_table(table: dict, configs, ex: dict, out_dir: Path, seeds: int) -
         solver.append({"median_ms": float(np.median([s["median_ms"] for s in sv])),
                        "p95_ms": float(np.max([s["p95_ms"] for s in sv])),
                        "failures": int(sum(s["failures"] for s in sv)),
+                       # summaries cached before 0.3 lack the retry counts
+                       "retries": int(sum(s.get("retries", 0) for s in sv)),
+                       "killed": int(sum(s.get("killed", 0) for s in sv)),
                        "mean_iterations": float(np.mean([s["mean_iterations"] for s in sv]))})
         if len(recs) == seeds and all(r is not None for r in recs):
             for s in range(seeds):

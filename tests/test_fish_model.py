@@ -39,12 +39,16 @@ def model():
     return fish()
 
 
-@pytest.fixture(scope="module")
-def rhs(model):
-    """Numeric right-hand side ``f(x, u) -> (18,)`` of the default-parameter model."""
+def _rhs(model):
     num = model.numeric()
     fun = sp.lambdify((num.states, num.inputs), num.f, "numpy", cse=True)
     return lambda x, u: np.asarray(fun(x, u), dtype=float).reshape(-1)
+
+
+@pytest.fixture(scope="module")
+def rhs(model):
+    """Numeric right-hand side ``f(x, u) -> (18,)`` of the default-parameter model."""
+    return _rhs(model)
 
 
 def rk4(rhs, x0, u, t_end, dt=DT, reortho_every=0):
@@ -229,8 +233,9 @@ def test_input_structure_eq20(model):
         assert abs(float(sp.diff(w3d, u3).xreplace(pt))) > 1e-9
 
 
-def test_tail_coefficients_match_section3(model):
+def test_tail_coefficients_match_section3():
     """f_w12 = -V^2 s_alpha K_MYd / J1 and f_w32 = V^2 c_alpha K_MYd / J3 (section 3)."""
+    model = fish(parameters={"V_eps": 0.0})  # the notes' flow angles exactly
     u3 = model.inputs[2]
     v1, v2, v3 = (model.symbol(n) for n in ("v1", "v2", "v3"))
     K, J1, J3 = (model.symbol(n) for n in ("K_MYd", "J1", "J3"))
@@ -242,6 +247,75 @@ def test_tail_coefficients_match_section3(model):
         pt = _random_point(model, seed)
         assert float((sp.diff(model.f[6], u3) - fw12).xreplace(pt)) == pytest.approx(0, abs=1e-12)
         assert float((sp.diff(model.f[8], u3) - fw32).xreplace(pt)) == pytest.approx(0, abs=1e-12)
+
+
+def _notes_flow_forces(v, w, u3, p):
+    """F_ext and T_ext as section 6 of the notes writes them (atan2, asin, R_BV)."""
+    v1, v2, v3 = v
+    V = math.sqrt(v1**2 + v2**2 + v3**2)
+    al, be = math.atan2(v3, v1), math.asin(v2 / V)
+    D = (p["K_D0"] + p["K_Da"] * al**2 + p["K_Dd"] * u3**2) * V**2
+    FS = (p["K_FSb"] * be + p["K_FSd"] * u3) * V**2
+    L = (p["K_L0"] + p["K_La"] * al) * V**2
+    M1 = (p["K_MRb"] * be + p["K_q1"] * w[0]) * V**2
+    M2 = (p["K_M0"] + p["K_Ma"] * al + p["K_q2"] * w[1]) * V**2
+    M3 = (p["K_MYb"] * be + p["K_MYd"] * u3 + p["K_q3"] * w[2]) * V**2
+    ca, sa, cb, sb = math.cos(al), math.sin(al), math.cos(be), math.sin(be)
+    Rbv = np.array([[ca * cb, -ca * sb, -sa], [sb, cb, 0], [sa * cb, -sa * sb, ca]])
+    return Rbv @ [-D, FS, -L], Rbv @ [M1, M2, M3]
+
+
+@pytest.mark.parametrize("eps", [0.0, None])
+def test_flow_angles_match_the_notes(eps):
+    """At V_eps = 0 the algebraic flow terms are the notes' atan2/asin model (also for
+    backward flow with v3 != 0); at the default V_eps, in forward flight at glide speeds
+    (0.05-0.3 m/s), they differ by less than 4 (V_eps / V)^2 of the forces."""
+    params = {} if eps is None else {"V_eps": eps}
+    num = fish(parameters=params).numeric()
+    fun = sp.lambdify((num.states, num.inputs), num.f, "numpy")
+    p = {**DEFAULT_PARAMETERS, **params}
+    m, J = [p[k] for k in ("m1", "m2", "m3")], [p[k] for k in ("J1", "J2", "J3")]
+    rng = np.random.default_rng(7)
+    x = suggested_initial_state()
+    for _ in range(20):
+        v = rng.uniform(-1, 1, 3)
+        if eps is None:  # forward flight
+            v[0] = abs(v[0]) + 1
+        v *= rng.uniform(0.05, 0.3) / np.linalg.norm(v)
+        w, u = rng.uniform(-0.3, 0.3, 3), np.array([0.0, 0.0, rng.uniform(-0.5, 0.5)])
+        x[3:6], x[6:9] = v, w
+        x[9:18] = np.eye(3).ravel()  # R = I and u1 = 0: gravity terms vanish
+        d = np.asarray(fun(x, u), float).ravel()
+        F, T = _notes_flow_forces(v, w, u[2], p)
+        Mv, Jw = np.multiply(m, v), np.multiply(J, w)
+        F_model = m * d[3:6] - np.cross(Mv, w)
+        T_model = J * d[6:9] - np.cross(Jw, w) - np.cross(Mv, v)
+        T_model -= p["m_p"] * p["g"] * np.cross([0.0, p["r_p2"], p["r_p3"]], [0, 0, 1])
+        scale = max(np.abs(F).max(), np.abs(T).max())
+        rel = 1e-12 if eps == 0 else 4 * (p["V_eps"] / np.linalg.norm(v)) ** 2
+        assert np.abs(F_model - F).max() <= rel * scale
+        assert np.abs(T_model - T).max() <= rel * scale
+
+
+def test_regularised_model_is_smooth_at_rest():
+    """At pure sideways flow (v1 = v3 = 0) and at rest the exact flow angles have no
+    derivative, which made FATROP loop forever; with V_eps > 0 the RK4 step and its
+    first and second derivatives are finite there."""
+    import casadi as ca
+
+    from obsanalysis.codegen import model_functions
+    from obsanalysis.dynamics import rk4_step
+
+    mf = model_functions(fish())
+    F = rk4_step(mf.f, 0.5, 2)
+    x, u = ca.SX.sym("x", 18), ca.SX.sym("u", 3)
+    xn = F(x, u, mf.p_default)
+    J = ca.Function("J", [x, u], [ca.jacobian(xn, x), ca.hessian(ca.sum1(xn), x)[0]])
+    x0 = suggested_initial_state()
+    for v in ((0.0, 0.02, 0.0), (0.0, 0.0, 0.0), (-0.02, 0.0, 0.0)):
+        x0[3:6] = v
+        for out in J(x0, [0.0, 0.0, 0.3]):
+            assert np.all(np.isfinite(np.asarray(out)))
 
 
 # -- rotations --------------------------------------------------------------------------
@@ -283,7 +357,11 @@ def test_suggested_initial_state():
 
 
 # -- reference equilibria and invariants (fish_model.md section 5) ---------------------
-def test_reference_glide(rhs):
+@pytest.mark.parametrize("eps", [None, 0.0])
+def test_reference_glide(rhs, eps):
+    """Default model, and the notes' exact flow angles (V_eps = 0) for the closed form."""
+    if eps is not None:
+        rhs = _rhs(fish(parameters={"V_eps": eps}))
     q, x = steady(rhs, SUGGESTED_INPUT, 100.0)
     assert q["V"] == pytest.approx(0.195, abs=1e-3)
     assert math.degrees(q["theta"]) == pytest.approx(-26.90, abs=0.05)
@@ -295,8 +373,9 @@ def test_reference_glide(rhs):
     a = q["alpha"]
     KL = p["K_L0"] + p["K_La"] * a
     KD = p["K_D0"] + p["K_Da"] * a**2
-    assert q["V"] ** 2 == pytest.approx(0.05 * p["g"] / math.hypot(KL, KD), rel=1e-6)
-    assert q["theta"] - a == pytest.approx(-math.atan(KD / KL), rel=1e-6)
+    rel = 1e-6 if eps == 0 else 4 * (p["V_eps"] / q["V"]) ** 2
+    assert q["V"] ** 2 == pytest.approx(0.05 * p["g"] / math.hypot(KL, KD), rel=rel)
+    assert q["theta"] - a == pytest.approx(-math.atan(KD / KL), rel=rel)
 
 
 def test_symmetric_glide_stays_symmetric(rhs):

@@ -223,6 +223,36 @@ def test_fish_fatrop_on_stages_agrees_with_ipopt():
     assert np.abs((fast.plan - plan) / scale).max() < 1e-3
 
 
+def test_fish_fatrop_on_stages_that_never_returns_is_killed_and_goes_to_ipopt():
+    """A FATROP solve past its time limit (what FATROP 1.1.8 does on NaN derivatives) is
+    killed in its process; IPOPT solves the step, the result says so, and FATROP solves
+    the next step again."""
+    from obsanalysis.closed_loop import build, resolve
+    from obsanalysis.config import make_config
+    from obsanalysis.nmpc import STAGED_TIMEOUT
+
+    c, model = resolve(make_config({"model": "fish", "target": "static", "metric": "O1",
+                                    "alpha": 0.6, "duration": 3.0,
+                                    "solver": "fatrop-stages"}))
+    nm = build(c, model).nmpc
+    nm.reset()
+    iso = nm._cascade.fast.isolated
+    assert iso is not None and nm._cascade.fast.solver is iso
+    p_stage = np.tile(np.asarray(nm.fixed_p)[:, None], (1, c.N))
+    p_stage[np.isnan(p_stage)] = 0.0
+    x0, u0 = np.asarray(c.x0), np.asarray(c.u0)
+    assert nm.solve(x0, u0, 0.6, p_stage).ok
+    iso.timeout, restarts = 0.0, iso.restarts
+    try:
+        res = nm.solve(x0, u0, 0.6, p_stage)
+    finally:
+        iso.timeout = STAGED_TIMEOUT
+    assert res.ok and res.retried and res.killed and "killed" in res.status
+    assert iso.restarts == restarts + 1
+    again = nm.solve(x0, u0, 0.6, p_stage)
+    assert again.ok and not again.retried, again.status
+
+
 def test_folded_parameters_give_the_same_function():
     from obsanalysis.nmpc import _fold
 

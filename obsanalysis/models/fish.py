@@ -101,6 +101,8 @@ _PARAMETER_TABLE: dict[str, tuple[float, str, str, Provenance]] = {
     "K_MYd": (18.6, "kg/rad", r"K_{MY\delta}",
               Provenance(_A, "rho/2 S_t a_t l_t, tail hinge l_t = 0.55 m aft of CB")),
     "K_q3": (-50.0, "kg s", r"K_{q3}", Provenance(_A, "strip-theory yaw damping at V ~ 0.2 m/s")),
+    "V_eps": (1e-3, "m/s", r"\varepsilon_V",
+              Provenance(_A, "ours, numerical: flow-angle regularisation speed; 0 = exact")),
     "v_xta": (0.0, "m/s", r"v_{x_{ta}}", Provenance("scenario", "target velocity (static: 0)")),
     "v_yta": (0.0, "m/s", r"v_{y_{ta}}", Provenance("scenario", "target velocity (static: 0)")),
 }
@@ -144,7 +146,7 @@ ASSUMED_PARAMETERS: tuple[str, ...] = tuple(
 (the latter as ``"input_limits.u1"`` etc.)."""
 
 _POSITIVE = ("g", "m1", "m2", "m3", "J1", "J2", "J3")
-_NON_NEGATIVE = ("m_p", "m_w")
+_NON_NEGATIVE = ("m_p", "m_w", "V_eps")
 
 _SUGGESTED_V_B = (0.1952, 0.0, 0.0097)
 _SUGGESTED_THETA_DEG = -26.90
@@ -238,7 +240,9 @@ def fish(
     with ``e = R^T k = (r31, r32, r33)``, ``r_p = (u2, r_p2, r_p3)``, ``M = diag(m1, m2, m3)``,
     ``J = diag(J1, J2, J3)``, and ``F_ext``, ``T_ext`` the flow-frame hydrodynamic forces
     and moments (``V``, ``alpha = atan2(v3, v1)``, ``beta = asin(v2/V)``) rotated by
-    ``R_BV``. Outputs as in the paper (Sec. III-E):
+    ``R_BV``, with the flow angles regularised below the speed ``V_eps`` (a parameter,
+    default 1 mm/s; 0 gives the notes' formulas) so that the model is smooth at rest.
+    Outputs as in the paper (Sec. III-E):
     ``[||b||^2/2, z_r, v1, v2, v3, w1, w2, w3, r11, ..., r33]``.
 
     Parameters
@@ -280,13 +284,22 @@ def fish(
     m_p, r_p2, r_p3 = p("m_p"), p("r_p2"), p("r_p3")
     m_w, r_w1, r_w2, r_w3 = p("m_w"), p("r_w1"), p("r_w2"), p("r_w3")
 
-    # Flow variables, built once (fish_model.md 2.4). SymPy evaluates cos(atan2(.)),
-    # sin(asin(.)) etc. to algebraic forms by itself; no simplify is called anywhere.
+    # Flow variables (fish_model.md 2.4) in algebraic form, regularised by the speed
+    # eps = V_eps so that they and all their derivatives are finite everywhere: with
+    # Vxz^2 = v1^2 + v3^2 + eps^2 and Ve^2 = Vxz^2 + v2^2,
+    #   alpha = 2 atan(v3 / (Vxz + v1))   (half-angle form of atan2(v3, v1); Vxz + v1 > 0)
+    #   beta  = atan(v2 / Vxz)            (= asin(v2 / V) at eps = 0)
+    #   cos, sin alpha = v1 / Vxz, v3 / Vxz;   cos, sin beta = Vxz / Ve, v2 / Ve.
+    # At eps = 0 this is the notes' model exactly (off the back-flow axis v1 < 0, v3 = 0,
+    # atan2's branch cut). Without it, sin(asin(v2/V)) rounds to 1 when v1 ~ v3 ~ 0 and
+    # the derivatives of the RK4 step become NaN: FATROP then never returns.
+    eps = p("V_eps")
     V2 = v1**2 + v2**2 + v3**2
-    V = sp.sqrt(V2)
-    alpha = sp.atan2(v3, v1)
-    beta = sp.asin(v2 / V)
-    ca, sa, cb, sb = sp.cos(alpha), sp.sin(alpha), sp.cos(beta), sp.sin(beta)
+    Vxz = sp.sqrt(v1**2 + v3**2 + eps**2)
+    Ve = sp.sqrt(Vxz**2 + v2**2)
+    alpha = 2 * sp.atan(v3 / (Vxz + v1))
+    beta = sp.atan(v2 / Vxz)
+    ca, sa, cb, sb = v1 / Vxz, v3 / Vxz, Vxz / Ve, v2 / Ve
 
     # K-form laws with tail terms (2.4) and their component form (2.5).
     KD = p("K_D0") + p("K_Da") * alpha**2 + p("K_Dd") * u3**2
