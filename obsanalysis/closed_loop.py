@@ -134,7 +134,7 @@ def build(c: RunConfig, model) -> Built:
     """Build (or reuse) the CasADi functions, filter and NLP for this configuration."""
     key = (c.model, repr(sorted(c.model_options.items())), c.metric, c.dt, c.N,
            c.plant_substeps, c.predict_substeps, c.u_min, c.u_max, c.du_max, c.process_std,
-           c.range_std, c.max_iter, c.tol, c.solver)
+           c.range_std, c.max_iter, c.tol, c.solver, c.solver_timeout)
     if key in _BUILT:
         b = _BUILT[key]
         b.nmpc.reset()
@@ -154,7 +154,8 @@ def build(c: RunConfig, model) -> Built:
     fixed_p = np.asarray(mf.p_default, float).copy()
     fixed_p[list(vel_idx)] = np.nan  # the target velocity is set per stage
     nmpc = NMPC(F_pred, mf, c.metric, c.N, c.dt, c.u_min, c.u_max, c.du_max, ekf=ekf, Q=Q,
-                R=R, max_iter=c.max_iter, tol=c.tol, solver=c.solver, fixed_p=fixed_p)
+                R=R, max_iter=c.max_iter, tol=c.tol, solver=c.solver, fixed_p=fixed_p,
+                timeout=c.solver_timeout)
     b = Built(mf, F_pred, F_plant, h_range, ekf, nmpc, model, vel_idx)
     _BUILT[key] = b
     return b
@@ -272,7 +273,7 @@ def simulate(config: RunConfig) -> tuple[dict, dict]:
                    "p95_ms": float(np.percentile(solve_ms, 95)) if K else 0.0,
                    "failures": int((~solver_ok).sum()),
                    # steps where the fast solver failed and IPOPT solved instead; of
-                   # them, those stopped at the time limit (nmpc.STAGED_TIMEOUT)
+                   # them, those stopped at the time limit (config solver_timeout)
                    "retries": int(retried.sum()), "killed": int(killed.sum()),
                    "mean_iterations": float(iters.mean()) if K else 0.0,
                    "n_solves": int(K)},

@@ -66,6 +66,7 @@ class RunConfig:
     solver: str = SOLVERS[0]
     max_iter: int = 100
     tol: float = 1e-6
+    solver_timeout: float | None = None  # s; "fatrop-stages" in a child process (isolated.py)
     nees_bound: float = 13.816   # chi-square, 2 dof, 99.9 %
     divergence_window: int = 10  # consecutive filter steps above the bound
     divergence_error: float = 1.0  # m; "diverged" also needs an error this large
@@ -135,6 +136,10 @@ def _check(c: RunConfig):
         raise ConfigError("range_std must be positive (the EKF divides by it)")
     if c.solver not in SOLVERS:
         raise ConfigError(f"unknown solver {c.solver!r}: choose {', '.join(SOLVERS)}")
+    t = c.solver_timeout
+    if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float))
+                          or not math.isfinite(t) or t <= 0):
+        raise ConfigError(f"solver_timeout must be a positive number of seconds, not {t!r}")
     for k, v in c.state_std.items():
         if not isinstance(v, (int, float)) or v < 0:
             raise ConfigError(f"state_std.{k} must be a non-negative number, not {v!r}")
@@ -189,7 +194,8 @@ def from_mapping(values: dict, base: RunConfig | None = None) -> RunConfig:
         elif k in ("state_std", "model_options", "supervisor"):
             if not isinstance(v, dict):
                 raise ConfigError(f"{k} must be a table")
-        elif _FIELDS[k].type in ("float",) and isinstance(v, int) and not isinstance(v, bool):
+        elif (_FIELDS[k].type in ("float", "float | None") and isinstance(v, int)
+              and not isinstance(v, bool)):
             v = float(v)
         clean[k] = v
     try:

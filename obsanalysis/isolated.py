@@ -159,14 +159,15 @@ def _serve() -> None:
             args = _read(fd, None)
         except SolverTimeout:  # EOF: the parent closed the pipe or died
             return
+        t0 = time.perf_counter()
         try:
             sol = solver(**args)
         except RuntimeError as e:
             _write(out, f"exception: {e}")
             continue
-        st = solver.stats()
-        _write(out, ({k: np.asarray(sol[k]).ravel() for k in _OUTPUTS},
-                     {k: st[k] for k in _STATS if k in st}))
+        st = {k: v for k, v in solver.stats().items() if k in _STATS}
+        st["t_solve_s"] = time.perf_counter() - t0  # in the child, without the transfer
+        _write(out, ({k: np.asarray(sol[k]).ravel() for k in _OUTPUTS}, st))
 
 
 if __name__ == "__main__":

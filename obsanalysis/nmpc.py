@@ -15,7 +15,7 @@ Formulations of the same problem:
 ``"ipopt"`` (the robust one)
     Single shooting in the inputs U only, IPOPT with exact Hessian (CasADi's, on the
     whole rollout), warm-started from the shifted previous plan and multipliers.
-``"ipopt-stages"`` (the fish's default)
+``"ipopt-stages"``
     The same NLP, IPOPT options and warm start, with the gradient and the exact Hessian
     supplied through ``nlpsol``'s ``grad_f`` and ``hess_lag`` options and assembled by
     :func:`gauss_newton` (``exact=True``) from per-stage functions compiled to C and
@@ -42,19 +42,21 @@ Formulations of the same problem:
     state (the first solve rolls the input guess out); the multipliers are the shifted
     previous ones.
 
-``"fatrop-stages"`` (opt-in, experimental; needs a C compiler)
+``"fatrop-stages"`` (the fish's default for O1 and O2; needs a C compiler)
     The ``"fatrop"`` NLP, with its functions written out by :func:`staged_nlp_library`
     instead of derived by CasADi: the constraint Jacobian and the Hessian of the
     Lagrangian are assembled from per-stage SX functions (the stage Jacobians of
     ``Phi``, the Hessian of ``lambda_k^T Phi`` and of the stage cost), generated as C
-    with each stage function once and compiled and cached. CasADi's own Hessian of this
-    NLP is exact too but, on the 18-state fish, too large to compile. The initial barrier
-    parameter is :data:`STAGED_MU_INIT`. All metrics. About 1.0 ms an iteration on the
-    fish against 1.8 ms for ``"ipopt-stages"``, but NOT the default: on some fish steps
-    where the glider has almost stopped (the buoyancy reversal of the depth sawtooth)
-    FATROP 1.1.8 never returns from its search-direction computation (seen for 10+ minutes
-    on O1 seed 3 step 259 and O2 seed 1), and a call into C cannot be interrupted. Use
-    it only for runs you can watch.
+    with each stage function once, compiled with :data:`STAGED_FLAGS` and cached.
+    CasADi's own Hessian of this NLP is exact too but, on the 18-state fish, too large
+    to compile. The initial barrier parameter is :data:`STAGED_MU_INIT`. All metrics.
+    Every derivative entry FATROP sees is finite (:func:`_finite`): FATROP 1.1.8 raises
+    its inertia regularisation without limit on a NaN and never returns (it did, with the
+    fish's unregularised flow angles, where the glider almost stops at the buoyancy
+    reversal). With ``timeout`` (config ``solver_timeout``) each solve also runs in a
+    child process that is killed past that many seconds (:mod:`obsanalysis.isolated`;
+    the step then goes to IPOPT and is counted as killed); the transfer costs 1-2.5 ms a
+    step on this machine, so it is off by default.
 
 A failed solve of ``"fatrop"``, ``"fatrop-stages"``, ``"ipopt-stages"`` or ``"ipopt-gn"``
 is retried with the ``"ipopt"`` formulation before the shifted plan is used (both are
@@ -63,11 +65,8 @@ counted).
 ``"auto"`` (the default)
     FATROP for models of at most :data:`AUTO_MAX_NX` states, with the NLP functions
     compiled to C once and cached by a hash of their source (a C compiler is optional:
-    without one they stay interpreted). Larger models (the fish) use ``"ipopt-stages"``
-    for O1 and O2 and ``"ipopt"`` for O3 (``"fatrop-stages"`` is faster but can hang,
-    see above). Measured on the fish (60 s, loaded machine): about 20 ms a step for O1
-    and O2, against 29 / 45 ms before the whole gradient and Hessian assembly was
-    compiled, and against 137 / 208 ms for ``"ipopt"``; above the 10 ms target.
+    without one they stay interpreted). Larger models (the fish) use ``"fatrop-stages"``
+    for O1 and O2 (``"ipopt-stages"`` without a C compiler) and ``"ipopt"`` for O3.
 
 Solvers are not thread-safe (IPOPT with MUMPS): run closed loops in processes.
 """
@@ -142,11 +141,9 @@ dynamics dominates (73 % of a FATROP solve), so the fish keeps single shooting a
 that Hessian from compiled per-stage pieces instead."""
 
 
-STAGED_TIMEOUT = 10.0
-"""Seconds a ``"fatrop-stages"`` solve may take before its process is killed and the step
-goes to IPOPT (see :mod:`obsanalysis.isolated`): normal fish solves take 5-50 ms, up to
-about 1 s on a loaded machine at ``max_iter``, so only a solve that would never return
-is cut and the runs stay deterministic."""
+AUTO_STAGED_METRICS = ("O1", "O2")
+"""Metrics for which ``"auto"`` picks ``"fatrop-stages"`` on models above
+:data:`AUTO_MAX_NX` states (O3 keeps ``"ipopt"``)."""
 
 STAGED_MU_INIT = 1e-5
 """FATROP's initial barrier parameter in ``"fatrop-stages"``: the warm start is the
@@ -160,7 +157,7 @@ class NMPC:
     def __init__(self, F: ca.Function, mf: ModelFunctions, metric: str, N: int, dt: float,
                  u_lo, u_hi, du_max, ekf: EKFFunctions | None = None, Q=None, R=None,
                  max_iter: int = 100, tol: float = 1e-6, solver: str = DEFAULT_SOLVER,
-                 fixed_p=None):
+                 fixed_p=None, timeout: float | None = None):
         if solver not in SOLVERS:
             raise ConfigError(f"unknown NMPC solver {solver!r}: choose {', '.join(SOLVERS)}")
         if solver in ("ipopt-gn", "ipopt-stages") and metric not in GN_METRICS:
@@ -208,18 +205,21 @@ class NMPC:
         auto = solver == "auto"
         if auto:
             solver = ("fatrop" if nx <= AUTO_MAX_NX
-                      else "ipopt-stages" if metric in GN_METRICS else "ipopt")
+                      else "fatrop-stages" if metric in AUTO_STAGED_METRICS else "ipopt")
         fast = None
         if solver == "fatrop-stages":
             try:
                 fast = _StageNLP(F, mf, metric, N, self.du, ekf, Q, R, max_iter, tol,
                                  mu_init=STAGED_MU_INIT, staged=True,
-                                 fixed_p=self.fixed_p, timeout=STAGED_TIMEOUT)
+                                 fixed_p=self.fixed_p, timeout=timeout)
             except ConfigError:
                 if not auto:
                     raise
                 # no C compiler: the stage-wise IPOPT works interpreted (slowly)
                 solver = "ipopt-stages" if metric in GN_METRICS else "ipopt"
+        if timeout is not None and fast is None:
+            raise ConfigError(f"solver_timeout needs the solver 'fatrop-stages' (this NMPC "
+                              f"uses {solver!r})")
         self.solver_name = solver
         self._cascade = None
         self.gn_compiled = False
@@ -444,6 +444,20 @@ def cache_dir() -> Path:
     return Path(root) / "nmpc"
 
 
+def _cpu_signature() -> str:
+    """The CPU model and instruction-set flags (Linux ``/proc/cpuinfo``), else the
+    platform's description."""
+    import platform
+
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        lines = []
+    wanted = ("model name", "flags", "Features", "CPU part")
+    seen = [ln for ln in lines if ln.split(":")[0].strip() in wanted]
+    return "\n".join(dict.fromkeys(seen)) or f"{platform.machine()} {platform.processor()}"
+
+
 def _compile_cached(sources, flags) -> dict | None:
     """C sources compiled to shared libraries in :func:`cache_dir`, cached by a hash.
 
@@ -452,6 +466,8 @@ def _compile_cached(sources, flags) -> dict | None:
     a hash of its C, the flags and the CasADi version; missing ones are compiled in
     parallel, one job per core, and moved into place atomically. Returns ``{stem: path}``,
     or ``None`` when there is no C compiler, the cache is not writable or a build fails.
+    Flags naming ``native`` also key the library by this machine's CPU (a cache shared
+    between machines must not hand one CPU's instructions to another).
     """
     cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
     if cc is None:
@@ -468,8 +484,9 @@ def _compile_cached(sources, flags) -> dict | None:
                 for stem, generate in sources:
                     generate(f"{stem}.c")
                     src = Path(tmp) / f"{stem}.c"
+                    cpu = _cpu_signature() if any("native" in f for f in flags) else ""
                     key = hashlib.sha256(src.read_bytes()
-                                         + repr((flags, ca.__version__)).encode())
+                                         + repr((flags, ca.__version__, cpu)).encode())
                     so = d / f"{stem}_{key.hexdigest()[:20]}.so"
                     libs[stem] = so
                     if not so.exists():
@@ -522,8 +539,31 @@ def _fold(fn: ca.Function, i: int, values) -> ca.Function:
                        fn.name_in(), fn.name_out())
 
 
+DERIVATIVE_BOUND = 1e12
+"""Magnitude at which :func:`staged_nlp_library` clips derivative entries (see _finite)."""
+
+
+def _finite(e: ca.SX) -> ca.SX:
+    """``e`` with NaN and infinite entries replaced by 0 and the rest clipped to
+    +-:data:`DERIVATIVE_BOUND`. FATROP 1.1.8 raises its inertia regularisation without
+    limit while a KKT matrix holds a NaN (or overflows to one in its Riccati recursion)
+    and never returns; with finite entries its line search rejects the step instead."""
+    B = DERIVATIVE_BOUND
+    # comparisons with NaN are false; written out because SX simplifies x - x to 0
+    return ca.if_else(ca.fabs(e) <= B, e,
+                      ca.if_else(e > 0, B, ca.if_else(e < 0, -B, 0)))
+
+
+STAGED_FLAGS = (("-O2", "-march=native"), ("-O1",))
+"""Compiler flags for :func:`staged_nlp_library`, tried in order. Measured on the fish
+(2026-12-13, same step, interleaved): ``-O2 -march=native`` solves in 0.68-0.69x the time
+of ``-O1`` (the Hessian of the stages in 0.66-0.71x) and compiles in about 25 s; plain
+``-O2`` and ``-O3`` gain under 10 %. ``-O1`` is the fallback for compilers without
+``-march=native``."""
+
+
 def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: int,
-                       nu: int, npar: int, flags=("-O1",)) -> Path | None:
+                       nu: int, npar: int, flags=None) -> Path | None:
     """The stage-ordered NLP of :class:`_StageNLP` as a compiled library for ``nlpsol``.
 
     CasADi's own second derivatives of an NLP that calls ``phi`` ``N`` times are, on the
@@ -547,12 +587,13 @@ def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: in
     s, u, p, a = ca.SX.sym("s", ns), ca.SX.sym("u", nu), ca.SX.sym("p", npar), ca.SX.sym("a")
     lam = ca.SX.sym("lam", ns)
     su = ca.vertcat(s, u)
-    hess_phi = ca.Function("stage_hess_phi", [s, u, p, lam],
-                           [ca.jacobian(ca.gradient(ca.dot(lam, phi(s, u, p)), su), su)])
+    hess_phi = ca.Function("stage_hess_phi", [s, u, p, lam], [_finite(
+        ca.jacobian(ca.gradient(ca.dot(lam, phi(s, u, p)), su), su))])
     hess_cost = ca.Function("stage_hess_cost", [s, p, a],
-                            [ca.hessian(stage_cost(s, p, a), s)[0]])
+                            [_finite(ca.hessian(stage_cost(s, p, a), s)[0])])
     sn = phi(s, u, p)
-    jac_phi = ca.Function("stage_jac_phi", [s, u, p], [ca.jacobian(sn, s), ca.jacobian(sn, u)])
+    jac_phi = ca.Function("stage_jac_phi", [s, u, p],
+                          [_finite(ca.jacobian(sn, s)), _finite(ca.jacobian(sn, u))])
     st = ns + nu
     nw = (N + 1) * ns + N * nu
     W, P = ca.MX.sym("x", nw), ca.MX.sym("p", 1 + npar * N)
@@ -600,8 +641,11 @@ def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: in
             cg.add(fn)
         cg.generate()
 
-    libs = _compile_cached([("nlp_staged", generate)], flags)
-    return None if libs is None else libs["nlp_staged"]
+    for fl in STAGED_FLAGS if flags is None else (flags,):
+        libs = _compile_cached([("nlp_staged", generate)], fl)
+        if libs is not None:
+            return libs["nlp_staged"]
+    return None
 
 
 def _ipopt_retry(ipopt: ca.Function, prior_iters: int, killed: bool = False,

@@ -14,7 +14,7 @@ import pytest
 
 from obsanalysis.codegen import model_functions
 from obsanalysis.models import load_model
-from obsanalysis.nmpc import NMPC, gauss_newton
+from obsanalysis.nmpc import NMPC, compiled_functions, gauss_newton
 
 N = 6
 
@@ -229,11 +229,10 @@ def test_fish_fatrop_on_stages_that_never_returns_is_killed_and_goes_to_ipopt():
     the next step again."""
     from obsanalysis.closed_loop import build, resolve
     from obsanalysis.config import make_config
-    from obsanalysis.nmpc import STAGED_TIMEOUT
 
     c, model = resolve(make_config({"model": "fish", "target": "static", "metric": "O1",
                                     "alpha": 0.6, "duration": 3.0,
-                                    "solver": "fatrop-stages"}))
+                                    "solver": "fatrop-stages", "solver_timeout": 10.0}))
     nm = build(c, model).nmpc
     nm.reset()
     iso = nm._cascade.fast.isolated
@@ -246,11 +245,28 @@ def test_fish_fatrop_on_stages_that_never_returns_is_killed_and_goes_to_ipopt():
     try:
         res = nm.solve(x0, u0, 0.6, p_stage)
     finally:
-        iso.timeout = STAGED_TIMEOUT
+        iso.timeout = c.solver_timeout
     assert res.ok and res.retried and res.killed and "killed" in res.status
     assert iso.restarts == restarts + 1
     again = nm.solve(x0, u0, 0.6, p_stage)
     assert again.ok and not again.retried, again.status
+
+
+def test_staged_derivatives_are_always_finite():
+    """What FATROP sees is finite: NaN -> 0, +-inf and huge entries -> +-bound, the rest
+    unchanged (evaluated interpreted and through generated C alike)."""
+    from obsanalysis.nmpc import DERIVATIVE_BOUND as B
+    from obsanalysis.nmpc import _finite
+
+    x = ca.SX.sym("x", 5)
+    fn = ca.Function("fin", [x], [_finite(ca.vertcat(1 / x[0], ca.sqrt(x[1]), 1e20 * x[2],
+                                                     x[3], -1 / x[4]))])
+    expect = [B, 0.0, B, 2.5, -B]
+    np.testing.assert_array_equal(np.array(fn([0, -1, 1, 2.5, 0])).ravel(), expect)
+    libs = compiled_functions([fn])
+    if libs is not None:
+        np.testing.assert_array_equal(np.array(libs["fin"]([0, -1, 1, 2.5, 0])).ravel(),
+                                      expect)
 
 
 def test_folded_parameters_give_the_same_function():
@@ -285,3 +301,17 @@ def test_nmpc_refuses_to_change_a_parameter_it_folded():
             nm.solve(np.asarray(c.x0), np.asarray(c.u0), 0.5, p_stage)
     finally:
         nm.fixed_p = saved
+
+
+def test_solver_timeout_is_checked():
+    from obsanalysis.closed_loop import build, resolve
+    from obsanalysis.config import make_config
+    from obsanalysis.errors import ConfigError
+
+    for bad in (0, -1.0, float("inf"), True, "10"):
+        with pytest.raises(ConfigError, match="solver_timeout"):
+            make_config({"solver_timeout": bad})
+    c, model = resolve(make_config({"model": "unicycle", "solver": "ipopt",
+                                    "solver_timeout": 5.0, "duration": 1.0}))
+    with pytest.raises(ConfigError, match="fatrop-stages"):
+        build(c, model)
