@@ -91,6 +91,7 @@ def rows(res: dict) -> list[tuple]:
             case = f"NMPC {model} {metric} a={row['alpha']}"
             for key, label in (("default", "default (auto)"), ("ipopt", "solver=ipopt"),
                                ("fatrop", "solver=fatrop"),
+                               ("ipopt_stages", "solver=ipopt-stages"),
                                ("naive_ipopt", "(a) nlpsol IPOPT defaults"),
                                ("do_mpc", "(b) do-mpc make_step")):
                 r = row.get(key)

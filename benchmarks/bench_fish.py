@@ -5,20 +5,23 @@ Run ``python benchmarks/bench_fish.py [--quick] [--solver auto|ipopt|fatrop] [--
 percentile of the NMPC solve time per control step, the mean iteration count and the
 number of failed solves, using the fish defaults of ``obsanalysis.glider`` (1 s steps,
 10 s horizon, 2 RK4 sub-steps per step in the prediction). The default configuration
-(``"auto"``) is, on the fish, IPOPT with the exact Hessian assembled from per-stage
-functions compiled to C (``"ipopt-stages"`` in :mod:`obsanalysis.nmpc`); ``--solver
-ipopt`` measures the robust single-shooting IPOPT whose exact Hessian CasADi evaluates on
-the whole rollout. The first call also builds (and, on a cold cache, compiles) the NLP: a
-5-step warm-up run precedes the timed runs, and ``wall_s`` includes it.
+(``"auto"``) is, on the fish, FATROP on the stage-ordered NLP whose derivatives are
+assembled from per-stage functions compiled to C (``"fatrop-stages"`` in
+:mod:`obsanalysis.nmpc`); ``--solver ipopt`` measures the robust single-shooting IPOPT
+whose exact Hessian CasADi evaluates on the whole rollout. The first call also builds
+(and, on a cold cache, compiles) the NLP: a 5-step warm-up run precedes the timed runs,
+and ``wall_s`` includes it.
 
-``--check`` runs the configuration (the fish's default tolerance, 1e-4) and the
+``--check`` runs the configuration (the fish's default tolerance, 1e-6) and the
 reference, ``solver = "ipopt"`` at ``tol = 1e-6``, over seeds ``0 .. S-1``
 (``--seeds``, default 8) and applies the ensemble non-inferiority check of
 :func:`benchmarks.common.ensemble_quality_check` (paired per-seed differences, upper 95 %
 t limit of their mean within 10 % or 0.02 m of the IPOPT mean; see
 :data:`benchmarks.common.ENSEMBLE_NOTE` for why one run is not enough on the fish). The
 per-run check of seed 0 (:func:`benchmarks.common.quality_check`) is reported beside it
-for contrast only. The configuration's runs are timed one after the other in this
+for contrast only, and so is the per-step optimality of seed 0's run
+(:func:`open_loop_gap`: at each step the same NLP solved by IPOPT at ``tol = 1e-6``).
+The configuration's runs are timed one after the other in this
 process; IPOPT's seed 0 runs alone for the ratio and its other seeds on a 2-process pool
 (:func:`benchmarks.common.seed_runs`).
 
@@ -45,7 +48,7 @@ if __package__ in (None, ""):  # run as a script: make ``benchmarks.common`` imp
 
 RUNS = (("O1", 0.6), ("O2", 0.4))
 QUICK_SEEDS = 2
-REF_TOL = 1e-6  # the reference: solver = "ipopt" at this tolerance (the fish default: 1e-4)
+REF_TOL = 1e-6  # the reference: solver = "ipopt" at this tolerance (the fish default)
 CALIBRATE_TOL = 1e-9  # --calibrate: IPOPT at this tolerance against the reference
 
 
@@ -62,6 +65,56 @@ def _ensemble(c, seeds: int, jobs: int = 1) -> dict:
     print(f"fish {c.metric} {c.solver} tol {c.tol:g}: {seeds} seeds in {r['wall_s']:.0f} s, "
           f"median {r['median_ms']:.1f} ms", file=sys.stderr, flush=True)
     return r
+
+
+def open_loop_gap(c) -> dict:
+    """Per-step optimality of ``c``'s solver against IPOPT on the same NLP, along its run.
+
+    At every control step of one closed-loop run of ``c`` the same step (state, bounds,
+    warm start: :attr:`obsanalysis.nmpc.NMPC.last_args`) is also solved by the robust
+    single-shooting IPOPT at ``tol =`` :data:`REF_TOL`, and the two objective values of
+    problem (4) are compared. Unlike the closed-loop statistics this is not blurred by
+    how far two correct solvers' closed loops drift apart: a fast solver that finds worse
+    plans shows here step by step.
+
+    Returns
+    -------
+    dict
+        ``steps`` compared (both solvers succeeded, the fast one without retry),
+        ``median_rel_gap`` of ``(f_fast - f_ipopt) / |f_ipopt|``, the fractions of steps
+        where the fast plan is better (``frac_better``), worse by more than 1e-3
+        (``frac_worse_1e-3``) and by more than 1 % (``frac_worse_1e-2``), and
+        ``max_rel_worse``.
+    """
+    import numpy as np
+
+    from obsanalysis.closed_loop import build, resolve, simulate
+
+    rc, model = resolve(c)
+    nm = build(rc, model).nmpc  # simulate(c) below gets this same (cached) NMPC
+    ref = build(rc.replace(solver="ipopt", tol=REF_TOL), model).nmpc.ipopt  # same NLP
+    nlp_f = ref.get_function("nlp_f")
+    gaps, solve = [], nm.solve
+
+    def both(*a, **k):
+        res = solve(*a, **k)
+        args = nm.last_args
+        sol = ref(**args)
+        if res.ok and not res.retried and ref.stats()["success"]:
+            f_fast = float(nlp_f(res.plan.ravel(), args["p"]))
+            f_ref = float(sol["f"])
+            gaps.append((f_fast - f_ref) / max(abs(f_ref), 1e-12))
+        return res
+
+    nm.solve = both
+    try:
+        simulate(c)
+    finally:
+        del nm.solve  # back to the method
+    g = np.asarray(gaps)
+    return {"steps": int(g.size), "median_rel_gap": float(np.median(g)),
+            "frac_better": float(np.mean(g < 0)), "frac_worse_1e-3": float(np.mean(g > 1e-3)),
+            "frac_worse_1e-2": float(np.mean(g > 1e-2)), "max_rel_worse": float(g.max())}
 
 
 def run(quick: bool = False, solver: str = "auto", check: bool = False,
@@ -94,7 +147,8 @@ def run(quick: bool = False, solver: str = "auto", check: bool = False,
     dict
         ``{metric: {"alpha", "median_ms", "p95_ms", "mean_iterations", "failures",
         "n_solves", "wall_s", "seeds", "timing", "runs"[, "ipopt", "quality_check",
-        "per_run_check_seed0", "ratio_vs_ipopt"]}}``, ``"calibrate"`` (with
+        "per_run_check_seed0", "ratio_vs_ipopt", "open_loop_seed0"]}}`` (the last from
+        :func:`open_loop_gap`), ``"calibrate"`` (with
         ``calibrate``: per metric ``"tol_1e-09"``, ``"tol_1e-06"`` and both checks) and
         ``"settings"`` (step, horizon, sub-steps, solver, duration, seeds, conclusive).
     """
@@ -123,6 +177,7 @@ def run(quick: bool = False, solver: str = "auto", check: bool = False,
             row["ipopt"] = ref
             row.update(compare_runs(fast, ref, conclusive))
             row["ratio_vs_ipopt"] = ratio(ref["median_ms"], fast["median_ms"])
+            row["open_loop_seed0"] = open_loop_gap(config.replace(seed=0))
         if calibrate:
             tight = _ensemble(config.replace(solver="ipopt", tol=CALIBRATE_TOL), seeds,
                               jobs=jobs)
@@ -184,6 +239,13 @@ def report(res: dict) -> str:
                          f"{r['ratio_vs_ipopt']:.1f}x faster")
             lines += _check_lines((st["solver"], "ipopt"), r["quality_check"],
                                   r["per_run_check_seed0"])
+            g = r["open_loop_seed0"]
+            lines.append(f"  per step, same state (seed 0, {g['steps']} steps): objective "
+                         f"vs ipopt tol {REF_TOL:g} median {g['median_rel_gap']:+.1e} "
+                         f"relative, better in {100 * g['frac_better']:.0f} %, worse by "
+                         f"> 1e-3 in {100 * g['frac_worse_1e-3']:.0f} %, by > 1 % in "
+                         f"{100 * g['frac_worse_1e-2']:.0f} %, at most "
+                         f"{100 * g['max_rel_worse']:.1f} % worse")
     for metric, c in res.get("calibrate", {}).items():
         lines.append(f"calibration, fish {metric} alpha={c['alpha']}: ipopt tol "
                      f"{CALIBRATE_TOL:g} against ipopt tol {REF_TOL:g} (two correct solvers)")

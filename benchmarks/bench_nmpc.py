@@ -8,8 +8,8 @@ closed loop (plant, noise, EKF, start), pooled over several runs after a warm-up
 Fish O1/O2: :func:`benchmarks.bench_fish.run` with ``check``, i.e. the default
 configuration and ``solver = "ipopt"`` at ``tol = 1e-6`` over seeds 0..7 with the ensemble
 non-inferiority check (:func:`benchmarks.common.ensemble_quality_check`; one run proves
-nothing on the fish, see :data:`benchmarks.common.ENSEMBLE_NOTE`), plus
-``solver = "fatrop"`` over the same seeds against the same IPOPT ensemble.
+nothing on the fish, see :data:`benchmarks.common.ENSEMBLE_NOTE`), plus the previous
+default, ``solver = "ipopt-stages"``, over the same seeds against the same IPOPT ensemble.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def run(repeats: int = 3, quick: bool = False) -> dict:
 
 
 def run_fish(quick: bool = False) -> dict:
-    """The fish: ensembles of the default, IPOPT and FATROP, with the ensemble check.
+    """The fish: ensembles of the default, IPOPT and ``"ipopt-stages"``, with the check.
 
     Parameters
     ----------
@@ -76,11 +76,12 @@ def run_fish(quick: bool = False) -> dict:
     Returns
     -------
     dict
-        ``{"duration_s", "seeds", metric: {"alpha", "default", "ipopt", "fatrop",
-        "ratio_vs_ipopt", "ratio_fatrop_vs_ipopt"}}``; ``"default"`` and ``"fatrop"``
-        carry ``"quality_check"`` (the ensemble check) and ``"per_run_check_seed0"``.
-        The default's runs are timed serially in this process, IPOPT's and FATROP's
-        seed 0 alone in this process and their other seeds on a 2-process pool.
+        ``{"duration_s", "seeds", metric: {"alpha", "default", "ipopt", "ipopt_stages",
+        "ratio_vs_ipopt", "ratio_ipopt_stages_vs_ipopt"}}``; ``"default"`` and
+        ``"ipopt_stages"`` carry ``"quality_check"`` (the ensemble check) and
+        ``"per_run_check_seed0"``. The default's runs are timed serially in this process,
+        the others' seed 0 alone in this process and their other seeds on a 2-process
+        pool.
     """
     duration = 10.0 if quick else 300.0
     seeds = bench_fish.QUICK_SEEDS if quick else ENSEMBLE_SEEDS
@@ -92,10 +93,11 @@ def run_fish(quick: bool = False) -> dict:
         fast = {k: v for k, v in r.items()
                 if k not in ("ipopt", "alpha", "ratio_vs_ipopt", "seeds")}
         c = config(model="fish", target="static", metric=metric, alpha=alpha,
-                   duration=duration, solver="fatrop")
-        fat = seed_runs(c, seeds, jobs=2)
-        fat.update(compare_runs(fat, ref, res["settings"]["conclusive"]))
-        out[metric] = {"alpha": alpha, "default": fast, "ipopt": ref, "fatrop": fat,
+                   duration=duration, solver="ipopt-stages")
+        prev = seed_runs(c, seeds, jobs=2)
+        prev.update(compare_runs(prev, ref, res["settings"]["conclusive"]))
+        out[metric] = {"alpha": alpha, "default": fast, "ipopt": ref, "ipopt_stages": prev,
                        "ratio_vs_ipopt": r["ratio_vs_ipopt"],
-                       "ratio_fatrop_vs_ipopt": ratio(ref["median_ms"], fat["median_ms"])}
+                       "ratio_ipopt_stages_vs_ipopt": ratio(ref["median_ms"],
+                                                            prev["median_ms"])}
     return out

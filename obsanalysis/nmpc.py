@@ -249,6 +249,7 @@ class NMPC:
         self.lbg = np.tile(-self.du, N)
         self.ubg = np.tile(self.du, N)
         self._plan = None
+        self.last_args = None
         self._lam_x = np.zeros(nu * N)
         self._lam_g = np.zeros(nu * N)
 
@@ -300,11 +301,13 @@ class NMPC:
         pvals = [np.asarray(x0, float), u_prev, [alpha], np.asarray(p_stage, float).T.ravel()]
         if self.metric == "O3":
             pvals.append(np.asarray(P0, float).T.ravel())
-        t0 = time.perf_counter()
-        try:
-            sol = self.solver(x0=guess, p=np.concatenate(pvals), lbx=self.lbx, ubx=self.ubx,
+        # kept so that a benchmark can solve the same step with another solver
+        self.last_args = dict(x0=guess, p=np.concatenate(pvals), lbx=self.lbx, ubx=self.ubx,
                               lbg=self.lbg, ubg=self.ubg, lam_x0=self._shift(self._lam_x),
                               lam_g0=self._shift(self._lam_g))
+        t0 = time.perf_counter()
+        try:
+            sol = self.solver(**self.last_args)
             stats = self.solver.stats()
             retried = bool(stats.get("retried", False))
             killed = bool(stats.get("killed", False))
