@@ -40,8 +40,14 @@ ENSEMBLE_NOTE = (
     "separates under tiny solver differences (non-convex cost, a bifurcation in which way "
     "to turn): IPOPT against itself, tol 1e-6 vs the strictly more accurate 1e-9 (O1 "
     "alpha 0.6, static target, seed 0, 300 s), gives tracking error mean 3.80 m vs 2.55 m "
-    "(33 % apart) and estimation error mean 0.086 vs 0.078 m, so one run cannot tell a "
-    "correct fast solver from a wrong one."
+    "(33 % apart) and estimation error mean 0.086 vs 0.078 m (version 0.2, before the "
+    "flow-angle regularisation), so one run cannot tell a correct fast solver from a "
+    "wrong one. Nor can 8 seeds always: calibrated the same way (bench_fish.py "
+    "--calibrate, 2026-12-13), IPOPT at 1e-9 fails this check against IPOPT at 1e-6 on "
+    "the O1 tracking error mean and final value (upper limits 0.67 and 2.31 m against "
+    "margins 0.30 and 0.45 m) and passes on O2. So a 'differs' on those statistics is "
+    "within what two correct solvers show; the per-step optimality against IPOPT on the "
+    "same NLP (bench_fish.open_loop_gap) is the sharper test of a fast solver."
 )
 
 

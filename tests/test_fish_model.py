@@ -148,6 +148,7 @@ def test_parameter_override():
         ({"K_D0": float("nan")}, "K_D0"),
         ({"J1": "big"}, "J1"),
         ({"m1": True}, "m1"),
+        ({"V_eps": -1e-3}, "V_eps"),
     ],
 )
 def test_bad_parameters_are_refused(override, match):

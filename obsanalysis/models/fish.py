@@ -146,7 +146,7 @@ ASSUMED_PARAMETERS: tuple[str, ...] = tuple(
 (the latter as ``"input_limits.u1"`` etc.)."""
 
 _POSITIVE = ("g", "m1", "m2", "m3", "J1", "J2", "J3")
-_NON_NEGATIVE = ("m_p", "m_w", "V_eps")
+_NON_NEGATIVE = {"m_p": "a mass", "m_w": "a mass", "V_eps": "a speed"}
 
 _SUGGESTED_V_B = (0.1952, 0.0, 0.0097)
 _SUGGESTED_THETA_DEG = -26.90
@@ -172,8 +172,8 @@ def validate_parameters(parameters: Mapping[str, float] | None = None) -> dict[s
     ------
     ModelError
         For an unknown name, a non-numeric or non-finite value, a non-positive ``g``,
-        ``m_i`` or ``J_i``, or a negative point mass ``m_p`` or ``m_w``; the message
-        names the parameter.
+        ``m_i`` or ``J_i``, a negative point mass ``m_p`` or ``m_w`` or a negative
+        ``V_eps``; the message names the parameter.
     """
     values = dict(DEFAULT_PARAMETERS)
     if parameters is None:
@@ -194,7 +194,8 @@ def validate_parameters(parameters: Mapping[str, float] | None = None) -> dict[s
         if name in _POSITIVE and value <= 0.0:
             raise ModelError(f"fish: parameter {name} must be positive, not {value!r}")
         if name in _NON_NEGATIVE and value < 0.0:
-            raise ModelError(f"fish: parameter {name} (a mass) must not be negative, not {value!r}")
+            raise ModelError(f"fish: parameter {name} ({_NON_NEGATIVE[name]}) must not be "
+                             f"negative, not {value!r}")
         values[name] = value
     return values
 
