@@ -134,11 +134,11 @@ GN_METRICS = ("O1", "O2")
 
 AUTO_MAX_NX = 8
 """``"auto"`` uses FATROP up to this many states, with its NLP functions compiled to C and
-cached (:func:`compiled_nlp`; interpreted if no C compiler), and single-shooting IPOPT
-above (``"ipopt-stages"`` for O1/O2). Measured: on the 3-state unicycle FATROP is 2-3x
-faster than IPOPT; on the 18-state fish the evaluation of the exact Hessian of the RK4
-dynamics dominates (73 % of a FATROP solve), so the fish keeps single shooting and gets
-that Hessian from compiled per-stage pieces instead."""
+cached (:func:`compiled_nlp`; interpreted if no C compiler), and ``"fatrop-stages"`` above
+(for :data:`AUTO_STAGED_METRICS`; ``"ipopt"`` otherwise). Measured: on the 3-state
+unicycle FATROP is 2-3x faster than IPOPT; on the 18-state fish CasADi's own exact Hessian
+of the RK4 dynamics dominated a FATROP solve (73 %) and cannot be compiled, so the fish's
+NLP gets its derivatives from compiled per-stage pieces (:func:`staged_nlp_library`)."""
 
 
 AUTO_STAGED_METRICS = ("O1", "O2")
@@ -396,6 +396,9 @@ class _StageNLP:
             if so is None:
                 raise ConfigError("the stage-assembled FATROP NLP needs a C compiler")
             lib_opts = {k: v for k, v in opts.items() if k != "expand"}
+            # trial points where the RK4 step overflows are rejected by FATROP's line
+            # search (a solve that fails goes to IPOPT and is counted): no warning each
+            lib_opts["show_eval_warnings"] = False
             solver = ca.nlpsol("nmpc_fatrop_staged", "fatrop", str(so), lib_opts)
             self.compiled = True
             if timeout is not None:  # solves run in a child process, stopped past timeout
