@@ -31,52 +31,47 @@ def rosenbrock():
 
 
 
-def test_isolated_solve_equals_the_in_process_solve(rosenbrock):
-    local, so, _ = rosenbrock
-    iso = IsolatedSolver("rosen", "ipopt", so, OPTS, timeout=30)
-    try:
-        ref = local(**ARGS)
-        for _ in range(2):  # the child keeps its solver between calls
-            out = iso(**ARGS)
-            for k in ("x", "f", "g", "lam_g", "lam_x"):
-                np.testing.assert_allclose(out[k], np.asarray(ref[k]).ravel(), rtol=1e-12,
-                                           atol=1e-14)
-            st = iso.stats()
-            assert st["success"] and st["iter_count"] == local.stats()["iter_count"]
-    finally:
-        iso.close()
+@pytest.fixture
+def iso(rosenbrock):
+    """A fresh child-process solver of the Rosenbrock NLP, stopped after the test."""
+    solver = IsolatedSolver("rosen", "ipopt", rosenbrock[1], OPTS, timeout=30)
+    yield solver
+    solver.close()
 
 
-def test_a_solve_past_its_time_limit_is_killed_and_the_solver_recovers(rosenbrock):
-    _, so, x_opt = rosenbrock
-    iso = IsolatedSolver("rosen", "ipopt", so, OPTS, timeout=30)
-    try:
-        assert iso(**ARGS)["x"] == pytest.approx(x_opt, abs=1e-9)
-        pid = iso._proc.pid
-        iso.timeout = 0.0  # every solve is now too slow
-        with pytest.raises(SolverTimeout, match="killed"):
-            iso(**ARGS)
-        assert iso.restarts == 1 and iso._proc.pid != pid
-        assert not iso.stats()["success"]
-        iso.timeout = 30.0
-        assert iso(**ARGS)["x"] == pytest.approx(x_opt, abs=1e-9)
-        # a child that dies is noticed and replaced too
-        os.kill(iso._proc.pid, signal.SIGKILL)
-        with pytest.raises(SolverTimeout, match="died"):
-            iso(**ARGS)
-        assert iso.restarts == 2
-        assert iso(**ARGS)["x"] == pytest.approx(x_opt, abs=1e-9)
-    finally:
-        iso.close()
+def test_isolated_solve_equals_the_in_process_solve(rosenbrock, iso):
+    local = rosenbrock[0]
+    ref = local(**ARGS)
+    for _ in range(2):  # the child keeps its solver between calls
+        out = iso(**ARGS)
+        for k in ("x", "f", "g", "lam_g", "lam_x"):
+            np.testing.assert_allclose(out[k], np.asarray(ref[k]).ravel(), rtol=1e-12,
+                                       atol=1e-14)
+        st = iso.stats()
+        assert st["success"] and st["iter_count"] == local.stats()["iter_count"]
 
 
-def test_evaluation_errors_come_back_as_runtime_errors(rosenbrock):
-    _, so, x_opt = rosenbrock
-    iso = IsolatedSolver("rosen", "ipopt", so, OPTS, timeout=30)
-    try:
-        with pytest.raises(RuntimeError, match="exception"):
-            iso(**{**ARGS, "x0": [1.0, 2.0, 3.0]})  # wrong size: CasADi refuses
-        assert iso(**ARGS)["x"] == pytest.approx(x_opt, abs=1e-9)
-        assert iso.restarts == 0
-    finally:
-        iso.close()
+def test_a_solve_past_its_time_limit_is_killed_and_the_solver_recovers(rosenbrock, iso):
+    x_opt = rosenbrock[2]
+    assert iso(**ARGS)["x"] == pytest.approx(x_opt, abs=1e-9)
+    pid = iso._proc.pid
+    iso.timeout = 0.0  # every solve is now too slow
+    with pytest.raises(SolverTimeout, match="killed"):
+        iso(**ARGS)
+    assert iso.restarts == 1 and iso._proc.pid != pid
+    assert not iso.stats()["success"]
+    iso.timeout = 30.0
+    assert iso(**ARGS)["x"] == pytest.approx(x_opt, abs=1e-9)
+    # a child that dies is noticed and replaced too
+    os.kill(iso._proc.pid, signal.SIGKILL)
+    with pytest.raises(SolverTimeout, match="died"):
+        iso(**ARGS)
+    assert iso.restarts == 2
+    assert iso(**ARGS)["x"] == pytest.approx(x_opt, abs=1e-9)
+
+
+def test_evaluation_errors_come_back_as_runtime_errors(rosenbrock, iso):
+    with pytest.raises(RuntimeError, match="exception"):
+        iso(**{**ARGS, "x0": [1.0, 2.0, 3.0]})  # wrong size: CasADi refuses
+    assert iso(**ARGS)["x"] == pytest.approx(rosenbrock[2], abs=1e-9)
+    assert iso.restarts == 0
