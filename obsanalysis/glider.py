@@ -109,7 +109,7 @@ FISH_RUN_DEFAULTS: dict = {
     "predict_substeps": 2,
     # FATROP ("fatrop-stages", the fish's default) at 1e-4: 10-11 iterations a step
     # instead of 13-15 at 1e-6; per step its objective is within 1e-3 of IPOPT's at 1e-6
-    # in 95-97 % of the steps (never more than 1.5 % worse), and its 8-seed closed-loop
+    # in 97-99 % of the steps (never more than 1.5 % worse), and its 8-seed closed-loop
     # statistics compare with IPOPT's as those at 1e-6 do (benchmarks/bench_fish.py).
     "tol": 1e-4,
     "state_std": dict(STATE_STD),
