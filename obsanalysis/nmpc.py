@@ -50,7 +50,8 @@ Formulations of the same problem:
     with each stage function once, compiled with :data:`STAGED_FLAGS` and cached.
     CasADi's own Hessian of this NLP is exact too but, on the 18-state fish, too large
     to compile. The initial barrier parameter is :data:`STAGED_MU_INIT`. All metrics.
-    Every derivative entry FATROP sees is finite (:func:`_finite`): FATROP 1.1.8 raises
+    Every entry of the constraint Jacobian and Lagrangian Hessian FATROP sees is finite
+    (:func:`_finite`; the gradients are not clipped): FATROP 1.1.8 raises
     its inertia regularisation without limit on a NaN and never returns (it did, with the
     fish's unregularised flow angles, where the glider almost stops at the buoyancy
     reversal). With ``timeout`` (config ``solver_timeout``) each solve also runs in a
