@@ -33,7 +33,11 @@ _STATS = ("success", "return_status", "iter_count", "unified_return_status")
 
 
 class SolverTimeout(RuntimeError):
-    """The child did not answer in time (it was killed) or died."""
+    """The child did not answer in time (it was killed)."""
+
+
+class SolverDied(RuntimeError):
+    """The child went away before answering (killed from outside, crashed)."""
 
 
 def _write(stream, obj) -> None:
@@ -51,7 +55,7 @@ def _read_exact(fd: int, n: int, deadline: float | None) -> bytes:
                 raise SolverTimeout("no answer in time")
         chunk = os.read(fd, n - got)
         if not chunk:
-            raise SolverTimeout("the solver process died")
+            raise SolverDied("the solver process died")
         chunks.append(chunk)
         got += len(chunk)
     return b"".join(chunks)
@@ -77,7 +81,8 @@ class IsolatedSolver:
         Seconds a solve may take; past it the child is killed and restarted and
         :class:`SolverTimeout` raised. Choose it far above any normal solve time, so
         that only a solve that would never return is cut (then the runs stay
-        deterministic).
+        deterministic). A child that dies is restarted too, and :class:`SolverDied`
+        raised.
     """
 
     def __init__(self, name: str, plugin: str, library, opts: dict, timeout: float):
@@ -116,17 +121,22 @@ class IsolatedSolver:
         try:
             _write(self._proc.stdin, args)
             reply = _read(self._proc.stdout.fileno(), time.monotonic() + limit)
-        except (SolverTimeout, OSError) as e:
-            self._stats = {"success": False, "iter_count": 0,
-                           "return_status": f"killed: {e} ({self.timeout:g} s limit)"}
-            self.restart()
+        except SolverTimeout:
+            self._fail(f"killed: no answer within {limit:g} s")
             raise SolverTimeout(self._stats["return_status"]) from None
+        except (SolverDied, OSError):  # EOF on its stdout, or a broken pipe to its stdin
+            self._fail("the solver process died")
+            raise SolverDied(self._stats["return_status"]) from None
         self._fresh = False
         if isinstance(reply, str):  # the child caught an exception (CasADi's RuntimeError)
             self._stats = {"success": False, "iter_count": 0, "return_status": reply}
             raise RuntimeError(reply)
         out, self._stats = reply
         return out
+
+    def _fail(self, status: str) -> None:
+        self._stats = {"success": False, "iter_count": 0, "return_status": status}
+        self.restart()
 
     def stats(self) -> dict:
         return self._stats
@@ -151,13 +161,13 @@ def _serve() -> None:
     fd = sys.stdin.fileno()
     try:
         name, plugin, library, opts = _read(fd, None)
-    except SolverTimeout:
+    except SolverDied:  # EOF before the spec
         return
     solver = ca.nlpsol(name, plugin, library, opts)
     while True:
         try:
             args = _read(fd, None)
-        except SolverTimeout:  # EOF: the parent closed the pipe or died
+        except SolverDied:  # EOF: the parent closed the pipe or died
             return
         t0 = time.perf_counter()
         try:

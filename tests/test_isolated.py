@@ -10,7 +10,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from obsanalysis.isolated import IsolatedSolver, SolverTimeout
+from obsanalysis.isolated import IsolatedSolver, SolverDied, SolverTimeout
 from obsanalysis.nmpc import compiled_nlp
 
 ARGS = {"x0": [-1.2, 1.0], "p": 100.0, "lbg": -np.inf, "ubg": 1.5}
@@ -64,7 +64,7 @@ def test_a_solve_past_its_time_limit_is_killed_and_the_solver_recovers(rosenbroc
     assert iso(**ARGS)["x"] == pytest.approx(x_opt, abs=1e-9)
     # a child that dies is noticed and replaced too
     os.kill(iso._proc.pid, signal.SIGKILL)
-    with pytest.raises(SolverTimeout, match="died"):
+    with pytest.raises(SolverDied, match="died"):
         iso(**ARGS)
     assert iso.restarts == 2
     assert iso(**ARGS)["x"] == pytest.approx(x_opt, abs=1e-9)
