@@ -24,10 +24,11 @@ from .codegen import ModelFunctions, model_functions
 from .config import ASSUMPTIONS, RunConfig
 from .dynamics import rk4_step
 from .ekf import EKF, ekf_functions, nees
-from .errors import ConfigError
+from .errors import ConfigError, SolverError
 from .models import load_model
 from .nmpc import NMPC
 from .scenarios import Target
+from .watchdog import drive
 
 TARGET_VELOCITY = ("v_xta", "v_yta")
 
@@ -130,11 +131,15 @@ def _check_against_model(c: RunConfig, model):
                           f"(needs position states and parameters {', '.join(TARGET_VELOCITY)})")
 
 
+def _build_key(c: RunConfig) -> tuple:
+    return (c.model, repr(sorted(c.model_options.items())), c.metric, c.dt, c.N,
+            c.plant_substeps, c.predict_substeps, c.u_min, c.u_max, c.du_max, c.process_std,
+            c.range_std, c.max_iter, c.tol, c.solver, c.solver_timeout, c.solve_time_limit)
+
+
 def build(c: RunConfig, model) -> Built:
     """Build (or reuse) the CasADi functions, filter and NLP for this configuration."""
-    key = (c.model, repr(sorted(c.model_options.items())), c.metric, c.dt, c.N,
-           c.plant_substeps, c.predict_substeps, c.u_min, c.u_max, c.du_max, c.process_std,
-           c.range_std, c.max_iter, c.tol, c.solver, c.solver_timeout)
+    key = _build_key(c)
     if key in _BUILT:
         b = _BUILT[key]
         b.nmpc.reset()
@@ -155,7 +160,7 @@ def build(c: RunConfig, model) -> Built:
     fixed_p[list(vel_idx)] = np.nan  # the target velocity is set per stage
     nmpc = NMPC(F_pred, mf, c.metric, c.N, c.dt, c.u_min, c.u_max, c.du_max, ekf=ekf, Q=Q,
                 R=R, max_iter=c.max_iter, tol=c.tol, solver=c.solver, fixed_p=fixed_p,
-                timeout=c.solver_timeout)
+                timeout=c.solver_timeout, time_limit=c.solve_time_limit)
     b = Built(mf, F_pred, F_plant, h_range, ekf, nmpc, model, vel_idx)
     _BUILT[key] = b
     return b
@@ -168,10 +173,29 @@ def _stats(values) -> dict:
 
 
 def simulate(config: RunConfig) -> tuple[dict, dict]:
-    """Run one closed loop; returns ``(summary, arrays)`` (docs/CONTRACTS.md)."""
+    """Run one closed loop; returns ``(summary, arrays)`` (docs/CONTRACTS.md).
+
+    The loop (:func:`_loop`) yields its NMPC solves; :func:`watchdog.drive` bounds each
+    by ``config.solve_time_limit`` (a step past it is solved again by IPOPT and counted
+    in ``killed``).
+    """
     wall0 = time.perf_counter()
     c, model = resolve(config)
     b = build(c, model)
+    try:
+        summary, arrays = drive(_loop(c, model, b, config), lambda req: b.nmpc.solve(**req),
+                                b.nmpc.rescue, c.solve_time_limit)
+    finally:
+        if b.nmpc.abandoned:  # its solver may still be held by an abandoned thread
+            _BUILT.pop(_build_key(c), None)
+    summary["solver"]["abandoned_threads"] = int(b.nmpc.abandoned)
+    summary["wall_time_s"] = time.perf_counter() - wall0
+    return summary, arrays
+
+
+def _loop(c: RunConfig, model, b: Built, config: RunConfig):
+    """The time loop as a generator: yields each NMPC solve's keywords, receives its
+    :class:`~obsanalysis.nmpc.SolveResult`, returns ``(summary, arrays)``."""
     mf, pos = b.mf, model.position
     other = b.ekf.other
     K, N, dt = c.steps, c.N, c.dt
@@ -229,7 +253,8 @@ def simulate(config: RunConfig) -> tuple[dict, dict]:
         lo = hi = None
         if supervisor is not None:
             lo, hi = supervisor.bounds(t[k], x_hat, u_prev)
-        res = b.nmpc.solve(x_hat, u_prev, c.alpha, p_stage, filt.P, lo, hi)
+        res = yield {"x0": x_hat, "u_prev": u_prev, "alpha": c.alpha, "p_stage": p_stage,
+                     "P0": filt.P, "u_lo": lo, "u_hi": hi}
         du = np.asarray(c.du_max) * dt
         u = np.clip(np.clip(res.u, u_prev - du, u_prev + du), c.u_min, c.u_max)
         if lo is not None:  # the supervisor's bounds, as far as the rate bounds allow
@@ -251,6 +276,11 @@ def simulate(config: RunConfig) -> tuple[dict, dict]:
 
     est_err = np.linalg.norm(X[:, list(pos)] - Z, axis=1)
     track_err = np.linalg.norm(X[:, list(pos)], axis=1)
+    if not (np.all(np.isfinite(est_err)) and np.all(np.isfinite(track_err))):
+        k = int(np.argmin(np.isfinite(est_err) & np.isfinite(track_err)))
+        raise SolverError(f"the plant or the filter left the finite numbers at t = "
+                          f"{t[k]:g} s ({c.model} {c.target} {c.metric} alpha={c.alpha:g} "
+                          f"seed={c.seed})")
     U_ext = np.vstack([U, U[-1:]]) if K else np.tile(c.u0, (1, 1))
     Pm = np.repeat(p_default[:, None], K + 1, axis=1)
     met = np.asarray(mf.metrics.map(K + 1)(X.T, U_ext.T, Pm))
@@ -268,7 +298,7 @@ def simulate(config: RunConfig) -> tuple[dict, dict]:
                    "assumptions": ASSUMPTIONS},
         "estimation_error": _pick(_stats(est_err), "max", "mean", "final"),
         "tracking_error": _pick(_stats(track_err), "min", "mean", "final"),
-        "solver": {"name": c.solver,
+        "solver": {"name": b.nmpc.solver_name, "requested": c.solver,
                    "median_ms": float(np.median(solve_ms)) if K else 0.0,
                    "p95_ms": float(np.percentile(solve_ms, 95)) if K else 0.0,
                    "failures": int((~solver_ok).sum()),
@@ -284,7 +314,7 @@ def simulate(config: RunConfig) -> tuple[dict, dict]:
                 "nees_max": float(np.max(nees_k)) if healthy else None,
                 "nees_bound": c.nees_bound,
                 "fraction_above_bound": float(np.mean(nees_k > c.nees_bound))},
-        "wall_time_s": time.perf_counter() - wall0,
+        "wall_time_s": 0.0,  # set by simulate
     }
     arrays = {
         "t": t, "x_true": X, "x_est": Z, "P": P, "u": U, "target": tgt,

@@ -22,6 +22,8 @@ from .errors import ConfigError
 METRICS = ("O1", "O2", "O3")
 MODELS = ("unicycle", "fish")
 # NMPC solvers (obsanalysis.nmpc); the first is the default
+# models with a per-step supervisor (obsanalysis.glider for the fish)
+SUPERVISED = ("fish",)
 SOLVERS = ("auto", "fatrop", "fatrop-stages", "ipopt", "ipopt-stages", "ipopt-gn")
 
 ASSUMPTIONS = {
@@ -67,6 +69,8 @@ class RunConfig:
     max_iter: int = 100
     tol: float = 1e-6
     solver_timeout: float | None = None  # s; "fatrop-stages" in a child process (isolated.py)
+    # s; every NMPC solve is bounded by it (watchdog.py): past it the step goes to IPOPT
+    solve_time_limit: float = 20.0
     nees_bound: float = 13.816   # chi-square, 2 dof, 99.9 %
     divergence_window: int = 10  # consecutive filter steps above the bound
     divergence_error: float = 1.0  # m; "diverged" also needs an error this large
@@ -104,6 +108,41 @@ class RunConfig:
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
+# Documented limits (README, "Limits"): past them a value is refused with exit 2, so that
+# no configuration can make a run exhaust memory or time before its first step.
+LIMITS = {
+    "steps": 200_000,          # control steps per run (duration / dt)
+    "N": 200,                  # horizon stages
+    "plant_substeps": 1000,
+    "predict_substeps": 100,
+    "max_iter": 10_000,
+    "std": 1e3,                # any noise standard deviation (m, rad, ...)
+    "length": 1e6,             # m: |x0| entries, initial_range, x0_spread, target_radius
+    "speed": 1e3,              # m/s: target_speed
+    "solver_timeout": 3600.0,  # s
+    "seed": 2**32 - 1,
+}
+
+
+def _number(name: str, v, *, lo=None, hi=None, lo_open=False) -> float:
+    """A finite real (not bool) in [lo, hi] (``lo_open``: > lo); ConfigError otherwise."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ConfigError(f"{name} must be a finite number, not {v!r}")
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        want = ({True: "a positive number", False: "a non-negative number"}[lo_open]
+                if lo == 0 else f"{'above' if lo_open else 'at least'} {lo:g}")
+        raise ConfigError(f"{name} must be {want}, not {v!r}")
+    if hi is not None and v > hi:
+        raise ConfigError(f"{name} must be at most {hi:g}, not {v!r}")
+    return float(v)
+
+
+def _integer(name: str, v, lo: int, hi: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise ConfigError(f"{name} must be an integer in [{lo}, {hi}], not {v!r}")
+    return v
+
+
 def _check(c: RunConfig):
     if c.model not in MODELS:
         raise ConfigError(f"unknown model {c.model!r}: choose {' or '.join(MODELS)}")
@@ -111,45 +150,67 @@ def _check(c: RunConfig):
         raise ConfigError(f"unknown metric {c.metric!r}: choose O1, O2 or O3")
     if c.target not in ("static", "moving"):
         raise ConfigError(f"unknown target {c.target!r}: choose static or moving")
-    if not isinstance(c.alpha, (int, float)) or not 0.0 <= c.alpha <= 1.0:
+    if isinstance(c.alpha, bool) or not isinstance(c.alpha, (int, float)) \
+            or not 0.0 <= c.alpha <= 1.0:
         raise ConfigError(f"alpha must be in [0, 1], not {c.alpha}")
-    if not isinstance(c.seed, int) or isinstance(c.seed, bool) or c.seed < 0:
+    if isinstance(c.seed, bool) or not isinstance(c.seed, int) or c.seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, not {c.seed!r}")
-    for name in ("duration", "dt", "horizon", "tol"):
-        v = getattr(c, name)
-        if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-            raise ConfigError(f"{name} must be a positive number, not {v!r}")
+    _integer("seed", c.seed, 0, LIMITS["seed"])
+    for name in ("duration", "dt", "horizon"):
+        _number(name, getattr(c, name), lo=0, lo_open=True)
+    _number("tol", c.tol, lo=1e-14, hi=1.0)
     if c.duration < c.dt:
         raise ConfigError(f"duration {c.duration} is shorter than one step {c.dt}")
+    if c.duration / c.dt > LIMITS["steps"]:
+        raise ConfigError(f"duration {c.duration:g} s is {c.duration / c.dt:.3g} steps of "
+                          f"{c.dt:g} s: at most {LIMITS['steps']} steps a run")
     if abs(c.horizon / c.dt - round(c.horizon / c.dt)) > 1e-9:
         raise ConfigError(f"horizon {c.horizon} s is not a multiple of the step {c.dt} s")
-    for name in ("plant_substeps", "predict_substeps", "max_iter", "divergence_window"):
-        v = getattr(c, name)
-        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-            raise ConfigError(f"{name} must be a positive integer, not {v!r}")
-    for name in ("est_init_std", "range_std", "process_std", "target_speed", "target_radius",
-                 "nees_bound", "divergence_error"):
-        v = getattr(c, name)
-        if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-            raise ConfigError(f"{name} must be a non-negative number, not {v!r}")
+    if not 1 <= c.horizon / c.dt <= LIMITS["N"] + 1e-9:
+        raise ConfigError(f"horizon {c.horizon:g} s is {c.horizon / c.dt:.3g} steps: "
+                          f"between 1 and {LIMITS['N']}")
+    for name, hi in (("plant_substeps", LIMITS["plant_substeps"]),
+                     ("predict_substeps", LIMITS["predict_substeps"]),
+                     ("max_iter", LIMITS["max_iter"]),
+                     ("divergence_window", LIMITS["steps"])):
+        _integer(name, getattr(c, name), 1, hi)
+    for name in ("est_init_std", "range_std", "process_std"):
+        _number(name, getattr(c, name), lo=0, hi=LIMITS["std"])
     if c.range_std <= 0:
         raise ConfigError("range_std must be positive (the EKF divides by it)")
+    _number("target_speed", c.target_speed, lo=0, hi=LIMITS["speed"])
+    _number("target_radius", c.target_radius, lo=0, lo_open=True, hi=LIMITS["length"])
+    _number("nees_bound", c.nees_bound, lo=0, lo_open=True, hi=1e9)
+    _number("divergence_error", c.divergence_error, lo=0, hi=LIMITS["length"])
     if c.solver not in SOLVERS:
         raise ConfigError(f"unknown solver {c.solver!r}: choose {', '.join(SOLVERS)}")
-    t = c.solver_timeout
-    if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float))
-                          or not math.isfinite(t) or t <= 0):
-        raise ConfigError(f"solver_timeout must be a positive number of seconds, not {t!r}")
+    if c.solver_timeout is not None:
+        _number("solver_timeout", c.solver_timeout, lo=0, lo_open=True,
+                hi=LIMITS["solver_timeout"])
+    _number("solve_time_limit", c.solve_time_limit, lo=0, lo_open=True,
+            hi=LIMITS["solver_timeout"])
+    for name in ("x0", "u0", "u_min", "u_max", "du_max"):
+        v = getattr(c, name)
+        for i, a in enumerate(v or ()):
+            # bounds may be infinite (no limit); states and initial inputs may not
+            if name in ("u_min", "u_max", "du_max") and isinstance(a, float) \
+                    and math.isinf(a):
+                continue
+            _number(f"{name}[{i}]", a, lo=-LIMITS["length"], hi=LIMITS["length"])
+    if not isinstance(c.state_std, dict):
+        raise ConfigError("state_std must be a table")
     for k, v in c.state_std.items():
-        if not isinstance(v, (int, float)) or v < 0:
-            raise ConfigError(f"state_std.{k} must be a non-negative number, not {v!r}")
-    if c.initial_range is not None and not (isinstance(c.initial_range, (int, float))
-                                            and c.initial_range > 0):
-        raise ConfigError(f"initial_range must be a positive number, not {c.initial_range!r}")
-    if not isinstance(c.x0_spread, (int, float)) or not c.x0_spread >= 0:
-        raise ConfigError(f"x0_spread must be a non-negative number, not {c.x0_spread!r}")
+        _number(f"state_std.{k}", v, lo=0, hi=LIMITS["std"])
+    if c.initial_range is not None:
+        _number("initial_range", c.initial_range, lo=0, lo_open=True, hi=LIMITS["length"])
+    _number("x0_spread", c.x0_spread, lo=0, hi=LIMITS["length"])
     if not isinstance(c.supervisor, dict):
         raise ConfigError("supervisor must be a table")
+    if not isinstance(c.model_options, dict):
+        raise ConfigError("model_options must be a table")
+    if c.supervisor and c.model not in SUPERVISED:
+        raise ConfigError(f"supervisor: model {c.model!r} has no supervisor (keys given: "
+                          f"{', '.join(sorted(c.supervisor))})")
 
 
 _FIELDS = {f.name: f for f in dataclasses.fields(RunConfig)}
@@ -205,15 +266,16 @@ def from_mapping(values: dict, base: RunConfig | None = None) -> RunConfig:
 
 
 def load_config_file(path) -> dict:
-    """Read a TOML configuration file into plain values (no code is evaluated)."""
+    """Read a TOML configuration file into plain values (no code is evaluated).
+
+    Only a regular file of at most :data:`~obsanalysis.results.MAX_INPUT_BYTES` is read
+    (a FIFO or device would block or never end), as UTF-8.
+    """
+    from .results import read_input_file
+
     p = Path(path)
+    text = read_input_file(p, "config file")
     try:
-        with p.open("rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"config file {p} does not exist") from None
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"config file {p} is not valid TOML: {e}") from None
-    except OSError as e:
-        raise ConfigError(f"cannot read config file {p}: {e.strerror}") from None
-    return data

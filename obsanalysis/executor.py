@@ -36,6 +36,23 @@ def _serial(configs) -> Iterator:
         yield i, run_one(c), None
 
 
+def _watch_parent(parent: int, period: float = 1.0) -> None:
+    """Pool-worker initializer: exit as soon as the parent process is gone.
+
+    A parent killed with SIGKILL cannot shut its pool down; without this its workers
+    (and, through them, multiprocessing's resource tracker) would live for ever.
+    """
+    import threading
+    import time
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(period)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="obsanalysis-parent-watch", daemon=True).start()
+
+
 def _pool(configs, jobs: int, fn=run_one) -> Iterator:
     """A spawn-context process pool; a pool broken by a dying worker is rebuilt and only
     the runs it lost are retried (up to :data:`RETRIES` times each). ``fn`` (a picklable
@@ -46,7 +63,8 @@ def _pool(configs, jobs: int, fn=run_one) -> Iterator:
     todo, attempts = list(range(len(configs))), dict.fromkeys(range(len(configs)), 0)
     while todo:
         lost = []
-        with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as ex:
+        with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx,
+                                 initializer=_watch_parent, initargs=(os.getpid(),)) as ex:
             pending = {ex.submit(fn, configs[i]): i for i in todo}
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -65,16 +83,68 @@ def _pool(configs, jobs: int, fn=run_one) -> Iterator:
         todo = lost
 
 
-def connect(address: str):
-    """A Dask ``Client`` for ``address``; an unreachable scheduler is a clear InputError."""
+HANDSHAKE_S = 5.0  # s: a scheduler that has not answered its identity call by then is refused
+SCHEMES = ("tcp", "tls")
+
+
+def _identity(address: str, timeout: float) -> dict:
+    """The scheduler's answer to Dask's ``identity`` call, all within ``timeout`` seconds.
+
+    ``distributed.Client(timeout=...)`` bounds the TCP connection only: a live port that
+    is not a scheduler (an HTTP server, a listener that never answers) hangs its
+    handshake for ever, and some answers make it allocate absurd buffers. This probe
+    bounds the whole exchange and turns every failure into an exception.
+    """
+    import asyncio
+
+    from distributed.comm import connect as comm_connect
+
+    async def probe():
+        comm = await comm_connect(address, timeout=timeout)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    return asyncio.run(asyncio.wait_for(probe(), timeout))
+
+
+def connect(address: str, timeout: float = HANDSHAKE_S):
+    """A Dask ``Client`` for ``address``, after a bounded handshake: anything that is not
+    a reachable Dask scheduler is one :class:`InputError` within about ``timeout`` s."""
     try:
         from distributed import Client
     except ImportError:  # pragma: no cover - a core dependency
         raise InputError("--scheduler needs the 'distributed' package") from None
+    text = str(address).strip()
+    scheme, sep, rest = text.partition("://")
+    if not sep:
+        scheme, rest = "tcp", text
+    host, _, port = rest.rpartition(":")
+    if scheme not in SCHEMES or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError(f"--scheduler {address!r} is not an address such as "
+                         "tcp://HOST:8786")
+    address = f"{scheme}://{rest}"
     try:
-        return Client(address, timeout="5s", set_as_default=False)
-    except (OSError, TimeoutError, ValueError) as e:
-        raise InputError(f"cannot reach the Dask scheduler at {address}: {e}") from None
+        info = _identity(address, timeout)
+    except TimeoutError:  # asyncio.TimeoutError is TimeoutError since Python 3.11
+        raise InputError(f"cannot reach the Dask scheduler at {address}: no answer "
+                         f"within {timeout:g} s") from None
+    except OSError as e:
+        raise InputError(f"cannot reach the Dask scheduler at {address}: "
+                         f"{e.strerror or e}") from None
+    except Exception as e:  # noqa: BLE001 - whatever a foreign server makes the comm raise
+        raise InputError(f"cannot reach the Dask scheduler at {address}: what answers "
+                         f"there is not a Dask scheduler ({type(e).__name__})") from None
+    if not isinstance(info, dict) or info.get("type") != "Scheduler":
+        raise InputError(f"cannot reach the Dask scheduler at {address}: what answers "
+                         "there is not a Dask scheduler")
+    try:
+        return Client(address, timeout=f"{timeout:g}s", set_as_default=False)
+    except Exception as e:  # noqa: BLE001 - it answered a moment ago; say what changed
+        raise InputError(f"cannot connect to the Dask scheduler at {address}: "
+                         f"{type(e).__name__}: {e}") from None
 
 
 def _dask(configs, client) -> Iterator:

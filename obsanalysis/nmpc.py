@@ -79,6 +79,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -91,6 +92,7 @@ from .config import SOLVERS
 from .ekf import EKFFunctions
 from .errors import ConfigError
 from .isolated import IsolatedSolver, SolverTimeout
+from .watchdog import Abandoned
 
 
 def weighted_cost(alpha, x, position, O):
@@ -158,7 +160,7 @@ class NMPC:
     def __init__(self, F: ca.Function, mf: ModelFunctions, metric: str, N: int, dt: float,
                  u_lo, u_hi, du_max, ekf: EKFFunctions | None = None, Q=None, R=None,
                  max_iter: int = 100, tol: float = 1e-6, solver: str = DEFAULT_SOLVER,
-                 fixed_p=None, timeout: float | None = None):
+                 fixed_p=None, timeout: float | None = None, time_limit: float | None = None):
         if solver not in SOLVERS:
             raise ConfigError(f"unknown NMPC solver {solver!r}: choose {', '.join(SOLVERS)}")
         if solver in ("ipopt-gn", "ipopt-stages") and metric not in GN_METRICS:
@@ -202,7 +204,14 @@ class NMPC:
                       "warm_start_init_point": "yes", "mu_init": 1e-3,
                       "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6},
         }
+        if time_limit is not None:  # IPOPT checks it every iteration: a limit that holds
+            opts["ipopt"]["max_wall_time"] = float(time_limit)
+        self.time_limit = time_limit
+        self._ipopt_build = (nlp, opts)
         self.ipopt = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+        self._lock = threading.Lock()
+        self._epoch = 0  # bumped by abandon(): a late solve then changes nothing
+        self.abandoned = 0
         auto = solver == "auto"
         if auto:
             solver = ("fatrop" if nx <= AUTO_MAX_NX
@@ -254,6 +263,29 @@ class NMPC:
         self._lam_x = np.zeros(nu * N)
         self._lam_g = np.zeros(nu * N)
 
+    def abandon(self):
+        """Give up on the solve in progress (past its time limit, see watchdog.py).
+
+        The solve's thread may never return: its solver is dropped, and the rest of the
+        run uses a new IPOPT instance (a CasADi Function's statistics belong to one
+        memory, which the stuck call holds). ``solver_name`` then says ``ipopt``.
+        """
+        with self._lock:
+            self._epoch += 1
+            self.abandoned += 1
+            nlp, opts = self._ipopt_build
+            self.ipopt = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+            self.solver, self._cascade, self.solver_name = self.ipopt, None, "ipopt"
+
+    def rescue(self, request: dict) -> SolveResult:
+        """Solve ``request`` (the keywords of :meth:`solve`) after :meth:`abandon`, with
+        the fresh IPOPT; the result says ``killed``."""
+        self.abandon()
+        res = self.solve(**request)
+        res.retried = res.killed = True
+        res.status = f"time limit {self.time_limit:g} s passed; ipopt: {res.status}"
+        return res
+
     def reset(self):
         """Forget the warm start (a new run begins)."""
         self._plan = None
@@ -285,6 +317,11 @@ class NMPC:
         ``u_lo``/``u_hi`` tighten the input bounds for this solve (e.g. a depth supervisor).
         """
         u_prev = np.asarray(u_prev, float)
+        if not (np.all(np.isfinite(x0)) and (P0 is None or np.all(np.isfinite(P0)))):
+            # a solver must never start from NaN (FATROP does not return from one)
+            with self._lock:
+                return self._apply(False, None, None, u_prev, 0, 0.0,
+                                   "not solved: non-finite state or covariance", False, False)
         if self.fixed_p is not None:
             const = ~np.isnan(self.fixed_p)
             if not np.array_equal(np.asarray(p_stage, float)[const],
@@ -306,6 +343,7 @@ class NMPC:
         self.last_args = dict(x0=guess, p=np.concatenate(pvals), lbx=self.lbx, ubx=self.ubx,
                               lbg=self.lbg, ubg=self.ubg, lam_x0=self._shift(self._lam_x),
                               lam_g0=self._shift(self._lam_g))
+        epoch = self._epoch
         t0 = time.perf_counter()
         try:
             sol = self.solver(**self.last_args)
@@ -320,6 +358,14 @@ class NMPC:
             ok, status, iters, w = False, f"exception: {e}", 0, None
             retried = killed = False
         ms = (time.perf_counter() - t0) * 1e3
+        with self._lock:
+            if epoch != self._epoch:  # given up on by the watchdog: leave everything as is
+                raise Abandoned
+            return self._apply(ok, sol if ok else None, w, u_prev, iters, ms, status,
+                               retried, killed)
+
+    def _apply(self, ok, sol, w, u_prev, iters, ms, status, retried, killed) -> SolveResult:
+        """Keep the warm start of a solved step, or fall back to the shifted plan."""
         if ok:
             self._plan = w
             self._lam_x = np.asarray(sol["lam_x"]).ravel()
@@ -465,6 +511,29 @@ def _cpu_signature() -> str:
     return "\n".join(dict.fromkeys(seen)) or f"{platform.machine()} {platform.processor()}"
 
 
+def _seal(so: Path) -> None:
+    """Write ``so.sha256``, the checksum of a library just built (atomically)."""
+    from .results import atomic_write_text
+
+    atomic_write_text(so.with_name(so.name + ".sha256"),
+                      hashlib.sha256(so.read_bytes()).hexdigest() + "\n")
+
+
+def library_intact(so: Path) -> bool:
+    """Whether ``so`` is a library this cache built and nobody changed since.
+
+    A truncated library makes ``dlopen`` succeed and the first call die of SIGBUS, and
+    random bytes give a dlopen error: so a library is loaded only when the checksum
+    written after its successful build (``so.sha256``) matches its bytes; otherwise it
+    is rebuilt. Reading it costs about 1 ms per MB, once per build in a process.
+    """
+    try:
+        want = so.with_name(so.name + ".sha256").read_text().strip()
+        return hashlib.sha256(so.read_bytes()).hexdigest() == want
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
 def _compile_cached(sources, flags) -> dict | None:
     """C sources compiled to shared libraries in :func:`cache_dir`, cached by a hash.
 
@@ -496,7 +565,7 @@ def _compile_cached(sources, flags) -> dict | None:
                                          + repr((flags, ca.__version__, cpu)).encode())
                     so = d / f"{stem}_{key.hexdigest()[:20]}.so"
                     libs[stem] = so
-                    if not so.exists():
+                    if not library_intact(so):
                         todo.append((src, so))
             finally:
                 os.chdir(cwd)
@@ -512,6 +581,7 @@ def _compile_cached(sources, flags) -> dict | None:
                 if proc.wait(timeout=600) != 0:
                     return None
                 os.replace(out, so)  # atomic: concurrent builders never see half a file
+                _seal(so)
         return libs
     except (OSError, subprocess.SubprocessError, RuntimeError):
         return None

@@ -1,14 +1,24 @@
-"""Run results on disk: ``summary.json`` + ``trajectory.npz``, written atomically.
+"""Run results on disk: ``summary.json`` + ``trajectory.npz``, written atomically, verified on read.
 
 Each file is written to a temporary name in the target directory and moved into place
 with ``os.replace``, the NPZ first and the summary last, so a directory with a
-``summary.json`` always holds a complete run.
+``summary.json`` always holds a complete run. The summary carries a SHA-256 of the NPZ
+(``files``) and of itself (``content_hash``), and must fit :data:`SUMMARY_SCHEMA`: a run
+that was edited, truncated, mixed with another run's arrays or written by an older
+version is a :class:`CorruptResult`, which the caches treat as a miss and recompute.
+Every JSON file is strict JSON: non-finite numbers become ``null``.
 """
 
 from __future__ import annotations
 
+import errno
+import hashlib
+import io
 import json
+import math
 import os
+import shutil
+import stat
 import tempfile
 from pathlib import Path
 
@@ -18,37 +28,122 @@ from . import SCHEMA_VERSION
 from .errors import InputError, ObsError
 
 SUMMARY, TRAJECTORY = "summary.json", "trajectory.npz"
+MAX_INPUT_BYTES = 1 << 20  # config and model files: 1 MiB is far beyond any real one
 
 
 class CorruptResult(ObsError):
-    """A results file that cannot be read back or has the wrong schema."""
+    """A results file that cannot be read back, fails its hash or has the wrong schema."""
 
 
-def check_writable(directory) -> Path:
-    """Refuse, before any work, an output directory that cannot be created or written."""
+class OutputError(InputError):
+    """An output that cannot be written (unwritable place, no space left): exit code 2."""
+
+
+# -- inputs ----------------------------------------------------------------------------
+
+def read_input_file(path, what: str, limit: int = MAX_INPUT_BYTES) -> str:
+    """The UTF-8 text of a small regular file; :class:`InputError` naming ``what`` else.
+
+    A FIFO, device or directory is refused before it is opened (reading one blocks or
+    never ends), and so is a file larger than ``limit`` bytes.
+    """
+    p = Path(path)
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise InputError(f"{what} {p} does not exist") from None
+    except OSError as e:
+        raise InputError(f"cannot read {what} {p}: {e.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{what} {p} is not a regular file")
+    if st.st_size > limit:
+        raise InputError(f"{what} {p} is {st.st_size} bytes: at most {limit}")
+    try:
+        with p.open("rb") as fh:
+            data = fh.read(limit + 1)
+    except OSError as e:
+        raise InputError(f"cannot read {what} {p}: {e.strerror}") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise InputError(f"{what} {p} is not UTF-8 text (byte {e.start})") from None
+
+
+# -- outputs ---------------------------------------------------------------------------
+
+def _umask() -> int:
+    """The process umask (read without changing it where /proc allows)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+def file_mode() -> int:
+    """The mode of every file we write: 0666 under the umask, as ``open`` would give."""
+    return 0o666 & ~_umask()
+
+
+def _write_error(path, e: OSError) -> OutputError:
+    if e.errno == errno.ENOSPC:
+        return OutputError(f"no space left on device for {path}")
+    if e.errno == errno.EDQUOT:
+        return OutputError(f"disk quota exceeded for {path}")
+    return OutputError(f"cannot write {path}: {e.strerror or e}")
+
+
+def check_writable(directory, what: str = "output directory") -> Path:
+    """Refuse, before any work, an output directory that cannot be created or written.
+
+    The nearest existing ancestor must be a directory in which a file can really be
+    created (a temporary file is created and removed: ``os.access`` says yes for root
+    even on ``/proc``). Nothing is left behind either way.
+    """
+    if directory is None or not str(directory).strip():
+        raise OutputError(f"{what} must not be empty")
     d = Path(directory)
     probe = d
-    while not probe.exists():
+    while not probe.exists() and not probe.is_symlink():
         probe = probe.parent
     if not probe.is_dir():
-        raise InputError(f"output path {d} is not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise InputError(f"output directory {d} is not writable")
+        raise OutputError(f"{what} {d}: {probe} is not a directory")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=probe, prefix=".obsanalysis-probe.")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise OutputError(f"{what} {d} is not writable"
+                          + (": no space left on device" if e.errno == errno.ENOSPC else
+                             f" ({e.strerror})" if e.strerror else "")) from None
     return d
 
 
 def atomic_write_bytes(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and ``os.replace``."""
+    """Write ``data`` to ``path`` through a temporary file and ``os.replace``.
+
+    Raises :class:`OutputError` (one line naming the path) when the place cannot be
+    written or the disk is full; the previous file, if any, is untouched.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
+        os.chmod(tmp, file_mode())
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        tmp = None
+    except OSError as e:
+        raise _write_error(path, e) from None
+    finally:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
 
 
 def atomic_write_text(path, text: str) -> None:
@@ -66,22 +161,134 @@ def json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def write_run(directory, summary: dict, arrays: dict) -> Path:
-    """Write one run (NPZ first, summary last)."""
-    import io
+def finite_json(o):
+    """``o`` with every non-finite float replaced by ``None`` (strict JSON has no NaN)."""
+    if isinstance(o, dict):
+        return {k: finite_json(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [finite_json(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return finite_json(o.tolist())
+    if isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, Path):
+        return str(o)
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
 
-    d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
+
+def dumps(obj, indent: int | None = 1) -> str:
+    """Strict JSON text of ``obj`` (non-finite numbers as ``null``)."""
+    return json.dumps(finite_json(obj), indent=indent, default=json_default, allow_nan=False)
+
+
+# -- integrity -------------------------------------------------------------------------
+
+def sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _content_hash(summary: dict) -> str:
+    body = {k: v for k, v in summary.items() if k != "content_hash"}
+    return sha256(json.dumps(body, sort_keys=True, allow_nan=False).encode())
+
+
+_NUM, _OPT = "number", "number or null"
+SUMMARY_SCHEMA = {
+    "schema_version": int, "package_version": str, "key": str, "config": dict,
+    "estimation_error": {"max": _NUM, "mean": _NUM, "final": _NUM},
+    "tracking_error": {"min": _NUM, "mean": _NUM, "final": _NUM},
+    "solver": {"name": str, "median_ms": _NUM, "p95_ms": _NUM, "failures": int,
+               "retries": int, "killed": int, "mean_iterations": _NUM, "n_solves": int},
+    "ekf": {"diverged": bool, "divergence_time": _OPT, "inconsistent": bool,
+            "inconsistency_time": _OPT, "filter_failed": bool, "nees_mean": _OPT,
+            "nees_max": _OPT, "nees_bound": _NUM, "fraction_above_bound": _NUM},
+    "wall_time_s": _NUM,
+    "files": {TRAJECTORY: str},
+}
+"""Keys every run summary has, with their types (extra keys are allowed)."""
+
+TRAJECTORY_KEYS = ("t", "x_true", "x_est", "P", "u", "target", "tracker", "est_error",
+                   "track_error", "nees")
+"""Arrays every ``trajectory.npz`` has; those of length K+1 share ``t``'s length."""
+
+
+def _fits(value, kind) -> bool:
+    if kind is _NUM or kind is _OPT:
+        if value is None:
+            return kind is _OPT
+        return (isinstance(value, (int, float)) and not isinstance(value, bool)
+                and math.isfinite(value))
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, kind)
+
+
+def schema_problem(doc, schema=SUMMARY_SCHEMA, where: str = "") -> str | None:
+    """The first way ``doc`` does not fit ``schema`` (a sentence), or None."""
+    if not isinstance(doc, dict):
+        return f"{where or 'document'} is not an object"
+    for k, kind in schema.items():
+        name = f"{where}.{k}" if where else k
+        if k not in doc:
+            return f"{name} is missing"
+        if isinstance(kind, dict):
+            problem = schema_problem(doc[k], kind, name)
+            if problem:
+                return problem
+        elif not _fits(doc[k], kind):
+            return f"{name} is {doc[k]!r}, not a {getattr(kind, '__name__', kind)}"
+    return None
+
+
+def _npz_bytes(arrays: dict) -> bytes:
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
-    atomic_write_bytes(d / TRAJECTORY, buf.getvalue())
-    atomic_write_text(d / SUMMARY, json.dumps(summary, indent=1, default=json_default,
-                                              allow_nan=True))
-    return d
+    return buf.getvalue()
+
+
+def _clear(path: Path) -> None:
+    """Remove whatever occupies ``path`` (a file, link or directory)."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
+
+
+def write_run(directory, summary: dict, arrays: dict, *, replace_damaged: bool = False) -> dict:
+    """Write one run (NPZ first, summary last), with its hashes; returns the summary as
+    written (with ``files`` and ``content_hash``: what :func:`read_summary` gives back).
+
+    ``replace_damaged`` (caches): a file where the directory should be, or a directory
+    where a file should be, is removed first; otherwise it is an :class:`OutputError`.
+    """
+    d = Path(directory)
+    targets = [d / TRAJECTORY, d / SUMMARY]
+    if d.exists() and not d.is_dir():
+        if not replace_damaged:
+            raise OutputError(f"output directory {d} is a file")
+        _clear(d)
+    for t in targets:
+        if t.is_dir() and not t.is_symlink():
+            if not replace_damaged:
+                raise OutputError(f"{t} is a directory")
+            _clear(t)
+    data = _npz_bytes(arrays)
+    summary = finite_json({**summary, "files": {TRAJECTORY: sha256(data)}})
+    summary["content_hash"] = _content_hash(summary)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise _write_error(d, e) from None
+    atomic_write_bytes(d / TRAJECTORY, data)
+    atomic_write_text(d / SUMMARY, json.dumps(summary, indent=1, allow_nan=False))
+    return summary
 
 
 def read_summary(directory) -> dict:
-    """Read a run's summary; :class:`CorruptResult` if missing, unreadable or foreign."""
+    """A run's summary, verified: :class:`CorruptResult` if missing, unreadable, edited
+    (its ``content_hash``) or not of :data:`SUMMARY_SCHEMA`."""
     p = Path(directory) / SUMMARY
     try:
         s = json.loads(p.read_text(encoding="utf-8"))
@@ -89,14 +296,45 @@ def read_summary(directory) -> dict:
         raise CorruptResult(f"{p}: {e}") from None
     if not isinstance(s, dict) or s.get("schema_version") != SCHEMA_VERSION:
         raise CorruptResult(f"{p}: not a schema-{SCHEMA_VERSION} run summary")
+    if s.get("content_hash") != _content_hash(s):
+        raise CorruptResult(f"{p}: content hash does not match (edited or damaged)")
+    problem = schema_problem(s)
+    if problem:
+        raise CorruptResult(f"{p}: {problem}")
     return s
 
 
-def read_trajectory(directory) -> dict:
-    """Read a run's arrays; :class:`CorruptResult` if missing or unreadable."""
-    p = Path(directory) / TRAJECTORY
+def read_trajectory(directory, summary: dict | None = None) -> dict:
+    """A run's arrays, verified against the summary's hash of them and
+    :data:`TRAJECTORY_KEYS`; :class:`CorruptResult` otherwise."""
+    d = Path(directory)
+    s = read_summary(d) if summary is None else summary
+    p = d / TRAJECTORY
     try:
-        with np.load(p) as z:
-            return {k: z[k] for k in z.files}
-    except Exception as e:  # noqa: BLE001 - zip, pickle and OS errors all mean "corrupt"
+        data = p.read_bytes()
+    except OSError as e:
+        raise CorruptResult(f"{p}: {e.strerror or e}") from None
+    if sha256(data) != s.get("files", {}).get(TRAJECTORY):
+        raise CorruptResult(f"{p}: does not belong to its summary (hash differs)")
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001 - zip and format errors all mean "corrupt"
         raise CorruptResult(f"{p}: {e}") from None
+    missing = [k for k in TRAJECTORY_KEYS if k not in arrays]
+    if missing:
+        raise CorruptResult(f"{p}: arrays {', '.join(missing)} are missing")
+    n = len(arrays["t"])
+    bad = [k for k in ("x_true", "x_est", "est_error", "track_error", "nees")
+           if arrays[k].shape[:1] != (n,)]
+    if bad:
+        raise CorruptResult(f"{p}: arrays {', '.join(bad)} do not match t in length")
+    return arrays
+
+
+def read_run(directory, key: str | None = None) -> tuple[dict, dict]:
+    """A verified run ``(summary, arrays)``; with ``key``, it must be the run of that key."""
+    s = read_summary(directory)
+    if key is not None and s.get("key") != key:
+        raise CorruptResult(f"{directory}: cache key does not match")
+    return s, read_trajectory(directory, s)

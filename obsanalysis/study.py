@@ -27,12 +27,22 @@ from .results import (
     CorruptResult,
     atomic_write_text,
     check_writable,
-    json_default,
-    read_summary,
+    dumps,
+    read_run,
     read_trajectory,
     write_run,
 )
 from .stats import mean_ci
+
+MAX_SEEDS = 10_000  # realisations per cell: past it a study is refused, not started
+
+
+def check_seeds(seeds) -> None:
+    """Refuse a ``--seeds`` that is not an integer in [1, :data:`MAX_SEEDS`]."""
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= MAX_SEEDS:
+        raise InputError(f"--seeds must be a positive integer of at most {MAX_SEEDS}, "
+                         f"not {seeds!r}")
+
 
 TABLE_IDS = ("I", "II", "III", "IV", "V", "VI", "VII", "VIII")
 QUICK_DURATION = {"unicycle": 30.0, "fish": 60.0}
@@ -81,12 +91,9 @@ def table_configs(table: dict, seeds: int, quick: bool, base: dict) -> list[RunC
 
 
 def _cached(run_dir: Path, key: str):
-    """The cached run at ``run_dir`` if complete and matching ``key``; else raise."""
-    s = read_summary(run_dir)
-    if s.get("key") != key:
-        raise CorruptResult(f"{run_dir}: cache key does not match")
-    read_trajectory(run_dir)
-    return s
+    """The cached run at ``run_dir`` if complete, untampered (hashes), of the summary
+    schema and matching ``key``; else :class:`CorruptResult`."""
+    return read_run(run_dir, key)[0]
 
 
 class _Progress:
@@ -147,7 +154,7 @@ def execute_cached(configs: list[RunConfig], cache_dir: Path, jobs=None, schedul
                 bar.step(f"{_describe(c)}: FAILED {err}")
                 continue
             summary, arrays = result
-            write_run(cache_dir / k, summary, arrays)
+            summary = write_run(cache_dir / k, summary, arrays, replace_damaged=True)
             records[k] = {"summary": summary, "dir": cache_dir / k, "cached": False}
             e, tr = summary["estimation_error"], summary["tracking_error"]
             bar.step(f"{_describe(c)}: est mean {e['mean']:.3f} m, track mean "
@@ -169,7 +176,7 @@ def _row_values(summaries: list[dict]) -> dict:
 
 
 def _run_facts(rec) -> dict:
-    z = read_trajectory(rec["dir"])
+    z = read_trajectory(rec["dir"], rec["summary"])
     return {"diverged": bool(rec["summary"]["ekf"]["diverged"]),
             "path_deviation": path_deviation(z["tracker"], z["target"])}
 
@@ -272,8 +279,7 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=1,
               config_path=None, cache_dir=None, progress=True, client=None) -> Path:
     """Run the chosen paper tables and write ``out_dir/study.json``; returns its path."""
     ids = parse_tables(tables) if isinstance(tables, str) else list(tables)
-    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
-        raise InputError(f"--seeds must be a positive integer, not {seeds!r}")
+    check_seeds(seeds)
     base = load_config_file(config_path) if config_path else {}
     for k in ("model", "target", "metric", "alpha"):
         if k in base:
@@ -310,7 +316,7 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=1,
                            fish_mod.PARAMETER_PROVENANCE.items()},
         }
     path = out / "study.json"
-    atomic_write_text(path, json.dumps(result, indent=1, default=json_default))
+    atomic_write_text(path, dumps(result))
     return path
 
 

@@ -23,11 +23,12 @@ from . import SCHEMA_VERSION, __version__
 from .config import RunConfig, load_config_file, make_config
 from .errors import InputError
 from .executor import prepare
-from .results import atomic_write_text, check_writable
+from .results import atomic_write_text, check_writable, dumps
 from .stats import mean_ci
 from .textvalues import parse_assignments, parse_number
 
 MAX_POINTS = 1001
+MAX_RUNS = 100_000  # runs in one sweep (configurations are built up front)
 
 
 def parse_grid(spec: str, what: str, lo: float | None = None, hi: float | None = None):
@@ -56,7 +57,9 @@ def parse_grid(spec: str, what: str, lo: float | None = None, hi: float | None =
     values = [round(float(v), 12) for v in values]
     for v in values:
         if (lo is not None and v < lo) or (hi is not None and v > hi):
-            raise InputError(f"{what}: {v:g} is outside [{lo:g}, {hi:g}]")
+            lo_t = "-inf" if lo is None else f"{lo:g}"
+            hi_t = "inf" if hi is None else f"{hi:g}"
+            raise InputError(f"{what}: {v:g} is outside [{lo_t}, {hi_t}]")
     if len(set(values)) != len(values):
         raise InputError(f"{what}: {spec!r} repeats a value")
     return values
@@ -82,8 +85,13 @@ def parse_weights(spec: str | None) -> dict:
 def sweep_configs(model: str, target: str, metric: str, alphas, seeds: int, base: dict,
                   ranges=None, noises=None, duration=None) -> list[RunConfig]:
     """The grid alphas x ranges x noises x seeds as run configurations."""
-    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
-        raise InputError(f"--seeds must be a positive integer, not {seeds!r}")
+    from .study import check_seeds
+
+    check_seeds(seeds)
+    total = len(alphas) * len(ranges or [None]) * len(noises or [None]) * seeds
+    if total > MAX_RUNS:
+        raise InputError(f"the sweep has {total} runs: at most {MAX_RUNS} (fewer alphas, "
+                         "ranges, noise levels or seeds)")
     out = []
     for a in alphas:
         for r in ranges or [None]:
@@ -176,7 +184,7 @@ def run_sweep(model, target, metric, alphas, out_dir, seeds=1, ranges=None, nois
               "failed": ex["failed"], "elapsed_s": ex["elapsed_s"],
               "base_config": configs[0].to_dict() if configs else {}}
     path = out / "sweep.json"
-    atomic_write_text(path, json.dumps(result, indent=1))
+    atomic_write_text(path, dumps(result))
     return path
 
 

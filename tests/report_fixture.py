@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from obsanalysis.results import write_run
+
 ROW_KEYS = ("estimation_error_max", "estimation_error_mean",
             "tracking_error_min", "tracking_error_mean")
 
@@ -128,9 +130,12 @@ def _summary(traj, config, key):
                            "final": float(traj["track_error"][-1])},
         "solver": {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
                    "failures": int((~traj["solver_ok"]).sum()), "mean_iterations": 14.2,
-                   "n_solves": int(ms.size), "name": "ipopt"},
-        "ekf": {"diverged": False, "divergence_time": None,
-                "nees_mean": float(traj["nees"].mean()), "nees_max": float(traj["nees"].max())},
+                   "n_solves": int(ms.size), "name": "ipopt", "retries": 0, "killed": 0},
+        "ekf": {"diverged": False, "divergence_time": None, "inconsistent": False,
+                "inconsistency_time": None, "filter_failed": False,
+                "nees_mean": float(traj["nees"].mean()), "nees_max": float(traj["nees"].max()),
+                "nees_bound": 13.816,
+                "fraction_above_bound": float(np.mean(traj["nees"] > 13.816))},
         "wall_time_s": float(ms.sum() / 1000 + 0.4),
     }
 
@@ -213,10 +218,8 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
                     per_seed[r].append(summary[block][stat])
                 div.append(summary["ekf"]["diverged"])
                 names.append(f"runs/{key}")
-                run_dir = root / "runs" / key
-                run_dir.mkdir(exist_ok=True)
-                (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
-                np.savez(run_dir / "trajectory.npz", **traj)
+                # as the package writes runs: with the hashes the loader verifies
+                write_run(root / "runs" / key, summary, traj)
             run_names.append(names)
             for r in ROW_KEYS:
                 if per_seed[r]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from pathlib import Path
 
 from ..errors import InputError
@@ -19,10 +20,39 @@ def _fish(**options) -> Model:
 REGISTRY = {"unicycle": unicycle, "relative": relative, "fish": _fish}
 
 
+def _builder(spec: str):
+    if spec == "fish":
+        from .fish import fish
+
+        return fish
+    return REGISTRY[spec]
+
+
+def option_names(spec: str) -> tuple:
+    """The keyword options (``model_options`` in a config) a catalogue model accepts."""
+    sig = inspect.signature(_builder(spec))
+    return tuple(n for n, p in sig.parameters.items()
+                 if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY))
+
+
 def load_model(spec: str, **options) -> Model:
-    """A catalogue model by name, or a user model from a ``.toml`` file path."""
+    """A catalogue model by name, or a user model from a ``.toml`` file path.
+
+    Raises :class:`InputError` for options the model does not take, or of the wrong type.
+    """
     if spec in REGISTRY:
-        return REGISTRY[spec](**options)
+        known = option_names(spec)
+        unknown = sorted(set(options) - set(known))
+        if unknown:
+            raise InputError(f"model_options: {', '.join(unknown)} is not an option of "
+                             f"model {spec!r} (options: {', '.join(known) or 'none'})")
+        try:
+            return REGISTRY[spec](**options)
+        except (TypeError, AttributeError, KeyError) as e:
+            raise InputError(f"model_options of {spec!r}: {e}") from None
+    if options:
+        raise InputError(f"model_options ({', '.join(sorted(options))}) apply to catalogue "
+                         "models only; a model file sets its own values")
     if spec.endswith(".toml") or Path(spec).is_file():
         from ..modelfile import load_toml
 

@@ -5,9 +5,10 @@ depends only on its inputs is kept under ``<study>/report-cache/<kind>/<key>.<ex
 ``key`` is a SHA-256 of everything the piece depends on (input run keys and file stamps,
 the piece's kind and arguments, the package version and the source of the module that
 draws it). Entries are written atomically (temporary file, then :func:`os.replace`), so
-an interrupted render leaves either a whole entry or none; an unreadable entry is a
-miss and is rewritten. Nothing here ever evaluates what it reads: entries are SVG text
-or JSON.
+an interrupted render leaves either a whole entry or none. Each entry's first line is a
+SHA-256 of the rest: an entry that was truncated or edited (a figure cut short, a
+derivation whose rank was changed) is a miss and is rewritten, like an unreadable one.
+Nothing here ever evaluates what it reads: entries are SVG text or JSON.
 """
 
 from __future__ import annotations
@@ -17,9 +18,14 @@ import json
 from pathlib import Path
 
 from .. import __version__
-from ..results import atomic_write_text
+from ..results import OutputError, atomic_write_text
 
 DIRNAME = "report-cache"
+_HEADER = "sha256:"
+
+
+def _sha(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def digest(*parts) -> str:
@@ -75,8 +81,11 @@ class DiskCache:
         if self.root is None:
             return None
         try:
-            text = self._path(kind, key, ext).read_text(encoding="utf-8")
+            raw = self._path(kind, key, ext).read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError):
+            raw = ""
+        head, _, text = raw.partition("\n")
+        if head != _HEADER + _sha(text):
             self.misses += 1
             return None
         self.hits += 1
@@ -89,8 +98,8 @@ class DiskCache:
         path = self._path(kind, key, ext)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(path, text)
-        except OSError:
+            atomic_write_text(path, f"{_HEADER}{_sha(text)}\n{text}")
+        except (OSError, OutputError):
             pass
 
     def get_json(self, kind: str, key: str):

@@ -17,6 +17,7 @@ import numpy as np
 
 from .. import SCHEMA_VERSION
 from ..errors import InputError
+from ..results import CorruptResult, read_summary, read_trajectory
 
 ROW_KEYS = ("estimation_error_max", "estimation_error_mean",
             "tracking_error_min", "tracking_error_mean")
@@ -46,10 +47,9 @@ class Run:
         """The run's arrays (``trajectory.npz``), or None if absent or unreadable."""
         if self._trajectory is None and self.ok:
             try:
-                with np.load(self.path / "trajectory.npz", allow_pickle=False) as npz:
-                    self._trajectory = {k: npz[k] for k in npz.files}
-            except (OSError, ValueError) as exc:
-                self.problem = f"trajectory.npz unreadable: {exc}"
+                self._trajectory = read_trajectory(self.path, self.summary)
+            except CorruptResult as exc:
+                self.problem = f"trajectory.npz unusable: {exc}"
                 return None
         return self._trajectory
 
@@ -112,10 +112,10 @@ def _load_run(study_dir: Path, ref, alpha, seed=None) -> Run:
     if not key or not (path / "summary.json").is_file():
         return Run(key, path, alpha, seed, "missing", problem="no summary.json")
     try:
-        summary = _read_json(path / "summary.json")
-        cfg = summary.get("config", {})
-    except (OSError, ValueError, AttributeError) as exc:
-        return Run(key, path, alpha, seed, "corrupt", problem=f"summary.json unreadable: {exc}")
+        summary = read_summary(path)  # verified: hash and schema
+        cfg = summary["config"]
+    except CorruptResult as exc:
+        return Run(key, path, alpha, seed, "corrupt", problem=f"summary.json unusable: {exc}")
     alpha = cfg.get("alpha", alpha)
     seed = cfg.get("seed", seed)
     return Run(key, path, None if alpha is None else float(alpha), seed, "ok", summary)

@@ -17,6 +17,7 @@ import datetime as _dt
 import logging
 import os
 import tempfile
+import time
 from pathlib import Path
 
 import jinja2
@@ -174,17 +175,20 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
                          "use html, pdf or html,pdf")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temporaries(out, basename)
     targets = {f: out / f"{basename}.{f}" for f in formats}
     html = render_html(study_dir, derivations, sections, sweeps=sweeps, cache=cache,
                        jobs=jobs)  # InputError for a bad study passes up
     tmp_html = tmp_pdf = None
     try:
-        fd, tmp_html = tempfile.mkstemp(prefix=f".{basename}.", suffix=".html", dir=out)
+        fd, tmp_html = tempfile.mkstemp(prefix=_temp_prefix(basename), suffix=".html",
+                                        dir=out)
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(html)
         os.chmod(tmp_html, _MODE)
         if "pdf" in targets:
-            fd, tmp_pdf = tempfile.mkstemp(prefix=f".{basename}.", suffix=".pdf", dir=out)
+            fd, tmp_pdf = tempfile.mkstemp(prefix=_temp_prefix(basename), suffix=".pdf",
+                                           dir=out)
             os.close(fd)
             _write_pdf(Path(tmp_html), Path(tmp_pdf))
             os.chmod(tmp_pdf, _MODE)
@@ -200,6 +204,32 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
         raise
     _remove(tmp_html)
     return {f: str(p) for f, p in targets.items()}
+
+
+def _temp_prefix(basename: str) -> str:
+    """Temporaries carry the writer's PID, so a later run can tell a dead writer's."""
+    return f".{basename}.{os.getpid()}."
+
+
+def _remove_stale_temporaries(out: Path, basename: str) -> None:
+    """Remove ``.{basename}.PID.*.html|pdf`` left by a writer that was killed (its PID no
+    longer runs); a concurrent writer's temporaries are kept."""
+    for p in out.glob(f".{basename}.*"):
+        if p.suffix not in (".html", ".pdf") or not p.is_file():
+            continue
+        pid = p.name[len(basename) + 2:].split(".", 1)[0]
+        alive = True
+        if pid.isdigit():
+            try:
+                os.kill(int(pid), 0)
+            except ProcessLookupError:
+                alive = False
+            except PermissionError:
+                pass
+        else:  # an older version's temporary (no PID): stale once it is a day old
+            alive = time.time() - p.stat().st_mtime < 86400
+        if not alive:
+            p.unlink(missing_ok=True)
 
 
 def parse_formats(spec: str) -> tuple:
