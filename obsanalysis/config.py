@@ -279,3 +279,5 @@ def load_config_file(path) -> dict:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"config file {p} is not valid TOML: {e}") from None
+    except RecursionError:  # tomllib parses nested arrays recursively
+        raise ConfigError(f"config file {p} nests arrays or tables too deeply") from None

@@ -89,7 +89,7 @@ def file_mode() -> int:
     return 0o666 & ~_umask()
 
 
-def _write_error(path, e: OSError) -> OutputError:
+def write_error(path, e: OSError) -> OutputError:
     if e.errno == errno.ENOSPC:
         return OutputError(f"no space left on device for {path}")
     if e.errno == errno.EDQUOT:
@@ -117,9 +117,9 @@ def check_writable(directory, what: str = "output directory") -> Path:
         os.close(fd)
         os.unlink(tmp)
     except OSError as e:
-        raise OutputError(f"{what} {d} is not writable"
-                          + (": no space left on device" if e.errno == errno.ENOSPC else
-                             f" ({e.strerror})" if e.strerror else "")) from None
+        why = {errno.ENOSPC: ": no space left on device", errno.EROFS: ": read-only file "
+               "system", errno.EACCES: ": permission denied"}.get(e.errno, "")
+        raise OutputError(f"{what} {d} is not writable{why}") from None
     return d
 
 
@@ -140,7 +140,7 @@ def atomic_write_bytes(path, data: bytes) -> None:
         os.replace(tmp, path)
         tmp = None
     except OSError as e:
-        raise _write_error(path, e) from None
+        raise write_error(path, e) from None
     finally:
         if tmp is not None:
             Path(tmp).unlink(missing_ok=True)
@@ -280,7 +280,7 @@ def write_run(directory, summary: dict, arrays: dict, *, replace_damaged: bool =
     try:
         d.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise _write_error(d, e) from None
+        raise write_error(d, e) from None
     atomic_write_bytes(d / TRAJECTORY, data)
     atomic_write_text(d / SUMMARY, json.dumps(summary, indent=1, allow_nan=False))
     return summary

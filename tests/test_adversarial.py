@@ -564,3 +564,41 @@ def test_stale_report_temporaries_are_removed(tmp_path):
     _remove_stale_temporaries(tmp_path, "report")
     assert not dead.exists() and not old.exists()
     assert live.exists() and keep.read_text() == "the report"
+
+
+def test_deeply_nested_config(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("a = " + "[" * 5000 + "]" * 5000 + "\n")
+    refused(capsys, [*SIM, "--config", str(cfg), "--out", str(tmp_path / "o")],
+            "nests arrays or tables too deeply")
+
+
+@pytest.fixture(scope="module")
+def small_study(tmp_path_factory):
+    sys.path.insert(0, str(Path(__file__).parent))
+    from report_fixture import make_study
+
+    root = tmp_path_factory.mktemp("study")
+    make_study(root, tables=("I",))
+    return root
+
+
+def test_report_target_that_is_a_directory(tmp_path, small_study):
+    from obsanalysis.report.render import render_report
+
+    (tmp_path / "report.html").mkdir()
+    with pytest.raises(InputError, match="report.html is a directory"):
+        render_report(small_study, tmp_path, formats=("html",))
+    assert (tmp_path / "report.html").is_dir()
+
+
+def test_report_on_a_full_disk_is_one_line(tmp_path, small_study, monkeypatch):
+    from obsanalysis.report import render
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(render.os, "replace", full)
+    with pytest.raises(InputError, match="no space left on device"):
+        render.render_report(small_study, tmp_path, formats=("html",))
+    assert [p.name for p in tmp_path.iterdir()] in ([], ["report-cache"])

@@ -24,6 +24,7 @@ import jinja2
 
 from .. import __version__
 from ..errors import InputError, ObsError
+from ..results import OutputError, write_error
 from .cache import DiskCache
 from .load import load_study, load_sweeps
 from .math import MathRenderer
@@ -127,7 +128,7 @@ def _remove(*paths) -> None:
         if p is not None:
             try:
                 os.unlink(p)
-            except FileNotFoundError:
+            except OSError:  # absent, or not ours to remove (a directory)
                 pass
 
 
@@ -174,9 +175,15 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
         raise InputError(f"unknown report format {','.join(bad) or '(none)'}: "
                          "use html, pdf or html,pdf")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise write_error(out, e) from None
     _remove_stale_temporaries(out, basename)
     targets = {f: out / f"{basename}.{f}" for f in formats}
+    for t in targets.values():
+        if t.is_dir() and not t.is_symlink():
+            raise OutputError(f"{t} is a directory: cannot write the report there")
     html = render_html(study_dir, derivations, sections, sweeps=sweeps, cache=cache,
                        jobs=jobs)  # InputError for a bad study passes up
     tmp_html = tmp_pdf = None
@@ -199,6 +206,8 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
             tmp_html = None
     except BaseException as exc:
         _remove(tmp_html, tmp_pdf, *targets.values())
+        if isinstance(exc, OSError):  # disk full, permissions: one line, exit 2
+            raise write_error(out, exc) from None
         if isinstance(exc, Exception) and not isinstance(exc, ObsError):
             raise ReportError(f"report rendering failed: {type(exc).__name__}: {exc}") from exc
         raise
