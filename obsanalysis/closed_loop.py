@@ -347,7 +347,7 @@ def _divergence(nees_k, bound, window, t):
 def run_cli(args) -> int:
     """``obsanalysis simulate``: validate everything, run, then write atomically."""
     from .config import load_config_file, make_config
-    from .results import check_writable, write_run
+    from .results import check_run_dir, write_run
 
     values = load_config_file(args.config) if args.config else {}
     values.update({"model": args.model, "target": args.target, "metric": args.metric,
@@ -358,7 +358,7 @@ def run_cli(args) -> int:
         values["duration"] = args.duration
     config = make_config(values)
     resolve(config)  # model-dependent checks before anything is written
-    check_writable(args.out)
+    check_run_dir(args.out)
     summary, arrays = simulate(config)
     write_run(args.out, summary, arrays)
     e, tr, s = summary["estimation_error"], summary["tracking_error"], summary["solver"]

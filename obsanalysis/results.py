@@ -256,6 +256,18 @@ def _clear(path: Path) -> None:
         path.unlink(missing_ok=True)
 
 
+def check_run_dir(directory) -> Path:
+    """Refuse, before any work, a run directory that is a file or whose ``summary.json``
+    or ``trajectory.npz`` is a directory (then also :func:`check_writable`)."""
+    d = check_writable(directory)
+    if d.exists() and not d.is_dir():
+        raise OutputError(f"output directory {d} is a file")
+    for t in (d / TRAJECTORY, d / SUMMARY):
+        if t.is_dir() and not t.is_symlink():
+            raise OutputError(f"{t} is a directory: cannot write the run there")
+    return d
+
+
 def write_run(directory, summary: dict, arrays: dict, *, replace_damaged: bool = False) -> dict:
     """Write one run (NPZ first, summary last), with its hashes; returns the summary as
     written (with ``files`` and ``content_hash``: what :func:`read_summary` gives back).
@@ -264,16 +276,13 @@ def write_run(directory, summary: dict, arrays: dict, *, replace_damaged: bool =
     where a file should be, is removed first; otherwise it is an :class:`OutputError`.
     """
     d = Path(directory)
-    targets = [d / TRAJECTORY, d / SUMMARY]
-    if d.exists() and not d.is_dir():
-        if not replace_damaged:
-            raise OutputError(f"output directory {d} is a file")
-        _clear(d)
-    for t in targets:
-        if t.is_dir() and not t.is_symlink():
-            if not replace_damaged:
-                raise OutputError(f"{t} is a directory")
-            _clear(t)
+    if replace_damaged:
+        if d.exists() and not d.is_dir():
+            _clear(d)
+        for t in (d / TRAJECTORY, d / SUMMARY):
+            if t.is_dir() and not t.is_symlink():
+                _clear(t)
+    check_run_dir(d)
     data = _npz_bytes(arrays)
     summary = finite_json({**summary, "files": {TRAJECTORY: sha256(data)}})
     summary["content_hash"] = _content_hash(summary)

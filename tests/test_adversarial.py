@@ -602,3 +602,10 @@ def test_report_on_a_full_disk_is_one_line(tmp_path, small_study, monkeypatch):
     with pytest.raises(InputError, match="no space left on device"):
         render.render_report(small_study, tmp_path, formats=("html",))
     assert [p.name for p in tmp_path.iterdir()] in ([], ["report-cache"])
+
+
+def test_simulate_into_a_run_dir_whose_summary_is_a_directory(tmp_path, capsys):
+    (tmp_path / "o" / "summary.json").mkdir(parents=True)
+    refused(capsys, [*SIM, "--duration", "1", "--out", str(tmp_path / "o")],
+            "summary.json is a directory")
+    assert (tmp_path / "o" / "summary.json").is_dir()
