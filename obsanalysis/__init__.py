@@ -6,3 +6,16 @@ dynamics/ekf/nmpc -> closed_loop -> results -> study -> report.
 
 __version__ = "0.3.0"
 SCHEMA_VERSION = 1
+
+from .api import (  # noqa: E402 - the public API (light: heavy modules load on call)
+    ReportResult,
+    SimulationResult,
+    StudyResult,
+    load_model,
+    render_report,
+    run_study,
+    simulate,
+)
+
+__all__ = ["ReportResult", "SimulationResult", "StudyResult", "load_model",
+           "render_report", "run_study", "simulate", "__version__", "SCHEMA_VERSION"]

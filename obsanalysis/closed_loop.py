@@ -26,6 +26,7 @@ from .dynamics import rk4_step
 from .ekf import EKF, ekf_functions, nees
 from .errors import ConfigError, SolverError
 from .models import load_model
+from .models.plants import plant
 from .nmpc import NMPC
 from .scenarios import Target
 from .watchdog import drive
@@ -50,27 +51,11 @@ class Built:
 _BUILT: dict = {}
 
 
-def _plant_hook(model_name: str):
-    """Post-step correction of the plant state (the fish re-orthonormalises R)."""
-    if model_name == "fish":
-        from .models.fish import reorthonormalise
-
-        def hook(x):
-            x = x.copy()
-            x[9:18] = reorthonormalise(x[9:18].reshape(3, 3)).ravel()
-            return x
-
-        return hook
-    return None
-
-
 def _supervisor(c: RunConfig):
-    """Extra per-step input bounds from a supervisor (the fish's depth band), or None."""
-    if c.model == "fish":
-        from .glider import DepthSupervisor
-
-        return DepthSupervisor.from_config(c)
-    return None
+    """Extra per-step input bounds from the plant's supervisor (e.g. a depth band), or
+    None; building it validates the plant's own settings."""
+    make = plant(c.model).supervisor
+    return None if make is None else make(c)
 
 
 def resolve(config: RunConfig):
@@ -215,7 +200,7 @@ def _loop(c: RunConfig, model, b: Built, config: RunConfig):
     z0 = x[list(pos)] + init_err
     filt = EKF(b.ekf, z0, np.eye(2) * max(c.est_init_std, 1e-3) ** 2,
                np.eye(2) * c.process_std**2, [[c.range_std**2]])
-    hook = _plant_hook(c.model)
+    hook = plant(c.model).post_step
     supervisor = _supervisor(c)
 
     t = np.arange(K + 1) * dt

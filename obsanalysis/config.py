@@ -18,12 +18,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import ConfigError
+from .models.plants import PLANTS, plant
 
 METRICS = ("O1", "O2", "O3")
-MODELS = ("unicycle", "fish")
+MODELS = tuple(PLANTS)  # the catalogue entries with a plant spec (models/plants.py)
 # NMPC solvers (obsanalysis.nmpc); the first is the default
-# models with a per-step supervisor (obsanalysis.glider for the fish)
-SUPERVISED = ("fish",)
 SOLVERS = ("auto", "fatrop", "fatrop-stages", "ipopt", "ipopt-stages", "ipopt-gn")
 
 ASSUMPTIONS = {
@@ -208,35 +207,18 @@ def _check(c: RunConfig):
         raise ConfigError("supervisor must be a table")
     if not isinstance(c.model_options, dict):
         raise ConfigError("model_options must be a table")
-    if c.supervisor and c.model not in SUPERVISED:
+    if c.supervisor and plant(c.model).supervisor is None:
         raise ConfigError(f"supervisor: model {c.model!r} has no supervisor (keys given: "
                           f"{', '.join(sorted(c.supervisor))})")
 
 
 _FIELDS = {f.name: f for f in dataclasses.fields(RunConfig)}
 
-# Per-model defaults applied before the user's values (documented in the README); the
-# fish's live in obsanalysis.glider.FISH_RUN_DEFAULTS.
-MODEL_DEFAULTS = {
-    "unicycle": {"x0": (-5.0, -5.0, 0.0), "u0": (0.0, 0.0), "state_std": {"psi": 0.01},
-                 "duration": 120.0},
-}
-
-
-def _model_defaults(model: str) -> dict:
-    if model == "fish":
-        from .glider import FISH_RUN_DEFAULTS  # plain data; kept beside the depth supervisor
-
-        return dict(FISH_RUN_DEFAULTS)
-    return dict(MODEL_DEFAULTS.get(model, {}))
-
-
 def make_config(values: dict) -> RunConfig:
-    """Defaults, then the model's defaults, then ``values`` (validated)."""
+    """Defaults, then the model's (its plant spec's ``defaults``), then ``values``
+    (validated)."""
     model = values.get("model", RunConfig.model)
-    if model not in MODELS:
-        raise ConfigError(f"unknown model {model!r}: choose {' or '.join(MODELS)}")
-    base = from_mapping({"model": model, **_model_defaults(model)})
+    base = from_mapping({"model": model, **plant(model).defaults()})
     return from_mapping(values, base)
 
 

@@ -89,6 +89,10 @@ def file_mode() -> int:
     return 0o666 & ~_umask()
 
 
+WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EROFS, errno.EPERM)
+"""OSError numbers that mean "this place cannot be written" (a user's problem: exit 2)."""
+
+
 def write_error(path, e: OSError) -> OutputError:
     if e.errno == errno.ENOSPC:
         return OutputError(f"no space left on device for {path}")

@@ -23,6 +23,7 @@ from .claims import ROWS, check, path_deviation
 from .config import ASSUMPTIONS, RunConfig, load_config_file, make_config
 from .errors import InputError
 from .executor import execute, prepare
+from .models.plants import plant
 from .results import (
     CorruptResult,
     atomic_write_text,
@@ -45,7 +46,6 @@ def check_seeds(seeds) -> None:
 
 
 TABLE_IDS = ("I", "II", "III", "IV", "V", "VI", "VII", "VIII")
-QUICK_DURATION = {"unicycle": 30.0, "fish": 60.0}
 
 
 def paper() -> dict:
@@ -85,9 +85,25 @@ def table_configs(table: dict, seeds: int, quick: bool, base: dict) -> list[RunC
             values["seed"] = int(base.get("seed", 0)) + s
             c = make_config(values)
             if quick:
-                c = c.replace(duration=min(c.duration, QUICK_DURATION[c.model]))
+                c = c.replace(duration=min(c.duration, plant(c.model).quick_duration))
             out.append(c)
     return out
+
+
+def check_runs(configs) -> None:
+    """The model-dependent checks of every distinct run (model options, state and input
+    sizes, bounds, supervisor settings), before anything is created: a bad value is one
+    error, not a study in which every run fails."""
+    from .closed_loop import resolve
+
+    seen = set()
+    for c in configs:
+        k = (c.model, repr(sorted(c.model_options.items())), c.x0, c.u0, c.u_min, c.u_max,
+             c.du_max, repr(sorted(c.state_std.items())), repr(sorted(c.supervisor.items())),
+             c.initial_range)
+        if k not in seen:
+            seen.add(k)
+            resolve(c)
 
 
 def _cached(run_dir: Path, key: str):
@@ -289,9 +305,10 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=1,
     by_id = {t["id"]: t for t in data["tables"]}
     plan = {t: table_configs(by_id[t], seeds, quick, base) for t in ids}
     cache = check_writable(Path(cache_dir) if cache_dir else out / "runs")
+    configs = [c for t in ids for c in plan[t]]
+    check_runs(configs)
     client = prepare(jobs, scheduler, client)  # all input checked: now create things
     out.mkdir(parents=True, exist_ok=True)
-    configs = [c for t in ids for c in plan[t]]
     ex = execute_cached(configs, cache, jobs=jobs, client=client, progress=progress)
     result = {
         "schema_version": SCHEMA_VERSION, "package_version": __version__,
@@ -307,14 +324,10 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=1,
                   "corrupt": ex["corrupt"]},
         "failed": ex["failed"], "elapsed_s": ex["elapsed_s"], "versions": versions(),
     }
-    if any(by_id[t]["model"] == "fish" for t in ids):
-        from .models import fish as fish_mod
-
-        result["fish_assumptions"] = {
-            "assumed_parameters": list(fish_mod.ASSUMED_PARAMETERS),
-            "provenance": {k: [v.tag, v.reason] for k, v in
-                           fish_mod.PARAMETER_PROVENANCE.items()},
-        }
+    for m in dict.fromkeys(by_id[t]["model"] for t in ids):
+        notes = plant(m).notes
+        if notes is not None:  # e.g. "fish_assumptions": the fish's assumed parameters
+            result[f"{m}_assumptions"] = notes()
     path = out / "study.json"
     atomic_write_text(path, dumps(result))
     return path

@@ -160,7 +160,7 @@ def run_sweep(model, target, metric, alphas, out_dir, seeds=1, ranges=None, nois
               weights=None, jobs=None, scheduler=None, client=None, config_path=None,
               cache_dir=None, duration=None, progress=True) -> Path:
     """Run (or resume from the cache) a sweep and write ``out_dir/sweep.json``."""
-    from .study import execute_cached
+    from .study import check_runs, execute_cached
 
     alphas = parse_grid(alphas, "--alphas", 0.0, 1.0) if isinstance(alphas, str) else alphas
     ranges = parse_grid(ranges, "--ranges", 1e-9) if isinstance(ranges, str) else ranges
@@ -171,6 +171,7 @@ def run_sweep(model, target, metric, alphas, out_dir, seeds=1, ranges=None, nois
                             duration)
     out = check_writable(out_dir)
     cache = check_writable(Path(cache_dir) if cache_dir else out / "runs")
+    check_runs(configs)
     client = prepare(jobs, scheduler, client)  # all input checked: now create things
     out.mkdir(parents=True, exist_ok=True)
     ex = execute_cached(configs, cache, jobs=jobs, client=client, progress=progress)

@@ -609,3 +609,11 @@ def test_simulate_into_a_run_dir_whose_summary_is_a_directory(tmp_path, capsys):
     refused(capsys, [*SIM, "--duration", "1", "--out", str(tmp_path / "o")],
             "summary.json is a directory")
     assert (tmp_path / "o" / "summary.json").is_dir()
+
+
+def test_study_with_bad_model_options_is_refused_before_running(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("duration = 1.0\nmodel_options = {bogus = 1}\n")
+    refused(capsys, ["study", "--tables", "I", "--config", str(cfg), "--out",
+                     str(tmp_path / "s")], "bogus is not an option of model 'unicycle'")
+    assert not (tmp_path / "s").exists()

@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from report_fixture import EVIL, FRONT_METRICS, make_study, make_sweeps  # noqa: E402
 
 from obsanalysis.errors import InputError  # noqa: E402
+from obsanalysis.models.plants import plant  # noqa: E402
 from obsanalysis.report import figures as F  # noqa: E402
 from obsanalysis.report import math as M  # noqa: E402
 from obsanalysis.report import render as R  # noqa: E402
@@ -457,7 +458,7 @@ def test_report_fronts_runs_one_sweep_per_scenario_and_metric(tmp_path, monkeypa
         assert c["out_dir"] == out / "study" / "sweeps" / f"{c['model']}_static_{c['metric']}"
         assert Path(c["cache_dir"]) == out / "study" / "runs"
         assert (c["alphas"], c["ranges"], c["noises"], c["seeds"]) == ("0:1:5", "3,7", "0.1", 2)
-        assert c["duration"] == study_mod.QUICK_DURATION[c["model"]]
+        assert c["duration"] == plant(c["model"]).quick_duration
         assert c["weights"] == {"tracking": 1.0, "estimation": 2.0}
     html = (out / "report.html").read_text(encoding="utf-8")
     assert 'id="fronts"' in html and 'id="divergence"' in html

@@ -1,14 +1,21 @@
-"""The model catalogue and the one way to turn a CLI string into a :class:`Model`."""
+"""The model catalogue and the one way to turn a CLI string into a :class:`Model`.
+
+Light to import (no SymPy until a model is built): :mod:`obsanalysis.models.plants`, read
+by the configuration and the report, lives here too.
+"""
 
 from __future__ import annotations
 
 import inspect
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..errors import InputError
-from ..model import Model
 from .relative import relative
 from .unicycle import unicycle
+
+if TYPE_CHECKING:
+    from ..model import Model
 
 
 def _fish(**options) -> Model:
@@ -18,6 +25,7 @@ def _fish(**options) -> Model:
 
 
 REGISTRY = {"unicycle": unicycle, "relative": relative, "fish": _fish}
+"""Catalogue name -> builder (keyword options as :func:`option_names` lists)."""
 
 
 def _builder(spec: str):

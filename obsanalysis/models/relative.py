@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import sympy as sp
+from typing import TYPE_CHECKING
 
-from ..model import Model
+if TYPE_CHECKING:
+    from ..model import Model
 
 
 def relative() -> Model:
@@ -13,6 +14,10 @@ def relative() -> Model:
     With ``l = 1`` its observability matrix is exactly the position block O_p of eq. (10),
     ``[[x_r, y_r], [v_xr, v_yr]]``.
     """
+    import sympy as sp  # here, so that importing the catalogue stays light
+
+    from ..model import Model
+
     x_r, y_r = sp.symbols("x_r y_r", real=True)
     v_xr, v_yr = sp.symbols("v_xr v_yr", real=True)
     return Model(

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-import sympy as sp
-
-from ..model import Model
+if TYPE_CHECKING:
+    from ..model import Model
 
 
 def unicycle(range_output: str = "half_squared") -> Model:
@@ -22,6 +22,10 @@ def unicycle(range_output: str = "half_squared") -> Model:
         (Sec. III-B), ``"range"`` the range ``||tau_e||`` itself (eq. 17); the rank of the
         observability matrix is the same away from zero range.
     """
+    import sympy as sp  # here, so that importing the catalogue stays light
+
+    from ..model import Model
+
     x_r, y_r, psi = sp.symbols("x_r y_r psi", real=True)
     u1, u2 = sp.symbols("u1 u2", real=True)
     v_xta, v_yta = sp.symbols("v_xta v_yta", real=True)

@@ -24,7 +24,8 @@ import jinja2
 
 from .. import __version__
 from ..errors import InputError, ObsError
-from ..results import OutputError, write_error
+from ..models.plants import PLANTS
+from ..results import WRITE_ERRNOS, OutputError, write_error
 from .cache import DiskCache
 from .load import load_study, load_sweeps
 from .math import MathRenderer
@@ -206,7 +207,7 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
             tmp_html = None
     except BaseException as exc:
         _remove(tmp_html, tmp_pdf, *targets.values())
-        if isinstance(exc, OSError):  # disk full, permissions: one line, exit 2
+        if isinstance(exc, OSError) and exc.errno in WRITE_ERRNOS:  # disk full, ...: exit 2
             raise write_error(out, exc) from None
         if isinstance(exc, Exception) and not isinstance(exc, ObsError):
             raise ReportError(f"report rendering failed: {type(exc).__name__}: {exc}") from exc
@@ -250,7 +251,7 @@ def parse_formats(spec: str) -> tuple:
 
 
 # metrics whose fronts are swept per model (the fish's O3 is not part of the study)
-FRONT_METRICS = {"unicycle": ("O1", "O2", "O3"), "fish": ("O1", "O2")}
+FRONT_METRICS = {m: p.front_metrics for m, p in PLANTS.items()}
 FRONT_DEFAULTS = {"alphas": "0:1:11", "ranges": "3,7,12", "noise": "0.1"}
 FRONT_QUICK = {"alphas": "0:1:5", "ranges": "3,7", "noise": "0.1"}
 
@@ -280,7 +281,7 @@ def front_plan(args, tables) -> dict | None:
 
 def run_fronts(plan: dict, study_dir: Path, cache_dir: Path, args) -> list:
     """Run (or resume) one sweep per scenario and metric; returns the sweep directories."""
-    from ..study import QUICK_DURATION
+    from ..models.plants import plant
     from ..sweep import run_sweep
 
     quick = bool(getattr(args, "quick", False))
@@ -291,7 +292,7 @@ def run_fronts(plan: dict, study_dir: Path, cache_dir: Path, args) -> list:
             run_sweep(model, target, metric, plan["alphas"], d, seeds=args.seeds,
                       ranges=plan["ranges"], noises=plan["noise"], weights=plan["weights"],
                       jobs=args.jobs, scheduler=args.scheduler, config_path=args.config,
-                      cache_dir=cache_dir, duration=QUICK_DURATION[model] if quick else None,
+                      cache_dir=cache_dir, duration=plant(model).quick_duration if quick else None,
                       progress=True)
             out.append(d)
     return out

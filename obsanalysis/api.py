@@ -1,0 +1,145 @@
+"""The Python API: functions returning result objects (as python-control does).
+
+Everything the command line does is reachable from a notebook::
+
+    import obsanalysis as oa
+    m = oa.load_model("unicycle")
+    d = oa.derive(m, order=3)            # d.generic_rank, d.to_dict()
+    r = oa.simulate("unicycle", target="moving", metric="O2", alpha=0.4, duration=20)
+    r.summary["tracking_error"]["mean"], r.trajectory["x_true"]; r.save("run/")
+    s = oa.run_study("I", "study/", quick=True)   # s.tables, s.claims, s.path
+    rep = oa.render_report(s, "report/", formats=("html",))   # rep.html
+
+Heavy modules (SymPy, CasADi) are imported when a function is called, not on
+``import obsanalysis``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """One closed-loop run.
+
+    Attributes
+    ----------
+    summary : dict
+        What ``summary.json`` holds (docs/CONTRACTS.md).
+    trajectory : dict of numpy arrays
+        What ``trajectory.npz`` holds.
+    """
+
+    summary: dict
+    trajectory: dict = field(repr=False)
+
+    def save(self, directory) -> Path:
+        """Write ``summary.json`` and ``trajectory.npz`` into ``directory`` (atomically,
+        with their hashes); returns the directory."""
+        from .results import check_run_dir, write_run
+
+        d = check_run_dir(directory)
+        write_run(d, self.summary, self.trajectory)
+        return d
+
+
+@dataclass(frozen=True)
+class StudyResult:
+    """A study written to ``path`` (``study.json`` and its runs)."""
+
+    path: Path
+    data: dict = field(repr=False)
+
+    @property
+    def directory(self) -> Path:
+        return self.path.parent
+
+    @property
+    def tables(self) -> list:
+        return self.data["tables"]
+
+    @property
+    def claims(self) -> list:
+        return [c for t in self.data["tables"] for c in t.get("claims", [])]
+
+    @property
+    def failed(self) -> list:
+        return self.data.get("failed", [])
+
+
+@dataclass(frozen=True)
+class ReportResult:
+    """The files of a rendered report, by format."""
+
+    paths: dict
+
+    @property
+    def html(self) -> Path | None:
+        return Path(self.paths["html"]) if "html" in self.paths else None
+
+    @property
+    def pdf(self) -> Path | None:
+        return Path(self.paths["pdf"]) if "pdf" in self.paths else None
+
+
+def load_model(name_or_path, **options):
+    """A :class:`~obsanalysis.model.Model`: a catalogue name or a ``.toml`` model file."""
+    from .models import load_model as _load
+
+    return _load(str(name_or_path), **options)
+
+
+def simulate(model="unicycle", target: str = "static", metric: str = "O1",
+             alpha: float = 0.5, seed: int = 0, duration: float | None = None,
+             settings=None) -> SimulationResult:
+    """One closed-loop NMPC + EKF run (the ``simulate`` command).
+
+    Parameters
+    ----------
+    model : str
+        A catalogue model with a plant spec (``unicycle``, ``fish``).
+    target, metric, alpha, seed, duration
+        As on the command line (``duration`` None: the model's default).
+    settings : RunConfig or dict, optional
+        Further values (the keys of a ``--config`` file), or a resolved configuration
+        (e.g. ``summary["config"]`` of an earlier run); the arguments above override it.
+    """
+    from .closed_loop import simulate as _simulate
+    from .config import RunConfig, make_config
+
+    base = settings.to_dict() if isinstance(settings, RunConfig) else dict(settings or {})
+    if not isinstance(model, str):
+        model = getattr(model, "name", model)
+    values = {**base, "model": model, "target": target, "metric": metric,
+              "alpha": float(alpha), "seed": int(seed)}
+    if duration is not None:
+        values["duration"] = float(duration)
+    summary, arrays = _simulate(make_config(values))
+    return SimulationResult(summary, arrays)
+
+
+def run_study(tables="all", out_dir="study", **options) -> StudyResult:
+    """The paper's tables as runs (the ``study`` command); options as
+    :func:`obsanalysis.study.run_study` (``quick``, ``seeds``, ``jobs``, ``config_path``...).
+    """
+    import json
+
+    from .study import run_study as _run
+
+    path = _run(tables, out_dir, progress=options.pop("progress", False), **options)
+    return StudyResult(Path(path), json.loads(Path(path).read_text("utf-8")))
+
+
+def render_report(study, out_dir="reports", formats=("html", "pdf"), **options
+                  ) -> ReportResult:
+    """Render a study (a :class:`StudyResult` or its directory) as HTML and/or PDF."""
+    from .report.render import render_report as _render
+
+    directory = study.directory if isinstance(study, StudyResult) else Path(study)
+    return ReportResult(_render(directory, out_dir, formats=tuple(formats), **options))
+
+
+__all__ = ["SimulationResult", "StudyResult", "ReportResult", "load_model", "simulate",
+           "run_study", "render_report"]

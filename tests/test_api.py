@@ -1,0 +1,63 @@
+"""The Python API exported from ``obsanalysis``: result objects, not paths."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import obsanalysis as oa
+from obsanalysis.errors import ConfigError
+from obsanalysis.results import read_run
+
+
+def test_import_is_light():
+    """``import obsanalysis`` loads neither SymPy nor CasADi (they load on call)."""
+    code = ("import sys, obsanalysis; "
+            "print(any(m in sys.modules for m in ('sympy', 'casadi')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "False"
+
+
+def test_load_model_catalogue_and_file():
+    m = oa.load_model("unicycle")
+    assert m.state_names == ["x_r", "y_r", "psi"]
+    f = oa.load_model("examples/unicycle.toml")
+    assert f.n == 3
+
+
+def test_simulate_returns_summary_and_trajectory(tmp_path):
+    r = oa.simulate("unicycle", target="moving", metric="O2", alpha=0.4, seed=1,
+                    duration=2.0, settings={"range_std": 0.05})
+    c = r.summary["config"]
+    assert (c["target"], c["metric"], c["alpha"], c["seed"], c["range_std"]) == (
+        "moving", "O2", 0.4, 1, 0.05)
+    K = 10
+    assert r.trajectory["x_true"].shape == (K + 1, 3) and r.trajectory["u"].shape == (K, 2)
+    assert r.summary["tracking_error"]["mean"] == pytest.approx(
+        float(np.mean(r.trajectory["track_error"])))
+    assert r.summary["solver"]["requested"] == "auto"
+    assert r.summary["solver"]["name"] != "auto"  # the solver that actually ran
+    d = r.save(tmp_path / "run")
+    s, z = read_run(d, r.summary["key"])
+    assert s["tracking_error"] == r.summary["tracking_error"]
+    np.testing.assert_array_equal(z["x_true"], r.trajectory["x_true"])
+
+
+def test_simulate_refuses_bad_settings():
+    with pytest.raises(ConfigError, match="range_std must be at most"):
+        oa.simulate("unicycle", duration=1.0, settings={"range_std": 1e9})
+
+
+def test_study_and_report_objects(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("duration = 1.0\n")
+    s = oa.run_study("I", tmp_path / "study", config_path=cfg, jobs=1)
+    assert isinstance(s, oa.StudyResult) and s.path.name == "study.json"
+    assert [t["id"] for t in s.tables] == ["I"] and not s.failed
+    assert {c["id"] for c in s.claims} >= {"C1", "C2"}
+    rep = oa.render_report(s, tmp_path / "report", formats=("html",))
+    assert rep.pdf is None and rep.html.read_text(encoding="utf-8").startswith("<!DOCTYPE")
