@@ -1,6 +1,7 @@
 """Command line: argument parsing and the mapping of errors to messages and exit codes only.
 
-Exit codes: 0 success, 1 a run failed (solver/internal), 2 bad input, 130 interrupted.
+Exit codes: 0 success, 1 a run failed (solver/internal), 2 bad input, 3 a time budget
+(``derive --timeout``) spent, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ import argparse
 import os
 import sys
 
-from .errors import InputError, ObsError
+from .errors import BudgetExceeded, InputError, ObsError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -19,11 +20,44 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(f"{self.prog}: {message}")
 
 
+def _order(text: str):
+    """``--order``: an integer or ``auto``."""
+    if text == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid order {text!r}: an integer or 'auto'") \
+            from None
+
+
+def _seconds(text: str) -> float:
+    from .textvalues import parse_number
+
+    try:
+        return parse_number(text, "--timeout")
+    except InputError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def _add_derive(sub):
-    p = sub.add_parser("derive", help="observability matrix, rank, rank-loss conditions, metrics")
+    p = sub.add_parser("derive", help="observability matrix, rank, per-variable verdicts, "
+                       "identifiability, rank-loss conditions, metrics")
     p.add_argument("model", help="catalogue name (unicycle, relative, fish) or a .toml model file")
-    p.add_argument("--order", type=int, default=None,
-                   help="largest Lie derivative order l of eq. (7) (default: the model's)")
+    p.add_argument("--order", type=_order, default=None,
+                   help="largest Lie derivative order l of eq. (7), or 'auto' (raise it until "
+                        "the rank stops growing; the default for a model file without order)")
+    p.add_argument("--max-order", type=int, default=None,
+                   help="largest order --order auto may reach (default: 12 symbolic, 50 numeric)")
+    p.add_argument("--method", choices=["auto", "symbolic", "numeric"], default="auto",
+                   help="symbolic Lie derivatives, or numeric Taylor series without expansion; "
+                        "auto: symbolic unless the expansion grows too large")
+    p.add_argument("--identify", default=None, metavar="all|p1,p2",
+                   help="treat these parameters as constant unknowns (identifiability)")
+    p.add_argument("--check", action="append", default=None, metavar="EXPR",
+                   help="is this function of states/parameters observable? (repeatable)")
+    p.add_argument("--timeout", type=_seconds, default=None, metavar="S",
+                   help="give up after S seconds with exit code 3 (default 600)")
     p.add_argument("--at", default=None, help="point for rank and singular values, "
                    "e.g. x_r=1,y_r=0,psi=0,u1=0.2,u2=0")
     p.add_argument("--when", default=None, help="restriction, e.g. u2=0 (comma-separated)")
@@ -128,6 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except BudgetExceeded as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
     except ObsError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

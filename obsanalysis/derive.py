@@ -20,10 +20,10 @@ import numpy as np
 import sympy as sp
 
 from . import SCHEMA_VERSION
+from . import identifiability as ident
 from . import metrics as M
 from . import observability as ob
-from .errors import InputError, ModelError
-from .lie import check_order, lie_derivatives
+from .errors import InputError, ModelError, ObsError
 from .model import Model
 
 FORMATS = ("text", "latex", "markdown", "json")
@@ -75,6 +75,9 @@ class Derivation:
     at: PointResult | None
     when: Restriction | None
     timing: dict = field(default_factory=dict)
+    structure: ident.Structure | None = None
+    augmented: ident.Augmented | None = None
+    method_note: str | None = None
 
     @property
     def generic_rank(self) -> int:
@@ -221,16 +224,109 @@ def _at_point(model, O, O_num, values, Op, ud_syms) -> PointResult:
     return PointResult(pr, mets)
 
 
-def derive(model: Model, order: int | None = None, at=None, when=None,
+METHODS = ("auto", "symbolic", "numeric")
+MAX_ABS_VALUE = 1e12    # |value| accepted in --at / --when (beyond it: overflow, not physics)
+
+
+def _checked_values(values, option: str):
+    if values is None:
+        return None
+    big = [f"{k}={v:g}" for k, v in values.items() if abs(v) > MAX_ABS_VALUE]
+    if big:
+        raise InputError(f"{option}: {', '.join(big)} out of range (|value| at most "
+                         f"{MAX_ABS_VALUE:g})")
+    return values
+
+
+def resolve_order(model: Model, order, method: str, max_order: int | None):
+    """``(order or "auto", limit)``: the model's default is ``auto`` for a file that sets no
+    order; fixed orders above the symbolic limit need the numeric method."""
+    if method not in METHODS:
+        raise InputError(f"--method must be one of {', '.join(METHODS)}, not {method!r}")
+    if order is None:
+        order = "auto" if getattr(model, "order_auto", False) else model.default_order
+    limit_m = ident.SYMBOLIC_MAX_ORDER if method == "symbolic" else ident.NUMERIC_MAX_ORDER
+    if max_order is not None:
+        if isinstance(max_order, bool) or not isinstance(max_order, int) or \
+                not 0 <= max_order <= limit_m:
+            raise InputError(f"--max-order must be an integer between 0 and {limit_m} for "
+                             f"the {method} method, not {max_order!r}")
+    if order == "auto":
+        return "auto", max_order if max_order is not None else limit_m
+    if isinstance(order, bool) or not isinstance(order, int):
+        raise InputError(f"order must be an integer or 'auto', not {order!r}")
+    if not 0 <= order <= limit_m:
+        raise InputError(f"order must be between 0 and {limit_m}"
+                         + (" (symbolic method; --method numeric goes to "
+                            f"{ident.NUMERIC_MAX_ORDER})" if method == "symbolic" else "")
+                         + f", not {order}")
+    return order, order
+
+
+def _lie_result(source, aug, order: int, input_derivatives: bool):
+    """A :class:`LieResult` from the orders the symbolic source has computed."""
+    from .lie import LieResult, input_derivative_symbols
+
+    source.gradients(order)
+    res = source.lie_results[:order + 1]
+    ud = input_derivative_symbols(aug.model, order) if input_derivatives else []
+    return LieResult(order=order, derivatives=tuple(v for v, _ in res),
+                     gradients=tuple(g for _, g in res),
+                     input_derivatives=tuple(tuple(ds) for ds in ud))
+
+
+def _analysis(model, aug, order, checks, method, limit, input_derivatives, budget, seed):
+    """Run :func:`identifiability.analyse` with the method asked for; ``auto`` starts
+    symbolic and goes numeric when the expansion passes :data:`AUTO_SIZE_LIMIT` or the
+    order passes the symbolic limit."""
+    from .lie import ExpansionTooLarge
+
+    varying = bool(input_derivatives)
+    note = None
+    sym_ok = order == "auto" or order <= ident.SYMBOLIC_MAX_ORDER
+    if method == "symbolic" or (method == "auto" and sym_ok):
+        size = ident.AUTO_SIZE_LIMIT if method == "auto" else None
+        source = ident.SymbolicSource(aug, input_derivatives, budget, size_limit=size)
+        lim = min(limit, ident.SYMBOLIC_MAX_ORDER) if method == "auto" else limit
+        try:
+            st = ident.analyse(source, aug, order, checks, seed=seed, limit=lim,
+                               varying=varying, budget=budget)
+            return st, source, None
+        except ExpansionTooLarge as e:
+            if method == "symbolic":
+                raise
+            note = (f"method auto: the symbolic expansion passed {e.limit} characters at "
+                    f"order {e.order}, so the numeric method was used")
+        except InputError as e:
+            if method == "symbolic" or "still growing" not in str(e) or \
+                    limit <= ident.SYMBOLIC_MAX_ORDER:
+                raise
+            note = (f"method auto: the rank was still growing at order "
+                    f"{ident.SYMBOLIC_MAX_ORDER} (the symbolic limit), so the numeric "
+                    "method was used")
+    elif method == "auto":
+        note = f"method auto: order {order} is above the symbolic limit, numeric method used"
+    source = ident.NumericSource(aug, input_derivatives, budget)
+    st = ident.analyse(source, aug, order, checks, seed=seed, limit=limit, varying=varying,
+                       budget=budget)
+    return st, source, note
+
+
+def derive(model: Model, order: int | str | None = None, at=None, when=None,
            input_derivatives: bool = False, *, seed: int = 0,
-           identity_points: int = IDENTITY_POINTS) -> Derivation:
-    """The observability analysis of Secs. III-A to III-E for ``model``.
+           identity_points: int = IDENTITY_POINTS, identify=None, checks=(),
+           method: str = "auto", max_order: int | None = None,
+           timeout: float | None = None, budget: ident.Budget | None = None) -> Derivation:
+    """The observability analysis of Secs. III-A to III-E for ``model``, with per-variable
+    verdicts, identifiability, checks and unobservable directions
+    (:mod:`obsanalysis.identifiability`).
 
     Parameters
     ----------
     model : Model
-    order : int, optional
-        Largest Lie order l of eq. (7) (default ``model.default_order``).
+    order : int or "auto", optional
+        Largest Lie order l of eq. (7) (default ``model.default_order``; ``"auto"`` for a
+        model file that sets no order).
     at : str or Mapping[str, float], optional
         A point (``"x_r=1,y_r=0,psi=0,u1=0.2,u2=0"``): every state and input (and input
         derivative that appears), optionally parameter overrides.
@@ -242,6 +338,16 @@ def derive(model: Model, order: int | None = None, at=None, when=None,
         Seed of the random points (generic rank, zero tests, identity checks).
     identity_points : int
         Number of 50-digit random points for the identity checks.
+    identify : "all", str or sequence of str, optional
+        Parameters treated as constant unknowns (structural identifiability).
+    checks : sequence of str
+        Functions of the states and parameters to test (``--check``), whitelisted syntax.
+    method : "auto", "symbolic" or "numeric"
+        How O is evaluated (:mod:`obsanalysis.identifiability`).
+    max_order : int, optional
+        Largest order ``order="auto"`` may reach (default the method's limit).
+    timeout : float, optional
+        Time budget in seconds; :class:`~obsanalysis.errors.BudgetExceeded` when spent.
 
     Returns
     -------
@@ -251,26 +357,65 @@ def derive(model: Model, order: int | None = None, at=None, when=None,
     timing = {}
     if not isinstance(model, Model):
         raise InputError(f"derive needs a Model, not {type(model).__name__}")
-    order = check_order(model.default_order if order is None else order)
-    at_values, when_values = _as_values(at, "--at"), _as_values(when, "--when")
+    budget = budget if budget is not None else ident.Budget(timeout)
+    order, limit = resolve_order(model, order, method, max_order)
+    at_values = _checked_values(_as_values(at, "--at"), "--at")
+    when_values = _checked_values(_as_values(when, "--when"), "--when")
+    if isinstance(checks, str):
+        checks = [checks]
+    parsed_checks = ident.parse_checks(model, list(checks or ()))
+    aug = ident.augment(model, identify, order if order != "auto" else limit)
     rng = np.random.default_rng(seed)
 
-    lie = lie_derivatives(model, order, input_derivatives)
+    st, source, note = _analysis(model, aug, order, parsed_checks, method, limit,
+                                  input_derivatives, budget, seed)
+    order = st.order
+    timing["structure_s"] = time.perf_counter() - t0
+    am = aug.model
+    if source.method == "numeric":
+        if when_values is not None:
+            raise InputError("--when needs the symbolic method (rank-loss conditions); "
+                             "this derivation used the numeric one")
+        point = _numeric_at(aug, at_values, input_derivatives, order) \
+            if at_values is not None else None
+        Op = M.position_block(am) if am.position is not None and \
+            am.range_output is not None else None
+        metrics = {"det": M.det_Op(Op), "inv_cond": M.inv_cond(Op), **M.cost_metrics(Op)} \
+            if Op is not None else {}
+        rank = _numeric_rank_result(st)
+        loss = ob.RankLoss((), 0, 0, 0, False, False)
+        explained = (f"generic rank {st.rank} of {st.n}" + ("" if st.rank == st.n else
+                     ": not locally weakly observable at any generic point"),
+                     "rank-loss conditions need the symbolic matrix: not computed by the "
+                     "numeric method")
+        timing["total_s"] = time.perf_counter() - t0
+        return Derivation(model=am, order=order, input_derivatives=bool(input_derivatives),
+                          input_derivative_symbols=(), O=None, O_numeric=None, rank=rank,
+                          loss=loss, explained=explained, position_block=Op, metrics=metrics,
+                          identities=None, at=point, when=None, timing=timing,
+                          structure=st, augmented=aug, method_note=note)
+
+    lie = _lie_result(source, aug, order, input_derivatives)
     ud_syms = tuple(s for ds in lie.input_derivatives for s in ds)
     O = ob.stack_gradients(lie)
-    timing["lie_s"] = time.perf_counter() - t0
+    timing["lie_s"] = time.perf_counter() - t0 - timing["structure_s"]
+    budget.check(order)
 
-    O_num = ob.substitute_parameters(model, O)
-    symbols = ob.ordered_symbols(model, O_num, ud_syms)
-    all_syms = [*model.states, *model.inputs, *ud_syms, *model.parameters]
+    O_num = ob.substitute_parameters(am, O)
+    symbols = ob.ordered_symbols(am, O_num, ud_syms)
+    all_syms = [*am.states, *am.inputs, *ud_syms, *am.parameters]
     rank = ob.generic_rank(O_num, symbols, rng=rng)
-    timing["rank_s"] = time.perf_counter() - t0 - timing["lie_s"]
-    Op = _position_block(model, lie)
-    Op_num = ob.substitute_parameters(model, Op) if Op is not None else None
-    loss = ob.rank_loss_conditions(rank, symbols, rng=rng)
-    explained = _explain_all(loss, rank, model, Op_num, symbols)
+    if rank.rank != st.rank:
+        raise ObsError(f"internal inconsistency: generic rank {rank.rank} by reduction, "
+                       f"{st.rank} by the per-variable analysis")
+    timing["rank_s"] = time.perf_counter() - t0 - timing["lie_s"] - timing["structure_s"]
+    budget.check(order)
+    Op = _position_block(am, lie)
+    Op_num = ob.substitute_parameters(am, Op) if Op is not None else None
+    loss = ob.rank_loss_conditions(rank, symbols, rng=rng, budget=budget)
+    explained = _explain_all(loss, rank, am, Op_num, symbols)
     t1 = time.perf_counter()
-    timing["conditions_s"] = t1 - t0 - timing["lie_s"] - timing["rank_s"]
+    timing["conditions_s"] = t1 - t0 - sum(timing.values())
 
     metrics, identities = {}, None
     if Op is not None:
@@ -282,19 +427,70 @@ def derive(model: Model, order: int | None = None, at=None, when=None,
             identities = None
     t2 = time.perf_counter()
     timing["metrics_s"] = t2 - t1
+    budget.check(order)
 
     restriction = None
     if when_values is not None:
-        restriction = _restriction(model, O, when_values, Op, all_syms, rng)
+        restriction = _restriction(am, O, when_values, Op, all_syms, rng)
     point = None
     if at_values is not None:
-        point = _at_point(model, O, O_num, at_values, Op, ud_syms)
+        point = _at_point(am, O, O_num, at_values, Op, ud_syms)
     timing["at_when_s"] = time.perf_counter() - t2
     timing["total_s"] = time.perf_counter() - t0
-    return Derivation(model=model, order=order, input_derivatives=bool(input_derivatives),
+    return Derivation(model=am, order=order, input_derivatives=bool(input_derivatives),
                       input_derivative_symbols=ud_syms, O=O, O_numeric=O_num, rank=rank,
                       loss=loss, explained=explained, position_block=Op, metrics=metrics,
-                      identities=identities, at=point, when=restriction, timing=timing)
+                      identities=identities, at=point, when=restriction, timing=timing,
+                      structure=st, augmented=aug, method_note=note)
+
+
+def _numeric_rank_result(st) -> ob.RankResult:
+    empty = ob.Reduction((), (), (), sp.zeros(0, 0))
+    statement = (f"truncated Taylor series of the solution (Sedoglavic), no expansion; "
+                 f"{st.field}; maximum over {st.points} random points")
+    return ob.RankResult(rank=st.rank, n=st.n, reduced_rank=st.rank, method="numeric-series",
+                         points=st.points, tolerance=None if st.exact else ob.RANK_RTOL,
+                         margin=st.margin, reduction=empty, statement=statement)
+
+
+def _numeric_at(aug, values, input_derivatives, order) -> PointResult:
+    """Rank and singular values of O at a point by the series method (real field)."""
+    from . import rowspace as rsp
+    from . import taylor as T
+
+    model = aug.model
+    ud = [sp.Symbol(f"{u.name}_d{j}", real=True) for u in model.inputs
+          for j in range(1, order + 1)] if input_derivatives else []
+    params = {p.name: p for p in model.parameters}
+    known = [*model.states, *model.inputs, *ud, *model.parameters]
+    sym_values = ob.resolve_names(values, known, "--at")
+    missing = [s.name for s in (*model.states, *model.inputs, *ud) if s not in sym_values]
+    if missing:
+        raise InputError(f"--at: missing value(s) for {', '.join(missing)}")
+    sub = model.parameter_substitution()
+    sub.update({s: sp.Rational(repr(v)) for s, v in sym_values.items() if s.name in params})
+    f = [e.xreplace(sub) for e in model.f]
+    h = [e.xreplace(sub) for e in model.h]
+    import mpmath
+
+    with mpmath.workdps(T.DPS):
+        pt = {s: mpmath.mpf(repr(v)) for s, v in sym_values.items() if s.name not in params}
+        try:
+            sp_ = T.observability_blocks(model.states, f, h, model.inputs, T.Real(),
+                                         np.random.default_rng(0), order,
+                                         input_orders=bool(input_derivatives), point=pt)
+        except T.Resample:
+            raise InputError("the observability matrix is undefined (or not real) at the "
+                             "given point") from None
+        rows = [r for b in sp_.blocks for r in b]
+        r = rsp.rank(rows, model.n, False)
+        svals = ob.singular_values(rows)
+    pr = ob.PointRank(values={s.name: float(v) for s, v in sym_values.items()
+                              if s.name not in params}, rank=r, n=model.n,
+                      singular_values=tuple(float(v) for v in svals), method="numeric-series",
+                      tolerance=rsp.RANK_RTOL, matrix=tuple(tuple(float(v) for v in row)
+                                                            for row in rows))
+    return PointResult(pr, {})
 
 
 # -- JSON ----------------------------------------------------------------------------------
@@ -315,6 +511,45 @@ def _rank_dict(rank: ob.RankResult) -> dict:
             "reduced_shape": list(red.matrix.shape)}
 
 
+def _kind(d: Derivation, name: str) -> str:
+    aug = d.augmented
+    if aug is not None and name in {p.name for p in aug.identified}:
+        return "parameter"
+    if aug is not None and name in {w.name for w in aug.unknown}:
+        return "unknown input"
+    return "state"
+
+
+def structure_dict(d: Derivation) -> dict:
+    """The per-variable part of the JSON contract (``docs/CONTRACTS.md``)."""
+    st, aug = d.structure, d.augmented
+    if st is None:
+        return {}
+    return {
+        "method": st.method,
+        "method_note": d.method_note,
+        "order_choice": {"auto": st.auto, "order": st.order, "ranks": list(st.ranks),
+                         "stopping": st.stopping},
+        "identify": [p.name for p in aug.identified],
+        "unknown_inputs": [w.name for w in aug.unknown],
+        "observable": dict(st.observable),
+        "variable_kinds": {k: _kind(d, k) for k in st.observable},
+        "checks": dict(st.checks),
+        "kernel_dimension": st.kernel_dim,
+        "unobservable_directions": [dict(v.vector) for v in st.directions],
+        "unobservable_directions_explained": [v.reading for v in st.directions],
+        "unobservable_directions_complete": st.directions_complete,
+        "analysis": {"field": st.field, "exact": st.exact, "points": st.points,
+                     "margin": st.margin, "notes": list(st.notes),
+                     "criterion": VERDICT_CRITERION},
+    }
+
+
+VERDICT_CRITERION = ("z_j observable iff deleting column j of O lowers its generic rank; "
+                     "g observable iff appending grad g does not raise it (Hermann-Krener; "
+                     "STRIKE-GOLDD's column deletion)")
+
+
 def to_dict(d: Derivation) -> dict:
     """The derivation JSON contract (``docs/CONTRACTS.md``); expressions as SymPy ``str()``."""
     m = d.model
@@ -329,8 +564,8 @@ def to_dict(d: Derivation) -> dict:
         "order": d.order,
         "input_derivatives": d.input_derivatives,
         "input_derivative_symbols": [s.name for s in d.input_derivative_symbols],
-        "observability_matrix": _matrix_str(d.O),
-        "shape": list(d.O.shape),
+        "observability_matrix": _matrix_str(d.O) if d.O is not None else None,
+        "shape": list(d.O.shape) if d.O is not None else [None, d.rank.n],
         "generic_rank": d.rank.rank,
         "full_rank": d.rank.full_rank,
         "rank_method": d.rank.method,
@@ -342,6 +577,7 @@ def to_dict(d: Derivation) -> dict:
         "metrics": {k: _s(v) for k, v in d.metrics.items()},
         "identities": d.identities.as_dict() if d.identities is not None else {},
     }
+    out.update(structure_dict(d))
     if d.at is not None:
         pr = d.at.rank
         out["at"] = {"values": pr.values, "rank": pr.rank, "full_rank": pr.full_rank,
@@ -398,6 +634,37 @@ def _rank_line(rank: ob.RankResult, n_states: int) -> str:
             f"({rank.statement})")
 
 
+def _verdict_word(d: Derivation, name: str, ok: bool) -> str:
+    kind = _kind(d, name)
+    word = "identifiable" if kind == "parameter" else "observable"
+    return (word if ok else f"NOT {word}") + (f" ({kind})" if kind != "state" else "")
+
+
+def structure_text(d: Derivation) -> list[str]:
+    """Per-variable verdicts, checks, unobservable directions and the order choice."""
+    st = d.structure
+    if st is None:
+        return []
+    L = [f"order: {st.order}" + (f" (chosen: {st.stopping}; ranks by order "
+                                 f"{'/'.join(map(str, st.ranks))})" if st.auto else "")
+         + f"; method {st.method}, {st.field}"]
+    if d.method_note:
+        L.append(d.method_note)
+    w = max(len(k) for k in st.observable)
+    L += ["", "per-variable verdicts (column deletion):"]
+    L += [f"  {k.ljust(w)}  {_verdict_word(d, k, v)}" for k, v in st.observable.items()]
+    if st.checks:
+        L += ["", "checks (grad g in the row space of O):"]
+        L += [f"  {k}: {'observable' if v else 'NOT observable'}" for k, v in st.checks.items()]
+    if st.kernel_dim:
+        L += ["", f"unobservable directions (kernel of O, dimension {st.kernel_dim}):"]
+        for v in st.directions:
+            vec = ", ".join(f"{k}: {e}" for k, e in v.vector.items() if e != "0")
+            L.append(f"  - ({vec}): {v.reading}")
+        L += [f"  - {n}" for n in st.notes]
+    return L
+
+
 def render_text(d: Derivation) -> str:
     """Human-readable report: matrices, rank, conditions in words and formulas."""
     m = d.model
@@ -410,13 +677,19 @@ def render_text(d: Derivation) -> str:
                                        + ", ".join(s.name for s in d.input_derivative_symbols)
                                        + ")" if d.input_derivatives else
                                        " (inputs held constant)"), ""]
-    L += _matrix_text(d.O, f"observability matrix O (eq. 7), {d.O.rows} x {d.O.cols}")
+    if d.O is not None:
+        L += _matrix_text(d.O, f"observability matrix O (eq. 7), {d.O.rows} x {d.O.cols}")
+    else:
+        L += ["observability matrix O (eq. 7): not formed (numeric method: evaluated at "
+              "random points from truncated Taylor series)"]
     red = d.rank.reduction
     if red.pivots:
         piv = ", ".join(m.state_names[c] if c < m.n else str(c) for _, c in red.pivots)
         L += ["", f"directly measured (pivot) columns eliminated: {piv}; "
               f"reduced matrix {red.matrix.rows} x {red.matrix.cols}"]
-    L += ["", _rank_line(d.rank, m.n), "", "rank-loss conditions:"]
+    L += ["", _rank_line(d.rank, m.n)]
+    L += structure_text(d)
+    L += ["", "rank-loss conditions:"]
     L += [f"  - {e}" for e in d.explained]
     if d.position_block is not None:
         L += [""] + _matrix_text(d.position_block, "position block O_p (eqs. 10, 21)")
@@ -461,9 +734,17 @@ def _tex(e, m) -> str:
 def render_latex(d: Derivation) -> str:
     """A LaTeX fragment (amsmath) with O, rank, conditions, O_p and metrics."""
     m = d.model
-    L = [f"% obsanalysis derive {m.name}, order {d.order}",
-         r"\begin{equation}", r"\mathcal{O} = " + _tex(d.O, m), r"\end{equation}",
-         f"Generic rank ${d.rank.rank}$ of ${m.n}$ ({d.rank.method}).", ""]
+    L = [f"% obsanalysis derive {m.name}, order {d.order}"]
+    if d.O is not None:
+        L += [r"\begin{equation}", r"\mathcal{O} = " + _tex(d.O, m), r"\end{equation}"]
+    L += [f"Generic rank ${d.rank.rank}$ of ${m.n}$ ({d.rank.method}).", ""]
+    st = d.structure
+    if st is not None:
+        L += [r"\begin{tabular}{ll}", r"variable & verdict \\ \hline"]
+        by = {x.name: x for x in m.states}
+        L += [rf"${_tex(by.get(k, sp.Symbol(k)), m)}$ & {_verdict_word(d, k, v)} \\"
+              for k, v in st.observable.items()]
+        L += [r"\end{tabular}", ""]
     if d.loss.conditions:
         L.append("Rank is lost when")
         L += [r"\begin{itemize}"] + [rf"\item ${_tex(c, m)} = 0$" for c in d.loss.conditions]
@@ -493,11 +774,29 @@ def render_markdown(d: Derivation) -> str:
     L = [f"## Observability of `{m.name}` (order {d.order})", "",
          f"States ${', '.join(_tex(s, m) for s in m.states)}$; "
          f"inputs ${', '.join(_tex(s, m) for s in m.inputs) or '-'}$.", "",
-         "$$\\mathcal{O} = " + _tex(d.O, m) + "$$", "",
+         ("$$\\mathcal{O} = " + _tex(d.O, m) + "$$" if d.O is not None else
+          "O evaluated numerically (not formed)."), "",
          "| quantity | value |", "|---|---|",
          f"| generic rank | {d.rank.rank} of {m.n} |",
          f"| full rank | {'yes' if d.rank.full_rank else 'no'} |",
-         f"| method | {d.rank.method} |", "", "**Rank-loss conditions**", ""]
+         f"| method | {d.rank.method} |", ""]
+    st = d.structure
+    if st is not None:
+        L += [f"Order {st.order}" + (f" (chosen: {st.stopping})" if st.auto else "") + ".",
+              "", "| variable | kind | verdict |", "|---|---|---|"]
+        L += [f"| `{k}` | {_kind(d, k)} | {_verdict_word(d, k, v)} |"
+              for k, v in st.observable.items()]
+        if st.checks:
+            L += ["", "| check | verdict |", "|---|---|"]
+            L += [f"| `{_md(k)}` | {'observable' if v else 'not observable'} |"
+                  for k, v in st.checks.items()]
+        if st.kernel_dim:
+            L += ["", f"**Unobservable directions** (dimension {st.kernel_dim})", ""]
+            L += ["- (" + ", ".join(f"`{k}`: `{e}`" for k, e in v.vector.items() if e != "0")
+                  + f"): {v.reading}" for v in st.directions]
+            L += [f"- {n}" for n in st.notes]
+        L.append("")
+    L += ["**Rank-loss conditions**", ""]
     L += [f"- {e}" for e in d.explained]
     if d.when is not None:
         L += ["", "**Restriction** " + ", ".join(f"`{k} = {v:g}`"
@@ -536,12 +835,52 @@ def write_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` atomically, refusing a directory or a missing parent."""
     from .results import atomic_write_text
 
+    probe_file(path, "--out")
+    atomic_write_text(Path(path), text)
+
+
+def _probe_dir(d: Path, option: str) -> None:
+    """Create and remove a temporary file in directory ``d`` (proves it writable)."""
+    import tempfile
+
+    try:
+        fd, tmp = tempfile.mkstemp(dir=d, prefix=".obsanalysis-probe-")
+    except OSError as e:
+        raise InputError(f"{option}: cannot write in {d}: {e.strerror or e}") from None
+    os.close(fd)
+    os.unlink(tmp)
+
+
+def probe_file(path, option: str = "--out") -> None:
+    """Refuse an output file that cannot be written, before any work or other output."""
     path = Path(path)
+    if str(path) == "":
+        raise InputError(f"{option}: empty path")
     if path.is_dir():
-        raise InputError(f"--out: {path} is a directory")
+        raise InputError(f"{option}: {path} is a directory")
+    if path.exists() and not path.is_file():
+        raise InputError(f"{option}: {path} is not a regular file")
     if not path.parent.is_dir():
-        raise InputError(f"--out: directory {path.parent} does not exist")
-    atomic_write_text(path, text)
+        raise InputError(f"{option}: directory {path.parent} does not exist")
+    _probe_dir(path.parent, option)
+
+
+def probe_directory(path, option: str = "--emit") -> None:
+    """Refuse an output directory that cannot be created or written; create nothing."""
+    d = Path(path)
+    if str(path) == "":
+        raise InputError(f"{option}: empty path")
+    if d.exists():
+        if not d.is_dir():
+            raise InputError(f"{option}: {d} exists and is not a directory")
+        _probe_dir(d, option)
+        return
+    parent = d
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"{option}: {parent} is not a directory")
+    _probe_dir(parent, option)
 
 
 def load_cli_model(spec: str, range_output: str | None) -> Model:
@@ -556,20 +895,58 @@ def load_cli_model(spec: str, range_output: str | None) -> Model:
     return load_model(spec, range_output=range_output)
 
 
-def run_cli(args) -> int:
-    """``obsanalysis derive``: load, derive, render, optionally emit code, write."""
-    if args.order is not None:
-        check_order(args.order)  # before building a (possibly large) model
-    model = load_cli_model(args.model, getattr(args, "range_output", None))
-    d = derive(model, order=args.order, at=args.at, when=args.when,
-               input_derivatives=args.input_derivatives)
-    text = render(d, args.format)
-    if getattr(args, "emit", None):
-        from .codegen import emit
+DEFAULT_TIMEOUT_S = 600.0   # derive never runs longer than this without being asked
+WATCHDOG_GRACE_S = 5.0      # after the budget, a stuck C-level call is cut off this late
 
-        emit(model, args.emit)
-    if args.out:
-        write_atomic(args.out, text)
+
+def _watchdog(budget: ident.Budget):
+    """A daemon timer that ends the process with exit 3 when a call that cannot check the
+    budget (a long SymEngine or SymPy step) overruns it; nothing has been written then,
+    because every output is written at the very end, atomically."""
+    import sys
+    import threading
+
+    def fire():
+        print(f"error: {budget.message()}", file=sys.stderr, flush=True)
+        os._exit(3)
+
+    t = threading.Timer(budget.seconds + WATCHDOG_GRACE_S, fire)
+    t.daemon = True
+    t.start()
+    return t
+
+
+def run_cli(args) -> int:
+    """``obsanalysis derive``: check outputs, load, derive, render, emit code, write."""
+    out, emit_dir = args.out, getattr(args, "emit", None)
+    if out is not None:
+        probe_file(out, "--out")
+    if emit_dir is not None:
+        probe_directory(emit_dir, "--emit")
+    timeout = getattr(args, "timeout", None)
+    timeout = DEFAULT_TIMEOUT_S if timeout is None else timeout
+    if not (timeout > 0 and timeout < 1e7):
+        raise InputError(f"--timeout must be a positive number of seconds, not {timeout:g}")
+    budget = ident.Budget(timeout)
+    dog = _watchdog(budget)
+    try:
+        model = load_cli_model(args.model, getattr(args, "range_output", None))
+        d = derive(model, order=args.order, at=args.at, when=args.when,
+                   input_derivatives=args.input_derivatives,
+                   identify=getattr(args, "identify", None),
+                   checks=getattr(args, "check", None) or (),
+                   method=getattr(args, "method", "auto") or "auto",
+                   max_order=getattr(args, "max_order", None), budget=budget)
+        text = render(d, args.format)
+        budget.check()
+        if emit_dir:
+            from .codegen import emit
+
+            emit(model, emit_dir)
+    finally:
+        dog.cancel()
+    if out:
+        write_atomic(out, text)
     else:
         print(text, end="")
     return 0

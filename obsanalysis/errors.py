@@ -23,3 +23,7 @@ class UnsupportedExpression(ObsError, TypeError):
 
 class SolverError(ObsError, RuntimeError):
     """A numerical solver failed in a way the caller asked to be told about."""
+
+
+class BudgetExceeded(ObsError, TimeoutError):
+    """A time budget (``derive --timeout``) was spent before the answer (exit code 3)."""

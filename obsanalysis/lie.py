@@ -97,3 +97,51 @@ def lie_derivatives(model: Model, order: int, input_derivatives: bool = False) -
         gradients=tuple(_from_se(g, symbols) for g in grads),
         input_derivatives=tuple(tuple(ds) for ds in ud),
     )
+
+
+class ExpansionTooLarge(InputError):
+    """The expanded Lie derivatives passed the size limit (``auto`` then goes numeric)."""
+
+    def __init__(self, order: int, size: int, limit: int):
+        super().__init__(f"symbolic Lie derivatives of order {order} reach {size} characters "
+                         f"(limit {limit})")
+        self.order, self.size, self.limit = order, size, limit
+
+
+def lie_series(model: Model, input_derivatives: bool = False, *, size_limit: int | None = None,
+               results: list | None = None):
+    """Yield ``grad_x L_f^k h`` (SymPy, o x n) for k = 0, 1, 2, ... without an end.
+
+    The same recursion as :func:`lie_derivatives` (whose answers it reproduces order by
+    order), one order at a time, so that the order can be chosen as it goes. With
+    ``size_limit`` the printed size of each new ``L_f^k h`` (SymEngine, linear time) is
+    measured and :class:`ExpansionTooLarge` raised past it. ``results``, if given, receives
+    ``(L_f^k h, grad L_f^k h)`` as SymPy matrices.
+    """
+    x = se.Matrix([se.Symbol(s.name) for s in model.states])
+    f = _to_se(model.f)
+    u_syms = [[se.Symbol(u.name)] for u in model.inputs]
+    symbols = [*model.states, *model.inputs, *model.parameters]
+    L = _to_se(model.h)
+    k = 0
+    while True:
+        G = L.jacobian(x)
+        if size_limit is not None:
+            size = sum(len(str(e)) for e in G)
+            if size > size_limit:
+                raise ExpansionTooLarge(k, size, size_limit)
+        ud = [sp.Symbol(f"{u.name}_d{j}", real=True) for u in model.inputs
+              for j in range(1, k + 1)]
+        Gs = _from_se(G, [*symbols, *ud])
+        if results is not None:
+            results.append((_from_se(L, [*symbols, *ud]), Gs))
+        yield Gs
+        nxt = G * f
+        if input_derivatives:
+            for chain in u_syms:
+                for a, j in zip(chain, range(len(chain))):
+                    b = se.Symbol(f"{chain[0].name}_d{j + 1}")
+                    nxt = nxt + L.jacobian(se.Matrix([a])) * se.Matrix([b])
+                chain.append(se.Symbol(f"{chain[0].name}_d{len(chain)}"))
+        L = nxt
+        k += 1

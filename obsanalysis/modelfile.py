@@ -41,8 +41,11 @@ from __future__ import annotations
 import ast
 import keyword
 import math
+import os
+import stat
 import unicodedata
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import sympy as sp
@@ -91,8 +94,23 @@ MAX_FILE_BYTES = 1_000_000  #: largest model file read
 _TOP_KEYS = {
     "name", "description", "states", "inputs", "parameters", "dynamics", "outputs",
     "order", "position", "range_output", "units", "latex", "input_limits",
-    "input_rate_limits",
+    "input_rate_limits", "unknown_inputs",
 }
+MAX_ORDER = 50  #: largest ``order`` a file may set (the numeric method's limit)
+
+
+@dataclass(frozen=True)
+class FileModel(Model):
+    """A :class:`Model` read from a file, with what only files can say.
+
+    ``unknown_inputs`` are names of inputs (also listed at the end of ``inputs``) whose
+    values are unknown and time-varying (disturbances): ``derive`` treats them and their
+    derivatives as unknowns. ``order_auto`` is True when the file sets no ``order`` (or
+    ``order = "auto"``): ``derive`` then chooses the Lie order.
+    """
+
+    unknown_inputs: tuple = ()
+    order_auto: bool = False
 _REQUIRED = ("name", "states", "dynamics", "outputs")
 
 _BINOPS = {ast.Add: "+", ast.Sub: "-", ast.Mult: "*", ast.Div: "/", ast.Pow: "**"}
@@ -342,7 +360,16 @@ def parse_expression(text: str, symbols: Mapping[str, sp.Symbol], field: str) ->
 
 def _read(path: Path) -> dict:
     try:
-        size = path.stat().st_size
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            if stat.S_ISDIR(st.st_mode):
+                raise ModelError(f"model file is a directory: {path}")
+            kind = ("a FIFO (named pipe)"
+                    if stat.S_ISFIFO(st.st_mode) else "a device" if
+                    stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else
+                    "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
+            raise ModelError(f"model file {path} is {kind}, not a regular file")
+        size = st.st_size
         if size > MAX_FILE_BYTES:
             raise ModelError(f"{path}: model file too large ({size} bytes, at most "
                              f"{MAX_FILE_BYTES})")
@@ -457,12 +484,22 @@ def _build(data: dict) -> Model:
     name = _want(data, "name", str)
     if not name.strip():
         raise ModelError("name: must not be empty")
+    if not (name.isascii() and name.isidentifier()) or keyword.iskeyword(name):
+        raise ModelError(f"name: {_fragment(name, None)} is not a valid name (ASCII letters, "
+                         "digits and _, not starting with a digit: it names output files)")
     description = _want(data, "description", str) if "description" in data else ""
 
     states = _names(data, "states")
     if not states:
         raise ModelError("states: at least one state is needed")
     inputs = _names(data, "inputs")
+    unknown_inputs = _names(data, "unknown_inputs")
+    for w in unknown_inputs:
+        if w in inputs:
+            raise ModelError(f"unknown_inputs: {w!r} is also declared in inputs (an input is "
+                             "either known or unknown)")
+    if len(set(unknown_inputs)) != len(unknown_inputs):
+        raise ModelError("unknown_inputs: a name is declared twice")
     params_raw = _want(data, "parameters", dict) if "parameters" in data else {}
     params = {}
     for k, v in params_raw.items():
@@ -474,7 +511,8 @@ def _build(data: dict) -> Model:
         params[k] = float(v)
 
     kinds: dict[str, str] = {}
-    for kind, names in (("state", states), ("input", inputs), ("parameter", list(params))):
+    for kind, names in (("state", states), ("input", inputs), ("unknown input", unknown_inputs),
+                        ("parameter", list(params))):
         for n in names:
             if n in kinds:
                 if kinds[n] == kind:
@@ -496,7 +534,7 @@ def _build(data: dict) -> Model:
     outs = _want(data, "outputs", dict)
     if not outs:
         raise ModelError("outputs: at least one output is needed")
-    input_syms = {symbols[u] for u in inputs}
+    input_syms = {symbols[u] for u in (*inputs, *unknown_inputs)}
     h = []
     for k, v in outs.items():
         label = f"outputs.{k}"
@@ -510,11 +548,12 @@ def _build(data: dict) -> Model:
         h.append(e)
     output_names = list(outs)
 
-    order = 1
-    if "order" in data:
-        order = _want(data, "order", int)
-        if not 0 <= order <= 50:
-            raise ModelError(f"order: must be between 0 and 50, got {order}")
+    order, order_auto = 1, True
+    if "order" in data and data["order"] != "auto":
+        order, order_auto = _want(data, "order", int), False
+        if not 0 <= order <= MAX_ORDER:
+            raise ModelError(f"order: must be between 0 and {MAX_ORDER}, got {order} (or "
+                             "\"auto\")")
 
     position = None
     if "position" in data:
@@ -534,10 +573,10 @@ def _build(data: dict) -> Model:
         range_output = output_names.index(ro)
 
     known = set(kinds) | set(output_names)
-    return Model(
+    return FileModel(
         name=name,
         states=tuple(symbols[s] for s in states),
-        inputs=tuple(symbols[u] for u in inputs),
+        inputs=tuple(symbols[u] for u in (*inputs, *unknown_inputs)),
         parameters={symbols[p]: v for p, v in params.items()},
         f=sp.Matrix(f),
         h=sp.Matrix(h),
@@ -550,6 +589,8 @@ def _build(data: dict) -> Model:
         input_rate_limits=_limits(data, "input_rate_limits", set(inputs)),
         default_order=order,
         description=description,
+        unknown_inputs=tuple(unknown_inputs),
+        order_auto=order_auto,
     )
 
 

@@ -686,7 +686,7 @@ def _minors(prep: _Prepared, R: sp.Matrix, r: int, rows, max_minors: int):
 
 
 def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
-                         max_minors: int = MAX_MINORS) -> RankLoss:
+                         max_minors: int = MAX_MINORS, budget=None) -> RankLoss:
     """Rank-loss conditions: factors common to all maximal minors of the reduced matrix.
 
     The smallest nonzero minor is factored (``factor_list``, sin/cos of a symbol as
@@ -706,6 +706,8 @@ def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
         For the numeric zero test of minors that are not rational functions.
     max_minors : int
         At most this many maximal minors are examined.
+    budget : obsanalysis.identifiability.Budget, optional
+        Checked between minors (raises when the time budget is spent).
     """
     rng = np.random.default_rng(1) if rng is None else rng
     R, r = rank.reduction.matrix, rank.reduced_rank
@@ -718,6 +720,8 @@ def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
     minors, examined = _minors(prep, R, r, rows, max_minors)
     nonzero = []
     for num, minor in minors:
+        if budget is not None:
+            budget.check()
         if prep.fac.normal_form(num, polynomial=True) == 0:
             continue
         if not prep.exact and _numerically_zero(minor.xreplace(prep.back), order, rng):
@@ -734,6 +738,8 @@ def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
         for c in fs or ():
             raw.setdefault(c, f)
     for num in nonzero[1:]:
+        if budget is not None:
+            budget.check()
         raw = {c: f for c, f in raw.items() if _divides(f, num)}
         if not raw:
             break

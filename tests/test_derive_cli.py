@@ -157,9 +157,9 @@ def test_derive_path_does_not_import_casadi():
 
 ERRORS = [
     (["nosuchmodel"], "unknown model 'nosuchmodel'"),
-    (["unicycle", "--order", "-1"], "order must be between 0 and 12, not -1"),
-    (["unicycle", "--order", "1000"], "order must be between 0 and 12, not 1000"),
-    (["unicycle", "--order", "two"], "invalid int value: 'two'"),
+    (["unicycle", "--order", "-1"], "order must be between 0 and 50, not -1"),
+    (["unicycle", "--order", "1000"], "order must be between 0 and 50, not 1000"),
+    (["unicycle", "--order", "two"], "invalid order 'two'"),
     (["unicycle", "--at", "x_r=1;y_r=0"], "value '1;y_r=0' of x_r is not a number"),
     (["unicycle", "--at", "x_r"], "--at: 'x_r' is not of the form name=value"),
     (["unicycle", "--at", "x_r=1,y_r=0,u1=0.2"], "--at: missing value(s) for psi, u2"),

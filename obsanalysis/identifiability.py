@@ -1,0 +1,441 @@
+"""Per-variable observability and identifiability, functions of the variables, the order.
+
+The questions STRIKE-GOLDD (Villaverde et al., PLoS Comput Biol 12(10), 2016) and
+StructuralIdentifiability.jl (Dong et al., "Differential elimination for dynamical models
+via projections with applications to structural identifiability", SIAM J. Appl. Algebra
+Geometry 7(1), 2023) answer, on the observability matrix O of an *augmented* system:
+
+* **Parameters as unknowns** (``identify``): each identified parameter p becomes a state
+  with ``pdot = 0``; local structural identifiability of p is then local observability
+  of that state.
+* **Unknown inputs** (``unknown_inputs``): as in STRIKE-GOLDD's ORC-DF (Martinez &
+  Villaverde, "Nonlinear observability algorithms with known and unknown inputs",
+  Mathematics 8(11), 2020), an unknown input w and its derivatives ``w, w_d1, ...,
+  w_d(K-1)`` become states with ``w_d(j)' = w_d(j+1)`` and the last one constant, K the
+  Lie order; their values at t = 0 are unknowns like the states.
+* **Verdicts**: variable z_j is locally observable iff deleting column j of O lowers its
+  rank; a function g iff appending ``grad g`` does not raise it (:mod:`.rowspace`).
+* **Order**: ``order="auto"`` raises the Lie order until the rank stops growing or is
+  full. For a system whose inputs are held constant the filtration of row spaces
+  ``span dL^0 h ⊆ span {dL^0 h, dL^1 h} ⊆ ...`` is stationary as soon as one step adds
+  nothing (the next Lie derivative's differential is then a combination of the previous
+  ones with function coefficients, and so are all later ones), so stopping there is exact,
+  and it happens at order at most N - 1 for N variables. With time-varying or unknown
+  inputs the dimension counted is that of the observable functions of the states and
+  parameters (``rank O - rank O_w``, O_w the unknown-input columns) and the order is raised
+  until it has not grown for :data:`PATIENCE` consecutive orders: a heuristic there,
+  reported as such.
+
+O is evaluated at random points by either method, exactly over F_p where the expressions
+allow it (:mod:`.taylor`), else at 50 digits: ``symbolic`` evaluates the expanded Lie
+derivatives (:mod:`.lie`), ``numeric`` the truncated Taylor series of the solution without
+expanding anything. Every rank is the maximum over :data:`POINTS` independent points.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import sympy as sp
+
+from . import rowspace as rs
+from . import taylor as T
+from .errors import BudgetExceeded, InputError, ObsError
+from .model import Model
+
+POINTS = 2            # independent random points for every rank
+PATIENCE = 2          # orders without growth before auto stops (time-varying/unknown inputs)
+NUMERIC_MAX_ORDER = 50
+SYMBOLIC_MAX_ORDER = 12
+AUTO_SIZE_LIMIT = 200_000   # characters of the Lie derivatives beyond which auto goes numeric
+
+
+# -- time budget ------------------------------------------------------------------------------
+
+class Budget:
+    """A wall-clock budget; ``check(order)`` raises :class:`BudgetExceeded` once spent."""
+
+    def __init__(self, seconds: float | None):
+        self.seconds = seconds
+        self.start = time.monotonic()
+        self.order = 0
+
+    def elapsed(self) -> float:
+        return time.monotonic() - self.start
+
+    def message(self) -> str:
+        return f"gave up at order {self.order} after {self.elapsed():.1f} s (--timeout " \
+               f"{self.seconds:g} s)"
+
+    def check(self, order: int | None = None) -> None:
+        if order is not None:
+            self.order = order
+        if self.seconds is not None and self.elapsed() > self.seconds:
+            raise BudgetExceeded(self.message())
+
+
+# -- the augmented system -------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Augmented:
+    """The system whose observability is analysed (see module docstring).
+
+    ``model`` has states ``x, identified parameters, unknown-input chains`` and keeps the
+    other parameters symbolic; ``reported`` are the variables that get a verdict (states,
+    identified parameters, unknown inputs w themselves).
+    """
+
+    model: Model
+    original: Model
+    identified: tuple
+    unknown: tuple
+    chains: tuple
+    reported: tuple
+
+    @property
+    def variables(self) -> tuple:
+        return self.model.states
+
+    @property
+    def chain_columns(self) -> list[int]:
+        idx = {s: i for i, s in enumerate(self.model.states)}
+        return [idx[s] for ch in self.chains for s in ch]
+
+    def numeric_f_h(self):
+        sub = self.model.parameter_substitution()
+        return [e.xreplace(sub) for e in self.model.f], [e.xreplace(sub) for e in self.model.h]
+
+
+def resolve_identify(model: Model, identify) -> tuple:
+    """Parameters to treat as unknowns: ``"all"``, ``"p1,p2"`` or a sequence of names."""
+    if identify is None or identify == () or identify == "":
+        return ()
+    names = list(model.parameter_names) if identify == "all" else (
+        [n.strip() for n in identify.split(",")] if isinstance(identify, str) else list(identify))
+    if not names:
+        return ()
+    unknown = [n for n in names if n not in model.parameter_names]
+    if unknown:
+        known = ", ".join(model.parameter_names) or "none"
+        raise InputError(f"--identify: unknown parameter(s) {', '.join(unknown)}; "
+                         f"parameters: {known}")
+    if len(set(names)) != len(names):
+        raise InputError("--identify: a parameter is named twice")
+    by = {p.name: p for p in model.parameters}
+    return tuple(by[n] for n in names)
+
+
+def augment(model: Model, identify=(), order: int = 1) -> Augmented:
+    """The augmented system of the module docstring for Lie order ``order``."""
+    ident = resolve_identify(model, identify)
+    unknown = tuple(model.symbol(n) for n in getattr(model, "unknown_inputs", ()))
+    if not ident and not unknown:
+        return Augmented(model, model, (), (), (), tuple(model.states))
+    chains = []
+    for w in unknown:
+        chains.append((w, *(sp.Symbol(f"{w.name}_d{j}", real=True)
+                            for j in range(1, max(order, 1)))))
+    states = [*model.states, *ident, *(s for ch in chains for s in ch)]
+    f = [*model.f, *([0] * len(ident))]
+    for ch in chains:
+        f += [*ch[1:], 0]
+    inputs = tuple(u for u in model.inputs if u not in unknown)
+    params = {p: v for p, v in model.parameters.items() if p not in ident}
+    aug = Model(name=model.name, states=tuple(states), inputs=inputs, parameters=params,
+                f=sp.Matrix(f), h=model.h, output_names=model.output_names,
+                units=model.units, latex=model.latex, position=model.position,
+                range_output=model.range_output, default_order=model.default_order,
+                description=model.description)
+    reported = (*model.states, *ident, *unknown)
+    return Augmented(aug, model, ident, unknown, tuple(chains), reported)
+
+
+# -- checks ------------------------------------------------------------------------------------
+
+def parse_checks(model: Model, texts: Sequence[str]) -> list:
+    """``--check`` texts through the model file's whitelisted AST parser (never eval).
+
+    Names allowed: states, parameters and unknown inputs; inputs are refused (a check is a
+    function of the unknowns).
+    """
+    from .modelfile import parse_expression
+
+    unknown_inputs = set(getattr(model, "unknown_inputs", ()))
+    names = {s.name: s for s in (*model.states, *model.parameters)}
+    names.update({u.name: u for u in model.inputs if u.name in unknown_inputs})
+    inputs = {u.name for u in model.inputs if u.name not in unknown_inputs}
+    out = []
+    for text in texts:
+        if not isinstance(text, str):
+            raise InputError(f"--check: expected an expression string, not {text!r}")
+        try:
+            e = parse_expression(text, {**names, **{n: sp.Symbol(n, real=True)
+                                                    for n in inputs}}, f"--check {text!r}")
+        except InputError as err:
+            raise InputError(str(err).replace("undeclared name", "unknown name")) from None
+        used = sorted(s.name for s in e.free_symbols if s.name in inputs)
+        if used:
+            raise InputError(f"--check {text!r}: a check is a function of states and "
+                             f"parameters, not of the input(s) {', '.join(used)}")
+        out.append((text, e))
+    return out
+
+
+# -- evaluation of O at points -------------------------------------------------------------------
+
+@dataclass
+class PointSpec:
+    """One random point: values of the variables, inputs and input derivatives, and the
+    seed of the atom values (sin/cos/exp in the exact field)."""
+
+    values: dict
+    atom_seed: int
+
+
+def draw_point(field, variables, inputs, max_input_order: int, rng) -> PointSpec:
+    vals = {s: field.random(rng) for s in variables}
+    for u in inputs:
+        vals[u] = field.random(rng)
+    atom_seed = int(rng.integers(2**62))
+    for u in inputs:
+        for j in range(1, max_input_order + 1):
+            vals[sp.Symbol(f"{u.name}_d{j}", real=True)] = field.random(rng)
+    return PointSpec(vals, atom_seed)
+
+
+class SymbolicSource:
+    """O from expanded Lie derivatives (:mod:`.lie`), order by order."""
+
+    method = "symbolic"
+
+    def __init__(self, aug: Augmented, input_derivatives: bool, budget: Budget,
+                 size_limit: int | None = None):
+        from .lie import lie_series
+
+        self.aug = aug
+        self.sub = aug.model.parameter_substitution()
+        self.lie_results: list = []
+        self.gen = lie_series(aug.model, input_derivatives, size_limit=size_limit,
+                              results=self.lie_results)
+        self.grads: list = []
+        self.budget = budget
+        self.memo: dict = {}
+        self.lie: list = []
+
+    def gradients(self, order: int):
+        while len(self.grads) <= order:
+            self.budget.check(len(self.grads))
+            self.grads.append(next(self.gen).xreplace(self.sub))
+        return self.grads[:order + 1]
+
+    def blocks(self, point: PointSpec, field, order: int, checks=()):
+        grads = self.gradients(order)
+        key = (point.atom_seed, field.exact)
+        if key not in self.memo:
+            self.memo[key] = (T.Evaluator(T.Ctx(field, 0, point.atom_seed), point.values), [])
+        ev, done = self.memo[key]
+        for G in grads[len(done):]:
+            done.append([[ev(e) for e in G.row(i)] for i in range(G.rows)])
+        cg = [[ev(sp.diff(g, z)) for z in self.aug.variables] for g in checks]
+        return done[:order + 1], cg
+
+
+class NumericSource:
+    """O from truncated Taylor series (:mod:`.taylor`), no expansion."""
+
+    method = "numeric"
+
+    def __init__(self, aug: Augmented, input_derivatives: bool, budget: Budget):
+        self.aug = aug
+        self.f, self.h = aug.numeric_f_h()
+        self.input_derivatives = input_derivatives
+        self.budget = budget
+
+    def blocks(self, point: PointSpec, field, order: int, checks=()):
+        aug = self.aug
+
+        def tick(j):
+            self.budget.check(j)
+
+        sp_ = T.observability_blocks(
+            aug.variables, self.f, self.h, aug.model.inputs, field,
+            np.random.default_rng(0), order, atom_seed=point.atom_seed,
+            input_orders=self.input_derivatives, point=point.values, checks=list(checks),
+            budget=tick, point_in_field=True)
+        return sp_.blocks, sp_.checks
+
+
+# -- the analysis ---------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Direction:
+    """A vector field in the kernel of O: ``vector`` (variable -> expression), a reading."""
+
+    vector: dict
+    reading: str | None
+    kind: str
+
+
+@dataclass(frozen=True)
+class Structure:
+    """Verdicts of the module docstring at one order."""
+
+    method: str
+    field: str
+    exact: bool
+    order: int
+    auto: bool
+    ranks: tuple            # rank of O_k for k = 0..(evaluated order)
+    rank: int
+    n: int
+    observable: dict        # reported variable name -> bool
+    checks: dict            # expression text -> bool
+    directions: tuple
+    kernel_dim: int
+    directions_complete: bool
+    points: int
+    stopping: str
+    margin: float | None = None
+    notes: tuple = field(default_factory=tuple)
+
+
+def _rows(blocks, k):
+    return [r for b in blocks[:k + 1] for r in b]
+
+
+def _field_for(aug: Augmented, checks, rng):
+    f, h = aug.numeric_f_h()
+    exprs = [*f, *h, *(e for _, e in checks)]
+    return T.ModP() if T.exact_admissible(exprs, aug.variables, rng) else T.Real()
+
+
+def _evaluate_points(source, aug, field, order, checks, seed, n_points):
+    """Blocks of O (and check gradients) at ``n_points`` points; redraws unusable ones."""
+    rng = np.random.default_rng(seed)
+    out, tries = [], 0
+    while len(out) < n_points:
+        tries += 1
+        if tries > 10 * n_points + 10:
+            raise ObsError("the model is undefined (or not real) at every random point tried")
+        pt = draw_point(field, aug.variables, aug.model.inputs, order, rng)
+        try:
+            out.append(source.blocks(pt, field, order, [e for _, e in checks]))
+        except T.Resample:
+            continue
+    return out
+
+
+def _reported_columns(aug: Augmented) -> list[int]:
+    idx = {s: i for i, s in enumerate(aug.variables)}
+    return [idx[s] for s in aug.reported]
+
+
+def rank_sequence(evals, n: int, exact: bool, upto: int) -> list[int]:
+    return [max(rs.rank(_rows(b, k), n, exact) for b, _ in evals) for k in range(upto + 1)]
+
+
+def _known_part(evals, aug, n, exact, k):
+    """rank O_k - rank of its unknown-input columns (see module docstring)."""
+    wc = aug.chain_columns
+    best = 0
+    for b, _ in evals:
+        rows = _rows(b, k)
+        r = rs.rank(rows, n, exact)
+        rw = rs.rank([[row[j] for j in wc] for row in rows], len(wc), exact) if wc else 0
+        best = max(best, r - rw)
+    return best
+
+
+def _measure(evals, aug, n, exact, k) -> int:
+    """The dimension the order choice watches: rank O_k, or its known part."""
+    if aug.unknown:
+        return _known_part(evals, aug, n, exact, k)
+    return max(rs.rank(_rows(b, k), n, exact) for b, _ in evals)
+
+
+def choose_order(evals_at, aug: Augmented, n: int, exact: bool, limit: int, varying: bool,
+                 budget: Budget, step: str = "double"):
+    """``(order, values, stopping statement)`` for ``order="auto"`` (module docstring).
+
+    ``evals_at(K)`` evaluates O up to order K at the points; ``step`` is ``"one"`` (the
+    symbolic method, whose cost grows steeply with the order) or ``"double"``.
+    """
+    patience = PATIENCE if varying or aug.unknown else 1
+    full = len(aug.original.states) + len(aug.identified) if aug.unknown else n
+    K = min(limit, patience + (0 if step == "one" else 1))
+    while True:
+        budget.check(K)
+        evals = evals_at(K)
+        values = [_measure(evals, aug, n, exact, k) for k in range(K + 1)]
+        for k in range(K + 1):
+            if values[k] >= full:
+                return k, values, f"rank full at order {k}"
+            if k + patience <= K and all(values[k + j] == values[k]
+                                         for j in range(1, patience + 1)):
+                how = ("the rank did not grow from order {k} to {k1}: stationary from there "
+                       "on (exact criterion for constant inputs)" if patience == 1 else
+                       "the dimension of observable state/parameter functions did not grow "
+                       "for {p} orders after order {k} (a heuristic with time-varying or "
+                       "unknown inputs)")
+                return k, values, how.format(k=k, k1=k + 1, p=patience)
+        if K >= limit:
+            raise InputError(f"--order auto: the rank is still growing at order {limit}, the "
+                             f"limit (ranks {'/'.join(map(str, values))}); give a larger "
+                             "--max-order or a fixed --order")
+        K = min(limit, K + 1 if step == "one" else 2 * K + 2)
+
+
+def analyse(source, aug: Augmented, order, checks, *, seed: int = 0, limit: int,
+            varying: bool, budget: Budget, n_points: int = POINTS) -> Structure:
+    """Verdicts, checks and unobservable directions (module docstring) at ``order``
+    (an int, or ``"auto"``)."""
+    rng = np.random.default_rng(seed + 7919)
+    fld = _field_for(aug, checks, rng)
+    n = len(aug.variables)
+    cache = {}
+
+    def evals_at(K):
+        if K not in cache:
+            cache[K] = _evaluate_points(source, aug, fld, K, checks, seed, n_points)
+        return cache[K]
+
+    auto = order == "auto"
+    if auto:
+        step = "one" if source.method == "symbolic" else "double"
+        k, values, stopping = choose_order(evals_at, aug, n, fld.exact, limit, varying,
+                                           budget, step)
+        evals = cache[max(cache)]
+        order = k
+    else:
+        evals = evals_at(order)
+        stopping = f"order {order} given"
+    ranks = tuple(rank_sequence(evals, n, fld.exact, order))
+    r = ranks[order]
+    rows_at = [_rows(b, order) for b, _ in evals]
+    deleted = [max(x) for x in zip(*(rs.deleted_column_ranks(rows, n, fld.exact)
+                                     for rows in rows_at))]
+    cols = _reported_columns(aug)
+    observable = {aug.variables[j].name: deleted[j] < r for j in cols}
+    results = {}
+    for i, (text, _) in enumerate(checks):
+        stacked = max(rs.rank(rows + [cg[i]], n, fld.exact)
+                      for rows, (_, cg) in zip(rows_at, evals))
+        results[text] = stacked == r
+    marg = None if fld.exact else rs.margin(rows_at[0], n, r)
+    budget.check(order)
+    kdim = n - r
+    from .symmetries import directions
+
+    dirs, complete, notes = directions(source, aug, fld, order, r, seed, budget)
+    return Structure(method=source.method, field=fld.name, exact=fld.exact, order=order,
+                     auto=auto, ranks=ranks, rank=r, n=n, observable=observable,
+                     checks=results, directions=tuple(dirs), kernel_dim=kdim,
+                     directions_complete=complete, points=n_points, stopping=stopping,
+                     margin=marg, notes=tuple(notes))
+
+
+__all__ = ["Augmented", "Budget", "Direction", "Structure", "analyse", "augment",
+           "parse_checks"]
