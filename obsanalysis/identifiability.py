@@ -231,14 +231,55 @@ class SymbolicSource:
             self.grads.append(next(self.gen).xreplace(self.sub))
         return self.grads[:order + 1]
 
+    def pivots(self, order: int) -> list[dict]:
+        """Per order k, ``{row: pivot column}`` of constant unit rows and the columns
+        ``{column: order}`` they pivot (cascading as in :func:`observability.reduce_matrix`).
+
+        A row of order k needs no entry in a column pivoted at an order <= k: the unit row
+        is in every prefix O_0..O_m (m >= k) that contains the row, so zeroing the entry
+        leaves the row space of each prefix unchanged, and the (often large) entry is never
+        evaluated.
+        """
+        grads = self.gradients(order)
+        cols: dict = {}
+        rows: dict = {}
+        changed = True
+        while changed:
+            changed = False
+            for k, G in enumerate(grads):
+                for i in range(G.rows):
+                    if (k, i) in rows:
+                        continue
+                    nz = [j for j in range(G.cols) if G[i, j] != 0
+                          and not (j in cols and cols[j] <= k)]
+                    if len(nz) == 1 and G[i, nz[0]].is_number and G[i, nz[0]] != 0 \
+                            and nz[0] not in cols:
+                        rows[(k, i)] = nz[0]
+                        cols[nz[0]] = k
+                        changed = True
+        return rows, cols
+
     def blocks(self, point: PointSpec, field, order: int, checks=()):
         grads = self.gradients(order)
         key = (point.atom_seed, field.exact)
         if key not in self.memo:
             self.memo[key] = (T.Evaluator(T.Ctx(field, 0, point.atom_seed), point.values), [])
         ev, done = self.memo[key]
-        for G in grads[len(done):]:
-            done.append([[ev(e) for e in G.row(i)] for i in range(G.rows)])
+        ev.values.update(point.values)
+        if len(done) < len(grads):
+            prow, pcol = self.pivots(order)
+            zero, one = field.const(0), field.const(1)
+            for k in range(len(done), len(grads)):
+                G = grads[k]
+                block = []
+                for i in range(G.rows):
+                    if (k, i) in prow:
+                        block.append([one if j == prow[(k, i)] else zero
+                                      for j in range(G.cols)])
+                    else:
+                        block.append([zero if (j in pcol and pcol[j] <= k) else ev(G[i, j])
+                                      for j in range(G.cols)])
+                done.append(block)
         cg = [[ev(sp.diff(g, z)) for z in self.aug.variables] for g in checks]
         return done[:order + 1], cg
 
@@ -414,17 +455,12 @@ def analyse(source, aug: Augmented, order, checks, *, seed: int = 0, limit: int,
         stopping = f"order {order} given"
     ranks = tuple(rank_sequence(evals, n, fld.exact, order))
     r = ranks[order]
-    rows_at = [_rows(b, order) for b, _ in evals]
-    deleted = [max(x) for x in zip(*(rs.deleted_column_ranks(rows, n, fld.exact)
-                                     for rows in rows_at))]
+    per_point = [rs.analyse_rows(_rows(b, order), n, fld.exact, cg) for b, cg in evals]
+    generic = [a for a in per_point if a[0] == r]
     cols = _reported_columns(aug)
-    observable = {aug.variables[j].name: deleted[j] < r for j in cols}
-    results = {}
-    for i, (text, _) in enumerate(checks):
-        stacked = max(rs.rank(rows + [cg[i]], n, fld.exact)
-                      for rows, (_, cg) in zip(rows_at, evals))
-        results[text] = stacked == r
-    marg = None if fld.exact else rs.margin(rows_at[0], n, r)
+    observable = {aug.variables[j].name: all(a[2][j] for a in generic) for j in cols}
+    results = {text: all(a[3][i] for a in generic) for i, (text, _) in enumerate(checks)}
+    marg = min((a[4] for a in generic if a[4] is not None), default=None)
     budget.check(order)
     kdim = n - r
     from .symmetries import directions

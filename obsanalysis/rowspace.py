@@ -134,3 +134,36 @@ def rational_reconstruction(a: int, bound: int = 2**30):
     from fractions import Fraction
 
     return Fraction(r1, s1) if s1 > 0 else Fraction(-r1, -s1)
+
+
+ZERO_COMPONENT = 1e-20   # |entry| of a unit kernel vector (or projection) counted as zero
+
+
+def analyse_rows(rows, ncols: int, exact: bool, grads=()):
+    """``(rank, kernel basis, observable flag per column, flag per gradient, margin)`` at
+    one point, from one decomposition: column j is observable iff every kernel vector has
+    a zero j-th entry (the column-deletion criterion); a gradient is in the row space iff
+    it is orthogonal to the kernel."""
+    if exact:
+        basis = kernel_basis(rows, ncols, True)
+        r = ncols - len(basis)
+        cols = [all(v[j] % P == 0 for v in basis) for j in range(ncols)]
+        gflags = [all(sum(int(a) * b for a, b in zip(g, v)) % P == 0 for v in basis)
+                  for g in grads]
+        return r, basis, cols, gflags, None
+    with mpmath.workdps(DPS):
+        s, V = _svd(rows + [[0] * ncols] * max(0, ncols - len(rows)))
+        if not s or max(s) == 0:
+            return 0, [], [False] * ncols, [all(v == 0 for v in g) for g in grads], None
+        order = sorted(range(len(s)), key=lambda i: -s[i])
+        tol = RANK_RTOL * max(len(rows), ncols) * s[order[0]]
+        r = sum(1 for v in s if v > tol)
+        basis = [[V[i, j] for j in range(ncols)] for i in order[r:]]
+        cols = [all(abs(v[j]) < ZERO_COMPONENT for v in basis) for j in range(ncols)]
+        gflags = []
+        for g in grads:
+            gn = mpmath.sqrt(sum(mpmath.mpf(x) ** 2 for x in g))
+            gflags.append(gn == 0 or all(abs(sum(mpmath.mpf(a) * b for a, b in zip(g, v)))
+                                         / gn < ZERO_COMPONENT for v in basis))
+        marg = float(s[order[r - 1]] / s[order[0]]) if r else None
+        return r, basis, cols, gflags, marg
