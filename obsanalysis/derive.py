@@ -364,6 +364,8 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
     if isinstance(checks, str):
         checks = [checks]
     parsed_checks = ident.parse_checks(model, list(checks or ()))
+    if order == "auto" and getattr(model, "unknown_inputs", ()):
+        limit = min(limit, ident.UNKNOWN_INPUT_ORDER if max_order is None else max_order)
     aug = ident.augment(model, identify, order if order != "auto" else limit)
     rng = np.random.default_rng(seed)
 

@@ -21,8 +21,9 @@ Geometry 7(1), 2023) answer, on the observability matrix O of an *augmented* sys
   nothing (the next Lie derivative's differential is then a combination of the previous
   ones with function coefficients, and so are all later ones), so stopping there is exact,
   and it happens at order at most N - 1 for N variables. With time-varying or unknown
-  inputs the dimension counted is that of the observable functions of the states and
-  parameters (``rank O - rank O_w``, O_w the unknown-input columns) and the order is raised
+  inputs the dimension counted is that of the observable functions of the states,
+  parameters and unknown inputs (``rank O - rank O_w``, O_w the columns of the unknown
+  inputs' derivatives) and the order is raised
   until it has not grown for :data:`PATIENCE` consecutive orders: a heuristic there,
   reported as such.
 
@@ -47,7 +48,8 @@ from .errors import BudgetExceeded, InputError, ObsError
 from .model import Model
 
 POINTS = 2            # independent random points for every rank
-PATIENCE = 2          # orders without growth before auto stops (time-varying/unknown inputs)
+PATIENCE = 3          # orders without growth before auto stops (time-varying/unknown inputs)
+UNKNOWN_INPUT_ORDER = 12  # default largest order (chain length) with unknown inputs
 NUMERIC_MAX_ORDER = 50
 SYMBOLIC_MAX_ORDER = 12
 AUTO_SIZE_LIMIT = 200_000   # characters of the Lie derivatives beyond which auto goes numeric
@@ -101,8 +103,9 @@ class Augmented:
 
     @property
     def chain_columns(self) -> list[int]:
+        """Columns of the unknown-input derivatives w_d1, w_d2, ... (not w itself)."""
         idx = {s: i for i, s in enumerate(self.model.states)}
-        return [idx[s] for ch in self.chains for s in ch]
+        return [idx[s] for ch in self.chains for s in ch[1:]]
 
     def numeric_f_h(self):
         sub = self.model.parameter_substitution()
@@ -379,7 +382,7 @@ def rank_sequence(evals, n: int, exact: bool, upto: int) -> list[int]:
 
 
 def _known_part(evals, aug, n, exact, k):
-    """rank O_k - rank of its unknown-input columns (see module docstring)."""
+    """rank O_k - rank of its unknown-input-derivative columns (see module docstring)."""
     wc = aug.chain_columns
     best = 0
     for b, _ in evals:
@@ -405,7 +408,7 @@ def choose_order(evals_at, aug: Augmented, n: int, exact: bool, limit: int, vary
     symbolic method, whose cost grows steeply with the order) or ``"double"``.
     """
     patience = PATIENCE if varying or aug.unknown else 1
-    full = len(aug.original.states) + len(aug.identified) if aug.unknown else n
+    full = len(aug.reported) if aug.unknown else n
     K = min(limit, patience + (0 if step == "one" else 1))
     while True:
         budget.check(K)
@@ -418,9 +421,9 @@ def choose_order(evals_at, aug: Augmented, n: int, exact: bool, limit: int, vary
                                          for j in range(1, patience + 1)):
                 how = ("the rank did not grow from order {k} to {k1}: stationary from there "
                        "on (exact criterion for constant inputs)" if patience == 1 else
-                       "the dimension of observable state/parameter functions did not grow "
-                       "for {p} orders after order {k} (a heuristic with time-varying or "
-                       "unknown inputs)")
+                       "the dimension of observable functions of the reported variables did "
+                       "not grow for {p} orders after order {k} (a heuristic with "
+                       "time-varying or unknown inputs)")
                 return k, values, how.format(k=k, k1=k + 1, p=patience)
         if K >= limit:
             raise InputError(f"--order auto: the rank is still growing at order {limit}, the "

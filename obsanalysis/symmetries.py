@@ -117,7 +117,11 @@ def reading(vec, names) -> tuple[str, str]:
     lin = [j for j in nz if not vec[j].is_number]
     if all(sp.simplify(vec[j] / syms[j]).is_number and vec[j].free_symbols == {syms[j]}
            for j in nz):
-        powers = ", ".join(f"{names[j]} -> lambda^{vec[j] / syms[j]} {names[j]}" for j in nz)
+        def power(j):
+            c = vec[j] / syms[j]
+            return f"{names[j]} -> lambda*{names[j]}" if c == 1 else \
+                f"{names[j]} -> lambda^({c})*{names[j]}"
+        powers = ", ".join(power(j) for j in nz)
         return "scaling", f"scaling symmetry: {powers} leaves the outputs unchanged"
     pairs = []
     for j in lin:
@@ -152,8 +156,8 @@ def directions(source, aug, fld, order: int, r: int, seed: int, budget):
         return [], False, [f"{d} unobservable direction(s): closed forms are sought only in "
                            "the exact field (this model needs the real one)"]
     if aug.unknown:
-        return [], False, [f"{d} unobservable direction(s) of the augmented system (unknown "
-                           "inputs and their derivatives included); no closed form sought"]
+        return [], False, [f"with unknown inputs the kernel (dimension {d}) includes "
+                           "directions of their derivatives; no closed form sought"]
     keys = _unknowns(n)
     need = len(keys) // max(r, 1) + 3
     pts = _points(source, aug, fld, order, seed + 104729, need + VERIFY_POINTS)
