@@ -23,7 +23,7 @@ from . import SCHEMA_VERSION
 from . import identifiability as ident
 from . import metrics as M
 from . import observability as ob
-from .errors import InputError, ModelError, ObsError
+from .errors import BudgetExceeded, InputError, ModelError, ObsError
 from .model import Model
 
 FORMATS = ("text", "latex", "markdown", "json")
@@ -414,8 +414,16 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
     budget.check(order)
     Op = _position_block(am, lie)
     Op_num = ob.substitute_parameters(am, Op) if Op is not None else None
-    loss = ob.rank_loss_conditions(rank, symbols, rng=rng, budget=budget)
+    loss, gave_up = _conditions(rank, symbols, rng, budget)
     explained = _explain_all(loss, rank, am, Op_num, symbols)
+    if gave_up:
+        explained = explained[:0 if rank.full_rank else 1] + (
+            f"rank-loss conditions not computed: factoring the maximal minors took longer "
+            f"than {CONDITIONS_TIME_S:g} s",)
+    if st.auto and "stationary" in st.stopping and not rank.full_rank:
+        explained = tuple(e.replace("with this order (try a larger --order)",
+                                    "at any order (the rank is stationary from order "
+                                    f"{st.order} on)") for e in explained)
     t1 = time.perf_counter()
     timing["conditions_s"] = t1 - t0 - sum(timing.values())
 
@@ -444,6 +452,21 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
                       loss=loss, explained=explained, position_block=Op, metrics=metrics,
                       identities=identities, at=point, when=restriction, timing=timing,
                       structure=st, augmented=aug, method_note=note)
+
+
+CONDITIONS_TIME_S = 4.0   # wall-time limit of the rank-loss factoring (its cost can explode)
+
+
+def _conditions(rank, symbols, rng, budget):
+    """Rank-loss conditions within :data:`CONDITIONS_TIME_S`; ``(loss, gave_up)``."""
+    left = None if budget.seconds is None else budget.seconds - budget.elapsed()
+    limit = CONDITIONS_TIME_S if left is None else min(CONDITIONS_TIME_S, max(left, 0.01))
+    try:
+        with ident.time_limit(limit):
+            return ob.rank_loss_conditions(rank, symbols, rng=rng, budget=budget), False
+    except BudgetExceeded:
+        budget.check()   # the global budget spent: that is the error to report
+        return ob.RankLoss((), 0, 0, 0, False, False), True
 
 
 def _numeric_rank_result(st) -> ob.RankResult:

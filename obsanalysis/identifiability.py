@@ -35,8 +35,11 @@ expanding anything. Every rank is the maximum over :data:`POINTS` independent po
 
 from __future__ import annotations
 
+import signal
+import threading
 import time
 from collections.abc import Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -77,6 +80,37 @@ class Budget:
             self.order = order
         if self.seconds is not None and self.elapsed() > self.seconds:
             raise BudgetExceeded(self.message())
+
+
+class _Alarm(Exception):
+    pass
+
+
+@contextmanager
+def time_limit(seconds: float):
+    """Raise :class:`BudgetExceeded` in the block after ``seconds`` of wall time.
+
+    In the main thread a real-time interval timer interrupts even one long SymPy call
+    (pure Python); elsewhere the block runs without the limit (callers also check a
+    :class:`Budget` cooperatively).
+    """
+    if threading.current_thread() is not threading.main_thread() or \
+            not hasattr(signal, "setitimer"):
+        yield
+        return
+
+    def handler(signum, frame):
+        raise _Alarm()
+
+    old = signal.signal(signal.SIGALRM, handler)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    except _Alarm:
+        raise BudgetExceeded(f"time limit of {seconds:g} s reached") from None
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
 
 
 # -- the augmented system -------------------------------------------------------------------
@@ -350,9 +384,17 @@ def _rows(blocks, k):
     return [r for b in blocks[:k + 1] for r in b]
 
 
-def _field_for(aug: Augmented, checks, rng):
+def _field_for(aug: Augmented, checks, rng, symbolic: bool):
+    """The exact field when every expression evaluated allows it. The symbolic method
+    evaluates only gradients (of h, of the checks, and expressions built from them and f),
+    so e.g. ``atan2`` in an output still allows the exact field there."""
     f, h = aug.numeric_f_h()
-    exprs = [*f, *h, *(e for _, e in checks)]
+    g = [e for _, e in checks]
+    if symbolic:
+        sub = aug.model.parameter_substitution()
+        g = [sp.diff(e.xreplace(sub), z) for e in g for z in aug.variables]
+        h = [sp.diff(e, z) for e in h for z in aug.variables]
+    exprs = [*f, *h, *g]
     return T.ModP() if T.exact_admissible(exprs, aug.variables, rng) else T.Real()
 
 
@@ -435,9 +477,17 @@ def choose_order(evals_at, aug: Augmented, n: int, exact: bool, limit: int, vary
 def analyse(source, aug: Augmented, order, checks, *, seed: int = 0, limit: int,
             varying: bool, budget: Budget, n_points: int = POINTS) -> Structure:
     """Verdicts, checks and unobservable directions (module docstring) at ``order``
-    (an int, or ``"auto"``)."""
+    (an int, or ``"auto"``); real arithmetic runs at :data:`taylor.DPS` digits."""
+    import mpmath
+
+    with mpmath.workdps(T.DPS):
+        return _analyse(source, aug, order, checks, seed=seed, limit=limit,
+                        varying=varying, budget=budget, n_points=n_points)
+
+
+def _analyse(source, aug, order, checks, *, seed, limit, varying, budget, n_points):
     rng = np.random.default_rng(seed + 7919)
-    fld = _field_for(aug, checks, rng)
+    fld = _field_for(aug, checks, rng, source.method == "symbolic")
     n = len(aug.variables)
     cache = {}
 

@@ -61,6 +61,8 @@ def _svd(rows):
                 scaled.append([mpmath.mpf(v) / n for v in r])
         if not scaled:
             return [], None
+        n = len(scaled[0])
+        scaled += [[mpmath.mpf(0)] * n for _ in range(max(0, n - len(scaled)))]
         A = mpmath.matrix(scaled)
         U, S, V = mpmath.svd_r(A)
         s = [S[i] for i in range(len(S))]
