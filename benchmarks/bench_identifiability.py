@@ -1,0 +1,157 @@
+"""Per-variable observability/identifiability: ``obsanalysis derive`` against plain SymPy.
+
+For every model of the published benchmark set (``tests/models_published``, answers in
+``tests/test_identifiability.py``) the whole process ``obsanalysis derive FILE
+[--identify all] [--check ...] --format json`` is timed (median of ``repeats`` fresh
+subprocesses, start-up included), and so, in the same run, is a plain SymPy
+implementation: parameters appended to the state with zero dynamics, Lie derivatives by
+``Matrix.jacobian`` up to order N - 1 (N variables; the order that suffices without an
+automatic choice), ``Matrix.rank()`` of O and of O with each column deleted (the
+STRIKE-GOLDD recipe, symbolically), in a subprocess with a time-out.
+
+Targets (issue 13): SIWR and Goodwin (4 states, 7 parameters) with every verdict and two
+checks under 5 s of process time; every model the baseline finishes at least 10x faster.
+Both are reported as whole-process wall time and as compute time after the imports
+(``compute_s``, measured inside each child: the ~1 s of importing SymPy, SymEngine,
+mpmath and NumPy is common to both and dominates small models). Ours is the complete
+``derive`` (verdicts, checks, directions, and for the symbolic method also the rank-loss
+conditions and metrics); the baseline computes verdicts only. The verdicts of both are
+compared where the baseline finishes.
+
+Run: ``python benchmarks/bench_identifiability.py [--repeats 3] [--baseline-timeout 240]
+[--only siwr,goodwin]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PUB = ROOT / "tests" / "models_published"
+TARGET_S = {"siwr": 5.0, "goodwin": 5.0}
+# file: extra options (identify for the identifiability models, two checks for the targets)
+OPTIONS = {
+    "siwr": ["--identify", "all", "--check", "bi*k", "--check", "S*k"],
+    "goodwin": ["--identify", "all", "--check", "x2/alpha", "--check", "x3/(alpha*gama)"],
+    "two_compartment": ["--identify", "all", "--check", "a01*a12"],
+    "lotka_volterra": ["--identify", "all", "--check", "b*x2"],
+    "sir": ["--identify", "all", "--check", "beta/k"],
+    "range_current": ["--input-derivatives"],
+    "bearings_tma": ["--input-derivatives"],
+    "range_tma": ["--input-derivatives"],
+}
+
+OURS = r"""
+import json, sys, time
+sys.path.insert(0, sys.argv[1])
+from obsanalysis.cli import main
+t0 = time.perf_counter()
+code = main(["derive", *sys.argv[2:], "--format", "json", "--out", "/dev/null"])
+print(json.dumps({"compute_s": time.perf_counter() - t0, "code": code}))
+"""
+
+BASELINE = r"""
+import json, sys, time, sympy as sp
+sys.path.insert(0, sys.argv[3])
+from obsanalysis.modelfile import load_toml
+t0 = time.perf_counter()
+m = load_toml(sys.argv[1])
+identify = sys.argv[2] == "1"
+params = list(m.parameters) if identify else []
+sub = {p: sp.Rational(repr(v)) for p, v in m.parameters.items() if p not in params}
+z = list(m.states) + params
+f = sp.Matrix(list(m.f) + [0] * len(params)).xreplace(sub)
+h = m.h.xreplace(sub)
+if sys.argv[4] == "1":   # time-varying inputs: u -> u_d1 -> ...
+    chains = [[u] for u in m.inputs]
+x = sp.Matrix(z)
+L, rows = sp.Matrix(h), []
+for k in range(len(z)):
+    G = L.jacobian(x)
+    rows.append(G)
+    nxt = G * f
+    if sys.argv[4] == "1":
+        for ch in chains:
+            for j, a in enumerate(ch):
+                nxt += L.jacobian(sp.Matrix([a])) * sp.Matrix([sp.Symbol(f"{ch[0]}_d{j+1}")])
+            ch.append(sp.Symbol(f"{ch[0]}_d{len(ch)}"))
+    L = nxt
+O = sp.Matrix.vstack(*rows)
+r = O.rank()
+verdicts = {}
+for j, s in enumerate(z):
+    Oj = O[:, [c for c in range(O.cols) if c != j]]
+    verdicts[s.name] = Oj.rank() < r
+print(json.dumps({"rank": r, "observable": verdicts, "compute_s": time.perf_counter() - t0}))
+"""
+
+
+def _timed(argv, timeout=None):
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    try:
+        res = subprocess.run(argv, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+        out, done = res.stdout, res.returncode == 0
+    except subprocess.TimeoutExpired:
+        out, done = "", False
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, done, out
+
+
+def run(repeats: int = 3, baseline_timeout: float = 240.0, only=None) -> dict:
+    """Time ours (median of ``repeats``) and the baseline (once) on every model."""
+    out = {"repeats": repeats, "baseline_timeout_s": baseline_timeout, "models": {}}
+    names = sorted(p.stem for p in PUB.glob("*.toml"))
+    for name in names:
+        if only and name not in only:
+            continue
+        opts = OPTIONS.get(name, [])
+        argv = [sys.executable, "-m", "obsanalysis", "derive", str(PUB / f"{name}.toml"),
+                *opts, "--format", "json"]
+        runs = [_timed(argv) for _ in range(repeats)]
+        ours = json.loads(runs[-1][3]) if runs[-1][2] else {}
+        wall = statistics.median(r[0] for r in runs)
+        cpu = statistics.median(r[1] for r in runs)
+        inproc = [_timed([sys.executable, "-c", OURS, str(ROOT), str(PUB / f"{name}.toml"),
+                          *opts]) for _ in range(repeats)]
+        compute = statistics.median(json.loads(r[3])["compute_s"] for r in inproc if r[2])
+        bw, bc, bdone, bout = _timed(
+            [sys.executable, "-c", BASELINE, str(PUB / f"{name}.toml"),
+             "1" if "--identify" in opts else "0", str(ROOT),
+             "1" if "--input-derivatives" in opts else "0"], timeout=baseline_timeout)
+        base = json.loads(bout) if bdone else {}
+        bcomp = base.get("compute_s", bw)   # unfinished: at least the time-out
+        row = {"wall_median_s": round(wall, 3), "cpu_median_s": round(cpu, 3),
+               "compute_median_s": round(compute, 3),
+               "method": ours.get("method"), "order": ours.get("order"),
+               "baseline_wall_s": round(bw, 3), "baseline_compute_s": round(bcomp, 3),
+               "baseline_finished": bdone,
+               "speedup_wall": round(bw / wall, 1) if wall else None,
+               "speedup_compute": round(bcomp / compute, 1) if compute else None,
+               "verdicts_agree": (base.get("observable") == ours.get("observable"))
+               if bdone else None}
+        if name in TARGET_S:
+            row["target_s"] = TARGET_S[name]
+            row["meets_target"] = wall < TARGET_S[name]
+        out["models"][name] = row
+        print(name, json.dumps(row), file=sys.stderr, flush=True)
+    return out
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--baseline-timeout", type=float, default=240.0)
+    ap.add_argument("--only", default=None)
+    a = ap.parse_args()
+    print(json.dumps(run(a.repeats, a.baseline_timeout,
+                         set(a.only.split(",")) if a.only else None), indent=2))
