@@ -208,3 +208,37 @@ def test_derive_api_rejects_non_models():
         derive("unicycle")
     with pytest.raises(InputError, match="--at: expected"):
         derive(load_model("relative"), at=42)
+
+
+# -- per-variable analysis (issue 13) ----------------------------------------------------------
+
+STRUCTURE_KEYS = {"method", "method_note", "order_choice", "identify", "unknown_inputs",
+                  "observable", "variable_kinds", "checks", "kernel_dimension",
+                  "unobservable_directions", "unobservable_directions_explained",
+                  "unobservable_directions_complete", "analysis"}
+
+
+def test_json_per_variable_keys(tmp_path):
+    d = run_json(tmp_path, "unicycle", "--order", "3", "--identify", "v_xta",
+                 "--check", "x_r**2 + y_r**2", "--check", "v_yta")
+    assert STRUCTURE_KEYS <= set(d)
+    assert d["observable"] == {"x_r": True, "y_r": True, "psi": True, "v_xta": True}
+    assert d["variable_kinds"]["v_xta"] == "parameter"
+    assert d["checks"] == {"x_r**2 + y_r**2": True, "v_yta": True}
+    assert d["order_choice"] == {"auto": False, "order": 3, "ranks": [2, 3, 4, 4],
+                                 "stopping": "order 3 given"}
+    assert d["states"] == ["x_r", "y_r", "psi", "v_xta"]
+
+
+def test_json_numeric_method_has_no_matrix(tmp_path):
+    d = run_json(tmp_path, "unicycle", "--order", "2", "--method", "numeric")
+    assert d["method"] == "numeric" and d["observability_matrix"] is None
+    assert d["generic_rank"] == 3 and d["rank_loss_conditions"] == []
+
+
+@pytest.mark.parametrize("fmt, marker", [("text", "per-variable verdicts"),
+                                         ("markdown", "| `x_r` | state | observable |"),
+                                         ("latex", r"\begin{tabular}{ll}")])
+def test_formats_show_the_verdict_table(capsys, fmt, marker):
+    assert main(["derive", "unicycle", "--format", fmt]) == 0
+    assert marker in capsys.readouterr().out

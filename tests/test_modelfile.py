@@ -390,3 +390,33 @@ def test_cli_good_file_writes_json(tmp_path):
     data = json.loads(out.read_text(encoding="utf-8"))
     assert data["states"] == ["x_r", "y_r", "psi"]
     assert data["inputs"] == ["u1", "u2"]
+
+
+# -- order, unknown inputs, names (issue 13, 16) ----------------------------------------------
+
+def test_order_absent_or_auto_means_chosen_by_derive(tmp_path):
+    m = load_toml(write(tmp_path, BASE))
+    assert m.order_auto and m.default_order == 1
+    m = load_toml(write(tmp_path, BASE.replace('name = "unicycle"',
+                                               'name = "unicycle"\norder = "auto"')))
+    assert m.order_auto
+    m = load_toml(write(tmp_path, BASE.replace('name = "unicycle"',
+                                               'name = "unicycle"\norder = 50')))
+    assert not m.order_auto and m.default_order == 50
+
+
+def test_unknown_inputs_are_inputs_marked_unknown(tmp_path):
+    text = BASE.replace('inputs = ["u1", "u2"]', 'inputs = ["u1", "u2"]\nunknown_inputs = ["w"]')
+    text = text.replace('psi = "u2"', 'psi = "u2 + w"')
+    m = load_toml(write(tmp_path, text))
+    assert m.unknown_inputs == ("w",) and [u.name for u in m.inputs] == ["u1", "u2", "w"]
+    with pytest.raises(ModelError, match="unknown_inputs: a name is declared twice"):
+        load_toml(write(tmp_path, text.replace('["w"]', '["w", "w"]')))
+    with pytest.raises(ModelError, match="'psi' is declared both as state and as unknown"):
+        load_toml(write(tmp_path, text.replace('["w"]', '["psi"]')))
+
+
+@pytest.mark.parametrize("name", ["../x", "/abs/path", "a.b", "", " ", "for", "x\u00e9"])
+def test_model_name_is_an_identifier(tmp_path, name):
+    with pytest.raises(ModelError, match="name:"):
+        load_toml(write(tmp_path, BASE.replace('name = "unicycle"', f'name = "{name}"')))
