@@ -114,8 +114,11 @@ def lie_series(model: Model, input_derivatives: bool = False, *, size_limit: int
 
     The same recursion as :func:`lie_derivatives` (whose answers it reproduces order by
     order), one order at a time, so that the order can be chosen as it goes. With
-    ``size_limit`` the printed size of each new ``L_f^k h`` (SymEngine, linear time) is
-    measured and :class:`ExpansionTooLarge` raised past it. ``results``, if given, receives
+    ``size_limit`` the printed size (SymEngine, linear time) of the entries of each new
+    ``grad L_f^k h`` that will be evaluated is measured, i.e. leaving out the columns of
+    directly measured states (constant unit rows, see
+    :meth:`obsanalysis.identifiability.SymbolicSource.pivots`), and
+    :class:`ExpansionTooLarge` raised past it. ``results``, if given, receives
     ``(L_f^k h, grad L_f^k h)`` as SymPy matrices.
     """
     x = se.Matrix([se.Symbol(s.name) for s in model.states])
@@ -124,10 +127,23 @@ def lie_series(model: Model, input_derivatives: bool = False, *, size_limit: int
     symbols = [*model.states, *model.inputs, *model.parameters]
     L = _to_se(model.h)
     k = 0
+    pivoted: set = set()
     while True:
         G = L.jacobian(x)
         if size_limit is not None:
-            size = sum(len(str(e)) for e in G)
+            rows = list(range(G.rows))
+            changed = True
+            while changed:
+                changed = False
+                for i in rows:
+                    nz = [j for j in range(G.cols) if j not in pivoted and G[i, j] != 0]
+                    if len(nz) == 1 and G[i, nz[0]].is_Number:
+                        pivoted.add(nz[0])
+                        rows.remove(i)
+                        changed = True
+                        break
+            size = sum(len(str(G[i, j])) for i in rows for j in range(G.cols)
+                       if j not in pivoted)
             if size > size_limit:
                 raise ExpansionTooLarge(k, size, size_limit)
         ud = [sp.Symbol(f"{u.name}_d{j}", real=True) for u in model.inputs
