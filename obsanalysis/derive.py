@@ -418,8 +418,8 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
     explained = _explain_all(loss, rank, am, Op_num, symbols)
     if gave_up:
         explained = explained[:0 if rank.full_rank else 1] + (
-            f"rank-loss conditions not computed: factoring the maximal minors took longer "
-            f"than {CONDITIONS_TIME_S:g} s",)
+            f"rank-loss conditions not computed: factoring the maximal minors took more "
+            f"than {CONDITIONS_TIME_S:g} s of CPU time",)
     if st.auto and "stationary" in st.stopping and not rank.full_rank:
         explained = tuple(e.replace("with this order (try a larger --order)",
                                     "at any order (the rank is stationary from order "
@@ -454,15 +454,16 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
                       structure=st, augmented=aug, method_note=note)
 
 
-CONDITIONS_TIME_S = 4.0   # wall-time limit of the rank-loss factoring (its cost can explode)
+CONDITIONS_TIME_S = 5.0   # CPU-time limit of the rank-loss factoring (its cost can explode;
+#                           unicycle and fish need 0.1-1 s, Lotka-Volterra with all
+#                           parameters identified more than 10 s)
 
 
 def _conditions(rank, symbols, rng, budget):
-    """Rank-loss conditions within :data:`CONDITIONS_TIME_S`; ``(loss, gave_up)``."""
-    left = None if budget.seconds is None else budget.seconds - budget.elapsed()
-    limit = CONDITIONS_TIME_S if left is None else min(CONDITIONS_TIME_S, max(left, 0.01))
+    """Rank-loss conditions within :data:`CONDITIONS_TIME_S` of CPU time (and the wall-clock
+    budget); ``(loss, gave_up)``."""
     try:
-        with ident.time_limit(limit):
+        with ident.cpu_time_limit(CONDITIONS_TIME_S):
             return ob.rank_loss_conditions(rank, symbols, rng=rng, budget=budget), False
     except BudgetExceeded:
         budget.check()   # the global budget spent: that is the error to report

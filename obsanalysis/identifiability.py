@@ -93,12 +93,13 @@ class _Alarm(Exception):
 
 
 @contextmanager
-def time_limit(seconds: float):
-    """Raise :class:`BudgetExceeded` in the block after ``seconds`` of wall time.
+def cpu_time_limit(seconds: float):
+    """Raise :class:`BudgetExceeded` in the block after ``seconds`` of process CPU time.
 
-    In the main thread a real-time interval timer interrupts even one long SymPy call
-    (pure Python); elsewhere the block runs without the limit (callers also check a
-    :class:`Budget` cooperatively).
+    CPU time, not wall time, so that the outcome does not depend on the load of a shared
+    machine. In the main thread a virtual interval timer (``SIGVTALRM``) interrupts even one
+    long SymPy call (pure Python); elsewhere the block runs without the limit (callers also
+    check a wall-clock :class:`Budget` cooperatively).
     """
     if threading.current_thread() is not threading.main_thread() or \
             not hasattr(signal, "setitimer"):
@@ -108,15 +109,15 @@ def time_limit(seconds: float):
     def handler(signum, frame):
         raise _Alarm()
 
-    old = signal.signal(signal.SIGALRM, handler)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
+    old = signal.signal(signal.SIGVTALRM, handler)
+    signal.setitimer(signal.ITIMER_VIRTUAL, seconds)
     try:
         yield
     except _Alarm:
-        raise BudgetExceeded(f"time limit of {seconds:g} s reached") from None
+        raise BudgetExceeded(f"CPU time limit of {seconds:g} s reached") from None
     finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
+        signal.setitimer(signal.ITIMER_VIRTUAL, 0)
+        signal.signal(signal.SIGVTALRM, old)
 
 
 # -- the augmented system -------------------------------------------------------------------
