@@ -676,6 +676,14 @@ def structure_text(d: Derivation) -> list[str]:
          + f"; method {st.method}, {st.field}"]
     if d.method_note:
         L.append(d.method_note)
+    aug = d.augmented
+    if aug is not None and aug.identified:
+        L.append("identified parameters (constant unknowns, their values not used): "
+                 + ", ".join(p.name for p in aug.identified))
+    if aug is not None and aug.unknown:
+        L.append("unknown inputs (time-varying; their derivatives up to order "
+                 f"{max(st.order - 1, 0)} are unknowns too): "
+                 + ", ".join(w.name for w in aug.unknown))
     w = max(len(k) for k in st.observable)
     L += ["", "per-variable verdicts (column deletion):"]
     L += [f"  {k.ljust(w)}  {_verdict_word(d, k, v)}" for k, v in st.observable.items()]
