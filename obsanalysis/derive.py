@@ -361,6 +361,9 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
     order, limit = resolve_order(model, order, method, max_order)
     at_values = _checked_values(_as_values(at, "--at"), "--at")
     when_values = _checked_values(_as_values(when, "--when"), "--when")
+    if when_values is not None and method == "numeric":
+        raise InputError("--when needs the symbolic method (rank-loss conditions), not "
+                         "--method numeric")
     if isinstance(checks, str):
         checks = [checks]
     parsed_checks = ident.parse_checks(model, list(checks or ()))
