@@ -82,18 +82,6 @@ def rank(rows, ncols: int, exact: bool) -> int:
     return sum(1 for v in s if v > tol)
 
 
-def margin(rows, ncols: int, r: int):
-    """Smallest kept singular value over the largest (real field), after row scaling."""
-    s, _ = _svd(rows)
-    s = sorted(s, reverse=True)
-    return float(s[r - 1] / s[0]) if r and s and s[0] else None
-
-
-def deleted_column_ranks(rows, ncols: int, exact: bool) -> list[int]:
-    """Rank with column j deleted, for each j."""
-    return [rank([r[:j] + r[j + 1:] for r in rows], ncols - 1, exact) for j in range(ncols)]
-
-
 def kernel_basis(rows, ncols: int, exact: bool) -> list[list]:
     """A basis of the kernel: for F_p the RREF basis (1 at one free column, 0 at the
     others); for the reals the right singular vectors of the zero singular values."""
