@@ -52,16 +52,17 @@ OURS = r"""
 import json, sys, time
 sys.path.insert(0, sys.argv[1])
 from obsanalysis.cli import main
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 code = main(["derive", *sys.argv[2:], "--format", "json", "--out", "/dev/null"])
-print(json.dumps({"compute_s": time.perf_counter() - t0, "code": code}))
+print(json.dumps({"compute_s": time.perf_counter() - t0, "compute_cpu_s": time.process_time() - c0,
+                  "code": code}))
 """
 
 BASELINE = r"""
 import json, sys, time, sympy as sp
 sys.path.insert(0, sys.argv[3])
 from obsanalysis.modelfile import load_toml
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 m = load_toml(sys.argv[1])
 identify = sys.argv[2] == "1"
 params = list(m.parameters) if identify else []
@@ -89,7 +90,8 @@ verdicts = {}
 for j, s in enumerate(z):
     Oj = O[:, [c for c in range(O.cols) if c != j]]
     verdicts[s.name] = Oj.rank() < r
-print(json.dumps({"rank": r, "observable": verdicts, "compute_s": time.perf_counter() - t0}))
+print(json.dumps({"rank": r, "observable": verdicts, "compute_s": time.perf_counter() - t0,
+                  "compute_cpu_s": time.process_time() - c0}))
 """
 
 
@@ -124,19 +126,25 @@ def run(repeats: int = 3, baseline_timeout: float = 240.0, only=None) -> dict:
         inproc = [_timed([sys.executable, "-c", OURS, str(ROOT), str(PUB / f"{name}.toml"),
                           *opts]) for _ in range(repeats)]
         compute = statistics.median(json.loads(r[3])["compute_s"] for r in inproc if r[2])
+        compute_cpu = statistics.median(json.loads(r[3])["compute_cpu_s"] for r in inproc
+                                        if r[2])
         bw, bc, bdone, bout = _timed(
             [sys.executable, "-c", BASELINE, str(PUB / f"{name}.toml"),
              "1" if "--identify" in opts else "0", str(ROOT),
              "1" if "--input-derivatives" in opts else "0"], timeout=baseline_timeout)
         base = json.loads(bout) if bdone else {}
         bcomp = base.get("compute_s", bw)   # unfinished: at least the time-out
+        bcpu = base.get("compute_cpu_s", bc)
         row = {"wall_median_s": round(wall, 3), "cpu_median_s": round(cpu, 3),
-               "compute_median_s": round(compute, 3),
+               "compute_median_s": round(compute, 3), "compute_cpu_median_s":
+               round(compute_cpu, 3),
                "method": ours.get("method"), "order": ours.get("order"),
                "baseline_wall_s": round(bw, 3), "baseline_compute_s": round(bcomp, 3),
+               "baseline_compute_cpu_s": round(bcpu, 3),
                "baseline_finished": bdone,
                "speedup_wall": round(bw / wall, 1) if wall else None,
                "speedup_compute": round(bcomp / compute, 1) if compute else None,
+               "speedup_compute_cpu": round(bcpu / compute_cpu, 1) if compute_cpu else None,
                "verdicts_agree": (base.get("observable") == ours.get("observable"))
                if bdone else None}
         if name in TARGET_S:
