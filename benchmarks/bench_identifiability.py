@@ -49,11 +49,13 @@ OPTIONS = {
 }
 
 OURS = r"""
-import json, sys, time
+import json, os, sys, tempfile, time
 sys.path.insert(0, sys.argv[1])
 from obsanalysis.cli import main
+import obsanalysis.derive, obsanalysis.modelfile, obsanalysis.identifiability  # imports first
+out = os.path.join(tempfile.mkdtemp(), "d.json")
 t0, c0 = time.perf_counter(), time.process_time()
-code = main(["derive", *sys.argv[2:], "--format", "json", "--out", "/dev/null"])
+code = main(["derive", *sys.argv[2:], "--format", "json", "--out", out])
 print(json.dumps({"compute_s": time.perf_counter() - t0, "compute_cpu_s": time.process_time() - c0,
                   "code": code}))
 """
@@ -109,7 +111,8 @@ def _timed(argv, timeout=None):
     return wall, cpu, done, out
 
 
-def run(repeats: int = 3, baseline_timeout: float = 240.0, only=None) -> dict:
+def run(repeats: int = 3, baseline_timeout: float = 240.0, only=None,
+        baseline: bool = True) -> dict:
     """Time ours (median of ``repeats``) and the baseline (once) on every model."""
     out = {"repeats": repeats, "baseline_timeout_s": baseline_timeout, "models": {}}
     names = sorted(p.stem for p in PUB.glob("*.toml"))
@@ -131,7 +134,8 @@ def run(repeats: int = 3, baseline_timeout: float = 240.0, only=None) -> dict:
         bw, bc, bdone, bout = _timed(
             [sys.executable, "-c", BASELINE, str(PUB / f"{name}.toml"),
              "1" if "--identify" in opts else "0", str(ROOT),
-             "1" if "--input-derivatives" in opts else "0"], timeout=baseline_timeout)
+             "1" if "--input-derivatives" in opts else "0"],
+            timeout=baseline_timeout) if baseline else (float("nan"), float("nan"), False, "")
         base = json.loads(bout) if bdone else {}
         bcomp = base.get("compute_s", bw)   # unfinished: at least the time-out
         bcpu = base.get("compute_cpu_s", bc)
@@ -160,6 +164,8 @@ if __name__ == "__main__":
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--baseline-timeout", type=float, default=240.0)
     ap.add_argument("--only", default=None)
+    ap.add_argument("--no-baseline", action="store_true")
     a = ap.parse_args()
     print(json.dumps(run(a.repeats, a.baseline_timeout,
-                         set(a.only.split(",")) if a.only else None), indent=2))
+                         set(a.only.split(",")) if a.only else None,
+                         baseline=not a.no_baseline), indent=2))
