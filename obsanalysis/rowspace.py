@@ -105,12 +105,6 @@ def kernel_basis(rows, ncols: int, exact: bool) -> list[list]:
     return [[V[i, j] for j in range(ncols)] for i in order[r:]]
 
 
-def symmetric(v) -> int:
-    """Balanced representative of an F_p element (for rational reconstruction)."""
-    v = int(v) % P
-    return v - P if v > P // 2 else v
-
-
 def rational_reconstruction(a: int, bound: int = 2**30):
     """The fraction n/d with |n|, d <= bound congruent to ``a`` mod p, or None (Wang)."""
     a = int(a) % P
