@@ -115,8 +115,7 @@ def reading(vec, names) -> tuple[str, str]:
             return "translation", f"translation: shifting {moved} alone changes no output"
         return "translation", f"translation along ({moved}) together"
     lin = [j for j in nz if not vec[j].is_number]
-    if all(sp.simplify(vec[j] / syms[j]).is_number and vec[j].free_symbols == {syms[j]}
-           for j in nz):
+    if all(vec[j].as_coeff_Mul()[1] == syms[j] for j in nz):
         def power(j):
             c = vec[j] / syms[j]
             return f"{names[j]} -> lambda*{names[j]}" if c == 1 else \
