@@ -31,8 +31,6 @@ from .nmpc import NMPC
 from .scenarios import Target
 from .watchdog import drive
 
-TARGET_VELOCITY = ("v_xta", "v_yta")
-
 
 @dataclass
 class Built:
@@ -110,10 +108,11 @@ def _check_against_model(c: RunConfig, model):
     unknown = set(c.state_std) - set(model.state_names)
     if unknown:
         raise ConfigError(f"state_std names unknown state(s): {', '.join(sorted(unknown))}")
-    missing = [v for v in TARGET_VELOCITY if v not in model.parameter_names]
+    velocity = plant(c.model).target_velocity
+    missing = [v for v in velocity if v not in model.parameter_names]
     if missing or model.position is None:
         raise ConfigError(f"model {model.name!r} is not a relative-position tracker "
-                          f"(needs position states and parameters {', '.join(TARGET_VELOCITY)})")
+                          f"(needs position states and parameters {', '.join(velocity)})")
 
 
 def _build_key(c: RunConfig) -> tuple:
@@ -130,7 +129,8 @@ def build(c: RunConfig, model) -> Built:
         b.nmpc.reset()
         return b
     mf = model_functions(model)
-    meas = load_model(c.model, **{**c.model_options, "range_output": "range"})
+    spec = plant(c.model)
+    meas = load_model(c.model, **{**c.model_options, **spec.measurement})
     mfm = model_functions(meas)
     x, p = ca.SX.sym("x", mf.nx), ca.SX.sym("p", mf.np)
     h_range = ca.Function("h_range", [x, p], [mfm.h(x, p)[model.range_output]], ["x", "p"],
@@ -140,7 +140,7 @@ def build(c: RunConfig, model) -> Built:
     ekf = ekf_functions(F_pred, h_range, model.position)
     Q = np.eye(2) * c.process_std**2
     R = np.array([[c.range_std**2]])
-    vel_idx = tuple(mf.parameter_names.index(v) for v in TARGET_VELOCITY)
+    vel_idx = tuple(mf.parameter_names.index(v) for v in spec.target_velocity)
     fixed_p = np.asarray(mf.p_default, float).copy()
     fixed_p[list(vel_idx)] = np.nan  # the target velocity is set per stage
     nmpc = NMPC(F_pred, mf, c.metric, c.N, c.dt, c.u_min, c.u_max, c.du_max, ekf=ekf, Q=Q,

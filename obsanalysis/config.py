@@ -103,7 +103,8 @@ class RunConfig:
 
     def key(self, version: str) -> str:
         """Cache key: hash of the resolved configuration and the package version."""
-        text = json.dumps({"config": self.to_dict(), "version": version}, sort_keys=True)
+        text = json.dumps({"config": self.to_dict(), "version": version,
+                           "model_source": plant(self.model).source}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
@@ -143,8 +144,7 @@ def _integer(name: str, v, lo: int, hi: int) -> int:
 
 
 def _check(c: RunConfig):
-    if c.model not in MODELS:
-        raise ConfigError(f"unknown model {c.model!r}: choose {' or '.join(MODELS)}")
+    plant(c.model)  # a catalogue entry or a model file with the closed-loop keys
     if c.metric not in METRICS:
         raise ConfigError(f"unknown metric {c.metric!r}: choose O1, O2 or O3")
     if c.target not in ("static", "moving"):
@@ -256,7 +256,7 @@ def load_config_file(path) -> dict:
     from .results import read_input_file
 
     p = Path(path)
-    text = read_input_file(p, "config file")
+    text = read_input_file(p, "config file", error=ConfigError)
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

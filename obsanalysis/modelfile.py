@@ -41,12 +41,11 @@ from __future__ import annotations
 import ast
 import keyword
 import math
-import os
-import stat
 import unicodedata
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from types import MappingProxyType
 
 import sympy as sp
 
@@ -94,7 +93,8 @@ MAX_FILE_BYTES = 1_000_000  #: largest model file read
 _TOP_KEYS = {
     "name", "description", "states", "inputs", "parameters", "dynamics", "outputs",
     "order", "position", "range_output", "units", "latex", "input_limits",
-    "input_rate_limits", "unknown_inputs",
+    "input_rate_limits", "unknown_inputs", "target_velocity", "noise", "initial_state",
+    "initial_std",
 }
 MAX_ORDER = 50  #: largest ``order`` a file may set (the numeric method's limit)
 
@@ -111,6 +111,12 @@ class FileModel(Model):
 
     unknown_inputs: tuple = ()
     order_auto: bool = False
+    closed_loop: Mapping = None  # what simulate needs (see _closed_loop); {} if nothing
+
+    def __post_init__(self):
+        super().__post_init__()
+        object.__setattr__(self, "closed_loop",
+                           MappingProxyType(dict(self.closed_loop or {})))
 _REQUIRED = ("name", "states", "dynamics", "outputs")
 
 _BINOPS = {ast.Add: "+", ast.Sub: "-", ast.Mult: "*", ast.Div: "/", ast.Pow: "**"}
@@ -359,36 +365,16 @@ def parse_expression(text: str, symbols: Mapping[str, sp.Symbol], field: str) ->
 
 
 def _read(path: Path) -> dict:
-    try:
-        st = os.stat(path)
-        if not stat.S_ISREG(st.st_mode):
-            if stat.S_ISDIR(st.st_mode):
-                raise ModelError(f"model file is a directory: {path}")
-            kind = ("a FIFO (named pipe)"
-                    if stat.S_ISFIFO(st.st_mode) else "a device" if
-                    stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else
-                    "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
-            raise ModelError(f"model file {path} is {kind}, not a regular file")
-        size = st.st_size
-        if size > MAX_FILE_BYTES:
-            raise ModelError(f"{path}: model file too large ({size} bytes, at most "
-                             f"{MAX_FILE_BYTES})")
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise ModelError(f"model file not found: {path}") from None
-    except IsADirectoryError:
-        raise ModelError(f"model file is a directory: {path}") from None
-    except OSError as e:
-        raise ModelError(f"cannot read model file {path}: {e.strerror or e}") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise ModelError(f"{path}: not UTF-8 text (byte {e.start})") from None
+    from .results import read_input_file
+
+    text = read_input_file(path, "model file", MAX_FILE_BYTES, ModelError)
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         msg = " ".join(str(e).split())
         raise ModelError(f"{path}: malformed TOML: {msg}") from None
+    except RecursionError:  # tomllib parses nested arrays recursively
+        raise ModelError(f"{path}: arrays or tables nest too deeply") from None
 
 
 def _type_name(v) -> str:
@@ -439,6 +425,59 @@ def _string_table(data: Mapping, key: str, known: set[str]) -> dict[str, str]:
         if not isinstance(v, str):
             raise ModelError(f"{key}.{k}: expected a string, got {_type_name(v)}")
         out[k] = v
+    return out
+
+
+def _number_table(data: Mapping, key: str, names, *, positive: bool) -> dict[str, float]:
+    """``[key]``: name -> finite number (>= 0, or > 0 with ``positive``), names from
+    ``names``."""
+    if key not in data:
+        return {}
+    out = {}
+    for k, v in _want(data, key, dict).items():
+        label = f"{key}.{k}"
+        if k not in names:
+            raise ModelError(f"{label}: {k!r} is not one of {', '.join(names)}")
+        if not _is_number(v) or not math.isfinite(v) or (v <= 0 if positive else v < 0) \
+                or abs(v) > 1e6:
+            sign = "positive" if positive else "non-negative"
+            raise ModelError(f"{label}: expected a finite {sign} number of at most 1e6, "
+                             f"got {v!r}")
+        out[k] = float(v)
+    return out
+
+
+def _closed_loop(data: Mapping, states, params: Mapping, outputs, position) -> dict:
+    """What ``simulate`` needs beyond ``derive`` (checked for completeness only there,
+    by :func:`obsanalysis.models.plants.plant`): ``position`` (2 or 3 states, the third
+    depth-like), ``target_velocity`` (parameters set from the target's path), ``[noise]``
+    (output -> std of its Gaussian noise), ``[initial_state]`` and ``[initial_std]``."""
+    out = {"position": tuple(position)}
+    if "target_velocity" in data:
+        tv = _want(data, "target_velocity", list)
+        if not all(isinstance(p, str) and p in params for p in tv) or len(set(tv)) != len(tv):
+            raise ModelError(f"target_velocity: expected distinct parameter names, got {tv!r}")
+        if position and len(tv) != 2:
+            raise ModelError(f"target_velocity: expected two parameters (the target's planar "
+                             f"velocity), got {tv!r}")
+        out["target_velocity"] = tuple(tv)
+    out["noise"] = _number_table(data, "noise", list(outputs), positive=True)
+    out["initial_state"] = {k: v for k, v in _initial(data, states).items()}
+    out["initial_std"] = _number_table(data, "initial_std", list(states), positive=False)
+    return out
+
+
+def _initial(data: Mapping, states) -> dict[str, float]:
+    if "initial_state" not in data:
+        return {}
+    out = {}
+    for k, v in _want(data, "initial_state", dict).items():
+        if k not in states:
+            raise ModelError(f"initial_state.{k}: {k!r} is not a state")
+        if not _is_number(v) or not math.isfinite(v) or abs(v) > 1e6:
+            raise ModelError(f"initial_state.{k}: expected a finite number of at most 1e6 in "
+                             f"magnitude, got {v!r}")
+        out[k] = float(v)
     return out
 
 
@@ -555,14 +594,15 @@ def _build(data: dict) -> Model:
             raise ModelError(f"order: must be between 0 and {MAX_ORDER}, got {order} (or "
                              "\"auto\")")
 
-    position = None
+    position, pos = None, []
     if "position" in data:
         pos = _want(data, "position", list)
-        if len(pos) != 2 or not all(isinstance(p, str) and p in states for p in pos):
-            raise ModelError(f"position: expected two state names, got {pos!r}")
-        if pos[0] == pos[1]:
-            raise ModelError(f"position: the two states must differ, got {pos!r}")
-        position = tuple(states.index(p) for p in pos)
+        if len(pos) not in (2, 3) or not all(isinstance(p, str) and p in states for p in pos):
+            raise ModelError(f"position: expected two state names (or three, the third "
+                             f"depth-like), got {pos!r}")
+        if len(set(pos)) != len(pos):
+            raise ModelError(f"position: the states must differ, got {pos!r}")
+        position = tuple(states.index(p) for p in pos[:2])  # O_p and tracking: planar
 
     range_output = None
     if "range_output" in data:
@@ -573,6 +613,7 @@ def _build(data: dict) -> Model:
         range_output = output_names.index(ro)
 
     known = set(kinds) | set(output_names)
+    closed_loop = _closed_loop(data, states, params, output_names, pos)
     return FileModel(
         name=name,
         states=tuple(symbols[s] for s in states),
@@ -591,6 +632,7 @@ def _build(data: dict) -> Model:
         description=description,
         unknown_inputs=tuple(unknown_inputs),
         order_auto=order_auto,
+        closed_loop=closed_loop,
     )
 
 

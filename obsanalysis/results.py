@@ -41,8 +41,19 @@ class OutputError(InputError):
 
 # -- inputs ----------------------------------------------------------------------------
 
-def read_input_file(path, what: str, limit: int = MAX_INPUT_BYTES) -> str:
-    """The UTF-8 text of a small regular file; :class:`InputError` naming ``what`` else.
+def _kind(mode: int) -> str:
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO (named pipe)"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    return "a socket" if stat.S_ISSOCK(mode) else "not a regular file"
+
+
+def read_input_file(path, what: str, limit: int = MAX_INPUT_BYTES,
+                    error: type[InputError] = InputError) -> str:
+    """The UTF-8 text of a small regular file; ``error`` (one line naming ``what``) else.
 
     A FIFO, device or directory is refused before it is opened (reading one blocks or
     never ends), and so is a file larger than ``limit`` bytes.
@@ -51,22 +62,24 @@ def read_input_file(path, what: str, limit: int = MAX_INPUT_BYTES) -> str:
     try:
         st = p.stat()
     except FileNotFoundError:
-        raise InputError(f"{what} {p} does not exist") from None
+        raise error(f"{what} not found: {p}") from None
     except OSError as e:
-        raise InputError(f"cannot read {what} {p}: {e.strerror}") from None
+        raise error(f"cannot read {what} {p}: {e.strerror or e}") from None
     if not stat.S_ISREG(st.st_mode):
-        raise InputError(f"{what} {p} is not a regular file")
+        if stat.S_ISDIR(st.st_mode):
+            raise error(f"{what} is a directory: {p}")
+        raise error(f"{what} {p} is {_kind(st.st_mode)}, not a regular file")
     if st.st_size > limit:
-        raise InputError(f"{what} {p} is {st.st_size} bytes: at most {limit}")
+        raise error(f"{p}: {what} too large ({st.st_size} bytes, at most {limit})")
     try:
         with p.open("rb") as fh:
             data = fh.read(limit + 1)
     except OSError as e:
-        raise InputError(f"cannot read {what} {p}: {e.strerror}") from None
+        raise error(f"cannot read {what} {p}: {e.strerror or e}") from None
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as e:
-        raise InputError(f"{what} {p} is not UTF-8 text (byte {e.start})") from None
+        raise error(f"{p}: not UTF-8 text (byte {e.start})") from None
 
 
 # -- outputs ---------------------------------------------------------------------------

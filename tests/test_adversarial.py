@@ -119,7 +119,7 @@ def test_non_utf8_config(tmp_path, capsys):
 
 def test_directory_and_device_as_config(tmp_path, capsys):
     refused(capsys, [*SIM, "--config", str(tmp_path), "--out", str(tmp_path / "o")],
-            "not a regular file")
+            "config file is a directory")
     refused(capsys, [*SIM, "--config", "/dev/zero", "--out", str(tmp_path / "o")],
             "not a regular file")
 
@@ -134,7 +134,7 @@ def test_fifo_as_config_does_not_block(tmp_path):
 def test_huge_config_file(tmp_path, capsys):
     cfg = tmp_path / "c.toml"
     cfg.write_text("# padding\n" * 200_000)
-    refused(capsys, [*SIM, "--config", str(cfg), "--out", str(tmp_path / "o")], "at most")
+    refused(capsys, [*SIM, "--config", str(cfg), "--out", str(tmp_path / "o")], "too large")
 
 
 # -- outputs ---------------------------------------------------------------------------

@@ -174,7 +174,8 @@ def test_bad_config_files_are_refused(tmp_path, capsys, text, match):
 
 def test_missing_config_file_is_refused(tmp_path, capsys):
     out = tmp_path / "out"
-    refused(capsys, args(out, "--config", str(tmp_path / "nope.toml")), out, "does not exist")
+    refused(capsys, args(out, "--config", str(tmp_path / "nope.toml")), out,
+            "config file not found")
 
 
 def test_unwritable_output_directory_is_refused(tmp_path, capsys):

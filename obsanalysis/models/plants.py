@@ -12,8 +12,10 @@ This module imports neither SymPy nor CasADi (the report and the configuration r
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -42,6 +44,13 @@ class PlantSpec:
         ``notes() -> dict`` recorded in ``study.json`` (e.g. assumed parameters).
     front_metrics : tuple of str
         Metrics whose trade-off fronts ``report --fronts`` sweeps.
+    target_velocity : tuple of str
+        Parameters the closed loop sets from the target's path at every stage.
+    measurement : dict
+        Model options of the model the filter measures with (the catalogue measures the
+        range itself, ``range_output = "range"``; a file model its outputs as written).
+    source : str
+        SHA-256 of a model file (part of every run's cache key), or "".
     """
 
     name: str
@@ -51,6 +60,9 @@ class PlantSpec:
     supervisor: Callable | None = None
     notes: Callable[[], dict] | None = None
     front_metrics: tuple = ("O1", "O2", "O3")
+    target_velocity: tuple = ("v_xta", "v_yta")
+    measurement: dict = field(default_factory=lambda: {"range_output": "range"})
+    source: str = ""
 
 
 def _unicycle_defaults() -> dict:
@@ -94,11 +106,80 @@ PLANTS: dict[str, PlantSpec] = {
 
 
 def plant(name: str) -> PlantSpec:
-    """The :class:`PlantSpec` of a closed-loop model; :class:`ConfigError` otherwise."""
-    try:
+    """The :class:`PlantSpec` of a closed-loop model: a catalogue entry, or a model file
+    (``*.toml``) with the closed-loop keys; :class:`ConfigError` otherwise."""
+    if isinstance(name, str) and name in PLANTS:
         return PLANTS[name]
-    except (KeyError, TypeError):
-        raise ConfigError(f"unknown model {name!r}: choose {' or '.join(PLANTS)}") from None
+    if isinstance(name, str) and name.endswith(".toml"):
+        p = Path(name)
+        try:
+            st = p.stat()
+        except OSError:
+            st = None
+        return _file_plant(str(p.resolve()), st and st.st_mtime_ns, st and st.st_size)
+    raise ConfigError(f"unknown model {name!r}: choose {' or '.join(PLANTS)} or a .toml "
+                      "model file")
+
+
+FILE_DEFAULTS = {"duration": 60.0, "quick_duration": 20.0, "initial_std": 0.3}
+"""A model file's run defaults where the file is silent (documented in examples/README)."""
+
+
+@functools.lru_cache(maxsize=32)
+def _file_plant(path: str, mtime_ns, size) -> PlantSpec:
+    """The plant spec of a model file (cached while the file is unchanged)."""
+    import hashlib
+
+    import sympy as sp
+
+    from ..modelfile import load_toml
+    from ..results import read_input_file
+
+    text = read_input_file(path, "model file")
+    m = load_toml(path)
+    cl = dict(getattr(m, "closed_loop", {}) or {})
+    where = f"{Path(path).name}"
+
+    def need(ok, key, why):
+        if not ok:
+            raise ConfigError(f"{where}: simulate needs {key} ({why})")
+
+    need(m.position is not None, "position", "the states of the relative position")
+    need(m.range_output is not None, "range_output", "the range-type output")
+    need("target_velocity" in cl, "target_velocity",
+         "the parameters that hold the target's velocity")
+    states, outs = [s.name for s in m.states], list(m.output_names)
+    noise, x0 = cl.get("noise", {}), cl.get("initial_state", {})
+    rng_out = outs[m.range_output]
+    need(rng_out in noise, f"[noise] {rng_out}", "the std of the range measurement")
+    missing = [s for s in states if s not in x0]
+    need(not missing, "[initial_state] " + ", ".join(missing), "the true initial state")
+    for u in m.inputs:
+        need(u.name in m.input_limits, f"[input_limits] {u.name}", "bounds of every input")
+        need(u.name in m.input_rate_limits, f"[input_rate_limits] {u.name}",
+             "rate bounds of every input")
+    # the closed loop's filter estimates the planar position from the range; every other
+    # state must be measured directly by an output equal to it, with its [noise]
+    pos = [states[i] for i in m.position]
+    direct = {str(e): n for e, n in zip(m.h, outs) if isinstance(e, sp.Symbol)}
+    state_std = {}
+    for s in states:
+        if s in pos:
+            continue
+        out = direct.get(s)
+        need(out is not None, f"an output equal to {s}", "every state but the planar "
+             "position must be measured directly: the filter estimates the position only")
+        need(out in noise, f"[noise] {out}", f"the std of the measurement of {s}")
+        state_std[s] = noise[out]
+    init_std = cl.get("initial_std", {})
+    est = max([init_std.get(s, FILE_DEFAULTS["initial_std"]) for s in pos])
+    u0 = tuple(float(np.clip(0.0, *m.input_limits[u.name])) for u in m.inputs)
+    defaults = {"x0": tuple(x0[s] for s in states), "u0": u0, "state_std": state_std,
+                "range_std": noise[rng_out], "est_init_std": est,
+                "duration": FILE_DEFAULTS["duration"]}
+    return PlantSpec(path, lambda: dict(defaults), FILE_DEFAULTS["quick_duration"],
+                     target_velocity=tuple(cl["target_velocity"]), measurement={},
+                     source=hashlib.sha256(text.encode()).hexdigest())
 
 
 __all__ = ["PLANTS", "PlantSpec", "plant"]

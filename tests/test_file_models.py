@@ -1,0 +1,113 @@
+"""A user's own model file through the closed loop (issue 12): the shipped examples run
+with every metric, static and moving target, and files that lack a closed-loop key are
+refused with a line naming it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import obsanalysis as oa
+from obsanalysis.cli import main
+from obsanalysis.config import make_config
+from obsanalysis.errors import InputError
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+FILES = ["auv_dvl.toml", "diff_drive_compass.toml", "vehicle_3d_depth.toml"]
+
+
+@pytest.mark.parametrize("name", FILES)
+@pytest.mark.parametrize("metric", ["O1", "O2", "O3"])
+@pytest.mark.parametrize("target", ["static", "moving"])
+def test_example_runs_closed_loop(name, metric, target):
+    path = str(EXAMPLES / name)
+    r = oa.simulate(path, target=target, metric=metric, alpha=0.5, duration=12.0)
+    s, z = r.summary, r.trajectory
+    assert s["solver"]["failures"] == 0
+    assert not s["ekf"]["diverged"] and not s["ekf"]["filter_failed"]
+    # the estimate stays near the truth (initial error about 0.3 m)
+    assert s["estimation_error"]["mean"] < 0.5
+    # inputs respect their limits
+    assert np.all(z["u"] >= z["u_lo"] - 1e-9) and np.all(z["u"] <= z["u_hi"] + 1e-9)
+    # it approaches the target
+    assert z["track_error"][-1] < z["track_error"][0]
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_example_approaches_the_target(name):
+    r = oa.simulate(str(EXAMPLES / name), target="static", metric="O2", alpha=0.5,
+                    duration=40.0)
+    e = r.trajectory["track_error"]
+    assert e.min() < 0.5 * e[0]
+
+
+def test_file_model_defaults_come_from_the_file():
+    c = make_config({"model": str(EXAMPLES / "vehicle_3d_depth.toml")})
+    assert c.x0 == (6.0, -3.0, 4.0, 2.5)
+    assert c.range_std == 0.1 and c.state_std == {"z": 0.02, "psi": 0.01}
+    assert c.est_init_std == 0.3 and c.duration == 60.0
+
+
+def test_editing_the_file_changes_the_cache_key(tmp_path):
+    f = tmp_path / "m.toml"
+    text = (EXAMPLES / "diff_drive_compass.toml").read_text()
+    f.write_text(text)
+    k1 = make_config({"model": str(f)}).key("x")
+    f.write_text(text.replace("track = 0.3", "track = 0.35"))
+    k2 = make_config({"model": str(f)}).key("x")
+    assert k1 != k2
+
+
+MISSING = [
+    ("position", 'position = ["x_r", "y_r"]\n', "simulate needs position"),
+    ("range_output", 'range_output = "range"\n', "simulate needs range_output"),
+    ("target_velocity", 'target_velocity = ["v_xta", "v_yta"]\n',
+     "simulate needs target_velocity"),
+    ("noise", "compass = 0.02\n", "simulate needs [noise] compass"),
+    ("initial_state", "theta = 0.5\n", "simulate needs [initial_state] theta"),
+    ("input_rate_limits", "w_r = [-3.0, 3.0]\n", "simulate needs [input_rate_limits] w_r"),
+]
+
+
+@pytest.mark.parametrize("key,line,match", MISSING, ids=[m[0] for m in MISSING])
+def test_missing_closed_loop_key_is_named(tmp_path, capsys, key, line, match):
+    text = (EXAMPLES / "diff_drive_compass.toml").read_text()
+    assert line in text
+    f = tmp_path / "m.toml"
+    f.write_text(text.replace(line, "", 1))
+    out = tmp_path / "o"
+    rc = main(["simulate", "--model", str(f), "--target", "static", "--metric", "O1",
+               "--alpha", "0.5", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and match in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+    # derive still needs only the old keys
+    if key not in ("position", "range_output"):
+        assert main(["derive", str(f), "--format", "json", "--out",
+                     str(tmp_path / "d.json")]) == 0
+
+
+def test_unmeasured_state_is_refused(tmp_path):
+    text = (EXAMPLES / "auv_dvl.toml").read_text()
+    f = tmp_path / "m.toml"
+    f.write_text(text.replace('dvl_y = "v_y"\n', "").replace("dvl_y = 0.01\n", ""))
+    with pytest.raises(InputError, match="an output equal to v_y"):
+        make_config({"model": str(f)})
+
+
+@pytest.mark.parametrize("good,bad,match", [
+    ("range = 0.1\n", "range = -0.1\n", "noise.range"),
+    ("x_r = -6.0\n", "x_r = nan\n", "initial_state.x_r"),
+    ("x_r = 0.3\n", "x_r = inf\n", "initial_std.x_r"),
+    ('target_velocity = ["v_xta", "v_yta"]', 'target_velocity = ["v_xta", "nope"]',
+     "target_velocity"),
+])
+def test_bad_closed_loop_values(tmp_path, good, bad, match):
+    text = (EXAMPLES / "auv_dvl.toml").read_text()
+    assert good in text
+    f = tmp_path / "m.toml"
+    f.write_text(text.replace(good, bad, 1))
+    with pytest.raises(InputError, match=match):
+        oa.load_model(str(f))
