@@ -75,7 +75,7 @@ def _add_run_options(p, *, single: bool):
     if single:
         p.add_argument("--model", required=True, help="unicycle or fish")
         p.add_argument("--target", required=True, help="static or moving")
-        p.add_argument("--metric", required=True, help="O1, O2 or O3")
+        p.add_argument("--metric", required=True, help="O1, O2, O3 or O4")
         p.add_argument("--alpha", required=True, type=float, help="tracking weight in [0, 1]")
         p.add_argument("--seed", type=int, default=None, help="noise seed (default from config)")
         p.add_argument("--duration", type=float, default=None, help="simulated seconds")
@@ -115,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sweep", help="dense alpha sweep: trade-off front, divergence map")
     p.add_argument("--model", required=True, help="unicycle or fish")
     p.add_argument("--target", required=True, help="static or moving")
-    p.add_argument("--metric", required=True, help="O1, O2 or O3")
+    p.add_argument("--metric", required=True, help="O1, O2, O3 or O4")
     p.add_argument("--alphas", default="0:1:21", help="start:stop:count or a list (0:1:21)")
     p.add_argument("--ranges", default=None, help="initial ranges in m, e.g. 3,7,12")
     p.add_argument("--noise", default=None, help="range-noise std levels in m, e.g. 0.05,0.1")

@@ -145,7 +145,7 @@ def build(c: RunConfig, model) -> Built:
     fixed_p[list(vel_idx)] = np.nan  # the target velocity is set per stage
     nmpc = NMPC(F_pred, mf, c.metric, c.N, c.dt, c.u_min, c.u_max, c.du_max, ekf=ekf, Q=Q,
                 R=R, max_iter=c.max_iter, tol=c.tol, solver=c.solver, fixed_p=fixed_p,
-                timeout=c.solver_timeout, time_limit=c.solve_time_limit)
+                timeout=c.solver_timeout, time_limit=c.solve_time_limit, h=h_range)
     b = Built(mf, F_pred, F_plant, h_range, ekf, nmpc, model, vel_idx)
     _BUILT[key] = b
     return b

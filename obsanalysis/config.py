@@ -20,7 +20,7 @@ from pathlib import Path
 from .errors import ConfigError
 from .models.plants import PLANTS, plant
 
-METRICS = ("O1", "O2", "O3")
+METRICS = ("O1", "O2", "O3", "O4")
 MODELS = tuple(PLANTS)  # the catalogue entries with a plant spec (models/plants.py)
 # NMPC solvers (obsanalysis.nmpc); the first is the default
 SOLVERS = ("auto", "fatrop", "fatrop-stages", "ipopt", "ipopt-stages", "ipopt-gn")
@@ -146,7 +146,7 @@ def _integer(name: str, v, lo: int, hi: int) -> int:
 def _check(c: RunConfig):
     plant(c.model)  # a catalogue entry or a model file with the closed-loop keys
     if c.metric not in METRICS:
-        raise ConfigError(f"unknown metric {c.metric!r}: choose O1, O2 or O3")
+        raise ConfigError(f"unknown metric {c.metric!r}: choose O1, O2, O3 or O4")
     if c.target not in ("static", "moving"):
         raise ConfigError(f"unknown target {c.target!r}: choose static or moving")
     if isinstance(c.alpha, bool) or not isinstance(c.alpha, (int, float)) \

@@ -94,6 +94,26 @@ from .errors import ConfigError
 from .isolated import IsolatedSolver, SolverTimeout
 from .watchdog import Abandoned
 
+GRAMIAN_EPS = 1e-12
+"""Added under the square root of :func:`lambda_min_2x2` (smooth where W has equal
+eigenvalues, e.g. W = 0 at the start of the horizon)."""
+
+
+def lambda_min_2x2(W):
+    """Smallest eigenvalue of a symmetric 2 x 2 matrix W, in closed form:
+    ``(a + c)/2 - sqrt(((a - c)/2)^2 + b^2)`` with ``W = [[a, b], [b, c]]``."""
+    a, b, c = W[0, 0], W[0, 1], W[1, 1]
+    return (a + c) / 2 - ca.sqrt(((a - c) / 2) ** 2 + b**2 + GRAMIAN_EPS)
+
+
+def gramian_step(W, h, xn, p, x0, position, R):
+    """One stage of the position's observability Gramian along a single-shooting plan:
+    ``W + G^T R^-1 G`` with ``G = d h(x_k) / d x_0`` restricted to the position columns
+    (``H_k Phi_k`` by the chain rule through the plan; O4, E-optimal design as in
+    Salaris et al., ICRA 2017)."""
+    G = ca.jacobian(h(xn, p), x0)[:, list(position)]
+    return W + G.T @ ca.solve(ca.DM(np.atleast_2d(R)), G)
+
 
 def weighted_cost(alpha, x, position, O):
     """The stage cost of problem (4): ``alpha ||tau_e(x)||^2 + (1 - alpha) O``."""
@@ -160,9 +180,15 @@ class NMPC:
     def __init__(self, F: ca.Function, mf: ModelFunctions, metric: str, N: int, dt: float,
                  u_lo, u_hi, du_max, ekf: EKFFunctions | None = None, Q=None, R=None,
                  max_iter: int = 100, tol: float = 1e-6, solver: str = DEFAULT_SOLVER,
-                 fixed_p=None, timeout: float | None = None, time_limit: float | None = None):
+                 fixed_p=None, timeout: float | None = None, time_limit: float | None = None,
+                 h=None):
         if solver not in SOLVERS:
             raise ConfigError(f"unknown NMPC solver {solver!r}: choose {', '.join(SOLVERS)}")
+        if metric == "O4" and solver not in ("auto", "ipopt"):
+            raise ConfigError(f"metric O4 (the Gramian) is solved by 'ipopt' (single "
+                              f"shooting), not {solver!r}")
+        if metric == "O4" and h is None:
+            raise ConfigError("metric O4 needs the measurement function h")
         if solver in ("ipopt-gn", "ipopt-stages") and metric not in GN_METRICS:
             raise ConfigError(f"solver {solver!r} supports the metrics {', '.join(GN_METRICS)}"
                              f", not {metric!r}: use 'ipopt'")
@@ -183,13 +209,16 @@ class NMPC:
             P0 = ca.SX.sym("P0", ne, ne)
             params.append(ca.vec(P0))
             P = P0
-        cost, x = 0, x0
+        cost, x, W = 0, x0, ca.SX.zeros(2, 2)
         for k in range(N):
             uk, pk = U[:, k], Pm[:, k]
             xn = F(x, uk, pk)
             if metric == "O3":
                 P = planned_covariance(ekf, x, xn, P, uk, pk, Q, R)
                 O = ca.trace(P)
+            elif metric == "O4":  # -lambda_min of the position Gramian up to stage k
+                W = gramian_step(W, h, xn, pk, x0, mf.position, R)
+                O = -lambda_min_2x2(W)
             elif metric == "O1":
                 O = mf.O1(xn, uk, pk)
             else:
@@ -213,7 +242,9 @@ class NMPC:
         self._epoch = 0  # bumped by abandon(): a late solve then changes nothing
         self.abandoned = 0
         auto = solver == "auto"
-        if auto:
+        if auto and metric == "O4":
+            solver = "ipopt"
+        elif auto:
             solver = ("fatrop" if nx <= AUTO_MAX_NX
                       else "fatrop-stages" if metric in AUTO_STAGED_METRICS else "ipopt")
         fast = None
