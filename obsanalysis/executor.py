@@ -17,6 +17,7 @@ from .config import RunConfig
 from .errors import InputError
 
 RETRIES = 1  # a run whose worker died is retried this many times
+MAX_JOBS = 256  # local worker processes: each holds CasADi and its NLPs (about 130 MB)
 
 
 def run_one(config: RunConfig):
@@ -165,6 +166,9 @@ def check_jobs(jobs) -> None:
     """Refuse a bad ``--jobs`` before anything is created."""
     if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
         raise InputError(f"--jobs must be at least 1, not {jobs}")
+    if jobs is not None and jobs > MAX_JOBS:
+        raise InputError(f"--jobs must be at most {MAX_JOBS} local processes, not {jobs} "
+                         "(use --scheduler for a cluster)")
 
 
 def prepare(jobs=None, scheduler: str | None = None, client=None):

@@ -617,3 +617,9 @@ def test_study_with_bad_model_options_is_refused_before_running(tmp_path, capsys
     refused(capsys, ["study", "--tables", "I", "--config", str(cfg), "--out",
                      str(tmp_path / "s")], "bogus is not an option of model 'unicycle'")
     assert not (tmp_path / "s").exists()
+
+
+def test_jobs_is_bounded(tmp_path, capsys):
+    refused(capsys, ["study", "--tables", "I", "--jobs", "100000", "--out",
+                     str(tmp_path / "s")], "--jobs must be at most 256")
+    assert not (tmp_path / "s").exists()
