@@ -66,9 +66,11 @@ from .errors import ConfigError
 SUPERVISOR_DEFAULTS: dict = {
     "z_min": 1.0,            # m, shallowest depth of the sawtooth
     "z_max": 9.0,            # m, deepest depth of the sawtooth
-    "m0_glide": [0.03, 0.05],  # kg, |m0| while gliding (reference glide: 0.05)
-    "rp1_glide": [0.005, 0.015],  # m, |r_p1| while gliding (reference glide: 0.01)
+    "m0_glide": [0.05, 0.05],  # kg, |m0| while gliding (reference glide: 0.05)
+    "rp1_glide": [0.01, 0.01],  # m, |r_p1| while gliding (reference glide: 0.01)
     "lead": 1.2,             # safety factor on the depth still travelled after a switch
+    "turn_commit_range": 3.0,   # m, commit the tail to one side within this range (0: off)
+    "turn_release_range": 6.0,  # m, free the tail again beyond this range
 }
 """Depth-supervisor settings; override any of them with ``supervisor = {...}`` in a config."""
 
@@ -200,6 +202,9 @@ class DepthSupervisor:
     pump_rate: float
     lead: float = 1.2
     mode: int = 1
+    turn_commit_range: float = 0.0
+    turn_release_range: float = 0.0
+    turn: int = 0
 
     def __post_init__(self):
         if not self.z_min < self.z_max:
@@ -228,7 +233,9 @@ class DepthSupervisor:
         return cls(z_min=_number("z_min", s["z_min"]), z_max=_number("z_max", s["z_max"]),
                    m0_glide=_band("m0_glide", s["m0_glide"]),
                    rp1_glide=_band("rp1_glide", s["rp1_glide"]), pump_rate=pump,
-                   lead=_number("lead", s["lead"], positive=True), mode=mode)
+                   lead=_number("lead", s["lead"], positive=True), mode=mode,
+                   turn_commit_range=_number("turn_commit_range", s["turn_commit_range"]),
+                   turn_release_range=_number("turn_release_range", s["turn_release_range"]))
 
     def still_travelled(self, z_dot: float, m0: float) -> float:
         """Depth [m] still travelled while the pump brings ``m0`` to zero at full rate.
@@ -274,8 +281,69 @@ class DepthSupervisor:
         (m_lo, m_hi), (r_lo, r_hi) = self.m0_glide, self.rp1_glide
         lo1, hi1 = (m_lo, m_hi) if mode > 0 else (-m_hi, -m_lo)
         lo2, hi2 = (r_lo, r_hi) if u_prev[0] >= 0 else (-r_hi, -r_lo)
-        return np.array([lo1, lo2, -np.inf]), np.array([hi1, hi2, np.inf])
+        turn = self.update_turn(float(np.hypot(x_hat[0], x_hat[1])), float(u_prev[2]),
+                                float(x_hat[6:9] @ R[2]))
+        lo3, hi3 = (0.0, np.inf) if turn > 0 else (-np.inf, 0.0) if turn < 0 else (-np.inf, np.inf)
+        return np.array([lo1, lo2, lo3]), np.array([hi1, hi2, hi3])
+
+    def update_turn(self, rng: float, tail: float, yaw_rate: float) -> int:
+        if self.turn_commit_range <= 0:
+            return 0
+        if self.turn == 0 and rng <= self.turn_commit_range:
+            s = tail if abs(tail) > 1e-3 else yaw_rate
+            self.turn = 1 if s >= 0 else -1
+        elif self.turn != 0 and rng > max(self.turn_release_range, self.turn_commit_range):
+            self.turn = 0
+        return self.turn
 
 
-__all__ = ["DepthSupervisor", "FISH_RUN_DEFAULTS", "STATE_STD", "SUPERVISOR_DEFAULTS",
+__all__ = ["CIRCLING_LIMITS", "DepthSupervisor", "FISH_RUN_DEFAULTS", "STATE_STD",
+           "SUPERVISOR_DEFAULTS", "circling_criteria",
            "X0_POSITION", "validate_initial_state"]
+
+
+# -- circling criteria ----------------------------------------------------------------
+CIRCLING_LIMITS: dict = {
+    "min_turns": 1.0,  # |winding number| of the relative position over the second half
+    "max_band": 4.0,   # m, max - min of the tracking error over the second half
+    "max_drift": 1.0,  # m, |slope of the tracking error| times the length of the half
+}
+"""Thresholds of :func:`circling_criteria` (issue 15: the glider keeps circling)."""
+
+
+def circling_criteria(t, rel_xy, limits: dict | None = None) -> dict:
+    """Does a static-target run keep circling over its second half?
+
+    Parameters
+    ----------
+    t : array_like, shape (K,)
+        Times [s].
+    rel_xy : array_like, shape (K, 2)
+        True planar position relative to the target [m] (``x_true[:, :2]``).
+    limits : dict, optional
+        Overrides of :data:`CIRCLING_LIMITS`.
+
+    Returns
+    -------
+    dict
+        ``turns`` (winding number of the relative position angle around the target,
+        signed: positive counter-clockwise in the x-y plane), ``band`` [m] (max - min of
+        the tracking error), ``slope`` [m/s] (least-squares slope of the tracking error
+        against time), ``drift`` [m] (``slope`` times the duration of the half),
+        ``mean`` [m] (mean tracking error), all over ``t >= t[-1] / 2``, and ``ok``:
+        ``|turns| >= min_turns``, ``band <= max_band`` and ``|drift| <= max_drift``.
+    """
+    lim = {**CIRCLING_LIMITS, **(limits or {})}
+    t = np.asarray(t, float)
+    xy = np.asarray(rel_xy, float)[:, :2]
+    half = t >= t[-1] / 2
+    th, xy = t[half], xy[half]
+    angle = np.unwrap(np.arctan2(xy[:, 1], xy[:, 0]))
+    err = np.hypot(xy[:, 0], xy[:, 1])
+    turns = float((angle[-1] - angle[0]) / (2 * np.pi))
+    slope = float(np.polyfit(th, err, 1)[0])
+    out = {"turns": turns, "band": float(err.max() - err.min()), "slope": slope,
+           "drift": slope * float(th[-1] - th[0]), "mean": float(err.mean())}
+    out["ok"] = bool(abs(turns) >= lim["min_turns"] and out["band"] <= lim["max_band"]
+                     and abs(out["drift"]) <= lim["max_drift"])
+    return out

@@ -1,0 +1,150 @@
+"""Why the fish drifted away from its static target, and the check that it now circles.
+
+Run ``python benchmarks/fish_circling.py [--experiments] [--ensemble] [--seeds S]
+[--only NAME ...] [--json FILE]``. Every run is a default 300 s static-target closed loop
+(``obsanalysis.glider.FISH_RUN_DEFAULTS``) with the overrides of one experiment; runs go
+one after the other in this process (the first run of a metric and horizon compiles
+its NLP, 25-50 s, cached). For each run the table gives the circling criteria of
+:func:`obsanalysis.glider.circling_criteria` over the second half (winding number,
+band and drift of the tracking error), the second-half and whole-run mean tracking
+error, the estimation error mean, and the NMPC's median solve time and mean
+iterations per step.
+
+``--experiments`` (the default) reruns the recorded experiments of
+``docs/fish_circling.md`` (seed 0, O1 alpha 0.7 and O2 alpha 0.5 unless an experiment
+says otherwise). ``--ensemble`` runs the defaults over seeds ``0 .. S-1`` (default 8),
+both metrics and every fish alpha of the paper's Tables VII and VIII, and prints how
+many runs meet the criteria.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: import the checkout, not an install
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from obsanalysis.closed_loop import simulate  # noqa: E402
+from obsanalysis.config import make_config  # noqa: E402
+from obsanalysis.glider import circling_criteria  # noqa: E402
+
+# The supervisor of versions up to 0.x (before issue 15): free glide magnitudes and tail.
+OLD_SUPERVISOR = {"m0_glide": [0.03, 0.05], "rp1_glide": [0.005, 0.015],
+                  "turn_commit_range": 0.0}
+PINNED = {"m0_glide": [0.05, 0.05], "rp1_glide": [0.01, 0.01]}
+NO_REVERSAL = {"z_max": 1000.0}  # never reaches the bottom of the band in 300 s
+FREE_TAIL = {"turn_commit_range": 0.0}
+SETTINGS = (("O1", 0.7), ("O2", 0.5))  # the issue's two examples
+
+EXPERIMENTS: dict[str, tuple[str, dict]] = {
+    "before": ("the defaults before issue 15 (10 s horizon)",
+               {"supervisor": OLD_SUPERVISOR}),
+    "before-alpha1": ("as before, pure tracking (alpha = 1)",
+                      {"supervisor": OLD_SUPERVISOR, "alpha": 1.0}),
+    "before-20s": ("as before, 20 s horizon",
+                   {"supervisor": OLD_SUPERVISOR, "horizon": 20.0}),
+    "before-tail45": ("as before, tail bound +-45 deg",
+                      {"supervisor": OLD_SUPERVISOR, "u_min": [-0.095, -0.02, -0.7854],
+                       "u_max": [0.095, 0.02, 0.7854]}),
+    "pinned": ("glide magnitudes pinned, tail free (10 s horizon)",
+               {"supervisor": {**PINNED, **FREE_TAIL}}),
+    "pinned-20s": ("glide magnitudes pinned, tail free, 20 s horizon",
+                   {"supervisor": {**PINNED, **FREE_TAIL}, "horizon": 20.0}),
+    "pinned-20s-noreversal": ("as pinned-20s without a depth reversal",
+                              {"supervisor": {**PINNED, **FREE_TAIL, **NO_REVERSAL},
+                               "horizon": 20.0}),
+    "turn-only": ("turn direction committed, glide magnitudes free",
+                  {"supervisor": {"m0_glide": [0.03, 0.05], "rp1_glide": [0.005, 0.015]}}),
+    "default": ("the defaults: glide pinned and turn committed (10 s horizon)", {}),
+    "default-noreversal": ("the defaults without a depth reversal",
+                           {"supervisor": NO_REVERSAL}),
+    "default-alpha1": ("the defaults, pure tracking (alpha = 1)", {"alpha": 1.0}),
+}
+
+PAPER_ALPHAS = {"O1": (0.4, 0.6, 0.7), "O2": (0.2, 0.4, 0.5)}
+"""The fish alphas of the paper's Tables VII (O1) and VIII (O2)."""
+
+
+def run_one(overrides: dict, metric: str, alpha: float, seed: int) -> dict:
+    """One default static-target fish run with ``overrides``: criteria and statistics."""
+    values = {"model": "fish", "target": "static", "metric": metric, "alpha": alpha,
+              "seed": seed, **overrides}
+    if "supervisor" in overrides:  # merge into the defaults' supervisor, key by key
+        values["supervisor"] = {**make_config({"model": "fish"}).supervisor,
+                                **overrides["supervisor"]}
+    t0 = time.perf_counter()
+    s, a = simulate(make_config(values))
+    crit = circling_criteria(a["t"], a["x_true"][:, :2])
+    return {"metric": values["metric"], "alpha": values["alpha"], "seed": seed, **crit,
+            "track_mean": s["tracking_error"]["mean"], "track_min": s["tracking_error"]["min"],
+            "est_mean": s["estimation_error"]["mean"], "median_ms": s["solver"]["median_ms"],
+            "iterations": s["solver"]["mean_iterations"], "failures": s["solver"]["failures"],
+            "wall_s": time.perf_counter() - t0}
+
+
+HEADER = (f"{'experiment':24s} {'metric':6s} {'alpha':>5s} {'seed':>4s} {'turns':>6s} "
+          f"{'band':>5s} {'drift':>6s} {'mean2':>5s} {'mean':>5s} {'est':>6s} {'ms':>5s} "
+          f"{'iter':>5s} ok")
+
+
+def line(name: str, r: dict) -> str:
+    return (f"{name:24s} {r['metric']:6s} {r['alpha']:5.2f} {r['seed']:4d} {r['turns']:6.2f} "
+            f"{r['band']:5.2f} {r['drift']:6.2f} {r['mean']:5.2f} {r['track_mean']:5.2f} "
+            f"{r['est_mean']:6.3f} {r['median_ms']:5.1f} {r['iterations']:5.1f} "
+            f"{'yes' if r['ok'] else 'NO'}")
+
+
+def experiments(only=None) -> list[dict]:
+    """The recorded experiments (seed 0, :data:`SETTINGS` unless alpha is overridden)."""
+    rows = []
+    print(HEADER, flush=True)
+    for name, (_, over) in EXPERIMENTS.items():
+        if only and name not in only:
+            continue
+        for metric, alpha in SETTINGS:
+            r = run_one(over, metric, over.get("alpha", alpha), 0)
+            rows.append({"experiment": name, **r})
+            print(line(name, r), flush=True)
+    return rows
+
+
+def ensemble(seeds: int) -> list[dict]:
+    """The defaults over seeds, both metrics and the paper's fish alphas."""
+    rows = []
+    print(HEADER, flush=True)
+    for metric, alphas in PAPER_ALPHAS.items():
+        for alpha in alphas:
+            for seed in range(seeds):
+                r = run_one({}, metric, alpha, seed)
+                rows.append({"experiment": "default", **r})
+                print(line("default", r), flush=True)
+    ok = sum(r["ok"] for r in rows)
+    print(f"{ok} of {len(rows)} runs keep circling (|turns| >= 1, band <= 4 m, "
+          f"|drift| <= 1 m over the second half)", flush=True)
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--experiments", action="store_true", help="the recorded experiments")
+    ap.add_argument("--ensemble", action="store_true", help="the defaults over seeds")
+    ap.add_argument("--seeds", type=int, default=8)
+    ap.add_argument("--only", nargs="*", help="experiments to run (names)")
+    ap.add_argument("--json", type=Path, help="write the rows to this file")
+    args = ap.parse_args(argv)
+    rows = []
+    if args.experiments or not args.ensemble:
+        rows += experiments(args.only)
+    if args.ensemble:
+        rows += ensemble(args.seeds)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
