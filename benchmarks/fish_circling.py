@@ -31,6 +31,7 @@ if __package__ in (None, ""):  # run as a script: import the checkout, not an in
 from obsanalysis.closed_loop import simulate  # noqa: E402
 from obsanalysis.config import make_config  # noqa: E402
 from obsanalysis.glider import circling_criteria  # noqa: E402
+from obsanalysis.study import paper  # noqa: E402
 
 # The supervisor of versions up to 0.x (before issue 15): free glide magnitudes and tail.
 OLD_SUPERVISOR = {"m0_glide": [0.03, 0.05], "rp1_glide": [0.005, 0.015],
@@ -65,7 +66,8 @@ EXPERIMENTS: dict[str, tuple[str, dict]] = {
     "default-alpha1": ("the defaults, pure tracking (alpha = 1)", {"alpha": 1.0}),
 }
 
-PAPER_ALPHAS = {"O1": (0.4, 0.6, 0.7), "O2": (0.2, 0.4, 0.5)}
+PAPER_ALPHAS = {t["metric"]: tuple(t["alphas"]) for t in paper()["tables"]
+                if t["model"] == "fish"}
 """The fish alphas of the paper's Tables VII (O1) and VIII (O2)."""
 
 

@@ -87,6 +87,9 @@ TAIL_MAX = math.pi / 6
 (the mechanical limit is 45 deg; an NMPC without an input cost otherwise saturates the tail
 and the delta^2 drag halves the speed)."""
 
+_TAIL_CENTRED = 1e-3
+"""rad; a tail this close to 0 gives no turn direction (the yaw rate decides)."""
+
 X0_POSITION = (-5.0, -5.0, 2.0)
 """Initial relative position (x_r, y_r, z_r) in metres; z_r is depth (positive down)."""
 
@@ -177,7 +180,7 @@ def _band(name, v) -> tuple[float, float]:
 # -- the supervisor -------------------------------------------------------------------
 @dataclass
 class DepthSupervisor:
-    """Sawtooth depth profile through per-step bounds on ``m0`` and ``r_p1``.
+    """Sawtooth depth profile and committed turn through per-step input bounds.
 
     Parameters
     ----------
@@ -193,6 +196,12 @@ class DepthSupervisor:
         Safety factor (>= 1 is conservative) on the depth still travelled after a switch.
     mode : int
         +1 dive, -1 climb; the initial mode is the sign of ``u0[0]``.
+    turn_commit_range, turn_release_range : float
+        Planar ranges [m] within which the tail is committed to the side of the turn in
+        progress, and beyond which it is free again (:meth:`update_turn`); 0 and 0:
+        never committed (the behaviour before issue 15).
+    turn : int
+        The committed turn direction: +1 (tail >= 0), -1 (tail <= 0) or 0 (free).
     """
 
     z_min: float
@@ -213,6 +222,10 @@ class DepthSupervisor:
             raise ConfigError("supervisor: the pump rate (du_max of u1) must be positive")
         if self.mode not in (1, -1):
             raise ConfigError("supervisor: mode must be +1 (dive) or -1 (climb)")
+        if self.turn_commit_range < 0 or (self.turn_commit_range > 0 and not
+                                          self.turn_release_range >= self.turn_commit_range):
+            raise ConfigError(f"supervisor: turn_release_range {self.turn_release_range} must "
+                              f"be at least turn_commit_range {self.turn_commit_range} >= 0")
 
     @classmethod
     def from_config(cls, config) -> DepthSupervisor:
@@ -269,8 +282,9 @@ class DepthSupervisor:
         Returns
         -------
         (numpy.ndarray, numpy.ndarray)
-            Lower and upper bounds of ``(m0, r_p1, delta)``; ``delta`` is left free
-            (``-inf``, ``inf``). The closed loop and the NMPC relax them towards
+            Lower and upper bounds of ``(m0, r_p1, delta)``; ``delta`` is free
+            (``-inf``, ``inf``) or, with a committed turn (:meth:`update_turn`), bounded
+            by 0 on the other side. The closed loop and the NMPC relax them towards
             ``u_prev`` as far as the rate bounds require.
         """
         x_hat = np.asarray(x_hat, float)
@@ -281,18 +295,27 @@ class DepthSupervisor:
         (m_lo, m_hi), (r_lo, r_hi) = self.m0_glide, self.rp1_glide
         lo1, hi1 = (m_lo, m_hi) if mode > 0 else (-m_hi, -m_lo)
         lo2, hi2 = (r_lo, r_hi) if u_prev[0] >= 0 else (-r_hi, -r_lo)
+        # yaw rate w_b . e (e = R^T k, the third row of R)
         turn = self.update_turn(float(np.hypot(x_hat[0], x_hat[1])), float(u_prev[2]),
                                 float(x_hat[6:9] @ R[2]))
-        lo3, hi3 = (0.0, np.inf) if turn > 0 else (-np.inf, 0.0) if turn < 0 else (-np.inf, np.inf)
+        lo3 = 0.0 if turn > 0 else -np.inf
+        hi3 = 0.0 if turn < 0 else np.inf
         return np.array([lo1, lo2, lo3]), np.array([hi1, hi2, hi3])
 
     def update_turn(self, rng: float, tail: float, yaw_rate: float) -> int:
+        """Advance the committed turn direction (+1, -1 or 0 = free) and return it.
+
+        Within ``turn_commit_range`` of the target (estimated planar range ``rng``) the
+        direction is fixed to that of the turn in progress: the sign of the current
+        ``tail`` (or, with the tail centred, of the ``yaw_rate``). It is freed again
+        beyond ``turn_release_range``. Both ranges 0: never committed.
+        """
         if self.turn_commit_range <= 0:
             return 0
         if self.turn == 0 and rng <= self.turn_commit_range:
-            s = tail if abs(tail) > 1e-3 else yaw_rate
+            s = tail if abs(tail) > _TAIL_CENTRED else yaw_rate
             self.turn = 1 if s >= 0 else -1
-        elif self.turn != 0 and rng > max(self.turn_release_range, self.turn_commit_range):
+        elif self.turn != 0 and rng > self.turn_release_range:
             self.turn = 0
         return self.turn
 

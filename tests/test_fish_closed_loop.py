@@ -21,9 +21,11 @@ from obsanalysis.codegen import model_functions
 from obsanalysis.config import make_config
 from obsanalysis.errors import ConfigError, ModelError
 from obsanalysis.glider import (
+    CIRCLING_LIMITS,
     FISH_RUN_DEFAULTS,
     SUPERVISOR_DEFAULTS,
     DepthSupervisor,
+    circling_criteria,
     validate_initial_state,
 )
 from obsanalysis.models.fish import (
@@ -32,6 +34,7 @@ from obsanalysis.models.fish import (
     fish,
     suggested_initial_state,
 )
+from obsanalysis.study import paper
 
 SHORT = {"model": "fish", "target": "static", "metric": "O1", "alpha": 0.6,
          "duration": 12.0, "seed": 3}
@@ -204,6 +207,66 @@ def test_supervisor_sawtooth_with_a_toy_plant():
     assert np.sum(np.diff(np.sign(np.diff(zs))) != 0) >= 4  # several turnarounds
 
 
+def test_turn_is_committed_near_the_target_and_freed_far_away():
+    s = _sup(turn_commit_range=3.0, turn_release_range=6.0)
+    far, near = _state(2.0, 0.01), _state(2.0, 0.01)
+    far[:2], near[:2] = (5.0, 0.0), (2.0, 1.0)
+    lo, hi = s.bounds(0.0, far, [0.05, 0.01, -0.4])
+    assert s.turn == 0 and lo[2] == -math.inf and hi[2] == math.inf
+    # within range: the side of the tail in progress (here negative)
+    lo, hi = s.bounds(1.0, near, [0.05, 0.01, -0.4])
+    assert s.turn == -1 and lo[2] == -math.inf and hi[2] == 0.0
+    # kept through the band between the ranges (hysteresis), whatever the tail does
+    lo, hi = s.bounds(2.0, far, [0.05, 0.01, 0.3])
+    assert s.turn == -1 and hi[2] == 0.0
+    far[:2] = (6.5, 0.0)
+    lo, hi = s.bounds(3.0, far, [0.05, 0.01, 0.0])
+    assert s.turn == 0 and hi[2] == math.inf
+    # a centred tail: the yaw rate w_b . e picks the side (R = I: w3)
+    near[8] = 0.02
+    lo, hi = s.bounds(4.0, near, [0.05, 0.01, 0.0])
+    assert s.turn == 1 and lo[2] == 0.0 and hi[2] == math.inf
+
+
+def test_turn_commitment_off_and_its_errors():
+    s = _sup()  # ranges 0: never committed
+    lo, hi = s.bounds(0.0, _state(2.0, 0.01), [0.05, 0.01, 0.4])
+    assert s.turn == 0 and lo[2] == -math.inf and hi[2] == math.inf
+    with pytest.raises(ConfigError, match="turn_release_range"):
+        _sup(turn_commit_range=3.0, turn_release_range=2.0)
+    with pytest.raises(ConfigError, match="turn_release_range"):
+        _sup(turn_commit_range=-1.0)
+
+
+# -- the circling criteria ------------------------------------------------------------
+def _path(t, centre, radius, omega, grow=0.0):
+    r = radius + grow * t
+    return np.column_stack([centre[0] + r * np.cos(omega * t),
+                            centre[1] + r * np.sin(omega * t)])
+
+
+def test_circling_criteria_accept_a_circle_around_the_target():
+    t = np.arange(301.0)
+    # off-centre circle enclosing the target, 1.5 turns over the second half
+    c = circling_criteria(t, _path(t, (0.5, 0.0), 1.5, -2 * np.pi * 1.5 / 150))
+    assert c["ok"] and c["turns"] == pytest.approx(-1.5, abs=0.01)
+    assert c["band"] == pytest.approx(2 * 0.5, abs=0.01)
+    assert abs(c["drift"]) < 0.2
+
+
+def test_circling_criteria_reject_drift_no_winding_and_a_wide_band():
+    t = np.arange(301.0)
+    omega = 2 * np.pi * 1.5 / 150
+    spiral = circling_criteria(t, _path(t, (0.0, 0.0), 1.0, omega, grow=0.01))
+    assert not spiral["ok"] and spiral["drift"] > CIRCLING_LIMITS["max_drift"]
+    # a circle beside the target does not wind around it
+    beside = circling_criteria(t, _path(t, (3.0, 0.0), 1.0, omega))
+    assert not beside["ok"] and abs(beside["turns"]) < 0.01
+    wide = circling_criteria(t, _path(t, (2.5, 0.0), 3.0, omega))
+    assert not wide["ok"] and wide["band"] > CIRCLING_LIMITS["max_band"]
+    assert circling_criteria(t, _path(t, (2.5, 0.0), 3.0, omega), {"max_band": 6.0})["ok"]
+
+
 def test_supervisor_from_config_and_its_errors():
     c = make_config({"model": "fish", "supervisor": {"z_max": 6.0}})
     from obsanalysis.closed_loop import resolve
@@ -268,7 +331,25 @@ def test_bad_input_exit_2_and_nothing_written(case, tmp_path, capsys):
     assert not out.exists()
 
 
-# -- slow: a full default run ------------------------------------------------------------
+# -- slow: full default runs -------------------------------------------------------------
+PAPER_FISH = {t["metric"]: t["alphas"] for t in paper()["tables"] if t["model"] == "fish"}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", (0, 1, 2))
+@pytest.mark.parametrize("metric, alpha", [(m, a) for m in ("O1", "O2")
+                                           for a in (min(PAPER_FISH[m]), max(PAPER_FISH[m]))])
+def test_default_run_keeps_circling_in_its_second_half(metric, alpha, seed):
+    """Issue 15: over the second half of a default 300 s static-target run the glider
+    winds at least once around the target, within a 4 m band, without drift."""
+    _, a = simulate(make_config({"model": "fish", "target": "static", "metric": metric,
+                                 "alpha": alpha, "seed": seed}))
+    c = circling_criteria(a["t"], a["x_true"][:, :2])
+    assert abs(c["turns"]) >= CIRCLING_LIMITS["min_turns"], c
+    assert c["band"] <= CIRCLING_LIMITS["max_band"], c
+    assert abs(c["drift"]) <= CIRCLING_LIMITS["max_drift"], c
+
+
 @pytest.mark.slow
 def test_full_fish_run_is_physically_sensible():
     s, a = simulate(make_config({"model": "fish", "target": "static", "metric": "O2",
