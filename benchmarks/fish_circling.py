@@ -10,6 +10,7 @@ band and drift of the tracking error), the second-half and whole-run mean tracki
 error, the estimation error mean, and the NMPC's median solve time and mean
 iterations per step.
 
+``--s-turn`` reproduces the open-loop evidence for the S-turn (:func:`s_turn_analysis`).
 ``--experiments`` (the default) reruns the recorded experiments of
 ``docs/fish_circling.md`` (seed 0, O1 alpha 0.7 and O2 alpha 0.5 unless an experiment
 says otherwise). ``--ensemble`` runs the defaults over seeds ``0 .. S-1`` (default 8),
@@ -61,6 +62,9 @@ EXPERIMENTS: dict[str, tuple[str, dict]] = {
     "turn-only": ("turn direction committed, glide magnitudes free",
                   {"supervisor": {"m0_glide": [0.03, 0.05], "rp1_glide": [0.005, 0.015]}}),
     "default": ("the defaults: glide pinned and turn committed (10 s horizon)", {}),
+    "glide-band-1pct": ("as the defaults with 1 % wide glide bands instead of pinned ones",
+                        {"supervisor": {"m0_glide": [0.0495, 0.05],
+                                        "rp1_glide": [0.0099, 0.01]}}),
     "default-noreversal": ("the defaults without a depth reversal",
                            {"supervisor": NO_REVERSAL}),
     "default-alpha1": ("the defaults, pure tracking (alpha = 1)", {"alpha": 1.0}),
@@ -100,6 +104,19 @@ def line(name: str, r: dict) -> str:
             f"{'yes' if r['ok'] else 'NO'}")
 
 
+def markdown(rows: list[dict]) -> str:
+    """The rows as a Markdown table (for ``docs/fish_circling.md``)."""
+    out = ["| experiment | metric | alpha | seed | turns | band [m] | drift [m] | mean 2nd "
+           "half [m] | mean [m] | est. mean [m] | iterations | circles |",
+           "|" + "---|" * 12]
+    for r in rows:
+        out.append(f"| {r['experiment']} | {r['metric']} | {r['alpha']:g} | {r['seed']} | "
+                   f"{r['turns']:.2f} | {r['band']:.2f} | {r['drift']:.2f} | {r['mean']:.2f} | "
+                   f"{r['track_mean']:.2f} | {r['est_mean']:.3f} | {r['iterations']:.1f} | "
+                   f"{'yes' if r['ok'] else 'no'} |")
+    return "\n".join(out)
+
+
 def experiments(only=None) -> list[dict]:
     """The recorded experiments (seed 0, :data:`SETTINGS` unless alpha is overridden)."""
     rows = []
@@ -130,14 +147,81 @@ def ensemble(seeds: int) -> list[dict]:
     return rows
 
 
+def s_turn_analysis(long_s: float = 80.0) -> dict:
+    """Why the receding horizon reverses the tail: the S-turn against the turn back.
+
+    Runs ``pinned-20s-noreversal`` (O1, alpha 0.7, seed 0), finds the first tail
+    reversal after the closest approach and, from the true state of that step, rolls out
+    with the prediction model: (a) the tail held on the side of the turn in progress,
+    (b) the NMPC's plan (solved afresh from that state), then that side again. Returns
+    the sums of squared planar range over the NMPC's horizon and over ``long_s``.
+    """
+    import numpy as np
+
+    from obsanalysis.closed_loop import build, resolve
+
+    name = "pinned-20s-noreversal"
+    over = EXPERIMENTS[name][1]
+    values = {"model": "fish", "target": "static", "metric": "O1", "alpha": 0.7, "seed": 0,
+              **over, "supervisor": {**make_config({"model": "fish"}).supervisor,
+                                     **over["supervisor"]}}
+    c, model = resolve(make_config(values))
+    _, a = simulate(c)
+    b = build(c, model)
+    X, U = a["x_true"], a["u"]
+    tail = U[:, 2]
+    k = int(np.argmin(a["track_error"]))
+    while not (np.sign(tail[k]) != np.sign(tail[k - 1]) and min(abs(tail[k]), abs(tail[k - 1]))
+               > np.radians(10)):
+        k += 1
+    p = np.asarray(b.mf.p_default, float)
+    p[list(b.vel_idx)] = 0.0
+    n_long = int(round(long_s / c.dt))
+
+    def rollout(plan):
+        x, d2 = X[k].copy(), []
+        for u in plan:
+            x = np.asarray(b.F_pred(x, u, p)).ravel()
+            d2.append(x[0] ** 2 + x[1] ** 2)
+        return np.asarray(d2)
+
+    keep = np.array([U[k - 1, 0], U[k - 1, 1], tail[k - 1]])
+    res = b.nmpc.solve(X[k], U[k - 1], c.alpha, np.repeat(p[:, None], c.N, 1))
+    plans = {"keep turning": np.tile(keep, (n_long, 1)),
+             "NMPC plan, then keep turning": np.vstack([res.plan,
+                                                        np.tile(keep, (n_long - c.N, 1))])}
+    out = {"step": k, "range": float(np.hypot(*X[k, :2])), "horizon_s": c.horizon,
+           "long_s": long_s, "plan_tail_deg": np.degrees(res.plan[:, 2]).round(1).tolist()}
+    for label, plan in plans.items():
+        d2 = rollout(plan)
+        out[label] = {"horizon": float(d2[:c.N].sum()), "long": float(d2.sum())}
+    print(f"{name}, O1 alpha 0.7 seed 0: tail reversal at t = {k * c.dt:.0f} s, range "
+          f"{out['range']:.2f} m; NMPC plan tail [deg]: {out['plan_tail_deg']}")
+    for label in plans:
+        print(f"  {label:30s} sum of squared range over {c.horizon:.0f} s "
+              f"{out[label]['horizon']:7.1f} m^2, over {long_s:.0f} s "
+              f"{out[label]['long']:7.1f} m^2")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--experiments", action="store_true", help="the recorded experiments")
     ap.add_argument("--ensemble", action="store_true", help="the defaults over seeds")
+    ap.add_argument("--s-turn", action="store_true",
+                    help="the open-loop comparison of the S-turn and the turn back")
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--only", nargs="*", help="experiments to run (names)")
     ap.add_argument("--json", type=Path, help="write the rows to this file")
+    ap.add_argument("--markdown", type=Path, help="print the rows of this JSON file as a "
+                    "Markdown table and stop")
     args = ap.parse_args(argv)
+    if args.markdown:
+        print(markdown(json.loads(args.markdown.read_text())))
+        return 0
+    if args.s_turn:
+        s_turn_analysis()
+        return 0
     rows = []
     if args.experiments or not args.ensemble:
         rows += experiments(args.only)

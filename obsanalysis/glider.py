@@ -25,7 +25,9 @@ Depth: a sawtooth between ``z_min`` and ``z_max`` (:class:`DepthSupervisor`)
     mass ``m0`` is bounded to ``[m0_glide]`` (heavy), in the climb mode to its mirror
     (light). The movable mass ``r_p1`` is bounded to the sign of the current ``m0``
     (nose down while heavy, nose up while light), so the glider never pitches against its
-    weight. The NMPC keeps optimising inside those bounds, chiefly the tail for steering.
+    weight. By default both bands have zero width (``|m0| = 0.05 kg``,
+    ``|r_p1| = 0.01 m``, the reference glide): the supervisor owns the vertical plane and
+    the NMPC steers with the tail (see "Circling" below for why).
     The pump needs ``|m0| / (1 g/s)`` seconds to reverse the vertical motion, during which
     the glider keeps moving towards the boundary, so the mode switches early, when the
     depth that will still be travelled, estimated as
@@ -34,6 +36,23 @@ Depth: a sawtooth between ``z_min`` and ``z_max`` (:class:`DepthSupervisor`)
     that boundary, so measurement noise cannot make the mode chatter. While ``m0``
     crosses zero the glider slows almost to a stop (``V^2`` is proportional to ``|m0|``);
     that is the physics of a pump-driven glider and is not hidden.
+
+Circling: glide fixed, turn committed (issue 15; ``docs/fish_circling.md``)
+    Problem (4) rewards being near the target over the horizon only. Once the glider has
+    flown past the target, coming back needs a half turn of 35-50 s at the tail bound
+    (radius 1.2-1.7 m at 0.1-0.12 m/s), beyond the 10 s (or 20 s) horizon; over the
+    horizon two other plans keep the glider nearer, and the receding horizon repeats
+    them into a steady outward drift: braking (the smallest ``|m0|`` and a toggled
+    ``r_p1`` that makes the glider porpoise, pitch -35 to +85 deg, at 0.01-0.04 m/s) and
+    reversing the tail (an S-turn: over 20 s it beats the turn, 118.9 against 138.3 in
+    sum of squared range, over 80 s the turn is twice as good, 346 against 663). Hence
+    two supervisor rules, each configurable: the glide magnitudes are pinned (no
+    braking or porpoising) and, within ``turn_commit_range`` (3 m) of the estimated
+    target, the tail keeps the side of the turn in progress until the range exceeds
+    ``turn_release_range`` (6 m). The NMPC still chooses how hard to turn, which moves
+    the circle's centre; with one side allowed, turning is the cheaper choice over the
+    horizon whenever the glider heads away, as it is in the long run. Pinned bounds
+    (lower = upper) make FATROP take about 21 iterations a step instead of 11-12.
 
 Measurement noise (``state_std``, assumptions: the paper gives none)
     Depth 0.02 m (pressure sensor), body velocities 0.002 m/s (about 1 % of the glide
@@ -66,8 +85,10 @@ from .errors import ConfigError
 SUPERVISOR_DEFAULTS: dict = {
     "z_min": 1.0,            # m, shallowest depth of the sawtooth
     "z_max": 9.0,            # m, deepest depth of the sawtooth
-    "m0_glide": [0.05, 0.05],  # kg, |m0| while gliding (reference glide: 0.05)
-    "rp1_glide": [0.01, 0.01],  # m, |r_p1| while gliding (reference glide: 0.01)
+    # kg and m, |m0| and |r_p1| while gliding: pinned to the reference glide, since free
+    # magnitudes let the NMPC brake and porpoise instead of turning back (issue 15)
+    "m0_glide": [0.05, 0.05],
+    "rp1_glide": [0.01, 0.01],
     "lead": 1.2,             # safety factor on the depth still travelled after a switch
     "turn_commit_range": 3.0,   # m, commit the tail to one side within this range (0: off)
     "turn_release_range": 6.0,  # m, free the tail again beyond this range
@@ -320,11 +341,6 @@ class DepthSupervisor:
         return self.turn
 
 
-__all__ = ["CIRCLING_LIMITS", "DepthSupervisor", "FISH_RUN_DEFAULTS", "STATE_STD",
-           "SUPERVISOR_DEFAULTS", "circling_criteria",
-           "X0_POSITION", "validate_initial_state"]
-
-
 # -- circling criteria ----------------------------------------------------------------
 CIRCLING_LIMITS: dict = {
     "min_turns": 1.0,  # |winding number| of the relative position over the second half
@@ -370,3 +386,8 @@ def circling_criteria(t, rel_xy, limits: dict | None = None) -> dict:
     out["ok"] = bool(abs(turns) >= lim["min_turns"] and out["band"] <= lim["max_band"]
                      and abs(out["drift"]) <= lim["max_drift"])
     return out
+
+
+__all__ = ["CIRCLING_LIMITS", "DepthSupervisor", "FISH_RUN_DEFAULTS", "STATE_STD",
+           "SUPERVISOR_DEFAULTS", "X0_POSITION", "circling_criteria",
+           "validate_initial_state"]
