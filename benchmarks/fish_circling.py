@@ -12,10 +12,10 @@ iterations per step.
 
 ``--s-turn`` reproduces the open-loop evidence for the S-turn (:func:`s_turn_analysis`).
 ``--experiments`` (the default) reruns the recorded experiments of
-``docs/fish_circling.md`` (seed 0, O1 alpha 0.7 and O2 alpha 0.5 unless an experiment
-says otherwise). ``--ensemble`` runs the defaults over seeds ``0 .. S-1`` (default 8),
-both metrics and every fish alpha of the paper's Tables VII and VIII, and prints how
-many runs meet the criteria.
+``docs/fish_circling.md`` (seed 0, O1 alpha 0.7 and O2 alpha 0.5; an experiment at
+alpha = 1 runs once, with O1, as the metric then has no weight). ``--ensemble`` runs
+the defaults over seeds ``0 .. S-1`` (default 8), both metrics and every fish alpha of
+the paper's Tables VII and VIII, and prints how many runs meet the criteria.
 """
 
 from __future__ import annotations
@@ -124,7 +124,9 @@ def experiments(only=None) -> list[dict]:
     for name, (_, over) in EXPERIMENTS.items():
         if only and name not in only:
             continue
-        for metric, alpha in SETTINGS:
+        # at alpha = 1 the metric has no weight: one run stands for both
+        settings = SETTINGS[:1] if over.get("alpha") == 1.0 else SETTINGS
+        for metric, alpha in settings:
             r = run_one(over, metric, over.get("alpha", alpha), 0)
             rows.append({"experiment": name, **r})
             print(line(name, r), flush=True)
