@@ -10,6 +10,7 @@ band and drift of the tracking error), the second-half and whole-run mean tracki
 error, the estimation error mean, and the NMPC's median solve time and mean
 iterations per step.
 
+``--timing`` compares the NMPC's time per step before and after (:func:`timing`).
 ``--s-turn`` reproduces the open-loop evidence for the S-turn (:func:`s_turn_analysis`).
 ``--experiments`` (the default) reruns the recorded experiments of
 ``docs/fish_circling.md`` (seed 0, O1 alpha 0.7 and O2 alpha 0.5; an experiment at
@@ -206,12 +207,32 @@ def s_turn_analysis(long_s: float = 80.0) -> dict:
     return out
 
 
+def timing(repeat: int = 2) -> list[dict]:
+    """NMPC time per step, old defaults (``before``) against the defaults, interleaved.
+
+    The two configurations alternate ``repeat`` times (seed 0, O1 alpha 0.6 and O2
+    alpha 0.4, the settings of ``benchmarks/bench_fish.py``) so that both see the same
+    machine load; per run the median solve time and mean iterations per step.
+    """
+    rows = []
+    print(HEADER, flush=True)
+    for _ in range(repeat):
+        for name in ("before", "default"):
+            for metric, alpha in (("O1", 0.6), ("O2", 0.4)):
+                r = run_one(EXPERIMENTS[name][1], metric, alpha, 0)
+                rows.append({"experiment": name, **r})
+                print(line(name, r), flush=True)
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--experiments", action="store_true", help="the recorded experiments")
     ap.add_argument("--ensemble", action="store_true", help="the defaults over seeds")
     ap.add_argument("--s-turn", action="store_true",
                     help="the open-loop comparison of the S-turn and the turn back")
+    ap.add_argument("--timing", action="store_true",
+                    help="per-step NMPC time, old defaults against the defaults, interleaved")
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--only", nargs="*", help="experiments to run (names)")
     ap.add_argument("--json", type=Path, help="write the rows to this file")
@@ -224,8 +245,8 @@ def main(argv=None) -> int:
     if args.s_turn:
         s_turn_analysis()
         return 0
-    rows = []
-    if args.experiments or not args.ensemble:
+    rows = timing() if args.timing else []
+    if args.experiments or not (args.ensemble or args.timing):
         rows += experiments(args.only)
     if args.ensemble:
         rows += ensemble(args.seeds)
