@@ -88,6 +88,20 @@ def test_short_run_is_sane(short_run):
     assert set(c["state_std"]) == set(FISH_RUN_DEFAULTS["state_std"])
 
 
+def test_tail_keeps_its_side_near_the_target():
+    """Started 1.8 m from the target in a turn to the negative side (tail -0.3 rad), the
+    turn is committed at once and the tail keeps that side; with the commitment off the
+    NMPC swings the tail to +30 deg from the first step."""
+    x0 = list(FISH_RUN_DEFAULTS["x0"])
+    x0[0:2] = (-1.5, -1.0)
+    base = {**SHORT, "duration": 6.0, "x0": x0, "u0": [0.05, 0.01, -0.3]}
+    s, a = simulate(make_config(base))
+    assert s["solver"]["failures"] == 0
+    assert np.all(a["u"][:, 2] <= TOL) and a["u"][:, 2].min() < -0.1
+    _, free = simulate(make_config({**base, "supervisor": {"turn_commit_range": 0.0}}))
+    assert free["u"][:, 2].max() > 0.1
+
+
 def test_same_seed_same_run(short_run):
     _, a = short_run
     _, b = simulate(make_config(SHORT))
