@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -42,6 +43,7 @@ PINNED = {"m0_glide": [0.05, 0.05], "rp1_glide": [0.01, 0.01]}
 NO_REVERSAL = {"z_max": 1000.0}  # never reaches the bottom of the band in 300 s
 FREE_TAIL = {"turn_commit_range": 0.0}
 SETTINGS = (("O1", 0.7), ("O2", 0.5))  # the issue's two examples
+TAIL_45 = math.pi / 4  # the tail's mechanical limit (fish_model.md section 1)
 
 EXPERIMENTS: dict[str, tuple[str, dict]] = {
     "before": ("the defaults before issue 15 (10 s horizon)",
@@ -51,8 +53,8 @@ EXPERIMENTS: dict[str, tuple[str, dict]] = {
     "before-20s": ("as before, 20 s horizon",
                    {"supervisor": OLD_SUPERVISOR, "horizon": 20.0}),
     "before-tail45": ("as before, tail bound +-45 deg",
-                      {"supervisor": OLD_SUPERVISOR, "u_min": [-0.095, -0.02, -0.7854],
-                       "u_max": [0.095, 0.02, 0.7854]}),
+                      {"supervisor": OLD_SUPERVISOR, "u_min": [-0.095, -0.02, -TAIL_45],
+                       "u_max": [0.095, 0.02, TAIL_45]}),
     "pinned": ("glide magnitudes pinned, tail free (10 s horizon)",
                {"supervisor": {**PINNED, **FREE_TAIL}}),
     "pinned-20s": ("glide magnitudes pinned, tail free, 20 s horizon",
@@ -233,6 +235,7 @@ def main(argv=None) -> int:
                     help="the open-loop comparison of the S-turn and the turn back")
     ap.add_argument("--timing", action="store_true",
                     help="per-step NMPC time, old defaults against the defaults, interleaved")
+    ap.add_argument("--repeat", type=int, default=2, help="--timing: rounds")
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--only", nargs="*", help="experiments to run (names)")
     ap.add_argument("--json", type=Path, help="write the rows to this file")
@@ -245,7 +248,7 @@ def main(argv=None) -> int:
     if args.s_turn:
         s_turn_analysis()
         return 0
-    rows = timing() if args.timing else []
+    rows = timing(args.repeat) if args.timing else []
     if args.experiments or not (args.ensemble or args.timing):
         rows += experiments(args.only)
     if args.ensemble:
