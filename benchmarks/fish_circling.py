@@ -152,14 +152,15 @@ def ensemble(seeds: int) -> list[dict]:
     return rows
 
 
-def s_turn_analysis(long_s: float = 80.0) -> dict:
+def s_turn_analysis(long_s: float = 80.0, away: float = 1.5) -> list[dict]:
     """Why the receding horizon reverses the tail: the S-turn against the turn back.
 
-    Runs ``pinned-20s-noreversal`` (O1, alpha 0.7, seed 0), finds the first tail
-    reversal after the closest approach and, from the true state of that step, rolls out
-    with the prediction model: (a) the tail held on the side of the turn in progress,
-    (b) the NMPC's plan (solved afresh from that state), then that side again. Returns
-    the sums of squared planar range over the NMPC's horizon and over ``long_s``.
+    Runs ``pinned-20s-noreversal`` (O1, alpha 0.7, seed 0). At each tail reversal made
+    while the glider moves away from the target beyond ``away`` metres, it rolls out
+    from the true state of that step with the prediction model (a) the tail held on the
+    side of the turn in progress, (b) the NMPC's plan (solved afresh from that state),
+    then that side again, and prints the sums of squared planar range over the NMPC's
+    horizon and over ``long_s``.
     """
     import numpy as np
 
@@ -173,39 +174,40 @@ def s_turn_analysis(long_s: float = 80.0) -> dict:
     c, model = resolve(make_config(values))
     _, a = simulate(c)
     b = build(c, model)
-    X, U = a["x_true"], a["u"]
+    X, U, d = a["x_true"], a["u"], a["track_error"]
     tail = U[:, 2]
-    k = int(np.argmin(a["track_error"]))
-    while not (np.sign(tail[k]) != np.sign(tail[k - 1]) and min(abs(tail[k]), abs(tail[k - 1]))
-               > np.radians(10)):
-        k += 1
+    steps = [k for k in range(1, len(U)) if np.sign(tail[k]) != np.sign(tail[k - 1])
+             and min(abs(tail[k]), abs(tail[k - 1])) > np.radians(10)
+             and d[k] > away and d[k] > d[k - 1]]
     p = np.asarray(b.mf.p_default, float)
     p[list(b.vel_idx)] = 0.0
     n_long = int(round(long_s / c.dt))
 
-    def rollout(plan):
-        x, d2 = X[k].copy(), []
+    def rollout(x, plan):
+        d2 = []
         for u in plan:
             x = np.asarray(b.F_pred(x, u, p)).ravel()
             d2.append(x[0] ** 2 + x[1] ** 2)
         return np.asarray(d2)
 
-    keep = np.array([U[k - 1, 0], U[k - 1, 1], tail[k - 1]])
-    res = b.nmpc.solve(X[k], U[k - 1], c.alpha, np.repeat(p[:, None], c.N, 1))
-    plans = {"keep turning": np.tile(keep, (n_long, 1)),
-             "NMPC plan, then keep turning": np.vstack([res.plan,
-                                                        np.tile(keep, (n_long - c.N, 1))])}
-    out = {"step": k, "range": float(np.hypot(*X[k, :2])), "horizon_s": c.horizon,
-           "long_s": long_s, "plan_tail_deg": np.degrees(res.plan[:, 2]).round(1).tolist()}
-    for label, plan in plans.items():
-        d2 = rollout(plan)
-        out[label] = {"horizon": float(d2[:c.N].sum()), "long": float(d2.sum())}
-    print(f"{name}, O1 alpha 0.7 seed 0: tail reversal at t = {k * c.dt:.0f} s, range "
-          f"{out['range']:.2f} m; NMPC plan tail [deg]: {out['plan_tail_deg']}")
-    for label in plans:
-        print(f"  {label:30s} sum of squared range over {c.horizon:.0f} s "
-              f"{out[label]['horizon']:7.1f} m^2, over {long_s:.0f} s "
-              f"{out[label]['long']:7.1f} m^2")
+    print(f"{name}, O1 alpha 0.7 seed 0: tail reversals while heading away beyond "
+          f"{away} m; sums of squared range [m^2] over the {c.horizon:.0f} s horizon "
+          f"and over {long_s:.0f} s")
+    out = []
+    for k in steps:
+        keep = np.array([U[k - 1, 0], U[k - 1, 1], tail[k - 1]])
+        b.nmpc.reset()
+        res = b.nmpc.solve(X[k], U[k - 1], c.alpha, np.repeat(p[:, None], c.N, 1))
+        plans = {"keep turning": np.tile(keep, (n_long, 1)),
+                 "NMPC plan": np.vstack([res.plan, np.tile(keep, (n_long - c.N, 1))])}
+        row = {"t": k * c.dt, "range": float(d[k])}
+        for label, plan in plans.items():
+            d2 = rollout(X[k].copy(), plan)
+            row[label] = (float(d2[:c.N].sum()), float(d2.sum()))
+        out.append(row)
+        print(f"  t = {row['t']:3.0f} s, range {row['range']:.2f} m: keep turning "
+              f"{row['keep turning'][0]:6.1f} / {row['keep turning'][1]:6.1f}, NMPC plan "
+              f"(tail reversed) {row['NMPC plan'][0]:6.1f} / {row['NMPC plan'][1]:6.1f}")
     return out
 
 
