@@ -31,7 +31,7 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: import the checkout, not an install
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from obsanalysis.closed_loop import simulate  # noqa: E402
+from obsanalysis.closed_loop import _BUILT, simulate  # noqa: E402
 from obsanalysis.config import make_config  # noqa: E402
 from obsanalysis.glider import circling_criteria  # noqa: E402
 from obsanalysis.study import paper  # noqa: E402
@@ -85,6 +85,11 @@ def run_one(overrides: dict, metric: str, alpha: float, seed: int) -> dict:
     if "supervisor" in overrides:  # merge into the defaults' supervisor, key by key
         values["supervisor"] = {**make_config({"model": "fish"}).supervisor,
                                 **overrides["supervisor"]}
+    # A fresh NMPC for every run: a FATROP solver that has solved with pinned bounds
+    # (lower = upper) carries that into later runs with a band (observed: the 1 % band
+    # after a pinned run gave the pinned run's result), so reused ones make the table
+    # depend on the order of the runs. Rebuilding loads the cached compiled library.
+    _BUILT.clear()
     t0 = time.perf_counter()
     s, a = simulate(make_config(values))
     crit = circling_criteria(a["t"], a["x_true"][:, :2])
