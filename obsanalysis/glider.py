@@ -44,15 +44,17 @@ Circling: glide fixed, turn committed (issue 15; ``docs/fish_circling.md``)
     horizon two other plans keep the glider nearer, and the receding horizon repeats
     them into a steady outward drift: braking (the smallest ``|m0|`` and a toggled
     ``r_p1`` that makes the glider porpoise, pitch -35 to +85 deg, at 0.01-0.04 m/s) and
-    reversing the tail (an S-turn: over 20 s it beats the turn, 118.9 against 138.3 in
-    sum of squared range, over 80 s the turn is twice as good, 346 against 663). Hence
-    two supervisor rules, each configurable: the glide magnitudes are pinned (no
+    reversing the tail (an S-turn: at each reversal it beats holding the turn by 7-11 %
+    in sum of squared range over the horizon, while nothing ties one step's choice of
+    side to the next, so the reversals repeat into an outward zigzag). Hence two
+    supervisor rules, each configurable: the glide magnitudes are pinned (no
     braking or porpoising) and, within ``turn_commit_range`` (3 m) of the estimated
     target, the tail keeps the side of the turn in progress until the range exceeds
     ``turn_release_range`` (6 m). The NMPC still chooses how hard to turn, which moves
     the circle's centre; with one side allowed, turning is the cheaper choice over the
-    horizon whenever the glider heads away, as it is in the long run. Pinned bounds
-    (lower = upper) make FATROP take about 21 iterations a step instead of 11-12.
+    horizon whenever the glider heads away, as it is in the long run. The cost: about
+    21 FATROP iterations a step instead of 10-12, spent in the pump's reversal ramps
+    (200 of the 300 steps of a default run; 6 a step in a steady glide).
 
 Measurement noise (``state_std``, assumptions: the paper gives none)
     Depth 0.02 m (pressure sensor), body velocities 0.002 m/s (about 1 % of the glide
