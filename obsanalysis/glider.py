@@ -25,7 +25,9 @@ Depth: a sawtooth between ``z_min`` and ``z_max`` (:class:`DepthSupervisor`)
     mass ``m0`` is bounded to ``[m0_glide]`` (heavy), in the climb mode to its mirror
     (light). The movable mass ``r_p1`` is bounded to the sign of the current ``m0``
     (nose down while heavy, nose up while light), so the glider never pitches against its
-    weight. The NMPC keeps optimising inside those bounds, chiefly the tail for steering.
+    weight. By default both bands have zero width (``|m0| = 0.05 kg``,
+    ``|r_p1| = 0.01 m``, the reference glide): the supervisor owns the vertical plane and
+    the NMPC steers with the tail (see "Circling" below for why).
     The pump needs ``|m0| / (1 g/s)`` seconds to reverse the vertical motion, during which
     the glider keeps moving towards the boundary, so the mode switches early, when the
     depth that will still be travelled, estimated as
@@ -34,6 +36,25 @@ Depth: a sawtooth between ``z_min`` and ``z_max`` (:class:`DepthSupervisor`)
     that boundary, so measurement noise cannot make the mode chatter. While ``m0``
     crosses zero the glider slows almost to a stop (``V^2`` is proportional to ``|m0|``);
     that is the physics of a pump-driven glider and is not hidden.
+
+Circling: glide fixed, turn committed (issue 15; ``docs/fish_circling.md``)
+    Problem (4) rewards being near the target over the horizon only. Once the glider has
+    flown past the target, coming back needs a half turn of 35-50 s at the tail bound
+    (radius 1.2-1.7 m at 0.1-0.12 m/s), beyond the 10 s (or 20 s) horizon; over the
+    horizon two other plans keep the glider nearer, and the receding horizon repeats
+    them into a steady outward drift: braking (the smallest ``|m0|`` and a toggled
+    ``r_p1`` that makes the glider porpoise, pitch -35 to +85 deg, at 0.01-0.04 m/s) and
+    reversing the tail (an S-turn: at each reversal it beats holding the turn by 7-11 %
+    in sum of squared range over the horizon, while nothing ties one step's choice of
+    side to the next, so the reversals repeat into an outward zigzag). Hence two
+    supervisor rules, each configurable: the glide magnitudes are pinned (no
+    braking or porpoising) and, within ``turn_commit_range`` (3 m) of the estimated
+    target, the tail keeps the side of the turn in progress until the range exceeds
+    ``turn_release_range`` (6 m). The NMPC still chooses how hard to turn, which moves
+    the circle's centre; with one side allowed, turning is the cheaper choice over the
+    horizon whenever the glider heads away, as it is in the long run. The cost: about
+    21 FATROP iterations a step instead of 10-12, spent in the pump's reversal ramps
+    (200 of the 300 steps of a default run; 6 a step in a steady glide).
 
 Measurement noise (``state_std``, assumptions: the paper gives none)
     Depth 0.02 m (pressure sensor), body velocities 0.002 m/s (about 1 % of the glide
@@ -66,9 +87,13 @@ from .errors import ConfigError
 SUPERVISOR_DEFAULTS: dict = {
     "z_min": 1.0,            # m, shallowest depth of the sawtooth
     "z_max": 9.0,            # m, deepest depth of the sawtooth
-    "m0_glide": [0.03, 0.05],  # kg, |m0| while gliding (reference glide: 0.05)
-    "rp1_glide": [0.005, 0.015],  # m, |r_p1| while gliding (reference glide: 0.01)
+    # kg and m, |m0| and |r_p1| while gliding: pinned to the reference glide, since free
+    # magnitudes let the NMPC brake and porpoise instead of turning back (issue 15)
+    "m0_glide": [0.05, 0.05],
+    "rp1_glide": [0.01, 0.01],
     "lead": 1.2,             # safety factor on the depth still travelled after a switch
+    "turn_commit_range": 3.0,   # m, commit the tail to one side within this range (0: off)
+    "turn_release_range": 6.0,  # m, free the tail again beyond this range
 }
 """Depth-supervisor settings; override any of them with ``supervisor = {...}`` in a config."""
 
@@ -84,6 +109,9 @@ TAIL_MAX = math.pi / 6
 """Tail bound used in the runs: 30 deg, where the notes' linear hydrodynamics stay credible
 (the mechanical limit is 45 deg; an NMPC without an input cost otherwise saturates the tail
 and the delta^2 drag halves the speed)."""
+
+_TAIL_CENTRED = 1e-3
+"""rad; a tail this close to 0 gives no turn direction (the yaw rate decides)."""
 
 X0_POSITION = (-5.0, -5.0, 2.0)
 """Initial relative position (x_r, y_r, z_r) in metres; z_r is depth (positive down)."""
@@ -175,7 +203,7 @@ def _band(name, v) -> tuple[float, float]:
 # -- the supervisor -------------------------------------------------------------------
 @dataclass
 class DepthSupervisor:
-    """Sawtooth depth profile through per-step bounds on ``m0`` and ``r_p1``.
+    """Sawtooth depth profile and committed turn through per-step input bounds.
 
     Parameters
     ----------
@@ -191,6 +219,12 @@ class DepthSupervisor:
         Safety factor (>= 1 is conservative) on the depth still travelled after a switch.
     mode : int
         +1 dive, -1 climb; the initial mode is the sign of ``u0[0]``.
+    turn_commit_range, turn_release_range : float
+        Planar ranges [m] within which the tail is committed to the side of the turn in
+        progress, and beyond which it is free again (:meth:`update_turn`); 0 and 0:
+        never committed (the behaviour before issue 15).
+    turn : int
+        The committed turn direction: +1 (tail >= 0), -1 (tail <= 0) or 0 (free).
     """
 
     z_min: float
@@ -200,6 +234,9 @@ class DepthSupervisor:
     pump_rate: float
     lead: float = 1.2
     mode: int = 1
+    turn_commit_range: float = 0.0
+    turn_release_range: float = 0.0
+    turn: int = 0
 
     def __post_init__(self):
         if not self.z_min < self.z_max:
@@ -208,6 +245,10 @@ class DepthSupervisor:
             raise ConfigError("supervisor: the pump rate (du_max of u1) must be positive")
         if self.mode not in (1, -1):
             raise ConfigError("supervisor: mode must be +1 (dive) or -1 (climb)")
+        if self.turn_commit_range < 0 or (self.turn_commit_range > 0 and not
+                                          self.turn_release_range >= self.turn_commit_range):
+            raise ConfigError(f"supervisor: turn_release_range {self.turn_release_range} must "
+                              f"be at least turn_commit_range {self.turn_commit_range} >= 0")
 
     @classmethod
     def from_config(cls, config) -> DepthSupervisor:
@@ -228,7 +269,9 @@ class DepthSupervisor:
         return cls(z_min=_number("z_min", s["z_min"]), z_max=_number("z_max", s["z_max"]),
                    m0_glide=_band("m0_glide", s["m0_glide"]),
                    rp1_glide=_band("rp1_glide", s["rp1_glide"]), pump_rate=pump,
-                   lead=_number("lead", s["lead"], positive=True), mode=mode)
+                   lead=_number("lead", s["lead"], positive=True), mode=mode,
+                   turn_commit_range=_number("turn_commit_range", s["turn_commit_range"]),
+                   turn_release_range=_number("turn_release_range", s["turn_release_range"]))
 
     def still_travelled(self, z_dot: float, m0: float) -> float:
         """Depth [m] still travelled while the pump brings ``m0`` to zero at full rate.
@@ -262,8 +305,9 @@ class DepthSupervisor:
         Returns
         -------
         (numpy.ndarray, numpy.ndarray)
-            Lower and upper bounds of ``(m0, r_p1, delta)``; ``delta`` is left free
-            (``-inf``, ``inf``). The closed loop and the NMPC relax them towards
+            Lower and upper bounds of ``(m0, r_p1, delta)``; ``delta`` is free
+            (``-inf``, ``inf``) or, with a committed turn (:meth:`update_turn`), bounded
+            by 0 on the other side. The closed loop and the NMPC relax them towards
             ``u_prev`` as far as the rate bounds require.
         """
         x_hat = np.asarray(x_hat, float)
@@ -274,8 +318,78 @@ class DepthSupervisor:
         (m_lo, m_hi), (r_lo, r_hi) = self.m0_glide, self.rp1_glide
         lo1, hi1 = (m_lo, m_hi) if mode > 0 else (-m_hi, -m_lo)
         lo2, hi2 = (r_lo, r_hi) if u_prev[0] >= 0 else (-r_hi, -r_lo)
-        return np.array([lo1, lo2, -np.inf]), np.array([hi1, hi2, np.inf])
+        # yaw rate w_b . e (e = R^T k, the third row of R)
+        turn = self.update_turn(float(np.hypot(x_hat[0], x_hat[1])), float(u_prev[2]),
+                                float(x_hat[6:9] @ R[2]))
+        lo3 = 0.0 if turn > 0 else -np.inf
+        hi3 = 0.0 if turn < 0 else np.inf
+        return np.array([lo1, lo2, lo3]), np.array([hi1, hi2, hi3])
+
+    def update_turn(self, rng: float, tail: float, yaw_rate: float) -> int:
+        """Advance the committed turn direction (+1, -1 or 0 = free) and return it.
+
+        Within ``turn_commit_range`` of the target (estimated planar range ``rng``) the
+        direction is fixed to that of the turn in progress: the sign of the current
+        ``tail`` (or, with the tail centred, of the ``yaw_rate``). It is freed again
+        beyond ``turn_release_range``. Both ranges 0: never committed.
+        """
+        if self.turn_commit_range <= 0:
+            return 0
+        if self.turn == 0 and rng <= self.turn_commit_range:
+            s = tail if abs(tail) > _TAIL_CENTRED else yaw_rate
+            self.turn = 1 if s >= 0 else -1
+        elif self.turn != 0 and rng > self.turn_release_range:
+            self.turn = 0
+        return self.turn
 
 
-__all__ = ["DepthSupervisor", "FISH_RUN_DEFAULTS", "STATE_STD", "SUPERVISOR_DEFAULTS",
-           "X0_POSITION", "validate_initial_state"]
+# -- circling criteria ----------------------------------------------------------------
+CIRCLING_LIMITS: dict = {
+    "min_turns": 1.0,  # |winding number| of the relative position over the second half
+    "max_band": 4.0,   # m, max - min of the tracking error over the second half
+    "max_drift": 1.0,  # m, |slope of the tracking error| times the length of the half
+}
+"""Thresholds of :func:`circling_criteria` (issue 15: the glider keeps circling)."""
+
+
+def circling_criteria(t, rel_xy, limits: dict | None = None) -> dict:
+    """Does a static-target run keep circling over its second half?
+
+    Parameters
+    ----------
+    t : array_like, shape (K,)
+        Times [s].
+    rel_xy : array_like, shape (K, 2)
+        True planar position relative to the target [m] (``x_true[:, :2]``).
+    limits : dict, optional
+        Overrides of :data:`CIRCLING_LIMITS`.
+
+    Returns
+    -------
+    dict
+        ``turns`` (winding number of the relative position angle around the target,
+        signed: positive counter-clockwise in the x-y plane), ``band`` [m] (max - min of
+        the tracking error), ``slope`` [m/s] (least-squares slope of the tracking error
+        against time), ``drift`` [m] (``slope`` times the duration of the half),
+        ``mean`` [m] (mean tracking error), all over ``t >= t[-1] / 2``, and ``ok``:
+        ``|turns| >= min_turns``, ``band <= max_band`` and ``|drift| <= max_drift``.
+    """
+    lim = {**CIRCLING_LIMITS, **(limits or {})}
+    t = np.asarray(t, float)
+    xy = np.asarray(rel_xy, float)[:, :2]
+    half = t >= t[-1] / 2
+    th, xy = t[half], xy[half]
+    angle = np.unwrap(np.arctan2(xy[:, 1], xy[:, 0]))
+    err = np.hypot(xy[:, 0], xy[:, 1])
+    turns = float((angle[-1] - angle[0]) / (2 * np.pi))
+    slope = float(np.polyfit(th, err, 1)[0])
+    out = {"turns": turns, "band": float(err.max() - err.min()), "slope": slope,
+           "drift": slope * float(th[-1] - th[0]), "mean": float(err.mean())}
+    out["ok"] = bool(abs(turns) >= lim["min_turns"] and out["band"] <= lim["max_band"]
+                     and abs(out["drift"]) <= lim["max_drift"])
+    return out
+
+
+__all__ = ["CIRCLING_LIMITS", "DepthSupervisor", "FISH_RUN_DEFAULTS", "STATE_STD",
+           "SUPERVISOR_DEFAULTS", "X0_POSITION", "circling_criteria",
+           "validate_initial_state"]
