@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import json
 import resource
-import shutil
 import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 COMMANDS = {
     "derive unicycle --order 3": ["derive", "unicycle", "--order", "3"],
@@ -40,11 +40,13 @@ print(O.rank())
 BASELINES = {"unicycle order 3": ("unicycle", 3, 120.0), "fish order 1": ("fish", 1, 120.0)}
 
 
+ROOT = Path(__file__).resolve().parent.parent
+
+
 def _cli() -> list[str]:
-    exe = shutil.which("obsanalysis")
-    if exe:
-        return [exe]
-    return [sys.executable, "-c", "from obsanalysis.cli import entry; entry()"]
+    """``python -m obsanalysis`` run from the repository root: the checkout being
+    benchmarked (the ``obsanalysis`` console script would run whatever is installed)."""
+    return [sys.executable, "-m", "obsanalysis"]
 
 
 def _timed(argv: list[str], timeout: float | None = None) -> tuple[float, float, bool]:
@@ -52,7 +54,7 @@ def _timed(argv: list[str], timeout: float | None = None) -> tuple[float, float,
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     try:
-        subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, timeout=timeout)
+        subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, timeout=timeout, cwd=ROOT)
         done = True
     except subprocess.TimeoutExpired:
         done = False
