@@ -19,7 +19,7 @@ FILES = ["auv_dvl.toml", "diff_drive_compass.toml", "vehicle_3d_depth.toml"]
 
 
 @pytest.mark.parametrize("name", FILES)
-@pytest.mark.parametrize("metric", ["O1", "O2", "O3"])
+@pytest.mark.parametrize("metric", ["O1", "O2", "O3", "O4"])
 @pytest.mark.parametrize("target", ["static", "moving"])
 def test_example_runs_closed_loop(name, metric, target):
     path = str(EXAMPLES / name)
