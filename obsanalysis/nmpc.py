@@ -323,7 +323,7 @@ class NMPC:
         self._lam_x[:] = 0
         self._lam_g[:] = 0
         if self._cascade is not None:
-            self._cascade.forget()
+            (getattr(self._cascade, "renew", None) or self._cascade.forget)()
 
     def _shift(self, a: np.ndarray) -> np.ndarray:
         m = a.reshape(self.N, self.nu)
@@ -477,19 +477,23 @@ class _StageNLP:
             # trial points where the RK4 step overflows are rejected by FATROP's line
             # search (a solve that fails goes to IPOPT and is counted): no warning each
             lib_opts["show_eval_warnings"] = False
-            solver = ca.nlpsol("nmpc_fatrop_staged", "fatrop", str(so), lib_opts)
+            make = ("nmpc_fatrop_staged", "fatrop", str(so), lib_opts)
+            solver = ca.nlpsol(*make)
             self.compiled = True
             if timeout is not None:  # solves run in a child process, stopped past timeout
                 self.isolated = IsolatedSolver("nmpc_fatrop_staged", "fatrop", so,
                                                lib_opts, timeout)
         else:
-            solver = ca.nlpsol("nmpc_fatrop", "fatrop", nlp, opts)
+            make = ("nmpc_fatrop", "fatrop", nlp, opts)
+            solver = ca.nlpsol(*make)
         if compile_nlp and not staged:
             so = compiled_nlp(solver)
             if so is not None:
-                solver = ca.nlpsol("nmpc_fatrop_c", "fatrop", str(so),
-                                   {k: v for k, v in opts.items() if k != "expand"})
+                make = ("nmpc_fatrop_c", "fatrop", str(so),
+                        {k: v for k, v in opts.items() if k != "expand"})
+                solver = ca.nlpsol(*make)
                 self.compiled = True
+        self._make = make
         self.solver = solver if self.isolated is None else self.isolated
         # finite gradient and constraint Jacobian at the start (the solver's own functions)
         wv, pv = ca.MX.sym("w", nlp["x"].numel()), ca.MX.sym("p", nlp["p"].numel())
@@ -512,6 +516,12 @@ class _StageNLP:
         self.lbx = np.full(self.nw, -np.inf)
         self.ubx = np.full(self.nw, np.inf)
         self.stride = stride
+
+    def renew(self):
+        """A new FATROP instance for a new run: a run must not depend on what the
+        solver's memory holds from the runs before it in the same process."""
+        if self.isolated is None:
+            self.solver = ca.nlpsol(*self._make)
 
     def shift(self, a: np.ndarray) -> np.ndarray:
         """Shift a stage-ordered vector by one stage (the last stage repeated)."""
@@ -787,6 +797,11 @@ class _Cascade:
     def forget(self):
         """Drop the warm start (a new run, or the previous solve failed)."""
         self._w = self._lam_x = self._lam_g = None
+
+    def renew(self):
+        """A new run: no warm start, and a new FATROP instance (:meth:`_StageNLP.renew`)."""
+        self.forget()
+        self.fast.renew()
 
     def get_function(self, name):
         """The IPOPT formulation's functions (``nlp_f``, ``nlp_g``...): problem (4) in U."""

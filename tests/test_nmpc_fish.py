@@ -315,3 +315,21 @@ def test_solver_timeout_is_checked():
                                     "solver_timeout": 5.0, "duration": 1.0}))
     with pytest.raises(ConfigError, match="fatrop-stages"):
         build(c, model)
+
+
+@pytest.mark.slow
+def test_a_run_does_not_depend_on_the_runs_before_it_in_the_process():
+    """FATROP's memory carries state from one solve to the next run's (seen: 5.4 against
+    13.1 iterations a step): NMPC.reset() gives each run a new FATROP instance, so a run
+    reproduces itself after another run with other settings in the same process."""
+    from obsanalysis.closed_loop import simulate
+    from obsanalysis.config import make_config
+
+    b = make_config({"model": "fish", "metric": "O1", "alpha": 0.7, "duration": 30.0,
+                     "supervisor": {"m0_glide": [0.0495, 0.0505],
+                                    "rp1_glide": [0.0099, 0.0101]}})
+    first, z1 = simulate(b)
+    simulate(b.replace(supervisor={}, alpha=0.4))  # same NMPC build, other settings
+    again, z2 = simulate(b)
+    np.testing.assert_array_equal(z1["x_true"], z2["x_true"])
+    assert first["solver"]["mean_iterations"] == again["solver"]["mean_iterations"]
