@@ -36,7 +36,7 @@ from obsanalysis.config import make_config  # noqa: E402
 from obsanalysis.glider import circling_criteria  # noqa: E402
 from obsanalysis.study import paper  # noqa: E402
 
-# The supervisor of versions up to 0.x (before issue 15): free glide magnitudes and tail.
+# The supervisor up to version 0.3.0 (before issue 15): free glide magnitudes and tail.
 OLD_SUPERVISOR = {"m0_glide": [0.03, 0.05], "rp1_glide": [0.005, 0.015],
                   "turn_commit_range": 0.0}
 PINNED = {"m0_glide": [0.05, 0.05], "rp1_glide": [0.01, 0.01]}
