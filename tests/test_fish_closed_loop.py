@@ -1,9 +1,11 @@
 """Closed-loop runs of the gliding robotic fish (Sec. IV-B; obsanalysis.glider).
 
 Fast by default: a 12 s run (12 control steps at the fish's 1 s step) is simulated once
-per module and checked for input bounds, rate bounds, the NPZ contract and determinism.
-A slow-marked test runs the full 300 s default and checks that the result is physically
-sensible (approach, depth band, small estimation error).
+per module and checked for input bounds, rate bounds, the NPZ contract and determinism;
+a 6 s run near the target checks the committed turn. Slow-marked tests run the full
+300 s default: one checks that the result is physically sensible (approach, depth band,
+small estimation error), the others that the glider keeps circling over the second half
+(issue 15) for three seeds, both metrics and the paper's smallest and largest alphas.
 """
 
 from __future__ import annotations
