@@ -583,14 +583,16 @@ def probe_directory(path, option: str = "--emit") -> None:
 
 
 def load_cli_model(spec: str, range_output: str | None) -> Model:
-    """The model named on the command line; ``--range-output`` for unicycle and fish only."""
-    from .models import load_model
+    """The model named on the command line; ``--range-output`` for the catalogue models that
+    take that option."""
+    from .models import REGISTRY, load_model, option_names
 
     if range_output is None:
         return load_model(spec)
-    if spec not in ("unicycle", "fish"):
-        raise InputError(f"--range-output applies to the catalogue models unicycle and fish, "
-                         f"not {spec!r}")
+    takes = [m for m in REGISTRY if "range_output" in option_names(m)]
+    if spec not in takes:
+        raise InputError(f"--range-output applies to the catalogue models "
+                         f"{' and '.join(takes)}, not {spec!r}")
     return load_model(spec, range_output=range_output)
 
 

@@ -154,7 +154,7 @@ def validate_initial_state(config) -> None:
     Parameters
     ----------
     config : RunConfig
-        A fish configuration (other models are accepted unchecked).
+        A fish configuration (called by the fish's supervisor, its plant spec's hook).
 
     Raises
     ------
@@ -165,7 +165,7 @@ def validate_initial_state(config) -> None:
         If the nine ``r_ij`` of ``x0`` do not form a rotation matrix
         (:func:`obsanalysis.models.fish.check_rotation`).
     """
-    if config.model != "fish" or config.x0 is None:
+    if config.x0 is None:
         return
     from .models.fish import check_rotation
 
