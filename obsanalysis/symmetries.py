@@ -5,9 +5,10 @@ direction the outputs cannot see (Hermann & Krener 1977): moving the state and p
 along it leaves every output derivative unchanged to first order. The symmetries met in
 practice are of the simple forms translation (``v`` constant), scaling
 (``v_j = c_j z_j``) and rotation (``v = (-y, x, ...)``). So the kernel is searched among
-affine fields ``v(z) = b + A z`` with rational ``b``, ``A`` (A diagonal, or any matrix when
-there are at most :data:`FULL_LINEAR_MAX` variables): ``O(p) (b + A p) = 0`` is linear in
-``(b, A)``, so stacking it at enough random points of F_p and taking the null space gives
+affine fields ``v(z) = b + A z (+ B u)`` with rational ``b``, ``A``, ``B`` (A diagonal, or
+any matrix, and a part linear in the inputs u, when there are at most
+:data:`FULL_LINEAR_MAX` variables): ``O(p) (b + A p + B u) = 0`` is linear in
+``(b, A, B)``, so stacking it at enough random points of F_p and taking the null space gives
 every such field; entries are lifted to rationals (rational reconstruction) and each
 candidate is verified at fresh points. The found fields that are independent at a random
 point form the reported basis; ``complete`` says whether they span the whole generic
@@ -49,26 +50,25 @@ def _points(source, aug, fld, order, seed, count):
     return out
 
 
-def _unknowns(n: int):
-    """Index layout of theta = (b, A): ('b', j) and ('A', j, k)."""
+def _unknowns(n: int, m: int = 0):
+    """Index layout of theta = (b, A, B): ('b', j), ('A', j, k) and ('B', j, i), the
+    last for a part ``B u`` linear in the m inputs (``b`` may depend on them)."""
     keys = [("b", j) for j in range(n)] + [("A", j, j) for j in range(n)]
     if n <= FULL_LINEAR_MAX:
         keys += [("A", j, k) for j in range(n) for k in range(n) if j != k]
+        keys += [("B", j, i) for j in range(n) for i in range(m)]
     return keys
 
 
-def _equations(rows, z, keys):
-    eqs = []
-    for o in rows:
-        eq = []
-        for key in keys:
-            j = key[1]
-            eq.append(o[j] % P if key[0] == "b" else o[j] * z[key[2]] % P)
-        eqs.append(eq)
-    return eqs
+def _coefficient(key, z, u):
+    return 1 if key[0] == "b" else z[key[2]] if key[0] == "A" else u[key[2]]
 
 
-def _as_field(theta, keys, variables):
+def _equations(rows, z, u, keys):
+    return [[o[key[1]] * _coefficient(key, z, u) % P for key in keys] for o in rows]
+
+
+def _as_field(theta, keys, variables, inputs=()):
     """The vector field (list of SymPy expressions) of rational theta, scaled to integers."""
     n = len(variables)
     v = [sp.Integer(0)] * n
@@ -85,12 +85,13 @@ def _as_field(theta, keys, variables):
         if c == 0:
             continue
         j = key[1]
-        v[j] += c if key[0] == "b" else c * variables[key[2]]
+        v[j] += c if key[0] == "b" else c * (variables if key[0] == "A" else inputs)[key[2]]
     return v
 
 
-def _value_at(vec, z_vals, variables):
+def _value_at(vec, z_vals, variables, inputs=(), u_vals=()):
     sub = dict(zip(variables, z_vals))
+    sub.update(zip(inputs, u_vals))
     out = []
     for e in vec:
         val = 0
@@ -140,6 +141,8 @@ def reading(vec, names) -> tuple[str, str]:
             extra = f", with {', '.join(const)} turning by the same angle" if const else ""
             return "rotation", (f"rotation in the {planes} plane about the origin (in "
                                 f"relative coordinates: about the beacon or target){extra}")
+    if any(s.name not in names for e in vec for s in e.free_symbols):
+        return "affine", "an affine symmetry direction (depending on the inputs)"
     return "affine", "an affine symmetry direction"
 
 
@@ -157,7 +160,8 @@ def directions(source, aug, fld, order: int, r: int, seed: int, budget):
     if aug.unknown:
         return [], False, [f"with unknown inputs the kernel (dimension {d}) includes "
                            "directions of their derivatives; no closed form sought"]
-    keys = _unknowns(n)
+    inputs = list(aug.model.inputs)
+    keys = _unknowns(n, len(inputs))
     need = len(keys) // max(r, 1) + 3
     pts = _points(source, aug, fld, order, seed + 104729, need + VERIFY_POINTS)
     budget.check(order)
@@ -165,20 +169,23 @@ def directions(source, aug, fld, order: int, r: int, seed: int, budget):
         return [], False, ["could not find enough points where the model is defined"]
     fit, check = pts[:need], pts[need:]
     eqs = []
+    def uvals(pt):
+        return [pt.values[u] for u in inputs]
+
     for pt, rows in fit:
         z = [pt.values[s] for s in aug.variables]
-        eqs += _equations(rows, z, keys)
+        eqs += _equations(rows, z, uvals(pt), keys)
     basis = rs.kernel_basis(eqs, len(keys), True)
     found = []
     for theta in basis:
         q = [rs.rational_reconstruction(t) for t in theta]
         if any(v is None for v in q):
             continue
-        vec = _as_field([Fraction(v) for v in q], keys, list(aug.variables))
+        vec = _as_field([Fraction(v) for v in q], keys, list(aug.variables), inputs)
         ok = True
         for pt, rows in check:
             z = [pt.values[s] for s in aug.variables]
-            val = _value_at(vec, z, aug.variables)
+            val = _value_at(vec, z, aug.variables, inputs, uvals(pt))
             if any(sum(a * b for a, b in zip(o, val)) % P for o in rows):
                 ok = False
                 break
@@ -189,7 +196,7 @@ def directions(source, aug, fld, order: int, r: int, seed: int, budget):
     pt0 = check[0][0]
     z0 = [pt0.values[s] for s in aug.variables]
     for vec in found:
-        trial = vals + [_value_at(vec, z0, aug.variables)]
+        trial = vals + [_value_at(vec, z0, aug.variables, inputs, uvals(pt0))]
         if rs.rank(trial, n, True) == len(trial):
             chosen.append(vec)
             vals = trial

@@ -120,6 +120,14 @@ def test_scaling_symmetries_of_goodwin_and_lotka_volterra():
     assert moved == {k for k, v in st.observable.items() if not v}
 
 
+def test_rotation_with_an_unknown_current_depends_on_the_inputs():
+    # Gadre & Stilwell: with constant velocity, position and v + c rotate together
+    st = analyse(load_toml(PUB / "range_current.toml"), "numeric")
+    (d,) = st.directions
+    assert d.vector == {"x": "y", "y": "-x", "cx": "cy + v2", "cy": "-cx - v1"}
+    assert "depending on the inputs" in d.reading
+
+
 def test_translation_of_a_variable_the_output_never_sees():
     st = analyse(load_toml(PUB / "sir.toml"), "numeric", identify="all")
     kinds = sorted(d.kind for d in st.directions)
