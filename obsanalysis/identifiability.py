@@ -493,6 +493,8 @@ def analyse(source, aug: Augmented, order, checks, *, seed: int = 0, limit: int,
 
 
 def _analyse(source, aug, order, checks, *, seed, limit, varying, budget, n_points):
+    sub = aug.model.parameter_substitution()   # parameters not identified are known
+    checks = [(text, e.xreplace(sub)) for text, e in checks]
     rng = np.random.default_rng(seed + 7919)
     fld = _field_for(aug, checks, rng, source.method == "symbolic")
     n = len(aug.variables)

@@ -295,6 +295,15 @@ def test_identify_and_check_errors():
         derive(m, checks=["u1*x_r"])
 
 
+@pytest.mark.parametrize("method", ["symbolic", "numeric"])
+def test_checks_may_use_known_parameters(method):
+    m = load_toml(PUB / "lotka_volterra.toml")
+    st = analyse(m, method, identify="a", checks=["b*x2", "a*x1", "d*x2"])
+    # with b known, x2 is observable: every check holds
+    assert st.checks == {"b*x2": True, "a*x1": True, "d*x2": True}
+    assert st.observable == {"x1": True, "x2": True, "a": True}
+
+
 def test_identify_keeps_unicycle_answers_and_adds_parameter_verdicts():
     d = derive(load_model("unicycle"), order=3, identify="all")
     assert d.structure.observable["x_r"] and d.structure.observable["psi"]
