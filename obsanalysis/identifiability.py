@@ -47,7 +47,7 @@ import sympy as sp
 
 from . import rowspace as rs
 from . import taylor as T
-from .errors import BudgetExceeded, InputError, ObsError
+from .errors import BudgetExceeded, InputError
 from .model import Model
 
 POINTS = 2            # independent random points for every rank
@@ -412,7 +412,8 @@ def _evaluate_points(source, aug, field, order, checks, seed, n_points):
     while len(out) < n_points:
         tries += 1
         if tries > 10 * n_points + 10:
-            raise ObsError("the model is undefined (or not real) at every random point tried")
+            raise InputError("the model is undefined (or not real) at every random point "
+                             "tried")
         pt = draw_point(field, aug.variables, aug.model.inputs, order, rng)
         try:
             out.append(source.blocks(pt, field, order, [e for _, e in checks]))

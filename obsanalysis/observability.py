@@ -267,9 +267,25 @@ def fraction_rank(rows) -> int:
     return rank
 
 
+def _heaviside(x, h0=None):
+    if x == 0:
+        raise ValueError("Heaviside at zero")
+    return mpmath.mpf(1 if x > 0 else 0)
+
+
+def _dirac_delta(x, k=0):
+    if x == 0:
+        raise ValueError("DiracDelta at zero")
+    return mpmath.mpf(0)
+
+
+# derivatives of abs, sign, min and max: locally constant away from zero (a generic point)
+_STEP_FUNCTIONS = {"Heaviside": _heaviside, "DiracDelta": _dirac_delta}
+
+
 def numeric_function(exprs, symbols):
     """An mpmath-evaluating function of ``symbols`` returning the list ``exprs``."""
-    return sp.lambdify(list(symbols), list(exprs), modules="mpmath")
+    return sp.lambdify(list(symbols), list(exprs), modules=[_STEP_FUNCTIONS, "mpmath"])
 
 
 def _finite_real(v) -> bool:

@@ -347,7 +347,7 @@ class Ctx:
 # -- SymPy expressions on jets -------------------------------------------------------------
 
 _REAL_ONLY = (sp.log, sp.atan, sp.atan2, sp.asin, sp.acos, sp.Abs, sp.sign, sp.Min, sp.Max,
-              sp.sinh, sp.cosh, sp.tanh)
+              sp.sinh, sp.cosh, sp.tanh, sp.Heaviside, sp.DiracDelta)
 
 
 def exact_admissible(exprs, variables, rng) -> bool:
@@ -528,10 +528,8 @@ class Evaluator:
             if x0 == 0:
                 raise Resample("abs at zero")
             return c.scale(a, 1 if x0 > 0 else -1)
-        if isinstance(e, sp.sign):
-            if x0 == 0:
-                raise Resample("sign at zero")
-            return mpmath.mpf(1 if x0 > 0 else -1)
+        if isinstance(e, (sp.sign, sp.Heaviside, sp.DiracDelta)):
+            return self._step(e, x0)
         if isinstance(e, (sp.Min, sp.Max)):
             vals = [(v[0, 0] if isinstance(v, np.ndarray) else v) for v in args]
             best = (min if isinstance(e, sp.Min) else max)(vals)
@@ -539,6 +537,18 @@ class Evaluator:
                 raise Resample("min/max tie")
             return args[vals.index(best)]
         raise ObsError(f"no series rule for {type(e).__name__}")  # pragma: no cover
+
+    @staticmethod
+    def _step(e, x0):
+        """sign, Heaviside, DiracDelta (from derivatives of abs, min, max): locally
+        constant away from zero, where a generic point never is."""
+        if x0 == 0:
+            raise Resample(f"{type(e).__name__} at zero")
+        if isinstance(e, sp.sign):
+            return mpmath.mpf(1 if x0 > 0 else -1)
+        if isinstance(e, sp.Heaviside):
+            return mpmath.mpf(1 if x0 > 0 else 0)
+        return mpmath.mpf(0)
 
     def _as_jet(self, v, L):
         if isinstance(v, np.ndarray):
@@ -557,8 +567,8 @@ class Evaluator:
                 v = fn(*args)
             elif isinstance(e, sp.atan2):
                 v = mpmath.atan2(*args)
-            elif isinstance(e, sp.sign):
-                v = mpmath.mpf(mpmath.sign(args[0]))
+            elif isinstance(e, (sp.sign, sp.Heaviside, sp.DiracDelta)):
+                v = self._step(e, args[0])
             elif isinstance(e, sp.Min):
                 v = min(args)
             elif isinstance(e, sp.Max):

@@ -183,3 +183,22 @@ def test_unknown_inputs_clash(tmp_path, capsys):
     code, err = call(capsys, [str(path), "--out", str(out)])
     assert code == 2 and one_line(err) and "unknown_inputs: 'u2' is also declared" in err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("method", ["symbolic", "numeric"])
+@pytest.mark.parametrize("output", ["abs(x)", "max(x, y)", "sign(x)*y", "min(x, y) + abs(y)*x"])
+def test_piecewise_outputs_are_analysed(tmp_path, capsys, method, output):
+    path = tmp_path / "p.toml"
+    path.write_text(f'name = "p"\nstates = ["x", "y"]\n[dynamics]\nx = "y"\ny = "-x"\n'
+                    f'[outputs]\nh = "{output}"\n')
+    code, err = call(capsys, [str(path), "--method", method])
+    assert code == 0, err
+
+
+def test_model_undefined_everywhere_is_bad_input(tmp_path, capsys):
+    path = tmp_path / "u.toml"
+    path.write_text('name = "u"\nstates = ["x", "y"]\n[dynamics]\nx = "y"\ny = "-x"\n'
+                    '[outputs]\nh = "log(-x**2 - 1)"\n')
+    out = tmp_path / "o.json"
+    code, err = call(capsys, [str(path), "--method", "numeric", "--out", str(out)])
+    assert code == 2 and one_line(err) and "undefined" in err and not out.exists()
