@@ -29,6 +29,10 @@ Two fields of numbers:
   ``exp(i g)`` satisfy no algebraic relation over the rational functions other than
   ``sin^2 + cos^2 = 1``; so their values at t = 0 are drawn as an independent random point
   (on the circle for a sin/cos pair), with derivatives ``d sin g = cos g dg``, ...
+  The exact field decides the generic rank of the model as an algebraic (complex-analytic)
+  system; it equals the real generic rank whenever the model is real on an open set (the
+  minors are analytic, so vanishing on an open real set means vanishing identically). It
+  does not notice a model that is nowhere real, e.g. ``sqrt(-x**2 - 1)``.
 * :class:`Real` (numeric): mpmath reals at :data:`DPS` digits with the true function
   values, for everything else (``log``, ``atan``, ``atan2``, ``asin``, ``acos``, ``abs``,
   ``sign``, ``min``, ``max``, other fractional powers, transcendental constants).
