@@ -120,6 +120,14 @@ def test_scaling_symmetries_of_goodwin_and_lotka_volterra():
     assert moved == {k for k, v in st.observable.items() if not v}
 
 
+def test_rotation_with_an_unknown_current_depends_on_the_inputs():
+    # Gadre & Stilwell: with constant velocity, position and v + c rotate together
+    st = analyse(load_toml(PUB / "range_current.toml"), "numeric")
+    (d,) = st.directions
+    assert d.vector == {"x": "y", "y": "-x", "cx": "cy + v2", "cy": "-cx - v1"}
+    assert "depending on the inputs" in d.reading
+
+
 def test_translation_of_a_variable_the_output_never_sees():
     st = analyse(load_toml(PUB / "sir.toml"), "numeric", identify="all")
     kinds = sorted(d.kind for d in st.directions)
@@ -285,6 +293,15 @@ def test_identify_and_check_errors():
         derive(m, checks=["__import__('os')"])
     with pytest.raises(InputError, match="not of the input.s. u1"):
         derive(m, checks=["u1*x_r"])
+
+
+@pytest.mark.parametrize("method", ["symbolic", "numeric"])
+def test_checks_may_use_known_parameters(method):
+    m = load_toml(PUB / "lotka_volterra.toml")
+    st = analyse(m, method, identify="a", checks=["b*x2", "a*x1", "d*x2"])
+    # with b known, x2 is observable: every check holds
+    assert st.checks == {"b*x2": True, "a*x1": True, "d*x2": True}
+    assert st.observable == {"x1": True, "x2": True, "a": True}
 
 
 def test_identify_keeps_unicycle_answers_and_adds_parameter_verdicts():
