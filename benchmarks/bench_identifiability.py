@@ -52,7 +52,7 @@ OURS = r"""
 import json, os, sys, tempfile, time
 sys.path.insert(0, sys.argv[1])
 from obsanalysis.cli import main
-import obsanalysis.derive, obsanalysis.modelfile, obsanalysis.identifiability  # imports first
+import obsanalysis.derivation, obsanalysis.modelfile, obsanalysis.identifiability  # imports first
 out = os.path.join(tempfile.mkdtemp(), "d.json")
 t0, c0 = time.perf_counter(), time.process_time()
 code = main(["derive", *sys.argv[2:], "--format", "json", "--out", out])

@@ -11,11 +11,12 @@ from .api import (  # noqa: E402 - the public API (light: heavy modules load on 
     ReportResult,
     SimulationResult,
     StudyResult,
+    derive,
     load_model,
     render_report,
     run_study,
     simulate,
 )
 
-__all__ = ["ReportResult", "SimulationResult", "StudyResult", "load_model",
+__all__ = ["ReportResult", "SimulationResult", "StudyResult", "derive", "load_model",
            "render_report", "run_study", "simulate", "__version__", "SCHEMA_VERSION"]

@@ -91,6 +91,21 @@ def load_model(name_or_path, **options):
     return _load(str(name_or_path), **options)
 
 
+def derive(model, order=None, **options):
+    """The observability analysis (the ``derive`` command) of a
+    :class:`~obsanalysis.model.Model`, a catalogue name or a model file path.
+
+    Returns a :class:`~obsanalysis.derivation.Derivation` (``.generic_rank``,
+    ``.to_dict()``); ``options`` as :func:`obsanalysis.derivation.derive` (``at``,
+    ``when``, ``input_derivatives``, ...).
+    """
+    from .derivation import derive as _derive
+    from .model import Model
+
+    m = model if isinstance(model, Model) else load_model(model)
+    return _derive(m, order=order, **options)
+
+
 def simulate(model="unicycle", target: str = "static", metric: str = "O1",
              alpha: float = 0.5, seed: int = 0, duration: float | None = None,
              settings=None) -> SimulationResult:
@@ -141,5 +156,5 @@ def render_report(study, out_dir="reports", formats=("html", "pdf"), **options
     return ReportResult(_render(directory, out_dir, formats=tuple(formats), **options))
 
 
-__all__ = ["SimulationResult", "StudyResult", "ReportResult", "load_model", "simulate",
-           "run_study", "render_report"]
+__all__ = ["SimulationResult", "StudyResult", "ReportResult", "load_model", "derive",
+           "simulate", "run_study", "render_report"]

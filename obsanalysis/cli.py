@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         if args.command == "derive":
-            from .derive import run_cli
+            from .derivation import run_cli
         elif args.command == "simulate":
             from .closed_loop import run_cli
         elif args.command == "study":

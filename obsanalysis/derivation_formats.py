@@ -1,7 +1,7 @@
-"""Formats of a :class:`~obsanalysis.derive.Derivation`: the JSON contract of
+"""Formats of a :class:`~obsanalysis.derivation.Derivation`: the JSON contract of
 ``docs/CONTRACTS.md``, text, LaTeX and Markdown (tables of the per-variable verdicts).
 
-Split from :mod:`obsanalysis.derive`, which re-exports :func:`render` and :func:`to_dict`.
+Split from :mod:`obsanalysis.derivation`, which re-exports :func:`render` and :func:`to_dict`.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from .errors import InputError
 from .model import Model
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .derive import Derivation
+    from .derivation import Derivation
 
 FORMATS = ("text", "latex", "markdown", "json")
 PRETTY_LIMIT = 6000     # characters of str(O) beyond which text output shows structure only

@@ -61,3 +61,14 @@ def test_study_and_report_objects(tmp_path):
     assert {c["id"] for c in s.claims} >= {"C1", "C2"}
     rep = oa.render_report(s, tmp_path / "report", formats=("html",))
     assert rep.pdf is None and rep.html.read_text(encoding="utf-8").startswith("<!DOCTYPE")
+
+
+def test_derive_returns_a_derivation():
+    d = oa.derive("unicycle", order=3)
+    assert d.generic_rank == 3 and d.O.shape == (8, 3)
+    assert d.to_dict()["generic_rank"] == 3
+    m = oa.load_model("examples/unicycle.toml")
+    assert oa.derive(m, order=3).generic_rank == 3
+    import obsanalysis.derivation  # noqa: F401 - the module does not shadow the function
+
+    assert callable(oa.derive) and oa.derive.__module__ == "obsanalysis.api"

@@ -9,7 +9,7 @@ import pytest
 
 from obsanalysis import SCHEMA_VERSION
 from obsanalysis.cli import main
-from obsanalysis.derive import derive, render
+from obsanalysis.derivation import derive, render
 from obsanalysis.models import load_model
 
 CONTRACT_KEYS = {

@@ -12,7 +12,7 @@ import sympy as sp
 
 from obsanalysis import identifiability as ident
 from obsanalysis import taylor as T
-from obsanalysis.derive import derive
+from obsanalysis.derivation import derive
 from obsanalysis.errors import BudgetExceeded, InputError, ModelError
 from obsanalysis.lie import lie_derivatives
 from obsanalysis.modelfile import load_toml

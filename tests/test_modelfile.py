@@ -343,13 +343,14 @@ def test_model_error_is_input_error():
 # -- through the command line ------------------------------------------------------------
 
 try:
-    import obsanalysis.derive  # noqa: F401 - written concurrently; skip the CLI tests until then
+    import obsanalysis.derivation  # noqa: F401 - written concurrently; skip the CLI tests until then
 
     HAVE_DERIVE = True
 except Exception:  # noqa: BLE001 - any import failure means "not ready yet"
     HAVE_DERIVE = False
 
-needs_derive = pytest.mark.skipif(not HAVE_DERIVE, reason="obsanalysis.derive cannot be imported")
+needs_derive = pytest.mark.skipif(not HAVE_DERIVE,
+                                  reason="obsanalysis.derivation cannot be imported")
 
 
 @needs_derive

@@ -5,7 +5,7 @@ import pytest
 import sympy as sp
 
 from obsanalysis import observability as ob
-from obsanalysis.derive import derive
+from obsanalysis.derivation import derive
 from obsanalysis.errors import InputError
 from obsanalysis.metrics import det_Op, position_block
 from obsanalysis.model import Model

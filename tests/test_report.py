@@ -534,7 +534,7 @@ def test_figure_cache_follows_the_run_data(tmp_path, monkeypatch):
 
 
 def test_derivations_are_cached_by_model_hash(tmp_path, monkeypatch):
-    import obsanalysis.derive as derive_mod
+    import obsanalysis.derivation as derive_mod
     from obsanalysis.models import load_model
     from obsanalysis.report import derivations as D
 

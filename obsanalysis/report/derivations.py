@@ -2,8 +2,8 @@
 
 This is the report's only door to SymPy, and only ``run_cli`` opens it: the rendering
 itself (:func:`obsanalysis.report.render.render_report`) takes plain dicts. The dicts
-are :func:`obsanalysis.derive.to_dict` (the derivation JSON contract) plus a ``latex``
-entry made with :func:`sympy.latex` from the :class:`~obsanalysis.derive.Derivation`
+are :func:`obsanalysis.derivation.to_dict` (the derivation JSON contract) plus a ``latex``
+entry made with :func:`sympy.latex` from the :class:`~obsanalysis.derivation.Derivation`
 object's expressions, never by parsing text.
 
 Deriving takes seconds, so each result is kept in the study's report cache
@@ -21,7 +21,9 @@ from pathlib import Path
 from .cache import DiskCache, digest
 
 # what a derivation is computed by: editing any of these invalidates cached derivations
-_CODE = ("derive.py", "lie.py", "observability.py", "metrics.py", "report/derivations.py")
+_CODE = ("derivation.py", "derivation_formats.py", "identifiability.py", "taylor.py",
+         "rowspace.py", "symmetries.py", "lie.py", "observability.py", "metrics.py",
+         "report/derivations.py")
 
 MAX_ENTRIES = 60  # larger observability matrices are summarised, not printed
 
@@ -95,7 +97,7 @@ def derivation_for(name: str, cache: DiskCache | None = None) -> dict:
     got = cache.get_json("derivations", key)
     if isinstance(got, dict) and got.get("model") == model.name and "latex" in got:
         return got
-    from ..derive import derive, to_dict
+    from ..derivation import derive, to_dict
 
     d = derive(model)
     out = json.loads(json.dumps({**to_dict(d), "latex": latex_of(d)}, default=_plain))

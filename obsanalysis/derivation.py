@@ -93,6 +93,10 @@ class Derivation:
     def full_rank(self) -> bool:
         return self.rank.full_rank
 
+    def to_dict(self) -> dict:
+        """The JSON contract of ``derive --format json`` (docs/CONTRACTS.md)."""
+        return to_dict(self)
+
 
 # -- explanations --------------------------------------------------------------------------
 
