@@ -55,7 +55,11 @@ def _add_study_options(p):
     p.add_argument("--quick", action="store_true", help="short runs, for a fast look and tests")
     p.add_argument("--jobs", type=int, default=None, help="local worker processes (default: cores)")
     p.add_argument("--scheduler", default=None, help="Dask distributed scheduler address")
-    p.add_argument("--seeds", type=int, default=1, help="noise realisations per table cell")
+    sweep = p.prog.split()[-1] == "sweep"
+    p.add_argument("--seeds", type=int, default=1 if sweep else None,
+                   help="noise realisations per table cell (paired: the same seeds for "
+                        "every alpha; default " + ("1)" if sweep else "8, on which the "
+                                                   "claims are judged)"))
     p.add_argument("--cache", default=None,
                    help="run cache directory (default: runs/ inside the output directory)")
 

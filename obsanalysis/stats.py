@@ -1,4 +1,13 @@
-"""Small statistics for ensembles: mean with a Student-t 95 % confidence interval."""
+"""Small statistics for seed ensembles.
+
+* :func:`mean_ci`: mean with a two-sided 95 % Student-t interval (any sign);
+* :func:`positive_mean_ci`: mean of a positive quantity (an error norm) with a 95 %
+  interval that never leaves the positive axis: a t-interval on the logarithm, for the
+  arithmetic mean of a log-normal (the "modified Cox" interval, Zhou & Gao 1997);
+* :func:`paired_difference`: the paired differences ``a_s - factor * b_s`` over seeds
+  ``s`` and the t-interval of their mean, on which the claims are judged;
+* :func:`wilson`: the Wilson score interval of a fraction (e.g. diverged runs).
+"""
 
 from __future__ import annotations
 
@@ -12,6 +21,7 @@ _T975 = {1: 12.7062, 2: 4.3027, 3: 3.1824, 4: 2.7764, 5: 2.5706, 6: 2.4469, 7: 2
          15: 2.1314, 16: 2.1199, 17: 2.1098, 18: 2.1009, 19: 2.0930, 20: 2.0860, 21: 2.0796,
          22: 2.0739, 23: 2.0687, 24: 2.0639, 25: 2.0595, 26: 2.0555, 27: 2.0518, 28: 2.0484,
          29: 2.0452, 30: 2.0423, 40: 2.0211, 60: 2.0003, 120: 1.9799}
+Z975 = 1.959964
 
 
 def t975(df: int) -> float:
@@ -30,9 +40,13 @@ def t975(df: int) -> float:
     return _T975[lo] + w * (_T975[hi] - _T975[lo])
 
 
+def _finite(values) -> np.ndarray:
+    return np.asarray([x for x in values if x is not None and math.isfinite(x)], float)
+
+
 def mean_ci(values) -> tuple[float, float, float]:
     """Mean and two-sided 95 % t interval of ``values`` (degenerate for one value)."""
-    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], float)
+    v = _finite(values)
     if v.size == 0:
         return math.nan, math.nan, math.nan
     m = float(v.mean())
@@ -40,3 +54,59 @@ def mean_ci(values) -> tuple[float, float, float]:
         return m, m, m
     half = t975(v.size - 1) * float(v.std(ddof=1)) / math.sqrt(v.size)
     return m, m - half, m + half
+
+
+def positive_mean_ci(values) -> tuple[float, float, float]:
+    """Mean of a positive quantity and a 95 % interval inside ``(0, inf)``.
+
+    With ``y = log(values)`` (mean ``ybar``, variance ``s2``, ``n`` values) the interval
+    is ``exp(ybar + s2/2 +- t_{0.975,n-1} sqrt(s2/n + s2^2 / (2 (n-1))))``: the t-interval
+    of the log of a log-normal's arithmetic mean (modified Cox method; X.-H. Zhou and
+    S. Gao, Statistics in Medicine 16, 1997). Both ends are positive by construction, and
+    for skewed samples (one seed whose estimate diverged) the interval stretches upwards
+    instead of below zero as the plain t-interval does. The returned mean is the sample's
+    arithmetic mean. Values that are not positive make the log undefined: then the plain
+    t-interval is returned with its lower end clipped at 0.
+    """
+    v = _finite(values)
+    if v.size == 0:
+        return math.nan, math.nan, math.nan
+    m = float(v.mean())
+    if v.size == 1:
+        return m, m, m
+    if np.any(v <= 0):
+        _, lo, hi = mean_ci(v)
+        return m, max(lo, 0.0), hi
+    y = np.log(v)
+    n, ybar, s2 = v.size, float(y.mean()), float(y.var(ddof=1))
+    half = t975(n - 1) * math.sqrt(s2 / n + s2 ** 2 / (2 * (n - 1)))
+    centre = ybar + s2 / 2
+    return m, math.exp(centre - half), math.exp(centre + half)
+
+
+def paired_difference(a, b, factor: float = 1.0) -> dict:
+    """Paired differences ``d_s = a_s - factor * b_s`` and the 95 % t-interval of their mean.
+
+    ``a`` and ``b`` hold one value per seed, in the same seed order (a seed whose value is
+    missing or not finite in either is left out). Returns ``{"n", "mean", "ci95",
+    "sign"}``: ``sign`` is ``+1`` when the interval lies above zero, ``-1`` when it lies
+    below, ``0`` when it contains zero (or fewer than two seeds: no noise estimate).
+    """
+    pairs = [(x, y) for x, y in zip(a, b) if x is not None and y is not None
+             and math.isfinite(x) and math.isfinite(y)]
+    d = [x - factor * y for x, y in pairs]
+    m, lo, hi = mean_ci(d)
+    sign = 0
+    if len(d) >= 2:
+        sign = 1 if lo > 0 else -1 if hi < 0 else 0
+    return {"n": len(d), "mean": m, "ci95": [lo, hi], "sign": sign, "values": d}
+
+
+def wilson(k: int, n: int) -> tuple[float, float]:
+    """The 95 % Wilson score interval of a fraction ``k / n`` (``(nan, nan)`` for n = 0)."""
+    if n <= 0:
+        return math.nan, math.nan
+    p, z2 = k / n, Z975 ** 2
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = Z975 * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    return max(0.0, centre - half), min(1.0, centre + half)

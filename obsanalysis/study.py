@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from . import SCHEMA_VERSION, __version__
-from .claims import ROWS, check, path_deviation
+from .claims import ROWS, holds_on_numbers, judge, path_deviation
 from .config import ASSUMPTIONS, RunConfig, load_config_file, make_config
 from .errors import InputError
 from .executor import execute, prepare
@@ -32,10 +32,11 @@ from .results import (
     read_trajectory,
     write_run,
 )
-from .stats import mean_ci
+from .stats import positive_mean_ci
 
 TABLE_IDS = ("I", "II", "III", "IV", "V", "VI", "VII", "VIII")
 QUICK_DURATION = {"unicycle": 30.0, "fish": 60.0}
+DEFAULT_SEEDS = 8  # paper_tables.json "judging": at least 8 paired seeds per claim
 
 
 def paper() -> dict:
@@ -174,75 +175,90 @@ def _run_facts(rec) -> dict:
             "path_deviation": path_deviation(z["tracker"], z["target"])}
 
 
-def summarise_table(table: dict, configs, ex: dict, out_dir: Path, seeds: int) -> dict:
-    """Our numbers for one table (mean over seeds, 95 % CI), the paper's, claim inputs."""
-    alphas = table["alphas"]
-    key_of = dict(zip([id(c) for c in configs], [c.key(__version__) for c in configs]))
-    per_alpha = [[c for c in configs if c.alpha == float(a)] for a in alphas]
-    ours = {r: [] for r in ROWS}
-    ci = {r: [] for r in ROWS}
-    runs, facts, div_frac, solver = [], [], [], []
-    seed_rows = [{r: [] for r in ROWS} for _ in range(seeds)]
-    seed_facts = [[] for _ in range(seeds)]
-    for cs in per_alpha:
-        recs = [ex["records"].get(key_of[id(c)]) for c in cs]
-        ok = [r for r in recs if r is not None]
-        runs.append([_rel(r["dir"], out_dir) if r else None for r in recs])
-        if not ok:
-            for r in ROWS:
-                ours[r].append(None)
-                ci[r].append(None)
-            facts.append(None)
-            div_frac.append(None)
-            solver.append(None)
-            continue
-        vals = _row_values([r["summary"] for r in ok])
-        for r in ROWS:
-            m, lo, hi = mean_ci(vals[r])
-            ours[r].append(m)
-            ci[r].append([lo, hi])
-        f = [_run_facts(r) for r in ok]
-        facts.append({"diverged": bool(np.mean([x["diverged"] for x in f]) > 0.5),
-                      "path_deviation": float(np.mean([x["path_deviation"] for x in f]))})
-        div_frac.append(float(np.mean([x["diverged"] for x in f])))
-        sv = [r["summary"]["solver"] for r in ok]
-        solver.append({"median_ms": float(np.median([s["median_ms"] for s in sv])),
-                       "p95_ms": float(np.max([s["p95_ms"] for s in sv])),
-                       "failures": int(sum(s["failures"] for s in sv)),
-                       # summaries cached before 0.3 lack the retry counts
-                       "retries": int(sum(s.get("retries", 0) for s in sv)),
-                       "killed": int(sum(s.get("killed", 0) for s in sv)),
-                       "mean_iterations": float(np.mean([s["mean_iterations"] for s in sv]))})
-        if len(recs) == seeds and all(r is not None for r in recs):
-            for s in range(seeds):
-                for r in ROWS:
-                    seed_rows[s][r].append(vals[r][s])
-                seed_facts[s].append(f[s])
-    complete = all(v is not None for v in ours[ROWS[0]])
-    claims = []
+def _solver_stats(summaries: list[dict]) -> dict:
+    sv = [s["solver"] for s in summaries]
+    return {"median_ms": float(np.median([s["median_ms"] for s in sv])),
+            "p95_ms": float(np.max([s["p95_ms"] for s in sv])),
+            "failures": int(sum(s["failures"] for s in sv)),
+            # summaries cached before 0.3 lack the retry counts
+            "retries": int(sum(s.get("retries", 0) for s in sv)),
+            "killed": int(sum(s.get("killed", 0) for s in sv)),
+            "mean_iterations": float(np.mean([s["mean_iterations"] for s in sv]))}
+
+
+def _per_seed(table: dict, configs, ex: dict) -> tuple[list, dict]:
+    """Records ``recs[i][s]`` (None when missing) and ``data[row][i][s]`` for the claims."""
+    key_of = {id(c): c.key(__version__) for c in configs}
+    recs = [[ex["records"].get(key_of[id(c)]) for c in configs if c.alpha == float(a)]
+            for a in table["alphas"]]
+    data = {r: [] for r in (*ROWS, "path_deviation", "diverged")}
+    for row in recs:
+        vals = {r: [] for r in data}
+        for rec in row:
+            if rec is None:
+                for r in data:
+                    vals[r].append(None)
+                continue
+            for r, v in _row_values([rec["summary"]]).items():
+                vals[r].append(v[0])
+            for r, v in _run_facts(rec).items():
+                vals[r].append(v)
+        for r in data:
+            data[r].append(vals[r])
+    return recs, data
+
+
+def judge_claims(table: dict, data: dict) -> list[dict]:
+    """The paper's claims about ``table`` judged on its per-seed ``data`` (claims.judge)."""
+    out = []
     for cl in paper()["claims"]:
         if cl["table"] != table["id"]:
             continue
-        entry = {**cl, "holds": None, "evidence": "missing runs", "robustness": None}
-        if complete:
-            holds, ev = check(cl["id"], alphas, ours, facts)
-            entry.update(holds=holds, evidence=ev)
-            full = [s for s in range(seeds) if len(seed_facts[s]) == len(alphas)]
-            if full:
-                verdicts = [check(cl["id"], alphas, seed_rows[s], seed_facts[s])[0]
-                            for s in full]
-                entry["robustness"] = float(np.mean([bool(v) for v in verdicts]))
-        holds_paper, ev_paper = (check(cl["id"], alphas, {r: table[r] for r in ROWS},
-                                       [{"diverged": None, "path_deviation": math.nan}] * 3)
-                                 if cl["id"] not in ("C4", "C6", "C7") else (None, ""))
-        entry["holds_in_paper_numbers"] = holds_paper
-        claims.append(entry)
+        entry = {**cl, **judge(cl["id"], table["alphas"], data)}
+        entry["holds"] = {"holds": True, "does not hold": False}.get(entry["verdict"])
+        entry["holds_in_paper_numbers"] = holds_on_numbers(
+            cl["id"], table["alphas"], {r: table[r] for r in ROWS})
+        out.append(entry)
+    return out
+
+
+def summarise_table(table: dict, configs, ex: dict, out_dir: Path, seeds: int) -> dict:
+    """One table: our first seed beside the paper, the ensemble, and the claims judged.
+
+    ``ours`` holds the first seed's numbers (one realisation, comparable with the
+    paper's single runs); ``ensemble`` the per-seed values, their means and 95 %
+    intervals (:func:`obsanalysis.stats.positive_mean_ci`: the error norms are
+    positive, so are the intervals), and the claims are judged on the paired seeds
+    (:func:`obsanalysis.claims.judge`).
+    """
+    recs, data = _per_seed(table, configs, ex)
+    first = {r: [v[0] for v in data[r]] for r in ROWS}
+    mean, ci = {r: [] for r in ROWS}, {r: [] for r in ROWS}
+    for r in ROWS:
+        for vals in data[r]:
+            m, lo, hi = positive_mean_ci([v for v in vals if v is not None])
+            ok = any(v is not None for v in vals)
+            mean[r].append(m if ok else None)
+            ci[r].append([lo, hi] if ok else None)
+    div_frac, solver = [], []
+    for row, flags in zip(recs, data["diverged"]):
+        ok = [rec["summary"] for rec in row if rec is not None]
+        f = [x for x in flags if x is not None]
+        div_frac.append(float(np.mean(f)) if f else None)
+        solver.append(_solver_stats(ok) if ok else None)
+    complete = all(rec is not None for row in recs for rec in row)
+    claims = judge_claims(table, data)
     return {
         "id": table["id"], "model": table["model"], "target": table["target"],
-        "metric": table["metric"], "alphas": alphas, "figure": table.get("figure"),
-        "ours": ours, "ours_ci95": ci if seeds > 1 else None,
-        "paper": {r: table[r] for r in ROWS}, "runs": runs, "divergence_fraction": div_frac,
-        "solver": solver, "claims": claims, "complete": complete,
+        "metric": table["metric"], "alphas": table["alphas"], "figure": table.get("figure"),
+        "ours": first, "ours_seed": int(configs[0].seed) if configs else None,
+        "ensemble": {"seeds": seeds, "seed_list": sorted({int(c.seed) for c in configs}),
+                     "mean": mean, "ci95": ci, "per_seed": data,
+                     "interval": "95 % modified-Cox interval (t-interval on the log)"},
+        "paper": {r: table[r] for r in ROWS},
+        "runs": [[_rel(rec["dir"], out_dir) if rec else None for rec in row] for row in recs],
+        "divergence_fraction": div_frac, "solver": solver, "claims": claims,
+        "complete": complete,
     }
 
 
@@ -268,12 +284,58 @@ def versions() -> dict:
     return out
 
 
-def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=1,
-              config_path=None, cache_dir=None, progress=True, client=None) -> Path:
-    """Run the chosen paper tables and write ``out_dir/study.json``; returns its path."""
-    ids = parse_tables(tables) if isinstance(tables, str) else list(tables)
+_LIMIT_UNITS = {"input_limits": ("kg", "m", "rad"), "input_rate_limits": ("kg/s", "m/s", "rad/s")}
+
+
+def fish_parameter_table(config: dict) -> list[dict]:
+    """Every fish parameter and input (rate) limit a run used: name, value, unit, provenance.
+
+    Values are the model's defaults overridden by the run's ``model_options.parameters``;
+    the input limits are the run's ``u_min``/``u_max`` (the tail bound of the closed loop
+    is tighter than the model's mechanical limit; both are listed).
+    """
+    from .models import fish as fish_mod
+
+    params = {**fish_mod.DEFAULT_PARAMETERS,
+              **((config.get("model_options") or {}).get("parameters") or {})}
+    units = fish_mod._units()
+    rows = []
+    for name, prov in fish_mod.PARAMETER_PROVENANCE.items():
+        row = {"name": name, "tag": prov.tag, "reason": prov.reason}
+        if name in params:
+            row.update(value=float(params[name]), unit=units.get(name, ""))
+        else:  # input_limits.u1 ... input_rate_limits.u3
+            kind, inp = name.split(".")
+            i = int(inp[1:]) - 1
+            table = (fish_mod.DEFAULT_INPUT_LIMITS if kind == "input_limits"
+                     else fish_mod.DEFAULT_INPUT_RATE_LIMITS)
+            row.update(value=list(table[inp]), unit=_LIMIT_UNITS[kind][i])
+            if kind == "input_limits" and config.get("u_min") and config.get("u_max"):
+                used = [float(config["u_min"][i]), float(config["u_max"][i])]
+                if used != row["value"]:
+                    row["closed_loop_value"] = used
+        rows.append(row)
+    return rows
+
+
+def resolve_seeds(seeds) -> int:
+    """``--seeds``: None means :data:`DEFAULT_SEEDS`; anything but a positive int is an error."""
+    if seeds is None:
+        return DEFAULT_SEEDS
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise InputError(f"--seeds must be a positive integer, not {seeds!r}")
+    return seeds
+
+
+def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=None,
+              config_path=None, cache_dir=None, progress=True, client=None) -> Path:
+    """Run the chosen paper tables and write ``out_dir/study.json``; returns its path.
+
+    ``seeds`` noise realisations per table cell (default :data:`DEFAULT_SEEDS`): the
+    claims are judged on these paired seeds (``paper_tables.json`` ``judging``).
+    """
+    ids = parse_tables(tables) if isinstance(tables, str) else list(tables)
+    seeds = resolve_seeds(seeds)
     base = load_config_file(config_path) if config_path else {}
     for k in ("model", "target", "metric", "alpha"):
         if k in base:
@@ -301,13 +363,15 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=1,
                   "corrupt": ex["corrupt"]},
         "failed": ex["failed"], "elapsed_s": ex["elapsed_s"], "versions": versions(),
     }
-    if any(by_id[t]["model"] == "fish" for t in ids):
+    fish = [c for t in ids for c in plan[t] if c.model == "fish"]
+    if fish:
         from .models import fish as fish_mod
 
         result["fish_assumptions"] = {
             "assumed_parameters": list(fish_mod.ASSUMED_PARAMETERS),
             "provenance": {k: [v.tag, v.reason] for k, v in
                            fish_mod.PARAMETER_PROVENANCE.items()},
+            "parameters": fish_parameter_table(fish[0].to_dict()),
         }
     path = out / "study.json"
     atomic_write_text(path, json.dumps(result, indent=1, default=json_default))
@@ -315,28 +379,35 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=1,
 
 
 def format_tables(study: dict) -> str:
-    """Our tables beside the paper's, as plain text."""
+    """Our tables beside the paper's, the ensemble means and the claims, as plain text."""
     lines = []
     for t in study["tables"]:
-        lines.append(f"Table {t['id']}: {t['model']}, {t['target']} target, {t['metric']}")
+        ens = t.get("ensemble") or {}
+        n = ens.get("seeds", 1)
+        lines.append(f"Table {t['id']}: {t['model']}, {t['target']} target, {t['metric']} "
+                     f"(ours: seed {t.get('ours_seed')}, one realisation"
+                     + (f"; ensemble: mean [95 % interval] over {n} seeds)" if n > 1 else ")"))
         head = "".join(f"  alpha={a:<6g} ours / paper   " for a in t["alphas"])
         lines.append(f"{'':24}{head}")
         for r in ROWS:
             cells = []
-            ci = (t.get("ours_ci95") or {}).get(r)
             for i in range(len(t["alphas"])):
                 o = t["ours"][r][i]
                 ours = "  missing" if o is None else f"{o:9.4f}"
-                if ci and ci[i] and o is not None:  # seeds > 1: mean +- 95 % half-width
-                    ours += f" +-{(ci[i][1] - ci[i][0]) / 2:.4f}"
                 cells.append(f"{ours} / {t['paper'][r][i]:<9.4f}")
             lines.append(f"{r:24}" + "   ".join(cells))
+            if n > 1:
+                cells = []
+                for m, ci in zip(ens["mean"][r], ens["ci95"][r]):
+                    cells.append("      missing" if m is None else
+                                 f"{m:9.4f} [{ci[0]:.4f}, {ci[1]:.4f}]")
+                lines.append(f"{'  ensemble':24}" + "   ".join(cells))
         for c in t["claims"]:
-            verdict = {True: "holds", False: "does not hold", None: "not evaluated"}[c["holds"]]
             rob = c.get("robustness")
-            rob = "" if rob is None or study.get("seeds", 1) < 2 else (
-                f" [holds in {rob:.0%} of {study['seeds']} realisations]")
-            lines.append(f"  {c['id']}: {verdict}{rob}: {c['evidence']}")
+            rob = "" if rob is None else (
+                f" (holds in {len(c['held_in'])} of {c['seeds']} seeds; seed "
+                f"{t.get('ours_seed')} alone: {c['first_seed']})")
+            lines.append(f"  {c['id']}: {c['verdict']}{rob}: {c['evidence']}")
         lines.append("")
     if study["failed"]:
         lines.append(f"{len(study['failed'])} run(s) failed: "

@@ -136,19 +136,27 @@ def _summary(traj, config, key):
 
 
 def _mean_ci(values):
-    """Mean and 95 % t interval, as obsanalysis.stats.mean_ci (t quantiles for n <= 6)."""
-    t975 = {1: 12.7062, 2: 4.3027, 3: 3.1824, 4: 2.7764, 5: 2.5706}
-    v = np.asarray(values, dtype=float)
-    m = float(v.mean())
-    if v.size < 2:
-        return m, m, m
-    half = t975[v.size - 1] * float(v.std(ddof=1)) / math.sqrt(v.size)
-    return m, m - half, m + half
+    """Mean and 95 % interval of a positive quantity, as run_study writes them."""
+    from obsanalysis.stats import positive_mean_ci
+
+    return positive_mean_ci(values)
+
+
+def _comparisons(holds, seeds):
+    """Made-up paired differences of a claim whose verdict is ``holds`` (True/False/None)."""
+    sign = {True: 1, False: -1, None: 0}[holds]
+    lo, hi = {1: (0.01, 0.05), -1: (-0.05, -0.01), 0: (-0.02, 0.03)}[sign]
+    return [{"kind": "paired_difference", "claim": "min tracking error: α = 0.02 above "
+             "α = 0.05", "row": "tracking_error_min", "alpha_a": 0.02, "alpha_b": 0.05,
+             "factor": 1.0, "n": seeds, "mean": (lo + hi) / 2, "ci95": [lo, hi],
+             "sign": sign},
+            {"kind": "fraction", "claim": "the EKF diverges at α = 0.5", "alpha_a": 0.5,
+             "n": seeds, "mean": 0.0, "ci95": [0.0, 0.32], "sign": -1 if sign < 0 else 0}]
 
 
 def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
                missing: tuple = (("VI", 2),), evil: bool = False, seeds: int = 1,
-               tables: tuple | None = None, diverged: tuple = ()) -> Path:
+               tables: tuple | None = None, diverged: tuple = (), quick: bool = True) -> Path:
     """Write a study directory under ``root`` and return the path of its ``study.json``.
 
     Parameters
@@ -167,13 +175,16 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
         Put ``<script>alert(1)</script>`` into a model name and a configuration string,
         to test that the report escapes them.
     seeds : int
-        Noise realisations per cell. With more than one, each table carries
-        ``ours_ci95`` (95 % t interval over the seeds), ``divergence_fraction`` and claims
-        with ``robustness``, as :func:`obsanalysis.study.run_study` writes them.
+        Noise realisations per cell. Each table carries ``ours`` (the first seed),
+        ``ensemble`` (per-seed values, means and positive 95 % intervals),
+        ``divergence_fraction`` and claims with ``verdict``, ``robustness`` and
+        ``comparisons``, as :func:`obsanalysis.study.run_study` writes them.
     tables : tuple of str, optional
         Only these paper tables (default: all eight).
     diverged : tuple of (table id, alpha index, seed index)
         Runs whose EKF is recorded as diverged.
+    quick : bool
+        Recorded as the study's ``quick`` flag (shortened runs).
     """
     root = Path(root)
     (root / "runs").mkdir(parents=True, exist_ok=True)
@@ -190,9 +201,11 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
             continue
         label = f"{model} {EVIL}" if (evil and tid == "I") else model
         run_names, ours, ci = [], {r: [] for r in ROW_KEYS}, {r: [] for r in ROW_KEYS}
+        first = {r: [] for r in ROW_KEYS}
+        per_seed = {r: [] for r in (*ROW_KEYS, "diverged", "path_deviation")}
         div_frac = []
         for j, alpha in enumerate(alphas):
-            names, per_seed, div = [], {r: [] for r in ROW_KEYS}, []
+            names, cell, div = [], {r: [] for r in (*ROW_KEYS, "path_deviation")}, []
             for sd in range(seeds):
                 config = dict(base, model=label, target=target, metric=metric, alpha=alpha,
                               seed=seed + sd,
@@ -210,7 +223,8 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
                     continue
                 for r in ROW_KEYS:
                     block, stat = r.rsplit("_", 1)
-                    per_seed[r].append(summary[block][stat])
+                    cell[r].append(summary[block][stat])
+                cell["path_deviation"].append(0.05 + 0.3 * (1 - alpha))
                 div.append(summary["ekf"]["diverged"])
                 names.append(f"runs/{key}")
                 run_dir = root / "runs" / key
@@ -219,17 +233,26 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
                 np.savez(run_dir / "trajectory.npz", **traj)
             run_names.append(names)
             for r in ROW_KEYS:
-                if per_seed[r]:
-                    m, lo, hi = _mean_ci(per_seed[r])
+                if cell[r]:
+                    m, lo, hi = _mean_ci(cell[r])
                     ours[r].append(m)
                     ci[r].append([lo, hi])
+                    first[r].append(cell[r][0])
                 else:
                     ours[r].append(None)
                     ci[r].append(None)
+                    first[r].append(None)
+            for r in (*ROW_KEYS, "path_deviation"):
+                per_seed[r].append(cell[r] or [None] * seeds)
+            per_seed["diverged"].append(div or [None] * seeds)
             div_frac.append(float(np.mean(div)) if div else None)
         out_tables.append({"id": tid, "model": label, "target": target, "metric": metric,
-                           "figure": fig, "alphas": alphas, "runs": run_names, "ours": ours,
-                           "ours_ci95": ci if seeds > 1 else None,
+                           "figure": fig, "alphas": alphas, "runs": run_names, "ours": first,
+                           "ours_seed": seed,
+                           "ensemble": {"seeds": seeds,
+                                        "seed_list": list(range(seed, seed + seeds)),
+                                        "mean": ours, "ci95": ci, "per_seed": per_seed,
+                                        "interval": "95 % modified-Cox interval"},
                            "divergence_fraction": div_frac,
                            "paper": dict(zip(ROW_KEYS, rows)), "claims": []})
     tables = out_tables
@@ -239,12 +262,19 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
                                          verdicts)):
         if tid not in by_id:
             continue
-        robustness = None if holds is None else (i % (seeds + 1)) / seeds
+        robustness = (i % (seeds + 1)) / seeds
+        verdict = {True: "holds", False: "does not hold", None: "within noise"}[holds]
+        if seeds == 1:
+            verdict, holds = "not judged", None
         by_id[tid]["claims"].append({
             "id": f"C{i + 1}", "table": tid, "text": f"Claim {i + 1} about Table {tid}.",
-            "holds": holds, "evidence": "mean tracking error 1.2 m < 2.0 m"
-            if holds is not None else "missing runs", "robustness": robustness})
-    study = {"schema_version": 1, "tables": tables, "quick": True, "seeds": seeds,
+            "holds": holds, "verdict": verdict, "seeds": seeds,
+            "held_in": [s for s in range(round(robustness * seeds))],
+            "first_seed": "holds" if i % 2 else "does not hold",
+            "evidence": "min tracking error: α = 0.02 above α = 0.05: paired difference "
+                        "+0.03 m", "robustness": robustness,
+            "comparisons": _comparisons(holds, seeds)})
+    study = {"schema_version": 1, "tables": tables, "quick": quick, "seeds": seeds,
              "base_config": {"note": f"fixture {EVIL}" if evil else "fixture"},
              "default_configs": {"unicycle": base, "fish": base},
              "assumptions": {"duration": "simulated time per run (paper: not given)",
@@ -252,7 +282,16 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
              "not_given": NOT_GIVEN,
              "fish_assumptions": {"assumed_parameters": ["m_h", "K_D0"],
                                   "provenance": {"m_h": ["A", "hull mass, Grace-class"],
-                                                 "K_D0": ["A", "drag coefficient guess"]}},
+                                                 "K_D0": ["A", "drag coefficient guess"]},
+                                  "parameters": [
+                                      {"name": "m_h", "value": 20.0, "unit": "kg", "tag": "A",
+                                       "reason": "hull mass, Grace-class"},
+                                      {"name": "K_D0", "value": 6.0, "unit": "kg/m",
+                                       "tag": "A", "reason": "drag coefficient guess"},
+                                      {"name": "input_limits.u3", "value": [-0.785, 0.785],
+                                       "unit": "rad", "tag": "A", "reason": "tail",
+                                       "closed_loop_value": [-0.524, 0.524]}]},
+             "paper_setup": {"step_s": 0.2, "horizon_s": 1.0},
              "versions": {"obsanalysis": "0.1.0", "numpy": np.__version__, "casadi": "3.6.7"}}
     path = root / "study.json"
     path.write_text(json.dumps(study, indent=1))

@@ -109,51 +109,97 @@ def _numbers(study_path):
 
 def test_study_cache_hit_and_corruption(tmp_path, capsys):
     cfg = _config_file(tmp_path)
-    p1 = run_study("I", tmp_path / "s", config_path=cfg, jobs=1, progress=False)
+    p1 = run_study("I", tmp_path / "s", config_path=cfg, jobs=1, progress=False, seeds=1)
     s1 = json.loads(p1.read_text())
     assert s1["cache"]["computed"] == 3 and s1["cache"]["hits"] == 0
     t = s1["tables"][0]
     assert t["paper"]["tracking_error_mean"] == [2.0173, 2.2304, 0.9942]
     assert all(v is not None for v in t["ours"]["estimation_error_mean"])
     assert {c["id"] for c in t["claims"]} == {"C1", "C2"}
-    assert all(c["holds"] in (True, False) for c in t["claims"])
+    # one seed: no noise estimate, so no verdict; the single realisation is still reported
+    assert all(c["verdict"] == "not judged" and c["holds"] is None for c in t["claims"])
+    assert all(c["first_seed"] in ("holds", "does not hold") for c in t["claims"])
     # second time: everything from the cache, same numbers
-    p2 = run_study("I", tmp_path / "s", config_path=cfg, jobs=1, progress=False)
+    p2 = run_study("I", tmp_path / "s", config_path=cfg, jobs=1, progress=False, seeds=1)
     s2 = json.loads(p2.read_text())
     assert s2["cache"]["hits"] == 3 and s2["cache"]["computed"] == 0
     assert _numbers(p1) == _numbers(p2)
     # corrupt one entry: detected, reported, recomputed
     run_dir = tmp_path / "s" / t["runs"][0][0]
     (run_dir / "trajectory.npz").write_bytes(b"not a zip")
-    p3 = run_study("I", tmp_path / "s", config_path=cfg, jobs=1, progress=False)
+    p3 = run_study("I", tmp_path / "s", config_path=cfg, jobs=1, progress=False, seeds=1)
     s3 = json.loads(p3.read_text())
     assert s3["cache"]["computed"] == 1 and len(s3["cache"]["corrupt"]) == 1
     assert "corrupted cache entry" in capsys.readouterr().err
     assert _numbers(p3) == _numbers(p1)
 
 
+def test_study_json_judges_claims_on_the_paired_seeds(tmp_path):
+    cfg = _config_file(tmp_path)
+    s = json.loads(run_study("I", tmp_path / "s", config_path=cfg, jobs=1, progress=False,
+                             seeds=3).read_text())
+    t = s["tables"][0]
+    ens = t["ensemble"]
+    assert s["seeds"] == 3 and ens["seed_list"] == [0, 1, 2]
+    for r, per_alpha in ens["per_seed"].items():
+        assert [len(v) for v in per_alpha] == [3, 3, 3], r
+    for r in t["ours"]:  # the table beside the paper is seed 0 alone, one realisation
+        assert t["ours"][r] == [v[0] for v in ens["per_seed"][r]]
+        for (lo, hi), m, vals in zip(ens["ci95"][r], ens["mean"][r], ens["per_seed"][r]):
+            assert 0 < lo <= hi and m == pytest.approx(np.mean(vals))
+    for c in t["claims"]:
+        assert c["verdict"] in ("holds", "does not hold", "within noise")
+        assert c["robustness"] == len(c["held_in"]) / 3 and c["seeds"] == 3
+        signs = [k["sign"] for k in c["comparisons"]]
+        for k in c["comparisons"]:  # each difference recomputed from the per-seed values
+            a = ens["per_seed"][k["row"]][t["alphas"].index(k["alpha_a"])]
+            b = ens["per_seed"][k["row"]][t["alphas"].index(k["alpha_b"])]
+            assert k["mean"] == pytest.approx(np.mean(a) - k["factor"] * np.mean(b))
+            assert k["sign"] == (1 if k["ci95"][0] > 0 else -1 if k["ci95"][1] < 0 else 0)
+        want = "does not hold" if -1 in signs else "holds" if set(signs) == {1} else \
+            "within noise"
+        assert c["verdict"] == want  # C1 and C2 are conjunctions
+
+
+def test_default_seeds_are_eight_for_study_and_report_one_for_sweep():
+    from obsanalysis.cli import build_parser
+    from obsanalysis.study import DEFAULT_SEEDS, resolve_seeds
+
+    p = build_parser()
+    assert p.parse_args(["study", "--out", "x"]).seeds is None
+    assert p.parse_args(["report"]).seeds is None
+    assert resolve_seeds(None) == DEFAULT_SEEDS >= 8
+    assert p.parse_args(["sweep", "--model", "unicycle", "--target", "static", "--metric",
+                         "O1", "--out", "x"]).seeds == 1
+    for bad in (0, -2, True, 1.5):
+        with pytest.raises(InputError, match="positive integer"):
+            resolve_seeds(bad)
+
+
 def test_pool_equals_serial(tmp_path):
     cfg = _config_file(tmp_path)
-    serial = run_study("II", tmp_path / "a", config_path=cfg, jobs=1, progress=False)
-    pooled = run_study("II", tmp_path / "b", config_path=cfg, jobs=2, progress=False)
+    serial = run_study("II", tmp_path / "a", config_path=cfg, jobs=1, progress=False,
+                       seeds=1)
+    pooled = run_study("II", tmp_path / "b", config_path=cfg, jobs=2, progress=False,
+                       seeds=1)
     assert _numbers(serial) == _numbers(pooled)
 
 
 def test_dask_local_cluster_equals_serial(tmp_path):
     distributed = pytest.importorskip("distributed")
     cfg = _config_file(tmp_path)
-    serial = run_study("I", tmp_path / "a", config_path=cfg, jobs=1, progress=False)
+    serial = run_study("I", tmp_path / "a", config_path=cfg, jobs=1, progress=False, seeds=1)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster, \
             distributed.Client(cluster) as client:
         viadask = run_study("I", tmp_path / "b", config_path=cfg, client=client,
-                            progress=False)
+                            progress=False, seeds=1)
     assert _numbers(serial) == _numbers(viadask)
 
 
 def test_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
     cfg = _config_file(tmp_path)
-    rc = main(["study", "--tables", "I", "--config", str(cfg), "--scheduler",
+    rc = main(["study", "--tables", "I", "--seeds", "1", "--config", str(cfg), "--scheduler",
                "tcp://127.0.0.1:1", "--out", str(tmp_path / "s")])
     err = capsys.readouterr().err
     assert rc == 2 and "cannot reach the Dask scheduler" in err and "Traceback" not in err

@@ -69,6 +69,17 @@ class Table:
     figure: int | None = None
     raw: dict = field(default_factory=dict, repr=False)
 
+    @property
+    def ensemble(self) -> dict | None:
+        """``{"seeds", "mean", "ci95", "per_seed", ...}`` of a multi-seed study, else None."""
+        ens = self.raw.get("ensemble")
+        return ens if isinstance(ens, dict) and int(ens.get("seeds") or 1) > 1 else None
+
+    @property
+    def seed(self):
+        """The seed of the single realisation in ``ours`` (the first seed)."""
+        return self.raw.get("ours_seed", 0)
+
     def run_for(self, alpha) -> Run | None:
         """The first usable run (lowest seed) of ``alpha``, else None."""
         cands = [r for r in self.runs if r.ok and r.alpha is not None

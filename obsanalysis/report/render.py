@@ -106,7 +106,23 @@ def render_html(study_dir, derivations: dict | None = None, sections=None,
     env = environment(templates_dir)
     return env.get_template("report.html.j2").render(
         sections=built, study=ctx.study, version=__version__, n_figures=len(ctx.figures),
+        quick=quick_notice(ctx.study),
         generated=_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"))
+
+
+def quick_notice(study) -> dict | None:
+    """What the ``--quick`` notice says (run durations per model, seeds); None if not quick."""
+    if not study.raw.get("quick"):
+        return None
+    durations = {}
+    for t in study.tables:
+        for r in t.runs:
+            d = (r.summary or {}).get("config", {}).get("duration") if r.ok else None
+            if d is not None:
+                durations.setdefault(t.model, set()).add(float(d))
+    words = ", ".join(f"{m}: {'/'.join(f'{d:g}' for d in sorted(v))} s"
+                      for m, v in durations.items())
+    return {"durations": words or "durations not recorded", "seeds": study.raw.get("seeds")}
 
 
 def _write_pdf(html_file: Path, pdf_file: Path) -> None:
@@ -239,7 +255,7 @@ def front_plan(args, tables) -> dict | None:
     return {**grid, "weights": weights, "scenarios": scenarios}
 
 
-def run_fronts(plan: dict, study_dir: Path, cache_dir: Path, args) -> list:
+def run_fronts(plan: dict, study_dir: Path, cache_dir: Path, args, seeds: int) -> list:
     """Run (or resume) one sweep per scenario and metric; returns the sweep directories."""
     from ..study import QUICK_DURATION
     from ..sweep import run_sweep
@@ -249,7 +265,7 @@ def run_fronts(plan: dict, study_dir: Path, cache_dir: Path, args) -> list:
     for model, target in plan["scenarios"]:
         for metric in FRONT_METRICS.get(model, ()):
             d = study_dir / "sweeps" / f"{model}_{target}_{metric}"
-            run_sweep(model, target, metric, plan["alphas"], d, seeds=args.seeds,
+            run_sweep(model, target, metric, plan["alphas"], d, seeds=seeds,
                       ranges=plan["ranges"], noises=plan["noise"], weights=plan["weights"],
                       jobs=args.jobs, scheduler=args.scheduler, config_path=args.config,
                       cache_dir=cache_dir, duration=QUICK_DURATION[model] if quick else None,
@@ -266,22 +282,23 @@ def run_cli(args) -> int:
     """
     from ..executor import check_jobs
     from ..results import check_writable
-    from ..study import parse_tables, run_study
+    from ..study import parse_tables, resolve_seeds, run_study
 
     formats = parse_formats(args.format)
     tables = parse_tables(args.tables)
+    seeds = resolve_seeds(args.seeds)
     plan = front_plan(args, tables)
     check_jobs(args.jobs)
     check_writable(args.out)  # the study checks the rest before creating anything
     out = Path(args.out)
     study_json = run_study(tables, out / "study", quick=bool(args.quick), jobs=args.jobs,
-                           scheduler=args.scheduler, seeds=args.seeds, config_path=args.config,
+                           scheduler=args.scheduler, seeds=seeds, config_path=args.config,
                            cache_dir=args.cache, progress=True)
     study_dir = Path(study_json).parent
     sweeps = None
     if plan is not None:
         cache_dir = Path(args.cache) if args.cache else study_dir / "runs"
-        sweeps = run_fronts(plan, study_dir, cache_dir, args)
+        sweeps = run_fronts(plan, study_dir, cache_dir, args, seeds)
     from .derivations import derivations_for
 
     derivations = derivations_for(study_dir)

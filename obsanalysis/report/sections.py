@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import discussion as D
 from . import figures as F
 from .cache import DiskCache, digest, source_hash
 from .compare import RATIO, ROW_LABELS, compare_table
@@ -178,9 +179,40 @@ def scenario(t: Table) -> str:
     return f"{t.model}, {t.target} target, {t.metric} ({METRIC_WORDS.get(t.metric, t.metric)})"
 
 
-def verdict(holds) -> str:
-    """``holds``, ``does not hold`` or ``not evaluated`` for a claim's ``holds`` field."""
-    return {True: "holds", False: "does not hold"}.get(holds, "not evaluated")
+VERDICTS = ("holds", "does not hold", "within noise", "not judged")
+
+
+def verdict(claim) -> str:
+    """A claim's verdict: ``holds``, ``does not hold``, ``within noise`` or ``not judged``.
+
+    ``claim`` is a claim dict of study.json (its ``verdict``); for a study written before
+    the ensemble judging (only ``holds``) or a bare bool, ``holds``/``does not hold``/
+    ``not judged``.
+    """
+    if isinstance(claim, dict):
+        if claim.get("verdict") in VERDICTS:
+            return claim["verdict"]
+        claim = claim.get("holds")
+    return {True: "holds", False: "does not hold"}.get(claim, "not judged")
+
+
+def claim_view(c: dict, seeds: int) -> dict:
+    """A claim for the templates: verdict, robustness in words, the paired differences."""
+    rob = _num(c.get("robustness"))
+    n = int(c.get("seeds") or seeds or 1)
+    comps = []
+    for k in c.get("comparisons") or []:
+        ci = k.get("ci95") or [None, None]
+        frac = k.get("kind") == "fraction"
+        comps.append({"claim": k.get("claim", ""), "mean": _num(k.get("mean")),
+                      "lo": _num(ci[0]), "hi": _num(ci[1]), "n": k.get("n"), "fraction": frac,
+                      "sign": {1: "above zero", -1: "below zero", 0: "contains zero"}.get(
+                          k.get("sign"), "–") if not frac else
+                      {1: "above 1/2", -1: "below 1/2" if k.get("alpha_a") is not None
+                       else "not zero", 0: "contains 1/2"}.get(k.get("sign"), "–")})
+    return dict(c, verdict=verdict(c), robustness=rob, seeds=n,
+                held_in=None if rob is None else int(round(rob * n)), comparisons=comps,
+                first_seed=c.get("first_seed"))
 
 
 def _traces(t: Table):
@@ -233,11 +265,14 @@ def build_summary(ctx: Context) -> dict:
             n_diff += sum(c.differs for c in row.cells)
             n_order += bool(row.order_differs)
     runs = [r for t in ctx.study.tables for r in t.runs]
+    verdicts = [verdict(c) for c in claims]
     return {
         "claims_total": len(claims),
-        "claims_hold": sum(c.get("holds") is True for c in claims),
-        "claims_fail": sum(c.get("holds") is False for c in claims),
-        "claims_open": sum(c.get("holds") is None for c in claims),
+        "claims_hold": verdicts.count("holds"),
+        "claims_fail": verdicts.count("does not hold"),
+        "claims_noise": verdicts.count("within noise"),
+        "claims_open": verdicts.count("not judged"),
+        "seeds": _seeds(ctx.study), "quick": bool(ctx.study.raw.get("quick")),
         "cells": n_cells, "cells_differ": n_diff, "orders_differ": n_order,
         "runs": len(runs), "runs_bad": [r for r in runs if not r.ok],
         "tables": [{"id": t.id, "scenario": scenario(t)} for t in ctx.study.tables],
@@ -324,9 +359,9 @@ def build_derivations(ctx: Context) -> dict | None:
 def build_tables(ctx: Context) -> dict:
     """Per paper table: the comparison, the claims about it and its figures."""
     claims_by_table = {}
+    seeds = _seeds(ctx.study)
     for c in ctx.study.claims:
-        claims_by_table.setdefault(str(c.get("table")), []).append(
-            dict(c, verdict=verdict(c.get("holds"))))
+        claims_by_table.setdefault(str(c.get("table")), []).append(claim_view(c, seeds))
     items = []
     for t in ctx.study.tables:
         bad = [r for r in t.runs if not r.ok]
@@ -338,8 +373,10 @@ def build_tables(ctx: Context) -> dict:
             "bad_runs": bad,
             "missing_alphas": [a for a in t.alphas if t.run_for(a) is None],
             "figures": _table_figures(ctx, t),
+            "seed": t.seed, "fish": t.model.startswith("fish"),
         })
-    return {"items": items, "ratio": RATIO}
+    return {"items": items, "ratio": RATIO, "seeds": seeds,
+            "fish_departures": fish_departures(ctx.study)}
 
 
 def build_tradeoff(ctx: Context) -> dict | None:
@@ -349,18 +386,28 @@ def build_tradeoff(ctx: Context) -> dict | None:
         groups.setdefault((t.model, t.target), []).append(t)
     out = []
     for (model, target), tables in groups.items():
-        def pts(rows, tables=tables):
-            return {t.metric: list(zip(t.alphas, (getattr(t, rows).get("estimation_error_mean")
-                                                  or [None] * len(t.alphas)),
-                                       (getattr(t, rows).get("tracking_error_mean")
-                                        or [None] * len(t.alphas))))
-                    for t in tables}
+        def pts(which, tables=tables):
+            out = {}
+            for t in tables:
+                rows = t.paper if which == "paper" else ours_rows(t)
+                out[t.metric] = list(zip(t.alphas, (rows.get("estimation_error_mean")
+                                                    or [None] * len(t.alphas)),
+                                         (rows.get("tracking_error_mean")
+                                          or [None] * len(t.alphas))))
+            return out
         ids = ", ".join(f"Table {t.id}" for t in tables)
+        n = _seeds(ctx.study)
+        ours = f"ours (mean over {n} seeds)" if n > 1 else "ours (one realisation)"
         out.append(ctx.figure(f"Trade-off, {model}, {target} target ({ids}): mean tracking "
                               f"error against mean estimation error, one point per α, one curve "
-                              f"per metric; filled: ours, hollow: the paper.",
+                              f"per metric; filled: {ours}, hollow: the paper (one run each).",
                               "tradeoff_figure", pts("ours"), pts("paper")))
     return {"figures": out} if out else None
+
+
+def ours_rows(t: Table) -> dict:
+    """Our rows of a table: the ensemble means of a multi-seed study, else the one run."""
+    return t.ensemble["mean"] if t.ensemble else t.ours
 
 
 def _num(v):
@@ -396,15 +443,15 @@ def build_ensembles(ctx: Context) -> dict | None:
     Left out (None) for a single-seed study: there is no interval to place the paper in.
     """
     seeds = _seeds(ctx.study)
-    tables = [t for t in ctx.study.tables if t.raw.get("ours_ci95")]
+    tables = [t for t in ctx.study.tables if t.ensemble]
     if seeds <= 1 or not tables:
         return None
     items, n_in, n_cmp = [], 0, 0
     for t in tables:
-        ci = t.raw.get("ours_ci95") or {}
+        ci = t.ensemble.get("ci95") or {}
         rows = []
         for key, (quantity, stat) in ROW_LABELS.items():
-            means = list(t.ours.get(key) or []) + [None] * len(t.alphas)
+            means = list(t.ensemble["mean"].get(key) or []) + [None] * len(t.alphas)
             cis = list(ci.get(key) or []) + [None] * len(t.alphas)
             paper = list(t.paper.get(key) or []) + [None] * len(t.alphas)
             cells = [_interval_cell(means[i], cis[i], paper[i]) for i in range(len(t.alphas))]
@@ -416,13 +463,10 @@ def build_ensembles(ctx: Context) -> dict | None:
                 for a in t.alphas]
         items.append({"id": t.id, "table": t, "scenario": scenario(t), "rows": rows,
                       "diverged": [_num(d) for d in div[:len(t.alphas)]], "runs": runs})
-    claims = []
-    for c in ctx.study.claims:
-        rob = _num(c.get("robustness"))
-        claims.append(dict(c, verdict=verdict(c.get("holds")), robustness=rob,
-                           held_in=None if rob is None else int(round(rob * seeds))))
+    claims = [claim_view(c, seeds) for c in ctx.study.claims]
     return {"items": items, "seeds": seeds, "inside": n_in, "compared": n_cmp,
-            "claims": claims}
+            "claims": claims, "interval": tables[0].ensemble.get("interval")
+            or "95 % interval"}
 
 
 def pareto_set(points) -> list:
@@ -689,8 +733,33 @@ def _find_key(obj, names):
     return None
 
 
+def _value_words(v) -> str:
+    """A parameter value as text: ``22``, ``-0.095 to 0.095``."""
+    if isinstance(v, (list, tuple)) and len(v) == 2:
+        return f"{_value_words(v[0])} to {_value_words(v[1])}"
+    try:
+        return f"{float(v):.4g}"
+    except (TypeError, ValueError):
+        return "" if v is None else str(v)
+
+
 def _fish_parameters(config: dict) -> list | None:
-    """``[{name, value, provenance}]`` of the fish's assumed parameters, study first."""
+    """``[{name, value, unit, provenance}]`` of the fish's parameters, study first.
+
+    Studies of this version store every value and unit (``fish_assumptions.parameters``);
+    older ones only the names, whose values are then left empty.
+    """
+    table = (config.get("fish_assumptions") or {}).get("parameters")
+    if isinstance(table, list) and table:
+        out = []
+        for p in table:
+            value = _value_words(p.get("value"))
+            if p.get("closed_loop_value") is not None:
+                value += f" (closed loop: {_value_words(p['closed_loop_value'])})"
+            out.append({"name": str(p.get("name")), "value": value,
+                        "unit": str(p.get("unit") or ""),
+                        "provenance": f"[{p.get('tag')}] {p.get('reason', '')}".strip()})
+        return out
     config = config.get("fish_assumptions") or config
     assumed = _find_key(config, ("assumed_parameters", "ASSUMED_PARAMETERS"))
     prov = _find_key(config, ("parameter_provenance", "PARAMETER_PROVENANCE", "provenance"))
@@ -712,7 +781,8 @@ def _fish_parameters(config: dict) -> list | None:
     def words(p):  # a Provenance(tag, reason) arrives as a pair
         return " ".join(f"[{p[0]}]" if i == 0 else str(x) for i, x in enumerate(p)) \
             if isinstance(p, (list, tuple)) else str(p)
-    return [{"name": str(k), "value": v, "provenance": words(prov.get(k, ""))} for k, v in items]
+    return [{"name": str(k), "value": _value_words(v), "unit": "",
+             "provenance": words(prov.get(k, ""))} for k, v in items]
 
 
 def _representative(study: Study, want: str | None) -> dict:
@@ -776,6 +846,22 @@ def build_configuration(ctx: Context) -> dict:
     }
 
 
+def fish_departures(study: Study) -> list:
+    """How the fish runs depart from the paper (:func:`.discussion.fish_departures`)."""
+    if not any(t.model.startswith("fish") for t in study.tables):
+        return []
+    setup = study.raw.get("paper_setup") or study.raw.get("setup_from_paper") or {}
+    table = (study.raw.get("fish_assumptions") or {}).get("parameters") or []
+    params = {p.get("name"): p.get("value") for p in table if isinstance(p, dict)}
+    return D.fish_departures(_representative(study, "fish"), setup, params)
+
+
+def build_discussion(ctx: Context) -> dict | None:
+    """Agreement, differences and the paper's metric arguments, from the data."""
+    seeds = _seeds(ctx.study)
+    return D.discussion(ctx.study, [claim_view(c, seeds) for c in ctx.study.claims], seeds)
+
+
 def build_notes(ctx: Context) -> dict:
     """How to read the report, and what could not be rendered (math shown as text, bad runs)."""
     bad = [(t.id, r) for t in ctx.study.tables for r in t.runs if not r.ok or r.problem]
@@ -795,6 +881,7 @@ SECTIONS = [
             "partials/fronts.html.j2", build_fronts),
     Section("divergence", "Where estimation breaks down", "partials/divergence.html.j2",
             build_divergence),
+    Section("discussion", "Discussion", "partials/discussion.html.j2", build_discussion),
     Section("solver", "Solver statistics", "partials/solver.html.j2", build_solver),
     Section("configuration", "Configuration and assumptions", "partials/configuration.html.j2",
             build_configuration),

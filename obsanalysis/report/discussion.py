@@ -1,0 +1,214 @@
+"""The report's discussion, generated from the study's numbers (nothing here is typed in).
+
+:func:`discussion` says where we agree with the paper (claims that hold beyond the
+realisation noise), where and why we differ (claims that do not hold or are within
+noise, the comparisons they fail on, the size of our estimation errors against the
+paper's, where the EKF diverged) and checks the paper's arguments about each metric
+(its Sec. III-C, "Discussion of Metrics") against the paths of our runs.
+:func:`fish_departures` lists how the fish runs depart from the paper's setting, from
+the resolved run configuration.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+PATH_ROW = "path_deviation"
+
+
+def _mean(values) -> float | None:
+    v = [float(x) for x in values or [] if x is not None and math.isfinite(float(x))]
+    return float(np.mean(v)) if v else None
+
+
+def _per_seed(t, row: str) -> list:
+    """``[[value per seed] per alpha]`` of a table row (seed 0 alone for old studies)."""
+    ens = t.raw.get("ensemble") or {}
+    got = (ens.get("per_seed") or {}).get(row)
+    if got:
+        return got
+    return [[v] for v in (t.ours.get(row) or [])] if row in t.ours else []
+
+
+def _alpha_words(alphas, values, fmt="{:.0%}") -> str:
+    return ", ".join(f"{fmt.format(v)} at α = {a:g}" for a, v in zip(alphas, values)
+                     if v is not None)
+
+
+def _claim_line(c: dict) -> str:
+    n = c.get("seeds") or 1
+    held = c.get("held_in")
+    rob = f" (in {held} of {n} seeds)" if held is not None and n > 1 else ""
+    return f"{c['id']} (Table {c.get('table')}): {c['verdict']}{rob}"
+
+
+def _failing(c: dict) -> list:
+    """The comparisons of a claim on the wrong side of zero, else those containing zero."""
+    comps = c.get("comparisons") or []
+    bad = [k for k in comps if k["sign"] in ("below zero", "below 1/2", "not zero")]
+    return bad or [k for k in comps if k["sign"] in ("contains zero", "contains 1/2")]
+
+
+def _cmp_words(k: dict) -> str:
+    if k["mean"] is None:
+        return k["claim"]
+    if k["fraction"]:
+        return f"{k['claim']}: {k['mean']:.0%} of {k['n']} runs"
+    lo = "" if k["lo"] is None else f", 95 % interval {k['lo']:+.3g} to {k['hi']:+.3g}"
+    return f"{k['claim']} by {k['mean']:+.3g}{lo}"
+
+
+def _estimation_ratio(tables) -> tuple[float, int] | None:
+    """Median of ours/paper over the estimation-error cells (ensemble means), and count."""
+    r = []
+    for t in tables:
+        ens = (t.raw.get("ensemble") or {}).get("mean") or t.ours
+        for key in ("estimation_error_mean", "estimation_error_max"):
+            for o, p in zip(ens.get(key) or [], t.paper.get(key) or []):
+                if o is not None and p:
+                    r.append(o / p)
+    return (float(np.median(r)), len(r)) if r else None
+
+
+def _divergence(tables) -> list[str]:
+    """Where the EKF diverged, per table and alpha, and the worst seed's estimation error."""
+    out = []
+    for t in tables:
+        flags = _per_seed(t, "diverged")
+        est = _per_seed(t, "estimation_error_mean")
+        seeds = (t.raw.get("ensemble") or {}).get("seed_list") or [t.seed]
+        for i, a in enumerate(t.alphas):
+            f = [x for x in (flags[i] if i < len(flags) else []) if x is not None]
+            e = est[i] if i < len(est) else []
+            if not f or not any(f):
+                continue
+            worst = int(np.nanargmax([np.nan if x is None else x for x in e]))
+            out.append(f"Table {t.id} ({t.target} target, {t.metric}) at α = {a:g}: the EKF "
+                       f"diverged in {sum(map(bool, f))} of {len(f)} seeds (the worst, seed "
+                       f"{seeds[worst] if worst < len(seeds) else worst}, has a mean "
+                       f"estimation error of {e[worst]:.2g} m)")
+    return out
+
+
+def _metric_checks(tables) -> list[dict]:
+    """The paper's Sec. III-C arguments per metric, checked on our approach paths."""
+    by_metric = {}
+    for t in tables:
+        if t.model == "unicycle" and t.target == "static":
+            by_metric[t.metric] = t
+    claims = {
+        "O1": ("C⁻¹ is bounded by 1, so at α = 0.5 the tracking term dominates far from the "
+               "target and the path is straight at first; α ≪ 1 is needed for the metric to "
+               "bend it"),
+        "O2": ("det(Oₚ)² grows with the range, so it is not dominated by the tracking term: "
+               "the path is not straight even at α = 0.5"),
+        "O3": ("tr P is small against the squared range, so, like C⁻¹, it is overpowered by "
+               "the tracking term at α = 0.5: a straight path, then a tight circle"),
+    }
+    out = []
+    for metric, text in claims.items():
+        t = by_metric.get(metric)
+        if t is None:
+            continue
+        dev = [_mean(v) for v in _per_seed(t, PATH_ROW)]
+        track = [_mean(v) for v in _per_seed(t, "tracking_error_mean")]
+        if not dev or dev[-1] is None:
+            continue
+        ours = (f"our approach paths deviate from the straight start-to-target line by "
+                f"{_alpha_words(t.alphas, dev)} of the initial range (Table {t.id}, mean "
+                f"over the seeds); mean tracking error "
+                f"{_alpha_words(t.alphas, track, '{:.2f} m')}")
+        straight = dev[-1] < 0.1
+        agree = straight if metric in ("O1", "O3") else not straight
+        out.append({"metric": metric, "paper": text, "ours": ours, "agrees": agree})
+    return out
+
+
+def discussion(study, claims: list, seeds: int) -> dict | None:
+    """Paragraph data for ``id="discussion"``: agreement, differences, metric arguments.
+
+    ``claims`` are the claim views of :func:`obsanalysis.report.sections.claim_view`.
+    Returns None for a study without tables.
+    """
+    tables = list(study.tables)
+    if not tables:
+        return None
+    hold = [c for c in claims if c["verdict"] == "holds"]
+    differ = [c for c in claims if c["verdict"] in ("does not hold", "within noise")]
+    agree = [_claim_line(c) + ": " + (c.get("text") or "") for c in hold]
+    diffs = []
+    for c in differ:
+        why = "; ".join(_cmp_words(k) for k in _failing(c)[:3])
+        diffs.append(_claim_line(c) + (f". It rests on: {why}" if why else ""))
+    uni = [t for t in tables if t.model == "unicycle"]
+    ratio = _estimation_ratio(uni)
+    notes = []
+    if ratio:
+        notes.append(f"Our estimation errors are a median {ratio[0]:.2g} times the paper's "
+                     f"over the {ratio[1]} unicycle estimation cells: the paper gives neither "
+                     f"its noise levels, nor its initial estimate, nor its EKF tuning, so their "
+                     f"size is not comparable, only their ordering in α is.")
+    div = _divergence(tables)
+    if div:
+        notes.append("The EKF diverged in these cells: " + "; ".join(div) + ".")
+    else:
+        notes.append("No EKF diverged in any run of this study (the paper's Table VI run at "
+                     "α = 0.5 did: one realisation of its noise).")
+    if any(t.model == "fish" for t in tables):
+        notes.append("The fish tables rest on assumed vehicle parameters, a longer step and "
+                     "horizon and a depth supervisor (see the departures listed with "
+                     "Tables VII and VIII): their numbers are not comparable in detail.")
+    return {"seeds": seeds, "quick": bool(study.raw.get("quick")), "agree": agree,
+            "differ": diffs, "notes": notes, "metrics": _metric_checks(tables),
+            "n_hold": len(hold), "n_claims": len(claims)}
+
+
+def _deg(rad) -> str:
+    return f"{math.degrees(float(rad)):.0f}°"
+
+
+def fish_departures(cfg: dict, setup: dict, params: dict | None = None) -> list[dict]:
+    """How the fish runs depart from the paper, from a fish run's resolved configuration.
+
+    Returns ``[{"what", "paper", "ours"}]``: step and horizon, duration, the depth
+    supervisor, the tail bound, the vehicle parameters and the flow-angle regularisation.
+    ``params`` maps fish parameter names to the values used (the study's parameter
+    table). Empty without a fish configuration.
+    """
+    if not cfg:
+        return []
+    rows = []
+    step, hor = setup.get("step_s"), setup.get("horizon_s")
+    if cfg.get("dt") is not None and cfg.get("horizon") is not None:
+        rows.append({"what": "control step / horizon",
+                     "paper": f"{step:g} s / {hor:g} s" if step and hor else "not given",
+                     "ours": f"{float(cfg['dt']):g} s / {float(cfg['horizon']):g} s: the tail "
+                             f"steers through the slow yaw dynamics, which a 1 s horizon "
+                             f"does not see (obsanalysis/glider.py)"})
+    if cfg.get("duration") is not None:
+        rows.append({"what": "duration", "paper": "not given",
+                     "ours": f"{float(cfg['duration']):g} s"})
+    sup = cfg.get("supervisor") or {}
+    if sup:
+        m0, rp = sup.get("m0_glide"), sup.get("rp1_glide")
+        text = (f"depth kept in {sup.get('z_min', '?')}–{sup.get('z_max', '?')} m by a "
+                f"sawtooth supervisor that switches between a diving and a climbing glide")
+        if m0 and rp:
+            text += (f"; while gliding |m0| is bounded to {m0[0]:g}–{m0[1]:g} kg and |r_p1| to "
+                     f"{rp[0]:g}–{rp[1]:g} m")
+        rows.append({"what": "depth", "paper": "not described", "ours": text})
+    if cfg.get("u_max") and len(cfg["u_max"]) > 2:
+        rows.append({"what": "tail angle bound", "paper": "not given",
+                     "ours": f"±{_deg(cfg['u_max'][2])} (mechanical limit of the model notes "
+                             f"±45°; the linear tail model is credible to ±30°)"})
+    rows.append({"what": "vehicle parameters", "paper": "Zhang & Tan's model (values not "
+                 "given)", "ours": "a Grace-class set of assumptions [A] (table "
+                 "“Fish parameters are assumptions” below)"})
+    v_eps = (params or {}).get("V_eps")
+    if v_eps is not None:
+        rows.append({"what": "flow angles", "paper": "atan2(v3, v1), asin(v2/V)",
+                     "ours": f"regularised below V_eps = {float(v_eps) * 1000:g} mm/s "
+                             f"(exact with V_eps = 0)"})
+    return rows
