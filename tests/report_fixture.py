@@ -256,7 +256,7 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
                            "divergence_fraction": div_frac,
                            "paper": dict(zip(ROW_KEYS, rows)), "claims": []})
     tables = out_tables
-    verdicts = [True, False, None, True, False, True, True, False, True]
+    verdicts = [True, False, None, True, False, True, True, False, None]
     by_id = {t["id"]: t for t in tables}
     for i, (tid, holds) in enumerate(zip(["I", "I", "II", "II", "III", "VI", "IV", "VIII", "VII"],
                                          verdicts)):

@@ -13,6 +13,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# the harness compiles every solver library and runs each case several times (8 minutes
+# with an empty compile cache): slow tier only
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")

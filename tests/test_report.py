@@ -108,8 +108,13 @@ def test_missing_run_is_shown_not_dropped(report):
 def test_differences_highlighted_and_claims_shown(report):
     html = report["html"]
     assert 'class="ours differs"' in html
-    assert "does not hold" in html and "not evaluated" in html
+    # one seed: no verdict beyond noise, but the single realisation is reported
+    claims = html[html.index('id="tables"'):html.index('id="discussion"')]
+    assert claims.count('<span class="verdict">not judged</span>') == 9
+    assert "One seed: no noise estimate, no verdict" in claims
+    assert "in seed 0 alone (the table above): does not hold" in claims
     assert "Claim 8 about Table VIII." in html
+    assert "ours, seed 0" in html and "(seed 0, one realisation)" in html
 
 
 def test_configuration_assumptions_and_versions(report):
@@ -117,6 +122,12 @@ def test_configuration_assumptions_and_versions(report):
     for item in ("simulation duration", "EKF process noise", "target trajectory in fish runs"):
         assert item in html
     assert "Fish parameters are assumptions" in html and "K_D0" in html
+    fish = _table_html(html, "fish-parameters")
+    rows = re.findall(r"<tr><td><code>(.*?)</code></td><td class=\"num\">(.*?)</td><td>(.*?)</td>",
+                      fish)
+    assert ("K_D0", "6", "kg/m") in rows and ("m_h", "20", "kg") in rows
+    assert ("input_limits.u3", "-0.785 to 0.785 (closed loop: -0.524 to 0.524)", "rad") in rows
+    assert all(v and u for _n, v, u in rows)  # every value and unit filled in
     assert "weasyprint" in html and "casadi" in html
 
 
@@ -270,7 +281,7 @@ def extended(tmp_path_factory):
                diverged=(("IV", 2, 1),))
     raw = json.loads((study / "study.json").read_text())
     t = raw["tables"][0]  # one paper value surely inside our interval
-    t["paper"]["estimation_error_mean"][0] = t["ours"]["estimation_error_mean"][0]
+    t["paper"]["estimation_error_mean"][0] = t["ensemble"]["mean"]["estimation_error_mean"][0]
     (study / "study.json").write_text(json.dumps(raw))
     sweeps = make_sweeps(study / "sweeps", SCENARIOS, weights=WEIGHTS, evil=True,
                          missing=(("O2", 0.5),))
@@ -281,6 +292,11 @@ def extended(tmp_path_factory):
     text = " ".join(p.extract_text() or "" for p in PdfReader(paths["pdf"]).pages)
     return {"root": root, "study": raw, "sweeps": [load_sweep(d) for d in sweeps],
             "html": html, "pdf_text": re.sub(r"\s+", " ", text)}
+
+
+def _table_html(html, tid):
+    start = html.index(f'id="{tid}"')
+    return html[start:html.index("</table>", start)]
 
 
 def _section(html, sid):
@@ -297,9 +313,9 @@ def test_ensemble_cells_show_intervals_and_where_the_paper_falls(extended):
     sec = _section(extended["html"], "ensembles")
     inside = outside = 0
     for t in extended["study"]["tables"]:
-        for key, means in t["ours"].items():
+        for key, means in t["ensemble"]["mean"].items():
             for i, m in enumerate(means):
-                lo, hi = t["ours_ci95"][key][i]
+                lo, hi = t["ensemble"]["ci95"][key][i]
                 p = t["paper"][key][i]
                 inside += lo <= p <= hi
                 outside += not lo <= p <= hi
@@ -412,6 +428,61 @@ def test_extended_report_escapes_and_has_every_caption(extended):
         assert re.search(rf"Table\s+{t}\s+over\s+3\s+seeds", pdf)
     assert "Recommendation." in pdf and "Where estimation breaks down" in pdf
     assert not re.findall(r'(?:src|href)\s*=\s*["\']?\s*(?:https?:)?//', html)
+
+
+# ---------------------------------------------------------------- issue 15
+
+
+def test_claims_show_three_verdicts_and_the_intervals_they_rest_on(extended):
+    sec = _section(extended["html"], "tables")
+    for v in ("holds", "does not hold", "within noise"):
+        assert f'<span class="verdict">{v}</span>' in sec
+    assert sec.count("Judged on 3 paired seeds") == 4  # C1, C2 (Table I), C7 (IV), C9 (VII)
+    for t in extended["study"]["tables"]:
+        for c in t["claims"]:
+            for k in c["comparisons"]:
+                lo, hi = k["ci95"]
+                want = (f"{100 * lo:.0f} % to {100 * hi:.0f} %" if k["kind"] == "fraction"
+                        else f"{lo:.4f} to {hi:.4f}")
+                assert f"<td>{k['claim']}</td>" in sec and want in sec
+
+
+def test_quick_notice_on_top_of_quick_reports_only(report, tmp_path):
+    html = report["html"]
+    assert 'id="quick-notice"' in html
+    assert html.index('id="quick-notice"') < html.index("<h1>") < html.index('<nav class="toc"')
+    from pypdf import PdfReader
+
+    first = PdfReader(report["paths"]["pdf"]).pages[0].extract_text()
+    assert "Quick look, not the study" in first
+    assert "Contents" in first  # the title page holds the table of contents
+    make_study(tmp_path / "s", tables=("I",), k=10, missing=(), quick=False)
+    assert 'id="quick-notice"' not in R.render_html(tmp_path / "s", jobs=1)
+
+
+def test_discussion_is_generated_from_the_verdicts_and_paths(extended):
+    sec = _section(extended["html"], "discussion")
+    agree = sec[sec.index("Where we agree"):sec.index("Where we differ")]
+    differ = sec[sec.index("Where we differ"):]
+    for t in extended["study"]["tables"]:
+        for c in t["claims"]:
+            line = f"{c['id']} (Table {t['id']}): {c['verdict']}"
+            if c["verdict"] == "holds":
+                assert line in agree
+            else:
+                assert line in differ
+    t1 = extended["study"]["tables"][0]  # Table I: O1, static: the paper's Sec. III-C check
+    dev = [np.mean(v) for v in t1["ensemble"]["per_seed"]["path_deviation"]]
+    assert f"{dev[0]:.0%} at α = 0.02" in sec and "the paper argues" in sec
+
+
+def test_fish_departures_stand_beside_the_fish_tables(report):
+    html = report["html"]
+    for tid, nxt in (("VII", 'id="table-VIII"'), ("VIII", 'id="tradeoff"')):
+        sec = html[html.index(f'id="table-{tid}"'):html.index(nxt)]
+        assert f'id="departures-{tid}"' in sec
+        assert "control step / horizon</td><td>0.2 s / 1 s</td><td>0.2 s / 5 s" in sec
+    assert 'id="departures-I"' not in html
 
 
 # ---------------------------------------------------------------- report --fronts

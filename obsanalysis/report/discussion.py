@@ -96,7 +96,7 @@ def _metric_checks(tables) -> list[dict]:
     """The paper's Sec. III-C arguments per metric, checked on our approach paths."""
     by_metric = {}
     for t in tables:
-        if t.model == "unicycle" and t.target == "static":
+        if t.model.startswith("unicycle") and t.target == "static":
             by_metric[t.metric] = t
     claims = {
         "O1": ("C⁻¹ is bounded by 1, so at α = 0.5 the tracking term dominates far from the "
@@ -142,7 +142,7 @@ def discussion(study, claims: list, seeds: int) -> dict | None:
     for c in differ:
         why = "; ".join(_cmp_words(k) for k in _failing(c)[:3])
         diffs.append(_claim_line(c) + (f". It rests on: {why}" if why else ""))
-    uni = [t for t in tables if t.model == "unicycle"]
+    uni = [t for t in tables if t.model.startswith("unicycle")]
     ratio = _estimation_ratio(uni)
     notes = []
     if ratio:
@@ -156,7 +156,7 @@ def discussion(study, claims: list, seeds: int) -> dict | None:
     else:
         notes.append("No EKF diverged in any run of this study (the paper's Table VI run at "
                      "α = 0.5 did: one realisation of its noise).")
-    if any(t.model == "fish" for t in tables):
+    if any(t.model.startswith("fish") for t in tables):
         notes.append("The fish tables rest on assumed vehicle parameters, a longer step and "
                      "horizon and a depth supervisor (see the departures listed with "
                      "Tables VII and VIII): their numbers are not comparable in detail.")
