@@ -9,7 +9,6 @@ statistics beside the paper's, and each of the paper's claims evaluated.
 from __future__ import annotations
 
 import json
-import math
 import platform
 import sys
 import time
