@@ -161,7 +161,9 @@ def errors_figure(traces: Sequence[Trace]) -> Figure:
         d = np.asarray(tr["track_error"], dtype=float)
         k = thin(d)
         bottom.plot(t[k], d[k], lw=1.3, label=label, **st)
-    top.set_ylabel("‖p − p̂‖ (m)")
+    # mathtext, not U+0302: WeasyPrint draws a combining circumflex in SVG text as a
+    # dotted-circle placeholder
+    top.set_ylabel(r"$\|p - \hat{p}\|$ (m)")
     top.set_title("estimation error; shaded: EKF bound 2√tr P", fontsize=9)
     bottom.set_ylabel("‖τₑ‖ (m)")
     bottom.set_title("tracking error", fontsize=9)
@@ -212,6 +214,7 @@ def observability_figure(traces: Sequence[Trace]) -> Figure:
               ("det(Oₚ)² = −O₂", lambda tr: _positive(-np.asarray(tr["O2"])), True),
               ("tr P  (O₃)", lambda tr: _positive(np.trace(tr["P"], axis1=1, axis2=2)), True),
               ("σ_min(Oₚ)", lambda tr: _positive(tr["sigma_min"]), True)]
+    units = ["C⁻¹ (1)", "det(Oₚ)² (m⁴/s²)", "tr P (m²)", "σ_min (m, m/s rows)"]
     needed = {0: "O1", 1: "O2", 2: "P", 3: "sigma_min"}
     for k, (ax, (name, get, log)) in enumerate(zip(axes, panels)):
         for i, (label, tr) in enumerate(traces):
@@ -220,6 +223,7 @@ def observability_figure(traces: Sequence[Trace]) -> Figure:
                 j = thin(y)
                 ax.plot(np.asarray(tr["t"])[j], y[j], lw=1.2, label=label, **style(i))
         ax.set_title(name, fontsize=9)
+        ax.set_ylabel(units[k], fontsize=8)
         if log and ax.lines:
             _log_axis(ax)
         ax.grid(alpha=0.3)
@@ -260,9 +264,61 @@ def inputs_figure(traces: Sequence[Trace], input_names: Sequence[str] | None = N
     return fig
 
 
+_OFFSETS = [(5, 4), (5, -11), (-36, 4), (-36, -11), (5, 13), (-36, 13), (5, -20),
+            (-36, -20), (-15, 14), (-15, -22)]  # label offsets tried, points
+
+
+def place_labels(ax, items, fontsize: float = 7) -> list:
+    """Annotate ``items`` = ``[(x, y, text, colour)]`` so labels collide as little as possible.
+
+    Greedy: each label takes the first offset of :data:`_OFFSETS` whose box overlaps no
+    label placed before and no marker; if every offset collides, the one with the least
+    overlap. Boxes are estimated from the font size (no renderer needed), in pixels of
+    the axes' current limits, so set the limits first. Returns the annotations.
+    """
+    scale = ax.figure.dpi / 72.0
+    char_w, h = 0.62 * fontsize * scale, 1.2 * fontsize * scale
+    marks = [ax.transData.transform((x, y)) for x, y, _t, _c in items]
+    boxes = [(mx - 4 * scale, my - 4 * scale, mx + 4 * scale, my + 4 * scale) for mx, my in marks]
+
+    def overlap(a, b):
+        w = min(a[2], b[2]) - max(a[0], b[0])
+        v = min(a[3], b[3]) - max(a[1], b[1])
+        return max(w, 0) * max(v, 0)
+    frame = ax.get_window_extent() if hasattr(ax, "get_window_extent") else None
+    frame = ax.bbox if frame is None else frame
+
+    def outside(box):  # area of the label beyond the axes (clipped at the figure's edge)
+        inside = overlap(box, (frame.x0, frame.y0, frame.x1, frame.y1))
+        return (box[2] - box[0]) * (box[3] - box[1]) - inside
+    out = []
+    for (x, y, text, colour), (mx, my) in zip(items, marks):
+        w = char_w * len(text)
+        best, best_cost = None, None
+        for dx, dy in _OFFSETS:
+            x0, y0 = mx + dx * scale, my + dy * scale
+            box = (x0, y0, x0 + w, y0 + h)
+            cost = sum(overlap(box, b) for b in boxes) + 3 * outside(box)
+            if best_cost is None or cost < best_cost:
+                best, best_cost = ((dx, dy), box), cost
+            if cost == 0:
+                break
+        (dx, dy), box = best
+        boxes.append(box)
+        out.append(ax.annotate(text, (x, y), textcoords="offset points", xytext=(dx, dy),
+                               fontsize=fontsize, color=colour))
+    return out
+
+
+def _limits(values, pad: float = 0.08) -> tuple:
+    lo, hi = float(min(values)), float(max(values))
+    span = hi - lo if hi > lo else max(abs(hi), 1.0) * 0.2
+    return max(0.0, lo - pad * span), hi + pad * span
+
+
 def tradeoff_figure(ours: Mapping[str, Sequence[tuple]],
                     paper: Mapping[str, Sequence[tuple]] | None = None,
-                    title: str | None = None) -> Figure:
+                    title: str | None = None, far: float = 4.0) -> Figure:
     """Mean tracking error against mean estimation error: one point per alpha, one curve per metric.
 
     Parameters
@@ -270,29 +326,77 @@ def tradeoff_figure(ours: Mapping[str, Sequence[tuple]],
     ours, paper : mapping metric -> sequence of (alpha, mean estimation error, mean tracking error)
         Points with a ``None`` coordinate are skipped. The paper's points are hollow
         markers joined by a thin dotted line, ours filled markers on a solid line.
+    far : float
+        A paper point more than ``far`` times the next largest value on either axis (the
+        paper's diverged Table VI run at 16.5, 11.2 m) would squash the rest: the main
+        panel then leaves it out, and a second, small panel shows the full extent with
+        the main panel's view outlined (an inset beside the axes, covering no data).
     """
-    fig = _figure(6.0, 4.4, left=0.12, bottom=0.12)
-    ax = fig.add_subplot()
+    curves = []
     for source, filled, ls in ((paper or {}, False, ":"), (ours, True, "-")):
         for metric, pts in source.items():
             pts = sorted((a, e, t) for a, e, t in pts if e is not None and t is not None)
-            if not pts:
-                continue
-            colour = METRIC_COLOURS.get(metric, "0.3")
-            a, e, t = (np.array(v, dtype=float) for v in zip(*pts))
-            who = "ours" if filled else "paper"
-            ax.plot(e, t, ls=ls, marker="o", color=colour, mfc=colour if filled else "white",
-                    lw=1.4 if filled else 0.9, label=f"{metric} ({who})")
-            for ai, ei, ti in zip(a, e, t):
-                ax.annotate(f"α={ai:g}", (ei, ti), textcoords="offset points", xytext=(4, 4),
-                            fontsize=7, color=colour)
+            if pts:
+                curves.append((metric, filled, ls, pts))
+    ours_pts = {(e, t) for _m, f, _l, pts in curves if f for _a, e, t in pts}
+    all_pts = [(e, t) for _m, _f, _l, pts in curves for _a, e, t in pts]
+    near = list(all_pts)
+    while len(near) > 2:  # drop the paper's outliers, one at a time, largest first
+        worst = None
+        for axis in (0, 1):
+            v = sorted(near, key=lambda p, axis=axis: p[axis])
+            if v[-1] not in ours_pts and v[-1][axis] > far * max(v[-2][axis], 1e-12):
+                worst = v[-1]
+        if worst is None:
+            break
+        near.remove(worst)
+    zoom = len(near) < len(all_pts)
+    if zoom:
+        fig = _figure(7.6, 4.4, left=0.1, bottom=0.12, right=0.97, wspace=0.28)
+        gs = fig.add_gridspec(1, 2, width_ratios=[3.0, 1.25])
+        ax, full = fig.add_subplot(gs[0]), fig.add_subplot(gs[1])
+    else:
+        fig = _figure(6.0, 4.4, left=0.12, bottom=0.12)
+        ax, full = fig.add_subplot(), None
+    labels = []
+    for metric, filled, ls, pts in curves:
+        colour = METRIC_COLOURS.get(metric, "0.3")
+        a, e, t = (np.array(v, dtype=float) for v in zip(*pts))
+        who = "ours" if filled else "paper"
+        for target in (ax, full):
+            if target is not None:
+                target.plot(e, t, ls=ls, marker="o", color=colour,
+                            mfc=colour if filled else "white", lw=1.4 if filled else 0.9,
+                            label=f"{metric} ({who})", ms=5 if target is ax else 3.5)
+        labels += [(ei, ti, f"α={ai:g}", colour) for ai, ei, ti in zip(a, e, t)
+                   if (ei, ti) in near]
+    if near:
+        ax.set_xlim(*_limits([e for e, _t in near]))
+        ax.set_ylim(*_limits([t for _e, t in near]))
+    place_labels(ax, labels)
     ax.set_xlabel("mean estimation error (m)")
     ax.set_ylabel("mean tracking error (m)")
     ax.grid(alpha=0.3)
     if ax.lines:
-        ax.legend(fontsize=8, loc="best")
+        ax.legend(fontsize=7, loc="best", framealpha=0.85)
+    if full is not None:
+        from matplotlib.patches import Rectangle
+
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        full.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec="0.3", lw=0.8,
+                                 ls="--"))
+        full.set_xlim(*_limits([e for e, _t in all_pts] + [0.0]))
+        full.set_ylim(*_limits([t for _e, t in all_pts] + [0.0]))
+        far_pts = [p for p in all_pts if p not in near]
+        place_labels(full, [(e, t, f"({e:.3g}, {t:.3g})", "0.25") for e, t in far_pts],
+                     fontsize=6)
+        full.set_title("full extent (dashed: left panel)", fontsize=8)
+        full.set_xlabel("estimation (m)", fontsize=8)
+        full.set_ylabel("tracking (m)", fontsize=8)
+        full.tick_params(labelsize=7)
+        full.grid(alpha=0.3)
     if title:
-        ax.set_title(title, fontsize=10)
+        fig.suptitle(title, fontsize=10)
     return fig
 
 
@@ -326,6 +430,7 @@ def front_figure(fronts: Mapping[str, Sequence[Mapping]], overall: Sequence | No
     fig = _figure(6.4, 4.8, left=0.12, bottom=0.11, top=0.93)
     ax = fig.add_subplot()
     overall = {(m, float(a)) for m, a in overall or []}
+    labels = []
     for metric, pts in fronts.items():
         pts = sorted((p for p in pts if p.get("runs") and p.get("tracking_mean") is not None
                       and p.get("estimation_mean") is not None), key=lambda p: p["alpha"])
@@ -341,12 +446,16 @@ def front_figure(fronts: Mapping[str, Sequence[Mapping]], overall: Sequence | No
         ax.plot(e[par], t[par], "o", color=colour, ms=6, ls="none")
         ax.plot(e[~par], t[~par], "o", color=colour, mfc="white", ms=6, ls="none")
         for p, ei, ti in zip(pts, e, t):
-            ax.annotate(f"{p['alpha']:g}", (ei, ti), textcoords="offset points", xytext=(4, 4),
-                        fontsize=7, color=colour)
+            labels.append((ei, ti, f"{p['alpha']:g}", colour))
             if (metric, float(p["alpha"])) in overall:
                 ax.plot(ei, ti, "o", mfc="none", mec="black", mew=1.1, ms=10)
             if best is not None and (metric, float(p["alpha"])) == (best[0], float(best[1])):
                 ax.plot(ei, ti, "s", mfc="none", mec="black", mew=1.6, ms=15)
+    if labels:
+        ax.autoscale_view()
+        ax.set_xlim(ax.get_xlim())
+        ax.set_ylim(ax.get_ylim())
+        place_labels(ax, labels)
     if ax.lines:
         ax.plot([], [], "o", color="0.3", label="Pareto-optimal within its metric")
         ax.plot([], [], "o", color="0.3", mfc="white", label="dominated within its metric")
@@ -404,7 +513,7 @@ def divergence_figure(cells: Sequence[Mapping], title: str | None = None) -> Fig
                 ax.text(j, i, "–" if not np.isfinite(v) else f"{100 * v:.0f}", ha="center",
                         va="center", fontsize=7, color="white" if v > 0.6 else "black")
         ax.set_xticks(range(len(alphas)), [f"{a:g}" for a in alphas], fontsize=7)
-        ax.set_xlabel("α")
+        ax.set_xlabel("α (1)")
         ax.set_title(f"range noise {_level(sd)} m" if sd is not None else "default range noise",
                      fontsize=9)
     axes[0].set_yticks(range(len(ranges)), [_level(r) for r in ranges], fontsize=7)

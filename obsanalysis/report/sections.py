@@ -35,6 +35,9 @@ from .math import MathRenderer
 
 METRIC_NAMES = {"O1": r"O_1 = -C^{-1}", "O2": r"O_2 = -\det(\mathcal{O}_p)^2",
                 "O3": r"O_3 = \operatorname{tr} P"}
+# input axis labels with units (README "Notation"; the paper's eqs. 17 and 20)
+INPUT_LABELS = {"unicycle": ["u₁ speed (m/s)", "u₂ turn rate (rad/s)"],
+                "fish": ["u₁ = m₀ (kg)", "u₂ = r_p1 (m)", "u₃ = δ (rad)"]}
 METRIC_WORDS = {"O1": "inverse condition number", "O2": "determinant squared",
                 "O3": "trace of the EKF covariance"}
 # the paper's setup_from_paper.not_given (used when study.json does not carry it)
@@ -239,7 +242,7 @@ def _table_figures(ctx: Context, t: Table) -> list:
     note = _missing_note(missing)
     paper_fig = f" (the paper's Fig. {t.figure})" if t.figure else ""
     where = f"Table {t.id}: {scenario(t)}"
-    names = (t.raw.get("input_names") or None)
+    names = t.raw.get("input_names") or INPUT_LABELS.get(t.model.split()[0])
     return [
         ctx.figure(f"Paths of the tracker for each α, {where}{paper_fig}; circles mark the "
                    f"start, squares the end, the star the target; equal axes." + note,

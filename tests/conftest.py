@@ -1,0 +1,46 @@
+"""The test tiers: ``python -m pytest`` is the fast tier, ``python -m pytest -m slow`` the rest.
+
+The fast tier must finish in a few minutes on a fresh machine, whose compile cache
+(``$OBSANALYSIS_CACHE``, ``~/.cache/obsanalysis``) is empty. Besides the tests marked
+``@pytest.mark.slow`` in their modules (benchmark harness, full 300 s fish runs, seed
+ensembles), the tests below are slow only there: each builds a fish NMPC whose C library
+(``-O2 -march=native``, one per metric) takes 25 s to several minutes to compile on a
+shared 2-core machine before the test proper runs (measured with an empty cache: 343 s,
+128 s and 88 s for the first three). They are marked slow here, in one place, rather
+than in modules other work is changing; a name that no longer exists in a collected
+module is an error, so the list cannot silently go stale.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+COMPILES_FISH_LIBRARIES = (
+    "tests/test_nmpc_fish.py::test_fish_stagewise_ipopt_has_the_exact_hessian",
+    "tests/test_nmpc_fish.py::test_fish_fatrop_on_stages_agrees_with_ipopt",
+    "tests/test_nmpc_fish.py::test_fish_fatrop_on_stages_that_never_returns_is_killed_and_goes_to_ipopt",
+    "tests/test_fish_closed_loop.py::test_cli_writes_the_npz_contract",
+    # the module fixture short_run: a 12 s fish closed loop
+    "tests/test_fish_closed_loop.py::test_inputs_obey_bounds_and_rate_bounds",
+    "tests/test_fish_closed_loop.py::test_supervisor_keeps_the_glide_consistent",
+    "tests/test_fish_closed_loop.py::test_short_run_is_sane",
+    "tests/test_fish_closed_loop.py::test_same_seed_same_run",
+)
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m deselects by marker
+def pytest_collection_modifyitems(config, items):
+    by_id = {}
+    for item in items:
+        by_id.setdefault(item.nodeid.split("[")[0], []).append(item)
+    collected = {item.nodeid.split("::")[0] for item in items}
+    stale = []
+    for nodeid in COMPILES_FISH_LIBRARIES:
+        if nodeid in by_id:
+            for item in by_id[nodeid]:
+                item.add_marker(pytest.mark.slow)
+        elif nodeid.split("::")[0] in collected and not config.getoption("keyword"):
+            stale.append(nodeid)
+    if stale:
+        raise pytest.UsageError("tests/conftest.py lists tests that do not exist: "
+                                + ", ".join(stale))
