@@ -89,16 +89,27 @@ def _cached(run_dir: Path, key: str):
     return s
 
 
-class _Progress:
-    """A tqdm bar on a terminal, one plain log line per finished run otherwise."""
+class Progress:
+    """One tqdm bar on a terminal (a plain log line per step otherwise) for a whole command.
 
-    def __init__(self, total: int, enabled: bool):
+    The total can grow as work is discovered (:meth:`add`): ``report`` counts the runs
+    the cache lacks, then the figures to draw, the PDF and the exports, on the same bar.
+    """
+
+    def __init__(self, total: int = 0, enabled: bool = True, unit: str = "step"):
         self.total, self.done, self.enabled = total, 0, enabled
         self.bar = None
         if enabled and sys.stderr.isatty():
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, unit="run", file=sys.stderr)
+            self.bar = tqdm(total=total, unit=unit, file=sys.stderr)
+
+    def add(self, n: int) -> None:
+        """``n`` more steps to come."""
+        self.total += n
+        if self.bar is not None:
+            self.bar.total = self.total
+            self.bar.refresh()
 
     def step(self, text: str):
         self.done += 1
@@ -111,6 +122,24 @@ class _Progress:
     def close(self):
         if self.bar is not None:
             self.bar.close()
+            self.bar = None
+
+
+def compile_notice(configs) -> str | None:
+    """The line to print before runs that will compile the solver libraries, else None.
+
+    The NMPC's C libraries live in one cache directory (``$OBSANALYSIS_CACHE/nmpc``);
+    when it holds none, the first runs compile them, which takes minutes.
+    """
+    from .nmpc import cache_dir
+
+    d = cache_dir()
+    if any(d.glob("*.so")) if d.is_dir() else False:
+        return None
+    fish = any(c.model == "fish" for c in configs)
+    return (f"compiling the NMPC solver libraries to C once (empty cache {d}): "
+            f"{'a few minutes, mostly the fish models' if fish else 'about a minute'}; "
+            f"later runs load them from the cache")
 
 
 def _describe(c: RunConfig) -> str:
@@ -119,7 +148,11 @@ def _describe(c: RunConfig) -> str:
 
 def execute_cached(configs: list[RunConfig], cache_dir: Path, jobs=None, scheduler=None,
                    client=None, progress=True) -> dict:
-    """Run what the cache lacks; returns per-config records and cache bookkeeping."""
+    """Run what the cache lacks; returns per-config records and cache bookkeeping.
+
+    ``progress``: True for a bar of its own, False for none, or a :class:`Progress`
+    shared with the rest of a command.
+    """
     keys = [c.key(__version__) for c in configs]
     records, todo, corrupt = {}, [], []
     for c, k in zip(configs, keys):
@@ -135,7 +168,13 @@ def execute_cached(configs: list[RunConfig], cache_dir: Path, jobs=None, schedul
                 print(f"warning: corrupted cache entry {k} ({e}); recomputing",
                       file=sys.stderr)
         todo.append((c, k))
-    bar = _Progress(len(todo), progress)
+    own = not isinstance(progress, Progress)
+    bar = Progress(len(todo), bool(progress), unit="run") if own else progress
+    if not own:
+        bar.add(len(todo))
+    notice = compile_notice([c for c, _ in todo]) if todo and progress else None
+    if notice:
+        print(notice, file=sys.stderr, flush=True)
     failed = []
     t0 = time.perf_counter()
     try:
@@ -153,7 +192,8 @@ def execute_cached(configs: list[RunConfig], cache_dir: Path, jobs=None, schedul
             bar.step(f"{_describe(c)}: est mean {e['mean']:.3f} m, track mean "
                      f"{tr['mean']:.3f} m ({summary['wall_time_s']:.1f} s)")
     finally:
-        bar.close()
+        if own:
+            bar.close()
     return {"records": records, "keys": keys, "failed": failed, "corrupt": corrupt,
             "computed": len(todo) - len(failed), "hits": len(configs) - len(todo),
             "elapsed_s": time.perf_counter() - t0}

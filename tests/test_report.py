@@ -47,7 +47,17 @@ DERIVATIONS = {  # a hand-made derivation dict as obsanalysis.report.derivations
         "full_rank": True, "rank_method": "symbolic",
         "rank_loss_conditions": ["u1"], "rank_loss_explained": ["the speed u1 is zero"],
         "observability_matrix": [["x_r", "y_r", "0"], ["0", "0", "1"]],
-        "identities": {"eq12_eq16": {"equation": "C^-1 (12) = C^-1 (16)", "holds": True}},
+        "identities": {"eq12_eq16": {"equation": "C^-1 (12) = C^-1 (16)", "holds": True,
+                                     "method": "symbolic", "points": 20,
+                                     "max_discrepancy": 1e-51}},
+        "parameters": {"v_xta": 0.0, "v_yta": 0.0},
+        "cases": [{"case": "moving", "values": {"v_xta": 0.1, "v_yta": 0.0},
+                   "generic_rank": 3, "full_rank": True, "rank_method": "exact",
+                   "rank_loss_explained": ["no factor is shared by all maximal minors"]},
+                  {"case": "u2=0", "values": {"u2": 0.0}, "generic_rank": 3,
+                   "full_rank": True, "rank_method": "exact",
+                   "rank_loss_explained": ["u1 = 0: the speed is zero"],
+                   "det": "u1*x_r*sin(psi) - u1*y_r*cos(psi)", "det_zero_exactly": True}],
         "latex": {"f": r"\begin{bmatrix} u_1\cos\psi \\ u_1\sin\psi \\ u_2 \end{bmatrix}",
                   "h": r"\begin{bmatrix} \tfrac12 (x_r^2 + y_r^2) \\ \psi \end{bmatrix}",
                   "position_block": r"\begin{bmatrix} x_r & y_r \\ v_{xr} & v_{yr} \end{bmatrix}",
@@ -72,8 +82,39 @@ def report(tmp_path_factory):
 
 def test_writes_html_and_pdf_and_nothing_else(report):
     out = report["root"] / "out"
-    assert sorted(p.name for p in out.iterdir()) == ["report.html", "report.pdf"]
+    assert sorted(p.name for p in out.iterdir()) == ["figures", "report.html", "report.pdf",
+                                                     "tables"]
     assert Path(report["paths"]["pdf"]).read_bytes().startswith(b"%PDF")
+
+
+def test_every_table_as_csv_and_booktabs_and_every_figure_as_svg_and_pdf(report):
+    out = report["root"] / "out"
+    study = load_study(report["root"] / "study")
+    tables = sorted(p.name for p in (out / "tables").iterdir())
+    for t in TABLES:
+        assert f"table_{t}.csv" in tables and f"table_{t}.tex" in tables
+    assert {"claims.csv", "claims.tex", "fish_parameters.csv"} <= set(tables)
+    import csv
+
+    t1 = study.tables[0]
+    rows = list(csv.reader((out / "tables" / "table_I.csv").open(encoding="utf-8")))
+    assert rows[0][:4] == ["quantity", "statistic", "α = 0.02: ours (seed 0)",
+                           "α = 0.02: paper"]
+    assert rows[4][1] == "mean" and float(rows[4][2]) == pytest.approx(
+        t1.ours["tracking_error_mean"][0], abs=1e-4)
+    assert float(rows[4][3]) == t1.paper["tracking_error_mean"][0]
+    tex = (out / "tables" / "table_I.tex").read_text(encoding="utf-8")
+    assert r"\toprule" in tex and r"\midrule" in tex and r"\bottomrule" in tex
+    assert r"\caption{Table I: unicycle" in tex and tex.count(r"\\") == 5  # header + 4 rows
+    from obsanalysis.report.export import tex_escape
+
+    assert tex_escape("K_D0 & 50 % of {x}") == r"K\_D0 \& 50 \% of \{x\}"
+    n = len(re.findall(r"<figcaption>Figure \d+:", report["html"]))
+    figs = sorted(p.name for p in (out / "figures").iterdir())
+    assert figs == sorted([f"figure_{i:02d}.{e}" for i in range(1, n + 1) for e in ("svg", "pdf")])
+    for i in (1, n):
+        assert (out / "figures" / f"figure_{i:02d}.pdf").read_bytes().startswith(b"%PDF")
+        ET.fromstring((out / "figures" / f"figure_{i:02d}.svg").read_text(encoding="utf-8"))
 
 
 def test_html_escapes_study_strings(report):
@@ -137,6 +178,17 @@ def test_math_is_svg_and_failures_are_recorded(report):
     assert '<code class="math-fallback"' in html
     notes = html[html.index('id="notes"'):]
     assert "Expressions shown as text" in notes and "<code>x^</code>" in notes
+
+
+def test_derivation_states_static_moving_and_straight_cases_in_words(report):
+    html = report["html"]
+    sec = html[html.index('id="derivations"'):html.index('id="tables"')]
+    assert "Generic rank for a static target (v_xta = 0 m/s, v_yta = 0 m/s):" in sec
+    assert "Moving target (v_xta = 0.1, v_yta = 0 m/s" in sec
+    assert "Driving straight (u2 = 0):</strong> generic rank 3 (full)" in sec
+    assert "and the rank is lost exactly where it vanishes" in sec
+    assert "C^-1 (12) = C^-1 (16) (checked symbolically, at 20 random 50-digit points" in sec
+    assert "eq12_eq16" not in sec and "by exact" not in sec and "by symbolic" not in sec
 
 
 def test_math_renderer_fallback_escapes():

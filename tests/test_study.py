@@ -283,3 +283,24 @@ def test_version_in_cache_key():
     c = sweep_configs("unicycle", "static", "O1", [0.5], 1, {})[0]
     assert c.key(__version__) != c.key(__version__ + "x")
     assert c.key(__version__) == c.replace().key(__version__)
+
+
+# -- slow: the default ensemble -----------------------------------------------------------
+@pytest.mark.slow
+def test_default_study_judges_every_unicycle_claim_on_eight_paired_seeds(tmp_path):
+    """Tables I-VI at their default duration over the default seeds: every claim gets one
+    of the three verdicts, consistent with the signs of its paired differences."""
+    s = json.loads(run_study("I-VI", tmp_path / "s", jobs=2, progress=False).read_text())
+    assert s["seeds"] >= 8 and not s["failed"]
+    for t in s["tables"]:
+        assert t["complete"]
+        for c in t["claims"]:
+            signs = [k["sign"] for k in c["comparisons"]]
+            assert c["verdict"] in ("holds", "does not hold", "within noise")
+            assert c["seeds"] == s["seeds"] and 0 <= c["robustness"] <= 1
+            if c["verdict"] == "holds" and c["id"] != "C6":  # C6 has an "or"
+                assert -1 not in signs
+            if c["verdict"] == "does not hold":
+                assert -1 in signs
+        for r, cis in t["ensemble"]["ci95"].items():
+            assert all(0 < lo <= hi for lo, hi in cis), r

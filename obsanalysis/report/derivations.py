@@ -98,8 +98,48 @@ def derivation_for(name: str, cache: DiskCache | None = None) -> dict:
     from ..derive import derive, to_dict
 
     d = derive(model)
-    out = json.loads(json.dumps({**to_dict(d), "latex": latex_of(d)}, default=_plain))
+    out = json.loads(json.dumps({**to_dict(d), "latex": latex_of(d),
+                                 "cases": _cases(model)}, default=_plain))
     cache.put_json("derivations", key, out)
+    return out
+
+
+MOVING_VELOCITY = (0.1, 0.0)  # m/s: the default moving target's velocity at t = 0
+
+
+def _cases(model) -> list:
+    """The rank analysis of the cases the report states besides the catalogue default.
+
+    A model with a target velocity (``v_xta``, ``v_yta``; zero by default: a static
+    target) is also derived for a moving target, at the velocity
+    :data:`MOVING_VELOCITY` (the default moving target's at t = 0, held constant over the
+    Lie derivatives); a model with a turn rate ``u2`` also on the branch ``u2 = 0``
+    (driving straight), where the derivation says whether the rank is lost exactly when
+    det(O_p) = 0.
+    """
+    import dataclasses
+
+    from ..derive import derive, to_dict
+
+    out = []
+    names = {p.name: p for p in model.parameters}
+    if {"v_xta", "v_yta"} <= set(names):
+        vel = dict(zip(("v_xta", "v_yta"), MOVING_VELOCITY))
+        moving = dataclasses.replace(model, parameters={
+            p: vel.get(p.name, v) for p, v in model.parameters.items()})
+        d = to_dict(derive(moving))
+        out.append({"case": "moving", "values": vel, "generic_rank": d["generic_rank"],
+                    "full_rank": d["full_rank"], "rank_method": d["rank_method"],
+                    "rank_loss_conditions": d["rank_loss_conditions"],
+                    "rank_loss_explained": d["rank_loss_explained"]})
+    if "u2" in model.input_names:
+        w = to_dict(derive(model, when="u2=0")).get("when") or {}
+        out.append({"case": "u2=0", "values": w.get("values"),
+                    "generic_rank": w.get("generic_rank"), "full_rank": w.get("full_rank"),
+                    "rank_method": w.get("rank_method"),
+                    "rank_loss_conditions": w.get("rank_loss_conditions"),
+                    "rank_loss_explained": w.get("rank_loss_explained"), "det": w.get("det"),
+                    "det_zero_exactly": w.get("rank_lost_exactly_when_det_zero")})
     return out
 
 

@@ -628,15 +628,31 @@ def lighten(svg: str) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
+def to_pdf(fig: Figure) -> bytes:
+    """A vector PDF of ``fig`` (fonts embedded as Type 42, reproducible: no date)."""
+    import matplotlib
+
+    buf = io.BytesIO()
+    with matplotlib.rc_context({"pdf.fonttype": 42,
+                                "font.family": ["DejaVu Sans", "sans-serif"]}):
+        fig.savefig(buf, format="pdf", metadata={"CreationDate": None, "ModDate": None})
+    return buf.getvalue()
+
+
 def render_svg(kind: str, args: tuple = (), kwargs: dict | None = None,
-               salt: str = "fig") -> str:
+               salt: str = "fig", pdf: bool = False):
     """SVG text of ``kind(*args, **kwargs)`` (a figure function of this module), lightened.
 
-    A plain function of picklable arguments, so report figures can be drawn in worker
-    processes.
+    With ``pdf`` returns ``(svg, pdf)``, ``pdf`` the same figure as a base64-encoded
+    vector PDF (for ``OUT/figures/``). A plain function of picklable arguments, so
+    report figures can be drawn in worker processes.
     """
     fn = FIGURES[kind]
-    return lighten(to_svg(fn(*args, **(kwargs or {})), salt=salt))
+    fig = fn(*args, **(kwargs or {}))
+    svg = lighten(to_svg(fig, salt=salt))
+    if not pdf:
+        return svg
+    return svg, base64.b64encode(to_pdf(fig)).decode("ascii")
 
 
 FIGURES = {f.__name__: f for f in (paths_figure, errors_figure, observability_figure,

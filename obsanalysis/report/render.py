@@ -91,9 +91,17 @@ def render_html(study_dir, derivations: dict | None = None, sections=None,
     written to, ``<study>/report-cache`` (:mod:`obsanalysis.report.cache`); figures not
     cached are drawn in up to ``jobs`` worker processes.
     """
+    return _build(study_dir, derivations, sections, templates_dir, sweeps=sweeps,
+                  cache=cache, jobs=jobs)[0]
+
+
+def _build(study_dir, derivations=None, sections=None, templates_dir: Path = TEMPLATES, *,
+           sweeps=None, cache: bool = True, jobs=None, pdf_figures: bool = False,
+           progress=None):
+    """``(html, context)``: :func:`render_html` and what the exports need."""
     store = DiskCache.for_study(study_dir) if cache else DiskCache()
     ctx = Context(study=load_study(study_dir), derivations=dict(derivations or {}),
-                  math=MathRenderer(cache=store), cache=store)
+                  math=MathRenderer(cache=store), cache=store, pdf=pdf_figures)
     if sweeps:
         ctx.extra["sweeps"] = load_sweeps(sweeps)
     built = []
@@ -102,12 +110,20 @@ def render_html(study_dir, derivations: dict | None = None, sections=None,
         if data is not None:
             built.append({"id": sec.id, "title": sec.title, "template": sec.template,
                           "data": data})
-    ctx.draw_figures(jobs)
+    if progress is not None:
+        progress.add(len(ctx.figures))
+        ctx.on_figure = lambda item: progress.step(f"figure {item['number']}")
+    stats = ctx.draw_figures(jobs)
+    if progress is not None:
+        for _ in range(stats["cached"]):
+            progress.step("figure (cached)")
     env = environment(templates_dir)
-    return env.get_template("report.html.j2").render(
+    html = env.get_template("report.html.j2").render(
         sections=built, study=ctx.study, version=__version__, n_figures=len(ctx.figures),
         quick=quick_notice(ctx.study),
         generated=_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"))
+    ctx.extra["built"] = built
+    return html, ctx
 
 
 def quick_notice(study) -> dict | None:
@@ -148,8 +164,12 @@ def _remove(*paths) -> None:
 
 def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None = None,
                   basename: str = "report", sections=None, *, sweeps=None, cache: bool = True,
-                  jobs: int | None = None) -> dict:
+                  jobs: int | None = None, exports: bool = True, progress=None) -> dict:
     """Render the study in ``study_dir`` into ``out_dir``; return ``{format: path}`` written.
+
+    With ``exports`` also every table as CSV and LaTeX (booktabs) under
+    ``out_dir/tables/`` and every figure as SVG and PDF under ``out_dir/figures/``
+    (:mod:`obsanalysis.report.export`).
 
     Parameters
     ----------
@@ -175,6 +195,10 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
         Reuse and keep rendered figures and equations in ``<study_dir>/report-cache``.
     jobs : int, optional
         Worker processes for figures not in the cache (default: the number of cores).
+    exports : bool
+        Write ``tables/`` and ``figures/`` beside the report.
+    progress : obsanalysis.study.Progress, optional
+        A progress bar to advance (figures, PDF, exports).
 
     Raises
     ------
@@ -191,8 +215,10 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     targets = {f: out / f"{basename}.{f}" for f in formats}
-    html = render_html(study_dir, derivations, sections, sweeps=sweeps, cache=cache,
-                       jobs=jobs)  # InputError for a bad study passes up
+    html, ctx = _build(study_dir, derivations, sections, sweeps=sweeps, cache=cache,
+                       jobs=jobs, pdf_figures=exports, progress=progress)  # InputError passes up
+    if progress is not None:
+        progress.add(int("pdf" in targets) + int(exports))
     tmp_html = tmp_pdf = None
     try:
         fd, tmp_html = tempfile.mkstemp(prefix=f".{basename}.", suffix=".html", dir=out)
@@ -204,6 +230,8 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
             os.close(fd)
             _write_pdf(Path(tmp_html), Path(tmp_pdf))
             os.chmod(tmp_pdf, _MODE)
+            if progress is not None:
+                progress.step("PDF")
             os.replace(tmp_pdf, targets["pdf"])
             tmp_pdf = None
         if "html" in targets:
@@ -215,7 +243,26 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
             raise ReportError(f"report rendering failed: {type(exc).__name__}: {exc}") from exc
         raise
     _remove(tmp_html)
-    return {f: str(p) for f, p in targets.items()}
+    written = {f: str(p) for f, p in targets.items()}
+    if exports:
+        _export(ctx, out)
+        written.update(tables=str(out / "tables"), figures=str(out / "figures"))
+        if progress is not None:
+            progress.step("tables and figures")
+    return written
+
+
+def _export(ctx, out: Path) -> None:
+    from .export import export
+    from .sections import _fish_parameters, verdict
+
+    fish = (_fish_parameters(ctx.study.config)
+            if any(t.model.startswith("fish") for t in ctx.study.tables) else None)
+    claims = [dict(c, verdict=verdict(c)) for c in ctx.study.claims]
+    try:
+        export(out, ctx.study, claims, ctx.figures, fish)
+    except OSError as exc:
+        raise ReportError(f"could not write the tables and figures: {exc}") from exc
 
 
 def parse_formats(spec: str) -> tuple:
@@ -282,7 +329,7 @@ def run_cli(args) -> int:
     """
     from ..executor import check_jobs
     from ..results import check_writable
-    from ..study import parse_tables, resolve_seeds, run_study
+    from ..study import parse_tables, resolve_seeds
 
     formats = parse_formats(args.format)
     tables = parse_tables(args.tables)
@@ -291,9 +338,22 @@ def run_cli(args) -> int:
     check_jobs(args.jobs)
     check_writable(args.out)  # the study checks the rest before creating anything
     out = Path(args.out)
+    from ..study import Progress
+
+    bar = Progress(0, True, unit="step")
+    try:
+        return _report(args, out, tables, seeds, plan, formats, bar)
+    finally:
+        bar.close()
+
+
+def _report(args, out: Path, tables, seeds: int, plan, formats, bar) -> int:
+    """``obsanalysis report`` after its input is checked: study, fronts, derivations, render."""
+    from ..study import run_study
+
     study_json = run_study(tables, out / "study", quick=bool(args.quick), jobs=args.jobs,
                            scheduler=args.scheduler, seeds=seeds, config_path=args.config,
-                           cache_dir=args.cache, progress=True)
+                           cache_dir=args.cache, progress=bar)
     study_dir = Path(study_json).parent
     sweeps = None
     if plan is not None:
@@ -301,9 +361,12 @@ def run_cli(args) -> int:
         sweeps = run_fronts(plan, study_dir, cache_dir, args, seeds)
     from .derivations import derivations_for
 
+    bar.add(1)
     derivations = derivations_for(study_dir)
+    bar.step("derivations")
     written = render_report(study_dir, out, formats, derivations=derivations, sweeps=sweeps,
-                            jobs=args.jobs)
+                            jobs=args.jobs, progress=bar)
+    bar.close()
     for fmt, path in written.items():
         print(f"{fmt}: {path}")
     return 0

@@ -88,6 +88,8 @@ class Context:
     figures: list = field(default_factory=list)
     extra: dict = field(default_factory=dict)
     cache: DiskCache = field(default_factory=DiskCache)
+    pdf: bool = False  # also draw every figure as PDF (``item["pdf"]``, base64)
+    on_figure: Callable | None = None  # called with each figure drawn (progress)
     _pending: list = field(default_factory=list, repr=False)
 
     def figure(self, caption: str, kind: str, *args, key=None, **kwargs) -> dict:
@@ -115,21 +117,27 @@ class Context:
         todo = []
         for item, kind, args, kwargs, key in self._pending:
             svg = self.cache.get("figures", key, "svg")
-            if svg is not None and "<svg" in svg:
-                item["src"] = F.svg_data_uri(svg)
+            pdf = self.cache.get("figures", key, "pdf.b64") if self.pdf else None
+            if svg is not None and "<svg" in svg and (pdf or not self.pdf):
+                item["src"], item["svg"], item["pdf"] = F.svg_data_uri(svg), svg, pdf
             else:
                 todo.append((item, kind, args, kwargs, key))
         self._pending = []
-        for (item, *_rest, key), svg in zip(todo, _draw_all(todo, jobs)):
+        for (item, *_rest, key), got in zip(todo, _draw_all(todo, jobs, self.pdf)):
+            svg, pdf = got if self.pdf else (got, None)
             self.cache.put("figures", key, svg, "svg")
-            item["src"] = F.svg_data_uri(svg)
+            if pdf is not None:
+                self.cache.put("figures", key, pdf, "pdf.b64")
+            item["src"], item["svg"], item["pdf"] = F.svg_data_uri(svg), svg, pdf
+            if self.on_figure is not None:
+                self.on_figure(item)
         return {"cached": len(self.figures) - len(todo), "drawn": len(todo)}
 
 
 PARALLEL_MIN = 4  # fewer figures than this are drawn here
 
 
-def _draw_all(todo: list, jobs: int | None) -> list:
+def _draw_all(todo: list, jobs: int | None, pdf: bool = False) -> list:
     """SVG text of each ``(item, kind, args, kwargs, key)``, in order, in parallel if worth it.
 
     Workers are forked (they start in milliseconds and need no importable ``__main__``),
@@ -140,7 +148,8 @@ def _draw_all(todo: list, jobs: int | None) -> list:
     import threading
 
     jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
-    calls = [(kind, args, kwargs, key[:16]) for _item, kind, args, kwargs, key in todo]
+    calls = [(kind, args, kwargs, key[:16], *((True,) if pdf else ()))
+             for _item, kind, args, kwargs, key in todo]
     if (jobs > 1 and len(calls) >= PARALLEL_MIN and threading.active_count() == 1
             and "fork" in mp.get_all_start_methods()):
         from concurrent.futures import ProcessPoolExecutor
@@ -287,10 +296,34 @@ def _code_matrix(rows) -> list:
     return [[str(e) for e in row] for row in rows or []]
 
 
+RANK_METHODS = {"exact": "computed exactly at random rational points",
+                "symbolic": "computed symbolically",
+                "numeric": "computed at random points in 50-digit arithmetic"}
+
+
+def rank_method_words(method) -> str:
+    """A derivation's ``rank_method`` key as a sentence fragment."""
+    return RANK_METHODS.get(str(method), f"computed by the {method} method") if method else ""
+
+
+def _identity_sentence(value: dict) -> str:
+    """``C^-1 (12) = C^-1 (16) holds: checked symbolically at 20 random points ...``."""
+    eq = value.get("equation") or value.get("statement") or value.get("text") or ""
+    how = []
+    if value.get("method"):
+        how.append(f"checked {value['method']}ally" if value["method"] in ("symbolic", "numeric")
+                   else f"checked by {value['method']}")
+    if value.get("points"):
+        how.append(f"at {value['points']} random 50-digit points")
+    if value.get("max_discrepancy") is not None:
+        how.append(f"largest difference {float(value['max_discrepancy']):.1e}")
+    return eq + (" (" + ", ".join(how) + ")" if how else "")
+
+
 def _identity(name, value, math: MathRenderer) -> dict:
     if isinstance(value, dict):
         holds = value.get("holds", value.get("verified", value.get("ok")))
-        text = value.get("statement") or value.get("text") or ""
+        text = _identity_sentence(value)
         formula = math(value["latex"]) if value.get("latex") else None
     else:
         holds, text, formula = (value if isinstance(value, bool) else None), "", None
@@ -316,7 +349,10 @@ def _derivation(name: str, d: dict, math: MathRenderer) -> dict:
                     math(r"\mathcal{O}_p = " + tex["position_block"], display=True)))
     metrics = [(k, math(v, display=True)) for k, v in (tex.get("metrics") or {}).items()]
     formulas = tex.get("rank_loss_conditions") or []
-    words = d.get("rank_loss_explained") or []
+    words = list(d.get("rank_loss_explained") or [])
+    if any(c.get("case") == "u2=0" for c in d.get("cases") or []):  # analysed below instead
+        words = [w.replace("(explore them with --when)", "(one such set, u2 = 0, is analysed "
+                           "below)") for w in words]
     plain = d.get("rank_loss_conditions") or []
     conditions = []
     for i in range(max(len(words), len(plain), len(formulas))):
@@ -339,8 +375,38 @@ def _derivation(name: str, d: dict, math: MathRenderer) -> dict:
         "metrics_text": None if tex.get("metrics") else
         {k: str(v) for k, v in (d.get("metrics") or {}).items()},
         "identities": [_identity(k, v, math) for k, v in (d.get("identities") or {}).items()],
-        "big": big,
+        "big": big, "rank_words": rank_method_words(d.get("rank_method")),
+        "static": _static_words(d), "cases": [_case(c) for c in d.get("cases") or []],
     }
+
+
+def _static_words(d: dict) -> str | None:
+    """``for a static target (v_xta = v_yta = 0 m/s)`` when the model has a target velocity."""
+    p = d.get("parameters") or {}
+    if "v_xta" in p and "v_yta" in p:
+        kind = "a static target" if not p["v_xta"] and not p["v_yta"] else "a moving target"
+        return f"for {kind} (v_xta = {p['v_xta']:g} m/s, v_yta = {p['v_yta']:g} m/s)"
+    return None
+
+
+def _case(c: dict) -> dict:
+    """A further case of the rank analysis (moving target, ``u2 = 0``) in words."""
+    vals = ", ".join(f"{k} = {v:g}" for k, v in (c.get("values") or {}).items())
+    if c.get("case") == "moving":
+        title = (f"Moving target ({vals} m/s, the default moving target's velocity at "
+                 f"t = 0, held constant)")
+    elif c.get("case") == "u2=0":
+        title = "Driving straight (u2 = 0)"
+    else:
+        title = vals or str(c.get("case"))
+    rank = c.get("generic_rank")
+    text = (f"generic rank {rank}" + (" (full)" if c.get("full_rank") else " (not full)")
+            if rank is not None else "rank not computed")
+    if c.get("rank_method"):
+        text += ", " + rank_method_words(c["rank_method"])
+    exact = c.get("det_zero_exactly")
+    return {"title": title, "rank": text, "explained": list(c.get("rank_loss_explained") or []),
+            "det": c.get("det"), "det_exact": exact}
 
 
 def build_derivations(ctx: Context) -> dict | None:
