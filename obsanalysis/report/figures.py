@@ -161,9 +161,11 @@ def errors_figure(traces: Sequence[Trace]) -> Figure:
         d = np.asarray(tr["track_error"], dtype=float)
         k = thin(d)
         bottom.plot(t[k], d[k], lw=1.3, label=label, **st)
-    # mathtext, not U+0302: WeasyPrint draws a combining circumflex in SVG text as a
-    # dotted-circle placeholder
+    # WeasyPrint draws a combining circumflex (U+0302) in SVG text as a dotted-circle
+    # placeholder and misplaces a mathtext accent in rotated text: this figure's text
+    # goes into the SVG as outlines (see to_svg), which every renderer draws alike
     top.set_ylabel(r"$\|p - \hat{p}\|$ (m)")
+    fig.text_as_paths = True
     top.set_title("estimation error; shaded: EKF bound 2√tr P", fontsize=9)
     bottom.set_ylabel("‖τₑ‖ (m)")
     bottom.set_title("tracking error", fontsize=9)
@@ -532,12 +534,14 @@ def to_svg(fig: Figure, salt: str) -> str:
     """Standalone SVG text of ``fig``; ``salt`` makes its internal ids reproducible and unique.
 
     Text stays ``<text>`` (``svg.fonttype = "none"``, DejaVu Sans first): smaller files,
-    selectable labels, and both browsers and WeasyPrint draw it with the system font.
+    selectable labels, and both browsers and WeasyPrint draw it with the system font. A
+    figure with ``text_as_paths = True`` (one whose labels need accents) gets outlines.
     """
     import matplotlib
 
     buf = io.StringIO()
-    with matplotlib.rc_context({"svg.hashsalt": salt, "svg.fonttype": "none",
+    fonttype = "path" if getattr(fig, "text_as_paths", False) else "none"
+    with matplotlib.rc_context({"svg.hashsalt": salt, "svg.fonttype": fonttype,
                                 "font.family": ["DejaVu Sans", "sans-serif"]}):
         fig.savefig(buf, format="svg", metadata={"Date": None})
     return buf.getvalue()
@@ -649,7 +653,9 @@ def render_svg(kind: str, args: tuple = (), kwargs: dict | None = None,
     """
     fn = FIGURES[kind]
     fig = fn(*args, **(kwargs or {}))
-    svg = lighten(to_svg(fig, salt=salt))
+    svg = to_svg(fig, salt=salt)
+    if not getattr(fig, "text_as_paths", False):  # lighten would space out glyph outlines
+        svg = lighten(svg)
     if not pdf:
         return svg
     return svg, base64.b64encode(to_pdf(fig)).decode("ascii")

@@ -347,7 +347,15 @@ def _derivation(name: str, d: dict, math: MathRenderer) -> dict:
     if tex.get("position_block"):
         eqs.append(("position block Oₚ (eq. 10; eq. 21 for the fish)",
                     math(r"\mathcal{O}_p = " + tex["position_block"], display=True)))
-    metrics = [(k, math(v, display=True)) for k, v in (tex.get("metrics") or {}).items()]
+    metrics = [(k, math(v, display=True)) for k, v in (tex.get("metrics") or {}).items()
+               if not (big and k == "inv_cond")]
+    if big and "inv_cond" in (tex.get("metrics") or {}):
+        # expanded in 18 states it is thousands of LaTeX characters, unreadable at any size:
+        # the same quantity from the 2 x 2 block's determinant and Frobenius norm
+        metrics.append(("inv_cond", math(
+            r"C^{-1} = \frac{\sigma_{\min}(\mathcal{O}_p)}{\sigma_{\max}(\mathcal{O}_p)} = "
+            r"\frac{2\,|\det\mathcal{O}_p|}{\|\mathcal{O}_p\|_F^2 + \sqrt{\|\mathcal{O}_p\|_F^4"
+            r" - 4\det(\mathcal{O}_p)^2}}", display=True)))
     formulas = tex.get("rank_loss_conditions") or []
     words = list(d.get("rank_loss_explained") or [])
     if any(c.get("case") == "u2=0" for c in d.get("cases") or []):  # analysed below instead
@@ -785,8 +793,37 @@ def build_solver(ctx: Context) -> dict:
                          "solver": s, "ekf": e,
                          "wall": (r.summary or {}).get("wall_time_s") if r.ok else None})
     allms = np.concatenate(pooled) if pooled else np.array([])
-    return {"rows": rows, "median_ms": _pct(allms, 50), "p95_ms": _pct(allms, 95),
-            "failures": fails, "n_solves": solves}
+    return {"rows": rows, "cells": _solver_cells(rows), "median_ms": _pct(allms, 50),
+            "p95_ms": _pct(allms, 95), "failures": fails, "n_solves": solves}
+
+
+def _solver_cells(rows: list) -> list:
+    """The per-run solver rows pooled per table cell (table, alpha) over the seeds."""
+    cells: dict = {}
+    for r in rows:
+        cells.setdefault((r["table"], r["alpha"]), []).append(r)
+    out = []
+    for (table, alpha), rs in cells.items():
+        ok = [r for r in rs if r["status"] == "ok"]
+        sv = [r["solver"] for r in ok]
+
+        def vals(key, sv=sv):
+            return [float(x[key]) for x in sv if x.get(key) is not None]
+        div = [r for r in ok if r["ekf"].get("diverged")]
+        out.append({
+            "table": table, "alpha": alpha, "runs": len(rs), "ok": len(ok),
+            "solver": ", ".join(sorted({str(x.get("name", "")) for x in sv})),
+            "median_ms": float(np.median(vals("median_ms"))) if vals("median_ms") else None,
+            "p95_ms": max(vals("p95_ms")) if vals("p95_ms") else None,
+            "failures": int(sum(vals("failures"))), "n_solves": int(sum(vals("n_solves"))),
+            "mean_iterations": float(np.mean(vals("mean_iterations")))
+            if vals("mean_iterations") else None,
+            "diverged": len(div),
+            "nees_mean": float(np.mean([r["ekf"]["nees_mean"] for r in ok
+                                        if r["ekf"].get("nees_mean") is not None]))
+            if any(r["ekf"].get("nees_mean") is not None for r in ok) else None,
+            "wall": float(sum(r["wall"] or 0.0 for r in ok))})
+    return out
 
 
 def _find_key(obj, names):
@@ -895,6 +932,38 @@ def _toolchain() -> dict:
     return out
 
 
+# shown in their own tables above the appendix
+_CONFIG_SHOWN = ("fish_assumptions", "assumptions", "not_given", "paper_notes")
+
+
+def _flat_value(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, (list, tuple)):
+        if all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+        if all(isinstance(x, str) for x in v):
+            return "; ".join(v)
+        return json.dumps(v, default=str)
+    return "null" if v is None else str(v)
+
+
+def config_rows(config: dict, prefix: str = "") -> list:
+    """The configuration flattened to ``[(dotted key, value text)]``, sorted, for a compact
+    appendix table (numbers to 4-6 digits, numeric lists on one line)."""
+    rows = []
+    for k in sorted(config, key=str):
+        if not prefix and k in _CONFIG_SHOWN:
+            continue
+        v = config[k]
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and v:
+            rows += config_rows(v, key + ".")
+        else:
+            rows.append((key, _flat_value(v)))
+    return rows
+
+
 def build_configuration(ctx: Context) -> dict:
     """The resolved configuration, the paper's open assumptions, fish parameters, versions."""
     study = ctx.study
@@ -907,6 +976,7 @@ def build_configuration(ctx: Context) -> dict:
                     run_assumptions.append(a)
     return {
         "config_json": json.dumps(study.config, indent=2, sort_keys=True, default=str),
+        "config_rows": config_rows(study.config),
         "assumptions": _assumptions(study),
         "run_assumptions": run_assumptions,
         "fish": _fish_parameters(study.config)
