@@ -117,6 +117,19 @@ def test_every_table_as_csv_and_booktabs_and_every_figure_as_svg_and_pdf(report)
         ET.fromstring((out / "figures" / f"figure_{i:02d}.svg").read_text(encoding="utf-8"))
 
 
+def test_pdf_bookmarks_keep_the_metric(report):
+    from pypdf import PdfReader
+
+    titles = []
+
+    def walk(items):
+        for x in items:
+            walk(x) if isinstance(x, list) else titles.append(x.title)
+    walk(PdfReader(report["paths"]["pdf"]).outline)
+    assert "Table II · unicycle, static target, O2 (determinant squared)" in titles
+    assert "Table VII · fish, static target, O1 (inverse condition number)" in titles
+
+
 def test_html_escapes_study_strings(report):
     html = report["html"]
     assert EVIL not in html
@@ -547,7 +560,7 @@ def _namespace(out, **kw):
     return argparse.Namespace(**(base | kw))
 
 
-def test_report_fronts_runs_one_sweep_per_scenario_and_metric(tmp_path, monkeypatch):
+def test_report_fronts_runs_one_sweep_per_scenario_and_metric(tmp_path, monkeypatch, capsys):
     import obsanalysis.report.derivations as D
     import obsanalysis.study as study_mod
     import obsanalysis.sweep as sweep_mod
@@ -573,6 +586,13 @@ def test_report_fronts_runs_one_sweep_per_scenario_and_metric(tmp_path, monkeypa
     monkeypatch.setattr(D, "derivations_for", lambda study_dir: {})
     out = tmp_path / "rep"
     assert R.run_cli(_namespace(out)) == 0
+    err = capsys.readouterr().err  # one progress count over the whole command
+    steps = re.findall(r"^\[(\d+)/(\d+)\] (.*)$", err, re.M)
+    assert [s[2] for s in steps[:1]] == ["derivations"] and steps[-1][2] == "tables and figures"
+    assert any(s[2] == "PDF" for s in steps) is False  # format html only: no PDF step
+    assert int(steps[-1][0]) == int(steps[-1][1]) == len(steps)
+    assert sum(s[2].startswith("figure") for s in steps) == len(
+        re.findall(r"<figcaption>Figure", (out / "report.html").read_text(encoding="utf-8")))
     got = [(c["model"], c["target"], c["metric"]) for c in calls]
     assert got == [("unicycle", "static", m) for m in ("O1", "O2", "O3")] + \
         [("fish", "static", m) for m in ("O1", "O2")]

@@ -161,6 +161,25 @@ def test_study_json_judges_claims_on_the_paired_seeds(tmp_path):
         assert c["verdict"] == want  # C1 and C2 are conjunctions
 
 
+def test_a_one_time_compile_is_announced(tmp_path, monkeypatch, capsys):
+    import obsanalysis.nmpc as nmpc
+    from obsanalysis.study import compile_notice, execute_cached, table_configs
+
+    monkeypatch.setattr(nmpc, "cache_dir", lambda: tmp_path / "nmpc")
+    configs = sweep_configs("unicycle", "static", "O1", [0.5], 1, {}, duration=0.4)
+    assert "compiling the NMPC solver libraries to C once" in compile_notice(configs)
+    fish = table_configs({"alphas": [0.5], "model": "fish", "target": "static",
+                          "metric": "O1"}, 1, True, {})
+    assert "mostly the fish" in compile_notice(fish)
+    (tmp_path / "nmpc").mkdir()
+    (tmp_path / "nmpc" / "nlp_0.so").write_bytes(b"")
+    assert compile_notice(configs) is None
+    (tmp_path / "nmpc" / "nlp_0.so").unlink()
+    execute_cached(configs, tmp_path / "runs", jobs=1, progress=True)
+    err = capsys.readouterr().err
+    assert err.index("compiling the NMPC") < err.index("[1/1]")
+
+
 def test_default_seeds_are_eight_for_study_and_report_one_for_sweep():
     from obsanalysis.cli import build_parser
     from obsanalysis.study import DEFAULT_SEEDS, resolve_seeds

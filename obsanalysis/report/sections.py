@@ -445,6 +445,7 @@ def build_tables(ctx: Context) -> dict:
         items.append({
             "id": t.id, "table": t, "scenario": scenario(t),
             "metric_tex": ctx.math(METRIC_NAMES.get(t.metric, t.metric)),
+            "metric_words": METRIC_WORDS.get(t.metric, t.metric),
             "rows": compare_table(t.ours, t.paper, len(t.alphas)),
             "claims": claims_by_table.get(t.id, []),
             "bad_runs": bad,
