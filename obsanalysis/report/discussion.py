@@ -126,10 +126,11 @@ def _metric_checks(tables) -> list[dict]:
     return out
 
 
-def discussion(study, claims: list, seeds: int) -> dict | None:
+def discussion(study, claims: list, seeds: int, maps: bool = False) -> dict | None:
     """Paragraph data for ``id="discussion"``: agreement, differences, metric arguments.
 
-    ``claims`` are the claim views of :func:`obsanalysis.report.sections.claim_view`.
+    ``claims`` are the claim views of :func:`obsanalysis.report.sections.claim_view`;
+    ``maps`` says whether the report has divergence maps to point to.
     Returns None for a study without tables.
     """
     tables = list(study.tables)
@@ -151,8 +152,11 @@ def discussion(study, claims: list, seeds: int) -> dict | None:
                      f"its noise levels, nor its initial estimate, nor its EKF tuning, so their "
                      f"size is not comparable, only their ordering in α is.")
     div = _divergence(tables)
+    where = (" The divergence maps (“Where estimation breaks down”) show where over α, "
+             "initial range and noise." if maps else " The command obsanalysis report "
+             "--fronts maps where it happens over α, initial range and noise.")
     if div:
-        notes.append("The EKF diverged in these cells: " + "; ".join(div) + ".")
+        notes.append("The EKF diverged in these cells: " + "; ".join(div) + "." + where)
     else:
         notes.append("No EKF diverged in any run of this study (the paper's Table VI run at "
                      "α = 0.5 did: one realisation of its noise).")

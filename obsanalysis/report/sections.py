@@ -999,7 +999,9 @@ def fish_departures(study: Study) -> list:
 def build_discussion(ctx: Context) -> dict | None:
     """Agreement, differences and the paper's metric arguments, from the data."""
     seeds = _seeds(ctx.study)
-    return D.discussion(ctx.study, [claim_view(c, seeds) for c in ctx.study.claims], seeds)
+    maps = any(sw.has_grid for sw in ctx.extra.get("sweeps") or [])
+    return D.discussion(ctx.study, [claim_view(c, seeds) for c in ctx.study.claims], seeds,
+                        maps=maps)
 
 
 def build_notes(ctx: Context) -> dict:
