@@ -690,10 +690,13 @@ def test_derivations_are_cached_by_model_hash(tmp_path, monkeypatch):
                 for k, d in ds.items()}
 
     first = D.derivations_for(tmp_path)
-    assert calls == ["unicycle"] and first["unicycle"]["generic_rank"] == 3
-    assert D.derivations_for(tmp_path) == first and calls == ["unicycle"]
+    # the catalogue default (static target), the moving target and the branch u2 = 0
+    assert calls == ["unicycle"] * 3 and first["unicycle"]["generic_rank"] == 3
+    assert [c["case"] for c in first["unicycle"]["cases"]] == ["moving", "u2=0"]
+    assert first["unicycle"]["cases"][1]["det_zero_exactly"] is True
+    assert D.derivations_for(tmp_path) == first and calls == ["unicycle"] * 3
     assert untimed(D.derivations_for(tmp_path, cache=False)) == untimed(first)
-    assert len(calls) == 2
+    assert len(calls) == 6
     m = load_model("unicycle")
     assert D.model_hash(m) == D.model_hash(load_model("unicycle"))
     other = dataclasses.replace(m, parameters={**m.parameters, next(iter(m.parameters)): 0.5})
