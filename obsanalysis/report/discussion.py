@@ -45,17 +45,19 @@ def _claim_line(c: dict) -> str:
 
 
 def _failing(c: dict) -> list:
-    """The comparisons of a claim on the wrong side of zero, else those containing zero."""
+    """The comparisons a claim fails on: those on the wrong side of zero and those within
+    noise, the kind that decided the verdict first."""
     comps = c.get("comparisons") or []
     bad = [k for k in comps if k["sign"] in ("below zero", "below 1/2", "not zero")]
-    return bad or [k for k in comps if k["sign"] in ("contains zero", "contains 1/2")]
+    noisy = [k for k in comps if k["sign"] in ("contains zero", "contains 1/2")]
+    return bad + noisy if c.get("verdict") == "does not hold" else noisy + bad
 
 
 def _cmp_words(k: dict) -> str:
     if k["mean"] is None:
         return k["claim"]
     if k["fraction"]:
-        return f"{k['claim']}: {k['mean']:.0%} of {k['n']} runs"
+        return f"{k['claim']}: in {round(k['mean'] * k['n'])} of {k['n']} runs"
     lo = "" if k["lo"] is None else f", 95 % interval {k['lo']:+.3g} to {k['hi']:+.3g}"
     return f"{k['claim']} by {k['mean']:+.3g}{lo}"
 
@@ -141,7 +143,7 @@ def discussion(study, claims: list, seeds: int, maps: bool = False) -> dict | No
     agree = [_claim_line(c) + ": " + (c.get("text") or "") for c in hold]
     diffs = []
     for c in differ:
-        why = "; ".join(_cmp_words(k) for k in _failing(c)[:3])
+        why = "; ".join(_cmp_words(k) for k in _failing(c)[:4])
         diffs.append(_claim_line(c) + (f". It rests on: {why}" if why else ""))
     uni = [t for t in tables if t.model.startswith("unicycle")]
     ratio = _estimation_ratio(uni)
