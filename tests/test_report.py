@@ -176,6 +176,9 @@ def test_configuration_assumptions_and_versions(report):
     for item in ("simulation duration", "EKF process noise", "target trajectory in fish runs"):
         assert item in html
     assert "Fish parameters are assumptions" in html and "K_D0" in html
+    assert 'id="configuration-appendix"' in html and '<pre class="config">' not in html
+    appendix = html[html.index('id="configuration-appendix"'):]
+    assert "<code>base_config.note</code></th><td>fixture &lt;script&gt;" in appendix
     fish = _table_html(html, "fish-parameters")
     rows = re.findall(r"<tr><td><code>(.*?)</code></td><td class=\"num\">(.*?)</td><td>(.*?)</td>",
                       fish)
@@ -536,6 +539,10 @@ def test_discussion_is_generated_from_the_verdicts_and_paths(extended):
                 assert line in agree
             else:
                 assert line in differ
+    iv = next(t for t in extended["study"]["tables"] if t["id"] == "IV")
+    est = iv["ensemble"]["per_seed"]["estimation_error_mean"][2][1]  # the diverged run
+    assert (f"Table IV (moving target, O1) at α = 0.5: the EKF diverged in 1 of 3 seeds "
+            f"(the worst, seed 1, has a mean estimation error of {est:.2g} m)") in differ
     t1 = extended["study"]["tables"][0]  # Table I: O1, static: the paper's Sec. III-C check
     dev = [np.mean(v) for v in t1["ensemble"]["per_seed"]["path_deviation"]]
     assert f"{dev[0]:.0%} at α = 0.02" in sec and "the paper argues" in sec

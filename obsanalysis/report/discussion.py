@@ -86,11 +86,16 @@ def _divergence(tables) -> list[str]:
             e = est[i] if i < len(est) else []
             if not f or not any(f):
                 continue
-            worst = int(np.nanargmax([np.nan if x is None else x for x in e]))
-            out.append(f"Table {t.id} ({t.target} target, {t.metric}) at α = {a:g}: the EKF "
-                       f"diverged in {sum(map(bool, f))} of {len(f)} seeds (the worst, seed "
-                       f"{seeds[worst] if worst < len(seeds) else worst}, has a mean "
-                       f"estimation error of {e[worst]:.2g} m)")
+            row = flags[i]
+            hit = [j for j, x in enumerate(row) if x and j < len(e) and e[j] is not None]
+            text = (f"Table {t.id} ({t.target} target, {t.metric}) at α = {a:g}: the EKF "
+                    f"diverged in {sum(map(bool, f))} of {len(f)} seeds")
+            if hit:  # the diverged seed with the largest mean estimation error
+                worst = max(hit, key=lambda j: e[j])
+                name = seeds[worst] if worst < len(seeds) else worst
+                text += (f" (the worst, seed {name}, has a mean estimation error of "
+                         f"{e[worst]:.2g} m)")
+            out.append(text)
     return out
 
 
