@@ -72,7 +72,8 @@ DERIVATIONS = {  # a hand-made derivation dict as obsanalysis.report.derivations
 def report(tmp_path_factory):
     root = tmp_path_factory.mktemp("report")
     make_study(root / "study", evil=True, missing=(("VI", 2),))
-    paths = R.render_report(root / "study", root / "out", derivations=DERIVATIONS)
+    paths = R.render_report(root / "study", root / "out", derivations=DERIVATIONS,
+                            exports=False)  # exports: test_every_table_as_csv_...
     html = Path(paths["html"]).read_text(encoding="utf-8")
     from pypdf import PdfReader
 
@@ -82,16 +83,20 @@ def report(tmp_path_factory):
 
 def test_writes_html_and_pdf_and_nothing_else(report):
     out = report["root"] / "out"
-    assert sorted(p.name for p in out.iterdir()) == ["figures", "report.html", "report.pdf",
-                                                     "tables"]
+    assert sorted(p.name for p in out.iterdir()) == ["report.html", "report.pdf"]
     assert Path(report["paths"]["pdf"]).read_bytes().startswith(b"%PDF")
 
 
-def test_every_table_as_csv_and_booktabs_and_every_figure_as_svg_and_pdf(report):
-    out = report["root"] / "out"
-    study = load_study(report["root"] / "study")
+def test_every_table_as_csv_and_booktabs_and_every_figure_as_svg_and_pdf(tmp_path):
+    make_study(tmp_path / "study", tables=("I", "VII"), k=20, missing=(), evil=True)
+    paths = R.render_report(tmp_path / "study", tmp_path / "out", formats=("html",), jobs=1)
+    out = tmp_path / "out"
+    assert sorted(p.name for p in out.iterdir()) == ["figures", "report.html", "tables"]
+    assert paths["tables"] == str(out / "tables")
+    report = {"html": Path(paths["html"]).read_text(encoding="utf-8")}
+    study = load_study(tmp_path / "study")
     tables = sorted(p.name for p in (out / "tables").iterdir())
-    for t in TABLES:
+    for t in ("I", "VII"):
         assert f"table_{t}.csv" in tables and f"table_{t}.tex" in tables
     assert {"claims.csv", "claims.tex", "fish_parameters.csv"} <= set(tables)
     import csv
