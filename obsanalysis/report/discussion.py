@@ -215,8 +215,8 @@ def fish_departures(cfg: dict, setup: dict, params: dict | None = None) -> list[
                      "ours": f"±{_deg(cfg['u_max'][2])} (mechanical limit of the model notes "
                              f"±45°; the linear tail model is credible to ±30°)"})
     rows.append({"what": "vehicle parameters", "paper": "Zhang & Tan's model (values not "
-                 "given)", "ours": "a Grace-class set of assumptions [A] (table "
-                 "“Fish parameters are assumptions” below)"})
+                 "given)", "ours": "a Grace-class set of assumptions [A] (every value and "
+                 "unit in “Fish parameters are assumptions”, under Configuration)"})
     v_eps = (params or {}).get("V_eps")
     if v_eps is not None:
         rows.append({"what": "flow angles", "paper": "atan2(v3, v1), asin(v2/V)",
