@@ -9,7 +9,6 @@ statistics beside the paper's, and each of the paper's claims evaluated.
 from __future__ import annotations
 
 import json
-import math
 import platform
 import sys
 import time
@@ -19,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from . import SCHEMA_VERSION, __version__
-from .claims import ROWS, check, path_deviation
+from .claims import ROWS, holds_on_numbers, judge, path_deviation
 from .config import ASSUMPTIONS, RunConfig, load_config_file, make_config
 from .errors import InputError
 from .executor import execute, prepare
@@ -33,7 +32,7 @@ from .results import (
     read_trajectory,
     write_run,
 )
-from .stats import mean_ci
+from .stats import positive_mean_ci
 
 MAX_SEEDS = 10_000  # realisations per cell: past it a study is refused, not started
 
@@ -46,6 +45,7 @@ def check_seeds(seeds) -> None:
 
 
 TABLE_IDS = ("I", "II", "III", "IV", "V", "VI", "VII", "VIII")
+DEFAULT_SEEDS = 8  # paper_tables.json "judging": at least 8 paired seeds per claim
 
 
 def paper() -> dict:
@@ -90,6 +90,11 @@ def table_configs(table: dict, seeds: int, quick: bool, base: dict) -> list[RunC
     return out
 
 
+def plan_first(plan: dict, model: str):
+    """The first planned run of ``model`` (its settings stand for the model's runs)."""
+    return next(c for cs in plan.values() for c in cs if c.model == model)
+
+
 def check_runs(configs) -> None:
     """The model-dependent checks of every distinct run (model options, state and input
     sizes, bounds, supervisor settings), before anything is created: a bad value is one
@@ -112,16 +117,27 @@ def _cached(run_dir: Path, key: str):
     return read_run(run_dir, key)[0]
 
 
-class _Progress:
-    """A tqdm bar on a terminal, one plain log line per finished run otherwise."""
+class Progress:
+    """One tqdm bar on a terminal (a plain log line per step otherwise) for a whole command.
 
-    def __init__(self, total: int, enabled: bool):
+    The total can grow as work is discovered (:meth:`add`): ``report`` counts the runs
+    the cache lacks, then the figures to draw, the PDF and the exports, on the same bar.
+    """
+
+    def __init__(self, total: int = 0, enabled: bool = True, unit: str = "step"):
         self.total, self.done, self.enabled = total, 0, enabled
         self.bar = None
         if enabled and sys.stderr.isatty():
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, unit="run", file=sys.stderr)
+            self.bar = tqdm(total=total, unit=unit, file=sys.stderr)
+
+    def add(self, n: int) -> None:
+        """``n`` more steps to come."""
+        self.total += n
+        if self.bar is not None:
+            self.bar.total = self.total
+            self.bar.refresh()
 
     def step(self, text: str):
         self.done += 1
@@ -134,6 +150,24 @@ class _Progress:
     def close(self):
         if self.bar is not None:
             self.bar.close()
+            self.bar = None
+
+
+def compile_notice(configs) -> str | None:
+    """The line to print before runs that will compile the solver libraries, else None.
+
+    The NMPC's C libraries live in one cache directory (``$OBSANALYSIS_CACHE/nmpc``);
+    when it holds none, the first runs compile them, which takes minutes.
+    """
+    from .nmpc import cache_dir
+
+    d = cache_dir()
+    if any(d.glob("*.so")) if d.is_dir() else False:
+        return None
+    fish = any(c.model == "fish" for c in configs)
+    return (f"compiling the NMPC solver libraries to C once (empty cache {d}): "
+            f"{'a few minutes, mostly the fish models' if fish else 'about a minute'}; "
+            f"later runs load them from the cache")
 
 
 def _describe(c: RunConfig) -> str:
@@ -142,7 +176,11 @@ def _describe(c: RunConfig) -> str:
 
 def execute_cached(configs: list[RunConfig], cache_dir: Path, jobs=None, scheduler=None,
                    client=None, progress=True) -> dict:
-    """Run what the cache lacks; returns per-config records and cache bookkeeping."""
+    """Run what the cache lacks; returns per-config records and cache bookkeeping.
+
+    ``progress``: True for a bar of its own, False for none, or a :class:`Progress`
+    shared with the rest of a command.
+    """
     keys = [c.key(__version__) for c in configs]
     records, todo, corrupt = {}, [], []
     for c, k in zip(configs, keys):
@@ -158,7 +196,13 @@ def execute_cached(configs: list[RunConfig], cache_dir: Path, jobs=None, schedul
                 print(f"warning: corrupted cache entry {k} ({e}); recomputing",
                       file=sys.stderr)
         todo.append((c, k))
-    bar = _Progress(len(todo), progress)
+    own = not isinstance(progress, Progress)
+    bar = Progress(len(todo), bool(progress), unit="run") if own else progress
+    if not own:
+        bar.add(len(todo))
+    notice = compile_notice([c for c, _ in todo]) if todo and progress else None
+    if notice:
+        print(notice, file=sys.stderr, flush=True)
     failed = []
     t0 = time.perf_counter()
     try:
@@ -176,7 +220,8 @@ def execute_cached(configs: list[RunConfig], cache_dir: Path, jobs=None, schedul
             bar.step(f"{_describe(c)}: est mean {e['mean']:.3f} m, track mean "
                      f"{tr['mean']:.3f} m ({summary['wall_time_s']:.1f} s)")
     finally:
-        bar.close()
+        if own:
+            bar.close()
     return {"records": records, "keys": keys, "failed": failed, "corrupt": corrupt,
             "computed": len(todo) - len(failed), "hits": len(configs) - len(todo),
             "elapsed_s": time.perf_counter() - t0}
@@ -197,75 +242,90 @@ def _run_facts(rec) -> dict:
             "path_deviation": path_deviation(z["tracker"], z["target"])}
 
 
-def summarise_table(table: dict, configs, ex: dict, out_dir: Path, seeds: int) -> dict:
-    """Our numbers for one table (mean over seeds, 95 % CI), the paper's, claim inputs."""
-    alphas = table["alphas"]
-    key_of = dict(zip([id(c) for c in configs], [c.key(__version__) for c in configs]))
-    per_alpha = [[c for c in configs if c.alpha == float(a)] for a in alphas]
-    ours = {r: [] for r in ROWS}
-    ci = {r: [] for r in ROWS}
-    runs, facts, div_frac, solver = [], [], [], []
-    seed_rows = [{r: [] for r in ROWS} for _ in range(seeds)]
-    seed_facts = [[] for _ in range(seeds)]
-    for cs in per_alpha:
-        recs = [ex["records"].get(key_of[id(c)]) for c in cs]
-        ok = [r for r in recs if r is not None]
-        runs.append([_rel(r["dir"], out_dir) if r else None for r in recs])
-        if not ok:
-            for r in ROWS:
-                ours[r].append(None)
-                ci[r].append(None)
-            facts.append(None)
-            div_frac.append(None)
-            solver.append(None)
-            continue
-        vals = _row_values([r["summary"] for r in ok])
-        for r in ROWS:
-            m, lo, hi = mean_ci(vals[r])
-            ours[r].append(m)
-            ci[r].append([lo, hi])
-        f = [_run_facts(r) for r in ok]
-        facts.append({"diverged": bool(np.mean([x["diverged"] for x in f]) > 0.5),
-                      "path_deviation": float(np.mean([x["path_deviation"] for x in f]))})
-        div_frac.append(float(np.mean([x["diverged"] for x in f])))
-        sv = [r["summary"]["solver"] for r in ok]
-        solver.append({"median_ms": float(np.median([s["median_ms"] for s in sv])),
-                       "p95_ms": float(np.max([s["p95_ms"] for s in sv])),
-                       "failures": int(sum(s["failures"] for s in sv)),
-                       # summaries cached before 0.3 lack the retry counts
-                       "retries": int(sum(s.get("retries", 0) for s in sv)),
-                       "killed": int(sum(s.get("killed", 0) for s in sv)),
-                       "mean_iterations": float(np.mean([s["mean_iterations"] for s in sv]))})
-        if len(recs) == seeds and all(r is not None for r in recs):
-            for s in range(seeds):
-                for r in ROWS:
-                    seed_rows[s][r].append(vals[r][s])
-                seed_facts[s].append(f[s])
-    complete = all(v is not None for v in ours[ROWS[0]])
-    claims = []
+def _solver_stats(summaries: list[dict]) -> dict:
+    sv = [s["solver"] for s in summaries]
+    return {"median_ms": float(np.median([s["median_ms"] for s in sv])),
+            "p95_ms": float(np.max([s["p95_ms"] for s in sv])),
+            "failures": int(sum(s["failures"] for s in sv)),
+            # summaries cached before 0.3 lack the retry counts
+            "retries": int(sum(s.get("retries", 0) for s in sv)),
+            "killed": int(sum(s.get("killed", 0) for s in sv)),
+            "mean_iterations": float(np.mean([s["mean_iterations"] for s in sv]))}
+
+
+def _per_seed(table: dict, configs, ex: dict) -> tuple[list, dict]:
+    """Records ``recs[i][s]`` (None when missing) and ``data[row][i][s]`` for the claims."""
+    key_of = {id(c): c.key(__version__) for c in configs}
+    recs = [[ex["records"].get(key_of[id(c)]) for c in configs if c.alpha == float(a)]
+            for a in table["alphas"]]
+    data = {r: [] for r in (*ROWS, "path_deviation", "diverged")}
+    for row in recs:
+        vals = {r: [] for r in data}
+        for rec in row:
+            if rec is None:
+                for r in data:
+                    vals[r].append(None)
+                continue
+            for r, v in _row_values([rec["summary"]]).items():
+                vals[r].append(v[0])
+            for r, v in _run_facts(rec).items():
+                vals[r].append(v)
+        for r in data:
+            data[r].append(vals[r])
+    return recs, data
+
+
+def judge_claims(table: dict, data: dict) -> list[dict]:
+    """The paper's claims about ``table`` judged on its per-seed ``data`` (claims.judge)."""
+    out = []
     for cl in paper()["claims"]:
         if cl["table"] != table["id"]:
             continue
-        entry = {**cl, "holds": None, "evidence": "missing runs", "robustness": None}
-        if complete:
-            holds, ev = check(cl["id"], alphas, ours, facts)
-            entry.update(holds=holds, evidence=ev)
-            full = [s for s in range(seeds) if len(seed_facts[s]) == len(alphas)]
-            if full:
-                verdicts = [check(cl["id"], alphas, seed_rows[s], seed_facts[s])[0]
-                            for s in full]
-                entry["robustness"] = float(np.mean([bool(v) for v in verdicts]))
-        holds_paper, ev_paper = (check(cl["id"], alphas, {r: table[r] for r in ROWS},
-                                       [{"diverged": None, "path_deviation": math.nan}] * 3)
-                                 if cl["id"] not in ("C4", "C6", "C7") else (None, ""))
-        entry["holds_in_paper_numbers"] = holds_paper
-        claims.append(entry)
+        entry = {**cl, **judge(cl["id"], table["alphas"], data)}
+        entry["holds"] = {"holds": True, "does not hold": False}.get(entry["verdict"])
+        entry["holds_in_paper_numbers"] = holds_on_numbers(
+            cl["id"], table["alphas"], {r: table[r] for r in ROWS})
+        out.append(entry)
+    return out
+
+
+def summarise_table(table: dict, configs, ex: dict, out_dir: Path, seeds: int) -> dict:
+    """One table: our first seed beside the paper, the ensemble, and the claims judged.
+
+    ``ours`` holds the first seed's numbers (one realisation, comparable with the
+    paper's single runs); ``ensemble`` the per-seed values, their means and 95 %
+    intervals (:func:`obsanalysis.stats.positive_mean_ci`: the error norms are
+    positive, so are the intervals), and the claims are judged on the paired seeds
+    (:func:`obsanalysis.claims.judge`).
+    """
+    recs, data = _per_seed(table, configs, ex)
+    first = {r: [v[0] for v in data[r]] for r in ROWS}
+    mean, ci = {r: [] for r in ROWS}, {r: [] for r in ROWS}
+    for r in ROWS:
+        for vals in data[r]:
+            m, lo, hi = positive_mean_ci([v for v in vals if v is not None])
+            ok = any(v is not None for v in vals)
+            mean[r].append(m if ok else None)
+            ci[r].append([lo, hi] if ok else None)
+    div_frac, solver = [], []
+    for row, flags in zip(recs, data["diverged"]):
+        ok = [rec["summary"] for rec in row if rec is not None]
+        f = [x for x in flags if x is not None]
+        div_frac.append(float(np.mean(f)) if f else None)
+        solver.append(_solver_stats(ok) if ok else None)
+    complete = all(rec is not None for row in recs for rec in row)
+    claims = judge_claims(table, data)
     return {
         "id": table["id"], "model": table["model"], "target": table["target"],
-        "metric": table["metric"], "alphas": alphas, "figure": table.get("figure"),
-        "ours": ours, "ours_ci95": ci if seeds > 1 else None,
-        "paper": {r: table[r] for r in ROWS}, "runs": runs, "divergence_fraction": div_frac,
-        "solver": solver, "claims": claims, "complete": complete,
+        "metric": table["metric"], "alphas": table["alphas"], "figure": table.get("figure"),
+        "ours": first, "ours_seed": int(configs[0].seed) if configs else None,
+        "ensemble": {"seeds": seeds, "seed_list": sorted({int(c.seed) for c in configs}),
+                     "mean": mean, "ci95": ci, "per_seed": data,
+                     "interval": "95 % modified-Cox interval (t-interval on the log)"},
+        "paper": {r: table[r] for r in ROWS},
+        "runs": [[_rel(rec["dir"], out_dir) if rec else None for rec in row] for row in recs],
+        "divergence_fraction": div_frac, "solver": solver, "claims": claims,
+        "complete": complete,
     }
 
 
@@ -291,11 +351,23 @@ def versions() -> dict:
     return out
 
 
-def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=1,
-              config_path=None, cache_dir=None, progress=True, client=None) -> Path:
-    """Run the chosen paper tables and write ``out_dir/study.json``; returns its path."""
-    ids = parse_tables(tables) if isinstance(tables, str) else list(tables)
+def resolve_seeds(seeds) -> int:
+    """``--seeds``: None means :data:`DEFAULT_SEEDS`; anything but a positive int is an error."""
+    if seeds is None:
+        return DEFAULT_SEEDS
     check_seeds(seeds)
+    return seeds
+
+
+def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=None,
+              config_path=None, cache_dir=None, progress=True, client=None) -> Path:
+    """Run the chosen paper tables and write ``out_dir/study.json``; returns its path.
+
+    ``seeds`` noise realisations per table cell (default :data:`DEFAULT_SEEDS`): the
+    claims are judged on these paired seeds (``paper_tables.json`` ``judging``).
+    """
+    ids = parse_tables(tables) if isinstance(tables, str) else list(tables)
+    seeds = resolve_seeds(seeds)
     base = load_config_file(config_path) if config_path else {}
     for k in ("model", "target", "metric", "alpha"):
         if k in base:
@@ -326,36 +398,43 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=1,
     }
     for m in dict.fromkeys(by_id[t]["model"] for t in ids):
         notes = plant(m).notes
-        if notes is not None:  # e.g. "fish_assumptions": the fish's assumed parameters
-            result[f"{m}_assumptions"] = notes()
+        if notes is not None:  # e.g. "fish_assumptions": assumed parameters and values
+            result[f"{m}_assumptions"] = notes(plan_first(plan, m).to_dict())
     path = out / "study.json"
     atomic_write_text(path, dumps(result))
     return path
 
 
 def format_tables(study: dict) -> str:
-    """Our tables beside the paper's, as plain text."""
+    """Our tables beside the paper's, the ensemble means and the claims, as plain text."""
     lines = []
     for t in study["tables"]:
-        lines.append(f"Table {t['id']}: {t['model']}, {t['target']} target, {t['metric']}")
+        ens = t.get("ensemble") or {}
+        n = ens.get("seeds", 1)
+        lines.append(f"Table {t['id']}: {t['model']}, {t['target']} target, {t['metric']} "
+                     f"(ours: seed {t.get('ours_seed')}, one realisation"
+                     + (f"; ensemble: mean [95 % interval] over {n} seeds)" if n > 1 else ")"))
         head = "".join(f"  alpha={a:<6g} ours / paper   " for a in t["alphas"])
         lines.append(f"{'':24}{head}")
         for r in ROWS:
             cells = []
-            ci = (t.get("ours_ci95") or {}).get(r)
             for i in range(len(t["alphas"])):
                 o = t["ours"][r][i]
                 ours = "  missing" if o is None else f"{o:9.4f}"
-                if ci and ci[i] and o is not None:  # seeds > 1: mean +- 95 % half-width
-                    ours += f" +-{(ci[i][1] - ci[i][0]) / 2:.4f}"
                 cells.append(f"{ours} / {t['paper'][r][i]:<9.4f}")
             lines.append(f"{r:24}" + "   ".join(cells))
+            if n > 1:
+                cells = []
+                for m, ci in zip(ens["mean"][r], ens["ci95"][r]):
+                    cells.append("      missing" if m is None else
+                                 f"{m:9.4f} [{ci[0]:.4f}, {ci[1]:.4f}]")
+                lines.append(f"{'  ensemble':24}" + "   ".join(cells))
         for c in t["claims"]:
-            verdict = {True: "holds", False: "does not hold", None: "not evaluated"}[c["holds"]]
             rob = c.get("robustness")
-            rob = "" if rob is None or study.get("seeds", 1) < 2 else (
-                f" [holds in {rob:.0%} of {study['seeds']} realisations]")
-            lines.append(f"  {c['id']}: {verdict}{rob}: {c['evidence']}")
+            rob = "" if rob is None else (
+                f" (holds in {len(c['held_in'])} of {c['seeds']} seeds; seed "
+                f"{t.get('ours_seed')} alone: {c['first_seed']})")
+            lines.append(f"  {c['id']}: {c['verdict']}{rob}: {c['evidence']}")
         lines.append("")
     if study["failed"]:
         lines.append(f"{len(study['failed'])} run(s) failed: "

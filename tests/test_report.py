@@ -48,7 +48,17 @@ DERIVATIONS = {  # a hand-made derivation dict as obsanalysis.report.derivations
         "full_rank": True, "rank_method": "symbolic",
         "rank_loss_conditions": ["u1"], "rank_loss_explained": ["the speed u1 is zero"],
         "observability_matrix": [["x_r", "y_r", "0"], ["0", "0", "1"]],
-        "identities": {"eq12_eq16": {"equation": "C^-1 (12) = C^-1 (16)", "holds": True}},
+        "identities": {"eq12_eq16": {"equation": "C^-1 (12) = C^-1 (16)", "holds": True,
+                                     "method": "symbolic", "points": 20,
+                                     "max_discrepancy": 1e-51}},
+        "parameters": {"v_xta": 0.0, "v_yta": 0.0},
+        "cases": [{"case": "moving", "values": {"v_xta": 0.1, "v_yta": 0.0},
+                   "generic_rank": 3, "full_rank": True, "rank_method": "exact",
+                   "rank_loss_explained": ["no factor is shared by all maximal minors"]},
+                  {"case": "u2=0", "values": {"u2": 0.0}, "generic_rank": 3,
+                   "full_rank": True, "rank_method": "exact",
+                   "rank_loss_explained": ["u1 = 0: the speed is zero"],
+                   "det": "u1*x_r*sin(psi) - u1*y_r*cos(psi)", "det_zero_exactly": True}],
         "latex": {"f": r"\begin{bmatrix} u_1\cos\psi \\ u_1\sin\psi \\ u_2 \end{bmatrix}",
                   "h": r"\begin{bmatrix} \tfrac12 (x_r^2 + y_r^2) \\ \psi \end{bmatrix}",
                   "position_block": r"\begin{bmatrix} x_r & y_r \\ v_{xr} & v_{yr} \end{bmatrix}",
@@ -63,7 +73,8 @@ DERIVATIONS = {  # a hand-made derivation dict as obsanalysis.report.derivations
 def report(tmp_path_factory):
     root = tmp_path_factory.mktemp("report")
     make_study(root / "study", evil=True, missing=(("VI", 2),))
-    paths = R.render_report(root / "study", root / "out", derivations=DERIVATIONS)
+    paths = R.render_report(root / "study", root / "out", derivations=DERIVATIONS,
+                            exports=False)  # exports: test_every_table_as_csv_...
     html = Path(paths["html"]).read_text(encoding="utf-8")
     from pypdf import PdfReader
 
@@ -75,6 +86,54 @@ def test_writes_html_and_pdf_and_nothing_else(report):
     out = report["root"] / "out"
     assert sorted(p.name for p in out.iterdir()) == ["report.html", "report.pdf"]
     assert Path(report["paths"]["pdf"]).read_bytes().startswith(b"%PDF")
+
+
+def test_every_table_as_csv_and_booktabs_and_every_figure_as_svg_and_pdf(tmp_path):
+    make_study(tmp_path / "study", tables=("I", "VII"), k=20, missing=(), evil=True)
+    paths = R.render_report(tmp_path / "study", tmp_path / "out", formats=("html",), jobs=1)
+    out = tmp_path / "out"
+    assert sorted(p.name for p in out.iterdir()) == ["figures", "report.html", "tables"]
+    assert paths["tables"] == str(out / "tables")
+    report = {"html": Path(paths["html"]).read_text(encoding="utf-8")}
+    study = load_study(tmp_path / "study")
+    tables = sorted(p.name for p in (out / "tables").iterdir())
+    for t in ("I", "VII"):
+        assert f"table_{t}.csv" in tables and f"table_{t}.tex" in tables
+    assert {"claims.csv", "claims.tex", "fish_parameters.csv"} <= set(tables)
+    import csv
+
+    t1 = study.tables[0]
+    rows = list(csv.reader((out / "tables" / "table_I.csv").open(encoding="utf-8")))
+    assert rows[0][:4] == ["quantity", "statistic", "α = 0.02: ours (seed 0)",
+                           "α = 0.02: paper"]
+    assert rows[4][1] == "mean" and float(rows[4][2]) == pytest.approx(
+        t1.ours["tracking_error_mean"][0], abs=1e-4)
+    assert float(rows[4][3]) == t1.paper["tracking_error_mean"][0]
+    tex = (out / "tables" / "table_I.tex").read_text(encoding="utf-8")
+    assert r"\toprule" in tex and r"\midrule" in tex and r"\bottomrule" in tex
+    assert r"\caption{Table I: unicycle" in tex and tex.count(r"\\") == 5  # header + 4 rows
+    from obsanalysis.report.export import tex_escape
+
+    assert tex_escape("K_D0 & 50 % of {x}") == r"K\_D0 \& 50 \% of \{x\}"
+    n = len(re.findall(r"<figcaption>Figure \d+:", report["html"]))
+    figs = sorted(p.name for p in (out / "figures").iterdir())
+    assert figs == sorted([f"figure_{i:02d}.{e}" for i in range(1, n + 1) for e in ("svg", "pdf")])
+    for i in (1, n):
+        assert (out / "figures" / f"figure_{i:02d}.pdf").read_bytes().startswith(b"%PDF")
+        ET.fromstring((out / "figures" / f"figure_{i:02d}.svg").read_text(encoding="utf-8"))
+
+
+def test_pdf_bookmarks_keep_the_metric(report):
+    from pypdf import PdfReader
+
+    titles = []
+
+    def walk(items):
+        for x in items:
+            walk(x) if isinstance(x, list) else titles.append(x.title)
+    walk(PdfReader(report["paths"]["pdf"]).outline)
+    assert "Table II · unicycle, static target, O2 (determinant squared)" in titles
+    assert "Table VII · fish, static target, O1 (inverse condition number)" in titles
 
 
 def test_html_escapes_study_strings(report):
@@ -109,8 +168,13 @@ def test_missing_run_is_shown_not_dropped(report):
 def test_differences_highlighted_and_claims_shown(report):
     html = report["html"]
     assert 'class="ours differs"' in html
-    assert "does not hold" in html and "not evaluated" in html
+    # one seed: no verdict beyond noise, but the single realisation is reported
+    claims = html[html.index('id="tables"'):html.index('id="discussion"')]
+    assert claims.count('<span class="verdict">not judged</span>') == 9
+    assert "One seed: no noise estimate, no verdict" in claims
+    assert "in seed 0 alone (the table above): does not hold" in claims
     assert "Claim 8 about Table VIII." in html
+    assert "ours, seed 0" in html and "(seed 0, one realisation)" in html
 
 
 def test_configuration_assumptions_and_versions(report):
@@ -118,6 +182,15 @@ def test_configuration_assumptions_and_versions(report):
     for item in ("simulation duration", "EKF process noise", "target trajectory in fish runs"):
         assert item in html
     assert "Fish parameters are assumptions" in html and "K_D0" in html
+    assert 'id="configuration-appendix"' in html and '<pre class="config">' not in html
+    appendix = html[html.index('id="configuration-appendix"'):]
+    assert "<code>base_config.note</code></th><td>fixture &lt;script&gt;" in appendix
+    fish = _table_html(html, "fish-parameters")
+    rows = re.findall(r"<tr><td><code>(.*?)</code></td><td class=\"num\">(.*?)</td><td>(.*?)</td>",
+                      fish)
+    assert ("K_D0", "6", "kg/m") in rows and ("m_h", "20", "kg") in rows
+    assert ("input_limits.u3", "-0.785 to 0.785 (closed loop: -0.524 to 0.524)", "rad") in rows
+    assert all(v and u for _n, v, u in rows)  # every value and unit filled in
     assert "weasyprint" in html and "casadi" in html
 
 
@@ -127,6 +200,17 @@ def test_math_is_svg_and_failures_are_recorded(report):
     assert '<code class="math-fallback"' in html
     notes = html[html.index('id="notes"'):]
     assert "Expressions shown as text" in notes and "<code>x^</code>" in notes
+
+
+def test_derivation_states_static_moving_and_straight_cases_in_words(report):
+    html = report["html"]
+    sec = html[html.index('id="derivations"'):html.index('id="tables"')]
+    assert "Generic rank for a static target (v_xta = 0 m/s, v_yta = 0 m/s):" in sec
+    assert "Moving target (v_xta = 0.1, v_yta = 0 m/s" in sec
+    assert "Driving straight (u2 = 0):</strong> generic rank 3 (full)" in sec
+    assert "and the rank is lost exactly where it vanishes" in sec
+    assert "C^-1 (12) = C^-1 (16) (checked symbolically, at 20 random 50-digit points" in sec
+    assert "eq12_eq16" not in sec and "by exact" not in sec and "by symbolic" not in sec
 
 
 def test_math_renderer_fallback_escapes():
@@ -271,17 +355,22 @@ def extended(tmp_path_factory):
                diverged=(("IV", 2, 1),))
     raw = json.loads((study / "study.json").read_text())
     t = raw["tables"][0]  # one paper value surely inside our interval
-    t["paper"]["estimation_error_mean"][0] = t["ours"]["estimation_error_mean"][0]
+    t["paper"]["estimation_error_mean"][0] = t["ensemble"]["mean"]["estimation_error_mean"][0]
     (study / "study.json").write_text(json.dumps(raw))
     sweeps = make_sweeps(study / "sweeps", SCENARIOS, weights=WEIGHTS, evil=True,
                          missing=(("O2", 0.5),))
-    paths = R.render_report(study, root / "out", sweeps=sweeps, jobs=2)
+    paths = R.render_report(study, root / "out", sweeps=sweeps, jobs=2, exports=False)
     html = Path(paths["html"]).read_text(encoding="utf-8")
     from pypdf import PdfReader
 
     text = " ".join(p.extract_text() or "" for p in PdfReader(paths["pdf"]).pages)
     return {"root": root, "study": raw, "sweeps": [load_sweep(d) for d in sweeps],
             "html": html, "pdf_text": re.sub(r"\s+", " ", text)}
+
+
+def _table_html(html, tid):
+    start = html.index(f'id="{tid}"')
+    return html[start:html.index("</table>", start)]
 
 
 def _section(html, sid):
@@ -298,9 +387,9 @@ def test_ensemble_cells_show_intervals_and_where_the_paper_falls(extended):
     sec = _section(extended["html"], "ensembles")
     inside = outside = 0
     for t in extended["study"]["tables"]:
-        for key, means in t["ours"].items():
+        for key, means in t["ensemble"]["mean"].items():
             for i, m in enumerate(means):
-                lo, hi = t["ours_ci95"][key][i]
+                lo, hi = t["ensemble"]["ci95"][key][i]
                 p = t["paper"][key][i]
                 inside += lo <= p <= hi
                 outside += not lo <= p <= hi
@@ -415,6 +504,65 @@ def test_extended_report_escapes_and_has_every_caption(extended):
     assert not re.findall(r'(?:src|href)\s*=\s*["\']?\s*(?:https?:)?//', html)
 
 
+# ---------------------------------------------------------------- issue 15
+
+
+def test_claims_show_three_verdicts_and_the_intervals_they_rest_on(extended):
+    sec = _section(extended["html"], "tables")
+    for v in ("holds", "does not hold", "within noise"):
+        assert f'<span class="verdict">{v}</span>' in sec
+    assert sec.count("Judged on 3 paired seeds") == 4  # C1, C2 (Table I), C7 (IV), C9 (VII)
+    for t in extended["study"]["tables"]:
+        for c in t["claims"]:
+            for k in c["comparisons"]:
+                lo, hi = k["ci95"]
+                want = (f"{100 * lo:.0f} % to {100 * hi:.0f} %" if k["kind"] == "fraction"
+                        else f"{lo:.4f} to {hi:.4f}")
+                assert f"<td>{k['claim']}</td>" in sec and want in sec
+
+
+def test_quick_notice_on_top_of_quick_reports_only(report, tmp_path):
+    html = report["html"]
+    assert 'id="quick-notice"' in html
+    assert html.index('id="quick-notice"') < html.index("<h1>") < html.index('<nav class="toc"')
+    from pypdf import PdfReader
+
+    first = PdfReader(report["paths"]["pdf"]).pages[0].extract_text()
+    assert "Quick look, not the study" in first
+    assert "Contents" in first  # the title page holds the table of contents
+    make_study(tmp_path / "s", tables=("I",), k=10, missing=(), quick=False)
+    assert 'id="quick-notice"' not in R.render_html(tmp_path / "s", jobs=1)
+
+
+def test_discussion_is_generated_from_the_verdicts_and_paths(extended):
+    sec = _section(extended["html"], "discussion")
+    agree = sec[sec.index("Where we agree"):sec.index("Where we differ")]
+    differ = sec[sec.index("Where we differ"):]
+    for t in extended["study"]["tables"]:
+        for c in t["claims"]:
+            line = f"{c['id']} (Table {t['id']}): {c['verdict']}"
+            if c["verdict"] == "holds":
+                assert line in agree
+            else:
+                assert line in differ
+    iv = next(t for t in extended["study"]["tables"] if t["id"] == "IV")
+    est = iv["ensemble"]["per_seed"]["estimation_error_mean"][2][1]  # the diverged run
+    assert (f"Table IV (moving target, O1) at α = 0.5: the EKF diverged in 1 of 3 seeds "
+            f"(the worst, seed 1, has a mean estimation error of {est:.2g} m)") in differ
+    t1 = extended["study"]["tables"][0]  # Table I: O1, static: the paper's Sec. III-C check
+    dev = [np.mean(v) for v in t1["ensemble"]["per_seed"]["path_deviation"]]
+    assert f"{dev[0]:.0%} at α = 0.02" in sec and "the paper argues" in sec
+
+
+def test_fish_departures_stand_beside_the_fish_tables(report):
+    html = report["html"]
+    for tid, nxt in (("VII", 'id="table-VIII"'), ("VIII", 'id="tradeoff"')):
+        sec = html[html.index(f'id="table-{tid}"'):html.index(nxt)]
+        assert f'id="departures-{tid}"' in sec
+        assert "control step / horizon</td><td>0.2 s / 1 s</td><td>0.2 s / 5 s" in sec
+    assert 'id="departures-I"' not in html
+
+
 # ---------------------------------------------------------------- report --fronts
 
 
@@ -425,7 +573,7 @@ def _namespace(out, **kw):
     return argparse.Namespace(**(base | kw))
 
 
-def test_report_fronts_runs_one_sweep_per_scenario_and_metric(tmp_path, monkeypatch):
+def test_report_fronts_runs_one_sweep_per_scenario_and_metric(tmp_path, monkeypatch, capsys):
     import obsanalysis.report.derivations as D
     import obsanalysis.study as study_mod
     import obsanalysis.sweep as sweep_mod
@@ -451,6 +599,13 @@ def test_report_fronts_runs_one_sweep_per_scenario_and_metric(tmp_path, monkeypa
     monkeypatch.setattr(D, "derivations_for", lambda study_dir: {})
     out = tmp_path / "rep"
     assert R.run_cli(_namespace(out)) == 0
+    err = capsys.readouterr().err  # one progress count over the whole command
+    steps = re.findall(r"^\[(\d+)/(\d+)\] (.*)$", err, re.M)
+    assert [s[2] for s in steps[:1]] == ["derivations"] and steps[-1][2] == "tables and figures"
+    assert any(s[2] == "PDF" for s in steps) is False  # format html only: no PDF step
+    assert int(steps[-1][0]) == int(steps[-1][1]) == len(steps)
+    assert sum(s[2].startswith("figure") for s in steps) == len(
+        re.findall(r"<figcaption>Figure", (out / "report.html").read_text(encoding="utf-8")))
     got = [(c["model"], c["target"], c["metric"]) for c in calls]
     assert got == [("unicycle", "static", m) for m in ("O1", "O2", "O3")] + \
         [("fish", "static", m) for m in ("O1", "O2")]
@@ -548,10 +703,13 @@ def test_derivations_are_cached_by_model_hash(tmp_path, monkeypatch):
                 for k, d in ds.items()}
 
     first = D.derivations_for(tmp_path)
-    assert calls == ["unicycle"] and first["unicycle"]["generic_rank"] == 3
-    assert D.derivations_for(tmp_path) == first and calls == ["unicycle"]
+    # the catalogue default (static target), the moving target and the branch u2 = 0
+    assert calls == ["unicycle"] * 3 and first["unicycle"]["generic_rank"] == 3
+    assert [c["case"] for c in first["unicycle"]["cases"]] == ["moving", "u2=0"]
+    assert first["unicycle"]["cases"][1]["det_zero_exactly"] is True
+    assert D.derivations_for(tmp_path) == first and calls == ["unicycle"] * 3
     assert untimed(D.derivations_for(tmp_path, cache=False)) == untimed(first)
-    assert len(calls) == 2
+    assert len(calls) == 6
     m = load_model("unicycle")
     assert D.model_hash(m) == D.model_hash(load_model("unicycle"))
     other = dataclasses.replace(m, parameters={**m.parameters, next(iter(m.parameters)): 0.5})

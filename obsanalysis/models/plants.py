@@ -41,7 +41,8 @@ class PlantSpec:
         tightening the input bounds per step; also validates model-specific settings.
         A plant without one refuses a ``supervisor`` table.
     notes : callable or None
-        ``notes() -> dict`` recorded in ``study.json`` (e.g. assumed parameters).
+        ``notes(config) -> dict`` recorded in ``study.json`` (e.g. the assumed
+        parameters with the values a run used; ``config`` is a run's ``to_dict()``).
     front_metrics : tuple of str
         Metrics whose trade-off fronts ``report --fronts`` sweeps.
     target_velocity : tuple of str
@@ -58,7 +59,7 @@ class PlantSpec:
     quick_duration: float
     post_step: Callable[[np.ndarray], np.ndarray] | None = None
     supervisor: Callable | None = None
-    notes: Callable[[], dict] | None = None
+    notes: Callable[[dict], dict] | None = None
     front_metrics: tuple = ("O1", "O2", "O3")
     target_velocity: tuple = ("v_xta", "v_yta")
     measurement: dict = field(default_factory=lambda: {"range_output": "range"})
@@ -88,12 +89,47 @@ def _fish_supervisor(config):
     return DepthSupervisor.from_config(config)
 
 
-def _fish_notes() -> dict:
+_LIMIT_UNITS = {"input_limits": ("kg", "m", "rad"), "input_rate_limits": ("kg/s", "m/s", "rad/s")}
+
+
+def _fish_parameter_table(config: dict) -> list[dict]:
+    """Every fish parameter and input (rate) limit a run used: name, value, unit, provenance.
+
+    Values are the model's defaults overridden by the run's ``model_options.parameters``;
+    the input limits are the run's ``u_min``/``u_max`` (the tail bound of the closed loop
+    is tighter than the model's mechanical limit; both are listed).
+    """
+    from . import fish as fish_mod
+
+    params = {**fish_mod.DEFAULT_PARAMETERS,
+              **((config.get("model_options") or {}).get("parameters") or {})}
+    units = fish_mod._units()
+    rows = []
+    for name, prov in fish_mod.PARAMETER_PROVENANCE.items():
+        row = {"name": name, "tag": prov.tag, "reason": prov.reason}
+        if name in params:
+            row.update(value=float(params[name]), unit=units.get(name, ""))
+        else:  # input_limits.u1 ... input_rate_limits.u3
+            kind, inp = name.split(".")
+            i = int(inp[1:]) - 1
+            table = (fish_mod.DEFAULT_INPUT_LIMITS if kind == "input_limits"
+                     else fish_mod.DEFAULT_INPUT_RATE_LIMITS)
+            row.update(value=list(table[inp]), unit=_LIMIT_UNITS[kind][i])
+            if kind == "input_limits" and config.get("u_min") and config.get("u_max"):
+                used = [float(config["u_min"][i]), float(config["u_max"][i])]
+                if used != row["value"]:
+                    row["closed_loop_value"] = used
+        rows.append(row)
+    return rows
+
+
+def _fish_notes(config: dict) -> dict:
     from . import fish
 
     return {"assumed_parameters": list(fish.ASSUMED_PARAMETERS),
             "provenance": {k: [v.tag, v.reason] for k, v in
-                           fish.PARAMETER_PROVENANCE.items()}}
+                           fish.PARAMETER_PROVENANCE.items()},
+            "parameters": _fish_parameter_table(config)}
 
 
 PLANTS: dict[str, PlantSpec] = {

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import discussion as D
 from . import figures as F
 from .cache import DiskCache, digest, source_hash
 from .compare import RATIO, ROW_LABELS, compare_table
@@ -34,6 +35,9 @@ from .math import MathRenderer
 
 METRIC_NAMES = {"O1": r"O_1 = -C^{-1}", "O2": r"O_2 = -\det(\mathcal{O}_p)^2",
                 "O3": r"O_3 = \operatorname{tr} P"}
+# input axis labels with units (README "Notation"; the paper's eqs. 17 and 20)
+INPUT_LABELS = {"unicycle": ["u₁ speed (m/s)", "u₂ turn rate (rad/s)"],
+                "fish": ["u₁ = m₀ (kg)", "u₂ = r_p1 (m)", "u₃ = δ (rad)"]}
 METRIC_WORDS = {"O1": "inverse condition number", "O2": "determinant squared",
                 "O3": "trace of the EKF covariance"}
 # the paper's setup_from_paper.not_given (used when study.json does not carry it)
@@ -84,6 +88,8 @@ class Context:
     figures: list = field(default_factory=list)
     extra: dict = field(default_factory=dict)
     cache: DiskCache = field(default_factory=DiskCache)
+    pdf: bool = False  # also draw every figure as PDF (``item["pdf"]``, base64)
+    on_figure: Callable | None = None  # called with each figure drawn (progress)
     _pending: list = field(default_factory=list, repr=False)
 
     def figure(self, caption: str, kind: str, *args, key=None, **kwargs) -> dict:
@@ -111,21 +117,27 @@ class Context:
         todo = []
         for item, kind, args, kwargs, key in self._pending:
             svg = self.cache.get("figures", key, "svg")
-            if svg is not None and "<svg" in svg:
-                item["src"] = F.svg_data_uri(svg)
+            pdf = self.cache.get("figures", key, "pdf.b64") if self.pdf else None
+            if svg is not None and "<svg" in svg and (pdf or not self.pdf):
+                item["src"], item["svg"], item["pdf"] = F.svg_data_uri(svg), svg, pdf
             else:
                 todo.append((item, kind, args, kwargs, key))
         self._pending = []
-        for (item, *_rest, key), svg in zip(todo, _draw_all(todo, jobs)):
+        for (item, *_rest, key), got in zip(todo, _draw_all(todo, jobs, self.pdf)):
+            svg, pdf = got if self.pdf else (got, None)
             self.cache.put("figures", key, svg, "svg")
-            item["src"] = F.svg_data_uri(svg)
+            if pdf is not None:
+                self.cache.put("figures", key, pdf, "pdf.b64")
+            item["src"], item["svg"], item["pdf"] = F.svg_data_uri(svg), svg, pdf
+            if self.on_figure is not None:
+                self.on_figure(item)
         return {"cached": len(self.figures) - len(todo), "drawn": len(todo)}
 
 
 PARALLEL_MIN = 4  # fewer figures than this are drawn here
 
 
-def _draw_all(todo: list, jobs: int | None) -> list:
+def _draw_all(todo: list, jobs: int | None, pdf: bool = False) -> list:
     """SVG text of each ``(item, kind, args, kwargs, key)``, in order, in parallel if worth it.
 
     Workers are forked (they start in milliseconds and need no importable ``__main__``),
@@ -136,7 +148,8 @@ def _draw_all(todo: list, jobs: int | None) -> list:
     import threading
 
     jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
-    calls = [(kind, args, kwargs, key[:16]) for _item, kind, args, kwargs, key in todo]
+    calls = [(kind, args, kwargs, key[:16], *((True,) if pdf else ()))
+             for _item, kind, args, kwargs, key in todo]
     if (jobs > 1 and len(calls) >= PARALLEL_MIN and threading.active_count() == 1
             and "fork" in mp.get_all_start_methods()):
         from concurrent.futures import ProcessPoolExecutor
@@ -178,9 +191,40 @@ def scenario(t: Table) -> str:
     return f"{t.model}, {t.target} target, {t.metric} ({METRIC_WORDS.get(t.metric, t.metric)})"
 
 
-def verdict(holds) -> str:
-    """``holds``, ``does not hold`` or ``not evaluated`` for a claim's ``holds`` field."""
-    return {True: "holds", False: "does not hold"}.get(holds, "not evaluated")
+VERDICTS = ("holds", "does not hold", "within noise", "not judged")
+
+
+def verdict(claim) -> str:
+    """A claim's verdict: ``holds``, ``does not hold``, ``within noise`` or ``not judged``.
+
+    ``claim`` is a claim dict of study.json (its ``verdict``); for a study written before
+    the ensemble judging (only ``holds``) or a bare bool, ``holds``/``does not hold``/
+    ``not judged``.
+    """
+    if isinstance(claim, dict):
+        if claim.get("verdict") in VERDICTS:
+            return claim["verdict"]
+        claim = claim.get("holds")
+    return {True: "holds", False: "does not hold"}.get(claim, "not judged")
+
+
+def claim_view(c: dict, seeds: int) -> dict:
+    """A claim for the templates: verdict, robustness in words, the paired differences."""
+    rob = _num(c.get("robustness"))
+    n = int(c.get("seeds") or seeds or 1)
+    comps = []
+    for k in c.get("comparisons") or []:
+        ci = k.get("ci95") or [None, None]
+        frac = k.get("kind") == "fraction"
+        comps.append({"claim": k.get("claim", ""), "mean": _num(k.get("mean")),
+                      "lo": _num(ci[0]), "hi": _num(ci[1]), "n": k.get("n"), "fraction": frac,
+                      "sign": {1: "above zero", -1: "below zero", 0: "contains zero"}.get(
+                          k.get("sign"), "–") if not frac else
+                      {1: "above 1/2", -1: "below 1/2" if k.get("alpha_a") is not None
+                       else "not zero", 0: "contains 1/2"}.get(k.get("sign"), "–")})
+    return dict(c, verdict=verdict(c), robustness=rob, seeds=n,
+                held_in=None if rob is None else int(round(rob * n)), comparisons=comps,
+                first_seed=c.get("first_seed"))
 
 
 def _traces(t: Table):
@@ -207,7 +251,7 @@ def _table_figures(ctx: Context, t: Table) -> list:
     note = _missing_note(missing)
     paper_fig = f" (the paper's Fig. {t.figure})" if t.figure else ""
     where = f"Table {t.id}: {scenario(t)}"
-    names = (t.raw.get("input_names") or None)
+    names = t.raw.get("input_names") or INPUT_LABELS.get(t.model.split()[0])
     return [
         ctx.figure(f"Paths of the tracker for each α, {where}{paper_fig}; circles mark the "
                    f"start, squares the end, the star the target; equal axes." + note,
@@ -233,11 +277,14 @@ def build_summary(ctx: Context) -> dict:
             n_diff += sum(c.differs for c in row.cells)
             n_order += bool(row.order_differs)
     runs = [r for t in ctx.study.tables for r in t.runs]
+    verdicts = [verdict(c) for c in claims]
     return {
         "claims_total": len(claims),
-        "claims_hold": sum(c.get("holds") is True for c in claims),
-        "claims_fail": sum(c.get("holds") is False for c in claims),
-        "claims_open": sum(c.get("holds") is None for c in claims),
+        "claims_hold": verdicts.count("holds"),
+        "claims_fail": verdicts.count("does not hold"),
+        "claims_noise": verdicts.count("within noise"),
+        "claims_open": verdicts.count("not judged"),
+        "seeds": _seeds(ctx.study), "quick": bool(ctx.study.raw.get("quick")),
         "cells": n_cells, "cells_differ": n_diff, "orders_differ": n_order,
         "runs": len(runs), "runs_bad": [r for r in runs if not r.ok],
         "tables": [{"id": t.id, "scenario": scenario(t)} for t in ctx.study.tables],
@@ -249,10 +296,34 @@ def _code_matrix(rows) -> list:
     return [[str(e) for e in row] for row in rows or []]
 
 
+RANK_METHODS = {"exact": "computed exactly at random rational points",
+                "symbolic": "computed symbolically",
+                "numeric": "computed at random points in 50-digit arithmetic"}
+
+
+def rank_method_words(method) -> str:
+    """A derivation's ``rank_method`` key as a sentence fragment."""
+    return RANK_METHODS.get(str(method), f"computed by the {method} method") if method else ""
+
+
+def _identity_sentence(value: dict) -> str:
+    """``C^-1 (12) = C^-1 (16) holds: checked symbolically at 20 random points ...``."""
+    eq = value.get("equation") or value.get("statement") or value.get("text") or ""
+    how = []
+    if value.get("method"):
+        how.append(f"checked {value['method']}ally" if value["method"] in ("symbolic", "numeric")
+                   else f"checked by {value['method']}")
+    if value.get("points"):
+        how.append(f"at {value['points']} random 50-digit points")
+    if value.get("max_discrepancy") is not None:
+        how.append(f"largest difference {float(value['max_discrepancy']):.1e}")
+    return eq + (" (" + ", ".join(how) + ")" if how else "")
+
+
 def _identity(name, value, math: MathRenderer) -> dict:
     if isinstance(value, dict):
         holds = value.get("holds", value.get("verified", value.get("ok")))
-        text = value.get("statement") or value.get("text") or ""
+        text = _identity_sentence(value)
         formula = math(value["latex"]) if value.get("latex") else None
     else:
         holds, text, formula = (value if isinstance(value, bool) else None), "", None
@@ -276,9 +347,20 @@ def _derivation(name: str, d: dict, math: MathRenderer) -> dict:
     if tex.get("position_block"):
         eqs.append(("position block Oₚ (eq. 10; eq. 21 for the fish)",
                     math(r"\mathcal{O}_p = " + tex["position_block"], display=True)))
-    metrics = [(k, math(v, display=True)) for k, v in (tex.get("metrics") or {}).items()]
+    metrics = [(k, math(v, display=True)) for k, v in (tex.get("metrics") or {}).items()
+               if not (big and k == "inv_cond")]
+    if big and "inv_cond" in (tex.get("metrics") or {}):
+        # expanded in 18 states it is thousands of LaTeX characters, unreadable at any size:
+        # the same quantity from the 2 x 2 block's determinant and Frobenius norm
+        metrics.append(("inv_cond", math(
+            r"C^{-1} = \frac{\sigma_{\min}(\mathcal{O}_p)}{\sigma_{\max}(\mathcal{O}_p)} = "
+            r"\frac{2\,|\det\mathcal{O}_p|}{\|\mathcal{O}_p\|_F^2 + \sqrt{\|\mathcal{O}_p\|_F^4"
+            r" - 4\det(\mathcal{O}_p)^2}}", display=True)))
     formulas = tex.get("rank_loss_conditions") or []
-    words = d.get("rank_loss_explained") or []
+    words = list(d.get("rank_loss_explained") or [])
+    if any(c.get("case") == "u2=0" for c in d.get("cases") or []):  # analysed below instead
+        words = [w.replace("(explore them with --when)", "(one such set, u2 = 0, is analysed "
+                           "below)") for w in words]
     plain = d.get("rank_loss_conditions") or []
     conditions = []
     for i in range(max(len(words), len(plain), len(formulas))):
@@ -301,8 +383,38 @@ def _derivation(name: str, d: dict, math: MathRenderer) -> dict:
         "metrics_text": None if tex.get("metrics") else
         {k: str(v) for k, v in (d.get("metrics") or {}).items()},
         "identities": [_identity(k, v, math) for k, v in (d.get("identities") or {}).items()],
-        "big": big,
+        "big": big, "rank_words": rank_method_words(d.get("rank_method")),
+        "static": _static_words(d), "cases": [_case(c) for c in d.get("cases") or []],
     }
+
+
+def _static_words(d: dict) -> str | None:
+    """``for a static target (v_xta = v_yta = 0 m/s)`` when the model has a target velocity."""
+    p = d.get("parameters") or {}
+    if "v_xta" in p and "v_yta" in p:
+        kind = "a static target" if not p["v_xta"] and not p["v_yta"] else "a moving target"
+        return f"for {kind} (v_xta = {p['v_xta']:g} m/s, v_yta = {p['v_yta']:g} m/s)"
+    return None
+
+
+def _case(c: dict) -> dict:
+    """A further case of the rank analysis (moving target, ``u2 = 0``) in words."""
+    vals = ", ".join(f"{k} = {v:g}" for k, v in (c.get("values") or {}).items())
+    if c.get("case") == "moving":
+        title = (f"Moving target ({vals} m/s, the default moving target's velocity at "
+                 f"t = 0, held constant)")
+    elif c.get("case") == "u2=0":
+        title = "Driving straight (u2 = 0)"
+    else:
+        title = vals or str(c.get("case"))
+    rank = c.get("generic_rank")
+    text = (f"generic rank {rank}" + (" (full)" if c.get("full_rank") else " (not full)")
+            if rank is not None else "rank not computed")
+    if c.get("rank_method"):
+        text += ", " + rank_method_words(c["rank_method"])
+    exact = c.get("det_zero_exactly")
+    return {"title": title, "rank": text, "explained": list(c.get("rank_loss_explained") or []),
+            "det": c.get("det"), "det_exact": exact}
 
 
 def build_derivations(ctx: Context) -> dict | None:
@@ -324,22 +436,25 @@ def build_derivations(ctx: Context) -> dict | None:
 def build_tables(ctx: Context) -> dict:
     """Per paper table: the comparison, the claims about it and its figures."""
     claims_by_table = {}
+    seeds = _seeds(ctx.study)
     for c in ctx.study.claims:
-        claims_by_table.setdefault(str(c.get("table")), []).append(
-            dict(c, verdict=verdict(c.get("holds"))))
+        claims_by_table.setdefault(str(c.get("table")), []).append(claim_view(c, seeds))
     items = []
     for t in ctx.study.tables:
         bad = [r for r in t.runs if not r.ok]
         items.append({
             "id": t.id, "table": t, "scenario": scenario(t),
             "metric_tex": ctx.math(METRIC_NAMES.get(t.metric, t.metric)),
+            "metric_words": METRIC_WORDS.get(t.metric, t.metric),
             "rows": compare_table(t.ours, t.paper, len(t.alphas)),
             "claims": claims_by_table.get(t.id, []),
             "bad_runs": bad,
             "missing_alphas": [a for a in t.alphas if t.run_for(a) is None],
             "figures": _table_figures(ctx, t),
+            "seed": t.seed, "fish": t.model.startswith("fish"),
         })
-    return {"items": items, "ratio": RATIO}
+    return {"items": items, "ratio": RATIO, "seeds": seeds,
+            "fish_departures": fish_departures(ctx.study)}
 
 
 def build_tradeoff(ctx: Context) -> dict | None:
@@ -349,18 +464,28 @@ def build_tradeoff(ctx: Context) -> dict | None:
         groups.setdefault((t.model, t.target), []).append(t)
     out = []
     for (model, target), tables in groups.items():
-        def pts(rows, tables=tables):
-            return {t.metric: list(zip(t.alphas, (getattr(t, rows).get("estimation_error_mean")
-                                                  or [None] * len(t.alphas)),
-                                       (getattr(t, rows).get("tracking_error_mean")
-                                        or [None] * len(t.alphas))))
-                    for t in tables}
+        def pts(which, tables=tables):
+            out = {}
+            for t in tables:
+                rows = t.paper if which == "paper" else ours_rows(t)
+                out[t.metric] = list(zip(t.alphas, (rows.get("estimation_error_mean")
+                                                    or [None] * len(t.alphas)),
+                                         (rows.get("tracking_error_mean")
+                                          or [None] * len(t.alphas))))
+            return out
         ids = ", ".join(f"Table {t.id}" for t in tables)
+        n = _seeds(ctx.study)
+        ours = f"ours (mean over {n} seeds)" if n > 1 else "ours (one realisation)"
         out.append(ctx.figure(f"Trade-off, {model}, {target} target ({ids}): mean tracking "
                               f"error against mean estimation error, one point per α, one curve "
-                              f"per metric; filled: ours, hollow: the paper.",
+                              f"per metric; filled: {ours}, hollow: the paper (one run each).",
                               "tradeoff_figure", pts("ours"), pts("paper")))
     return {"figures": out} if out else None
+
+
+def ours_rows(t: Table) -> dict:
+    """Our rows of a table: the ensemble means of a multi-seed study, else the one run."""
+    return t.ensemble["mean"] if t.ensemble else t.ours
 
 
 def _num(v):
@@ -396,15 +521,15 @@ def build_ensembles(ctx: Context) -> dict | None:
     Left out (None) for a single-seed study: there is no interval to place the paper in.
     """
     seeds = _seeds(ctx.study)
-    tables = [t for t in ctx.study.tables if t.raw.get("ours_ci95")]
+    tables = [t for t in ctx.study.tables if t.ensemble]
     if seeds <= 1 or not tables:
         return None
     items, n_in, n_cmp = [], 0, 0
     for t in tables:
-        ci = t.raw.get("ours_ci95") or {}
+        ci = t.ensemble.get("ci95") or {}
         rows = []
         for key, (quantity, stat) in ROW_LABELS.items():
-            means = list(t.ours.get(key) or []) + [None] * len(t.alphas)
+            means = list(t.ensemble["mean"].get(key) or []) + [None] * len(t.alphas)
             cis = list(ci.get(key) or []) + [None] * len(t.alphas)
             paper = list(t.paper.get(key) or []) + [None] * len(t.alphas)
             cells = [_interval_cell(means[i], cis[i], paper[i]) for i in range(len(t.alphas))]
@@ -416,13 +541,10 @@ def build_ensembles(ctx: Context) -> dict | None:
                 for a in t.alphas]
         items.append({"id": t.id, "table": t, "scenario": scenario(t), "rows": rows,
                       "diverged": [_num(d) for d in div[:len(t.alphas)]], "runs": runs})
-    claims = []
-    for c in ctx.study.claims:
-        rob = _num(c.get("robustness"))
-        claims.append(dict(c, verdict=verdict(c.get("holds")), robustness=rob,
-                           held_in=None if rob is None else int(round(rob * seeds))))
+    claims = [claim_view(c, seeds) for c in ctx.study.claims]
     return {"items": items, "seeds": seeds, "inside": n_in, "compared": n_cmp,
-            "claims": claims}
+            "claims": claims, "interval": tables[0].ensemble.get("interval")
+            or "95 % interval"}
 
 
 def pareto_set(points) -> list:
@@ -672,8 +794,37 @@ def build_solver(ctx: Context) -> dict:
                          "solver": s, "ekf": e,
                          "wall": (r.summary or {}).get("wall_time_s") if r.ok else None})
     allms = np.concatenate(pooled) if pooled else np.array([])
-    return {"rows": rows, "median_ms": _pct(allms, 50), "p95_ms": _pct(allms, 95),
-            "failures": fails, "n_solves": solves}
+    return {"rows": rows, "cells": _solver_cells(rows), "median_ms": _pct(allms, 50),
+            "p95_ms": _pct(allms, 95), "failures": fails, "n_solves": solves}
+
+
+def _solver_cells(rows: list) -> list:
+    """The per-run solver rows pooled per table cell (table, alpha) over the seeds."""
+    cells: dict = {}
+    for r in rows:
+        cells.setdefault((r["table"], r["alpha"]), []).append(r)
+    out = []
+    for (table, alpha), rs in cells.items():
+        ok = [r for r in rs if r["status"] == "ok"]
+        sv = [r["solver"] for r in ok]
+
+        def vals(key, sv=sv):
+            return [float(x[key]) for x in sv if x.get(key) is not None]
+        div = [r for r in ok if r["ekf"].get("diverged")]
+        out.append({
+            "table": table, "alpha": alpha, "runs": len(rs), "ok": len(ok),
+            "solver": ", ".join(sorted({str(x.get("name", "")) for x in sv})),
+            "median_ms": float(np.median(vals("median_ms"))) if vals("median_ms") else None,
+            "p95_ms": max(vals("p95_ms")) if vals("p95_ms") else None,
+            "failures": int(sum(vals("failures"))), "n_solves": int(sum(vals("n_solves"))),
+            "mean_iterations": float(np.mean(vals("mean_iterations")))
+            if vals("mean_iterations") else None,
+            "diverged": len(div),
+            "nees_mean": float(np.mean([r["ekf"]["nees_mean"] for r in ok
+                                        if r["ekf"].get("nees_mean") is not None]))
+            if any(r["ekf"].get("nees_mean") is not None for r in ok) else None,
+            "wall": float(sum(r["wall"] or 0.0 for r in ok))})
+    return out
 
 
 def _find_key(obj, names):
@@ -689,8 +840,33 @@ def _find_key(obj, names):
     return None
 
 
+def _value_words(v) -> str:
+    """A parameter value as text: ``22``, ``-0.095 to 0.095``."""
+    if isinstance(v, (list, tuple)) and len(v) == 2:
+        return f"{_value_words(v[0])} to {_value_words(v[1])}"
+    try:
+        return f"{float(v):.4g}"
+    except (TypeError, ValueError):
+        return "" if v is None else str(v)
+
+
 def _fish_parameters(config: dict) -> list | None:
-    """``[{name, value, provenance}]`` of the fish's assumed parameters, study first."""
+    """``[{name, value, unit, provenance}]`` of the fish's parameters, study first.
+
+    Studies of this version store every value and unit (``fish_assumptions.parameters``);
+    older ones only the names, whose values are then left empty.
+    """
+    table = (config.get("fish_assumptions") or {}).get("parameters")
+    if isinstance(table, list) and table:
+        out = []
+        for p in table:
+            value = _value_words(p.get("value"))
+            if p.get("closed_loop_value") is not None:
+                value += f" (closed loop: {_value_words(p['closed_loop_value'])})"
+            out.append({"name": str(p.get("name")), "value": value,
+                        "unit": str(p.get("unit") or ""),
+                        "provenance": f"[{p.get('tag')}] {p.get('reason', '')}".strip()})
+        return out
     config = config.get("fish_assumptions") or config
     assumed = _find_key(config, ("assumed_parameters", "ASSUMED_PARAMETERS"))
     prov = _find_key(config, ("parameter_provenance", "PARAMETER_PROVENANCE", "provenance"))
@@ -712,7 +888,8 @@ def _fish_parameters(config: dict) -> list | None:
     def words(p):  # a Provenance(tag, reason) arrives as a pair
         return " ".join(f"[{p[0]}]" if i == 0 else str(x) for i, x in enumerate(p)) \
             if isinstance(p, (list, tuple)) else str(p)
-    return [{"name": str(k), "value": v, "provenance": words(prov.get(k, ""))} for k, v in items]
+    return [{"name": str(k), "value": _value_words(v), "unit": "",
+             "provenance": words(prov.get(k, ""))} for k, v in items]
 
 
 def _representative(study: Study, want: str | None) -> dict:
@@ -756,6 +933,38 @@ def _toolchain() -> dict:
     return out
 
 
+# shown in their own tables above the appendix
+_CONFIG_SHOWN = ("fish_assumptions", "assumptions", "not_given", "paper_notes")
+
+
+def _flat_value(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, (list, tuple)):
+        if all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+        if all(isinstance(x, str) for x in v):
+            return "; ".join(v)
+        return json.dumps(v, default=str)
+    return "null" if v is None else str(v)
+
+
+def config_rows(config: dict, prefix: str = "") -> list:
+    """The configuration flattened to ``[(dotted key, value text)]``, sorted, for a compact
+    appendix table (numbers to 4-6 digits, numeric lists on one line)."""
+    rows = []
+    for k in sorted(config, key=str):
+        if not prefix and k in _CONFIG_SHOWN:
+            continue
+        v = config[k]
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and v:
+            rows += config_rows(v, key + ".")
+        else:
+            rows.append((key, _flat_value(v)))
+    return rows
+
+
 def build_configuration(ctx: Context) -> dict:
     """The resolved configuration, the paper's open assumptions, fish parameters, versions."""
     study = ctx.study
@@ -768,12 +977,31 @@ def build_configuration(ctx: Context) -> dict:
                     run_assumptions.append(a)
     return {
         "config_json": json.dumps(study.config, indent=2, sort_keys=True, default=str),
+        "config_rows": config_rows(study.config),
         "assumptions": _assumptions(study),
         "run_assumptions": run_assumptions,
         "fish": _fish_parameters(study.config)
         if any(t.model == "fish" for t in study.tables) else None,
         "versions": study.versions, "toolchain": _toolchain(),
     }
+
+
+def fish_departures(study: Study) -> list:
+    """How the fish runs depart from the paper (:func:`.discussion.fish_departures`)."""
+    if not any(t.model.startswith("fish") for t in study.tables):
+        return []
+    setup = study.raw.get("paper_setup") or study.raw.get("setup_from_paper") or {}
+    table = (study.raw.get("fish_assumptions") or {}).get("parameters") or []
+    params = {p.get("name"): p.get("value") for p in table if isinstance(p, dict)}
+    return D.fish_departures(_representative(study, "fish"), setup, params)
+
+
+def build_discussion(ctx: Context) -> dict | None:
+    """Agreement, differences and the paper's metric arguments, from the data."""
+    seeds = _seeds(ctx.study)
+    maps = any(sw.has_grid for sw in ctx.extra.get("sweeps") or [])
+    return D.discussion(ctx.study, [claim_view(c, seeds) for c in ctx.study.claims], seeds,
+                        maps=maps)
 
 
 def build_notes(ctx: Context) -> dict:
@@ -795,6 +1023,7 @@ SECTIONS = [
             "partials/fronts.html.j2", build_fronts),
     Section("divergence", "Where estimation breaks down", "partials/divergence.html.j2",
             build_divergence),
+    Section("discussion", "Discussion", "partials/discussion.html.j2", build_discussion),
     Section("solver", "Solver statistics", "partials/solver.html.j2", build_solver),
     Section("configuration", "Configuration and assumptions", "partials/configuration.html.j2",
             build_configuration),
