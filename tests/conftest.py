@@ -25,6 +25,8 @@ COMPILES_FISH_LIBRARIES = (
     "tests/test_fish_closed_loop.py::test_supervisor_keeps_the_glide_consistent",
     "tests/test_fish_closed_loop.py::test_short_run_is_sane",
     "tests/test_fish_closed_loop.py::test_same_seed_same_run",
+    # a 6 s fish closed loop near the target (the turn commitment)
+    "tests/test_fish_closed_loop.py::test_tail_keeps_its_side_near_the_target",
 )
 
 
