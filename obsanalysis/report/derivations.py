@@ -121,7 +121,7 @@ def _cases(model) -> list:
     """
     import dataclasses
 
-    from ..derive import derive, to_dict
+    from ..derivation import derive, to_dict
 
     out = []
     names = {p.name: p for p in model.parameters}
