@@ -89,11 +89,11 @@ def test_console_script(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     check_run_dir(out, metric="O1", alpha=1.0, target="static", seed=0, duration=3.0)
-    bad = subprocess.run([shutil.which("obsanalysis"), *args(tmp_path / "bad", metric="O4")],
+    bad = subprocess.run([shutil.which("obsanalysis"), *args(tmp_path / "bad", metric="O9")],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2
     assert bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
-    assert "O4" in bad.stderr
+    assert "O9" in bad.stderr
     assert not (tmp_path / "bad").exists()
 
 
@@ -112,7 +112,7 @@ def refused(capsys, argv, out, match):
 
 
 @pytest.mark.parametrize("kw, match", [
-    ({"metric": "O4"}, "unknown metric"),
+    ({"metric": "O9"}, "unknown metric"),
     ({"metric": "o1"}, "unknown metric"),
     ({"model": "bicycle"}, "unknown model"),
     ({"target": "orbiting"}, "unknown target"),
