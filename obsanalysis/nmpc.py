@@ -413,7 +413,6 @@ class NMPC:
                            status=status, retried=retried, killed=killed)
 
 
-
 class _StageNLP:
     """Problem (4) in stage-ordered multiple shooting, solved by FATROP.
 
