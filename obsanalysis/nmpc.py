@@ -323,7 +323,7 @@ class NMPC:
         self._lam_x[:] = 0
         self._lam_g[:] = 0
         if self._cascade is not None:
-            (getattr(self._cascade, "renew", None) or self._cascade.forget)()
+            self._cascade.renew()
 
     def _shift(self, a: np.ndarray) -> np.ndarray:
         m = a.reshape(self.N, self.nu)
@@ -1006,6 +1006,9 @@ class _Retry:
 
     def forget(self):
         """Nothing to forget: both solvers take the warm start of the caller."""
+
+    def renew(self):
+        """A new run: nothing carries over (IPOPT keeps no state between solves)."""
 
     def get_function(self, name):
         return self.first.get_function(name)

@@ -274,9 +274,13 @@ def _clear(path: Path) -> None:
 
 
 def check_run_dir(directory) -> Path:
-    """Refuse, before any work, a run directory that is a file or whose ``summary.json``
-    or ``trajectory.npz`` is a directory (then also :func:`check_writable`)."""
-    d = check_writable(directory)
+    """Refuse, before any work, a run directory that cannot be written
+    (:func:`check_writable`), is a file, or whose ``summary.json`` or ``trajectory.npz``
+    is a directory."""
+    return _check_run_layout(check_writable(directory))
+
+
+def _check_run_layout(d: Path) -> Path:
     if d.exists() and not d.is_dir():
         raise OutputError(f"output directory {d} is a file")
     for t in (d / TRAJECTORY, d / SUMMARY):
@@ -299,7 +303,7 @@ def write_run(directory, summary: dict, arrays: dict, *, replace_damaged: bool =
         for t in (d / TRAJECTORY, d / SUMMARY):
             if t.is_dir() and not t.is_symlink():
                 _clear(t)
-    check_run_dir(d)
+    _check_run_layout(d)  # the place itself was probed before the run (check_run_dir)
     data = _npz_bytes(arrays)
     summary = finite_json({**summary, "files": {TRAJECTORY: sha256(data)}})
     summary["content_hash"] = _content_hash(summary)

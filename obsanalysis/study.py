@@ -164,9 +164,9 @@ def compile_notice(configs) -> str | None:
     d = cache_dir()
     if any(d.glob("*.so")) if d.is_dir() else False:
         return None
-    fish = any(c.model == "fish" for c in configs)
-    return (f"compiling the NMPC solver libraries to C once (empty cache {d}): "
-            f"{'a few minutes, mostly the fish models' if fish else 'about a minute'}; "
+    slow = sorted({c.model for c in configs if plant(c.model).slow_build})
+    how = f"a few minutes, mostly the {', '.join(slow)} models" if slow else "about a minute"
+    return (f"compiling the NMPC solver libraries to C once (empty cache {d}): {how}; "
             f"later runs load them from the cache")
 
 

@@ -52,6 +52,8 @@ class PlantSpec:
         range itself, ``range_output = "range"``; a file model its outputs as written).
     source : str
         SHA-256 of a model file (part of every run's cache key), or "".
+    slow_build : bool
+        Its NMPC libraries take minutes to compile (said before a first run).
     """
 
     name: str
@@ -64,6 +66,7 @@ class PlantSpec:
     target_velocity: tuple = ("v_xta", "v_yta")
     measurement: dict = field(default_factory=lambda: {"range_output": "range"})
     source: str = ""
+    slow_build: bool = False
 
 
 def _unicycle_defaults() -> dict:
@@ -136,7 +139,8 @@ PLANTS: dict[str, PlantSpec] = {
     "unicycle": PlantSpec("unicycle", _unicycle_defaults, quick_duration=30.0),
     "fish": PlantSpec("fish", _fish_defaults, quick_duration=60.0,
                       post_step=_fish_post_step, supervisor=_fish_supervisor,
-                      notes=_fish_notes, front_metrics=("O1", "O2")),  # O3: not in the study
+                      notes=_fish_notes, slow_build=True,
+                      front_metrics=("O1", "O2")),  # O3: not in the study
 }
 """The catalogue entries that run in a closed loop (``simulate``, ``study``, ``sweep``)."""
 
