@@ -27,6 +27,7 @@ _CODE = ("derivation.py", "derivation_formats.py", "identifiability.py", "taylor
          "derivation_latex.py")
 
 MAX_ENTRIES = 60  # larger observability matrices are summarised, not printed
+SIMPLIFY_OPS = 70  # display simplification only below this size (it grows steeply)
 
 
 def latex_of(d) -> dict:
@@ -43,13 +44,70 @@ def latex_of(d) -> dict:
     out = {"f": tex(m.f), "h": tex(m.h),
            "rank_loss_conditions": [tex(c) + " = 0" for c in d.loss.conditions]}
     if d.O.rows * d.O.cols <= MAX_ENTRIES:
-        out["observability_matrix"] = tex(d.O.applyfunc(sp.trigsimp))
+        # trigsimp folds the unicycle's sin^2 + cos^2 (eq. 18); on entries of hundreds of
+        # operations (3-D ranges) it runs for minutes and their LaTeX is too long to show
+        out["observability_matrix"] = tex(d.O.applyfunc(
+            lambda e: sp.trigsimp(e) if _small(e) else e))
     if d.position_block is not None:
         out["position_block"] = tex(d.position_block)
         heads = {"det": r"\det(\mathcal{O}_p)", "inv_cond": r"C^{-1}", "O1": "O_1", "O2": "O_2"}
         out["metrics"] = {k: f"{heads.get(k, k)} = {tex(v)}" for k, v in d.metrics.items()
                           if k in ("det", "inv_cond")}
+        out["inv_cond_parts"] = _inv_cond_parts(d.position_block, tex)
     return out
+
+
+def _small(e) -> bool:
+    """Cheap enough to simplify for display: few operations and no square roots."""
+    import sympy as sp
+
+    return sp.count_ops(e) <= SIMPLIFY_OPS and not any(
+        a.exp.is_Rational and not a.exp.is_Integer for a in e.atoms(sp.Pow))
+
+
+def _inv_cond_parts(Op, tex) -> dict:
+    """``||X_r||^2``, ``||V_r||^2`` and ``X_r . V_r`` of O_p's rows, the pieces of eq. (16).
+
+    Expanded in the states, C^-1 runs to hundreds or thousands of LaTeX characters, too
+    wide to read at any size; the report shows eq. (16) over these three instead.
+    """
+    import sympy as sp
+
+    def short(e):
+        """The shortest of e, cancel(e), factor(cancel(e)), with square roots held.
+
+        sqrt(b)**n becomes b**(n // 2) * R_b**(n % 2) for a symbol R_b, so the expression
+        is rational and cancel/factor stay fast (factoring through radicals can take
+        minutes); R_b**2 left by cancel is folded back into b the same way.
+        """
+        roots = {}
+
+        def hold(x):
+            pows = {a for a in x.atoms(sp.Pow)
+                    if a.exp.is_Rational and a.exp.q == 2 or a.base in roots.values()}
+            rep = {}
+            for a in pows:
+                if a.base in roots.values():  # R_b**n
+                    b, n = next(k for k, v in roots.items() if v == a.base), int(a.exp)
+                else:
+                    b, n = a.base, int(a.exp.p)
+                    roots.setdefault(b, sp.Dummy("R", positive=True))
+                rep[a] = b ** (n // 2) * roots[b] ** (n % 2)
+            return x.xreplace(rep)
+
+        forms = [e]
+        try:
+            c = sp.cancel(hold(sp.cancel(hold(e))))
+            back = {r: sp.sqrt(b) for b, r in roots.items()}
+            forms.append(c.xreplace(back))
+            if sp.count_ops(c) <= 4 * SIMPLIFY_OPS:  # factor is the slow step
+                forms.append(sp.factor(c).xreplace(back))
+        except (sp.PolynomialError, TypeError, ValueError):
+            pass
+        return min(forms, key=sp.count_ops)
+
+    X, V = Op.row(0), Op.row(1)
+    return {"X2": tex(short(X.dot(X))), "V2": tex(short(V.dot(V))), "XV": tex(short(X.dot(V)))}
 
 
 def model_hash(model) -> str:

@@ -415,3 +415,46 @@ def make_sweeps(root, scenarios=(("unicycle", "static"), ("fish", "static")), *,
             (d / "sweep.json").write_text(json.dumps(sweep, indent=1))
             out.append(d)
     return out
+
+
+DERIVATIONS = {  # a hand-made derivation dict as obsanalysis.derivation_latex makes them
+    "unicycle": {
+        "model": "unicycle", "states": ["x_r", "y_r", "psi"], "inputs": ["u1", "u2"],
+        "output_names": ["range_sq", "heading"], "order": 3, "generic_rank": 3,
+        "full_rank": True, "rank_method": "symbolic",
+        "rank_loss_conditions": ["u1"], "rank_loss_explained": ["the speed u1 is zero"],
+        "observability_matrix": [["x_r", "y_r", "0"], ["0", "0", "1"]],
+        "identities": {"eq12_eq16": {"equation": "C^-1 (12) = C^-1 (16)", "holds": True,
+                                     "method": "symbolic", "points": 20,
+                                     "max_discrepancy": 1e-51}},
+        "parameters": {"v_xta": 0.0, "v_yta": 0.0},
+        "cases": [{"case": "moving", "values": {"v_xta": 0.1, "v_yta": 0.0},
+                   "generic_rank": 3, "full_rank": True, "rank_method": "exact",
+                   "rank_loss_explained": ["no factor is shared by all maximal minors"]},
+                  {"case": "u2=0", "values": {"u2": 0.0}, "generic_rank": 3,
+                   "full_rank": True, "rank_method": "exact",
+                   "rank_loss_explained": ["u1 = 0: the speed is zero"],
+                   "det": "u1*x_r*sin(psi) - u1*y_r*cos(psi)", "det_zero_exactly": True}],
+        "latex": {"f": r"\begin{bmatrix} u_1\cos\psi \\ u_1\sin\psi \\ u_2 \end{bmatrix}",
+                  "h": r"\begin{bmatrix} \tfrac12 (x_r^2 + y_r^2) \\ \psi \end{bmatrix}",
+                  "position_block": r"\begin{bmatrix} x_r & y_r \\ v_{xr} & v_{yr} \end{bmatrix}",
+                  "rank_loss_conditions": ["u_1 = 0"],
+                  "metrics": {"det": r"\det(\mathcal{O}_p) = x_r v_{yr} - y_r v_{xr}",
+                              "broken": r"x^"}},  # ziamath cannot typeset this one
+    },
+}
+
+
+def table_html(html, tid):
+    start = html.index(f'id="{tid}"')
+    return html[start:html.index("</table>", start)]
+
+
+def section_html(html, sid):
+    start = html.index(f'<section id="{sid}"')
+    return html[start:html.index("</section>", start)]
+
+
+# the extended report's sweeps: scenarios and the weights of the recommendation
+WEIGHTS = {"tracking": 1.0, "estimation": 4.0}
+SCENARIOS = (("unicycle", "static"), ("unicycle", "moving"), ("fish", "static"))

@@ -18,12 +18,15 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 FILES = ["auv_dvl.toml", "diff_drive_compass.toml", "vehicle_3d_depth.toml", "vessel.toml"]
 
 
-@pytest.mark.parametrize("name", FILES)
-@pytest.mark.parametrize("metric", ["O1", "O2", "O3", "O4"])
-@pytest.mark.parametrize("target", ["static", "moving"])
-def test_example_runs_closed_loop(name, metric, target):
-    path = str(EXAMPLES / name)
-    r = oa.simulate(path, target=target, metric=metric, alpha=0.5, duration=12.0)
+# The fast tier drives every example with the interpreted IPOPT path: the compiled
+# default (SQP, or FATROP for O3) builds a C library per model and metric, 10-100 s each on
+# an empty cache. The slow tier runs the same checks with the default solver.
+IPOPT = {"nmpc": {"solver": "ipopt"}}
+
+
+def _check_closed_loop(path, metric, target, settings=None):
+    r = oa.simulate(path, target=target, metric=metric, alpha=0.5, duration=12.0,
+                    settings=settings)
     s, z = r.summary, r.trajectory
     assert s["solver"]["failures"] == 0
     assert not s["ekf"]["diverged"] and not s["ekf"]["filter_failed"]
@@ -35,6 +38,23 @@ def test_example_runs_closed_loop(name, metric, target):
     assert np.all(z["u"] >= z["u_lo"] - 1e-9) and np.all(z["u"] <= z["u_hi"] + 1e-9)
     # it approaches the target
     assert z["track_error"][-1] < z["track_error"][0]
+    return s
+
+
+@pytest.mark.parametrize("name", FILES)
+@pytest.mark.parametrize("metric", ["O1", "O2", "O3", "O4"])
+@pytest.mark.parametrize("target", ["static", "moving"])
+def test_example_runs_closed_loop(name, metric, target):
+    s = _check_closed_loop(str(EXAMPLES / name), metric, target, IPOPT)
+    assert s["solver"]["name"] == "ipopt"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", FILES)
+@pytest.mark.parametrize("metric", ["O1", "O2", "O3", "O4"])
+@pytest.mark.parametrize("target", ["static", "moving"])
+def test_example_runs_closed_loop_with_the_default_solver(name, metric, target):
+    _check_closed_loop(str(EXAMPLES / name), metric, target)
 
 
 @pytest.mark.parametrize("name", FILES)
@@ -85,10 +105,17 @@ def test_missing_closed_loop_key_is_named(tmp_path, capsys, key, line, match):
     err = capsys.readouterr().err
     assert rc == 2 and match in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists()
-    # derive still needs only the old keys
-    if key not in ("position", "range_output"):
-        assert main(["derive", str(f), "--format", "json", "--out",
-                     str(tmp_path / "d.json")]) == 0
+
+
+def test_derive_needs_none_of_the_closed_loop_keys(tmp_path):
+    """One file without every key that only simulate needs still derives."""
+    text = (EXAMPLES / "diff_drive_compass.toml").read_text()
+    for key, line, _ in MISSING:
+        if key not in ("position", "range_output"):
+            text = text.replace(line, "", 1)
+    f = tmp_path / "m.toml"
+    f.write_text(text)
+    assert main(["derive", str(f), "--format", "json", "--out", str(tmp_path / "d.json")]) == 0
 
 
 def _auv_without_dvl_y(tmp_path):
@@ -113,7 +140,7 @@ def test_unmeasured_state_needs_the_full_filter(tmp_path, capsys):
 def test_full_filter_estimates_an_unmeasured_state(tmp_path):
     """v_y is not measured: the full filter estimates it from the range and the dynamics."""
     r = oa.simulate(str(_auv_without_dvl_y(tmp_path)), target="static", metric="O3",
-                    alpha=0.5, duration=30.0)
+                    alpha=0.5, duration=30.0, settings=IPOPT)
     e = r.summary["ekf"]
     assert e["filter"] == "full" and e["states"] == ["x_r", "y_r", "v_x", "v_y"]
     assert e["fused"] == ["range", "v_x"]  # v_x by its DVL output

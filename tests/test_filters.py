@@ -10,6 +10,9 @@ from obsanalysis.settings import make_settings
 
 
 def _run(filt, **tables):
+    # interpreted IPOPT: the full filter's compiled O3 solver takes about a minute to build
+    # on an empty cache, and these tests are about the filters, not the solver
+    tables = {"nmpc": {"solver": "ipopt"}, **tables}
     return oa.simulate("unicycle", target="moving", metric="O3", alpha=0.5, seed=1,
                        duration=20.0, settings={"ekf": {"filter": filt}, **tables})
 

@@ -1,15 +1,14 @@
 """The report: renders, escapes, HTML and PDF agree, nothing remote, loads in Chromium.
 
 Everything runs on synthetic study and sweep directories (tests/report_fixture.py), so
-these tests do not depend on the simulator. Two reports are rendered once per module: the
-default one (one seed, no sweeps) and an extended one (three seeds, sweeps) with the
-ensemble, trade-off-front and divergence-map sections of issue 7.
+these tests do not depend on the simulator. The default report (one seed, no sweeps) is
+rendered once for the module; the extended one (three seeds, sweeps) is
+tests/test_report_ensemble.py's.
 """
 
 from __future__ import annotations
 
 import argparse
-import base64
 import dataclasses
 import json
 import re
@@ -25,7 +24,14 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from report_fixture import EVIL, FRONT_METRICS, make_study, make_sweeps  # noqa: E402
+from report_fixture import (  # noqa: E402
+    DERIVATIONS,
+    EVIL,
+    SCENARIOS,
+    make_study,
+    make_sweeps,
+    table_html,
+)
 
 from obsanalysis import pipeline as P  # noqa: E402
 from obsanalysis.commands import report as report_cmd  # noqa: E402
@@ -34,47 +40,18 @@ from obsanalysis.models.plants import plant  # noqa: E402
 from obsanalysis.report import figures as F  # noqa: E402
 from obsanalysis.report import math as M  # noqa: E402
 from obsanalysis.report import render as R  # noqa: E402
-from obsanalysis.report import sections as S  # noqa: E402
 from obsanalysis.report.compare import compare_cell, order_differs  # noqa: E402
-from obsanalysis.report.load import load_study, load_sweep  # noqa: E402
+from obsanalysis.report.load import load_study  # noqa: E402
 from obsanalysis.report.math import MathRenderer  # noqa: E402
 
 TABLES = ["I", "II", "III", "IV", "V", "VI", "VII", "VIII"]
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists()
                                         else None)
 
-DERIVATIONS = {  # a hand-made derivation dict as obsanalysis.derivation_latex makes them
-    "unicycle": {
-        "model": "unicycle", "states": ["x_r", "y_r", "psi"], "inputs": ["u1", "u2"],
-        "output_names": ["range_sq", "heading"], "order": 3, "generic_rank": 3,
-        "full_rank": True, "rank_method": "symbolic",
-        "rank_loss_conditions": ["u1"], "rank_loss_explained": ["the speed u1 is zero"],
-        "observability_matrix": [["x_r", "y_r", "0"], ["0", "0", "1"]],
-        "identities": {"eq12_eq16": {"equation": "C^-1 (12) = C^-1 (16)", "holds": True,
-                                     "method": "symbolic", "points": 20,
-                                     "max_discrepancy": 1e-51}},
-        "parameters": {"v_xta": 0.0, "v_yta": 0.0},
-        "cases": [{"case": "moving", "values": {"v_xta": 0.1, "v_yta": 0.0},
-                   "generic_rank": 3, "full_rank": True, "rank_method": "exact",
-                   "rank_loss_explained": ["no factor is shared by all maximal minors"]},
-                  {"case": "u2=0", "values": {"u2": 0.0}, "generic_rank": 3,
-                   "full_rank": True, "rank_method": "exact",
-                   "rank_loss_explained": ["u1 = 0: the speed is zero"],
-                   "det": "u1*x_r*sin(psi) - u1*y_r*cos(psi)", "det_zero_exactly": True}],
-        "latex": {"f": r"\begin{bmatrix} u_1\cos\psi \\ u_1\sin\psi \\ u_2 \end{bmatrix}",
-                  "h": r"\begin{bmatrix} \tfrac12 (x_r^2 + y_r^2) \\ \psi \end{bmatrix}",
-                  "position_block": r"\begin{bmatrix} x_r & y_r \\ v_{xr} & v_{yr} \end{bmatrix}",
-                  "rank_loss_conditions": ["u_1 = 0"],
-                  "metrics": {"det": r"\det(\mathcal{O}_p) = x_r v_{yr} - y_r v_{xr}",
-                              "broken": r"x^"}},  # ziamath cannot typeset this one
-    },
-}
-
-
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     root = tmp_path_factory.mktemp("report")
-    make_study(root / "study", evil=True, missing=(("VI", 2),))
+    make_study(root / "study", evil=True, missing=(("VI", 2),), k=40)
     paths = R.render_report(root / "study", root / "out", derivations=DERIVATIONS,
                             exports=False)  # exports: test_every_table_as_csv_...
     html = Path(paths["html"]).read_text(encoding="utf-8")
@@ -187,7 +164,7 @@ def test_configuration_assumptions_and_versions(report):
     assert 'id="configuration-appendix"' in html and '<pre class="config">' not in html
     appendix = html[html.index('id="configuration-appendix"'):]
     assert "<code>base_config.note</code></th><td>fixture &lt;script&gt;" in appendix
-    fish = _table_html(html, "fish-parameters")
+    fish = table_html(html, "fish-parameters")
     rows = re.findall(r"<tr><td><code>(.*?)</code></td><td class=\"num\">(.*?)</td><td>(.*?)</td>",
                       fish)
     assert ("K_D0", "6", "kg/m") in rows and ("m_h", "20", "kg") in rows
@@ -343,187 +320,6 @@ def test_chromium_loads_and_draws(report, tmp_path):
     assert "Table VIII" in dom and dom.count("<img") >= 34
 
 
-# ---------------------------------------------------------------- issue 7 sections
-
-WEIGHTS = {"tracking": 1.0, "estimation": 4.0}
-SCENARIOS = (("unicycle", "static"), ("unicycle", "moving"), ("fish", "static"))
-
-
-@pytest.fixture(scope="module")
-def extended(tmp_path_factory):
-    root = tmp_path_factory.mktemp("extended")
-    study = root / "study"
-    make_study(study, seeds=3, tables=("I", "IV", "VII"), k=40, evil=True, missing=(),
-               diverged=(("IV", 2, 1),))
-    raw = json.loads((study / "study.json").read_text())
-    t = raw["tables"][0]  # one paper value surely inside our interval
-    t["paper"]["estimation_error_mean"][0] = t["ensemble"]["mean"]["estimation_error_mean"][0]
-    (study / "study.json").write_text(json.dumps(raw))
-    sweeps = make_sweeps(study / "sweeps", SCENARIOS, weights=WEIGHTS, evil=True,
-                         missing=(("O2", 0.5),))
-    paths = R.render_report(study, root / "out", sweeps=sweeps, jobs=2, exports=False)
-    html = Path(paths["html"]).read_text(encoding="utf-8")
-    from pypdf import PdfReader
-
-    text = " ".join(p.extract_text() or "" for p in PdfReader(paths["pdf"]).pages)
-    return {"root": root, "study": raw, "sweeps": [load_sweep(d) for d in sweeps],
-            "html": html, "pdf_text": re.sub(r"\s+", " ", text)}
-
-
-def _table_html(html, tid):
-    start = html.index(f'id="{tid}"')
-    return html[start:html.index("</table>", start)]
-
-
-def _section(html, sid):
-    start = html.index(f'<section id="{sid}"')
-    return html[start:html.index("</section>", start)]
-
-
-def test_default_report_has_no_issue7_sections(report):
-    for sid in ("ensembles", "fronts", "divergence"):
-        assert f'id="{sid}"' not in report["html"]
-
-
-def test_ensemble_cells_show_intervals_and_where_the_paper_falls(extended):
-    sec = _section(extended["html"], "ensembles")
-    inside = outside = 0
-    for t in extended["study"]["tables"]:
-        for key, means in t["ensemble"]["mean"].items():
-            for i, m in enumerate(means):
-                lo, hi = t["ensemble"]["ci95"][key][i]
-                p = t["paper"][key][i]
-                inside += lo <= p <= hi
-                outside += not lo <= p <= hi
-                assert f"{m:.4f}<span class=\"interval\">[{lo:.4f}, {hi:.4f}]</span>" in sec
-    assert inside >= 1 and outside >= 1
-    assert sec.count("✓ inside</span></td>") == inside
-    assert sec.count("✗ outside</span></td>") == outside
-    assert f"{inside} of {inside + outside} of the paper" in sec
-    # Table IV, alpha = 0.5: one of three seeds diverged
-    iv = sec[sec.index("Table IV over 3 seeds"):]
-    assert re.search(r'<td class="differs">33 % of 3</td>', iv)
-
-
-def test_claims_carry_their_robustness(extended):
-    sec = _section(extended["html"], "ensembles")
-    claims = [c for t in extended["study"]["tables"] for c in t["claims"]]
-    assert claims
-    for c in claims:
-        if c["robustness"] is None:
-            assert "robustness not evaluated" in sec
-        else:
-            k = round(c["robustness"] * 3)
-            assert f"holds in {k} of 3 realisations ({100 * c['robustness']:.0f} %)" in sec
-
-
-def _argmin(sweeps, weights):
-    pts = [(weights["tracking"] * p["tracking_mean"] + weights["estimation"]
-            * p["estimation_mean"], sw.metric, p["alpha"])
-           for sw in sweeps for p in sw.points if p["runs"]]
-    return min(pts)
-
-
-def test_recommendation_is_the_weighted_argmin(extended):
-    sec = _section(extended["html"], "fronts")
-    recs = re.findall(r'<p class="recommendation">(.*?)</p>', sec, re.S)
-    assert len(recs) == len(SCENARIOS)
-    for (model, target), rec in zip(SCENARIOS, recs):
-        group = [sw for sw in extended["sweeps"] if sw.model.startswith(model)
-                 and sw.target == target]
-        assert len(group) == len(FRONT_METRICS[model])
-        obj, metric, alpha = _argmin(group, WEIGHTS)
-        assert f", {metric} (" in rec and f"at α = {alpha:g} minimises 1 × mean tracking " \
-            "error + 4 × mean estimation error" in rec
-        assert f": {obj:.3f} m, with" in rec
-        got = S.recommend(model, target, group, WEIGHTS)
-        assert (got["metric"], got["alpha"]) == (metric, alpha)
-        # the default weights give another answer on this data: the weights are used
-        assert _argmin(group, {"tracking": 1.0, "estimation": 1.0})[1:] != (metric, alpha) \
-            or model == "fish"
-
-
-def test_pareto_set_over_all_metrics_of_a_scenario(extended):
-    group = [sw for sw in extended["sweeps"] if sw.target == "moving"]
-    pts = [(sw.metric, p) for sw in group for p in sw.points if p["runs"]]
-    front = {(m, p["alpha"]) for m, p in pts
-             if not any(q["tracking_mean"] <= p["tracking_mean"]
-                        and q["estimation_mean"] <= p["estimation_mean"] and q is not p
-                        and (q["tracking_mean"], q["estimation_mean"])
-                        != (p["tracking_mean"], p["estimation_mean"]) for _n, q in pts)}
-    got = S.recommend("unicycle", "moving", group, WEIGHTS)
-    assert set(got["pareto"]) == front and front
-
-
-def _figures(html, caption_start):
-    out = []
-    for src, cap in re.findall(r'<img src="data:image/svg\+xml;base64,([^"]+)"[^>]*>\s*'
-                               r"<figcaption>Figure \d+: ([^<]*)", html):
-        if cap.startswith(caption_start):
-            out.append(base64.b64decode(src).decode("utf-8"))
-    return out
-
-
-def test_fronts_figures_one_per_scenario(extended):
-    sec = _section(extended["html"], "fronts")
-    figs = _figures(sec, "Trade-off fronts")
-    assert len(figs) == len(SCENARIOS)
-    for svg in figs:
-        ET.fromstring(svg)
-        assert "<image" not in svg
-    assert "O2: no finished runs for α = 0.5" in sec  # missing sweep points are said
-
-
-def test_divergence_heat_maps_and_sentences(extended):
-    sec = _section(extended["html"], "divergence")
-    figs = _figures(sec, "Where the estimate survives")
-    assert len(figs) == len(extended["sweeps"]) == 8
-    for svg in figs:
-        assert "<image" not in svg and "range noise 0.2 m" in svg  # vector, one panel per noise
-    sentences = re.findall(r'<p class="alive">(.*?)</p>', sec, re.S)
-    assert len(sentences) == 8
-    for sw, text in zip(extended["sweeps"], sentences):
-        cells = [c for c in sw.divergence_map if c["divergence_fraction"] is not None]
-        worst = max(cells, key=lambda c: c["divergence_fraction"])
-        assert text.startswith(sw.metric)
-        assert (f"The worst cell is α = {worst['alpha']:g}, initial range "
-                f"{worst['initial_range']:g} m, range noise {worst['range_std']:g} m") in text
-        assert f"no run diverged in {sum(c['divergence_fraction'] == 0 for c in cells)} of " \
-            f"{len(cells)} grid cells" in text
-
-
-def test_extended_report_escapes_and_has_every_caption(extended):
-    html, pdf = extended["html"], extended["pdf_text"]
-    assert EVIL not in html and "<script" not in html.lower()
-    assert "unicycle &lt;script&gt;alert(1)&lt;/script&gt;, static target" in html
-    n = len(re.findall(r"Figure\s+(\d+):", html))
-    assert n == 3 * 4 + 2 + 3 + 3 + 8  # tables, the fish in the paper's setting, trade-off,
-    # fronts, maps
-    for i in range(1, n + 1):
-        assert re.search(rf"Figure\s+{i}:", pdf), f"Figure {i} missing from the PDF"
-    for t in ("I", "IV", "VII"):
-        assert re.search(rf"Table\s+{t}\s+over\s+3\s+seeds", pdf)
-    assert "Recommendation." in pdf and "Where estimation breaks down" in pdf
-    assert not re.findall(r'(?:src|href)\s*=\s*["\']?\s*(?:https?:)?//', html)
-
-
-# ---------------------------------------------------------------- issue 15
-
-
-def test_claims_show_three_verdicts_and_the_intervals_they_rest_on(extended):
-    sec = _section(extended["html"], "tables")
-    for v in ("holds", "does not hold", "within noise"):
-        assert f'<span class="verdict">{v}</span>' in sec
-    assert sec.count("Judged on 3 paired seeds") == 4  # C1, C2 (Table I), C7 (IV), C9 (VII)
-    for t in extended["study"]["tables"]:
-        for c in t["claims"]:
-            for k in c["comparisons"]:
-                lo, hi = k["ci95"]
-                want = (f"{100 * lo:.0f} % to {100 * hi:.0f} %" if k["kind"] == "fraction"
-                        else f"{lo:.4f} to {hi:.4f}")
-                assert f"<td>{k['claim']}</td>" in sec and want in sec
-
-
 def test_quick_notice_on_top_of_quick_reports_only(report, tmp_path):
     html = report["html"]
     assert 'id="quick-notice"' in html
@@ -535,26 +331,6 @@ def test_quick_notice_on_top_of_quick_reports_only(report, tmp_path):
     assert "Contents" in first  # the title page holds the table of contents
     make_study(tmp_path / "s", tables=("I",), k=10, missing=(), quick=False)
     assert 'id="quick-notice"' not in R.render_html(tmp_path / "s", jobs=1)
-
-
-def test_discussion_is_generated_from_the_verdicts_and_paths(extended):
-    sec = _section(extended["html"], "discussion")
-    agree = sec[sec.index("Where we agree"):sec.index("Where we differ")]
-    differ = sec[sec.index("Where we differ"):]
-    for t in extended["study"]["tables"]:
-        for c in t["claims"]:
-            line = f"{c['id']} (Table {t['id']}): {c['verdict']}"
-            if c["verdict"] == "holds":
-                assert line in agree
-            else:
-                assert line in differ
-    iv = next(t for t in extended["study"]["tables"] if t["id"] == "IV")
-    est = iv["ensemble"]["per_seed"]["estimation_error_mean"][2][1]  # the diverged run
-    assert (f"Table IV (moving target, O1) at α = 0.5: the EKF diverged in 1 of 3 seeds "
-            f"(the worst, seed 1, has a mean estimation error of {est:.2g} m)") in differ
-    t1 = extended["study"]["tables"][0]  # Table I: O1, static: the paper's Sec. III-C check
-    dev = [np.mean(v) for v in t1["ensemble"]["per_seed"]["path_deviation"]]
-    assert f"{dev[0]:.0%} at α = 0.02" in sec and "the paper argues" in sec
 
 
 def test_fish_departures_stand_beside_the_fish_tables(report):
@@ -779,3 +555,8 @@ def test_lighten_keeps_the_drawing():
     assert count(light) == count(raw)
     assert ET.fromstring(light).get("stroke-linejoin") == "round"
     assert t.size == 51
+
+
+def test_default_report_has_no_issue7_sections(report):
+    for sid in ("ensembles", "fronts", "divergence"):
+        assert f'id="{sid}"' not in report["html"]

@@ -438,14 +438,9 @@ def _derivation(name: str, d: dict, math: MathRenderer) -> dict:
         eqs.append(("position block Oₚ (eq. 10; eq. 21 for the fish)",
                     math(r"\mathcal{O}_p = " + tex["position_block"], display=True)))
     metrics = [(k, math(v, display=True)) for k, v in (tex.get("metrics") or {}).items()
-               if not (big and k == "inv_cond")]
-    if big and "inv_cond" in (tex.get("metrics") or {}):
-        # expanded in 18 states it is thousands of LaTeX characters, unreadable at any size:
-        # the same quantity from the 2 x 2 block's determinant and Frobenius norm
-        metrics.append(("inv_cond", math(
-            r"C^{-1} = \frac{\sigma_{\min}(\mathcal{O}_p)}{\sigma_{\max}(\mathcal{O}_p)} = "
-            r"\frac{2\,|\det\mathcal{O}_p|}{\|\mathcal{O}_p\|_F^2 + \sqrt{\|\mathcal{O}_p\|_F^4"
-            r" - 4\det(\mathcal{O}_p)^2}}", display=True)))
+               if k != "inv_cond" or not tex.get("inv_cond_parts")]
+    if tex.get("inv_cond_parts"):
+        metrics += _inv_cond_equations(tex["inv_cond_parts"], math)
     formulas = tex.get("rank_loss_conditions") or []
     words = list(d.get("rank_loss_explained") or [])
     if any(c.get("case") == "u2=0" for c in d.get("cases") or []):  # analysed below instead
@@ -477,6 +472,21 @@ def _derivation(name: str, d: dict, math: MathRenderer) -> dict:
         "big": big, "rank_words": rank_method_words(d.get("rank_method")),
         "static": _static_words(d), "cases": [_case(c) for c in d.get("cases") or []],
     }
+
+
+def _inv_cond_equations(parts: dict, math: MathRenderer) -> list:
+    """C^-1 as eq. (16) over the rows X_r, V_r of O_p, then those three pieces.
+
+    Expanded in the states the closed form is too wide to read at any size (hundreds to
+    thousands of LaTeX characters); ``derive --format latex`` still prints it whole.
+    """
+    eqs = [("inv_cond", math(
+        r"C^{-1} = \frac{2\,|\det\mathcal{O}_p|}{\|X_r\|^2 + \|V_r\|^2 + \sqrt{(\|X_r\|^2"
+        r" - \|V_r\|^2)^2 + 4\,(X_r \cdot V_r)^2}} \quad \text{(eq. 16; } X_r, V_r "
+        r"\text{ the rows of } \mathcal{O}_p)", display=True))]
+    for key, head in (("X2", r"\|X_r\|^2"), ("V2", r"\|V_r\|^2"), ("XV", r"X_r \cdot V_r")):
+        eqs.append((key, math(f"{head} = {parts[key]}", display=True)))
+    return eqs
 
 
 def _static_words(d: dict) -> str | None:
