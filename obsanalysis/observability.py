@@ -586,8 +586,14 @@ class _Factoring:
             _, flist = sp.factor_list(num)
         except sp.PolynomialError:
             flist = [(num, 1)]
+        return self.reduced([f for f, _k in flist], depth)
+
+    def reduced(self, irreducible, depth: int = 0):
+        """:meth:`factors` of the product of ``irreducible`` (factors from ``factor_list``),
+        without factoring them again: each is only reduced modulo ``sin^2 + cos^2 = 1``
+        (and refactored if that changed it) and sign-normalised."""
         out = set()
-        for f, _k in flist:
+        for f in irreducible:
             g = self._reduce_trig(f)
             if g == 0:
                 return None
@@ -748,10 +754,11 @@ def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
     nonzero.sort(key=lambda e: (len(e.args) if e.is_Add else 1, sp.count_ops(e)))
     first = nonzero[0]
     _, flist = sp.factor_list(first)
-    raw = {}   # display factor (reduced, normalised) -> raw factor for division tests
-    for f, _k in flist:
-        fs = prep.fac.factors(f, polynomial=True) if f.free_symbols else frozenset()
-        for c in fs or ():
+    # per raw factor: its display factors (reduced, normalised); factored once, not again
+    shown = {f: prep.fac.reduced([f]) or () for f, _k in flist if f.free_symbols}
+    raw = {}   # display factor -> raw factor for division tests
+    for f, fs in shown.items():
+        for c in fs:
             raw.setdefault(c, f)
     for num in nonzero[1:]:
         if budget is not None:
@@ -759,8 +766,7 @@ def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
         raw = {c: f for c, f in raw.items() if _divides(f, num)}
         if not raw:
             break
-    complete = len(raw) == len({c for f, _ in flist if f.free_symbols
-                               for c in (prep.fac.factors(f, polynomial=True) or ())})
+    complete = len(raw) == len({c for fs in shown.values() for c in fs})
     conds = sorted((_back(c, prep) for c in raw), key=sp.default_sort_key)
     exhaustive = examined == total
     return RankLoss(tuple(conds), total, examined, len(nonzero),
