@@ -21,8 +21,9 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(f"{self.prog}: {message}")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``obsanalysis`` parser: one sub-command per module of :mod:`obsanalysis.commands`."""
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The ``obsanalysis`` parser: one sub-command per module of :mod:`obsanalysis.commands`,
+    or only the verb ``only`` (all the others' arguments would be built for nothing)."""
     from . import __version__
     from .commands import COMMANDS
 
@@ -30,9 +31,19 @@ def build_parser() -> argparse.ArgumentParser:
                      "range-only target tracking: derive, simulate, study, sweep, report.")
     parser.add_argument("--version", action="version", version=f"obsanalysis {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    for module in COMMANDS.values():
-        module.add_parser(sub)
+    for name, module in COMMANDS.items():
+        if only is None or name == only:
+            module.add_parser(sub)
     return parser
+
+
+def _verb(argv: list[str]) -> str | None:
+    """The verb of ``argv`` when it names one (the top level takes no option with a value,
+    so it is the first word that is not an option); None otherwise, e.g. for ``--help``."""
+    from .commands import COMMANDS
+
+    word = next((a for a in argv if not a.startswith("-")), None)
+    return word if word in COMMANDS else None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         from .commands import COMMANDS
 
-        args = build_parser().parse_args(argv)
+        argv = sys.argv[1:] if argv is None else list(argv)
+        args = build_parser(_verb(argv)).parse_args(argv)
         return int(COMMANDS[args.command].run(args) or 0)
     except SystemExit as e:  # --help and --version
         return int(e.code or 0)

@@ -250,12 +250,21 @@ class SymbolicSource:
         self.budget = budget
         self.memo: dict = {}
         self.lie: list = []
+        self._check_grads: dict = {}
 
     def gradients(self, order: int):
         while len(self.grads) <= order:
             self.budget.check(len(self.grads))
             self.grads.append(next(self.gen).xreplace(self.sub))
         return self.grads[:order + 1]
+
+    def check_gradients(self, checks) -> list[list]:
+        """``grad g`` (SymPy) of each check ``g``, differentiated once, not at every point."""
+        key = tuple(checks)
+        if key not in self._check_grads:
+            self._check_grads[key] = [[sp.diff(g, z) for z in self.aug.variables]
+                                      for g in checks]
+        return self._check_grads[key]
 
     def pivots(self, order: int) -> list[dict]:
         """Per order k, ``{row: pivot column}`` of constant unit rows and the columns
@@ -306,7 +315,7 @@ class SymbolicSource:
                         block.append([zero if (j in pcol and pcol[j] <= k) else ev(G[i, j])
                                       for j in range(G.cols)])
                 done.append(block)
-        cg = [[ev(sp.diff(g, z)) for z in self.aug.variables] for g in checks]
+        cg = [[ev(e) for e in row] for row in self.check_gradients(checks)]
         return done[:order + 1], cg
 
 
@@ -364,16 +373,16 @@ def _rows(blocks, k):
     return [r for b in blocks[:k + 1] for r in b]
 
 
-def _field_for(aug: Augmented, checks, rng, symbolic: bool):
+def _field_for(aug: Augmented, checks, rng, source):
     """The exact field when every expression evaluated allows it. The symbolic method
     evaluates only gradients (of h, of the checks, and expressions built from them and f),
-    so e.g. ``atan2`` in an output still allows the exact field there."""
+    so e.g. ``atan2`` in an output still allows the exact field there; those gradients are
+    the source's own (order 0 of O, the checks' gradients), the very ones it evaluates."""
     f, h = aug.numeric_f_h()
     g = [e for _, e in checks]
-    if symbolic:
-        sub = aug.model.parameter_substitution()
-        g = [sp.diff(e.xreplace(sub), z) for e in g for z in aug.variables]
-        h = [sp.diff(e, z) for e in h for z in aug.variables]
+    if source.method == "symbolic":
+        g = [e for row in source.check_gradients(g) for e in row]
+        h = list(source.gradients(0)[0])
     exprs = [*f, *h, *g]
     return T.ModP() if T.exact_admissible(exprs, aug.variables, rng) else T.Real()
 
@@ -470,7 +479,7 @@ def _analyse(source, aug, order, checks, *, seed, limit, varying, budget, n_poin
     sub = aug.model.parameter_substitution()   # parameters not identified are known
     checks = [(text, e.xreplace(sub)) for text, e in checks]
     rng = np.random.default_rng(seed + 7919)
-    fld = _field_for(aug, checks, rng, source.method == "symbolic")
+    fld = _field_for(aug, checks, rng, source)
     n = len(aug.variables)
     cache = {}
 

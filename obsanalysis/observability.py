@@ -583,7 +583,7 @@ class _Factoring:
         if num == 0:
             return None
         try:
-            _, flist = sp.factor_list(num)
+            flist = _factor_list(num)
         except sp.PolynomialError:
             flist = [(num, 1)]
         return self.reduced([f for f, _k in flist], depth)
@@ -607,6 +607,20 @@ class _Factoring:
             else:
                 out.add(self.normalise(g))
         return frozenset(out)
+
+
+def _factor_list(num):
+    """``[(factor, multiplicity)]`` of ``num`` over the integers, the constant dropped.
+
+    A polynomial goes straight to ``Poly.factor_list``: ``sp.factor_list`` first brings any
+    expression to a rational function (``together``), which for the small minors of most
+    models costs more than the factoring itself. Anything else takes ``sp.factor_list``.
+    """
+    gens = sorted(num.free_symbols, key=lambda s: s.name)
+    if gens and num.is_polynomial(*gens):
+        _, flist = sp.Poly(num, *gens).factor_list()
+        return [(f.as_expr(), k) for f, k in flist]
+    return sp.factor_list(num)[1]
 
 
 def _numerically_zero(expr, symbols, rng) -> bool:
@@ -753,7 +767,7 @@ def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
         return RankLoss((), total, examined, 0, False, examined == total)
     nonzero.sort(key=lambda e: (len(e.args) if e.is_Add else 1, sp.count_ops(e)))
     first = nonzero[0]
-    _, flist = sp.factor_list(first)
+    flist = _factor_list(first)
     # per raw factor: its display factors (reduced, normalised); factored once, not again
     shown = {f: prep.fac.reduced([f]) or () for f, _k in flist if f.free_symbols}
     raw = {}   # display factor -> raw factor for division tests
