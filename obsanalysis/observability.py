@@ -618,9 +618,47 @@ def _factor_list(num):
     """
     gens = sorted(num.free_symbols, key=lambda s: s.name)
     if gens and num.is_polynomial(*gens):
-        _, flist = sp.Poly(num, *gens).factor_list()
-        return [(f.as_expr(), k) for f, k in flist]
+        return [(f.as_expr(), k) for f, k in _factor_poly(sp.Poly(num, *gens))]
     return sp.factor_list(num)[1]
+
+
+def _factor_poly(p: sp.Poly) -> list:
+    """``[(Poly factor, multiplicity)]`` of ``p`` over the integers, the constant dropped.
+
+    Monomial factors and the integer content come off first (``terms_gcd``). Where the
+    rest, ``q``, has degree one in a generator x, ``q = c * r`` with ``c`` the gcd of its
+    coefficients in x and ``r`` primitive of degree one in x, which is irreducible (Gauss's
+    lemma: a factor of degree 0 in x divides the content, 1); so only ``c``, with one
+    generator fewer, is factored further, and nothing at all when the coefficient of x is a
+    single term (``c`` then divides every term of ``q``: it is 1). Minors are often of
+    degree one in some input or parameter: this skips the full multivariate factorisation
+    (square-free part, Wang's algorithm) that costs most of the rank-loss conditions.
+    """
+    if p.is_ground:
+        return []
+    if not p.domain.is_ZZ:
+        p = p.clear_denoms(convert=True)[1]
+    exps, q = p.terms_gcd()
+    out = [(sp.Poly(x, *p.gens), e) for x, e in zip(p.gens, exps) if e]
+    q = q.primitive()[1]
+    if q.is_ground:
+        return out
+    linear = [(sum(1 for m in q.monoms() if m[i] == 1), i)
+              for i, x in enumerate(q.gens) if q.degree(x) == 1]
+    if not linear or len(q.gens) == 1:
+        return out + q.factor_list()[1]
+    n_terms, i = min(linear)
+    if n_terms == 1:
+        return out + [(q, 1)]
+    rest = q.gens[:i] + q.gens[i + 1:]
+    parts = ({}, {})   # coefficients of x^0 and x^1, as polynomials in ``rest``
+    for m, c in q.as_dict().items():
+        parts[m[i]][m[:i] + m[i + 1:]] = c
+    b, a = (sp.Poly.from_dict(d, *rest, domain=sp.ZZ) if d else sp.Poly(0, *rest, domain=sp.ZZ)
+            for d in parts)
+    c = a.gcd(b)
+    r = q.exquo(sp.Poly(c.as_expr(), *q.gens, domain=sp.ZZ))
+    return out + _factor_poly(c) + [(r, 1)]
 
 
 def _numerically_zero(expr, symbols, rng) -> bool:
