@@ -13,7 +13,12 @@ Targets (issue 13): SIWR and Goodwin (4 states, 7 parameters) with every verdict
 checks under 5 s of process time; every model the baseline finishes at least 10x faster.
 Both are reported as whole-process wall time and as compute time after the imports
 (``compute_s``, measured inside each child: the ~1 s of importing SymPy, SymEngine,
-mpmath and NumPy is common to both and dominates small models). Ours is the complete
+mpmath and NumPy is common to both and dominates small models). Each child imports what
+it will use before its timer (the baseline also what ``load_toml`` loads on call, NumPy
+among them) and runs the same warm-up of SymPy's imports on first use (:data:`WARM`),
+timed apart as ``deferred_s`` (it loads more than either needs, so it is not added back).
+The children's byte code is cached (:func:`_child_env`), as for an installed package.
+Ours is the complete
 ``derive`` (verdicts, checks, directions, and for the symbolic method also the rank-loss
 conditions and metrics); the baseline computes verdicts only. The verdicts of both are
 compared where the baseline finishes.
@@ -26,10 +31,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -51,22 +58,40 @@ OPTIONS = {
     "range_tma": ["--input-derivatives"],
 }
 
-OURS = r"""
+# SymPy imports modules on first use (``Add.flatten``: sympy.tensor and sympy.combinatorics;
+# ``Matrix.rank``: sympy.physics, 0.1-0.3 s together). Both children run this same warm-up
+# before their timer and report its time apart (``deferred_s``), so that ``compute_s`` is
+# computation only; ``compute_s + deferred_s`` is what the compute would be without it.
+WARM = r"""
+def _warm():
+    import time
+    import sympy as sp
+    t = time.perf_counter()
+    a, b = sp.symbols("a b")
+    sp.Matrix([[a + b, 1], [1, 1]]).rank()
+    return time.perf_counter() - t
+"""
+
+OURS = WARM + r"""
 import json, os, sys, tempfile, time
 sys.path.insert(0, sys.argv[1])
 from obsanalysis.cli import main
-import obsanalysis.derivation, obsanalysis.modelfile, obsanalysis.identifiability  # imports first
+import obsanalysis.commands, obsanalysis.derivation, obsanalysis.identifiability  # imports first
+import obsanalysis.modelfile, obsanalysis.models, obsanalysis.results, numpy.random
+deferred = _warm()
 out = os.path.join(tempfile.mkdtemp(), "d.json")
 t0, c0 = time.perf_counter(), time.process_time()
 code = main(["derive", *sys.argv[2:], "--format", "json", "--out", out])
 print(json.dumps({"compute_s": time.perf_counter() - t0, "compute_cpu_s": time.process_time() - c0,
-                  "code": code}))
+                  "deferred_s": deferred, "code": code}))
 """
 
-BASELINE = r"""
+BASELINE = WARM + r"""
 import json, sys, time, sympy as sp
 sys.path.insert(0, sys.argv[3])
 from obsanalysis.modelfile import load_toml
+import obsanalysis.results, tomllib   # what load_toml imports when called (NumPy among them)
+deferred = _warm()
 t0, c0 = time.perf_counter(), time.process_time()
 m = load_toml(sys.argv[1])
 identify = sys.argv[2] == "1"
@@ -96,15 +121,28 @@ for j, s in enumerate(z):
     Oj = O[:, [c for c in range(O.cols) if c != j]]
     verdicts[s.name] = Oj.rank() < r
 print(json.dumps({"rank": r, "observable": verdicts, "compute_s": time.perf_counter() - t0,
-                  "compute_cpu_s": time.process_time() - c0}))
+                  "compute_cpu_s": time.process_time() - c0, "deferred_s": deferred}))
 """
+
+
+def _child_env(cache: str) -> dict:
+    """The children's environment: byte code cached in ``cache`` (filled before timing), as
+    for an installed package; without it (``PYTHONDONTWRITEBYTECODE``) each run of ours
+    would compile its ~10 000 lines again."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env["PYTHONPYCACHEPREFIX"] = cache
+    return env
+
+
+ENV = None   # set by run()
 
 
 def _timed(argv, timeout=None):
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     try:
-        res = subprocess.run(argv, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+        res = subprocess.run(argv, capture_output=True, text=True, timeout=timeout, cwd=ROOT,
+                             env=ENV)
         out, done = res.stdout, res.returncode == 0
     except subprocess.TimeoutExpired:
         out, done = "", False
@@ -117,6 +155,10 @@ def _timed(argv, timeout=None):
 def run(repeats: int = 3, baseline_timeout: float = 240.0, only=None,
         baseline: bool = True) -> dict:
     """Time ours (median of ``repeats``) and the baseline (once) on every model."""
+    global ENV
+    ENV = _child_env(tempfile.mkdtemp(prefix="bench-pycache-"))
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(ROOT / "obsanalysis")],
+                   env=ENV, check=True, capture_output=True)
     out = {"repeats": repeats, "baseline_timeout_s": baseline_timeout, "models": {}}
     names = sorted(p.stem for p in PUB.glob("*.toml"))
     for name in names:
@@ -134,6 +176,7 @@ def run(repeats: int = 3, baseline_timeout: float = 240.0, only=None,
         compute = statistics.median(json.loads(r[3])["compute_s"] for r in inproc if r[2])
         compute_cpu = statistics.median(json.loads(r[3])["compute_cpu_s"] for r in inproc
                                         if r[2])
+        deferred = statistics.median(json.loads(r[3])["deferred_s"] for r in inproc if r[2])
         bw, bc, bdone, bout = _timed(
             [sys.executable, "-c", BASELINE, str(PUB / f"{name}.toml"),
              "1" if "--identify" in opts else "0", str(ROOT),
@@ -142,6 +185,7 @@ def run(repeats: int = 3, baseline_timeout: float = 240.0, only=None,
         base = json.loads(bout) if bdone else {}
         bcomp = base.get("compute_s", bw)   # unfinished: at least the time-out
         bcpu = base.get("compute_cpu_s", bc)
+        bdef = base.get("deferred_s", 0.0)
         row = {"wall_median_s": round(wall, 3), "cpu_median_s": round(cpu, 3),
                "compute_median_s": round(compute, 3), "compute_cpu_median_s":
                round(compute_cpu, 3),
@@ -152,6 +196,7 @@ def run(repeats: int = 3, baseline_timeout: float = 240.0, only=None,
                "speedup_wall": round(bw / wall, 1) if wall else None,
                "speedup_compute": round(bcomp / compute, 1) if compute else None,
                "speedup_compute_cpu": round(bcpu / compute_cpu, 1) if compute_cpu else None,
+               "deferred_s": round(deferred, 3), "baseline_deferred_s": round(bdef, 3),
                "verdicts_agree": (base.get("observable") == ours.get("observable"))
                if bdone else None}
         if name in TARGET_S:
