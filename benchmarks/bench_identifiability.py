@@ -16,7 +16,8 @@ Both are reported as whole-process wall time and as compute time after the impor
 mpmath and NumPy is common to both and dominates small models). Each child imports what
 it will use before its timer (the baseline also what ``load_toml`` loads on call, NumPy
 among them) and runs the same warm-up of SymPy's imports on first use (:data:`WARM`),
-timed apart as ``deferred_s`` (it loads more than either needs, so it is not added back).
+timed apart as ``deferred_s`` (it loads more than either needs, so it is not added back;
+``speedup_wall`` takes it off the baseline's process time, a lower bound for that).
 The children's byte code is cached (:func:`_child_env`), as for an installed package.
 Ours is the complete
 ``derive`` (verdicts, checks, directions, and for the symbolic method also the rank-loss
@@ -193,7 +194,8 @@ def run(repeats: int = 3, baseline_timeout: float = 240.0, only=None,
                "baseline_wall_s": round(bw, 3), "baseline_compute_s": round(bcomp, 3),
                "baseline_compute_cpu_s": round(bcpu, 3),
                "baseline_finished": bdone,
-               "speedup_wall": round(bw / wall, 1) if wall else None,
+               # the baseline's process ran the warm-up, which it would not: taken off
+               "speedup_wall": round((bw - bdef) / wall, 1) if wall else None,
                "speedup_compute": round(bcomp / compute, 1) if compute else None,
                "speedup_compute_cpu": round(bcpu / compute_cpu, 1) if compute_cpu else None,
                "deferred_s": round(deferred, 3), "baseline_deferred_s": round(bdef, 3),
