@@ -583,11 +583,17 @@ class _Factoring:
         if num == 0:
             return None
         try:
-            _, flist = sp.factor_list(num)
+            flist = _factor_list(num)
         except sp.PolynomialError:
             flist = [(num, 1)]
+        return self.reduced([f for f, _k in flist], depth)
+
+    def reduced(self, irreducible, depth: int = 0):
+        """:meth:`factors` of the product of ``irreducible`` (factors from ``factor_list``),
+        without factoring them again: each is only reduced modulo ``sin^2 + cos^2 = 1``
+        (and refactored if that changed it) and sign-normalised."""
         out = set()
-        for f, _k in flist:
+        for f in irreducible:
             g = self._reduce_trig(f)
             if g == 0:
                 return None
@@ -601,6 +607,58 @@ class _Factoring:
             else:
                 out.add(self.normalise(g))
         return frozenset(out)
+
+
+def _factor_list(num):
+    """``[(factor, multiplicity)]`` of ``num`` over the integers, the constant dropped.
+
+    A polynomial goes straight to ``Poly.factor_list``: ``sp.factor_list`` first brings any
+    expression to a rational function (``together``), which for the small minors of most
+    models costs more than the factoring itself. Anything else takes ``sp.factor_list``.
+    """
+    gens = sorted(num.free_symbols, key=lambda s: s.name)
+    if gens and num.is_polynomial(*gens):
+        return [(f.as_expr(), k) for f, k in _factor_poly(sp.Poly(num, *gens))]
+    return sp.factor_list(num)[1]
+
+
+def _factor_poly(p: sp.Poly) -> list:
+    """``[(Poly factor, multiplicity)]`` of ``p`` over the integers, the constant dropped.
+
+    Monomial factors and the integer content come off first (``terms_gcd``). Where the
+    rest, ``q``, has degree one in a generator x, ``q = c * r`` with ``c`` the gcd of its
+    coefficients in x and ``r`` primitive of degree one in x, which is irreducible (Gauss's
+    lemma: a factor of degree 0 in x divides the content, 1); so only ``c``, with one
+    generator fewer, is factored further, and nothing at all when the coefficient of x is a
+    single term (``c`` then divides every term of ``q``: it is 1). Minors are often of
+    degree one in some input or parameter: this skips the full multivariate factorisation
+    (square-free part, Wang's algorithm) that costs most of the rank-loss conditions.
+    """
+    if p.is_ground:
+        return []
+    if not p.domain.is_ZZ:
+        p = p.clear_denoms(convert=True)[1]
+    exps, q = p.terms_gcd()
+    out = [(sp.Poly(x, *p.gens), e) for x, e in zip(p.gens, exps) if e]
+    q = q.primitive()[1]
+    if q.is_ground:
+        return out
+    linear = [(sum(1 for m in q.monoms() if m[i] == 1), i)
+              for i, x in enumerate(q.gens) if q.degree(x) == 1]
+    if not linear or len(q.gens) == 1:
+        return out + q.factor_list()[1]
+    n_terms, i = min(linear)
+    if n_terms == 1:
+        return out + [(q, 1)]
+    rest = q.gens[:i] + q.gens[i + 1:]
+    parts = ({}, {})   # coefficients of x^0 and x^1, as polynomials in ``rest``
+    for m, c in q.as_dict().items():
+        parts[m[i]][m[:i] + m[i + 1:]] = c
+    b, a = (sp.Poly.from_dict(d, *rest, domain=sp.ZZ) if d else sp.Poly(0, *rest, domain=sp.ZZ)
+            for d in parts)
+    c = a.gcd(b)
+    r = q.exquo(sp.Poly(c.as_expr(), *q.gens, domain=sp.ZZ))
+    return out + _factor_poly(c) + [(r, 1)]
 
 
 def _numerically_zero(expr, symbols, rng) -> bool:
@@ -747,11 +805,12 @@ def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
         return RankLoss((), total, examined, 0, False, examined == total)
     nonzero.sort(key=lambda e: (len(e.args) if e.is_Add else 1, sp.count_ops(e)))
     first = nonzero[0]
-    _, flist = sp.factor_list(first)
-    raw = {}   # display factor (reduced, normalised) -> raw factor for division tests
-    for f, _k in flist:
-        fs = prep.fac.factors(f, polynomial=True) if f.free_symbols else frozenset()
-        for c in fs or ():
+    flist = _factor_list(first)
+    # per raw factor: its display factors (reduced, normalised); factored once, not again
+    shown = {f: prep.fac.reduced([f]) or () for f, _k in flist if f.free_symbols}
+    raw = {}   # display factor -> raw factor for division tests
+    for f, fs in shown.items():
+        for c in fs:
             raw.setdefault(c, f)
     for num in nonzero[1:]:
         if budget is not None:
@@ -759,8 +818,7 @@ def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
         raw = {c: f for c, f in raw.items() if _divides(f, num)}
         if not raw:
             break
-    complete = len(raw) == len({c for f, _ in flist if f.free_symbols
-                               for c in (prep.fac.factors(f, polynomial=True) or ())})
+    complete = len(raw) == len({c for fs in shown.values() for c in fs})
     conds = sorted((_back(c, prep) for c in raw), key=sp.default_sort_key)
     exhaustive = examined == total
     return RankLoss(tuple(conds), total, examined, len(nonzero),
