@@ -46,3 +46,16 @@ def pytest_collection_modifyitems(config, items):
     if stale:
         raise pytest.UsageError("tests/conftest.py lists tests that do not exist: "
                                 + ", ".join(stale))
+    items.sort(key=_module_rank)  # stable: the order inside a module is kept
+
+
+# The modules that take longest in the fast tier (each renders reports or starts kernels).
+# With --dist loadfile a module runs whole on one worker, so these go first: started last,
+# one of them would leave the other worker idle at the end.
+LONGEST_FIRST = ("test_report.py", "test_report_ensemble.py", "test_report_caches.py",
+                 "test_notebooks.py", "test_study.py", "test_adversarial.py")
+
+
+def _module_rank(item) -> int:
+    name = item.nodeid.split("::")[0].rsplit("/", 1)[-1]
+    return LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)

@@ -33,6 +33,7 @@ from obsanalysis.report import render as R  # noqa: E402
 from obsanalysis.report import sections as S  # noqa: E402
 from obsanalysis.report.load import load_sweep  # noqa: E402
 
+
 @pytest.fixture(scope="module")
 def extended(tmp_path_factory):
     root = tmp_path_factory.mktemp("extended")
