@@ -60,7 +60,7 @@ def test_example_runs_closed_loop_with_the_default_solver(name, metric, target):
 @pytest.mark.parametrize("name", FILES)
 def test_example_approaches_the_target(name):
     r = oa.simulate(str(EXAMPLES / name), target="static", metric="O2", alpha=0.5,
-                    duration=40.0)
+                    duration=40.0, settings=IPOPT)
     e = r.trajectory["track_error"]
     assert e.min() < 0.5 * e[0]
 

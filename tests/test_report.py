@@ -41,14 +41,16 @@ from obsanalysis.report.compare import compare_cell, order_differs  # noqa: E402
 from obsanalysis.report.load import load_study  # noqa: E402
 from obsanalysis.report.math import MathRenderer  # noqa: E402
 
-TABLES = ["I", "II", "III", "IV", "V", "VI", "VII", "VIII"]
+# both targets and two metrics of the unicycle, a missing cell (VI), both fish tables: the
+# other three unicycle tables would add 12 figures and nothing new to check
+TABLES = ["I", "II", "VI", "VII", "VIII"]
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists()
                                         else None)
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     root = tmp_path_factory.mktemp("report")
-    make_study(root / "study", evil=True, missing=(("VI", 2),), k=40)
+    make_study(root / "study", evil=True, missing=(("VI", 2),), k=40, tables=tuple(TABLES))
     paths = R.render_report(root / "study", root / "out", derivations=DERIVATIONS,
                             exports=False)  # exports: test_every_table_as_csv_...
     html = Path(paths["html"]).read_text(encoding="utf-8")
@@ -111,7 +113,9 @@ def test_differences_highlighted_and_claims_shown(report):
     assert 'class="ours differs"' in html
     # one seed: no verdict beyond noise, but the single realisation is reported
     claims = html[html.index('id="tables"'):html.index('id="discussion"')]
-    assert claims.count('<span class="verdict">not judged</span>') == 9
+    study = json.loads((report["root"] / "study" / "study.json").read_text())
+    n_claims = sum(len(t["claims"]) for t in study["tables"])
+    assert n_claims >= 5 and claims.count('<span class="verdict">not judged</span>') == n_claims
     assert "One seed: no noise estimate, no verdict" in claims
     assert "in seed 0 alone (the table above): does not hold" in claims
     assert "Claim 8 about Table VIII." in html
@@ -279,7 +283,7 @@ def test_chromium_loads_and_draws(report, tmp_path):
     assert pixels.std() > 10, "screenshot is blank"
     dom = subprocess.run(flags + ["--dump-dom", html.as_uri()], check=True, capture_output=True,
                          timeout=60, text=True).stdout
-    assert "Table VIII" in dom and dom.count("<img") >= 34
+    assert "Table VIII" in dom and dom.count("<img") >= 4 * len(TABLES) + 2
 
 
 def test_quick_notice_on_top_of_quick_reports_only(report, tmp_path):

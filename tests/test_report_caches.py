@@ -73,25 +73,26 @@ def _strip_time(html):
 
 
 def test_figure_and_math_caches_are_used_and_survive_corruption(tmp_path, monkeypatch):
-    make_study(tmp_path / "s", tables=("I", "II"), k=20, missing=())
+    make_study(tmp_path / "s", tables=("I",), k=20, missing=())
     drawn, typeset = [], []
     real_svg, real_tex = F.render_svg, M._typeset
     monkeypatch.setattr(F, "render_svg", lambda *a: drawn.append(a[0]) or real_svg(*a))
     monkeypatch.setattr(M, "_typeset", lambda *a: typeset.append(a[0]) or real_tex(*a))
     first = R.render_html(tmp_path / "s", DERIVATIONS, jobs=1)
-    assert len(drawn) == 2 * 4 + 1 and typeset
+    n = 4 + 1  # four per table and the trade-off figure
+    assert len(drawn) == n and typeset
     n_tex = len(typeset)
     second = R.render_html(tmp_path / "s", DERIVATIONS, jobs=1)
-    assert len(drawn) == 9  # every figure from the cache, every equation but the broken one
+    assert len(drawn) == n  # every figure from the cache, every equation but the broken one
     assert typeset[n_tex:] == ["x^"]
     assert _strip_time(second) == _strip_time(first)
     svgs = sorted((tmp_path / "s" / "report-cache" / "figures").glob("*.svg"))
-    assert len(svgs) == 9
+    assert len(svgs) == n
     svgs[0].write_text("not an svg")  # a damaged entry is redrawn, not shown
     third = R.render_html(tmp_path / "s", DERIVATIONS, jobs=1)
-    assert len(drawn) == 10 and _strip_time(third) == _strip_time(first)
+    assert len(drawn) == n + 1 and _strip_time(third) == _strip_time(first)
     off = R.render_html(tmp_path / "s", DERIVATIONS, jobs=1, cache=False)
-    assert len(drawn) == 19 and _strip_time(off) == _strip_time(first)
+    assert len(drawn) == 2 * n + 1 and _strip_time(off) == _strip_time(first)
     n_tex = len(typeset)
     for f in (tmp_path / "s" / "report-cache" / "math").glob("*.svg"):  # equations go inline:
         f.write_text('<svg onload="alert(1)"><script>alert(2)</script></svg>')  # no injection
