@@ -51,8 +51,9 @@ CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/ch
 def report(tmp_path_factory):
     root = tmp_path_factory.mktemp("report")
     make_study(root / "study", evil=True, missing=(("VI", 2),), k=40, tables=tuple(TABLES))
+    # jobs=1: the tier runs on two workers already (a figure pool would only add start-up)
     paths = R.render_report(root / "study", root / "out", derivations=DERIVATIONS,
-                            exports=False)  # exports: test_every_table_as_csv_...
+                            exports=False, jobs=1)  # exports: test_report_caches.py
     html = Path(paths["html"]).read_text(encoding="utf-8")
     from pypdf import PdfReader
 

@@ -46,7 +46,8 @@ def extended(tmp_path_factory):
     (study / "study.json").write_text(json.dumps(raw))
     sweeps = make_sweeps(study / "sweeps", SCENARIOS, weights=WEIGHTS, evil=True,
                          missing=(("O2", 0.5),))
-    paths = R.render_report(study, root / "out", sweeps=sweeps, jobs=2, exports=False)
+    # jobs=1: the tier runs on two workers already (a figure pool would only add start-up)
+    paths = R.render_report(study, root / "out", sweeps=sweeps, jobs=1, exports=False)
     html = Path(paths["html"]).read_text(encoding="utf-8")
     from pypdf import PdfReader
 
