@@ -1,7 +1,8 @@
 """Does the full EKF reproduce the paper's position filter on the unicycle's Tables I-VI?
 
 Run ``python -m benchmarks.bench_filters [--tables I-VI] [--seeds 8] [--alphas all|mid]
-[--duration S] [--jobs J] [--out FILE.json]``.
+[--duration S] [--jobs J] [--out FILE.json] [--calibrate]``; ``--summarise FILE...`` counts
+the verdicts of saved results.
 
 For every chosen table cell (alpha) both filters run the same paired seeds ``0..S-1``
 (``[ekf] filter = "position"`` and ``"full"``; the same noise streams, see
@@ -97,6 +98,34 @@ def run(tables="I-VI", seeds=ENSEMBLE_SEEDS, alphas="all", duration=None, jobs=2
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
+def summarise(results: list[dict]) -> dict:
+    """Counts over saved results (``--summarise``): equivalence verdicts, and the project's
+    one-sided check (upper 95 % limit of the paired difference <= the margin) for the full
+    filter against the position filter and, where calibrated, for IPOPT against the default
+    solver of the same position filter: the check's noise floor on the same rows."""
+    out = {"rows": 0, "equivalence": {}, "one_sided_failures": {"full_vs_position": 0}}
+    failed = {"full_vs_position": [], "ipopt_vs_default": []}
+    for res in results:
+        for c in res["cells"]:
+            cell = f"{c['table']} alpha {c['alpha']:g}"
+            pairs = [("full_vs_position", c["rows"])]
+            if "calibration_ipopt_vs_default" in c:
+                pairs.append(("ipopt_vs_default", c["calibration_ipopt_vs_default"]))
+                out["one_sided_failures"].setdefault("ipopt_vs_default", 0)
+                out["calibrated_rows"] = out.get("calibrated_rows", 0) + len(c["rows"])
+            for name, rows in pairs:
+                for row, v in rows.items():
+                    if name == "full_vs_position":
+                        out["rows"] += 1
+                        out["equivalence"][v["verdict"]] = out["equivalence"].get(
+                            v["verdict"], 0) + 1
+                    if v["ci95"][1] > v["margin"]:
+                        out["one_sided_failures"][name] += 1
+                        failed[name].append(f"{cell} {row}")
+    out["failed"] = failed
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tables", default="I-VI")
@@ -107,7 +136,16 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None)
     p.add_argument("--calibrate", action="store_true",
                    help="also the position filter under IPOPT against the default solver")
+    p.add_argument("--summarise", nargs="+", metavar="FILE",
+                   help="only count the verdicts of saved results (no runs)")
     a = p.parse_args(argv)
+    if a.summarise:
+        saved = []
+        for f in a.summarise:
+            with open(f) as fh:
+                saved.append(json.load(fh))
+        print(json.dumps(summarise(saved), indent=1))
+        return 0
     r = run(a.tables, a.seeds, a.alphas, a.duration, a.jobs, a.calibrate)
     text = dumps(r)
     if a.out:
