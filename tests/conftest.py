@@ -1,4 +1,4 @@
-"""The test tiers: ``python -m pytest`` is the fast tier, ``python -m pytest -m slow`` the rest.
+"""The test tiers: ``python -m pytest`` is the fast tier, ``pytest -m slow -n 0`` the rest.
 
 The fast tier must finish in a few minutes on a fresh machine, whose compile cache
 (``$OBSANALYSIS_CACHE``, ``~/.cache/obsanalysis``) is empty. Besides the tests marked
