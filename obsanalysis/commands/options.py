@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 
+def add_scenario_options(p) -> None:
+    """``--model``, ``--target``, ``--metric``: what ``simulate`` and ``sweep`` run."""
+    p.add_argument("--model", required=True,
+                   help="catalogue name (unicycle, fish) or a .toml model file")
+    p.add_argument("--target", required=True, help="static or moving")
+    p.add_argument("--metric", required=True, help="O1, O2, O3 or O4")
+
+
 def add_run_options(p, *, single: bool) -> None:
     """``--config``; with ``single`` also the one run's scenario (``simulate``)."""
     if single:
-        p.add_argument("--model", required=True, help="unicycle or fish")
-        p.add_argument("--target", required=True, help="static or moving")
-        p.add_argument("--metric", required=True, help="O1, O2, O3 or O4")
+        add_scenario_options(p)
         p.add_argument("--alpha", required=True, type=float, help="tracking weight in [0, 1]")
         p.add_argument("--seed", type=int, default=None, help="noise seed (default from config)")
         p.add_argument("--duration", type=float, default=None, help="simulated seconds")

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-from .options import add_run_options, add_study_options
+from .options import add_run_options, add_scenario_options, add_study_options
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("sweep", help="dense alpha sweep: trade-off front, divergence map")
-    p.add_argument("--model", required=True, help="unicycle or fish")
-    p.add_argument("--target", required=True, help="static or moving")
-    p.add_argument("--metric", required=True, help="O1, O2, O3 or O4")
+    add_scenario_options(p)
     p.add_argument("--alphas", default="0:1:21", help="start:stop:count or a list (0:1:21)")
     p.add_argument("--ranges", default=None, help="initial ranges in m, e.g. 3,7,12")
     p.add_argument("--noise", default=None, help="range-noise std levels in m, e.g. 0.05,0.1")
