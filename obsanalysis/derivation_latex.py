@@ -80,18 +80,20 @@ def _inv_cond_parts(Op, tex) -> dict:
         is rational and cancel/factor stay fast (factoring through radicals can take
         minutes); R_b**2 left by cancel is folded back into b the same way.
         """
-        roots = {}
+        roots, base_of = {}, {}  # b -> R_b and back
 
         def hold(x):
-            pows = {a for a in x.atoms(sp.Pow)
-                    if a.exp.is_Rational and a.exp.q == 2 or a.base in roots.values()}
             rep = {}
-            for a in pows:
-                if a.base in roots.values():  # R_b**n
-                    b, n = next(k for k, v in roots.items() if v == a.base), int(a.exp)
-                else:
+            for a in x.atoms(sp.Pow):
+                if a.base in base_of:  # R_b**n
+                    b, n = base_of[a.base], int(a.exp)
+                elif a.exp.is_Rational and a.exp.q == 2:  # sqrt(b)**n
                     b, n = a.base, int(a.exp.p)
-                    roots.setdefault(b, sp.Dummy("R", positive=True))
+                    if b not in roots:
+                        roots[b] = sp.Dummy("R", positive=True)
+                        base_of[roots[b]] = b
+                else:
+                    continue
                 rep[a] = b ** (n // 2) * roots[b] ** (n % 2)
             return x.xreplace(rep)
 
