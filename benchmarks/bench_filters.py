@@ -103,25 +103,23 @@ def summarise(results: list[dict]) -> dict:
     one-sided check (upper 95 % limit of the paired difference <= the margin) for the full
     filter against the position filter and, where calibrated, for IPOPT against the default
     solver of the same position filter: the check's noise floor on the same rows."""
-    out = {"rows": 0, "equivalence": {}, "one_sided_failures": {"full_vs_position": 0}}
     failed = {"full_vs_position": [], "ipopt_vs_default": []}
+    verdicts, calibrated = [], 0
     for res in results:
         for c in res["cells"]:
             cell = f"{c['table']} alpha {c['alpha']:g}"
+            verdicts += [v["verdict"] for v in c["rows"].values()]
             pairs = [("full_vs_position", c["rows"])]
             if "calibration_ipopt_vs_default" in c:
                 pairs.append(("ipopt_vs_default", c["calibration_ipopt_vs_default"]))
-                out["one_sided_failures"].setdefault("ipopt_vs_default", 0)
-                out["calibrated_rows"] = out.get("calibrated_rows", 0) + len(c["rows"])
+                calibrated += len(c["rows"])
             for name, rows in pairs:
-                for row, v in rows.items():
-                    if name == "full_vs_position":
-                        out["rows"] += 1
-                        out["equivalence"][v["verdict"]] = out["equivalence"].get(
-                            v["verdict"], 0) + 1
-                    if v["ci95"][1] > v["margin"]:
-                        out["one_sided_failures"][name] += 1
-                        failed[name].append(f"{cell} {row}")
+                failed[name] += [f"{cell} {row}" for row, v in rows.items()
+                                 if v["ci95"][1] > v["margin"]]
+    out = {"rows": len(verdicts),
+           "equivalence": {k: verdicts.count(k) for k in dict.fromkeys(verdicts)},
+           "one_sided_failures": {k: len(v) for k, v in failed.items()},
+           "calibrated_rows": calibrated}
     out["failed"] = failed
     return out
 
