@@ -437,15 +437,22 @@ def choose_order(evals_at, aug: Augmented, n: int, exact: bool, limit: int, vary
     """``(order, values, stopping statement)`` for ``order="auto"`` (module docstring).
 
     ``evals_at(K)`` evaluates O up to order K at the points; ``step`` is ``"one"`` (the
-    symbolic method, whose cost grows steeply with the order) or ``"double"``.
+    symbolic method, whose cost grows steeply with the order: K rises from 0 one order at
+    a time, and the evaluations of a higher K extend those of a lower one, so only the new
+    order is measured) or ``"double"`` (K = patience + 1, then 2K + 2). The decision is
+    the same either way: the first order k at which the rank is full, or after which it
+    stays for ``patience`` orders.
     """
     patience = PATIENCE if varying or aug.unknown else 1
     full = len(aug.reported) if aug.unknown else n
-    K = min(limit, patience + (0 if step == "one" else 1))
+    K = 0 if step == "one" else min(limit, patience + 1)
+    values: list[int] = []
     while True:
         budget.check(K)
         evals = evals_at(K)
-        values = [_measure(evals, aug, n, exact, k) for k in range(K + 1)]
+        if step != "one":
+            values = []
+        values += [_measure(evals, aug, n, exact, k) for k in range(len(values), K + 1)]
         for k in range(K + 1):
             if values[k] >= full:
                 return k, values, f"rank full at order {k}"

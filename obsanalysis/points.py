@@ -27,7 +27,10 @@ def draw_point(field, variables, inputs, max_input_order: int, rng) -> PointSpec
     for u in inputs:
         vals[u] = field.random(rng)
     atom_seed = int(rng.integers(2**62))
-    for u in inputs:
-        for j in range(1, max_input_order + 1):
+    # order by order, so that the point drawn for a higher order extends the one drawn for
+    # a lower order (same seed): the automatic order choice raises the order on the
+    # evaluations it already has
+    for j in range(1, max_input_order + 1):
+        for u in inputs:
             vals[sp.Symbol(f"{u.name}_d{j}", real=True)] = field.random(rng)
     return PointSpec(vals, atom_seed)
