@@ -12,7 +12,15 @@ import sys
 import time
 import warnings
 
-from . import bench_codegen, bench_nmpc, bench_report, bench_runs, bench_scaling, bench_sqp
+from . import (
+    bench_acados,
+    bench_codegen,
+    bench_nmpc,
+    bench_report,
+    bench_runs,
+    bench_scaling,
+    bench_sqp,
+)
 from .common import ENSEMBLE_NOTE, QUALITY_NOTE, quality_label
 
 
@@ -54,6 +62,8 @@ def run_all(quick: bool = False) -> dict:
     res["codegen"] = bench_codegen.run(repeats, quick)
     res["nmpc"] = bench_nmpc.run(repeats, quick)
     res["sqp"] = bench_sqp.run(quick)
+    # optional: acados in a venv of its own, skipped with its reason where it cannot be made
+    res["acados"] = {"skipped": "--quick"} if quick else bench_acados.run()
     res["closed_loop"] = bench_runs.closed_loop_run(repeats, quick)
     res["study"] = ({"skipped": "--quick"} if quick else bench_runs.full_study(jobs=2))
     res["scaling"] = bench_scaling.run(quick)
@@ -127,6 +137,23 @@ def rows(res: dict) -> list[tuple]:
                 notes.append("ensemble " + ("ok" if chk["passes"] else "differs"))
             out.append((case, path, _f(r["median_ms"], "{:.3f}"), _f(r["p95_ms"], "{:.3f}"),
                         "ms", rt, "; ".join(notes)))
+    ac = res.get("acados", {})
+    if "paths" in ac:
+        case = (f"NMPC unicycle O2 a={ac['case']['alpha']}, state feedback "
+                f"(bench_acados)")
+        for name, r in ac["paths"].items():
+            rt = ""
+            if name in ac["ratios"]["ours_sqp"]:
+                rt = f"ours sqp {ac['ratios']['ours_sqp'][name]['step']:.2f}x"
+            c = r.get("time_tot_ms")
+            notes = [f"track mean {r['tracking_error_mean']:.2f} m",
+                     f"iter {r['mean_iterations']:.1f}"]
+            if c:
+                notes.append(f"C time {c['median']:.3f}/{c['p95']:.3f} ms")
+            out.append((case, name, _f(r["step_ms"]["median"], "{:.3f}"),
+                        _f(r["step_ms"]["p95"], "{:.3f}"), "ms", rt or "-", "; ".join(notes)))
+    elif "skipped" in ac:
+        out.append(("acados anchor", f"skipped: {ac['skipped']}", "-", "-", "-", "-", ""))
     cl = res["closed_loop"]
     for solver in ("auto", "ipopt"):
         r = cl[solver]

@@ -164,6 +164,8 @@ def ocp_of(pb: Problem, d: dict, variant: dict):
     if variant["nlp_solver_type"] == "SQP":
         o.nlp_solver_max_iter = int(variant.get("max_iter", 30))
         o.tol = float(variant.get("tol", 1e-6))
+    if "hpipm_mode" in variant:
+        o.hpipm_mode = variant["hpipm_mode"]
     o.print_level = 0
     ocp.code_export_directory = os.path.join(d["build_dir"], variant["name"], "c_generated_code")
     return ocp

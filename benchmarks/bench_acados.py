@@ -22,9 +22,10 @@ whole-horizon objective, to :data:`CHECK_TOL` relative), then runs the closed lo
 The closed loop, identical on both sides: state feedback from the true state (no EKF, no
 noise), the plant the prediction's own RK4 step, the applied input clipped to the bounds
 and rate bounds, ``steps`` steps (600 = 120 s) from the unicycle's default start. Ours is
-the ``obsanalysis.nmpc.NMPC`` of the configuration (solver ``sqp``, the unicycle's default,
-and ``ipopt`` for reference), called as the package's closed loop calls it. The sides run
-in ``rounds`` interleaved rounds (ours sqp, acados, ours ipopt), their per-step times
+the ``obsanalysis.nmpc.NMPC`` of the configuration (solver ``sqp``, the unicycle's default;
+``rti``, one SQP step per control step as in ``bench_sqp``; ``ipopt`` for reference),
+called as the package's closed loop calls it. The sides run
+in ``rounds`` interleaved rounds (ours sqp, ours rti, acados, ours ipopt), their per-step times
 pooled: 2 shared cores, so compare the ratios of one run.
 
 Times per step: ours ``solve_ms`` (what the controller reports: its attempts) and the
@@ -61,12 +62,18 @@ CHECK_TOL = 1e-9
 CASE = {"model": "unicycle", "target": "static", "metric": "O2", "alpha": 0.4}
 VARIANTS = (
     {"name": "rti", "nlp_solver_type": "SQP_RTI", "regularize_method": "MIRROR"},
+    {"name": "rti_speed_abs", "nlp_solver_type": "SQP_RTI", "regularize_method": "MIRROR",
+     "hpipm_mode": "SPEED_ABS"},
     {"name": "sqp", "nlp_solver_type": "SQP", "regularize_method": "MIRROR",
      "max_iter": 30, "tol": 1e-6},
 )
-"""acados solver variants: one SQP step per control step (RTI) and SQP to convergence (at
-most 30 steps as ours, tol 1e-6); exact Hessian, each stage block's eigenvalues mirrored
-(``MIRROR``) where the O2 term makes it indefinite."""
+"""acados solver variants, all with the exact Hessian, each stage block's eigenvalues
+mirrored (``MIRROR``) where the O2 term makes it indefinite, and HPIPM on the partially
+condensed QP (``qp_solver_cond_N`` = N, acados's default): one SQP step per control step
+(RTI) with HPIPM's default mode (``BALANCE``) and with its fastest (``SPEED_ABS``: 40 %
+less time per step here, the best of the modes and options tried), and SQP to
+convergence (at most 30 steps as ours, tol 1e-6, ``BALANCE``: with ``SPEED_ABS`` its
+QPs are too inexact for that tolerance, every one of 50 steps stopped at 30 iterations)."""
 INSTALL_TIMEOUT_S = 900
 CHILD_TIMEOUT_S = 1800
 
@@ -147,7 +154,7 @@ def problem_data(steps: int, seed: int = 0, n_checks: int = 20) -> dict:
 
     from obsanalysis.metrics import det_Op, position_block
 
-    nm, rc, model = _nmpc("sqp")
+    nm, rc, model = _nmpc("ipopt")  # the same problem and NLP as "sqp", nothing compiled
     pb = nm.problem
     if rc.ekf.predict_substeps < 1 or pb.metric != "O2":
         raise RuntimeError("unexpected configuration")
@@ -191,8 +198,25 @@ def problem_data(steps: int, seed: int = 0, n_checks: int = 20) -> dict:
 
 # -- our closed loop --------------------------------------------------------------------
 
-def our_loop(nm, d: dict, steps: int) -> dict:
-    """The closed loop of the module docstring with our NMPC ``nm``."""
+def our_paths() -> dict:
+    """``{key: (nmpc, primary solver, its name)}`` of our paths: ``sqp`` (the unicycle's
+    default), ``rti`` (the same NMPC with one SQP step per control step, as
+    ``bench_sqp``'s ``rti`` path) and ``ipopt``. ``sqp`` and ``rti`` share the one NMPC
+    that the package builds for the configuration; :func:`our_loop` puts the solver in."""
+    from obsanalysis.nmpc.solvers.sqp import SQPSolver
+
+    nm = _nmpc("sqp")[0]
+    ip = _nmpc("ipopt")[0]
+    return {"sqp": (nm, nm.solver, "sqp"),
+            "rti": (nm, SQPSolver(nm._ipopt_build[0], iterations=1), "rti"),
+            "ipopt": (ip, ip.solver, "ipopt")}
+
+
+def our_loop(nm, d: dict, steps: int, solver=None, name: str | None = None) -> dict:
+    """The closed loop of the module docstring with our NMPC ``nm`` (its primary solver
+    replaced by ``solver`` named ``name`` first, if given)."""
+    if solver is not None:
+        nm.solver, nm.solver_name = solver, name
     F = nm.problem.F
     p = np.zeros(nm.np)  # static target
     p_stage = np.zeros((nm.np, nm.N))
@@ -291,7 +315,7 @@ def run(quick: bool = False, steps: int | None = None, rounds: int | None = None
     """The benchmark; ``{"skipped": why}`` where the acados venv cannot be had."""
     log = log or _log
     steps = steps or (50 if quick else 600)
-    rounds = rounds or (1 if quick else 3)
+    rounds = rounds or (1 if quick else 5)
     py, note = ensure_venv(venv, install)
     log(f"bench_acados: {note}")
     if py is None:
@@ -316,14 +340,16 @@ def run(quick: bool = False, steps: int | None = None, rounds: int | None = None
         f"{chk['max_rel_diff']:.1e} ({'ok' if chk['passes'] else 'DIFFERS'})")
     if not chk["passes"]:
         return {**out, "skipped": "the child's cost differs from ours"}
-    ours = {name: _nmpc(name)[0] for name in ("sqp", "ipopt")}
-    for nm in ours.values():  # warm-up (and, on a cold cache, the SQP's compilation)
-        our_loop(nm, d, min(5, steps))
-    loops = {"ours_sqp": [], "ours_ipopt": [], "acados_rti": [], "acados_sqp": []}
-    build_s = None
+    ours = our_paths()
+    for nm, solver, name in ours.values():  # warm-up (on a cold cache: the compilation)
+        our_loop(nm, d, min(5, steps), solver, name)
+    loops = {**{f"ours_{k}": [] for k in ours}, **{f"acados_{v['name']}": [] for v in VARIANTS}}
+    out["acados_build_s"] = {}
     for r in range(rounds):
-        log(f"bench_acados: round {r + 1}/{rounds}: ours sqp")
-        loops["ours_sqp"].append(our_loop(ours["sqp"], d, steps))
+        for key in ("sqp", "rti"):
+            log(f"bench_acados: round {r + 1}/{rounds}: ours {key}")
+            nm, solver, name = ours[key]
+            loops[f"ours_{key}"].append(our_loop(nm, d, steps, solver, name))
         log(f"bench_acados: round {r + 1}/{rounds}: acados")
         try:
             res = run_child(py, d)
@@ -333,33 +359,33 @@ def run(quick: bool = False, steps: int | None = None, rounds: int | None = None
         for name, v in res["variants"].items():
             loops[f"acados_{name}"] += v["loops"]
             if v["build_s"] is not None:
-                build_s = v["build_s"]
+                out["acados_build_s"][name] = v["build_s"]
         out["acados_versions"] = {k: res.get(k) for k in ("comma_deps_acados", "casadi",
                                                           "numpy")}
         log(f"bench_acados: round {r + 1}/{rounds}: ours ipopt")
-        loops["ours_ipopt"].append(our_loop(ours["ipopt"], d, steps))
-    out["acados_build_s"] = build_s
+        nm, solver, name = ours["ipopt"]
+        loops["ours_ipopt"].append(our_loop(nm, d, steps, solver, name))
     paths = {}
     for name, lps in loops.items():
         keys = ("solve_ms", "step_ms", "time_tot_ms") if name.startswith("acados") else \
             ("solve_ms", "step_ms")
         paths[name] = _summary(lps, keys)
     out["paths"] = paths
-    rti = paths["acados_rti"]
-    out["ratios"] = {
-        f"{name}_over_acados_{v}_{key}": ratio(paths[name][key]["median"],
-                                               paths[f"acados_{v}"][key]["median"])
-        for name in ("ours_sqp", "ours_ipopt") for v in ("rti", "sqp")
-        for key in ("solve_ms", "step_ms")}
-    out["ratios"]["ours_sqp_step_over_acados_rti_time_tot"] = ratio(
-        paths["ours_sqp"]["step_ms"]["median"], rti["time_tot_ms"]["median"])
-    out["ratios"]["per_round_ours_sqp_over_acados_rti_step"] = [
-        ratio(a, b) for a, b in zip(paths["ours_sqp"]["step_ms"]["round_medians"],
-                                    rti["step_ms"]["round_medians"])]
-    out["loops_apart"] = {f"{a}_vs_{b}": _same_loop(loops[a][-1], loops[b][-1])
-                          for a, b in (("ours_sqp", "ours_ipopt"), ("acados_sqp", "ours_ipopt"),
-                                       ("acados_rti", "ours_ipopt"),
-                                       ("acados_rti", "acados_sqp"))}
+    acados = [f"acados_{v['name']}" for v in VARIANTS]
+    out["ratios"] = {  # our time / acados's: > 1 where acados is faster
+        ours: {a: {"step": ratio(paths[ours]["step_ms"]["median"],
+                                 paths[a]["step_ms"]["median"]),
+                   "solve": ratio(paths[ours]["solve_ms"]["median"],
+                                  paths[a]["solve_ms"]["median"]),
+                   "step_vs_acados_C": ratio(paths[ours]["step_ms"]["median"],
+                                             paths[a]["time_tot_ms"]["median"]),
+                   "step_per_round": [ratio(x, y) for x, y in zip(
+                       paths[ours]["step_ms"]["round_medians"],
+                       paths[a]["step_ms"]["round_medians"])]}
+               for a in acados}
+        for ours in ("ours_sqp", "ours_rti", "ours_ipopt")}
+    out["loops_apart"] = {f"{a}_vs_ours_ipopt": _same_loop(loops[a][-1], loops["ours_ipopt"][-1])
+                          for a in ("ours_sqp", "ours_rti", *acados)}
     return out
 
 
@@ -376,13 +402,12 @@ def table(res: dict) -> str:
             f"{c.get('median', float('nan')):7.3f} {c.get('p95', float('nan')):7.3f} "
             f"{r['mean_iterations']:5.2f} {r['tracking_error_mean']:10.3f}  "
             f"{r.get('ran') or r.get('status')}")
-    rt = res["ratios"]
-    lines.append(f"ours sqp / acados RTI (whole step, median): "
-                 f"{rt['ours_sqp_over_acados_rti_step_ms']:.1f}x; per round "
-                 + ", ".join(f"{v:.1f}" for v in rt["per_round_ours_sqp_over_acados_rti_step"]))
-    lines.append(f"ours sqp / acados SQP (whole step): "
-                 f"{rt['ours_sqp_over_acados_sqp_step_ms']:.1f}x; ipopt / acados RTI: "
-                 f"{rt['ours_ipopt_over_acados_rti_step_ms']:.1f}x")
+    for ours in res["ratios"]:
+        for a, r in res["ratios"][ours].items():
+            lines.append(f"{ours} / {a}: whole step {r['step']:.2f}x (per round "
+                         + ", ".join(f"{v:.2f}" for v in r["step_per_round"])
+                         + f"), solve {r['solve']:.2f}x, step / acados C time "
+                         f"{r['step_vs_acados_C']:.2f}x")
     lines.append(f"cost check: {res['cost_check']}")
     return "\n".join(lines)
 
@@ -391,7 +416,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="50 steps, one round")
     ap.add_argument("--steps", type=int, help="closed-loop steps (default 600 = 120 s)")
-    ap.add_argument("--rounds", type=int, help="interleaved rounds (default 3)")
+    ap.add_argument("--rounds", type=int, help="interleaved rounds (default 5)")
     ap.add_argument("--venv", default=str(DEFAULT_VENV),
                     help=f"the separate acados venv (default {DEFAULT_VENV})")
     ap.add_argument("--no-install", action="store_true",
