@@ -32,6 +32,12 @@ Times per step: ours ``solve_ms`` (what the controller reports: its attempts) an
 whole ``NMPC.solve`` call; acados ``solve()`` from Python, the whole step (set ``x0``,
 ``solve()``, read ``u``) and its own ``time_tot`` (the C solver alone).
 
+The results (``--json``) also hold the cost check, the distance of each closed loop's
+inputs from IPOPT's (``loops_apart``: a converged solver of the same problem follows it
+for hundreds of steps), acados's own cost of its iterate against the child's (every 50th
+step) and ``acados_build_s``, the code generation and compilation time of each variant
+where this run did it (empty when the generated code of an earlier run was reused).
+
 No timing is asserted anywhere: this is a measurement.
 """
 
@@ -317,9 +323,10 @@ def run(quick: bool = False, steps: int | None = None, rounds: int | None = None
     steps = steps or (50 if quick else 600)
     rounds = rounds or (1 if quick else 5)
     py, note = ensure_venv(venv, install)
-    log(f"bench_acados: {note}")
     if py is None:
+        log(f"bench_acados: skipped: {note}")
         return {"skipped": note}
+    log(f"bench_acados: {note}")
     d = problem_data(steps)
     d.update({"variants": list(VARIANTS), "build_dir": str(build_dir(venv, d)),
               "repeats": 1, "cost_every": 50})
@@ -428,7 +435,8 @@ def main(argv=None) -> int:
     res["command"] = "python -m benchmarks.bench_acados " + " ".join(
         shlex.quote(x) for x in (sys.argv[1:] if argv is None else argv))
     res["wall_s"] = time.perf_counter() - t0
-    print(table(res))
+    if "paths" in res:  # a skip was said once, by run()
+        print(table(res))
     if a.json:
         from .__main__ import machine
 
