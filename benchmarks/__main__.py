@@ -76,6 +76,27 @@ def _f(v, fmt="{:.2f}"):
     return "-" if v is None else fmt.format(v)
 
 
+def acados_rows(ac: dict) -> list[tuple]:
+    """Table rows of ``bench_acados``: each path's whole step per control step."""
+    if "paths" not in ac:
+        return ([("acados anchor", f"skipped: {ac['skipped']}", "-", "-", "-", "-", "")]
+                if "skipped" in ac else [])
+    out = []
+    case = f"NMPC unicycle O2 a={ac['case']['alpha']}, state feedback (bench_acados)"
+    for name, r in ac["paths"].items():
+        rt = ""
+        if name in ac["ratios"]["ours_sqp"]:
+            rt = f"ours sqp's time / this: {ac['ratios']['ours_sqp'][name]['step']:.2f}"
+        c = r.get("time_tot_ms")
+        notes = [f"track mean {r['tracking_error_mean']:.2f} m",
+                 f"iter {r['mean_iterations']:.1f}"]
+        if c:
+            notes.append(f"C time {c['median']:.3f}/{c['p95']:.3f} ms")
+        out.append((case, name, _f(r["step_ms"]["median"], "{:.3f}"),
+                    _f(r["step_ms"]["p95"], "{:.3f}"), "ms", rt or "-", "; ".join(notes)))
+    return out
+
+
 def rows(res: dict) -> list[tuple]:
     """Table rows: case, configuration, median, p95, unit, ratio, quality."""
     out = []
@@ -137,23 +158,7 @@ def rows(res: dict) -> list[tuple]:
                 notes.append("ensemble " + ("ok" if chk["passes"] else "differs"))
             out.append((case, path, _f(r["median_ms"], "{:.3f}"), _f(r["p95_ms"], "{:.3f}"),
                         "ms", rt, "; ".join(notes)))
-    ac = res.get("acados", {})
-    if "paths" in ac:
-        case = (f"NMPC unicycle O2 a={ac['case']['alpha']}, state feedback "
-                f"(bench_acados)")
-        for name, r in ac["paths"].items():
-            rt = ""
-            if name in ac["ratios"]["ours_sqp"]:
-                rt = f"ours sqp {ac['ratios']['ours_sqp'][name]['step']:.2f}x"
-            c = r.get("time_tot_ms")
-            notes = [f"track mean {r['tracking_error_mean']:.2f} m",
-                     f"iter {r['mean_iterations']:.1f}"]
-            if c:
-                notes.append(f"C time {c['median']:.3f}/{c['p95']:.3f} ms")
-            out.append((case, name, _f(r["step_ms"]["median"], "{:.3f}"),
-                        _f(r["step_ms"]["p95"], "{:.3f}"), "ms", rt or "-", "; ".join(notes)))
-    elif "skipped" in ac:
-        out.append(("acados anchor", f"skipped: {ac['skipped']}", "-", "-", "-", "-", ""))
+    out += acados_rows(res.get("acados", {}))
     cl = res["closed_loop"]
     for solver in ("auto", "ipopt"):
         r = cl[solver]

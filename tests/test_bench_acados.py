@@ -78,3 +78,14 @@ def test_short_comparison_when_the_venv_exists():
         r = res["paths"][name]
         assert r["step_ms"]["n"] == 10 and r["tracking_error_mean"] > 0
     assert res["paths"]["acados_rti"]["acados_cost_vs_child_max_rel"] <= 1e-9
+
+
+def test_table_rows_of_the_recorded_results():
+    from benchmarks.__main__ import acados_rows
+
+    res = json.loads(Path(bench_acados.__file__).with_name("results_acados.json").read_text())
+    rows = acados_rows(res)
+    assert {r[1] for r in rows} >= {"ours_sqp", "ours_ipopt", "acados_rti"}
+    assert all(len(r) == 7 for r in rows)
+    assert acados_rows({"skipped": "no wheel"})[0][1] == "skipped: no wheel"
+    assert acados_rows({}) == []
