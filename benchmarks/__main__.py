@@ -12,7 +12,15 @@ import sys
 import time
 import warnings
 
-from . import bench_codegen, bench_nmpc, bench_report, bench_runs, bench_scaling, bench_sqp
+from . import (
+    bench_acados,
+    bench_codegen,
+    bench_nmpc,
+    bench_report,
+    bench_runs,
+    bench_scaling,
+    bench_sqp,
+)
 from .common import ENSEMBLE_NOTE, QUALITY_NOTE, quality_label
 
 
@@ -54,6 +62,8 @@ def run_all(quick: bool = False) -> dict:
     res["codegen"] = bench_codegen.run(repeats, quick)
     res["nmpc"] = bench_nmpc.run(repeats, quick)
     res["sqp"] = bench_sqp.run(quick)
+    # optional: acados in a venv of its own, skipped with its reason where it cannot be made
+    res["acados"] = {"skipped": "--quick"} if quick else bench_acados.run()
     res["closed_loop"] = bench_runs.closed_loop_run(repeats, quick)
     res["study"] = ({"skipped": "--quick"} if quick else bench_runs.full_study(jobs=2))
     res["scaling"] = bench_scaling.run(quick)
@@ -64,6 +74,27 @@ def run_all(quick: bool = False) -> dict:
 
 def _f(v, fmt="{:.2f}"):
     return "-" if v is None else fmt.format(v)
+
+
+def acados_rows(ac: dict) -> list[tuple]:
+    """Table rows of ``bench_acados``: each path's whole step per control step."""
+    if "paths" not in ac:
+        return ([("acados anchor", f"skipped: {ac['skipped']}", "-", "-", "-", "-", "")]
+                if "skipped" in ac else [])
+    out = []
+    case = f"NMPC unicycle O2 a={ac['case']['alpha']}, state feedback (bench_acados)"
+    for name, r in ac["paths"].items():
+        rt = ""
+        if name in ac["ratios"]["ours_sqp"]:
+            rt = f"ours sqp's time / this: {ac['ratios']['ours_sqp'][name]['step']:.2f}"
+        c = r.get("time_tot_ms")
+        notes = [f"track mean {r['tracking_error_mean']:.2f} m",
+                 f"iter {r['mean_iterations']:.1f}"]
+        if c:
+            notes.append(f"C time {c['median']:.3f}/{c['p95']:.3f} ms")
+        out.append((case, name, _f(r["step_ms"]["median"], "{:.3f}"),
+                    _f(r["step_ms"]["p95"], "{:.3f}"), "ms", rt or "-", "; ".join(notes)))
+    return out
 
 
 def rows(res: dict) -> list[tuple]:
@@ -127,6 +158,7 @@ def rows(res: dict) -> list[tuple]:
                 notes.append("ensemble " + ("ok" if chk["passes"] else "differs"))
             out.append((case, path, _f(r["median_ms"], "{:.3f}"), _f(r["p95_ms"], "{:.3f}"),
                         "ms", rt, "; ".join(notes)))
+    out += acados_rows(res.get("acados", {}))
     cl = res["closed_loop"]
     for solver in ("auto", "ipopt"):
         r = cl[solver]
