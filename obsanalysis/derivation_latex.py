@@ -19,7 +19,7 @@ import hashlib
 import json
 from pathlib import Path
 
-from .report.cache import DiskCache, digest
+from .diskcache import DiskCache, digest
 
 # what a derivation is computed by: editing any of these invalidates cached derivations
 _CODE = ("derivation.py", "derivation_formats.py", "identifiability.py", "taylor.py",

@@ -185,6 +185,27 @@ def _polar_symbols(Op):
 
 @lru_cache(maxsize=1)
 def symbolic_proofs() -> dict[str, bool]:
+    """:func:`prove_identities`, kept in the user cache (``proofs/``) by a hash of this
+    module's source and the SymPy version: the proofs are about a generic O_p, the same for
+    every model, and cost 0.1-0.2 s of every ``derive`` otherwise. An entry that is damaged
+    or not a verdict for every identity is recomputed."""
+    import sys
+
+    from .diskcache import DiskCache, digest, source_hash, user_cache_root
+
+    store = DiskCache(user_cache_root() / "proofs")
+    key = digest("symbolic_proofs", source_hash(sys.modules[__name__]), sp.__version__)
+    hit = store.get_json("identities", key)
+    names = {name for name, _ in IDENTITIES}
+    if isinstance(hit, dict) and set(hit) == names and all(type(v) is bool
+                                                           for v in hit.values()):
+        return hit
+    out = prove_identities()
+    store.put_json("identities", key, out)
+    return out
+
+
+def prove_identities() -> dict[str, bool]:
     """Cheap symbolic proofs on a generic O_p (no blanket simplify; a few ms each).
 
     * ``eq15``: ``expand_trig`` of ``||X|| ||V|| sin(atan2(v_yr,v_xr) - atan2(y_r,x_r))``

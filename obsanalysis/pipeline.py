@@ -436,7 +436,7 @@ def run_report(args, progress: Progress | None = None) -> dict:
 def _report(args, out: Path, tables, seeds, plan, sweeps, formats, bar) -> dict:
     """:func:`run_report` after its input is checked."""
     from .derivation_latex import derivations_for
-    from .report.cache import DiskCache
+    from .diskcache import DiskCache
     from .report.render import render_report
 
     study_dir = None

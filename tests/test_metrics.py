@@ -9,11 +9,40 @@ from obsanalysis.errors import ModelError
 from obsanalysis.lie import lie_derivatives
 from obsanalysis.models import load_model
 
+ALL_PROVED = {"eq15": True, "eq12_eq16": True, "cartesian_eq16": True, "eq16_svd": True}
+
 
 def test_symbolic_proofs_all_succeed():
+    assert M.prove_identities() == ALL_PROVED
+
+
+def test_proofs_are_kept_in_the_user_cache_and_a_damaged_entry_is_recomputed(
+        tmp_path, monkeypatch):
+    monkeypatch.setenv("OBSANALYSIS_CACHE", str(tmp_path))
+    calls = []
+    real = M.prove_identities
+    monkeypatch.setattr(M, "prove_identities", lambda: calls.append(1) or real())
     M.symbolic_proofs.cache_clear()
-    assert M.symbolic_proofs() == {"eq15": True, "eq12_eq16": True,
-                                   "cartesian_eq16": True, "eq16_svd": True}
+    try:
+        assert M.symbolic_proofs() == ALL_PROVED and len(calls) == 1
+        M.symbolic_proofs.cache_clear()
+        assert M.symbolic_proofs() == ALL_PROVED and len(calls) == 1   # from the disk
+        (entry,) = (tmp_path / "proofs" / "identities").glob("*.json")
+        head, body = entry.read_text().split("\n", 1)
+        for damaged in (head + "\n" + body.replace("true", "false", 1),   # edited
+                        body[:5], "",                                        # cut short
+                        ):
+            entry.write_text(damaged)
+            M.symbolic_proofs.cache_clear()
+            assert M.symbolic_proofs() == ALL_PROVED
+        from obsanalysis.diskcache import DiskCache
+
+        DiskCache(tmp_path / "proofs").put_json("identities", entry.stem, {"eq15": "yes"})
+        M.symbolic_proofs.cache_clear()
+        assert M.symbolic_proofs() == ALL_PROVED   # intact but not a verdict for each
+        assert len(calls) == 5
+    finally:
+        M.symbolic_proofs.cache_clear()
 
 
 def test_generic_identities_hold_symbolically_and_numerically():
@@ -39,7 +68,7 @@ def test_identities_on_fish_eq21():
     assert rep.holds
 
 
-def test_a_wrong_formula_is_caught(monkeypatch):
+def test_a_wrong_formula_is_caught(tmp_path, monkeypatch):
     def wrong_eq12(Op):  # cos(theta) instead of cos(2 theta)
         x, y, vx, vy = M._entries(Op)
         g = sp.sqrt(x**2 + y**2) / sp.sqrt(vx**2 + vy**2)
@@ -47,6 +76,7 @@ def test_a_wrong_formula_is_caught(monkeypatch):
         return 2 * g * sp.Abs(sp.sin(th)) / (g**2 + 1 + sp.sqrt(g**4 + 2 * g**2 * sp.cos(th) + 1))
 
     monkeypatch.setattr(M, "inv_cond_eq12", wrong_eq12)
+    monkeypatch.setenv("OBSANALYSIS_CACHE", str(tmp_path))   # no proof of the right one
     M.symbolic_proofs.cache_clear()
     try:
         rep = M.verify_identities(n_points=30)

@@ -18,14 +18,15 @@ from pathlib import Path
 
 import casadi as ca
 
+from ..diskcache import user_cache_root
+
 CACHE_CAP_BYTES = 2 * 1024**3
 """Size above which the oldest libraries are removed (``OBSANALYSIS_CACHE_CAP``, bytes)."""
 
 
 def cache_dir() -> Path:
     """Compiled NLPs: ``$OBSANALYSIS_CACHE/nmpc``, else ``~/.cache/obsanalysis/nmpc``."""
-    root = os.environ.get("OBSANALYSIS_CACHE") or Path.home() / ".cache" / "obsanalysis"
-    return Path(root) / "nmpc"
+    return user_cache_root() / "nmpc"
 
 
 def _cpu_signature() -> str:
