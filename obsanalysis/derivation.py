@@ -117,7 +117,9 @@ def explain_condition(f, model: Model, Op: sp.Matrix | None, symbols=()) -> str:
     """
     words = []
     if f.is_Symbol:
-        role = ("input" if f in model.inputs else "state" if f in model.states
+        unknown = set(getattr(model, "unknown_inputs", ()))
+        role = ("unknown input" if f.name in unknown else "input" if f in model.inputs
+                else "state" if f in model.states
                 else "input derivative" if f not in model.parameters else "parameter")
         unit = model.units.get(f.name)
         words.append(f"the {role} {f.name}{f' [{unit}]' if unit else ''} is zero")
@@ -428,7 +430,9 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
     Op = _position_block(am, lie)
     Op_num = ob.substitute_parameters(am, Op) if Op is not None else None
     loss, gave_up = _conditions(rank, symbols, rng, budget)
-    explained = _explain_all(loss, rank, am, Op_num, symbols)
+    # the model as written names the roles (an identified parameter is a state of the
+    # augmented one)
+    explained = _explain_all(loss, rank, model, Op_num, symbols)
     if gave_up:
         explained = explained[:0 if rank.full_rank else 1] + (
             f"rank-loss conditions not computed: factoring the maximal minors took more "

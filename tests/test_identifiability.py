@@ -326,3 +326,42 @@ def test_identify_keeps_unicycle_answers_and_adds_parameter_verdicts():
     assert d.structure.observable["x_r"] and d.structure.observable["psi"]
     assert set(d.structure.observable) == {"x_r", "y_r", "psi", "v_xta", "v_yta"}
     assert d.rank.rank == d.structure.rank
+
+
+FHN = """
+name = "fitzhugh_nagumo"
+states = ["V", "R"]
+[parameters]
+a = 0.2
+b = 0.2
+c = 3.0
+[dynamics]
+V = "c*(V - V**3/3 + R)"
+R = "-(V - a + b*R)/c"
+[outputs]
+y = "V"
+"""
+
+
+def test_fitzhugh_nagumo_all_identifiable_and_a_parameter_is_called_one(tmp_path):
+    # FitzHugh-Nagumo with the voltage measured: V, R observable, a, b, c identifiable
+    # (Villaverde, Barreiro & Papachristodoulou, PLoS ONE 11(2) e0149137, 2016, the
+    # STRIKE-GOLDD paper's example); written here, not in tests/models_published
+    path = tmp_path / "fhn.toml"
+    path.write_text(FHN)
+    d = derive(load_toml(path), identify="all")
+    assert d.structure.observable == {"V": True, "R": True, "a": True, "b": True, "c": True}
+    assert any(e.startswith("c = 0: the parameter c is zero") for e in d.explained), \
+        d.explained
+
+
+def test_a_point_of_a_higher_order_extends_the_point_of_a_lower_one():
+    # what --order auto relies on when it raises the order on the evaluations it has
+    model = load_toml(PUB / "range_tma.toml")
+    aug = ident.augment(model, (), 4)
+    fld = T.ModP()
+    low = draw_point(fld, aug.variables, aug.model.inputs, 2, np.random.default_rng(9))
+    high = draw_point(fld, aug.variables, aug.model.inputs, 4, np.random.default_rng(9))
+    assert low.atom_seed == high.atom_seed
+    assert {k: high.values[k] for k in low.values} == low.values
+    assert len(high.values) > len(low.values)
