@@ -16,6 +16,12 @@ control step without acceptance test, ``fatrop``, ``ipopt`` = the robust referen
 * the paired ensemble check of the closed-loop statistics over ``seeds`` seeds
   (:func:`benchmarks.common.ensemble_quality_check`, the paths against IPOPT).
 
+``--calibrate`` adds, per metric, the same ensemble check between two correct solvers of
+the same NLP: IPOPT at tol :data:`CALIBRATE_TOL` against the reference IPOPT at
+:data:`REF_TOL`, on the same seeds. Where that check fails too, it cannot tell a solver
+that is as good as IPOPT from one that is not, and a failing path is judged by its
+per-step optimality instead (as ``bench_filters --calibrate`` does for the filters).
+
 No timing is asserted anywhere: this is a measurement.
 """
 
@@ -34,6 +40,7 @@ from .common import ENSEMBLE_SEEDS, config, ensemble_quality_check, ratio, run_r
 CASES = (("O1", 0.05), ("O2", 0.4), ("O3", 0.05))
 PATHS = ("sqp", "rti", "fatrop", "ipopt")
 REF_TOL = 1e-6
+CALIBRATE_TOL = 1e-9
 
 
 def _configure(c, path):
@@ -92,9 +99,10 @@ def ensemble(c, rti: bool, seeds: int) -> dict:
     return {"runs": runs}
 
 
-def run(quick: bool = False, seeds: int | None = None, metrics=None, paths=None) -> dict:
+def run(quick: bool = False, seeds: int | None = None, metrics=None, paths=None,
+        calibrate: bool = False) -> dict:
     """``metrics``/``paths``: a subset of :data:`CASES`/:data:`PATHS` (``ipopt``, the
-    reference, is always run)."""
+    reference, is always run); ``calibrate``: the module docstring's calibration."""
     duration = 10.0 if quick else 120.0
     seeds = seeds or (2 if quick else ENSEMBLE_SEEDS)
     paths = tuple(p for p in PATHS if paths is None or p in paths or p == "ipopt")
@@ -117,6 +125,14 @@ def run(quick: bool = False, seeds: int | None = None, metrics=None, paths=None)
                                                                  conclusive=not quick)
             row[path]["ratio_vs_ipopt"] = ratio(row["ipopt"]["median_ms"],
                                                 row[path]["median_ms"])
+        if calibrate:
+            print(f"unicycle {metric} ipopt tol {CALIBRATE_TOL:g} ...", file=sys.stderr,
+                  flush=True)
+            tight = ensemble(base.replace(solver="ipopt", tol=CALIBRATE_TOL), False, seeds)
+            row["calibration"] = {
+                "tol": CALIBRATE_TOL, "reference_tol": REF_TOL,
+                "ensemble_check": ensemble_quality_check(tight, ens["ipopt"],
+                                                         conclusive=not quick)}
         out["unicycle"][metric] = row
     return out
 
@@ -136,6 +152,12 @@ def table(res: dict) -> str:
                 f"{gap.get('frac_worse_0.0001', float('nan')):10.3f}  "
                 f"{'-' if chk is None else ('ok' if chk['passes'] else 'DIFFERS'):8}  "
                 f"{r['ran']}")
+        cal = row.get("calibration")
+        if cal:
+            chk = cal["ensemble_check"]
+            lines.append(f"{'uni ' + metric:10} calibration: ipopt tol {cal['tol']:g} against "
+                         f"tol {cal['reference_tol']:g} (two correct solvers): "
+                         f"{'ok' if chk['passes'] else 'DIFFERS'}")
     return "\n".join(lines)
 
 
@@ -146,9 +168,11 @@ def main(argv=None) -> int:
     ap.add_argument("--json")
     ap.add_argument("--metrics", help="comma-separated subset of O1,O2,O3")
     ap.add_argument("--paths", help="comma-separated subset of " + ",".join(PATHS))
+    ap.add_argument("--calibrate", action="store_true",
+                    help=f"also IPOPT tol {CALIBRATE_TOL:g} against the reference")
     a = ap.parse_args(argv)
     res = run(a.quick, a.seeds, a.metrics and a.metrics.split(","),
-              a.paths and a.paths.split(","))
+              a.paths and a.paths.split(","), a.calibrate)
     print(table(res))
     if a.json:
         with open(a.json, "w") as fh:
