@@ -24,7 +24,11 @@ Ours is the complete
 conditions and metrics); the baseline computes verdicts only. The verdicts of both are
 compared where the baseline finishes.
 
-Run: ``python benchmarks/bench_identifiability.py [--repeats 3] [--baseline-timeout 240]
+Ours and the baseline run in turn (A B A B); a baseline that finishes in under
+:data:`REPEAT_BELOW_S` runs ``repeats`` times like ours and its medians are taken, a slower
+one once.
+
+Run: ``python -m benchmarks.bench_identifiability [--repeats 3] [--baseline-timeout 240]
 [--only siwr,goodwin]``.
 """
 
@@ -44,6 +48,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PUB = ROOT / "tests" / "models_published"
 TARGET_S = {"siwr": 5.0, "goodwin": 5.0}
+REPEAT_BELOW_S = 60.0  # a baseline finishing faster runs as often as ours (medians)
 # file: extra options (identify for the identifiability models, two checks for the targets)
 OPTIONS = {
     "siwr": ["--identify", "all", "--check", "bi*k", "--check", "S*k"],
@@ -153,9 +158,14 @@ def _timed(argv, timeout=None):
     return wall, cpu, done, out
 
 
+def _median(records: list, key: str, default: float) -> float:
+    return statistics.median(r[key] for r in records) if records else default
+
+
 def run(repeats: int = 3, baseline_timeout: float = 240.0, only=None,
         baseline: bool = True) -> dict:
-    """Time ours (median of ``repeats``) and the baseline (once) on every model."""
+    """Time ours (median of ``repeats``) and the baseline (as often, or once if slow) on
+    every model."""
     global ENV
     ENV = _child_env(tempfile.mkdtemp(prefix="bench-pycache-"))
     subprocess.run([sys.executable, "-m", "compileall", "-q", str(ROOT / "obsanalysis")],
@@ -172,21 +182,29 @@ def run(repeats: int = 3, baseline_timeout: float = 240.0, only=None,
         ours = json.loads(runs[-1][3]) if runs[-1][2] else {}
         wall = statistics.median(r[0] for r in runs)
         cpu = statistics.median(r[1] for r in runs)
-        inproc = [_timed([sys.executable, "-c", OURS, str(ROOT), str(PUB / f"{name}.toml"),
-                          *opts]) for _ in range(repeats)]
+        ours_argv = [sys.executable, "-c", OURS, str(ROOT), str(PUB / f"{name}.toml"), *opts]
+        base_argv = [sys.executable, "-c", BASELINE, str(PUB / f"{name}.toml"),
+                     "1" if "--identify" in opts else "0", str(ROOT),
+                     "1" if "--input-derivatives" in opts else "0"]
+        # ours and the baseline in turn (A B A B): a drift of the shared machine's speed
+        # affects both; a baseline slower than REPEAT_BELOW_S runs once
+        inproc, bruns = [], []
+        for i in range(repeats):
+            inproc.append(_timed(ours_argv))
+            if baseline and (i == 0 or (bruns[0][2] and bruns[0][0] < REPEAT_BELOW_S)):
+                bruns.append(_timed(base_argv, timeout=baseline_timeout))
         compute = statistics.median(json.loads(r[3])["compute_s"] for r in inproc if r[2])
         compute_cpu = statistics.median(json.loads(r[3])["compute_cpu_s"] for r in inproc
                                         if r[2])
         deferred = statistics.median(json.loads(r[3])["deferred_s"] for r in inproc if r[2])
-        bw, bc, bdone, bout = _timed(
-            [sys.executable, "-c", BASELINE, str(PUB / f"{name}.toml"),
-             "1" if "--identify" in opts else "0", str(ROOT),
-             "1" if "--input-derivatives" in opts else "0"],
-            timeout=baseline_timeout) if baseline else (float("nan"), float("nan"), False, "")
-        base = json.loads(bout) if bdone else {}
-        bcomp = base.get("compute_s", bw)   # unfinished: at least the time-out
-        bcpu = base.get("compute_cpu_s", bc)
-        bdef = base.get("deferred_s", 0.0)
+        bdone = bool(bruns) and all(r[2] for r in bruns)
+        bw = statistics.median(r[0] for r in bruns) if bruns else float("nan")
+        bc = statistics.median(r[1] for r in bruns) if bruns else float("nan")
+        parsed = [json.loads(r[3]) for r in bruns] if bdone else []
+        bcomp = _median(parsed, "compute_s", bw)   # unfinished: at least the time-out
+        bcpu = _median(parsed, "compute_cpu_s", bc)
+        bdef = _median(parsed, "deferred_s", 0.0)
+        base = parsed[0] if parsed else {}
         row = {"wall_median_s": round(wall, 3), "cpu_median_s": round(cpu, 3),
                "compute_median_s": round(compute, 3), "compute_cpu_median_s":
                round(compute_cpu, 3),

@@ -20,7 +20,8 @@ control step without acceptance test, ``fatrop``, ``ipopt`` = the robust referen
 the same NLP: IPOPT at tol :data:`CALIBRATE_TOL` against the reference IPOPT at
 :data:`REF_TOL`, on the same seeds. Where that check fails too, it cannot tell a solver
 that is as good as IPOPT from one that is not, and a failing path is judged by its
-per-step optimality instead (as ``bench_filters --calibrate`` does for the filters).
+per-step optimality instead (as ``bench_filters --calibrate`` does for the filters), and
+every path is also checked against the tighter IPOPT as the reference (``against_tight``).
 
 No timing is asserted anywhere: this is a measurement.
 """
@@ -132,7 +133,11 @@ def run(quick: bool = False, seeds: int | None = None, metrics=None, paths=None,
             row["calibration"] = {
                 "tol": CALIBRATE_TOL, "reference_tol": REF_TOL,
                 "ensemble_check": ensemble_quality_check(tight, ens["ipopt"],
-                                                         conclusive=not quick)}
+                                                         conclusive=not quick),
+                # each path against the tighter IPOPT as the reference
+                "against_tight": {path: ensemble_quality_check(ens[path], tight,
+                                                               conclusive=not quick)
+                                  for path in paths}}
         out["unicycle"][metric] = row
     return out
 
@@ -157,7 +162,10 @@ def table(res: dict) -> str:
             chk = cal["ensemble_check"]
             lines.append(f"{'uni ' + metric:10} calibration: ipopt tol {cal['tol']:g} against "
                          f"tol {cal['reference_tol']:g} (two correct solvers): "
-                         f"{'ok' if chk['passes'] else 'DIFFERS'}")
+                         f"{'ok' if chk['passes'] else 'DIFFERS'}; against ipopt tol "
+                         f"{cal['tol']:g}: " + ", ".join(
+                             f"{p} {'ok' if c['passes'] else 'DIFFERS'}"
+                             for p, c in cal.get("against_tight", {}).items()))
     return "\n".join(lines)
 
 
