@@ -9,7 +9,7 @@ them.
 name               primary solver
 =================  ===================================================================
 ``auto``           ``sqp`` for models of at most :data:`AUTO_MAX_NX` states and the
-                   metrics O1, O2 (``fatrop`` without a C compiler or DAQP; O3: ``fatrop``);
+                   metrics O1, O2, O3 (``fatrop`` without a C compiler or DAQP);
                    larger models (the fish): ``fatrop-stages`` for O1 and O2
                    (``ipopt-stages`` without a C compiler), ``ipopt`` for O3; O4: ``ipopt``
 ``sqp``            the compiled SQP (:mod:`.solvers.sqp`), needs a C compiler
@@ -40,10 +40,14 @@ SOLVER_NAMES = SOLVERS
 ALIASES = {"ipopt-gn": "ipopt-stages"}
 """Names of dropped options and what they run now."""
 
-AUTO_SQP_METRICS = ("O1", "O2")
-"""Metrics for which ``"auto"`` picks the SQP on small models. O3 is not among them: its
-paired 8-seed ensemble check against IPOPT failed (benchmarks/bench_sqp.py); FATROP's
-passed."""
+AUTO_SQP_METRICS = ("O1", "O2", "O3")
+"""Metrics for which ``"auto"`` picks the SQP on small models. On O3 the SQP's paired
+8-seed ensemble check against IPOPT at tol 1e-6 fails on the estimation-error maximum,
+but IPOPT at 1e-9 fails it by the same amount, and against IPOPT at 1e-9 as the reference
+the SQP passes (``python -m benchmarks.bench_sqp --calibrate``; its plans are never worse
+than IPOPT's by 1e-4 per step): the 1e-6 reference is the less accurate one. On O2 every
+pair of correct solvers fails the check (IPOPT 1e-9 against 1e-6 included), and the SQP
+is judged by its per-step optimality."""
 
 
 def primary(name: str, metric: str, nx: int) -> list[str]:
