@@ -6,8 +6,6 @@ import argparse
 import importlib
 import inspect
 import json
-import os
-import platform
 import sys
 import time
 import warnings
@@ -21,23 +19,7 @@ from . import (
     bench_scaling,
     bench_sqp,
 )
-from .common import ENSEMBLE_NOTE, QUALITY_NOTE, quality_label
-
-
-def machine() -> dict:
-    """Where the figures were measured."""
-    import casadi
-
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            cpu = next(line.split(":", 1)[1].strip() for line in fh
-                       if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-            "casadi": casadi.__version__, "platform": platform.platform(),
-            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+from .common import ENSEMBLE_NOTE, QUALITY_NOTE, machine, quality_label
 
 
 def derive_case(quick: bool) -> dict:

@@ -438,7 +438,7 @@ def main(argv=None) -> int:
     if "paths" in res:  # a skip was said once, by run()
         print(table(res))
     if a.json:
-        from .__main__ import machine
+        from .common import machine
 
         res["machine"] = machine()
         with open(a.json, "w") as fh:

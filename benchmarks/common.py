@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import platform
 import time
 from contextlib import contextmanager
 
@@ -383,3 +385,19 @@ def ratio(baseline_ms, ms):
     if not baseline_ms or not ms:
         return None
     return float(baseline_ms / ms)
+
+
+def machine() -> dict:
+    """Where the figures were measured."""
+    import casadi
+
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next(line.split(":", 1)[1].strip() for line in fh
+                       if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "casadi": casadi.__version__, "platform": platform.platform(),
+            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
