@@ -4,11 +4,10 @@ The report keeps its rendered pieces (figure SVGs, typeset equations, derivation
 ``<study>/report-cache/<kind>/<key>.<ext>``, so that re-rendering from cached runs takes
 seconds; ``derive`` keeps the symbolic proofs of the metric identities, which hold for
 every model, under the user cache (:func:`user_cache_root`). ``key`` is a SHA-256 of
-everything the piece depends on (input run keys and file stamps,
-``key`` is a SHA-256 of everything the piece depends on (input run keys and file stamps,
-the piece's kind and arguments, the package version and the source of the module that
-draws it). Entries are written atomically (temporary file, then :func:`os.replace`), so
-an interrupted render leaves either a whole entry or none. Each entry's first line is a
+everything the piece depends on (input run keys and file stamps, the piece's kind and
+arguments, the package version and the source of the module that draws it). Entries
+are written atomically (temporary file, then :func:`os.replace`), so an interrupted
+render leaves either a whole entry or none. Each entry's first line is a
 SHA-256 of the rest: an entry that was truncated or edited (a figure cut short, a
 derivation whose rank was changed) is a miss and is rewritten, like an unreadable one.
 Nothing here ever evaluates what it reads: entries are SVG text or JSON.
