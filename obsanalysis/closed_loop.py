@@ -25,6 +25,7 @@ from .codegen import ModelFunctions, model_functions
 from .dynamics import rk4_step
 from .ekf import EKF, ekf_functions, nees
 from .errors import ConfigError, SolverError
+from .fastcall import FastFunction
 from .models import load_model
 from .models.plants import plant
 from .nmpc import NMPC
@@ -218,6 +219,7 @@ def _loop(c: Settings, model, b: Built, config: Settings):
         x[pos] += np.random.default_rng([sc.seed, 1]).uniform(-sc.x0_spread, sc.x0_spread,
                                                               len(pos))
     filt = EKF(b.ekf, x[est] + z0_err, sens.P0, sens.Q, sens.R)
+    h, F_plant = FastFunction(sens.h), FastFunction(b.F_plant)  # this run's own buffers
     hook = plant(c.scenario.model).post_step
     supervisor = _supervisor(c)
 
@@ -239,7 +241,7 @@ def _loop(c: Settings, model, b: Built, config: Settings):
 
     p_plant = p_with_velocity([0.0, 0.0])  # the plant integrates absolute coordinates
     for k in range(K + 1):
-        y = np.asarray(sens.h(x, p_default)).ravel() + noise_y[k]
+        y = h(x, p_default)[0].ravel() + noise_y[k]
         xo = x[other] + noise_o[k]
         if healthy:
             nu, _ = filt.update(xo, y, p_default)
@@ -268,7 +270,7 @@ def _loop(c: Settings, model, b: Built, config: Settings):
         # plant, in absolute coordinates
         xa = x.copy()
         xa[list(pos)] += tgt[k]
-        xa = np.asarray(b.F_plant(xa, u, p_plant)).ravel()
+        xa = F_plant(xa, u, p_plant)[0].ravel()
         if hook is not None:
             xa = hook(xa)
         xa[list(pos)] -= tgt[k + 1]

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from .fastcall import FastFunction
+
 
 def _assemble(nx: int, est, other, z, xo):
     x = ca.SX(nx, 1)
@@ -138,20 +140,22 @@ class EKF:
 
     def __init__(self, fns: EKFFunctions, z0, P0, Q, R):
         self.fns = fns
+        # this filter's own buffers (FastFunction: no DM conversions per call)
+        self._predict, self._update = FastFunction(fns.predict), FastFunction(fns.update)
         self.z = np.asarray(z0, dtype=float).copy()
         self.P = np.asarray(P0, dtype=float).copy()
         self.Q = np.asarray(Q, dtype=float)
         self.R = np.atleast_2d(np.asarray(R, dtype=float))
 
     def predict(self, xo, u, p):
-        z, P = self.fns.predict(self.z, self.P, xo, u, p, self.Q)
-        self.z, self.P = np.asarray(z).ravel(), np.asarray(P)
+        z, P = self._predict(self.z, self.P, xo, u, p, self.Q)
+        self.z, self.P = z.ravel(), P
 
     def update(self, xo, y, p):
         """Fold in measurement ``y``; returns (innovation, S)."""
-        z, P, nu, S = self.fns.update(self.z, self.P, xo, y, p, self.R)
-        self.z, self.P = np.asarray(z).ravel(), np.asarray(P)
-        return np.asarray(nu).ravel(), np.asarray(S)
+        z, P, nu, S = self._update(self.z, self.P, xo, y, p, self.R)
+        self.z, self.P = z.ravel(), P
+        return nu.ravel(), S
 
     @property
     def healthy(self) -> bool:
