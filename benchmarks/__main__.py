@@ -47,6 +47,7 @@ def run_all(quick: bool = False) -> dict:
     # optional: acados in a venv of its own, skipped with its reason where it cannot be made
     res["acados"] = {"skipped": "--quick"} if quick else bench_acados.run()
     res["closed_loop"] = bench_runs.closed_loop_run(repeats, quick)
+    res["loop_calls"] = bench_runs.loop_calls(200 if quick else 2000)
     res["study"] = ({"skipped": "--quick"} if quick else bench_runs.full_study(jobs=2))
     res["scaling"] = bench_scaling.run(quick)
     res["report"] = ({"skipped": "--quick"} if quick else bench_report.run(quick=True))
