@@ -539,14 +539,6 @@ def _numeric_at(aug, values, input_derivatives, order) -> PointResult:
 
 # -- command line --------------------------------------------------------------------------
 
-def write_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` atomically, refusing a directory or a missing parent."""
-    from .results import atomic_write_text
-
-    probe_file(path, "--out")
-    atomic_write_text(Path(path), text)
-
-
 def _probe_dir(d: Path, option: str) -> None:
     """Create and remove a temporary file in directory ``d`` (proves it writable)."""
     import tempfile

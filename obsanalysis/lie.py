@@ -52,9 +52,11 @@ def _to_se(expr):
 
 def _from_se(matrix, symbols) -> sp.Matrix:
     back = {sp.Symbol(s.name): s for s in symbols}  # SymEngine drops assumptions
-    M = sp.Matrix(matrix._sympy_()).xreplace(back)
+    # entry by entry: one SymPy Matrix built at the end, not three on the way
+    entries = [e._sympy_().xreplace(back) for e in matrix]
+    M = sp.Matrix(matrix.rows, matrix.cols, entries)
     # SymEngine leaves d|x|/dx, d max(a, b)/da unevaluated; SymPy knows them (sign, Heaviside)
-    if M.has(sp.Derivative):
+    if any(e.has(sp.Derivative) for e in entries):
         M = M.replace(lambda e: isinstance(e, sp.Derivative), lambda e: e.doit())
     return M
 

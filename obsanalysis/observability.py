@@ -674,7 +674,7 @@ def _numerically_zero(expr, symbols, rng) -> bool:
 def _unique_rows(R: sp.Matrix):
     seen, rows = set(), []
     for i in range(R.rows):
-        key = tuple(sp.srepr(e) for e in R.row(i))
+        key = tuple(R.row(i))  # structural equality, as srepr's (without printing)
         if key not in seen:
             seen.add(key)
             rows.append(i)

@@ -6,6 +6,8 @@ Never imports CasADi (``--emit`` loads the code generator only when asked).
 from __future__ import annotations
 
 import argparse
+import gc
+from pathlib import Path
 
 
 def _order(text: str):
@@ -71,9 +73,9 @@ def run(args) -> int:
         probe_directory,
         probe_file,
         render,
-        write_atomic,
     )
     from ..errors import InputError
+    from ..results import atomic_write_text
 
     out, emit_dir = args.out, getattr(args, "emit", None)
     if out is not None:
@@ -86,6 +88,11 @@ def run(args) -> int:
         raise InputError(f"--timeout must be a positive number of seconds, not {timeout:g}")
     budget = ident.Budget(timeout)
     dog = _watchdog(budget)
+    # the collector need not walk every object of SymPy's and NumPy's imports again at each
+    # of the derive's collections; unfrozen after, so nothing is kept from a later one
+    freeze = gc.get_freeze_count() == 0
+    if freeze:
+        gc.freeze()
     try:
         model = load_cli_model(args.model, getattr(args, "range_output", None))
         d = derive(model, order=args.order, at=args.at, when=args.when,
@@ -102,8 +109,10 @@ def run(args) -> int:
             emit(model, emit_dir)
     finally:
         dog.cancel()
-    if out:
-        write_atomic(out, text)
+        if freeze:
+            gc.unfreeze()
+    if out:  # probed above, before any work
+        atomic_write_text(Path(out), text)
     else:
         print(text, end="")
     return 0
