@@ -152,12 +152,14 @@ def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: in
 
 @dataclass
 class GaussNewton:
-    """The oracles of :func:`gauss_newton`; ``hessian(x, p)`` is the full (symmetric) H."""
+    """The oracles of :func:`gauss_newton`; ``hessian(x, p)`` is the full (symmetric) H and
+    ``oracle(x, p) -> (f, grad, H)`` all three from one graph (what the SQP takes)."""
 
     grad_f: ca.Function
     hess_lag: ca.Function
     hessian: ca.Function
     compiled: bool
+    oracle: ca.Function | None = None
 
 
 def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
@@ -251,12 +253,37 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
     hess = ca.Function("gn_hess_lag", [Uv, P, lam_f, lam_g], [ca.triu(lam_f * H)],
                        ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
     full = ca.Function("gn_hessian", [Uv, P], [H], ["x", "p"], ["hess_f_x_x"])
+    oracle = ca.Function("gn_oracle", [Uv, P], [f, grad, H], ["x", "p"], ["f", "grad", "H"])
     compiled = False
     if compile_stages:
         ext = compiled_functions([grad_f, hess])
         if ext is not None:
             grad_f, hess, compiled = ext["gn_grad_f"], ext["gn_hess_lag"], True
-    return GaussNewton(grad_f, hess, full, compiled)
+    return GaussNewton(grad_f, hess, full, compiled, oracle)
+
+
+def rollout_gradient(F: ca.Function, stage_cost: ca.Function, N: int) -> ca.Function:
+    """``(x, p) -> (f, grad)``: the single-shooting cost of :func:`gauss_newton` and its
+    gradient by reverse mode (adjoints) over the rollout.
+
+    An MX graph calling ``F`` and ``l`` ``N`` times each; CasADi's reverse derivative
+    calls their adjoint functions (each generated once) backwards along it. On the fish
+    about five evaluations of the cost, against the stage Jacobians (18 + 3 directions a
+    stage) that the forward sensitivities of :func:`gauss_newton` need: what an SQP step
+    that keeps its Hessian costs.
+    """
+    nx, nu, npar = F.size1_in(0), F.size1_in(1), F.size1_in(2)
+    layout = Layout(nx, nu, npar, N, False)
+    Uv, P = ca.MX.sym("x", nu * N), ca.MX.sym("p", layout.size)
+    v = layout.unpack(P)
+    xk, alpha, pm = v["x0"], v["alpha"], v["p_stage"]
+    f = 0
+    for k in range(N):
+        uk = Uv[k * nu:(k + 1) * nu]
+        xk = F(xk, uk, pm[:, k])
+        f = f + stage_cost(xk, uk, pm[:, k], alpha)
+    return ca.Function("rollout_gradient", [Uv, P], [f, ca.gradient(f, Uv)], ["x", "p"],
+                       ["f", "grad"])
 
 
 
@@ -265,7 +292,7 @@ CONVEX_DELTA = 1e-8
 """Smallest pivot of :func:`convexified`, relative to the largest diagonal entry."""
 
 
-def convexified(H: ca.SX, delta: float = CONVEX_DELTA) -> ca.SX:
+def convexified(H: ca.SX, delta: float = CONVEX_DELTA, scaled: bool = False) -> ca.SX:
     """A positive definite modification of the symmetric (dense) ``H``: ``L D L^T`` from the
     modified Cholesky factorisation of Gill, Murray and Wright (1981; Nocedal and Wright,
     *Numerical Optimization*, 2nd ed., Algorithm 3.4 without pivoting).
@@ -279,7 +306,21 @@ def convexified(H: ca.SX, delta: float = CONVEX_DELTA) -> ca.SX:
     SX (``n^3 / 6`` operations): no iteration, no failure flag, compiled with the rest of
     an SQP step. Its eigen-decomposition alternative (eigen-clip by Jacobi sweeps) cost
     0.06 ms per 10 x 10 Hessian here, this 0.01 ms.
+
+    With ``scaled`` the factorisation is of the Jacobi-scaled ``S H S``,
+    ``S = diag(|H_ii|)^(-1/2)`` (unit diagonal magnitudes), and the result scaled back.
+    The factorisation is not scale invariant: on the fish, whose Hessian diagonal spans
+    0.07 to 4000 (the inputs have different units), the unscaled one modifies the stiff
+    directions so much that the SQP stops 1e-4 (relative) short of IPOPT's objective;
+    scaled, it converges in 3-5 steps to within 1e-7, like an eigenvalue flip.
     """
+    if scaled:
+        n = H.shape[0]
+        dg = ca.fabs(ca.diag(H))
+        floor = 1e-12 * ca.fmax(ca.mmax(dg), 1e-300)
+        sc = 1 / ca.sqrt(ca.fmax(dg, floor))
+        M = convexified(H * ca.mtimes(sc, sc.T), delta)
+        return M * ca.mtimes(1 / sc, (1 / sc).T)
     n = H.shape[0]
     A = [[H[i, j] for j in range(n)] for i in range(n)]
     gamma = ca.fabs(A[0][0])

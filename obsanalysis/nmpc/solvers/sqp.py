@@ -40,7 +40,7 @@ import numpy as np
 
 from ...errors import ConfigError
 from ..cache import compile_cached, load
-from ..derivatives import convexified
+from ..derivatives import _fold, convexified, gauss_newton, rollout_gradient
 
 ITERATIONS = 30
 """At most this many SQP steps per control step: the compiled loop stops at the first
@@ -63,6 +63,18 @@ VIOL_TOL = 1e-9
 
 FLAGS = ("-O2",)
 
+STAGES_FLAGS = ("-O1",)
+"""Compiler flags of :func:`make_stages` (with CasADi's ``avoid_stack``). The fish's stage
+Hessian is one straight-line function of 99 000 lines, and gcc's register allocation
+grows faster than linearly in such a function's live values: with the values in local
+variables (CasADi's default) it alone took 218 s at ``-O1`` and the whole SQP 439 s at
+``-O2`` (2 shared cores, 2026-12-17); in the work array, 70 s at ``-O1``, and it runs
+faster (61 against 80 us a call; ``-O2`` was slower still, on the stage Jacobians 21
+against 18 us)."""
+
+STAGES_LOOP = {"extrapolate": (2.0, 4.0, 8.0), "scaled": True, "viol_tol": 1e-7}
+"""The :func:`sqp_function` options of :func:`make_stages` (see there)."""
+
 
 def daqp_link() -> tuple[tuple, tuple] | None:
     """Compiler and linker arguments for CasADi's bundled DAQP (headers, static library),
@@ -74,11 +86,32 @@ def daqp_link() -> tuple[tuple, tuple] | None:
     return (f"-I{root / 'include'}",), (str(lib), "-lm")
 
 
+def _extrapolated(objective, U, d, P, lo, hi, D, off, lbg, ubg, factors):
+    """``U + t d`` with ``t`` the best of 1 and ``factors`` by the objective, each cut to the
+    longest step that stays within the (linear) constraints, never below 1."""
+    def longest(x, dx, lo, hi):
+        # the step multiplier at which each row meets its bound (inf where dx = 0)
+        big = ca.inf
+        t = ca.if_else(dx > 1e-14, (hi - x) / dx, ca.if_else(dx < -1e-14, (lo - x) / dx, big))
+        return ca.mmin(ca.vertcat(t, big))
+
+    DU, Dd = ca.mtimes(D, U) + off, ca.mtimes(D, d)
+    t_max = ca.fmin(longest(U, d, lo, hi), longest(DU, Dd, lbg, ubg))
+    t_best, f_best = ca.MX(1), objective(U + d, P)
+    for a in factors:
+        t = ca.fmax(ca.fmin(float(a), t_max), 1)
+        f = objective(U + t * d, P)
+        better = f < f_best  # false for NaN
+        t_best, f_best = ca.if_else(better, t, t_best), ca.if_else(better, f, f_best)
+    return U + t_best * d
+
+
 def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
-                 oracle: ca.Function | None = None) -> ca.Function:
+                 oracle: ca.Function | None = None, gradient: ca.Function | None = None,
+                 extrapolate=(), scaled: bool = False,
+                 viol_tol: float = VIOL_TOL) -> ca.Function:
     """The SQP loop as one Function ``(x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0, tol) ->
     (x, f, lam_x, lam_g, step, rel, iter)``.
-
 
     Up to ``iterations`` SQP steps; after the first, each runs only while the relative
     decrease the previous QP predicted (``rel``) is above ``tol`` (a CasADi switch: the
@@ -87,6 +120,14 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
 
     ``nlp`` is the single-shooting NLP (its constraints linear in ``x``); ``oracle``,
     ``(x, p) -> (f, grad, H)``, supplies the derivatives (default: CasADi's, of ``nlp``).
+    With ``gradient``, ``(x, p) -> (f, grad)``, only the first step evaluates the Hessian
+    and the later ones keep its convexification (chord steps: the same fixed point, a
+    KKT point, for the price of a gradient). ``extrapolate``: step multipliers above 1
+    tried along each QP step, cut to the constraints, the best by the objective kept
+    (where the cost is concave along a step the convexified model underestimates how far
+    to go, and full steps creep at a linear rate). ``scaled``: the convexification of the
+    Jacobi-scaled Hessian (:func:`~obsanalysis.nmpc.derivatives.convexified`).
+    ``viol_tol``: how far outside the constraints an accepted iterate may be.
     ``name`` must be a C identifier.
     """
     U, P, g = nlp["x"], nlp["p"], nlp["g"]
@@ -97,8 +138,11 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
         # the code is run cold (the closed loop's Python evicts it between steps)
         oracle = ca.Function(f"{name}_oracle", [U, P], [nlp["f"], grad, H], {"cse": True})
     Hs = ca.SX.sym("H", n, n)
-    convex = ca.Function(f"{name}_convexify", [Hs], [convexified((Hs + Hs.T) / 2)],
-                         {"cse": True})
+    convex = ca.Function(f"{name}_convexify", [Hs],
+                         [convexified((Hs + Hs.T) / 2, scaled=scaled)], {"cse": True})
+    # the objective alone (an oracle call would evaluate its Hessian too, the fish's
+    # dominant cost, to report f)
+    objective = ca.Function(f"{name}_f", [U, P], [nlp["f"]], {"cse": True})
     D = ca.jacobian(g, U)
     if ca.depends_on(D, ca.vertcat(U, P)):
         raise ConfigError("the SQP needs constraints linear in the inputs, with constant "
@@ -113,40 +157,57 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
     tol = ca.MX.sym("tol")
     Uk, Pm, lbx, ubx, lbg, ubg, lx, lg = ins
 
-    # one SQP step, state (U, lam_x, lam_g, step, rel) -> the same, as a Function
+    # one SQP step, state (U, lam_x, lam_g, step, rel[, H]) -> the same, as a Function
     S = [ca.MX.sym(k, s) for k, s in sizes] + [ca.MX.sym("off", m), ca.MX.sym("step"),
                                                ca.MX.sym("rel")]
     sU, sP, slbx, subx, slbg, subg, slx, slg, soff, sstep, srel = S
+    Dm = ca.MX(D)
+
+    def step(fk, gk, Hm):
+        DU = ca.mtimes(Dm, sU) + soff
+        r = qp(h=Hm, g=gk, a=Dm, lbx=slbx - sU, ubx=subx - sU,
+               lba=slbg - DU, uba=subg - DU, lam_x0=slx, lam_a0=slg)
+        Un = sU + r["x"]
+        if extrapolate:
+            Un = _extrapolated(objective, sU, r["x"], sP, slbx, subx, Dm, soff, slbg, subg,
+                               extrapolate)
+        DUn = ca.mtimes(Dm, Un) + soff
+        # how far the new iterate is outside the (linear) constraints: DAQP, warm-started,
+        # now and then returns a step that violates a rate bound by ~1e-4 with a tiny
+        # predicted decrease; the next QP, whose constraints are exact, repairs it
+        viol = ca.mmax(ca.vertcat(slbx - Un, Un - subx, slbg - DUn, DUn - subg, 0))
+        # the decrease is made non-acceptable (+inf) while the iterate is infeasible
+        rel = (-r["cost"] / ca.fmax(ca.fabs(fk), 1e-12)
+               + ca.if_else(viol > viol_tol, ca.inf, 0))
+        return [Un, r["lam_x"], r["lam_a"], ca.mmax(ca.fabs(Un - sU)), rel]
+
     fk, gk, Hk = oracle(sU, sP)
-    DU = ca.mtimes(ca.MX(D), sU) + soff
-    r = qp(h=convex(Hk), g=gk, a=ca.MX(D), lbx=slbx - sU, ubx=subx - sU,
-           lba=slbg - DU, uba=subg - DU, lam_x0=slx, lam_a0=slg)
-    Un = sU + r["x"]
-    DUn = ca.mtimes(ca.MX(D), Un) + soff
-    # how far the new iterate is outside the (linear) constraints: DAQP, warm-started,
-    # now and then returns a step that violates a rate bound by ~1e-4 with a tiny
-    # predicted decrease; the next QP, whose constraints are exact, repairs it
-    viol = ca.mmax(ca.vertcat(slbx - Un, Un - subx, slbg - DUn, DUn - subg, 0))
-    # the decrease is made non-acceptable (+inf) while the iterate is infeasible
-    rel = -r["cost"] / ca.fmax(ca.fabs(fk), 1e-12) + ca.if_else(viol > VIOL_TOL, ca.inf, 0)
-    advance = ca.Function(f"{name}_step", S, [Un, r["lam_x"], r["lam_a"],
-                                              ca.mmax(ca.fabs(r["x"])), rel])
-    stay = ca.Function(f"{name}_stay", S, [sU, slx, slg, sstep, srel])
+    if gradient is None:
+        first = advance = ca.Function(f"{name}_step", S, step(fk, gk, convex(Hk)))
+        kept = []
+    else:  # the first step's convexified Hessian is carried through the chord steps
+        Hm, sH = convex(Hk), ca.MX.sym("Hm", n, n)
+        first = ca.Function(f"{name}_first", S, step(fk, gk, Hm) + [Hm])
+        fc, gc = gradient(sU, sP)[:2]
+        advance = ca.Function(f"{name}_step", S + [sH], step(fc, gc, sH) + [sH])
+        kept = [sH]
+    stay = ca.Function(f"{name}_stay", S + kept, [sU, slx, slg, sstep, srel] + kept)
     maybe = ca.Function.if_else(f"{name}_maybe", stay, advance)
 
     off = g0(Pm)
-    Uk, lx, lg, step, rel = advance(Uk, Pm, lbx, ubx, lbg, ubg, lx, lg, off, 0, 0)
+    state = first(Uk, Pm, lbx, ubx, lbg, ubg, lx, lg, off, 0, 0)
     count = ca.MX(1)
     for _ in range(iterations - 1):
+        Ui, lxi, lgi, stepi, rel, *Hi = state
         done = ca.logic_or(rel <= tol, rel != rel)  # accepted, or no use going on
-        Uk, lx, lg, step, rel = maybe(done, Uk, Pm, lbx, ubx, lbg, ubg, lx, lg, off, step,
-                                      rel)
+        state = maybe(done, Ui, Pm, lbx, ubx, lbg, ubg, lxi, lgi, off, stepi, rel, *Hi)
         count = count + 1 - done
-    f = oracle(Uk, Pm)[0]
+    Uk, lx, lg, step_size, rel = state[:5]
+    f = objective(Uk, Pm)
     # NaN when any output is not finite (0 * inf and 0 * NaN are NaN; no fast-math flags,
     # so the compiler keeps them)
     rel = rel + 0 * (ca.sum1(Uk) + ca.sum1(lx) + ca.sum1(lg) + f)
-    return ca.Function(name, ins + [tol], [Uk, f, lx, lg, step, rel, count],
+    return ca.Function(name, ins + [tol], [Uk, f, lx, lg, step_size, rel, count],
                        [str(v.name()) for v in ins] + ["tol"],
                        ["x", "f", "lam_x", "lam_g", "step", "rel", "iter"])
 
@@ -156,7 +217,10 @@ class SQPSolver:
 
     def __init__(self, nlp: dict, iterations: int = ITERATIONS,
                  decrease_tol: float | None = None, oracle: ca.Function | None = None,
-                 name: str | None = None):
+                 name: str | None = None, flags=FLAGS, avoid_stack: bool = False, **loop):
+        """``loop``: the other keywords of :func:`sqp_function`; ``flags``: the compiler's;
+        ``avoid_stack``: CasADi's code generator keeps work values in its work array, not
+        in local variables (see :data:`STAGES_FLAGS`)."""
         link = daqp_link()
         if link is None:
             raise ConfigError("the SQP solver needs CasADi's DAQP (headers and "
@@ -165,15 +229,16 @@ class SQPSolver:
         self.iterations = int(iterations)
         self.decrease_tol = (DECREASE_TOL if iterations > 1 else np.inf) \
             if decrease_tol is None else float(decrease_tol)
-        fn = sqp_function(nlp, self.iterations, name, oracle)
+        fn = sqp_function(nlp, self.iterations, name, oracle, **loop)
 
         def generate(filename):
-            cg = ca.CodeGenerator(filename, {"with_header": False})
+            cg = ca.CodeGenerator(filename, {"with_header": False,
+                                             "avoid_stack": bool(avoid_stack)})
             cg.add(fn)
             cg.generate()
 
         def build():
-            libs = compile_cached([(name, generate)], FLAGS + link[0], link[1])
+            libs = compile_cached([(name, generate)], tuple(flags) + link[0], link[1])
             return None if libs is None else libs[name]
 
         so = build()
@@ -219,3 +284,24 @@ class SQPSolver:
             return f"infeasible iterate after {self.iterations} iterations"
         return (f"not converged in {self.iterations} iterations (predicted relative "
                 f"decrease {rel:.2g})")
+
+
+def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
+    """The compiled SQP with derivatives assembled per stage (``"sqp-stages"``).
+
+    For models whose whole-rollout Hessian CasADi cannot compile (the 18-state fish):
+    the first step of each solve takes the exact gradient and Hessian from
+    :func:`~obsanalysis.nmpc.derivatives.gauss_newton` (``exact=True``), the later ones
+    the gradient by adjoints (:func:`~obsanalysis.nmpc.derivatives.rollout_gradient`)
+    with that Hessian kept; the options are :data:`STAGES_LOOP` (``options`` override
+    them). Constant parameters (``fixed_p``, NaN where set per stage) are folded into
+    the stage functions. ``pb`` is the :class:`~obsanalysis.nmpc.problem.Problem`.
+    """
+    F, L = pb.F, pb.stage_cost()
+    if fixed_p is not None:
+        F, L = _fold(F, 2, fixed_p), _fold(L, 2, fixed_p)
+    gn = gauss_newton(F, L, pb.N, exact=True)
+    loop = {**STAGES_LOOP, **options}
+    return SQPSolver(nlp, oracle=gn.oracle, gradient=rollout_gradient(F, L, pb.N),
+                     name=loop.pop("name", "nmpc_sqp_stages"), flags=STAGES_FLAGS,
+                     avoid_stack=True, **loop)
