@@ -1,14 +1,18 @@
 """Fish NMPC per-step solve time over real closed-loop runs (O1 and O2, static target).
 
-Run ``python benchmarks/bench_fish.py [--quick] [--solver auto|ipopt|fatrop] [--check]
-[--calibrate] [--seeds S] [--json FILE]``. Reports, for each metric, the median and 95th
+Run ``python -m benchmarks.bench_fish [--quick] [--solver NAME] [--compare NAME ...]
+[--check] [--calibrate] [--seeds S] [--json FILE]``. Reports, for each metric, the median and 95th
 percentile of the NMPC solve time per control step, the mean iteration count and the
 number of failed solves, using the fish defaults of ``obsanalysis.glider`` (1 s steps,
 10 s horizon, 2 RK4 sub-steps per step in the prediction). The default configuration
-(``"auto"``) is, on the fish, FATROP on the stage-ordered NLP whose derivatives are
-assembled from per-stage functions compiled to C (``"fatrop-stages"`` in
-:mod:`obsanalysis.nmpc`); ``--solver ipopt`` measures the robust single-shooting IPOPT
-whose exact Hessian CasADi evaluates on the whole rollout. The first call also builds
+(``"auto"``) is, on the fish, the compiled SQP whose first step per solve takes the exact
+Hessian assembled from per-stage functions (``"sqp-stages"`` in :mod:`obsanalysis.nmpc`);
+``--solver fatrop-stages`` measures FATROP on the stage-ordered NLP (the default before),
+``--solver ipopt`` the robust single-shooting IPOPT whose exact Hessian CasADi evaluates
+on the whole rollout. ``--compare NAME`` (repeatable) runs that solver's ensemble too,
+right after the configuration's in the same process, for side-by-side figures (with
+``--check`` its own checks as well); ``retries`` count the steps where the primary solver
+failed and IPOPT solved. The first call also builds
 (and, on a cold cache, compiles) the NLP: a 5-step warm-up run precedes the timed runs,
 and ``wall_s`` includes it.
 
@@ -41,7 +45,7 @@ import sys
 import time
 from pathlib import Path
 
-from obsanalysis.settings import make_settings
+from obsanalysis.settings import SOLVERS, make_settings
 
 if __package__ in (None, ""):  # run as a script: make ``benchmarks.common`` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -100,9 +104,20 @@ def open_loop_gap(c) -> dict:
             "frac_worse_1e-2": float(np.mean(g > 1e-2)), "max_rel_worse": float(g.max())}
 
 
+def _row(r: dict, seeds: int) -> dict:
+    """The timing and failure figures of one :func:`benchmarks.common.seed_runs` result."""
+    n = r["steps_per_run"] * len(r["runs"])
+    retries = sum(x.get("retries", 0) for x in r["runs"])
+    return {**{k: r[k] for k in ("median_ms", "p95_ms", "mean_iterations", "failures",
+                                 "wall_s", "timing", "runs")},
+            "n_solves": r["steps_per_run"], "seeds": seeds, "retries": retries,
+            "retries_per_1000": 1000 * retries / n if n else 0.0,
+            "failures_per_1000": 1000 * r["failures"] / n if n else 0.0}
+
+
 def run(quick: bool = False, solver: str = "auto", check: bool = False,
         seeds: int | None = None, calibrate: bool = False, duration: float | None = None,
-        jobs: int = 2) -> dict:
+        jobs: int = 2, compare=()) -> dict:
     """Benchmark the fish NMPC in closed loop.
 
     Parameters
@@ -124,6 +139,9 @@ def run(quick: bool = False, solver: str = "auto", check: bool = False,
         Simulated seconds per run, overriding ``quick``'s 60 s and the default 300 s.
     jobs : int
         Pool processes for the IPOPT ensembles (seeds ``1 ..``; their seed 0 is timed alone).
+    compare : sequence of str
+        Other solvers run over the same seeds right after the configuration's (serial, in
+        this process): their figures under ``"compare"``, with ``check`` their checks.
 
     Returns
     -------
@@ -150,9 +168,8 @@ def run(quick: bool = False, solver: str = "auto", check: bool = False,
         config = make_settings(**{"model": "fish", "target": "static", "metric": metric,
                               "alpha": alpha, "solver": solver, "duration": duration})
         fast = _ensemble(config, seeds)  # serial, after a 5-step warm-up: the timed figures
-        row = {"alpha": alpha, **{k: fast[k] for k in (
-            "median_ms", "p95_ms", "mean_iterations", "failures", "wall_s", "timing",
-            "runs")}, "n_solves": fast["steps_per_run"], "seeds": seeds}
+        row = {"alpha": alpha, **_row(fast, seeds)}
+        others = {name: _ensemble(config.replace(solver=name), seeds) for name in compare}
         ref = None
         if check or calibrate:
             ref = _ensemble(config.replace(solver="ipopt", tol=REF_TOL), seeds, jobs=jobs)
@@ -161,6 +178,12 @@ def run(quick: bool = False, solver: str = "auto", check: bool = False,
             row.update(compare_runs(fast, ref, conclusive))
             row["ratio_vs_ipopt"] = ratio(ref["median_ms"], fast["median_ms"])
             row["open_loop_seed0"] = open_loop_gap(config.replace(seed=0))
+        for name, r in others.items():
+            o = row.setdefault("compare", {})[name] = _row(r, seeds)
+            o["time_ratio"] = ratio(r["median_ms"], fast["median_ms"])  # x faster
+            if check:
+                o.update(compare_runs(r, ref, conclusive))
+                o["open_loop_seed0"] = open_loop_gap(config.replace(seed=0, solver=name))
         if calibrate:
             tight = _ensemble(config.replace(solver="ipopt", tol=CALIBRATE_TOL), seeds,
                               jobs=jobs)
@@ -174,7 +197,7 @@ def run(quick: bool = False, solver: str = "auto", check: bool = False,
                        "solver": config.nmpc.solver,
                        "tol": config.nmpc.tol, "ipopt_tol": REF_TOL,
                        "duration_s": duration, "seeds": seeds, "conclusive": conclusive,
-                       "ipopt_jobs": jobs}
+                       "ipopt_jobs": jobs, "compare": list(compare)}
     return out
 
 
@@ -213,8 +236,8 @@ def report(res: dict) -> str:
         lines.append(f"fish {metric} alpha={r['alpha']} ({st['solver']}, tol {st['tol']:g}): "
                      f"median {r['median_ms']:.1f} ms, p95 {r['p95_ms']:.1f} ms, mean iterations "
                      f"{r['mean_iterations']:.1f}, failures {r['failures']}/"
-                     f"{r['n_solves'] * r['seeds']}, wall {r['wall_s']:.1f} s "
-                     f"({r['timing']})")
+                     f"{r['n_solves'] * r['seeds']}, retries {r['retries']}, wall "
+                     f"{r['wall_s']:.1f} s ({r['timing']})")
         if "quality_check" in r:
             ref = r["ipopt"]
             lines.append(f"  ipopt tol {REF_TOL:g}: median {ref['median_ms']:.1f} ms, p95 "
@@ -230,6 +253,19 @@ def report(res: dict) -> str:
                          f"> 1e-3 in {100 * g['frac_worse_1e-3']:.0f} %, by > 1 % in "
                          f"{100 * g['frac_worse_1e-2']:.0f} %, at most "
                          f"{100 * g['max_rel_worse']:.1f} % worse")
+        for name, o in r.get("compare", {}).items():
+            lines.append(f"  {name}: median {o['median_ms']:.1f} ms, p95 {o['p95_ms']:.1f} ms, "
+                         f"mean iterations {o['mean_iterations']:.1f}, failures "
+                         f"{o['failures']}, retries {o['retries']}; {st['solver']} is "
+                         f"{o['time_ratio']:.2f}x faster")
+            if "quality_check" in o:
+                lines += _check_lines((name, "ipopt"), o["quality_check"],
+                                      o["per_run_check_seed0"])
+                g = o["open_loop_seed0"]
+                lines.append(f"  {name} per step (seed 0, {g['steps']} steps): median "
+                             f"{g['median_rel_gap']:+.1e}, worse by > 1e-3 in "
+                             f"{100 * g['frac_worse_1e-3']:.0f} %, at most "
+                             f"{100 * g['max_rel_worse']:.1f} % worse")
     for metric, c in res.get("calibrate", {}).items():
         lines.append(f"calibration, fish {metric} alpha={c['alpha']}: ipopt tol "
                      f"{CALIBRATE_TOL:g} against ipopt tol {REF_TOL:g} (two correct solvers)")
@@ -242,7 +278,10 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true",
                     help=f"60 s runs, {QUICK_SEEDS} seeds: a smoke test (not conclusive)")
-    ap.add_argument("--solver", default="auto", help="NMPC solver (default: auto)")
+    ap.add_argument("--solver", default="auto", choices=SOLVERS,
+                    help="NMPC solver (default: auto)")
+    ap.add_argument("--compare", action="append", default=[], choices=SOLVERS,
+                    help="also run this solver over the same seeds, side by side")
     ap.add_argument("--check", action="store_true",
                     help="also run solver=ipopt, tol 1e-6 over the seeds; ensemble check")
     ap.add_argument("--calibrate", action="store_true",
@@ -254,8 +293,9 @@ if __name__ == "__main__":
     a = ap.parse_args()
     t0 = time.perf_counter()
     res = run(quick=a.quick, solver=a.solver, check=a.check, seeds=a.seeds,
-              calibrate=a.calibrate)
+              calibrate=a.calibrate, compare=a.compare)
     res["total_wall_s"] = time.perf_counter() - t0
+    res["command"] = "python -m benchmarks.bench_fish " + " ".join(sys.argv[1:])
     print(report(res))
     print(json.dumps(res["settings"]))
     if a.check or a.calibrate:

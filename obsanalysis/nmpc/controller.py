@@ -63,6 +63,10 @@ def _build_primary(kind: str, pb: Problem, nlp: dict, max_iter: int, tol: float,
         from .solvers.sqp import SQPSolver
 
         return SQPSolver(nlp), True
+    if kind == "sqp-stages":
+        from .solvers.sqp import make_stages
+
+        return make_stages(pb, nlp, fixed_p), True
     from .solvers.fatrop import FatropSolver
 
     ms = MultipleShooting(pb)
@@ -127,6 +131,8 @@ class NMPC:
         self._epoch = 0  # bumped by abandon(): a late solve then changes nothing
         self.abandoned = 0
         self.solver, self.solver_name, self.compiled = self.ipopt, "ipopt", False
+        if timeout is not None and solver == "auto":  # only FATROP runs in a child process
+            kinds = kinds[kinds.index("fatrop-stages"):] if "fatrop-stages" in kinds else kinds
         for i, kind in enumerate(kinds):
             if kind == "ipopt":
                 break

@@ -223,32 +223,56 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", nu * N)
     v = layout.unpack(P)
     xk, alpha, pm = v["x0"], v["alpha"], v["p_stage"]
-    J = ca.MX(nx, nu * N)
-    f, grad, H = 0, ca.MX(nu * N, 1), ca.MX(nu * N, nu * N)
-    xs, As, Ss, gxs = [], [], [], []
+    n = nu * N
+
+    def select(k, width):
+        """``E_k``: the rows of ``u_k`` among the first ``width`` entries of U."""
+        return ca.DM(ca.Sparsity.triplet(nu, width, list(range(nu)),
+                                         list(range(k * nu, (k + 1) * nu))), 1.0)
+
+    f, grad = 0, ca.MX(n, 1)
+    xs, As, Js, gs, hs = [], [], [], [], []  # J_k = d x_{k+1} / d (u_0 .. u_k), dense
     for k in range(N):
         uk = Uv[k * nu:(k + 1) * nu]
-        E = ca.DM(ca.Sparsity.triplet(nu, nu * N, list(range(nu)),
-                                      list(range(k * nu, (k + 1) * nu))), 1.0)
         xs.append(xk)
-        Ss.append(ca.vertcat(J, E))  # d(x_k, u_k)/dU
         xk, A, B = stage(xk, uk, pm[:, k])
         As.append(A)
-        J = ca.mtimes(A, J) + ca.mtimes(B, E)
+        Js.append(B if k == 0 else ca.horzcat(ca.mtimes(A, Js[-1]), B))
         lk, g, h = cost(xk, uk, pm[:, k], alpha)
-        G = ca.vertcat(J, E)
         f = f + lk
-        grad = grad + ca.mtimes(G.T, g)
-        H = H + ca.mtimes([G.T, h, G])
-        gxs.append(g[:nx])
+        w = nu * (k + 1)
+        G = ca.vertcat(Js[k], select(k, w))
+        grad = grad + ca.vertcat(ca.mtimes(G.T, g), ca.MX(n - w, 1))
+        gs.append(g)
+        hs.append(h)
+    zero = ca.MX(nx + nu, nx + nu)
+    dyn = [zero] * N  # Hess_(x_k, u_k) (lambda_{k+1}^T F_k)
     if exact:
         lam_next = ca.MX(nx, 1)
         for k in reversed(range(N)):
             # lambda_{k+1} = grad_x l_k + A_{k+1}^T lambda_{k+2}
-            lam_k1 = gxs[k] + (ca.mtimes(As[k + 1].T, lam_next) if k + 1 < N else 0)
-            uk = Uv[k * nu:(k + 1) * nu]
-            H = H + ca.mtimes([Ss[k].T, hess_dyn(xs[k], uk, pm[:, k], lam_k1), Ss[k]])
+            lam_k1 = gs[k][:nx] + (ca.mtimes(As[k + 1].T, lam_next) if k + 1 < N else 0)
+            dyn[k] = hess_dyn(xs[k], Uv[k * nu:(k + 1) * nu], pm[:, k], lam_k1)
             lam_next = lam_k1
+    # H by nodes: node k holds x_k, u_{k-1}, u_k, with the cost term of stage k - 1 on
+    # (x_k, u_{k-1}) and the dynamics term of stage k on (x_k, u_k) merged in one 24 x 24
+    # (fish) matrix Q_k and one product T_k^T Q_k T_k, T_k = d(x_k, u_{k-1}, u_k)/dU over
+    # the u_0 .. u_k it depends on: half the multiplications of the two products apart
+    H = ca.MX(n, n)
+    Z = ca.MX(nu, nu)
+    for k in range(N + 1):
+        w = nu * min(k + 1, N)
+        if k == 0:  # x_0 is fixed
+            T, Q = select(0, w), dyn[0][nx:, nx:]
+        else:
+            J = ca.horzcat(Js[k - 1], ca.MX(nx, w - nu * k))
+            h = hs[k - 1]
+            d = dyn[k] if k < N else zero
+            Q = ca.blockcat([[h[:nx, :nx] + d[:nx, :nx], h[:nx, nx:], d[:nx, nx:]],
+                             [h[nx:, :nx], h[nx:, nx:], Z],
+                             [d[nx:, :nx], Z, d[nx:, nx:]]])
+            T = ca.vertcat(J, select(k - 1, w), select(k, w) if k < N else ca.DM(nu, w))
+        H = H + ca.diagcat(ca.mtimes(T.T, ca.mtimes(Q, T)), ca.MX(n - w, n - w))
     grad_f = ca.Function("gn_grad_f", [Uv, P], [f, grad], ["x", "p"], ["f", "grad_f_x"])
     hess = ca.Function("gn_hess_lag", [Uv, P, lam_f, lam_g], [ca.triu(lam_f * H)],
                        ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
@@ -317,8 +341,8 @@ def convexified(H: ca.SX, delta: float = CONVEX_DELTA, scaled: bool = False) -> 
     if scaled:
         n = H.shape[0]
         dg = ca.fabs(ca.diag(H))
-        floor = 1e-12 * ca.fmax(ca.mmax(dg), 1e-300)
-        sc = 1 / ca.sqrt(ca.fmax(dg, floor))
+        floor = 1e-12 * ca.mmax(dg)
+        sc = ca.if_else(floor > 0, 1 / ca.sqrt(ca.fmax(dg, floor)), 1)  # H = 0: unscaled
         M = convexified(H * ca.mtimes(sc, sc.T), delta)
         return M * ca.mtimes(1 / sc, (1 / sc).T)
     n = H.shape[0]

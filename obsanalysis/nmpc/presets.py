@@ -10,9 +10,13 @@ name               primary solver
 =================  ===================================================================
 ``auto``           ``sqp`` for models of at most :data:`AUTO_MAX_NX` states and the
                    metrics O1, O2 (``fatrop`` without a C compiler or DAQP; O3: ``fatrop``);
-                   larger models (the fish): ``fatrop-stages`` for O1 and O2
-                   (``ipopt-stages`` without a C compiler), ``ipopt`` for O3; O4: ``ipopt``
-``sqp``            the compiled SQP (:mod:`.solvers.sqp`), needs a C compiler
+                   larger models (the fish): ``sqp-stages`` for O1 and O2
+                   (``fatrop-stages`` without DAQP or with ``solver_timeout``,
+                   ``ipopt-stages`` without a C compiler), ``ipopt`` for O3; O4: ``ipopt``
+``sqp``            the compiled SQP (:mod:`.solvers.sqp`), CasADi's Hessian of the whole
+                   rollout; needs a C compiler and DAQP
+``sqp-stages``     the compiled SQP with the stage-assembled exact Hessian (first step)
+                   and chord steps (:func:`.solvers.sqp.make_stages`; O1, O2)
 ``fatrop``         FATROP on the stage-ordered NLP, CasADi's derivatives (interpreted)
 ``fatrop-stages``  FATROP with the stage-assembled derivatives, compiled
 ``ipopt``          IPOPT, single shooting, exact Hessian (the robust reference)
@@ -30,9 +34,9 @@ from ..settings import SOLVERS
 from .problem import STAGE_METRICS
 
 AUTO_MAX_NX = 8
-"""``"auto"`` uses the compiled SQP up to this many states. Above, CasADi's whole-rollout
-Hessian of the 18-state fish cannot be compiled, so its NLPs take their derivatives from
-per-stage pieces (``fatrop-stages``)."""
+"""``"auto"`` uses the compiled SQP on CasADi's own derivatives up to this many states.
+Above, CasADi's whole-rollout Hessian of the 18-state fish cannot be compiled, so its NLPs
+take their derivatives from per-stage pieces (``sqp-stages``, else ``fatrop-stages``)."""
 
 SOLVER_NAMES = SOLVERS
 """Every accepted name (the settings validate against the same tuple)."""
@@ -57,7 +61,7 @@ def primary(name: str, metric: str, nx: int) -> list[str]:
             raise ConfigError(f"metric O4 (the Gramian) is solved by 'ipopt' (single "
                               f"shooting), not {name!r}")
         return ["ipopt"]
-    if name == "ipopt-stages" and metric not in STAGE_METRICS:
+    if name in ("ipopt-stages", "sqp-stages") and metric not in STAGE_METRICS:
         raise ConfigError(f"solver {asked!r} supports the metrics "
                           f"{', '.join(STAGE_METRICS)}, not {metric!r}: use 'ipopt'")
     if name != "auto":
@@ -65,5 +69,5 @@ def primary(name: str, metric: str, nx: int) -> list[str]:
     if nx <= AUTO_MAX_NX:
         return ["sqp", "fatrop"] if metric in AUTO_SQP_METRICS else ["fatrop"]
     if metric in STAGE_METRICS:
-        return ["fatrop-stages", "ipopt-stages", "ipopt"]
+        return ["sqp-stages", "fatrop-stages", "ipopt-stages", "ipopt"]
     return ["ipopt"]

@@ -63,14 +63,21 @@ VIOL_TOL = 1e-9
 
 FLAGS = ("-O2",)
 
-STAGES_FLAGS = ("-O1",)
-"""Compiler flags of :func:`make_stages` (with CasADi's ``avoid_stack``). The fish's stage
-Hessian is one straight-line function of 99 000 lines, and gcc's register allocation
-grows faster than linearly in such a function's live values: with the values in local
-variables (CasADi's default) it alone took 218 s at ``-O1`` and the whole SQP 439 s at
-``-O2`` (2 shared cores, 2026-12-17); in the work array, 70 s at ``-O1``, and it runs
-faster (61 against 80 us a call; ``-O2`` was slower still, on the stage Jacobians 21
-against 18 us)."""
+STAGES_FLAGS = (("-O1", "-march=native"), ("-O1",))
+"""Compiler flags of :func:`make_stages` (with CasADi's ``avoid_stack``), tried in order
+(the second for compilers without ``-march=native``). The fish's stage Hessian is one
+straight-line function of 99 000 lines, and gcc's register allocation grows faster than
+linearly in such a function's live values: with the values in local variables (CasADi's
+default) it alone took 218 s at ``-O1`` and the whole SQP 439 s at ``-O2`` (2 shared
+cores, 2026-12-17); in the work array, 70 s at ``-O1``, and it runs faster (61 against
+80 us a call; ``-O2`` was slower still, on the stage Jacobians 21 against 18 us). The
+whole library: 85-95 s. ``-march=native``: 0.89-0.90x the solve time of plain ``-O1``
+(fish O1, 60 s runs, side by side)."""
+
+STAGES_DECREASE_TOL = 1e-5
+"""The SQP's acceptance test (:data:`DECREASE_TOL`) in :func:`make_stages`. Fish O1, 60 s,
+side by side: 1e-6 takes 4.8 steps a solve, 2.2 ms; 1e-5 3.0 steps, 1.9 ms (per-step
+objective against IPOPT and closed-loop quality: benchmarks/results_fish_sqp.json)."""
 
 STAGES_LOOP = {"extrapolate": (2.0, 4.0, 8.0), "scaled": True, "viol_tol": 1e-7}
 """The :func:`sqp_function` options of :func:`make_stages` (see there)."""
@@ -294,14 +301,21 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
     :func:`~obsanalysis.nmpc.derivatives.gauss_newton` (``exact=True``), the later ones
     the gradient by adjoints (:func:`~obsanalysis.nmpc.derivatives.rollout_gradient`)
     with that Hessian kept; the options are :data:`STAGES_LOOP` (``options`` override
-    them). Constant parameters (``fixed_p``, NaN where set per stage) are folded into
+    them, and so does ``decrease_tol``, default :data:`STAGES_DECREASE_TOL`). Constant
+    parameters (``fixed_p``, NaN where set per stage) are folded into
     the stage functions. ``pb`` is the :class:`~obsanalysis.nmpc.problem.Problem`.
     """
     F, L = pb.F, pb.stage_cost()
     if fixed_p is not None:
         F, L = _fold(F, 2, fixed_p), _fold(L, 2, fixed_p)
     gn = gauss_newton(F, L, pb.N, exact=True)
-    loop = {**STAGES_LOOP, **options}
-    return SQPSolver(nlp, oracle=gn.oracle, gradient=rollout_gradient(F, L, pb.N),
-                     name=loop.pop("name", "nmpc_sqp_stages"), flags=STAGES_FLAGS,
-                     avoid_stack=True, **loop)
+    loop = {"decrease_tol": STAGES_DECREASE_TOL, **STAGES_LOOP, **options}
+    grad = rollout_gradient(F, L, pb.N)
+    name = loop.pop("name", "nmpc_sqp_stages")
+    for i, flags in enumerate(STAGES_FLAGS):
+        try:
+            return SQPSolver(nlp, oracle=gn.oracle, gradient=grad, name=name, flags=flags,
+                             avoid_stack=True, **loop)
+        except ConfigError:
+            if i == len(STAGES_FLAGS) - 1:
+                raise
