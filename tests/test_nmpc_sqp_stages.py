@@ -1,0 +1,193 @@
+"""The compiled SQP on stage-assembled derivatives (``solver = "sqp-stages"``).
+
+Fast: its pieces interpreted (the scaled convexification, the adjoint gradient, the fish's
+stage-assembled Hessian against CasADi's own) and a compiled unicycle closed loop (small
+stage functions, seconds to compile). Slow: the fish's accepted plans against IPOPT (its
+library takes about 90 s to compile on an empty cache).
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from obsanalysis.closed_loop import build, resolve, simulate
+from obsanalysis.codegen import model_functions
+from obsanalysis.dynamics import rk4_step
+from obsanalysis.models import load_model
+from obsanalysis.nmpc import presets
+from obsanalysis.nmpc.derivatives import (
+    _fold,
+    convexified,
+    gauss_newton,
+    rollout_gradient,
+)
+from obsanalysis.settings import make_settings
+
+
+def test_scaled_convexification_keeps_positive_definite_and_repairs_indefinite():
+    """Badly scaled (diagonal 1e-2 .. 1e4, like the fish's): a positive definite matrix is
+    kept, an indefinite one becomes positive definite."""
+    rng = np.random.default_rng(11)
+    n = 6
+    H = ca.SX.sym("H", n, n)
+    fn = ca.Function("c", [H], [convexified(H, scaled=True)])
+    s = np.diag(10.0 ** np.linspace(-1, 2, n))
+    M = rng.normal(size=(n, n))
+    pd = s @ (M @ M.T + 0.5 * np.eye(n)) @ s
+    np.testing.assert_allclose(np.array(fn(pd)), pd, rtol=1e-9, atol=1e-12)
+    for _ in range(5):
+        S = rng.normal(size=(n, n))
+        ind = s @ (S + S.T) @ s
+        assert np.linalg.eigvalsh(ind).min() < 0
+        out = np.array(fn(ind))
+        np.testing.assert_allclose(out, out.T, atol=1e-9 * np.abs(out).max())
+        assert np.linalg.eigvalsh(out).min() > 0
+    assert np.all(np.isfinite(np.array(fn(np.zeros((n, n))))))
+
+
+def _stage_cost(mf, metric="O1"):
+    from obsanalysis.nmpc import Problem
+
+    pb = Problem(rk4_step(mf.f, 0.2, 2), mf, metric, 6, np.ones(mf.nu))
+    return pb.F, pb.stage_cost()
+
+
+def test_adjoint_gradient_equals_the_forward_sensitivities():
+    mf = model_functions(load_model("unicycle"))
+    F, L = _stage_cost(mf, "O2")
+    N = 6
+    gn, adj = gauss_newton(F, L, N), rollout_gradient(F, L, N)
+    rng = np.random.default_rng(2)
+    U = 0.3 * rng.normal(size=mf.nu * N)
+    x0 = np.zeros(mf.nx)
+    x0[list(mf.position)] = (2.0, -1.0)
+    p = np.concatenate([x0, np.zeros(mf.nu), [0.4], np.tile(mf.p_default, N)])
+    f1, g1 = gn.grad_f(U, p)
+    f2, g2 = adj(U, p)
+    assert abs(float(f1) - float(f2)) <= 1e-12 * max(1.0, abs(float(f1)))
+    np.testing.assert_allclose(np.array(g2), np.array(g1), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("metric", ["O1", pytest.param("O2", marks=pytest.mark.slow)])
+def test_fish_stage_oracle_equals_casadis_own_derivatives(metric):
+    """What the fish's SQP is given (stage functions with the constant parameters folded,
+    interpreted here): f, gradient and exact Hessian equal CasADi's, of the whole rollout,
+    at a random point (12 s each, CasADi's Hessian of the rollout: O2 in the slow tier)."""
+    c, model = resolve(make_settings(**{"model": "fish", "target": "static",
+                                        "metric": metric, "alpha": 0.6, "duration": 3.0,
+                                        "solver": "ipopt"}))
+    nm = build(c, model).nmpc
+    pb, nlp = nm.problem, nm._ipopt_build[0]
+    F, L = _fold(pb.F, 2, nm.fixed_p), _fold(pb.stage_cost(), 2, nm.fixed_p)
+    oracle = gauss_newton(F, L, pb.N, exact=True).oracle
+    adj = rollout_gradient(F, L, pb.N)
+    H, g = ca.hessian(nlp["f"], nlp["x"])
+    ref = ca.Function("ref", [nlp["x"], nlp["p"]], [nlp["f"], g, H])
+    rng = np.random.default_rng(5)
+    s = c.scenario
+    U = np.tile(s.u0, c.N) + 1e-3 * rng.normal(size=3 * c.N)
+    p_stage = np.tile(np.asarray(nm.fixed_p)[:, None], (1, c.N))
+    p_stage[np.isnan(p_stage)] = 0.01
+    p = nm.layout.pack(s.x0, s.u0, 0.6, p_stage)
+    fe, ge, He = (np.array(v) for v in ref(U, p))
+    f, gs, Hs = (np.array(ca.densify(v)) for v in oracle(U, p))
+    assert abs(f - fe).max() <= 1e-10 * abs(fe).max()
+    np.testing.assert_allclose(gs, ge, rtol=1e-8, atol=1e-10 * np.abs(ge).max())
+    np.testing.assert_allclose(np.array(adj(U, p)[1]), ge, rtol=1e-8,
+                               atol=1e-10 * np.abs(ge).max())
+    assert np.abs(Hs - He).max() <= 1e-8 * np.abs(He).max()
+
+
+def _accepted_plans(c, model, name):
+    """Run ``c``; ``(args, plan, iterations)`` of every step the primary solver solved."""
+    nm = build(c, model).nmpc
+    assert nm.solver_name == name
+    records, solve = [], nm.solve
+
+    def both(*a, **k):
+        res = solve(*a, **k)
+        if res.solver == name:
+            records.append((dict(nm.last_args), res.plan.ravel().copy(),
+                            nm.solver.stats()["iter_count"]))
+        return res
+
+    nm.solve = both
+    try:
+        simulate(c)
+    finally:
+        del nm.solve
+    return nm, records
+
+
+def _check_local_minima(nm, records, every, rel_tol, bound_tol):
+    """IPOPT at tol 1e-10 started from each accepted plan ends at its objective within
+    ``rel_tol`` (relative); the plans keep the bounds and rate bounds."""
+    from obsanalysis.nmpc.solvers.ipopt import make, options
+
+    opts = options(300, 1e-10)
+    opts["ipopt"].update(warm_start_init_point="no", bound_push=1e-9, bound_frac=1e-9)
+    ref = make(nm._ipopt_build[0], opts)
+    f = ref.get_function("nlp_f")
+    gaps = []
+    for args, plan, _ in records[::every]:
+        u_prev = nm.layout.unpack(args["p"])["u_prev"]
+        rates = np.diff(np.vstack([u_prev, plan.reshape(nm.N, nm.nu)]), axis=0).ravel()
+        for lo, v, hi in ((args["lbx"], plan, args["ubx"]), (args["lbg"], rates, args["ubg"])):
+            assert np.all(v >= lo - bound_tol) and np.all(v <= hi + bound_tol)
+        sol = ref(**dict(args, x0=plan, lam_x0=0, lam_g0=0))
+        assert ref.stats()["success"]
+        fs, fr = float(f(plan, args["p"])), float(sol["f"])
+        gaps.append((fs - fr) / abs(fr))
+    assert max(gaps) <= rel_tol, gaps
+    return np.array(gaps)
+
+
+@pytest.mark.parametrize("metric, alpha", [("O1", 0.05), ("O2", 0.4)])
+def test_sqp_stages_on_the_unicycle_accepts_local_minima(metric, alpha):
+    """The same solver on a small model, with the unicycle SQP's acceptance test (1e-6):
+    every fourth accepted plan after the first is a local minimum (IPOPT from it gains at
+    most 1e-5, relative) and keeps the bounds. The first solve starts at rest, where the
+    cost has almost no gradient in the turn rate and negative curvature (either turn
+    raises |det O_p|): there the Jacobi-scaled convexification makes the first step so
+    short that it passes the test, 0.8-1 % above IPOPT's objective (the unicycle's own
+    SQP, unscaled, takes 5 steps there); from the second solve on the gaps are below
+    3e-7. (At the fish's 1e-5 later unicycle plans are up to 1.5e-4 short.)"""
+    from obsanalysis.nmpc.solvers.sqp import STAGES_LOOP, make_stages
+
+    c, model = resolve(make_settings(**{"model": "unicycle", "metric": metric,
+                                        "alpha": alpha, "duration": 8.0,
+                                        "solver": "sqp-stages"}))
+    nm = build(c, model).nmpc
+    nm.solver = make_stages(nm.problem, nm._ipopt_build[0], nm.fixed_p, decrease_tol=1e-6)
+    nm, records = _accepted_plans(c, model, "sqp-stages")
+    assert len(records) >= c.steps // 2
+    _check_local_minima(nm, records[1:], 4, 1e-5, 10 * STAGES_LOOP["viol_tol"])
+
+
+def test_auto_picks_the_staged_sqp_for_large_models():
+    assert presets.primary("auto", "O1", 18) == ["sqp-stages", "fatrop-stages",
+                                                 "ipopt-stages", "ipopt"]
+    assert presets.primary("sqp-stages", "O2", 3) == ["sqp-stages"]
+    from obsanalysis.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="sqp-stages"):
+        presets.primary("sqp-stages", "O3", 18)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("metric, alpha", [("O1", 0.6), ("O2", 0.4)])
+def test_fish_sqp_stages_accepts_local_minima(metric, alpha):
+    """The fish's default: over a 20 s closed loop every fourth accepted plan is a local
+    minimum of the NLP (IPOPT at tol 1e-10 from it gains at most 1e-4, relative; the
+    acceptance test is a predicted decrease of 1e-5) and keeps the bounds."""
+    from obsanalysis.nmpc.solvers.sqp import STAGES_LOOP
+
+    c, model = resolve(make_settings(**{"model": "fish", "target": "static",
+                                        "metric": metric, "alpha": alpha,
+                                        "duration": 20.0}))
+    nm, records = _accepted_plans(c, model, "sqp-stages")
+    assert len(records) >= c.steps - 2
+    assert max(it for *_, it in records) <= nm.solver.iterations
+    _check_local_minima(nm, records, 4, 1e-4, 10 * STAGES_LOOP["viol_tol"])
