@@ -5,11 +5,12 @@ Run ``python -m benchmarks.bench_fish [--quick] [--solver NAME] [--compare NAME 
 percentile of the NMPC solve time per control step, the mean iteration count and the
 number of failed solves, using the fish defaults of ``obsanalysis.glider`` (1 s steps,
 10 s horizon, 2 RK4 sub-steps per step in the prediction). The default configuration
-(``"auto"``) is, on the fish, the compiled SQP whose first step per solve takes the exact
-Hessian assembled from per-stage functions (``"sqp-stages"`` in :mod:`obsanalysis.nmpc`);
-``--solver fatrop-stages`` measures FATROP on the stage-ordered NLP (the default before),
-``--solver ipopt`` the robust single-shooting IPOPT whose exact Hessian CasADi evaluates
-on the whole rollout. ``--compare NAME`` (repeatable) runs that solver's ensemble too,
+(``"auto"``) is, on the fish, FATROP on the stage-ordered NLP whose derivatives are
+assembled from per-stage functions compiled to C (``"fatrop-stages"`` in
+:mod:`obsanalysis.nmpc`); ``--solver sqp-stages`` measures the compiled SQP whose first
+step per solve takes the exact Hessian assembled from per-stage functions, ``--solver
+ipopt`` the robust single-shooting IPOPT whose exact Hessian CasADi evaluates on the whole
+rollout. ``--compare NAME`` (repeatable) runs that solver's ensemble too,
 right after the configuration's in the same process, for side-by-side figures (with
 ``--check`` its own checks as well); ``retries`` count the steps where the primary solver
 failed and IPOPT solved. The first call also builds

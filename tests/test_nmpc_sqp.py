@@ -136,7 +136,7 @@ def test_an_accepted_sqp_plan_is_a_local_minimum_of_the_nlp(metric, alpha):
 def test_presets_map_every_configured_name():
     assert set(presets.SOLVER_NAMES) == set(SOLVERS)
     assert presets.primary("auto", "O1", 3) == ["sqp", "fatrop"]
-    assert presets.primary("auto", "O1", 18)[0] == "sqp-stages"
+    assert presets.primary("auto", "O1", 18)[0] == "fatrop-stages"
     assert presets.primary("auto", "O3", 18) == ["ipopt"]
     assert presets.primary("auto", "O4", 3) == ["ipopt"]
     assert presets.primary("ipopt-gn", "O2", 18) == ["ipopt-stages"]  # a dropped option

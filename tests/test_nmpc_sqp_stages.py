@@ -166,9 +166,9 @@ def test_sqp_stages_on_the_unicycle_accepts_local_minima(metric, alpha):
     _check_local_minima(nm, records[1:], 4, 1e-5, 10 * STAGES_LOOP["viol_tol"])
 
 
-def test_auto_picks_the_staged_sqp_for_large_models():
-    assert presets.primary("auto", "O1", 18) == ["sqp-stages", "fatrop-stages",
-                                                 "ipopt-stages", "ipopt"]
+def test_the_staged_sqp_is_asked_for_by_name():
+    """Not ``auto``'s pick (its ensemble check failed, presets.AUTO_STAGES)."""
+    assert "sqp-stages" not in presets.primary("auto", "O1", 18)
     assert presets.primary("sqp-stages", "O2", 3) == ["sqp-stages"]
     from obsanalysis.errors import ConfigError
 
@@ -179,14 +179,14 @@ def test_auto_picks_the_staged_sqp_for_large_models():
 @pytest.mark.slow
 @pytest.mark.parametrize("metric, alpha", [("O1", 0.6), ("O2", 0.4)])
 def test_fish_sqp_stages_accepts_local_minima(metric, alpha):
-    """The fish's default: over a 20 s closed loop every fourth accepted plan is a local
+    """On the fish: over a 20 s closed loop every fourth accepted plan is a local
     minimum of the NLP (IPOPT at tol 1e-10 from it gains at most 1e-4, relative; the
     acceptance test is a predicted decrease of 1e-5) and keeps the bounds."""
     from obsanalysis.nmpc.solvers.sqp import STAGES_LOOP
 
     c, model = resolve(make_settings(**{"model": "fish", "target": "static",
                                         "metric": metric, "alpha": alpha,
-                                        "duration": 20.0}))
+                                        "duration": 20.0, "solver": "sqp-stages"}))
     nm, records = _accepted_plans(c, model, "sqp-stages")
     assert len(records) >= c.steps - 2
     assert max(it for *_, it in records) <= nm.solver.iterations

@@ -131,8 +131,6 @@ class NMPC:
         self._epoch = 0  # bumped by abandon(): a late solve then changes nothing
         self.abandoned = 0
         self.solver, self.solver_name, self.compiled = self.ipopt, "ipopt", False
-        if timeout is not None and solver == "auto":  # only FATROP runs in a child process
-            kinds = kinds[kinds.index("fatrop-stages"):] if "fatrop-stages" in kinds else kinds
         for i, kind in enumerate(kinds):
             if kind == "ipopt":
                 break

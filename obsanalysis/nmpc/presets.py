@@ -10,13 +10,14 @@ name               primary solver
 =================  ===================================================================
 ``auto``           ``sqp`` for models of at most :data:`AUTO_MAX_NX` states and the
                    metrics O1, O2 (``fatrop`` without a C compiler or DAQP; O3: ``fatrop``);
-                   larger models (the fish): ``sqp-stages`` for O1 and O2
-                   (``fatrop-stages`` without DAQP or with ``solver_timeout``,
-                   ``ipopt-stages`` without a C compiler), ``ipopt`` for O3; O4: ``ipopt``
+                   larger models (the fish): ``fatrop-stages`` for O1 and O2
+                   (``ipopt-stages`` without a C compiler), ``ipopt`` for O3; O4: ``ipopt``
 ``sqp``            the compiled SQP (:mod:`.solvers.sqp`), CasADi's Hessian of the whole
                    rollout; needs a C compiler and DAQP
 ``sqp-stages``     the compiled SQP with the stage-assembled exact Hessian (first step)
-                   and chord steps (:func:`.solvers.sqp.make_stages`; O1, O2)
+                   and chord steps (:func:`.solvers.sqp.make_stages`; O1, O2). Not
+                   ``auto``'s pick for the fish: 15-16x faster than ``fatrop-stages``
+                   but its 8-seed check against IPOPT fails (:data:`AUTO_STAGES`)
 ``fatrop``         FATROP on the stage-ordered NLP, CasADi's derivatives (interpreted)
 ``fatrop-stages``  FATROP with the stage-assembled derivatives, compiled
 ``ipopt``          IPOPT, single shooting, exact Hessian (the robust reference)
@@ -36,7 +37,16 @@ from .problem import STAGE_METRICS
 AUTO_MAX_NX = 8
 """``"auto"`` uses the compiled SQP on CasADi's own derivatives up to this many states.
 Above, CasADi's whole-rollout Hessian of the 18-state fish cannot be compiled, so its NLPs
-take their derivatives from per-stage pieces (``sqp-stages``, else ``fatrop-stages``)."""
+take their derivatives from per-stage pieces (:data:`AUTO_STAGES`)."""
+
+AUTO_STAGES = ("fatrop-stages", "ipopt-stages", "ipopt")
+"""``"auto"`` on models above :data:`AUTO_MAX_NX` states, O1 and O2, best first.
+``sqp-stages`` is not among them: on the fish (300 s runs, 8 seeds, 2026-12-17,
+benchmarks/results_fish_sqp.json) it solved a step in 2.3-2.4 ms against FATROP's
+36-38 ms side by side, but stopped short of IPOPT's objective (worse by more than 1e-3
+in 14-16 % of the steps of seed 0, FATROP in none) and the paired ensemble check failed
+on the final tracking error (O1 upper limit +0.64 m against a margin of 0.08 m, O2 +0.81
+against 0.09)."""
 
 SOLVER_NAMES = SOLVERS
 """Every accepted name (the settings validate against the same tuple)."""
@@ -69,5 +79,5 @@ def primary(name: str, metric: str, nx: int) -> list[str]:
     if nx <= AUTO_MAX_NX:
         return ["sqp", "fatrop"] if metric in AUTO_SQP_METRICS else ["fatrop"]
     if metric in STAGE_METRICS:
-        return ["sqp-stages", "fatrop-stages", "ipopt-stages", "ipopt"]
+        return list(AUTO_STAGES)
     return ["ipopt"]

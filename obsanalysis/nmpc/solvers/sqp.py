@@ -76,8 +76,10 @@ whole library: 85-95 s. ``-march=native``: 0.89-0.90x the solve time of plain ``
 
 STAGES_DECREASE_TOL = 1e-5
 """The SQP's acceptance test (:data:`DECREASE_TOL`) in :func:`make_stages`. Fish O1, 60 s,
-side by side: 1e-6 takes 4.8 steps a solve, 2.2 ms; 1e-5 3.0 steps, 1.9 ms (per-step
-objective against IPOPT and closed-loop quality: benchmarks/results_fish_sqp.json)."""
+side by side: 1e-6 takes 4.8 steps a solve, 2.2 ms; 1e-5 3.0 steps, 1.9 ms. Over 300 s
+runs (8 seeds, benchmarks/results_fish_sqp.json) 1e-5 takes 3.9 (O1) and 6.2 (O2) steps,
+2.3-2.4 ms, and stops short: worse than IPOPT at 1e-6 by more than 1e-3 in 14-16 % of
+the steps (seed 0), and the ensemble check fails on the final tracking error."""
 
 STAGES_LOOP = {"extrapolate": (2.0, 4.0, 8.0), "scaled": True, "viol_tol": 1e-7}
 """The :func:`sqp_function` options of :func:`make_stages` (see there)."""
