@@ -1,10 +1,11 @@
 """Fish NMPC per-step solve time over real closed-loop runs (O1 and O2, static target).
 
 Run ``python -m benchmarks.bench_fish [--quick] [--solver NAME] [--compare NAME ...]
-[--check] [--calibrate] [--seeds S] [--json FILE]``. Reports, for each metric, the median and 95th
-percentile of the NMPC solve time per control step, the mean iteration count and the
-number of failed solves, using the fish defaults of ``obsanalysis.glider`` (1 s steps,
-10 s horizon, 2 RK4 sub-steps per step in the prediction). The default configuration
+[--check [--reference FILE]] [--calibrate] [--seeds S] [--json FILE]``. Reports, for each
+metric, the median and 95th percentile of the NMPC solve time per control step, the mean
+iteration count and the number of failed solves, using the fish defaults of
+``obsanalysis.glider`` (1 s steps, 10 s horizon, 2 RK4 sub-steps per step in the
+prediction). The default configuration
 (``"auto"``) is, on the fish, FATROP on the stage-ordered NLP whose derivatives are
 assembled from per-stage functions compiled to C (``"fatrop-stages"`` in
 :mod:`obsanalysis.nmpc`); ``--solver sqp-stages`` measures the compiled SQP whose first
@@ -29,6 +30,10 @@ for contrast only, and so is the per-step optimality of seed 0's run
 The configuration's runs are timed one after the other in this
 process; IPOPT's seed 0 runs alone for the ratio and its other seeds on a 2-process pool
 (:func:`benchmarks.common.seed_runs`).
+
+``--reference FILE`` (with ``--check``) takes the IPOPT ensembles from an earlier result
+file of this benchmark with the same settings instead of running them again; its seed 0
+is re-run and must reproduce the recorded statistics (:func:`recorded_reference`).
 
 ``--calibrate`` applies the same check to two correct solvers, IPOPT ``tol = 1e-9``
 against IPOPT ``tol = 1e-6``, to show how the check (and the per-run one) behave when
@@ -105,6 +110,46 @@ def open_loop_gap(c) -> dict:
             "frac_worse_1e-2": float(np.mean(g > 1e-2)), "max_rel_worse": float(g.max())}
 
 
+def recorded_reference(path: str, metric: str, config, seeds: int) -> dict:
+    """The IPOPT reference ensemble of ``metric`` from an earlier ``--check`` result file,
+    verified against a fresh run of its seed 0.
+
+    A run is a pure function of its configuration, so the reference of an earlier run of
+    this benchmark serves again when the settings it records (step, horizon, sub-steps,
+    duration, seeds) are this run's and its seed 0 reproduces: seed 0 of the reference is
+    run again here (alone, timed: its figures replace the recorded timing) and each of
+    its quality statistics must equal the recorded one to 1e-9 (relative), else
+    ``ValueError``. Saves the other seeds' IPOPT runs (about 8 minutes a metric here).
+    """
+    with open(path) as fh:
+        old = json.load(fh)
+    st = old["settings"]
+    want = {"dt": config.simulation.dt, "horizon": config.nmpc.horizon, "N": config.N,
+            "predict_substeps": config.ekf.predict_substeps,
+            "plant_substeps": config.simulation.plant_substeps,
+            "duration_s": config.simulation.duration, "ipopt_tol": REF_TOL}
+    diff = {k: (st.get(k), v) for k, v in want.items() if st.get(k) != v}
+    if diff:
+        raise ValueError(f"{path}: recorded settings differ from this run's: {diff}")
+    ref = dict(old[metric]["ipopt"])
+    runs = sorted(ref["runs"], key=lambda r: r["seed"])
+    if [r["seed"] for r in runs[:seeds]] != list(range(seeds)):
+        raise ValueError(f"{path}: the reference of {metric} lacks seeds 0..{seeds - 1}")
+    fresh = _ensemble(config.replace(solver="ipopt", tol=REF_TOL, seed=0), 1)
+    for key, v in fresh["runs"][0]["quality"].items():
+        r = runs[0]["quality"][key]
+        if not abs(v - r) <= 1e-9 * max(abs(r), 1e-12):
+            raise ValueError(f"{path}: IPOPT seed 0 no longer reproduces {key} of "
+                             f"{metric} ({v!r} against the recorded {r!r})")
+    ref.update({k: fresh[k] for k in ("median_ms", "p95_ms", "mean_ms", "n")},
+               runs=runs[:seeds], n_runs=seeds,
+               timing=f"seed 0 alone in one process; seeds 1..{seeds - 1} recorded in "
+                      f"{path} (quality only; seed 0 reproduced)")
+    for k in ("timed_seeds", "pool_median_ms", "wall_s"):
+        ref.pop(k, None)
+    return ref
+
+
 def _row(r: dict, seeds: int) -> dict:
     """The timing and failure figures of one :func:`benchmarks.common.seed_runs` result."""
     n = r["steps_per_run"] * len(r["runs"])
@@ -118,7 +163,7 @@ def _row(r: dict, seeds: int) -> dict:
 
 def run(quick: bool = False, solver: str = "auto", check: bool = False,
         seeds: int | None = None, calibrate: bool = False, duration: float | None = None,
-        jobs: int = 2, compare=()) -> dict:
+        jobs: int = 2, compare=(), reference: str | None = None) -> dict:
     """Benchmark the fish NMPC in closed loop.
 
     Parameters
@@ -143,6 +188,9 @@ def run(quick: bool = False, solver: str = "auto", check: bool = False,
     compare : sequence of str
         Other solvers run over the same seeds right after the configuration's (serial, in
         this process): their figures under ``"compare"``, with ``check`` their checks.
+    reference : str, optional
+        With ``check``: take the IPOPT ensembles from this earlier result file
+        (:func:`recorded_reference`) instead of running them.
 
     Returns
     -------
@@ -172,7 +220,9 @@ def run(quick: bool = False, solver: str = "auto", check: bool = False,
         row = {"alpha": alpha, **_row(fast, seeds)}
         others = {name: _ensemble(config.replace(solver=name), seeds) for name in compare}
         ref = None
-        if check or calibrate:
+        if check and reference:
+            ref = recorded_reference(reference, metric, config, seeds)
+        elif check or calibrate:
             ref = _ensemble(config.replace(solver="ipopt", tol=REF_TOL), seeds, jobs=jobs)
         if check:
             row["ipopt"] = ref
@@ -198,7 +248,8 @@ def run(quick: bool = False, solver: str = "auto", check: bool = False,
                        "solver": config.nmpc.solver,
                        "tol": config.nmpc.tol, "ipopt_tol": REF_TOL,
                        "duration_s": duration, "seeds": seeds, "conclusive": conclusive,
-                       "ipopt_jobs": jobs, "compare": list(compare)}
+                       "ipopt_jobs": jobs, "compare": list(compare),
+                       "reference": reference}
     return out
 
 
@@ -291,10 +342,13 @@ if __name__ == "__main__":
                     help=f"seeds 0..S-1 (default: 8 with --check/--calibrate, "
                          f"{QUICK_SEEDS} with --quick, else 1)")
     ap.add_argument("--json", help="write the results to this file")
+    ap.add_argument("--reference", metavar="FILE",
+                    help="with --check: the IPOPT ensembles of this earlier result file "
+                         "(same settings; its seed 0 is run again and must reproduce)")
     a = ap.parse_args()
     t0 = time.perf_counter()
     res = run(quick=a.quick, solver=a.solver, check=a.check, seeds=a.seeds,
-              calibrate=a.calibrate, compare=a.compare)
+              calibrate=a.calibrate, compare=a.compare, reference=a.reference)
     res["total_wall_s"] = time.perf_counter() - t0
     res["command"] = "python -m benchmarks.bench_fish " + " ".join(sys.argv[1:])
     print(report(res))

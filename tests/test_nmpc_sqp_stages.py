@@ -153,14 +153,17 @@ def test_sqp_stages_on_the_unicycle_accepts_local_minima(metric, alpha):
     raises |det O_p|): there the Jacobi-scaled convexification makes the first step so
     short that it passes the test, 0.8-1 % above IPOPT's objective (the unicycle's own
     SQP, unscaled, takes 5 steps there); from the second solve on the gaps are below
-    3e-7. (At the fish's 1e-5 later unicycle plans are up to 1.5e-4 short.)"""
+    3e-7. The Hessian is fresh every solve here (``reuse`` off): kept from that first
+    solve at rest, it makes the second one stop 1.5e-3 short (the fish's kept Hessians
+    are judged on the fish, in the slow test below and benchmarks/bench_fish.py)."""
     from obsanalysis.nmpc.solvers.sqp import STAGES_LOOP, make_stages
 
     c, model = resolve(make_settings(**{"model": "unicycle", "metric": metric,
                                         "alpha": alpha, "duration": 8.0,
                                         "solver": "sqp-stages"}))
     nm = build(c, model).nmpc
-    nm.solver = make_stages(nm.problem, nm._ipopt_build[0], nm.fixed_p, decrease_tol=1e-6)
+    nm.solver = make_stages(nm.problem, nm._ipopt_build[0], nm.fixed_p, decrease_tol=1e-6,
+                            reuse=False)
     nm, records = _accepted_plans(c, model, "sqp-stages")
     assert len(records) >= c.steps // 2
     _check_local_minima(nm, records[1:], 4, 1e-5, 10 * STAGES_LOOP["viol_tol"])

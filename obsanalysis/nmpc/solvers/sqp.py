@@ -74,15 +74,35 @@ cores, 2026-12-17); in the work array, 70 s at ``-O1``, and it runs faster (61 a
 whole library: 85-95 s. ``-march=native``: 0.89-0.90x the solve time of plain ``-O1``
 (fish O1, 60 s runs, side by side)."""
 
-STAGES_DECREASE_TOL = 1e-5
-"""The SQP's acceptance test (:data:`DECREASE_TOL`) in :func:`make_stages`. Fish O1, 60 s,
-side by side: 1e-6 takes 4.8 steps a solve, 2.2 ms; 1e-5 3.0 steps, 1.9 ms. Over 300 s
-runs (8 seeds, benchmarks/results_fish_sqp.json) 1e-5 takes 3.9 (O1) and 6.2 (O2) steps,
-2.3-2.4 ms, and stops short: worse than IPOPT at 1e-6 by more than 1e-3 in 14-16 % of
-the steps (seed 0), and the ensemble check fails on the final tracking error."""
+STAGES_DECREASE_TOL = 1e-6
+"""The SQP's acceptance test (:data:`DECREASE_TOL`) in :func:`make_stages`. With the
+Hessian of :data:`STAGES_LOOP` (stiffened along the active set, kept across control
+steps) a chord step costs about 0.06 ms, so the tighter test is cheap: fish O1, seed 0,
+300 s, against IPOPT at 1e-6 from the same state, no step worse by more than 1e-3
+(benchmarks/results_fish_sqp.json, "variants"). The earlier loop (Hessian convexified
+as a whole, once per solve) at 1e-5 stopped short: 14-16 % of the steps worse by more
+than 1e-3, and the ensemble check failed on the final tracking error."""
 
-STAGES_LOOP = {"extrapolate": (2.0, 4.0, 8.0), "scaled": True, "viol_tol": 1e-7}
-"""The :func:`sqp_function` options of :func:`make_stages` (see there)."""
+STAGES_LOOP = {"extrapolate": (2.0, 4.0, 8.0), "scaled": True, "viol_tol": 1e-7,
+               "push": 0.25, "active_rho": 10.0, "reuse": True, "refresh_every": 10,
+               "rate_guard": True}
+"""The :func:`sqp_function` and :class:`SQPSolver` options of :func:`make_stages`.
+
+Diagnosis on the fish (O1, seed 0, the 42 of 300 steps where the earlier loop ended more
+than 1e-3 above IPOPT; benchmarks/results_fish_sqp.json): 27 were other local minima,
+the tail angle left at the depth supervisor's bound 0 where the cost first rises into
+the interior (gradient > 0) and then falls (curvature < 0), while IPOPT's barrier pushes
+it off the bound and it ends at the other bound; neither more steps nor an exact
+Hessian left that minimum. ``push`` 0.25 starts the SQP a quarter of the range inside
+there (:func:`_pushed`): 0.3 % of the steps then worse than 1e-3. The other 15 were
+slow convergence: the Hessian is indefinite at the solution along the active
+constraints (its reduced Hessian is positive definite), so convexifying it as a whole
+changed the reduced Hessian too and the steps converged linearly (rate about 0.3),
+passing the predicted-decrease test early; ``active_rho`` stiffens the active
+directions first (:func:`_augmented`): Newton's rate (3 steps to 1e-12 where the
+earlier Hessian took 28). The exact Hessian is 90 % of a solve's cost and chord steps
+about 0.06 ms each, so ``reuse`` keeps it across control steps (:class:`SQPSolver`),
+fresh every ``refresh_every``-th solve or when the kept one fails."""
 
 
 def daqp_link() -> tuple[tuple, tuple] | None:
@@ -115,10 +135,48 @@ def _extrapolated(objective, U, d, P, lo, hi, D, off, lbg, ubg, factors):
     return U + t_best * d
 
 
+def _pushed(U, H, lo, hi, frac):
+    """``U`` with its entries that sit at a bound where ``H`` curves down (negative
+    diagonal) moved ``frac`` of their range into the interior; and whether any moved.
+
+    At such a bound the cost can still rise into the interior (a positive gradient)
+    before it falls: a local minimum at the bound, which an active-set SQP started there
+    keeps, while an interior-point method (IPOPT, FATROP) is pushed off the bound by its
+    barrier and follows the falling cost to the other side. On the fish this is the tail
+    angle at the depth supervisor's bound 0 (circling one way): left there, the plan
+    is worse than IPOPT's by 0.1-2 % (benchmarks/results_fish_sqp.json, diagnosis)."""
+    span = hi - lo
+    eps = 1e-9 * ca.fmax(span, 1)
+    bent = ca.logic_and(ca.diag(H) < 0, span > eps)
+    low = ca.logic_and(bent, U <= lo + eps)
+    high = ca.logic_and(bent, U >= hi - eps)
+    moved = ca.if_else(low, lo + frac * span, ca.if_else(high, hi - frac * span, U))
+    return moved, ca.mmax(ca.vertcat(low, high, 0))
+
+
+def _augmented(H, lam_x, lam_g, D, rho):
+    """``H + rho sum_i a_i a_i^T / |S^-1 a_i|^2`` over the constraints active by their
+    multipliers (``a_i``: a unit row for a bound, a row of ``D`` for a rate bound;
+    ``S = diag(|H_ii|)^(1/2)``): ``rho`` in Jacobi-scaled units.
+
+    At a local minimum only the Hessian reduced to the active constraints' null space
+    need be positive definite: on the fish the whole one is not (the tail's negative
+    curvature at a bound), and convexifying it changes the reduced one too, so the SQP
+    converges linearly (rate about 0.3). With the active directions stiffened first,
+    the factorisation leaves the reduced Hessian as it is and the steps are Newton's on
+    the active set (diagnosis: 3 steps to 1e-12 instead of 28)."""
+    dg = ca.fabs(ca.diag(H))
+    s2 = ca.fmax(dg, 1e-12 * ca.fmax(ca.mmax(dg), 1e-300))
+    on_x = ca.if_else(lam_x != 0, rho * s2, 0)
+    w = ca.if_else(lam_g != 0, rho / ca.mtimes(D * D, 1 / s2), 0)
+    return H + ca.diag(on_x) + ca.mtimes([D.T, ca.diag(w), D])
+
+
 def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
                  oracle: ca.Function | None = None, gradient: ca.Function | None = None,
-                 extrapolate=(), scaled: bool = False,
-                 viol_tol: float = VIOL_TOL) -> ca.Function:
+                 extrapolate=(), scaled: bool = False, viol_tol: float = VIOL_TOL,
+                 push: float = 0.0, active_rho: float = 0.0,
+                 reuse: bool = False, rate_guard: bool = False) -> ca.Function:
     """The SQP loop as one Function ``(x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0, tol) ->
     (x, f, lam_x, lam_g, step, rel, iter)``.
 
@@ -137,6 +195,19 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
     to go, and full steps creep at a linear rate). ``scaled``: the convexification of the
     Jacobi-scaled Hessian (:func:`~obsanalysis.nmpc.derivatives.convexified`).
     ``viol_tol``: how far outside the constraints an accepted iterate may be.
+    ``push`` (with ``gradient``): the first step starts from the warm start with its
+    entries at bounds of negative curvature moved this fraction of their range inside
+    (:func:`_pushed`; the first Hessian, taken at the warm start, is kept).
+    ``active_rho`` (with ``gradient``): each step's Hessian is the kept exact one
+    stiffened along the constraints the previous QP had active (:func:`_augmented`)
+    before it is convexified, instead of convexified once.
+    ``reuse`` (with ``gradient``): two more inputs, ``H0`` (n x n) and ``fresh``, and one
+    more output, ``H``: the first step takes the exact Hessian only where ``fresh`` is
+    nonzero (a CasADi switch: otherwise the oracle, the dominant cost, is not evaluated)
+    and else ``H0``; ``H`` is the exact Hessian the solve used (see :class:`SQPSolver`).
+    ``rate_guard``: the acceptance test divides the predicted decrease by ``(1 - q)^2``,
+    ``q`` the ratio of the last two step lengths (a slowly, linearly converging loop,
+    as with a kept Hessian far from the current one, is not accepted early).
     ``name`` must be a C identifier.
     """
     U, P, g = nlp["x"], nlp["p"], nlp["g"]
@@ -172,13 +243,14 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
     sU, sP, slbx, subx, slbg, subg, slx, slg, soff, sstep, srel = S
     Dm = ca.MX(D)
 
-    def step(fk, gk, Hm):
-        DU = ca.mtimes(Dm, sU) + soff
-        r = qp(h=Hm, g=gk, a=Dm, lbx=slbx - sU, ubx=subx - sU,
+    def step(fk, gk, Hm, Uc=sU):
+        """One QP step from ``Uc`` (the state's iterate unless the first step moved it)."""
+        DU = ca.mtimes(Dm, Uc) + soff
+        r = qp(h=Hm, g=gk, a=Dm, lbx=slbx - Uc, ubx=subx - Uc,
                lba=slbg - DU, uba=subg - DU, lam_x0=slx, lam_a0=slg)
-        Un = sU + r["x"]
+        Un = Uc + r["x"]
         if extrapolate:
-            Un = _extrapolated(objective, sU, r["x"], sP, slbx, subx, Dm, soff, slbg, subg,
+            Un = _extrapolated(objective, Uc, r["x"], sP, slbx, subx, Dm, soff, slbg, subg,
                                extrapolate)
         DUn = ca.mtimes(Dm, Un) + soff
         # how far the new iterate is outside the (linear) constraints: DAQP, warm-started,
@@ -188,23 +260,54 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
         # the decrease is made non-acceptable (+inf) while the iterate is infeasible
         rel = (-r["cost"] / ca.fmax(ca.fabs(fk), 1e-12)
                + ca.if_else(viol > viol_tol, ca.inf, 0))
-        return [Un, r["lam_x"], r["lam_a"], ca.mmax(ca.fabs(Un - sU)), rel]
+        size = ca.mmax(ca.fabs(Un - sU))
+        if rate_guard:
+            # steps that shrink only by the factor q converge linearly: what is left after
+            # this one is about 1 / (1 - q)^2 times its predicted decrease (q from the last
+            # two step lengths; none before the second step)
+            q = ca.if_else(sstep > 0, ca.fmin(size / ca.fmax(sstep, 1e-300), 0.99), 0)
+            rel = rel / (1 - q) ** 2
+        return [Un, r["lam_x"], r["lam_a"], size, rel]
+
+    def model(H):
+        """The QP's Hessian from the kept exact one (see ``active_rho``)."""
+        return convex(_augmented(H, slx, slg, Dm, active_rho) if active_rho else H)
 
     fk, gk, Hk = oracle(sU, sP)
     if gradient is None:
         first = advance = ca.Function(f"{name}_step", S, step(fk, gk, convex(Hk)))
         kept = []
-    else:  # the first step's convexified Hessian is carried through the chord steps
-        Hm, sH = convex(Hk), ca.MX.sym("Hm", n, n)
-        first = ca.Function(f"{name}_first", S, step(fk, gk, Hm) + [Hm])
+    else:  # the first step's Hessian is carried through the chord steps
+        f1, g1, H1, extra = fk, gk, Hk, []
+        if reuse:
+            sH0, sfresh = ca.MX.sym("H0", n, n), ca.MX.sym("fresh")
+            fgh = ca.if_else(sfresh, ca.vertcat(fk, gk, ca.vec(Hk)),
+                             ca.vertcat(*gradient(sU, sP)[:2], ca.vec(sH0)), True)
+            f1, g1, H1, extra = fgh[0], fgh[1:n + 1], ca.reshape(fgh[n + 1:], n, n), \
+                [sH0, sfresh]
+        # kept raw when each step stiffens it along its own active set, else convexified
+        keep, sH = (H1 if active_rho else convex(H1)), ca.MX.sym("Hm", n, n)
+        Uc, fc0, gc0 = sU, f1, g1
+        if push:
+            Uc, moved = _pushed(sU, H1, slbx, subx, push)
+            # the gradient at the moved start, evaluated only where one moved (short-circuit)
+            fg = ca.if_else(moved, ca.vertcat(*gradient(Uc, sP)[:2]), ca.vertcat(f1, g1),
+                            True)
+            fc0, gc0 = fg[0], fg[1:]
+        first = ca.Function(f"{name}_first", S + extra,
+                            step(fc0, gc0, model(keep) if active_rho else keep, Uc) + [keep]
+                            + ([H1] if reuse else []))
         fc, gc = gradient(sU, sP)[:2]
-        advance = ca.Function(f"{name}_step", S + [sH], step(fc, gc, sH) + [sH])
+        advance = ca.Function(f"{name}_step", S + [sH],
+                              step(fc, gc, model(sH) if active_rho else sH) + [sH])
         kept = [sH]
     stay = ca.Function(f"{name}_stay", S + kept, [sU, slx, slg, sstep, srel] + kept)
     maybe = ca.Function.if_else(f"{name}_maybe", stay, advance)
 
     off = g0(Pm)
-    state = first(Uk, Pm, lbx, ubx, lbg, ubg, lx, lg, off, 0, 0)
+    extra_in = [ca.MX.sym("H0", n, n), ca.MX.sym("fresh")] if reuse else []
+    state = list(first(Uk, Pm, lbx, ubx, lbg, ubg, lx, lg, off, 0, 0, *extra_in))
+    extra_out = [state.pop()] if reuse else []
     count = ca.MX(1)
     for _ in range(iterations - 1):
         Ui, lxi, lgi, stepi, rel, *Hi = state
@@ -216,20 +319,34 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
     # NaN when any output is not finite (0 * inf and 0 * NaN are NaN; no fast-math flags,
     # so the compiler keeps them)
     rel = rel + 0 * (ca.sum1(Uk) + ca.sum1(lx) + ca.sum1(lg) + f)
-    return ca.Function(name, ins + [tol], [Uk, f, lx, lg, step_size, rel, count],
-                       [str(v.name()) for v in ins] + ["tol"],
-                       ["x", "f", "lam_x", "lam_g", "step", "rel", "iter"])
+    return ca.Function(name, ins + [tol] + extra_in,
+                       [Uk, f, lx, lg, step_size, rel, count] + extra_out,
+                       [str(v.name()) for v in ins] + ["tol"] + (["H0", "fresh"] if reuse else []),
+                       ["x", "f", "lam_x", "lam_g", "step", "rel", "iter"]
+                       + (["H"] if reuse else []))
 
 
 class SQPSolver:
-    """The compiled SQP behind the single-shooting interface (:mod:`..solvers`)."""
+    """The compiled SQP behind the single-shooting interface (:mod:`..solvers`).
+
+    With ``reuse`` (:func:`sqp_function`) a solve starts from the exact Hessian of the
+    previous one, shifted by a stage like the plan (the controller calls the solver once
+    per control step with the shifted plan; :meth:`forget` drops it), and takes a fresh
+    one only every ``refresh_every``-th solve, after a solve that needed more than
+    ``refresh_after`` steps, or when the solve with the kept one failed (then it is
+    solved again from the same start). The chord steps converge to the same KKT point
+    whichever positive definite Hessian they keep; the Hessian only sets how fast.
+    """
 
     def __init__(self, nlp: dict, iterations: int = ITERATIONS,
                  decrease_tol: float | None = None, oracle: ca.Function | None = None,
-                 name: str | None = None, flags=FLAGS, avoid_stack: bool = False, **loop):
+                 name: str | None = None, flags=FLAGS, avoid_stack: bool = False,
+                 nu: int | None = None, refresh_every: int = 1, refresh_after: int = 0,
+                 **loop):
         """``loop``: the other keywords of :func:`sqp_function`; ``flags``: the compiler's;
         ``avoid_stack``: CasADi's code generator keeps work values in its work array, not
-        in local variables (see :data:`STAGES_FLAGS`)."""
+        in local variables (see :data:`STAGES_FLAGS`); ``nu``: inputs per stage (the
+        shift of a kept Hessian, with ``reuse``)."""
         link = daqp_link()
         if link is None:
             raise ConfigError("the SQP solver needs CasADi's DAQP (headers and "
@@ -266,9 +383,36 @@ class SQPSolver:
             self._buf.set_res(i, memoryview(self._out[k]))
         self._in["tol"][0] = self.decrease_tol if np.isfinite(self.decrease_tol) else 0.0
         self._stats: dict = {}
+        self.reuse = "H0" in self._in
+        if self.reuse and not nu:
+            raise ConfigError("an SQP that keeps its Hessian needs nu (the shift)")
+        self.nu, self.refresh_every, self.refresh_after = nu, refresh_every, refresh_after
+        self._kept = False  # with reuse: H0 holds the previous solve's Hessian, shifted
+        self._age = 0  # solves since the last fresh Hessian
+        self.fresh_count = 0  # solves that evaluated the exact Hessian
+        self.stale_failed = 0  # ... of them because the kept one did not do
 
     def stats(self) -> dict:
         return self._stats
+
+    def forget(self):
+        """Drop the kept Hessian (the controller's warm start was dropped)."""
+        self._kept = False
+
+    def _keep(self):
+        """The Hessian just used, shifted one stage on (the last stage's block repeated)."""
+        n, k = self._in["x0"].size, self.nu
+        H = self._out["H"].reshape(n, n, order="F")
+        S = np.zeros((n, n))
+        S[:n - k, :n - k] = H[k:, k:]
+        S[n - k:, n - k:] = H[n - k:, n - k:]
+        self._in["H0"][:] = S.ravel(order="F")
+        self._kept = True
+
+    def _run(self, fresh: bool):
+        self._in["fresh"][0] = float(fresh)
+        self._eval()
+        return self._buf.ret(), float(self._out["rel"][0]), int(self._out["iter"][0])
 
     def __call__(self, *, x0, p, lbx, ubx, lbg, ubg, lam_x0=None, lam_g0=None) -> dict:
         i, o = self._in, self._out
@@ -276,10 +420,27 @@ class SQPSolver:
         i["lbg"][:], i["ubg"][:] = lbg, ubg
         i["lam_x0"][:] = 0.0 if lam_x0 is None else lam_x0
         i["lam_g0"][:] = 0.0 if lam_g0 is None else lam_g0
-        self._eval()
-        flag, rel = self._buf.ret(), float(o["rel"][0])
+        if not self.reuse:
+            self._eval()
+            flag, rel, iters = self._buf.ret(), float(o["rel"][0]), int(o["iter"][0])
+        else:
+            fresh = not self._kept or self._age + 1 >= self.refresh_every
+            flag, rel, iters = self._run(fresh)
+            if not fresh and not (flag == 0 and rel <= self.decrease_tol):
+                # the kept Hessian did not do: again from the same start with the exact one
+                flag, rel, more = self._run(True)
+                iters, fresh = iters + more, True
+                self.stale_failed += 1
+            self._age = 0 if fresh else self._age + 1
+            self.fresh_count += fresh
+            if np.isfinite(o["H"]).all():
+                self._keep()
+            else:
+                self._kept = False
+            if self.refresh_after and iters > self.refresh_after:
+                self._age = self.refresh_every  # the next solve takes a fresh one
         ok = flag == 0 and rel <= self.decrease_tol
-        self._stats = {"success": ok, "iter_count": int(o["iter"][0]),
+        self._stats = {"success": ok, "iter_count": iters,
                        "return_status": "converged" if ok else self._why(flag, rel)}
         return {"x": o["x"].copy(), "f": float(o["f"][0]), "lam_x": o["lam_x"].copy(),
                 "lam_g": o["lam_g"].copy()}
@@ -317,7 +478,7 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
     for i, flags in enumerate(STAGES_FLAGS):
         try:
             return SQPSolver(nlp, oracle=gn.oracle, gradient=grad, name=name, flags=flags,
-                             avoid_stack=True, **loop)
+                             avoid_stack=True, nu=pb.nu, **loop)
         except ConfigError:
             if i == len(STAGES_FLAGS) - 1:
                 raise
