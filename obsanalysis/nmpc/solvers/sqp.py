@@ -84,8 +84,7 @@ as a whole, once per solve) at 1e-5 stopped short: 14-16 % of the steps worse by
 than 1e-3, and the ensemble check failed on the final tracking error."""
 
 STAGES_LOOP = {"extrapolate": (2.0, 4.0, 8.0), "scaled": True, "viol_tol": 1e-7,
-               "push": 0.25, "active_rho": 10.0, "reuse": True, "refresh_every": 10,
-               "rate_guard": True}
+               "push": 0.25, "active_rho": 10.0, "reuse": True, "refresh_every": 10}
 """The :func:`sqp_function` and :class:`SQPSolver` options of :func:`make_stages`.
 
 Diagnosis on the fish (O1, seed 0, the 42 of 300 steps where the earlier loop ended more
@@ -391,6 +390,7 @@ class SQPSolver:
         self._age = 0  # solves since the last fresh Hessian
         self.fresh_count = 0  # solves that evaluated the exact Hessian
         self.stale_failed = 0  # ... of them because the kept one did not do
+        self.stale_why: dict = {}  # ... and why not (the failure status, counted)
 
     def stats(self) -> dict:
         return self._stats
@@ -428,6 +428,8 @@ class SQPSolver:
             flag, rel, iters = self._run(fresh)
             if not fresh and not (flag == 0 and rel <= self.decrease_tol):
                 # the kept Hessian did not do: again from the same start with the exact one
+                why = self._why(flag, rel).split(" (")[0]
+                self.stale_why[why] = self.stale_why.get(why, 0) + 1
                 flag, rel, more = self._run(True)
                 iters, fresh = iters + more, True
                 self.stale_failed += 1
