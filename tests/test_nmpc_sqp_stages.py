@@ -169,6 +169,32 @@ def test_sqp_stages_on_the_unicycle_accepts_local_minima(metric, alpha):
     _check_local_minima(nm, records[1:], 4, 1e-5, 10 * STAGES_LOOP["viol_tol"])
 
 
+def test_a_kept_hessian_is_shifted_and_refreshed():
+    """``reuse``: a solve starts from the previous one's Hessian moved one stage on (the
+    last stage's block repeated), and takes a fresh one every ``refresh_every``-th solve
+    (unicycle O2, 8 s)."""
+    from obsanalysis.nmpc.solvers.sqp import make_stages
+
+    c, model = resolve(make_settings(**{"model": "unicycle", "metric": "O2", "alpha": 0.4,
+                                        "duration": 8.0, "solver": "sqp-stages"}))
+    nm = build(c, model).nmpc
+    nm.solver = sv = make_stages(nm.problem, nm._ipopt_build[0], nm.fixed_p,
+                                 refresh_every=3)
+    assert sv.reuse
+    s, _ = simulate(c)
+    n = s["solver"]["n_solves"]
+    assert s["solver"]["failures"] == 0
+    assert n / 3 <= sv.fresh_count < n and sv.fresh_count >= sv.stale_failed
+    k, N = nm.nu, nm.N
+    H = np.arange((k * N) ** 2, dtype=float).reshape(k * N, k * N)
+    sv._out["H"][:] = H.ravel(order="F")
+    sv._keep()
+    S = sv._in["H0"].reshape(k * N, k * N, order="F")
+    np.testing.assert_array_equal(S[:-k, :-k], H[k:, k:])
+    np.testing.assert_array_equal(S[-k:, -k:], H[-k:, -k:])
+    assert not S[:-k, -k:].any() and not S[-k:, :-k].any()
+
+
 def test_the_staged_sqp_is_asked_for_by_name():
     """Not ``auto``'s pick (its ensemble check failed, presets.AUTO_STAGES)."""
     assert "sqp-stages" not in presets.primary("auto", "O1", 18)
@@ -184,7 +210,8 @@ def test_the_staged_sqp_is_asked_for_by_name():
 def test_fish_sqp_stages_accepts_local_minima(metric, alpha):
     """On the fish: over a 20 s closed loop every fourth accepted plan is a local
     minimum of the NLP (IPOPT at tol 1e-10 from it gains at most 1e-4, relative; the
-    acceptance test is a predicted decrease of 1e-5) and keeps the bounds."""
+    acceptance test is a predicted decrease of 1e-6, the Hessian kept across steps) and
+    keeps the bounds."""
     from obsanalysis.nmpc.solvers.sqp import STAGES_LOOP
 
     c, model = resolve(make_settings(**{"model": "fish", "target": "static",
@@ -192,5 +219,6 @@ def test_fish_sqp_stages_accepts_local_minima(metric, alpha):
                                         "duration": 20.0, "solver": "sqp-stages"}))
     nm, records = _accepted_plans(c, model, "sqp-stages")
     assert len(records) >= c.steps - 2
-    assert max(it for *_, it in records) <= nm.solver.iterations
+    # a solve whose kept Hessian did not do is solved again with a fresh one: both count
+    assert max(it for *_, it in records) <= nm.solver.iterations * (1 + nm.solver.reuse)
     _check_local_minima(nm, records, 4, 1e-4, 10 * STAGES_LOOP["viol_tol"])

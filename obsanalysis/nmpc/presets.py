@@ -14,10 +14,11 @@ name               primary solver
                    (``ipopt-stages`` without a C compiler), ``ipopt`` for O3; O4: ``ipopt``
 ``sqp``            the compiled SQP (:mod:`.solvers.sqp`), CasADi's Hessian of the whole
                    rollout; needs a C compiler and DAQP
-``sqp-stages``     the compiled SQP with the stage-assembled exact Hessian (first step)
-                   and chord steps (:func:`.solvers.sqp.make_stages`; O1, O2). Not
-                   ``auto``'s pick for the fish: 15-16x faster than ``fatrop-stages``
-                   but its 8-seed check against IPOPT fails (:data:`AUTO_STAGES`)
+``sqp-stages``     the compiled SQP with the stage-assembled exact Hessian (first step,
+                   kept across control steps) and chord steps
+                   (:func:`.solvers.sqp.make_stages`; O1, O2). Not ``auto``'s pick for
+                   the fish: about 20x faster than ``fatrop-stages`` and per step as
+                   good as IPOPT, but its 8-seed check fails (:data:`AUTO_STAGES`)
 ``fatrop``         FATROP on the stage-ordered NLP, CasADi's derivatives (interpreted)
 ``fatrop-stages``  FATROP with the stage-assembled derivatives, compiled
 ``ipopt``          IPOPT, single shooting, exact Hessian (the robust reference)
@@ -41,12 +42,15 @@ take their derivatives from per-stage pieces (:data:`AUTO_STAGES`)."""
 
 AUTO_STAGES = ("fatrop-stages", "ipopt-stages", "ipopt")
 """``"auto"`` on models above :data:`AUTO_MAX_NX` states, O1 and O2, best first.
-``sqp-stages`` is not among them: on the fish (300 s runs, 8 seeds, 2026-12-17,
-benchmarks/results_fish_sqp.json) it solved a step in 2.3-2.4 ms against FATROP's
-36-38 ms side by side, but stopped short of IPOPT's objective (worse by more than 1e-3
-in 14-16 % of the steps of seed 0, FATROP in none) and the paired ensemble check failed
-on the final tracking error (O1 upper limit +0.64 m against a margin of 0.08 m, O2 +0.81
-against 0.09)."""
+``sqp-stages`` is not among them. On the fish (300 s runs, 8 seeds, 2026-12-17,
+benchmarks/results_fish_sqp.json, load about 2) it solves a step in 1.7 (O1) and 2.0 ms
+(O2) median against FATROP's 35-36 ms in the same session, and per step it is as good
+as IPOPT at 1e-6 (seed 0: no step worse by more than 1e-3 on O1, one on O2; better in
+56-68 %); but the paired ensemble check fails on the final tracking error: +0.08 m on
+O1 (upper limit 0.145 against a margin of 0.084 m), +0.11 m on O2 (0.262 against 0.087),
+while FATROP ends 0.05-0.12 m closer than IPOPT (the earlier loop, which stopped short
+per step: +0.34 and +0.69 m)."""
+
 
 SOLVER_NAMES = SOLVERS
 """Every accepted name (the settings validate against the same tuple)."""

@@ -101,7 +101,9 @@ passing the predicted-decrease test early; ``active_rho`` stiffens the active
 directions first (:func:`_augmented`): Newton's rate (3 steps to 1e-12 where the
 earlier Hessian took 28). The exact Hessian is 90 % of a solve's cost and chord steps
 about 0.06 ms each, so ``reuse`` keeps it across control steps (:class:`SQPSolver`),
-fresh every ``refresh_every``-th solve or when the kept one fails."""
+fresh every ``refresh_every``-th solve or when the kept one fails. ``rate_guard`` is off:
+with it (8 seeds, 300 s) 5-6 % of the fish's solves ran their 30 steps unaccepted and
+went to IPOPT (p95 76 ms), and the ensemble check failed all the same."""
 
 
 def daqp_link() -> tuple[tuple, tuple] | None:
@@ -333,8 +335,9 @@ class SQPSolver:
     per control step with the shifted plan; :meth:`forget` drops it), and takes a fresh
     one only every ``refresh_every``-th solve, after a solve that needed more than
     ``refresh_after`` steps, or when the solve with the kept one failed (then it is
-    solved again from the same start). The chord steps converge to the same KKT point
-    whichever positive definite Hessian they keep; the Hessian only sets how fast.
+    solved again from the same start; ``iter_count`` counts the steps of both). The chord
+    steps converge to the same KKT point whichever positive definite Hessian they keep;
+    the Hessian only sets how fast.
     """
 
     def __init__(self, nlp: dict, iterations: int = ITERATIONS,
