@@ -162,8 +162,19 @@ class GaussNewton:
     oracle: ca.Function | None = None
 
 
+def stage_hessian(F: ca.Function, name: str = "gn_stage_hess") -> ca.Function:
+    """``(x, u, p, lam) ->`` the Hessian of ``lam^T F(x, u, p)`` in ``(x, u)`` (SX, forward
+    over adjoint): the second-order term of :func:`gauss_newton` with ``exact``."""
+    nx, nu, npar = F.size1_in(0), F.size1_in(1), F.size1_in(2)
+    x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
+    lam, z = ca.SX.sym("lam", nx), ca.vertcat(x, u)
+    return ca.Function(name, [x, u, p, lam],
+                       [ca.jacobian(ca.gradient(ca.dot(lam, F(x, u, p)), z), z)])
+
+
 def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
-                 compile_stages: bool = False, exact: bool = False) -> GaussNewton:
+                 compile_stages: bool = False, exact: bool = False,
+                 hess_dyn: ca.Function | None = None) -> GaussNewton:
     """Exact gradient and a stage-wise Hessian of the single-shooting cost.
 
     The cost of the IPOPT formulation is ``sum_k l(x_{k+1}, u_k, p_k, alpha)`` with
@@ -195,7 +206,8 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
     above are assembled in an MX graph calling each of them ``N`` times. With
     ``compile_stages`` that graph is generated as C, the stage functions once each, and
     compiled and cached (:func:`compiled_functions`): no interpreted MX operation remains
-    between them.
+    between them. ``hess_dyn``: :func:`stage_hessian` of ``F`` as given (e.g. compiled on
+    its own, see :func:`obsanalysis.nmpc.solvers.sqp.make_stages`).
     Returns a :class:`GaussNewton` whose ``grad_f`` and ``hess_lag`` have the signatures
     ``nlpsol`` (CasADi 3.8) expects for its options of those names, those of the
     ``nlp_grad_f`` and ``nlp_hess_l`` it would generate: ``(x, p) -> (f, grad_f_x)`` and
@@ -212,10 +224,8 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
     lz = stage_cost(x, u, p, a)
     hz, gz = ca.hessian(lz, z)
     cost = ca.Function("gn_cost", [x, u, p, a], [lz, gz, hz])
-    if exact:  # Hessian of lambda^T F in (x, u): forward over adjoint
-        lam = ca.SX.sym("lam", nx)
-        hess_dyn = ca.Function("gn_stage_hess", [x, u, p, lam],
-                               [ca.jacobian(ca.gradient(ca.dot(lam, xn), z), z)])
+    if exact and hess_dyn is None:  # Hessian of lambda^T F in (x, u)
+        hess_dyn = stage_hessian(F)
 
     Uv = ca.MX.sym("x", nu * N)
     layout = Layout(nx, nu, npar, N, False)

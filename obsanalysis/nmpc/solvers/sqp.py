@@ -33,6 +33,7 @@ active together: 600 of 600 compiled solves failed).
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import casadi as ca
@@ -40,7 +41,7 @@ import numpy as np
 
 from ...errors import ConfigError
 from ..cache import compile_cached, load
-from ..derivatives import _fold, convexified, gauss_newton, rollout_gradient
+from ..derivatives import _fold, convexified, gauss_newton, rollout_gradient, stage_hessian
 
 ITERATIONS = 30
 """At most this many SQP steps per control step: the compiled loop stops at the first
@@ -71,7 +72,10 @@ linearly in such a function's live values: with the values in local variables (C
 default) it alone took 218 s at ``-O1`` and the whole SQP 439 s at ``-O2`` (2 shared
 cores, 2026-12-17); in the work array, 70 s at ``-O1``, and it runs faster (61 against
 80 us a call; ``-O2`` was slower still, on the stage Jacobians 21 against 18 us). The
-whole library: 85-95 s. ``-march=native``: 0.89-0.90x the solve time of plain ``-O1``
+whole library took 85-95 s a metric; since the stage Hessian (the metric's cost does
+not enter it) is a library of its own that the O1 and O2 libraries call, an empty cache
+builds the fish's two in 88 + 37 s (2026-12-17, load about 2), the same code bit for
+bit. ``-march=native``: 0.89-0.90x the solve time of plain ``-O1``
 (fish O1, 60 s runs, side by side)."""
 
 STAGES_DECREASE_TOL = 1e-6
@@ -344,11 +348,13 @@ class SQPSolver:
                  decrease_tol: float | None = None, oracle: ca.Function | None = None,
                  name: str | None = None, flags=FLAGS, avoid_stack: bool = False,
                  nu: int | None = None, refresh_every: int = 1, refresh_after: int = 0,
-                 **loop):
+                 needs=None, **loop):
         """``loop``: the other keywords of :func:`sqp_function`; ``flags``: the compiler's;
         ``avoid_stack``: CasADi's code generator keeps work values in its work array, not
         in local variables (see :data:`STAGES_FLAGS`); ``nu``: inputs per stage (the
-        shift of a kept Hessian, with ``reuse``)."""
+        shift of a kept Hessian, with ``reuse``); ``needs``: ``() -> tuple | None``, the
+        libraries the generated code calls into (linker arguments; built on demand, also
+        when the cached library has to be rebuilt), None if they cannot be built."""
         link = daqp_link()
         if link is None:
             raise ConfigError("the SQP solver needs CasADi's DAQP (headers and "
@@ -366,7 +372,11 @@ class SQPSolver:
             cg.generate()
 
         def build():
-            libs = compile_cached([(name, generate)], tuple(flags) + link[0], link[1])
+            extra = () if needs is None else needs()
+            if extra is None:
+                return None
+            libs = compile_cached([(name, generate)], tuple(flags) + link[0],
+                                  tuple(link[1]) + tuple(extra))
             return None if libs is None else libs[name]
 
         so = build()
@@ -471,19 +481,44 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
     with that Hessian kept; the options are :data:`STAGES_LOOP` (``options`` override
     them, and so does ``decrease_tol``, default :data:`STAGES_DECREASE_TOL`). Constant
     parameters (``fixed_p``, NaN where set per stage) are folded into
-    the stage functions. ``pb`` is the :class:`~obsanalysis.nmpc.problem.Problem`.
+    the stage functions. The stage Hessian of the dynamics
+    (:func:`~obsanalysis.nmpc.derivatives.stage_hessian`, most of the compile time) is
+    compiled into a library of its own, named by its content, which the SQP's library
+    calls (:data:`STAGES_FLAGS`). ``pb`` is the :class:`~obsanalysis.nmpc.problem.Problem`.
     """
     F, L = pb.F, pb.stage_cost()
     if fixed_p is not None:
         F, L = _fold(F, 2, fixed_p), _fold(L, 2, fixed_p)
-    gn = gauss_newton(F, L, pb.N, exact=True)
     loop = {"decrease_tol": STAGES_DECREASE_TOL, **STAGES_LOOP, **options}
     grad = rollout_gradient(F, L, pb.N)
     name = loop.pop("name", "nmpc_sqp_stages")
+    hess = stage_hessian(F)
+    # named by its content: the same model's O1 and O2 libraries share one build
+    hess = stage_hessian(F, "stage_hess_" + hashlib.sha256(
+        hess.serialize().encode()).hexdigest()[:16])
     for i, flags in enumerate(STAGES_FLAGS):
+        lib = {}
+
+        def needs(flags=flags, lib=lib):
+            """The stage Hessian's own library (compiled once, cached; linked by path)."""
+            def generate(filename):
+                cg = ca.CodeGenerator(filename, {"with_header": False, "avoid_stack": True})
+                cg.add(hess)
+                cg.generate()
+
+            libs = compile_cached([(hess.name(), generate)], flags)
+            if libs is None:
+                return None
+            lib["so"] = so = libs[hess.name()]
+            return (str(so), f"-Wl,-rpath,{so.parent}")
+
         try:
+            if needs() is None:
+                raise ConfigError("the stage Hessian could not be compiled")
+            gn = gauss_newton(F, L, pb.N, exact=True,
+                              hess_dyn=ca.external(hess.name(), str(lib["so"])))
             return SQPSolver(nlp, oracle=gn.oracle, gradient=grad, name=name, flags=flags,
-                             avoid_stack=True, nu=pb.nu, **loop)
+                             avoid_stack=True, nu=pb.nu, needs=needs, **loop)
         except ConfigError:
             if i == len(STAGES_FLAGS) - 1:
                 raise
