@@ -1,14 +1,20 @@
 """Fish NMPC per-step solve time over real closed-loop runs (O1 and O2, static target).
 
-Run ``python benchmarks/bench_fish.py [--quick] [--solver auto|ipopt|fatrop] [--check]
-[--calibrate] [--seeds S] [--json FILE]``. Reports, for each metric, the median and 95th
-percentile of the NMPC solve time per control step, the mean iteration count and the
-number of failed solves, using the fish defaults of ``obsanalysis.glider`` (1 s steps,
-10 s horizon, 2 RK4 sub-steps per step in the prediction). The default configuration
+Run ``python -m benchmarks.bench_fish [--quick] [--solver NAME] [--compare NAME ...]
+[--check [--reference FILE]] [--calibrate] [--seeds S] [--json FILE]``. Reports, for each
+metric, the median and 95th percentile of the NMPC solve time per control step, the mean
+iteration count and the number of failed solves, using the fish defaults of
+``obsanalysis.glider`` (1 s steps, 10 s horizon, 2 RK4 sub-steps per step in the
+prediction). The default configuration
 (``"auto"``) is, on the fish, FATROP on the stage-ordered NLP whose derivatives are
 assembled from per-stage functions compiled to C (``"fatrop-stages"`` in
-:mod:`obsanalysis.nmpc`); ``--solver ipopt`` measures the robust single-shooting IPOPT
-whose exact Hessian CasADi evaluates on the whole rollout. The first call also builds
+:mod:`obsanalysis.nmpc`); ``--solver sqp-stages`` measures the compiled SQP whose first
+step per solve takes the exact Hessian assembled from per-stage functions, ``--solver
+ipopt`` the robust single-shooting IPOPT whose exact Hessian CasADi evaluates on the whole
+rollout. ``--compare NAME`` (repeatable) runs that solver's ensemble too,
+right after the configuration's in the same process, for side-by-side figures (with
+``--check`` its own checks as well); ``retries`` count the steps where the primary solver
+failed and IPOPT solved. The first call also builds
 (and, on a cold cache, compiles) the NLP: a 5-step warm-up run precedes the timed runs,
 and ``wall_s`` includes it.
 
@@ -24,6 +30,10 @@ for contrast only, and so is the per-step optimality of seed 0's run
 The configuration's runs are timed one after the other in this
 process; IPOPT's seed 0 runs alone for the ratio and its other seeds on a 2-process pool
 (:func:`benchmarks.common.seed_runs`).
+
+``--reference FILE`` (with ``--check``) takes the IPOPT ensembles from an earlier result
+file of this benchmark with the same settings instead of running them again; its seed 0
+is re-run and must reproduce the recorded statistics (:func:`recorded_reference`).
 
 ``--calibrate`` applies the same check to two correct solvers, IPOPT ``tol = 1e-9``
 against IPOPT ``tol = 1e-6``, to show how the check (and the per-run one) behave when
@@ -41,7 +51,7 @@ import sys
 import time
 from pathlib import Path
 
-from obsanalysis.settings import make_settings
+from obsanalysis.settings import SOLVERS, make_settings
 
 if __package__ in (None, ""):  # run as a script: make ``benchmarks.common`` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -100,9 +110,60 @@ def open_loop_gap(c) -> dict:
             "frac_worse_1e-2": float(np.mean(g > 1e-2)), "max_rel_worse": float(g.max())}
 
 
+def recorded_reference(path: str, metric: str, config, seeds: int) -> dict:
+    """The IPOPT reference ensemble of ``metric`` from an earlier ``--check`` result file,
+    verified against a fresh run of its seed 0.
+
+    A run is a pure function of its configuration, so the reference of an earlier run of
+    this benchmark serves again when the settings it records (step, horizon, sub-steps,
+    duration, seeds) are this run's and its seed 0 reproduces: seed 0 of the reference is
+    run again here (alone, timed: its figures replace the recorded timing) and each of
+    its quality statistics must equal the recorded one to 1e-9 (relative), else
+    ``ValueError``. Saves the other seeds' IPOPT runs (about 8 minutes a metric here).
+    """
+    with open(path) as fh:
+        old = json.load(fh)
+    st = old["settings"]
+    want = {"dt": config.simulation.dt, "horizon": config.nmpc.horizon, "N": config.N,
+            "predict_substeps": config.ekf.predict_substeps,
+            "plant_substeps": config.simulation.plant_substeps,
+            "duration_s": config.simulation.duration, "ipopt_tol": REF_TOL}
+    diff = {k: (st.get(k), v) for k, v in want.items() if st.get(k) != v}
+    if diff:
+        raise ValueError(f"{path}: recorded settings differ from this run's: {diff}")
+    ref = dict(old[metric]["ipopt"])
+    runs = sorted(ref["runs"], key=lambda r: r["seed"])
+    if [r["seed"] for r in runs[:seeds]] != list(range(seeds)):
+        raise ValueError(f"{path}: the reference of {metric} lacks seeds 0..{seeds - 1}")
+    fresh = _ensemble(config.replace(solver="ipopt", tol=REF_TOL, seed=0), 1)
+    for key, v in fresh["runs"][0]["quality"].items():
+        r = runs[0]["quality"][key]
+        if not abs(v - r) <= 1e-9 * max(abs(r), 1e-12):
+            raise ValueError(f"{path}: IPOPT seed 0 no longer reproduces {key} of "
+                             f"{metric} ({v!r} against the recorded {r!r})")
+    ref.update({k: fresh[k] for k in ("median_ms", "p95_ms", "mean_ms", "n")},
+               runs=runs[:seeds], n_runs=seeds,
+               timing=f"seed 0 alone in one process; seeds 1..{seeds - 1} recorded in "
+                      f"{path} (quality only; seed 0 reproduced)")
+    for k in ("timed_seeds", "pool_median_ms", "wall_s"):
+        ref.pop(k, None)
+    return ref
+
+
+def _row(r: dict, seeds: int) -> dict:
+    """The timing and failure figures of one :func:`benchmarks.common.seed_runs` result."""
+    n = r["steps_per_run"] * len(r["runs"])
+    retries = sum(x.get("retries", 0) for x in r["runs"])
+    return {**{k: r[k] for k in ("median_ms", "p95_ms", "mean_iterations", "failures",
+                                 "wall_s", "timing", "runs")},
+            "n_solves": r["steps_per_run"], "seeds": seeds, "retries": retries,
+            "retries_per_1000": 1000 * retries / n if n else 0.0,
+            "failures_per_1000": 1000 * r["failures"] / n if n else 0.0}
+
+
 def run(quick: bool = False, solver: str = "auto", check: bool = False,
         seeds: int | None = None, calibrate: bool = False, duration: float | None = None,
-        jobs: int = 2) -> dict:
+        jobs: int = 2, compare=(), reference: str | None = None) -> dict:
     """Benchmark the fish NMPC in closed loop.
 
     Parameters
@@ -124,6 +185,12 @@ def run(quick: bool = False, solver: str = "auto", check: bool = False,
         Simulated seconds per run, overriding ``quick``'s 60 s and the default 300 s.
     jobs : int
         Pool processes for the IPOPT ensembles (seeds ``1 ..``; their seed 0 is timed alone).
+    compare : sequence of str
+        Other solvers run over the same seeds right after the configuration's (serial, in
+        this process): their figures under ``"compare"``, with ``check`` their checks.
+    reference : str, optional
+        With ``check``: take the IPOPT ensembles from this earlier result file
+        (:func:`recorded_reference`) instead of running them.
 
     Returns
     -------
@@ -150,17 +217,24 @@ def run(quick: bool = False, solver: str = "auto", check: bool = False,
         config = make_settings(**{"model": "fish", "target": "static", "metric": metric,
                               "alpha": alpha, "solver": solver, "duration": duration})
         fast = _ensemble(config, seeds)  # serial, after a 5-step warm-up: the timed figures
-        row = {"alpha": alpha, **{k: fast[k] for k in (
-            "median_ms", "p95_ms", "mean_iterations", "failures", "wall_s", "timing",
-            "runs")}, "n_solves": fast["steps_per_run"], "seeds": seeds}
+        row = {"alpha": alpha, **_row(fast, seeds)}
+        others = {name: _ensemble(config.replace(solver=name), seeds) for name in compare}
         ref = None
-        if check or calibrate:
+        if check and reference:
+            ref = recorded_reference(reference, metric, config, seeds)
+        elif check or calibrate:
             ref = _ensemble(config.replace(solver="ipopt", tol=REF_TOL), seeds, jobs=jobs)
         if check:
             row["ipopt"] = ref
             row.update(compare_runs(fast, ref, conclusive))
             row["ratio_vs_ipopt"] = ratio(ref["median_ms"], fast["median_ms"])
             row["open_loop_seed0"] = open_loop_gap(config.replace(seed=0))
+        for name, r in others.items():
+            o = row.setdefault("compare", {})[name] = _row(r, seeds)
+            o["time_ratio"] = ratio(r["median_ms"], fast["median_ms"])  # x faster
+            if check:
+                o.update(compare_runs(r, ref, conclusive))
+                o["open_loop_seed0"] = open_loop_gap(config.replace(seed=0, solver=name))
         if calibrate:
             tight = _ensemble(config.replace(solver="ipopt", tol=CALIBRATE_TOL), seeds,
                               jobs=jobs)
@@ -174,7 +248,8 @@ def run(quick: bool = False, solver: str = "auto", check: bool = False,
                        "solver": config.nmpc.solver,
                        "tol": config.nmpc.tol, "ipopt_tol": REF_TOL,
                        "duration_s": duration, "seeds": seeds, "conclusive": conclusive,
-                       "ipopt_jobs": jobs}
+                       "ipopt_jobs": jobs, "compare": list(compare),
+                       "reference": reference}
     return out
 
 
@@ -213,8 +288,8 @@ def report(res: dict) -> str:
         lines.append(f"fish {metric} alpha={r['alpha']} ({st['solver']}, tol {st['tol']:g}): "
                      f"median {r['median_ms']:.1f} ms, p95 {r['p95_ms']:.1f} ms, mean iterations "
                      f"{r['mean_iterations']:.1f}, failures {r['failures']}/"
-                     f"{r['n_solves'] * r['seeds']}, wall {r['wall_s']:.1f} s "
-                     f"({r['timing']})")
+                     f"{r['n_solves'] * r['seeds']}, retries {r['retries']}, wall "
+                     f"{r['wall_s']:.1f} s ({r['timing']})")
         if "quality_check" in r:
             ref = r["ipopt"]
             lines.append(f"  ipopt tol {REF_TOL:g}: median {ref['median_ms']:.1f} ms, p95 "
@@ -230,6 +305,19 @@ def report(res: dict) -> str:
                          f"> 1e-3 in {100 * g['frac_worse_1e-3']:.0f} %, by > 1 % in "
                          f"{100 * g['frac_worse_1e-2']:.0f} %, at most "
                          f"{100 * g['max_rel_worse']:.1f} % worse")
+        for name, o in r.get("compare", {}).items():
+            lines.append(f"  {name}: median {o['median_ms']:.1f} ms, p95 {o['p95_ms']:.1f} ms, "
+                         f"mean iterations {o['mean_iterations']:.1f}, failures "
+                         f"{o['failures']}, retries {o['retries']}; {st['solver']} is "
+                         f"{o['time_ratio']:.2f}x faster")
+            if "quality_check" in o:
+                lines += _check_lines((name, "ipopt"), o["quality_check"],
+                                      o["per_run_check_seed0"])
+                g = o["open_loop_seed0"]
+                lines.append(f"  {name} per step (seed 0, {g['steps']} steps): median "
+                             f"{g['median_rel_gap']:+.1e}, worse by > 1e-3 in "
+                             f"{100 * g['frac_worse_1e-3']:.0f} %, at most "
+                             f"{100 * g['max_rel_worse']:.1f} % worse")
     for metric, c in res.get("calibrate", {}).items():
         lines.append(f"calibration, fish {metric} alpha={c['alpha']}: ipopt tol "
                      f"{CALIBRATE_TOL:g} against ipopt tol {REF_TOL:g} (two correct solvers)")
@@ -242,7 +330,10 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true",
                     help=f"60 s runs, {QUICK_SEEDS} seeds: a smoke test (not conclusive)")
-    ap.add_argument("--solver", default="auto", help="NMPC solver (default: auto)")
+    ap.add_argument("--solver", default="auto", choices=SOLVERS,
+                    help="NMPC solver (default: auto)")
+    ap.add_argument("--compare", action="append", default=[], choices=SOLVERS,
+                    help="also run this solver over the same seeds, side by side")
     ap.add_argument("--check", action="store_true",
                     help="also run solver=ipopt, tol 1e-6 over the seeds; ensemble check")
     ap.add_argument("--calibrate", action="store_true",
@@ -251,11 +342,15 @@ if __name__ == "__main__":
                     help=f"seeds 0..S-1 (default: 8 with --check/--calibrate, "
                          f"{QUICK_SEEDS} with --quick, else 1)")
     ap.add_argument("--json", help="write the results to this file")
+    ap.add_argument("--reference", metavar="FILE",
+                    help="with --check: the IPOPT ensembles of this earlier result file "
+                         "(same settings; its seed 0 is run again and must reproduce)")
     a = ap.parse_args()
     t0 = time.perf_counter()
     res = run(quick=a.quick, solver=a.solver, check=a.check, seeds=a.seeds,
-              calibrate=a.calibrate)
+              calibrate=a.calibrate, compare=a.compare, reference=a.reference)
     res["total_wall_s"] = time.perf_counter() - t0
+    res["command"] = "python -m benchmarks.bench_fish " + " ".join(sys.argv[1:])
     print(report(res))
     print(json.dumps(res["settings"]))
     if a.check or a.calibrate:

@@ -63,6 +63,10 @@ def _build_primary(kind: str, pb: Problem, nlp: dict, max_iter: int, tol: float,
         from .solvers.sqp import SQPSolver
 
         return SQPSolver(nlp), True
+    if kind == "sqp-stages":
+        from .solvers.sqp import make_stages
+
+        return make_stages(pb, nlp, fixed_p), True
     from .solvers.fatrop import FatropSolver
 
     ms = MultipleShooting(pb)

@@ -152,16 +152,29 @@ def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: in
 
 @dataclass
 class GaussNewton:
-    """The oracles of :func:`gauss_newton`; ``hessian(x, p)`` is the full (symmetric) H."""
+    """The oracles of :func:`gauss_newton`; ``hessian(x, p)`` is the full (symmetric) H and
+    ``oracle(x, p) -> (f, grad, H)`` all three from one graph (what the SQP takes)."""
 
     grad_f: ca.Function
     hess_lag: ca.Function
     hessian: ca.Function
     compiled: bool
+    oracle: ca.Function | None = None
+
+
+def stage_hessian(F: ca.Function, name: str = "gn_stage_hess") -> ca.Function:
+    """``(x, u, p, lam) ->`` the Hessian of ``lam^T F(x, u, p)`` in ``(x, u)`` (SX, forward
+    over adjoint): the second-order term of :func:`gauss_newton` with ``exact``."""
+    nx, nu, npar = F.size1_in(0), F.size1_in(1), F.size1_in(2)
+    x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
+    lam, z = ca.SX.sym("lam", nx), ca.vertcat(x, u)
+    return ca.Function(name, [x, u, p, lam],
+                       [ca.jacobian(ca.gradient(ca.dot(lam, F(x, u, p)), z), z)])
 
 
 def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
-                 compile_stages: bool = False, exact: bool = False) -> GaussNewton:
+                 compile_stages: bool = False, exact: bool = False,
+                 hess_dyn: ca.Function | None = None) -> GaussNewton:
     """Exact gradient and a stage-wise Hessian of the single-shooting cost.
 
     The cost of the IPOPT formulation is ``sum_k l(x_{k+1}, u_k, p_k, alpha)`` with
@@ -193,7 +206,8 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
     above are assembled in an MX graph calling each of them ``N`` times. With
     ``compile_stages`` that graph is generated as C, the stage functions once each, and
     compiled and cached (:func:`compiled_functions`): no interpreted MX operation remains
-    between them.
+    between them. ``hess_dyn``: :func:`stage_hessian` of ``F`` as given (e.g. compiled on
+    its own, see :func:`obsanalysis.nmpc.solvers.sqp.make_stages`).
     Returns a :class:`GaussNewton` whose ``grad_f`` and ``hess_lag`` have the signatures
     ``nlpsol`` (CasADi 3.8) expects for its options of those names, those of the
     ``nlp_grad_f`` and ``nlp_hess_l`` it would generate: ``(x, p) -> (f, grad_f_x)`` and
@@ -210,10 +224,8 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
     lz = stage_cost(x, u, p, a)
     hz, gz = ca.hessian(lz, z)
     cost = ca.Function("gn_cost", [x, u, p, a], [lz, gz, hz])
-    if exact:  # Hessian of lambda^T F in (x, u): forward over adjoint
-        lam = ca.SX.sym("lam", nx)
-        hess_dyn = ca.Function("gn_stage_hess", [x, u, p, lam],
-                               [ca.jacobian(ca.gradient(ca.dot(lam, xn), z), z)])
+    if exact and hess_dyn is None:  # Hessian of lambda^T F in (x, u)
+        hess_dyn = stage_hessian(F)
 
     Uv = ca.MX.sym("x", nu * N)
     layout = Layout(nx, nu, npar, N, False)
@@ -221,42 +233,91 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", nu * N)
     v = layout.unpack(P)
     xk, alpha, pm = v["x0"], v["alpha"], v["p_stage"]
-    J = ca.MX(nx, nu * N)
-    f, grad, H = 0, ca.MX(nu * N, 1), ca.MX(nu * N, nu * N)
-    xs, As, Ss, gxs = [], [], [], []
+    n = nu * N
+
+    def select(k, width):
+        """``E_k``: the rows of ``u_k`` among the first ``width`` entries of U."""
+        return ca.DM(ca.Sparsity.triplet(nu, width, list(range(nu)),
+                                         list(range(k * nu, (k + 1) * nu))), 1.0)
+
+    f, grad = 0, ca.MX(n, 1)
+    xs, As, Js, gs, hs = [], [], [], [], []  # J_k = d x_{k+1} / d (u_0 .. u_k), dense
     for k in range(N):
         uk = Uv[k * nu:(k + 1) * nu]
-        E = ca.DM(ca.Sparsity.triplet(nu, nu * N, list(range(nu)),
-                                      list(range(k * nu, (k + 1) * nu))), 1.0)
         xs.append(xk)
-        Ss.append(ca.vertcat(J, E))  # d(x_k, u_k)/dU
         xk, A, B = stage(xk, uk, pm[:, k])
         As.append(A)
-        J = ca.mtimes(A, J) + ca.mtimes(B, E)
+        Js.append(B if k == 0 else ca.horzcat(ca.mtimes(A, Js[-1]), B))
         lk, g, h = cost(xk, uk, pm[:, k], alpha)
-        G = ca.vertcat(J, E)
         f = f + lk
-        grad = grad + ca.mtimes(G.T, g)
-        H = H + ca.mtimes([G.T, h, G])
-        gxs.append(g[:nx])
+        w = nu * (k + 1)
+        G = ca.vertcat(Js[k], select(k, w))
+        grad = grad + ca.vertcat(ca.mtimes(G.T, g), ca.MX(n - w, 1))
+        gs.append(g)
+        hs.append(h)
+    zero = ca.MX(nx + nu, nx + nu)
+    dyn = [zero] * N  # Hess_(x_k, u_k) (lambda_{k+1}^T F_k)
     if exact:
         lam_next = ca.MX(nx, 1)
         for k in reversed(range(N)):
             # lambda_{k+1} = grad_x l_k + A_{k+1}^T lambda_{k+2}
-            lam_k1 = gxs[k] + (ca.mtimes(As[k + 1].T, lam_next) if k + 1 < N else 0)
-            uk = Uv[k * nu:(k + 1) * nu]
-            H = H + ca.mtimes([Ss[k].T, hess_dyn(xs[k], uk, pm[:, k], lam_k1), Ss[k]])
+            lam_k1 = gs[k][:nx] + (ca.mtimes(As[k + 1].T, lam_next) if k + 1 < N else 0)
+            dyn[k] = hess_dyn(xs[k], Uv[k * nu:(k + 1) * nu], pm[:, k], lam_k1)
             lam_next = lam_k1
+    # H by nodes: node k holds x_k, u_{k-1}, u_k, with the cost term of stage k - 1 on
+    # (x_k, u_{k-1}) and the dynamics term of stage k on (x_k, u_k) merged in one 24 x 24
+    # (fish) matrix Q_k and one product T_k^T Q_k T_k, T_k = d(x_k, u_{k-1}, u_k)/dU over
+    # the u_0 .. u_k it depends on: half the multiplications of the two products apart
+    H = ca.MX(n, n)
+    Z = ca.MX(nu, nu)
+    for k in range(N + 1):
+        w = nu * min(k + 1, N)
+        if k == 0:  # x_0 is fixed
+            T, Q = select(0, w), dyn[0][nx:, nx:]
+        else:
+            J = ca.horzcat(Js[k - 1], ca.MX(nx, w - nu * k))
+            h = hs[k - 1]
+            d = dyn[k] if k < N else zero
+            Q = ca.blockcat([[h[:nx, :nx] + d[:nx, :nx], h[:nx, nx:], d[:nx, nx:]],
+                             [h[nx:, :nx], h[nx:, nx:], Z],
+                             [d[nx:, :nx], Z, d[nx:, nx:]]])
+            T = ca.vertcat(J, select(k - 1, w), select(k, w) if k < N else ca.DM(nu, w))
+        H = H + ca.diagcat(ca.mtimes(T.T, ca.mtimes(Q, T)), ca.MX(n - w, n - w))
     grad_f = ca.Function("gn_grad_f", [Uv, P], [f, grad], ["x", "p"], ["f", "grad_f_x"])
     hess = ca.Function("gn_hess_lag", [Uv, P, lam_f, lam_g], [ca.triu(lam_f * H)],
                        ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
     full = ca.Function("gn_hessian", [Uv, P], [H], ["x", "p"], ["hess_f_x_x"])
+    oracle = ca.Function("gn_oracle", [Uv, P], [f, grad, H], ["x", "p"], ["f", "grad", "H"])
     compiled = False
     if compile_stages:
         ext = compiled_functions([grad_f, hess])
         if ext is not None:
             grad_f, hess, compiled = ext["gn_grad_f"], ext["gn_hess_lag"], True
-    return GaussNewton(grad_f, hess, full, compiled)
+    return GaussNewton(grad_f, hess, full, compiled, oracle)
+
+
+def rollout_gradient(F: ca.Function, stage_cost: ca.Function, N: int) -> ca.Function:
+    """``(x, p) -> (f, grad)``: the single-shooting cost of :func:`gauss_newton` and its
+    gradient by reverse mode (adjoints) over the rollout.
+
+    An MX graph calling ``F`` and ``l`` ``N`` times each; CasADi's reverse derivative
+    calls their adjoint functions (each generated once) backwards along it. On the fish
+    about five evaluations of the cost, against the stage Jacobians (18 + 3 directions a
+    stage) that the forward sensitivities of :func:`gauss_newton` need: what an SQP step
+    that keeps its Hessian costs.
+    """
+    nx, nu, npar = F.size1_in(0), F.size1_in(1), F.size1_in(2)
+    layout = Layout(nx, nu, npar, N, False)
+    Uv, P = ca.MX.sym("x", nu * N), ca.MX.sym("p", layout.size)
+    v = layout.unpack(P)
+    xk, alpha, pm = v["x0"], v["alpha"], v["p_stage"]
+    f = 0
+    for k in range(N):
+        uk = Uv[k * nu:(k + 1) * nu]
+        xk = F(xk, uk, pm[:, k])
+        f = f + stage_cost(xk, uk, pm[:, k], alpha)
+    return ca.Function("rollout_gradient", [Uv, P], [f, ca.gradient(f, Uv)], ["x", "p"],
+                       ["f", "grad"])
 
 
 
@@ -265,7 +326,7 @@ CONVEX_DELTA = 1e-8
 """Smallest pivot of :func:`convexified`, relative to the largest diagonal entry."""
 
 
-def convexified(H: ca.SX, delta: float = CONVEX_DELTA) -> ca.SX:
+def convexified(H: ca.SX, delta: float = CONVEX_DELTA, scaled: bool = False) -> ca.SX:
     """A positive definite modification of the symmetric (dense) ``H``: ``L D L^T`` from the
     modified Cholesky factorisation of Gill, Murray and Wright (1981; Nocedal and Wright,
     *Numerical Optimization*, 2nd ed., Algorithm 3.4 without pivoting).
@@ -279,7 +340,21 @@ def convexified(H: ca.SX, delta: float = CONVEX_DELTA) -> ca.SX:
     SX (``n^3 / 6`` operations): no iteration, no failure flag, compiled with the rest of
     an SQP step. Its eigen-decomposition alternative (eigen-clip by Jacobi sweeps) cost
     0.06 ms per 10 x 10 Hessian here, this 0.01 ms.
+
+    With ``scaled`` the factorisation is of the Jacobi-scaled ``S H S``,
+    ``S = diag(|H_ii|)^(-1/2)`` (unit diagonal magnitudes), and the result scaled back.
+    The factorisation is not scale invariant: on the fish, whose Hessian diagonal spans
+    0.07 to 4000 (the inputs have different units), the unscaled one modifies the stiff
+    directions so much that the SQP stops 1e-4 (relative) short of IPOPT's objective;
+    scaled, it converges in 3-5 steps to within 1e-7, like an eigenvalue flip.
     """
+    if scaled:
+        n = H.shape[0]
+        dg = ca.fabs(ca.diag(H))
+        floor = 1e-12 * ca.mmax(dg)
+        sc = ca.if_else(floor > 0, 1 / ca.sqrt(ca.fmax(dg, floor)), 1)  # H = 0: unscaled
+        M = convexified(H * ca.mtimes(sc, sc.T), delta)
+        return M * ca.mtimes(1 / sc, (1 / sc).T)
     n = H.shape[0]
     A = [[H[i, j] for j in range(n)] for i in range(n)]
     gamma = ca.fabs(A[0][0])

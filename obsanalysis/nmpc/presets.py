@@ -12,7 +12,13 @@ name               primary solver
                    metrics O1, O2, O3 (``fatrop`` without a C compiler or DAQP);
                    larger models (the fish): ``fatrop-stages`` for O1 and O2
                    (``ipopt-stages`` without a C compiler), ``ipopt`` for O3; O4: ``ipopt``
-``sqp``            the compiled SQP (:mod:`.solvers.sqp`), needs a C compiler
+``sqp``            the compiled SQP (:mod:`.solvers.sqp`), CasADi's Hessian of the whole
+                   rollout; needs a C compiler and DAQP
+``sqp-stages``     the compiled SQP with the stage-assembled exact Hessian (first step,
+                   kept across control steps) and chord steps
+                   (:func:`.solvers.sqp.make_stages`; O1, O2). Not ``auto``'s pick for
+                   the fish: about 20x faster than ``fatrop-stages`` and per step as
+                   good as IPOPT, but its 8-seed check fails (:data:`AUTO_STAGES`)
 ``fatrop``         FATROP on the stage-ordered NLP, CasADi's derivatives (interpreted)
 ``fatrop-stages``  FATROP with the stage-assembled derivatives, compiled
 ``ipopt``          IPOPT, single shooting, exact Hessian (the robust reference)
@@ -30,9 +36,21 @@ from ..settings import SOLVERS
 from .problem import STAGE_METRICS
 
 AUTO_MAX_NX = 8
-"""``"auto"`` uses the compiled SQP up to this many states. Above, CasADi's whole-rollout
-Hessian of the 18-state fish cannot be compiled, so its NLPs take their derivatives from
-per-stage pieces (``fatrop-stages``)."""
+"""``"auto"`` uses the compiled SQP on CasADi's own derivatives up to this many states.
+Above, CasADi's whole-rollout Hessian of the 18-state fish cannot be compiled, so its NLPs
+take their derivatives from per-stage pieces (:data:`AUTO_STAGES`)."""
+
+AUTO_STAGES = ("fatrop-stages", "ipopt-stages", "ipopt")
+"""``"auto"`` on models above :data:`AUTO_MAX_NX` states, O1 and O2, best first.
+``sqp-stages`` is not among them. On the fish (300 s runs, 8 seeds, 2026-12-17,
+benchmarks/results_fish_sqp.json, load about 2) it solves a step in 1.7 (O1) and 2.0 ms
+(O2) median against FATROP's 35-36 ms in the same session, and per step it is as good
+as IPOPT at 1e-6 (seed 0: no step worse by more than 1e-3 on O1, one on O2; better in
+56-68 %); but the paired ensemble check fails on the final tracking error: +0.08 m on
+O1 (upper limit 0.145 against a margin of 0.084 m), +0.11 m on O2 (0.262 against 0.087),
+while FATROP ends 0.05-0.12 m closer than IPOPT (the earlier loop, which stopped short
+per step: +0.34 and +0.69 m)."""
+
 
 SOLVER_NAMES = SOLVERS
 """Every accepted name (the settings validate against the same tuple)."""
@@ -61,7 +79,7 @@ def primary(name: str, metric: str, nx: int) -> list[str]:
             raise ConfigError(f"metric O4 (the Gramian) is solved by 'ipopt' (single "
                               f"shooting), not {name!r}")
         return ["ipopt"]
-    if name == "ipopt-stages" and metric not in STAGE_METRICS:
+    if name in ("ipopt-stages", "sqp-stages") and metric not in STAGE_METRICS:
         raise ConfigError(f"solver {asked!r} supports the metrics "
                           f"{', '.join(STAGE_METRICS)}, not {metric!r}: use 'ipopt'")
     if name != "auto":
@@ -69,5 +87,5 @@ def primary(name: str, metric: str, nx: int) -> list[str]:
     if nx <= AUTO_MAX_NX:
         return ["sqp", "fatrop"] if metric in AUTO_SQP_METRICS else ["fatrop"]
     if metric in STAGE_METRICS:
-        return ["fatrop-stages", "ipopt-stages", "ipopt"]
+        return list(AUTO_STAGES)
     return ["ipopt"]

@@ -33,6 +33,7 @@ active together: 600 of 600 compiled solves failed).
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import casadi as ca
@@ -40,7 +41,7 @@ import numpy as np
 
 from ...errors import ConfigError
 from ..cache import compile_cached, load
-from ..derivatives import convexified
+from ..derivatives import _fold, convexified, gauss_newton, rollout_gradient, stage_hessian
 
 ITERATIONS = 30
 """At most this many SQP steps per control step: the compiled loop stops at the first
@@ -63,6 +64,51 @@ VIOL_TOL = 1e-9
 
 FLAGS = ("-O2",)
 
+STAGES_FLAGS = (("-O1", "-march=native"), ("-O1",))
+"""Compiler flags of :func:`make_stages` (with CasADi's ``avoid_stack``), tried in order
+(the second for compilers without ``-march=native``). The fish's stage Hessian is one
+straight-line function of 99 000 lines, and gcc's register allocation grows faster than
+linearly in such a function's live values: with the values in local variables (CasADi's
+default) it alone took 218 s at ``-O1`` and the whole SQP 439 s at ``-O2`` (2 shared
+cores, 2026-12-17); in the work array, 70 s at ``-O1``, and it runs faster (61 against
+80 us a call; ``-O2`` was slower still, on the stage Jacobians 21 against 18 us). The
+whole library took 85-95 s a metric; since the stage Hessian (the metric's cost does
+not enter it) is a library of its own that the O1 and O2 libraries call, an empty cache
+builds the fish's two in 88 + 37 s (2026-12-17, load about 2), the same code bit for
+bit. ``-march=native``: 0.89-0.90x the solve time of plain ``-O1``
+(fish O1, 60 s runs, side by side)."""
+
+STAGES_DECREASE_TOL = 1e-6
+"""The SQP's acceptance test (:data:`DECREASE_TOL`) in :func:`make_stages`. With the
+Hessian of :data:`STAGES_LOOP` (stiffened along the active set, kept across control
+steps) a chord step costs about 0.06 ms, so the tighter test is cheap: fish O1, seed 0,
+300 s, against IPOPT at 1e-6 from the same state, no step worse by more than 1e-3
+(benchmarks/results_fish_sqp.json, "variants"). The earlier loop (Hessian convexified
+as a whole, once per solve) at 1e-5 stopped short: 14-16 % of the steps worse by more
+than 1e-3, and the ensemble check failed on the final tracking error."""
+
+STAGES_LOOP = {"extrapolate": (2.0, 4.0, 8.0), "scaled": True, "viol_tol": 1e-7,
+               "push": 0.25, "active_rho": 10.0, "reuse": True, "refresh_every": 10}
+"""The :func:`sqp_function` and :class:`SQPSolver` options of :func:`make_stages`.
+
+Diagnosis on the fish (O1, seed 0, the 42 of 300 steps where the earlier loop ended more
+than 1e-3 above IPOPT; benchmarks/results_fish_sqp.json): 27 were other local minima,
+the tail angle left at the depth supervisor's bound 0 where the cost first rises into
+the interior (gradient > 0) and then falls (curvature < 0), while IPOPT's barrier pushes
+it off the bound and it ends at the other bound; neither more steps nor an exact
+Hessian left that minimum. ``push`` 0.25 starts the SQP a quarter of the range inside
+there (:func:`_pushed`): 0.3 % of the steps then worse than 1e-3. The other 15 were
+slow convergence: the Hessian is indefinite at the solution along the active
+constraints (its reduced Hessian is positive definite), so convexifying it as a whole
+changed the reduced Hessian too and the steps converged linearly (rate about 0.3),
+passing the predicted-decrease test early; ``active_rho`` stiffens the active
+directions first (:func:`_augmented`): Newton's rate (3 steps to 1e-12 where the
+earlier Hessian took 28). The exact Hessian is 90 % of a solve's cost and chord steps
+about 0.06 ms each, so ``reuse`` keeps it across control steps (:class:`SQPSolver`),
+fresh every ``refresh_every``-th solve or when the kept one fails. ``rate_guard`` is off:
+with it (8 seeds, 300 s) 5-6 % of the fish's solves ran their 30 steps unaccepted and
+went to IPOPT (p95 76 ms), and the ensemble check failed all the same."""
+
 
 def daqp_link() -> tuple[tuple, tuple] | None:
     """Compiler and linker arguments for CasADi's bundled DAQP (headers, static library),
@@ -74,11 +120,70 @@ def daqp_link() -> tuple[tuple, tuple] | None:
     return (f"-I{root / 'include'}",), (str(lib), "-lm")
 
 
+def _extrapolated(objective, U, d, P, lo, hi, D, off, lbg, ubg, factors):
+    """``U + t d`` with ``t`` the best of 1 and ``factors`` by the objective, each cut to the
+    longest step that stays within the (linear) constraints, never below 1."""
+    def longest(x, dx, lo, hi):
+        # the step multiplier at which each row meets its bound (inf where dx = 0)
+        big = ca.inf
+        t = ca.if_else(dx > 1e-14, (hi - x) / dx, ca.if_else(dx < -1e-14, (lo - x) / dx, big))
+        return ca.mmin(ca.vertcat(t, big))
+
+    DU, Dd = ca.mtimes(D, U) + off, ca.mtimes(D, d)
+    t_max = ca.fmin(longest(U, d, lo, hi), longest(DU, Dd, lbg, ubg))
+    t_best, f_best = ca.MX(1), objective(U + d, P)
+    for a in factors:
+        t = ca.fmax(ca.fmin(float(a), t_max), 1)
+        f = objective(U + t * d, P)
+        better = f < f_best  # false for NaN
+        t_best, f_best = ca.if_else(better, t, t_best), ca.if_else(better, f, f_best)
+    return U + t_best * d
+
+
+def _pushed(U, H, lo, hi, frac):
+    """``U`` with its entries that sit at a bound where ``H`` curves down (negative
+    diagonal) moved ``frac`` of their range into the interior; and whether any moved.
+
+    At such a bound the cost can still rise into the interior (a positive gradient)
+    before it falls: a local minimum at the bound, which an active-set SQP started there
+    keeps, while an interior-point method (IPOPT, FATROP) is pushed off the bound by its
+    barrier and follows the falling cost to the other side. On the fish this is the tail
+    angle at the depth supervisor's bound 0 (circling one way): left there, the plan
+    is worse than IPOPT's by 0.1-2 % (benchmarks/results_fish_sqp.json, diagnosis)."""
+    span = hi - lo
+    eps = 1e-9 * ca.fmax(span, 1)
+    bent = ca.logic_and(ca.diag(H) < 0, span > eps)
+    low = ca.logic_and(bent, U <= lo + eps)
+    high = ca.logic_and(bent, U >= hi - eps)
+    moved = ca.if_else(low, lo + frac * span, ca.if_else(high, hi - frac * span, U))
+    return moved, ca.mmax(ca.vertcat(low, high, 0))
+
+
+def _augmented(H, lam_x, lam_g, D, rho):
+    """``H + rho sum_i a_i a_i^T / |S^-1 a_i|^2`` over the constraints active by their
+    multipliers (``a_i``: a unit row for a bound, a row of ``D`` for a rate bound;
+    ``S = diag(|H_ii|)^(1/2)``): ``rho`` in Jacobi-scaled units.
+
+    At a local minimum only the Hessian reduced to the active constraints' null space
+    need be positive definite: on the fish the whole one is not (the tail's negative
+    curvature at a bound), and convexifying it changes the reduced one too, so the SQP
+    converges linearly (rate about 0.3). With the active directions stiffened first,
+    the factorisation leaves the reduced Hessian as it is and the steps are Newton's on
+    the active set (diagnosis: 3 steps to 1e-12 instead of 28)."""
+    dg = ca.fabs(ca.diag(H))
+    s2 = ca.fmax(dg, 1e-12 * ca.fmax(ca.mmax(dg), 1e-300))
+    on_x = ca.if_else(lam_x != 0, rho * s2, 0)
+    w = ca.if_else(lam_g != 0, rho / ca.mtimes(D * D, 1 / s2), 0)
+    return H + ca.diag(on_x) + ca.mtimes([D.T, ca.diag(w), D])
+
+
 def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
-                 oracle: ca.Function | None = None) -> ca.Function:
+                 oracle: ca.Function | None = None, gradient: ca.Function | None = None,
+                 extrapolate=(), scaled: bool = False, viol_tol: float = VIOL_TOL,
+                 push: float = 0.0, active_rho: float = 0.0,
+                 reuse: bool = False, rate_guard: bool = False) -> ca.Function:
     """The SQP loop as one Function ``(x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0, tol) ->
     (x, f, lam_x, lam_g, step, rel, iter)``.
-
 
     Up to ``iterations`` SQP steps; after the first, each runs only while the relative
     decrease the previous QP predicted (``rel``) is above ``tol`` (a CasADi switch: the
@@ -87,6 +192,27 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
 
     ``nlp`` is the single-shooting NLP (its constraints linear in ``x``); ``oracle``,
     ``(x, p) -> (f, grad, H)``, supplies the derivatives (default: CasADi's, of ``nlp``).
+    With ``gradient``, ``(x, p) -> (f, grad)``, only the first step evaluates the Hessian
+    and the later ones keep its convexification (chord steps: the same fixed point, a
+    KKT point, for the price of a gradient). ``extrapolate``: step multipliers above 1
+    tried along each QP step, cut to the constraints, the best by the objective kept
+    (where the cost is concave along a step the convexified model underestimates how far
+    to go, and full steps creep at a linear rate). ``scaled``: the convexification of the
+    Jacobi-scaled Hessian (:func:`~obsanalysis.nmpc.derivatives.convexified`).
+    ``viol_tol``: how far outside the constraints an accepted iterate may be.
+    ``push`` (with ``gradient``): the first step starts from the warm start with its
+    entries at bounds of negative curvature moved this fraction of their range inside
+    (:func:`_pushed`; the first Hessian, taken at the warm start, is kept).
+    ``active_rho`` (with ``gradient``): each step's Hessian is the kept exact one
+    stiffened along the constraints the previous QP had active (:func:`_augmented`)
+    before it is convexified, instead of convexified once.
+    ``reuse`` (with ``gradient``): two more inputs, ``H0`` (n x n) and ``fresh``, and one
+    more output, ``H``: the first step takes the exact Hessian only where ``fresh`` is
+    nonzero (a CasADi switch: otherwise the oracle, the dominant cost, is not evaluated)
+    and else ``H0``; ``H`` is the exact Hessian the solve used (see :class:`SQPSolver`).
+    ``rate_guard``: the acceptance test divides the predicted decrease by ``(1 - q)^2``,
+    ``q`` the ratio of the last two step lengths (a slowly, linearly converging loop,
+    as with a kept Hessian far from the current one, is not accepted early).
     ``name`` must be a C identifier.
     """
     U, P, g = nlp["x"], nlp["p"], nlp["g"]
@@ -97,8 +223,11 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
         # the code is run cold (the closed loop's Python evicts it between steps)
         oracle = ca.Function(f"{name}_oracle", [U, P], [nlp["f"], grad, H], {"cse": True})
     Hs = ca.SX.sym("H", n, n)
-    convex = ca.Function(f"{name}_convexify", [Hs], [convexified((Hs + Hs.T) / 2)],
-                         {"cse": True})
+    convex = ca.Function(f"{name}_convexify", [Hs],
+                         [convexified((Hs + Hs.T) / 2, scaled=scaled)], {"cse": True})
+    # the objective alone (an oracle call would evaluate its Hessian too, the fish's
+    # dominant cost, to report f)
+    objective = ca.Function(f"{name}_f", [U, P], [nlp["f"]], {"cse": True})
     D = ca.jacobian(g, U)
     if ca.depends_on(D, ca.vertcat(U, P)):
         raise ConfigError("the SQP needs constraints linear in the inputs, with constant "
@@ -113,50 +242,119 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
     tol = ca.MX.sym("tol")
     Uk, Pm, lbx, ubx, lbg, ubg, lx, lg = ins
 
-    # one SQP step, state (U, lam_x, lam_g, step, rel) -> the same, as a Function
+    # one SQP step, state (U, lam_x, lam_g, step, rel[, H]) -> the same, as a Function
     S = [ca.MX.sym(k, s) for k, s in sizes] + [ca.MX.sym("off", m), ca.MX.sym("step"),
                                                ca.MX.sym("rel")]
     sU, sP, slbx, subx, slbg, subg, slx, slg, soff, sstep, srel = S
+    Dm = ca.MX(D)
+
+    def step(fk, gk, Hm, Uc=sU):
+        """One QP step from ``Uc`` (the state's iterate unless the first step moved it)."""
+        DU = ca.mtimes(Dm, Uc) + soff
+        r = qp(h=Hm, g=gk, a=Dm, lbx=slbx - Uc, ubx=subx - Uc,
+               lba=slbg - DU, uba=subg - DU, lam_x0=slx, lam_a0=slg)
+        Un = Uc + r["x"]
+        if extrapolate:
+            Un = _extrapolated(objective, Uc, r["x"], sP, slbx, subx, Dm, soff, slbg, subg,
+                               extrapolate)
+        DUn = ca.mtimes(Dm, Un) + soff
+        # how far the new iterate is outside the (linear) constraints: DAQP, warm-started,
+        # now and then returns a step that violates a rate bound by ~1e-4 with a tiny
+        # predicted decrease; the next QP, whose constraints are exact, repairs it
+        viol = ca.mmax(ca.vertcat(slbx - Un, Un - subx, slbg - DUn, DUn - subg, 0))
+        # the decrease is made non-acceptable (+inf) while the iterate is infeasible
+        rel = (-r["cost"] / ca.fmax(ca.fabs(fk), 1e-12)
+               + ca.if_else(viol > viol_tol, ca.inf, 0))
+        size = ca.mmax(ca.fabs(Un - sU))
+        if rate_guard:
+            # steps that shrink only by the factor q converge linearly: what is left after
+            # this one is about 1 / (1 - q)^2 times its predicted decrease (q from the last
+            # two step lengths; none before the second step)
+            q = ca.if_else(sstep > 0, ca.fmin(size / ca.fmax(sstep, 1e-300), 0.99), 0)
+            rel = rel / (1 - q) ** 2
+        return [Un, r["lam_x"], r["lam_a"], size, rel]
+
+    def model(H):
+        """The QP's Hessian from the kept exact one (see ``active_rho``)."""
+        return convex(_augmented(H, slx, slg, Dm, active_rho) if active_rho else H)
+
     fk, gk, Hk = oracle(sU, sP)
-    DU = ca.mtimes(ca.MX(D), sU) + soff
-    r = qp(h=convex(Hk), g=gk, a=ca.MX(D), lbx=slbx - sU, ubx=subx - sU,
-           lba=slbg - DU, uba=subg - DU, lam_x0=slx, lam_a0=slg)
-    Un = sU + r["x"]
-    DUn = ca.mtimes(ca.MX(D), Un) + soff
-    # how far the new iterate is outside the (linear) constraints: DAQP, warm-started,
-    # now and then returns a step that violates a rate bound by ~1e-4 with a tiny
-    # predicted decrease; the next QP, whose constraints are exact, repairs it
-    viol = ca.mmax(ca.vertcat(slbx - Un, Un - subx, slbg - DUn, DUn - subg, 0))
-    # the decrease is made non-acceptable (+inf) while the iterate is infeasible
-    rel = -r["cost"] / ca.fmax(ca.fabs(fk), 1e-12) + ca.if_else(viol > VIOL_TOL, ca.inf, 0)
-    advance = ca.Function(f"{name}_step", S, [Un, r["lam_x"], r["lam_a"],
-                                              ca.mmax(ca.fabs(r["x"])), rel])
-    stay = ca.Function(f"{name}_stay", S, [sU, slx, slg, sstep, srel])
+    if gradient is None:
+        first = advance = ca.Function(f"{name}_step", S, step(fk, gk, convex(Hk)))
+        kept = []
+    else:  # the first step's Hessian is carried through the chord steps
+        f1, g1, H1, extra = fk, gk, Hk, []
+        if reuse:
+            sH0, sfresh = ca.MX.sym("H0", n, n), ca.MX.sym("fresh")
+            fgh = ca.if_else(sfresh, ca.vertcat(fk, gk, ca.vec(Hk)),
+                             ca.vertcat(*gradient(sU, sP)[:2], ca.vec(sH0)), True)
+            f1, g1, H1, extra = fgh[0], fgh[1:n + 1], ca.reshape(fgh[n + 1:], n, n), \
+                [sH0, sfresh]
+        # kept raw when each step stiffens it along its own active set, else convexified
+        keep, sH = (H1 if active_rho else convex(H1)), ca.MX.sym("Hm", n, n)
+        Uc, fc0, gc0 = sU, f1, g1
+        if push:
+            Uc, moved = _pushed(sU, H1, slbx, subx, push)
+            # the gradient at the moved start, evaluated only where one moved (short-circuit)
+            fg = ca.if_else(moved, ca.vertcat(*gradient(Uc, sP)[:2]), ca.vertcat(f1, g1),
+                            True)
+            fc0, gc0 = fg[0], fg[1:]
+        first = ca.Function(f"{name}_first", S + extra,
+                            step(fc0, gc0, model(keep) if active_rho else keep, Uc) + [keep]
+                            + ([H1] if reuse else []))
+        fc, gc = gradient(sU, sP)[:2]
+        advance = ca.Function(f"{name}_step", S + [sH],
+                              step(fc, gc, model(sH) if active_rho else sH) + [sH])
+        kept = [sH]
+    stay = ca.Function(f"{name}_stay", S + kept, [sU, slx, slg, sstep, srel] + kept)
     maybe = ca.Function.if_else(f"{name}_maybe", stay, advance)
 
     off = g0(Pm)
-    Uk, lx, lg, step, rel = advance(Uk, Pm, lbx, ubx, lbg, ubg, lx, lg, off, 0, 0)
+    extra_in = [ca.MX.sym("H0", n, n), ca.MX.sym("fresh")] if reuse else []
+    state = list(first(Uk, Pm, lbx, ubx, lbg, ubg, lx, lg, off, 0, 0, *extra_in))
+    extra_out = [state.pop()] if reuse else []
     count = ca.MX(1)
     for _ in range(iterations - 1):
+        Ui, lxi, lgi, stepi, rel, *Hi = state
         done = ca.logic_or(rel <= tol, rel != rel)  # accepted, or no use going on
-        Uk, lx, lg, step, rel = maybe(done, Uk, Pm, lbx, ubx, lbg, ubg, lx, lg, off, step,
-                                      rel)
+        state = maybe(done, Ui, Pm, lbx, ubx, lbg, ubg, lxi, lgi, off, stepi, rel, *Hi)
         count = count + 1 - done
-    f = oracle(Uk, Pm)[0]
+    Uk, lx, lg, step_size, rel = state[:5]
+    f = objective(Uk, Pm)
     # NaN when any output is not finite (0 * inf and 0 * NaN are NaN; no fast-math flags,
     # so the compiler keeps them)
     rel = rel + 0 * (ca.sum1(Uk) + ca.sum1(lx) + ca.sum1(lg) + f)
-    return ca.Function(name, ins + [tol], [Uk, f, lx, lg, step, rel, count],
-                       [str(v.name()) for v in ins] + ["tol"],
-                       ["x", "f", "lam_x", "lam_g", "step", "rel", "iter"])
+    return ca.Function(name, ins + [tol] + extra_in,
+                       [Uk, f, lx, lg, step_size, rel, count] + extra_out,
+                       [str(v.name()) for v in ins] + ["tol"] + (["H0", "fresh"] if reuse else []),
+                       ["x", "f", "lam_x", "lam_g", "step", "rel", "iter"]
+                       + (["H"] if reuse else []))
 
 
 class SQPSolver:
-    """The compiled SQP behind the single-shooting interface (:mod:`..solvers`)."""
+    """The compiled SQP behind the single-shooting interface (:mod:`..solvers`).
+
+    With ``reuse`` (:func:`sqp_function`) a solve starts from the exact Hessian of the
+    previous one, shifted by a stage like the plan (the controller calls the solver once
+    per control step with the shifted plan; :meth:`forget` drops it), and takes a fresh
+    one only every ``refresh_every``-th solve, after a solve that needed more than
+    ``refresh_after`` steps, or when the solve with the kept one failed (then it is
+    solved again from the same start; ``iter_count`` counts the steps of both). The chord
+    steps converge to the same KKT point whichever positive definite Hessian they keep;
+    the Hessian only sets how fast.
+    """
 
     def __init__(self, nlp: dict, iterations: int = ITERATIONS,
                  decrease_tol: float | None = None, oracle: ca.Function | None = None,
-                 name: str | None = None):
+                 name: str | None = None, flags=FLAGS, avoid_stack: bool = False,
+                 nu: int | None = None, refresh_every: int = 1, refresh_after: int = 0,
+                 needs=None, **loop):
+        """``loop``: the other keywords of :func:`sqp_function`; ``flags``: the compiler's;
+        ``avoid_stack``: CasADi's code generator keeps work values in its work array, not
+        in local variables (see :data:`STAGES_FLAGS`); ``nu``: inputs per stage (the
+        shift of a kept Hessian, with ``reuse``); ``needs``: ``() -> tuple | None``, the
+        libraries the generated code calls into (linker arguments; built on demand, also
+        when the cached library has to be rebuilt), None if they cannot be built."""
         link = daqp_link()
         if link is None:
             raise ConfigError("the SQP solver needs CasADi's DAQP (headers and "
@@ -165,15 +363,20 @@ class SQPSolver:
         self.iterations = int(iterations)
         self.decrease_tol = (DECREASE_TOL if iterations > 1 else np.inf) \
             if decrease_tol is None else float(decrease_tol)
-        fn = sqp_function(nlp, self.iterations, name, oracle)
+        fn = sqp_function(nlp, self.iterations, name, oracle, **loop)
 
         def generate(filename):
-            cg = ca.CodeGenerator(filename, {"with_header": False})
+            cg = ca.CodeGenerator(filename, {"with_header": False,
+                                             "avoid_stack": bool(avoid_stack)})
             cg.add(fn)
             cg.generate()
 
         def build():
-            libs = compile_cached([(name, generate)], FLAGS + link[0], link[1])
+            extra = () if needs is None else needs()
+            if extra is None:
+                return None
+            libs = compile_cached([(name, generate)], tuple(flags) + link[0],
+                                  tuple(link[1]) + tuple(extra))
             return None if libs is None else libs[name]
 
         so = build()
@@ -192,9 +395,37 @@ class SQPSolver:
             self._buf.set_res(i, memoryview(self._out[k]))
         self._in["tol"][0] = self.decrease_tol if np.isfinite(self.decrease_tol) else 0.0
         self._stats: dict = {}
+        self.reuse = "H0" in self._in
+        if self.reuse and not nu:
+            raise ConfigError("an SQP that keeps its Hessian needs nu (the shift)")
+        self.nu, self.refresh_every, self.refresh_after = nu, refresh_every, refresh_after
+        self._kept = False  # with reuse: H0 holds the previous solve's Hessian, shifted
+        self._age = 0  # solves since the last fresh Hessian
+        self.fresh_count = 0  # solves that evaluated the exact Hessian
+        self.stale_failed = 0  # ... of them because the kept one did not do
+        self.stale_why: dict = {}  # ... and why not (the failure status, counted)
 
     def stats(self) -> dict:
         return self._stats
+
+    def forget(self):
+        """Drop the kept Hessian (the controller's warm start was dropped)."""
+        self._kept = False
+
+    def _keep(self):
+        """The Hessian just used, shifted one stage on (the last stage's block repeated)."""
+        n, k = self._in["x0"].size, self.nu
+        H = self._out["H"].reshape(n, n, order="F")
+        S = np.zeros((n, n))
+        S[:n - k, :n - k] = H[k:, k:]
+        S[n - k:, n - k:] = H[n - k:, n - k:]
+        self._in["H0"][:] = S.ravel(order="F")
+        self._kept = True
+
+    def _run(self, fresh: bool):
+        self._in["fresh"][0] = float(fresh)
+        self._eval()
+        return self._buf.ret(), float(self._out["rel"][0]), int(self._out["iter"][0])
 
     def __call__(self, *, x0, p, lbx, ubx, lbg, ubg, lam_x0=None, lam_g0=None) -> dict:
         i, o = self._in, self._out
@@ -202,10 +433,29 @@ class SQPSolver:
         i["lbg"][:], i["ubg"][:] = lbg, ubg
         i["lam_x0"][:] = 0.0 if lam_x0 is None else lam_x0
         i["lam_g0"][:] = 0.0 if lam_g0 is None else lam_g0
-        self._eval()
-        flag, rel = self._buf.ret(), float(o["rel"][0])
+        if not self.reuse:
+            self._eval()
+            flag, rel, iters = self._buf.ret(), float(o["rel"][0]), int(o["iter"][0])
+        else:
+            fresh = not self._kept or self._age + 1 >= self.refresh_every
+            flag, rel, iters = self._run(fresh)
+            if not fresh and not (flag == 0 and rel <= self.decrease_tol):
+                # the kept Hessian did not do: again from the same start with the exact one
+                why = self._why(flag, rel).split(" (")[0]
+                self.stale_why[why] = self.stale_why.get(why, 0) + 1
+                flag, rel, more = self._run(True)
+                iters, fresh = iters + more, True
+                self.stale_failed += 1
+            self._age = 0 if fresh else self._age + 1
+            self.fresh_count += fresh
+            if np.isfinite(o["H"]).all():
+                self._keep()
+            else:
+                self._kept = False
+            if self.refresh_after and iters > self.refresh_after:
+                self._age = self.refresh_every  # the next solve takes a fresh one
         ok = flag == 0 and rel <= self.decrease_tol
-        self._stats = {"success": ok, "iter_count": int(o["iter"][0]),
+        self._stats = {"success": ok, "iter_count": iters,
                        "return_status": "converged" if ok else self._why(flag, rel)}
         return {"x": o["x"].copy(), "f": float(o["f"][0]), "lam_x": o["lam_x"].copy(),
                 "lam_g": o["lam_g"].copy()}
@@ -219,3 +469,56 @@ class SQPSolver:
             return f"infeasible iterate after {self.iterations} iterations"
         return (f"not converged in {self.iterations} iterations (predicted relative "
                 f"decrease {rel:.2g})")
+
+
+def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
+    """The compiled SQP with derivatives assembled per stage (``"sqp-stages"``).
+
+    For models whose whole-rollout Hessian CasADi cannot compile (the 18-state fish):
+    the first step of each solve takes the exact gradient and Hessian from
+    :func:`~obsanalysis.nmpc.derivatives.gauss_newton` (``exact=True``), the later ones
+    the gradient by adjoints (:func:`~obsanalysis.nmpc.derivatives.rollout_gradient`)
+    with that Hessian kept; the options are :data:`STAGES_LOOP` (``options`` override
+    them, and so does ``decrease_tol``, default :data:`STAGES_DECREASE_TOL`). Constant
+    parameters (``fixed_p``, NaN where set per stage) are folded into
+    the stage functions. The stage Hessian of the dynamics
+    (:func:`~obsanalysis.nmpc.derivatives.stage_hessian`, most of the compile time) is
+    compiled into a library of its own, named by its content, which the SQP's library
+    calls (:data:`STAGES_FLAGS`). ``pb`` is the :class:`~obsanalysis.nmpc.problem.Problem`.
+    """
+    F, L = pb.F, pb.stage_cost()
+    if fixed_p is not None:
+        F, L = _fold(F, 2, fixed_p), _fold(L, 2, fixed_p)
+    loop = {"decrease_tol": STAGES_DECREASE_TOL, **STAGES_LOOP, **options}
+    grad = rollout_gradient(F, L, pb.N)
+    name = loop.pop("name", "nmpc_sqp_stages")
+    hess = stage_hessian(F)
+    # named by its content: the same model's O1 and O2 libraries share one build
+    hess = stage_hessian(F, "stage_hess_" + hashlib.sha256(
+        hess.serialize().encode()).hexdigest()[:16])
+    for i, flags in enumerate(STAGES_FLAGS):
+        lib = {}
+
+        def needs(flags=flags, lib=lib):
+            """The stage Hessian's own library (compiled once, cached; linked by path)."""
+            def generate(filename):
+                cg = ca.CodeGenerator(filename, {"with_header": False, "avoid_stack": True})
+                cg.add(hess)
+                cg.generate()
+
+            libs = compile_cached([(hess.name(), generate)], flags)
+            if libs is None:
+                return None
+            lib["so"] = so = libs[hess.name()]
+            return (str(so), f"-Wl,-rpath,{so.parent}")
+
+        try:
+            if needs() is None:
+                raise ConfigError("the stage Hessian could not be compiled")
+            gn = gauss_newton(F, L, pb.N, exact=True,
+                              hess_dyn=ca.external(hess.name(), str(lib["so"])))
+            return SQPSolver(nlp, oracle=gn.oracle, gradient=grad, name=name, flags=flags,
+                             avoid_stack=True, nu=pb.nu, needs=needs, **loop)
+        except ConfigError:
+            if i == len(STAGES_FLAGS) - 1:
+                raise
