@@ -3,6 +3,9 @@ compiled SQP against IPOPT on the same NLP, the presets and the compile cache's 
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -12,6 +15,10 @@ from obsanalysis.errors import ConfigError
 from obsanalysis.nmpc import Layout, presets
 from obsanalysis.nmpc.derivatives import convexified
 from obsanalysis.settings import SOLVERS, make_settings
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from nmpc_records import accepted_plans  # noqa: E402
 
 
 def test_layout_packs_and_unpacks_the_same_values():
@@ -58,26 +65,15 @@ def test_sqp_plans_are_as_good_as_ipopts_on_the_same_nlp():
     or better (the cost is non-convex: either may find the better local minimum)."""
     c, model = resolve(make_settings(**{"model": "unicycle", "metric": "O1", "alpha": 0.05,
                                     "duration": 6.0}))
-    nm = build(c, model).nmpc
-    assert nm.solver_name == "sqp"
     ref = build(c.replace(solver="ipopt", tol=1e-9), model).nmpc.ipopt
     f = ref.get_function("nlp_f")
-    gaps, solve = [], nm.solve
-
-    def both(*a, **k):
-        res = solve(*a, **k)
-        if res.solver == "sqp":
-            sol = ref(**nm.last_args)
-            assert ref.stats()["success"]
-            fr = float(sol["f"])
-            gaps.append((float(f(res.plan.ravel(), nm.last_args["p"])) - fr) / abs(fr))
-        return res
-
-    nm.solve = both
-    try:
-        simulate(c)
-    finally:
-        del nm.solve
+    nm, records = accepted_plans(c, model, "sqp")
+    gaps = []
+    for args, plan, _ in records:
+        sol = ref(**args)
+        assert ref.stats()["success"]
+        fr = float(sol["f"])
+        gaps.append((float(f(plan, args["p"])) - fr) / abs(fr))
     g = np.array(gaps)
     assert g.size >= c.steps // 2
     assert g.max() <= 1e-3
@@ -98,27 +94,12 @@ def test_an_accepted_sqp_plan_is_a_local_minimum_of_the_nlp(metric, alpha):
 
     c, model = resolve(make_settings(**{"model": "unicycle", "metric": metric,
                                         "alpha": alpha, "duration": 8.0}))
-    nm = build(c, model).nmpc
-    assert nm.solver_name == "sqp"
+    nm, records = accepted_plans(c, model, "sqp")
     nlp = nm._ipopt_build[0]
     opts = options(300, 1e-10)
     opts["ipopt"].update(warm_start_init_point="no", bound_push=1e-9, bound_frac=1e-9)
     ref = make(nlp, opts)
     f = ref.get_function("nlp_f")
-    records, solve = [], nm.solve
-
-    def both(*a, **k):
-        res = solve(*a, **k)
-        if res.solver == "sqp":
-            records.append((dict(nm.last_args), res.plan.ravel().copy(),
-                            nm.solver.stats()["iter_count"]))
-        return res
-
-    nm.solve = both
-    try:
-        simulate(c)
-    finally:
-        del nm.solve
     assert len(records) >= c.steps // 2
     iters = [it for *_, it in records]
     assert 1 <= min(iters) and max(iters) <= ITERATIONS and len(set(iters)) > 1

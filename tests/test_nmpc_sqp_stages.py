@@ -8,6 +8,9 @@ library takes about 90 s to compile on an empty cache).
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -24,6 +27,10 @@ from obsanalysis.nmpc.derivatives import (
     rollout_gradient,
 )
 from obsanalysis.settings import make_settings
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from nmpc_records import accepted_plans  # noqa: E402
 
 
 def test_scaled_convexification_keeps_positive_definite_and_repairs_indefinite():
@@ -100,27 +107,6 @@ def test_fish_stage_oracle_equals_casadis_own_derivatives(metric):
     assert np.abs(Hs - He).max() <= 1e-8 * np.abs(He).max()
 
 
-def _accepted_plans(c, model, name):
-    """Run ``c``; ``(args, plan, iterations)`` of every step the primary solver solved."""
-    nm = build(c, model).nmpc
-    assert nm.solver_name == name
-    records, solve = [], nm.solve
-
-    def both(*a, **k):
-        res = solve(*a, **k)
-        if res.solver == name:
-            records.append((dict(nm.last_args), res.plan.ravel().copy(),
-                            nm.solver.stats()["iter_count"]))
-        return res
-
-    nm.solve = both
-    try:
-        simulate(c)
-    finally:
-        del nm.solve
-    return nm, records
-
-
 def _check_local_minima(nm, records, every, rel_tol, bound_tol):
     """IPOPT at tol 1e-10 started from each accepted plan ends at its objective within
     ``rel_tol`` (relative); the plans keep the bounds and rate bounds."""
@@ -164,7 +150,7 @@ def test_sqp_stages_on_the_unicycle_accepts_local_minima(metric, alpha):
     nm = build(c, model).nmpc
     nm.solver = make_stages(nm.problem, nm._ipopt_build[0], nm.fixed_p, decrease_tol=1e-6,
                             reuse=False)
-    nm, records = _accepted_plans(c, model, "sqp-stages")
+    nm, records = accepted_plans(c, model, "sqp-stages")
     assert len(records) >= c.steps // 2
     _check_local_minima(nm, records[1:], 4, 1e-5, 10 * STAGES_LOOP["viol_tol"])
 
@@ -217,7 +203,7 @@ def test_fish_sqp_stages_accepts_local_minima(metric, alpha):
     c, model = resolve(make_settings(**{"model": "fish", "target": "static",
                                         "metric": metric, "alpha": alpha,
                                         "duration": 20.0, "solver": "sqp-stages"}))
-    nm, records = _accepted_plans(c, model, "sqp-stages")
+    nm, records = accepted_plans(c, model, "sqp-stages")
     assert len(records) >= c.steps - 2
     # a solve whose kept Hessian did not do is solved again with a fresh one: both count
     assert max(it for *_, it in records) <= nm.solver.iterations * (1 + nm.solver.reuse)
