@@ -40,7 +40,7 @@ import casadi as ca
 import numpy as np
 
 from ...errors import ConfigError
-from ..cache import compile_cached, load
+from ..cache import compile_cached, library_intact, load
 from ..derivatives import _fold, convexified, gauss_newton, rollout_gradient, stage_hessian
 
 ITERATIONS = 30
@@ -492,15 +492,20 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
     loop = {"decrease_tol": STAGES_DECREASE_TOL, **STAGES_LOOP, **options}
     grad = rollout_gradient(F, L, pb.N)
     name = loop.pop("name", "nmpc_sqp_stages")
-    hess = stage_hessian(F)
-    # named by its content: the same model's O1 and O2 libraries share one build
+    # named by the dynamics it differentiates (a 7 ms hash, where the Hessian's own
+    # serialisation is 11 MB): the same model's O1 and O2 libraries share one build
     hess = stage_hessian(F, "stage_hess_" + hashlib.sha256(
-        hess.serialize().encode()).hexdigest()[:16])
+        F.serialize().encode()).hexdigest()[:16])
     for i, flags in enumerate(STAGES_FLAGS):
         lib = {}
 
         def needs(flags=flags, lib=lib):
-            """The stage Hessian's own library (compiled once, cached; linked by path)."""
+            """The stage Hessian's own library (compiled once, cached; linked by path).
+            Generated again only when the library it built is gone or damaged (its C
+            takes about 1 s to generate for the fish)."""
+            if "args" in lib and library_intact(lib["so"]):
+                return lib["args"]
+
             def generate(filename):
                 cg = ca.CodeGenerator(filename, {"with_header": False, "avoid_stack": True})
                 cg.add(hess)
@@ -510,7 +515,8 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
             if libs is None:
                 return None
             lib["so"] = so = libs[hess.name()]
-            return (str(so), f"-Wl,-rpath,{so.parent}")
+            lib["args"] = (str(so), f"-Wl,-rpath,{so.parent}")
+            return lib["args"]
 
         try:
             if needs() is None:
