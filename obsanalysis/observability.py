@@ -52,7 +52,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from fractions import Fraction
-from itertools import combinations
+from itertools import combinations, product
 
 import mpmath
 import numpy as np
@@ -70,6 +70,7 @@ MAX_MINORS = 5000       # cap on maximal minors examined for rank-loss condition
 _NUM_RANGE = 10**6      # numerators of random rationals in [-_NUM_RANGE, _NUM_RANGE]
 _DEN_RANGE = 997        # denominators in [1, _DEN_RANGE]
 _ZERO_ABS = 1e-35       # numeric zero test for minors that are not polynomials
+_ZERO_REL = 1e-30       # the same for a numerator, relative to its terms' magnitudes
 
 
 # -- the matrix (eq. 7) -----------------------------------------------------------------
@@ -682,19 +683,36 @@ def _unique_rows(R: sp.Matrix):
 
 
 def _atomise(M: sp.Matrix):
-    """Replace non-rational subexpressions (fractional powers, functions) by generator
-    symbols ``__g0, __g1, ...``, so that factoring is polynomial algebra; and the way back.
+    """Replace non-rational subexpressions by generator symbols ``__g0, __g1, ...``, so that
+    factoring is polynomial algebra; and the way back.
 
-    Relations among the generators (e.g. ``sqrt(a)**2 = a`` after multiplication) are
-    not used, which is why minors of such matrices are also tested for zero numerically.
+    Rational powers of one base share one generator: ``b**(p/q)`` for every exponent of
+    ``b`` in ``M`` becomes ``g**(p*Q/q)`` with ``g = b**(1/Q)``, Q the least common
+    denominator (so ``sqrt(r2)``, ``r2**(3/2)`` and ``r2**(-3/2)`` are ``g``, ``g**3`` and
+    ``g**-3``, and a minor's numerator stays small). Other functions are generators of
+    their own. The relation ``g**Q = b`` is not used, which is why minors of such matrices
+    are also tested for zero numerically.
     """
-    atoms = [a for a in M.atoms(sp.Pow) if not a.exp.is_Integer]
-    atoms += [a for a in M.atoms(sp.Function)]
-    atoms = sorted(set(atoms), key=sp.default_sort_key)
-    rep = {a: sp.Symbol(f"__g{k}", real=True) for k, a in enumerate(atoms)}
+    powers = {}
+    for a in M.atoms(sp.Pow):
+        if not a.exp.is_Integer and a.exp.is_Rational:
+            powers.setdefault(a.base, []).append(a)
+    other = [a for a in M.atoms(sp.Pow) if not a.exp.is_Rational]
+    other += list(M.atoms(sp.Function))
+    keys = sorted(list(powers) + other, key=sp.default_sort_key)
+    rep, back = {}, {}
+    for k, key in enumerate(keys):
+        g = sp.Symbol(f"__g{k}", real=True)
+        if key in powers:
+            q = math.lcm(*(int(a.exp.q) for a in powers[key]))
+            back[g] = key ** sp.Rational(1, q)
+            rep.update({a: g ** int(a.exp * q) for a in powers[key]})
+        else:
+            back[g] = key
+            rep[key] = g
     if not rep:
         return M, {}
-    return M.xreplace(rep), {v: k for k, v in rep.items()}
+    return M.xreplace(rep), back
 
 
 def _minor(A: sp.Matrix):
@@ -745,18 +763,100 @@ def _divides(f, p) -> bool:
     return sp.div(p, f, *gens)[1] == 0
 
 
-def _minors(prep: _Prepared, R: sp.Matrix, r: int, rows, max_minors: int):
-    """Up to ``max_minors`` r x r minors as expanded numerators; and how many were taken."""
-    out, examined = [], 0
-    for rs in combinations(rows, r):
-        for cs in combinations(range(R.cols), r):
-            if examined >= max_minors:
-                return out, examined
-            examined += 1
-            minor = _minor(prep.matrix.extract(list(rs), list(cs)))
-            num = minor if prep.polynomial else sp.fraction(sp.together(minor))[0]
-            out.append((sp.expand(num), minor))
-    return out, examined
+def _domain_entries(M: sp.Matrix, polynomial: bool):
+    """The entries of ``M`` in ``QQ[gens]`` (``polynomial``) or its fraction field, gens
+    sorted by name (lex order: a cos generator before its sin, so ``cos^2`` leads
+    ``cos^2 + sin^2 - 1``); ``(domain, polynomial ring, rows)``, or None when an entry is
+    not a rational function with rational coefficients (e.g. it holds a Float)."""
+    gens = sorted(M.free_symbols, key=lambda s: s.name)
+    if not gens:
+        return None
+    K = sp.QQ[tuple(gens)] if polynomial else sp.QQ.frac_field(*gens)
+    try:
+        rows = [[K.from_sympy(M[i, j]) for j in range(M.cols)] for i in range(M.rows)]
+    except (sp.CoercionFailed, sp.PolynomialError):
+        return None
+    return K, (K.ring if polynomial else K.field.ring), rows
+
+
+def _domain_det(A: list, K):
+    """Determinant of the square list-of-rows ``A`` of domain elements: Laplace expansion
+    for r <= 3 (exact arithmetic in ``K``, cancelled at every step), else DomainMatrix."""
+    r = len(A)
+    if r == 1:
+        return A[0][0]
+    if r == 2:
+        return A[0][0] * A[1][1] - A[0][1] * A[1][0]
+    if r == 3:
+        return sum(((-1) ** j * A[0][j] * _domain_det([row[:j] + row[j + 1:] for row in A[1:]], K)
+                    for j in range(3) if A[0][j]), K.zero)
+    from sympy.polys.matrices import DomainMatrix
+
+    return DomainMatrix(A, (r, r), K).det()
+
+
+class _RingMinors:
+    """Maximal minors in the polynomial ring of the matrix's generators.
+
+    The entries go once into the ring (or its fraction field) and every minor is taken
+    there, numerator and denominator cancelled by exact gcds; zero tests modulo
+    ``sin^2 + cos^2 = 1`` and divisibility are ring operations too. About 50x faster than
+    ``together``, ``expand`` and ``rem`` on expression trees, whose cost explodes with the
+    high Lie orders' entries (a 3-state model with a range output: 0.07 s against 3 s for
+    its six minors, which then took the 5 s limit with the other expression steps).
+    """
+
+    def __init__(self, prep: _Prepared, K, P, rows):
+        self.prep, self.K, self.P, self.rows = prep, K, P, rows
+        self._gens_at = None
+        self.trig = []
+        for s in prep.fac.order:
+            S, C = _trig_generators(s)
+            if S in P.symbols and C in P.symbols:
+                S, C = P(S), P(C)
+                self.trig.append(C ** 2 + S ** 2 - 1)
+
+    def numerator(self, rs, cs):
+        """``(numerator, minor)`` of rows ``rs`` and columns ``cs``; numerator in the ring."""
+        d = _domain_det([[self.rows[i][j] for j in cs] for i in rs], self.K)
+        return (d if self.prep.polynomial else d.numer), d
+
+    def vanishes(self, num) -> bool:
+        """Whether ``num`` is zero modulo ``sin^2 + cos^2 = 1`` (the remainder by each
+        relation, whose lex leading term is cos^2, is the canonical form)."""
+        for g in self.trig:
+            num = num.rem(g)
+        return not num
+
+    def divides(self, f, num) -> bool:
+        """Whether the expression ``f`` divides ``num`` (one divisor is a Groebner basis)."""
+        if not f.free_symbols <= set(self.P.symbols):
+            return False
+        return not num.rem(self.P.from_expr(f))
+
+    def numerically_zero(self, num, order, rng) -> bool:
+        """Whether ``num`` vanishes at two random real points (generators evaluated from
+        the model's symbols ``order``): relative to the sum of its terms' magnitudes below
+        :data:`_ZERO_REL`, i.e. cancelled to within the working precision. Needed when the
+        generators are related (``sqrt(b)**2 = b``), which the ring does not know."""
+        if self._gens_at is None:
+            exprs = [self.prep.back.get(g, g).xreplace(self.prep.back) for g in self.P.symbols]
+            self._gens_at = numeric_function(exprs, order)
+        with mpmath.workdps(DPS):
+            terms = [(mpmath.mpf(int(c.numerator)) / int(c.denominator), m)
+                     for m, c in num.terms()]
+            for _ in range(2):
+                vals = evaluate_at_random(self._gens_at, order, rng)
+                parts = [c * mpmath.fprod(v ** e for v, e in zip(vals, m) if e)
+                         for c, m in terms]
+                if abs(mpmath.fsum(parts)) > _ZERO_REL * mpmath.fsum(abs(t) for t in parts):
+                    return False
+        return True
+
+    @staticmethod
+    def size(num):
+        """Sort key: number of terms, then the total degree of the largest."""
+        return (len(num), max((sum(m) for m in num.monoms()), default=0))
 
 
 def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
@@ -791,20 +891,36 @@ def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
     order = [s for s in prep.fac.order if s in R.free_symbols]
     rows = _unique_rows(prep.matrix)
     total = math.comb(len(rows), r) * math.comb(R.cols, r)
-    minors, examined = _minors(prep, R, r, rows, max_minors)
-    nonzero = []
-    for num, minor in minors:
+    dom = _domain_entries(prep.matrix, prep.polynomial)
+    ring = _RingMinors(prep, *dom) if dom is not None else None
+    nonzero, examined = [], 0
+    for rs, cs in product(combinations(rows, r), combinations(range(R.cols), r)):
+        if examined >= max_minors:
+            break
+        examined += 1
         if budget is not None:
             budget.check()
-        if prep.fac.normal_form(num, polynomial=True) == 0:
-            continue
-        if not prep.exact and _numerically_zero(minor.xreplace(prep.back), order, rng):
-            continue
+        if ring is not None:
+            num, minor = ring.numerator(rs, cs)
+            if ring.vanishes(num) or (not prep.exact and ring.numerically_zero(num, order,
+                                                                                  rng)):
+                continue
+        else:
+            minor = _minor(prep.matrix.extract(list(rs), list(cs)))
+            num = sp.expand(minor if prep.polynomial else sp.fraction(sp.together(minor))[0])
+            if prep.fac.normal_form(num, polynomial=True) == 0 or (
+                    not prep.exact and _numerically_zero(minor.xreplace(prep.back), order,
+                                                         rng)):
+                continue
         nonzero.append(num)
     if not nonzero:
         return RankLoss((), total, examined, 0, False, examined == total)
-    nonzero.sort(key=lambda e: (len(e.args) if e.is_Add else 1, sp.count_ops(e)))
-    first = nonzero[0]
+    if ring is not None:
+        nonzero.sort(key=ring.size)
+        first, divides = nonzero[0].as_expr(), ring.divides
+    else:
+        nonzero.sort(key=lambda e: (len(e.args) if e.is_Add else 1, sp.count_ops(e)))
+        first, divides = nonzero[0], _divides
     flist = _factor_list(first)
     # per raw factor: its display factors (reduced, normalised); factored once, not again
     shown = {f: prep.fac.reduced([f]) or () for f, _k in flist if f.free_symbols}
@@ -815,7 +931,7 @@ def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
     for num in nonzero[1:]:
         if budget is not None:
             budget.check()
-        raw = {c: f for c, f in raw.items() if _divides(f, num)}
+        raw = {c: f for c, f in raw.items() if divides(f, num)}
         if not raw:
             break
     complete = len(raw) == len({c for fs in shown.values() for c in fs})

@@ -351,6 +351,15 @@ def test_fitzhugh_nagumo_all_identifiable_and_a_parameter_is_called_one(tmp_path
     path.write_text(FHN)
     d = derive(load_toml(path), identify="all")
     assert d.structure.observable == {"V": True, "R": True, "a": True, "b": True, "c": True}
+    # the one maximal minor is P / (27 c) with P not divisible by c: at c = 0 it is
+    # undefined, not zero (an uncancelled numerator used to report "c = 0")
+    assert not any(e.startswith("c = 0") for e in d.explained), d.explained
+    # a parameter that is a factor of every minor is called a parameter: x1' = c x2,
+    # x2' = -x1, y = x1 with c unknown has det O = -c x1
+    path.write_text('name = "osc"\nstates = ["x1", "x2"]\n[parameters]\nc = 2.0\n'
+                    '[dynamics]\nx1 = "c*x2"\nx2 = "-x1"\n[outputs]\ny = "x1"\n')
+    d = derive(load_toml(path), identify="all")
+    assert d.structure.observable == {"x1": True, "x2": True, "c": True}
     assert any(e.startswith("c = 0: the parameter c is zero") for e in d.explained), \
         d.explained
 

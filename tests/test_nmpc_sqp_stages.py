@@ -77,11 +77,13 @@ def test_adjoint_gradient_equals_the_forward_sensitivities():
     np.testing.assert_allclose(np.array(g2), np.array(g1), rtol=1e-9, atol=1e-12)
 
 
-@pytest.mark.parametrize("metric", ["O1", pytest.param("O2", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("metric", ["O1", "O2"])
 def test_fish_stage_oracle_equals_casadis_own_derivatives(metric):
     """What the fish's SQP is given (stage functions with the constant parameters folded,
     interpreted here): f, gradient and exact Hessian equal CasADi's, of the whole rollout,
-    at a random point (12 s each, CasADi's Hessian of the rollout: O2 in the slow tier)."""
+    at a random point (6-12 s each, CasADi's Hessian of the rollout; sqp-stages is not a
+    default, so its tests are in the slow tier)."""
     c, model = resolve(make_settings(**{"model": "fish", "target": "static",
                                         "metric": metric, "alpha": 0.6, "duration": 3.0,
                                         "solver": "ipopt"}))
@@ -130,6 +132,7 @@ def _check_local_minima(nm, records, every, rel_tol, bound_tol):
     return np.array(gaps)
 
 
+@pytest.mark.slow  # two 8 s closed loops (5-10 s each) of a solver that is not a default
 @pytest.mark.parametrize("metric, alpha", [("O1", 0.05), ("O2", 0.4)])
 def test_sqp_stages_on_the_unicycle_accepts_local_minima(metric, alpha):
     """The same solver on a small model, with the unicycle SQP's acceptance test (1e-6):

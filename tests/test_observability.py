@@ -280,3 +280,32 @@ def test_when_may_set_parameters_moving_target():
     assert sp.expand(d.when.det - det) == 0
     assert [sp.expand(c) for c in d.when.loss.conditions] == [sp.expand(10 * det)]
     assert d.when.equals_det is True
+
+
+@pytest.mark.parametrize("name", ["unicycle", "relative"])
+def test_ring_minors_give_the_expression_arithmetic_conditions(name, monkeypatch):
+    """The minors taken in the polynomial ring (the default) and by expression arithmetic
+    (the fallback for entries with Floats) give the same conditions on the paper's models."""
+    d = derive(load_model(name))
+    ring = ob.rank_loss_conditions(d.rank, d.model.states)
+    monkeypatch.setattr(ob, "_domain_entries", lambda *a: None)
+    expr = ob.rank_loss_conditions(d.rank, d.model.states)
+    assert ring.conditions == expr.conditions and ring.complete == expr.complete
+    assert ring.minors_nonzero == expr.minors_nonzero
+
+
+def test_a_range_output_model_gets_its_conditions_and_no_denominator_factor():
+    """diff_drive_compass (range sqrt(x^2 + y^2) and heading measured): the rank is lost
+    when the wheels' mean speed is zero. Expression arithmetic spent its 5 s on the minors
+    of the order-3 rows and gave up; and factors of a minor's denominator (a range, a
+    1/sqrt) are not zeros of it, so they are not conditions."""
+    from pathlib import Path
+
+    d = derive(load_model(str(Path(__file__).parent.parent / "examples" /
+                              "diff_drive_compass.toml")))
+    assert [str(c) for c in d.loss.conditions] == ["w_l + w_r"]
+    # bearings-only TMA without a manoeuvre: the minors are P / (rx^2 + ry^2)^k; only the
+    # relative velocity along the line of sight, rx vy - ry vx = 0, is a condition
+    tma = derive(load_model(str(Path(__file__).parent / "models_published" /
+                                "bearings_tma_no_manoeuvre.toml")), identify="all")
+    assert [str(c) for c in tma.loss.conditions] == ["rx*vy - ry*vx"]
