@@ -535,6 +535,26 @@ class RankLoss:
     exhaustive: bool
 
 
+def _lex_leading_coefficient(f, gens):
+    """Coefficient of the lex-largest monomial (in ``gens`` order) of the expanded
+    polynomial ``f``, read off its terms (a Poly costs about 1 ms per call here); None when
+    ``f`` is not a polynomial in ``gens`` with numeric coefficients."""
+    index = {g: i for i, g in enumerate(gens)}
+    best = None
+    for t in sp.Add.make_args(f):
+        c, m = t.as_coeff_Mul()
+        key = [0] * len(gens)
+        for base, e in m.as_powers_dict().items():
+            if base == 1:
+                continue
+            if base not in index or not (e.is_Integer and e > 0):
+                return None
+            key[index[base]] += int(e)
+        if best is None or key > best[0]:
+            best = (key, c)
+    return best[1] if best is not None else None
+
+
 class _Factoring:
     """Factor sets of polynomial-like expressions, with sin/cos of symbols as generators."""
 
@@ -557,11 +577,8 @@ class _Factoring:
     def normalise(self, f):
         """``f`` or ``-f``, whichever has a positive leading coefficient (lex, model order)."""
         f = sp.expand(f)
-        try:
-            lc = sp.Poly(f, *self._gens(f)).LC()
-        except sp.PolynomialError:
-            return f
-        return -f if lc.is_negative else f
+        lc = _lex_leading_coefficient(f, self._gens(f))
+        return -f if lc is not None and lc.is_negative else f
 
     def _reduce_trig(self, f):
         for S, C in self._relations(f):
@@ -600,7 +617,7 @@ class _Factoring:
                 return None
             if not g.free_symbols:
                 continue
-            if depth < 2 and sp.expand(g - f) != 0:
+            if depth < 2 and g is not f and sp.expand(g - f) != 0:
                 sub = self.factors(g, depth + 1)
                 if sub is None:
                     return None
@@ -795,6 +812,14 @@ def _domain_det(A: list, K):
     return DomainMatrix(A, (r, r), K).det()
 
 
+def _small(prep: _Prepared, r: int) -> bool:
+    """Whether the minors are cheaper by expression arithmetic than in a ring: 2 x 2 minors
+    of polynomials of at most 4 terms (building the ring, its monomial code generated on
+    first use, costs about 2 ms; such a minor less than 0.5 ms)."""
+    return prep.polynomial and r <= 2 and all(len(sp.Add.make_args(e)) <= 4
+                                              for e in prep.matrix)
+
+
 class _RingMinors:
     """Maximal minors in the polynomial ring of the matrix's generators.
 
@@ -891,7 +916,7 @@ def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
     order = [s for s in prep.fac.order if s in R.free_symbols]
     rows = _unique_rows(prep.matrix)
     total = math.comb(len(rows), r) * math.comb(R.cols, r)
-    dom = _domain_entries(prep.matrix, prep.polynomial)
+    dom = None if _small(prep, r) else _domain_entries(prep.matrix, prep.polynomial)
     ring = _RingMinors(prep, *dom) if dom is not None else None
     nonzero, examined = [], 0
     for rs, cs in product(combinations(rows, r), combinations(range(R.cols), r)):
