@@ -114,10 +114,6 @@ def _identity(address: str, timeout: float) -> dict:
 def connect(address: str, timeout: float = HANDSHAKE_S):
     """A Dask ``Client`` for ``address``, after a bounded handshake: anything that is not
     a reachable Dask scheduler is one :class:`InputError` within about ``timeout`` s."""
-    try:
-        from distributed import Client
-    except ImportError:  # pragma: no cover - a core dependency
-        raise InputError("--scheduler needs the 'distributed' package") from None
     text = str(address).strip()
     scheme, sep, rest = text.partition("://")
     if not sep:
@@ -127,6 +123,10 @@ def connect(address: str, timeout: float = HANDSHAKE_S):
         raise InputError(f"--scheduler {address!r} is not an address such as "
                          "tcp://HOST:8786")
     address = f"{scheme}://{rest}"
+    try:  # after the address is checked: a typo is reported without importing Dask
+        from distributed import Client
+    except ImportError:  # pragma: no cover - a core dependency
+        raise InputError("--scheduler needs the 'distributed' package") from None
     try:
         info = _identity(address, timeout)
     except TimeoutError:  # asyncio.TimeoutError is TimeoutError since Python 3.11
