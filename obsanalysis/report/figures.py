@@ -651,8 +651,13 @@ def render_svg(kind: str, args: tuple = (), kwargs: dict | None = None,
     vector PDF (for ``OUT/figures/``). A plain function of picklable arguments, so
     report figures can be drawn in worker processes.
     """
+    import matplotlib
+
     fn = FIGURES[kind]
-    fig = fn(*args, **(kwargs or {}))
+    # titles at a fixed height: otherwise matplotlib lays out every axis's ticks once more
+    # to see whether any stands above the axes (none of ours does; 8-20 % of a figure)
+    with matplotlib.rc_context({"axes.titley": 1.0}):
+        fig = fn(*args, **(kwargs or {}))
     svg = to_svg(fig, salt=salt)
     if not getattr(fig, "text_as_paths", False):  # lighten would space out glyph outlines
         svg = lighten(svg)
