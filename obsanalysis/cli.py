@@ -37,6 +37,31 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+class _OneVerb:
+    """Stands in for the sub-parsers action when ``argv`` starts with a verb: that verb's
+    parser is built alone, with the prog and messages it has as a sub-command (argparse
+    looks up its translations on every parser it builds: a second parser costs 1 ms)."""
+
+    def add_parser(self, name, **kwargs):
+        kwargs.pop("help", None)
+        self.parser = _Parser(prog=f"obsanalysis {name}", **kwargs)
+        return self.parser
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    """``argv`` parsed: by the verb's parser alone when it comes first, else by the whole
+    parser (``--help``, ``--version``, options before the verb, an unknown verb)."""
+    from .commands import COMMANDS
+
+    if argv and argv[0] in COMMANDS:
+        one = _OneVerb()
+        COMMANDS[argv[0]].add_parser(one)
+        args = one.parser.parse_args(argv[1:])
+        args.command = argv[0]
+        return args
+    return build_parser(_verb(argv)).parse_args(argv)
+
+
 def _verb(argv: list[str]) -> str | None:
     """The verb of ``argv`` when it names one (the top level takes no option with a value,
     so it is the first word that is not an option); None otherwise, e.g. for ``--help``."""
@@ -52,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         from .commands import COMMANDS
 
         argv = sys.argv[1:] if argv is None else list(argv)
-        args = build_parser(_verb(argv)).parse_args(argv)
+        args = _parse(argv)
         return int(COMMANDS[args.command].run(args) or 0)
     except SystemExit as e:  # --help and --version
         return int(e.code or 0)
