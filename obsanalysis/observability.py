@@ -205,9 +205,10 @@ def _trig_form(M: sp.Matrix) -> _TrigForm:
     return _TrigForm(sp.Matrix(M).xreplace(rep), trig, back)
 
 
-def exact_form(M: sp.Matrix):
-    """A :class:`_TrigForm` if ``M`` is rational in its symbols and in sin/cos of symbols."""
-    tf = _trig_form(M)
+def exact_form(M: sp.Matrix, tf: _TrigForm | None = None):
+    """A :class:`_TrigForm` if ``M`` is rational in its symbols and in sin/cos of symbols
+    (``tf``: ``M``'s trig form, when already made)."""
+    tf = _trig_form(M) if tf is None else tf
     free = tf.matrix.free_symbols
     if free & set(tf.trig):  # an angle appears outside sin/cos: no rational parametrisation
         return None
@@ -761,7 +762,7 @@ def _prepare(M: sp.Matrix, symbols) -> _Prepared:
     G, gback = _atomise(tf.matrix)
     order = list(symbols) + sorted(M.free_symbols - set(symbols), key=lambda s: s.name)
     order += [g for s in tf.trig for g in tf.trig[s]] + sorted(gback, key=lambda s: s.name)
-    exact = not gback and exact_form(M) is not None
+    exact = not gback and exact_form(M, tf) is not None
     gens = sorted(G.free_symbols, key=lambda s: s.name)
     polynomial = all(e.is_polynomial(*gens) for e in G)
     back = {k: v.xreplace(tf.back) for k, v in gback.items()}
@@ -913,7 +914,8 @@ def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
     if r == 0:
         return RankLoss((), 0, 0, 0, True, True)
     prep = _prepare(R, symbols)
-    order = [s for s in prep.fac.order if s in R.free_symbols]
+    free = R.free_symbols
+    order = [s for s in prep.fac.order if s in free]
     rows = _unique_rows(prep.matrix)
     total = math.comb(len(rows), r) * math.comb(R.cols, r)
     dom = None if _small(prep, r) else _domain_entries(prep.matrix, prep.polynomial)
