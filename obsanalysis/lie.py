@@ -50,10 +50,28 @@ def _to_se(expr):
     return se.Matrix(sp.Matrix(expr).tolist())
 
 
+def _to_sympy(e, names: dict, back: dict):
+    """SymPy form of the SymEngine expression ``e`` with the model's own symbols (``names``:
+    name -> Symbol, with assumptions). Sums, products, powers, integers and rationals are
+    rebuilt here in one pass (SymEngine's ``_sympy_`` followed by the ``xreplace`` that
+    restores the assumptions builds every node twice); any other node takes that route."""
+    if isinstance(e, se.Symbol):
+        return names.get(e.name) or sp.Symbol(e.name)
+    if isinstance(e, se.Integer):
+        return sp.Integer(int(e))
+    if isinstance(e, se.Rational):
+        return sp.Rational(int(e.p), int(e.q))
+    if isinstance(e, (se.Add, se.Mul, se.Pow)):
+        op = sp.Add if isinstance(e, se.Add) else sp.Mul if isinstance(e, se.Mul) else sp.Pow
+        return op(*(_to_sympy(a, names, back) for a in e.args))
+    return e._sympy_().xreplace(back)
+
+
 def _from_se(matrix, symbols) -> sp.Matrix:
+    names = {s.name: s for s in symbols}
     back = {sp.Symbol(s.name): s for s in symbols}  # SymEngine drops assumptions
     # entry by entry: one SymPy Matrix built at the end, not three on the way
-    entries = [e._sympy_().xreplace(back) for e in matrix]
+    entries = [_to_sympy(e, names, back) for e in matrix]
     M = sp.Matrix(matrix.rows, matrix.cols, entries)
     # SymEngine leaves d|x|/dx, d max(a, b)/da unevaluated; SymPy knows them (sign, Heaviside)
     if any(e.has(sp.Derivative) for e in entries):

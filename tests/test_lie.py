@@ -67,3 +67,26 @@ def test_input_derivative_mode_adds_the_chain_rule_terms():
 def test_bad_orders(order, message):
     with pytest.raises(InputError, match=message):
         lie_derivatives(load_model("unicycle"), order)
+
+
+def test_the_one_pass_conversion_from_symengine_is_symengines_own():
+    """``lie._to_sympy`` rebuilds sums, products and powers itself: node for node the same
+    SymPy expression as SymEngine's ``_sympy_`` with the symbols' assumptions restored, on
+    every gradient of the fish (sqrt, sin, cos, rationals) and the unicycle."""
+    import symengine as se
+    import sympy as sp
+
+    from obsanalysis import lie
+    from obsanalysis.models import load_model
+
+    for name, order in (("fish", 2), ("unicycle", 3)):
+        m = load_model(name)
+        syms = [*m.states, *m.inputs, *m.parameters]
+        names, back = {s.name: s for s in syms}, {sp.Symbol(s.name): s for s in syms}
+        for G in lie.lie_derivatives(m, order).gradients:
+            for e in lie._to_se(G):
+                assert sp.srepr(lie._to_sympy(e, names, back)) == \
+                    sp.srepr(e._sympy_().xreplace(back))
+    x = se.Symbol("x")
+    assert lie._to_sympy(se.Rational(2, 3) * x ** -2 + se.sin(x), {}, {}) == \
+        sp.Rational(2, 3) / sp.Symbol("x") ** 2 + sp.sin(sp.Symbol("x"))
