@@ -49,11 +49,11 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=_module_rank)  # stable: the order inside a module is kept
 
 
-# The modules that take longest in the fast tier (each renders reports or starts kernels).
+# The modules that take longest in the fast tier (reports rendered, closed loops, subprocesses).
 # With --dist loadfile a module runs whole on one worker, so these go first: started last,
 # one of them would leave the other worker idle at the end.
 LONGEST_FIRST = ("test_report.py", "test_report_ensemble.py", "test_report_caches.py",
-                 "test_notebooks.py", "test_study.py", "test_adversarial.py")
+                 "test_file_models.py", "test_adversarial.py", "test_study.py")
 
 
 def _module_rank(item) -> int:

@@ -483,6 +483,7 @@ class _Server:
                 conn.sendall(b"HTTP/1.0 200 OK\r\nContent-Length: 2\r\n\r\nhi")
 
 
+@pytest.mark.slow  # a 5 s handshake time-out, or worker processes killed and awaited
 @pytest.mark.parametrize("mode", ["http", "silent"])
 def test_scheduler_that_is_not_dask_fails_fast(tmp_path, mode):
     srv = _Server(mode)
@@ -532,6 +533,7 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+@pytest.mark.slow  # a 5 s handshake time-out, or worker processes killed and awaited
 @pytest.mark.skipif(not Path("/proc/self").exists(), reason="needs /proc")
 def test_pool_workers_exit_when_the_study_is_killed(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "obsanalysis", "study", "--tables", "I",

@@ -30,7 +30,8 @@ def _strip_timing(summary):
     return s
 
 
-@pytest.mark.parametrize("metric", ["O1", "O3"])
+# O3 compiles the unicycle's SQP library for O3 (8-10 s with an empty cache): slow tier
+@pytest.mark.parametrize("metric", ["O1", pytest.param("O3", marks=pytest.mark.slow)])
 def test_same_seed_gives_identical_results(metric):
     config = cfg(metric=metric, seed=4, duration=10.0)
     s1, a1 = simulate(config)

@@ -19,8 +19,12 @@ def _has_fish() -> bool:
         return False
 
 
-@pytest.mark.parametrize("name", ["unicycle_derivation", "fish_derivation",
-                                  "metric_identities", "your_own_model"])
+# one notebook in the fast tier (a user's own model, start to end), the others in the slow
+# one (each starts a kernel: 3-7 s)
+@pytest.mark.parametrize("name", [pytest.param("unicycle_derivation", marks=pytest.mark.slow),
+                                  pytest.param("fish_derivation", marks=pytest.mark.slow),
+                                  pytest.param("metric_identities", marks=pytest.mark.slow),
+                                  "your_own_model"])
 def test_notebook_runs(name):
     if name == "fish_derivation" and not _has_fish():
         pytest.skip("obsanalysis.models.fish is not available")

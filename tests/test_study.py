@@ -206,6 +206,7 @@ def test_pool_equals_serial(tmp_path):
     assert _numbers(serial) == _numbers(pooled)
 
 
+@pytest.mark.slow  # worker processes, a Dask cluster or a connect time-out: 3-5 s each
 def test_dask_local_cluster_equals_serial(tmp_path):
     distributed = pytest.importorskip("distributed")
     cfg = _config_file(tmp_path)
@@ -218,6 +219,7 @@ def test_dask_local_cluster_equals_serial(tmp_path):
     assert _numbers(serial) == _numbers(viadask)
 
 
+@pytest.mark.slow  # worker processes, a Dask cluster or a connect time-out: 3-5 s each
 def test_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
     cfg = _config_file(tmp_path)
     rc = main(["study", "--tables", "I", "--seeds", "1", "--config", str(cfg), "--scheduler",
@@ -226,6 +228,7 @@ def test_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
     assert rc == 2 and "cannot reach the Dask scheduler" in err and "Traceback" not in err
 
 
+@pytest.mark.slow  # worker processes, a Dask cluster or a connect time-out: 3-5 s each
 def test_sweep_two_workers_equals_serial(tmp_path):
     kw = dict(model="unicycle", target="static", metric="O2", alphas="0.2,0.6",
               seeds=2, duration=4.0, progress=False)
@@ -281,6 +284,7 @@ def _die_once(config):
     os._exit(17)
 
 
+@pytest.mark.slow  # worker processes, a Dask cluster or a connect time-out: 3-5 s each
 def test_dying_worker_loses_only_its_run_which_is_retried(tmp_path, monkeypatch):
     from obsanalysis.executor import _pool
 
