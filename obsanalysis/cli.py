@@ -21,9 +21,8 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(f"{self.prog}: {message}")
 
 
-def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    """The ``obsanalysis`` parser: one sub-command per module of :mod:`obsanalysis.commands`,
-    or only the verb ``only`` (all the others' arguments would be built for nothing)."""
+def build_parser() -> argparse.ArgumentParser:
+    """The ``obsanalysis`` parser: one sub-command per module of :mod:`obsanalysis.commands`."""
     from . import __version__
     from .commands import COMMANDS
 
@@ -31,9 +30,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
                      "range-only target tracking: derive, simulate, study, sweep, report.")
     parser.add_argument("--version", action="version", version=f"obsanalysis {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    for name, module in COMMANDS.items():
-        if only is None or name == only:
-            module.add_parser(sub)
+    for module in COMMANDS.values():
+        module.add_parser(sub)
     return parser
 
 
@@ -59,16 +57,7 @@ def _parse(argv: list[str]) -> argparse.Namespace:
         args = one.parser.parse_args(argv[1:])
         args.command = argv[0]
         return args
-    return build_parser(_verb(argv)).parse_args(argv)
-
-
-def _verb(argv: list[str]) -> str | None:
-    """The verb of ``argv`` when it names one (the top level takes no option with a value,
-    so it is the first word that is not an option); None otherwise, e.g. for ``--help``."""
-    from .commands import COMMANDS
-
-    word = next((a for a in argv if not a.startswith("-")), None)
-    return word if word in COMMANDS else None
+    return build_parser().parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:

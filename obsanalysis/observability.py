@@ -797,22 +797,6 @@ def _domain_entries(M: sp.Matrix, polynomial: bool):
     return K, (K.ring if polynomial else K.field.ring), rows
 
 
-def _domain_det(A: list, K):
-    """Determinant of the square list-of-rows ``A`` of domain elements: Laplace expansion
-    for r <= 3 (exact arithmetic in ``K``, cancelled at every step), else DomainMatrix."""
-    r = len(A)
-    if r == 1:
-        return A[0][0]
-    if r == 2:
-        return A[0][0] * A[1][1] - A[0][1] * A[1][0]
-    if r == 3:
-        return sum(((-1) ** j * A[0][j] * _domain_det([row[:j] + row[j + 1:] for row in A[1:]], K)
-                    for j in range(3) if A[0][j]), K.zero)
-    from sympy.polys.matrices import DomainMatrix
-
-    return DomainMatrix(A, (r, r), K).det()
-
-
 def _small(prep: _Prepared, r: int) -> bool:
     """Whether the minors are cheaper by expression arithmetic than in a ring: 2 x 2 minors
     of polynomials of at most 4 terms (building the ring, its monomial code generated on
@@ -825,11 +809,11 @@ class _RingMinors:
     """Maximal minors in the polynomial ring of the matrix's generators.
 
     The entries go once into the ring (or its fraction field) and every minor is taken
-    there, numerator and denominator cancelled by exact gcds; zero tests modulo
-    ``sin^2 + cos^2 = 1`` and divisibility are ring operations too. About 50x faster than
-    ``together``, ``expand`` and ``rem`` on expression trees, whose cost explodes with the
-    high Lie orders' entries (a 3-state model with a range output: 0.07 s against 3 s for
-    its six minors, which then took the 5 s limit with the other expression steps).
+    there (``DomainMatrix.det``), numerator and denominator cancelled by exact gcds; zero
+    tests modulo ``sin^2 + cos^2 = 1`` and divisibility are ring operations too. About 50x
+    faster than ``together``, ``expand`` and ``rem`` on expression trees, whose cost explodes
+    with the high Lie orders' entries (a 3-state model with a range output: 0.07 s against
+    3 s for its six minors, which then took the 5 s limit with the other expression steps).
     """
 
     def __init__(self, prep: _Prepared, K, P, rows):
@@ -844,7 +828,10 @@ class _RingMinors:
 
     def numerator(self, rs, cs):
         """``(numerator, minor)`` of rows ``rs`` and columns ``cs``; numerator in the ring."""
-        d = _domain_det([[self.rows[i][j] for j in cs] for i in rs], self.K)
+        from sympy.polys.matrices import DomainMatrix
+
+        r = len(rs)
+        d = DomainMatrix([[self.rows[i][j] for j in cs] for i in rs], (r, r), self.K).det()
         return (d if self.prep.polynomial else d.numer), d
 
     def vanishes(self, num) -> bool:
