@@ -135,12 +135,13 @@ FISH_RUN_DEFAULTS: dict = {
     "horizon": 10.0,
     "plant_substeps": 10,
     "predict_substeps": 2,
-    # FATROP ("fatrop-stages", the fish's default) at 1e-4: 10-11 iterations a step
-    # instead of 13-15 at 1e-6; per step its objective is within 1e-3 of IPOPT's at 1e-6
-    # in 97-99 % of the steps (never more than 1.5 % worse), and its 8-seed closed-loop
-    # statistics compare with IPOPT's as those at 1e-6 do (benchmarks/bench_fish.py).
-    # The compiled SQP ("sqp-stages", not the default) has its own acceptance test
-    # (nmpc.solvers.sqp.STAGES_DECREASE_TOL) and ignores this.
+    # IPOPT's and FATROP's tolerance on the fish. FATROP ("fatrop-stages") at 1e-4: 10-11
+    # iterations a step instead of 13-15 at 1e-6; per step its objective is within 1e-3 of
+    # IPOPT's at 1e-6 in 97-99 % of the steps (never more than 1.5 % worse), and its 8-seed
+    # closed-loop statistics compare with IPOPT's as those at 1e-6 do
+    # (benchmarks/bench_fish.py). The default, the compiled SQP ("sqp-stages"), has its
+    # own acceptance test (nmpc.solvers.sqp.STAGES_DECREASE_TOL) and ignores this; its
+    # IPOPT retries use it.
     "tol": 1e-4,
     "state_std": dict(STATE_STD),
     "supervisor": {k: (list(v) if isinstance(v, list) else v)

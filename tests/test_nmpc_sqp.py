@@ -118,7 +118,9 @@ def test_presets_map_every_configured_name():
     assert set(presets.SOLVER_NAMES) == set(SOLVERS)
     assert presets.primary("auto", "O1", 3) == ["sqp", "fatrop"]
     assert presets.primary("auto", "O3", 3) == ["sqp", "fatrop"]
-    assert presets.primary("auto", "O1", 18)[0] == "fatrop-stages"
+    assert presets.primary("auto", "O1", 18)[0] == "sqp-stages"
+    # a solver_timeout runs each solve in a child process: only FATROP can
+    assert presets.primary("auto", "O2", 18, isolated=True) == ["fatrop-stages", "ipopt"]
     assert presets.primary("auto", "O3", 18) == ["ipopt"]
     assert presets.primary("auto", "O4", 3) == ["ipopt"]
     assert presets.primary("ipopt-gn", "O2", 18) == ["ipopt-stages"]  # a dropped option

@@ -132,7 +132,7 @@ def _check_local_minima(nm, records, every, rel_tol, bound_tol):
     return np.array(gaps)
 
 
-@pytest.mark.slow  # two 8 s closed loops (5-10 s each) of a solver that is not a default
+@pytest.mark.slow  # two 8 s closed loops (5-10 s each) of the fish's solver on the unicycle
 @pytest.mark.parametrize("metric, alpha", [("O1", 0.05), ("O2", 0.4)])
 def test_sqp_stages_on_the_unicycle_accepts_local_minima(metric, alpha):
     """The same solver on a small model, with the unicycle SQP's acceptance test (1e-6):
@@ -184,9 +184,11 @@ def test_a_kept_hessian_is_shifted_and_refreshed():
     assert not S[:-k, -k:].any() and not S[-k:, :-k].any()
 
 
-def test_the_staged_sqp_is_asked_for_by_name():
-    """Not ``auto``'s pick (its ensemble check failed, presets.AUTO_STAGES)."""
-    assert "sqp-stages" not in presets.primary("auto", "O1", 18)
+def test_the_staged_sqp_is_the_fishs_default_and_can_be_asked_for_by_name():
+    """``auto``'s pick above :data:`~obsanalysis.nmpc.presets.AUTO_MAX_NX` states on O1
+    and O2 (presets.AUTO_STAGES), FATROP and IPOPT after it; by name on any model."""
+    assert presets.primary("auto", "O1", 18) == ["sqp-stages", "fatrop-stages",
+                                                 "ipopt-stages", "ipopt"]
     assert presets.primary("sqp-stages", "O2", 3) == ["sqp-stages"]
     from obsanalysis.errors import ConfigError
 

@@ -29,10 +29,10 @@ from ..errors import ConfigError
 from ..isolated import SolverTimeout
 from ..settings import SOLVERS
 from ..watchdog import Abandoned
-from . import presets
+from . import presets, solvers
 from .problem import Problem
 from .solvers import ipopt as ipopt_solvers
-from .transcriptions import MultipleShooting, single_shooting
+from .transcriptions import single_shooting
 
 DEFAULT_SOLVER = "auto"
 SHIFTED_PLAN = "shifted-plan"
@@ -52,27 +52,6 @@ class SolveResult:
     retried: bool = False  # the primary solver failed and IPOPT was tried
     killed: bool = False  # ... because the primary solve was stopped at its time limit
     solver: str = ""  # the attempt whose plan is applied (SHIFTED_PLAN if none succeeded)
-
-
-def _build_primary(kind: str, pb: Problem, nlp: dict, max_iter: int, tol: float, opts: dict,
-                   fixed_p, timeout, auto: bool):
-    """``(solver, compiled)`` of one primary solver kind."""
-    if kind == "ipopt-stages":
-        return ipopt_solvers.make_stages(pb, nlp, opts)
-    if kind == "sqp":
-        from .solvers.sqp import SQPSolver
-
-        return SQPSolver(nlp), True
-    if kind == "sqp-stages":
-        from .solvers.sqp import make_stages
-
-        return make_stages(pb, nlp, fixed_p), True
-    from .solvers.fatrop import FatropSolver
-
-    ms = MultipleShooting(pb)
-    fs = FatropSolver(ms, max_iter, tol, staged=kind == "fatrop-stages", compile_nlp=auto,
-                      fixed_p=fixed_p, timeout=timeout)
-    return fs, fs.compiled
 
 
 class NMPC:
@@ -112,7 +91,7 @@ class NMPC:
                  h=None):
         if solver not in SOLVERS:
             raise ConfigError(f"unknown NMPC solver {solver!r}: choose {', '.join(SOLVERS)}")
-        kinds = presets.primary(solver, metric, mf.nx)
+        kinds = presets.primary(solver, metric, mf.nx, isolated=timeout is not None)
         if metric == "O4" and h is None:
             raise ConfigError("metric O4 needs the measurement function h")
         self.nx, self.nu, self.np, self.N, self.dt = mf.nx, mf.nu, mf.np, N, dt
@@ -135,9 +114,9 @@ class NMPC:
             if kind == "ipopt":
                 break
             try:
-                self.solver, self.compiled = _build_primary(
-                    kind, self.problem, nlp, max_iter, tol, opts, self.fixed_p, timeout,
-                    solver == "auto")
+                self.solver, self.compiled = solvers.primary(kind, solvers.Build(
+                    self.problem, nlp, max_iter, tol, opts, self.fixed_p, timeout,
+                    solver == "auto"))
                 self.solver_name = kind
                 break
             except ConfigError:

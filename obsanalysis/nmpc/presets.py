@@ -10,15 +10,15 @@ name               primary solver
 =================  ===================================================================
 ``auto``           ``sqp`` for models of at most :data:`AUTO_MAX_NX` states and the
                    metrics O1, O2, O3 (``fatrop`` without a C compiler or DAQP);
-                   larger models (the fish): ``fatrop-stages`` for O1 and O2
-                   (``ipopt-stages`` without a C compiler), ``ipopt`` for O3; O4: ``ipopt``
+                   larger models (the fish): ``sqp-stages`` for O1 and O2
+                   (``fatrop-stages`` with ``solver_timeout``, ``ipopt-stages``
+                   without a C compiler), ``ipopt`` for O3; O4: ``ipopt``
 ``sqp``            the compiled SQP (:mod:`.solvers.sqp`), CasADi's Hessian of the whole
                    rollout; needs a C compiler and DAQP
 ``sqp-stages``     the compiled SQP with the stage-assembled exact Hessian (first step,
                    kept across control steps) and chord steps
-                   (:func:`.solvers.sqp.make_stages`; O1, O2). Not ``auto``'s pick for
-                   the fish: about 20x faster than ``fatrop-stages`` and per step as
-                   good as IPOPT, but its 8-seed check fails (:data:`AUTO_STAGES`)
+                   (:func:`.solvers.sqp.make_stages`; O1, O2): the fish's default
+                   (:data:`AUTO_STAGES`)
 ``fatrop``         FATROP on the stage-ordered NLP, CasADi's derivatives (interpreted)
 ``fatrop-stages``  FATROP with the stage-assembled derivatives, compiled
 ``ipopt``          IPOPT, single shooting, exact Hessian (the robust reference)
@@ -40,17 +40,21 @@ AUTO_MAX_NX = 8
 Above, CasADi's whole-rollout Hessian of the 18-state fish cannot be compiled, so its NLPs
 take their derivatives from per-stage pieces (:data:`AUTO_STAGES`)."""
 
-AUTO_STAGES = ("fatrop-stages", "ipopt-stages", "ipopt")
-"""``"auto"`` on models above :data:`AUTO_MAX_NX` states, O1 and O2, best first.
-``sqp-stages`` is not among them. On the fish (300 s runs, 8 seeds, 2026-12-17,
-benchmarks/results_fish_sqp.json, load about 2) it solves a step in 1.7 (O1) and 2.0 ms
-(O2) median against FATROP's 35-36 ms in the same session, and per step it is as good
-as IPOPT at 1e-6 (seed 0: no step worse by more than 1e-3 on O1, one on O2; better in
-56-68 %); but the paired ensemble check fails on the final tracking error: +0.08 m on
-O1 (upper limit 0.145 against a margin of 0.084 m), +0.11 m on O2 (0.262 against 0.087),
-while FATROP ends 0.05-0.12 m closer than IPOPT (the earlier loop, which stopped short
-per step: +0.34 and +0.69 m)."""
+AUTO_STAGES = ("sqp-stages", "fatrop-stages", "ipopt-stages", "ipopt")
+"""``"auto"`` on models above :data:`AUTO_MAX_NX` states, O1 and O2, best first. On the
+fish (300 s runs, 8 seeds, 2026-12-17, benchmarks/results_fish_sqp.json) ``sqp-stages``
+solves a step in about 1.6 ms median (O1, O2) against FATROP's 20-35 ms, its paired
+8-seed check passes against IPOPT at 1e-6 and at 1e-9 and on the held-out seeds 8-15,
+and per step it is as good as IPOPT at 1e-6 (seed 0: within 1e-3 in more than 99 % of
+the steps, better in about two thirds). It took the place of ``fatrop-stages`` once its
+start was pushed to the centre of the range at concave bounds
+(:data:`~obsanalysis.nmpc.solvers.sqp.STAGES_LOOP`); before, its closed loops ended
+0.08-0.11 m further from the target than IPOPT's and the check failed. ``fatrop-stages``
+stays the pick when a ``solver_timeout`` asks for solves in a child process
+(:data:`ISOLATED`)."""
 
+ISOLATED = ("fatrop-stages",)
+"""Primary solvers that can run each solve in a child process (``solver_timeout``)."""
 
 SOLVER_NAMES = SOLVERS
 """Every accepted name (the settings validate against the same tuple)."""
@@ -68,9 +72,10 @@ pair of correct solvers fails the check (IPOPT 1e-9 against 1e-6 included), and 
 is judged by its per-step optimality."""
 
 
-def primary(name: str, metric: str, nx: int) -> list[str]:
+def primary(name: str, metric: str, nx: int, isolated: bool = False) -> list[str]:
     """The primary solvers to try building for ``name``, best first (a later one is used
-    when an earlier one cannot be built here, e.g. without a C compiler)."""
+    when an earlier one cannot be built here, e.g. without a C compiler); ``isolated``
+    (a ``solver_timeout``): ``"auto"`` picks only among :data:`ISOLATED`."""
     if name not in SOLVER_NAMES:
         raise ConfigError(f"unknown NMPC solver {name!r}: choose {', '.join(SOLVER_NAMES)}")
     asked, name = name, ALIASES.get(name, name)
@@ -87,5 +92,5 @@ def primary(name: str, metric: str, nx: int) -> list[str]:
     if nx <= AUTO_MAX_NX:
         return ["sqp", "fatrop"] if metric in AUTO_SQP_METRICS else ["fatrop"]
     if metric in STAGE_METRICS:
-        return list(AUTO_STAGES)
+        return [k for k in AUTO_STAGES if not isolated or k in ISOLATED or k == "ipopt"]
     return ["ipopt"]

@@ -130,3 +130,13 @@ class FatropSolver:
         lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
         self._warm = (w, lam_x, lam_g)
         return {"x": w[ms.iu], "lam_x": lam_x[ms.iu], "lam_g": lam_g[ms.ig_rate]}
+
+
+def primary(name: str, build) -> tuple[FatropSolver, bool]:
+    """``"fatrop"`` or ``"fatrop-stages"`` (``staged``) as a primary solver
+    (:func:`obsanalysis.nmpc.solvers.primary`); ``"auto"`` compiles the NLP of the
+    unstaged one."""
+    fs = FatropSolver(MultipleShooting(build.problem), build.max_iter, build.tol,
+                      staged=name == "fatrop-stages", compile_nlp=build.auto,
+                      fixed_p=build.fixed_p, timeout=build.timeout)
+    return fs, fs.compiled

@@ -42,3 +42,8 @@ def make_stages(pb: Problem, nlp: dict, opts: dict) -> tuple[ca.Function, bool]:
     gn = gauss_newton(pb.F, pb.stage_cost(), pb.N, compile_stages=True, exact=True)
     return (ca.nlpsol("nmpc_stages", "ipopt", nlp,
                       dict(opts, grad_f=gn.grad_f, hess_lag=gn.hess_lag)), gn.compiled)
+
+
+def primary(name: str, build) -> tuple[ca.Function, bool]:
+    """``"ipopt-stages"`` as a primary solver (:func:`obsanalysis.nmpc.solvers.primary`)."""
+    return make_stages(build.problem, build.nlp, build.ipopt_options)

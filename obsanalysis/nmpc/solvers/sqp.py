@@ -88,7 +88,7 @@ as a whole, once per solve) at 1e-5 stopped short: 14-16 % of the steps worse by
 than 1e-3, and the ensemble check failed on the final tracking error."""
 
 STAGES_LOOP = {"extrapolate": (2.0, 4.0, 8.0), "scaled": True, "viol_tol": 1e-7,
-               "push": 0.25, "active_rho": 10.0, "reuse": True, "refresh_every": 10}
+               "push": 0.5, "active_rho": 10.0, "reuse": True, "refresh_every": 10}
 """The :func:`sqp_function` and :class:`SQPSolver` options of :func:`make_stages`.
 
 Diagnosis on the fish (O1, seed 0, the 42 of 300 steps where the earlier loop ended more
@@ -96,8 +96,14 @@ than 1e-3 above IPOPT; benchmarks/results_fish_sqp.json): 27 were other local mi
 the tail angle left at the depth supervisor's bound 0 where the cost first rises into
 the interior (gradient > 0) and then falls (curvature < 0), while IPOPT's barrier pushes
 it off the bound and it ends at the other bound; neither more steps nor an exact
-Hessian left that minimum. ``push`` 0.25 starts the SQP a quarter of the range inside
-there (:func:`_pushed`): 0.3 % of the steps then worse than 1e-3. The other 15 were
+Hessian left that minimum. ``push`` starts the SQP inside there (:func:`_pushed`). At
+0.25 of the range per step only 0.3 % of the steps were worse than 1e-3, but in the
+closed loop the SQP still chose the other of two nearly equal minima (turn now or later)
+often enough to end 0.08-0.11 m further from the target than IPOPT, over 8 seeds, where
+IPOPT at 1e-9 ends within 0.005 m of IPOPT at 1e-6: a real difference, not noise. At
+0.5, the centre of the range, where an interior-point method's barrier path starts,
+the 8-seed check passes on O1 and O2, against IPOPT at 1e-6 and at 1e-9 and on the held-out
+seeds 8-15 (benchmarks/results_fish_sqp.json, "push_0.5"). The other 15 were
 slow convergence: the Hessian is indefinite at the solution along the active
 constraints (its reduced Hessian is positive definite), so convexifying it as a whole
 changed the reduced Hessian too and the steps converged linearly (rate about 0.3),
@@ -299,8 +305,13 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
             fg = ca.if_else(moved, ca.vertcat(*gradient(Uc, sP)[:2]), ca.vertcat(f1, g1),
                             True)
             fc0, gc0 = fg[0], fg[1:]
-        first = ca.Function(f"{name}_first", S + extra,
-                            step(fc0, gc0, model(keep) if active_rho else keep, Uc) + [keep]
+        out1 = step(fc0, gc0, model(keep) if active_rho else keep, Uc)
+        if push:
+            # a first step from a moved start is never accepted: the move can leave the
+            # rate bounds, and the QP step that restores them predicts an increase, which
+            # would pass the test (on the unicycle plans 7 % above IPOPT's were accepted)
+            out1[4] = ca.if_else(moved, ca.inf, out1[4])
+        first = ca.Function(f"{name}_first", S + extra, out1 + [keep]
                             + ([H1] if reuse else []))
         fc, gc = gradient(sU, sP)[:2]
         advance = ca.Function(f"{name}_step", S + [sH],
@@ -528,3 +539,11 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
         except ConfigError:
             if i == len(STAGES_FLAGS) - 1:
                 raise
+
+
+def primary(name: str, build) -> tuple[SQPSolver, bool]:
+    """``"sqp"`` (CasADi's derivatives of the whole rollout) or ``"sqp-stages"``
+    (:func:`make_stages`) as a primary solver (:func:`obsanalysis.nmpc.solvers.primary`)."""
+    if name == "sqp":
+        return SQPSolver(build.nlp), True
+    return make_stages(build.problem, build.nlp, build.fixed_p), True
