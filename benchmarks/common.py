@@ -44,12 +44,13 @@ ENSEMBLE_NOTE = (
     "alpha 0.6, static target, seed 0, 300 s), gives tracking error mean 3.80 m vs 2.55 m "
     "(33 % apart) and estimation error mean 0.086 vs 0.078 m (version 0.2, before the "
     "flow-angle regularisation), so one run cannot tell a correct fast solver from a "
-    "wrong one. Nor can 8 seeds always: calibrated the same way (bench_fish.py "
-    "--calibrate, 2026-12-13), IPOPT at 1e-9 fails this check against IPOPT at 1e-6 on "
-    "the O1 tracking error mean and final value (upper limits 0.67 and 2.31 m against "
-    "margins 0.30 and 0.45 m) and passes on O2. So a 'differs' on those statistics is "
-    "within what two correct solvers show; the per-step optimality against IPOPT on the "
-    "same NLP (bench_fish.open_loop_gap) is the sharper test of a fast solver."
+    "wrong one. Eight seeds can: calibrated the same way on the circling glider "
+    "(bench_fish.py --calibrate, 2026-12-17), IPOPT at 1e-9 passes against IPOPT at 1e-6 "
+    "on every statistic, the final tracking error within 0.004 (O1) and 0.005 m (O2) "
+    "(upper limits 0.010 and 0.040 against margins 0.084 and 0.087 m); before the "
+    "circling supervisor (2026-12-13) the two IPOPTs failed it on the O1 tracking error. "
+    "The per-step optimality against IPOPT on the "
+    "same NLP (bench_fish.open_loop_gap) is the second test of a fast solver."
 )
 
 

@@ -4,7 +4,7 @@ Stages (one module each): model -> lie -> observability -> metrics -> codegen ->
 dynamics/ekf/nmpc -> closed_loop -> results -> study -> report.
 """
 
-__version__ = "0.5.0"
+__version__ = "0.6.0"
 SCHEMA_VERSION = 1
 
 from .api import (  # noqa: E402 - the public API (light: heavy modules load on call)
