@@ -116,6 +116,10 @@ def test_an_accepted_sqp_plan_is_a_local_minimum_of_the_nlp(metric, alpha):
 
 def test_presets_map_every_configured_name():
     assert set(presets.SOLVER_NAMES) == set(SOLVERS)
+    from obsanalysis.nmpc import solvers
+
+    # every name is built by a solver module, the controller's IPOPT, or is an alias
+    assert set(SOLVERS) == set(solvers.PRIMARY) | {"auto", "ipopt"} | set(presets.ALIASES)
     assert presets.primary("auto", "O1", 3) == ["sqp", "fatrop"]
     assert presets.primary("auto", "O3", 3) == ["sqp", "fatrop"]
     assert presets.primary("auto", "O1", 18)[0] == "sqp-stages"

@@ -19,11 +19,12 @@ should pick it, to :mod:`obsanalysis.nmpc.presets`.
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass
 
-PRIMARY = {"sqp": "sqp", "sqp-stages": "sqp", "fatrop": "fatrop",
-           "fatrop-stages": "fatrop", "ipopt-stages": "ipopt"}
+from . import fatrop, ipopt, sqp
+
+PRIMARY = {"sqp": sqp, "sqp-stages": sqp, "fatrop": fatrop, "fatrop-stages": fatrop,
+           "ipopt-stages": ipopt}
 """Primary solver name -> the module of this package that builds it (``"ipopt"``, the
 robust reference, the controller builds itself)."""
 
@@ -44,5 +45,4 @@ class Build:
 
 def primary(name: str, build: Build):
     """``(solver, compiled)``: the primary solver ``name`` (a key of :data:`PRIMARY`)."""
-    module = importlib.import_module(f"{__name__}.{PRIMARY[name]}")
-    return module.primary(name, build)
+    return PRIMARY[name].primary(name, build)
