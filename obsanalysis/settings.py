@@ -36,8 +36,8 @@ from .models.plants import plant
 
 METRICS = ("O1", "O2", "O3", "O4")
 # NMPC solvers (obsanalysis.nmpc); the first is the default
-SOLVERS = ("auto", "sqp", "sqp-stages", "fatrop", "fatrop-stages", "ipopt", "ipopt-stages",
-           "ipopt-gn")
+SOLVERS = ("auto", "sqp", "sqp-stages", "rti", "fatrop", "fatrop-stages", "ipopt",
+           "ipopt-stages", "ipopt-gn")
 # which states the EKF estimates: "position" (the paper's filter: the planar position,
 # other states taken from their measurements), "full" (every state not measured exactly,
 # every output fused) or "auto" (the plant's choice: position for the catalogue)

@@ -132,6 +132,24 @@ def test_presets_map_every_configured_name():
         presets.primary("newton", "O1", 3)
     with pytest.raises(ConfigError, match="O4"):
         presets.primary("sqp", "O4", 3)
+    assert presets.primary("rti", "O2", 3) == ["rti"]  # by name only
+
+
+@pytest.mark.slow  # compiles a library of its own (a solver that is not a default)
+def test_the_real_time_iteration_takes_one_step_per_control_step():
+    """``solver = "rti"``: one SQP step per control step, never a retry (no acceptance
+    test), plans within the bounds, the tracker closing in (unicycle O1, 20 s)."""
+    c, model = resolve(make_settings(**{"model": "unicycle", "metric": "O1", "alpha": 0.05,
+                                        "duration": 20.0, "solver": "rti"}))
+    nm, records = accepted_plans(c, model, "rti")
+    assert nm.solver.iterations == 1 and len(records) == c.steps
+    assert all(it == 1 for *_, it in records)
+    for args, plan, _ in records:
+        assert np.all(plan >= args["lbx"] - 1e-9) and np.all(plan <= args["ubx"] + 1e-9)
+    summary, _ = simulate(c)
+    assert summary["solver"]["name"] == "rti" and summary["solver"]["failures"] == 0
+    tr = summary["tracking_error"]
+    assert tr["final"] <= tr["min"] + 1e-9 and tr["final"] < 0.7 * tr["mean"]
 
 
 def test_summary_names_the_solver_that_ran():

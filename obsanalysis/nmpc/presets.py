@@ -19,6 +19,12 @@ name               primary solver
                    kept across control steps) and chord steps
                    (:func:`.solvers.sqp.make_stages`; O1, O2): the fish's default
                    (:data:`AUTO_STAGES`)
+``rti``            the real-time iteration: one step of the compiled SQP per control step
+                   from the shifted plan, no acceptance test (:mod:`.solvers.sqp`). Not
+                   ``auto``'s pick: as fast as ``sqp`` at the median on the unicycle
+                   (0.147 against 0.150 ms on O1) and its 8-seed check passes on O1, but
+                   it fails on O2 and O3 (benchmarks/results_sqp_2cores_loaded.json),
+                   where ``sqp``, iterated to convergence, passes
 ``fatrop``         FATROP on the stage-ordered NLP, CasADi's derivatives (interpreted)
 ``fatrop-stages``  FATROP with the stage-assembled derivatives, compiled
 ``ipopt``          IPOPT, single shooting, exact Hessian (the robust reference)

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 from . import fatrop, ipopt, sqp
 
-PRIMARY = {"sqp": sqp, "sqp-stages": sqp, "fatrop": fatrop, "fatrop-stages": fatrop,
-           "ipopt-stages": ipopt}
+PRIMARY = {"sqp": sqp, "sqp-stages": sqp, "rti": sqp, "fatrop": fatrop,
+           "fatrop-stages": fatrop, "ipopt-stages": ipopt}
 """Primary solver name -> the module of this package that builds it (``"ipopt"``, the
 robust reference, the controller builds itself)."""
 

@@ -542,8 +542,9 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
 
 
 def primary(name: str, build) -> tuple[SQPSolver, bool]:
-    """``"sqp"`` (CasADi's derivatives of the whole rollout) or ``"sqp-stages"``
-    (:func:`make_stages`) as a primary solver (:func:`obsanalysis.nmpc.solvers.primary`)."""
-    if name == "sqp":
-        return SQPSolver(build.nlp), True
+    """``"sqp"`` (CasADi's derivatives of the whole rollout), ``"rti"`` (the same, one
+    step per control step) or ``"sqp-stages"`` (:func:`make_stages`) as a primary solver
+    (:func:`obsanalysis.nmpc.solvers.primary`)."""
+    if name in ("sqp", "rti"):
+        return SQPSolver(build.nlp, iterations=1 if name == "rti" else ITERATIONS), True
     return make_stages(build.problem, build.nlp, build.fixed_p), True
