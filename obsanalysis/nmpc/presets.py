@@ -49,10 +49,10 @@ take their derivatives from per-stage pieces (:data:`AUTO_STAGES`)."""
 AUTO_STAGES = ("sqp-stages", "fatrop-stages", "ipopt-stages", "ipopt")
 """``"auto"`` on models above :data:`AUTO_MAX_NX` states, O1 and O2, best first. On the
 fish (300 s runs, 8 seeds, 2026-12-17, benchmarks/results_fish_sqp.json) ``sqp-stages``
-solves a step in about 1.6 ms median (O1, O2) against FATROP's 20-35 ms, its paired
-8-seed check passes against IPOPT at 1e-6 and at 1e-9 and on the held-out seeds 8-15,
-and per step it is as good as IPOPT at 1e-6 (seed 0: within 1e-3 in more than 99 % of
-the steps, better in about two thirds). It took the place of ``fatrop-stages`` once its
+solves a step in 1.52 (O1) and 1.74 ms (O2) median against FATROP's 36 and 30 ms in the
+same run, its paired 8-seed check passes against IPOPT at 1e-6 and at 1e-9 and on the
+held-out seeds 8-15, and per step it is as good as IPOPT at 1e-6 (seed 0: never worse
+by more than 1e-3, better in 61-68 % of the steps). It took the place of ``fatrop-stages`` once its
 start was pushed to the centre of the range at concave bounds
 (:data:`~obsanalysis.nmpc.solvers.sqp.STAGES_LOOP`); before, its closed loops ended
 0.08-0.11 m further from the target than IPOPT's and the check failed. ``fatrop-stages``

@@ -103,7 +103,8 @@ often enough to end 0.08-0.11 m further from the target than IPOPT, over 8 seeds
 IPOPT at 1e-9 ends within 0.005 m of IPOPT at 1e-6: a real difference, not noise. At
 0.5, the centre of the range, where an interior-point method's barrier path starts,
 the 8-seed check passes on O1 and O2, against IPOPT at 1e-6 and at 1e-9 and on the held-out
-seeds 8-15 (benchmarks/results_fish_sqp.json, "push_0.5"). The other 15 were
+seeds 8-15 (benchmarks/results_fish_sqp.json: the run, "calibrate",
+"held_out_seeds_8_15"). The other 15 were
 slow convergence: the Hessian is indefinite at the solution along the active
 constraints (its reduced Hessian is positive definite), so convexifying it as a whole
 changed the reduced Hessian too and the steps converged linearly (rate about 0.3),
