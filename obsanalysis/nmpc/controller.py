@@ -123,7 +123,8 @@ class NMPC:
                 if i == len(kinds) - 1 or solver != "auto":
                     raise
         if timeout is not None and getattr(self.solver, "isolated", None) is None:
-            raise ConfigError(f"solver_timeout needs the solver 'fatrop-stages' (this NMPC "
+            able = " or ".join(repr(k) for k in presets.ISOLATED)
+            raise ConfigError(f"solver_timeout needs the solver {able} (this NMPC "
                               f"uses {self.solver_name!r})")
         self.lbx, self.ubx = np.tile(self.u_lo, N), np.tile(self.u_hi, N)
         self.lbg, self.ubg = np.tile(-self.du, N), np.tile(self.du, N)
