@@ -79,7 +79,7 @@ class Problem:
         det = eval(d["det"], ns)  # noqa: S307
         self.f = ca.Function("f", [x, u], [fx])
         self.det = ca.Function("det", [x, u], [det])
-        # RK4, ``substeps`` steps of dt/substeps, the input held (obsanalysis.dynamics)
+        # RK4, ``substeps`` steps of dt/substeps, the input held (obsanalysis.runtime.dynamics)
         xs, us = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu)
         h, xk = d["dt"] / d["rk4_substeps"], xs
         for _ in range(int(d["rk4_substeps"])):

@@ -145,7 +145,7 @@ def ensure_venv(venv: Path, install: bool = True) -> tuple[Path | None, str]:
 
 def _nmpc(solver: str):
     """The configuration's NMPC (the package's own build) and the resolved config."""
-    from obsanalysis.closed_loop import build, resolve
+    from obsanalysis.runtime.closed_loop import build, resolve
 
     rc, model = resolve(config(**CASE, solver=solver))
     b = build(rc, model)
@@ -158,7 +158,7 @@ def problem_data(steps: int, seed: int = 0, n_checks: int = 20) -> dict:
     at them (stage cost ``L(s)`` and the single-shooting objective of a plan)."""
     import sympy as sp
 
-    from obsanalysis.metrics import det_Op, position_block
+    from obsanalysis.symbolic.metrics import det_Op, position_block
 
     nm, rc, model = _nmpc("ipopt")  # the same problem and NLP as "sqp", nothing compiled
     pb = nm.problem
@@ -191,7 +191,7 @@ def problem_data(steps: int, seed: int = 0, n_checks: int = 20) -> dict:
         "states": list(model.state_names), "inputs": list(model.input_names),
         "parameters": {k: fixed[k] for k in model.parameter_names},
         "f": [str(e) for e in model.f], "det": str(det),
-        "det_source": "obsanalysis.metrics.det_Op(position_block(unicycle)), as derive "
+        "det_source": "obsanalysis.symbolic.metrics.det_Op(position_block(unicycle)), as derive "
                       "reports it (metrics.det)",
         "position": list(model.position), "metric": "O2 = -det(O_p)^2",
         "stage_cost": "alpha (x_r^2 + y_r^2) + (1 - alpha) O2(x_k, u_{k-1}), k = 1..N",

@@ -8,9 +8,9 @@ import time
 
 import numpy as np
 
-from obsanalysis.closed_loop import build, resolve
 from obsanalysis.codegen import model_functions
 from obsanalysis.models import load_model
+from obsanalysis.runtime.closed_loop import build, resolve
 
 from .common import config, stats_ms
 
@@ -19,7 +19,7 @@ CASES = (("unicycle", "O1"), ("unicycle", "O2"), ("unicycle", "O3"), ("fish", "O
 
 
 def _build_once(model: str, metric: str, solver: str, compile_cache=None) -> float:
-    from obsanalysis import closed_loop
+    from obsanalysis.runtime import closed_loop
 
     c, m = resolve(config(model=model, metric=metric, solver=solver))
     closed_loop._BUILT.clear()  # time a cold build, not the in-process cache
@@ -41,12 +41,12 @@ def _build_once(model: str, metric: str, solver: str, compile_cache=None) -> flo
 def run(repeats: int = 3, quick: bool = False) -> dict:
     """``{"model_functions": {model: stats}, "build": {"model metric solver": stats}}``.
 
-    ``build`` is everything :func:`obsanalysis.closed_loop.build` makes: model functions,
+    ``build`` is everything :func:`obsanalysis.runtime.closed_loop.build` makes: model functions,
     RK4 steps, EKF functions and the NMPC (for the fast solver, both NLPs: FATROP's and
     the IPOPT one it falls back on). ``auto`` loads the compiled NLP from the cache;
     ``auto, cold C cache`` includes generating the C source and compiling it.
     """
-    from obsanalysis import closed_loop
+    from obsanalysis.runtime import closed_loop
 
     saved = dict(closed_loop._BUILT)
     out: dict = {"model_functions": {}, "build": {}}

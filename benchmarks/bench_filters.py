@@ -6,8 +6,8 @@ the verdicts of saved results.
 
 For every chosen table cell (alpha) both filters run the same paired seeds ``0..S-1``
 (``[ekf] filter = "position"`` and ``"full"``; the same noise streams, see
-obsanalysis.sensors). Each of the table's rows (estimation error max and mean, tracking
-error min and mean, ``obsanalysis.claims.ROWS``) is judged on the paired per-seed
+obsanalysis.runtime.sensors). Each of the table's rows (estimation error max and mean, tracking
+error min and mean, ``obsanalysis.study.claims.ROWS``) is judged on the paired per-seed
 differences ``d_s = full_s - position_s`` with the margin of the project's quality check,
 ``m = max(10 % of the position filter's mean, 0.02 m)`` (benchmarks.common): the 95 %
 t-interval of ``mean(d)`` inside ``[-m, m]`` is **equivalent** (two one-sided tests at
@@ -29,11 +29,11 @@ import time
 import numpy as np
 
 from benchmarks.common import ABS_TOL, ENSEMBLE_SEEDS, REL_TOL, seed_runs
-from obsanalysis.claims import ROWS
 from obsanalysis.results import dumps
 from obsanalysis.settings import make_settings
 from obsanalysis.stats import mean_ci
-from obsanalysis.study import paper, parse_tables
+from obsanalysis.study.claims import ROWS
+from obsanalysis.study.tables import paper, parse_tables
 
 
 def _cells(tables: str, alphas: str) -> list[tuple[str, dict, float]]:

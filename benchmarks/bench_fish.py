@@ -4,7 +4,7 @@ Run ``python -m benchmarks.bench_fish [--quick] [--solver NAME] [--compare NAME 
 [--check [--reference FILE]] [--calibrate] [--seeds S] [--json FILE]``. Reports, for each
 metric, the median and 95th percentile of the NMPC solve time per control step, the mean
 iteration count and the number of failed solves, using the fish defaults of
-``obsanalysis.glider`` (1 s steps, 10 s horizon, 2 RK4 sub-steps per step in the
+``obsanalysis.models.glider`` (1 s steps, 10 s horizon, 2 RK4 sub-steps per step in the
 prediction). The default configuration
 (``"auto"``) is, on the fish, FATROP on the stage-ordered NLP whose derivatives are
 assembled from per-stage functions compiled to C (``"fatrop-stages"`` in
@@ -101,7 +101,7 @@ def open_loop_gap(c) -> dict:
     import numpy as np
 
     from benchmarks.common import step_gaps
-    from obsanalysis.closed_loop import build, resolve
+    from obsanalysis.runtime.closed_loop import build, resolve
 
     rc, model = resolve(c)
     g = step_gaps(c, build(rc, model).nmpc, REF_TOL)  # simulate(c) reuses this NMPC

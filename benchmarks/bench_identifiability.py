@@ -82,8 +82,10 @@ OURS = WARM + r"""
 import json, os, sys, tempfile, time
 sys.path.insert(0, sys.argv[1])
 from obsanalysis.cli import main
-import obsanalysis.commands, obsanalysis.derivation, obsanalysis.identifiability  # imports first
-import obsanalysis.modelfile, obsanalysis.models, obsanalysis.results, numpy.random
+import obsanalysis.commands  # imports first
+import obsanalysis.symbolic.derivation
+import obsanalysis.symbolic.identifiability
+import obsanalysis.models.modelfile, obsanalysis.models, obsanalysis.results, numpy.random
 deferred = _warm()
 out = os.path.join(tempfile.mkdtemp(), "d.json")
 t0, c0 = time.perf_counter(), time.process_time()
@@ -95,7 +97,7 @@ print(json.dumps({"compute_s": time.perf_counter() - t0, "compute_cpu_s": time.p
 BASELINE = WARM + r"""
 import json, sys, time, sympy as sp
 sys.path.insert(0, sys.argv[3])
-from obsanalysis.modelfile import load_toml
+from obsanalysis.models.modelfile import load_toml
 import obsanalysis.results, tomllib   # what load_toml imports when called (NumPy among them)
 deferred = _warm()
 t0, c0 = time.perf_counter(), time.process_time()

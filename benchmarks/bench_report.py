@@ -48,10 +48,10 @@ def _timed(cmd: list) -> dict:
 
 def _phases(study_dir: Path) -> dict:
     """Seconds of each stage of a render from a warm cache, in this process."""
-    from obsanalysis.derivation_latex import derivations_for
-    from obsanalysis.pipeline import report_models
     from obsanalysis.report import render as R
     from obsanalysis.report.cache import DiskCache
+    from obsanalysis.study.pipeline import report_models
+    from obsanalysis.symbolic.latex import derivations_for
 
     out = {}
     t = time.perf_counter()

@@ -1,5 +1,6 @@
 """A whole closed-loop run, and the full default study, default solver against IPOPT; and
-the loop's per-step Function calls, ordinary against :class:`~obsanalysis.fastcall.FastFunction`.
+the loop's per-step Function calls, ordinary against
+:class:`~obsanalysis.runtime.fastcall.FastFunction`.
 
 Run the calls alone: ``python -m benchmarks.bench_runs [--repeats 2000]``.
 """
@@ -10,7 +11,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from obsanalysis.closed_loop import simulate
+from obsanalysis.runtime.closed_loop import simulate
 
 from .common import config, ratio, stats_ms
 
@@ -21,8 +22,8 @@ def loop_calls(repeats: int = 2000) -> dict:
     alternate call by call (A B A B), medians of the per-call times."""
     import numpy as np
 
-    from obsanalysis.closed_loop import build, resolve
-    from obsanalysis.fastcall import FastFunction
+    from obsanalysis.runtime.closed_loop import build, resolve
+    from obsanalysis.runtime.fastcall import FastFunction
 
     c, model = resolve(config(model="unicycle", metric="O1", alpha=0.5))
     b = build(c, model)
@@ -54,7 +55,7 @@ def loop_calls(repeats: int = 2000) -> dict:
 
 
 def closed_loop_run(repeats: int = 3, quick: bool = False) -> dict:
-    """Wall time of :func:`obsanalysis.closed_loop.simulate` (unicycle O1, built once)."""
+    """Wall time of :func:`obsanalysis.runtime.closed_loop.simulate` (unicycle O1, built once)."""
     duration = 4.0 if quick else 120.0
     out = {"case": f"unicycle static O1 alpha 0.05, {duration:g} s"}
     for solver in ("auto", "ipopt"):
@@ -73,7 +74,7 @@ def closed_loop_run(repeats: int = 3, quick: bool = False) -> dict:
 
 def full_study(jobs: int = 2) -> dict:
     """``run_study("all", tmpdir, jobs=2)`` cold (fresh cache), default solver then IPOPT."""
-    from obsanalysis.pipeline import run_study
+    from obsanalysis.study.pipeline import run_study
 
     out = {}
     for solver in ("auto", "ipopt"):

@@ -36,7 +36,7 @@ def _time(fn, repeats: int) -> float:
 
 def run(quick: bool = False) -> dict:
     """Measure the executors on the same runs; returns a dict of medians and ratios."""
-    from obsanalysis.executor import _pool, _serial, execute
+    from obsanalysis.study.executor import _pool, _serial, execute
 
     n, duration, repeats = (4, 10.0, 1) if quick else (8, 30.0, 3)
     configs = _configs(n, duration)
@@ -75,7 +75,7 @@ def _warm_pool(configs, repeats: int) -> float:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    from obsanalysis.executor import run_one
+    from obsanalysis.study.executor import run_one
 
     with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as ex:
         list(ex.map(run_one, configs[:2]))

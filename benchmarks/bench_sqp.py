@@ -34,7 +34,7 @@ import sys
 
 import numpy as np
 
-from obsanalysis.closed_loop import build, resolve, simulate
+from obsanalysis.runtime.closed_loop import build, resolve, simulate
 
 from .common import ENSEMBLE_SEEDS, config, ensemble_quality_check, ratio, run_record, step_gaps
 

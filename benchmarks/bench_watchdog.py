@@ -15,7 +15,8 @@ import time
 
 import numpy as np
 
-from obsanalysis import closed_loop, watchdog
+from obsanalysis.nmpc import watchdog
+from obsanalysis.runtime import closed_loop
 from obsanalysis.settings import make_settings
 
 

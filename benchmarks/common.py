@@ -10,10 +10,10 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from obsanalysis.closed_loop import build, resolve, simulate
-from obsanalysis.executor import execute
+from obsanalysis.runtime.closed_loop import build, resolve, simulate
 from obsanalysis.settings import make_settings
 from obsanalysis.stats import mean_ci
+from obsanalysis.study.executor import execute
 
 # Quality check: a statistic of the fast configuration "matches" the reference's when it
 # is within REL_TOL (relative) or ABS_TOL metres (absolute) of it, whichever is looser.
@@ -114,7 +114,7 @@ def run_record(summary: dict, arrays: dict) -> tuple[dict, np.ndarray]:
     Parameters
     ----------
     summary, arrays : dict
-        The result of :func:`obsanalysis.closed_loop.simulate`.
+        The result of :func:`obsanalysis.runtime.closed_loop.simulate`.
 
     Returns
     -------
@@ -178,7 +178,7 @@ def seed_runs(c, seeds: int, jobs: int = 1, log=None, keep_summary: bool = False
         ``> 1``: seed 0 runs in this process (after the warm-up) *before* the pool starts,
         alone on the machine, and is the only run whose times make the timing figures;
         seeds ``1 ..`` then run on a ``jobs``-process spawn pool
-        (:func:`obsanalysis.executor.execute`; processes because IPOPT is not
+        (:func:`obsanalysis.study.executor.execute`; processes because IPOPT is not
         thread-safe). Use it for a slow reference (IPOPT, about 45 s per 300 s fish run)
         whose median is only a ratio's denominator: pool workers compete for cores
         and memory bandwidth with each other, so their times (``pool_median_ms``, for

@@ -2,10 +2,10 @@
 
 Run ``python benchmarks/fish_circling.py [--experiments] [--ensemble] [--seeds S]
 [--only NAME ...] [--json FILE]``. Every run is a default 300 s static-target closed loop
-(``obsanalysis.glider.FISH_RUN_DEFAULTS``) with the overrides of one experiment; runs go
+(``obsanalysis.models.glider.FISH_RUN_DEFAULTS``) with the overrides of one experiment; runs go
 one after the other in this process (the first run of a metric and horizon compiles
 its NLP, 25-50 s, cached). For each run the table gives the circling criteria of
-:func:`obsanalysis.glider.circling_criteria` over the second half (winding number,
+:func:`obsanalysis.models.glider.circling_criteria` over the second half (winding number,
 band and drift of the tracking error), the second-half and whole-run mean tracking
 error, the estimation error mean, and the NMPC's median solve time and mean
 iterations per step.
@@ -31,10 +31,10 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: import the checkout, not an install
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from obsanalysis.closed_loop import _BUILT, simulate  # noqa: E402
-from obsanalysis.glider import circling_criteria  # noqa: E402
+from obsanalysis.models.glider import circling_criteria  # noqa: E402
+from obsanalysis.runtime.closed_loop import _BUILT, simulate  # noqa: E402
 from obsanalysis.settings import make_settings  # noqa: E402
-from obsanalysis.study import paper  # noqa: E402
+from obsanalysis.study.tables import paper  # noqa: E402
 
 # The supervisor up to version 0.3.0 (before issue 15): free glide magnitudes and tail.
 OLD_SUPERVISOR = {"m0_glide": [0.03, 0.05], "rp1_glide": [0.005, 0.015],
@@ -169,7 +169,7 @@ def s_turn_analysis(long_s: float = 80.0, away: float = 1.5) -> list[dict]:
     """
     import numpy as np
 
-    from obsanalysis.closed_loop import build, resolve
+    from obsanalysis.runtime.closed_loop import build, resolve
 
     name = "pinned-20s-noreversal"
     over = EXPERIMENTS[name][1]

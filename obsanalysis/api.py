@@ -134,12 +134,12 @@ def derive(model, order=None, **options):
     """The observability analysis (the ``derive`` command) of a
     :class:`~obsanalysis.model.Model`, a catalogue name or a model file path.
 
-    Returns a :class:`~obsanalysis.derivation.Derivation` (``.generic_rank``,
-    ``.to_dict()``); ``options`` as :func:`obsanalysis.derivation.derive` (``at``,
+    Returns a :class:`~obsanalysis.symbolic.derivation.Derivation` (``.generic_rank``,
+    ``.to_dict()``); ``options`` as :func:`obsanalysis.symbolic.derivation.derive` (``at``,
     ``when``, ``input_derivatives``, ...).
     """
-    from .derivation import derive as _derive
     from .model import Model
+    from .symbolic.derivation import derive as _derive
 
     m = model if isinstance(model, Model) else load_model(model)
     return _derive(m, order=order, **options)
@@ -161,7 +161,7 @@ def simulate(model="unicycle", target: str = "static", metric: str = "O1",
         ``--config`` file (``{"nmpc": {"horizon": 2.0}}``) or a resolved configuration
         (``summary["config"]`` of an earlier run); the arguments above override it.
     """
-    from .closed_loop import simulate as _simulate
+    from .runtime.closed_loop import simulate as _simulate
     from .settings import Settings, make_settings, tables_of
 
     tables = tables_of(settings.to_dict() if isinstance(settings, Settings) else settings or {})
@@ -177,10 +177,11 @@ def simulate(model="unicycle", target: str = "static", metric: str = "O1",
 
 def run_study(tables="all", out_dir="study", **options) -> StudyResult:
     """The paper's tables as runs (the ``study`` command); options as
-    :func:`obsanalysis.pipeline.run_study` (``quick``, ``seeds``, ``jobs``, ``config_path``...).
+    :func:`obsanalysis.study.pipeline.run_study`
+    (``quick``, ``seeds``, ``jobs``, ``config_path``...).
     """
 
-    from .pipeline import run_study as _run
+    from .study.pipeline import run_study as _run
 
     path = _run(tables, out_dir, progress=options.pop("progress", False), **options)
     return StudyResult.read(path)
@@ -189,10 +190,10 @@ def run_study(tables="all", out_dir="study", **options) -> StudyResult:
 def run_sweep(model, target: str = "static", metric: str = "O1", alphas="0:1:11",
               out_dir="sweep", **options) -> SweepResult:
     """A dense alpha sweep (the ``sweep`` command): ``alphas`` as ``start:stop:count`` or
-    a list; options as :func:`obsanalysis.pipeline.run_sweep` (``seeds``, ``duration``,
+    a list; options as :func:`obsanalysis.study.pipeline.run_sweep` (``seeds``, ``duration``,
     ``ranges``, ``noises``, ``weights``, ``jobs``, ``config_path``...)."""
 
-    from .pipeline import run_sweep as _run
+    from .study.pipeline import run_sweep as _run
 
     if not isinstance(model, str):
         model = getattr(model, "name", model)

@@ -23,7 +23,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``obsanalysis`` parser: one sub-command per module of :mod:`obsanalysis.commands`."""
-    from . import __version__
+    from ._version import __version__
     from .commands import COMMANDS
 
     parser = _Parser(prog="obsanalysis", description="Observability-aware NMPC and EKF for "

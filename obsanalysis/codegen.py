@@ -11,7 +11,6 @@ control and the closed loop see; they never see SymPy.
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,8 +19,8 @@ import casadi as ca
 import sympy as sp
 
 from .errors import InputError, UnsupportedExpression
-from .metrics import cost_metrics, det_Op, inv_cond, position_block
 from .model import Model
+from .symbolic.metrics import cost_metrics, det_Op, inv_cond, position_block
 
 # SymPy function class -> CasADi callable; the whole of what is supported.
 FUNCTIONS = {
@@ -196,13 +195,6 @@ def model_functions(model: Model) -> ModelFunctions:
     )
 
 
-def model_hash(model: Model) -> str:
-    """A stable hash of a model's definition (names, f, h, parameter values)."""
-    text = repr((model.name, model.state_names, model.input_names, model.parameter_values,
-                 [str(e) for e in model.f], [str(e) for e in model.h]))
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
 def emit(model: Model, directory) -> list[Path]:
     """Save every Function (``Function.save``, ``.casadi``) and C source into ``directory``.
 
@@ -225,11 +217,6 @@ def emit(model: Model, directory) -> list[Path]:
     cg = ca.CodeGenerator(f"{model.name}_functions.c", {"with_header": True})
     for fn in mf.functions.values():
         cg.add(fn)
-    cwd = os.getcwd()
-    try:
-        os.chdir(d)
-        cg.generate()
-    finally:
-        os.chdir(cwd)
+    cg.generate(str(d) + os.sep)  # a prefix, not a chdir: other threads keep their cwd
     written += [d / f"{model.name}_functions.c", d / f"{model.name}_functions.h"]
     return written

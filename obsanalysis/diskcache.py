@@ -15,12 +15,13 @@ Nothing here ever evaluates what it reads: entries are SVG text or JSON.
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import json
 import os
 from pathlib import Path
 
-from . import __version__
+from ._version import __version__
 from .results import OutputError, atomic_write_text
 
 DIRNAME = "report-cache"
@@ -52,6 +53,62 @@ def source_hash(*modules) -> str:
             h.update(Path(m.__file__).read_bytes())
         except (OSError, TypeError, AttributeError):
             h.update(repr(m).encode())
+    return h.hexdigest()[:16]
+
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def module_path(name: str) -> Path | None:
+    """The source file of package module ``name`` (``obsanalysis.x.y``), or None."""
+    parts = name.split(".")
+    if parts[0] != PACKAGE_DIR.name:
+        return None
+    base = PACKAGE_DIR.joinpath(*parts[1:])
+    for p in (base / "__init__.py", base.with_suffix(".py")):
+        if p.is_file():
+            return p
+    return None
+
+
+def imports_of(path: Path) -> set[str]:
+    """The package modules that the source file ``path`` imports, anywhere in it (imports
+    inside functions too), relative imports resolved. ``from pkg import name`` counts as
+    an import of ``pkg.name`` when that is a module and of ``pkg`` otherwise: a package's
+    ``__init__`` that runs first is not counted as an edge."""
+    rel = path.resolve().relative_to(PACKAGE_DIR.parent).with_suffix("")
+    package = list(rel.parts) if rel.name == "__init__" else list(rel.parts[:-1])
+    if package and package[-1] == "__init__":
+        package = package[:-1]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = package[:len(package) - node.level + 1] if node.level else []
+            mod = ".".join([*base, *(node.module.split(".") if node.module else [])])
+            subs = {f"{mod}.{a.name}" for a in node.names}
+            subs = {s for s in subs if module_path(s) is not None}
+            out.update(subs or {mod})
+            if len(subs) < len(node.names):
+                out.add(mod)
+    return {m for m in out if module_path(m) is not None}
+
+
+def closure_hash(*names: str) -> str:
+    """A hash of the source of package modules ``names`` and of every package module they
+    import, directly or not (computed from the imports, never listed by hand): editing any
+    file that a computation runs invalidates what was cached of it."""
+    seen, todo = set(), list(names)
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        todo.extend(imports_of(module_path(name)) - seen)
+    h = hashlib.sha256()
+    for name in sorted(seen):
+        h.update(name.encode() + b"\0" + module_path(name).read_bytes())
     return h.hexdigest()[:16]
 
 

@@ -1,11 +1,13 @@
 """Models as plain data: states, inputs, parameters, dynamics f and outputs h (eq. 5).
 
 A :class:`Model` knows nothing of solvers. The catalogue (:mod:`obsanalysis.models`) and
-user TOML files (:mod:`obsanalysis.modelfile`) both produce this one object.
+user TOML files (:mod:`obsanalysis.models.modelfile`) both produce this one object.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from types import MappingProxyType
@@ -185,3 +187,25 @@ class Model:
         if name in self.latex:
             return self.latex[name]
         return sp.latex(sp.Symbol(name))
+
+
+def model_hash(model: Model) -> str:
+    """A stable hash of what a model is: names, f, h, parameter values, LaTeX names,
+    position, default order.
+
+    Two models with equal hashes give the same derivation and the same compiled functions
+    (with the same code). Only ``str`` of SymPy expressions is used, nothing is parsed back.
+    """
+    parts = {
+        "name": model.name,
+        "states": [s.name for s in model.states],
+        "inputs": [s.name for s in model.inputs],
+        "parameters": {p.name: float(v) for p, v in model.parameters.items()},
+        "f": [str(e) for e in model.f], "h": [str(e) for e in model.h],
+        "output_names": list(model.output_names),
+        "latex": {str(k): str(v) for k, v in dict(model.latex).items()},
+        "position": None if model.position is None else list(model.position),
+        "default_order": model.default_order,
+    }
+    text = json.dumps(parts, sort_keys=True)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:24]

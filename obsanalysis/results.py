@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import SCHEMA_VERSION
+from ._version import SCHEMA_VERSION
 from .errors import InputError, ObsError
 
 SUMMARY, TRAJECTORY = "summary.json", "trajectory.npz"

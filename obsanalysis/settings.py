@@ -90,7 +90,7 @@ class SimulationSettings:
 
 @dataclass(frozen=True)
 class EKFSettings:
-    """The filter (obsanalysis.ekf)."""
+    """The filter (obsanalysis.runtime.ekf)."""
 
     filter: str = FILTERS[0]
     process_std: float = 0.02
@@ -152,7 +152,7 @@ class Settings:
     ekf: EKFSettings = field(default_factory=EKFSettings)
     nmpc: NMPCSettings = field(default_factory=NMPCSettings)
     divergence: DivergenceSettings = field(default_factory=DivergenceSettings)
-    supervisor: dict = field(default_factory=dict)  # a plant's supervisor (obsanalysis.glider)
+    supervisor: dict = field(default_factory=dict)  # a plant's supervisor (models.glider)
 
     def __post_init__(self):
         _check(self)

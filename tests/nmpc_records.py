@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from obsanalysis.closed_loop import build, simulate
+from obsanalysis.runtime.closed_loop import build, simulate
 
 
 def accepted_plans(c, model, name):

@@ -2,7 +2,7 @@
 
 :func:`make_study` writes ``study.json`` with the paper's eight tables and, per table and
 alpha, ``runs/<key>/summary.json`` and ``trajectory.npz`` following docs/CONTRACTS.md.
-The layout is that of :func:`obsanalysis.study.run_study`: ``runs`` holds, per alpha, a
+The layout is that of :func:`obsanalysis.study.tables.run_study`: ``runs`` holds, per alpha, a
 list of run directories (one per seed) relative to the study directory, and claims sit
 with their table. Trajectories come from a crude kinematic tracker (a unicycle that turns
 towards the target, spiralling more for small alpha) and a synthetic EKF error; every
@@ -183,7 +183,7 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
         Noise realisations per cell. Each table carries ``ours`` (the first seed),
         ``ensemble`` (per-seed values, means and positive 95 % intervals),
         ``divergence_fraction`` and claims with ``verdict``, ``robustness`` and
-        ``comparisons``, as :func:`obsanalysis.study.run_study` writes them.
+        ``comparisons``, as :func:`obsanalysis.study.tables.run_study` writes them.
     tables : tuple of str, optional
         Only these paper tables (default: all eight).
     diverged : tuple of (table id, alpha index, seed index)
@@ -314,8 +314,8 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
 
 
 def _model_facts(config: dict) -> dict:
-    """study.json ``models`` as :func:`obsanalysis.pipeline.model_facts` records them (the
-    fish's departures from the paper as :func:`obsanalysis.glider.departures` words them
+    """study.json ``models`` as :func:`obsanalysis.study.pipeline.model_facts` records them (the
+    fish's departures from the paper as :func:`obsanalysis.models.glider.departures` words them
     for the fixture's configuration; written out, so that the fixture loads no model)."""
     step = f"{config['dt']:g} s / {config['horizon']:g} s"
     departures = [
@@ -352,7 +352,7 @@ def make_sweeps(root, scenarios=(("unicycle", "static"), ("fish", "static")), *,
                 evil: bool = False) -> list:
     """Write one ``sweep.json`` per scenario and metric under ``root``; return their dirs.
 
-    The layout is that of :func:`obsanalysis.sweep.run_sweep` (``points`` with means and
+    The layout is that of :func:`obsanalysis.study.sweep.run_sweep` (``points`` with means and
     95 % intervals, Pareto flags and objectives, ``best``, ``divergence_map`` over
     alpha x initial range x range noise). Numbers are made up but shaped like a real
     trade-off: tracking error grows and estimation error shrinks as alpha falls, and
@@ -417,7 +417,7 @@ def make_sweeps(root, scenarios=(("unicycle", "static"), ("fish", "static")), *,
     return out
 
 
-DERIVATIONS = {  # a hand-made derivation dict as obsanalysis.derivation_latex makes them
+DERIVATIONS = {  # a hand-made derivation dict as obsanalysis.symbolic.latex makes them
     "unicycle": {
         "model": "unicycle", "states": ["x_r", "y_r", "psi"], "inputs": ["u1", "u2"],
         "output_names": ["range_sq", "heading"], "order": 3, "generic_rank": 3,

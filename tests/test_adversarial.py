@@ -24,10 +24,10 @@ import pytest
 from obsanalysis import results
 from obsanalysis.cli import main
 from obsanalysis.errors import InputError
+from obsanalysis.nmpc.watchdog import drive
 from obsanalysis.report.cache import DiskCache
 from obsanalysis.results import CorruptResult, read_run, write_run
 from obsanalysis.settings import make_settings
-from obsanalysis.watchdog import drive
 
 SIM = ["simulate", "--model", "unicycle", "--target", "static", "--metric", "O1",
        "--alpha", "0.5"]
@@ -315,7 +315,7 @@ def test_damaged_cache_entry_is_refused(tmp_path, damage):
 def test_study_recomputes_damaged_entries(tmp_path):
     """The study's cache: a tampered entry is recomputed, and a directory or file in the
     way of an entry is replaced, instead of crashing the study."""
-    from obsanalysis.pipeline import execute_cached
+    from obsanalysis.study.pipeline import execute_cached
 
     cache = tmp_path / "runs"
     configs = [make_settings(**{"model": "unicycle", "duration": 0.6, "alpha": a})
@@ -419,7 +419,7 @@ def test_watchdog_passes_errors_and_runs_inline_without_limit():
 def test_a_hung_solver_in_the_closed_loop_goes_to_ipopt(monkeypatch):
     """A primary solver that blocks (as FATROP can) costs one step at the time limit;
     that step is solved by IPOPT and counted, and the run finishes."""
-    from obsanalysis import closed_loop
+    from obsanalysis.runtime import closed_loop
 
     c = make_settings(**{"model": "unicycle", "duration": 1.0, "solve_time_limit": 0.5,
                      "solver": "fatrop"})
@@ -449,7 +449,7 @@ def test_a_hung_solver_in_the_closed_loop_goes_to_ipopt(monkeypatch):
 
 
 def test_non_finite_start_is_not_given_to_the_solver():
-    from obsanalysis import closed_loop
+    from obsanalysis.runtime import closed_loop
 
     c = make_settings(**{"model": "unicycle", "duration": 1.0})
     rc, model = closed_loop.resolve(c)

@@ -72,6 +72,6 @@ def test_derive_returns_a_derivation():
     assert d.to_dict()["generic_rank"] == 3
     m = oa.load_model("examples/unicycle.toml")
     assert oa.derive(m, order=3).generic_rank == 3
-    import obsanalysis.derivation  # noqa: F401 - the module does not shadow the function
+    import obsanalysis.symbolic.derivation  # noqa: F401 - the module does not shadow the function
 
     assert callable(oa.derive) and oa.derive.__module__ == "obsanalysis.api"

@@ -1,4 +1,11 @@
-"""The house rules that a test can enforce (design.md, "Data flows one way"):
+"""The house rules that a test can enforce (docs/design.md, "Rules a test checks"):
+
+* the package root is a leaf of the import graph: nothing inside the package imports it,
+  and importing a module (``obsanalysis.results``) does not load the API;
+* the import graph of the package, counting imports inside functions, has no cycle;
+* at most 15 modules at the top of the package; the derive engine lives in ``symbolic/``,
+  which imports no CasADi; the runtime (``runtime/``, ``nmpc/``) and ``report/`` import no
+  SymPy; ``codegen`` is the only module that imports both;
 
 * the report reads results files and configuration only: ``obsanalysis/report/`` imports
   neither SymPy, CasADi nor the modules that run things (closed loop, study, sweep,
@@ -18,11 +25,13 @@ from pathlib import Path
 
 import pytest
 
+from obsanalysis.diskcache import imports_of as package_imports
+
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "obsanalysis"
-FORBIDDEN = ("sympy", "casadi", "obsanalysis.closed_loop", "obsanalysis.study",
-             "obsanalysis.sweep", "obsanalysis.executor", "obsanalysis.nmpc",
-             "obsanalysis.pipeline")
+FORBIDDEN = ("sympy", "symengine", "casadi", "obsanalysis.runtime", "obsanalysis.study",
+             "obsanalysis.nmpc", "obsanalysis.symbolic", "obsanalysis.codegen",
+             "obsanalysis.api")
 CATALOGUE = ("unicycle", "fish", "relative")
 
 
@@ -36,21 +45,86 @@ def _module_name(path: Path) -> str:
 
 def imports_of(path: Path) -> set[str]:
     """Every module ``path`` imports, anywhere in it (function-level imports too),
-    relative imports resolved against its package."""
+    relative imports resolved against its package: third-party top-level names and the
+    package's own modules."""
     tree = ast.parse(path.read_text(encoding="utf-8"))
-    package = _module_name(path).split(".")
-    if path.name != "__init__.py":
-        package = package[:-1]
-    out = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            out.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            base = package[:len(package) - node.level + 1] if node.level else []
-            mod = ".".join([*base, *(node.module.split(".") if node.module else [])])
-            out.add(mod)
-            out.update(f"{mod}.{a.name}" for a in node.names)  # ``from . import x``
-    return out
+    out = {a.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)
+           for a in node.names}
+    out |= {node.module.split(".")[0] for node in ast.walk(tree)
+            if isinstance(node, ast.ImportFrom) and not node.level and node.module}
+    return out | package_imports(path)
+
+
+def graph() -> dict[str, set[str]]:
+    return {_module_name(p): package_imports(p) for p in PACKAGE.rglob("*.py")}
+
+
+def test_the_import_graph_has_no_cycle():
+    g = graph()
+    state: dict[str, int] = {}
+
+    def visit(m, stack):
+        state[m] = 1
+        for n in sorted(g.get(m, ())):
+            if state.get(n) == 1:
+                raise AssertionError("import cycle: " + " -> ".join([*stack, m, n]))
+            if not state.get(n):
+                visit(n, [*stack, m])
+        state[m] = 2
+
+    for m in sorted(g):
+        if not state.get(m):
+            visit(m, [])
+
+
+def test_nothing_in_the_package_imports_its_root():
+    bad = sorted(m for m, deps in graph().items() if "obsanalysis" in deps)
+    assert not bad, f"these import the package root: {bad}"
+
+
+def test_importing_a_module_does_not_load_the_api():
+    code = ("import sys, obsanalysis.results, obsanalysis.settings; "
+            "print('obsanalysis.api' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=ROOT, timeout=120)
+    assert out.stdout.strip() == "False", out.stderr[-2000:]
+
+
+def test_the_top_of_the_package_is_small():
+    top = sorted(p.name for p in PACKAGE.glob("*.py"))
+    assert len(top) <= 15, top
+
+
+def _sources(sub: str):
+    return sorted((PACKAGE / sub).rglob("*.py"))
+
+
+@pytest.mark.parametrize("path", _sources("symbolic"), ids=lambda p: p.name)
+def test_the_symbolic_engine_imports_no_casadi(path):
+    bad = sorted(m for m in imports_of(path) if m == "casadi"
+                 or m in ("obsanalysis.codegen", "obsanalysis.nmpc", "obsanalysis.runtime")
+                 or m.startswith(("obsanalysis.nmpc.", "obsanalysis.runtime.")))
+    assert not bad, f"{path.relative_to(ROOT)} imports {bad}"
+
+
+@pytest.mark.parametrize("path", [*_sources("runtime"), *_sources("nmpc"), *_sources("report")],
+                         ids=lambda p: str(p.relative_to(PACKAGE)))
+def test_the_runtime_and_the_report_import_no_sympy(path):
+    bad = sorted(m for m in imports_of(path) if m in ("sympy", "symengine")
+                 or m.startswith("obsanalysis.symbolic"))
+    assert not bad, f"{path.relative_to(ROOT)} imports {bad}"
+
+
+def test_codegen_is_the_only_bridge():
+    both = sorted(_module_name(p) for p in PACKAGE.rglob("*.py")
+                  if {"sympy", "casadi"} <= imports_of(p))
+    assert both == ["obsanalysis.codegen"], both
+
+
+def test_the_package_import_resolver_sees_function_level_and_relative_imports():
+    got = package_imports(PACKAGE / "api.py")
+    assert "obsanalysis.runtime.closed_loop" in got and "obsanalysis.settings" in got
+    assert "obsanalysis" not in got
 
 
 def _forbidden(name: str) -> bool:

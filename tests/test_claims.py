@@ -1,4 +1,4 @@
-"""Claims judged on paired seed ensembles (obsanalysis.claims) and the intervals behind them."""
+"""Claims judged on paired seed ensembles (study.claims) and the intervals behind them."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from obsanalysis.claims import ROWS, holds_on_numbers, judge, spec
 from obsanalysis.stats import mean_ci, paired_difference, positive_mean_ci, t975, wilson
-from obsanalysis.study import paper
+from obsanalysis.study.claims import ROWS, holds_on_numbers, judge, spec
+from obsanalysis.study.tables import paper
 
 ALPHAS = [0.02, 0.05, 0.5]
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from obsanalysis import SCHEMA_VERSION
-from obsanalysis.closed_loop import resolve, simulate
-from obsanalysis.scenarios import Target
+from obsanalysis.runtime.closed_loop import resolve, simulate
+from obsanalysis.runtime.scenarios import Target
 from obsanalysis.settings import from_dict, make_settings
 
 TIMING = {"solve_ms"}  # wall-clock arrays: the only ones allowed to differ between runs

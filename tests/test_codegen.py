@@ -13,9 +13,9 @@ import sympy as sp
 from obsanalysis import codegen
 from obsanalysis.codegen import emit, model_functions, to_casadi
 from obsanalysis.errors import UnsupportedExpression
-from obsanalysis.metrics import cost_metrics, det_Op, inv_cond, position_block
 from obsanalysis.model import Model
 from obsanalysis.models import unicycle
+from obsanalysis.symbolic.metrics import cost_metrics, det_Op, inv_cond, position_block
 
 TOL = 1e-10
 RNG_SEED = 20240601

@@ -1,4 +1,4 @@
-"""The report's readable form of C^-1 (obsanalysis.derivation_latex): eq. (16) over the rows
+"""The report's readable form of C^-1 (obsanalysis.symbolic.latex): eq. (16) over the rows
 X_r, V_r of O_p, whose pieces must give back the closed form the NMPC optimises."""
 
 from pathlib import Path
@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from obsanalysis.derivation_latex import _inv_cond_parts
-from obsanalysis.metrics import inv_cond, position_block
 from obsanalysis.models import load_model
+from obsanalysis.symbolic.latex import _inv_cond_parts
+from obsanalysis.symbolic.metrics import inv_cond, position_block
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

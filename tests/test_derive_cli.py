@@ -10,8 +10,8 @@ import pytest
 
 from obsanalysis import SCHEMA_VERSION
 from obsanalysis.cli import main
-from obsanalysis.derivation import derive, render
 from obsanalysis.models import load_model
+from obsanalysis.symbolic.derivation import derive, render
 
 CONTRACT_KEYS = {
     "schema_version", "model", "states", "inputs", "parameters", "outputs", "output_names",
@@ -280,7 +280,7 @@ def test_formats_show_the_verdict_table(capsys, fmt, marker):
 
 @pytest.mark.parametrize("limit", [0, 40, 300, 6000, 10**6])
 def test_printable_decides_as_printing_everything(limit):
-    from obsanalysis import derivation_formats as fmt
+    from obsanalysis.symbolic import formats as fmt
 
     for name, order in (("unicycle", 3), ("relative", 2)):
         d = derive(load_model(name), order=order)

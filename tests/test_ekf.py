@@ -8,10 +8,10 @@ import pytest
 import sympy as sp
 
 from obsanalysis.codegen import model_functions
-from obsanalysis.dynamics import rk4_step
-from obsanalysis.ekf import EKF, ekf_functions, nees
 from obsanalysis.errors import ConfigError
 from obsanalysis.model import Model
+from obsanalysis.runtime.dynamics import rk4_step
+from obsanalysis.runtime.ekf import EKF, ekf_functions, nees
 
 
 def rk4_matrices(A, h):

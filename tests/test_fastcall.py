@@ -5,7 +5,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from obsanalysis.fastcall import FastFunction
+from obsanalysis.runtime.fastcall import FastFunction
 
 
 def _ordinary(fn, *args):
@@ -44,7 +44,7 @@ def test_a_sparse_output_takes_the_ordinary_call():
 
 
 def test_the_filter_and_plant_of_a_run_agree_with_ordinary_calls():
-    from obsanalysis.closed_loop import build, resolve
+    from obsanalysis.runtime.closed_loop import build, resolve
     from obsanalysis.settings import make_settings
 
     c, model = resolve(make_settings(model="unicycle", target="static", metric="O1",

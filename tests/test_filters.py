@@ -1,11 +1,11 @@
-"""The two EKF layouts (obsanalysis.sensors): the full filter against the paper's position
+"""The two EKF layouts (obsanalysis.runtime.sensors): the full filter against the paper's position
 filter on the unicycle, and an exact identity between them."""
 
 import numpy as np
 import pytest
 
 import obsanalysis as oa
-from obsanalysis.closed_loop import resolve
+from obsanalysis.runtime.closed_loop import resolve
 from obsanalysis.settings import make_settings
 
 

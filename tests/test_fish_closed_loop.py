@@ -1,4 +1,4 @@
-"""Closed-loop runs of the gliding robotic fish (Sec. IV-B; obsanalysis.glider).
+"""Closed-loop runs of the gliding robotic fish (Sec. IV-B; obsanalysis.models.glider).
 
 Fast by default: a 12 s run (12 control steps at the fish's 1 s step) is simulated once
 per module and checked for input bounds, rate bounds, the NPZ contract and determinism;
@@ -18,10 +18,15 @@ import pytest
 import sympy as sp
 
 from obsanalysis.cli import main
-from obsanalysis.closed_loop import simulate
 from obsanalysis.codegen import model_functions
 from obsanalysis.errors import ConfigError, ModelError
-from obsanalysis.glider import (
+from obsanalysis.models.fish import (
+    DEFAULT_INPUT_LIMITS,
+    DEFAULT_INPUT_RATE_LIMITS,
+    fish,
+    suggested_initial_state,
+)
+from obsanalysis.models.glider import (
     CIRCLING_LIMITS,
     FISH_RUN_DEFAULTS,
     SUPERVISOR_DEFAULTS,
@@ -29,14 +34,9 @@ from obsanalysis.glider import (
     circling_criteria,
     validate_initial_state,
 )
-from obsanalysis.models.fish import (
-    DEFAULT_INPUT_LIMITS,
-    DEFAULT_INPUT_RATE_LIMITS,
-    fish,
-    suggested_initial_state,
-)
+from obsanalysis.runtime.closed_loop import simulate
 from obsanalysis.settings import flatten, make_settings
-from obsanalysis.study import paper
+from obsanalysis.study.tables import paper
 
 SHORT = {"model": "fish", "target": "static", "metric": "O1", "alpha": 0.6,
          "duration": 12.0, "seed": 3}
@@ -285,7 +285,7 @@ def test_circling_criteria_reject_drift_no_winding_and_a_wide_band():
 
 def test_supervisor_from_config_and_its_errors():
     c = make_settings(**{"model": "fish", "supervisor": {"z_max": 6.0}})
-    from obsanalysis.closed_loop import resolve
+    from obsanalysis.runtime.closed_loop import resolve
 
     c, _ = resolve(c)
     s = DepthSupervisor.from_config(c)

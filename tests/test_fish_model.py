@@ -305,7 +305,7 @@ def test_regularised_model_is_smooth_at_rest():
     import casadi as ca
 
     from obsanalysis.codegen import model_functions
-    from obsanalysis.dynamics import rk4_step
+    from obsanalysis.runtime.dynamics import rk4_step
 
     mf = model_functions(fish())
     F = rk4_step(mf.f, 0.5, 2)

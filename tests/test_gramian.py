@@ -7,9 +7,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from obsanalysis import closed_loop
 from obsanalysis.errors import ConfigError
 from obsanalysis.nmpc import lambda_min_2x2
+from obsanalysis.runtime import closed_loop
 from obsanalysis.settings import make_settings
 
 

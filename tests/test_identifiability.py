@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from obsanalysis import identifiability as ident
-from obsanalysis import taylor as T
-from obsanalysis.derivation import derive
 from obsanalysis.errors import BudgetExceeded, InputError, ModelError
-from obsanalysis.lie import lie_derivatives
-from obsanalysis.modelfile import load_toml
 from obsanalysis.models import load_model
-from obsanalysis.points import draw_point
+from obsanalysis.models.modelfile import load_toml
+from obsanalysis.symbolic import identifiability as ident
+from obsanalysis.symbolic import taylor as T
+from obsanalysis.symbolic.derivation import derive
+from obsanalysis.symbolic.lie import lie_derivatives
+from obsanalysis.symbolic.points import draw_point
 
 HERE = Path(__file__).parent
 PUB = HERE / "models_published"

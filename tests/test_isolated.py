@@ -1,4 +1,4 @@
-"""The solver in a child process (obsanalysis.isolated): same answers as in process, a
+"""The solver in a child process (obsanalysis.nmpc.isolated): same answers as in process, a
 solve past its time limit is killed and reported, and the solver recovers."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from obsanalysis.isolated import IsolatedSolver, SolverDied, SolverTimeout
 from obsanalysis.nmpc import compiled_nlp
+from obsanalysis.nmpc.isolated import IsolatedSolver, SolverDied, SolverTimeout
 
 ARGS = {"x0": [-1.2, 1.0], "p": 100.0, "lbg": -np.inf, "ubg": 1.5}
 OPTS = {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes"}}

@@ -5,9 +5,9 @@ import pytest
 import sympy as sp
 
 from obsanalysis.errors import InputError
-from obsanalysis.lie import lie_derivatives
 from obsanalysis.model import Model
 from obsanalysis.models import load_model
+from obsanalysis.symbolic.lie import lie_derivatives
 
 
 def linear_model(A, C, name="linear"):
@@ -76,8 +76,8 @@ def test_the_one_pass_conversion_from_symengine_is_symengines_own():
     import symengine as se
     import sympy as sp
 
-    from obsanalysis import lie
     from obsanalysis.models import load_model
+    from obsanalysis.symbolic import lie
 
     for name, order in (("fish", 2), ("unicycle", 3)):
         m = load_model(name)

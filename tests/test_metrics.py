@@ -4,10 +4,10 @@ import mpmath
 import pytest
 import sympy as sp
 
-from obsanalysis import metrics as M
 from obsanalysis.errors import ModelError
-from obsanalysis.lie import lie_derivatives
 from obsanalysis.models import load_model
+from obsanalysis.symbolic import metrics as M
+from obsanalysis.symbolic.lie import lie_derivatives
 
 ALL_PROVED = {"eq15": True, "eq12_eq16": True, "cartesian_eq16": True, "eq16_svd": True}
 

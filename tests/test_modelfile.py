@@ -11,8 +11,8 @@ import sympy as sp
 
 from obsanalysis.errors import InputError, ModelError
 from obsanalysis.model import Model
-from obsanalysis.modelfile import load_toml, parse_expression
 from obsanalysis.models import load_model, unicycle
+from obsanalysis.models.modelfile import load_toml, parse_expression
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -243,7 +243,7 @@ def test_outputs_must_not_use_inputs(tmp_path):
 
 
 def test_the_parser_never_evaluates_text():
-    source = (ROOT / "obsanalysis" / "modelfile.py").read_text(encoding="utf-8")
+    source = (ROOT / "obsanalysis" / "models" / "modelfile.py").read_text(encoding="utf-8")
     code = "\n".join(line.split("#")[0] for line in source.splitlines())
     for banned in ("eval(", "exec(", "compile(", "sympify(", "parse_expr("):
         assert banned not in code.replace("literal_eval", ""), banned
@@ -343,14 +343,14 @@ def test_model_error_is_input_error():
 # -- through the command line ------------------------------------------------------------
 
 try:
-    import obsanalysis.derivation  # noqa: F401 - written concurrently; skip the CLI tests until then
+    import obsanalysis.symbolic.derivation  # noqa: F401 - written concurrently; skip the CLI tests until then
 
     HAVE_DERIVE = True
 except Exception:  # noqa: BLE001 - any import failure means "not ready yet"
     HAVE_DERIVE = False
 
 needs_derive = pytest.mark.skipif(not HAVE_DERIVE,
-                                  reason="obsanalysis.derivation cannot be imported")
+                                  reason="obsanalysis.symbolic.derivation cannot be imported")
 
 
 @needs_derive

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from obsanalysis import closed_loop
-from obsanalysis.closed_loop import build, resolve, simulate
 from obsanalysis.nmpc.problem import DET_EPS, GAMMA_EPS
+from obsanalysis.runtime import closed_loop
+from obsanalysis.runtime.closed_loop import build, resolve, simulate
 from obsanalysis.settings import make_settings
 
 SLACK = 1e-9   # applied inputs

@@ -119,7 +119,7 @@ def exact_cost_hessian(F, l, mf):
 @pytest.mark.parametrize("metric", ["O1", "O2"])
 def test_stagewise_exact_hessian_of_a_nonlinear_model(unicycle, metric):
     """``exact=True`` adds the dynamics' curvature back: the exact Hessian (nonlinear F)."""
-    from obsanalysis.dynamics import rk4_step
+    from obsanalysis.runtime.dynamics import rk4_step
 
     mf = unicycle
     F = rk4_step(mf.f, 0.2, 2)
@@ -138,7 +138,7 @@ def test_stagewise_exact_hessian_of_a_nonlinear_model(unicycle, metric):
 
 
 def test_fish_stagewise_ipopt_has_the_exact_hessian():
-    from obsanalysis.closed_loop import build, resolve
+    from obsanalysis.runtime.closed_loop import build, resolve
     from obsanalysis.settings import make_settings
 
     c, model = resolve(make_settings(**{"model": "fish", "target": "static", "metric": "O1",
@@ -164,9 +164,9 @@ def test_staged_library_equals_casadis_own_nlp_functions(metric):
     """Every function of the compiled library (f, g, gradient, Jacobian, Hessian of the
     Lagrangian) equals CasADi's own on the same stage-ordered NLP, at random points and
     multipliers (unicycle: CasADi's expanded Hessian is small there)."""
-    from obsanalysis.closed_loop import build, resolve
     from obsanalysis.nmpc.solvers.fatrop import FatropSolver
     from obsanalysis.nmpc.transcriptions import MultipleShooting
+    from obsanalysis.runtime.closed_loop import build, resolve
     from obsanalysis.settings import make_settings
 
     c, model = resolve(make_settings(**{"model": "unicycle", "target": "static",
@@ -202,7 +202,7 @@ def test_staged_library_equals_casadis_own_nlp_functions(metric):
 def test_fish_fatrop_on_stages_agrees_with_ipopt():
     """``"fatrop-stages"``: the first solve from the reference start gives the same plan
     as the robust single-shooting IPOPT (same problem, both at tol 1e-6)."""
-    from obsanalysis.closed_loop import build, resolve
+    from obsanalysis.runtime.closed_loop import build, resolve
     from obsanalysis.settings import make_settings
 
     c, model = resolve(make_settings(**{"model": "fish", "target": "static", "metric": "O1",
@@ -229,7 +229,7 @@ def test_fish_fatrop_on_stages_that_never_returns_is_killed_and_goes_to_ipopt():
     """A FATROP solve past its time limit (what FATROP 1.1.8 does on NaN derivatives) is
     killed in its process; IPOPT solves the step, the result says so, and FATROP solves
     the next step again."""
-    from obsanalysis.closed_loop import build, resolve
+    from obsanalysis.runtime.closed_loop import build, resolve
     from obsanalysis.settings import make_settings
 
     c, model = resolve(make_settings(**{"model": "fish", "target": "static", "metric": "O1",
@@ -287,7 +287,7 @@ def test_folded_parameters_give_the_same_function():
 
 
 def test_nmpc_refuses_to_change_a_parameter_it_folded():
-    from obsanalysis.closed_loop import build, resolve
+    from obsanalysis.runtime.closed_loop import build, resolve
     from obsanalysis.settings import make_settings
 
     c, model = resolve(make_settings(**{"model": "unicycle", "metric": "O1", "duration": 1.0}))
@@ -306,8 +306,8 @@ def test_nmpc_refuses_to_change_a_parameter_it_folded():
 
 
 def test_solver_timeout_is_checked():
-    from obsanalysis.closed_loop import build, resolve
     from obsanalysis.errors import ConfigError
+    from obsanalysis.runtime.closed_loop import build, resolve
     from obsanalysis.settings import make_settings
 
     for bad in (0, -1.0, float("inf"), True, "10"):
@@ -324,7 +324,7 @@ def test_a_run_does_not_depend_on_the_runs_before_it_in_the_process():
     """FATROP's memory carries state from one solve to the next run's (seen: 5.4 against
     13.1 iterations a step): NMPC.reset() gives each run a new FATROP instance, so a run
     reproduces itself after another run with other settings in the same process."""
-    from obsanalysis.closed_loop import simulate
+    from obsanalysis.runtime.closed_loop import simulate
     from obsanalysis.settings import make_settings
 
     b = make_settings(**{"model": "fish", "metric": "O1", "alpha": 0.7, "duration": 30.0,

@@ -10,10 +10,10 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from obsanalysis.closed_loop import build, resolve, simulate
 from obsanalysis.errors import ConfigError
 from obsanalysis.nmpc import Layout, presets
 from obsanalysis.nmpc.derivatives import convexified
+from obsanalysis.runtime.closed_loop import build, resolve, simulate
 from obsanalysis.settings import SOLVERS, make_settings
 
 sys.path.insert(0, str(Path(__file__).parent))

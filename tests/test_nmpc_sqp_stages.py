@@ -15,9 +15,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from obsanalysis.closed_loop import build, resolve, simulate
 from obsanalysis.codegen import model_functions
-from obsanalysis.dynamics import rk4_step
 from obsanalysis.models import load_model
 from obsanalysis.nmpc import presets
 from obsanalysis.nmpc.derivatives import (
@@ -26,6 +24,8 @@ from obsanalysis.nmpc.derivatives import (
     gauss_newton,
     rollout_gradient,
 )
+from obsanalysis.runtime.closed_loop import build, resolve, simulate
+from obsanalysis.runtime.dynamics import rk4_step
 from obsanalysis.settings import make_settings
 
 sys.path.insert(0, str(Path(__file__).parent))

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from obsanalysis import observability as ob
-from obsanalysis.derivation import derive
 from obsanalysis.errors import InputError
-from obsanalysis.metrics import det_Op, position_block
 from obsanalysis.model import Model
 from obsanalysis.models import load_model
+from obsanalysis.symbolic import observability as ob
+from obsanalysis.symbolic.derivation import derive
+from obsanalysis.symbolic.metrics import det_Op, position_block
 
 
 def _zero_mod_trig(e, psi):

@@ -31,15 +31,15 @@ from report_fixture import (  # noqa: E402
     table_html,
 )
 
-from obsanalysis import pipeline as P  # noqa: E402
 from obsanalysis.commands import report as report_cmd  # noqa: E402
 from obsanalysis.errors import InputError  # noqa: E402
 from obsanalysis.models.plants import plant  # noqa: E402
 from obsanalysis.report import figures as F  # noqa: E402
 from obsanalysis.report import render as R  # noqa: E402
 from obsanalysis.report.compare import compare_cell, order_differs  # noqa: E402
+from obsanalysis.report.equations import MathRenderer  # noqa: E402
 from obsanalysis.report.load import load_study  # noqa: E402
-from obsanalysis.report.math import MathRenderer  # noqa: E402
+from obsanalysis.study import pipeline as P  # noqa: E402
 
 # both targets and two metrics of the unicycle, a missing cell (VI), both fish tables: the
 # other three unicycle tables would add 12 figures and nothing new to check
@@ -322,7 +322,7 @@ def test_fish_run_in_the_papers_setting_stands_beside_table_vii(report):
 
 
 def test_paper_setting_costs_one_run_per_departing_model():
-    from obsanalysis.study import paper, table_configs
+    from obsanalysis.study.tables import paper, table_configs
 
     by_id = {t["id"]: t for t in paper()["tables"]}
     ids = ["I", "VII", "VIII"]
@@ -349,7 +349,7 @@ def _namespace(out, **kw):
 
 @pytest.mark.slow  # end to end (a compile, a sweep, a render): the fast tier's time
 def test_report_fronts_runs_one_sweep_per_scenario_and_metric(tmp_path, monkeypatch, capsys):
-    import obsanalysis.derivation_latex as D
+    import obsanalysis.symbolic.latex as D
 
     calls = []
 

@@ -23,11 +23,12 @@ from report_fixture import (  # noqa: E402
     make_study,
 )
 
-from obsanalysis import pipeline as P  # noqa: E402
+from obsanalysis.model import model_hash  # noqa: E402
+from obsanalysis.report import equations as M  # noqa: E402
 from obsanalysis.report import figures as F  # noqa: E402
-from obsanalysis.report import math as M  # noqa: E402
 from obsanalysis.report import render as R  # noqa: E402
 from obsanalysis.report.load import load_study  # noqa: E402
+from obsanalysis.study import pipeline as P  # noqa: E402
 
 
 def test_every_table_as_csv_and_booktabs_and_every_figure_as_svg_and_pdf(tmp_path):
@@ -118,10 +119,10 @@ def test_figure_cache_follows_the_run_data(tmp_path, monkeypatch):
 
 
 def test_derivations_are_cached_by_model_hash(tmp_path, monkeypatch):
-    import obsanalysis.derivation as derive_mod
-    from obsanalysis import derivation_latex as D
+    import obsanalysis.symbolic.derivation as derive_mod
     from obsanalysis.models import load_model
     from obsanalysis.report.cache import DiskCache
+    from obsanalysis.symbolic import latex as D
 
     make_study(tmp_path, tables=("I",), k=10, missing=())
     models = P.report_models(tmp_path, [])
@@ -144,9 +145,9 @@ def test_derivations_are_cached_by_model_hash(tmp_path, monkeypatch):
     assert untimed(D.derivations_for(models)) == untimed(first)
     assert len(calls) == 6
     m = load_model("unicycle")
-    assert D.model_hash(m) == D.model_hash(load_model("unicycle"))
+    assert model_hash(m) == model_hash(load_model("unicycle"))
     other = dataclasses.replace(m, parameters={**m.parameters, next(iter(m.parameters)): 0.5})
-    assert D.model_hash(other) != D.model_hash(m)
+    assert model_hash(other) != model_hash(m)
 
 
 def test_thin_keeps_ends_extrema_and_gaps():

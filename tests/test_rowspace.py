@@ -4,8 +4,8 @@ import mpmath
 import numpy as np
 import pytest
 
-from obsanalysis import rowspace as rs
-from obsanalysis.taylor import P
+from obsanalysis.symbolic import rowspace as rs
+from obsanalysis.symbolic.taylor import P
 
 
 def _matrix(rng, units, dense, ncols, rank_dense):

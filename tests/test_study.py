@@ -17,10 +17,10 @@ import pytest
 from obsanalysis import __version__
 from obsanalysis.cli import main
 from obsanalysis.errors import InputError
-from obsanalysis.pipeline import run_study, run_sweep
 from obsanalysis.stats import mean_ci, t975
-from obsanalysis.study import TABLE_IDS, parse_tables
-from obsanalysis.sweep import pareto, parse_grid, parse_weights, sweep_configs
+from obsanalysis.study.pipeline import run_study, run_sweep
+from obsanalysis.study.sweep import pareto, parse_grid, parse_weights, sweep_configs
+from obsanalysis.study.tables import TABLE_IDS, parse_tables
 
 SHORT = {"duration": 4.0}
 
@@ -164,8 +164,8 @@ def test_study_json_judges_claims_on_the_paired_seeds(tmp_path):
 
 def test_a_one_time_compile_is_announced(tmp_path, monkeypatch, capsys):
     import obsanalysis.nmpc as nmpc
-    from obsanalysis.pipeline import compile_notice, execute_cached
-    from obsanalysis.study import table_configs
+    from obsanalysis.study.pipeline import compile_notice, execute_cached
+    from obsanalysis.study.tables import table_configs
 
     monkeypatch.setattr(nmpc, "cache_dir", lambda: tmp_path / "nmpc")
     configs = sweep_configs("unicycle", "static", "O1", [0.5], 1, {}, duration=0.4)
@@ -184,7 +184,7 @@ def test_a_one_time_compile_is_announced(tmp_path, monkeypatch, capsys):
 
 def test_default_seeds_are_eight_for_study_and_report_one_for_sweep():
     from obsanalysis.cli import build_parser
-    from obsanalysis.study import DEFAULT_SEEDS, resolve_seeds
+    from obsanalysis.study.tables import DEFAULT_SEEDS, resolve_seeds
 
     p = build_parser()
     assert p.parse_args(["study", "--out", "x"]).seeds is None
@@ -274,7 +274,7 @@ def test_killed_sweep_resumes_only_unfinished_runs(tmp_path):
 
 def _die_once(config):
     """Worker function for the test below: the first call kills its worker process."""
-    from obsanalysis.executor import run_one
+    from obsanalysis.study.executor import run_one
 
     marker = Path(os.environ["OBS_TEST_DIE_MARKER"])
     try:
@@ -286,7 +286,7 @@ def _die_once(config):
 
 @pytest.mark.slow  # worker processes, a Dask cluster or a connect time-out: 3-5 s each
 def test_dying_worker_loses_only_its_run_which_is_retried(tmp_path, monkeypatch):
-    from obsanalysis.executor import _pool
+    from obsanalysis.study.executor import _pool
 
     monkeypatch.setenv("OBS_TEST_DIE_MARKER", str(tmp_path / "died"))
     configs = sweep_configs("unicycle", "static", "O1", [0.2, 0.8], 1, {}, duration=2.0)
@@ -299,7 +299,7 @@ def test_dying_worker_loses_only_its_run_which_is_retried(tmp_path, monkeypatch)
 
 
 def run_one_direct(config):
-    from obsanalysis.closed_loop import simulate
+    from obsanalysis.runtime.closed_loop import simulate
 
     return simulate(config)[0]
 
@@ -334,7 +334,7 @@ def test_default_study_judges_every_unicycle_claim_on_eight_paired_seeds(tmp_pat
 def test_sweep_intervals_of_error_norms_stay_positive():
     """One seed far off (an estimate that diverged) must not pull the interval of a
     positive mean below zero: the front uses the log-t interval (stats.positive_mean_ci)."""
-    from obsanalysis.sweep import front
+    from obsanalysis.study.sweep import front
 
     configs = sweep_configs("unicycle", "static", "O1", [0.5], 3, {})
     records = {c.key(__version__): {"summary": {

@@ -64,8 +64,10 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     """Check the outputs, load, derive, render, emit code, then write."""
-    from .. import identifiability as ident
-    from ..derivation import (
+    from ..errors import InputError
+    from ..results import atomic_write_text
+    from ..symbolic import identifiability as ident
+    from ..symbolic.derivation import (
         DEFAULT_TIMEOUT_S,
         _watchdog,
         derive,
@@ -74,8 +76,6 @@ def run(args) -> int:
         probe_file,
         render,
     )
-    from ..errors import InputError
-    from ..results import atomic_write_text
 
     out, emit_dir = args.out, getattr(args, "emit", None)
     if out is not None:

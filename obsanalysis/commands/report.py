@@ -34,7 +34,7 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     """Check the input, run what is missing, render; print the files written."""
-    from ..pipeline import run_report
+    from ..study.pipeline import run_report
 
     written = run_report(args)
     for fmt, path in written.items():

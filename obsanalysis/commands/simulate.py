@@ -13,8 +13,8 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     """Validate everything, run, then write atomically."""
-    from ..closed_loop import resolve, simulate
     from ..results import check_run_dir, write_run
+    from ..runtime.closed_loop import resolve, simulate
     from ..settings import load_config_file, make_settings
 
     tables = load_config_file(args.config) if args.config else {}

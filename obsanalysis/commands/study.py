@@ -16,8 +16,8 @@ def run(args) -> int:
     """Run (or resume) the study; print the tables beside the paper's."""
     import json
 
-    from ..pipeline import run_study
-    from ..study import format_tables
+    from ..study.pipeline import run_study
+    from ..study.tables import format_tables
 
     path = run_study(args.tables, args.out, quick=args.quick, jobs=args.jobs,
                      scheduler=args.scheduler, seeds=args.seeds, config_path=args.config,

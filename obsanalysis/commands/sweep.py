@@ -23,7 +23,7 @@ def run(args) -> int:
     """Run (or resume) the sweep; print its front."""
     import json
 
-    from ..pipeline import run_sweep
+    from ..study.pipeline import run_sweep
 
     path = run_sweep(args.model, args.target, args.metric, args.alphas, args.out,
                      seeds=args.seeds, ranges=args.ranges, noises=args.noise,

@@ -62,7 +62,7 @@ def load_model(spec: str, **options) -> Model:
         raise InputError(f"model_options ({', '.join(sorted(options))}) apply to catalogue "
                          "models only; a model file sets its own values")
     if spec.endswith(".toml") or Path(spec).is_file():
-        from ..modelfile import load_toml
+        from .modelfile import load_toml
 
         return load_toml(Path(spec))
     raise InputError(

@@ -55,7 +55,7 @@ class PlantSpec:
     slow_build : bool
         Its NMPC libraries take minutes to compile (said before a first run).
     filter : {"position", "full"}
-        The EKF that ``[ekf] filter = "auto"`` means for this plant (obsanalysis.ekf).
+        The EKF that ``[ekf] filter = "auto"`` means for this plant (obsanalysis.runtime.ekf).
     unmeasured : tuple of str
         States that no output measures directly (the "position" filter cannot run).
     output_std : dict
@@ -104,7 +104,7 @@ def _unicycle_defaults() -> dict:
 
 
 def _fish_defaults() -> dict:
-    from ..glider import FISH_RUN_DEFAULTS  # plain data, kept beside the depth supervisor
+    from .glider import FISH_RUN_DEFAULTS  # plain data, kept beside the depth supervisor
 
     return dict(FISH_RUN_DEFAULTS)
 
@@ -116,7 +116,7 @@ def _fish_post_step(x: np.ndarray) -> np.ndarray:
 
 
 def _fish_supervisor(config):
-    from ..glider import DepthSupervisor
+    from .glider import DepthSupervisor
 
     return DepthSupervisor.from_config(config)
 
@@ -171,7 +171,7 @@ def _fish_notes(config: dict) -> dict:
 
 
 def _fish_departures(config: dict, setup: dict) -> list[dict]:
-    from ..glider import departures
+    from .glider import departures
 
     params = {p["name"]: p.get("value") for p in _fish_parameter_table(config)}
     return departures(config, setup, params)
@@ -224,8 +224,8 @@ def _file_plant(path: str, mtime_ns, size) -> PlantSpec:
 
     import sympy as sp
 
-    from ..modelfile import load_toml
     from ..results import read_input_file
+    from .modelfile import load_toml
 
     text = read_input_file(path, "model file")
     m = load_toml(path)

@@ -24,15 +24,15 @@ import casadi as ca
 import numpy as np
 
 from ..codegen import ModelFunctions
-from ..ekf import EKFFunctions
 from ..errors import ConfigError
-from ..isolated import SolverTimeout
+from ..runtime.ekf import EKFFunctions
 from ..settings import SOLVERS
-from ..watchdog import Abandoned
 from . import presets, solvers
+from .isolated import SolverTimeout
 from .problem import Problem
 from .solvers import ipopt as ipopt_solvers
 from .transcriptions import single_shooting
+from .watchdog import Abandoned
 
 DEFAULT_SOLVER = "auto"
 SHIFTED_PLAN = "shifted-plan"
@@ -81,7 +81,7 @@ class NMPC:
     timeout : float, optional
         ``fatrop-stages`` only: each solve in a child process killed past it.
     time_limit : float, optional
-        IPOPT's wall-time limit (and the watchdog's, :mod:`obsanalysis.watchdog`).
+        IPOPT's wall-time limit (and the watchdog's, :mod:`obsanalysis.nmpc.watchdog`).
     """
 
     def __init__(self, F: ca.Function, mf: ModelFunctions, metric: str, N: int, dt: float,

@@ -23,7 +23,7 @@ import casadi as ca
 import numpy as np
 
 from ..codegen import ModelFunctions
-from ..ekf import EKFFunctions, pack, unpack
+from ..runtime.ekf import EKFFunctions, pack, unpack
 
 GRAMIAN_EPS = 1e-12
 """Added under the square root of :func:`lambda_min_2x2` (smooth where W has equal
@@ -99,7 +99,7 @@ class Layout:
     np: int
     N: int
     covariance: bool
-    ne: int = 2  # size of the filter's state (obsanalysis.sensors)
+    ne: int = 2  # size of the filter's state (obsanalysis.runtime.sensors)
     fields: tuple = field(init=False)
 
     def __post_init__(self):
@@ -208,7 +208,8 @@ class Problem:
 
     def augmented(self) -> tuple[ca.Function, ca.Function]:
         """``phi(s, u, p) -> s_next`` and ``L(s, p, alpha)``: the dynamics and stage cost on
-        ``s_k = (x_k, u_{k-1}[, P_k])`` (P as its upper triangle, :func:`~obsanalysis.ekf.pack`),
+        ``s_k = (x_k, u_{k-1}[, P_k])`` (P as its upper triangle,
+        :func:`~obsanalysis.runtime.ekf.pack`),
         so that
         the rate bounds and the cost depend on one stage only."""
         nx, nu = self.nx, self.nu

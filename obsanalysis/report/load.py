@@ -2,7 +2,8 @@
 
 Nothing here computes results: it reads ``study.json``, each run's ``summary.json`` and,
 on demand, its ``trajectory.npz``; and the ``sweep.json`` files of alpha sweeps
-(:func:`obsanalysis.pipeline.run_sweep`). A run listed in ``study.json`` whose files are absent
+(:func:`obsanalysis.study.pipeline.run_sweep`).
+A run listed in ``study.json`` whose files are absent
 or unreadable is kept, with ``status`` ``"missing"`` or ``"corrupt"``, so the report can
 say so instead of silently dropping it.
 """
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import SCHEMA_VERSION
+from .._version import SCHEMA_VERSION
 from ..errors import InputError
 from ..results import CorruptResult, read_summary, read_trajectory
 from ..settings import flatten

@@ -2,7 +2,7 @@
 
 Only results files are read (``study.json`` and its runs, ``sweep.json``) and the
 derivation dicts handed in: running the study, the sweeps and the derivations is
-:func:`obsanalysis.pipeline.run_report` (``obsanalysis report``).
+:func:`obsanalysis.study.pipeline.run_report` (``obsanalysis report``).
 
 Writes are atomic: the HTML goes to a temporary file, the PDF is made from that file
 (WeasyPrint), then the PDF and finally the HTML are moved into place with
@@ -26,13 +26,13 @@ from pathlib import Path
 
 import jinja2
 
-from .. import __version__
+from .._version import __version__
 from ..errors import InputError, ObsError
 from ..results import WRITE_ERRNOS, OutputError, write_error
 from ..settings import flatten
 from .cache import DiskCache
+from .equations import MathRenderer
 from .load import empty_study, load_study, load_sweeps
-from .math import MathRenderer
 from .sections import SECTIONS, Context
 
 TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
@@ -198,7 +198,7 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
     sections : list of Section, optional
         Overrides :data:`obsanalysis.report.sections.SECTIONS`.
     sweeps : list of path-like, optional
-        Sweep directories (or their ``sweep.json``) of :func:`obsanalysis.pipeline.run_sweep`:
+        Sweep directories (or their ``sweep.json``) of :func:`obsanalysis.study.pipeline.run_sweep`:
         with them the report gains the trade-off fronts, recommendations and divergence
         maps; without, those sections are left out.
     cache : bool
@@ -207,7 +207,7 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
         Worker processes for figures not in the cache (default: the number of cores).
     exports : bool
         Write ``tables/`` and ``figures/`` beside the report.
-    progress : obsanalysis.pipeline.Progress, optional
+    progress : obsanalysis.study.pipeline.Progress, optional
         A progress bar to advance (figures, PDF, exports).
 
     Raises

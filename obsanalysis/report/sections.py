@@ -31,8 +31,8 @@ from . import discussion as D
 from . import figures as F
 from .cache import DiskCache, digest, source_hash
 from .compare import RATIO, ROW_LABELS, compare_table
+from .equations import MathRenderer
 from .load import Study, Sweep, Table
-from .math import MathRenderer
 
 METRIC_NAMES = {"O1": r"O_1 = -C^{-1}", "O2": r"O_2 = -\det(\mathcal{O}_p)^2",
                 "O3": r"O_3 = \operatorname{tr} P", "O4": r"O_4 = -\lambda_{\min}(W_o)"}
@@ -58,7 +58,7 @@ NOT_GIVEN_KEYS = {
 
 def model_facts(study: Study, model: str) -> dict:
     """What the results record about ``model`` (study.json ``models``, written by
-    :func:`obsanalysis.pipeline.model_facts`); empty for an older study."""
+    :func:`obsanalysis.study.pipeline.model_facts`); empty for an older study."""
     facts = (study.raw.get("models") or {}).get(model)
     return facts if isinstance(facts, dict) else {}
 
@@ -277,7 +277,7 @@ def _table_figures(ctx: Context, t: Table) -> list:
 
 def _paper_setting(ctx: Context, t: Table) -> dict | None:
     """The run of table ``t``'s model in the paper's own setting beside ours (study.json
-    ``paper_setting``, :func:`obsanalysis.pipeline.paper_setting_plan`): numbers, paths
+    ``paper_setting``, :func:`obsanalysis.study.pipeline.paper_setting_plan`): numbers, paths
     and errors of both; None when the study has none for this table."""
     from .load import load_run
 

@@ -17,7 +17,7 @@ Two ways to get the NLP's derivatives:
     :data:`~obsanalysis.nmpc.derivatives.STAGED_FLAGS`; constant parameters folded in.
     Every derivative entry is finite (FATROP 1.1.8 raises its inertia regularisation
     without limit on a NaN and never returns). With ``timeout`` each solve runs in a child
-    process killed past that many seconds (:mod:`obsanalysis.isolated`, about 1-2.5 ms a
+    process killed past that many seconds (:mod:`obsanalysis.nmpc.isolated`, about 1-2.5 ms a
     step of transfer; off by default).
 """
 
@@ -27,9 +27,9 @@ import casadi as ca
 import numpy as np
 
 from ...errors import ConfigError
-from ...isolated import IsolatedSolver
 from ..cache import compiled_nlp
 from ..derivatives import _fold, staged_nlp_library
+from ..isolated import IsolatedSolver
 from ..transcriptions import MultipleShooting
 
 STAGED_MU_INIT = 1e-5

@@ -82,7 +82,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 SUPERVISOR_DEFAULTS: dict = {
     "z_min": 1.0,            # m, shallowest depth of the sawtooth
@@ -118,7 +118,7 @@ X0_POSITION = (-5.0, -5.0, 2.0)
 
 
 def _x0() -> tuple:
-    from .models.fish import suggested_initial_state
+    from .fish import suggested_initial_state
 
     x = suggested_initial_state()
     x[0:3] = X0_POSITION
@@ -171,7 +171,7 @@ def validate_initial_state(config) -> None:
     """
     if config.scenario.x0 is None:
         return
-    from .models.fish import check_rotation
+    from .fish import check_rotation
 
     x0 = np.asarray(config.scenario.x0, float)
     if x0.shape != (18,):

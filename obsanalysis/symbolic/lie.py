@@ -11,8 +11,8 @@ from dataclasses import dataclass
 import symengine as se
 import sympy as sp
 
-from .errors import InputError
-from .model import Model
+from ..errors import InputError
+from ..model import Model
 
 MAX_ORDER = 12  # beyond this the expressions explode and nothing new is learnt in practice
 
@@ -137,7 +137,7 @@ def lie_series(model: Model, input_derivatives: bool = False, *, size_limit: int
     ``size_limit`` the printed size (SymEngine, linear time) of the entries of each new
     ``grad L_f^k h`` that will be evaluated is measured, i.e. leaving out the columns of
     directly measured states (constant unit rows, see
-    :meth:`obsanalysis.identifiability.SymbolicSource.pivots`), and
+    :meth:`obsanalysis.symbolic.identifiability.SymbolicSource.pivots`), and
     :class:`ExpansionTooLarge` raised past it. ``results``, if given, receives
     ``(L_f^k h, grad L_f^k h)`` as SymPy matrices.
     """

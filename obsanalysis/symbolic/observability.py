@@ -58,10 +58,10 @@ import mpmath
 import numpy as np
 import sympy as sp
 
-from .errors import InputError, ObsError
+from ..errors import InputError, ObsError
+from ..model import Model
+from ..textvalues import parse_assignments  # noqa: F401 - part of this API
 from .lie import LieResult, lie_derivatives
-from .model import Model
-from .textvalues import parse_assignments  # noqa: F401 - part of this API
 
 DPS = 50                # mpmath precision (significant digits) for numeric ranks
 RANK_RTOL = 1e-30       # relative singular-value threshold at DPS digits
@@ -90,7 +90,7 @@ def observability_matrix(model: Model, order: int | None = None,
     order : int, optional
         The largest Lie order l (default ``model.default_order``).
     input_derivatives : bool
-        Inputs time-varying (see :func:`obsanalysis.lie.lie_derivatives`).
+        Inputs time-varying (see :func:`obsanalysis.symbolic.lie.lie_derivatives`).
     """
     order = model.default_order if order is None else order
     return stack_gradients(lie_derivatives(model, order, input_derivatives))
@@ -893,7 +893,7 @@ def rank_loss_conditions(rank: RankResult, symbols=(), *, rng=None,
         For the numeric zero test of minors that are not rational functions.
     max_minors : int
         At most this many maximal minors are examined.
-    budget : obsanalysis.identifiability.Budget, optional
+    budget : obsanalysis.symbolic.identifiability.Budget, optional
         Checked between minors (raises when the time budget is spent).
     """
     rng = np.random.default_rng(1) if rng is None else rng

@@ -49,8 +49,8 @@ from types import MappingProxyType
 
 import sympy as sp
 
-from .errors import ModelError
-from .model import Model
+from ..errors import ModelError
+from ..model import Model
 
 try:  # Python >= 3.11
     import tomllib
@@ -365,7 +365,7 @@ def parse_expression(text: str, symbols: Mapping[str, sp.Symbol], field: str) ->
 
 
 def _read(path: Path) -> dict:
-    from .results import read_input_file
+    from ..results import read_input_file
 
     text = read_input_file(path, "model file", MAX_FILE_BYTES, ModelError)
     try:

@@ -1,6 +1,6 @@
 """Row spaces of O at a point: rank, column deletion, membership of a gradient, kernel.
 
-Over the exact field F_p (:class:`obsanalysis.taylor.ModP`) by Gaussian elimination; over
+Over the exact field F_p (:class:`obsanalysis.symbolic.taylor.ModP`) by Gaussian elimination; over
 the reals at 50 digits by singular values, a singular value counting as zero below
 ``RANK_RTOL * max(shape) * sigma_max`` after every row is scaled to unit length (row
 scaling leaves the row space, hence rank, kernel and membership, unchanged, and evens out
@@ -18,7 +18,7 @@ The criteria (Hermann & Krener, "Nonlinear controllability and observability", I
   appending ``grad g`` as a row does not raise the rank.
 
 At a point where O has its generic rank these hold generically (with the probability of
-the random point, see :mod:`obsanalysis.observability`).
+the random point, see :mod:`obsanalysis.symbolic.observability`).
 
 Over the reals, rows with a single nonzero entry (the unit rows of directly measured
 states, common in models such as the fish with 17 outputs of 18 states) are eliminated

@@ -22,9 +22,9 @@ from functools import lru_cache
 
 import sympy as sp
 
-from .errors import ModelError
+from ..errors import ModelError
+from ..model import Model
 from .lie import lie_derivatives
-from .model import Model
 
 
 def position_block(model: Model) -> sp.Matrix:
@@ -109,7 +109,7 @@ def metric_set(Op: sp.Matrix) -> dict[str, sp.Expr]:
 
 
 def position_block_from_lie(model: Model, lie) -> sp.Matrix:
-    """O_p (eq. 10 / 21) from an already computed :class:`~obsanalysis.lie.LieResult`."""
+    """O_p (eq. 10 / 21) from an already computed :class:`~obsanalysis.symbolic.lie.LieResult`."""
     if model.position is None or model.range_output is None:
         raise ModelError(f"model {model.name!r} declares no position states and range output")
     r, (i, j) = model.range_output, model.position
@@ -191,7 +191,7 @@ def symbolic_proofs() -> dict[str, bool]:
     or not a verdict for every identity is recomputed."""
     import sys
 
-    from .diskcache import DiskCache, digest, source_hash, user_cache_root
+    from ..diskcache import DiskCache, digest, source_hash, user_cache_root
 
     store = DiskCache(user_cache_root() / "proofs")
     key = digest("symbolic_proofs", source_hash(sys.modules[__name__]), sp.__version__)
@@ -268,7 +268,7 @@ def _numeric_discrepancies(Op: sp.Matrix, n_points: int, seed: int, fixed=None,
 
     The model's own expressions (O_p's entries, the Cartesian ``C^-1`` and the expanded
     ``det(O_p)`` that ``derive`` shows and code generation compiles) are evaluated at each
-    point, node by node at 50 digits (:class:`obsanalysis.taylor.Evaluator`, no code
+    point, node by node at 50 digits (:class:`obsanalysis.symbolic.taylor.Evaluator`, no code
     printing); the paper's forms (12), polar (16) and (15) are functions of the four
     entries only, so they are evaluated on the generic O_p at the entries' values (the
     same numbers as building them from the model's entries, without the cost of SymPy

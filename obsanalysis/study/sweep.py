@@ -11,18 +11,18 @@ study's executor and cache, and reduces it to:
   range noise).
 
 Running a sweep (the run cache, the executors, writing ``sweep.json``) is
-:func:`obsanalysis.pipeline.run_sweep`.
+:func:`obsanalysis.study.pipeline.run_sweep`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from . import __version__
-from .errors import InputError
-from .settings import Settings, flat_values, make_settings
-from .stats import positive_mean_ci
-from .textvalues import parse_assignments, parse_number
+from .._version import __version__
+from ..errors import InputError
+from ..settings import Settings, flat_values, make_settings
+from ..stats import positive_mean_ci
+from ..textvalues import parse_assignments, parse_number
 
 MAX_POINTS = 1001
 MAX_RUNS = 100_000  # runs in one sweep (configurations are built up front)
@@ -82,7 +82,7 @@ def parse_weights(spec: str | None) -> dict:
 def sweep_configs(model: str, target: str, metric: str, alphas, seeds: int, base: dict,
                   ranges=None, noises=None, duration=None) -> list[Settings]:
     """The grid alphas x ranges x noises x seeds as run configurations."""
-    from .study import check_seeds
+    from .tables import check_seeds
 
     check_seeds(seeds)
     total = len(alphas) * len(ranges or [None]) * len(noises or [None]) * seeds

@@ -4,7 +4,7 @@
 nothing tuned per table); :func:`summarise_table` reduces its finished runs to our
 statistics beside the paper's, with each of the paper's claims judged; and
 :func:`format_tables` prints them. Running them (the run cache, the executors, writing
-``study.json``) is :func:`obsanalysis.pipeline.run_study`.
+``study.json``) is :func:`obsanalysis.study.pipeline.run_study`.
 """
 
 from __future__ import annotations
@@ -16,13 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from .._version import __version__
+from ..errors import InputError
+from ..models.plants import plant
+from ..results import read_trajectory
+from ..settings import Settings, flat_values, make_settings
+from ..stats import positive_mean_ci
 from .claims import ROWS, holds_on_numbers, judge, path_deviation
-from .errors import InputError
-from .models.plants import plant
-from .results import read_trajectory
-from .settings import Settings, flat_values, make_settings
-from .stats import positive_mean_ci
 
 MAX_SEEDS = 10_000  # realisations per cell: past it a study is refused, not started
 
@@ -154,7 +154,7 @@ def summarise_table(table: dict, configs, ex: dict, out_dir: Path, seeds: int) -
     paper's single runs); ``ensemble`` the per-seed values, their means and 95 %
     intervals (:func:`obsanalysis.stats.positive_mean_ci`: the error norms are
     positive, so are the intervals), and the claims are judged on the paired seeds
-    (:func:`obsanalysis.claims.judge`).
+    (:func:`obsanalysis.study.claims.judge`).
     """
     recs, data = _per_seed(table, configs, ex)
     first = {r: [v[0] for v in data[r]] for r in ROWS}

@@ -96,7 +96,7 @@ class IsolatedSolver:
 
     def _start(self) -> None:
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "obsanalysis.isolated"], stdin=subprocess.PIPE,
+            [sys.executable, "-m", "obsanalysis.nmpc.isolated"], stdin=subprocess.PIPE,
             stdout=subprocess.PIPE, bufsize=0)
         self._fresh = True  # its first answer includes importing CasADi
         _write(self._proc.stdin, self.spec)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import casadi as ca
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 
 def rk4_step(f: ca.Function, dt: float, substeps: int = 1, name: str = "F") -> ca.Function:

@@ -52,7 +52,7 @@ import mpmath
 import numpy as np
 import sympy as sp
 
-from .errors import ObsError
+from ..errors import ObsError
 
 P = 2**61 - 1           # Mersenne prime of the exact field; P % 4 == 3
 DPS = 50                # digits of the real field

@@ -45,10 +45,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import sympy as sp
 
+from ..errors import BudgetExceeded, InputError
+from ..model import Model
 from . import rowspace as rs
 from . import taylor as T
-from .errors import BudgetExceeded, InputError
-from .model import Model
 from .points import PointSpec, draw_point
 from .symmetries import Direction, directions
 
@@ -207,7 +207,7 @@ def parse_checks(model: Model, texts: Sequence[str]) -> list:
     Names allowed: states, parameters and unknown inputs; inputs are refused (a check is a
     function of the unknowns).
     """
-    from .modelfile import parse_expression
+    from ..models.modelfile import parse_expression
 
     unknown_inputs = set(getattr(model, "unknown_inputs", ()))
     names = {s.name: s for s in (*model.states, *model.parameters)}

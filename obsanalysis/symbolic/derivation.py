@@ -18,10 +18,12 @@ from pathlib import Path
 import numpy as np
 import sympy as sp
 
+from ..errors import BudgetExceeded, InputError, ModelError, ObsError
+from ..model import Model
 from . import identifiability as ident
 from . import metrics as M
 from . import observability as ob
-from .derivation_formats import (  # noqa: F401 - re-exported, part of this API
+from .formats import (  # noqa: F401 - re-exported, part of this API
     FORMATS,
     PRETTY_LIMIT,
     render,
@@ -31,8 +33,6 @@ from .derivation_formats import (  # noqa: F401 - re-exported, part of this API
     structure_dict,
     to_dict,
 )
-from .errors import BudgetExceeded, InputError, ModelError, ObsError
-from .model import Model
 
 IDENTITY_POINTS = 20    # random 50-digit points for the identity checks inside derive
 
@@ -331,7 +331,7 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
            timeout: float | None = None, budget: ident.Budget | None = None) -> Derivation:
     """The observability analysis of Secs. III-A to III-E for ``model``, with per-variable
     verdicts, identifiability, checks and unobservable directions
-    (:mod:`obsanalysis.identifiability`).
+    (:mod:`obsanalysis.symbolic.identifiability`).
 
     Parameters
     ----------
@@ -355,7 +355,7 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
     checks : sequence of str
         Functions of the states and parameters to test (``--check``), whitelisted syntax.
     method : "auto", "symbolic" or "numeric"
-        How O is evaluated (:mod:`obsanalysis.identifiability`).
+        How O is evaluated (:mod:`obsanalysis.symbolic.identifiability`).
     max_order : int, optional
         Largest order ``order="auto"`` may reach (default the method's limit).
     timeout : float, optional
@@ -586,7 +586,7 @@ def probe_directory(path, option: str = "--emit") -> None:
 def load_cli_model(spec: str, range_output: str | None) -> Model:
     """The model named on the command line; ``--range-output`` for the catalogue models that
     take that option."""
-    from .models import REGISTRY, load_model, option_names
+    from ..models import REGISTRY, load_model, option_names
 
     if range_output is None:
         return load_model(spec)

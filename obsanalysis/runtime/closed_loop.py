@@ -20,19 +20,19 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from . import SCHEMA_VERSION, __version__
-from .codegen import ModelFunctions, model_functions
+from .._version import SCHEMA_VERSION, __version__
+from ..codegen import ModelFunctions, model_functions
+from ..errors import ConfigError, SolverError
+from ..models import load_model
+from ..models.plants import plant
+from ..nmpc import NMPC
+from ..nmpc.watchdog import drive
+from ..settings import ASSUMPTIONS, Settings
 from .dynamics import rk4_step
 from .ekf import EKF, ekf_functions, nees
-from .errors import ConfigError, SolverError
 from .fastcall import FastFunction
-from .models import load_model
-from .models.plants import plant
-from .nmpc import NMPC
 from .scenarios import Target
 from .sensors import Sensors, sensors
-from .settings import ASSUMPTIONS, Settings
-from .watchdog import drive
 
 
 @dataclass
@@ -131,7 +131,7 @@ def _check_against_model(c: Settings, model):
 
 
 def _build_key(c: Settings) -> tuple:
-    """What the built functions and the filter's layout (obsanalysis.sensors: noise, P0)
+    """What the built functions and the filter's layout (obsanalysis.runtime.sensors: noise, P0)
     depend on: everything but the run's own values (alpha, seed, initial state, target,
     duration)."""
     s, d = c.to_dict(), c.scenario

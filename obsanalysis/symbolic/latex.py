@@ -1,10 +1,10 @@
 """Derivation dicts with ready LaTeX for the report, made by the pipeline.
 
-The report never sees SymPy: :func:`obsanalysis.pipeline.run_report` makes these dicts
+The report never sees SymPy: :func:`obsanalysis.study.pipeline.run_report` makes these dicts
 here and the rendering (:func:`obsanalysis.report.render.render_report`) takes them as
 plain data. The dicts
-are :func:`obsanalysis.derivation.to_dict` (the derivation JSON contract) plus a ``latex``
-entry made with :func:`sympy.latex` from the :class:`~obsanalysis.derivation.Derivation`
+are :func:`obsanalysis.symbolic.derivation.to_dict` (the derivation JSON contract) plus a ``latex``
+entry made with :func:`sympy.latex` from the :class:`~obsanalysis.symbolic.derivation.Derivation`
 object's expressions, never by parsing text.
 
 Deriving takes seconds, so each result is kept in the study's report cache
@@ -15,16 +15,10 @@ model to compute that hash.
 
 from __future__ import annotations
 
-import hashlib
 import json
-from pathlib import Path
 
-from .diskcache import DiskCache, digest
-
-# what a derivation is computed by: editing any of these invalidates cached derivations
-_CODE = ("derivation.py", "derivation_formats.py", "identifiability.py", "taylor.py",
-         "rowspace.py", "symmetries.py", "lie.py", "observability.py", "metrics.py",
-         "derivation_latex.py")
+from ..diskcache import DiskCache, closure_hash, digest
+from ..model import model_hash
 
 MAX_ENTRIES = 60  # larger observability matrices are summarised, not printed
 SIMPLIFY_OPS = 70  # display simplification only below this size (it grows steeply)
@@ -112,38 +106,6 @@ def _inv_cond_parts(Op, tex) -> dict:
     return {"X2": tex(short(X.dot(X))), "V2": tex(short(V.dot(V))), "XV": tex(short(X.dot(V)))}
 
 
-def model_hash(model) -> str:
-    """A stable hash of what a model is: names, f, h, parameter values, LaTeX names.
-
-    Two models with equal hashes give the same derivation (with the same code). Only
-    ``str`` of SymPy expressions is used, nothing is parsed back.
-    """
-    parts = {
-        "name": model.name,
-        "states": [s.name for s in model.states],
-        "inputs": [s.name for s in model.inputs],
-        "parameters": {p.name: float(v) for p, v in model.parameters.items()},
-        "f": [str(e) for e in model.f], "h": [str(e) for e in model.h],
-        "output_names": list(model.output_names),
-        "latex": {str(k): str(v) for k, v in dict(model.latex).items()},
-        "position": None if model.position is None else list(model.position),
-        "default_order": model.default_order,
-    }
-    text = json.dumps(parts, sort_keys=True)
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:24]
-
-
-def _code_hash() -> str:
-    root = Path(__file__).resolve().parent
-    h = hashlib.sha256()
-    for name in _CODE:
-        try:
-            h.update((root / name).read_bytes())
-        except OSError:
-            h.update(name.encode())
-    return h.hexdigest()[:16]
-
-
 def derivation_for(name: str, cache: DiskCache | None = None) -> dict:
     """The derivation JSON dict of model ``name`` (a catalogue name or a model file)
     with its ``latex`` entry.
@@ -151,11 +113,11 @@ def derivation_for(name: str, cache: DiskCache | None = None) -> dict:
     With ``cache``, a derivation of the same model (by :func:`model_hash`) and code is
     read from it instead of derived, and a new one is written to it.
     """
-    from .models import load_model
+    from ..models import load_model
 
     model = load_model(name)
     cache = cache or DiskCache()
-    key = digest("derivation", model_hash(model), _code_hash())
+    key = digest("derivation", model_hash(model), closure_hash(__name__))
     got = cache.get_json("derivations", key)
     if isinstance(got, dict) and got.get("model") == model.name and "latex" in got:
         return got
@@ -223,7 +185,7 @@ def derivations_for(models, cache: DiskCache | None = None) -> dict:
     shows the failure instead of leaving the model out (and nothing is cached). With
     ``cache`` (e.g. ``DiskCache.for_study(study_dir)``) derivations are kept there.
     """
-    from .models import REGISTRY
+    from ..models import REGISTRY
 
     out = {}
     for name in dict.fromkeys(str(m) for m in models):

@@ -1,10 +1,10 @@
 """The pipeline: runs, the run cache, and the executors of a study, a sweep and a report.
 
-:mod:`obsanalysis.study` and :mod:`obsanalysis.sweep` say *what* to run (the paper's
+:mod:`obsanalysis.study.tables` and :mod:`obsanalysis.study.sweep` say *what* to run (the paper's
 tables, an alpha grid) and how to reduce finished runs (statistics, claims, fronts);
 this module runs them: it checks every planned configuration before anything is created
 (:func:`check_runs`), executes what the run cache lacks (:func:`execute_cached`, on the
-executors of :mod:`obsanalysis.executor`), and writes ``study.json`` (:func:`run_study`)
+executors of :mod:`obsanalysis.study.executor`), and writes ``study.json`` (:func:`run_study`)
 or ``sweep.json`` (:func:`run_sweep`). :func:`run_report` is ``obsanalysis report``:
 the study, the ``--fronts`` sweeps (:func:`front_plan`, :func:`run_fronts`), the
 derivations, then :func:`obsanalysis.report.render.render_report`, which reads only the
@@ -19,12 +19,12 @@ import sys
 import time
 from pathlib import Path
 
-from . import SCHEMA_VERSION, __version__
-from .errors import InputError
+from .._version import SCHEMA_VERSION, __version__
+from ..errors import InputError
+from ..models.plants import plant
+from ..results import CorruptResult, atomic_write_text, check_writable, dumps, read_run, write_run
+from ..settings import ASSUMPTIONS, Settings, flat_values, flatten, load_config_file, make_settings
 from .executor import execute, prepare
-from .models.plants import plant
-from .results import CorruptResult, atomic_write_text, check_writable, dumps, read_run, write_run
-from .settings import ASSUMPTIONS, Settings, flat_values, flatten, load_config_file, make_settings
 
 
 class Progress:
@@ -69,7 +69,7 @@ def check_runs(configs) -> None:
     """The model-dependent checks of every distinct run (model options, state and input
     sizes, bounds, supervisor settings), before anything is created: a bad value is one
     error, not a study in which every run fails."""
-    from .closed_loop import resolve
+    from ..runtime.closed_loop import resolve
 
     seen = set()
     for c in configs:
@@ -88,7 +88,7 @@ def compile_notice(configs) -> str | None:
     The NMPC's C libraries live in one cache directory (``$OBSANALYSIS_CACHE/nmpc``);
     when it holds none, the first runs compile them, which takes minutes.
     """
-    from .nmpc import cache_dir
+    from ..nmpc import cache_dir
 
     d = cache_dir()
     if any(d.glob("*.so")) if d.is_dir() else False:
@@ -170,10 +170,10 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=Non
     """Run the chosen paper tables and write ``out_dir/study.json``; returns its path.
 
     ``seeds`` noise realisations per table cell (default
-    :data:`obsanalysis.study.DEFAULT_SEEDS`): the claims are judged on these paired seeds
+    :data:`obsanalysis.study.tables.DEFAULT_SEEDS`): the claims are judged on these paired seeds
     (``paper_tables.json`` ``judging``).
     """
-    from . import study as S
+    from . import tables as S
 
     ids = S.parse_tables(tables) if isinstance(tables, str) else list(tables)
     seeds = S.resolve_seeds(seeds)
@@ -238,7 +238,7 @@ def paper_setting_plan(ids, plan: dict, by_id: dict) -> list[dict]:
 
 def _beside_record(b: dict, ex: dict, out: Path) -> dict:
     """study.json's record of a run in the paper's setting and its counterpart of ours."""
-    from .study import _rel
+    from .tables import _rel
 
     def ref(c):
         rec = ex["records"].get(c.key(__version__))
@@ -295,8 +295,8 @@ def model_facts(config: Settings, setup: dict | None = None) -> dict:
     ``setup_from_paper``; empty: they follow it) and ``not_given`` (the paper's open
     items that concern this model alone), all from the model and its plant spec.
     """
-    from .models import load_model
-    from .study import paper
+    from ..models import load_model
+    from .tables import paper
 
     s = config.scenario
     spec = plant(s.model)
@@ -334,8 +334,8 @@ def front_plan(options, tables) -> dict | None:
     """
     if not getattr(options, "fronts", False):
         return None
-    from .study import paper
     from .sweep import parse_grid, parse_weights
+    from .tables import paper
 
     dflt = FRONT_QUICK if getattr(options, "quick", False) else FRONT_DEFAULTS
     grid = {k: getattr(options, k, None) or v for k, v in dflt.items()}
@@ -392,7 +392,7 @@ def report_models(study_dir: Path | None, sweeps) -> list[str]:
     """The models a report derives: its study's tables' and its sweeps' (in order)."""
     import json
 
-    from .report.load import load_sweeps
+    from ..report.load import load_sweeps
 
     names = []
     if study_dir is not None:
@@ -410,10 +410,10 @@ def run_report(args, progress: Progress | None = None) -> dict:
     (``progress``, or one of its own) covers the whole command. Returns
     :func:`obsanalysis.report.render.render_report`'s ``{format: path}``.
     """
+    from ..report.render import parse_formats
+    from ..results import check_writable
     from .executor import check_jobs
-    from .report.render import parse_formats
-    from .results import check_writable
-    from .study import parse_tables, resolve_seeds
+    from .tables import parse_tables, resolve_seeds
 
     formats = parse_formats(args.format)
     sweeps = parse_sweep_dirs(getattr(args, "sweeps", None))
@@ -435,9 +435,9 @@ def run_report(args, progress: Progress | None = None) -> dict:
 
 def _report(args, out: Path, tables, seeds, plan, sweeps, formats, bar) -> dict:
     """:func:`run_report` after its input is checked."""
-    from .derivation_latex import derivations_for
-    from .diskcache import DiskCache
-    from .report.render import render_report
+    from ..diskcache import DiskCache
+    from ..report.render import render_report
+    from ..symbolic.latex import derivations_for
 
     study_dir = None
     if tables:

@@ -1,7 +1,8 @@
-"""Formats of a :class:`~obsanalysis.derivation.Derivation`: the JSON contract of
+"""Formats of a :class:`~obsanalysis.symbolic.derivation.Derivation`: the JSON contract of
 ``docs/CONTRACTS.md``, text, LaTeX and Markdown (tables of the per-variable verdicts).
 
-Split from :mod:`obsanalysis.derivation`, which re-exports :func:`render` and :func:`to_dict`.
+Split from :mod:`obsanalysis.symbolic.derivation`,
+which re-exports :func:`render` and :func:`to_dict`.
 Every function takes the derivation ``d`` (a ``Derivation``) by its attributes only, so
 this module does not import the one that uses it.
 """
@@ -12,10 +13,10 @@ import json
 
 import sympy as sp
 
-from . import SCHEMA_VERSION
+from .._version import SCHEMA_VERSION
+from ..errors import InputError
+from ..model import Model
 from . import observability as ob
-from .errors import InputError
-from .model import Model
 
 FORMATS = ("text", "latex", "markdown", "json")
 PRETTY_LIMIT = 6000     # characters of str(O) beyond which text output shows structure only

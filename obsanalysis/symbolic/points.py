@@ -1,4 +1,4 @@
-"""Random points at which the observability matrix is evaluated (obsanalysis.identifiability).
+"""Random points at which the observability matrix is evaluated (symbolic.identifiability).
 
 A point gives every variable, input and input derivative a random value of the field the
 rank is computed in (exact residues modulo a prime, or 50-digit reals), so that a rank

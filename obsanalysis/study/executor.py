@@ -13,8 +13,8 @@ import os
 from collections.abc import Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-from .errors import InputError
-from .settings import Settings
+from ..errors import InputError
+from ..settings import Settings
 
 RETRIES = 1  # a run whose worker died is retried this many times
 MAX_JOBS = 256  # local worker processes: each holds CasADi and its NLPs (about 130 MB)
@@ -22,7 +22,7 @@ MAX_JOBS = 256  # local worker processes: each holds CasADi and its NLPs (about 
 
 def run_one(config: Settings):
     """Worker entry point: one closed-loop run (imports inside: cheap to ship)."""
-    from .closed_loop import simulate
+    from ..runtime.closed_loop import simulate
 
     return simulate(config)
 

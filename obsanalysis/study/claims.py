@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .stats import paired_difference, wilson
+from ..stats import paired_difference, wilson
 
 ROWS = ("estimation_error_max", "estimation_error_mean", "tracking_error_min",
         "tracking_error_mean")

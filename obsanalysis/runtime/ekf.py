@@ -94,7 +94,7 @@ def ekf_functions(F: ca.Function, h: ca.Function, est, position=None) -> EKFFunc
     Parameters
     ----------
     F : casadi.Function
-        Discretised step ``F(x, u, p) -> x_next`` (:func:`obsanalysis.dynamics.rk4_step`).
+        Discretised step ``F(x, u, p) -> x_next`` (:func:`obsanalysis.runtime.dynamics.rk4_step`).
     h : casadi.Function
         Measurement ``h(x, p) -> y`` (range, and any other rows that depend on ``z``).
     est : sequence of int
