@@ -6,12 +6,18 @@
   arithmetic mean of a log-normal (the "modified Cox" interval, Zhou & Gao 1997);
 * :func:`paired_difference`: the paired differences ``a_s - factor * b_s`` over seeds
   ``s`` and the t-interval of their mean, on which the claims are judged;
-* :func:`wilson`: the Wilson score interval of a fraction (e.g. diverged runs).
+* :func:`wilson`: the Wilson score interval of a fraction (e.g. diverged runs);
+* :func:`pareto_mask`, :func:`weighted_objective`, :func:`weighted_argmin`: the Pareto set
+  and the weighted-sum minimiser of points to be made small in every coordinate, and
+  :func:`front_points`, :func:`front_weights`: the trade-off of a sweep point (mean
+  tracking error, mean estimation error) as such points. One implementation, for the
+  sweeps (:func:`obsanalysis.study.sweep.front`) and the report's fronts alike.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -107,3 +113,132 @@ def wilson(k: int, n: int) -> tuple[float, float]:
     centre = (p + z2 / (2 * n)) / (1 + z2 / n)
     half = Z975 * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+# -- trade-offs: Pareto set and weighted objective ------------------------------------------
+
+FRONT_KEYS = ("tracking_mean", "estimation_mean")
+"""The coordinates of a sweep's front point (a dict of ``sweep.json`` ``points``)."""
+FRONT_WEIGHTS = ("tracking", "estimation")
+"""The names of the weights of :data:`FRONT_KEYS`, in that order (``--weights``)."""
+
+
+def _points(points) -> np.ndarray:
+    P = np.asarray(points, dtype=float)
+    if P.size == 0:
+        return P.reshape(len(P), 0)
+    if P.ndim != 2:
+        raise ValueError(f"points must be a sequence of coordinate tuples, shape (n, k), "
+                         f"not an array of shape {P.shape}")
+    return P
+
+
+def pareto_mask(points) -> np.ndarray:
+    """Which points no other point dominates, smaller being better in every coordinate.
+
+    Point ``j`` dominates point ``i`` when ``points[j] <= points[i]`` in every coordinate
+    and ``<`` in at least one.
+
+    Parameters
+    ----------
+    points : array_like, shape (n, k)
+        One row per point.
+
+    Returns
+    -------
+    numpy.ndarray of bool, shape (n,)
+        True for the Pareto-optimal points.
+
+    Notes
+    -----
+    Equal points do not dominate each other, so every copy of a tied optimal point is
+    kept. A point with a coordinate that is not finite (NaN, a missing mean, or +-inf)
+    takes no part: it is not optimal and dominates no other point.
+
+    Examples
+    --------
+    >>> pareto_mask([(1, 5), (2, 2), (3, 3), (5, 1)]).tolist()
+    [True, True, False, True]
+    """
+    P = _points(points)
+    finite = np.isfinite(P).all(axis=1)
+    F = P[finite]
+    out = np.zeros(len(P), dtype=bool)
+    for i in np.flatnonzero(finite):
+        x = P[i]
+        out[i] = not bool(np.any(np.all(F <= x, axis=1) & np.any(F < x, axis=1)))
+    return out
+
+
+def weighted_objective(points, weights) -> np.ndarray:
+    """The weighted sums ``sum_j weights[j] * points[i, j]`` of each point.
+
+    Parameters
+    ----------
+    points : array_like, shape (n, k)
+    weights : array_like, shape (k,)
+
+    Returns
+    -------
+    numpy.ndarray, shape (n,)
+        NaN where a coordinate is NaN (or a zero weight meets an infinite coordinate).
+    """
+    P = _points(points)
+    w = np.asarray(weights, dtype=float).reshape(-1)
+    if P.shape[1] not in (0, w.size):
+        raise ValueError(f"{w.size} weights for points of {P.shape[1]} coordinates")
+    if P.shape[1] == 0:
+        return np.zeros(len(P))
+    return (P * w).sum(axis=1)
+
+
+def weighted_argmin(points, weights) -> int | None:
+    """The index of the point of smallest :func:`weighted_objective`.
+
+    Parameters
+    ----------
+    points : array_like, shape (n, k)
+    weights : array_like, shape (k,)
+
+    Returns
+    -------
+    int or None
+        The first such point when several tie; points whose objective is not finite are
+        skipped; None when no point is left.
+    """
+    obj = weighted_objective(points, weights)
+    ok = np.flatnonzero(np.isfinite(obj))
+    if ok.size == 0:
+        return None
+    return int(ok[np.argmin(obj[ok])])
+
+
+def front_points(points: Sequence[Mapping]) -> np.ndarray:
+    """The :data:`FRONT_KEYS` (mean tracking error, mean estimation error) of sweep points.
+
+    Parameters
+    ----------
+    points : sequence of dict
+        Front points of a sweep (``sweep.json`` ``points``).
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 2)
+        NaN where a point has no such mean (no finished run).
+    """
+    def value(p, key):
+        v = p.get(key)
+        try:
+            return math.nan if v is None else float(v)
+        except (TypeError, ValueError):
+            return math.nan
+    return np.array([[value(p, k) for k in FRONT_KEYS] for p in points],
+                    dtype=float).reshape(len(points), len(FRONT_KEYS))
+
+
+def front_weights(weights: Mapping) -> np.ndarray:
+    """The weights of :data:`FRONT_KEYS` from ``{"tracking": w_t, "estimation": w_e}``.
+
+    A weight not given is 1, so ``{}`` weighs both errors equally.
+    """
+    return np.array([float(weights.get(k, 1.0)) for k in FRONT_WEIGHTS])

@@ -19,7 +19,7 @@ from obsanalysis.cli import main
 from obsanalysis.errors import InputError
 from obsanalysis.stats import mean_ci, t975
 from obsanalysis.study.pipeline import run_study, run_sweep
-from obsanalysis.study.sweep import pareto, parse_grid, parse_weights, sweep_configs
+from obsanalysis.study.sweep import parse_grid, parse_weights, sweep_configs
 from obsanalysis.study.tables import TABLE_IDS, parse_tables
 
 SHORT = {"duration": 4.0}
@@ -82,10 +82,6 @@ def test_parse_grid_and_weights():
         parse_weights("speed=2")
     with pytest.raises(InputError, match="non-negative"):
         parse_weights("tracking=-1")
-
-
-def test_pareto():
-    assert pareto([(1, 5), (2, 2), (3, 3), (5, 1)]) == [True, True, False, True]
 
 
 def test_sweep_refuses_bad_seed_count():
@@ -345,3 +341,19 @@ def test_sweep_intervals_of_error_norms_stay_positive():
         lo, hi = p[key]
         assert 0 < lo < hi
     assert p["tracking_mean"] == pytest.approx((0.1 + 0.12 + 5.0) / 3)
+
+
+def test_sweep_front_leaves_out_a_point_without_finite_means():
+    """An alpha whose runs all lack a tracking error has a NaN mean: it is neither
+    Pareto-optimal nor the best point, whatever its place in the grid (stats.pareto_mask,
+    stats.weighted_argmin)."""
+    from obsanalysis.study.sweep import front
+
+    configs = sweep_configs("unicycle", "static", "O1", [0.0, 0.5, 1.0], 1, {})
+    means = (None, 2.0, 1.0)
+    records = {c.key(__version__): {"summary": {
+        "tracking_error": {"mean": m}, "estimation_error": {"mean": 0.1},
+        "ekf": {"diverged": False}}} for c, m in zip(configs, means)}
+    got = front(configs, records, {"tracking": 1.0, "estimation": 1.0})
+    assert [p["pareto"] for p in got["points"]] == [False, False, True]
+    assert got["best"]["alpha"] == 1.0

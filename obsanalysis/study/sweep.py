@@ -6,7 +6,8 @@ study's executor and cache, and reduces it to:
 
 * the trade-off front: mean tracking error against mean estimation error per alpha
   (mean over seeds with a 95 % t interval), its Pareto-optimal points, and the alpha
-  minimising a user-given weighted sum ``w_t * tracking + w_e * estimation``;
+  minimising a user-given weighted sum ``w_t * tracking + w_e * estimation``
+  (:func:`obsanalysis.stats.pareto_mask`, :func:`obsanalysis.stats.weighted_argmin`);
 * the divergence map: the fraction of runs whose EKF diverged per (alpha, initial range,
   range noise).
 
@@ -21,7 +22,14 @@ import numpy as np
 from .._version import __version__
 from ..errors import InputError
 from ..settings import Settings, flat_values, make_settings
-from ..stats import positive_mean_ci
+from ..stats import (
+    front_points,
+    front_weights,
+    pareto_mask,
+    positive_mean_ci,
+    weighted_argmin,
+    weighted_objective,
+)
 from ..textvalues import parse_assignments, parse_number
 
 MAX_POINTS = 1001
@@ -106,16 +114,6 @@ def sweep_configs(model: str, target: str, metric: str, alphas, seeds: int, base
     return out
 
 
-def pareto(points: list[tuple[float, float]]) -> list[bool]:
-    """Which points are not dominated (smaller is better in both coordinates)."""
-    flags = []
-    for i, (a, b) in enumerate(points):
-        dominated = any((c <= a and d <= b) and (c < a or d < b)
-                        for j, (c, d) in enumerate(points) if j != i)
-        flags.append(not dominated)
-    return flags
-
-
 def front(configs, records: dict, weights: dict) -> dict:
     """Reduce a sweep's runs to the front per alpha, the best alpha and the divergence map."""
     groups: dict = {}
@@ -139,12 +137,13 @@ def front(configs, records: dict, weights: dict) -> dict:
                     "estimation_mean": em, "estimation_ci95": [elo, ehi],
                     "divergence_fraction": float(np.mean([s["ekf"]["diverged"] for s in ss]))})
     ok = [p for p in pts if p["runs"]]
-    flags = pareto([(p["tracking_mean"], p["estimation_mean"]) for p in ok])
-    for p, f in zip(ok, flags):
-        p["pareto"] = f
-        p["objective"] = (weights["tracking"] * p["tracking_mean"]
-                          + weights["estimation"] * p["estimation_mean"])
-    best = min(ok, key=lambda p: p["objective"]) if ok else None
+    # one Pareto filter and objective for sweeps and the report (obsanalysis.stats)
+    xy, w = front_points(ok), front_weights(weights)
+    for p, f, obj in zip(ok, pareto_mask(xy), weighted_objective(xy, w)):
+        p["pareto"] = bool(f)
+        p["objective"] = float(obj)
+    i = weighted_argmin(xy, w)
+    best = None if i is None else ok[i]
     dmap = [{"alpha": k[0], "initial_range": k[1], "range_std": k[2],
              "runs": sum(s is not None for s in v),
              "divergence_fraction": (float(np.mean([s["ekf"]["diverged"] for s in v if s]))
