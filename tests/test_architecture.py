@@ -137,8 +137,8 @@ def test_imports_of_resolves_relative_imports(tmp_path):
     assert "jinja2" in got
 
 
-@pytest.mark.parametrize("path", sorted((PACKAGE / "report").glob("*.py")),
-                         ids=lambda p: p.name)
+@pytest.mark.parametrize("path", _sources("report"),
+                         ids=lambda p: str(p.relative_to(PACKAGE / "report")))
 def test_report_imports_no_solver_and_no_runner(path):
     bad = sorted(m for m in imports_of(path) if _forbidden(m))
     assert not bad, f"{path.relative_to(ROOT)} imports {', '.join(bad)}"

@@ -1,10 +1,12 @@
 """The report stage: study directory (JSON + NPZ) in, HTML and PDF out.
 
-``figures`` (data in, Figure out), ``math`` (LaTeX to SVG), ``load`` (study files),
-``compare`` (ours vs the paper), ``sections`` (one builder per report section),
-``cache`` (rendered figures, equations and derivations kept in ``<study>/report-cache``)
-and ``render`` (jinja2 -> HTML, WeasyPrint -> PDF, the ``obsanalysis report`` command,
-with ``--fronts`` the alpha sweeps under ``<study>/sweeps/``).
+``figures`` (data in, Figure out), ``equations`` (LaTeX to SVG), ``load`` (study files),
+``compare`` (ours vs the paper), ``format`` (how numbers are read and printed),
+``context`` (what the sections share: figure numbering and drawing, caches, common
+words), ``sections/`` (one module per group of sections, beside their partial
+templates), ``cache`` (rendered figures, equations and derivations kept in
+``<study>/report-cache``), ``export`` (tables and figures as files) and ``render``
+(jinja2 -> HTML, WeasyPrint -> PDF, with sweeps the fronts and divergence maps).
 """
 
 from .render import render_report

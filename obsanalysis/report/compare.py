@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .format import number
+
 RATIO = 2.0
 
 ROW_LABELS = {
@@ -47,16 +49,11 @@ class Row:
     order_differs: bool | None  # None: fewer than two comparable cells
 
 
-def _num(v):
-    try:
-        return None if v is None else float(v)
-    except (TypeError, ValueError):
-        return None
-
-
 def compare_cell(ours, paper, ratio: float = RATIO) -> Cell:
-    """A :class:`Cell`; the ratio is undefined (None) when either value is missing or zero."""
-    ours, paper = _num(ours), _num(paper)
+    """A :class:`Cell`; the ratio is undefined (None) when either value is missing or zero.
+
+    A value that is not a finite number counts as missing (:func:`~.format.number`)."""
+    ours, paper = number(ours), number(paper)
     if ours is None or paper is None:
         return Cell(ours, paper, None, False)
     if paper == 0 or ours == 0:
@@ -74,7 +71,7 @@ def order_differs(ours, paper) -> bool | None:
 
     Missing cells are dropped; None when fewer than two cells remain.
     """
-    pairs = [(_num(o), _num(p)) for o, p in zip(ours, paper)]
+    pairs = [(number(o), number(p)) for o, p in zip(ours, paper)]
     pairs = [(o, p) for o, p in pairs if o is not None and p is not None]
     if len(pairs) < 2:
         return None

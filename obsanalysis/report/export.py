@@ -19,6 +19,7 @@ import tempfile
 from pathlib import Path
 
 from .compare import ROW_LABELS
+from .format import fixed
 
 _TEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#",
                 "_": r"\_", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}",
@@ -32,16 +33,6 @@ def tex_escape(text) -> str:
     out = str(text)
     out = "".join(_TEX_SPECIAL.get(ch, ch) for ch in out)
     return out.replace("$$", "")
-
-
-def _num(v, digits: int = 4) -> str:
-    if v is None:
-        return ""
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        return str(v)
-    return "" if f != f else f"{f:.{digits}f}"
 
 
 def _csv(header: list, rows: list) -> str:
@@ -76,18 +67,18 @@ def table_rows(t) -> tuple[list, list]:
     for key, (quantity, stat) in ROW_LABELS.items():
         row = [quantity, stat]
         for i in range(len(t.alphas)):
-            row += [_num((t.ours.get(key) or [None] * (i + 1))[i]),
-                    _num((t.paper.get(key) or [None] * (i + 1))[i])]
+            row += [fixed((t.ours.get(key) or [None] * (i + 1))[i]),
+                    fixed((t.paper.get(key) or [None] * (i + 1))[i])]
             if ens:
                 ci = (ens["ci95"].get(key) or [None] * (i + 1))[i] or [None, None]
-                row += [_num(ens["mean"][key][i]), _num(ci[0]), _num(ci[1])]
+                row += [fixed(ens["mean"][key][i]), fixed(ci[0]), fixed(ci[1])]
         rows.append(row)
     return header, rows
 
 
 def _claims_rows(claims) -> tuple[list, list]:
     header = ["claim", "table", "verdict", "robustness", "seeds", "text"]
-    rows = [[c.get("id"), c.get("table"), c.get("verdict") or "", _num(c.get("robustness"), 2),
+    rows = [[c.get("id"), c.get("table"), c.get("verdict") or "", fixed(c.get("robustness"), 2),
              c.get("seeds") or "", c.get("text") or ""] for c in claims]
     return header, rows
 
@@ -102,9 +93,9 @@ def export(out_dir, study, claims: list, figures: list, parameters: list | None 
 
     ``claims`` are claim dicts with ``verdict``; ``figures`` the report's figure items
     (``number``, ``svg`` and ``pdf``, base64); ``parameters`` the models' parameter
-    tables (:func:`obsanalysis.report.sections.parameter_tables`: ``model``, ``title``,
-    ``rows``). Each directory is written in full to a
-    temporary directory first and then put in place of the old one, so a failed export
+    tables (:func:`obsanalysis.report.sections.configuration.parameter_tables`:
+    ``model``, ``title``, ``rows``). Each directory is written in full to a temporary
+    directory first and then put in place of the old one, so a failed export
     leaves the previous one (or none), never a mixture.
     """
     out = Path(out_dir)

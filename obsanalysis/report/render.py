@@ -31,9 +31,11 @@ from ..errors import InputError, ObsError
 from ..results import WRITE_ERRNOS, OutputError, write_error
 from ..settings import flatten
 from .cache import DiskCache
+from .context import Context
 from .equations import MathRenderer
+from .format import FILTERS
 from .load import empty_study, load_study, load_sweeps
-from .sections import SECTIONS, Context
+from .sections import SECTIONS
 
 TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
 FORMATS = ("html", "pdf")
@@ -46,45 +48,12 @@ class ReportError(ObsError, RuntimeError):
     """The report could not be rendered (template, figure or PDF failure)."""
 
 
-def _fmt(value, digits: int = 4) -> str:
-    """A table number as the paper prints it (4 decimals; fewer above 100); None -> missing."""
-    if value is None:
-        return "missing"
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        return str(value)
-    if v != v:
-        return "nan"
-    return f"{v:.1f}" if abs(v) >= 100 else f"{v:.{digits}f}"
-
-
-def _ratio(r) -> str:
-    """``×17``, ``×3.4``, ``×0.26``: how many times the paper's value ours is."""
-    if r is None:
-        return ""
-    return f"×{r:.0f}" if abs(r) >= 10 else f"×{r:.2g}"
-
-
-def _pct(value) -> str:
-    """A fraction as a percentage (``0.25`` -> ``25 %``); None -> ``–``."""
-    if value is None:
-        return "–"
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        return str(value)
-    return "nan" if v != v else f"{100 * v:.0f} %"
-
-
 def environment(templates_dir: Path = TEMPLATES) -> jinja2.Environment:
     """The report's jinja2 environment: autoescape on, strict undefined, number filters."""
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_dir)), autoescape=True,
                              undefined=jinja2.StrictUndefined, trim_blocks=True,
                              lstrip_blocks=True)
-    env.filters["num"] = _fmt
-    env.filters["ratio"] = _ratio
-    env.filters["pct"] = _pct
+    env.filters.update(FILTERS)
     return env
 
 
@@ -277,8 +246,9 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
 
 
 def _export(ctx, out: Path) -> None:
+    from .context import verdict
     from .export import export
-    from .sections import parameter_tables, verdict
+    from .sections.configuration import parameter_tables
 
     claims = [dict(c, verdict=verdict(c)) for c in ctx.study.claims]
     try:

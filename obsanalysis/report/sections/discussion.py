@@ -7,6 +7,9 @@ paper's, where the EKF diverged) and checks the paper's arguments about each met
 (its Sec. III-C, "Discussion of Metrics") against the paths of our runs.
 How a model's runs depart from the paper's setting is recorded in the results (its
 plant spec's ``departures``, study.json ``models``); nothing here knows a model.
+:func:`build_discussion` is the section's builder.
+
+Partial: ``discussion.html.j2``.
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from ..context import Context, claim_view, study_seeds
 
 PATH_ROW = "path_deviation"
 
@@ -144,7 +149,7 @@ def discussion(study, claims: list, seeds: int, maps: bool = False,
                models: dict | None = None) -> dict | None:
     """Paragraph data for ``id="discussion"``: agreement, differences, metric arguments.
 
-    ``claims`` are the claim views of :func:`obsanalysis.report.sections.claim_view`;
+    ``claims`` are the claim views of :func:`obsanalysis.report.context.claim_view`;
     ``maps`` says whether the report has divergence maps to point to; ``models`` the
     study's model facts (study.json ``models``): the sizes of errors and the paper's
     metric arguments are compared on the tables whose runs follow the paper's setting,
@@ -192,3 +197,11 @@ def discussion(study, claims: list, seeds: int, maps: bool = False,
     return {"seeds": seeds, "quick": bool(study.raw.get("quick")), "agree": agree,
             "differ": diffs, "notes": notes, "metrics": _metric_checks(same),
             "n_hold": len(hold), "n_claims": len(claims)}
+
+
+def build_discussion(ctx: Context) -> dict | None:
+    """Agreement, differences and the paper's metric arguments, from the data."""
+    seeds = study_seeds(ctx.study)
+    maps = any(sw.has_grid for sw in ctx.extra.get("sweeps") or [])
+    return discussion(ctx.study, [claim_view(c, seeds) for c in ctx.study.claims], seeds,
+                      maps=maps, models=ctx.study.raw.get("models") or {})

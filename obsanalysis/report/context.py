@@ -1,0 +1,217 @@
+"""What the report's sections share: the :class:`Context` they are built in (the
+study, the typesetter, figure numbering and drawing, the caches), the :class:`Section`
+record, and the words and readers more than one section uses (metric names, the
+scenario of a table, a model's recorded facts, seeds, claim verdicts).
+
+Figures are requested by name (:meth:`Context.figure`) while the sections are built, so
+they are numbered in document order, and drawn afterwards (:meth:`Context.draw_figures`),
+from the cache or in worker processes. A figure's cache key is the digest of its
+function's name and arguments, the source of :mod:`obsanalysis.report.figures` and the
+matplotlib version.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import figures as F
+from .cache import DiskCache, digest, source_hash
+from .equations import MathRenderer
+from .format import number
+from .load import Study, Table
+
+METRIC_WORDS = {"O1": "inverse condition number", "O2": "determinant squared",
+                "O3": "trace of the EKF covariance",
+                "O4": "smallest eigenvalue of the observability Gramian"}
+
+
+def model_facts(study: Study, model: str) -> dict:
+    """What the results record about ``model`` (study.json ``models``, written by
+    :func:`obsanalysis.study.pipeline.model_facts`); empty for an older study."""
+    facts = (study.raw.get("models") or {}).get(model)
+    return facts if isinstance(facts, dict) else {}
+
+
+def _hashable(obj):
+    """``obj`` with numpy arrays replaced by a digest of their bytes (for cache keys)."""
+    if isinstance(obj, np.ndarray):
+        a = np.ascontiguousarray(obj)
+        return ["ndarray", a.dtype.str, list(a.shape),
+                hashlib.sha256(a.tobytes()).hexdigest()]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Mapping):
+        return {str(k): _hashable(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(obj, (list, tuple)):
+        return [_hashable(v) for v in obj]
+    if isinstance(obj, (set, frozenset)):
+        return sorted((_hashable(v) for v in obj), key=repr)
+    return obj
+
+
+@dataclass
+class Context:
+    """What builders share: the study, the math typesetter, the figures and the caches.
+
+    Figures are drawn after all builders ran (:meth:`draw_figures`): a builder asks for
+    one with :meth:`figure`, gets its number and caption at once and its ``src`` filled
+    in later, from the on-disk cache when the same inputs were drawn before, else in
+    worker processes when there are several to draw.
+    """
+
+    study: Study
+    derivations: dict = field(default_factory=dict)
+    math: MathRenderer = field(default_factory=MathRenderer)
+    figures: list = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+    cache: DiskCache = field(default_factory=DiskCache)
+    pdf: bool = False  # also draw every figure as PDF (``item["pdf"]``, base64)
+    on_figure: Callable | None = None  # called with each figure drawn (progress)
+    _pending: list = field(default_factory=list, repr=False)
+
+    def figure(self, caption: str, kind: str, *args, key=None, **kwargs) -> dict:
+        """Number a figure ``kind(*args, **kwargs)`` (a function of :mod:`.figures`).
+
+        ``key`` is what the drawing depends on beyond the arguments' values; by default
+        the arguments themselves (arrays by the digest of their bytes). Returns
+        ``{number, caption, src, id}``; ``src`` is set by :meth:`draw_figures`.
+        """
+        n = len(self.figures) + 1
+        item = {"number": n, "caption": caption, "src": None, "id": f"figure-{n}"}
+        self.figures.append(item)
+        parts = _hashable([kind, args, kwargs] if key is None else [kind, key, kwargs])
+        cache_key = digest("figure", parts, _FIGURE_CODE, _mpl_version())
+        self._pending.append((item, kind, args, kwargs, cache_key))
+        return item
+
+    def draw_figures(self, jobs: int | None = None) -> dict:
+        """Fill in every pending figure's ``src``; returns ``{"cached", "drawn"}`` counts.
+
+        Figures not in the cache are drawn in up to ``jobs`` worker processes (default:
+        the number of cores) when there are at least :data:`PARALLEL_MIN` of them, else
+        here; each drawn SVG is written to the cache.
+        """
+        todo = []
+        for item, kind, args, kwargs, key in self._pending:
+            svg = self.cache.get("figures", key, "svg")
+            pdf = self.cache.get("figures", key, "pdf.b64") if self.pdf else None
+            if svg is not None and "<svg" in svg and (pdf or not self.pdf):
+                item["src"], item["svg"], item["pdf"] = F.svg_data_uri(svg), svg, pdf
+            else:
+                todo.append((item, kind, args, kwargs, key))
+        self._pending = []
+        for (item, *_rest, key), got in zip(todo, _draw_all(todo, jobs, self.pdf)):
+            svg, pdf = got if self.pdf else (got, None)
+            self.cache.put("figures", key, svg, "svg")
+            if pdf is not None:
+                self.cache.put("figures", key, pdf, "pdf.b64")
+            item["src"], item["svg"], item["pdf"] = F.svg_data_uri(svg), svg, pdf
+            if self.on_figure is not None:
+                self.on_figure(item)
+        return {"cached": len(self.figures) - len(todo), "drawn": len(todo)}
+
+
+PARALLEL_MIN = 4  # fewer figures than this are drawn here
+
+
+def _draw_all(todo: list, jobs: int | None, pdf: bool = False) -> list:
+    """SVG text of each ``(item, kind, args, kwargs, key)``, in order, in parallel if worth it.
+
+    Workers are forked (they start in milliseconds and need no importable ``__main__``),
+    and only from a single-threaded process, where forking is safe; otherwise, or if
+    no pool can be made, the figures are drawn here.
+    """
+    import multiprocessing as mp
+    import threading
+
+    jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
+    calls = [(kind, args, kwargs, key[:16], *((True,) if pdf else ()))
+             for _item, kind, args, kwargs, key in todo]
+    if (jobs > 1 and len(calls) >= PARALLEL_MIN and threading.active_count() == 1
+            and "fork" in mp.get_all_start_methods()):
+        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            with ProcessPoolExecutor(max_workers=min(jobs, len(calls)),
+                                     mp_context=mp.get_context("fork")) as ex:
+                return list(ex.map(F.render_svg, *zip(*calls)))
+        except (OSError, BrokenProcessPool):  # no pool here: draw serially
+            pass
+    return [F.render_svg(*c) for c in calls]
+
+
+def _mpl_version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("matplotlib")
+    except metadata.PackageNotFoundError:
+        return "?"
+
+
+_FIGURE_CODE = source_hash(F)
+
+
+@dataclass(frozen=True)
+class Section:
+    """A report section: its anchor id, heading, partial template and builder."""
+
+    id: str
+    title: str
+    template: str
+    build: Callable[[Context], dict | None]
+
+
+def scenario(t: Table) -> str:
+    """Words for a table's scenario, e.g. ``unicycle, static target, O1``."""
+    return f"{t.model}, {t.target} target, {t.metric} ({METRIC_WORDS.get(t.metric, t.metric)})"
+
+
+def study_seeds(study: Study) -> int:
+    """The seeds per table cell of the study (study.json ``seeds``; 1 if not recorded)."""
+    try:
+        return max(1, int(study.raw.get("seeds") or 1))
+    except (TypeError, ValueError):
+        return 1
+
+
+VERDICTS = ("holds", "does not hold", "within noise", "not judged")
+
+
+def verdict(claim) -> str:
+    """A claim's verdict: ``holds``, ``does not hold``, ``within noise`` or ``not judged``.
+
+    ``claim`` is a claim dict of study.json (its ``verdict``); for a study written before
+    the ensemble judging (only ``holds``) or a bare bool, ``holds``/``does not hold``/
+    ``not judged``.
+    """
+    if isinstance(claim, dict):
+        if claim.get("verdict") in VERDICTS:
+            return claim["verdict"]
+        claim = claim.get("holds")
+    return {True: "holds", False: "does not hold"}.get(claim, "not judged")
+
+
+def claim_view(c: dict, seeds: int) -> dict:
+    """A claim for the templates: verdict, robustness in words, the paired differences."""
+    rob = number(c.get("robustness"))
+    n = int(c.get("seeds") or seeds or 1)
+    comps = []
+    for k in c.get("comparisons") or []:
+        ci = k.get("ci95") or [None, None]
+        frac = k.get("kind") == "fraction"
+        comps.append({"claim": k.get("claim", ""), "mean": number(k.get("mean")),
+                      "lo": number(ci[0]), "hi": number(ci[1]), "n": k.get("n"), "fraction": frac,
+                      "sign": {1: "above zero", -1: "below zero", 0: "contains zero"}.get(
+                          k.get("sign"), "–") if not frac else
+                      {1: "above 1/2", -1: "below 1/2" if k.get("alpha_a") is not None
+                       else "not zero", 0: "contains 1/2"}.get(k.get("sign"), "–")})
+    return dict(c, verdict=verdict(c), robustness=rob, seeds=n,
+                held_in=None if rob is None else int(round(rob * n)), comparisons=comps,
+                first_seed=c.get("first_seed"))

@@ -1,0 +1,64 @@
+"""Numbers as the report reads and prints them: one place for all of it.
+
+* :func:`number`: a value of a results file as a float, or None when it is missing, not
+  a number or not finite (the writers store non-finite numbers as ``null``, so NaN and
+  infinities read as missing too);
+* :func:`table_number`, :func:`ratio`, :func:`percent`: the templates' ``num``,
+  ``ratio`` and ``pct`` filters (:data:`FILTERS`);
+* :func:`fixed`: a number with fixed decimals for the exported CSV and LaTeX tables.
+"""
+
+from __future__ import annotations
+
+import math
+
+
+def number(v) -> float | None:
+    """``v`` as a float; None when it is None, not a number, or not finite."""
+    try:
+        v = None if v is None else float(v)
+    except (TypeError, ValueError):
+        return None
+    return v if v is not None and math.isfinite(v) else None
+
+
+def table_number(value, digits: int = 4) -> str:
+    """A table number as the paper prints it (4 decimals; fewer above 100); None -> missing."""
+    if value is None:
+        return "missing"
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    if v != v:
+        return "nan"
+    return f"{v:.1f}" if abs(v) >= 100 else f"{v:.{digits}f}"
+
+
+def ratio(r) -> str:
+    """``×17``, ``×3.4``, ``×0.26``: how many times the paper's value ours is."""
+    if r is None:
+        return ""
+    return f"×{r:.0f}" if abs(r) >= 10 else f"×{r:.2g}"
+
+
+def percent(value) -> str:
+    """A fraction as a percentage (``0.25`` -> ``25 %``); None -> ``–``."""
+    if value is None:
+        return "–"
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    return "nan" if v != v else f"{100 * v:.0f} %"
+
+
+def fixed(v, digits: int = 4) -> str:
+    """``v`` with ``digits`` decimals for an exported table; ``""`` when :func:`number`
+    reads it as missing."""
+    x = number(v)
+    return "" if x is None else f"{x:.{digits}f}"
+
+
+FILTERS = {"num": table_number, "ratio": ratio, "pct": percent}
+"""The jinja2 filters of :func:`obsanalysis.report.render.environment`."""

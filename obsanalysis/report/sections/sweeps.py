@@ -1,0 +1,243 @@
+"""The dense alpha sweeps (``obsanalysis report --fronts``): per scenario the trade-off
+fronts of all its metrics with a recommendation generated from the numbers
+(:func:`recommend`), and per sweep that varied initial range or range noise a heat map of
+EKF divergence with a sentence of where the estimate survives (:func:`alive_sentence`).
+The Pareto set and the weighted objective are those of the sweeps
+(:mod:`obsanalysis.stats`).
+
+Partials: ``fronts.html.j2``, ``divergence.html.j2``.
+"""
+
+from __future__ import annotations
+
+from ...settings import flatten
+from ...stats import (
+    front_points,
+    front_weights,
+    pareto_mask,
+    weighted_argmin,
+    weighted_objective,
+)
+from ..context import METRIC_WORDS, Context
+from ..format import number
+from ..load import Sweep
+
+
+def _scenarios(sweeps) -> dict:
+    groups: dict = {}
+    for sw in sweeps:
+        groups.setdefault((sw.label, sw.target), []).append(sw)
+    return groups
+
+
+def _usable(p) -> bool:
+    return bool(p.get("runs")) and number(p.get("tracking_mean")) is not None \
+        and number(p.get("estimation_mean")) is not None
+
+
+def _ci_words(mean, ci) -> str:
+    lo, hi = (ci or [None, None])[:2] if isinstance(ci, (list, tuple)) else (None, None)
+    if number(lo) is None or number(hi) is None or lo == hi:
+        return f"{mean:.3f} m"
+    return f"{mean:.3f} m (95 % CI {lo:.3f} to {hi:.3f})"
+
+
+def objective(p, weights) -> float:
+    """``w_t * mean tracking error + w_e * mean estimation error`` of a sweep point
+    (:func:`obsanalysis.stats.weighted_objective`; a weight not given is 1)."""
+    return float(weighted_objective(front_points([p]), front_weights(weights))[0])
+
+
+def _alpha_list(alphas) -> str:
+    return ", ".join(f"{a:g}" for a in alphas)
+
+
+def recommend(model: str, target: str, sweeps, weights: dict) -> dict | None:
+    """The (metric, alpha) minimising the weighted objective over a scenario's sweeps.
+
+    Returns ``{"metric", "alpha", "objective", "point", "pareto": [(metric, alpha)],
+    "runner_up", "text"}``, the sentence generated from these numbers alone; None when
+    no point of any sweep has finished runs.
+    """
+    cands = [(sw.metric, p) for sw in sweeps for p in sw.points if _usable(p)]
+    if not cands:
+        return None
+    order = {sw.metric: i for i, sw in enumerate(sweeps)}
+    scored = sorted(cands, key=lambda mp: (objective(mp[1], weights), order[mp[0]],
+                                           mp[1]["alpha"]))
+    metric, best = scored[0]
+    obj = objective(best, weights)
+    front = pareto_mask(front_points([p for _m, p in cands]))
+    par = sorted(((m, float(p["alpha"])) for (m, p), f in zip(cands, front) if f),
+                 key=lambda ma: (order[ma[0]], ma[1]))
+    runner = next(((m, p) for m, p in scored if m != metric), None)
+    wt, we = float(weights.get("tracking", 1.0)), float(weights.get("estimation", 1.0))
+    seeds = sorted({sw.seeds for sw in sweeps})
+    n_runs = sum(int(p.get("runs") or 0) for _m, p in cands)
+    text = (f"For the {model} with a {target} target, {metric} "
+            f"({METRIC_WORDS.get(metric, metric)}) at α = {best['alpha']:g} minimises "
+            f"{wt:g} × mean tracking error + {we:g} × mean estimation error over the "
+            f"{len(cands)} (metric, α) points swept ({n_runs} runs, "
+            f"{'/'.join(str(s) for s in seeds)} seed{'s' if seeds != [1] else ''} per grid "
+            f"cell): {obj:.3f} m, with mean tracking error "
+            f"{_ci_words(best['tracking_mean'], best.get('tracking_ci95'))} and mean "
+            f"estimation error {_ci_words(best['estimation_mean'], best.get('estimation_ci95'))}.")
+    div = number(best.get("divergence_fraction"))
+    if div:
+        text += f" Its EKF diverged in {100 * div:.0f} % of the runs."
+    if runner is not None:
+        r_obj = objective(runner[1], weights)
+        rel = (r_obj - obj) / obj if obj else None
+        how = ("." if rel is None else " (a tie: within 1 %)." if rel < 0.01
+               else f" ({100 * rel:.0f} % more).")
+        text += (f" The best of another metric, {runner[0]} at α = {runner[1]['alpha']:g}, "
+                 f"reaches {r_obj:.3f} m" + how)
+    if float(best["alpha"]) == 1.0:
+        text += (" At α = 1 the cost has no observability term (pure tracking), so there the "
+                 "metric makes no difference.")
+        below = next(((m, p) for m, p in scored if float(p["alpha"]) < 1.0), None)
+        if below is not None:
+            text += (f" The best point that does weigh observability is {below[0]} at "
+                     f"α = {below[1]['alpha']:g}, with {objective(below[1], weights):.3f} m.")
+    by_metric = {}
+    for m, a in par:
+        by_metric.setdefault(m, []).append(a)
+    text += (" Pareto-optimal (no other point has both a lower mean tracking and a lower mean "
+             "estimation error): " + "; ".join(f"{m} at α = {_alpha_list(a)}"
+                                               for m, a in by_metric.items()) + ".")
+    return {"metric": metric, "alpha": float(best["alpha"]), "objective": obj, "point": best,
+            "pareto": par, "runner_up": runner, "text": text, "weights": {"tracking": wt,
+                                                                          "estimation": we}}
+
+
+def _grid_words(sw: Sweep) -> str:
+    parts = [f"{sw.seeds} seed{'s' if sw.seeds != 1 else ''}"]
+    if sw.ranges:
+        parts.append(f"initial ranges {_alpha_list(sw.ranges)} m")
+    if sw.noises:
+        parts.append(f"range noise {_alpha_list(sw.noises)} m")
+    return " × ".join(parts)
+
+
+def build_fronts(ctx: Context) -> dict | None:
+    """Per scenario: the trade-off fronts of all its metrics and a generated recommendation.
+
+    Left out (None) unless the report was given sweeps (``obsanalysis report --fronts``).
+    """
+    sweeps = ctx.extra.get("sweeps") or []
+    if not sweeps:
+        return None
+    items = []
+    for (model, target), group in _scenarios(sweeps).items():
+        weights = group[0].weights
+        mixed = any(sw.weights != weights for sw in group)
+        rec = recommend(model, target, group, weights)
+        rows = []
+        for sw in group:
+            ok = [p for p in sw.points if _usable(p)]
+            i = weighted_argmin(front_points(ok), front_weights(weights))
+            b = None if i is None else ok[i]
+            rows.append({"metric": sw.metric, "words": METRIC_WORDS.get(sw.metric, sw.metric),
+                         "best": b, "objective": objective(b, weights) if b else None,
+                         "missing": [p["alpha"] for p in sw.points if not _usable(p)],
+                         "pareto": [p["alpha"] for p in ok if p.get("pareto")],
+                         "grid": _grid_words(sw), "n_alphas": len(sw.points)})
+        metrics = ", ".join(sw.metric for sw in group)
+        ensemble = "; ".join(dict.fromkeys(_grid_words(sw) for sw in group))
+        fig = ctx.figure(
+            f"Trade-off fronts, {model}, {target} target ({metrics}): mean tracking error "
+            f"against mean estimation error over {ensemble} per α (labelled), bars the 95 % "
+            f"intervals; filled points are Pareto-optimal within their metric, ringed ones "
+            f"over all metrics, the square is the recommendation.",
+            "front_figure", {sw.metric: sw.points for sw in group},
+            overall=rec["pareto"] if rec else None,
+            best=(rec["metric"], rec["alpha"]) if rec else None)
+        items.append({"model": model, "target": target, "recommendation": rec, "rows": rows,
+                      "figure": fig, "weights": weights, "mixed_weights": mixed})
+    return {"items": items}
+
+
+def _runs_of_alphas(alphas, alive) -> str:
+    """``0–0.5, 1`` for the alphas (sorted grid) whose flag in ``alive`` is set."""
+    spans, start = [], None
+    for i, ok in enumerate(list(alive) + [False]):
+        if ok and start is None:
+            start = i
+        elif not ok and start is not None:
+            a, b = alphas[start], alphas[i - 1]
+            spans.append(f"{a:g}" if start == i - 1 else f"{a:g}–{b:g}")
+            start = None
+    return ", ".join(spans)
+
+
+def _none_first(v):
+    return -1.0 if v is None else float(v)
+
+
+def alive_sentence(sw: Sweep) -> str:
+    """Where the sweep's metric keeps the EKF estimate alive, in words, from its map."""
+    cells = [c for c in sw.divergence_map if number(c.get("divergence_fraction")) is not None]
+    name = f"{sw.metric} ({METRIC_WORDS.get(sw.metric, sw.metric)})"
+    if not cells:
+        return f"{name}: no finished runs to judge."
+    alphas = sorted({float(c["alpha"]) for c in sw.divergence_map})  # gaps break the spans
+    n_runs = sum(int(c.get("runs") or 0) for c in cells)
+
+    def lvl(v, unit=" m"):
+        return "the default" if v is None else f"{v:g}{unit}"
+    worst = max(cells, key=lambda c: c["divergence_fraction"])
+    if worst["divergence_fraction"] == 0:
+        return (f"{name}: the EKF kept the estimate in all {n_runs} runs, over α "
+                f"{alphas[0]:g}–{alphas[-1]:g}" + (f", initial ranges {_alpha_list(sw.ranges)} m"
+                                                   if sw.ranges else "")
+                + (f" and range noise {_alpha_list(sw.noises)} m" if sw.noises else "") + ".")
+    alive = sum(c["divergence_fraction"] == 0 for c in cells)
+    parts = []
+    for sd in sorted({c.get("range_std") for c in cells}, key=_none_first):
+        for r in sorted({c.get("initial_range") for c in cells}, key=_none_first):
+            row = {float(c["alpha"]): c["divergence_fraction"] == 0 for c in cells
+                   if c.get("range_std") == sd and c.get("initial_range") == r}
+            ok = _runs_of_alphas(alphas, [row.get(a, False) for a in alphas])
+            where = f"starting {lvl(r)} away" + (f" with range noise {lvl(sd)}"
+                                                 if sw.noises else "")
+            parts.append(f"{where}, for {'α = ' + ok if ok else 'no α'}")
+    return (f"{name}: no run diverged in {alive} of {len(cells)} grid cells ({n_runs} runs). "
+            f"The EKF kept the estimate in every run " + "; ".join(parts) + ". The worst "
+            f"cell is α = {worst['alpha']:g}, initial range {lvl(worst.get('initial_range'))}, "
+            f"range noise {lvl(worst.get('range_std'))}, where "
+            f"{100 * worst['divergence_fraction']:.0f} % of its {worst.get('runs')} runs "
+            f"diverged.")
+
+
+def build_divergence(ctx: Context) -> dict | None:
+    """Per sweep that varied initial range or noise: a heat map of EKF divergence, in words too.
+
+    Left out (None) unless the report was given such sweeps.
+    """
+    sweeps = [sw for sw in ctx.extra.get("sweeps") or [] if sw.has_grid and sw.divergence_map]
+    if not sweeps:
+        return None
+    items = []
+    for (model, target), group in _scenarios(sweeps).items():
+        for sw in group:
+            fig = ctx.figure(
+                f"Where the estimate survives, {model}, {target} target, {sw.metric}: the "
+                f"percentage of runs whose EKF diverged ({_grid_words(sw)}) for each α and "
+                f"initial range; one panel per range-noise level; “–”: no finished run.",
+                "divergence_figure", sw.divergence_map)
+            items.append({"model": model, "target": target, "metric": sw.metric,
+                          "sentence": alive_sentence(sw), "figure": fig})
+    return {"items": items,
+            "criterion": _criterion(flatten(sweeps[0].raw.get("base_config") or {}))}
+
+
+def _criterion(config: dict) -> str | None:
+    """The divergence test of a run configuration in words, if it records one."""
+    try:
+        bound = float(config["nees_bound"])
+        window = int(config.get("window", config.get("divergence_window")))
+        err = float(config.get("error", config.get("divergence_error")))
+    except (KeyError, TypeError, ValueError):
+        return None
+    return (f"NEES above {bound:g} for {window} consecutive steps while the position error "
+            f"exceeds {err:g} m")
