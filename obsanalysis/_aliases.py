@@ -37,6 +37,7 @@ MOVED = {
     "fastcall": "runtime.fastcall",
     "closed_loop": "runtime.closed_loop",
     "report.math": "report.equations",
+    "report.discussion": "report.sections.discussion",
 }
 
 
