@@ -1,6 +1,6 @@
 """Speed of ``obsanalysis derive`` (start-up included) against a naive SymPy baseline.
 
-Targets (issue 2): ``derive unicycle --order 3`` under 1 s and ``derive fish`` under 5 s
+Targets: ``derive unicycle --order 3`` under 1 s and ``derive fish`` under 5 s
 of process time. Each command runs as a fresh subprocess; the median over ``repeats``
 of wall time and of CPU time (user + sys of the child) is reported. The baseline builds
 the observability matrix with SymPy's ``jacobian`` and calls blanket ``simplify`` on it,

@@ -9,7 +9,7 @@ implementation: parameters appended to the state with zero dynamics, Lie derivat
 automatic choice), ``Matrix.rank()`` of O and of O with each column deleted (the
 STRIKE-GOLDD recipe, symbolically), in a subprocess with a time-out.
 
-Targets (issue 13): SIWR and Goodwin (4 states, 7 parameters) with every verdict and two
+Targets: SIWR and Goodwin (4 states, 7 parameters) with every verdict and two
 checks under 5 s of process time; every model the baseline finishes at least 10x faster.
 Both are reported as whole-process wall time and as compute time after the imports
 (``compute_s``, measured inside each child: the ~1 s of importing SymPy, SymEngine,

@@ -1,6 +1,6 @@
 """Speed of ``obsanalysis report``: a cold render and a re-render from the cache.
 
-Target (issue 5): re-rendering from the cache, i.e. ``obsanalysis report`` a second time
+Target: re-rendering from the cache, i.e. ``obsanalysis report`` a second time
 with every run cached, in under 10 s. Each command runs as a fresh subprocess (start-up
 and imports included, as a user sees it); wall time and the child's CPU time (user +
 sys, steadier on a busy machine) are reported.
@@ -9,7 +9,7 @@ sys, steadier on a busy machine) are reported.
    run cache, which is kept between benchmark runs in ``reports/bench-report/``).
 2. ``cold_render``: every run cached, the report cache (``<study>/report-cache``:
    figure SVGs, typeset equations, derivations) removed, so all of it is redone.
-3. ``cached``: the same command again: the issue's re-render (median of ``repeats``).
+3. ``cached``: the same command again: the re-render of the target (median of ``repeats``).
 
 Then, in this process, where the cached render's time goes (``phases_s``: study from
 the run cache, derivations, HTML, PDF). Run: ``python benchmarks/bench_report.py [--full]``.

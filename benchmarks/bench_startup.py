@@ -1,4 +1,4 @@
-"""Start-up of ``obsanalysis derive`` (issue 14, item 4): whole process, paired against a
+"""Start-up of ``obsanalysis derive``: whole process, paired against a
 baseline checkout, beside the floor set by the libraries it imports.
 
 For each command of :data:`benchmarks.bench_derive.COMMANDS` (``derive unicycle --order 3``,
@@ -12,8 +12,8 @@ timed: no derive can finish before the libraries it needs are loaded. The text o
 and B is compared, apart from the ``time:`` line and the round-off digits of the identity
 checks (``max discrepancy 1e-51``).
 
-Targets (issue 14): 0.5 s and 1.0 s of whole process on the machine where the issue measured
-0.61 and 1.17 s, i.e. ratios of at most 0.82 and 0.85 against the code of that time; this
+Targets: 0.5 s and 1.0 s of whole process on a machine where the code of 8e3db91 took
+0.61 and 1.17 s, i.e. ratios of at most 0.82 and 0.85 against that code; this
 machine's absolute figures depend on its load (quote the ratios).
 
 Run: ``python -m benchmarks.bench_startup [--runs 7] [--baseline-ref main]`` from the

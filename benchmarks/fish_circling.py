@@ -36,17 +36,17 @@ from obsanalysis.runtime.closed_loop import _BUILT, simulate  # noqa: E402
 from obsanalysis.settings import make_settings  # noqa: E402
 from obsanalysis.study.tables import paper  # noqa: E402
 
-# The supervisor up to version 0.3.0 (before issue 15): free glide magnitudes and tail.
+# The supervisor up to version 0.3.0 (before the circling rules): free glide magnitudes and tail.
 OLD_SUPERVISOR = {"m0_glide": [0.03, 0.05], "rp1_glide": [0.005, 0.015],
                   "turn_commit_range": 0.0}
 PINNED = {"m0_glide": [0.05, 0.05], "rp1_glide": [0.01, 0.01]}
 NO_REVERSAL = {"z_max": 1000.0}  # never reaches the bottom of the band in 300 s
 FREE_TAIL = {"turn_commit_range": 0.0}
-SETTINGS = (("O1", 0.7), ("O2", 0.5))  # the issue's two examples
+SETTINGS = (("O1", 0.7), ("O2", 0.5))  # the two cells the circling was first studied on
 TAIL_45 = math.pi / 4  # the tail's mechanical limit (fish_model.md section 1)
 
 EXPERIMENTS: dict[str, tuple[str, dict]] = {
-    "before": ("the defaults before issue 15 (10 s horizon)",
+    "before": ("the defaults of 0.3.0 (10 s horizon)",
                {"supervisor": OLD_SUPERVISOR}),
     "before-alpha1": ("as before, pure tracking (alpha = 1)",
                       {"supervisor": OLD_SUPERVISOR, "alpha": 1.0}),

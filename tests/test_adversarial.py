@@ -1,4 +1,4 @@
-"""Hostile input and damaged state: every README promise under attack (issue 16).
+"""Hostile input and damaged state: every README promise under attack.
 
 Each case asserts the exit code, a one-line message naming what is wrong, that nothing
 was written where it should not be, and that it ends within a bound (a subprocess

@@ -1,4 +1,4 @@
-"""Hostile and careless input to ``obsanalysis derive`` (issue 16, derive items).
+"""Hostile and careless input to ``obsanalysis derive``.
 
 Each case asserts the exit code, a one-line message, that nothing was written where it
 should not be, and that the command ends within seconds (``timeout`` of the subprocess

@@ -244,7 +244,7 @@ def test_derive_api_rejects_non_models():
         derive(load_model("relative"), at=42)
 
 
-# -- per-variable analysis (issue 13) ----------------------------------------------------------
+# -- per-variable analysis -------------------------------------------------------------------
 
 STRUCTURE_KEYS = {"method", "method_note", "order_choice", "identify", "unknown_inputs",
                   "observable", "variable_kinds", "checks", "kernel_dimension",

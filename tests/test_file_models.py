@@ -1,4 +1,4 @@
-"""A user's own model file through the closed loop (issue 12): the shipped examples run
+"""A user's own model file through the closed loop: the shipped examples run
 with every metric, static and moving target, and files that lack a closed-loop key are
 refused with a line naming it."""
 

@@ -5,7 +5,8 @@ per module and checked for input bounds, rate bounds, the NPZ contract and deter
 a 6 s run near the target checks the committed turn. Slow-marked tests run the full
 300 s default: one checks that the result is physically sensible (approach, depth band,
 small estimation error), the others that the glider keeps circling over the second half
-(issue 15) for three seeds, both metrics and the paper's smallest and largest alphas.
+(``docs/fish_circling.md``) for three seeds, both metrics and the paper's smallest and
+largest alphas.
 """
 
 from __future__ import annotations
@@ -356,7 +357,7 @@ PAPER_FISH = {t["metric"]: t["alphas"] for t in paper()["tables"] if t["model"] 
 @pytest.mark.parametrize("metric, alpha", [(m, a) for m in ("O1", "O2")
                                            for a in (min(PAPER_FISH[m]), max(PAPER_FISH[m]))])
 def test_default_run_keeps_circling_in_its_second_half(metric, alpha, seed):
-    """Issue 15: over the second half of a default 300 s static-target run the glider
+    """Over the second half of a default 300 s static-target run the glider
     winds at least once around the target, within a 4 m band, without drift."""
     _, a = simulate(make_settings(**{"model": "fish", "target": "static", "metric": metric,
                                  "alpha": alpha, "seed": seed}))

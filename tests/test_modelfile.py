@@ -393,7 +393,7 @@ def test_cli_good_file_writes_json(tmp_path):
     assert data["inputs"] == ["u1", "u2"]
 
 
-# -- order, unknown inputs, names (issue 13, 16) ----------------------------------------------
+# -- order, unknown inputs, names -------------------------------------------------------------
 
 def test_order_absent_or_auto_means_chosen_by_derive(tmp_path):
     m = load_toml(write(tmp_path, BASE))

@@ -408,6 +408,6 @@ def test_report_fronts_refuses_bad_grids_before_running(tmp_path, monkeypatch):
     assert P.front_plan(_namespace(tmp_path, fronts=False), ["I"]) is None
 
 
-def test_default_report_has_no_issue7_sections(report):
+def test_default_report_has_no_ensemble_front_or_divergence_sections(report):
     for sid in ("ensembles", "fronts", "divergence"):
         assert f'id="{sid}"' not in report["html"]

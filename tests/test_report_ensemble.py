@@ -1,5 +1,5 @@
 """The extended report (tests/report_fixture.py: three seeds, sweeps): the ensemble,
-trade-off-front, divergence-map, claim-verdict and discussion sections (issues 7 and 15).
+trade-off-front, divergence-map, claim-verdict and discussion sections.
 
 A module of its own so that its rendering runs beside the default report's
 (tests/test_report.py) when the tier runs on several workers.
@@ -178,7 +178,7 @@ def test_extended_report_escapes_and_has_every_caption(extended):
     assert not re.findall(r'(?:src|href)\s*=\s*["\']?\s*(?:https?:)?//', html)
 
 
-# ---------------------------------------------------------------- issue 15
+# ------------------------------------------ verdicts, intervals, discussion, departures
 
 
 def test_claims_show_three_verdicts_and_the_intervals_they_rest_on(extended):

@@ -1,4 +1,4 @@
-"""A report of sweeps of a user's model file (issue 12 §2): ``obsanalysis sweep --model
+"""A report of sweeps of a user's model file: ``obsanalysis sweep --model
 FILE.toml`` then ``obsanalysis report --sweeps DIR``, end to end, with the model's own
 names, its fronts and its divergence map, and no study run."""
 

@@ -16,7 +16,7 @@ Step and horizon: 1 s steps, 10 s horizon (the paper: 0.2 s steps, 1 s horizon)
     target), so the fish uses ``dt = 1 s`` and ``horizon = 10 s`` (N = 10). The
     prediction model takes ``predict_substeps = 2`` RK4 sub-steps (0.5 s): the fastest
     mode of the fish (roll, eigenvalue -4.05 1/s at the reference glide) makes 1 s RK4
-    steps diverge, 0.5 s steps are stable (|lambda h| = 2.0 < 2.79). The plant takes 10
+    steps diverge, 0.5 s steps are stable (``|lambda h| = 2.0 < 2.79``). The plant takes 10
     sub-steps (0.1 s) and re-orthonormalises R after every step.
 
 Depth: a sawtooth between ``z_min`` and ``z_max`` (:class:`DepthSupervisor`)

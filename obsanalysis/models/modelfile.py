@@ -86,7 +86,7 @@ RESERVED = frozenset(FUNCTIONS) | frozenset(CONSTANTS)
 
 MAX_EXPRESSION_LENGTH = 10_000  #: characters in one expression string
 MAX_DEPTH = 100  #: nesting of the expression tree (chains of + - and * / count once)
-MAX_EXPONENT = 1_000  #: largest |numeric exponent| accepted in ``**``
+MAX_EXPONENT = 1_000  #: largest ``|numeric exponent|`` accepted in ``**``
 MAX_NUMBER_BITS = 2_048  #: largest numerator/denominator of any numeric (sub)result
 MAX_FILE_BYTES = 1_000_000  #: largest model file read
 

@@ -2,17 +2,26 @@
 
 Read in this order:
 
-``problem``         problem (4) once: stage cost, dynamics, the (x, u_prev[, P])
-                    augmentation, the parameter layout (pack/unpack)
-``transcriptions``  single shooting (the canonical NLP in U) and stage-ordered multiple
-                    shooting
-``derivatives``     stage-assembled gradients, Jacobians and Hessians; the Hessian
-                    convexification of the SQP
-``cache``           the compile cache (keyed, sealed, rebuilt when damaged, pruned)
-``solvers/``        one module per solver: ``ipopt``, ``fatrop``, ``sqp``
-``presets``         the ``solver = "..."`` names and what ``"auto"`` picks
-``controller``      :class:`NMPC`: warm start and the ordered attempts (primary solver,
-                    IPOPT, shifted plan)
+``problem``
+    problem (4) once: stage cost, dynamics, the (x, u_prev[, P]) augmentation, the
+    parameter layout (pack/unpack)
+``transcriptions``
+    single shooting (the canonical NLP in U) and stage-ordered multiple shooting
+``derivatives``
+    stage-assembled gradients, Jacobians and Hessians; the Hessian convexification of
+    the SQP
+``cache``
+    the compile cache (keyed, sealed, rebuilt when damaged, pruned)
+``solvers/``
+    one module per solver: ``ipopt``, ``fatrop``, ``sqp``
+``presets``
+    the ``solver = "..."`` names and what ``"auto"`` picks
+``controller``
+    :class:`NMPC`: warm start and the ordered attempts (primary solver, IPOPT, shifted
+    plan)
+``watchdog``, ``isolated``
+    the solve guards: a time limit on every solve (a watchdog thread), and a solver run
+    in a child process that is killed past ``solver_timeout``
 """
 
 from .cache import cache_dir, compiled_functions, compiled_nlp, library_intact

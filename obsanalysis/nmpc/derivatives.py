@@ -183,7 +183,7 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
     With the rollout sensitivities ``J_k = d x_{k+1} / d U`` (forward recursion
     ``J_k = A_k J_{k-1} + B_k E_k`` on the stage Jacobians ``A_k = dF/dx``,
     ``B_k = dF/du``), ``G_k = [J_k; E_k]`` (``E_k`` selects ``u_k``) and
-    ``S_k = [J_{k-1}; E_k]`` (``J_{-1} = 0``):
+    ``S_k = [J_{k-1}; E_k]`` (``J_{-1} = 0``)::
 
         grad = sum_k G_k^T grad_z l_k                                  (exact)
         H    = sum_k G_k^T Hess_z l_k G_k                              (GGN)

@@ -1,5 +1,5 @@
 """Problem (4) of the paper, stated once: stage cost, dynamics step, augmentation, bounds,
-and the one parameter layout every transcription and solver uses.
+and the one parameter layout every transcription and solver uses::
 
     min_U  sum_{k=1..N} alpha ||tau_e(x_k)||^2 + (1 - alpha) O(x_k, u_{k-1})      (4)
     s.t.   x_k = F(x_{k-1}, u_{k-1}, p_{k-1})          (code-generated RK4 of f, eq. 5)

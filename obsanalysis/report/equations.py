@@ -39,7 +39,7 @@ class MathRenderer:
         ``(latex, reason)`` for each distinct expression shown as text instead.
     skipped : list of int
         Lengths of the expressions left out for their size.
-    cache : DiskCache
+    cache : obsanalysis.diskcache.DiskCache
         Where typeset SVGs are kept between renders (default: nowhere).
     """
 

@@ -172,7 +172,7 @@ def _real_kernel(rows, ncols: int):
 
 
 def rational_reconstruction(a: int, bound: int = 2**30):
-    """The fraction n/d with |n|, d <= bound congruent to ``a`` mod p, or None (Wang)."""
+    """The fraction n/d with ``|n|, d <= bound`` congruent to ``a`` mod p, or None (Wang)."""
     a = int(a) % P
     r0, r1, s0, s1 = P, a, 0, 1
     while r1 > bound:
