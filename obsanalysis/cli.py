@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
 class _OneVerb:
     """Stands in for the sub-parsers action when ``argv`` starts with a verb: that verb's
     parser is built alone, with the prog and messages it has as a sub-command (argparse
-    looks up its translations on every parser it builds: a second parser costs 1 ms)."""
+    looks up its translations on every parser it builds, so a second parser is not free)."""
 
     def add_parser(self, name, **kwargs):
         kwargs.pop("help", None)
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
 def entry() -> None:
     """Console-script entry point."""
     code = main()
-    # skip the collector's passes over every SymPy object at exit (0.1-0.2 s of a derive);
+    # skip the collector's passes over every SymPy object at exit (a visible part of a derive);
     # not in main(), which the tests call in-process
     import gc
 

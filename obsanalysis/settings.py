@@ -18,7 +18,7 @@ table.
 
 Field names are unique across the parts, so code may address a field by its bare name
 (``settings.replace(alpha=0.3)``); a configuration file may not: a key outside its table
-(the flat layout of version 0.4) is refused with a message naming its table.
+(the flat layout of older files) is refused with a message naming its table.
 """
 
 from __future__ import annotations
@@ -137,7 +137,7 @@ SECTION_OF = {f.name: s for s, cls in SECTIONS.items() for f in dataclasses.fiel
 
 RENAMED = {"divergence_window": ("divergence", "window"),
            "divergence_error": ("divergence", "error")}
-"""Flat keys of version 0.4 whose name changed with their move into a table."""
+"""Flat keys of older configuration files whose name changed with their move into a table."""
 
 _TUPLES = ("x0", "u0", "u_min", "u_max", "du_max")
 _TABLE_FIELDS = ("model_options", "state_std", "state_process_std", "initial_std")

@@ -453,8 +453,8 @@ def reorthonormalise(R) -> np.ndarray:
 
     ``R = U S V^T`` gives ``U V^T``; if that is a reflection the last singular direction is
     flipped, so the result always has ``det = +1``. Accepts shape (3, 3), (9,) (returned
-    as (9,)) or a stack (..., 3, 3). For the plant integrator (issue 4; the prediction
-    model may keep the plain 18-state form).
+    as (9,)) or a stack (..., 3, 3). For the plant integrator (the prediction model may
+    keep the plain 18-state form).
     """
     A = np.asarray(R, dtype=float)
     flat = A.shape == (9,)

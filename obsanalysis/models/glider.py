@@ -37,7 +37,7 @@ Depth: a sawtooth between ``z_min`` and ``z_max`` (:class:`DepthSupervisor`)
     crosses zero the glider slows almost to a stop (``V^2`` is proportional to ``|m0|``);
     that is the physics of a pump-driven glider and is not hidden.
 
-Circling: glide fixed, turn committed (issue 15; ``docs/fish_circling.md``)
+Circling: glide fixed, turn committed (``docs/fish_circling.md``)
     Problem (4) rewards being near the target over the horizon only. Once the glider has
     flown past the target, coming back needs a half turn of 35-50 s at the tail bound
     (radius 1.2-1.7 m at 0.1-0.12 m/s), beyond the 10 s (or 20 s) horizon; over the
@@ -88,7 +88,7 @@ SUPERVISOR_DEFAULTS: dict = {
     "z_min": 1.0,            # m, shallowest depth of the sawtooth
     "z_max": 9.0,            # m, deepest depth of the sawtooth
     # kg and m, |m0| and |r_p1| while gliding: pinned to the reference glide, since free
-    # magnitudes let the NMPC brake and porpoise instead of turning back (issue 15)
+    # magnitudes let the NMPC brake and porpoise instead of turning back
     "m0_glide": [0.05, 0.05],
     "rp1_glide": [0.01, 0.01],
     "lead": 1.2,             # safety factor on the depth still travelled after a switch
@@ -135,11 +135,10 @@ FISH_RUN_DEFAULTS: dict = {
     "horizon": 10.0,
     "plant_substeps": 10,
     "predict_substeps": 2,
-    # IPOPT's and FATROP's tolerance on the fish. FATROP ("fatrop-stages") at 1e-4: 10-11
-    # iterations a step instead of 13-15 at 1e-6; per step its objective is within 1e-3 of
-    # IPOPT's at 1e-6 in 97-99 % of the steps (never more than 1.5 % worse), and its 8-seed
-    # closed-loop statistics compare with IPOPT's as those at 1e-6 do
-    # (benchmarks/bench_fish.py). The default, the compiled SQP ("sqp-stages"), has its
+    # IPOPT's and FATROP's tolerance on the fish. FATROP ("fatrop-stages") at 1e-4 takes
+    # fewer iterations a step than at 1e-6, per step its objective stays within 1e-3 of
+    # IPOPT's at 1e-6 in almost every step, and its 8-seed closed-loop statistics compare
+    # with IPOPT's as those at 1e-6 do (benchmarks/bench_fish.py). The default, the compiled SQP ("sqp-stages"), has its
     # own acceptance test (nmpc.solvers.sqp.STAGES_DECREASE_TOL) and ignores this; its
     # IPOPT retries use it.
     "tol": 1e-4,
@@ -226,7 +225,7 @@ class DepthSupervisor:
     turn_commit_range, turn_release_range : float
         Planar ranges [m] within which the tail is committed to the side of the turn in
         progress, and beyond which it is free again (:meth:`update_turn`); 0 and 0:
-        never committed (the behaviour before issue 15).
+        never committed.
     turn : int
         The committed turn direction: +1 (tail >= 0), -1 (tail <= 0) or 0 (free).
     """
@@ -353,7 +352,7 @@ CIRCLING_LIMITS: dict = {
     "max_band": 4.0,   # m, max - min of the tracking error over the second half
     "max_drift": 1.0,  # m, |slope of the tracking error| times the length of the half
 }
-"""Thresholds of :func:`circling_criteria` (issue 15: the glider keeps circling)."""
+"""Thresholds of :func:`circling_criteria` (the glider keeps circling its target)."""
 
 
 def circling_criteria(t, rel_xy, limits: dict | None = None) -> dict:

@@ -57,7 +57,7 @@ def library_intact(so: Path) -> bool:
     A truncated library makes ``dlopen`` succeed and the first call die of SIGBUS, and
     random bytes give a dlopen error: so a library is loaded only when the checksum
     written after its successful build (``so.sha256``) matches its bytes; otherwise it
-    is rebuilt. Reading it costs about 1 ms per MB, once per build in a process.
+    is rebuilt. The library is read (and hashed) once per build in a process.
     """
     try:
         want = so.with_name(so.name + ".sha256").read_text().strip()

@@ -54,10 +54,9 @@ def _finite(e: ca.SX) -> ca.SX:
 
 
 STAGED_FLAGS = (("-O2", "-march=native"), ("-O1",))
-"""Compiler flags for :func:`staged_nlp_library`, tried in order. Measured on the fish
-(2026-12-13, same step, interleaved): ``-O2 -march=native`` solves in 0.68-0.69x the time
-of ``-O1`` (the Hessian of the stages in 0.66-0.71x) and compiles in about 25 s; plain
-``-O2`` and ``-O3`` gain under 10 %. ``-O1`` is the fallback for compilers without
+"""Compiler flags for :func:`staged_nlp_library`, tried in order. On the fish
+``-O2 -march=native`` solves markedly faster than ``-O1`` (the stage Hessian most of all),
+while plain ``-O2`` and ``-O3`` gain little. ``-O1`` is the fallback for compilers without
 ``-march=native``."""
 
 
@@ -66,8 +65,8 @@ def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: in
     """The stage-ordered NLP (:class:`~.transcriptions.MultipleShooting`) as a library.
 
     CasADi's own second derivatives of an NLP that calls ``phi`` ``N`` times are, on the
-    18-state fish, too large to compile (gcc had not finished after 10 minutes) and slow
-    interpreted (137 ms a solve), and FATROP takes no ``hess_lag`` option. So the
+    18-state fish, too large to compile (gcc does not finish in any useful time) and slow
+    interpreted, and FATROP takes no ``hess_lag`` option. So the
     functions ``nlpsol`` loads from a library (``nlp_f``, ``nlp_g``, ``nlp_grad_f``,
     ``nlp_jac_g``, ``nlp_hess_l``, ``nlp_grad``, ``nlp``, with CasADi 3.8's signatures)
     are written here: first derivatives by CasADi on the MX graph, and the Hessian of the
@@ -201,8 +200,8 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
 
     The stage functions (``F`` with its Jacobians; ``l`` with its gradient and Hessian;
     with ``exact``, the Hessian of ``lambda^T F`` as the Jacobian of its gradient: on the
-    fish 127 000 operations; CasADi's symmetric ``hessian`` needs 12 % fewer and runs
-    12 % faster, but gcc takes 7 times as long to compile it, 84 s) are SX, and the sums
+    fish about 127 000 operations; CasADi's symmetric ``hessian`` needs a little fewer and
+    runs a little faster, but gcc takes several times as long to compile it) are SX, and the sums
     above are assembled in an MX graph calling each of them ``N`` times. With
     ``compile_stages`` that graph is generated as C, the stage functions once each, and
     compiled and cached (:func:`compiled_functions`): no interpreted MX operation remains
@@ -338,8 +337,8 @@ def convexified(H: ca.SX, delta: float = CONVEX_DELTA, scaled: bool = False) -> 
     the metric terms make it indefinite (O1, O2 are concave in places) the negative
     curvature is flipped instead of kept, so a QP step is a descent step. Written out in
     SX (``n^3 / 6`` operations): no iteration, no failure flag, compiled with the rest of
-    an SQP step. Its eigen-decomposition alternative (eigen-clip by Jacobi sweeps) cost
-    0.06 ms per 10 x 10 Hessian here, this 0.01 ms.
+    an SQP step. Its eigen-decomposition alternative (eigen-clip by Jacobi sweeps) costs
+    several times as much per Hessian.
 
     With ``scaled`` the factorisation is of the Jacobi-scaled ``S H S``,
     ``S = diag(|H_ii|)^(-1/2)`` (unit diagonal magnitudes), and the result scaled back.

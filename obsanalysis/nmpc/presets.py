@@ -2,7 +2,7 @@
 
 Each name resolves to one primary solver (a module of :mod:`obsanalysis.nmpc.solvers`);
 the controller tries it, then the robust IPOPT, then the shifted plan. ``"auto"`` picks by
-model size and metric; names of options that lost stay accepted and map to what replaced
+model size and metric; names of dropped options stay accepted and map to what replaced
 them.
 
 =================  ===================================================================
@@ -22,16 +22,16 @@ name               primary solver
 ``rti``            the real-time iteration: one step of the compiled SQP per control step
                    from the shifted plan, no acceptance test (:mod:`.solvers.sqp`). Not
                    ``auto``'s pick: as fast as ``sqp`` at the median on the unicycle
-                   (0.147 against 0.150 ms on O1) and its 8-seed check passes on O1, but
-                   it fails on O2 and O3 (benchmarks/results_sqp_2cores_loaded.json),
-                   where ``sqp``, iterated to convergence, passes
+                   and its 8-seed check passes on O1, but it fails on O2 and O3
+                   (benchmarks/results_sqp_2cores_loaded.json), where ``sqp``, iterated
+                   to convergence, passes
 ``fatrop``         FATROP on the stage-ordered NLP, CasADi's derivatives (interpreted)
 ``fatrop-stages``  FATROP with the stage-assembled derivatives, compiled
 ``ipopt``          IPOPT, single shooting, exact Hessian (the robust reference)
 ``ipopt-stages``   IPOPT with the stage-assembled exact Hessian (O1, O2)
-``ipopt-gn``       dropped, now ``ipopt-stages``: its Gauss-Newton Hessian made IPOPT take
-                   60-70 iterations a step on the fish and its O1 closed loop failed the
-                   quality check (the dynamics' curvature dominates)
+``ipopt-gn``       accepted, runs ``ipopt-stages`` (:data:`ALIASES`): a Gauss-Newton
+                   Hessian leaves out the dynamics' curvature, which dominates on the
+                   fish (many more IPOPT iterations, a failed quality check)
 =================  ===================================================================
 """
 
@@ -48,16 +48,12 @@ take their derivatives from per-stage pieces (:data:`AUTO_STAGES`)."""
 
 AUTO_STAGES = ("sqp-stages", "fatrop-stages", "ipopt-stages", "ipopt")
 """``"auto"`` on models above :data:`AUTO_MAX_NX` states, O1 and O2, best first. On the
-fish (300 s runs, 8 seeds, 2026-12-17, benchmarks/results_fish_sqp.json) ``sqp-stages``
-solves a step in 1.52 (O1) and 1.74 ms (O2) median against FATROP's 36 and 30 ms in the
-same run, its paired 8-seed check passes against IPOPT at 1e-6 and at 1e-9 and on the
-held-out seeds 8-15, and per step it is as good as IPOPT at 1e-6 (seed 0: never worse
-by more than 1e-3, better in 61-68 % of the steps). It took the place of ``fatrop-stages`` once its
-start was pushed to the centre of the range at concave bounds
-(:data:`~obsanalysis.nmpc.solvers.sqp.STAGES_LOOP`); before, its closed loops ended
-0.08-0.11 m further from the target than IPOPT's and the check failed. ``fatrop-stages``
-stays the pick when a ``solver_timeout`` asks for solves in a child process
-(:data:`ISOLATED`)."""
+fish (300 s runs, 8 seeds, ``benchmarks/results_fish_sqp.json``) ``sqp-stages`` is the
+fastest by an order of magnitude, its paired 8-seed check passes against IPOPT at 1e-6 and
+at 1e-9 and on held-out seeds, and per step it is as good as IPOPT at 1e-6 (never worse by
+more than 1e-3): that rests on its start at concave bounds, pushed to the centre of the
+range (:data:`~obsanalysis.nmpc.solvers.sqp.STAGES_LOOP`). ``fatrop-stages`` is the pick
+when a ``solver_timeout`` asks for solves in a child process (:data:`ISOLATED`)."""
 
 ISOLATED = ("fatrop-stages",)
 """Primary solvers that can run each solve in a child process (``solver_timeout``)."""

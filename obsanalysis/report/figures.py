@@ -181,7 +181,7 @@ _SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
 
 
 def _log_label(v, _pos=None) -> str:
-    """``10⁻³`` for a power of ten, else ``%g``: plain text, no mathtext (4x faster to draw,
+    """``10⁻³`` for a power of ten, else ``%g``: plain text, no mathtext (much faster to draw,
     and one SVG text node per label)."""
     if not np.isfinite(v) or v <= 0:
         return ""
@@ -655,7 +655,7 @@ def render_svg(kind: str, args: tuple = (), kwargs: dict | None = None,
 
     fn = FIGURES[kind]
     # titles at a fixed height: otherwise matplotlib lays out every axis's ticks once more
-    # to see whether any stands above the axes (none of ours does; 8-20 % of a figure)
+    # to see whether any stands above the axes (none of ours does; a good part of a figure)
     with matplotlib.rc_context({"axes.titley": 1.0}):
         fig = fn(*args, **(kwargs or {}))
     svg = to_svg(fig, salt=salt)

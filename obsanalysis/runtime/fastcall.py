@@ -1,9 +1,9 @@
 """Numeric evaluation of a CasADi Function through its low-overhead buffer.
 
 Calling a Function the ordinary way from Python converts every argument to a ``DM`` and
-every result back, about 0.2-0.3 ms a call here for the EKF's 2-state predict, ten times
-its arithmetic. :class:`FastFunction` writes the arguments into preallocated NumPy arrays
-that ``Function.buffer()`` reads in place and returns copies of its result arrays: the same
+every result back, which for the EKF's 2-state predict costs many times its arithmetic.
+:class:`FastFunction` writes the arguments into preallocated NumPy arrays that
+``Function.buffer()`` reads in place and returns copies of its result arrays: the same
 evaluation (bit for bit), without the conversions.
 
 One instance per caller that owns it (a run's filter, a run's loop): the buffer is

@@ -473,8 +473,8 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
 
 
 CONDITIONS_TIME_S = 5.0   # CPU-time limit of the rank-loss factoring (its cost can explode;
-#                           unicycle, fish and the example and published models need
-#                           0.01-1.5 s since the minors are taken in a polynomial ring)
+#                           the unicycle, the fish and the example and published models
+#                           finish well inside it, the minors being taken in a ring)
 
 
 def _conditions(rank, symbols, rng, budget):

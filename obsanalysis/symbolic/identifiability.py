@@ -58,10 +58,10 @@ UNKNOWN_INPUT_ORDER = 12  # default largest order (chain length) with unknown in
 NUMERIC_MAX_ORDER = 50
 SYMBOLIC_MAX_ORDER = 12
 # characters of one order's evaluated gradient entries beyond which ``auto`` goes numeric:
-# measured (benchmarks/bench_identifiability.py models, this machine) evaluation costs about
-# 0.1 s per 1000 characters (SIWR order 4: 31 107 characters, 2.6 s; Goodwin order 4:
-# 27 795, 3.3 s; order 5: 193 000-243 000, 28-35 s) against 0.1-0.2 s for the numeric method
-# at order 8; the fish's order-1 matrix is 24 430 characters but only ~1 000 outside the
+# the symbolic evaluation's cost grows about linearly with that size (on the models of
+# benchmarks/bench_identifiability.py: SIWR and Goodwin at order 4 are about 30 000
+# characters, order 5 ten times more), while the numeric method's stays small at order 8;
+# the fish's order-1 matrix is about 24 000 characters but only ~1 000 outside the
 # pivoted columns of its directly measured states.
 AUTO_SIZE_LIMIT = 20_000
 

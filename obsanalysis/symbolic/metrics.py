@@ -187,7 +187,7 @@ def _polar_symbols(Op):
 def symbolic_proofs() -> dict[str, bool]:
     """:func:`prove_identities`, kept in the user cache (``proofs/``) by a hash of this
     module's source and the SymPy version: the proofs are about a generic O_p, the same for
-    every model, and cost 0.1-0.2 s of every ``derive`` otherwise. An entry that is damaged
+    every model, and would be a visible part of every ``derive`` otherwise. An entry that is damaged
     or not a verdict for every identity is recomputed."""
     import sys
 

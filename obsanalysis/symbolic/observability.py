@@ -538,7 +538,7 @@ class RankLoss:
 
 def _lex_leading_coefficient(f, gens):
     """Coefficient of the lex-largest monomial (in ``gens`` order) of the expanded
-    polynomial ``f``, read off its terms (a Poly costs about 1 ms per call here); None when
+    polynomial ``f``, read off its terms (building a Poly costs more than the whole test); None when
     ``f`` is not a polynomial in ``gens`` with numeric coefficients."""
     index = {g: i for i, g in enumerate(gens)}
     best = None
@@ -800,7 +800,7 @@ def _domain_entries(M: sp.Matrix, polynomial: bool):
 def _small(prep: _Prepared, r: int) -> bool:
     """Whether the minors are cheaper by expression arithmetic than in a ring: 2 x 2 minors
     of polynomials of at most 4 terms (building the ring, its monomial code generated on
-    first use, costs about 2 ms; such a minor less than 0.5 ms)."""
+    first use, costs several times such a minor)."""
     return prep.polynomial and r <= 2 and all(len(sp.Add.make_args(e)) <= 4
                                               for e in prep.matrix)
 
@@ -810,10 +810,10 @@ class _RingMinors:
 
     The entries go once into the ring (or its fraction field) and every minor is taken
     there (``DomainMatrix.det``), numerator and denominator cancelled by exact gcds; zero
-    tests modulo ``sin^2 + cos^2 = 1`` and divisibility are ring operations too. About 50x
+    tests modulo ``sin^2 + cos^2 = 1`` and divisibility are ring operations too. Much
     faster than ``together``, ``expand`` and ``rem`` on expression trees, whose cost explodes
-    with the high Lie orders' entries (a 3-state model with a range output: 0.07 s against
-    3 s for its six minors, which then took the 5 s limit with the other expression steps).
+    with the high Lie orders' entries (on a 3-state model with a range output those ran
+    into the conditions' time limit, the ring does not).
     """
 
     def __init__(self, prep: _Prepared, K, P, rows):

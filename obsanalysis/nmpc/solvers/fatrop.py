@@ -17,8 +17,8 @@ Two ways to get the NLP's derivatives:
     :data:`~obsanalysis.nmpc.derivatives.STAGED_FLAGS`; constant parameters folded in.
     Every derivative entry is finite (FATROP 1.1.8 raises its inertia regularisation
     without limit on a NaN and never returns). With ``timeout`` each solve runs in a child
-    process killed past that many seconds (:mod:`obsanalysis.nmpc.isolated`, about 1-2.5 ms a
-    step of transfer; off by default).
+    process killed past that many seconds (:mod:`obsanalysis.nmpc.isolated`; the transfer
+    to the child and back costs time every step, so it is off by default).
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ from ..transcriptions import MultipleShooting
 
 STAGED_MU_INIT = 1e-5
 """FATROP's initial barrier parameter with ``staged``: the warm start is the shifted
-previous solution, already close to the new one; measured on the fish (O1, 60 s), 1e-3
-took 13.0 FATROP iterations a step on average, 1e-4 12.5 and 1e-5 11.5."""
+previous solution, already close to the new one, so a small barrier parameter saves
+iterations (on the fish: fewer FATROP iterations a step at 1e-5 than at 1e-3 or 1e-4)."""
 
 
 class FatropSolver:

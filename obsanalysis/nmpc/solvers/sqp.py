@@ -13,22 +13,22 @@ decrease below :data:`DECREASE_TOL`, at most :data:`ITERATIONS` steps: the test 
 the compiled code (a CasADi switch per step, so steps not needed are not evaluated). The
 whole loop is one CasADi Function, generated as C, compiled and cached
 (:mod:`obsanalysis.nmpc.cache`), and called through ``Function.buffer()`` (an ordinary
-call of a compiled Function costs 0.3-0.5 ms from Python here, the buffered one
-microseconds). A solve is accepted when every output is finite and the last step met the
-test: otherwise it counts as failed and the controller's next attempt (IPOPT) solves the
-step.
+call converts every argument and result, which costs more than the whole solve of a small
+model; the buffered call writes into preallocated arrays). A solve is accepted when
+every output is finite and the last step met the test: otherwise it counts as failed and
+the controller's next attempt (IPOPT) solves the step.
 
 The fixed point is a KKT point of the NLP itself whatever the Hessian modification,
 so a converged SQP solve is as optimal as IPOPT's (checked per step against IPOPT at
 1e-6 in the tests and benchmarks). ``iterations = 1`` is the real-time iteration (one
 step per control step, no acceptance test).
 
-The earlier version ran a fixed 3 steps and tested once: 20-25 % of the unicycle's steps
-then went to IPOPT (4-5 ms each); with the loop run to convergence 1-10 %.
-Rejected here: ``sqpmethod`` generated as C (returns failure whenever its QP or its
-eigen-clip report anything, including ``max_iter``; its ``stats()`` raised in CasADi
-3.8.2) and ``qrqp`` (fails on the degenerate QPs where a bound and a rate bound are
-active together: 600 of 600 compiled solves failed).
+Running the loop to convergence, instead of a fixed few steps tested once, keeps most
+control steps off the slower IPOPT fallback. Rejected here: ``sqpmethod`` generated as C
+(returns failure whenever its QP or its eigen-clip report anything, including
+``max_iter``; its ``stats()`` raised in CasADi 3.8.2) and ``qrqp`` (fails on the
+degenerate QPs where a bound and a rate bound are active together: every compiled solve
+of a unicycle run failed).
 """
 
 from __future__ import annotations
@@ -51,13 +51,11 @@ a bound at a linear rate, and some O2 steps need 15-30)."""
 
 DECREASE_TOL = 1e-6
 """A solve is accepted when the decrease its last QP predicts, ``-(g^T d + d^T H d / 2)``,
-is at most this fraction of ``|f|`` (what another step could still gain). Measured over
-600 unicycle steps against IPOPT at 1e-6 from the same start, loop capped at 20 steps
-(O1 alpha 0.05 / O2 alpha 0.4): at 1e-5 12 / 28 % of the accepted plans are worse than
-IPOPT's by more than 1e-6 (relative; max 5e-4 / 9e-3) and 5 / 28 steps of 600 go to IPOPT;
-at 1e-6 12 / 1.3 % (max 6e-5 / 6e-3), 12 / 62 steps; at 1e-7 0.5 / 1.1 % (max 4e-6 /
-1e-2), 45 / 75 steps. The O2 outliers are other local minima (the cost is non-convex),
-not inaccurate solves: at 1e-9 they remain."""
+is at most this fraction of ``|f|`` (what another step could still gain). Chosen against
+IPOPT at 1e-6 from the same start on the unicycle's O1 and O2: a looser test accepts more
+plans that fall short of IPOPT's, a tighter one sends more steps to IPOPT. The O2 plans
+that remain worse than IPOPT's are other local minima (the cost is non-convex), not
+inaccurate solves: they remain at 1e-9."""
 
 VIOL_TOL = 1e-9
 """An iterate is accepted only within this distance of the bounds and rate bounds."""
@@ -67,55 +65,45 @@ FLAGS = ("-O2",)
 STAGES_FLAGS = (("-O1", "-march=native"), ("-O1",))
 """Compiler flags of :func:`make_stages` (with CasADi's ``avoid_stack``), tried in order
 (the second for compilers without ``-march=native``). The fish's stage Hessian is one
-straight-line function of 99 000 lines, and gcc's register allocation grows faster than
-linearly in such a function's live values: with the values in local variables (CasADi's
-default) it alone took 218 s at ``-O1`` and the whole SQP 439 s at ``-O2`` (2 shared
-cores, 2026-12-17); in the work array, 70 s at ``-O1``, and it runs faster (61 against
-80 us a call; ``-O2`` was slower still, on the stage Jacobians 21 against 18 us). The
-whole library took 85-95 s a metric; since the stage Hessian (the metric's cost does
-not enter it) is a library of its own that the O1 and O2 libraries call, an empty cache
-builds the fish's two in 88 + 37 s (2026-12-17, load about 2), the same code bit for
-bit. ``-march=native``: 0.89-0.90x the solve time of plain ``-O1``
-(fish O1, 60 s runs, side by side)."""
+straight-line function of about 99 000 lines, and gcc's register allocation grows faster
+than linearly in such a function's live values: with the values in local variables
+(CasADi's default) it compiles several times slower than with them in the work array
+(``avoid_stack``), which also runs faster; ``-O2`` compiles slower still and runs no
+faster. The stage Hessian (the metric's cost does not enter it) is a library of its own
+that the O1 and O2 libraries call, so an empty cache compiles it once for both.
+Build times: ``benchmarks/README.md``."""
 
 STAGES_DECREASE_TOL = 1e-6
 """The SQP's acceptance test (:data:`DECREASE_TOL`) in :func:`make_stages`. With the
 Hessian of :data:`STAGES_LOOP` (stiffened along the active set, kept across control
-steps) a chord step costs about 0.06 ms, so the tighter test is cheap: fish O1, seed 0,
-300 s, against IPOPT at 1e-6 from the same state, no step worse by more than 1e-3
-(benchmarks/results_fish_sqp.json, "variants"). The earlier loop (Hessian convexified
-as a whole, once per solve) at 1e-5 stopped short: 14-16 % of the steps worse by more
-than 1e-3, and the ensemble check failed on the final tracking error."""
+steps) a chord step needs no new Hessian, so the tighter test is cheap; against IPOPT at
+1e-6 from the same state no step of a 300 s fish run is worse by more than 1e-3
+(``benchmarks/results_fish_sqp.json``, "variants"). A looser test stopped short of IPOPT's
+plans often enough to fail the ensemble check on the final tracking error."""
 
 STAGES_LOOP = {"extrapolate": (2.0, 4.0, 8.0), "scaled": True, "viol_tol": 1e-7,
                "push": 0.5, "active_rho": 10.0, "reuse": True, "refresh_every": 10}
 """The :func:`sqp_function` and :class:`SQPSolver` options of :func:`make_stages`.
 
-Diagnosis on the fish (O1, seed 0, the 42 of 300 steps where the earlier loop ended more
-than 1e-3 above IPOPT; benchmarks/results_fish_sqp.json): 27 were other local minima,
-the tail angle left at the depth supervisor's bound 0 where the cost first rises into
-the interior (gradient > 0) and then falls (curvature < 0), while IPOPT's barrier pushes
-it off the bound and it ends at the other bound; neither more steps nor an exact
-Hessian left that minimum. ``push`` starts the SQP inside there (:func:`_pushed`). At
-0.25 of the range per step only 0.3 % of the steps were worse than 1e-3, but in the
-closed loop the SQP still chose the other of two nearly equal minima (turn now or later)
-often enough to end 0.08-0.11 m further from the target than IPOPT, over 8 seeds, where
-IPOPT at 1e-9 ends within 0.005 m of IPOPT at 1e-6: a real difference, not noise. At
-0.5, the centre of the range, where an interior-point method's barrier path starts,
-the 8-seed check passes on O1 and O2, against IPOPT at 1e-6 and at 1e-9 and on the held-out
-seeds 8-15 (benchmarks/results_fish_sqp.json: the run, "calibrate",
-"held_out_seeds_8_15"). The other 15 were
-slow convergence: the Hessian is indefinite at the solution along the active
-constraints (its reduced Hessian is positive definite), so convexifying it as a whole
-changed the reduced Hessian too and the steps converged linearly (rate about 0.3),
-passing the predicted-decrease test early; ``active_rho`` stiffens the active
-directions first (:func:`_augmented`): Newton's rate (3 steps to 1e-12 where the
-earlier Hessian took 28). The exact Hessian is 90 % of a solve's cost and chord steps
-about 0.06 ms each, so ``reuse`` keeps it across control steps (:class:`SQPSolver`),
-fresh every ``refresh_every``-th solve or when the kept one fails. ``rate_guard`` is off:
-with it (8 seeds, 300 s) 5-6 % of the fish's solves ran their 30 steps unaccepted and
-went to IPOPT (p95 76 ms), and the ensemble check failed all the same."""
+``push``: where the cost first rises from a bound into the interior (gradient > 0) and then
+falls (curvature < 0), as for the tail angle at the depth supervisor's bound 0, an
+active-set SQP started at the bound stays in that local minimum, while IPOPT's barrier
+pushes it off and it ends at the other bound. The SQP therefore starts such inputs inside
+the range (:func:`_pushed`), at 0.5 of it, the centre, where an interior-point method's
+barrier path starts: from there it picks the minimum IPOPT picks (turn now or later),
+and the paired 8-seed check passes on O1 and O2, against IPOPT at 1e-6 and 1e-9 and on
+held-out seeds (``benchmarks/results_fish_sqp.json``: the run, "calibrate",
+"held_out_seeds_8_15"); a start a quarter of the range inside did not.
 
+``active_rho``: the Hessian is indefinite at the solution along the active constraints
+(its reduced Hessian is positive definite), so convexifying it as a whole changes the
+reduced Hessian too and the steps converge only linearly, passing the predicted-decrease
+test early; stiffening the active directions first (:func:`_augmented`) restores Newton's
+rate. ``reuse``: the exact Hessian is most of a solve's cost and chord steps are cheap, so
+it is kept across control steps (:class:`SQPSolver`), fresh every ``refresh_every``-th
+solve or when the kept one fails. ``rate_guard`` is off: with it more of the fish's solves
+ran their :data:`ITERATIONS` steps unaccepted and went to IPOPT, and the ensemble check
+failed all the same."""
 
 def daqp_link() -> tuple[tuple, tuple] | None:
     """Compiler and linker arguments for CasADi's bundled DAQP (headers, static library),
@@ -504,8 +492,8 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
     loop = {"decrease_tol": STAGES_DECREASE_TOL, **STAGES_LOOP, **options}
     grad = rollout_gradient(F, L, pb.N)
     name = loop.pop("name", "nmpc_sqp_stages")
-    # named by the dynamics it differentiates (a 7 ms hash, where the Hessian's own
-    # serialisation is 11 MB): the same model's O1 and O2 libraries share one build
+    # named by the dynamics it differentiates (a short hash, where the Hessian's own
+    # serialisation is megabytes): the same model's O1 and O2 libraries share one build
     hess = stage_hessian(F, "stage_hess_" + hashlib.sha256(
         F.serialize().encode()).hexdigest()[:16])
     for i, flags in enumerate(STAGES_FLAGS):
@@ -513,8 +501,8 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
 
         def needs(flags=flags, lib=lib):
             """The stage Hessian's own library (compiled once, cached; linked by path).
-            Generated again only when the library it built is gone or damaged (its C
-            takes about 1 s to generate for the fish)."""
+            Generated again only when the library it built is gone or damaged (generating
+            its C is not free for the fish)."""
             if "args" in lib and library_intact(lib["so"]):
                 return lib["args"]
 
