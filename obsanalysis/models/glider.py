@@ -138,9 +138,9 @@ FISH_RUN_DEFAULTS: dict = {
     # IPOPT's and FATROP's tolerance on the fish. FATROP ("fatrop-stages") at 1e-4 takes
     # fewer iterations a step than at 1e-6, per step its objective stays within 1e-3 of
     # IPOPT's at 1e-6 in almost every step, and its 8-seed closed-loop statistics compare
-    # with IPOPT's as those at 1e-6 do (benchmarks/bench_fish.py). The default, the compiled SQP ("sqp-stages"), has its
-    # own acceptance test (nmpc.solvers.sqp.STAGES_DECREASE_TOL) and ignores this; its
-    # IPOPT retries use it.
+    # with IPOPT's as those at 1e-6 do (benchmarks/bench_fish.py). The default, the
+    # compiled SQP ("sqp-stages"), has its own acceptance test
+    # (nmpc.solvers.sqp.STAGES_DECREASE_TOL) and ignores this; its IPOPT retries use it.
     "tol": 1e-4,
     "state_std": dict(STATE_STD),
     "supervisor": {k: (list(v) if isinstance(v, list) else v)
