@@ -105,7 +105,7 @@ def _solver_stats(summaries: list[dict]) -> dict:
     return {"median_ms": float(np.median([s["median_ms"] for s in sv])),
             "p95_ms": float(np.max([s["p95_ms"] for s in sv])),
             "failures": int(sum(s["failures"] for s in sv)),
-            # summaries cached before 0.3 lack the retry counts
+            # older summaries may lack the retry counts
             "retries": int(sum(s.get("retries", 0) for s in sv)),
             "killed": int(sum(s.get("killed", 0) for s in sv)),
             "mean_iterations": float(np.mean([s["mean_iterations"] for s in sv]))}
