@@ -416,7 +416,7 @@ def departures(cfg: dict, setup: dict, params: dict | None = None) -> list[dict]
                      "paper": f"{step:g} s / {hor:g} s" if step and hor else "not given",
                      "ours": f"{float(cfg['dt']):g} s / {float(cfg['horizon']):g} s: the tail "
                              f"steers through the slow yaw dynamics, which a 1 s horizon "
-                             f"does not see (obsanalysis/glider.py; the run in the paper's "
+                             f"does not see (obsanalysis/models/glider.py; the run in the paper's "
                              f"setting below shows it)"})
     if cfg.get("duration") is not None:
         rows.append({"what": "duration", "paper": "not given",

@@ -27,7 +27,7 @@ order, so figure numbers follow the page; they never see SymPy or CasADi, only f
 dicts. Figures are requested by name (:meth:`Context.figure`) and drawn afterwards, from
 the cache or in worker processes.
 
-Beyond the paper (issue 7): :func:`build_ensembles` (mean and 95 % CI per cell over the
+Beyond the paper: :func:`build_ensembles` (mean and 95 % CI per cell over the
 seeds, EKF divergence, the paper's number inside or outside, claim robustness),
 :func:`build_fronts` (trade-off fronts of every metric per scenario and a recommendation
 generated from the numbers, :func:`recommend`) and :func:`build_divergence` (heat maps of
