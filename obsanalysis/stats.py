@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -99,11 +100,268 @@ def paired_difference(a, b, factor: float = 1.0) -> dict:
     return {"n": len(d), "mean": m, "ci95": [lo, hi], "sign": sign, "values": d}
 
 
-def wilson(k: int, n: int) -> tuple[float, float]:
-    """The 95 % Wilson score interval of a fraction ``k / n`` (``(nan, nan)`` for n = 0)."""
+def wilson(k: int, n: int, z: float = Z975) -> tuple[float, float]:
+    """The 95 % Wilson score interval of a fraction ``k / n`` (``(nan, nan)`` for n = 0);
+    another level with ``z`` its two-sided normal quantile (:func:`z_quantile`)."""
     if n <= 0:
         return math.nan, math.nan
-    p, z2 = k / n, Z975 ** 2
+    p, z2 = k / n, z ** 2
     centre = (p + z2 / (2 * n)) / (1 + z2 / n)
-    half = Z975 * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+# -- claims judging: p-values, Holm, power, divergence mixtures ------------------------
+# (paper_tables.json "judging": an intersection-union test for "holds", a Holm-corrected
+# union for "does not hold", the divergence fraction apart from the converged runs)
+#
+# * :func:`t_p_value`, :func:`t_quantile`, :func:`z_quantile`: Student-t and normal tails
+#   at any level (integer degrees of freedom; no SciPy), vectorised over the statistic;
+# * :func:`t_interval`: :func:`mean_ci` at any confidence level, with the p-value of zero;
+# * :func:`holm`: Holm's step-down over a family of p-values, vectorised over replications;
+# * :func:`score_p_value`: the two-sided score test of a fraction (the test the Wilson
+#   interval inverts);
+# * :func:`t_power`, :func:`seeds_needed`: power of the paired t test at an effect size
+#   and the smallest seed count reaching a target power;
+# * :func:`split_divergence`: the divergence fraction (Wilson) and the converged runs'
+#   mean with its positive interval, reported apart.
+
+
+def _t_abs_cdf(t, df: int) -> np.ndarray:
+    """``P(|T| <= |t|)`` for Student's t with integer ``df`` (Abramowitz & Stegun 26.7.3-4).
+
+    A finite series in ``theta = atan(|t| / sqrt(df))``: exact for integer ``df``, no
+    special functions; vectorised over ``t``.
+    """
+    x = np.abs(np.asarray(t, dtype=float))
+    theta = np.arctan(x / math.sqrt(df))
+    c, s = np.cos(theta), np.sin(theta)
+    c2 = c * c
+    if df % 2:  # odd: (2/pi) (theta + sin cos (1 + 2/3 cos^2 + 2*4/(3*5) cos^4 + ...))
+        total = np.zeros_like(theta)
+        if df > 1:
+            term = c.copy()
+            total = term.copy()
+            for k in range(1, (df - 3) // 2 + 1):
+                term = term * c2 * (2 * k) / (2 * k + 1)
+                total = total + term
+        return np.clip(2 / math.pi * (theta + s * total), 0.0, 1.0)
+    term = np.ones_like(theta)  # even: sin (1 + 1/2 cos^2 + 1*3/(2*4) cos^4 + ...)
+    total = term.copy()
+    for k in range(1, (df - 2) // 2 + 1):
+        term = term * c2 * (2 * k - 1) / (2 * k)
+        total = total + term
+    return np.clip(s * total, 0.0, 1.0)
+
+
+def _t_abs_cdf_at_angle(theta: float, df: int) -> float:
+    """:func:`_t_abs_cdf` at ``|t| = sqrt(df) tan(theta)``, in plain floats (bisection)."""
+    c, s = math.cos(theta), math.sin(theta)
+    c2 = c * c
+    if df % 2:
+        total, term = (c, c) if df > 1 else (0.0, 0.0)
+        for k in range(1, (df - 3) // 2 + 1):
+            term *= c2 * (2 * k) / (2 * k + 1)
+            total += term
+        return 2 / math.pi * (theta + s * total)
+    total = term = 1.0
+    for k in range(1, (df - 2) // 2 + 1):
+        term *= c2 * (2 * k - 1) / (2 * k)
+        total += term
+    return s * total
+
+
+def t_p_value(t, df: int):
+    """Two-sided p-value ``P(|T_df| >= |t|)``; an array for an array ``t``."""
+    if int(df) != df or df < 1:
+        raise ValueError("df must be an integer >= 1")
+    p = 1.0 - _t_abs_cdf(t, int(df))
+    return float(p) if np.ndim(p) == 0 else p
+
+
+def z_quantile(confidence: float) -> float:
+    """The two-sided normal quantile ``z`` with ``P(|Z| <= z) = confidence``."""
+    from statistics import NormalDist
+
+    return NormalDist().inv_cdf(0.5 + confidence / 2)
+
+
+def t_quantile(confidence: float, df: int) -> float:
+    """The two-sided Student-t quantile ``t`` with ``P(|T_df| <= t) = confidence``.
+
+    Bisection on the exact distribution function for ``df <= 200`` (to 1e-12 in the
+    angle), the Cornish-Fisher expansion in ``1/df`` beyond (error below 1e-6 there).
+    """
+    if not 0 < confidence < 1:
+        raise ValueError("confidence must lie in (0, 1)")
+    if int(df) != df or df < 1:
+        raise ValueError("df must be an integer >= 1")
+    df = int(df)
+    if df > 200:
+        z = z_quantile(confidence)
+        g1 = (z ** 3 + z) / 4
+        g2 = (5 * z ** 5 + 16 * z ** 3 + 3 * z) / 96
+        g3 = (3 * z ** 7 + 19 * z ** 5 + 17 * z ** 3 - 15 * z) / 384
+        return z + g1 / df + g2 / df ** 2 + g3 / df ** 3
+    return _t_quantile(float(confidence), df)
+
+
+@functools.lru_cache(maxsize=4096)
+def _t_quantile(confidence: float, df: int) -> float:
+    lo, hi = 0.0, math.pi / 2
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        if _t_abs_cdf_at_angle(mid, df) < confidence:
+            lo = mid
+        else:
+            hi = mid
+    return math.sqrt(df) * math.tan((lo + hi) / 2)
+
+
+def t_interval(values, confidence: float = 0.95) -> dict:
+    """Mean, sample standard deviation, two-sided t-interval at ``confidence`` and the
+    two-sided p-value of a zero mean, of the finite ``values``.
+
+    With fewer than two values there is no noise estimate: the interval is the mean
+    itself and the p-value 1. With a zero standard deviation the p-value is 0 unless the
+    mean is 0 too.
+    """
+    v = _finite(values)
+    n = int(v.size)
+    if n == 0:
+        return {"n": 0, "mean": math.nan, "sd": math.nan, "ci": [math.nan, math.nan],
+                "p": 1.0}
+    m = float(v.mean())
+    if n == 1:
+        return {"n": 1, "mean": m, "sd": math.nan, "ci": [m, m], "p": 1.0}
+    sd = float(v.std(ddof=1))
+    se = sd / math.sqrt(n)
+    half = t_quantile(confidence, n - 1) * se
+    if se == 0:
+        p = 1.0 if m == 0 else 0.0
+    else:
+        p = t_p_value(m / se, n - 1)
+    return {"n": n, "mean": m, "sd": sd, "ci": [m - half, m + half], "p": float(p)}
+
+
+def holm(pvalues, alpha: float = 0.05) -> dict:
+    """Holm's step-down procedure over the last axis of ``pvalues`` (a family of ``m``).
+
+    Sort the p-values ascending; the ``k``-th smallest (``k = 1..m``) is tested at level
+    ``alpha / (m - k + 1)``; reject the sorted hypotheses up to the first that is not
+    below its level, none after it. The family-wise error is at most ``alpha`` for any
+    dependence between the tests (Holm 1979). Leading axes are independent replications
+    (the simulation tests call it on thousands at once).
+
+    Returns ``{"rejected", "level", "adjusted"}`` in the input order: whether each is
+    rejected, the level its rank is tested at (a p-value equal to it is not below it: the
+    interval at that level then just touches zero), and Holm's adjusted p-value
+    ``max_{j <= k} min(1, (m - j + 1) p_(j))``, below ``alpha`` exactly for the rejected.
+    """
+    p = np.asarray(pvalues, dtype=float)
+    scalar_family = p.ndim == 1
+    p2 = p.reshape(-1, p.shape[-1]) if p.ndim else p.reshape(1, 1)
+    m = p2.shape[1]
+    order = np.argsort(p2, axis=1, kind="stable")
+    ps = np.take_along_axis(p2, order, axis=1)
+    levels_sorted = alpha / (m - np.arange(m))
+    below = ps < levels_sorted
+    rejected_sorted = np.cumprod(below, axis=1).astype(bool)
+    adjusted_sorted = np.maximum.accumulate(np.minimum(1.0, (m - np.arange(m)) * ps), axis=1)
+    rejected, level, adjusted = (np.empty_like(rejected_sorted), np.empty_like(ps),
+                                 np.empty_like(ps))
+    np.put_along_axis(rejected, order, rejected_sorted, axis=1)
+    np.put_along_axis(level, order, np.broadcast_to(levels_sorted, ps.shape), axis=1)
+    np.put_along_axis(adjusted, order, adjusted_sorted, axis=1)
+    shape = p.shape if p.ndim else (1,)
+    out = {"rejected": rejected.reshape(shape), "level": level.reshape(shape),
+           "adjusted": adjusted.reshape(shape)}
+    if scalar_family:
+        return {k: v.tolist() for k, v in out.items()}
+    return out
+
+
+def score_p_value(k: int, n: int, p0: float = 0.5) -> float:
+    """Two-sided p-value of the score test of a fraction ``k / n`` against ``p0``.
+
+    Its acceptance region is the Wilson interval's: the 95 % Wilson interval excludes
+    ``p0`` exactly when this p-value is below 0.05.
+    """
+    from statistics import NormalDist
+
+    if n <= 0:
+        return 1.0
+    z = abs(k / n - p0) / math.sqrt(p0 * (1 - p0) / n)
+    return 2 * (1 - NormalDist().cdf(z))
+
+
+def t_power(effect: float, n: int, alpha: float = 0.05) -> float:
+    """Power of the two-sided paired t test at level ``alpha`` to find a mean difference
+    on the side of ``effect`` (mean / sd of the differences) with ``n`` seeds.
+
+    The noncentral t's tail by the normal approximation
+    ``Phi((effect sqrt(n) - t_c (1 - 1/(4 df))) / sqrt(1 + t_c^2 / (2 df)))``
+    (``t_c`` the two-sided critical value, ``df = n - 1``); the opposite tail is left
+    out. Negative ``effect`` gives the power on the negative side: call it with the
+    effect in the direction you want to detect.
+    """
+    from statistics import NormalDist
+
+    if n < 2 or math.isnan(effect):
+        return 0.0
+    if math.isinf(effect):
+        return 1.0 if effect > 0 else 0.0
+    df = n - 1
+    tc = t_quantile(1 - alpha, df)
+    z = (effect * math.sqrt(n) - tc * (1 - 1 / (4 * df))) / math.sqrt(1 + tc * tc / (2 * df))
+    return NormalDist().cdf(z)
+
+
+def seeds_needed(power_of_n, target: float = 0.8, n_max: int = 10_000,
+                 n_min: int = 2) -> int | None:
+    """The smallest ``n`` in ``[n_min, n_max]`` with ``power_of_n(n) >= target`` (None if
+    none). ``power_of_n`` should not decrease with ``n`` (doubling, then bisection).
+    """
+    n_min = max(2, int(n_min))
+    if n_min > n_max or power_of_n(n_max) < target:
+        return None
+    hi = n_min
+    while hi < n_max and power_of_n(hi) < target:
+        hi = min(2 * hi, n_max)
+    lo = max(n_min, hi // 2)
+    if power_of_n(lo) >= target:
+        return lo
+    while hi - lo > 1:  # power(lo) < target <= power(hi)
+        mid = (lo + hi) // 2
+        if power_of_n(mid) >= target:
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+def split_divergence(values, diverged) -> dict:
+    """The statistics of a mixture of converged and diverged runs, reported apart.
+
+    ``values[s]`` a positive error norm of seed ``s`` and ``diverged[s]`` its EKF's
+    divergence flag (None where unknown: counted as converged). Returns the divergence
+    fraction ``k / n`` with its 95 % Wilson interval, and the mean of the converged runs
+    with its positive 95 % interval (:func:`positive_mean_ci`); where every run diverged
+    the mean and interval are those of the diverged runs (``basis`` says which). The
+    plain interval over a mixture has no honest coverage with a few seeds (a sample of 8
+    holds no diverged run with probability 0.34 at a 1-in-8 divergence rate); the
+    coverage of these two is tested by simulation in ``tests/test_claims_stats.py``.
+    """
+    pairs = [(v, bool(f)) for v, f in zip(values, diverged)
+             if v is not None and math.isfinite(v)]
+    n = len(pairs)
+    k = sum(f for _, f in pairs)
+    conv = [v for v, f in pairs if not f]
+    basis = "all runs" if k == 0 else "converged runs" if conv else "diverged runs"
+    use = conv if conv else [v for v, _ in pairs]
+    m, lo, hi = positive_mean_ci(use)
+    return {"runs": n, "diverged": int(k), "fraction": k / n if n else None,
+            "wilson95": list(wilson(k, n)) if n else None, "basis": basis,
+            "used": len(use), "mean": m if use else None,
+            "ci95": [lo, hi] if use else None,
+            "mean_all": float(np.mean([v for v, _ in pairs])) if pairs else None}

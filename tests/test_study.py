@@ -144,22 +144,38 @@ def test_study_json_judges_claims_on_the_paired_seeds(tmp_path):
     assert s["seeds"] == 3 and ens["seed_list"] == [0, 1, 2]
     for r, per_alpha in ens["per_seed"].items():
         assert [len(v) for v in per_alpha] == [3, 3, 3], r
+    div = ens["per_seed"]["diverged"]
     for r in t["ours"]:  # the table beside the paper is seed 0 alone, one realisation
         assert t["ours"][r] == [v[0] for v in ens["per_seed"][r]]
-        for (lo, hi), m, vals in zip(ens["ci95"][r], ens["mean"][r], ens["per_seed"][r]):
-            assert 0 < lo <= hi and m == pytest.approx(np.mean(vals))
+        for i, ((lo, hi), m, vals) in enumerate(zip(ens["ci95"][r], ens["mean"][r],
+                                                    ens["per_seed"][r])):
+            conv = [v for v, f in zip(vals, div[i]) if not f] or vals  # divergence apart
+            assert 0 < lo <= hi and m == pytest.approx(np.mean(conv))
+            assert ens["mean_all"][r][i] == pytest.approx(np.mean(vals))
+    for i, d in enumerate(ens["divergence"]):
+        assert d["runs"] == 3 and d["diverged"] == sum(div[i])
+        assert 0 <= d["wilson95"][0] <= d["fraction"] <= d["wilson95"][1] <= 1
     for c in t["claims"]:
         assert c["verdict"] in ("holds", "does not hold", "within noise")
         assert c["robustness"] == len(c["held_in"]) / 3 and c["seeds"] == 3
-        signs = [k["sign"] for k in c["comparisons"]]
+        assert c["provisional"] and c["label"].startswith(c["verdict"] + " (provisional")
+        m = len(c["comparisons"])
         for k in c["comparisons"]:  # each difference recomputed from the per-seed values
             a = ens["per_seed"][k["row"]][t["alphas"].index(k["alpha_a"])]
             b = ens["per_seed"][k["row"]][t["alphas"].index(k["alpha_b"])]
-            assert k["mean"] == pytest.approx(np.mean(a) - k["factor"] * np.mean(b))
+            pairs = [(x, y) for x, y, fa, fb in zip(a, b, div[t["alphas"].index(k["alpha_a"])],
+                                                    div[t["alphas"].index(k["alpha_b"])])
+                     if not (fa or fb)]  # the seeds converged at both alphas
+            assert k["mean"] == pytest.approx(np.mean([x - k["factor"] * y for x, y in pairs]))
             assert k["sign"] == (1 if k["ci95"][0] > 0 else -1 if k["ci95"][1] < 0 else 0)
-        want = "does not hold" if -1 in signs else "holds" if set(signs) == {1} else \
-            "within noise"
-        assert c["verdict"] == want  # C1 and C2 are conjunctions
+            assert k["holm"]["family"] == m and 0.05 / m <= k["holm"]["level"] <= 0.05
+        # holds: every 95 % interval on the claimed side (C1 and C2 are conjunctions);
+        # does not hold: one rejected on the wrong side after Holm
+        fails = any(k["holm"]["rejected"] and k["mean"] < 0 for k in c["comparisons"])
+        want = "does not hold" if fails else "holds" if all(
+            k["sign"] == 1 for k in c["comparisons"]) else "within noise"
+        assert c["verdict"] == want
+        assert (c["seeds_needed_words"] == "not needed (decided)") == (want != "within noise")
 
 
 def test_a_one_time_compile_is_announced(tmp_path, monkeypatch, capsys):

@@ -21,7 +21,7 @@ from ..errors import InputError
 from ..models.plants import plant
 from ..results import read_trajectory
 from ..settings import Settings, flat_values, make_settings
-from ..stats import positive_mean_ci
+from ..stats import split_divergence
 from .claims import ROWS, holds_on_numbers, judge, path_deviation
 
 MAX_SEEDS = 10_000  # realisations per cell: past it a study is refused, not started
@@ -34,6 +34,9 @@ def check_seeds(seeds) -> None:
                          f"not {seeds!r}")
 
 
+ENSEMBLE_INTERVAL = ("95 % modified-Cox interval (t-interval on the log) of the runs whose "
+                     "EKF did not diverge; the divergence fraction apart, with its 95 % "
+                     "Wilson interval")
 TABLE_IDS = ("I", "II", "III", "IV", "V", "VI", "VII", "VIII")
 DEFAULT_SEEDS = 8  # paper_tables.json "judging": at least 8 paired seeds per claim
 
@@ -151,20 +154,29 @@ def summarise_table(table: dict, configs, ex: dict, out_dir: Path, seeds: int) -
     """One table: our first seed beside the paper, the ensemble, and the claims judged.
 
     ``ours`` holds the first seed's numbers (one realisation, comparable with the
-    paper's single runs); ``ensemble`` the per-seed values, their means and 95 %
-    intervals (:func:`obsanalysis.stats.positive_mean_ci`: the error norms are
-    positive, so are the intervals), and the claims are judged on the paired seeds
-    (:func:`obsanalysis.study.claims.judge`).
+    paper's single runs); ``ensemble`` the per-seed values and, per cell, the mean and
+    95 % interval of the runs whose EKF did not diverge
+    (:func:`obsanalysis.stats.split_divergence`: the error norms are positive, so are the
+    intervals), with the divergence fraction and its Wilson interval apart
+    (``divergence``) and the mean over every run (``mean_all``); the claims are judged
+    on the paired seeds (:func:`obsanalysis.study.claims.judge`).
     """
     recs, data = _per_seed(table, configs, ex)
     first = {r: [v[0] for v in data[r]] for r in ROWS}
     mean, ci = {r: [] for r in ROWS}, {r: [] for r in ROWS}
+    mean_all, basis = {r: [] for r in ROWS}, []
+    divergence = []
     for r in ROWS:
-        for vals in data[r]:
-            m, lo, hi = positive_mean_ci([v for v in vals if v is not None])
-            ok = any(v is not None for v in vals)
-            mean[r].append(m if ok else None)
-            ci[r].append([lo, hi] if ok else None)
+        for i, vals in enumerate(data[r]):
+            sp = split_divergence(vals, data["diverged"][i])
+            ok = sp["used"] > 0
+            mean[r].append(sp["mean"] if ok else None)
+            ci[r].append(sp["ci95"] if ok else None)
+            mean_all[r].append(sp["mean_all"])
+            if r == ROWS[0]:
+                basis.append(sp["basis"] if ok else None)
+                divergence.append({k: sp[k] for k in ("runs", "diverged", "fraction",
+                                                      "wilson95")})
     div_frac, solver = [], []
     for row, flags in zip(recs, data["diverged"]):
         ok = [rec["summary"] for rec in row if rec is not None]
@@ -178,8 +190,9 @@ def summarise_table(table: dict, configs, ex: dict, out_dir: Path, seeds: int) -
         "metric": table["metric"], "alphas": table["alphas"], "figure": table.get("figure"),
         "ours": first, "ours_seed": int(configs[0].scenario.seed) if configs else None,
         "ensemble": {"seeds": seeds, "seed_list": sorted({int(c.scenario.seed) for c in configs}),
-                     "mean": mean, "ci95": ci, "per_seed": data,
-                     "interval": "95 % modified-Cox interval (t-interval on the log)"},
+                     "mean": mean, "ci95": ci, "per_seed": data, "mean_all": mean_all,
+                     "basis": basis, "divergence": divergence,
+                     "interval": ENSEMBLE_INTERVAL},
         "paper": {r: table[r] for r in ROWS},
         "runs": [[_rel(rec["dir"], out_dir) if rec else None for rec in row] for row in recs],
         "divergence_fraction": div_frac, "solver": solver, "claims": claims,
@@ -241,12 +254,22 @@ def format_tables(study: dict) -> str:
                     cells.append("      missing" if m is None else
                                  f"{m:9.4f} [{ci[0]:.4f}, {ci[1]:.4f}]")
                 lines.append(f"{'  ensemble':24}" + "   ".join(cells))
+        if n > 1 and any(d.get("diverged") for d in ens.get("divergence") or []):
+            cells = [f"{d['diverged']} of {d['runs']} [{d['wilson95'][0]:.0%}, "
+                     f"{d['wilson95'][1]:.0%}]" if d.get("runs") else "missing"
+                     for d in ens["divergence"]]
+            lines.append(f"{'  EKF diverged':24}" + "   ".join(f"{c:>22}" for c in cells)
+                         + "   (ensemble rows: the converged runs)")
         for c in t["claims"]:
             rob = c.get("robustness")
             rob = "" if rob is None else (
                 f" (holds in {len(c['held_in'])} of {c['seeds']} seeds; seed "
                 f"{t.get('ours_seed')} alone: {c['first_seed']})")
-            lines.append(f"  {c['id']}: {c['verdict']}{rob}: {c['evidence']}")
+            power = "" if c.get("power") is None else (
+                f" [power at the observed effect {c['power']:.0%}; seeds needed: "
+                f"{c.get('seeds_needed_words')}]")
+            lines.append(f"  {c['id']}: {c.get('label', c['verdict'])}{rob}{power}: "
+                         f"{c['evidence']}")
         lines.append("")
     if study["failed"]:
         lines.append(f"{len(study['failed'])} run(s) failed: "
