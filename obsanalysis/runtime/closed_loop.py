@@ -323,7 +323,8 @@ def _loop(c: Settings, model, b: Built, config: Settings):
                 "nees_mean": float(np.mean(nees_k[np.isfinite(nees_k)])) if healthy else None,
                 "nees_max": float(np.max(nees_k)) if healthy else None,
                 "nees_bound": c.divergence.nees_bound,
-                "fraction_above_bound": float(np.mean(nees_k > c.divergence.nees_bound))},
+                "fraction_above_bound": float(np.mean(nees_k > c.divergence.nees_bound)),
+                "consistency": _consistency(nees_k, len(pos), c.divergence.nees_bound)},
         "wall_time_s": 0.0,  # set by simulate
     }
     arrays = {
@@ -338,6 +339,44 @@ def _loop(c: Settings, model, b: Built, config: Settings):
 
 def _pick(d: dict, *keys) -> dict:
     return {k: d[k] for k in keys}
+
+
+def _consistency(nees_k, dof: int, bound: float) -> dict | None:
+    """The filter's consistency over the run: the NEES against its chi-square band.
+
+    Per step, the two-sided 95 % band of a chi-square with ``dof`` degrees of freedom
+    (the position NEES: ``dof = 2``, an exponential: ``[-2 ln 0.975, -2 ln 0.025]``) and
+    the fractions of the steps below, inside and above it; the ANEES (the run's mean NEES)
+    against the 95 % band of a mean of ``K + 1`` independent such NEES (Wilson-Hilferty;
+    the steps are correlated, so the band is narrower than the truth). ``verdict`` is
+    ``conservative`` (ANEES below its band: the covariance overstates the error),
+    ``consistent`` or ``optimistic``; ``flag_scale = sqrt(dof / ANEES)`` is the factor by
+    which an error must exceed a consistent filter's for the NEES-based flags
+    (``diverged``, ``inconsistent``: NEES above ``nees_bound``) to fire alike.
+    """
+    from statistics import NormalDist
+
+    v = np.asarray(nees_k, float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return None
+
+    def chi2(q, k):  # Wilson-Hilferty; exact for k = 2 (an exponential with mean 2)
+        if k == 2:
+            return -2.0 * np.log1p(-q)
+        z = NormalDist().inv_cdf(q)
+        return k * (1 - 2 / (9 * k) + z * np.sqrt(2 / (9 * k))) ** 3
+
+    lo, hi = float(chi2(0.025, dof)), float(chi2(0.975, dof))
+    n, anees = v.size, float(v.mean())
+    alo, ahi = float(chi2(0.025, dof * n)) / n, float(chi2(0.975, dof * n)) / n
+    return {"dof": int(dof), "band95": [lo, hi], "below": float(np.mean(v < lo)),
+            "inside": float(np.mean((v >= lo) & (v <= hi))), "above": float(np.mean(v > hi)),
+            "anees": anees, "anees_band95": [alo, ahi],
+            "verdict": "conservative" if anees < alo else "optimistic" if anees > ahi
+            else "consistent",
+            "flag_scale": float(np.sqrt(dof / anees)) if anees > 0 else None,
+            "nees_bound": float(bound)}
 
 
 def _divergence(nees_k, bound, window, t):
