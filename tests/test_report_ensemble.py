@@ -73,11 +73,15 @@ def test_ensemble_cells_show_intervals_and_where_the_paper_falls(extended):
     assert f"{inside} of {inside + outside} of the paper" in sec
     # Table IV, alpha = 0.5: one of three seeds diverged
     iv = sec[sec.index("Table IV over 3 seeds"):]
-    assert re.search(r'<td class="differs">33 % of 3</td>', iv)
+    assert re.search(r'<td class="differs">33 % of 3<span class="interval">\[6 %, 79 %\]'
+                     r'</span></td>', iv)  # with its Wilson interval
 
 
 def test_claims_carry_their_robustness(extended):
     sec = section_html(extended["html"], "ensembles")
+    # three seeds: every verdict is provisional (paper_tables.json "judging": at least 8)
+    assert sec.count("(provisional: 3 seeds, fewer than 8)") == len(
+        [c for t in extended["study"]["tables"] for c in t["claims"]])
     claims = [c for t in extended["study"]["tables"] for c in t["claims"]]
     assert claims
     for c in claims:
@@ -214,3 +218,25 @@ def test_discussion_is_generated_from_the_verdicts_and_paths(extended):
     dev = [np.mean(v) for v in t1["ensemble"]["per_seed"]["path_deviation"]]
     assert f"{dev[0]:.0%} at α = 0.02" in sec and "the paper argues" in sec
 
+
+
+def test_claim_view_shows_the_rule_provisional_power_and_holm_steps():
+    """A claim judged by study.claims (the Holm rule) as the templates get it."""
+    from obsanalysis.study.claims import ROWS, judge
+
+    n, alphas = 4, [0.02, 0.05, 0.5]
+    d = np.linspace(1, 2, n)
+    data = {r: [[1.0] * n for _ in alphas] for r in ROWS}
+    data["tracking_error_min"] = [list(3 * d), list(2 * d), [0.0] * n]
+    data["tracking_error_mean"] = [list(d), list(d + np.array([0, 0.3, -0.2, 0.1])), [0.9] * n]
+    data["diverged"] = [[False] * n for _ in alphas]
+    data["path_deviation"] = [[0.0] * n for _ in alphas]
+    c = dict(judge("C1", alphas, data), id="C1", table="I", text="t")
+    v = S.claim_view(c, n)
+    assert v["provisional"] and v["provisional_words"] == "provisional: 4 seeds, fewer than 8"
+    assert "Holm" in v["rule_words"] and v["power"] == pytest.approx(c["power"])
+    assert v["seeds_needed_words"] == c["seeds_needed_words"]
+    assert all(k["holm"].startswith("level ") for k in v["comparisons"])
+    assert any(k["holm"].endswith("rejected, claimed side") for k in v["comparisons"])
+    old = S.claim_view({"verdict": "holds", "seeds": 8, "comparisons": [{"sign": 1}]}, 8)
+    assert not old["provisional"] and old["comparisons"][0]["holm"] == ""

@@ -216,8 +216,24 @@ def verdict(claim) -> str:
     return {True: "holds", False: "does not hold"}.get(claim, "not judged")
 
 
+MIN_SEEDS = 8  # paper_tables.json "judging": fewer paired seeds make a verdict provisional
+
+
+def _holm_words(k: dict) -> str:
+    """A comparison's Holm step in words (empty for a study judged before Holm)."""
+    h = k.get("holm")
+    if not isinstance(h, dict) or _num(h.get("level")) is None:
+        return ""
+    level = f"level {_num(h['level']):.3g} (rank {h.get('rank')} of {h.get('family')})"
+    if not h.get("rejected"):
+        return f"{level}: not rejected"
+    return f"{level}: rejected, " + ("wrong side" if k.get("verdict_sign") == -1
+                                     else "claimed side")
+
+
 def claim_view(c: dict, seeds: int) -> dict:
-    """A claim for the templates: verdict, robustness in words, the paired differences."""
+    """A claim for the templates: verdict, provisional mark, robustness in words, the rule,
+    power and seeds needed, the paired differences with their Holm steps."""
     rob = _num(c.get("robustness"))
     n = int(c.get("seeds") or seeds or 1)
     comps = []
@@ -229,10 +245,20 @@ def claim_view(c: dict, seeds: int) -> dict:
                       "sign": {1: "above zero", -1: "below zero", 0: "contains zero"}.get(
                           k.get("sign"), "–") if not frac else
                       {1: "above 1/2", -1: "below 1/2" if k.get("alpha_a") is not None
-                       else "not zero", 0: "contains 1/2"}.get(k.get("sign"), "–")})
-    return dict(c, verdict=verdict(c), robustness=rob, seeds=n,
+                       else "not zero", 0: "contains 1/2"}.get(k.get("sign"), "–"),
+                      "holm": _holm_words(k)})
+    v = verdict(c)
+    provisional = c.get("provisional")
+    if provisional is None:  # a study judged before the provisional label
+        provisional = v != "not judged" and 2 <= n < MIN_SEEDS
+    rule = c.get("rule") if isinstance(c.get("rule"), dict) else {}
+    return dict(c, verdict=v, robustness=rob, seeds=n,
                 held_in=None if rob is None else int(round(rob * n)), comparisons=comps,
-                first_seed=c.get("first_seed"))
+                first_seed=c.get("first_seed"), provisional=bool(provisional),
+                provisional_words=(f"provisional: {n} seeds, fewer than {MIN_SEEDS}"
+                                   if provisional else ""),
+                rule_words=rule.get("words"), power=_num(c.get("power")),
+                seeds_needed_words=c.get("seeds_needed_words"))
 
 
 def _traces(t: Table):
@@ -643,11 +669,33 @@ def build_ensembles(ctx: Context) -> dict | None:
         runs = [sum(r.ok and r.alpha is not None and abs(r.alpha - a) < 1e-12 for r in t.runs)
                 for a in t.alphas]
         items.append({"id": t.id, "table": t, "scenario": scenario(t), "rows": rows,
-                      "diverged": [_num(d) for d in div[:len(t.alphas)]], "runs": runs})
+                      "diverged": [_num(d) for d in div[:len(t.alphas)]], "runs": runs,
+                      "wilson": _divergence_wilson(t, div, runs),
+                      "basis": (list(t.ensemble.get("basis") or []) + [None] * len(t.alphas))
+                      [:len(t.alphas)]})
     claims = [claim_view(c, seeds) for c in ctx.study.claims]
     return {"items": items, "seeds": seeds, "inside": n_in, "compared": n_cmp,
             "claims": claims, "interval": tables[0].ensemble.get("interval")
-            or "95 % interval"}
+            or "95 % interval", "rule": next((c["rule_words"] for c in claims
+                                               if c.get("rule_words")), None)}
+
+
+def _divergence_wilson(t: Table, div, runs) -> list:
+    """Per alpha the 95 % Wilson interval of the diverged fraction (``[lo, hi]`` or None):
+    the study's, else from the fraction and the run count."""
+    from ..stats import wilson
+
+    given = t.ensemble.get("divergence") or []
+    out = []
+    for i in range(len(t.alphas)):
+        g = given[i] if i < len(given) and isinstance(given[i], dict) else {}
+        w = g.get("wilson95")
+        if isinstance(w, (list, tuple)) and len(w) == 2 and None not in w:
+            out.append([_num(w[0]), _num(w[1])])
+            continue
+        f, n = _num(div[i]), runs[i]
+        out.append(list(wilson(round(f * n), n)) if f is not None and n else None)
+    return out
 
 
 def pareto_set(points) -> list:
