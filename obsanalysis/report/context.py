@@ -198,8 +198,24 @@ def verdict(claim) -> str:
     return {True: "holds", False: "does not hold"}.get(claim, "not judged")
 
 
+MIN_SEEDS = 8  # paper_tables.json "judging": fewer paired seeds make a verdict provisional
+
+
+def _holm_words(k: dict) -> str:
+    """A comparison's Holm step in words (empty for a study judged before Holm)."""
+    h = k.get("holm")
+    if not isinstance(h, dict) or number(h.get("level")) is None:
+        return ""
+    level = f"level {number(h['level']):.3g} (rank {h.get('rank')} of {h.get('family')})"
+    if not h.get("rejected"):
+        return f"{level}: not rejected"
+    return f"{level}: rejected, " + ("wrong side" if k.get("verdict_sign") == -1
+                                     else "claimed side")
+
+
 def claim_view(c: dict, seeds: int) -> dict:
-    """A claim for the templates: verdict, robustness in words, the paired differences."""
+    """A claim for the templates: verdict, provisional mark, robustness in words, the rule,
+    power and seeds needed, the paired differences with their Holm steps."""
     rob = number(c.get("robustness"))
     n = int(c.get("seeds") or seeds or 1)
     comps = []
@@ -211,7 +227,17 @@ def claim_view(c: dict, seeds: int) -> dict:
                       "sign": {1: "above zero", -1: "below zero", 0: "contains zero"}.get(
                           k.get("sign"), "–") if not frac else
                       {1: "above 1/2", -1: "below 1/2" if k.get("alpha_a") is not None
-                       else "not zero", 0: "contains 1/2"}.get(k.get("sign"), "–")})
-    return dict(c, verdict=verdict(c), robustness=rob, seeds=n,
+                       else "not zero", 0: "contains 1/2"}.get(k.get("sign"), "–"),
+                      "holm": _holm_words(k)})
+    v = verdict(c)
+    provisional = c.get("provisional")
+    if provisional is None:  # a study judged before the provisional label
+        provisional = v != "not judged" and 2 <= n < MIN_SEEDS
+    rule = c.get("rule") if isinstance(c.get("rule"), dict) else {}
+    return dict(c, verdict=v, robustness=rob, seeds=n,
                 held_in=None if rob is None else int(round(rob * n)), comparisons=comps,
-                first_seed=c.get("first_seed"))
+                first_seed=c.get("first_seed"), provisional=bool(provisional),
+                provisional_words=(f"provisional: {n} seeds, fewer than {MIN_SEEDS}"
+                                   if provisional else ""),
+                rule_words=rule.get("words"), power=number(c.get("power")),
+                seeds_needed_words=c.get("seeds_needed_words"))

@@ -204,8 +204,30 @@ def build_ensembles(ctx: Context) -> dict | None:
         runs = [sum(r.ok and r.alpha is not None and abs(r.alpha - a) < 1e-12 for r in t.runs)
                 for a in t.alphas]
         items.append({"id": t.id, "table": t, "scenario": scenario(t), "rows": rows,
-                      "diverged": [number(d) for d in div[:len(t.alphas)]], "runs": runs})
+                      "diverged": [number(d) for d in div[:len(t.alphas)]], "runs": runs,
+                      "wilson": _divergence_wilson(t, div, runs),
+                      "basis": (list(t.ensemble.get("basis") or []) + [None] * len(t.alphas))
+                      [:len(t.alphas)]})
     claims = [claim_view(c, seeds) for c in ctx.study.claims]
     return {"items": items, "seeds": seeds, "inside": n_in, "compared": n_cmp,
             "claims": claims, "interval": tables[0].ensemble.get("interval")
-            or "95 % interval"}
+            or "95 % interval", "rule": next((c["rule_words"] for c in claims
+                                               if c.get("rule_words")), None)}
+
+
+def _divergence_wilson(t: Table, div, runs) -> list:
+    """Per alpha the 95 % Wilson interval of the diverged fraction (``[lo, hi]`` or None):
+    the study's, else from the fraction and the run count."""
+    from ...stats import wilson
+
+    given = t.ensemble.get("divergence") or []
+    out = []
+    for i in range(len(t.alphas)):
+        g = given[i] if i < len(given) and isinstance(given[i], dict) else {}
+        w = g.get("wilson95")
+        if isinstance(w, (list, tuple)) and len(w) == 2 and None not in w:
+            out.append([number(w[0]), number(w[1])])
+            continue
+        f, n = number(div[i]), runs[i]
+        out.append(list(wilson(round(f * n), n)) if f is not None and n else None)
+    return out
