@@ -8,6 +8,7 @@ from obsanalysis.errors import InputError
 from obsanalysis.model import Model
 from obsanalysis.models import load_model
 from obsanalysis.symbolic import observability as ob
+from obsanalysis.symbolic import rankloss
 from obsanalysis.symbolic.derivation import derive
 from obsanalysis.symbolic.metrics import det_Op, position_block
 
@@ -288,7 +289,7 @@ def test_ring_minors_give_the_expression_arithmetic_conditions(name, monkeypatch
     (the fallback for entries with Floats) give the same conditions on the paper's models."""
     d = derive(load_model(name))
     ring = ob.rank_loss_conditions(d.rank, d.model.states)
-    monkeypatch.setattr(ob, "_domain_entries", lambda *a: None)
+    monkeypatch.setattr(rankloss, "_domain_entries", lambda *a: None)
     expr = ob.rank_loss_conditions(d.rank, d.model.states)
     assert ring.conditions == expr.conditions and ring.complete == expr.complete
     assert ring.minors_nonzero == expr.minors_nonzero
@@ -309,3 +310,25 @@ def test_a_range_output_model_gets_its_conditions_and_no_denominator_factor():
     tma = derive(load_model(str(Path(__file__).parent / "models_published" /
                                 "bearings_tma_no_manoeuvre.toml")), identify="all")
     assert [str(c) for c in tma.loss.conditions] == ["rx*vy - ry*vx"]
+
+
+def test_observability_re_exports_the_names_of_rank_and_rankloss():
+    """The split (matrix here, rank and rank-loss conditions in modules of their own)
+    keeps every name its users spell ``ob.<name>`` importable from ``observability``:
+    the notebooks, the derive engine and these tests."""
+    import re
+    from pathlib import Path
+
+    from obsanalysis.symbolic import precision, rank
+
+    root = Path(__file__).resolve().parent.parent
+    files = [*root.glob("notebooks/*.ipynb"), *root.glob("obsanalysis/symbolic/*.py"),
+             *root.glob("tests/*.py")]
+    used = {m for f in files for m in re.findall(r"\bob\.([A-Za-z]\w*)", f.read_text("utf-8"))}
+    assert {"generic_rank", "rank_loss_conditions", "RankResult", "factor_set"} <= used
+    assert not sorted(used - set(ob.__all__))
+    assert all(hasattr(ob, n) for n in ob.__all__)
+    assert ob.generic_rank is rank.generic_rank and ob.Reduction is rank.Reduction
+    assert ob.rank_loss_conditions is rankloss.rank_loss_conditions
+    assert ob.RankLoss is rankloss.RankLoss and ob.DPS == precision.DPS == 50
+    assert ob.RANK_RTOL is precision.RANK_RTOL

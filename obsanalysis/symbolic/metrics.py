@@ -25,6 +25,7 @@ import sympy as sp
 from ..errors import ModelError
 from ..model import Model
 from .lie import lie_derivatives
+from .precision import DPS
 
 
 def position_block(model: Model) -> sp.Matrix:
@@ -118,7 +119,6 @@ def position_block_from_lie(model: Model, lie) -> sp.Matrix:
 
 # -- verification of the identities (12) = (16) = sigma_min/sigma_max and (15) ----------
 
-IDENTITY_DPS = 50       # digits of the numeric checks
 IDENTITY_TOL = 1e-35    # a discrepancy below this (relative to 1) counts as equal
 
 
@@ -129,7 +129,7 @@ class IdentityCheck:
     ``method`` is ``"symbolic"`` when SymPy proved it on a generic O_p (entries four free
     real symbols) and ``"numeric"`` otherwise; ``max_discrepancy`` is always the largest
     absolute difference found at ``points`` random points of the given O_p at
-    :data:`IDENTITY_DPS` digits.
+    :data:`.precision.DPS` digits.
     """
 
     name: str
@@ -264,7 +264,7 @@ def _paper_forms():
 
 def _numeric_discrepancies(Op: sp.Matrix, n_points: int, seed: int, fixed=None,
                            forms=None) -> dict[str, float]:
-    """Largest differences between the forms at random points, :data:`IDENTITY_DPS` digits.
+    """Largest differences between the forms at random points, :data:`.precision.DPS` digits.
 
     The model's own expressions (O_p's entries, the Cartesian ``C^-1`` and the expanded
     ``det(O_p)`` that ``derive`` shows and code generation compiles) are evaluated at each
@@ -289,7 +289,7 @@ def _numeric_discrepancies(Op: sp.Matrix, n_points: int, seed: int, fixed=None,
     rng = np.random.default_rng(seed)
     worst = {name: 0.0 for name, _ in IDENTITIES}
     done = tries = 0
-    with mpmath.workdps(IDENTITY_DPS):
+    with mpmath.workdps(DPS):
         known = {s: field.const(Fraction(int(sp.Rational(v).p), int(sp.Rational(v).q)))
                  for s, v in fixed.items()}
         while done < n_points and tries < 20 * n_points:
@@ -327,7 +327,7 @@ def verify_identities(Op: sp.Matrix | None = None, n_points: int = 100, seed: in
         generic ``[[x_r, y_r], [v_xr, v_yr]]`` if omitted.
     n_points : int
         Random points (uniform in [-2, 2] for each free symbol) of the numeric check, at
-        :data:`IDENTITY_DPS` digits. Points with ``||X||`` or ``||V||`` below 1e-6 are skipped.
+        :data:`.precision.DPS` digits. Points with ``||X||`` or ``||V||`` below 1e-6 are skipped.
     seed : int
         Seed of the ``numpy.random.Generator`` drawing the points.
     symbolic : bool

@@ -32,9 +32,8 @@ from __future__ import annotations
 
 import mpmath
 
-from .taylor import DPS, P
-
-RANK_RTOL = 1e-30
+from .precision import DPS, RANK_RTOL
+from .taylor import P
 
 
 def _rref_modp(rows, ncols):

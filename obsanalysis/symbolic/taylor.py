@@ -53,9 +53,9 @@ import numpy as np
 import sympy as sp
 
 from ..errors import ObsError
+from .precision import DPS
 
 P = 2**61 - 1           # Mersenne prime of the exact field; P % 4 == 3
-DPS = 50                # digits of the real field
 
 
 class Resample(ObsError):
