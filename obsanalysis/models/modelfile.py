@@ -88,7 +88,6 @@ MAX_EXPRESSION_LENGTH = 10_000  #: characters in one expression string
 MAX_DEPTH = 100  #: nesting of the expression tree (chains of + - and * / count once)
 MAX_EXPONENT = 1_000  #: largest |numeric exponent| accepted in ``**``
 MAX_NUMBER_BITS = 2_048  #: largest numerator/denominator of any numeric (sub)result
-MAX_FILE_BYTES = 1_000_000  #: largest model file read
 
 _TOP_KEYS = {
     "name", "description", "states", "inputs", "parameters", "dynamics", "outputs",
@@ -365,9 +364,9 @@ def parse_expression(text: str, symbols: Mapping[str, sp.Symbol], field: str) ->
 
 
 def _read(path: Path) -> dict:
-    from ..results import read_input_file
+    from ..results import read_input_file  # at most MAX_INPUT_BYTES, as a config file
 
-    text = read_input_file(path, "model file", MAX_FILE_BYTES, ModelError)
+    text = read_input_file(path, "model file", error=ModelError)
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
