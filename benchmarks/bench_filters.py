@@ -33,11 +33,12 @@ from obsanalysis.results import dumps
 from obsanalysis.settings import make_settings
 from obsanalysis.stats import mean_ci
 from obsanalysis.study.claims import ROWS
-from obsanalysis.study.tables import paper, parse_tables
+from obsanalysis.study.tables import TABLE_IDS, paper
+from obsanalysis.textvalues import parse_tables
 
 
 def _cells(tables: str, alphas: str) -> list[tuple[str, dict, float]]:
-    ids = parse_tables(tables)
+    ids = parse_tables(tables, TABLE_IDS)
     out = []
     for t in paper()["tables"]:
         if t["id"] not in ids or t["model"] != "unicycle":  # Tables I-VI are the unicycle

@@ -12,6 +12,7 @@ Everything the command line does is reachable from a notebook::
     s = oa.run_study("I", "study/", quick=True)   # s.tables, s.claims, s.path
     w = oa.run_sweep("examples/auv_dvl.toml", "static", "O2", "0:1:5", "sweep/")  # w.points
     rep = oa.render_report(s, "report/", formats=("html",))   # rep.html
+    rep = oa.report("I,VII", "report/", quick=True, fronts=True)   # study + fronts + render
 
 Heavy modules (SymPy, CasADi) are imported when a function is called, not on
 ``import obsanalysis``.
@@ -146,32 +147,58 @@ def derive(model, order=None, **options):
 
 
 def simulate(model="unicycle", target: str = "static", metric: str = "O1",
-             alpha: float = 0.5, seed: int = 0, duration: float | None = None,
-             settings=None) -> SimulationResult:
+             alpha: float = 0.5, seed: int | None = None, duration: float | None = None,
+             settings=None, *, config_path=None, out_dir=None) -> SimulationResult:
     """One closed-loop NMPC + EKF run (the ``simulate`` command).
 
     Parameters
     ----------
     model : str
-        A catalogue model with a plant spec (``unicycle``, ``fish``).
-    target, metric, alpha, seed, duration
-        As on the command line (``duration`` None: the model's default).
+        A catalogue model with a plant spec (``unicycle``, ``fish``) or a model file.
+    target, metric, alpha
+        As on the command line.
+    seed : int, optional
+        The noise seed (None: the settings' own, 0 unless they set one).
+    duration : float, optional
+        Simulated seconds (None: the settings' own, else the model's default).
     settings : Settings or dict, optional
         Further settings: a :class:`~obsanalysis.settings.Settings`, the tables of a
         ``--config`` file (``{"nmpc": {"horizon": 2.0}}``) or a resolved configuration
         (``summary["config"]`` of an earlier run); the arguments above override it.
+    config_path : path-like, optional
+        A TOML file of settings instead of ``settings`` (the ``--config`` file).
+    out_dir : path-like, optional
+        Also write ``summary.json`` and ``trajectory.npz`` there; the directory is checked,
+        with every setting, before the run starts.
     """
+    from .errors import InputError
+    from .results import check_run_dir, write_run
+    from .runtime.closed_loop import resolve
     from .runtime.closed_loop import simulate as _simulate
-    from .settings import Settings, make_settings, tables_of
+    from .settings import Settings, load_config_file, make_settings, tables_of
 
-    tables = tables_of(settings.to_dict() if isinstance(settings, Settings) else settings or {})
+    if settings is not None and config_path is not None:
+        raise InputError("give settings or config_path, not both",
+                         param=("settings", "config_path"))
+    if config_path is not None:
+        tables = load_config_file(config_path)
+    else:
+        tables = tables_of(settings.to_dict() if isinstance(settings, Settings)
+                           else settings or {})
     if not isinstance(model, str):
         model = getattr(model, "name", model)
-    flags = {"model": model, "target": target, "metric": metric, "alpha": float(alpha),
-             "seed": int(seed)}
+    flags = {"model": model, "target": target, "metric": metric, "alpha": float(alpha)}
+    if seed is not None:
+        flags["seed"] = int(seed)
     if duration is not None:
         flags["duration"] = float(duration)
-    summary, arrays = _simulate(make_settings(tables, **flags))
+    config = make_settings(tables, **flags)
+    if out_dir is not None:
+        resolve(config)  # the model-dependent checks before the directory's
+        check_run_dir(out_dir)
+    summary, arrays = _simulate(config)
+    if out_dir is not None:
+        summary = write_run(out_dir, summary, arrays)
     return SimulationResult(summary, arrays)
 
 
@@ -202,6 +229,46 @@ def run_sweep(model, target: str = "static", metric: str = "O1", alphas="0:1:11"
     return SweepResult.read(path)
 
 
+def report(tables=None, out_dir="reports", *, formats=("html", "pdf"), quick: bool = False,
+           seeds: int | None = None, jobs: int | None = None, scheduler: str | None = None,
+           cache_dir=None, config_path=None, fronts: bool = False, alphas=None,
+           ranges=None, noise=None, weights=None, sweeps=None,
+           progress: bool = False) -> ReportResult:
+    """Run (or resume) the study, then render it (the ``report`` command).
+
+    Parameters
+    ----------
+    tables : str or sequence of str, optional
+        ``"all"``, ``"I-VI"``, ``"I,III"``, a list of table ids, or ``"none"`` (no study:
+        a report of ``sweeps`` alone). Default: all, or none when ``sweeps`` are given.
+    out_dir : path-like
+        The report's directory; the study goes to ``out_dir/study``.
+    formats : str or sequence of str
+        ``"html"``, ``"pdf"``, or both.
+    quick, seeds, jobs, scheduler, cache_dir, config_path
+        As :func:`run_study`.
+    fronts : bool
+        Add an alpha sweep per scenario and metric: trade-off fronts, recommendations and
+        divergence maps, shaped by ``alphas``, ``ranges``, ``noise`` (grids such as
+        ``"0:1:11"`` or ``"3,7,12"``) and ``weights`` (``"tracking=1,estimation=2"`` or a
+        dict).
+    sweeps : str or sequence of path-like, optional
+        Sweep directories written by :func:`run_sweep` to render too.
+    progress : bool
+        A progress bar (or log lines) on stderr.
+
+    Every input is checked before anything runs or is created
+    (:func:`obsanalysis.study.pipeline.run_report`).
+    """
+    from .study.pipeline import run_report
+
+    return ReportResult(run_report(
+        tables, out_dir, quick=quick, jobs=jobs, scheduler=scheduler, seeds=seeds,
+        cache_dir=cache_dir, config_path=config_path, formats=formats, fronts=fronts,
+        alphas=alphas, ranges=ranges, noise=noise, weights=weights, sweeps=sweeps,
+        progress=progress))
+
+
 def render_report(study, out_dir="reports", formats=("html", "pdf"), **options
                   ) -> ReportResult:
     """Render a study (a :class:`StudyResult` or its directory; None for a report of
@@ -215,4 +282,4 @@ def render_report(study, out_dir="reports", formats=("html", "pdf"), **options
 
 
 __all__ = ["SimulationResult", "StudyResult", "SweepResult", "ReportResult", "load_model",
-           "derive", "simulate", "run_study", "run_sweep", "render_report"]
+           "derive", "simulate", "run_study", "run_sweep", "report", "render_report"]

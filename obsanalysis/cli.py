@@ -1,5 +1,7 @@
 """Command line: the parser's assembly and the mapping of errors to messages and exit codes
-only; each verb is a module of :mod:`obsanalysis.commands` (``add_parser``, ``run``).
+only; each verb is a module of :mod:`obsanalysis.commands` (``add_parser``, ``run``). A
+library error names parameters (``jobs``); its message is shown with the flags that set
+them (``--jobs``, :data:`obsanalysis.commands.options.FLAGS`).
 
 Exit codes: 0 success, 1 a run failed (solver/internal), 2 bad input, 3 a time budget
 (``derive --timeout``) spent, 130 interrupted.
@@ -60,6 +62,13 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     return build_parser().parse_args(argv)
 
 
+def _message(error: ObsError) -> str:
+    """The one line for ``error``: the library's parameter names spelled as flags."""
+    from .commands.options import flag_message
+
+    return flag_message(error)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; return the exit code (never raises for expected errors)."""
     try:
@@ -71,13 +80,13 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as e:  # --help and --version
         return int(e.code or 0)
     except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {_message(e)}", file=sys.stderr)
         return 2
     except BudgetExceeded as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {_message(e)}", file=sys.stderr)
         return 3
     except ObsError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {_message(e)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -18,7 +18,7 @@ from pathlib import Path
 import casadi as ca
 import sympy as sp
 
-from .errors import InputError, UnsupportedExpression
+from .errors import UnsupportedExpression
 from .model import Model
 from .symbolic.metrics import cost_metrics, det_Op, inv_cond, position_block
 
@@ -201,13 +201,13 @@ def emit(model: Model, directory) -> list[Path]:
     Returns the written paths. The C file ``<model>_functions.c`` holds all Functions
     and can be compiled into a shared library (``gcc -fPIC -shared -O2``).
     """
-    d = Path(directory)
+    from .results import check_writable, write_error
+
+    d = check_writable(directory, "directory")
     try:
         d.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise InputError(f"cannot create --emit directory {d}: {e.strerror}") from None
-    if not os.access(d, os.W_OK):
-        raise InputError(f"--emit directory {d} is not writable")
+        raise write_error(d, e) from None
     mf = model_functions(model)
     written = []
     for name, fn in mf.functions.items():

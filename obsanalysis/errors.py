@@ -1,8 +1,30 @@
-"""The package's own exceptions; the CLI turns them into one-line messages and exit codes."""
+"""The package's own exceptions; the CLI turns them into one-line messages and exit codes.
+
+A message names the parameters of the library it is about as the library spells them
+(``jobs must be at least 1, not 0``) and lists them in ``param``; the command line, and
+only it, spells them as its flags (``--jobs must be at least 1, not 0``): the table is
+:data:`obsanalysis.commands.options.FLAGS`.
+"""
 
 
 class ObsError(Exception):
-    """Base class of every error obsanalysis raises on purpose."""
+    """Base class of every error obsanalysis raises on purpose.
+
+    ``param``: the parameter the message names (``"jobs"``), or a tuple of those it names
+    in the order it names them (``("jobs", "scheduler")``); None when it names none. A
+    parameter given a value in the message is written ``name='value'`` (``method='numeric'``).
+    """
+
+    def __init__(self, *args, param: str | tuple[str, ...] | None = None):
+        super().__init__(*args)
+        self.param = param
+
+    @property
+    def params(self) -> tuple[str, ...]:
+        """:attr:`param` as a tuple (empty when the message names no parameter)."""
+        if self.param is None:
+            return ()
+        return (self.param,) if isinstance(self.param, str) else tuple(self.param)
 
 
 class InputError(ObsError, ValueError):

@@ -114,12 +114,25 @@ def write_error(path, e: OSError) -> OutputError:
     return OutputError(f"cannot write {path}: {e.strerror or e}")
 
 
+def _probe(directory: Path, what: str, target) -> None:
+    """Create and remove a temporary file in ``directory`` (``os.access`` says yes for root
+    even on ``/proc``): the one writability probe; nothing is left behind either way."""
+    try:
+        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".obsanalysis-probe.")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        why = {errno.ENOSPC: ": no space left on device", errno.EROFS: ": read-only file "
+               "system", errno.EACCES: ": permission denied"}.get(e.errno, "")
+        raise OutputError(f"{what} {target} is not writable{why}") from None
+
+
 def check_writable(directory, what: str = "output directory") -> Path:
     """Refuse, before any work, an output directory that cannot be created or written.
 
     The nearest existing ancestor must be a directory in which a file can really be
-    created (a temporary file is created and removed: ``os.access`` says yes for root
-    even on ``/proc``). Nothing is left behind either way.
+    created (a temporary file is created and removed); nothing is created. ``what`` names
+    the directory in the messages.
     """
     if directory is None or not str(directory).strip():
         raise OutputError(f"{what} must not be empty")
@@ -129,15 +142,25 @@ def check_writable(directory, what: str = "output directory") -> Path:
         probe = probe.parent
     if not probe.is_dir():
         raise OutputError(f"{what} {d}: {probe} is not a directory")
-    try:
-        fd, tmp = tempfile.mkstemp(dir=probe, prefix=".obsanalysis-probe.")
-        os.close(fd)
-        os.unlink(tmp)
-    except OSError as e:
-        why = {errno.ENOSPC: ": no space left on device", errno.EROFS: ": read-only file "
-               "system", errno.EACCES: ": permission denied"}.get(e.errno, "")
-        raise OutputError(f"{what} {d} is not writable{why}") from None
+    _probe(probe, what, d)
     return d
+
+
+def check_writable_file(path, what: str = "output file") -> Path:
+    """Refuse, before any work, an output file that cannot be written: a directory, not a
+    regular file, in a directory that does not exist or cannot be written; nothing is
+    created. ``what`` names the file in the messages."""
+    if path is None or not str(path).strip():
+        raise OutputError(f"{what} must not be empty")
+    p = Path(path)
+    if p.is_dir():
+        raise OutputError(f"{what}: {p} is a directory")
+    if p.exists() and not p.is_file():
+        raise OutputError(f"{what}: {p} is not a regular file")
+    if not p.parent.is_dir():
+        raise OutputError(f"{what}: directory {p.parent} does not exist")
+    _probe(p.parent, what, p)
+    return p
 
 
 def atomic_write_bytes(path, data: bytes) -> None:

@@ -240,8 +240,9 @@ def test_derive_api_rejects_non_models():
 
     with pytest.raises(InputError, match="derive needs a Model, not str"):
         derive("unicycle")
-    with pytest.raises(InputError, match="--at: expected"):
+    with pytest.raises(InputError, match="^at: expected") as e:  # the parameter, not --at
         derive(load_model("relative"), at=42)
+    assert e.value.param == "at"
 
 
 # -- per-variable analysis (issue 13) ----------------------------------------------------------

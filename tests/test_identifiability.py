@@ -300,10 +300,11 @@ def test_unknown_inputs_clash_is_a_model_error(tmp_path):
 
 def test_identify_and_check_errors():
     m = load_model("unicycle")
-    with pytest.raises(InputError, match="--identify: unknown parameter.s. bogus"):
+    with pytest.raises(InputError, match="^identify: unknown parameter.s. bogus"):
         derive(m, identify="bogus")
-    with pytest.raises(InputError, match="--check 'q\\*x_r': unknown name 'q'"):
+    with pytest.raises(InputError, match="^checks 'q\\*x_r': unknown name 'q'") as e:
         derive(m, checks=["q*x_r"])
+    assert e.value.param == "checks"
     with pytest.raises(InputError, match="attribute access is not allowed"):
         derive(m, checks=["x_r.real"])
     with pytest.raises(InputError, match="call of undeclared function '__import__'"):

@@ -192,24 +192,34 @@ def test_loads_the_contract_layout_too(tmp_path):
 
 
 def test_bad_format_and_study(tmp_path):
-    with pytest.raises(InputError, match="--format 'html,docx'"):
-        R.parse_formats("html,docx")
-    assert R.parse_formats("pdf") == ("pdf",)
+    from obsanalysis.textvalues import parse_formats
+
+    with pytest.raises(InputError, match="formats 'html,docx'") as e:
+        parse_formats("html,docx", R.FORMATS)
+    assert e.value.param == "formats"
+    assert parse_formats("pdf", R.FORMATS) == ("pdf",)
     with pytest.raises(InputError, match="unknown report format docx"):
         R.render_report(tmp_path, tmp_path / "o", formats=("docx",))
     with pytest.raises(InputError, match="no study.json"):
         R.render_report(tmp_path, tmp_path / "o", formats=("html",))
 
 
-def test_run_cli_refuses_bad_input_before_running(tmp_path):
+def test_run_cli_refuses_bad_input_before_running(tmp_path, capsys):
+    from obsanalysis.cli import main
+
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    base = dict(tables="all", quick=True, jobs=1, scheduler=None, seeds=1, cache=None,
-                config=None, out=str(blocker / "rep"), format="html")
-    with pytest.raises(InputError, match=str(blocker / "rep")):
-        report_cmd.run(argparse.Namespace(**base))
-    with pytest.raises(InputError, match="--format"):
-        report_cmd.run(argparse.Namespace(**dict(base, format="htm")))
+    base = ["report", "--tables", "all", "--quick", "--jobs", "1", "--seeds", "1",
+            "--out", str(blocker / "rep")]
+    assert main([*base, "--format", "html"]) == 2
+    assert str(blocker / "rep") in capsys.readouterr().err
+    assert main([*base, "--format", "htm"]) == 2
+    assert "error: --format 'htm': use html, pdf or html,pdf" in capsys.readouterr().err
+    with pytest.raises(InputError, match="formats 'htm'"):  # the library names parameters
+        report_cmd.run(argparse.Namespace(
+            tables="all", quick=True, jobs=1, scheduler=None, seeds=1, cache=None,
+            config=None, out=str(blocker / "rep"), format="htm", fronts=False,
+            alphas=None, ranges=None, noise=None, weights=None, sweeps=None))
 
 
 def test_pdf_failure_leaves_no_report(tmp_path, monkeypatch):
@@ -343,7 +353,7 @@ def test_paper_setting_costs_one_run_per_departing_model():
 def _namespace(out, **kw):
     base = dict(tables="I,VII", quick=True, jobs=1, scheduler=None, seeds=2, cache=None,
                 config=None, out=str(out), format="html", fronts=True, alphas=None,
-                ranges=None, noise=None, weights="tracking=1,estimation=2")
+                ranges=None, noise=None, weights="tracking=1,estimation=2", sweeps=None)
     return argparse.Namespace(**(base | kw))
 
 
@@ -393,19 +403,29 @@ def test_report_fronts_runs_one_sweep_per_scenario_and_metric(tmp_path, monkeypa
     assert 'id="ensembles"' not in html  # one seed in this study
 
 
-def test_report_fronts_refuses_bad_grids_before_running(tmp_path, monkeypatch):
+def test_report_fronts_refuses_bad_grids_before_running(tmp_path, monkeypatch, capsys):
     def never(*a, **kw):
         raise AssertionError("the study must not start")
 
+    from obsanalysis.cli import main
+
     monkeypatch.setattr(P, "run_study", never)
-    for kw, what in (({"alphas": "0:2:3"}, "--alphas"), ({"ranges": "3,,7"}, "--ranges"),
-                     ({"noise": "x"}, "--noise"), ({"weights": "speed=1"}, "--weights")):
-        with pytest.raises(InputError, match=what):
-            report_cmd.run(_namespace(tmp_path / "r", **kw))
-    plan = P.front_plan(_namespace(tmp_path, quick=False, tables="all"), ["I", "IV", "VII"])
+    for flag, value, what in (("--alphas", "0:2:3", "--alphas: 2 is outside"),
+                              ("--ranges", "3,,7", "--ranges: '3,,7' has an empty entry"),
+                              ("--noise", "x", "--noise: 'x' is not a number"),
+                              ("--weights", "speed=1", "--weights: speed is not")):
+        assert main(["report", "--tables", "I,VII", "--quick", "--fronts", "--format", "html",
+                     "--out", str(tmp_path / "r"), flag, value]) == 2
+        assert what in capsys.readouterr().err
+        with pytest.raises(InputError, match=what[2:]) as e:  # the API's: its parameter
+            report_cmd.run(_namespace(tmp_path / "r", **{flag[2:]: value}))
+        assert e.value.param == flag[2:]
+    assert not (tmp_path / "r").exists()
+    plan = P.front_plan(["I", "IV", "VII"], weights="tracking=1,estimation=2")
     assert plan["scenarios"] == list(SCENARIOS)
     assert (plan["alphas"], plan["ranges"], plan["noise"]) == ("0:1:11", "3,7,12", "0.1")
-    assert P.front_plan(_namespace(tmp_path, fronts=False), ["I"]) is None
+    assert plan["weights"] == {"tracking": 1.0, "estimation": 2.0}
+    assert P.front_plan(["I"], fronts=False) is None
 
 
 def test_default_report_has_no_issue7_sections(report):

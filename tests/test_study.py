@@ -19,8 +19,9 @@ from obsanalysis.cli import main
 from obsanalysis.errors import InputError
 from obsanalysis.stats import mean_ci, t975
 from obsanalysis.study.pipeline import run_study, run_sweep
-from obsanalysis.study.sweep import pareto, parse_grid, parse_weights, sweep_configs
-from obsanalysis.study.tables import TABLE_IDS, parse_tables
+from obsanalysis.study.sweep import pareto, sweep_configs
+from obsanalysis.study.tables import TABLE_IDS
+from obsanalysis.textvalues import parse_grid, parse_tables, parse_weights
 
 SHORT = {"duration": 4.0}
 
@@ -60,13 +61,13 @@ def test_confidence_interval_closed_form():
 
 # -- parsing ---------------------------------------------------------------------------
 def test_parse_tables():
-    assert parse_tables("all") == list(TABLE_IDS)
-    assert parse_tables("I-VI") == ["I", "II", "III", "IV", "V", "VI"]
-    assert parse_tables("iii,I") == ["I", "III"]
+    assert parse_tables("all", TABLE_IDS) == list(TABLE_IDS)
+    assert parse_tables("I-VI", TABLE_IDS) == ["I", "II", "III", "IV", "V", "VI"]
+    assert parse_tables("iii,I", TABLE_IDS) == ["I", "III"]
     for bad, msg in [("IX", "unknown table 'IX'"), ("VI-I", "backwards"), ("", "needs a value"),
                      ("I-II-III", "unknown table")]:
         with pytest.raises(InputError, match=msg):
-            parse_tables(bad)
+            parse_tables(bad, TABLE_IDS)
 
 
 def test_parse_grid_and_weights():
@@ -76,7 +77,7 @@ def test_parse_grid_and_weights():
                      ("0:2:3", "outside"), ("a,b", "not a number"), ("0.1,,0.2", "empty"),
                      ("0:1:0", "between 1"), ("0.1,0.1", "repeats")]:
         with pytest.raises(InputError, match=msg):
-            parse_grid(bad, "--alphas", 0, 1)
+            parse_grid(bad, "alphas", 0, 1)
     assert parse_weights("estimation=4") == {"tracking": 1.0, "estimation": 4.0}
     with pytest.raises(InputError, match="not tracking=W"):
         parse_weights("speed=2")

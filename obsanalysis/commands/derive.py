@@ -62,32 +62,68 @@ def add_parser(sub) -> None:
                    help="also save the CasADi functions (Function.save) and C source to DIR")
 
 
+DEFAULT_TIMEOUT_S = 600.0   # derive never runs longer than this without being asked
+WATCHDOG_GRACE_S = 5.0      # after the budget, a stuck C-level call is cut off this late
+
+
+def load_cli_model(spec: str, range_output: str | None):
+    """The model named on the command line; ``--range-output`` for the catalogue models that
+    take that option."""
+    from ..api import load_model
+    from ..errors import InputError
+    from ..models import REGISTRY, option_names
+
+    if range_output is None:
+        return load_model(spec)
+    takes = [m for m in REGISTRY if "range_output" in option_names(m)]
+    if spec not in takes:
+        raise InputError(f"--range-output applies to the catalogue models "
+                         f"{' and '.join(takes)}, not {spec!r}")
+    return load_model(spec, range_output=range_output)
+
+
+def watchdog(budget):
+    """A daemon timer that ends the process with exit 3 when a call that cannot check the
+    budget (a long SymEngine or SymPy step) overruns it; nothing has been written then,
+    because every output is written at the very end, atomically. The command line's alone:
+    the library raises :class:`~obsanalysis.errors.BudgetExceeded` and never exits."""
+    import os
+    import sys
+    import threading
+
+    from ..errors import BudgetExceeded
+    from .options import flag_message
+
+    def fire():
+        error = BudgetExceeded(budget.message(), param="timeout")
+        print(f"error: {flag_message(error)}", file=sys.stderr, flush=True)
+        os._exit(3)
+
+    t = threading.Timer(budget.seconds + WATCHDOG_GRACE_S, fire)
+    t.daemon = True
+    t.start()
+    return t
+
+
 def run(args) -> int:
     """Check the outputs, load, derive, render, emit code, then write."""
+    from ..api import derive
     from ..errors import InputError
-    from ..results import atomic_write_text
-    from ..symbolic import identifiability as ident
-    from ..symbolic.derivation import (
-        DEFAULT_TIMEOUT_S,
-        _watchdog,
-        derive,
-        load_cli_model,
-        probe_directory,
-        probe_file,
-        render,
-    )
+    from ..results import atomic_write_text, check_writable, check_writable_file
+    from ..symbolic.derivation import render
+    from ..symbolic.identifiability import Budget
 
     out, emit_dir = args.out, getattr(args, "emit", None)
     if out is not None:
-        probe_file(out, "--out")
+        check_writable_file(out, "--out")
     if emit_dir is not None:
-        probe_directory(emit_dir, "--emit")
+        check_writable(emit_dir, "--emit directory")
     timeout = getattr(args, "timeout", None)
     timeout = DEFAULT_TIMEOUT_S if timeout is None else timeout
     if not (timeout > 0 and timeout < 1e7):
         raise InputError(f"--timeout must be a positive number of seconds, not {timeout:g}")
-    budget = ident.Budget(timeout)
-    dog = _watchdog(budget)
+    budget = Budget(timeout)
+    dog = watchdog(budget)
     # the collector need not walk every object of SymPy's and NumPy's imports again at each
     # of the derive's collections; unfrozen after, so nothing is kept from a later one
     freeze = gc.get_freeze_count() == 0
@@ -111,7 +147,7 @@ def run(args) -> int:
         dog.cancel()
         if freeze:
             gc.unfreeze()
-    if out:  # probed above, before any work
+    if out:  # checked above, before any work
         atomic_write_text(Path(out), text)
     else:
         print(text, end="")

@@ -1,6 +1,51 @@
-"""Options several commands share: a run's scenario, the executor, the run cache."""
+"""Options several commands share (a run's scenario, the executor, the run cache), and the
+one table from the library's parameter names to the command line's flags (:data:`FLAGS`,
+applied by :func:`flag_message` where :mod:`obsanalysis.cli` reports an error)."""
 
 from __future__ import annotations
+
+import re
+
+FLAGS = {
+    # executor, study, sweep and report (obsanalysis.api / obsanalysis.study.pipeline)
+    "tables": "--tables", "quick": "--quick", "jobs": "--jobs", "scheduler": "--scheduler",
+    "seeds": "--seeds", "cache_dir": "--cache", "config_path": "--config",
+    "out_dir": "--out", "formats": "--format", "fronts": "--fronts", "alphas": "--alphas",
+    "ranges": "--ranges", "noise": "--noise", "noises": "--noise", "weights": "--weights",
+    "sweeps": "--sweeps", "duration": "--duration",
+    # derive (obsanalysis.symbolic.derivation.derive)
+    "order": "--order", "max_order": "--max-order", "method": "--method", "at": "--at",
+    "when": "--when", "identify": "--identify", "checks": "--check", "timeout": "--timeout",
+    "input_derivatives": "--input-derivatives", "range_output": "--range-output",
+}
+"""Library parameter name -> the flag that sets it on the command line."""
+
+
+def flag_message(error: BaseException) -> str:
+    """``error``'s message with the parameters it names (its ``param``) spelled as flags.
+
+    Each parameter, in the order the message names them, is rewritten at its first mention
+    after the one before: ``name='value'`` becomes ``--flag value``, a bare ``name`` (a
+    whole word) becomes ``--flag``. A name without a flag, or not found, is left alone.
+    """
+    text = str(error)
+    pos = 0
+    for name in getattr(error, "params", ()):
+        flag = FLAGS.get(name)
+        if flag is None:
+            continue
+        word = rf"(?<![\w-]){re.escape(name)}"
+        m = re.compile(word + r"=(['\"])(.*?)\1").search(text, pos)
+        if m is not None:
+            new = f"{flag} {m.group(2)}"
+        else:
+            m = re.compile(word + r"(?![\w-])").search(text, pos)
+            if m is None:
+                continue
+            new = flag
+        text = text[:m.start()] + new + text[m.end():]
+        pos = m.start() + len(new)
+    return text
 
 
 def add_scenario_options(p) -> None:

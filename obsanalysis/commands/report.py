@@ -34,9 +34,13 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     """Check the input, run what is missing, render; print the files written."""
-    from ..study.pipeline import run_report
+    from ..api import report
 
-    written = run_report(args)
-    for fmt, path in written.items():
+    result = report(args.tables, args.out, formats=args.format, quick=args.quick,
+                    seeds=args.seeds, jobs=args.jobs, scheduler=args.scheduler,
+                    cache_dir=args.cache, config_path=args.config, fronts=args.fronts,
+                    alphas=args.alphas, ranges=args.ranges, noise=args.noise,
+                    weights=args.weights, sweeps=args.sweeps, progress=True)
+    for fmt, path in result.paths.items():
         print(f"{fmt}: {path}")
     return 0

@@ -12,25 +12,14 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    """Validate everything, run, then write atomically."""
-    from ..results import check_run_dir, write_run
-    from ..runtime.closed_loop import resolve, simulate
-    from ..settings import load_config_file, make_settings
+    """Validate everything, run, then write atomically (:func:`obsanalysis.api.simulate`)."""
+    from ..api import simulate
 
-    tables = load_config_file(args.config) if args.config else {}
-    flags = {"model": args.model, "target": args.target, "metric": args.metric,
-             "alpha": args.alpha}
-    if args.seed is not None:
-        flags["seed"] = args.seed
-    if args.duration is not None:
-        flags["duration"] = args.duration
-    config = make_settings(tables, **flags)
-    resolve(config)  # model-dependent checks before anything is written
-    check_run_dir(args.out)
-    summary, arrays = simulate(config)
-    write_run(args.out, summary, arrays)
+    r = simulate(args.model, args.target, args.metric, args.alpha, seed=args.seed,
+                 duration=args.duration, config_path=args.config or None, out_dir=args.out)
+    summary = r.summary
     e, tr, s = summary["estimation_error"], summary["tracking_error"], summary["solver"]
-    print(f"{config.label}: "
+    print(f"{r.settings.label}: "
           f"estimation error max {e['max']:.4f} mean {e['mean']:.4f} m, tracking error "
           f"min {tr['min']:.4f} mean {tr['mean']:.4f} m, solve median {s['median_ms']:.2f} ms, "
           f"{s['failures']} failures, EKF {'DIVERGED' if summary['ekf']['diverged'] else 'ok'}"

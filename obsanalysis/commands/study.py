@@ -14,16 +14,14 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     """Run (or resume) the study; print the tables beside the paper's."""
-    import json
-
-    from ..study.pipeline import run_study
+    from ..api import run_study
     from ..study.tables import format_tables
 
-    path = run_study(args.tables, args.out, quick=args.quick, jobs=args.jobs,
-                     scheduler=args.scheduler, seeds=args.seeds, config_path=args.config,
-                     cache_dir=args.cache)
-    study = json.loads(path.read_text("utf-8"))
+    result = run_study(args.tables, args.out, quick=args.quick, jobs=args.jobs,
+                       scheduler=args.scheduler, seeds=args.seeds, config_path=args.config,
+                       cache_dir=args.cache, progress=True)
+    study = result.data
     print(format_tables(study))
-    print(f"wrote {path} ({study['cache']['computed']} runs computed, "
+    print(f"wrote {result.path} ({study['cache']['computed']} runs computed, "
           f"{study['cache']['hits']} from the cache)")
     return 1 if study["failed"] else 0

@@ -21,15 +21,14 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     """Run (or resume) the sweep; print its front."""
-    import json
+    from ..api import run_sweep
 
-    from ..study.pipeline import run_sweep
-
-    path = run_sweep(args.model, args.target, args.metric, args.alphas, args.out,
-                     seeds=args.seeds, ranges=args.ranges, noises=args.noise,
-                     weights=args.weights, jobs=args.jobs, scheduler=args.scheduler,
-                     config_path=args.config, cache_dir=args.cache, duration=args.duration)
-    res = json.loads(path.read_text("utf-8"))
+    result = run_sweep(args.model, args.target, args.metric, args.alphas, args.out,
+                       seeds=args.seeds, ranges=args.ranges, noises=args.noise,
+                       weights=args.weights, jobs=args.jobs, scheduler=args.scheduler,
+                       config_path=args.config, cache_dir=args.cache,
+                       duration=args.duration, progress=True)
+    path, res = result.path, result.data
     print(f"{'alpha':>7} {'tracking mean (95% CI)':>28} {'estimation mean (95% CI)':>30} "
           f"{'diverged':>9} pareto")
     for p in res["points"]:

@@ -311,11 +311,3 @@ def _remove_stale_temporaries(out: Path, basename: str) -> None:
             alive = time.time() - p.stat().st_mtime < 86400
         if not alive:
             p.unlink(missing_ok=True)
-
-
-def parse_formats(spec: str) -> tuple:
-    """``"html"``, ``"pdf"`` or ``"html,pdf"`` -> tuple of formats; anything else InputError."""
-    parts = tuple(p.strip().lower() for p in str(spec).split(","))
-    if not parts or any(p not in FORMATS for p in parts) or len(set(parts)) != len(parts):
-        raise InputError(f"--format {spec!r}: use html, pdf or html,pdf")
-    return parts

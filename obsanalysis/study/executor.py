@@ -120,13 +120,14 @@ def connect(address: str, timeout: float = HANDSHAKE_S):
         scheme, rest = "tcp", text
     host, _, port = rest.rpartition(":")
     if scheme not in SCHEMES or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise InputError(f"--scheduler {address!r} is not an address such as "
-                         "tcp://HOST:8786")
+        raise InputError(f"scheduler {address!r} is not an address such as "
+                         "tcp://HOST:8786", param="scheduler")
     address = f"{scheme}://{rest}"
     try:  # after the address is checked: a typo is reported without importing Dask
         from distributed import Client
     except ImportError:  # pragma: no cover - a core dependency
-        raise InputError("--scheduler needs the 'distributed' package") from None
+        raise InputError("scheduler needs the 'distributed' package",
+                         param="scheduler") from None
     try:
         info = _identity(address, timeout)
     except TimeoutError:  # asyncio.TimeoutError is TimeoutError since Python 3.11
@@ -163,16 +164,16 @@ def _dask(configs, client) -> Iterator:
 
 
 def check_jobs(jobs) -> None:
-    """Refuse a bad ``--jobs`` before anything is created."""
+    """Refuse a bad ``jobs`` before anything is created."""
     if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
-        raise InputError(f"--jobs must be at least 1, not {jobs}")
+        raise InputError(f"jobs must be at least 1, not {jobs}", param="jobs")
     if jobs is not None and jobs > MAX_JOBS:
-        raise InputError(f"--jobs must be at most {MAX_JOBS} local processes, not {jobs} "
-                         "(use --scheduler for a cluster)")
+        raise InputError(f"jobs must be at most {MAX_JOBS} local processes, not {jobs} "
+                         "(use scheduler for a cluster)", param=("jobs", "scheduler"))
 
 
 def prepare(jobs=None, scheduler: str | None = None, client=None):
-    """Validate the executor choice up front: ``--jobs``, and a reachable scheduler.
+    """Validate the executor choice up front: ``jobs``, and a reachable scheduler.
 
     Returns the Dask client to use (``None`` for the local pool).
     """

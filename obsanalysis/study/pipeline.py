@@ -6,7 +6,7 @@ this module runs them: it checks every planned configuration before anything is 
 (:func:`check_runs`), executes what the run cache lacks (:func:`execute_cached`, on the
 executors of :mod:`obsanalysis.study.executor`), and writes ``study.json`` (:func:`run_study`)
 or ``sweep.json`` (:func:`run_sweep`). :func:`run_report` is ``obsanalysis report``:
-the study, the ``--fronts`` sweeps (:func:`front_plan`, :func:`run_fronts`), the
+the study, the ``fronts`` sweeps (:func:`front_plan`, :func:`run_fronts`), the
 derivations, then :func:`obsanalysis.report.render.render_report`, which reads only the
 files written here.
 
@@ -24,6 +24,7 @@ from ..errors import InputError
 from ..models.plants import plant
 from ..results import CorruptResult, atomic_write_text, check_writable, dumps, read_run, write_run
 from ..settings import ASSUMPTIONS, Settings, flat_values, flatten, load_config_file, make_settings
+from ..textvalues import parse_formats, parse_grid, parse_sweep_dirs, parse_tables, parse_weights
 from .executor import execute, prepare
 
 
@@ -175,12 +176,13 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=Non
     """
     from . import tables as S
 
-    ids = S.parse_tables(tables) if isinstance(tables, str) else list(tables)
+    ids = parse_tables(tables, S.TABLE_IDS) if isinstance(tables, str) else list(tables)
     seeds = S.resolve_seeds(seeds)
     base = load_config_file(config_path) if config_path else {}
     for k in ("model", "target", "metric", "alpha"):
         if k in flat_values(base):
-            raise InputError(f"a study config cannot set {k!r}: the tables define it")
+            raise InputError(f"a study config cannot set {k!r}: the tables define it",
+                             param="config_path")
     out = check_writable(out_dir)
     data = S.paper()
     by_id = {t["id"]: t for t in data["tables"]}
@@ -256,11 +258,11 @@ def run_sweep(model, target, metric, alphas, out_dir, seeds=1, ranges=None, nois
               weights=None, jobs=None, scheduler=None, client=None, config_path=None,
               cache_dir=None, duration=None, progress=True) -> Path:
     """Run (or resume from the cache) a sweep and write ``out_dir/sweep.json``."""
-    from .sweep import front, parse_grid, parse_weights, sweep_configs
+    from .sweep import front, sweep_configs
 
-    alphas = parse_grid(alphas, "--alphas", 0.0, 1.0) if isinstance(alphas, str) else alphas
-    ranges = parse_grid(ranges, "--ranges", 1e-9) if isinstance(ranges, str) else ranges
-    noises = parse_grid(noises, "--noise", 1e-9) if isinstance(noises, str) else noises
+    alphas = parse_grid(alphas, "alphas", 0.0, 1.0) if isinstance(alphas, str) else alphas
+    ranges = parse_grid(ranges, "ranges", 1e-9) if isinstance(ranges, str) else ranges
+    noises = parse_grid(noises, "noises", 1e-9) if isinstance(noises, str) else noises
     w = parse_weights(weights) if (weights is None or isinstance(weights, str)) else weights
     base = load_config_file(config_path) if config_path else {}
     configs = sweep_configs(model, target, metric, alphas, seeds, base, ranges, noises,
@@ -324,67 +326,47 @@ def front_metrics(model: str) -> tuple:
     return plant(model).front_metrics
 
 
-def front_plan(options, tables) -> dict | None:
-    """What ``--fronts`` sweeps: grids (validated) and the scenarios of the chosen tables.
+def front_plan(tables, *, fronts: bool = True, quick: bool = False, alphas=None,
+               ranges=None, noise=None, weights=None) -> dict | None:
+    """What ``fronts`` sweeps: grids (validated) and the scenarios of the chosen ``tables``.
 
-    ``options`` has the report's ``fronts``, ``quick``, ``alphas``, ``ranges``, ``noise``
-    and ``weights`` (an argparse namespace). Returns None without ``fronts``. Bad grids
-    or weights raise InputError here, before any run starts. The divergence map's ranges
-    and noise default to :data:`FRONT_DEFAULTS` (:data:`FRONT_QUICK` with ``quick``).
+    Returns None without ``fronts``. Bad grids or weights raise InputError here, before
+    any run starts. The alpha grid, the divergence map's ranges and noise default to
+    :data:`FRONT_DEFAULTS` (:data:`FRONT_QUICK` with ``quick``).
     """
-    if not getattr(options, "fronts", False):
+    if not fronts:
         return None
-    from .sweep import parse_grid, parse_weights
     from .tables import paper
 
-    dflt = FRONT_QUICK if getattr(options, "quick", False) else FRONT_DEFAULTS
-    grid = {k: getattr(options, k, None) or v for k, v in dflt.items()}
-    parse_grid(grid["alphas"], "--alphas", 0.0, 1.0)
-    parse_grid(grid["ranges"], "--ranges", 1e-9)
-    parse_grid(grid["noise"], "--noise", 1e-9)
-    weights = parse_weights(getattr(options, "weights", None))
+    dflt = FRONT_QUICK if quick else FRONT_DEFAULTS
+    given = {"alphas": alphas, "ranges": ranges, "noise": noise}
+    grid = {k: given[k] or v for k, v in dflt.items()}
+    parse_grid(grid["alphas"], "alphas", 0.0, 1.0)
+    parse_grid(grid["ranges"], "ranges", 1e-9)
+    parse_grid(grid["noise"], "noise", 1e-9)
+    weights = parse_weights(weights) if weights is None or isinstance(weights, str) \
+        else weights
     by_id = {t["id"]: t for t in paper()["tables"]}
     scenarios = list(dict.fromkeys((by_id[t]["model"], by_id[t]["target"]) for t in tables))
     return {**grid, "weights": weights, "scenarios": scenarios}
 
 
-def run_fronts(plan: dict, study_dir: Path, cache_dir: Path, options, seeds: int) -> list:
-    """Run (or resume) one sweep per scenario and metric; returns the sweep directories.
-
-    ``options`` has ``quick``, ``jobs``, ``scheduler`` and ``config`` (a path or None).
-    """
-    quick = bool(getattr(options, "quick", False))
+def run_fronts(plan: dict, study_dir: Path, cache_dir: Path, seeds: int, *,
+               quick: bool = False, jobs=None, scheduler=None, config_path=None,
+               progress=True) -> list:
+    """Run (or resume) one sweep per scenario and metric of ``plan``
+    (:func:`front_plan`); returns the sweep directories."""
     out = []
     for model, target in plan["scenarios"]:
         for metric in front_metrics(model):
             d = study_dir / "sweeps" / f"{model}_{target}_{metric}"
             run_sweep(model, target, metric, plan["alphas"], d, seeds=seeds,
                       ranges=plan["ranges"], noises=plan["noise"], weights=plan["weights"],
-                      jobs=options.jobs, scheduler=options.scheduler,
-                      config_path=options.config, cache_dir=cache_dir,
+                      jobs=jobs, scheduler=scheduler, config_path=config_path,
+                      cache_dir=cache_dir,
                       duration=plant(model).quick_duration if quick else None,
-                      progress=True)
+                      progress=progress)
             out.append(d)
-    return out
-
-
-def parse_sweep_dirs(spec) -> list[Path]:
-    """``--sweeps DIR[,DIR...]``: existing sweep directories (or ``sweep.json`` files),
-    each checked to hold a sweep file; InputError naming the first that does not."""
-    if spec is None:
-        return []
-    parts = [p.strip() for p in str(spec).split(",")]
-    if not parts or any(not p for p in parts):
-        raise InputError(f"--sweeps {spec!r}: give directories written by obsanalysis sweep, "
-                         "separated by commas")
-    out = []
-    for p in parts:
-        path = Path(p)
-        file = path / "sweep.json" if path.is_dir() else path
-        if not file.is_file():
-            raise InputError(f"--sweeps: no sweep.json in {p} (a directory written by "
-                             "obsanalysis sweep)")
-        out.append(file.parent)
     return out
 
 
@@ -402,56 +384,90 @@ def report_models(study_dir: Path | None, sweeps) -> list[str]:
     return list(dict.fromkeys(names))
 
 
-def run_report(args, progress: Progress | None = None) -> dict:
-    """``obsanalysis report`` after parsing: the study (unless only ``--sweeps`` are
-    rendered), the ``--fronts`` sweeps, the derivations, then HTML and/or PDF.
+def run_report(tables=None, out_dir="reports", *, quick: bool = False, jobs=None,
+               scheduler=None, seeds=None, cache_dir=None, config_path=None,
+               formats=None, fronts: bool = False, alphas=None, ranges=None,
+               noise=None, weights=None, sweeps=None, progress=True) -> dict:
+    """``obsanalysis report``: the study (unless only ``sweeps`` are rendered), the
+    ``fronts`` sweeps, the derivations, then HTML and/or PDF.
 
-    Every input is checked before anything runs or is created; then one progress bar
-    (``progress``, or one of its own) covers the whole command. Returns
+    Parameters
+    ----------
+    tables : str or sequence of str, optional
+        ``"all"``, ``"I-VI"``, ``"I,III"``, a list of table ids, or ``"none"`` for no
+        study (default: all, or none when ``sweeps`` are given).
+    out_dir : path-like
+        The report's directory (the study goes to ``out_dir/study``).
+    quick, jobs, scheduler, seeds, cache_dir, config_path
+        As :func:`run_study`.
+    formats : str or sequence of str, optional
+        ``"html"``, ``"pdf"``, ``"html,pdf"`` or a sequence of those (default both).
+    fronts : bool
+        Add one alpha sweep per scenario and metric (trade-off fronts, recommendations,
+        divergence maps); ``alphas``, ``ranges``, ``noise`` (grids, as :func:`run_sweep`)
+        and ``weights`` (``"tracking=1,estimation=2"`` or a dict) shape them.
+    sweeps : str or sequence of path-like, optional
+        Existing sweep directories (``"DIR,DIR"`` or a list) to render too.
+    progress : bool or Progress
+        One progress bar over the whole command (True), none (False), or a shared one.
+
+    Every input is checked before anything runs or is created. Returns
     :func:`obsanalysis.report.render.render_report`'s ``{format: path}``.
     """
-    from ..report.render import parse_formats
-    from ..results import check_writable
+    from ..report.render import FORMATS
     from .executor import check_jobs
-    from .tables import parse_tables, resolve_seeds
+    from .tables import TABLE_IDS, resolve_seeds
 
-    formats = parse_formats(args.format)
-    sweeps = parse_sweep_dirs(getattr(args, "sweeps", None))
-    spec = args.tables if args.tables is not None else ("none" if sweeps else "all")
-    tables = [] if str(spec).strip().lower() == "none" else parse_tables(spec)
-    if not tables and not sweeps:
-        raise InputError("--tables none leaves nothing to report: give --sweeps DIR[,DIR...]")
-    seeds = resolve_seeds(args.seeds)
-    plan = front_plan(args, tables)
-    check_jobs(args.jobs)
-    check_writable(args.out)  # the study checks the rest before creating anything
-    bar = progress if progress is not None else Progress(0, True, unit="step")
+    formats = FORMATS if formats is None else parse_formats(
+        formats if isinstance(formats, str) else ",".join(formats), FORMATS)
+    sweeps = parse_sweep_dirs(sweeps)
+    spec = tables if tables is not None else ("none" if sweeps else "all")
+    if isinstance(spec, str):
+        ids = [] if spec.strip().lower() == "none" else parse_tables(spec, TABLE_IDS)
+    else:
+        ids = parse_tables(",".join(spec), TABLE_IDS) if spec else []
+    if not ids and not sweeps:
+        raise InputError("tables='none' leaves nothing to report: give sweeps DIR[,DIR...]",
+                         param=("tables", "sweeps"))
+    seeds = resolve_seeds(seeds)
+    plan = front_plan(ids, fronts=fronts, quick=quick, alphas=alphas, ranges=ranges,
+                      noise=noise, weights=weights)
+    check_jobs(jobs)
+    check_writable(out_dir)  # the study checks the rest before creating anything
+    own = not isinstance(progress, Progress)
+    bar = Progress(0, bool(progress), unit="step") if own else progress
     try:
-        return _report(args, Path(args.out), tables, seeds, plan, sweeps, formats, bar)
+        return _report(Path(out_dir), ids, seeds, plan, sweeps, formats, bar, quick=quick,
+                       jobs=jobs, scheduler=scheduler, cache_dir=cache_dir,
+                       config_path=config_path)
     finally:
-        if progress is None:
+        if own:
             bar.close()
 
 
-def _report(args, out: Path, tables, seeds, plan, sweeps, formats, bar) -> dict:
+def _report(out: Path, tables, seeds, plan, sweeps, formats, bar, *, quick, jobs,
+            scheduler, cache_dir, config_path) -> dict:
     """:func:`run_report` after its input is checked."""
     from ..diskcache import DiskCache
     from ..report.render import render_report
     from ..symbolic.latex import derivations_for
 
+    shown = bar if bar.enabled else False
     study_dir = None
     if tables:
-        study_json = run_study(tables, out / "study", quick=bool(args.quick), jobs=args.jobs,
-                               scheduler=args.scheduler, seeds=seeds,
-                               config_path=args.config, cache_dir=args.cache, progress=bar)
+        study_json = run_study(tables, out / "study", quick=bool(quick), jobs=jobs,
+                               scheduler=scheduler, seeds=seeds, config_path=config_path,
+                               cache_dir=cache_dir, progress=shown)
         study_dir = Path(study_json).parent
     sweeps = list(sweeps)
     if plan is not None and study_dir is not None:
-        cache_dir = Path(args.cache) if args.cache else study_dir / "runs"
-        sweeps += run_fronts(plan, study_dir, cache_dir, args, seeds)
+        runs = Path(cache_dir) if cache_dir else study_dir / "runs"
+        sweeps += run_fronts(plan, study_dir, runs, seeds, quick=bool(quick), jobs=jobs,
+                             scheduler=scheduler, config_path=config_path,
+                             progress=bar.enabled)
     bar.add(1)
     store = DiskCache.for_study(study_dir if study_dir is not None else out)
     derivations = derivations_for(report_models(study_dir, sweeps), store)
     bar.step("derivations")
     return render_report(study_dir, out, formats, derivations=derivations,
-                         sweeps=sweeps or None, jobs=args.jobs, progress=bar)
+                         sweeps=sweeps or None, jobs=jobs, progress=bar)

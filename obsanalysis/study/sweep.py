@@ -22,61 +22,8 @@ from .._version import __version__
 from ..errors import InputError
 from ..settings import Settings, flat_values, make_settings
 from ..stats import positive_mean_ci
-from ..textvalues import parse_assignments, parse_number
 
-MAX_POINTS = 1001
 MAX_RUNS = 100_000  # runs in one sweep (configurations are built up front)
-
-
-def parse_grid(spec: str, what: str, lo: float | None = None, hi: float | None = None):
-    """``start:stop:count`` (inclusive, evenly spaced) or a comma list of numbers."""
-    if not isinstance(spec, str) or not spec.strip():
-        raise InputError(f"{what} needs a value such as 0:1:21 or 0.1,0.5")
-    s = spec.replace(" ", "")
-    if ":" in s:
-        parts = s.split(":")
-        if len(parts) != 3:
-            raise InputError(f"{what}: {spec!r} is not start:stop:count")
-        a, b = parse_number(parts[0], what), parse_number(parts[1], what)
-        try:
-            n = int(parts[2])
-        except ValueError:
-            raise InputError(f"{what}: count {parts[2]!r} is not an integer") from None
-        if not 1 <= n <= MAX_POINTS:
-            raise InputError(f"{what}: count must be between 1 and {MAX_POINTS}, not {n}")
-        if n == 1 and a != b:
-            raise InputError(f"{what}: a single point needs start == stop")
-        values = list(np.linspace(a, b, n))
-    else:
-        values = [parse_number(p, what) for p in s.split(",") if p != ""]
-        if not values or len(values) != len(s.split(",")):
-            raise InputError(f"{what}: {spec!r} has an empty entry")
-    values = [round(float(v), 12) for v in values]
-    for v in values:
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
-            lo_t = "-inf" if lo is None else f"{lo:g}"
-            hi_t = "inf" if hi is None else f"{hi:g}"
-            raise InputError(f"{what}: {v:g} is outside [{lo_t}, {hi_t}]")
-    if len(set(values)) != len(values):
-        raise InputError(f"{what}: {spec!r} repeats a value")
-    return values
-
-
-def parse_weights(spec: str | None) -> dict:
-    """``tracking=1,estimation=4`` -> weights of the combination to minimise."""
-    w = {"tracking": 1.0, "estimation": 1.0}
-    if not spec:
-        return w
-    given = parse_assignments(spec, "--weights")
-    unknown = sorted(set(given) - set(w))
-    if unknown:
-        raise InputError(f"--weights: {', '.join(unknown)} is not tracking=W or estimation=W")
-    if any(v < 0 for v in given.values()):
-        raise InputError("--weights must be non-negative")
-    w.update(given)
-    if w["tracking"] == 0 and w["estimation"] == 0:
-        raise InputError("--weights: at least one weight must be positive")
-    return w
 
 
 def sweep_configs(model: str, target: str, metric: str, alphas, seeds: int, base: dict,

@@ -28,10 +28,10 @@ MAX_SEEDS = 10_000  # realisations per cell: past it a study is refused, not sta
 
 
 def check_seeds(seeds) -> None:
-    """Refuse a ``--seeds`` that is not an integer in [1, :data:`MAX_SEEDS`]."""
+    """Refuse a ``seeds`` that is not an integer in [1, :data:`MAX_SEEDS`]."""
     if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= MAX_SEEDS:
-        raise InputError(f"--seeds must be a positive integer of at most {MAX_SEEDS}, "
-                         f"not {seeds!r}")
+        raise InputError(f"seeds must be a positive integer of at most {MAX_SEEDS}, "
+                         f"not {seeds!r}", param="seeds")
 
 
 TABLE_IDS = ("I", "II", "III", "IV", "V", "VI", "VII", "VIII")
@@ -42,27 +42,6 @@ def paper() -> dict:
     """The paper's tables, claims and setup (``obsanalysis/data/paper_tables.json``)."""
     text = (resources.files("obsanalysis") / "data" / "paper_tables.json").read_text("utf-8")
     return json.loads(text)
-
-
-def parse_tables(spec: str) -> list[str]:
-    """``all``, a range ``I-VI``, or a list ``I,III,VII`` -> table ids in paper order."""
-    if not isinstance(spec, str) or not spec.strip():
-        raise InputError("--tables needs a value such as all, I-VI or I,III")
-    chosen: set[str] = set()
-    for part in spec.replace(" ", "").split(","):
-        if part.lower() == "all":
-            chosen.update(TABLE_IDS)
-            continue
-        ends = part.split("-")
-        bad = [e for e in ends if e.upper() not in TABLE_IDS]
-        if len(ends) > 2 or bad or not part:
-            raise InputError(f"unknown table {part!r}: tables are {', '.join(TABLE_IDS)} "
-                             "(e.g. all, I-VI, I,III)")
-        lo, hi = TABLE_IDS.index(ends[0].upper()), TABLE_IDS.index(ends[-1].upper())
-        if lo > hi:
-            raise InputError(f"table range {part!r} runs backwards")
-        chosen.update(TABLE_IDS[lo:hi + 1])
-    return [t for t in TABLE_IDS if t in chosen]
 
 
 def table_configs(table: dict, seeds: int, quick: bool, base: dict) -> list[Settings]:
@@ -210,7 +189,7 @@ def versions() -> dict:
 
 
 def resolve_seeds(seeds) -> int:
-    """``--seeds``: None means :data:`DEFAULT_SEEDS`; anything but a positive int is an error."""
+    """``seeds``: None means :data:`DEFAULT_SEEDS`; anything but a positive int is an error."""
     if seeds is None:
         return DEFAULT_SEEDS
     check_seeds(seeds)

@@ -9,17 +9,15 @@ the JSON contract of ``docs/CONTRACTS.md``; :mod:`obsanalysis.commands.derive` i
 
 from __future__ import annotations
 
-import os
 import time
-from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import sympy as sp
 
 from ..errors import BudgetExceeded, InputError, ModelError, ObsError
 from ..model import Model
+from ..textvalues import parse_values
 from . import identifiability as ident
 from . import metrics as M
 from . import observability as ob
@@ -164,17 +162,6 @@ def _explain_all(loss: ob.RankLoss, rank: ob.RankResult, model, Op, symbols,
 
 # -- derive ------------------------------------------------------------------------------
 
-def _as_values(spec, option: str) -> dict[str, float] | None:
-    if spec is None:
-        return None
-    if isinstance(spec, str):
-        return ob.parse_assignments(spec, option)
-    if isinstance(spec, Mapping):
-        text = ",".join(f"{k}={v}" for k, v in spec.items())
-        return ob.parse_assignments(text, option)
-    raise InputError(f"{option}: expected 'name=value,...' or a mapping, not {spec!r}")
-
-
 def _position_block(model: Model, lie):
     if model.position is None or model.range_output is None:
         return None
@@ -192,7 +179,7 @@ def _substituted(model: Model, M_sym, overrides: dict):
 
 def _restriction(model, O, values, Op, symbols, rng) -> Restriction:
     """O (and O_p) restricted to ``values``; parameters among them replace their defaults."""
-    sym_values = ob.resolve_names(values, symbols, "--when")
+    sym_values = ob.resolve_names(values, symbols, "when")
     R_all = _substituted(model, O, sym_values)
     Rm = ob.restrict(R_all, sym_values)
     rank = ob.generic_rank(Rm, symbols, rng=rng)
@@ -213,12 +200,12 @@ def _restriction(model, O, values, Op, symbols, rng) -> Restriction:
 def _at_point(model, O, O_num, values, Op, ud_syms) -> PointResult:
     params = {p.name: p for p in model.parameters}
     known = [*model.states, *model.inputs, *ud_syms, *model.parameters]
-    sym_values = ob.resolve_names(values, known, "--at")
+    sym_values = ob.resolve_names(values, known, "at")
     required = [*model.states, *model.inputs,
                 *(s for s in ud_syms if s in O_num.free_symbols)]
     missing = [s.name for s in required if s not in sym_values]
     if missing:
-        raise InputError(f"--at: missing value(s) for {', '.join(missing)}")
+        raise InputError(f"at: missing value(s) for {', '.join(missing)}", param="at")
     overrides = {s: v for s, v in sym_values.items() if s.name in params}
     O_at = _substituted(model, O, overrides) if overrides else O_num
     sub = model.parameter_substitution()
@@ -240,13 +227,13 @@ METHODS = ("auto", "symbolic", "numeric")
 MAX_ABS_VALUE = 1e12    # |value| accepted in --at / --when (beyond it: overflow, not physics)
 
 
-def _checked_values(values, option: str):
+def _checked_values(values, what: str):
     if values is None:
         return None
     big = [f"{k}={v:g}" for k, v in values.items() if abs(v) > MAX_ABS_VALUE]
     if big:
-        raise InputError(f"{option}: {', '.join(big)} out of range (|value| at most "
-                         f"{MAX_ABS_VALUE:g})")
+        raise InputError(f"{what}: {', '.join(big)} out of range (|value| at most "
+                         f"{MAX_ABS_VALUE:g})", param=what)
     return values
 
 
@@ -254,24 +241,26 @@ def resolve_order(model: Model, order, method: str, max_order: int | None):
     """``(order or "auto", limit)``: the model's default is ``auto`` for a file that sets no
     order; fixed orders above the symbolic limit need the numeric method."""
     if method not in METHODS:
-        raise InputError(f"--method must be one of {', '.join(METHODS)}, not {method!r}")
+        raise InputError(f"method must be one of {', '.join(METHODS)}, not {method!r}",
+                         param="method")
     if order is None:
         order = "auto" if getattr(model, "order_auto", False) else model.default_order
     limit_m = ident.SYMBOLIC_MAX_ORDER if method == "symbolic" else ident.NUMERIC_MAX_ORDER
     if max_order is not None:
         if isinstance(max_order, bool) or not isinstance(max_order, int) or \
                 not 0 <= max_order <= limit_m:
-            raise InputError(f"--max-order must be an integer between 0 and {limit_m} for "
-                             f"the {method} method, not {max_order!r}")
+            raise InputError(f"max_order must be an integer between 0 and {limit_m} for "
+                             f"the {method} method, not {max_order!r}", param="max_order")
     if order == "auto":
         return "auto", max_order if max_order is not None else limit_m
     if isinstance(order, bool) or not isinstance(order, int):
-        raise InputError(f"order must be an integer or 'auto', not {order!r}")
+        raise InputError(f"order must be an integer or 'auto', not {order!r}", param="order")
     if not 0 <= order <= limit_m:
+        symbolic = method == "symbolic"
         raise InputError(f"order must be between 0 and {limit_m}"
-                         + (" (symbolic method; --method numeric goes to "
-                            f"{ident.NUMERIC_MAX_ORDER})" if method == "symbolic" else "")
-                         + f", not {order}")
+                         + (" (symbolic method; method='numeric' goes to "
+                            f"{ident.NUMERIC_MAX_ORDER})" if symbolic else "")
+                         + f", not {order}", param=("order", "method") if symbolic else "order")
     return order, order
 
 
@@ -371,11 +360,11 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
         raise InputError(f"derive needs a Model, not {type(model).__name__}")
     budget = budget if budget is not None else ident.Budget(timeout)
     order, limit = resolve_order(model, order, method, max_order)
-    at_values = _checked_values(_as_values(at, "--at"), "--at")
-    when_values = _checked_values(_as_values(when, "--when"), "--when")
+    at_values = _checked_values(parse_values(at, "at"), "at")
+    when_values = _checked_values(parse_values(when, "when"), "when")
     if when_values is not None and method == "numeric":
-        raise InputError("--when needs the symbolic method (rank-loss conditions), not "
-                         "--method numeric")
+        raise InputError("when needs the symbolic method (rank-loss conditions), not "
+                         "method='numeric'", param=("when", "method"))
     if isinstance(checks, str):
         checks = [checks]
     parsed_checks = ident.parse_checks(model, list(checks or ()))
@@ -391,8 +380,8 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
     am = aug.model
     if source.method == "numeric":
         if when_values is not None:
-            raise InputError("--when needs the symbolic method (rank-loss conditions); "
-                             "this derivation used the numeric one")
+            raise InputError("when needs the symbolic method (rank-loss conditions); "
+                             "this derivation used the numeric one", param="when")
         point = _numeric_at(aug, at_values, input_derivatives, order) \
             if at_values is not None else None
         Op = M.position_block(am) if am.position is not None and \
@@ -507,10 +496,10 @@ def _numeric_at(aug, values, input_derivatives, order) -> PointResult:
           for j in range(1, order + 1)] if input_derivatives else []
     params = {p.name: p for p in model.parameters}
     known = [*model.states, *model.inputs, *ud, *model.parameters]
-    sym_values = ob.resolve_names(values, known, "--at")
+    sym_values = ob.resolve_names(values, known, "at")
     missing = [s.name for s in (*model.states, *model.inputs, *ud) if s not in sym_values]
     if missing:
-        raise InputError(f"--at: missing value(s) for {', '.join(missing)}")
+        raise InputError(f"at: missing value(s) for {', '.join(missing)}", param="at")
     sub = model.parameter_substitution()
     sub.update({s: sp.Rational(repr(v)) for s, v in sym_values.items() if s.name in params})
     f = [e.xreplace(sub) for e in model.f]
@@ -535,84 +524,3 @@ def _numeric_at(aug, values, input_derivatives, order) -> PointResult:
                       tolerance=rsp.RANK_RTOL, matrix=tuple(tuple(float(v) for v in row)
                                                             for row in rows))
     return PointResult(pr, {})
-
-
-# -- command line --------------------------------------------------------------------------
-
-def _probe_dir(d: Path, option: str) -> None:
-    """Create and remove a temporary file in directory ``d`` (proves it writable)."""
-    import tempfile
-
-    try:
-        fd, tmp = tempfile.mkstemp(dir=d, prefix=".obsanalysis-probe-")
-    except OSError as e:
-        raise InputError(f"{option}: cannot write in {d}: {e.strerror or e}") from None
-    os.close(fd)
-    os.unlink(tmp)
-
-
-def probe_file(path, option: str = "--out") -> None:
-    """Refuse an output file that cannot be written, before any work or other output."""
-    path = Path(path)
-    if str(path) == "":
-        raise InputError(f"{option}: empty path")
-    if path.is_dir():
-        raise InputError(f"{option}: {path} is a directory")
-    if path.exists() and not path.is_file():
-        raise InputError(f"{option}: {path} is not a regular file")
-    if not path.parent.is_dir():
-        raise InputError(f"{option}: directory {path.parent} does not exist")
-    _probe_dir(path.parent, option)
-
-
-def probe_directory(path, option: str = "--emit") -> None:
-    """Refuse an output directory that cannot be created or written; create nothing."""
-    d = Path(path)
-    if str(path) == "":
-        raise InputError(f"{option}: empty path")
-    if d.exists():
-        if not d.is_dir():
-            raise InputError(f"{option}: {d} exists and is not a directory")
-        _probe_dir(d, option)
-        return
-    parent = d
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise InputError(f"{option}: {parent} is not a directory")
-    _probe_dir(parent, option)
-
-
-def load_cli_model(spec: str, range_output: str | None) -> Model:
-    """The model named on the command line; ``--range-output`` for the catalogue models that
-    take that option."""
-    from ..models import REGISTRY, load_model, option_names
-
-    if range_output is None:
-        return load_model(spec)
-    takes = [m for m in REGISTRY if "range_output" in option_names(m)]
-    if spec not in takes:
-        raise InputError(f"--range-output applies to the catalogue models "
-                         f"{' and '.join(takes)}, not {spec!r}")
-    return load_model(spec, range_output=range_output)
-
-
-DEFAULT_TIMEOUT_S = 600.0   # derive never runs longer than this without being asked
-WATCHDOG_GRACE_S = 5.0      # after the budget, a stuck C-level call is cut off this late
-
-
-def _watchdog(budget: ident.Budget):
-    """A daemon timer that ends the process with exit 3 when a call that cannot check the
-    budget (a long SymEngine or SymPy step) overruns it; nothing has been written then,
-    because every output is written at the very end, atomically."""
-    import sys
-    import threading
-
-    def fire():
-        print(f"error: {budget.message()}", file=sys.stderr, flush=True)
-        os._exit(3)
-
-    t = threading.Timer(budget.seconds + WATCHDOG_GRACE_S, fire)
-    t.daemon = True
-    t.start()
-    return t

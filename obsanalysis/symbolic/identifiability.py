@@ -80,14 +80,14 @@ class Budget:
         return time.monotonic() - self.start
 
     def message(self) -> str:
-        return f"gave up at order {self.order} after {self.elapsed():.1f} s (--timeout " \
+        return f"gave up at order {self.order} after {self.elapsed():.1f} s (timeout " \
                f"{self.seconds:g} s)"
 
     def check(self, order: int | None = None) -> None:
         if order is not None:
             self.order = order
         if self.seconds is not None and self.elapsed() > self.seconds:
-            raise BudgetExceeded(self.message())
+            raise BudgetExceeded(self.message(), param="timeout")
 
 
 class _Alarm(Exception):
@@ -166,10 +166,10 @@ def resolve_identify(model: Model, identify) -> tuple:
     unknown = [n for n in names if n not in model.parameter_names]
     if unknown:
         known = ", ".join(model.parameter_names) or "none"
-        raise InputError(f"--identify: unknown parameter(s) {', '.join(unknown)}; "
-                         f"parameters: {known}")
+        raise InputError(f"identify: unknown parameter(s) {', '.join(unknown)}; "
+                         f"parameters: {known}", param="identify")
     if len(set(names)) != len(names):
-        raise InputError("--identify: a parameter is named twice")
+        raise InputError("identify: a parameter is named twice", param="identify")
     by = {p.name: p for p in model.parameters}
     return tuple(by[n] for n in names)
 
@@ -202,7 +202,7 @@ def augment(model: Model, identify=(), order: int = 1) -> Augmented:
 # -- checks ------------------------------------------------------------------------------------
 
 def parse_checks(model: Model, texts: Sequence[str]) -> list:
-    """``--check`` texts through the model file's whitelisted AST parser (never eval).
+    """``checks`` texts through the model file's whitelisted AST parser (never eval).
 
     Names allowed: states, parameters and unknown inputs; inputs are refused (a check is a
     function of the unknowns).
@@ -216,16 +216,19 @@ def parse_checks(model: Model, texts: Sequence[str]) -> list:
     out = []
     for text in texts:
         if not isinstance(text, str):
-            raise InputError(f"--check: expected an expression string, not {text!r}")
+            raise InputError(f"checks: expected an expression string, not {text!r}",
+                             param="checks")
         try:
             e = parse_expression(text, {**names, **{n: sp.Symbol(n, real=True)
-                                                    for n in inputs}}, f"--check {text!r}")
+                                                    for n in inputs}}, f"checks {text!r}")
         except InputError as err:
-            raise InputError(str(err).replace("undeclared name", "unknown name")) from None
+            raise InputError(str(err).replace("undeclared name", "unknown name"),
+                             param="checks") from None
         used = sorted(s.name for s in e.free_symbols if s.name in inputs)
         if used:
-            raise InputError(f"--check {text!r}: a check is a function of states and "
-                             f"parameters, not of the input(s) {', '.join(used)}")
+            raise InputError(f"checks {text!r}: a check is a function of states and "
+                             f"parameters, not of the input(s) {', '.join(used)}",
+                             param="checks")
         out.append((text, e))
     return out
 
@@ -465,9 +468,9 @@ def choose_order(evals_at, aug: Augmented, n: int, exact: bool, limit: int, vary
                        "time-varying or unknown inputs)")
                 return k, values, how.format(k=k, k1=k + 1, p=patience)
         if K >= limit:
-            raise InputError(f"--order auto: the rank is still growing at order {limit}, the "
+            raise InputError(f"order='auto': the rank is still growing at order {limit}, the "
                              f"limit (ranks {'/'.join(map(str, values))}); give a larger "
-                             "--max-order or a fixed --order")
+                             "max_order or a fixed order", param=("order", "max_order", "order"))
         K = min(limit, K + 1 if step == "one" else 2 * K + 2)
 
 

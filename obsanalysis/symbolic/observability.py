@@ -83,13 +83,14 @@ def ordered_symbols(model: Model, M: sp.Matrix, extra=()) -> list[sp.Symbol]:
 
 # -- user points and restrictions ----------------------------------------------------------
 
-def resolve_names(values: dict[str, float], symbols, option: str) -> dict:
-    """Map names to the given symbols; unknown names are an InputError naming them."""
+def resolve_names(values: dict[str, float], symbols, what: str) -> dict:
+    """Map names to the given symbols; unknown names are an InputError naming them (and
+    ``what``, the parameter that gave them)."""
     by_name = {s.name: s for s in symbols}
     unknown = [n for n in values if n not in by_name]
     if unknown:
-        raise InputError(f"{option}: unknown symbol(s) {', '.join(unknown)}; known: "
-                         f"{', '.join(by_name)}")
+        raise InputError(f"{what}: unknown symbol(s) {', '.join(unknown)}; known: "
+                         f"{', '.join(by_name)}", param=what)
     return {by_name[n]: v for n, v in values.items()}
 
 
