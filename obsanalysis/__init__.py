@@ -9,10 +9,38 @@ Stages: ``models`` -> ``symbolic`` (Lie derivatives, observability, metrics) ->
 ``study`` -> ``report``.
 """
 
+import sys as _sys
+from types import ModuleType as _ModuleType
+
 from ._aliases import install as _install_aliases
 from ._version import SCHEMA_VERSION, __version__
 
 _install_aliases()
+
+
+class _CallableReport(_ModuleType):
+    """The ``obsanalysis.report`` subpackage, callable as :func:`obsanalysis.api.report`.
+
+    The root names both ``report``: once the subpackage is imported the import system
+    binds that name to it, so the subpackage itself answers the call (``oa.report(...)``)
+    while ``obsanalysis.report.render`` and the like import as ever."""
+
+    def __call__(self, *args, **kwargs):
+        from .api import report
+
+        return report(*args, **kwargs)
+
+
+class _Root(_ModuleType):
+    """The package root: makes the ``report`` subpackage callable when it is bound here."""
+
+    def __setattr__(self, name, value):
+        if name == "report" and type(value) is _ModuleType:
+            value.__class__ = _CallableReport
+        super().__setattr__(name, value)
+
+
+_sys.modules[__name__].__class__ = _Root
 
 __all__ = ["ReportResult", "SimulationResult", "StudyResult", "SweepResult", "derive",
            "load_model", "render_report", "report", "run_study", "run_sweep", "simulate",
@@ -20,6 +48,10 @@ __all__ = ["ReportResult", "SimulationResult", "StudyResult", "SweepResult", "de
 
 
 def __getattr__(name: str):
+    if name == "report":  # the subpackage, callable as api.report (_CallableReport)
+        import importlib
+
+        return importlib.import_module(".report", __name__)
     if name in __all__:
         from . import api
 
