@@ -181,8 +181,7 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=Non
     base = load_config_file(config_path) if config_path else {}
     for k in ("model", "target", "metric", "alpha"):
         if k in flat_values(base):
-            raise InputError(f"a study config cannot set {k!r}: the tables define it",
-                             param="config_path")
+            raise InputError(f"a study config cannot set {k!r}: the tables define it")
     out = check_writable(out_dir)
     data = S.paper()
     by_id = {t["id"]: t for t in data["tables"]}
