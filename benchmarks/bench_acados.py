@@ -147,8 +147,9 @@ def _nmpc(solver: str):
     """The configuration's NMPC (the package's own build) and the resolved config."""
     from obsanalysis.runtime.closed_loop import build, resolve
 
-    rc, model = resolve(config(**CASE, solver=solver))
-    b = build(rc, model)
+    run = resolve(config(**CASE, solver=solver))
+    rc, model = run.settings, run.model
+    b = build(run)
     return b.nmpc, rc, model
 
 

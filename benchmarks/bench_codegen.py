@@ -21,14 +21,14 @@ CASES = (("unicycle", "O1"), ("unicycle", "O2"), ("unicycle", "O3"), ("fish", "O
 def _build_once(model: str, metric: str, solver: str, compile_cache=None) -> float:
     from obsanalysis.runtime import closed_loop
 
-    c, m = resolve(config(model=model, metric=metric, solver=solver))
+    run = resolve(config(model=model, metric=metric, solver=solver))
     closed_loop._BUILT.clear()  # time a cold build, not the in-process cache
     saved = os.environ.get("OBSANALYSIS_CACHE")
     if compile_cache is not None:
         os.environ["OBSANALYSIS_CACHE"] = str(compile_cache)
     try:
         t0 = time.perf_counter()
-        build(c, m)
+        build(run)
         return (time.perf_counter() - t0) * 1e3
     finally:
         if compile_cache is not None:

@@ -103,8 +103,8 @@ def open_loop_gap(c) -> dict:
     from benchmarks.common import step_gaps
     from obsanalysis.runtime.closed_loop import build, resolve
 
-    rc, model = resolve(c)
-    g = step_gaps(c, build(rc, model).nmpc, REF_TOL)  # simulate(c) reuses this NMPC
+    run = resolve(c)
+    g = step_gaps(c, build(run).nmpc, REF_TOL)  # simulate(c) reuses this NMPC
     return {"steps": int(g.size), "median_rel_gap": float(np.median(g)),
             "frac_better": float(np.mean(g < 0)), "frac_worse_1e-3": float(np.mean(g > 1e-3)),
             "frac_worse_1e-2": float(np.mean(g > 1e-2)), "max_rel_worse": float(g.max())}

@@ -25,8 +25,9 @@ def loop_calls(repeats: int = 2000) -> dict:
     from obsanalysis.runtime.closed_loop import build, resolve
     from obsanalysis.runtime.fastcall import FastFunction
 
-    c, model = resolve(config(model="unicycle", metric="O1", alpha=0.5))
-    b = build(c, model)
+    run = resolve(config(model="unicycle", metric="O1", alpha=0.5))
+    model = run.model
+    b = build(run)
     rng = np.random.default_rng(0)
     ne, no = len(b.ekf.est), len(b.ekf.other)
     L = rng.normal(size=(ne, ne))

@@ -36,6 +36,7 @@ def _time(fn, repeats: int) -> float:
 
 def run(quick: bool = False) -> dict:
     """Measure the executors on the same runs; returns a dict of medians and ratios."""
+    from obsanalysis.runtime.closed_loop import simulate
     from obsanalysis.study.executor import _pool, _serial, execute
 
     n, duration, repeats = (4, 10.0, 1) if quick else (8, 30.0, 3)
@@ -47,10 +48,10 @@ def run(quick: bool = False) -> dict:
             if err:
                 raise RuntimeError(err)
 
-    drain(_serial(configs[:1]))  # warm: NLP builds in this process
-    t1 = _time(lambda: drain(_serial(configs)), repeats)
+    drain(_serial(configs[:1], simulate))  # warm: NLP builds in this process
+    t1 = _time(lambda: drain(_serial(configs, simulate)), repeats)
     # the pool spawns fresh workers each time; that start-up is part of its real cost
-    t2 = _time(lambda: drain(_pool(configs, 2)), repeats)
+    t2 = _time(lambda: drain(_pool(configs, 2, simulate)), repeats)
     t2w = _warm_pool(configs, repeats)
     out["serial"] = {"wall_s": t1, "runs_per_s": n / t1}
     out["pool_2"] = {"wall_s": t2, "runs_per_s": n / t2, "note": "includes worker start-up"}
@@ -63,8 +64,8 @@ def run(quick: bool = False) -> dict:
         return out
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                       dashboard_address=None) as cluster, Client(cluster) as client:
-        drain(execute(configs[:2], client=client))  # warm the workers' builds
-        t3 = _time(lambda: drain(execute(configs, client=client)), repeats)
+        drain(execute(configs[:2], worker=simulate, client=client))  # warm the workers' builds
+        t3 = _time(lambda: drain(execute(configs, worker=simulate, client=client)), repeats)
     out["dask_2"] = {"wall_s": t3, "runs_per_s": n / t3}
     out["dask_overhead_per_run_s"] = (t3 - t2w) / n  # both with warm workers
     return out
@@ -75,11 +76,11 @@ def _warm_pool(configs, repeats: int) -> float:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    from obsanalysis.study.executor import run_one
+    from obsanalysis.runtime.closed_loop import simulate
 
     with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as ex:
-        list(ex.map(run_one, configs[:2]))
-        return _time(lambda: list(ex.map(run_one, configs)), repeats)
+        list(ex.map(simulate, configs[:2]))
+        return _time(lambda: list(ex.map(simulate, configs)), repeats)
 
 
 def main(argv=None) -> int:

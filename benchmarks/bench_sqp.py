@@ -52,8 +52,8 @@ def _configure(c, path):
 
 
 def _nmpc(c, rti: bool):
-    rc, model = resolve(c)
-    nm = build(rc, model).nmpc
+    run = resolve(c)
+    nm = build(run).nmpc
     if rti and nm.solver.iterations != 1:
         from obsanalysis.nmpc.solvers.sqp import SQPSolver
 

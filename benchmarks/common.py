@@ -87,8 +87,9 @@ def controller(c, make):
     The closed loop (plant, noise, EKF, supervisor, clipping) stays the package's own, so
     a baseline controller sees exactly the same problem, start and noise.
     """
-    rc, model = resolve(c)
-    b = build(rc, model)
+    run = resolve(c)
+    rc = run.settings
+    b = build(run)
     ctrl = make(b, rc)
     orig = b.nmpc.solve
     b.nmpc.solve = ctrl.solve
@@ -222,7 +223,7 @@ def seed_runs(c, seeds: int, jobs: int = 1, log=None, keep_summary: bool = False
     out = stats_ms(np.concatenate(timed))
     pooled = []
     if len(configs) > len(serial):
-        for i, result, error in execute(configs[len(serial):], jobs=jobs):
+        for i, result, error in execute(configs[len(serial):], worker=simulate, jobs=jobs):
             if error is not None:
                 raise RuntimeError(f"seed {configs[len(serial) + i].scenario.seed}: {error}")
             rec, times = run_record(*result)
@@ -257,8 +258,8 @@ def step_gaps(c, nm, ref_tol: float) -> np.ndarray:
     (failed or retried) or IPOPT failed are left out. ``nm`` must be the NMPC that
     ``simulate(c)`` uses (``build``'s cached one, or one swapped in for it).
     """
-    rc, model = resolve(c)
-    ref = build(rc.replace(solver="ipopt", tol=ref_tol), model).nmpc.ipopt  # same NLP
+    run = resolve(c)
+    ref = build(run.replace(solver="ipopt", tol=ref_tol)).nmpc.ipopt  # same NLP
     nlp_f = ref.get_function("nlp_f")
     gaps, solve = [], nm.solve
 

@@ -176,9 +176,10 @@ def s_turn_analysis(long_s: float = 80.0, away: float = 1.5) -> list[dict]:
     values = {"model": "fish", "target": "static", "metric": "O1", "alpha": 0.7, "seed": 0,
               **over, "supervisor": {**make_settings(**{"model": "fish"}).supervisor,
                                      **over["supervisor"]}}
-    c, model = resolve(make_settings(**values))
+    run = resolve(make_settings(**values))
+    c = run.settings
     _, a = simulate(c)
-    b = build(c, model)
+    b = build(run)
     X, U, d = a["x_true"], a["u"], a["track_error"]
     tail = U[:, 2]
     steps = [k for k in range(1, len(U)) if np.sign(tail[k]) != np.sign(tail[k - 1])

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import ConfigError
-from .models.plants import plant
+from .models.plants import PlantSpec, plant
 
 METRICS = ("O1", "O2", "O3", "O4")
 # NMPC solvers (obsanalysis.nmpc); the first is the default
@@ -176,6 +176,20 @@ class Settings:
     def replace(self, **changes) -> Settings:
         """A copy with fields changed, by bare name (``alpha=0.3``) or a whole part
         (``nmpc=NMPCSettings(...)``, ``supervisor={...}``)."""
+        return dataclasses.replace(self, **self._parts(changes))
+
+    def filled(self, spec: PlantSpec, **changes) -> Settings:
+        """:meth:`replace` for a model whose plant spec ``spec`` is already looked up:
+        the copy is validated against ``spec`` instead of looking the plant up again
+        (``closed_loop.resolve`` fills the model's blanks this way). The model itself
+        may not change."""
+        parts = self._parts(changes)
+        if "scenario" in parts and parts["scenario"].model != self.scenario.model:
+            raise ConfigError("filled() keeps the model: make new settings for another one")
+        return _new({**{t: getattr(self, t) for t in TABLES}, **parts}, spec)
+
+    def _parts(self, changes: dict) -> dict:
+        """``changes`` by bare name or part -> ``{part: new part}``."""
         parts = {}
         for k, v in changes.items():
             if k in TABLES:
@@ -190,7 +204,7 @@ class Settings:
                 out[s] = dataclasses.replace(getattr(self, s), **v)
             else:
                 out[s] = v
-        return dataclasses.replace(self, **out)
+        return out
 
     def to_dict(self) -> dict:
         """Plain nested values (tuples as lists), as written to results files."""
@@ -202,13 +216,25 @@ class Settings:
                         part[k] = list(v)
         return d
 
-    def key(self, version: str) -> str:
-        """Cache key: hash of the resolved settings, the package version and the model
-        file's source (if any)."""
+    def key(self, version: str, spec: PlantSpec | None = None) -> str:
+        """Cache key: hash of the settings, the package version and the model file's
+        source (if any; from ``spec``, the model's plant spec, looked up if not given)."""
+        source = (plant(self.scenario.model) if spec is None else spec).source
         text = json.dumps({"config": self.to_dict(), "version": version,
-                           "model_source": plant(self.scenario.model).source},
-                          sort_keys=True)
+                           "model_source": source}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def _new(parts: dict, spec: PlantSpec | None = None) -> Settings:
+    """Settings of ``parts`` (every table), validated against ``spec`` (the model's plant
+    spec, looked up if None) without a second look-up."""
+    if spec is None:
+        return Settings(**parts)
+    c = object.__new__(Settings)  # frozen: set the fields as dataclasses' __init__ does
+    for t in TABLES:
+        object.__setattr__(c, t, parts[t])
+    _check(c, spec)
+    return c
 
 
 # Documented limits (README, "Limits"): past them a value is refused with exit 2, so that
@@ -246,12 +272,14 @@ def _integer(name: str, v, lo: int, hi: int) -> int:
     return v
 
 
-def _check(c: Settings):
+def _check(c: Settings, spec: PlantSpec | None = None):
+    """Validate ``c``; ``spec``: its model's plant spec if already looked up."""
     s, sim, e, n, d = c.scenario, c.simulation, c.ekf, c.nmpc, c.divergence
     for part, cls in SECTIONS.items():
         if not isinstance(getattr(c, part), cls):
             raise ConfigError(f"[{part}] must be {cls.__name__}")
-    plant(s.model)  # a catalogue entry or a model file with the closed-loop keys
+    if spec is None:  # a catalogue entry or a model file with the closed-loop keys
+        spec = plant(s.model)
     if n.metric not in METRICS:
         raise ConfigError(f"unknown metric {n.metric!r}: choose O1, O2, O3 or O4")
     if s.target not in ("static", "moving"):
@@ -319,7 +347,7 @@ def _check(c: Settings):
         raise ConfigError("supervisor must be a table")
     if not isinstance(s.model_options, dict):
         raise ConfigError("model_options must be a table")
-    if c.supervisor and plant(s.model).supervisor is None:
+    if c.supervisor and spec.supervisor is None:
         raise ConfigError(f"supervisor: model {s.model!r} has no supervisor (keys given: "
                           f"{', '.join(sorted(c.supervisor))})")
 
@@ -408,11 +436,13 @@ def make_settings(tables: dict | None = None, **overrides) -> Settings:
     model = values.get("model", ScenarioSettings.model)
     if not isinstance(model, str):
         raise ConfigError(f"model must be a name or a .toml path, not {model!r}")
-    return _build({**plant(model).defaults(), **values, "model": model})
+    spec = plant(model)
+    return _build({**spec.defaults(), **values, "model": model}, spec)
 
 
-def _build(values: dict) -> Settings:
-    """Settings from ``{bare field name: value}`` (unnamed fields keep their defaults)."""
+def _build(values: dict, spec: PlantSpec | None = None) -> Settings:
+    """Settings from ``{bare field name: value}`` (unnamed fields keep their defaults);
+    ``spec``: the model's plant spec if already looked up."""
     parts: dict = {s: {} for s in SECTIONS}
     for k, v in values.items():
         if k != "supervisor":
@@ -424,7 +454,7 @@ def _build(values: dict) -> Settings:
     sup = values.get("supervisor", {})
     if not isinstance(sup, dict):
         raise ConfigError("supervisor must be a table")
-    return Settings(**built, supervisor=dict(sup))
+    return _new({**built, "supervisor": dict(sup)}, spec)
 
 
 RECORDED = ("target_trajectory", "state_names", "input_names", "assumptions")

@@ -5,10 +5,11 @@ from __future__ import annotations
 from obsanalysis.runtime.closed_loop import build, simulate
 
 
-def accepted_plans(c, model, name):
-    """Run ``c``; ``(nmpc, [(args, plan, iterations)])`` of every step solved by ``name``
-    (the built controller's primary solver; steps another attempt solved are left out)."""
-    nm = build(c, model).nmpc
+def accepted_plans(run, name):
+    """Run ``run`` (a resolved run); ``(nmpc, [(args, plan, iterations)])`` of every step
+    solved by ``name`` (the built controller's primary solver; steps another attempt
+    solved are left out)."""
+    nm = build(run).nmpc
     assert nm.solver_name == name
     records, solve = [], nm.solve
 
@@ -21,7 +22,7 @@ def accepted_plans(c, model, name):
 
     nm.solve = both
     try:
-        simulate(c)
+        simulate(run)
     finally:
         del nm.solve
     return nm, records

@@ -423,8 +423,9 @@ def test_a_hung_solver_in_the_closed_loop_goes_to_ipopt(monkeypatch):
 
     c = make_settings(**{"model": "unicycle", "duration": 1.0, "solve_time_limit": 0.5,
                      "solver": "fatrop"})
-    rc, model = closed_loop.resolve(c)
-    b = closed_loop.build(rc, model)
+    run = closed_loop.resolve(c)
+    rc = run.settings
+    b = closed_loop.build(run)
     real, calls, release = b.nmpc.solver, [], threading.Event()
 
     class Hangs:
@@ -452,8 +453,8 @@ def test_non_finite_start_is_not_given_to_the_solver():
     from obsanalysis.runtime import closed_loop
 
     c = make_settings(**{"model": "unicycle", "duration": 1.0})
-    rc, model = closed_loop.resolve(c)
-    b = closed_loop.build(rc, model)
+    run = closed_loop.resolve(c)
+    b = closed_loop.build(run)
     res = b.nmpc.solve(np.array([np.nan, 1.0, 0.0]), np.zeros(2), 0.5,
                        np.zeros((b.nmpc.np, b.nmpc.N)))
     assert not res.ok and "non-finite" in res.status and np.all(np.isfinite(res.u))

@@ -12,7 +12,9 @@
   executor, NMPC, pipeline), checked on its source and on ``sys.modules`` after a
   render;
 * no model-name switch outside ``obsanalysis/models/``: no module compares a model name
-  with a catalogue name, asks ``startswith``/``endswith`` of one, or keys a table by one.
+  with a catalogue name, asks ``startswith``/``endswith`` of one, or keys a table by one;
+* the executor (``study/executor.py``) is given its worker: it imports nothing that runs
+  (neither ``runtime/`` nor ``nmpc/``, nor CasADi or SymPy).
 """
 
 from __future__ import annotations
@@ -125,6 +127,14 @@ def test_the_package_import_resolver_sees_function_level_and_relative_imports():
     got = package_imports(PACKAGE / "api.py")
     assert "obsanalysis.runtime.closed_loop" in got and "obsanalysis.settings" in got
     assert "obsanalysis" not in got
+
+
+def test_the_executor_is_given_its_worker():
+    bad = sorted(m for m in imports_of(PACKAGE / "study" / "executor.py")
+                 if m in ("casadi", "sympy", "symengine")
+                 or m.startswith(("obsanalysis.runtime", "obsanalysis.nmpc",
+                                  "obsanalysis.codegen")))
+    assert not bad, f"study/executor.py imports {bad}"
 
 
 def _forbidden(name: str) -> bool:

@@ -76,7 +76,8 @@ def test_noise_depends_on_the_seed_only():
 @pytest.mark.parametrize("metric", ["O1", "O2", "O3"])
 def test_every_metric_and_target_runs(metric, target):
     config = cfg(metric=metric, target=target, alpha=0.3, duration=10.0)
-    c, model = resolve(config)
+    run = resolve(config)
+    c = run.settings
     summary, arrays = simulate(config)
     K = c.steps
     assert K == 50
@@ -167,7 +168,7 @@ def test_summary_follows_the_contract():
         assert set(keys) <= set(conf[table]), table
     assert {"assumptions", "target_trajectory"} <= set(conf)
     # the recorded settings are the resolved ones: they rebuild the run's settings
-    resolved, _ = resolve(config)
+    resolved = resolve(config).settings
     assert from_dict(conf) == resolved
     assert set(summary["estimation_error"]) >= {"max", "mean", "final"}
     assert set(summary["tracking_error"]) >= {"min", "mean", "final"}

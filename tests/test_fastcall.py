@@ -47,9 +47,9 @@ def test_the_filter_and_plant_of_a_run_agree_with_ordinary_calls():
     from obsanalysis.runtime.closed_loop import build, resolve
     from obsanalysis.settings import make_settings
 
-    c, model = resolve(make_settings(model="unicycle", target="static", metric="O1",
-                                     alpha=0.5))
-    b = build(c, model)
+    run = resolve(make_settings(model="unicycle", target="static", metric="O1",
+                                alpha=0.5))
+    b = build(run)
     rng = np.random.default_rng(1)
     z, xo = rng.normal(size=2), rng.normal(size=len(b.ekf.other))
     L = rng.normal(size=(2, 2))

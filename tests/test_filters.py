@@ -18,7 +18,7 @@ def _run(filt, **tables):
 
 
 def test_auto_is_the_plants_filter_and_is_recorded():
-    c, _ = resolve(make_settings(model="unicycle"))
+    c = resolve(make_settings(model="unicycle")).settings
     assert c.ekf.filter == "position"
     r = _run("auto")
     assert r.summary["config"]["ekf"]["filter"] == "position"

@@ -287,7 +287,7 @@ def test_supervisor_from_config_and_its_errors():
     c = make_settings(**{"model": "fish", "supervisor": {"z_max": 6.0}})
     from obsanalysis.runtime.closed_loop import resolve
 
-    c, _ = resolve(c)
+    c = resolve(c).settings
     s = DepthSupervisor.from_config(c)
     assert s.z_max == 6.0 and s.z_min == SUPERVISOR_DEFAULTS["z_min"] and s.mode == 1
     assert s.pump_rate == pytest.approx(0.001)

@@ -24,8 +24,9 @@ def test_lambda_min_closed_form():
 
 def test_o4_objective_matches_a_hand_computation():
     c = make_settings(**{"model": "unicycle", "metric": "O4", "alpha": 0.0, "duration": 1.0})
-    rc, model = closed_loop.resolve(c)
-    b = closed_loop.build(rc, model)
+    run = closed_loop.resolve(c)
+    rc = run.settings
+    b = closed_loop.build(run)
     nmpc, F = b.nmpc, b.F_pred
     assert nmpc.solver_name == "ipopt"
     N, R = nmpc.N, rc.scenario.range_std**2
@@ -69,4 +70,4 @@ def test_o4_runs_and_refuses_other_solvers():
     assert summary["solver"]["name"] == "ipopt" and summary["solver"]["failures"] == 0
     assert not summary["ekf"]["diverged"]
     with pytest.raises(ConfigError, match="O4"):
-        closed_loop.build(*closed_loop.resolve(c.replace(solver="fatrop")))
+        closed_loop.build(closed_loop.resolve(c.replace(solver="fatrop")))

@@ -23,8 +23,9 @@ def cfg(**kw):
 
 def record_solves(monkeypatch, config):
     """Wrap the built NMPC's solve to keep every SolveResult (with its inputs)."""
-    c, model = resolve(config)
-    b = build(c, model)
+    run = resolve(config)
+    c = run.settings
+    b = build(run)
     calls = []
     orig = b.nmpc.solve
 
@@ -78,7 +79,7 @@ def test_every_bound_and_rate_bound_holds_at_every_step(monkeypatch, metric):
 def test_tighter_configured_bounds_are_respected():
     config = cfg(alpha=1.0, duration=20.0, u_min=[0.05, -0.3], u_max=[0.2, 0.3],
                  du_max=[0.05, 0.2], u0=[0.05, 0.0])
-    c, _ = resolve(config)
+    c = resolve(config).settings
     summary, arrays = simulate(config)
     steps, du = check_applied_inputs(c, arrays)
     assert np.isclose(arrays["u"][:, 0].max(), 0.2, atol=1e-6)  # speed bound reached
@@ -104,7 +105,7 @@ def test_alpha_zero_differs_from_alpha_one():
 
 def test_max_iter_one_failures_are_survived_and_counted():
     config = cfg(alpha=0.5, duration=10.0, max_iter=1, solver="ipopt")  # SQP: no max_iter
-    c, _ = resolve(config)
+    c = resolve(config).settings
     summary, arrays = simulate(config)
     s = summary["solver"]
     assert s["failures"] > 0
@@ -205,8 +206,9 @@ def test_a_failed_primary_solve_is_solved_by_ipopt_and_recorded(monkeypatch):
 
 def test_fallback_clips_an_infeasible_previous_plan(monkeypatch):
     """The shifted plan is clipped to the rate bounds from u_prev, then to the bounds."""
-    c, model = resolve(cfg(duration=2.0))
-    b = build(c, model)
+    run = resolve(cfg(duration=2.0))
+    c = run.settings
+    b = build(run)
     monkeypatch.setattr(b.nmpc, "solver", FlakySolver(b.nmpc.solver, range(10)))
     monkeypatch.setattr(b.nmpc, "ipopt", FlakySolver(b.nmpc.ipopt, range(10)))
     lo, hi = np.asarray(c.nmpc.u_min), np.asarray(c.nmpc.u_max)
@@ -231,11 +233,11 @@ def test_fallback_clips_an_infeasible_previous_plan(monkeypatch):
 
 def test_nmpc_is_built_once_per_configuration():
     config = cfg(duration=2.0)
-    c, model = resolve(config)
-    b1 = build(c, model)
-    b2 = build(c.replace(alpha=0.9, seed=3), model)
+    run = resolve(config)
+    b1 = build(run)
+    b2 = build(run.replace(alpha=0.9, seed=3))
     assert b1 is b2
-    assert build(c.replace(metric="O2"), model) is not b1
+    assert build(run.replace(metric="O2")) is not b1
     assert closed_loop._BUILT
 
 
@@ -295,8 +297,9 @@ class RecordingSolver:
 @pytest.mark.parametrize("metric", ["O1", "O2", "O3"])
 def test_nlp_objective_and_constraints_are_problem_4(monkeypatch, metric):
     config = cfg(metric=metric, duration=2.0)
-    c, model = resolve(config)
-    b = build(c, model)
+    run = resolve(config)
+    c, model = run.settings, run.model
+    b = build(run)
     rec = RecordingSolver(b.nmpc.solver)
     monkeypatch.setattr(b.nmpc, "solver", rec)
     x0, u_prev, alpha = np.array([-3.0, 2.0, 0.4]), np.array([0.1, 0.05]), 0.3

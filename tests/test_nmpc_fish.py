@@ -141,9 +141,10 @@ def test_fish_stagewise_ipopt_has_the_exact_hessian():
     from obsanalysis.runtime.closed_loop import build, resolve
     from obsanalysis.settings import make_settings
 
-    c, model = resolve(make_settings(**{"model": "fish", "target": "static", "metric": "O1",
-                                    "alpha": 0.6, "duration": 3.0, "solver": "ipopt-stages"}))
-    b = build(c, model)
+    run = resolve(make_settings(**{"model": "fish", "target": "static", "metric": "O1",
+                               "alpha": 0.6, "duration": 3.0, "solver": "ipopt-stages"}))
+    c = run.settings
+    b = build(run)
     assert b.nmpc.solver_name == "ipopt-stages"
     rng = np.random.default_rng(5)
     U = np.tile(c.scenario.u0, c.N) + 1e-3 * rng.normal(size=3 * c.N)
@@ -169,9 +170,10 @@ def test_staged_library_equals_casadis_own_nlp_functions(metric):
     from obsanalysis.runtime.closed_loop import build, resolve
     from obsanalysis.settings import make_settings
 
-    c, model = resolve(make_settings(**{"model": "unicycle", "target": "static",
-                                    "metric": metric, "alpha": 0.3, "duration": 1.0}))
-    b = build(c, model)
+    run = resolve(make_settings(**{"model": "unicycle", "target": "static",
+                               "metric": metric, "alpha": 0.3, "duration": 1.0}))
+    c = run.settings
+    b = build(run)
     ms = MultipleShooting(b.nmpc.problem)
     ref = FatropSolver(ms, 50, 1e-6).solver          # CasADi's derivatives of the NLP
     staged = FatropSolver(ms, 50, 1e-6, staged=True)
@@ -205,10 +207,11 @@ def test_fish_fatrop_on_stages_agrees_with_ipopt():
     from obsanalysis.runtime.closed_loop import build, resolve
     from obsanalysis.settings import make_settings
 
-    c, model = resolve(make_settings(**{"model": "fish", "target": "static", "metric": "O1",
-                                    "alpha": 0.6, "duration": 3.0,
-                                    "solver": "fatrop-stages"}))
-    b = build(c, model)
+    run = resolve(make_settings(**{"model": "fish", "target": "static", "metric": "O1",
+                               "alpha": 0.6, "duration": 3.0,
+                               "solver": "fatrop-stages"}))
+    c = run.settings
+    b = build(run)
     assert b.nmpc.solver_name == "fatrop-stages" and b.nmpc.solver.compiled
     p_stage = np.tile(np.asarray(b.mf.p_default, float)[:, None], (1, c.N))
     fast = b.nmpc.solve(np.asarray(c.scenario.x0), np.asarray(c.scenario.u0), 0.6, p_stage)
@@ -232,10 +235,11 @@ def test_fish_fatrop_on_stages_that_never_returns_is_killed_and_goes_to_ipopt():
     from obsanalysis.runtime.closed_loop import build, resolve
     from obsanalysis.settings import make_settings
 
-    c, model = resolve(make_settings(**{"model": "fish", "target": "static", "metric": "O1",
-                                    "alpha": 0.6, "duration": 3.0,
-                                    "solver": "fatrop-stages", "solver_timeout": 10.0}))
-    nm = build(c, model).nmpc
+    run = resolve(make_settings(**{"model": "fish", "target": "static", "metric": "O1",
+                               "alpha": 0.6, "duration": 3.0,
+                               "solver": "fatrop-stages", "solver_timeout": 10.0}))
+    c = run.settings
+    nm = build(run).nmpc
     nm.reset()
     iso = nm.solver.isolated
     assert iso is not None and nm.solver.solver is iso
@@ -290,8 +294,9 @@ def test_nmpc_refuses_to_change_a_parameter_it_folded():
     from obsanalysis.runtime.closed_loop import build, resolve
     from obsanalysis.settings import make_settings
 
-    c, model = resolve(make_settings(**{"model": "unicycle", "metric": "O1", "duration": 1.0}))
-    b = build(c, model)
+    run = resolve(make_settings(**{"model": "unicycle", "metric": "O1", "duration": 1.0}))
+    c = run.settings
+    b = build(run)
     nm = b.nmpc
     assert nm.fixed_p is not None and np.isnan(nm.fixed_p).all()  # velocity only
     p_stage = np.zeros((b.mf.np, c.N))
@@ -313,10 +318,10 @@ def test_solver_timeout_is_checked():
     for bad in (0, -1.0, float("inf"), True, "10"):
         with pytest.raises(ConfigError, match="solver_timeout"):
             make_settings(**{"solver_timeout": bad})
-    c, model = resolve(make_settings(**{"model": "unicycle", "solver": "ipopt",
-                                    "solver_timeout": 5.0, "duration": 1.0}))
+    run = resolve(make_settings(**{"model": "unicycle", "solver": "ipopt",
+                               "solver_timeout": 5.0, "duration": 1.0}))
     with pytest.raises(ConfigError, match="fatrop-stages"):
-        build(c, model)
+        build(run)
 
 
 @pytest.mark.slow

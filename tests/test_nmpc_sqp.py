@@ -63,11 +63,12 @@ def test_sqp_plans_are_as_good_as_ipopts_on_the_same_nlp():
     """Per step of a closed loop, the same NLP from the same start: an accepted SQP plan's
     objective is within 1e-3 (relative) of IPOPT's at tol 1e-9, and most are within 1e-6
     or better (the cost is non-convex: either may find the better local minimum)."""
-    c, model = resolve(make_settings(**{"model": "unicycle", "metric": "O1", "alpha": 0.05,
-                                    "duration": 6.0}))
-    ref = build(c.replace(solver="ipopt", tol=1e-9), model).nmpc.ipopt
+    run = resolve(make_settings(**{"model": "unicycle", "metric": "O1", "alpha": 0.05,
+                               "duration": 6.0}))
+    c = run.settings
+    ref = build(run.replace(solver="ipopt", tol=1e-9)).nmpc.ipopt
     f = ref.get_function("nlp_f")
-    nm, records = accepted_plans(c, model, "sqp")
+    nm, records = accepted_plans(run, "sqp")
     gaps = []
     for args, plan, _ in records:
         sol = ref(**args)
@@ -92,9 +93,10 @@ def test_an_accepted_sqp_plan_is_a_local_minimum_of_the_nlp(metric, alpha):
     from obsanalysis.nmpc.solvers.ipopt import make, options
     from obsanalysis.nmpc.solvers.sqp import ITERATIONS, VIOL_TOL
 
-    c, model = resolve(make_settings(**{"model": "unicycle", "metric": metric,
-                                        "alpha": alpha, "duration": 8.0}))
-    nm, records = accepted_plans(c, model, "sqp")
+    run = resolve(make_settings(**{"model": "unicycle", "metric": metric,
+                                   "alpha": alpha, "duration": 8.0}))
+    c = run.settings
+    nm, records = accepted_plans(run, "sqp")
     nlp = nm._ipopt_build[0]
     opts = options(300, 1e-10)
     opts["ipopt"].update(warm_start_init_point="no", bound_push=1e-9, bound_frac=1e-9)
@@ -139,9 +141,10 @@ def test_presets_map_every_configured_name():
 def test_the_real_time_iteration_takes_one_step_per_control_step():
     """``solver = "rti"``: one SQP step per control step, never a retry (no acceptance
     test), plans within the bounds, the tracker closing in (unicycle O1, 20 s)."""
-    c, model = resolve(make_settings(**{"model": "unicycle", "metric": "O1", "alpha": 0.05,
-                                        "duration": 20.0, "solver": "rti"}))
-    nm, records = accepted_plans(c, model, "rti")
+    run = resolve(make_settings(**{"model": "unicycle", "metric": "O1", "alpha": 0.05,
+                                   "duration": 20.0, "solver": "rti"}))
+    c = run.settings
+    nm, records = accepted_plans(run, "rti")
     assert nm.solver.iterations == 1 and len(records) == c.steps
     assert all(it == 1 for *_, it in records)
     for args, plan, _ in records:

@@ -84,10 +84,11 @@ def test_fish_stage_oracle_equals_casadis_own_derivatives(metric):
     interpreted here): f, gradient and exact Hessian equal CasADi's, of the whole rollout,
     at a random point (6-12 s each, CasADi's Hessian of the rollout; sqp-stages is not a
     default, so its tests are in the slow tier)."""
-    c, model = resolve(make_settings(**{"model": "fish", "target": "static",
-                                        "metric": metric, "alpha": 0.6, "duration": 3.0,
-                                        "solver": "ipopt"}))
-    nm = build(c, model).nmpc
+    run = resolve(make_settings(**{"model": "fish", "target": "static",
+                                   "metric": metric, "alpha": 0.6, "duration": 3.0,
+                                   "solver": "ipopt"}))
+    c = run.settings
+    nm = build(run).nmpc
     pb, nlp = nm.problem, nm._ipopt_build[0]
     F, L = _fold(pb.F, 2, nm.fixed_p), _fold(pb.stage_cost(), 2, nm.fixed_p)
     oracle = gauss_newton(F, L, pb.N, exact=True).oracle
@@ -147,13 +148,14 @@ def test_sqp_stages_on_the_unicycle_accepts_local_minima(metric, alpha):
     are judged on the fish, in the slow test below and benchmarks/bench_fish.py)."""
     from obsanalysis.nmpc.solvers.sqp import STAGES_LOOP, make_stages
 
-    c, model = resolve(make_settings(**{"model": "unicycle", "metric": metric,
-                                        "alpha": alpha, "duration": 8.0,
-                                        "solver": "sqp-stages"}))
-    nm = build(c, model).nmpc
+    run = resolve(make_settings(**{"model": "unicycle", "metric": metric,
+                                   "alpha": alpha, "duration": 8.0,
+                                   "solver": "sqp-stages"}))
+    c = run.settings
+    nm = build(run).nmpc
     nm.solver = make_stages(nm.problem, nm._ipopt_build[0], nm.fixed_p, decrease_tol=1e-6,
                             reuse=False)
-    nm, records = accepted_plans(c, model, "sqp-stages")
+    nm, records = accepted_plans(run, "sqp-stages")
     assert len(records) >= c.steps // 2
     _check_local_minima(nm, records[1:], 4, 1e-5, 10 * STAGES_LOOP["viol_tol"])
 
@@ -164,9 +166,10 @@ def test_a_kept_hessian_is_shifted_and_refreshed():
     (unicycle O2, 8 s)."""
     from obsanalysis.nmpc.solvers.sqp import make_stages
 
-    c, model = resolve(make_settings(**{"model": "unicycle", "metric": "O2", "alpha": 0.4,
-                                        "duration": 8.0, "solver": "sqp-stages"}))
-    nm = build(c, model).nmpc
+    run = resolve(make_settings(**{"model": "unicycle", "metric": "O2", "alpha": 0.4,
+                                   "duration": 8.0, "solver": "sqp-stages"}))
+    c = run.settings
+    nm = build(run).nmpc
     nm.solver = sv = make_stages(nm.problem, nm._ipopt_build[0], nm.fixed_p,
                                  refresh_every=3)
     assert sv.reuse
@@ -205,10 +208,11 @@ def test_fish_sqp_stages_accepts_local_minima(metric, alpha):
     keeps the bounds."""
     from obsanalysis.nmpc.solvers.sqp import STAGES_LOOP
 
-    c, model = resolve(make_settings(**{"model": "fish", "target": "static",
-                                        "metric": metric, "alpha": alpha,
-                                        "duration": 20.0, "solver": "sqp-stages"}))
-    nm, records = accepted_plans(c, model, "sqp-stages")
+    run = resolve(make_settings(**{"model": "fish", "target": "static",
+                                   "metric": metric, "alpha": alpha,
+                                   "duration": 20.0, "solver": "sqp-stages"}))
+    c = run.settings
+    nm, records = accepted_plans(run, "sqp-stages")
     assert len(records) >= c.steps - 2
     # a solve whose kept Hessian did not do is solved again with a fresh one: both count
     assert max(it for *_, it in records) <= nm.solver.iterations * (1 + nm.solver.reuse)

@@ -274,13 +274,13 @@ def test_killed_sweep_resumes_only_unfinished_runs(tmp_path):
 
 def _die_once(config):
     """Worker function for the test below: the first call kills its worker process."""
-    from obsanalysis.study.executor import run_one
+    from obsanalysis.runtime.closed_loop import simulate
 
     marker = Path(os.environ["OBS_TEST_DIE_MARKER"])
     try:
         marker.touch(exist_ok=False)
     except FileExistsError:
-        return run_one(config)
+        return simulate(config)
     os._exit(17)
 
 
@@ -290,7 +290,7 @@ def test_dying_worker_loses_only_its_run_which_is_retried(tmp_path, monkeypatch)
 
     monkeypatch.setenv("OBS_TEST_DIE_MARKER", str(tmp_path / "died"))
     configs = sweep_configs("unicycle", "static", "O1", [0.2, 0.8], 1, {}, duration=2.0)
-    out = sorted(_pool(configs, 2, fn=_die_once), key=lambda r: r[0])
+    out = sorted(_pool(configs, 2, worker=_die_once), key=lambda r: r[0])
     assert (tmp_path / "died").exists()          # a worker really died
     assert [i for i, _, _ in out] == [0, 1]      # every run came back once
     assert all(err is None and res is not None for _, res, err in out)

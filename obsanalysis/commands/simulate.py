@@ -25,9 +25,9 @@ def run(args) -> int:
     if args.duration is not None:
         flags["duration"] = args.duration
     config = make_settings(tables, **flags)
-    resolve(config)  # model-dependent checks before anything is written
+    run = resolve(config)  # model-dependent checks before anything is written
     check_run_dir(args.out)
-    summary, arrays = simulate(config)
+    summary, arrays = simulate(run)
     write_run(args.out, summary, arrays)
     e, tr, s = summary["estimation_error"], summary["tracking_error"], summary["solver"]
     print(f"{config.label}: "

@@ -13,9 +13,11 @@ Per control step k (``t_k = k dt``):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
@@ -24,7 +26,7 @@ from .._version import SCHEMA_VERSION, __version__
 from ..codegen import ModelFunctions, model_functions
 from ..errors import ConfigError, SolverError
 from ..models import load_model
-from ..models.plants import plant
+from ..models.plants import PlantSpec, plant
 from ..nmpc import NMPC
 from ..nmpc.watchdog import drive
 from ..settings import ASSUMPTIONS, Settings
@@ -33,6 +35,50 @@ from .ekf import EKF, ekf_functions, nees
 from .fastcall import FastFunction
 from .scenarios import Target
 from .sensors import Sensors, sensors
+
+if TYPE_CHECKING:
+    from ..model import Model
+
+
+@dataclass(frozen=True)
+class Run:
+    """One run, resolved once (:func:`resolve`) and carried by the build and the loop.
+
+    Attributes
+    ----------
+    settings : Settings
+        The run's settings with the model's blanks filled (bounds, ``u0``, ``x0`` scaled
+        to ``initial_range``, the filter ``auto`` means), checked against the model.
+    model : Model
+        The model the plant and the NMPC run.
+    plant : PlantSpec
+        Its closed-loop facts (:mod:`obsanalysis.models.plants`).
+    measurement : Model
+        The model the filter measures with (the model with the plant spec's
+        ``measurement`` options).
+    requested : Settings
+        The settings as asked for: their :attr:`key` names the run in the cache.
+    """
+
+    settings: Settings
+    model: Model
+    plant: PlantSpec
+    measurement: Model
+    requested: Settings
+
+    @property
+    def key(self) -> str:
+        """The cache key of the requested settings (:meth:`Settings.key`)."""
+        return self.requested.key(__version__, self.plant)
+
+    def replace(self, **changes) -> Run:
+        """This run with settings changed by bare name (as :meth:`Settings.replace`, in
+        both the requested and the resolved settings); the model and its plant stay, and
+        the changed settings are checked against them again."""
+        c = self.settings.filled(self.plant, **changes)
+        _check_against_model(c, self.model, self.plant)
+        return dataclasses.replace(self, settings=c,
+                                   requested=self.requested.filled(self.plant, **changes))
 
 
 @dataclass
@@ -52,16 +98,17 @@ class Built:
 _BUILT: dict = {}
 
 
-def _supervisor(c: Settings):
+def _supervisor(c: Settings, spec: PlantSpec):
     """Extra per-step input bounds from the plant's supervisor (e.g. a depth band), or
     None; building it validates the plant's own settings."""
-    make = plant(c.scenario.model).supervisor
-    return None if make is None else make(c)
+    return None if spec.supervisor is None else spec.supervisor(c)
 
 
-def resolve(config: Settings):
-    """The config with model-dependent blanks (bounds, x0, u0) filled, and the model."""
+def resolve(config: Settings) -> Run:
+    """The run of ``config``: its model and plant spec looked up once, the model-dependent
+    blanks (bounds, x0, u0, the filter) filled and everything checked against the model."""
     model = load_model(config.scenario.model, **config.scenario.model_options)
+    spec = plant(config.scenario.model)
     names = model.input_names
     lo = [model.input_limits.get(n, (-np.inf, np.inf))[0] for n in names]
     hi = [model.input_limits.get(n, (-np.inf, np.inf))[1] for n in names]
@@ -82,14 +129,16 @@ def resolve(config: Settings):
         x0[list(model.position)] = p / np.linalg.norm(p) * config.scenario.initial_range
         changes["x0"], changes["initial_range"] = tuple(float(v) for v in x0), None
     if config.ekf.filter == "auto":  # recorded as the filter that ran
-        changes["filter"] = plant(config.scenario.model).filter
-    c = config.replace(**changes)
-    _check_against_model(c, model)
-    _supervisor(c)  # validates model-specific settings (fish: rotation in x0, depth band)
-    return c, model
+        changes["filter"] = spec.filter
+    c = config.filled(spec, **changes)
+    _check_against_model(c, model, spec)
+    _supervisor(c, spec)  # validates model-specific settings (fish: rotation in x0, depth band)
+    measurement = load_model(config.scenario.model,
+                             **{**config.scenario.model_options, **spec.measurement})
+    return Run(c, model, spec, measurement, config)
 
 
-def _check_against_model(c: Settings, model):
+def _check_against_model(c: Settings, model, spec: PlantSpec):
     m, n = model.m, model.n
     for key, v in (("u_min", c.nmpc.u_min), ("u_max", c.nmpc.u_max),
                    ("du_max", c.nmpc.du_max), ("u0", c.scenario.u0)):
@@ -118,7 +167,6 @@ def _check_against_model(c: Settings, model):
         unknown = set(table) - set(model.state_names)
         if unknown:
             raise ConfigError(f"{name} names unknown state(s): {', '.join(sorted(unknown))}")
-    spec = plant(c.scenario.model)
     if c.ekf.filter == "position" and spec.unmeasured:
         raise ConfigError(f"[ekf] filter = 'position' needs every state but the position "
                           f"measured directly; no output measures "
@@ -141,17 +189,16 @@ def _build_key(c: Settings) -> tuple:
                        c.simulation.plant_substeps], sort_keys=True)
 
 
-def build(c: Settings, model) -> Built:
-    """Build (or reuse) the CasADi functions, filter and NLP for this configuration."""
+def build(run: Run) -> Built:
+    """Build (or reuse) the CasADi functions, filter and NLP for this run."""
+    c, model, spec = run.settings, run.model, run.plant
     key = _build_key(c)
     if key in _BUILT:
         b = _BUILT[key]
         b.nmpc.reset()
         return b
     mf = model_functions(model)
-    spec = plant(c.scenario.model)
-    meas = load_model(c.scenario.model, **{**c.scenario.model_options, **spec.measurement})
-    mfm = model_functions(meas)
+    mfm = model_functions(run.measurement)
     x, p = ca.SX.sym("x", mf.nx), ca.SX.sym("p", mf.np)
     h_range = ca.Function("h_range", [x, p], [mfm.h(x, p)[model.range_output]], ["x", "p"],
                           ["range"])
@@ -179,30 +226,32 @@ def _stats(values) -> dict:
             "final": float(v[-1])}
 
 
-def simulate(config: Settings) -> tuple[dict, dict]:
+def simulate(config: Settings | Run) -> tuple[dict, dict]:
     """Run one closed loop; returns ``(summary, arrays)`` (docs/CONTRACTS.md).
 
-    The loop (:func:`_loop`) yields its NMPC solves; :func:`watchdog.drive` bounds each
-    by ``config.nmpc.solve_time_limit`` (a step past it is solved again by IPOPT and counted
-    in ``killed``).
+    ``config``: the settings, or their :class:`Run` if already resolved
+    (:func:`resolve`). The loop (:func:`_loop`) yields its NMPC solves;
+    :func:`watchdog.drive` bounds each by ``nmpc.solve_time_limit`` (a step past it is
+    solved again by IPOPT and counted in ``killed``).
     """
     wall0 = time.perf_counter()
-    c, model = resolve(config)
-    b = build(c, model)
+    run = config if isinstance(config, Run) else resolve(config)
+    b = build(run)
     try:
-        summary, arrays = drive(_loop(c, model, b, config), lambda req: b.nmpc.solve(**req),
-                                b.nmpc.rescue, c.nmpc.solve_time_limit)
+        summary, arrays = drive(_loop(run, b), lambda req: b.nmpc.solve(**req),
+                                b.nmpc.rescue, run.settings.nmpc.solve_time_limit)
     finally:
         if b.nmpc.abandoned:  # its solver may still be held by an abandoned thread
-            _BUILT.pop(_build_key(c), None)
+            _BUILT.pop(_build_key(run.settings), None)
     summary["solver"]["abandoned_threads"] = int(b.nmpc.abandoned)
     summary["wall_time_s"] = time.perf_counter() - wall0
     return summary, arrays
 
 
-def _loop(c: Settings, model, b: Built, config: Settings):
+def _loop(run: Run, b: Built):
     """The time loop as a generator: yields each NMPC solve's keywords, receives its
     :class:`~obsanalysis.nmpc.SolveResult`, returns ``(summary, arrays)``."""
+    c, model = run.settings, run.model
     mf, pos, sens, sc = b.mf, list(model.position), b.sensors, c.scenario
     est, other, ipos = list(sens.est), list(sens.other), list(b.ekf.position)
     K, N, dt = c.steps, c.N, c.simulation.dt
@@ -220,8 +269,8 @@ def _loop(c: Settings, model, b: Built, config: Settings):
                                                               len(pos))
     filt = EKF(b.ekf, x[est] + z0_err, sens.P0, sens.Q, sens.R)
     h, F_plant = FastFunction(sens.h), FastFunction(b.F_plant)  # this run's own buffers
-    hook = plant(c.scenario.model).post_step
-    supervisor = _supervisor(c)
+    hook = run.plant.post_step
+    supervisor = _supervisor(c, run.plant)
 
     t = np.arange(K + 1) * dt
     tgt = target.position(t)
@@ -297,7 +346,7 @@ def _loop(c: Settings, model, b: Built, config: Settings):
     summary = {
         "schema_version": SCHEMA_VERSION,
         "package_version": __version__,
-        "key": config.key(__version__),  # of the requested config: the cache looks it up
+        "key": run.key,  # of the requested config: the cache looks it up
         "config": {**c.to_dict(), "target_trajectory": target.describe(),
                    "state_names": model.state_names, "input_names": model.input_names,
                    "assumptions": ASSUMPTIONS},

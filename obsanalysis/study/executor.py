@@ -1,8 +1,11 @@
 """Where runs execute: serially, on a local process pool, or on a Dask distributed cluster.
 
-Workers only compute: each returns ``(summary, arrays)`` for one configuration and the
-calling process writes the cache, so a cluster needs no shared file system. Solvers run
-in processes, never threads (IPOPT with MUMPS is not thread-safe). A run is a pure
+The executor is given its worker: a picklable top-level function of one configuration
+(the pipeline passes :func:`obsanalysis.runtime.closed_loop.simulate`), shipped by
+reference to spawned pool processes and Dask workers; this module imports nothing that
+runs. Workers only compute: each returns ``(summary, arrays)`` for one configuration and
+the calling process writes the cache, so a cluster needs no shared file system. Solvers
+run in processes, never threads (IPOPT with MUMPS is not thread-safe). A run is a pure
 function of its configuration, so every executor gives identical numbers.
 """
 
@@ -10,7 +13,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
 from ..errors import InputError
@@ -20,21 +23,14 @@ RETRIES = 1  # a run whose worker died is retried this many times
 MAX_JOBS = 256  # local worker processes: each holds CasADi and its NLPs (about 130 MB)
 
 
-def run_one(config: Settings):
-    """Worker entry point: one closed-loop run (imports inside: cheap to ship)."""
-    from ..runtime.closed_loop import simulate
-
-    return simulate(config)
-
-
 def default_jobs() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                else (os.cpu_count() or 1))
 
 
-def _serial(configs) -> Iterator:
+def _serial(configs, worker: Callable) -> Iterator:
     for i, c in enumerate(configs):
-        yield i, run_one(c), None
+        yield i, worker(c), None
 
 
 def _watch_parent(parent: int, period: float = 1.0) -> None:
@@ -54,10 +50,10 @@ def _watch_parent(parent: int, period: float = 1.0) -> None:
     threading.Thread(target=watch, name="obsanalysis-parent-watch", daemon=True).start()
 
 
-def _pool(configs, jobs: int, fn=run_one) -> Iterator:
+def _pool(configs, jobs: int, worker: Callable) -> Iterator:
     """A spawn-context process pool; a pool broken by a dying worker is rebuilt and only
-    the runs it lost are retried (up to :data:`RETRIES` times each). ``fn`` (a picklable
-    top-level function of one config) is what each worker runs."""
+    the runs it lost are retried (up to :data:`RETRIES` times each). ``worker`` (a
+    picklable top-level function of one config) is what each process runs."""
     from concurrent.futures.process import BrokenProcessPool
 
     ctx = mp.get_context("spawn")  # no forked CasADi/IPOPT state
@@ -66,7 +62,7 @@ def _pool(configs, jobs: int, fn=run_one) -> Iterator:
         lost = []
         with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx,
                                  initializer=_watch_parent, initargs=(os.getpid(),)) as ex:
-            pending = {ex.submit(fn, configs[i]): i for i in todo}
+            pending = {ex.submit(worker, configs[i]): i for i in todo}
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
@@ -148,11 +144,11 @@ def connect(address: str, timeout: float = HANDSHAKE_S):
                          f"{type(e).__name__}: {e}") from None
 
 
-def _dask(configs, client) -> Iterator:
+def _dask(configs, client, worker: Callable) -> Iterator:
     from distributed import as_completed
 
     configs = list(configs)
-    futures = {client.submit(run_one, c, pure=False, retries=RETRIES): i
+    futures = {client.submit(worker, c, pure=False, retries=RETRIES): i
                for i, c in enumerate(configs)}
     for fut in as_completed(list(futures)):
         i = futures[fut]
@@ -182,10 +178,12 @@ def prepare(jobs=None, scheduler: str | None = None, client=None):
     return client
 
 
-def execute(configs: Iterable[Settings], jobs: int | None = None,
+def execute(configs: Iterable[Settings], *, worker: Callable, jobs: int | None = None,
             scheduler: str | None = None, client=None) -> Iterator:
-    """Yield ``(index, (summary, arrays) or None, error or None)`` as runs finish.
+    """Yield ``(index, worker(config) or None, error or None)`` as runs finish.
 
+    ``worker`` is a picklable top-level function of one configuration returning
+    ``(summary, arrays)`` (:func:`obsanalysis.runtime.closed_loop.simulate`).
     ``scheduler`` (an address) or ``client`` (a ``distributed.Client``) selects Dask;
     otherwise ``jobs`` local processes (1: in this process).
     """
@@ -195,12 +193,12 @@ def execute(configs: Iterable[Settings], jobs: int | None = None,
     if client is None and scheduler:
         client = connect(scheduler)
     if client is not None:
-        return _dask(configs, client)
+        return _dask(configs, client, worker)
     check_jobs(jobs)
     jobs = default_jobs() if jobs is None else jobs
     if jobs == 1 or len(configs) == 1:
-        return _serial(configs)
-    return _pool(configs, min(jobs, len(configs)))
+        return _serial(configs, worker)
+    return _pool(configs, min(jobs, len(configs)), worker)
 
 
-__all__ = ["execute", "prepare", "check_jobs", "connect", "run_one", "default_jobs"]
+__all__ = ["execute", "prepare", "check_jobs", "connect", "default_jobs"]

@@ -93,7 +93,8 @@ def compile_notice(configs) -> str | None:
     d = cache_dir()
     if any(d.glob("*.so")) if d.is_dir() else False:
         return None
-    slow = sorted({c.scenario.model for c in configs if plant(c.scenario.model).slow_build})
+    models = dict.fromkeys(c.scenario.model for c in configs)
+    slow = sorted(m for m in models if plant(m).slow_build)
     how = f"a few minutes, mostly the {', '.join(slow)} models" if slow else "about a minute"
     return (f"compiling the NMPC solver libraries to C once (empty cache {d}): {how}; "
             f"later runs load them from the cache")
@@ -130,11 +131,13 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
     notice = compile_notice([c for c, _ in todo]) if todo and progress else None
     if notice:
         print(notice, file=sys.stderr, flush=True)
+    from ..runtime.closed_loop import simulate  # the worker, shipped by reference
+
     failed = []
     t0 = time.perf_counter()
     try:
-        for i, result, err in execute([c for c, _ in todo], jobs=jobs, scheduler=scheduler,
-                                      client=client):
+        for i, result, err in execute([c for c, _ in todo], worker=simulate, jobs=jobs,
+                                      scheduler=scheduler, client=client):
             c, k = todo[i]
             if err is not None:
                 failed.append({"key": k, "run": c.label, "error": err})

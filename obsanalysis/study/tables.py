@@ -69,12 +69,12 @@ def table_configs(table: dict, seeds: int, quick: bool, base: dict) -> list[Sett
     """One configuration per (alpha, seed) of a paper table."""
     out = []
     seed0 = int(flat_values(base).get("seed", 0))
+    quick_s = plant(table["model"]).quick_duration if quick else None
     for alpha in table["alphas"]:
         for s in range(seeds):
             c = make_settings(base, model=table["model"], target=table["target"],
                               metric=table["metric"], alpha=float(alpha), seed=seed0 + s)
             if quick:
-                quick_s = plant(c.scenario.model).quick_duration
                 c = c.replace(duration=min(c.simulation.duration, quick_s))
             out.append(c)
     return out
