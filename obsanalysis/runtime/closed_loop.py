@@ -133,8 +133,8 @@ def resolve(config: Settings) -> Run:
     c = config.filled(spec, **changes)
     _check_against_model(c, model, spec)
     _supervisor(c, spec)  # validates model-specific settings (fish: rotation in x0, depth band)
-    measurement = load_model(config.scenario.model,
-                             **{**config.scenario.model_options, **spec.measurement})
+    measurement = model if not spec.measurement else load_model(  # a file: as written
+        config.scenario.model, **{**config.scenario.model_options, **spec.measurement})
     return Run(c, model, spec, measurement, config)
 
 
