@@ -185,7 +185,7 @@ class Settings:
         may not change."""
         parts = self._parts(changes)
         if "scenario" in parts and parts["scenario"].model != self.scenario.model:
-            raise ConfigError("filled() keeps the model: make new settings for another one")
+            raise ValueError("filled() keeps the model: make new settings for another one")
         return _new({**{t: getattr(self, t) for t in TABLES}, **parts}, spec)
 
     def _parts(self, changes: dict) -> dict:

@@ -177,3 +177,45 @@ def test_summary_follows_the_contract():
     assert set(summary["ekf"]) >= {"diverged", "divergence_time", "nees_mean", "nees_max"}
     assert isinstance(summary["ekf"]["diverged"], bool)
     json.dumps(summary)  # plain JSON
+
+
+def test_a_run_resolves_its_model_and_plant_once(monkeypatch):
+    """``resolve`` looks the plant spec up once and loads the model (and the model the
+    filter measures with) once; the build, the loop, the supervisor and the summary's key
+    take them from the :class:`Run`, looking nothing up again by name."""
+    from obsanalysis import settings as settings_mod
+    from obsanalysis.models import plants
+    from obsanalysis.runtime import closed_loop
+
+    plant_calls, model_calls = [], []
+    real_plant, real_load = plants.plant, closed_loop.load_model
+
+    def counting_plant(name):
+        plant_calls.append(name)
+        return real_plant(name)
+
+    def counting_load(name, **options):
+        model_calls.append(name)
+        return real_load(name, **options)
+
+    config = cfg(duration=1.0)
+    monkeypatch.setattr(closed_loop, "plant", counting_plant)
+    monkeypatch.setattr(settings_mod, "plant", counting_plant)
+    monkeypatch.setattr(closed_loop, "load_model", counting_load)
+    run = resolve(config)
+    assert plant_calls == ["unicycle"] and model_calls == ["unicycle", "unicycle"]
+    assert run.plant is real_plant("unicycle") and run.requested is config
+    assert run.settings.ekf.filter == run.plant.filter  # "auto", resolved
+    summary, _ = simulate(run)
+    assert plant_calls == ["unicycle"] and len(model_calls) == 2
+    assert summary["key"] == config.key(summary["package_version"]) == run.key
+
+
+def test_a_resolved_run_keeps_its_model():
+    run = resolve(cfg(duration=1.0))
+    other = run.replace(alpha=0.9, seed=3)
+    assert other.model is run.model and other.plant is run.plant
+    assert other.settings.nmpc.alpha == 0.9 and other.requested.scenario.seed == 3
+    assert other.settings.nmpc.u_min == run.settings.nmpc.u_min  # still resolved
+    with pytest.raises(ValueError, match="keeps the model"):
+        run.replace(model="fish")

@@ -50,6 +50,23 @@ def test_settings_are_frozen_and_replace_by_bare_name():
         s.replace(alpha=2.0)
 
 
+def test_filled_validates_as_replace_does_against_the_given_plant():
+    from obsanalysis.models.plants import plant
+
+    s = make_settings()
+    spec = plant("unicycle")
+    t = s.filled(spec, alpha=0.2, u0=(0.0, 0.0))
+    assert t == s.replace(alpha=0.2, u0=(0.0, 0.0)) and type(t) is Settings
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        t.nmpc = NMPCSettings()
+    with pytest.raises(ConfigError, match="alpha must be in"):
+        s.filled(spec, alpha=2.0)
+    with pytest.raises(ConfigError, match="has no supervisor"):
+        s.filled(spec, supervisor={"z_max": 3.0})
+    with pytest.raises(ValueError, match="keeps the model"):
+        s.filled(spec, model="fish")
+
+
 def test_round_trip_through_a_results_record():
     s = make_settings({"ekf": {"filter": "full"}, "nmpc": {"u_max": [0.2, 0.5]}},
                       model="unicycle", target="moving")

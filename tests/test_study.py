@@ -272,6 +272,21 @@ def test_killed_sweep_resumes_only_unfinished_runs(tmp_path):
     assert res["cache"]["computed"] == 6 - finished
 
 
+def _label(config):
+    """A worker for the test below: no run, only the configuration's label."""
+    return config.label
+
+
+def test_the_executor_runs_the_worker_it_is_given():
+    from obsanalysis.study.executor import execute
+
+    configs = sweep_configs("unicycle", "static", "O1", [0.2, 0.8], 1, {}, duration=2.0)
+    out = list(execute(configs, worker=_label, jobs=1))
+    assert out == [(0, configs[0].label, None), (1, configs[1].label, None)]
+    with pytest.raises(TypeError, match="worker"):
+        execute(configs, jobs=1)
+
+
 def _die_once(config):
     """Worker function for the test below: the first call kills its worker process."""
     from obsanalysis.runtime.closed_loop import simulate
