@@ -192,11 +192,10 @@ def simulate(model="unicycle", target: str = "static", metric: str = "O1",
         flags["seed"] = int(seed)
     if duration is not None:
         flags["duration"] = float(duration)
-    config = make_settings(tables, **flags)
+    run = resolve(make_settings(tables, **flags))  # model-dependent checks first
     if out_dir is not None:
-        resolve(config)  # the model-dependent checks before the directory's
         check_run_dir(out_dir)
-    summary, arrays = _simulate(config)
+    summary, arrays = _simulate(run)
     if out_dir is not None:
         summary = write_run(out_dir, summary, arrays)
     return SimulationResult(summary, arrays)

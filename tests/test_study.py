@@ -285,15 +285,30 @@ def test_killed_sweep_resumes_only_unfinished_runs(tmp_path):
     assert res["cache"]["computed"] == 6 - finished
 
 
+def _label(config):
+    """A worker for the test below: no run, only the configuration's label."""
+    return config.label
+
+
+def test_the_executor_runs_the_worker_it_is_given():
+    from obsanalysis.study.executor import execute
+
+    configs = sweep_configs("unicycle", "static", "O1", [0.2, 0.8], 1, {}, duration=2.0)
+    out = list(execute(configs, worker=_label, jobs=1))
+    assert out == [(0, configs[0].label, None), (1, configs[1].label, None)]
+    with pytest.raises(TypeError, match="worker"):
+        execute(configs, jobs=1)
+
+
 def _die_once(config):
     """Worker function for the test below: the first call kills its worker process."""
-    from obsanalysis.study.executor import run_one
+    from obsanalysis.runtime.closed_loop import simulate
 
     marker = Path(os.environ["OBS_TEST_DIE_MARKER"])
     try:
         marker.touch(exist_ok=False)
     except FileExistsError:
-        return run_one(config)
+        return simulate(config)
     os._exit(17)
 
 
@@ -303,7 +318,7 @@ def test_dying_worker_loses_only_its_run_which_is_retried(tmp_path, monkeypatch)
 
     monkeypatch.setenv("OBS_TEST_DIE_MARKER", str(tmp_path / "died"))
     configs = sweep_configs("unicycle", "static", "O1", [0.2, 0.8], 1, {}, duration=2.0)
-    out = sorted(_pool(configs, 2, fn=_die_once), key=lambda r: r[0])
+    out = sorted(_pool(configs, 2, worker=_die_once), key=lambda r: r[0])
     assert (tmp_path / "died").exists()          # a worker really died
     assert [i for i, _, _ in out] == [0, 1]      # every run came back once
     assert all(err is None and res is not None for _, res, err in out)
