@@ -151,8 +151,9 @@ def errors_figure(traces: Sequence[Trace]) -> Figure:
         e = np.asarray(tr["est_error"], dtype=float)
         k = thin(e)
         top.plot(t[k], e[k], lw=1.3, label=label, **st)
-        if "P" in tr:
-            b = two_sigma(tr["P"])
+        Pp = position_covariance(tr) if "P" in tr else None
+        if Pp is not None:  # the position block, whichever layout the run stored
+            b = two_sigma(Pp)
             k = thin(b)
             # one polygon: the bound, then back along zero (two corners, not a second line)
             top.fill(np.r_[t[k], t[-1], t[0]], np.r_[b[k], 0.0, 0.0], color=st["color"],
@@ -204,6 +205,11 @@ def _positive(a) -> np.ndarray:
     return np.where(a > 0, a, np.nan)
 
 
+def _position_trace(tr) -> np.ndarray:
+    Pp = position_covariance(tr)
+    return np.full(len(tr["t"]), np.nan) if Pp is None else np.trace(Pp, axis1=1, axis2=2)
+
+
 def observability_figure(traces: Sequence[Trace]) -> Figure:
     """The three metrics along the path and the rank margin sigma_min(O_p).
 
@@ -214,7 +220,7 @@ def observability_figure(traces: Sequence[Trace]) -> Figure:
     axes = fig.subplots(2, 2, sharex=True).ravel()
     panels = [("C⁻¹ = −O₁", lambda tr: -np.asarray(tr["O1"]), False),
               ("det(Oₚ)² = −O₂", lambda tr: _positive(-np.asarray(tr["O2"])), True),
-              ("tr P  (O₃)", lambda tr: _positive(np.trace(tr["P"], axis1=1, axis2=2)), True),
+              ("tr P  (O₃)", lambda tr: _positive(_position_trace(tr)), True),
               ("σ_min(Oₚ)", lambda tr: _positive(tr["sigma_min"]), True)]
     units = ["C⁻¹ (1)", "det(Oₚ)² (m⁴/s²)", "tr P (m²)", "σ_min (m, m/s rows)"]
     needed = {0: "O1", 1: "O2", 2: "P", 3: "sigma_min"}
@@ -530,6 +536,163 @@ def divergence_figure(cells: Sequence[Mapping], title: str | None = None) -> Fig
     return fig
 
 
+def position_columns(tr: Mapping[str, np.ndarray]) -> list:
+    """The columns of ``x_true`` that are the planar relative position: those with
+    ``x_true[:, j] + target[:, i] == tracker[:, i]`` (the contract's definition of
+    ``tracker``), in the order of ``tracker``'s columns; ``[0, 1]`` if none match."""
+    X = np.asarray(tr.get("x_true"), dtype=float)
+    g, p = np.asarray(tr.get("target"), dtype=float), np.asarray(tr.get("tracker"), dtype=float)
+    if X.ndim != 2 or g.shape != p.shape or g.ndim != 2 or len(X) != len(g):
+        return [0, 1]
+    out = []
+    for i in range(p.shape[1]):
+        d = np.abs(X + g[:, i:i + 1] - p[:, i:i + 1]).max(axis=0)
+        scale = 1e-9 * max(1.0, float(np.nanmax(np.abs(p[:, i]))))
+        j = int(np.argmin(d))
+        if not d[j] <= scale or j in out:
+            return [0, 1]
+        out.append(j)
+    return out
+
+
+def estimate_layout(tr: Mapping[str, np.ndarray]) -> dict | None:
+    """How a run's estimate is stored: ``{"columns", "x_est", "P"}`` with ``columns`` the
+    ``x_true`` columns estimated, ``x_est`` (K+1, len(columns)) and ``P`` (K+1, c, c).
+
+    By shape: ``x_est`` of one column per state with ``P`` (K+1, n, n) is the full
+    estimate; a two-column ``x_est`` with 2 x 2 ``P`` is the planar position
+    (:func:`position_columns`). None when the arrays fit neither.
+    """
+    X, Z, P = (np.asarray(tr.get(k)) if tr.get(k) is not None else None
+               for k in ("x_true", "x_est", "P"))
+    if X is None or Z is None or X.ndim != 2 or Z.ndim != 2 or len(Z) != len(X):
+        return None
+    n = X.shape[1]
+    if Z.shape[1] == n and n != 2:
+        cols = list(range(n))
+    elif Z.shape[1] == 2:
+        cols = position_columns(tr) if n != 2 else [0, 1]
+    else:
+        return None
+    c = len(cols)
+    if P is None or P.shape != (len(X), c, c):
+        P = np.full((len(X), c, c), np.nan)
+    return {"columns": cols, "x_est": np.asarray(Z, dtype=float), "P": np.asarray(P, float)}
+
+
+def position_covariance(tr: Mapping[str, np.ndarray]) -> np.ndarray | None:
+    """The planar position block of a run's ``P`` (2 x 2 per step), from either layout."""
+    lay = estimate_layout(tr)
+    if lay is None:
+        return None
+    if len(lay["columns"]) == 2:
+        return lay["P"]
+    idx = position_columns(tr)
+    return lay["P"][:, idx][:, :, idx]
+
+
+def trajectory_figure(traces: Sequence[Trace], depth: int | None = None,
+                      depth_label: str | None = None) -> Figure:
+    """The vehicle's path and the target's in the plane (one trace per alpha), and, when
+    the model has a depth-like position state (column ``depth`` of ``x_true``), that
+    state over time beside it; equal axes, start a circle, end a square."""
+    wide = depth is not None
+    fig = _figure(9.6 if wide else 6.4, 4.6, left=0.08 if wide else 0.1, bottom=0.11,
+                  top=0.93, wspace=0.3)
+    axes = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.25, 1]}) if wide \
+        else [fig.add_subplot()]
+    ax = axes[0]
+    target_drawn = False
+    for i, (label, tr) in enumerate(traces):
+        st = style(i)
+        p = np.asarray(tr["tracker"], dtype=float)
+        k = thin(p[:, 0], p[:, 1])
+        ax.plot(p[k, 0], p[k, 1], lw=1.5, label=f"vehicle, {label}", **st)
+        ax.plot(*p[0], "o", color=st["color"], ms=5, mfc="white")
+        ax.plot(*p[-1], "s", color=st["color"], ms=5)
+        g = np.asarray(tr["target"], dtype=float)
+        if not target_drawn:
+            if np.ptp(g, axis=0).max() > 1e-9:
+                k = thin(g[:, 0], g[:, 1])
+                ax.plot(g[k, 0], g[k, 1], color=TARGET_COLOUR, lw=3.2, alpha=0.55,
+                        label="target")
+                ax.plot(*g[-1], "*", color=TARGET_COLOUR, ms=12)
+            else:
+                ax.plot(*g[0], "*", color=TARGET_COLOUR, ms=14, label="target (static)")
+            target_drawn = True
+        if wide:
+            X = np.asarray(tr["x_true"], dtype=float)
+            t = np.asarray(tr["t"], dtype=float)
+            k = thin(X[:, depth])
+            axes[1].plot(t[k], X[k, depth], lw=1.4, label=label, **st)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best", framealpha=0.85)
+    ax.set_title("path in the plane", fontsize=9)
+    if wide:
+        axes[1].set_xlabel("t (s)")
+        axes[1].set_ylabel(depth_label or "depth")
+        axes[1].invert_yaxis()
+        axes[1].grid(alpha=0.3)
+        axes[1].set_title("depth relative to the target (down)", fontsize=9)
+    return fig
+
+
+def estimates_figure(traces: Sequence[Trace], names: Sequence[str],
+                     units: Mapping[str, str] | None = None) -> Figure:
+    """Every estimated state against the truth, one column per trace (alpha): the true
+    state (black), the EKF's estimate (colour) and its band ``estimate ± 2 sqrt(P_jj)``
+    (shaded). The states drawn are those the run's arrays estimate
+    (:func:`estimate_layout`: all of them, or the planar position)."""
+    lays = [(label, tr, estimate_layout(tr)) for label, tr in traces]
+    lays = [x for x in lays if x[2] is not None]
+    cols = max((len(lay["columns"]) for _l, _t, lay in lays), default=0)
+    if not lays or not cols:
+        fig = _figure(6.4, 1.5)
+        fig.text(0.5, 0.5, "no estimate recorded", ha="center", va="center")
+        return fig
+    rows = max(len(lay["columns"]) for _l, _t, lay in lays)
+    k = len(lays)
+    height = 0.7 + 1.25 * rows
+    fig = _figure(min(3.3 * k + 1.0, 10.0) if k > 1 else 6.4, height, left=0.12 if k == 1
+                  else 0.09, right=0.98, top=1 - 0.45 / height, bottom=0.45 / height,
+                  hspace=0.45, wspace=0.28)
+    axes = np.atleast_2d(fig.subplots(rows, k, sharex="col", squeeze=False))
+    units = dict(units or {})
+    for c, (label, tr, lay) in enumerate(lays):
+        X = np.asarray(tr["x_true"], dtype=float)
+        t = np.asarray(tr["t"], dtype=float)
+        Z, P = lay["x_est"], lay["P"]
+        st = style(c)
+        for r, j in enumerate(lay["columns"]):
+            ax = axes[r, c]
+            sd = 2.0 * np.sqrt(np.clip(P[:, r, r], 0.0, None))
+            lo, hi = Z[:, r] - sd, Z[:, r] + sd
+            idx = thin(X[:, j], Z[:, r], lo, hi)
+            if np.isfinite(sd).any():
+                ax.fill_between(t[idx], lo[idx], hi[idx], color=st["color"], alpha=0.18, lw=0)
+            ax.plot(t[idx], X[idx, j], color="black", lw=1.0)
+            ax.plot(t[idx], Z[idx, r], color=st["color"], lw=1.1,
+                    linestyle=st["linestyle"])
+            name = names[j] if j < len(names) else f"x{j + 1}"
+            ax.set_ylabel(f"{name}" + (f" ({units[name]})" if units.get(name) else ""),
+                          fontsize=8)
+            ax.tick_params(labelsize=7)
+            ax.grid(alpha=0.3)
+            if r == 0:
+                ax.set_title(label, fontsize=9)
+        for r in range(len(lay["columns"]), rows):
+            axes[r, c].set_visible(False)
+        axes[len(lay["columns"]) - 1, c].set_xlabel("t (s)", fontsize=8)
+    axes[0, 0].plot([], [], color="black", lw=1.0, label="truth")
+    axes[0, 0].plot([], [], color=style(0)["color"], label="estimate")
+    axes[0, 0].fill_between([], [], [], color="0.5", alpha=0.25, label="± 2σ (from P)")
+    axes[0, 0].legend(fontsize=6, loc="best", framealpha=0.85)
+    return fig
+
+
 def to_svg(fig: Figure, salt: str) -> str:
     """Standalone SVG text of ``fig``; ``salt`` makes its internal ids reproducible and unique.
 
@@ -668,4 +831,4 @@ def render_svg(kind: str, args: tuple = (), kwargs: dict | None = None,
 
 FIGURES = {f.__name__: f for f in (paths_figure, errors_figure, observability_figure,
                                    inputs_figure, tradeoff_figure, front_figure,
-                                   divergence_figure)}
+                                   divergence_figure, trajectory_figure, estimates_figure)}

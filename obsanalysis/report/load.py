@@ -258,6 +258,45 @@ class Sweep:
         """True when the sweep varied the initial range or the range noise."""
         return bool(self.ranges) or bool(self.noises)
 
+    @property
+    def cells(self) -> list:
+        """One front per (initial range, range noise) cell: ``[{initial_range, range_std,
+        points, best}]``. An older sweep records only the front pooled over its cells: for
+        a sweep without a grid that is its one cell; for one with a grid it is returned as
+        a single cell marked ``pooled`` (the report says so)."""
+        cells = self.raw.get("cells")
+        if isinstance(cells, list) and cells and all(isinstance(c, dict) for c in cells):
+            return [dict(c, points=list(c.get("points") or []), pooled=False) for c in cells]
+        return [{"initial_range": None, "range_std": None, "points": self.points,
+                 "best": self.best, "pooled": self.has_grid}]
+
+    @property
+    def kind(self) -> tuple:
+        """What a front of this sweep can be compared with: the grid it ran over
+        (initial ranges, noise levels; None for the model's own)."""
+        def grid(v):
+            return None if not v else tuple(float(x) for x in v)
+        return (grid(self.ranges), grid(self.noises))
+
+    def run_refs(self, alpha=None, cell=None) -> list:
+        """The finished runs recorded in ``sweep.json`` (``runs``) of ``alpha`` and
+        ``cell`` (``(initial_range, range_std)``; None: any), lowest seed first, as
+        :class:`Run` objects (``status`` says when one is missing or unreadable)."""
+        refs = [r for r in self.raw.get("runs") or [] if isinstance(r, dict)]
+        out = []
+        for r in refs:
+            try:
+                a = float(r.get("alpha"))
+            except (TypeError, ValueError):
+                continue
+            if alpha is not None and abs(a - float(alpha)) > 1e-12:
+                continue
+            if cell is not None and (r.get("initial_range"), r.get("range_std")) != tuple(cell):
+                continue
+            out.append(_load_run(self.path, {"dir": r.get("dir"), "alpha": a,
+                                             "seed": r.get("seed")}, a))
+        return sorted(out, key=lambda run: (run.seed is None, run.seed or 0))
+
 
 def load_sweep(path) -> Sweep:
     """Read a sweep directory's ``sweep.json`` (or that file itself).

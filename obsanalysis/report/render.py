@@ -84,7 +84,13 @@ def _build(study_dir, derivations=None, sections=None, templates_dir: Path = TEM
         ctx.extra["sweeps"] = load_sweeps(sweeps)
     built = []
     for sec in SECTIONS if sections is None else sections:
-        data = sec.build(ctx)
+        try:
+            data = sec.build(ctx)
+        except ObsError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - one line naming the section, never a half report
+            raise ReportError(f"report section {sec.id!r} failed: {type(exc).__name__}: "
+                              f"{exc}") from exc
         if data is not None:
             built.append({"id": sec.id, "title": sec.title, "template": sec.template,
                           "data": data})
@@ -203,9 +209,15 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
             raise OutputError(f"{t} is a directory: cannot write the report there")
     if study_dir is None and not sweeps:
         raise InputError("nothing to report: give a study directory or sweeps")
-    html, ctx = _build(study_dir, derivations, sections, sweeps=sweeps, cache=cache,
-                       jobs=jobs, pdf_figures=exports, progress=progress,
-                       cache_root=out)  # InputError passes up
+    try:
+        html, ctx = _build(study_dir, derivations, sections, sweeps=sweeps, cache=cache,
+                           jobs=jobs, pdf_figures=exports, progress=progress,
+                           cache_root=out)  # InputError passes up
+    except BaseException as exc:
+        remove_reports(out, formats, basename)  # an older report must not pass for this one
+        if isinstance(exc, Exception) and not isinstance(exc, ObsError):
+            raise ReportError(f"report rendering failed: {type(exc).__name__}: {exc}") from exc
+        raise
     if progress is not None:
         progress.add(int("pdf" in targets) + int(exports))
     tmp_html = tmp_pdf = None
@@ -243,6 +255,16 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
         if progress is not None:
             progress.step("tables and figures")
     return written
+
+
+def remove_reports(out_dir, formats=FORMATS, basename: str = "report") -> None:
+    """Remove ``<basename>.<format>`` of ``formats`` in ``out_dir`` (files only): what a
+    failed command calls so that no older report is left looking like its result."""
+    out = Path(out_dir)
+    for f in formats:
+        t = out / f"{basename}.{f}"
+        if t.is_file() or t.is_symlink():
+            _remove(t)
 
 
 def _export(ctx, out: Path) -> None:

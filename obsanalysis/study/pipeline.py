@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from .._version import SCHEMA_VERSION, __version__
-from ..errors import InputError
+from ..errors import InputError, ObsError
 from ..models.plants import plant
 from ..results import CorruptResult, atomic_write_text, check_writable, dumps, read_run, write_run
 from ..settings import ASSUMPTIONS, Settings, flat_values, flatten, load_config_file, make_settings
@@ -217,6 +217,7 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=Non
             result[result["models"][m]["notes_key"]] = notes(flatten(first[m].to_dict()))
     path = out / "study.json"
     atomic_write_text(path, dumps(result))
+    _refuse_if_nothing_ran(ex, path, "study")
     return path
 
 
@@ -262,6 +263,7 @@ def run_sweep(model, target, metric, alphas, out_dir, seeds=1, ranges=None, nois
     """Run (or resume from the cache) a sweep and write ``out_dir/sweep.json``."""
     from .sweep import front, sweep_configs
 
+    model = model_argument(model)
     alphas = parse_grid(alphas, "alphas", 0.0, 1.0) if isinstance(alphas, str) else alphas
     ranges = parse_grid(ranges, "ranges", 1e-9) if isinstance(ranges, str) else ranges
     noises = parse_grid(noises, "noises", 1e-9) if isinstance(noises, str) else noises
@@ -274,18 +276,89 @@ def run_sweep(model, target, metric, alphas, out_dir, seeds=1, ranges=None, nois
     check_runs(configs)
     client = prepare(jobs, scheduler, client)  # all input checked: now create things
     out.mkdir(parents=True, exist_ok=True)
+    model_file = _model_copy(model, out)  # the model as it ran, beside its results
     ex = execute_cached(configs, cache, jobs=jobs, client=client, progress=progress)
     result = {"schema_version": SCHEMA_VERSION, "package_version": __version__,
               "created": _now(), "model": model, "target": target, "metric": metric,
               "seeds": seeds, "alphas": alphas, "ranges": ranges, "noises": noises,
+              "model_file": model_file,
               **front(configs, ex["records"], w),
+              "runs": _run_refs(configs, ex, out),
               "cache": _cache_record(cache, ex),
               "failed": ex["failed"], "elapsed_s": ex["elapsed_s"],
               "base_config": configs[0].to_dict() if configs else {},
               "model_facts": model_facts(configs[0]) if configs else None}
     path = out / "sweep.json"
     atomic_write_text(path, dumps(result))
+    _refuse_if_nothing_ran(ex, path, "sweep")
     return path
+
+
+MODEL_COPY = "model.toml"
+"""The copy of a sweep's model file beside its ``sweep.json`` (``model_file`` records it)."""
+
+
+class RunsFailed(ObsError):
+    """Every run of a study or sweep failed (its results file is written all the same)."""
+
+
+def _refuse_if_nothing_ran(ex: dict, path: Path, what: str) -> None:
+    """Raise :class:`RunsFailed` when runs failed and none finished: a results file of
+    failures only is no result (which runs failed and why are in ``path``)."""
+    if ex["failed"] and not ex["records"]:
+        first = ex["failed"][0]
+        raise RunsFailed(f"all {len(ex['failed'])} runs of the {what} failed (listed under "
+                         f"'failed' in {path}); the first, {first['run']}: {first['error']}")
+
+
+def model_argument(model) -> str:
+    """A model argument as runs record it: a catalogue name as it is, a model file as its
+    absolute path, resolved against the working directory now (a later run elsewhere, or
+    a report, must not find another file of the same name)."""
+    from ..models import REGISTRY
+
+    text = str(model)
+    if text in REGISTRY:
+        return text
+    p = Path(text).expanduser()
+    if text.endswith(".toml") or p.is_file():
+        return str(p.resolve())
+    return text
+
+
+def _model_copy(model: str, out: Path) -> dict | None:
+    """Write the model file's text beside the results (:data:`MODEL_COPY`) and return
+    ``{copy, sha256, source}``; None for a catalogue model (its name is its definition)."""
+    import hashlib
+
+    from ..results import read_input_file
+
+    spec = plant(model)
+    if spec.source is None:
+        return None
+    text = read_input_file(model, "model file")
+    digest = hashlib.sha256(text.encode()).hexdigest()
+    if digest != spec.source:
+        raise InputError(f"model file {model} changed while the sweep was being set up",
+                         param="model")
+    atomic_write_text(out / MODEL_COPY, text)
+    return {"copy": MODEL_COPY, "sha256": digest, "source": model}
+
+
+def _run_refs(configs, ex: dict, out: Path) -> list:
+    """Where each finished run of a sweep lies (relative to the sweep directory), with its
+    alpha, cell and seed: what the report draws paths and estimates from."""
+    import os
+
+    refs = []
+    for c, k in zip(configs, ex["keys"]):
+        rec = ex["records"].get(k)
+        if rec is None:
+            continue
+        refs.append({"alpha": c.nmpc.alpha, "initial_range": c.scenario.initial_range,
+                     "range_std": c.scenario.range_std, "seed": c.scenario.seed, "key": k,
+                     "dir": os.path.relpath(Path(rec["dir"]).resolve(), out.resolve())})
+    return refs
 
 
 def model_facts(config: Settings, setup: dict | None = None) -> dict:
@@ -293,6 +366,7 @@ def model_facts(config: Settings, setup: dict | None = None) -> dict:
     and ``sweep.json`` (``model_facts``), so that the report needs no model-specific code.
 
     ``name`` (the catalogue name, or a model file's own ``name``), ``description``,
+    ``position`` (the relative position's states: two, or three with a depth-like one),
     ``states``, ``inputs``, ``outputs``, ``units``, ``input_labels`` (axis labels with
     units), ``notes_key`` (the study.json key of the plant's parameter notes, or None),
     ``departures`` (how ``config``'s runs depart from the paper's ``setup``, default
@@ -310,7 +384,10 @@ def model_facts(config: Settings, setup: dict | None = None) -> dict:
         f"{u} ({units[u]})" if units.get(u) else u for u in m.input_names]
     setup = paper()["setup_from_paper"] if setup is None else setup
     departures = spec.departures(flatten(config.to_dict()), setup) if spec.departures else []
+    position = list((getattr(m, "closed_loop", None) or {}).get("position") or ()) or (
+        [m.state_names[i] for i in m.position] if m.position is not None else [])
     return {"name": m.name, "description": m.description or "",
+            "position": position,
             "states": list(m.state_names), "inputs": list(m.input_names),
             "outputs": list(m.output_names), "units": units, "input_labels": labels,
             "notes_key": f"{s.model}_assumptions" if spec.notes is not None else None,
@@ -373,7 +450,9 @@ def run_fronts(plan: dict, study_dir: Path, cache_dir: Path, seeds: int, *,
 
 
 def report_models(study_dir: Path | None, sweeps) -> list[str]:
-    """The models a report derives: its study's tables' and its sweeps' (in order)."""
+    """The models a report derives: its study's tables' and its sweeps' (in order, each
+    once). A sweep's model is the copy recorded beside it (:func:`sweep_model`), never a
+    path looked up again from wherever the report runs."""
     import json
 
     from ..report.load import load_sweeps
@@ -382,8 +461,49 @@ def report_models(study_dir: Path | None, sweeps) -> list[str]:
     if study_dir is not None:
         study = json.loads((Path(study_dir) / "study.json").read_text(encoding="utf-8"))
         names += [str(t.get("model")) for t in study.get("tables", [])]
-    names += [sw.model for sw in load_sweeps(sweeps or [])]
-    return list(dict.fromkeys(names))
+    seen, out = set(), []
+    for name, ident in [(n, n) for n in names] + [sweep_model(sw) for sw in
+                                                  load_sweeps(sweeps or [])]:
+        if ident not in seen:
+            seen.add(ident)
+            out.append(name)
+    return out
+
+
+def sweep_model(sw) -> tuple[str, str]:
+    """``(model, identity)`` of a loaded sweep: the model file copy beside its
+    ``sweep.json`` (checked against the recorded SHA-256) or its catalogue name; the
+    identity (the hash, or the name) tells two sweeps of the same model.
+
+    Raises
+    ------
+    InputError
+        The copy is missing or changed, or an older sweep names a model file by a
+        relative path (it would be looked up from the report's working directory).
+    """
+    import hashlib
+
+    from ..models import REGISTRY
+
+    rec = sw.raw.get("model_file")
+    where = sw.path / "sweep.json"
+    if isinstance(rec, dict) and rec.get("copy"):
+        copy = sw.path / str(rec["copy"])
+        try:
+            digest = hashlib.sha256(copy.read_bytes()).hexdigest()
+        except OSError:
+            raise InputError(f"{where}: its model copy {copy} is missing") from None
+        if digest != rec.get("sha256"):
+            raise InputError(f"{where}: its model copy {copy} has changed since the sweep "
+                             "ran (SHA-256 differs)")
+        return str(copy), digest
+    if sw.model in REGISTRY:
+        return sw.model, sw.model
+    p = Path(sw.model)
+    if not p.is_absolute():
+        raise InputError(f"{where}: the model file {sw.model!r} is recorded by a relative "
+                         "path and without a copy (an older sweep); run the sweep again")
+    return str(p), str(p)
 
 
 def run_report(tables=None, out_dir="reports", *, quick: bool = False, jobs=None,

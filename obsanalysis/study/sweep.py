@@ -61,20 +61,21 @@ def sweep_configs(model: str, target: str, metric: str, alphas, seeds: int, base
     return out
 
 
-def front(configs, records: dict, weights: dict) -> dict:
-    """Reduce a sweep's runs to the front per alpha, the best alpha and the divergence map."""
-    groups: dict = {}
-    for c in configs:
-        rec = records.get(c.key(__version__))
-        key = (c.nmpc.alpha, c.scenario.initial_range, c.scenario.range_std)
-        groups.setdefault(key, []).append(rec["summary"] if rec else None)
-    alphas = sorted({k[0] for k in groups})
+MISSING_POINT = {"tracking_mean": None, "tracking_ci95": [None, None],
+                 "estimation_mean": None, "estimation_ci95": [None, None],
+                 "divergence_fraction": None, "pareto": False, "objective": None}
+"""The fields of a point without finished runs (every point has every field)."""
+
+
+def _front_points(groups: dict, alphas, weights: dict, seeds=None) -> tuple[list, dict | None]:
+    """Per alpha the mean errors (95 % intervals) over the runs of ``groups``' cells
+    (``{(alpha, range, noise): [summary or None]}``), Pareto flags and the best point."""
     pts = []
     for a in alphas:
         ss = [s for k, v in groups.items() if k[0] == a for s in v if s is not None]
         n_all = sum(len(v) for k, v in groups.items() if k[0] == a)
         if not ss:
-            pts.append({"alpha": a, "runs": 0, "missing": n_all})
+            pts.append({"alpha": a, "runs": 0, "missing": n_all, **MISSING_POINT})
             continue
         # error norms are positive: an interval inside (0, inf) (stats.positive_mean_ci)
         tm, tlo, thi = positive_mean_ci([s["tracking_error"]["mean"] for s in ss])
@@ -90,11 +91,37 @@ def front(configs, records: dict, weights: dict) -> dict:
         p["pareto"] = bool(f)
         p["objective"] = float(obj)
     i = weighted_argmin(xy, w)
-    best = None if i is None else ok[i]
+    return pts, None if i is None else ok[i]
+
+
+def front(configs, records: dict, weights: dict) -> dict:
+    """Reduce a sweep's runs to the front per alpha, the best alpha and the divergence map.
+
+    ``cells`` holds one front per (initial range, range noise) cell of the grid, each over
+    that cell's seeds alone; a sweep without ``ranges``/``noises`` has one cell, equal to
+    ``points``. With a grid, ``points`` pools all cells per alpha (``pooled`` is True):
+    a front of different initial ranges and noise levels together, which the report never
+    compares with a front of one setting.
+    """
+    groups: dict = {}
+    for c in configs:
+        rec = records.get(c.key(__version__))
+        key = (c.nmpc.alpha, c.scenario.initial_range, c.scenario.range_std)
+        groups.setdefault(key, []).append(rec["summary"] if rec else None)
+    alphas = sorted({k[0] for k in groups})
+    pts, best = _front_points(groups, alphas, weights)
+    cells = []
+    for cell in sorted({k[1:] for k in groups}, key=lambda c: tuple(
+            -1 if x is None else x for x in c)):
+        sub = {k: v for k, v in groups.items() if k[1:] == cell}
+        cpts, cbest = _front_points(sub, alphas, weights)
+        cells.append({"initial_range": cell[0], "range_std": cell[1], "points": cpts,
+                      "best": cbest})
     dmap = [{"alpha": k[0], "initial_range": k[1], "range_std": k[2],
              "runs": sum(s is not None for s in v),
              "divergence_fraction": (float(np.mean([s["ekf"]["diverged"] for s in v if s]))
                                      if any(v) else None)}
             for k, v in sorted(groups.items(), key=lambda kv: tuple(
                 -1 if x is None else x for x in kv[0]))]
-    return {"points": pts, "best": best, "weights": weights, "divergence_map": dmap}
+    return {"points": pts, "best": best, "weights": weights, "divergence_map": dmap,
+            "cells": cells, "pooled": len(cells) > 1}

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 
 from ..diskcache import DiskCache, closure_hash, digest
+from ..errors import ObsError
 from ..model import model_hash
 
 MAX_ENTRIES = 60  # larger observability matrices are summarised, not printed
@@ -37,7 +38,7 @@ def latex_of(d) -> dict:
 
     out = {"f": tex(m.f), "h": tex(m.h),
            "rank_loss_conditions": [tex(c) + " = 0" for c in d.loss.conditions]}
-    if d.O.rows * d.O.cols <= MAX_ENTRIES:
+    if d.O is not None and d.O.rows * d.O.cols <= MAX_ENTRIES:  # None: the numeric method
         # trigsimp folds the unicycle's sin^2 + cos^2 (eq. 18); on entries of hundreds of
         # operations (3-D ranges) it runs for minutes and their LaTeX is too long to show
         out["observability_matrix"] = tex(d.O.applyfunc(
@@ -122,12 +123,64 @@ def derivation_for(name: str, cache: DiskCache | None = None) -> dict:
     if isinstance(got, dict) and got.get("model") == model.name and "latex" in got:
         return got
     from .derivation import derive, to_dict
+    from .reading import reading
 
-    d = derive(model)
-    out = json.loads(json.dumps({**to_dict(d), "latex": latex_of(d),
-                                 "cases": _cases(model)}, default=_plain))
+    d = derive(model)  # as the derive command: the model's own order ("auto" included)
+
+    def analyse(texts):  # derive's own check of candidate combinations, at the same order
+        checked = derive(model, order=d.order, checks=texts)
+        return dict(checked.structure.checks) if checked.structure is not None else {}
+
+    sym, why = _symbolic_twin(model, d)
+    out = {**to_dict(d), "latex": latex_of(d), "reading": reading(d, analyse, sym),
+           "cases": _cases(model)}
+    if sym is not None:  # the rank-loss conditions the numeric method cannot give
+        out.update({"rank_loss_conditions": [str(c) for c in sym.loss.conditions],
+                    "rank_loss_explained": list(sym.explained),
+                    "rank_loss_complete": sym.loss.complete,
+                    "rank_loss_source": f"derive with method='symbolic' at the same order "
+                                        f"l = {d.order}"})
+        out["latex"]["rank_loss_conditions"] = latex_of(sym)["rank_loss_conditions"]
+    elif why:
+        out["rank_loss_explained"] = [*out["rank_loss_explained"], why]
+    out = json.loads(json.dumps(out, default=_plain))
     cache.put_json("derivations", key, out)
     return out
+
+
+SYMBOLIC_TWIN_S = 60.0  # s: the symbolic derivation of a numeric one's rank-loss conditions
+
+
+def _symbolic_twin(model, d):
+    """``(derivation, None)``: ``model`` derived again with the symbolic method at ``d``'s
+    order when ``d`` used the numeric one (which gives no rank-loss conditions), within
+    :data:`SYMBOLIC_TWIN_S`; ``(None, why)`` when that cannot be done, ``(None, None)``
+    when ``d`` is symbolic already. Its generic rank must be ``d``'s."""
+    from ..errors import BudgetExceeded
+    from . import identifiability as ident
+    from .derivation import derive
+    from .lie import ExpansionTooLarge
+
+    if d.O is not None:
+        return None, None
+    if d.input_derivatives or d.order > ident.SYMBOLIC_MAX_ORDER:
+        return None, None
+    try:
+        sym = derive(model, order=d.order, method="symbolic", timeout=SYMBOLIC_TWIN_S)
+    except (BudgetExceeded, ExpansionTooLarge, MemoryError):
+        return None, (f"the symbolic method at order l = {d.order} did not finish within "
+                      f"{SYMBOLIC_TWIN_S:g} s, so no rank-loss condition is given")
+    st = d.structure
+    if st is not None and st.auto and "stationary" in st.stopping and not sym.full_rank:
+        import dataclasses
+
+        sym = dataclasses.replace(sym, explained=tuple(e.replace(
+            "with this order (try a larger --order)", "at any order (the rank is stationary "
+            f"from order {d.order} on)") for e in sym.explained))
+    if sym.generic_rank != d.generic_rank:
+        raise ObsError(f"model {model.name}: generic rank {sym.generic_rank} by the symbolic "
+                       f"method, {d.generic_rank} by the numeric one at order {d.order}")
+    return sym, None
 
 
 MOVING_VELOCITY = (0.1, 0.0)  # m/s: the default moving target's velocity at t = 0
@@ -177,13 +230,17 @@ def _plain(o):
         return str(o)
 
 
+class DerivationFailed(ObsError):
+    """A model of the report could not be derived: the report is not made (exit 1)."""
+
+
 def derivations_for(models, cache: DiskCache | None = None) -> dict:
     """``{model: derivation}`` for each of ``models`` that is a catalogue name or a model
     file (``*.toml``), others skipped.
 
-    A model whose derivation fails gets a stub whose explanation says so, so the report
-    shows the failure instead of leaving the model out (and nothing is cached). With
-    ``cache`` (e.g. ``DiskCache.for_study(study_dir)``) derivations are kept there.
+    A derivation that fails raises :class:`DerivationFailed` (one line naming the model),
+    so a report never shows a model without its analysis. With ``cache`` (e.g.
+    ``DiskCache.for_study(study_dir)``) derivations are kept there.
     """
     from ..models import REGISTRY
 
@@ -193,7 +250,9 @@ def derivations_for(models, cache: DiskCache | None = None) -> dict:
             continue
         try:
             out[name] = derivation_for(name, cache)
-        except Exception as exc:  # noqa: BLE001 - a failed derivation must not sink the report
-            out[name] = {"model": name, "rank_loss_explained": [
-                f"derivation failed: {type(exc).__name__}: {exc}"]}
+        except ObsError as exc:
+            raise DerivationFailed(f"the derivation of model {name} failed: {exc}") from exc
+        except Exception as exc:  # noqa: BLE001 - said in one line, never left out quietly
+            raise DerivationFailed(f"the derivation of model {name} failed: "
+                                   f"{type(exc).__name__}: {exc}") from exc
     return out

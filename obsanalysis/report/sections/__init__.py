@@ -9,6 +9,7 @@ module             sections (ids, in document order)             builds from
 ``models``         ``models``, ``derivations``                   model facts, derivations
 ``tables``         ``tables``, ``ensembles``, ``tradeoff``       the paper tables' runs
 ``sweeps``         ``fronts``, ``divergence``                    ``sweep.json`` files
+``trajectories``   ``trajectories``                              the runs' trajectory.npz
 ``discussion``     ``discussion``                                claims and table runs
 ``solver``         ``solver``                                    the runs' solver statistics
 ``configuration``  ``configuration``                             configuration and notes
@@ -44,6 +45,7 @@ from .solver import build_solver
 from .summary import build_notes, build_summary
 from .sweeps import alive_sentence, build_divergence, build_fronts, objective, recommend
 from .tables import build_ensembles, build_tables, build_tradeoff, ours_rows
+from .trajectories import build_trajectories
 
 SECTIONS = [
     Section("summary", "Summary", "partials/summary.html.j2", build_summary),
@@ -59,6 +61,8 @@ SECTIONS = [
             "partials/fronts.html.j2", build_fronts),
     Section("divergence", "Where estimation breaks down", "partials/divergence.html.j2",
             build_divergence),
+    Section("trajectories", "Paths and estimates", "partials/trajectories.html.j2",
+            build_trajectories),
     Section("discussion", "Discussion", "partials/discussion.html.j2", build_discussion),
     Section("solver", "Solver statistics", "partials/solver.html.j2", build_solver),
     Section("configuration", "Configuration and assumptions", "partials/configuration.html.j2",
@@ -70,6 +74,6 @@ SECTIONS = [
 __all__ = ["SECTIONS", "Context", "Section", "alive_sentence", "build_configuration",
            "build_derivations", "build_discussion", "build_divergence", "build_ensembles",
            "build_fronts", "build_models", "build_notes", "build_solver", "build_summary",
-           "build_tables", "build_tradeoff", "claim_view", "config_rows", "model_facts",
+           "build_tables", "build_tradeoff", "build_trajectories", "claim_view", "config_rows", "model_facts",
            "objective", "ours_rows", "parameter_tables", "rank_method_words", "recommend",
            "scenario", "verdict"]

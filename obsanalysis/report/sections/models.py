@@ -7,7 +7,7 @@ Partials: ``models.html.j2``, ``derivations.html.j2``.
 
 from __future__ import annotations
 
-from ..context import Context, model_facts
+from ..context import METRIC_WORDS, Context, model_facts
 from ..equations import MathRenderer
 
 
@@ -50,7 +50,9 @@ def _code_matrix(rows) -> list:
 
 RANK_METHODS = {"exact": "computed exactly at random rational points",
                 "symbolic": "computed symbolically",
-                "numeric": "computed at random points in 50-digit arithmetic"}
+                "numeric": "computed at random points in 50-digit arithmetic",
+                "numeric-series": "computed from truncated Taylor series of the solution at "
+                                  "random points (no symbolic matrix formed)"}
 
 
 def rank_method_words(method) -> str:
@@ -93,11 +95,11 @@ def _derivation(name: str, d: dict, math: MathRenderer) -> dict:
     if tex.get("h"):
         eqs.append(("outputs", math(r"y = h(x) = " + tex["h"], display=True)))
     if tex.get("observability_matrix") and not big:
-        eqs.append((f"observability matrix, eq. (7) with l = {d.get('order', '?')} "
-                    "(the paper's eq. 18 for the unicycle)",
+        eqs.append((f"observability matrix, eq. (7) with l = {d.get('order', '?')}",
                     math(r"\mathcal{O} = " + tex["observability_matrix"], display=True)))
     if tex.get("position_block"):
-        eqs.append(("position block Oₚ (eq. 10; eq. 21 for the fish)",
+        eqs.append(("position block Oₚ (eq. 10): the Lie derivatives of order 0 and 1 of "
+                    "the range over the planar position",
                     math(r"\mathcal{O}_p = " + tex["position_block"], display=True)))
     metrics = [(k, math(v, display=True)) for k, v in (tex.get("metrics") or {}).items()
                if k != "inv_cond" or not tex.get("inv_cond_parts")]
@@ -117,9 +119,11 @@ def _derivation(name: str, d: dict, math: MathRenderer) -> dict:
             "text": plain[i] if i < len(plain) else "",
         })
     O = d.get("observability_matrix") or []
+    reading = d.get("reading") or {}
     return {
+        "slug": _slug(str(d.get("model") or name)), "analysis": _analysis(d, reading, math),
         "name": str(d.get("model") or name), "equations": eqs, "metrics": metrics,
-        "conditions": conditions,
+        "conditions": conditions, "conditions_source": d.get("rank_loss_source"),
         "states": d.get("states", []), "inputs": d.get("inputs", []),
         "outputs": d.get("outputs", []), "output_names": d.get("output_names", []),
         "order": d.get("order"), "generic_rank": d.get("generic_rank"),
@@ -134,6 +138,71 @@ def _derivation(name: str, d: dict, math: MathRenderer) -> dict:
         "big": big, "rank_words": rank_method_words(d.get("rank_method")),
         "static": _static_words(d), "cases": [_case(c) for c in d.get("cases") or []],
     }
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "-" for c in name) or "model"
+
+
+VERDICT_WORDS = {("parameter", True): "identifiable", ("parameter", False): "not identifiable",
+                 (None, True): "observable", (None, False): "not observable"}
+
+
+def _verdict_rows(d: dict, reading: dict, math: MathRenderer) -> list:
+    """One row per variable with a verdict (states, identified parameters, unknown inputs):
+    the derivation's reading (``reading.verdicts``), else its bare ``observable``."""
+    rows = reading.get("verdicts")
+    if rows is None:  # a derivation dict without the reading
+        kinds = d.get("variable_kinds") or {}
+        rows = [{"name": k, "kind": kinds.get(k, "state"), "observable": bool(v), "unit": "",
+                 "latex": None} for k, v in (d.get("observable") or {}).items()]
+    out = []
+    for r in rows:
+        kind = r.get("kind") or "state"
+        ok = bool(r.get("observable"))
+        out.append({"name": r["name"], "kind": kind, "unit": r.get("unit") or "",
+                    "symbol": math(r["latex"]) if r.get("latex") else None, "ok": ok,
+                    "verdict": VERDICT_WORDS[("parameter" if kind == "parameter" else None,
+                                              ok)]})
+    return out
+
+
+def _order_words(d: dict, reading: dict) -> str:
+    oc = reading.get("order_choice") or {}
+    order = d.get("order")
+    if oc.get("auto"):
+        ranks = "/".join(str(r) for r in oc.get("ranks") or [])
+        return (f"Lie order l = {order}, chosen by derive (the model file sets no order): "
+                f"{oc.get('stopping')}; ranks by order {ranks}.")
+    return f"Lie order l = {order}" + (" (the model's own)." if order is not None else ".")
+
+
+def _analysis(d: dict, reading: dict, math: MathRenderer) -> dict:
+    """The model's own findings: verdicts, unobservable directions, identifiable
+    combinations, the block that decides the rank, the order and method used."""
+    dirs = []
+    for v in reading.get("directions") or []:
+        dirs.append({"reading": v.get("reading") or v.get("kind") or "a direction",
+                     "moves": v.get("moves") or [],
+                     "formula": math(v["latex"], display=True) if v.get("latex") else None,
+                     "text": ", ".join(f"{k}: {e}" for k, e in (v.get("vector") or {}).items()
+                                       if e != "0")})
+    if not dirs and d.get("unobservable_directions"):  # no reading: the bare contract
+        dirs = [{"reading": w, "moves": [], "formula": None, "text": ""} for w in
+                d.get("unobservable_directions_explained") or []]
+    combos = [{"formula": math(c["latex"]) if c.get("latex") else None,
+               "text": c.get("expression"), "why": c.get("why"), "ok": c.get("identifiable")}
+              for c in reading.get("combinations") or []]
+    dec = reading.get("decisive") or {}
+    kernel = reading.get("kernel_dimension", d.get("kernel_dimension"))
+    return {"verdicts": _verdict_rows(d, reading, math), "directions": dirs,
+            "kernel": kernel, "complete": reading.get("directions_complete"),
+            "direction_notes": list(reading.get("direction_notes") or []),
+            "combinations": [c for c in combos if c["ok"]],
+            "not_combinations": [c for c in combos if c["ok"] is False],
+            "decisive": dec.get("words"), "decisive_how": dec.get("how"),
+            "block": dec.get("block") or [], "order": _order_words(d, reading),
+            "method_note": reading.get("method_note") or d.get("method_note")}
 
 
 def _inv_cond_equations(parts: dict, math: MathRenderer) -> list:
@@ -187,15 +256,34 @@ DEFINITIONS = (
     ("O2", r"O_2 = -\det(\mathcal{O}_p)^2, \quad \det(\mathcal{O}_p) = x_r v_{yr} - y_r v_{xr}"
            r" = \|V_r\|\,\|X_r\|\sin\theta"),
     ("O3", r"O_3 = \operatorname{tr} P"),
+    ("O4", r"O_4 = -\lambda_{\min}(W_o), \quad W_o = \sum_k \Phi_k^\top H_k^\top R^{-1} "
+           r"H_k \Phi_k \text{ (the position's observability Gramian over the horizon)}"),
     ("cost", r"J = \int_{T_0}^{T_1} \alpha\,\|\tau_e\|^2 + (1-\alpha)\,O \,\mathrm{d}t"))
-"""The definitions typeset above the models' derivations: the metrics O1-O3 (C^-1 and
-det O_p in the paper's closed forms) and the NMPC cost J."""
+"""The definitions typeset above the models' derivations: the metrics O1-O4 (C^-1 and
+det O_p in the paper's closed forms) and the NMPC cost J; a report shows those of the
+metrics its runs used."""
+
+
+def metrics_run(ctx: Context) -> list:
+    """The metrics the report's runs used (its tables', then its sweeps'), in order."""
+    found = [t.metric for t in ctx.study.tables]
+    found += [sw.metric for sw in ctx.extra.get("sweeps") or []]
+    return list(dict.fromkeys(str(m) for m in found))
 
 
 def build_derivations(ctx: Context) -> dict | None:
-    """Each model's equations, observability matrix, rank, rank-loss conditions and metrics."""
+    """Each model's equations, its own analysis (verdicts, unobservable directions,
+    identifiable combinations, rank-loss conditions, the block that decides the rank) and
+    the closed-form metrics; above them the definitions of the metrics run."""
     if not ctx.derivations:
         return None
-    defs = [(k, ctx.math(v, display=True)) for k, v in DEFINITIONS]
-    return {"models": [_derivation(k, v, ctx.math) for k, v in ctx.derivations.items()],
-            "definitions": defs}
+    run = metrics_run(ctx)
+    known = {k for k, _ in DEFINITIONS}
+    shown = [m for m in run if m in known] or [k for k in known if k != "cost"]
+    defs = [(k, ctx.math(v, display=True)) for k, v in DEFINITIONS
+            if k in shown or k == "cost"]
+    models = [_derivation(k, v, ctx.math) for k, v in ctx.derivations.items()]
+    for i, m in enumerate(models):
+        m["verdicts_id"] = "verdicts" if i == 0 else f"verdicts-{m['slug']}"
+    return {"models": models, "definitions": defs, "metrics": run,
+            "metric_words": [f"{m} ({METRIC_WORDS.get(m, m)})" for m in run]}
