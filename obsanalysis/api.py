@@ -3,16 +3,24 @@
 Everything the command line does is reachable from a notebook::
 
     import obsanalysis as oa
-    m = oa.load_model("unicycle")
-    d = oa.derive(m, order=3)            # d.generic_rank, d.to_dict()
-    r = oa.simulate("unicycle", target="moving", metric="O2", alpha=0.4, duration=20)
-    r.summary["tracking_error"]["mean"], r.trajectory["x_true"]; r.save("run/")
+    m = oa.load_model("examples/auv_dvl.toml")   # a Model; it remembers its file
+    d = oa.derive(m)                     # d.generic_rank, d.to_dict()
+    r = oa.simulate(m, target="moving", metric="O2", alpha=0.4, duration=20)
+    r.tracking_error.mean, r.trajectory["x_true"]; r.plot(); r.save("run/")
     r.settings.nmpc.horizon              # the resolved, nested settings
+    again = oa.simulate(settings=r.settings)          # the same run, bit for bit
     r2 = oa.simulate("unicycle", settings={"nmpc": {"horizon": 2.0}})
-    s = oa.run_study("I", "study/", quick=True)   # s.tables, s.claims, s.path
-    w = oa.run_sweep("examples/auv_dvl.toml", "static", "O2", "0:1:5", "sweep/")  # w.points
+    s = oa.run_study("I", "study/", quick=True)   # s.tables, s.claims, s.table("I")
+    w = oa.run_sweep(m, "static", "O2", "0:1:5", "sweep/")  # w.points, w.cells, w.plot()
     rep = oa.render_report(s, "report/", formats=("html",))   # rep.html
     rep = oa.report("I,VII", "report/", quick=True, fronts=True)   # study + fronts + render
+
+A model is given as a :class:`~obsanalysis.model.Model` (read from a file or the
+catalogue's), a catalogue name, or a model file path (``str`` or :class:`~pathlib.Path`,
+resolved against the working directory at the call). Errors name the keyword arguments
+(``jobs must be at least 1``); a study or sweep whose runs all fail raises
+:class:`~obsanalysis.study.pipeline.RunsFailed`, one whose runs partly fail says which
+and why in ``failures``.
 
 Heavy modules (SymPy, CasADi) are imported when a function is called, not on
 ``import obsanalysis``.
@@ -20,8 +28,41 @@ Heavy modules (SymPy, CasADi) are imported when a function is called, not on
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from .errors import InputError
+
+# -- results you can look at -----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Stats:
+    """Statistics of an error norm over a run (m): what ``summary.json`` records of it
+    (``tracking_error`` has ``min``, ``mean``, ``final``; ``estimation_error`` ``max``,
+    ``mean``, ``final``); a field not recorded is None."""
+
+    mean: float | None = None
+    min: float | None = None
+    max: float | None = None
+    final: float | None = None
+
+    @classmethod
+    def of(cls, d) -> Stats:
+        d = d if isinstance(d, dict) else {}
+        return cls(**{k: (None if d.get(k) is None else float(d[k]))
+                      for k in ("mean", "min", "max", "final")})
+
+
+def table_object(rows: list, columns: list | None = None):
+    """``rows`` (dicts) as a :class:`pandas.DataFrame` when pandas is installed, else the
+    list itself (plain rows)."""
+    try:
+        import pandas as pd
+    except ImportError:
+        return rows
+    return pd.DataFrame(rows, columns=columns)
 
 
 @dataclass(frozen=True)
@@ -42,17 +83,56 @@ class SimulationResult:
     @property
     def settings(self):
         """The resolved :class:`~obsanalysis.settings.Settings` the run used (rebuilt from
-        ``summary["config"]``; pass it as ``settings=`` to repeat the run)."""
+        ``summary["config"]``): ``simulate(settings=r.settings)`` repeats the run exactly."""
         from .settings import from_dict
 
         return from_dict(self.summary["config"])
 
+    @property
+    def tracking_error(self) -> Stats:
+        """Distance to the target (m): ``.min``, ``.mean``, ``.final``."""
+        return Stats.of(self.summary.get("tracking_error"))
+
+    @property
+    def estimation_error(self) -> Stats:
+        """Position estimation error (m): ``.max``, ``.mean``, ``.final``."""
+        return Stats.of(self.summary.get("estimation_error"))
+
+    @property
+    def diverged(self) -> bool:
+        """Whether the EKF diverged (its NEES above the bound while the error is large)."""
+        return bool((self.summary.get("ekf") or {}).get("diverged"))
+
+    @property
+    def solver(self) -> str:
+        """The NLP solver that ran (``summary["solver"]["name"]``)."""
+        return str((self.summary.get("solver") or {}).get("name"))
+
+    @property
+    def failures(self) -> int:
+        """Steps whose NMPC solve failed."""
+        return int((self.summary.get("solver") or {}).get("failures") or 0)
+
+    @property
+    def key(self) -> str:
+        return str(self.summary.get("key"))
+
+    @property
+    def states(self) -> list:
+        return list(self.summary.get("config", {}).get("state_names") or [])
+
+    def plot(self, what=("path", "errors", "inputs")):
+        """A :class:`matplotlib.figure.Figure` of the run: the path of the vehicle and the
+        target (``"path"``), estimation error with the EKF's 2σ bound and tracking error
+        (``"errors"``), the inputs against their bounds (``"inputs"``)."""
+        return _plot_run(self, (what,) if isinstance(what, str) else tuple(what))
+
     def save(self, directory) -> Path:
         """Write ``summary.json`` and ``trajectory.npz`` into ``directory`` (atomically,
-        with their hashes); returns the directory."""
+        with their hashes); returns the directory, absolute."""
         from .results import check_run_dir, write_run
 
-        d = check_run_dir(directory)
+        d = check_run_dir(Path(directory).absolute())
         write_run(d, self.summary, self.trajectory)
         return d
 
@@ -73,6 +153,12 @@ class _Written:
         """The runs that failed (each with its error), recorded rather than hidden."""
         return self.data.get("failed", [])
 
+    @property
+    def failures(self) -> list:
+        """``[{"run", "error", "key"}]`` of the runs that failed, and why (empty if none)."""
+        return [{"run": f.get("run"), "error": f.get("error"), "key": f.get("key")}
+                for f in self.failed]
+
     @classmethod
     def read(cls, path):
         import json
@@ -92,6 +178,33 @@ class StudyResult(_Written):
     def claims(self) -> list:
         return [c for t in self.data["tables"] for c in t.get("claims", [])]
 
+    def table(self, name: str):
+        """Table ``name`` (``"I"``) per alpha: ours (first seed), the ensemble's mean and
+        the paper's value of each row, and the EKF divergence fraction; a
+        :class:`pandas.DataFrame` when pandas is installed, else a list of dicts."""
+        t = next((t for t in self.tables if str(t.get("id")) == str(name)), None)
+        if t is None:
+            raise InputError(f"no table {name!r} in {self.path} (tables: "
+                             f"{', '.join(str(t.get('id')) for t in self.tables)})",
+                             param="name")
+        ours, paper = t.get("ours") or {}, t.get("paper") or {}
+        mean = (t.get("ensemble") or {}).get("mean") or {}
+        div = t.get("divergence_fraction") or []
+        rows = []
+        for i, a in enumerate(t.get("alphas") or []):
+            row = {"table": t.get("id"), "metric": t.get("metric"), "alpha": float(a)}
+            for k in ours:
+                row[k] = _at(ours.get(k), i)
+                row[f"{k}_paper"] = _at(paper.get(k), i)
+                row[f"{k}_mean"] = _at(mean.get(k), i)
+            row["divergence_fraction"] = _at(div, i)
+            rows.append(row)
+        return table_object(rows)
+
+
+def _at(values, i):
+    return values[i] if isinstance(values, list) and i < len(values) else None
+
 
 @dataclass(frozen=True)
 class SweepResult(_Written):
@@ -100,13 +213,48 @@ class SweepResult(_Written):
     @property
     def points(self) -> list:
         """Per alpha: ``alpha``, ``runs``, ``tracking_mean``, ``estimation_mean`` (with
-        their 95 % intervals), ``divergence_fraction``, ``pareto``, ``objective``."""
+        their 95 % intervals), ``divergence_fraction``, ``pareto``, ``objective`` (None for
+        a point without finished runs). With ``ranges``/``noises`` these pool the grid's
+        cells (``pooled``); :attr:`cells` has one front per cell."""
         return self.data["points"]
+
+    @property
+    def cells(self) -> list:
+        """One front per (initial range, range noise) cell: ``[{initial_range,
+        range_std, points, best}]`` (one cell, equal to :attr:`points`, without a grid)."""
+        return self.data.get("cells") or [{"initial_range": None, "range_std": None,
+                                            "points": self.points, "best": self.best}]
+
+    @property
+    def pooled(self) -> bool:
+        return bool(self.data.get("pooled"))
 
     @property
     def best(self) -> dict | None:
         """The point of smallest weighted objective (``weights``)."""
         return self.data.get("best")
+
+    def table(self):
+        """The fronts, one row per (cell, alpha): a DataFrame if pandas is present."""
+        rows = []
+        for c in self.cells:
+            for p in c.get("points") or []:
+                t, e = p.get("tracking_ci95") or [None, None], \
+                    p.get("estimation_ci95") or [None, None]
+                rows.append({"initial_range": c.get("initial_range"),
+                             "range_std": c.get("range_std"), "alpha": p.get("alpha"),
+                             "runs": p.get("runs"), "tracking_mean": p.get("tracking_mean"),
+                             "tracking_lo": t[0], "tracking_hi": t[1],
+                             "estimation_mean": p.get("estimation_mean"),
+                             "estimation_lo": e[0], "estimation_hi": e[1],
+                             "divergence_fraction": p.get("divergence_fraction"),
+                             "pareto": p.get("pareto")})
+        return table_object(rows)
+
+    def plot(self):
+        """A :class:`matplotlib.figure.Figure` of the front: mean tracking against mean
+        estimation error per alpha (95 % bars), one panel per grid cell."""
+        return _plot_sweep(self)
 
 
 @dataclass(frozen=True)
@@ -124,11 +272,77 @@ class ReportResult:
         return Path(self.paths["pdf"]) if "pdf" in self.paths else None
 
 
+# -- models as arguments ---------------------------------------------------------------------
+
 def load_model(name_or_path, **options):
-    """A :class:`~obsanalysis.model.Model`: a catalogue name or a ``.toml`` model file."""
+    """A :class:`~obsanalysis.model.Model`: a catalogue name or a ``.toml`` model file
+    (``str`` or path-like, relative to the working directory)."""
     from .models import load_model as _load
 
-    return _load(str(name_or_path), **options)
+    return _load(os.fspath(name_or_path) if isinstance(name_or_path, os.PathLike)
+                 else str(name_or_path), **options)
+
+
+def model_argument(model, param: str = "model") -> str:
+    """What runs record as their model: a catalogue name, or a model file's absolute path.
+
+    ``model`` is a :class:`~obsanalysis.model.Model` (read from a file: that file, or
+    when the file has changed since, a copy of the text it was read from; a catalogue
+    model with its default options: its name), a catalogue name, or a path (``str`` or
+    path-like, resolved against the working directory now).
+    """
+    from .model import Model
+    from .study.pipeline import model_argument as _argument
+
+    if isinstance(model, Model):
+        return _model_object(model, param)
+    if isinstance(model, os.PathLike):
+        return str(Path(os.fspath(model)).expanduser().resolve())
+    if isinstance(model, str) and model.strip():
+        return _argument(model)
+    raise InputError(f"{param} must be a Model, a catalogue name or a model file path, not "
+                     f"{type(model).__name__} {model!r}", param=param)
+
+
+def _model_object(model, param: str) -> str:
+    import hashlib
+
+    from .model import model_hash
+    from .models import REGISTRY
+    from .models import load_model as _load
+
+    source, text = getattr(model, "source", None), getattr(model, "source_text", None)
+    if source and text is not None:
+        from .models.modelfile import loads_toml
+
+        if model_hash(loads_toml(text, source)) != model_hash(model):
+            raise InputError(f"{param}: this Model was changed after it was read from "
+                             f"{source}; write the changed model to a model file and pass "
+                             "that", param=param)
+        path = Path(source)
+        try:
+            same = path.is_file() and path.read_text(encoding="utf-8") == text
+        except OSError:
+            same = False
+        if same:
+            return str(path)
+        from .diskcache import user_cache_root  # the file changed or went: the text as loaded
+
+        digest = hashlib.sha256(text.encode()).hexdigest()[:20]
+        copy = user_cache_root() / "models" / digest / path.name
+        if not copy.is_file():
+            from .results import atomic_write_text
+
+            copy.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(copy, text)
+        return str(copy)
+    name = getattr(model, "name", None)
+    if name in REGISTRY and model_hash(_load(name)) == model_hash(model):
+        return name
+    raise InputError(f"{param}: this Model was built in Python, not read from a model file "
+                     "or the catalogue with its defaults; write it as a TOML model file "
+                     "(examples/README.md) or pass a catalogue name with "
+                     "settings={'scenario': {'model_options': ...}}", param=param)
 
 
 def derive(model, order=None, **options):
@@ -146,54 +360,47 @@ def derive(model, order=None, **options):
     return _derive(m, order=order, **options)
 
 
-def simulate(model="unicycle", target: str = "static", metric: str = "O1",
-             alpha: float = 0.5, seed: int | None = None, duration: float | None = None,
-             settings=None, *, config_path=None, out_dir=None) -> SimulationResult:
+# -- running -----------------------------------------------------------------------------------
+
+def simulate(model=None, target: str | None = None, metric: str | None = None,
+             alpha: float | None = None, seed: int | None = None,
+             duration: float | None = None, settings=None, *, config_path=None,
+             out_dir=None) -> SimulationResult:
     """One closed-loop NMPC + EKF run (the ``simulate`` command).
 
     Parameters
     ----------
-    model : str
-        A catalogue model with a plant spec (``unicycle``, ``fish``) or a model file.
-    target, metric, alpha
-        As on the command line.
+    model : Model, str or path-like, optional
+        A catalogue model with a plant spec (``unicycle``, ``fish``), a model file path
+        or a :class:`~obsanalysis.model.Model` (:func:`model_argument`). Default: the
+        settings' model, else ``unicycle``.
+    target, metric, alpha : optional
+        As on the command line; default the settings' own (``static``, ``O1``, 0.5 when
+        no settings say otherwise).
     seed : int, optional
         The noise seed (None: the settings' own, 0 unless they set one).
     duration : float, optional
         Simulated seconds (None: the settings' own, else the model's default).
     settings : Settings or dict, optional
-        Further settings: a :class:`~obsanalysis.settings.Settings`, the tables of a
-        ``--config`` file (``{"nmpc": {"horizon": 2.0}}``) or a resolved configuration
-        (``summary["config"]`` of an earlier run); the arguments above override it.
+        A :class:`~obsanalysis.settings.Settings` (``r.settings`` of an earlier run:
+        ``simulate(settings=r.settings)`` repeats it bit for bit), the tables of a
+        ``config_path`` file (``{"nmpc": {"horizon": 2.0}}``) or a resolved configuration
+        (``summary["config"]``); the arguments given above override it.
     config_path : path-like, optional
-        A TOML file of settings instead of ``settings`` (the ``--config`` file).
+        A TOML file of settings instead of ``settings``.
     out_dir : path-like, optional
         Also write ``summary.json`` and ``trajectory.npz`` there; the directory is checked,
         with every setting, before the run starts.
     """
-    from .errors import InputError
     from .results import check_run_dir, write_run
     from .runtime.closed_loop import resolve
     from .runtime.closed_loop import simulate as _simulate
-    from .settings import Settings, load_config_file, make_settings, tables_of
 
-    if settings is not None and config_path is not None:
-        raise InputError("give settings or config_path, not both",
-                         param=("settings", "config_path"))
-    if config_path is not None:
-        tables = load_config_file(config_path)
-    else:
-        tables = tables_of(settings.to_dict() if isinstance(settings, Settings)
-                           else settings or {})
-    if not isinstance(model, str):
-        model = getattr(model, "name", model)
-    flags = {"model": model, "target": target, "metric": metric, "alpha": float(alpha)}
-    if seed is not None:
-        flags["seed"] = int(seed)
-    if duration is not None:
-        flags["duration"] = float(duration)
-    run = resolve(make_settings(tables, **flags))  # model-dependent checks first
+    config = run_settings(model, target, metric, alpha, seed, duration, settings,
+                          config_path=config_path)
+    run = resolve(config)  # model-dependent checks first
     if out_dir is not None:
+        out_dir = Path(out_dir).absolute()  # where the caller meant, whatever happens next
         check_run_dir(out_dir)
     summary, arrays = _simulate(run)
     if out_dir is not None:
@@ -201,31 +408,139 @@ def simulate(model="unicycle", target: str = "static", metric: str = "O1",
     return SimulationResult(summary, arrays)
 
 
+def run_settings(model=None, target=None, metric=None, alpha=None, seed=None, duration=None,
+                 settings=None, *, config_path=None):
+    """The :class:`~obsanalysis.settings.Settings` :func:`simulate` runs: ``settings`` (or
+    the ``config_path`` file), then every argument given (not None) on top."""
+    from .settings import Settings, load_config_file, make_settings, tables_of
+
+    if settings is not None and config_path is not None:
+        raise InputError("give settings or config_path, not both",
+                         param=("settings", "config_path"))
+    if config_path is not None:
+        tables = load_config_file(config_path)
+    elif settings is None or isinstance(settings, (Settings, dict)):
+        tables = tables_of(settings.to_dict() if isinstance(settings, Settings)
+                           else settings or {})
+    else:
+        raise InputError(f"settings must be a Settings or a dict, not "
+                         f"{type(settings).__name__}", param="settings")
+    flags = {}
+    if model is not None:
+        flags["model"] = model_argument(model)
+    else:
+        given = (tables.get("scenario") or {}).get("model")
+        if isinstance(given, str):
+            flags["model"] = model_argument(given)
+    for k, v in (("target", target), ("metric", metric)):
+        if v is not None:
+            flags[k] = v
+    for k, v, cast in (("alpha", alpha, float), ("seed", seed, int),
+                       ("duration", duration, float)):
+        if v is not None:
+            try:
+                flags[k] = cast(v)
+            except (TypeError, ValueError):
+                raise InputError(f"{k} must be a number, not {v!r}", param=k) from None
+    return make_settings(tables, **flags)
+
+
 def run_study(tables="all", out_dir="study", **options) -> StudyResult:
     """The paper's tables as runs (the ``study`` command); options as
     :func:`obsanalysis.study.pipeline.run_study`
-    (``quick``, ``seeds``, ``jobs``, ``config_path``...).
-    """
+    (``quick``, ``seeds``, ``jobs``, ``config_path``...), and ``settings`` (a
+    :class:`~obsanalysis.settings.Settings` or tables, as for :func:`simulate`) instead of
+    a ``config_path``.
 
+    Raises :class:`~obsanalysis.study.pipeline.RunsFailed` when every run failed; when
+    some did, :attr:`StudyResult.failures` says which and why.
+    """
     from .study.pipeline import run_study as _run
 
-    path = _run(tables, out_dir, progress=options.pop("progress", False), **options)
+    with _settings_file(options) as opts:
+        path = _run(tables, Path(out_dir).absolute(),
+                    progress=opts.pop("progress", False), **opts)
     return StudyResult.read(path)
 
 
 def run_sweep(model, target: str = "static", metric: str = "O1", alphas="0:1:11",
               out_dir="sweep", **options) -> SweepResult:
-    """A dense alpha sweep (the ``sweep`` command): ``alphas`` as ``start:stop:count`` or
-    a list; options as :func:`obsanalysis.study.pipeline.run_sweep` (``seeds``, ``duration``,
-    ``ranges``, ``noises``, ``weights``, ``jobs``, ``config_path``...)."""
+    """A dense alpha sweep (the ``sweep`` command) of ``model`` (a Model, a catalogue
+    name or a model file path, :func:`model_argument`): ``alphas`` as
+    ``start:stop:count`` or a list; options as :func:`obsanalysis.study.pipeline.run_sweep`
+    (``seeds``, ``duration``, ``ranges``, ``noises``, ``weights``, ``jobs``,
+    ``config_path``...) and ``settings`` instead of ``config_path``.
 
+    The sweep directory keeps a copy of the model file (``model.toml``); a report of it
+    derives that copy. Raises :class:`~obsanalysis.study.pipeline.RunsFailed` when every
+    run failed; when some did, :attr:`SweepResult.failures` says which and why.
+    """
     from .study.pipeline import run_sweep as _run
 
-    if not isinstance(model, str):
-        model = getattr(model, "name", model)
-    path = _run(model, target, metric, alphas, out_dir,
-                progress=options.pop("progress", False), **options)
+    spec = model_argument(model)
+    with _settings_file(options) as opts:
+        path = _run(spec, target, metric, alphas, Path(out_dir).absolute(),
+                    progress=opts.pop("progress", False), **opts)
     return SweepResult.read(path)
+
+
+class _settings_file:
+    """``options`` with ``settings`` (Settings or tables) written to a temporary TOML
+    ``config_path`` for the pipeline, which reads configurations from files."""
+
+    def __init__(self, options: dict):
+        self.options, self.tmp = dict(options), None
+
+    def __enter__(self) -> dict:
+        settings = self.options.pop("settings", None)
+        if settings is None:
+            return self.options
+        if self.options.get("config_path") is not None:
+            raise InputError("give settings or config_path, not both",
+                             param=("settings", "config_path"))
+        import tempfile
+
+        from .settings import Settings, tables_of
+
+        tables = tables_of(settings.to_dict() if isinstance(settings, Settings) else settings)
+        fd, self.tmp = tempfile.mkstemp(prefix="obsanalysis-settings-", suffix=".toml")
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(_toml(tables))
+        self.options["config_path"] = self.tmp
+        return self.options
+
+    def __exit__(self, *exc):
+        if self.tmp is not None:
+            os.unlink(self.tmp)
+        return False
+
+
+def _toml(tables: dict) -> str:
+    """Tables of settings as TOML (strings, numbers, booleans, lists and sub-tables)."""
+    import json
+
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(float(v)) if isinstance(v, float) else str(v)
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{json.dumps(str(k))} = {value(x)}"
+                                   for k, x in v.items()) + "}"
+        raise InputError(f"settings: {v!r} cannot be written as a setting", param="settings")
+
+    lines = []
+    for name, table in tables.items():
+        if not isinstance(table, dict):
+            raise InputError(f"settings: {name!r} is not a table", param="settings")
+        lines.append(f"[{name}]")
+        lines += [f"{json.dumps(str(k))} = {value(v)}" for k, v in table.items()
+                  if v is not None]
+    return "\n".join(lines) + "\n"
 
 
 def report(tables=None, out_dir="reports", *, formats=("html", "pdf"), quick: bool = False,
@@ -251,7 +566,7 @@ def report(tables=None, out_dir="reports", *, formats=("html", "pdf"), quick: bo
         divergence maps, shaped by ``alphas``, ``ranges``, ``noise`` (grids such as
         ``"0:1:11"`` or ``"3,7,12"``) and ``weights`` (``"tracking=1,estimation=2"`` or a
         dict).
-    sweeps : str or sequence of path-like, optional
+    sweeps : str or sequence of path-like or SweepResult, optional
         Sweep directories written by :func:`run_sweep` to render too.
     progress : bool
         A progress bar (or log lines) on stderr.
@@ -266,21 +581,160 @@ def report(tables=None, out_dir="reports", *, formats=("html", "pdf"), quick: bo
     return ReportResult(run_report(
         tables, out_dir, quick=quick, jobs=jobs, scheduler=scheduler, seeds=seeds,
         cache_dir=cache_dir, config_path=config_path, formats=formats, fronts=fronts,
-        alphas=alphas, ranges=ranges, noise=noise, weights=weights, sweeps=sweeps,
-        progress=progress))
+        alphas=alphas, ranges=ranges, noise=noise, weights=weights,
+        sweeps=_sweep_dirs(sweeps), progress=progress))
 
 
-def render_report(study, out_dir="reports", formats=("html", "pdf"), **options
-                  ) -> ReportResult:
+def _sweep_dirs(sweeps):
+    if sweeps is None or isinstance(sweeps, str):
+        return sweeps
+    if isinstance(sweeps, (SweepResult, os.PathLike)):
+        sweeps = [sweeps]
+    return [str(s.directory) if isinstance(s, SweepResult) else os.fspath(s) for s in sweeps]
+
+
+def render_report(study=None, out_dir="reports", formats=("html", "pdf"), *, sweeps=None,
+                  derivations=True, **options) -> ReportResult:
     """Render a study (a :class:`StudyResult` or its directory; None for a report of
-    ``sweeps=[...]`` alone) as HTML and/or PDF; options as
-    :func:`obsanalysis.report.render.render_report` (``sweeps``, ``derivations``, ...)."""
+    ``sweeps`` alone) and sweeps (:class:`SweepResult` objects or their directories) as
+    HTML and/or PDF.
+
+    ``derivations``: True (default) derives every model of the study and the sweeps as
+    ``obsanalysis report`` does (a sweep's from the model copy it keeps), False leaves the
+    observability section out, or a dict ``{model: derivation}`` to use. A derivation or
+    section that fails raises, and no report is left behind. Other ``options`` as
+    :func:`obsanalysis.report.render.render_report` (``jobs``, ``cache``, ...).
+    """
     from .report.render import render_report as _render
+    from .textvalues import parse_sweep_dirs
 
     directory = (study.directory if isinstance(study, StudyResult)
                  else None if study is None else Path(study))
-    return ReportResult(_render(directory, out_dir, formats=tuple(formats), **options))
+    dirs = _sweep_dirs(sweeps)
+    dirs = parse_sweep_dirs(dirs) if isinstance(dirs, str) else dirs
+    if derivations is True:
+        from .diskcache import DiskCache
+        from .report.render import remove_reports
+        from .study.pipeline import report_models
+        from .symbolic.latex import derivations_for
+
+        try:
+            derivations = derivations_for(report_models(directory, dirs or []),
+                                          DiskCache.for_study(directory or Path(out_dir)))
+        except Exception:
+            remove_reports(out_dir, tuple(formats))
+            raise
+    elif derivations is False:
+        derivations = None
+    return ReportResult(_render(directory, out_dir, formats=tuple(formats),
+                                derivations=derivations, sweeps=dirs or None, **options))
 
 
-__all__ = ["SimulationResult", "StudyResult", "SweepResult", "ReportResult", "load_model",
-           "derive", "simulate", "run_study", "run_sweep", "report", "render_report"]
+# -- figures of results ----------------------------------------------------------------------
+
+def _plot_run(r: SimulationResult, what: tuple):
+    """The figure of :meth:`SimulationResult.plot`."""
+    import numpy as np
+    from matplotlib.figure import Figure
+
+    from .report import figures as F
+
+    known = ("path", "errors", "inputs")
+    bad = [w for w in what if w not in known]
+    if bad or not what:
+        raise InputError(f"what must be some of {', '.join(known)}, not {what!r}",
+                         param="what")
+    z = r.trajectory
+    m = int(np.asarray(z["u"]).shape[1]) if "inputs" in what else 0
+    rows = max(2 if "errors" in what else 1, m)
+    fig = Figure(figsize=(4.2 * len(what), 1.0 + 1.6 * rows), dpi=100,
+                 layout="constrained")
+    grid = fig.add_gridspec(rows, len(what))
+    col = 0
+    t = np.asarray(z["t"], dtype=float)
+    if "path" in what:
+        ax = fig.add_subplot(grid[:, col])
+        p, g = np.asarray(z["tracker"]), np.asarray(z["target"])
+        ax.plot(p[:, 0], p[:, 1], color=F.STYLES[0]["color"], label="vehicle")
+        ax.plot(*p[0], "o", mfc="white", color=F.STYLES[0]["color"])
+        ax.plot(g[:, 0], g[:, 1], color=F.TARGET_COLOUR, lw=3, alpha=0.6, label="target")
+        ax.plot(*g[-1], "*", color=F.TARGET_COLOUR, ms=12)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set(xlabel="x (m)", ylabel="y (m)", title="path")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        col += 1
+    if "errors" in what:
+        top = fig.add_subplot(grid[:rows // 2, col])
+        bottom = fig.add_subplot(grid[rows // 2:, col], sharex=top)
+        top.plot(t, z["est_error"], label="‖p − p̂‖")
+        Pp = F.position_covariance(z)
+        if Pp is not None:
+            top.fill_between(t, 0, F.two_sigma(Pp), alpha=0.2, label="EKF 2√tr P")
+        top.set(ylabel="estimation (m)", title="errors")
+        top.legend(fontsize=8)
+        bottom.plot(t, z["track_error"], color="black")
+        bottom.set(xlabel="t (s)", ylabel="tracking (m)")
+        for ax in (top, bottom):
+            ax.grid(alpha=0.3)
+        col += 1
+    if "inputs" in what:
+        u = np.asarray(z["u"], dtype=float)
+        names = list(r.summary.get("config", {}).get("input_names") or [])
+        names += [f"u{j + 1}" for j in range(len(names), m)]
+        first = None
+        for j in range(m):
+            ax = fig.add_subplot(grid[j, col], sharex=first)
+            first = first or ax
+            ax.stairs(u[:, j], t[: len(u) + 1], baseline=None)
+            for key in ("u_lo", "u_hi"):
+                b = np.asarray(z.get(key, []), dtype=float)
+                if j < b.size and np.isfinite(b[j]):
+                    ax.axhline(b[j], color="0.5", ls="--", lw=0.8)
+            ax.set_ylabel(names[j], fontsize=8)
+            ax.grid(alpha=0.3)
+            if j == 0:
+                ax.set_title("inputs (dashed: bounds)")
+        if first is not None:
+            ax.set_xlabel("t (s)")
+    return fig
+
+
+def _plot_sweep(w: SweepResult):
+    """The figure of :meth:`SweepResult.plot`."""
+    import numpy as np
+    from matplotlib.figure import Figure
+
+    cells = w.cells
+    fig = Figure(figsize=(4.6 * min(len(cells), 3), 3.8 * ((len(cells) + 2) // 3)), dpi=100,
+                 layout="constrained")
+    axes = np.atleast_1d(fig.subplots((len(cells) + 2) // 3, min(len(cells), 3),
+                                      squeeze=False).ravel())
+    for ax, c in zip(axes, cells):
+        pts = [p for p in c.get("points") or [] if p.get("runs")]
+        e = np.array([p["estimation_mean"] for p in pts], dtype=float)
+        t = np.array([p["tracking_mean"] for p in pts], dtype=float)
+
+        def bars(key, mean):
+            ci = np.array([p.get(key) or [np.nan, np.nan] for p in pts], dtype=float)
+            return np.clip(np.abs(ci - mean[:, None]).T, 0, None) if len(pts) else None
+        ax.errorbar(e, t, xerr=bars("estimation_ci95", e), yerr=bars("tracking_ci95", t),
+                    marker="o", capsize=2, lw=1.2)
+        for p, x, y in zip(pts, e, t):
+            ax.annotate(f"{p['alpha']:g}", (x, y), fontsize=7, xytext=(3, 3),
+                        textcoords="offset points")
+        where = [f"r0 = {c['initial_range']:g} m" if c.get("initial_range") is not None
+                 else "", f"σ = {c['range_std']:g} m" if c.get("range_std") is not None else ""]
+        ax.set_title(f"{w.data.get('metric')}, {w.data.get('target')}"
+                     + (f" ({', '.join(x for x in where if x)})" if any(where) else ""),
+                     fontsize=9)
+        ax.set(xlabel="mean estimation error (m)", ylabel="mean tracking error (m)")
+        ax.grid(alpha=0.3)
+    for ax in axes[len(cells):]:
+        ax.set_visible(False)
+    return fig
+
+
+__all__ = ["SimulationResult", "StudyResult", "SweepResult", "ReportResult", "Stats",
+           "load_model", "model_argument", "derive", "simulate", "run_settings", "run_study",
+           "run_sweep", "report", "render_report"]

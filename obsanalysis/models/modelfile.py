@@ -43,7 +43,7 @@ import keyword
 import math
 import unicodedata
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import MappingProxyType
 
@@ -111,6 +111,10 @@ class FileModel(Model):
     unknown_inputs: tuple = ()
     order_auto: bool = False
     closed_loop: Mapping = None  # what simulate needs (see _closed_loop); {} if nothing
+    # the file it was read from (absolute) and its text then: the model is that text,
+    # whatever the path holds later (obsanalysis.api runs a changed file's text as loaded)
+    source: str | None = field(default=None, compare=False, repr=False)
+    source_text: str | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
         super().__post_init__()
@@ -364,9 +368,18 @@ def parse_expression(text: str, symbols: Mapping[str, sp.Symbol], field: str) ->
 
 
 def _read(path: Path) -> dict:
+    return _read_text(path)[0]
+
+
+def _read_text(path: Path) -> tuple[dict, str]:
+    """``(table, text)`` of a model file."""
     from ..results import read_input_file  # at most MAX_INPUT_BYTES, as a config file
 
     text = read_input_file(path, "model file", error=ModelError)
+    return _parse_toml(text, path), text
+
+
+def _parse_toml(text: str, path: Path) -> dict:
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -635,6 +648,17 @@ def _build(data: dict) -> Model:
     )
 
 
+def loads_toml(text: str, path: str | Path) -> Model:
+    """The model of model-file ``text`` (as :func:`load_toml` reads it from ``path``,
+    which only names it in messages and ``source``)."""
+    path = Path(path)
+    try:
+        model = _build(_parse_toml(text, path))
+    except ModelError as e:
+        raise ModelError(f"{path}: {e}") from None
+    return replace(model, source=str(path.resolve()), source_text=text)
+
+
 def load_toml(path: str | Path) -> Model:
     """Read a TOML model file into a :class:`~obsanalysis.model.Model`.
 
@@ -659,8 +683,9 @@ def load_toml(path: str | Path) -> Model:
         and names the offending field.
     """
     path = Path(path)
-    data = _read(path)
+    data, text = _read_text(path)
     try:
-        return _build(data)
+        model = _build(data)
     except ModelError as e:
         raise ModelError(f"{path}: {e}") from None
+    return replace(model, source=str(path.resolve()), source_text=text)

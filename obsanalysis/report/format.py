@@ -5,6 +5,8 @@
   infinities read as missing too);
 * :func:`table_number`, :func:`ratio`, :func:`percent`: the templates' ``num``,
   ``ratio`` and ``pct`` filters (:data:`FILTERS`);
+* :func:`measure`, :func:`alpha`: errors and alphas with enough significant digits to
+  tell small values apart (the ``measure`` and ``alpha`` filters);
 * :func:`fixed`: a number with fixed decimals for the exported CSV and LaTeX tables.
 """
 
@@ -53,6 +55,26 @@ def percent(value) -> str:
     return "nan" if v != v else f"{100 * v:.0f} %"
 
 
+def measure(v, digits: int = 3) -> str:
+    """A measured value (an error in m, an objective, an interval end) with at least
+    ``digits`` significant digits: ``digits`` decimals from 0.1 up (``1.234``), else
+    ``digits`` significant ones (``0.0213``, ``0.000213``, ``2.13e-05``), so that small
+    values stay apart; ``–`` when :func:`number` reads it as missing."""
+    x = number(v)
+    if x is None:
+        return "–"
+    if x == 0:
+        return "0"
+    return f"{x:.{digits}f}" if abs(x) >= 0.1 else f"{x:#.{digits}g}"
+
+
+def alpha(v) -> str:
+    """A weight alpha as the grid gave it, to 6 significant digits (``0.5``, ``0.0001``,
+    ``1e-05``): two different alphas never print alike at the grids' resolution."""
+    x = number(v)
+    return "–" if x is None else f"{x:.6g}"
+
+
 def fixed(v, digits: int = 4) -> str:
     """``v`` with ``digits`` decimals for an exported table; ``""`` when :func:`number`
     reads it as missing."""
@@ -60,5 +82,6 @@ def fixed(v, digits: int = 4) -> str:
     return "" if x is None else f"{x:.{digits}f}"
 
 
-FILTERS = {"num": table_number, "ratio": ratio, "pct": percent}
+FILTERS = {"num": table_number, "ratio": ratio, "pct": percent, "measure": measure,
+           "alpha": alpha}
 """The jinja2 filters of :func:`obsanalysis.report.render.environment`."""

@@ -111,13 +111,7 @@ def _derivation(name: str, d: dict, math: MathRenderer) -> dict:
         words = [w.replace("(explore them with --when)", "(one such set, u2 = 0, is analysed "
                            "below)") for w in words]
     plain = d.get("rank_loss_conditions") or []
-    conditions = []
-    for i in range(max(len(words), len(plain), len(formulas))):
-        conditions.append({
-            "words": words[i] if i < len(words) else "",
-            "formula": math(formulas[i]) if i < len(formulas) else None,
-            "text": plain[i] if i < len(plain) else "",
-        })
+    conditions = _conditions(words, plain, formulas, math)
     O = d.get("observability_matrix") or []
     reading = d.get("reading") or {}
     return {
@@ -138,6 +132,29 @@ def _derivation(name: str, d: dict, math: MathRenderer) -> dict:
         "big": big, "rank_words": rank_method_words(d.get("rank_method")),
         "static": _static_words(d), "cases": [_case(c) for c in d.get("cases") or []],
     }
+
+
+def _conditions(words, plain, formulas, math) -> list:
+    """The rank-loss conditions as ``[{words, formula, text}]``: each condition with its
+    explanation (the entry of ``rank_loss_explained`` that starts ``"<condition> = 0:"``,
+    its prefix dropped where the formula is shown), and the explanations that belong to
+    no condition (the generic rank, a note) on their own."""
+    out, used = [], set()
+    for i, c in enumerate(plain):
+        head = f"{c} = 0:"
+        j = next((k for k, w in enumerate(words) if k not in used and str(w).startswith(head)),
+                 None)
+        formula = math(formulas[i]) if i < len(formulas) else None
+        if j is not None:
+            used.add(j)
+            text = str(words[j])
+            words_i = text[len(head):].strip() if formula is not None else text
+        else:
+            words_i = ""
+        out.append({"words": words_i, "formula": formula, "text": c})
+    rest = [{"words": str(w), "formula": None, "text": ""} for k, w in enumerate(words)
+            if k not in used]
+    return rest + out
 
 
 def _slug(name: str) -> str:

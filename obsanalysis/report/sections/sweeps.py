@@ -18,8 +18,9 @@ from ...stats import (
     weighted_argmin,
     weighted_objective,
 )
-from ..context import METRIC_WORDS, Context
-from ..format import number
+from ..context import METRIC_WORDS, MIN_SEEDS, Context
+from ..format import alpha as alpha_text
+from ..format import measure, number
 from ..load import Sweep
 
 
@@ -38,8 +39,17 @@ def _usable(p) -> bool:
 def _ci_words(mean, ci) -> str:
     lo, hi = (ci or [None, None])[:2] if isinstance(ci, (list, tuple)) else (None, None)
     if number(lo) is None or number(hi) is None or lo == hi:
-        return f"{mean:.3f} m"
-    return f"{mean:.3f} m (95 % CI {lo:.3f} to {hi:.3f})"
+        return f"{measure(mean)} m"
+    return f"{measure(mean)} m (95 % CI {measure(lo)} to {measure(hi)})"
+
+
+def provisional_words(seeds) -> str:
+    """``provisional: 2 seeds, fewer than 8`` for a front or interval on fewer than
+    :data:`~obsanalysis.report.context.MIN_SEEDS` seeds per point, else empty."""
+    n = min(seeds) if isinstance(seeds, (list, tuple, set)) else seeds
+    n = int(n or 1)
+    return f"provisional: {n} seed{'s' if n != 1 else ''}, fewer than {MIN_SEEDS}" \
+        if n < MIN_SEEDS else ""
 
 
 def objective(p, weights) -> float:
@@ -49,15 +59,17 @@ def objective(p, weights) -> float:
 
 
 def _alpha_list(alphas) -> str:
-    return ", ".join(f"{a:g}" for a in alphas)
+    return ", ".join(alpha_text(a) for a in alphas)
 
 
-def recommend(model: str, target: str, sweeps, weights: dict) -> dict | None:
+def recommend(model: str, target: str, sweeps, weights: dict, setting: str = "") -> dict | None:
     """The (metric, alpha) minimising the weighted objective over a scenario's sweeps.
 
-    Returns ``{"metric", "alpha", "objective", "point", "pareto": [(metric, alpha)],
-    "runner_up", "text"}``, the sentence generated from these numbers alone; None when
-    no point of any sweep has finished runs.
+    ``sweeps`` are of one setting (initial range and noise: one cell of their grids,
+    :func:`build_fronts` groups them so), ``setting`` says which in words. Returns
+    ``{"metric", "alpha", "objective", "point", "pareto": [(metric, alpha)],
+    "runner_up", "text", "provisional"}``, the sentence generated from these numbers
+    alone; None when no point of any sweep has finished runs.
     """
     cands = [(sw.metric, p) for sw in sweeps for p in sw.points if _usable(p)]
     if not cands:
@@ -74,12 +86,13 @@ def recommend(model: str, target: str, sweeps, weights: dict) -> dict | None:
     wt, we = float(weights.get("tracking", 1.0)), float(weights.get("estimation", 1.0))
     seeds = sorted({sw.seeds for sw in sweeps})
     n_runs = sum(int(p.get("runs") or 0) for _m, p in cands)
-    text = (f"For the {model} with a {target} target, {metric} "
-            f"({METRIC_WORDS.get(metric, metric)}) at α = {best['alpha']:g} minimises "
+    where = f" ({setting})" if setting else ""
+    text = (f"For the {model} with a {target} target{where}, {metric} "
+            f"({METRIC_WORDS.get(metric, metric)}) at α = {alpha_text(best['alpha'])} minimises "
             f"{wt:g} × mean tracking error + {we:g} × mean estimation error over the "
             f"{len(cands)} (metric, α) points swept ({n_runs} runs, "
             f"{'/'.join(str(s) for s in seeds)} seed{'s' if seeds != [1] else ''} per grid "
-            f"cell): {obj:.3f} m, with mean tracking error "
+            f"cell): {measure(obj)} m, with mean tracking error "
             f"{_ci_words(best['tracking_mean'], best.get('tracking_ci95'))} and mean "
             f"estimation error {_ci_words(best['estimation_mean'], best.get('estimation_ci95'))}.")
     div = number(best.get("divergence_fraction"))
@@ -90,24 +103,28 @@ def recommend(model: str, target: str, sweeps, weights: dict) -> dict | None:
         rel = (r_obj - obj) / obj if obj else None
         how = ("." if rel is None else " (a tie: within 1 %)." if rel < 0.01
                else f" ({100 * rel:.0f} % more).")
-        text += (f" The best of another metric, {runner[0]} at α = {runner[1]['alpha']:g}, "
-                 f"reaches {r_obj:.3f} m" + how)
+        text += (f" The best of another metric, {runner[0]} at α = "
+                 f"{alpha_text(runner[1]['alpha'])}, reaches {measure(r_obj)} m" + how)
     if float(best["alpha"]) == 1.0:
         text += (" At α = 1 the cost has no observability term (pure tracking), so there the "
                  "metric makes no difference.")
         below = next(((m, p) for m, p in scored if float(p["alpha"]) < 1.0), None)
         if below is not None:
             text += (f" The best point that does weigh observability is {below[0]} at "
-                     f"α = {below[1]['alpha']:g}, with {objective(below[1], weights):.3f} m.")
+                     f"α = {alpha_text(below[1]['alpha'])}, with "
+                     f"{measure(objective(below[1], weights))} m.")
     by_metric = {}
     for m, a in par:
         by_metric.setdefault(m, []).append(a)
     text += (" Pareto-optimal (no other point has both a lower mean tracking and a lower mean "
              "estimation error): " + "; ".join(f"{m} at α = {_alpha_list(a)}"
                                                for m, a in by_metric.items()) + ".")
+    prov = provisional_words(seeds)
+    if prov:
+        text += f" Provisional: {prov.split(': ', 1)[1]} per point."
     return {"metric": metric, "alpha": float(best["alpha"]), "objective": obj, "point": best,
-            "pareto": par, "runner_up": runner, "text": text, "weights": {"tracking": wt,
-                                                                          "estimation": we}}
+            "pareto": par, "runner_up": runner, "text": text, "provisional": bool(prov),
+            "weights": {"tracking": wt, "estimation": we}}
 
 
 def _grid_words(sw: Sweep) -> str:
@@ -119,8 +136,49 @@ def _grid_words(sw: Sweep) -> str:
     return " × ".join(parts)
 
 
+def _setting_key(sw: Sweep, cell: dict) -> tuple:
+    """What a front can be compared with: the same (initial range, range noise) cell,
+    or, for an older sweep that pooled its grid, the same grid pooled alike."""
+    if cell.get("pooled"):
+        return ("pooled",) + sw.kind
+    return ("cell", cell.get("initial_range"), cell.get("range_std"))
+
+
+def setting_words(key: tuple) -> str:
+    """A comparison setting in words (empty for the model's own initial range and noise)."""
+    if key[0] == "pooled":
+        parts = []
+        if key[1]:
+            parts.append(f"initial ranges {_alpha_list(key[1])} m")
+        if key[2]:
+            parts.append(f"range noise {_alpha_list(key[2])} m")
+        return ("pooled over " + " × ".join(parts) + ": an older sweep that kept no front "
+                "per grid cell")
+    parts = [f"initial range {key[1]:g} m" if key[1] is not None
+             else "the model's own initial state"]
+    if key[2] is not None:
+        parts.append(f"range noise {key[2]:g} m")
+    return ", ".join(parts)
+
+
+def _units(group) -> dict:
+    """``{setting key: [sweep views]}``: each sweep's fronts per grid cell (a view is the
+    sweep with ``points`` and ``best`` of that cell), grouped by setting."""
+    import dataclasses
+
+    units: dict = {}
+    for sw in group:
+        for cell in sw.cells:
+            view = dataclasses.replace(sw, points=list(cell.get("points") or []),
+                                       best=cell.get("best"))
+            units.setdefault(_setting_key(sw, cell), []).append(view)
+    return units
+
+
 def build_fronts(ctx: Context) -> dict | None:
-    """Per scenario: the trade-off fronts of all its metrics and a generated recommendation.
+    """Per scenario and setting (a grid cell: initial range and range noise): the
+    trade-off fronts of all its metrics and a generated recommendation. Fronts of
+    different settings are never compared, nor pooled.
 
     Left out (None) unless the report was given sweeps (``obsanalysis report --fronts``).
     """
@@ -129,32 +187,46 @@ def build_fronts(ctx: Context) -> dict | None:
         return None
     items = []
     for (model, target), group in _scenarios(sweeps).items():
-        weights = group[0].weights
-        mixed = any(sw.weights != weights for sw in group)
-        rec = recommend(model, target, group, weights)
-        rows = []
-        for sw in group:
-            ok = [p for p in sw.points if _usable(p)]
-            i = weighted_argmin(front_points(ok), front_weights(weights))
-            b = None if i is None else ok[i]
-            rows.append({"metric": sw.metric, "words": METRIC_WORDS.get(sw.metric, sw.metric),
-                         "best": b, "objective": objective(b, weights) if b else None,
-                         "missing": [p["alpha"] for p in sw.points if not _usable(p)],
-                         "pareto": [p["alpha"] for p in ok if p.get("pareto")],
-                         "grid": _grid_words(sw), "n_alphas": len(sw.points)})
-        metrics = ", ".join(sw.metric for sw in group)
-        ensemble = "; ".join(dict.fromkeys(_grid_words(sw) for sw in group))
-        fig = ctx.figure(
-            f"Trade-off fronts, {model}, {target} target ({metrics}): mean tracking error "
-            f"against mean estimation error over {ensemble} per α (labelled), bars the 95 % "
-            f"intervals; filled points are Pareto-optimal within their metric, ringed ones "
-            f"over all metrics, the square is the recommendation.",
-            "front_figure", {sw.metric: sw.points for sw in group},
-            overall=rec["pareto"] if rec else None,
-            best=(rec["metric"], rec["alpha"]) if rec else None)
-        items.append({"model": model, "target": target, "recommendation": rec, "rows": rows,
-                      "figure": fig, "weights": weights, "mixed_weights": mixed})
+        units = _units(group)
+        for key, views in units.items():
+            items.append(_front_item(ctx, model, target, key, views, several=len(units) > 1))
     return {"items": items}
+
+
+def _front_item(ctx: Context, model: str, target: str, key: tuple, group: list,
+                several: bool) -> dict:
+    weights = group[0].weights
+    mixed = any(sw.weights != weights for sw in group)
+    setting = setting_words(key)
+    rec = recommend(model, target, group, weights, setting)
+    rows = []
+    for sw in group:
+        ok = [p for p in sw.points if _usable(p)]
+        i = weighted_argmin(front_points(ok), front_weights(weights))
+        b = None if i is None else ok[i]
+        rows.append({"metric": sw.metric, "words": METRIC_WORDS.get(sw.metric, sw.metric),
+                     "best": b, "objective": objective(b, weights) if b else None,
+                     "missing": [alpha_text(p["alpha"]) for p in sw.points if not _usable(p)],
+                     "pareto": [alpha_text(p["alpha"]) for p in ok if p.get("pareto")],
+                     "grid": f"{sw.seeds} seed{'s' if sw.seeds != 1 else ''}",
+                     "provisional": provisional_words(sw.seeds),
+                     "n_alphas": len(sw.points)})
+    metrics = ", ".join(sw.metric for sw in group)
+    seeds = sorted({sw.seeds for sw in group})
+    prov = provisional_words(seeds)
+    where = f", {setting}" if setting else ""
+    fig = ctx.figure(
+        f"Trade-off fronts, {model}, {target} target{where} ({metrics}): mean tracking error "
+        f"against mean estimation error over {'/'.join(map(str, seeds))} seed"
+        f"{'s' if seeds != [1] else ''} per α (labelled), bars the 95 % intervals"
+        + (f" ({prov})" if prov else "") + "; filled points are Pareto-optimal within "
+        f"their metric, ringed ones over all metrics, the square is the recommendation.",
+        "front_figure", {sw.metric: sw.points for sw in group},
+        overall=rec["pareto"] if rec else None,
+        best=(rec["metric"], rec["alpha"]) if rec else None)
+    return {"model": model, "target": target, "setting": setting, "several": several,
+            "pooled": key[0] == "pooled", "recommendation": rec, "rows": rows, "figure": fig,
+            "weights": weights, "mixed_weights": mixed, "provisional": prov}
 
 
 def _runs_of_alphas(alphas, alive) -> str:
