@@ -42,6 +42,17 @@ SOLVERS = ("auto", "sqp", "sqp-stages", "rti", "fatrop", "fatrop-stages", "ipopt
 # other states taken from their measurements), "full" (every state not measured exactly,
 # every output fused) or "auto" (the plant's choice: position for the catalogue)
 FILTERS = ("auto", "position", "full")
+# the observability terms of the cost (obsanalysis.nmpc.information): the paper's O_p of
+# the range output, or the position information from every fused output given the other
+# unknown states; "auto" is the plant's choice (paper for the catalogue, information for
+# model files)
+METRIC_FORMS = ("auto", "paper", "information")
+# the cost's scaling: raw (the paper's), or each term divided by its scale on the first
+# plan of the run (obsanalysis.nmpc.controller.NMPC.normalisation); "auto": the plant's
+NORMALISE = ("auto", "none", "first_plan", "each_plan")
+# O4's Gramian: from the filter's current information ("filter", O4 with memory) or from
+# zero over the plan ("none")
+GRAMIAN_PRIORS = ("filter", "none")
 
 ASSUMPTIONS = {
     "duration": "simulated time per run (paper: not given)",
@@ -116,6 +127,9 @@ class NMPCSettings:
     solver_timeout: float | None = None  # s; "fatrop-stages" in a child process (isolated.py)
     # s; every NMPC solve is bounded by it (watchdog.py): past it the step goes to IPOPT
     solve_time_limit: float = 20.0
+    metric_form: str = METRIC_FORMS[0]
+    normalise: str = NORMALISE[0]
+    gramian_prior: str = GRAMIAN_PRIORS[0]
 
 
 @dataclass(frozen=True)
@@ -321,6 +335,11 @@ def _check(c: Settings, spec: PlantSpec | None = None):
     _number("divergence.error", d.error, lo=0, hi=LIMITS["length"])
     if n.solver not in SOLVERS:
         raise ConfigError(f"unknown solver {n.solver!r}: choose {', '.join(SOLVERS)}")
+    for name, value, allowed in (("metric_form", n.metric_form, METRIC_FORMS),
+                                 ("normalise", n.normalise, NORMALISE),
+                                 ("gramian_prior", n.gramian_prior, GRAMIAN_PRIORS)):
+        if value not in allowed:
+            raise ConfigError(f"unknown {name} {value!r}: choose {', '.join(allowed)}")
     if n.solver_timeout is not None:
         _number("solver_timeout", n.solver_timeout, lo=0, lo_open=True,
                 hi=LIMITS["solver_timeout"])

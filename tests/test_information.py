@@ -95,3 +95,90 @@ def test_prior_information_is_the_inverse_and_a_pseudo_inverse_when_singular():
     np.testing.assert_allclose(inf.prior_information(P) @ P, np.eye(2), atol=1e-12)
     S = np.array([[1.0, 0.0], [0.0, 0.0]])
     np.testing.assert_allclose(inf.prior_information(S), S, atol=1e-12)
+
+
+# -- O4: the Gramian against its closed form, and with memory ------------------------------
+
+def _circle_gramian(rho, v, dt, N, sigma, radial=False):
+    """Range with known velocity (Euler steps of the position by the velocity inputs) along
+    a circle of radius ``rho`` at speed ``v`` (or radially outwards): the Gramian of the
+    initial position after N stages, by :func:`gramian_step` through the plan."""
+    from obsanalysis.nmpc.problem import gramian_step
+
+    x0 = ca.SX.sym("x0", 2)
+    xs, u = ca.SX.sym("x", 2), ca.SX.sym("u", 2)
+    F = ca.Function("F", [xs, u], [xs + dt * u])
+    p = ca.SX.sym("p", 0)
+    h = ca.Function("h", [xs, p], [ca.sqrt(ca.sumsqr(xs))])
+    theta = v * dt / rho
+    pts = ([[rho + v * dt * k, 0.0] for k in range(N + 1)] if radial else
+           [[rho * np.cos(k * theta), rho * np.sin(k * theta)] for k in range(N + 1)])
+    W, x = ca.SX.zeros(2, 2), x0
+    for k in range(N):
+        uk = (np.array(pts[k + 1]) - np.array(pts[k])) / dt  # the known velocity
+        x = F(x, uk)
+        W = gramian_step(W, h, x, p, x0, (0, 1), sigma**2)
+    return np.asarray(ca.Function("W", [x0], [W])(pts[0]))
+
+
+@pytest.mark.parametrize("N,v,dt,rho,sigma", [(5, 0.3, 0.2, 10.0, 0.1), (20, 1.0, 0.5, 4.0, 0.5),
+                                              (50, 0.5, 0.2, 2.0, 1.0)])
+def test_o4_gramian_on_a_circle_has_the_closed_form_lambda_min(N, v, dt, rho, sigma):
+    """lambda_min(W_N) = (N/2 - |sin N theta| / (2 |sin theta|)) / sigma^2, theta = v dt/rho
+    (the unit vectors to the beacon turn by theta a stage)."""
+    W = _circle_gramian(rho, v, dt, N, sigma)
+    theta = v * dt / rho
+    want = (N / 2 - abs(np.sin(N * theta)) / (2 * abs(np.sin(theta)))) / sigma**2
+    assert np.linalg.eigvalsh(W)[0] == pytest.approx(want, rel=1e-9, abs=1e-12)
+
+
+def test_o4_gramian_on_a_radial_path_is_singular():
+    W = _circle_gramian(5.0, 0.4, 0.2, 10, 0.1, radial=True)
+    assert np.linalg.eigvalsh(W)[0] == pytest.approx(0.0, abs=1e-9)
+    assert np.linalg.eigvalsh(W)[1] == pytest.approx(10 / 0.1**2, rel=1e-9)
+
+
+def _nmpc(metric="O4", form="paper", prior="filter", normalise="none", alpha=0.5):
+    from obsanalysis.runtime.closed_loop import build, resolve
+    from obsanalysis.settings import make_settings
+
+    cfg = make_settings({"nmpc": {"metric_form": form, "gramian_prior": prior,
+                                  "normalise": normalise, "solver": "ipopt"}},
+                        model="unicycle", target="static", metric=metric, alpha=alpha,
+                        duration=2.0)
+    return build(resolve(cfg)).nmpc
+
+
+def test_o4_with_memory_adds_the_filter_information_to_the_plan():
+    """J0 is the inverse of the filter's position covariance: a filter that already knows
+    the position well raises the objective's information by exactly that amount."""
+    nm = _nmpc()
+    assert nm.layout.nj == 2 and nm.problem.prior == "filter"
+    P = np.diag([0.04, 0.09, 0.0])
+    J0 = nm._prior(P[:2, :2] if nm.problem.ekf.est == (0, 1) else P)
+    np.testing.assert_allclose(J0, np.diag([25.0, 1 / 0.09]), rtol=1e-12)
+    none = _nmpc(prior="none")
+    assert none.layout.nj == 0
+
+
+def test_normalisation_scales_are_the_spread_of_the_terms_over_the_probes():
+    nm = _nmpc(metric="O2", normalise="first_plan")
+    assert nm.layout.na == 2
+    x0, u0 = np.array([8.0, -6.0, 0.3]), np.array([0.0, 0.0])
+    ps = np.zeros((2, nm.N))
+    sT, sO = nm.normalisation(x0, u0, ps)
+    # by hand: the objective at each probe with the weights (1, 0) and (0, 1)
+    lo, hi = nm.u_lo, nm.u_hi
+    probes = [u0, (lo + hi) / 2] + [np.array([(lo, hi)[a][0], (lo, hi)[b][1]])
+                                    for a in (0, 1) for b in (0, 1)]
+    T = [float(nm._objective(nm._tile(u), nm.layout.pack(x0, u0, (1, 0), ps)))
+         for u in probes]
+    O = [float(nm._objective(nm._tile(u), nm.layout.pack(x0, u0, (0, 1), ps)))
+         for u in probes]
+    assert sT == pytest.approx(max(T) - min(T)) and sO == pytest.approx(max(O) - min(O))
+    assert sT > 0 and sO > 0
+
+
+def test_raw_cost_keeps_the_papers_layout():
+    nm = _nmpc(metric="O1", prior="none")
+    assert nm.layout.na == 1 and nm.layout.nj == 0 and nm._objective is None

@@ -76,6 +76,12 @@ class PlantSpec:
         Settings (by bare name) of the paper's own setting where this plant's defaults
         depart from it (the fish: the paper's 0.2 s step and 1 s horizon): the study runs
         one cell in that setting beside ours, as the evidence for the departure.
+    metric_form : {"paper", "information"}
+        What ``[nmpc] metric_form = "auto"`` means: the catalogue keeps the paper's O_p
+        (its tables do not move), a model file's planner sees every fused output.
+    normalise : {"none", "first_plan", "each_plan"}
+        What ``[nmpc] normalise = "auto"`` means: the paper's raw cost for the catalogue,
+        each step's scales for a model file (alpha means the same on any model).
     """
 
     name: str
@@ -96,6 +102,8 @@ class PlantSpec:
     departures: Callable[[dict, dict], list] | None = None
     not_given: tuple = ()
     paper_setting: dict = field(default_factory=dict)
+    metric_form: str = "information"
+    normalise: str = "each_plan"
 
 
 def _unicycle_defaults() -> dict:
@@ -181,13 +189,14 @@ PLANTS: dict[str, PlantSpec] = {
     # the paper's position filter: its Tables are judged with it (the full filter against
     # it on Tables I-VI: benchmarks/bench_filters.py, README "The filter")
     "unicycle": PlantSpec("unicycle", _unicycle_defaults, quick_duration=30.0,
-                          filter="position",
+                          filter="position", metric_form="paper", normalise="none",
                           input_labels=("u₁ speed (m/s)", "u₂ turn rate (rad/s)")),
     # the fish's rotation matrix is re-orthonormalised after each step, which an EKF on
     # its 18 states would not see: its filter stays on the position
     "fish": PlantSpec("fish", _fish_defaults, quick_duration=60.0,
                       post_step=_fish_post_step, supervisor=_fish_supervisor,
                       notes=_fish_notes, slow_build=True, filter="position",
+                      metric_form="paper", normalise="none",
                       front_metrics=("O1", "O2"),  # O3: not in the study
                       input_labels=("u₁ = m₀ (kg)", "u₂ = r_p1 (m)", "u₃ = δ (rad)"),
                       departures=_fish_departures,

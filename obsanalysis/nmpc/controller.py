@@ -82,13 +82,21 @@ class NMPC:
         ``fatrop-stages`` only: each solve in a child process killed past it.
     time_limit : float, optional
         IPOPT's wall-time limit (and the watchdog's, :mod:`obsanalysis.nmpc.watchdog`).
+    info : casadi.Function, optional
+        The information form's metrics (``[nmpc] metric_form = "information"``,
+        :class:`~obsanalysis.nmpc.problem.Problem`).
+    normalise : {"none", "first_plan", "each_plan"}
+        Divide each term of the cost by its scale (:meth:`normalisation`): on the simple
+        plans of the first step of a run, or on each step's warm start.
+    prior : {"none", "filter"}
+        O4's Gramian from zero over the plan, or from the filter's information.
     """
 
     def __init__(self, F: ca.Function, mf: ModelFunctions, metric: str, N: int, dt: float,
                  u_lo, u_hi, du_max, ekf: EKFFunctions | None = None, Q=None, R=None,
                  max_iter: int = 100, tol: float = 1e-6, solver: str = DEFAULT_SOLVER,
                  fixed_p=None, timeout: float | None = None, time_limit: float | None = None,
-                 h=None):
+                 h=None, info=None, normalise: str = "none", prior: str = "none"):
         if solver not in SOLVERS:
             raise ConfigError(f"unknown NMPC solver {solver!r}: choose {', '.join(SOLVERS)}")
         kinds = presets.primary(solver, metric, mf.nx, isolated=timeout is not None)
@@ -99,9 +107,14 @@ class NMPC:
         self.metric = metric
         self.u_lo, self.u_hi = np.asarray(u_lo, float), np.asarray(u_hi, float)
         self.du = np.asarray(du_max, float) * dt
-        self.problem = Problem(F, mf, metric, N, self.du, ekf, Q, R, h)
+        self.problem = Problem(F, mf, metric, N, self.du, ekf, Q, R, h, info,
+                               normalise != "none", prior)
         self.layout = self.problem.layout
         nlp = single_shooting(self.problem)
+        self._objective = (ca.Function("objective", [nlp["x"], nlp["p"]], [nlp["f"]])
+                           if normalise != "none" else None)
+        self.scales = None  # (s_T, s_O) of this run's first plan (normalise)
+        self.rescale = normalise == "each_plan"
         opts = ipopt_solvers.options(max_iter, tol, time_limit)
         self.time_limit = time_limit
         self._ipopt_build = (nlp, opts)
@@ -189,6 +202,7 @@ class NMPC:
     def reset(self):
         """Forget the warm start (a new run begins); solvers with a memory start anew."""
         self._plan = None
+        self.scales = None
         self._lam_x[:] = 0
         self._lam_g[:] = 0
         for _, s in self.attempts():
@@ -244,8 +258,14 @@ class NMPC:
             guess = self._tile(np.clip(u_prev, lo, hi))
         else:
             guess = np.clip(self._shift(self._plan), self.lbx, self.ubx)
-        p = self.layout.pack(x0, u_prev, alpha, p_stage,
-                             P0 if self.layout.covariance else None)
+        J0 = self._prior(P0) if self.layout.nj else None
+        if self._objective is not None:
+            if self.scales is None or self.rescale:
+                plan = None if self._plan is None else guess
+                self.scales = self.normalisation(x0, u_prev, p_stage, P0, J0, lo, hi, plan)
+            weights = (alpha / self.scales[0], (1 - alpha) / self.scales[1])
+        p = self.layout.pack(x0, u_prev, weights if self._objective is not None else alpha,
+                             p_stage, P0 if self.layout.covariance else None, J0)
         # kept so that a benchmark can solve the same step with another solver
         self.last_args = args = dict(x0=guess, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg,
                                      ubg=self.ubg, lam_x0=self._shift(self._lam_x),
@@ -288,6 +308,50 @@ class NMPC:
             return SolveResult(u=plan[0].copy(), plan=plan, ok=True, iterations=iters,
                                solve_ms=ms, status=status, retried=retried, killed=killed,
                                solver=tried[-1])
+
+    def _prior(self, P0) -> np.ndarray:
+        """O4's prior ``J0``: the filter's information about the position, the inverse of
+        the position block of ``P0`` (paper form), or ``P0^-1`` over every estimated
+        state (information form; the Schur complement is taken in the NLP)."""
+        from .information import prior_information
+
+        P0 = np.asarray(P0, float)
+        if self.layout.nj == 2 and self.problem.info is None:
+            i = list(self.problem.ekf.position)[:2]
+            P0 = P0[np.ix_(i, i)]
+        return prior_information(P0)
+
+    def normalisation(self, x0, u_prev, p_stage, P0=None, J0=None, lo=None, hi=None,
+                      plan=None) -> tuple[float, float]:
+        """The scales ``(s_T, s_O)`` of a normalised cost at the first step of a run.
+
+        ``s_T`` and ``s_O`` are the largest values that the tracking term
+        ``sum_k ||tau_e(x_k)||^2`` and ``|sum_k O_k|`` take over a set of simple plans
+        from the current state: the held input and the constant inputs at the centre and
+        the corners of the input box. The cost is then ``alpha T / s_T + (1 - alpha)
+        O / s_O``: both terms are of order one on this step, on any model and for any
+        units, so that alpha trades comparable quantities. A scale that is zero on every
+        probe (no information on any simple plan) is taken as 1.
+        """
+        lo = self.u_lo if lo is None else lo
+        hi = self.u_hi if hi is None else hi
+        held = np.clip(np.asarray(u_prev, float), lo, hi)
+        box = [np.where(np.isfinite(v), v, held) for v in (lo, hi)]
+        probes = [self._tile(held), self._tile((box[0] + box[1]) / 2)]
+        for corner in np.ndindex(*(2,) * self.nu):
+            probes.append(self._tile(np.array([box[c][i] for i, c in enumerate(corner)])))
+        if plan is not None:  # each_plan: the warm start of this step too
+            probes.append(np.asarray(plan, float))
+        T, O = [], []
+        for U in probes:
+            for w, out in (((1.0, 0.0), T), ((0.0, 1.0), O)):
+                p = self.layout.pack(x0, u_prev, w, p_stage,
+                                     P0 if self.layout.covariance else None, J0)
+                out.append(float(self._objective(U, p)))
+        sT, sO = max(T) - min(T), max(O) - min(O)
+        finite = np.isfinite([sT, sO])
+        return (float(sT) if finite[0] and sT > 1e-12 else 1.0,
+                float(sO) if finite[1] and sO > 1e-12 else 1.0)
 
     def _fallback(self, u_prev, iters, ms, status, retried=False, killed=False):
         """The last attempt: the shifted plan; the warm start is dropped."""

@@ -82,7 +82,9 @@ def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: in
     compiler.
     """
     ns = phi.size1_out(0)
-    s, u, p, a = ca.SX.sym("s", ns), ca.SX.sym("u", nu), ca.SX.sym("p", npar), ca.SX.sym("a")
+    na = stage_cost.size1_in(2)  # 1: alpha; 2: the weights of a normalised cost
+    s, u, p, a = (ca.SX.sym("s", ns), ca.SX.sym("u", nu), ca.SX.sym("p", npar),
+                  ca.SX.sym("a", na))
     lam = ca.SX.sym("lam", ns)
     su = ca.vertcat(s, u)
     hess_phi = ca.Function("stage_hess_phi", [s, u, p, lam], [_finite(
@@ -94,7 +96,9 @@ def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: in
                           [_finite(ca.jacobian(sn, s)), _finite(ca.jacobian(sn, u))])
     st = ns + nu
     nw = (N + 1) * ns + N * nu
-    layout = Layout(nx, nu, npar, N, ns > nx + nu)
+    n_packed = ns - nx - nu  # the covariance's upper triangle, ne (ne + 1) / 2
+    ne = int(round((np.sqrt(8 * n_packed + 1) - 1) / 2)) if n_packed else 2
+    layout = Layout(nx, nu, npar, N, n_packed > 0, ne, na=na)
     W, P = ca.MX.sym("x", nw), ca.MX.sym("p", layout.size)
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", N * st)
     v = layout.unpack(P)
@@ -214,8 +218,9 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
     objective factor ``lam_f``).
     """
     nx, nu, npar = F.size1_in(0), F.size1_in(1), F.size1_in(2)
+    na = stage_cost.size1_in(3)  # 1: alpha; 2: the weights of a normalised cost
     x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
-    a = ca.SX.sym("alpha")
+    a = ca.SX.sym("alpha", na)
     xn = F(x, u, p)
     stage = ca.Function("gn_stage", [x, u, p],
                         [xn, ca.jacobian(xn, x), ca.jacobian(xn, u)])
@@ -227,7 +232,7 @@ def gauss_newton(F: ca.Function, stage_cost: ca.Function, N: int,
         hess_dyn = stage_hessian(F)
 
     Uv = ca.MX.sym("x", nu * N)
-    layout = Layout(nx, nu, npar, N, False)
+    layout = Layout(nx, nu, npar, N, False, na=na)
     P = ca.MX.sym("p", layout.size)
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", nu * N)
     v = layout.unpack(P)
@@ -306,7 +311,7 @@ def rollout_gradient(F: ca.Function, stage_cost: ca.Function, N: int) -> ca.Func
     that keeps its Hessian costs.
     """
     nx, nu, npar = F.size1_in(0), F.size1_in(1), F.size1_in(2)
-    layout = Layout(nx, nu, npar, N, False)
+    layout = Layout(nx, nu, npar, N, False, na=stage_cost.size1_in(3))
     Uv, P = ca.MX.sym("x", nu * N), ca.MX.sym("p", layout.size)
     v = layout.unpack(P)
     xk, alpha, pm = v["x0"], v["alpha"], v["p_stage"]

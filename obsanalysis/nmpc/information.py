@@ -46,30 +46,78 @@ EIG_EPS = 1e-12
 eigenvalues are equal, e.g. at rest where I_p = 0)."""
 
 
-def weighted_rows(f, h, nx: int, nu: int, np_: int, std) -> ca.Function:
-    """``G(x, u, p)``: the noise-weighted Lie rows ``[grad L^0 y; grad L^1 y] / sigma`` of
-    the fused outputs ``y = h(x, p)`` (``std``: their noise standard deviations)."""
+def weighted_rows(f, h, nx: int, nu: int, np_: int, std, order: int = 1) -> ca.Function:
+    """``G(x, u, p)``: the noise-weighted Lie rows ``[grad L^0 y; ...; grad L^order y] /
+    sigma`` of the fused outputs ``y = h(x, p)`` (``std``: their noise standard
+    deviations; inputs held constant, as in eq. 7)."""
     x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", np_)
     y = h(x, p)
     std = np.asarray(std, float).ravel()
     if y.numel() != std.size:
         raise ValueError(f"std needs {y.numel()} entries, one per fused output")
-    L1 = ca.jtimes(y, x, f(x, u, p))  # (dy/dx) f, forward mode
-    w = ca.DM(np.concatenate([1 / std, 1 / std]))
-    G = ca.jacobian(ca.vertcat(y, L1), x) * ca.repmat(w, 1, nx)
+    L, rows = y, [y]
+    for _ in range(order):
+        L = ca.jtimes(L, x, f(x, u, p))  # L^{k+1} y = (d L^k y / dx) f, forward mode
+        rows.append(L)
+    w = ca.DM(np.tile(1 / std, order + 1))
+    G = ca.jacobian(ca.vertcat(*rows), x) * ca.repmat(w, 1, nx)
     return ca.Function("G", [x, u, p], [G], ["x", "u", "p"], ["G"])
+
+
+MAX_ORDER = 4
+"""Highest Lie order the planner's information goes to (:func:`information_order`)."""
+
+
+def information_order(f, h, nx: int, nu: int, np_: int, std, position, unknown, p0,
+                      rng=None, points: int = 4) -> tuple[int, int]:
+    """``(order, rank)``: the smallest Lie order (1 to :data:`MAX_ORDER`) at which the
+    noise-weighted rows over the ``unknown`` states reach their generic rank, and that rank
+    (evaluated at random states and inputs; ``p0`` the parameter values).
+
+    The paper's two orders suffice when the position is the only unknown; with unmeasured
+    states (a speed, a heading) the position given them needs more: at order 1 a range and
+    a compass inform three of the vessel's four unknowns, and the position information
+    given the speed is then singular. When even :data:`MAX_ORDER` does not give full rank,
+    the position is not locally observable from these sensors (``derive`` names the
+    direction), and the metric sees what the rows do see.
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    unknown = sorted(set(unknown) | set(position[:2]))
+    best = (1, 0)
+    for order in range(1, MAX_ORDER + 1):
+        G = weighted_rows(f, h, nx, nu, np_, std, order)
+        rank = 0
+        for _ in range(points):
+            x, u = rng.uniform(-5, 5, nx), rng.uniform(-1, 1, nu)
+            g = np.asarray(G(x, u, p0), float)[:, unknown]
+            if np.all(np.isfinite(g)):
+                rank = max(rank, int(np.linalg.matrix_rank(g, tol=1e-9 * max(1.0, np.abs(
+                    g).max()))))
+        if rank > best[1]:
+            best = (order, rank)
+        if rank >= len(unknown):
+            break
+    return best
 
 
 def schur(J, keep, rest):
     """``J_kk - J_kr (J_rr + eps I)^-1 J_rk``: the information about ``keep`` given the
-    states ``rest`` (index lists into the square SX/DM ``J``)."""
+    states ``rest`` (index lists into the square SX/DM ``J``).
+
+    Computed by eliminating the ``rest`` states one at a time (symmetric Gaussian
+    elimination: ``M <- M - m m^T / (M_kk + eps)``), which needs divisions only: a QR or
+    Cholesky solve takes square roots, whose derivatives are infinite where a column
+    vanishes (at rest, say), and a Newton-type solver then stalls.
+    """
     keep, rest = list(keep), list(rest)
-    Jkk = J[keep, keep]
+    M = J[keep + rest, keep + rest]
     if not rest:
-        return Jkk
-    Jrr, Jkr = J[rest, rest], J[keep, rest]
-    eps = SCHUR_EPS * (ca.trace(Jrr) / len(rest)) + 1e-12
-    return Jkk - Jkr @ ca.solve(Jrr + eps * ca.DM.eye(len(rest)), Jkr.T)
+        return M
+    eps = SCHUR_EPS * (ca.trace(J[rest, rest]) / len(rest)) + 1e-12
+    for k in range(len(keep) + len(rest) - 1, len(keep) - 1, -1):
+        m = M[:k, k]
+        M = M[:k, :k] - (m @ m.T) / (M[k, k] + eps)
+    return M
 
 
 def eig_2x2(I):
@@ -92,8 +140,8 @@ def position_information(G, position, unknown):
     return schur(J, keep, rest)
 
 
-def information_metrics(f, h, nx: int, nu: int, np_: int, std, position, unknown
-                        ) -> ca.Function:
+def information_metrics(f, h, nx: int, nu: int, np_: int, std, position, unknown,
+                        order: int = 1) -> ca.Function:
     """``info(x, u, p) -> [O1, O2, lambda_min, lambda_max]`` of the position information
     ``I_p`` from every fused output (module docstring).
 
@@ -101,7 +149,7 @@ def information_metrics(f, h, nx: int, nu: int, np_: int, std, position, unknown
     ``-sqrt(lambda_min / lambda_max)`` for a positive semidefinite I_p, with ``det`` and
     the discriminant smoothed by :data:`EIG_EPS` (finite and differentiable at I_p = 0).
     """
-    G = weighted_rows(f, h, nx, nu, np_, std)
+    G = weighted_rows(f, h, nx, nu, np_, std, order)
     x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", np_)
     I = position_information(G(x, u, p), tuple(position), unknown)
     a, b, c = I[0, 0], I[0, 1], I[1, 1]

@@ -50,18 +50,26 @@ def lambda_min_2x2(W):
     return (a + c) / 2 - ca.sqrt(((a - c) / 2) ** 2 + b**2 + GRAMIAN_EPS)
 
 
-def gramian_step(W, h, xn, p, x0, position, R):
-    """One stage of the position's observability Gramian along a single-shooting plan:
-    ``W + G^T R^-1 G`` with ``G = d h(x_k) / d x_0`` restricted to the position columns
-    (``H_k Phi_k`` by the chain rule through the plan; O4, E-optimal design as in
-    Salaris et al., ICRA 2017)."""
-    G = ca.jacobian(h(xn, p), x0)[:, list(position)]
+def gramian_step(W, h, xn, p, x0, columns, R):
+    """One stage of the observability Gramian along a single-shooting plan:
+    ``W + G^T R^-1 G`` with ``G = d h(x_k) / d x_0`` restricted to ``columns`` (the
+    position, or every estimated state; ``H_k Phi_k`` by the chain rule through the plan;
+    O4, E-optimal design as in Salaris et al., ICRA 2017)."""
+    G = ca.jacobian(h(xn, p), x0)[:, list(columns)]
     return W + G.T @ ca.solve(ca.DM(np.atleast_2d(R)), G)
 
 
 def weighted_cost(alpha, x, position, O):
-    """The stage cost of problem (4): ``alpha ||tau_e(x)||^2 + (1 - alpha) O``."""
+    """The stage cost of problem (4): ``alpha ||tau_e(x)||^2 + (1 - alpha) O``.
+
+    With a 2-vector ``alpha = (w_T, w_O)`` (a normalised cost, :class:`Layout` ``na = 2``)
+    the weights are given: ``w_T ||tau_e(x)||^2 + w_O O``, where the controller sets
+    ``w_T = alpha / s_T`` and ``w_O = (1 - alpha) / s_O`` with the scales of the first
+    plan (:func:`obsanalysis.nmpc.controller.NMPC.normalisation`).
+    """
     i, j = position
+    if alpha.numel() == 2:
+        return alpha[0] * (x[i] ** 2 + x[j] ** 2) + alpha[1] * O
     return alpha * (x[i] ** 2 + x[j] ** 2) + (1 - alpha) * O
 
 
@@ -100,13 +108,17 @@ class Layout:
     N: int
     covariance: bool
     ne: int = 2  # size of the filter's state (obsanalysis.runtime.sensors)
+    na: int = 1  # 1: alpha; 2: the weights (w_T, w_O) of a normalised cost
+    nj: int = 0  # O4 with a prior: the prior information J0 (nj x nj)
     fields: tuple = field(init=False)
 
     def __post_init__(self):
-        sizes = [("x0", self.nx), ("u_prev", self.nu), ("alpha", 1),
+        sizes = [("x0", self.nx), ("u_prev", self.nu), ("alpha", self.na),
                  ("p_stage", self.np * self.N)]
         if self.covariance:
             sizes.append(("P0", self.ne * self.ne))
+        if self.nj:
+            sizes.append(("J0", self.nj * self.nj))
         out, start = [], 0
         for name, n in sizes:
             out.append((name, slice(start, start + n)))
@@ -120,12 +132,18 @@ class Layout:
     def slice(self, name: str) -> slice:
         return dict(self.fields)[name]
 
-    def pack(self, x0, u_prev, alpha, p_stage, P0=None) -> np.ndarray:
-        """The numeric parameter vector (``p_stage`` as ``(np, N)``)."""
+    def pack(self, x0, u_prev, alpha, p_stage, P0=None, J0=None) -> np.ndarray:
+        """The numeric parameter vector (``p_stage`` as ``(np, N)``; ``alpha`` a float, or
+        the pair of weights when ``na = 2``)."""
+        a = np.asarray(alpha, float).ravel()
+        if a.size != self.na:
+            raise ValueError(f"alpha needs {self.na} entries here, not {a.size}")
         parts = [np.asarray(x0, float).ravel(), np.asarray(u_prev, float).ravel(),
-                 [float(alpha)], np.asarray(p_stage, float).reshape(self.np, self.N).T.ravel()]
+                 a, np.asarray(p_stage, float).reshape(self.np, self.N).T.ravel()]
         if self.covariance:
             parts.append(np.asarray(P0, float).T.ravel())
+        if self.nj:
+            parts.append(np.asarray(J0, float).T.ravel())
         return np.concatenate(parts)
 
     def unpack(self, p) -> dict:
@@ -133,14 +151,19 @@ class Layout:
         ``alpha``, ``p_stage`` as ``(np, N)`` and, with a covariance, ``P0`` (ne x ne)."""
         out = {name: p[s] for name, s in self.fields}
         if isinstance(p, np.ndarray):
-            out["alpha"] = float(out["alpha"][0])
+            if self.na == 1:
+                out["alpha"] = float(out["alpha"][0])
             out["p_stage"] = out["p_stage"].reshape(self.N, self.np).T
             if self.covariance:
                 out["P0"] = out["P0"].reshape(self.ne, self.ne).T
+            if self.nj:
+                out["J0"] = out["J0"].reshape(self.nj, self.nj).T
         else:
             out["p_stage"] = ca.reshape(out["p_stage"], self.np, self.N)
             if self.covariance:
                 out["P0"] = ca.reshape(out["P0"], self.ne, self.ne)
+            if self.nj:
+                out["J0"] = ca.reshape(out["J0"], self.nj, self.nj)
         return out
 
     def symbols(self):
@@ -168,7 +191,19 @@ class Problem:
     ekf, Q, R
         Filter functions and noise covariances (O3: the planned covariance; O4: ``R``).
     h : casadi.Function, optional
-        The range measurement (O4).
+        The fused measurements (O4).
+    info : casadi.Function, optional
+        ``metric_form = "information"``: the position information's metrics
+        ``info(x, u, p) -> [O1, O2, ...]`` (:func:`~obsanalysis.nmpc.information.
+        information_metrics`), which O1 and O2 then use; O4 then takes its Gramian over
+        every estimated state and the Schur complement onto the position. None: the
+        paper's O_p.
+    normalised : bool
+        The cost's weights are parameters (``Layout.na = 2``), set per run from the first
+        plan's scales (``[nmpc] normalise``).
+    prior : {"none", "filter"}
+        O4: the Gramian starts from zero over the plan (``"none"``), or from the filter's
+        current information (``"filter"``: O4 with memory, the parameter ``J0``).
     """
 
     F: ca.Function
@@ -180,27 +215,60 @@ class Problem:
     Q: np.ndarray | None = None
     R: np.ndarray | None = None
     h: ca.Function | None = None
+    info: ca.Function | None = None
+    normalised: bool = False
+    prior: str = "none"
 
     def __post_init__(self):
         mf = self.mf
         self.nx, self.nu, self.np = mf.nx, mf.nu, mf.np
         o3 = self.metric == "O3"
         self.ne = len(self.ekf.est) if o3 else 0
-        self.layout = Layout(mf.nx, mf.nu, mf.np, self.N, o3, self.ne if o3 else 2)
+        nj = 0
+        if self.metric == "O4" and self.prior == "filter":
+            nj = len(self.ekf.est) if self.info is not None else 2
+        self.layout = Layout(mf.nx, mf.nu, mf.np, self.N, o3, self.ne if o3 else 2,
+                             na=2 if self.normalised else 1, nj=nj)
         self.nP = self.ekf.n_packed if o3 else 0  # the upper triangle of P
         self.ns = self.nx + self.nu + self.nP
 
     def stage_metric(self, x, u, p):
-        """O1 (smoothed, :func:`smooth_O1`) or O2 at ``(x_k, u_{k-1})`` (eq. 14)."""
+        """O1 (smoothed, :func:`smooth_O1`) or O2 at ``(x_k, u_{k-1})`` (eq. 14); of the
+        position information from every fused output with ``info``."""
+        if self.info is not None:
+            return self.info(x, u, p)[0 if self.metric == "O1" else 1]
         if self.metric == "O1":
             return smooth_O1(self.mf.Op(x, u, p))
         return self.mf.O2(x, u, p)
+
+    def gramian_metric(self, W, xn, p, x0, J0=None):
+        """O4 one stage on: ``(W, O)`` with ``W`` the Gramian so far (None at the start)
+        and ``O = -lambda_min`` of the position information (E-optimal design).
+
+        The paper's form (``info`` None) takes the Gramian of the position columns and
+        ``J0`` (2 x 2) the inverse of the filter's position covariance; the information
+        form takes every estimated state's columns, ``J0 = P^-1`` over them, and the
+        Schur complement onto the position (:mod:`~obsanalysis.nmpc.information`).
+        """
+        from .information import schur
+
+        if self.info is None:
+            if W is None:
+                W = J0 if J0 is not None else ca.SX.zeros(2, 2)
+            W = gramian_step(W, self.h, xn, p, x0, self.mf.position, self.R)
+            return W, -lambda_min_2x2(W)
+        est, ipos = list(self.ekf.est), list(self.ekf.position)[:2]
+        if W is None:
+            W = J0 if J0 is not None else ca.SX.zeros(len(est), len(est))
+        W = gramian_step(W, self.h, xn, p, x0, est, self.R)
+        rest = [i for i in range(len(est)) if i not in ipos]
+        return W, -lambda_min_2x2(schur(W, ipos, rest))
 
     def stage_cost(self) -> ca.Function:
         """``l(x, u, p, alpha)`` of problem (4) for the stage metrics O1 and O2."""
         mf = self.mf
         x, u = ca.SX.sym("x", mf.nx), ca.SX.sym("u", mf.nu)
-        p, a = ca.SX.sym("p", mf.np), ca.SX.sym("alpha")
+        p, a = ca.SX.sym("p", mf.np), ca.SX.sym("alpha", self.layout.na)
         return ca.Function("stage_cost", [x, u, p, a],
                            [weighted_cost(a, x, mf.position, self.stage_metric(x, u, p))])
 
@@ -224,7 +292,7 @@ class Problem:
             O = self.ekf.position_trace(self.covariance_of(s))
         else:
             O = self.stage_metric(x, s[nx:nx + nu], p)
-        alpha = ca.SX.sym("alpha")
+        alpha = ca.SX.sym("alpha", self.layout.na)
         phi = ca.Function("phi", [s, u, p], [ca.vertcat(*parts)])
         L = ca.Function("L", [s, p, alpha], [weighted_cost(alpha, x, self.mf.position, O)])
         return phi, L

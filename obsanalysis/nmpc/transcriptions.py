@@ -17,7 +17,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from .problem import Problem, gramian_step, lambda_min_2x2, planned_covariance, weighted_cost
+from .problem import Problem, planned_covariance, weighted_cost
 
 
 def single_shooting(pb: Problem) -> dict:
@@ -26,7 +26,7 @@ def single_shooting(pb: Problem) -> dict:
     U = ca.SX.sym("U", nu, N)
     p, v = pb.layout.symbols()
     x0, up, alpha, Pm = v["x0"], v["u_prev"], v["alpha"], v["p_stage"]
-    P, W = (v["P0"] if pb.metric == "O3" else None), ca.SX.zeros(2, 2)
+    P, W = (v["P0"] if pb.metric == "O3" else None), None
     cost, x = 0, x0
     for k in range(N):
         uk, pk = U[:, k], Pm[:, k]
@@ -34,9 +34,8 @@ def single_shooting(pb: Problem) -> dict:
         if pb.metric == "O3":
             P = planned_covariance(pb.ekf, x, xn, P, uk, pk, pb.Q, pb.R)
             O = pb.ekf.position_trace(P)  # of the position block
-        elif pb.metric == "O4":  # -lambda_min of the position Gramian up to stage k
-            W = gramian_step(W, pb.h, xn, pk, x0, pb.mf.position, pb.R)
-            O = -lambda_min_2x2(W)
+        elif pb.metric == "O4":  # -lambda_min of the position information up to stage k
+            W, O = pb.gramian_metric(W, xn, pk, x0, v.get("J0"))
         else:
             O = pb.stage_metric(xn, uk, pk)
         x = xn

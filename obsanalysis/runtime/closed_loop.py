@@ -28,6 +28,7 @@ from ..errors import ConfigError, SolverError
 from ..models import load_model
 from ..models.plants import PlantSpec, plant
 from ..nmpc import NMPC
+from ..nmpc.information import information_metrics, information_order
 from ..nmpc.watchdog import drive
 from ..settings import ASSUMPTIONS, Settings
 from .dynamics import rk4_step
@@ -130,6 +131,10 @@ def resolve(config: Settings) -> Run:
         changes["x0"], changes["initial_range"] = tuple(float(v) for v in x0), None
     if config.ekf.filter == "auto":  # recorded as the filter that ran
         changes["filter"] = spec.filter
+    if config.nmpc.metric_form == "auto":  # likewise the planner's form and scaling
+        changes["metric_form"] = spec.metric_form
+    if config.nmpc.normalise == "auto":
+        changes["normalise"] = spec.normalise
     c = config.filled(spec, **changes)
     _check_against_model(c, model, spec)
     _supervisor(c, spec)  # validates model-specific settings (fish: rotation in x0, depth band)
@@ -211,10 +216,18 @@ def build(run: Run) -> Built:
     fixed_p = np.asarray(mf.p_default, float).copy()
     fixed_p[list(vel_idx)] = np.nan  # the target velocity is set per stage
     n = c.nmpc
+    info = None
+    if n.metric_form == "information" and n.metric != "O3":  # O3 already sees the filter
+        std = np.sqrt(np.diag(R))
+        order, _ = information_order(mf.f, sens.h, mf.nx, mf.nu, mf.np, std,
+                                     model.position, sens.est, mf.p_default)
+        info = information_metrics(mf.f, sens.h, mf.nx, mf.nu, mf.np, std, model.position,
+                                   sens.est, order)
     nmpc = NMPC(F_pred, mf, n.metric, c.N, c.simulation.dt, n.u_min, n.u_max, n.du_max,
                 ekf=ekf, Q=Q, R=R, max_iter=n.max_iter, tol=n.tol, solver=n.solver,
                 fixed_p=fixed_p, timeout=n.solver_timeout, time_limit=n.solve_time_limit,
-                h=sens.h)
+                h=sens.h, info=info, normalise=n.normalise,
+                prior=n.gramian_prior)
     b = Built(mf, F_pred, F_plant, sens, ekf, nmpc, model, vel_idx)
     _BUILT[key] = b
     return b
@@ -364,6 +377,10 @@ def _loop(run: Run, b: Built):
                    # which attempt's plan was applied (nmpc.controller), steps per name
                    "ran": {str(n): int(m) for n, m in zip(*np.unique(ran, return_counts=True))},
                    "failures_per_1000": float(1000 * (~solver_ok).mean()) if K else 0.0},
+        "cost": {"metric_form": c.nmpc.metric_form, "normalise": c.nmpc.normalise,
+                 "gramian_prior": c.nmpc.gramian_prior if c.nmpc.metric == "O4" else None,
+                 # (s_T, s_O) of the first plan: the cost is alpha T/s_T + (1-alpha) O/s_O
+                 "scales": None if b.nmpc.scales is None else list(b.nmpc.scales)},
         "ekf": {"filter": sens.kind, "states": [model.state_names[i] for i in est],
                 "fused": list(sens.names),
                 "diverged": bool(diverged), "divergence_time": t_div,
