@@ -130,6 +130,13 @@ class NMPCSettings:
     metric_form: str = METRIC_FORMS[0]
     normalise: str = NORMALISE[0]
     gramian_prior: str = GRAMIAN_PRIORS[0]
+    # soft box on states: {state: [lower, upper]}, an infinite bound (TOML inf) or null is
+    # none (obsanalysis.nmpc.problem.StageCosts); the keep-out distance to the target (m)
+    state_limits: dict = field(default_factory=dict)
+    min_range: float = 0.0
+    effort_weight: float = 0.0     # weight of ||u_k||^2 in every stage
+    terminal_weight: float = 0.0   # weight of the last stage's ||tau_e||^2 (ipopt)
+    constraint_penalty: float = 1e4  # exact-penalty weight of a unit violation
 
 
 @dataclass(frozen=True)
@@ -154,7 +161,8 @@ RENAMED = {"divergence_window": ("divergence", "window"),
 """Flat keys of older configuration files whose name changed with their move into a table."""
 
 _TUPLES = ("x0", "u0", "u_min", "u_max", "du_max")
-_TABLE_FIELDS = ("model_options", "state_std", "state_process_std", "initial_std")
+_TABLE_FIELDS = ("model_options", "state_std", "state_process_std", "initial_std",
+                 "state_limits")
 
 
 @dataclass(frozen=True)
@@ -359,6 +367,26 @@ def _check(c: Settings, spec: PlantSpec | None = None):
             raise ConfigError(f"{name} must be a table")
         for k, v in table.items():
             _number(f"{name}.{k}", v, lo=0, hi=LIMITS["std"])
+    if not isinstance(n.state_limits, dict):
+        raise ConfigError("state_limits must be a table")
+    for k, v in n.state_limits.items():
+        if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(
+                b is None or (isinstance(b, (int, float)) and not isinstance(b, bool))
+                for b in v)):
+            raise ConfigError(f"state_limits.{k}: expected [lower, upper] numbers (inf "
+                              f"for none), got {v!r}")
+        lo, hi = (None if b is None or math.isinf(b) and (b < 0) == (i == 0) else b
+                  for i, b in enumerate(v))
+        for side, b in (("lower", lo), ("upper", hi)):
+            if b is not None:
+                _number(f"state_limits.{k} {side}", b, lo=-LIMITS["length"],
+                        hi=LIMITS["length"])
+        if lo is not None and hi is not None and lo > hi:
+            raise ConfigError(f"state_limits.{k}: lower limit {lo} is above upper limit {hi}")
+    _number("min_range", n.min_range, lo=0, hi=LIMITS["length"])
+    for name in ("effort_weight", "terminal_weight"):
+        _number(name, getattr(n, name), lo=0, hi=1e9)
+    _number("constraint_penalty", n.constraint_penalty, lo=0, lo_open=True, hi=1e12)
     if s.initial_range is not None:
         _number("initial_range", s.initial_range, lo=0, lo_open=True, hi=LIMITS["length"])
     _number("x0_spread", s.x0_spread, lo=0, hi=LIMITS["length"])

@@ -56,3 +56,84 @@ def test_o4_with_memory_runs_on_a_model_file():
     s, a = _run(0.5, metric="O4")
     assert s["cost"]["gramian_prior"] == "filter"
     assert np.isfinite(a["track_error"]).all() and s["solver"]["failures"] <= 5
+
+
+DEPTH = str(ROOT / "examples" / "vehicle_3d_depth.toml")
+
+
+def _depth_run(limits: bool, metric="O3", alpha=0.5, **nmpc):
+    extra = {} if limits else {"state_limits": {}}
+    cfg = make_settings({"nmpc": {"solver": "ipopt", **extra, **nmpc}}, model=DEPTH,
+                        target="moving", metric=metric, alpha=alpha, duration=60.0)
+    return simulate(resolve(cfg))
+
+
+def test_a_depth_limit_keeps_the_vehicle_below_the_surface():
+    """vehicle_3d_depth.toml declares [state_limits] z = [0, inf]: under O3 it stays below
+    the surface; with the limit removed the same loop rises through it."""
+    s, a = _depth_run(True)
+    assert a["x_true"][:, 2].min() >= -1e-3
+    assert s["constraints"]["max_violation"] <= 1e-3
+    assert set(s["constraints"]["violations"]) == {"z"}
+    s0, a0 = _depth_run(False)
+    assert a0["x_true"][:, 2].min() < -0.02
+    assert s0["constraints"]["violations"] == {}
+
+
+def test_a_keep_out_distance_is_kept():
+    s, a = _run(0.9, min_range=3.0, horizon=4.0)  # the vessel needs ~3 s to stop
+    r = a["track_error"]
+    assert r.min() >= 3.0 - 0.05 and s["constraints"]["violations"]["min_range"] <= 0.05
+    _, free = _run(0.9)
+    assert free["track_error"].min() < 2.0
+
+
+def test_an_effort_weight_lowers_the_inputs():
+    _, a0 = _run(0.5)
+    _, a1 = _run(0.5, effort_weight=50.0)
+    assert np.abs(a1["u"]).sum() < 0.8 * np.abs(a0["u"]).sum()
+
+
+def test_terminal_weight_is_single_shooting_only():
+    from obsanalysis.errors import ConfigError
+
+    cfg = make_settings({"nmpc": {"solver": "sqp", "terminal_weight": 1.0}}, model=VESSEL,
+                        target="static", metric="O2", alpha=0.5, duration=1.0)
+    with pytest.raises(ConfigError, match="terminal_weight is solved by 'ipopt'"):
+        simulate(resolve(cfg))
+    s, _ = _run(0.5, terminal_weight=1.0)
+    assert s["solver"]["name"] == "ipopt"
+
+
+@pytest.mark.parametrize("limits,match", [
+    ({"q": [0, 1]}, "state_limits names unknown state"),
+    ({"z": [1, 0]}, "lower limit 1 is above upper limit 0"),
+    ({"z": [0]}, r"expected \[lower, upper\]"),
+])
+def test_bad_state_limits_are_refused(limits, match):
+    from obsanalysis.errors import ConfigError
+
+    cfg = make_settings({"nmpc": {"state_limits": limits}} if "q" in limits else {},
+                        model=DEPTH, target="static", metric="O1", alpha=0.5)
+    with pytest.raises(ConfigError, match=match):
+        if "q" in limits:
+            resolve(cfg)
+        else:
+            make_settings({"nmpc": {"state_limits": limits}}, model=DEPTH)
+
+
+def test_a_model_file_declares_limits_and_weights(tmp_path):
+    text = "min_range = 1.5\neffort_weight = 0.2\n" + Path(DEPTH).read_text()
+    f = tmp_path / "d.toml"
+    f.write_text(text)
+    n = resolve(make_settings(model=str(f), target="static", metric="O1", alpha=0.5)
+                ).settings.nmpc
+    assert n.min_range == 1.5 and n.effort_weight == 0.2
+    assert tuple(n.state_limits["z"]) == (0.0, float("inf"))
+    bad = tmp_path / "b.toml"
+    bad.write_text(text.replace("z = [0.0, inf]", "zz = [0.0, inf]"))
+    from obsanalysis.errors import ModelError
+    from obsanalysis.models import load_model
+
+    with pytest.raises(ModelError, match="state_limits.zz: 'zz' is not a declared state"):
+        load_model(str(bad))

@@ -93,7 +93,7 @@ _TOP_KEYS = {
     "name", "description", "states", "inputs", "parameters", "dynamics", "outputs",
     "order", "position", "range_output", "units", "latex", "input_limits",
     "input_rate_limits", "unknown_inputs", "target_velocity", "noise", "initial_state",
-    "initial_std",
+    "initial_std", "state_limits", "min_range", "effort_weight", "terminal_weight",
 }
 MAX_ORDER = 50  #: largest ``order`` a file may set (the numeric method's limit)
 
@@ -463,6 +463,16 @@ def _closed_loop(data: Mapping, states, params: Mapping, outputs, position) -> d
     out["noise"] = _number_table(data, "noise", list(outputs), positive=True)
     out["initial_state"] = {k: v for k, v in _initial(data, states).items()}
     out["initial_std"] = _number_table(data, "initial_std", list(states), positive=False)
+    # the NMPC's soft state limits (an infinite bound is none), keep-out distance, weights
+    out["state_limits"] = _limits(data, "state_limits", set(states), "state",
+                                  infinite=True)
+    for key in ("min_range", "effort_weight", "terminal_weight"):
+        if key in data:
+            v = data[key]
+            if not _is_number(v) or not math.isfinite(v) or v < 0 or v > 1e6:
+                raise ModelError(f"{key}: expected a finite non-negative number of at most "
+                                 f"1e6, got {v!r}")
+            out[key] = float(v)
     return out
 
 
@@ -480,7 +490,10 @@ def _initial(data: Mapping, states) -> dict[str, float]:
     return out
 
 
-def _limits(data: Mapping, key: str, inputs: set[str]) -> dict[str, tuple[float, float]]:
+def _limits(data: Mapping, key: str, inputs: set[str], what: str = "input",
+            infinite: bool = False) -> dict[str, tuple[float, float]]:
+    """``[key]``: ``name = [lower, upper]`` for declared ``what``s (inputs, or states);
+    ``infinite``: a bound may be ``inf`` (``-inf``) for none."""
     if key not in data:
         return {}
     table = _want(data, key, dict)
@@ -488,7 +501,10 @@ def _limits(data: Mapping, key: str, inputs: set[str]) -> dict[str, tuple[float,
     for k, v in table.items():
         label = f"{key}.{k}"
         if k not in inputs:
-            raise ModelError(f"{label}: {k!r} is not a declared input")
+            raise ModelError(f"{label}: {k!r} is not a declared {what}")
+        if infinite and isinstance(v, list) and len(v) == 2 and all(_is_number(x) for x in v) \
+                and (v[0] == math.inf or v[1] == -math.inf):
+            raise ModelError(f"{label}: a lower bound of inf or an upper of -inf is empty")
         if not (isinstance(v, list) and len(v) == 2 and all(_is_number(x) for x in v)):
             raise ModelError(f"{label}: expected [lower, upper] numbers, got {v!r}")
         lo, hi = (float(x) for x in v)

@@ -279,6 +279,11 @@ def _file_plant(path: str, mtime_ns, size) -> PlantSpec:
                 "range_std": noise[rng_out], "est_init_std": est,
                 "initial_std": {s: v for s, v in init_std.items() if s not in pos},
                 "duration": FILE_DEFAULTS["duration"]}
+    if cl.get("state_limits"):
+        defaults["state_limits"] = {k: list(v) for k, v in cl["state_limits"].items()}
+    for key in ("min_range", "effort_weight", "terminal_weight"):
+        if key in cl:
+            defaults[key] = cl[key]
     return PlantSpec(path, lambda: dict(defaults), FILE_DEFAULTS["quick_duration"],
                      target_velocity=tuple(cl["target_velocity"]), measurement={},
                      source=hashlib.sha256(text.encode()).hexdigest(),

@@ -16,6 +16,7 @@ closed loops in processes.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from dataclasses import dataclass
@@ -90,16 +91,25 @@ class NMPC:
         plans of the first step of a run, or on each step's warm start.
     prior : {"none", "filter"}
         O4's Gramian from zero over the plan, or from the filter's information.
+    costs : StageCosts, optional
+        Soft state limits, keep-out distance, effort and terminal weights
+        (:class:`~obsanalysis.nmpc.problem.StageCosts`).
     """
 
     def __init__(self, F: ca.Function, mf: ModelFunctions, metric: str, N: int, dt: float,
                  u_lo, u_hi, du_max, ekf: EKFFunctions | None = None, Q=None, R=None,
                  max_iter: int = 100, tol: float = 1e-6, solver: str = DEFAULT_SOLVER,
                  fixed_p=None, timeout: float | None = None, time_limit: float | None = None,
-                 h=None, info=None, normalise: str = "none", prior: str = "none"):
+                 h=None, info=None, normalise: str = "none", prior: str = "none",
+                 costs=None):
         if solver not in SOLVERS:
             raise ConfigError(f"unknown NMPC solver {solver!r}: choose {', '.join(SOLVERS)}")
         kinds = presets.primary(solver, metric, mf.nx, isolated=timeout is not None)
+        if costs is not None and costs.terminal > 0:  # a last-stage term: single shooting
+            if solver not in ("auto", "ipopt"):
+                raise ConfigError(f"terminal_weight is solved by 'ipopt' (single shooting), "
+                                  f"not {solver!r}", param="terminal_weight")
+            kinds = ["ipopt"]
         if metric == "O4" and h is None:
             raise ConfigError("metric O4 needs the measurement function h")
         self.nx, self.nu, self.np, self.N, self.dt = mf.nx, mf.nu, mf.np, N, dt
@@ -108,11 +118,13 @@ class NMPC:
         self.u_lo, self.u_hi = np.asarray(u_lo, float), np.asarray(u_hi, float)
         self.du = np.asarray(du_max, float) * dt
         self.problem = Problem(F, mf, metric, N, self.du, ekf, Q, R, h, info,
-                               normalise != "none", prior)
+                               normalise != "none", prior, costs)
         self.layout = self.problem.layout
         nlp = single_shooting(self.problem)
-        self._objective = (ca.Function("objective", [nlp["x"], nlp["p"]], [nlp["f"]])
-                           if normalise != "none" else None)
+        self._objective = None
+        if normalise != "none":  # the scales are of the two terms alone, without the limits
+            bare = single_shooting(dataclasses.replace(self.problem, costs=None))
+            self._objective = ca.Function("objective", [bare["x"], bare["p"]], [bare["f"]])
         self.scales = None  # (s_T, s_O) of this run's first plan (normalise)
         self.rescale = normalise == "each_plan"
         opts = ipopt_solvers.options(max_iter, tol, time_limit)

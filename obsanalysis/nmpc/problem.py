@@ -94,6 +94,71 @@ def planned_covariance(ekf: EKFFunctions, x, xn, P, u, p, Q, R):
 
 
 @dataclass(frozen=True)
+class StageCosts:
+    """What problem (4) gains for a vehicle of one's own: soft state limits, a keep-out
+    distance, an input-effort weight and a terminal weight.
+
+    The limits are soft: a violation ``v = max(0, g(x))`` of ``g(x) <= 0`` costs
+    ``rho (v + v^2)`` at every stage (an exact penalty for ``rho`` above the constraint's
+    multiplier, so a plan always exists and the constraint holds where it can), with the
+    ``max`` smoothed as ``(g + sqrt(g^2 + eps^2)) / 2`` (:data:`PENALTY_EPS`) for the
+    Newton-type solvers. It enters every transcription through the stage cost, so every
+    solver enforces it.
+
+    Attributes
+    ----------
+    limits : tuple of (int, float or None, float or None)
+        ``(state index, lower, upper)``; None: no bound on that side.
+    min_range : float
+        Keep-out distance to the target (m): ``||tau_e|| >= min_range``; 0: none.
+    effort : float
+        Weight of ``||u_k||^2`` in every stage.
+    terminal : float
+        Weight of the last stage's ``||tau_e(x_N)||^2`` (single shooting).
+    rho : float
+        Penalty weight of a unit violation.
+    """
+
+    limits: tuple = ()
+    min_range: float = 0.0
+    effort: float = 0.0
+    terminal: float = 0.0
+    rho: float = 1e4
+
+    @property
+    def active(self) -> bool:
+        return bool(self.limits or self.min_range > 0 or self.effort > 0 or self.terminal > 0)
+
+    def violations(self, x, position):
+        """``g(x)`` of every constraint, ``g <= 0`` when it holds (SX or numpy rows)."""
+        out = []
+        for i, lo, hi in self.limits:
+            if lo is not None:
+                out.append(lo - x[i])
+            if hi is not None:
+                out.append(x[i] - hi)
+        if self.min_range > 0:
+            i, j = position[:2]
+            out.append(self.min_range - (x[i] ** 2 + x[j] ** 2 + 1e-12) ** 0.5)
+        return out
+
+    def stage(self, x, u, position):
+        """The penalty of the violations at ``x`` plus the input effort of ``u``."""
+        cost = 0
+        for g in self.violations(x, position):
+            v = (g + ca.sqrt(g**2 + PENALTY_EPS**2)) / 2
+            cost = cost + self.rho * (v + v**2)
+        if self.effort > 0:
+            cost = cost + self.effort * ca.sumsqr(u)
+        return cost
+
+
+PENALTY_EPS = 1e-4
+"""Smoothing of ``max(0, g)`` in the penalty of :class:`StageCosts` (its value at g = 0 is
+``eps / 2``: a plan that keeps every limit pays at most ``rho eps`` a stage)."""
+
+
+@dataclass(frozen=True)
 class Layout:
     """The NLP parameter vector of problem (4): ``(x0, u_prev, alpha, vec(p_stage)[, vec(P0)])``.
 
@@ -218,6 +283,14 @@ class Problem:
     info: ca.Function | None = None
     normalised: bool = False
     prior: str = "none"
+    costs: StageCosts | None = None
+
+    def extra(self, x, u):
+        """The state limits' penalty at ``x_k`` and the effort of ``u_{k-1}`` (0 without
+        :class:`StageCosts`)."""
+        if self.costs is None or not self.costs.active:
+            return 0
+        return self.costs.stage(x, u, self.mf.position)
 
     def __post_init__(self):
         mf = self.mf
@@ -270,7 +343,8 @@ class Problem:
         x, u = ca.SX.sym("x", mf.nx), ca.SX.sym("u", mf.nu)
         p, a = ca.SX.sym("p", mf.np), ca.SX.sym("alpha", self.layout.na)
         return ca.Function("stage_cost", [x, u, p, a],
-                           [weighted_cost(a, x, mf.position, self.stage_metric(x, u, p))])
+                           [weighted_cost(a, x, mf.position, self.stage_metric(x, u, p))
+                            + self.extra(x, u)])
 
     # -- the augmented stage state s_k = (x_k, u_{k-1}[, P_k]) -----------------------------
 
@@ -294,7 +368,8 @@ class Problem:
             O = self.stage_metric(x, s[nx:nx + nu], p)
         alpha = ca.SX.sym("alpha", self.layout.na)
         phi = ca.Function("phi", [s, u, p], [ca.vertcat(*parts)])
-        L = ca.Function("L", [s, p, alpha], [weighted_cost(alpha, x, self.mf.position, O)])
+        L = ca.Function("L", [s, p, alpha], [weighted_cost(alpha, x, self.mf.position, O)
+                                             + self.extra(x, s[nx:nx + nu])])
         return phi, L
 
     def covariance_of(self, s):

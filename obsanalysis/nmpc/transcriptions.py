@@ -39,7 +39,10 @@ def single_shooting(pb: Problem) -> dict:
         else:
             O = pb.stage_metric(xn, uk, pk)
         x = xn
-        cost = cost + weighted_cost(alpha, x, pb.mf.position, O)
+        cost = cost + weighted_cost(alpha, x, pb.mf.position, O) + pb.extra(x, uk)
+    if pb.costs is not None and pb.costs.terminal > 0:
+        i, j = pb.mf.position[:2]
+        cost = cost + pb.costs.terminal * (x[i] ** 2 + x[j] ** 2)
     g = ca.vec(ca.horzcat(U[:, 0] - up, U[:, 1:] - U[:, :-1]))
     return {"x": ca.vec(U), "p": p, "f": cost, "g": g}
 

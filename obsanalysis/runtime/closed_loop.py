@@ -29,6 +29,7 @@ from ..models import load_model
 from ..models.plants import PlantSpec, plant
 from ..nmpc import NMPC
 from ..nmpc.information import information_metrics, information_order
+from ..nmpc.problem import StageCosts
 from ..nmpc.watchdog import drive
 from ..settings import ASSUMPTIONS, Settings
 from .dynamics import rk4_step
@@ -168,7 +169,8 @@ def _check_against_model(c: Settings, model, spec: PlantSpec):
             raise ConfigError(f"initial input u0 of {name} is outside its bounds")
     for name, table in (("state_std", c.scenario.state_std),
                         ("initial_std", c.scenario.initial_std),
-                        ("state_process_std", c.ekf.state_process_std)):
+                        ("state_process_std", c.ekf.state_process_std),
+                        ("state_limits", c.nmpc.state_limits)):
         unknown = set(table) - set(model.state_names)
         if unknown:
             raise ConfigError(f"{name} names unknown state(s): {', '.join(sorted(unknown))}")
@@ -223,14 +225,46 @@ def build(run: Run) -> Built:
                                      model.position, sens.est, mf.p_default)
         info = information_metrics(mf.f, sens.h, mf.nx, mf.nu, mf.np, std, model.position,
                                    sens.est, order)
+    costs = stage_costs(c, model)
     nmpc = NMPC(F_pred, mf, n.metric, c.N, c.simulation.dt, n.u_min, n.u_max, n.du_max,
                 ekf=ekf, Q=Q, R=R, max_iter=n.max_iter, tol=n.tol, solver=n.solver,
                 fixed_p=fixed_p, timeout=n.solver_timeout, time_limit=n.solve_time_limit,
                 h=sens.h, info=info, normalise=n.normalise,
-                prior=n.gramian_prior)
+                prior=n.gramian_prior, costs=costs if costs.active else None)
     b = Built(mf, F_pred, F_plant, sens, ekf, nmpc, model, vel_idx)
     _BUILT[key] = b
     return b
+
+
+def stage_costs(c: Settings, model) -> StageCosts:
+    """The run's :class:`~obsanalysis.nmpc.problem.StageCosts` from ``[nmpc]``: state
+    limits by state index (an infinite bound is none), keep-out distance, weights."""
+    n, names = c.nmpc, model.state_names
+    limits = []
+    for k, (lo, hi) in n.state_limits.items():
+        lo = None if lo is None or lo == -np.inf else float(lo)
+        hi = None if hi is None or hi == np.inf else float(hi)
+        limits.append((names.index(k), lo, hi))
+    return StageCosts(tuple(limits), n.min_range, n.effort_weight, n.terminal_weight,
+                      n.constraint_penalty)
+
+
+def _constraint_record(costs: StageCosts, X: np.ndarray, names, position) -> dict:
+    """The largest violation of each state limit and of the keep-out distance over the
+    true states of a run (0 where it held), and the largest of all."""
+    per = {}
+    for i, lo, hi in costs.limits:
+        v = np.zeros(len(X))
+        if lo is not None:
+            v = np.maximum(v, lo - X[:, i])
+        if hi is not None:
+            v = np.maximum(v, X[:, i] - hi)
+        per[names[i]] = float(v.max())
+    if costs.min_range > 0:
+        r = np.linalg.norm(X[:, list(position[:2])], axis=1)
+        per["min_range"] = float(np.maximum(costs.min_range - r, 0).max())
+    return {"max_violation": max(per.values(), default=0.0), "violations": per,
+            "penalty": costs.rho if per else None}
 
 
 def _stats(values) -> dict:
@@ -377,6 +411,8 @@ def _loop(run: Run, b: Built):
                    # which attempt's plan was applied (nmpc.controller), steps per name
                    "ran": {str(n): int(m) for n, m in zip(*np.unique(ran, return_counts=True))},
                    "failures_per_1000": float(1000 * (~solver_ok).mean()) if K else 0.0},
+        "constraints": _constraint_record(stage_costs(c, model), X, model.state_names,
+                                          model.position),
         "cost": {"metric_form": c.nmpc.metric_form, "normalise": c.nmpc.normalise,
                  "gramian_prior": c.nmpc.gramian_prior if c.nmpc.metric == "O4" else None,
                  # (s_T, s_O) of the first plan: the cost is alpha T/s_T + (1-alpha) O/s_O
