@@ -202,3 +202,43 @@ def test_model_undefined_everywhere_is_bad_input(tmp_path, capsys):
     out = tmp_path / "o.json"
     code, err = call(capsys, [str(path), "--method", "numeric", "--out", str(out)])
     assert code == 2 and one_line(err) and "undefined" in err and not out.exists()
+
+
+# -- issue 16, second round ----------------------------------------------------------
+
+EXAMPLES = ROOT / "examples"
+
+
+def example(tmp_path, name="diff_drive_compass.toml", edits=(), file="m.toml"):
+    """An example model file with ``(old, new)`` text replacements, written to tmp_path."""
+    text = (EXAMPLES / name).read_text()
+    for old, new in edits:
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp_path / file
+    path.write_text(text)
+    return path
+
+
+ZERO_OP = [
+    [('range_output = "range"', 'range_output = "compass"')],
+    [('range = "sqrt(x_r**2 + y_r**2)"', 'range = "1"')],
+    [('range = "sqrt(x_r**2 + y_r**2)"', 'range = "2*(x_r - x_r)"')],
+    [('range = "sqrt(x_r**2 + y_r**2)"', 'range = "sin(x_r)**2 + cos(x_r)**2"')],
+    [('range = "sqrt(x_r**2 + y_r**2)"', 'range = "theta + wheel_radius"')],
+]
+
+
+@pytest.mark.parametrize("edits", ZERO_OP, ids=["compass", "one", "x-x", "trig", "theta"])
+def test_range_output_with_zero_position_block_is_refused(tmp_path, capsys, edits):
+    path = example(tmp_path, edits=edits)
+    out = tmp_path / "o.json"
+    code, err = call(capsys, [str(path), "--out", str(out)])
+    assert code == 2 and one_line(err), err
+    assert "range_output" in err and "does not depend on the position" in err, err
+    run_dir = tmp_path / "run"
+    code = main(["simulate", "--model", str(path), "--target", "static", "--metric", "O1",
+                 "--alpha", "0.5", "--out", str(run_dir)])
+    err = capsys.readouterr().err
+    assert code == 2 and one_line(err) and "does not depend on the position" in err, err
+    assert not out.exists() and not run_dir.exists()

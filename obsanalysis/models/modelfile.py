@@ -511,6 +511,41 @@ def _expression(value, symbols: Mapping[str, sp.Symbol], label: str) -> sp.Expr:
     return parse_expression(value, symbols, label)
 
 
+def _check_position_block(ro: str, hr, f, states, pos, params, symbols) -> None:
+    """Refuse a range output whose O_p (eq. 10: the gradients of ``hr`` and of its Lie
+    derivative along ``f`` with respect to the two position states) is identically zero:
+    C^-1 and the costs O1/O2 would be 0/0 at every point. Zero as SymPy writes it, or at
+    every one of a few random points (parameters at their values) where it is defined."""
+    lf = sum((sp.diff(hr, x) * fx for x, fx in zip(states, f)), sp.Integer(0))
+    entries = [sp.diff(e, p) for e in (hr, lf) for p in pos]
+    zero = all(e == 0 for e in entries)
+    if not zero:
+        import random
+
+        rng = random.Random(0)
+        fixed = {symbols[k]: sp.Rational(repr(v)) for k, v in params.items()}
+        free = sorted(set().union(*(e.free_symbols for e in entries)) - set(fixed),
+                      key=lambda s: s.name)
+        seen = 0
+        for _ in range(6):
+            at = {**fixed, **{s: sp.Rational(rng.randint(-300, 300), 100) for s in free}}
+            try:
+                vals = [complex(e.evalf(30, subs=at)) for e in entries]
+            except (TypeError, ValueError, ZeroDivisionError, OverflowError, ArithmeticError):
+                continue
+            if not all(math.isfinite(v.real) and abs(v.imag) < 1e-20 for v in vals):
+                continue
+            if any(abs(v) > 1e-20 for v in vals):
+                return
+            seen += 1
+        zero = seen > 0
+    if zero:
+        names = " and ".join(p.name for p in pos)
+        raise ModelError(f"range_output: {ro!r} does not depend on the position ({names}): "
+                         "its O_p (eq. 10) is identically zero, so C^-1, O1 and O2 are "
+                         "undefined; name a range-type output")
+
+
 def _build(data: dict) -> Model:
     unknown = sorted(set(data) - _TOP_KEYS)
     if unknown:
@@ -611,6 +646,9 @@ def _build(data: dict) -> Model:
             raise ModelError(f"range_output: {ro!r} is not an output "
                              f"(outputs: {', '.join(output_names)})")
         range_output = output_names.index(ro)
+        if position is not None:
+            _check_position_block(ro, h[range_output], f, [symbols[s] for s in states],
+                                  [symbols[p] for p in pos[:2]], params, symbols)
 
     known = set(kinds) | set(output_names)
     closed_loop = _closed_loop(data, states, params, output_names, pos)
