@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from obsanalysis.cli import main
+from obsanalysis.errors import InputError
 
 ROOT = Path(__file__).resolve().parent.parent
 BOUND_S = 60          # "within seconds" on a loaded 2-core machine (start-up included)
@@ -242,3 +243,41 @@ def test_range_output_with_zero_position_block_is_refused(tmp_path, capsys, edit
     err = capsys.readouterr().err
     assert code == 2 and one_line(err) and "does not depend on the position" in err, err
     assert not out.exists() and not run_dir.exists()
+
+
+AUTONOMOUS = [("inputs = [\"w_l\", \"w_r\"]\n", ""),
+              ("w_l = [-2.0, 6.0]\nw_r = [-2.0, 6.0]\n", ""),
+              ("w_l = [-3.0, 3.0]\nw_r = [-3.0, 3.0]\n", ""),
+              ("wheel_radius*(w_l + w_r)/2*cos(theta)", "0.1*cos(theta)"),
+              ("wheel_radius*(w_l + w_r)/2*sin(theta)", "0.1*sin(theta)"),
+              ("wheel_radius*(w_r - w_l)/track", "0.05"),
+              ('w_l = "rad/s"\nw_r = "rad/s"\n', "")]
+
+
+def test_autonomous_model_derives_and_simulate_refuses_it(tmp_path, capsys):
+    """No inputs: derive analyses it; simulate refuses it in one line (nothing to control);
+    unknown inputs alone are refused the same way, not sent to [input_limits]."""
+    path = example(tmp_path, edits=AUTONOMOUS)
+    code, err = call(capsys, [str(path)])
+    assert code == 0, err
+    run_dir = tmp_path / "run"
+    sim = ["simulate", "--model", str(path), "--target", "static", "--metric", "O1",
+           "--alpha", "0.5", "--duration", "1", "--out", str(run_dir)]
+    code = main(sim)
+    err = capsys.readouterr().err
+    assert code == 2 and one_line(err) and "no inputs" in err, err
+    assert not run_dir.exists()
+    ui = example(tmp_path, edits=[
+        ('inputs = ["w_l", "w_r"]', 'inputs = ["w_l", "w_r"]\nunknown_inputs = ["c1"]'),
+        ("- v_xta", "- v_xta + c1")], file="ui.toml")
+    sim[2] = str(ui)
+    code = main(sim)
+    err = capsys.readouterr().err
+    assert code == 2 and one_line(err) and "unknown_inputs (c1)" in err, err
+    assert not run_dir.exists()
+    from obsanalysis import api
+
+    with pytest.raises(InputError, match="no inputs"):
+        api.simulate(model=str(path), target="static", metric="O1", alpha=0.5,
+                     duration=1.0)
+    assert not run_dir.exists()

@@ -238,6 +238,14 @@ def _file_plant(path: str, mtime_ns, size) -> PlantSpec:
 
     need(m.position is not None, "position", "the states of the relative position")
     need(m.range_output is not None, "range_output", "the range-type output")
+    unknown = tuple(getattr(m, "unknown_inputs", ()))
+    if unknown:
+        raise ConfigError(f"{where}: simulate cannot run a model with unknown_inputs "
+                          f"({', '.join(unknown)}): the closed loop has no values for them "
+                          "(derive analyses it)")
+    if not m.inputs:
+        raise ConfigError(f"{where}: simulate needs inputs: the model has no inputs (an "
+                          "autonomous model cannot be controlled; derive analyses it)")
     need("target_velocity" in cl, "target_velocity",
          "the parameters that hold the target's velocity")
     states, outs = [s.name for s in m.states], list(m.output_names)
