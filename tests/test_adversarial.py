@@ -631,3 +631,65 @@ def test_jobs_is_bounded(tmp_path, capsys):
     refused(capsys, ["study", "--tables", "I", "--jobs", "100000", "--out",
                      str(tmp_path / "s")], "--jobs must be at most 256")
     assert not (tmp_path / "s").exists()
+
+
+# -- issue 16, second round ----------------------------------------------------------
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def example(tmp_path, name="diff_drive_compass.toml", edits=(), file="m.toml"):
+    """An example model file with ``(old, new)`` text replacements, written to tmp_path."""
+    text = (EXAMPLES / name).read_text()
+    for old, new in edits:
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp_path / file
+    path.write_text(text)
+    return path
+
+
+def _rates(w_l, w_r):
+    return [("w_l = [-3.0, 3.0]", f"w_l = {w_l}"), ("w_r = [-3.0, 3.0]", f"w_r = {w_r}")]
+
+
+def test_asymmetric_rate_limits_are_applied_both_ways(tmp_path, capsys):
+    path = example(tmp_path, edits=_rates("[-0.001, 3.0]", "[-3.0, 0.001]"))
+    out = tmp_path / "run"
+    assert main(["simulate", "--model", str(path), "--target", "static", "--metric", "O1",
+                 "--alpha", "0.5", "--duration", "5", "--out", str(out)]) == 0
+    z = np.load(out / "trajectory.npz")
+    rate = np.diff(z["u"], axis=0) / 0.2
+    assert rate[:, 0].min() >= -0.001 - 1e-9 and rate[:, 1].max() <= 0.001 + 1e-9, rate
+    assert rate[:, 0].max() > 1.0 and rate[:, 1].min() >= -3.0 - 1e-9   # the rest is free
+
+
+@pytest.mark.parametrize("w_l", ["[-0.2, -0.1]", "[0.1, 0.2]", "[0.0, 0.0]"])
+def test_rate_limits_that_exclude_standing_still_name_the_key(tmp_path, capsys, w_l):
+    path = example(tmp_path, edits=_rates(w_l, "[-3.0, 3.0]"))
+    out = tmp_path / "run"
+    rc = main(["simulate", "--model", str(path), "--target", "static", "--metric", "O1",
+               "--alpha", "0.5", "--duration", "1", "--out", str(out)])
+    err = one_line(capsys.readouterr().err)
+    assert rc == 2 and "input_rate_limits.w_l" in err and "du_max" not in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("solver", ["auto", "ipopt", "fatrop"])
+def test_asymmetric_rate_limits_bind_every_solver_plan(tmp_path, solver):
+    """The NLP itself has the asymmetric rate bounds (not only the clip of the loop):
+    the whole plan of a successful solve keeps them."""
+    from obsanalysis.runtime.closed_loop import build, resolve
+
+    path = example(tmp_path, edits=_rates("[-0.001, 3.0]", "[-3.0, 0.001]"))
+    c, model = resolve(make_settings({"nmpc": {"solver": solver}}, model=str(path),
+                                     target="static", metric="O1", alpha=0.5, seed=0))
+    nm = build(c, model).nmpc
+    p = np.repeat(np.asarray(nm.problem.mf.p_default, float)[:, None], c.N, axis=1)
+    u_prev = np.array([1.0, 1.0])
+    for x0 in ([5.0, 0.0, 0.0], [0.0, 5.0, 1.5]):   # w_l would fall at -3/s without them
+        res = nm.solve(x0=np.array(x0), u_prev=u_prev, alpha=0.5, p_stage=p)
+        assert res.ok, res.status
+        rate = np.diff(np.vstack([u_prev, res.plan]), axis=0) / c.simulation.dt
+        assert rate[:, 0].min() >= -0.001 - 1e-6 and rate[:, 1].max() <= 0.001 + 1e-6, rate
+        assert rate[:, 0].max() <= 3.0 + 1e-6 and rate[:, 1].min() >= -3.0 - 1e-6, rate

@@ -213,6 +213,9 @@ def _limits(name: str, given, default) -> dict[str, tuple[float, float]]:
             raise ModelError(f"fish: {name}[{key}] must be a pair of numbers") from None
         if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
             raise ModelError(f"fish: {name}[{key}] = ({lo}, {hi}) is not a finite interval")
+        if name == "input_rate_limits" and not (lo <= 0 <= hi and lo < hi):
+            raise ModelError(f"fish: {name}[{key}] = ({lo}, {hi}) must contain 0 and not be "
+                             "(0, 0) (the input must be able to stay constant, and to move)")
         out[key] = (lo, hi)
     return out
 

@@ -497,6 +497,9 @@ def _limits(data: Mapping, key: str, inputs: set[str]) -> dict[str, tuple[float,
             raise ModelError(f"{label}: limits must not be nan")
         if lo > hi:
             raise ModelError(f"{label}: lower limit {lo} is above upper limit {hi}")
+        if key == "input_rate_limits" and not (lo <= 0 <= hi and lo < hi):
+            raise ModelError(f"{label}: [{lo:g}, {hi:g}] must contain 0 and not be [0, 0] "
+                             "(the input must be able to stay constant, and to move)")
         out[k] = (lo, hi)
     return out
 

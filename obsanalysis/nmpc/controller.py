@@ -68,7 +68,10 @@ class NMPC:
     N, dt : int, float
         Horizon (steps) and control step (s).
     u_lo, u_hi, du_max : array_like
-        Input bounds and rate bounds (per second).
+        Input bounds and rate bounds (per second): ``|du/dt| <= du_max``.
+    du_min : array_like, optional
+        The lower rate bound (per second, at most 0) where it is not ``-du_max``
+        (asymmetric ``input_rate_limits``).
     ekf, Q, R, h
         For O3 (planned covariance) and O4 (Gramian of ``h``).
     max_iter, tol : int, float
@@ -88,7 +91,7 @@ class NMPC:
                  u_lo, u_hi, du_max, ekf: EKFFunctions | None = None, Q=None, R=None,
                  max_iter: int = 100, tol: float = 1e-6, solver: str = DEFAULT_SOLVER,
                  fixed_p=None, timeout: float | None = None, time_limit: float | None = None,
-                 h=None):
+                 h=None, du_min=None):
         if solver not in SOLVERS:
             raise ConfigError(f"unknown NMPC solver {solver!r}: choose {', '.join(SOLVERS)}")
         kinds = presets.primary(solver, metric, mf.nx, isolated=timeout is not None)
@@ -99,7 +102,9 @@ class NMPC:
         self.metric = metric
         self.u_lo, self.u_hi = np.asarray(u_lo, float), np.asarray(u_hi, float)
         self.du = np.asarray(du_max, float) * dt
-        self.problem = Problem(F, mf, metric, N, self.du, ekf, Q, R, h)
+        # the lower rate bound (at most 0): -du_max unless asymmetric rate limits say more
+        self.du_lo = -self.du if du_min is None else np.asarray(du_min, float) * dt
+        self.problem = Problem(F, mf, metric, N, self.du, ekf, Q, R, h, du_lo=self.du_lo)
         self.layout = self.problem.layout
         nlp = single_shooting(self.problem)
         opts = ipopt_solvers.options(max_iter, tol, time_limit)
@@ -127,7 +132,7 @@ class NMPC:
             raise ConfigError(f"solver_timeout needs the solver {able} (this NMPC "
                               f"uses {self.solver_name!r})")
         self.lbx, self.ubx = np.tile(self.u_lo, N), np.tile(self.u_hi, N)
-        self.lbg, self.ubg = np.tile(-self.du, N), np.tile(self.du, N)
+        self.lbg, self.ubg = np.tile(self.du_lo, N), np.tile(self.du, N)
         self._plan = None
         self.last_args = None
         self._attempts_key, self._attempts_list = None, []
@@ -214,7 +219,7 @@ class NMPC:
         prev = np.asarray(u_prev, float)
         lo, hi = self.lbx[: self.nu], self.ubx[: self.nu]
         for k in range(self.N):
-            plan[k] = np.clip(np.clip(plan[k], prev - self.du, prev + self.du), lo, hi)
+            plan[k] = np.clip(np.clip(plan[k], prev + self.du_lo, prev + self.du), lo, hi)
             prev = plan[k]
         return plan
 
@@ -238,7 +243,7 @@ class NMPC:
         lo = self.u_lo if u_lo is None else np.maximum(self.u_lo, u_lo)
         hi = self.u_hi if u_hi is None else np.minimum(self.u_hi, u_hi)
         # never tighter than what the rate bounds let the first input reach (feasibility)
-        lo, hi = np.minimum(lo, u_prev + self.du), np.maximum(hi, u_prev - self.du)
+        lo, hi = np.minimum(lo, u_prev + self.du), np.maximum(hi, u_prev + self.du_lo)
         self.lbx, self.ubx = self._tile(lo), self._tile(hi)
         if self._plan is None:
             guess = self._tile(np.clip(u_prev, lo, hi))

@@ -3,7 +3,7 @@ and the one parameter layout every transcription and solver uses.
 
     min_U  sum_{k=1..N} alpha ||tau_e(x_k)||^2 + (1 - alpha) O(x_k, u_{k-1})      (4)
     s.t.   x_k = F(x_{k-1}, u_{k-1}, p_{k-1})          (code-generated RK4 of f, eq. 5)
-           u_min <= u_k <= u_max,   |u_k - u_{k-1}| <= du_max dt   (u_{-1}: applied input)
+           u_min <= u_k <= u_max,   du_lo dt <= u_k - u_{k-1} <= du_max dt   (u_{-1}: applied input)
 
 O is O1 = -C^-1 or O2 = -det(O_p)^2 (eq. 14, from the closed forms of eq. 16 and 13),
 O3 = Tr(P) with the EKF covariance propagated along the plan, or O4 = -lambda_min of the
@@ -164,11 +164,14 @@ class Problem:
     N : int
         Horizon in control steps.
     du : numpy.ndarray
-        Rate bound per step, ``du_max * dt``.
+        Rate bound per step, ``du_max * dt`` (the upper one: ``u_k - u_{k-1} <= du``).
     ekf, Q, R
         Filter functions and noise covariances (O3: the planned covariance; O4: ``R``).
     h : casadi.Function, optional
         The range measurement (O4).
+    du_lo : numpy.ndarray, optional
+        The lower rate bound per step (``u_k - u_{k-1} >= du_lo``, at most 0); ``-du`` if
+        None (symmetric rate bounds).
     """
 
     F: ca.Function
@@ -180,9 +183,12 @@ class Problem:
     Q: np.ndarray | None = None
     R: np.ndarray | None = None
     h: ca.Function | None = None
+    du_lo: np.ndarray | None = None
 
     def __post_init__(self):
         mf = self.mf
+        if self.du_lo is None:
+            self.du_lo = -np.asarray(self.du, float)
         self.nx, self.nu, self.np = mf.nx, mf.nu, mf.np
         o3 = self.metric == "O3"
         self.ne = len(self.ekf.est) if o3 else 0

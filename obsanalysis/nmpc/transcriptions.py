@@ -88,7 +88,7 @@ class MultipleShooting:
         self.nw = (N + 1) * ns + N * nu
         self.iu = np.concatenate([k * st + ns + np.arange(nu) for k in range(N)])
         self.ig_rate = self.iu.copy()  # g has the same stage layout as w
-        self.lbg = np.tile(np.concatenate([np.zeros(ns), -pb.du]), N)
+        self.lbg = np.tile(np.concatenate([np.zeros(ns), pb.du_lo]), N)
         self.ubg = np.tile(np.concatenate([np.zeros(ns), pb.du]), N)
 
     def shift(self, a: np.ndarray) -> np.ndarray:

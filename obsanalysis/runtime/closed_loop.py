@@ -65,7 +65,9 @@ def resolve(config: Settings):
     names = model.input_names
     lo = [model.input_limits.get(n, (-np.inf, np.inf))[0] for n in names]
     hi = [model.input_limits.get(n, (-np.inf, np.inf))[1] for n in names]
-    du = [model.input_rate_limits.get(n, (-np.inf, np.inf))[1] for n in names]
+    # du_max caps |du/dt|; asymmetric rate limits are applied as they are (rate_bounds)
+    du = [max(-lo_, hi_) for lo_, hi_ in
+          (model.input_rate_limits.get(n, (-np.inf, np.inf)) for n in names)]
     changes = {}
     for key, val in (("u_min", lo), ("u_max", hi), ("du_max", du)):
         if getattr(config.nmpc, key) is None:
@@ -108,8 +110,12 @@ def _check_against_model(c: Settings, model):
         if not du[k] > 0:
             raise ConfigError(f"du_max of {name} must be positive")
         rl = model.input_rate_limits.get(name)
-        if rl and du[k] > rl[1] + 1e-12:
-            raise ConfigError(f"rate bound of {name} {du[k]} exceeds its limit {rl[1]}")
+        if rl and not rl[0] <= 0 <= rl[1]:
+            raise ConfigError(f"input_rate_limits.{name}: [{rl[0]:g}, {rl[1]:g}] must "
+                              "contain 0 (the input must be able to stay constant)")
+        if rl and du[k] > max(-rl[0], rl[1]) + 1e-12:
+            raise ConfigError(f"rate bound of {name} {du[k]} exceeds its limit "
+                              f"{max(-rl[0], rl[1])}")
         if not lo[k] - 1e-12 <= c.scenario.u0[k] <= hi[k] + 1e-12:
             raise ConfigError(f"initial input u0 of {name} is outside its bounds")
     for name, table in (("state_std", c.scenario.state_std),
@@ -138,7 +144,17 @@ def _build_key(c: Settings) -> tuple:
     nmpc = {k: v for k, v in s["nmpc"].items() if k != "alpha"}
     return json.dumps([d.model, d.model_options, d.range_std, d.state_std, d.est_init_std,
                        d.initial_std, nmpc, s["ekf"], c.simulation.dt,
-                       c.simulation.plant_substeps], sort_keys=True)
+                       c.simulation.plant_substeps, plant(d.model).source], sort_keys=True)
+
+
+def rate_bounds(c: Settings, model) -> tuple[np.ndarray, np.ndarray]:
+    """``(lower, upper)`` rate bounds per second: the model's ``input_rate_limits`` (which
+    may be asymmetric) within ``[-du_max, du_max]``."""
+    du = np.asarray(c.nmpc.du_max, float)
+    rl = [model.input_rate_limits.get(n, (-np.inf, np.inf)) for n in model.input_names]
+    lo = np.maximum(np.array([r[0] for r in rl], float), -du)
+    hi = np.minimum(np.array([r[1] for r in rl], float), du)
+    return lo, hi
 
 
 def build(c: Settings, model) -> Built:
@@ -164,10 +180,11 @@ def build(c: Settings, model) -> Built:
     fixed_p = np.asarray(mf.p_default, float).copy()
     fixed_p[list(vel_idx)] = np.nan  # the target velocity is set per stage
     n = c.nmpc
-    nmpc = NMPC(F_pred, mf, n.metric, c.N, c.simulation.dt, n.u_min, n.u_max, n.du_max,
+    du_lo, du_hi = rate_bounds(c, model)
+    nmpc = NMPC(F_pred, mf, n.metric, c.N, c.simulation.dt, n.u_min, n.u_max, du_hi,
                 ekf=ekf, Q=Q, R=R, max_iter=n.max_iter, tol=n.tol, solver=n.solver,
                 fixed_p=fixed_p, timeout=n.solver_timeout, time_limit=n.solve_time_limit,
-                h=sens.h)
+                h=sens.h, du_min=du_lo)
     b = Built(mf, F_pred, F_plant, sens, ekf, nmpc, model, vel_idx)
     _BUILT[key] = b
     return b
@@ -261,10 +278,10 @@ def _loop(c: Settings, model, b: Built, config: Settings):
             lo, hi = supervisor.bounds(t[k], x_hat, u_prev)
         res = yield {"x0": x_hat, "u_prev": u_prev, "alpha": c.nmpc.alpha, "p_stage": p_stage,
                      "P0": filt.P, "u_lo": lo, "u_hi": hi}
-        du = np.asarray(c.nmpc.du_max) * dt
-        u = np.clip(np.clip(res.u, u_prev - du, u_prev + du), c.nmpc.u_min, c.nmpc.u_max)
+        du_lo, du = b.nmpc.du_lo, b.nmpc.du  # per step (asymmetric rate limits too)
+        u = np.clip(np.clip(res.u, u_prev + du_lo, u_prev + du), c.nmpc.u_min, c.nmpc.u_max)
         if lo is not None:  # the supervisor's bounds, as far as the rate bounds allow
-            u = np.clip(u, np.minimum(lo, u_prev + du), np.maximum(hi, u_prev - du))
+            u = np.clip(u, np.minimum(lo, u_prev + du), np.maximum(hi, u_prev + du_lo))
         U[k], solve_ms[k], solver_ok[k], iters[k] = u, res.solve_ms, res.ok, res.iterations
         retried[k], killed[k], ran[k] = res.retried, res.killed, res.solver
         # plant, in absolute coordinates
