@@ -693,3 +693,90 @@ def test_asymmetric_rate_limits_bind_every_solver_plan(tmp_path, solver):
         rate = np.diff(np.vstack([u_prev, res.plan]), axis=0) / c.simulation.dt
         assert rate[:, 0].min() >= -0.001 - 1e-6 and rate[:, 1].max() <= 0.001 + 1e-6, rate
         assert rate[:, 0].max() <= 3.0 + 1e-6 and rate[:, 1].min() >= -3.0 - 1e-6, rate
+
+
+def _sweep_json(**edits) -> dict:
+    point = {"alpha": 0.5, "runs": 1, "missing": 0, "tracking_mean": 1.0,
+             "tracking_ci95": [1.0, 1.0], "estimation_mean": 0.1,
+             "estimation_ci95": [0.1, 0.1], "divergence_fraction": 0.0, "pareto": True,
+             "objective": 1.1}
+    d = {"schema_version": results.SCHEMA_VERSION, "model": "unicycle", "target": "static",
+         "metric": "O1", "seeds": 1, "alphas": [0.5], "ranges": None, "noises": None,
+         "points": [point], "best": dict(point), "weights": {"tracking": 1.0,
+                                                            "estimation": 1.0},
+         "divergence_map": [{"alpha": 0.5, "initial_range": None, "range_std": 0.1,
+                             "runs": 1, "divergence_fraction": 0.0}]}
+    for k, v in edits.items():
+        if callable(v):
+            v(d)
+        else:
+            d[k] = v
+    return d
+
+
+MALFORMED_SWEEPS = [
+    ({"points": "x"}, "points: expected an array"),
+    ({"points": [1, 2]}, "points[0]: expected a table"),
+    ({"drop": lambda d: [p.pop("alpha") for p in d["points"]]}, "points[0]: no 'alpha' field"),
+    ({"alpha": lambda d: d["points"][0].update(alpha="zz")}, "points[0].alpha: expected a "
+                                                             "finite number"),
+    ({"nan": lambda d: d["points"][0].update(tracking_mean=float("nan"))},
+     "points[0].tracking_mean: expected a finite number"),
+    ({"divergence_map": "x"}, "divergence_map: expected an array"),
+    ({"weights": [1]}, "weights: expected a table"),
+    ({"seeds": "x"}, "seeds: expected an integer"),
+    ({"model": [1]}, "model: expected a string"),
+    ({"ranges": "x"}, "ranges: expected an array"),
+    ({"model_facts": {"states": 5}}, "model_facts.states: expected an array"),
+]
+
+
+@pytest.mark.parametrize("edits,match", MALFORMED_SWEEPS,
+                         ids=[m for _, m in MALFORMED_SWEEPS])
+def test_malformed_sweep_json_is_refused_before_anything_is_written(tmp_path, capsys, edits,
+                                                                    match):
+    sw = tmp_path / "sw"
+    sw.mkdir()
+    (sw / "sweep.json").write_text(json.dumps(_sweep_json(**edits)))
+    out = tmp_path / "rep"
+    rc = main(["report", "--sweeps", str(sw), "--out", str(out), "--format", "html"])
+    err = one_line(capsys.readouterr().err)
+    assert rc == 2 and "sweep.json: " + match in err, err
+    assert not out.exists() and sorted(p.name for p in sw.iterdir()) == ["sweep.json"]
+    from obsanalysis import api
+
+    with pytest.raises(InputError, match=match.replace("[", r"\[").replace("]", r"\]")):
+        api.render_report(None, out, formats=("html",), sweeps=[sw])
+    assert not out.exists() and sorted(p.name for p in sw.iterdir()) == ["sweep.json"]
+
+
+MALFORMED_STUDIES = [
+    (lambda d: d["tables"][0].update(claims=5), "tables[0].claims: expected an array"),
+    (lambda d: d.update(claims=5), "claims: expected an array"),
+    (lambda d: d["tables"][0].update(alphas="x"), "tables[0].alphas: expected an array"),
+    (lambda d: d["tables"][0].update(runs=5), "tables[0].runs: expected an array"),
+    (lambda d: d["tables"][0].update(ours=5), "tables[0].ours: expected a table"),
+    (lambda d: d.update(models=5), "models: expected a table"),
+    (lambda d: d.update(seeds="x"), "seeds: expected an integer"),
+    (lambda d: d["tables"][0]["claims"][0].update(robustness="x"),
+     "tables[0].claims[0].robustness: expected a finite number"),
+    (lambda d: d.update(tables=[{"id": "I"}]), "tables[0]: no 'model' field"),
+]
+
+
+@pytest.mark.parametrize("edit,match", MALFORMED_STUDIES, ids=[m for _, m in MALFORMED_STUDIES])
+def test_malformed_study_json_is_refused_before_anything_is_written(tmp_path, small_study,
+                                                                    edit, match):
+    import shutil
+
+    from obsanalysis import api
+
+    st = tmp_path / "st"
+    shutil.copytree(small_study, st, ignore=shutil.ignore_patterns("report-cache"))
+    d = json.loads((st / "study.json").read_text())
+    edit(d)
+    (st / "study.json").write_text(json.dumps(d))
+    out = tmp_path / "rep"
+    with pytest.raises(InputError, match=match.replace("[", r"\[").replace("]", r"\]")):
+        api.render_report(st, out, formats=("html",))
+    assert not out.exists() and not (st / "report-cache").exists()

@@ -20,6 +20,7 @@ from .._version import SCHEMA_VERSION
 from ..errors import InputError
 from ..results import CorruptResult, read_summary, read_trajectory
 from ..settings import flatten
+from . import schema
 
 ROW_KEYS = ("estimation_error_max", "estimation_error_mean",
             "tracking_error_min", "tracking_error_mean")
@@ -204,9 +205,11 @@ def load_study(study_dir) -> Study:
         raw = _read_json(file)
     except (OSError, ValueError) as exc:
         raise InputError(f"{file}: unreadable study file ({exc})") from exc
-    if raw.get("schema_version") != SCHEMA_VERSION:
-        raise InputError(f"{file}: schema_version {raw.get('schema_version')!r}, "
-                         f"this report reads {SCHEMA_VERSION}")
+    if not isinstance(raw, dict) or raw.get("schema_version") != SCHEMA_VERSION:
+        got = raw.get("schema_version") if isinstance(raw, dict) else None
+        raise InputError(f"{file}: schema_version {got!r}, this report reads "
+                         f"{SCHEMA_VERSION}")
+    schema.check(raw, schema.STUDY, file)  # every field read below, before any is used
     tables = [_table(t, path) for t in raw.get("tables", [])]
     claims = list(raw.get("claims") or [])
     for t in raw.get("tables", []):  # claims may also sit with their table
@@ -275,9 +278,7 @@ def load_sweep(path) -> Sweep:
         raise InputError(f"{file}: unreadable sweep file ({exc})") from exc
     if not isinstance(raw, dict) or raw.get("schema_version") != SCHEMA_VERSION:
         raise InputError(f"{file}: not a sweep file of schema_version {SCHEMA_VERSION}")
-    for name in ("model", "target", "metric", "points"):
-        if name not in raw:
-            raise InputError(f"{file}: no {name!r} field")
+    schema.check(raw, schema.SWEEP, file)  # every field read below, before any is used
     return Sweep(path=file.parent, model=str(raw["model"]), target=str(raw["target"]),
                  metric=str(raw["metric"]), seeds=int(raw.get("seeds") or 1),
                  alphas=[float(a) for a in raw.get("alphas") or []],

@@ -223,6 +223,7 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
         raise InputError(f"unknown report format {','.join(bad) or '(none)'}: "
                          "use html, pdf or html,pdf")
     out = Path(out_dir)
+    created = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -234,9 +235,17 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
             raise OutputError(f"{t} is a directory: cannot write the report there")
     if study_dir is None and not sweeps:
         raise InputError("nothing to report: give a study directory or sweeps")
-    html, ctx = _build(study_dir, derivations, sections, sweeps=sweeps, cache=cache,
-                       jobs=jobs, pdf_figures=exports, progress=progress,
-                       cache_root=out)  # InputError passes up
+    try:
+        html, ctx = _build(study_dir, derivations, sections, sweeps=sweeps, cache=cache,
+                           jobs=jobs, pdf_figures=exports, progress=progress,
+                           cache_root=out)  # InputError passes up
+    except InputError:  # a malformed study.json or sweep.json: leave nothing behind
+        if created:
+            try:
+                out.rmdir()
+            except OSError:
+                pass
+        raise
     if progress is not None:
         progress.add(int("pdf" in targets) + int(exports))
     tmp_html = tmp_pdf = None

@@ -417,6 +417,9 @@ def run_report(args, progress: Progress | None = None) -> dict:
 
     formats = parse_formats(args.format)
     sweeps = parse_sweep_dirs(getattr(args, "sweeps", None))
+    from ..report.load import load_sweeps
+
+    load_sweeps(sweeps)  # a malformed sweep.json is refused before anything runs
     spec = args.tables if args.tables is not None else ("none" if sweeps else "all")
     tables = [] if str(spec).strip().lower() == "none" else parse_tables(spec)
     if not tables and not sweeps:
