@@ -281,3 +281,29 @@ def test_autonomous_model_derives_and_simulate_refuses_it(tmp_path, capsys):
         api.simulate(model=str(path), target="static", metric="O1", alpha=0.5,
                      duration=1.0)
     assert not run_dir.exists()
+
+
+def _strict_json(text: str):
+    import json
+
+    def refuse(token):
+        raise ValueError(f"non-strict JSON token {token}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.mark.parametrize("method", ["symbolic", "numeric"])
+@pytest.mark.parametrize("model", ["unicycle", "fileunicycle"])
+def test_derive_json_is_strict_at_a_singular_point(tmp_path, capsys, method, model):
+    spec = str(EXAMPLES / "unicycle.toml") if model == "fileunicycle" else model
+    out = tmp_path / "d.json"
+    code, err = call(capsys, [spec, "--format", "json", "--method", method, "--at",
+                              "x_r=0,y_r=0,psi=0,u1=0,u2=0", "--out", str(out)])
+    assert code == 0, err
+    d = _strict_json(out.read_text())
+    code = main(["derive", spec, "--format", "json", "--method", method, "--at",
+                 "x_r=0,y_r=0,psi=0,u1=0,u2=0"])
+    again = _strict_json(capsys.readouterr().out)
+    assert code == 0 and {k for k in again if again[k] != d[k]} <= {"timing_s", "timing_detail_s"}
+    if method == "symbolic":
+        assert d["at"]["metrics"]["inv_cond"] is None and d["at"]["metrics"]["O1"] is None

@@ -386,7 +386,10 @@ def render_markdown(d) -> str:
 def render(d, fmt: str = "text") -> str:
     """Format ``d`` as ``text``, ``latex``, ``markdown`` or ``json``."""
     if fmt == "json":
-        return json.dumps(to_dict(d), indent=2) + "\n"
+        from ..results import finite_json
+
+        # strict JSON (README): a non-finite number (C^-1 at a singular --at) is null
+        return json.dumps(finite_json(to_dict(d)), indent=2, allow_nan=False) + "\n"
     if fmt == "text":
         return render_text(d)
     if fmt == "latex":

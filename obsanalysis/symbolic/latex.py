@@ -124,8 +124,10 @@ def derivation_for(name: str, cache: DiskCache | None = None) -> dict:
     from .derivation import derive, to_dict
 
     d = derive(model)
-    out = json.loads(json.dumps({**to_dict(d), "latex": latex_of(d),
-                                 "cases": _cases(model)}, default=_plain))
+    from ..results import finite_json
+
+    out = json.loads(json.dumps(finite_json({**to_dict(d), "latex": latex_of(d),
+                                             "cases": _cases(model)}), default=_plain))
     cache.put_json("derivations", key, out)
     return out
 
