@@ -780,3 +780,24 @@ def test_malformed_study_json_is_refused_before_anything_is_written(tmp_path, sm
     with pytest.raises(InputError, match=match.replace("[", r"\[").replace("]", r"\]")):
         api.render_report(st, out, formats=("html",))
     assert not out.exists() and not (st / "report-cache").exists()
+
+
+@pytest.mark.parametrize("metric", ["O1", "O2", "O3"])
+@pytest.mark.parametrize("nx", [3, 8])
+def test_auto_with_solver_timeout_picks_the_isolated_solver(metric, nx):
+    from obsanalysis.nmpc import presets
+
+    assert presets.primary("auto", metric, nx, isolated=True) == list(presets.ISOLATED)
+    assert presets.primary("auto", metric, nx, isolated=False)[0] == "sqp"
+
+
+@pytest.mark.parametrize("model", ["unicycle", "file"])
+def test_solver_timeout_with_auto_runs_on_small_models(tmp_path, capsys, model):
+    spec = "unicycle" if model == "unicycle" else str(example(tmp_path))
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[nmpc]\nsolver = "auto"\nsolver_timeout = 5.0\n')
+    out = tmp_path / "run"
+    rc = main(["simulate", "--model", spec, "--target", "static", "--metric", "O1",
+               "--alpha", "0.5", "--duration", "2", "--config", str(cfg), "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    assert json.loads((out / "summary.json").read_text())["solver"]["name"] == "fatrop-stages"

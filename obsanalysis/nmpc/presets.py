@@ -9,7 +9,8 @@ them.
 name               primary solver
 =================  ===================================================================
 ``auto``           ``sqp`` for models of at most :data:`AUTO_MAX_NX` states and the
-                   metrics O1, O2, O3 (``fatrop`` without a C compiler or DAQP);
+                   metrics O1, O2, O3 (``fatrop`` without a C compiler or DAQP;
+                   ``fatrop-stages`` with ``solver_timeout``);
                    larger models (the fish): ``sqp-stages`` for O1 and O2
                    (``fatrop-stages`` with ``solver_timeout``, ``ipopt-stages``
                    without a C compiler), ``ipopt`` for O3; O4: ``ipopt``
@@ -96,6 +97,8 @@ def primary(name: str, metric: str, nx: int, isolated: bool = False) -> list[str
     if name != "auto":
         return [name]
     if nx <= AUTO_MAX_NX:
+        if isolated:  # solves in a child process (README): only these can
+            return list(ISOLATED)
         return ["sqp", "fatrop"] if metric in AUTO_SQP_METRICS else ["fatrop"]
     if metric in STAGE_METRICS:
         return [k for k in AUTO_STAGES if not isolated or k in ISOLATED or k == "ipopt"]
