@@ -60,6 +60,15 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     return build_parser().parse_args(argv)
 
 
+def _line(e) -> str:
+    """An error message on one line, with any echoed run of more than 120 non-blank
+    characters (a 10 kB option value, say) cut to its ends."""
+    import re
+
+    text = " ".join(str(e).splitlines())
+    return re.sub(r"\S{121,}", lambda m: f"{m[0][:96]}...{m[0][-16:]}", text)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; return the exit code (never raises for expected errors)."""
     try:
@@ -71,13 +80,13 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as e:  # --help and --version
         return int(e.code or 0)
     except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {_line(e)}", file=sys.stderr)
         return 2
     except BudgetExceeded as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {_line(e)}", file=sys.stderr)
         return 3
     except ObsError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {_line(e)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
@@ -85,8 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 - the CLI must never show a traceback by default
         if os.environ.get("OBSANALYSIS_DEBUG"):
             raise
-        print(f"internal error: {type(e).__name__}: {e} (set OBSANALYSIS_DEBUG=1 for a traceback)",
-              file=sys.stderr)
+        print(f"internal error: {type(e).__name__}: {_line(e)} (set OBSANALYSIS_DEBUG=1 for "
+              "a traceback)", file=sys.stderr)
         return 1
 
 

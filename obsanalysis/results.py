@@ -114,6 +114,17 @@ def write_error(path, e: OSError) -> OutputError:
     return OutputError(f"cannot write {path}: {e.strerror or e}")
 
 
+def check_path_name(path, what: str) -> None:
+    """Refuse a path the system cannot even look up (a component longer than NAME_MAX, a
+    symlink loop) with one line, instead of an OSError from the first ``exists()``."""
+    try:
+        os.stat(path)
+    except OSError as e:
+        if e.errno in (errno.ENAMETOOLONG, errno.ELOOP):
+            shown = str(path) if len(str(path)) <= 80 else f"{str(path)[:60]}..."
+            raise OutputError(f"{what} {shown}: {e.strerror.lower()}") from None
+
+
 def check_writable(directory, what: str = "output directory") -> Path:
     """Refuse, before any work, an output directory that cannot be created or written.
 
@@ -123,6 +134,7 @@ def check_writable(directory, what: str = "output directory") -> Path:
     """
     if directory is None or not str(directory).strip():
         raise OutputError(f"{what} must not be empty")
+    check_path_name(directory, what)
     d = Path(directory)
     probe = d
     while not probe.exists() and not probe.is_symlink():

@@ -801,3 +801,20 @@ def test_solver_timeout_with_auto_runs_on_small_models(tmp_path, capsys, model):
                "--alpha", "0.5", "--duration", "2", "--config", str(cfg), "--out", str(out)])
     assert rc == 0, capsys.readouterr().err
     assert json.loads((out / "summary.json").read_text())["solver"]["name"] == "fatrop-stages"
+
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "--model", "unicycle", "--target", "static", "--metric", "O1",
+     "--alpha", "0.5", "--out", "{tmp}/" + "a" * 300],
+    ["simulate", "--model", "unicycle", "--target", "t" * 5000, "--metric", "O1",
+     "--alpha", "0.5", "--out", "{tmp}/o"],
+    ["sweep", "--model", "unicycle", "--target", "static", "--metric", "O1", "--alphas",
+     "0:1:2", "--out", "{tmp}/" + "a" * 300],
+    ["report", "--sweeps", "{tmp}/" + "a" * 300, "--out", "{tmp}/o"],
+    ["study", "--tables", "I", "--cache", "{tmp}/" + "a" * 300, "--out", "{tmp}/o"],
+])
+def test_long_paths_and_values_are_one_short_line(tmp_path, capsys, argv):
+    rc = main([a.replace("{tmp}", str(tmp_path)) for a in argv])
+    err = one_line(capsys.readouterr().err)
+    assert rc == 2 and len(err) < 400 and "internal error" not in err, err[:500]
+    assert list(tmp_path.iterdir()) == []

@@ -307,3 +307,72 @@ def test_derive_json_is_strict_at_a_singular_point(tmp_path, capsys, method, mod
     assert code == 0 and {k for k in again if again[k] != d[k]} <= {"timing_s", "timing_detail_s"}
     if method == "symbolic":
         assert d["at"]["metrics"]["inv_cond"] is None and d["at"]["metrics"]["O1"] is None
+
+
+@pytest.mark.parametrize("text", ["sqrt(-1)", "x_r + sqrt(-4)", "log(-1)*x_r", "(-1)**0.5",
+                                  "asin(2)", "acos(3)*psi", "x_r*(-8)**(1/3)"])
+def test_complex_constants_are_refused_like_1j(tmp_path, capsys, text):
+    out = tmp_path / "o.json"
+    code, err = call(capsys, ["unicycle", "--check", text, "--out", str(out)])
+    assert code == 2 and one_line(err) and "complex numbers are not allowed" in err, err
+    path = tmp_path / "m.toml"
+    path.write_text(GOOD.format(name="c").replace('heading = "psi"',
+                                                  f'heading = "psi + {text}"'))
+    code, err = call(capsys, [str(path), "--out", str(out)])
+    assert code == 2 and one_line(err) and "outputs.heading: complex numbers" in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("method", ["symbolic", "numeric"])
+def test_nested_exponentials_end_in_one_line(tmp_path, capsys, method):
+    for text in ("exp(exp(exp(exp(exp(x_r)))))", "exp(exp(exp(exp(exp(x_r**2 + 3)))))"):
+        code, err = call(capsys, ["unicycle", "--method", method, "--check", text])
+        assert code in (0, 2) and "internal error" not in err and "MemoryError" not in err
+        if code == 2:
+            assert one_line(err) and "too large to evaluate" in err, err
+    path = tmp_path / "e.toml"
+    path.write_text('name = "e"\nstates = ["x", "y"]\n[dynamics]\nx = "y"\ny = "-x"\n'
+                    '[outputs]\nh = "exp(exp(exp(exp(exp(x**2 + 3)))))"\n')
+    code, err = call(capsys, [str(path), "--method", method])
+    assert code == 2 and one_line(err) and "too large to evaluate" in err, err
+
+
+def test_long_check_is_not_echoed_whole(capsys):
+    for text in ["x_r+" * 2500 + "1", "x_r+" * 2000 + "q", "(" * 5000 + "x_r" + ")" * 5000]:
+        code, err = call(capsys, ["unicycle", "--check", text])
+        assert code == 2 and one_line(err) and len(err) < 400, err[:500]
+
+
+@pytest.mark.parametrize("layout", ["same", "emit_inside_out"])
+def test_emit_and_out_on_the_same_path_write_nothing(tmp_path, capsys, layout):
+    d = tmp_path / "D"
+    emit = d if layout == "same" else d / "sub"
+    code, err = call(capsys, ["unicycle", "--emit", str(emit), "--out", str(d)])
+    assert code == 2 and one_line(err) and "--out" in err and "--emit" in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("spec", ["unicycle", "file"])
+def test_max_order_with_a_fixed_order_is_refused(tmp_path, capsys, spec):
+    model = "unicycle" if spec == "unicycle" else str(EXAMPLES / "unicycle.toml")
+    out = tmp_path / "o.json"
+    for args in (["--order", "3", "--max-order", "1"], ["--max-order", "1"],
+                 ["--order", "1", "--max-order", "5"]):
+        code, err = call(capsys, [model, *args, "--out", str(out)])
+        assert code == 2 and one_line(err) and "--max-order bounds --order auto only" in err
+    assert not out.exists()
+    code, err = call(capsys, [model, "--order", "auto", "--max-order", "3"])
+    assert code == 0, err
+
+
+LONG = "a" * 300
+
+
+@pytest.mark.parametrize("args", [["--out", f"{{tmp}}/{LONG}"], ["--emit", f"{{tmp}}/{LONG}"],
+                                  ["--emit", f"{{tmp}}/{LONG}/x"], ["--identify", "b" * 5000],
+                                  ["--at", "x_r=" + "1" * 5000], ["--when", "c" * 5000 + "=1"]])
+def test_long_paths_and_values_give_one_short_line(tmp_path, capsys, args):
+    args = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    code, err = call(capsys, ["unicycle", *args])
+    assert code == 2 and one_line(err) and len(err) < 400, err[:500]
+    assert list(tmp_path.iterdir()) == []

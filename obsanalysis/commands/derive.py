@@ -82,6 +82,11 @@ def run(args) -> int:
         probe_file(out, "--out")
     if emit_dir is not None:
         probe_directory(emit_dir, "--emit")
+    if out is not None and emit_dir is not None:
+        o, e = Path(out).resolve(), Path(emit_dir).resolve()
+        if o == e or o in e.parents:
+            raise InputError(f"--out {out} is the --emit directory or contains it: --out "
+                             "names a file, --emit a directory")
     timeout = getattr(args, "timeout", None)
     timeout = DEFAULT_TIMEOUT_S if timeout is None else timeout
     if not (timeout > 0 and timeout < 1e7):

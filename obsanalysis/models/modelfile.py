@@ -182,6 +182,9 @@ class _Translator:
     def checked(self, value: sp.Expr, node: ast.AST) -> sp.Expr:
         if value in (sp.zoo, sp.nan, sp.oo, -sp.oo):
             raise self.fail("expression is infinite or undefined", node)
+        # sqrt(-1), log(-2), (-1)**0.5, asin(2): complex constants, refused as 1j is
+        if value.has(sp.I) or (value.is_number and value.is_extended_real is False):
+            raise self.fail("complex numbers are not allowed", node)
         if _number_too_large(value):
             raise self.fail(f"number too large (more than {MAX_NUMBER_BITS} bits)", node)
         return value

@@ -22,7 +22,15 @@ from pathlib import Path
 from .._version import SCHEMA_VERSION, __version__
 from ..errors import InputError
 from ..models.plants import plant
-from ..results import CorruptResult, atomic_write_text, check_writable, dumps, read_run, write_run
+from ..results import (
+    CorruptResult,
+    atomic_write_text,
+    check_path_name,
+    check_writable,
+    dumps,
+    read_run,
+    write_run,
+)
 from ..settings import ASSUMPTIONS, Settings, flat_values, flatten, load_config_file, make_settings
 from .executor import execute, prepare
 
@@ -379,6 +387,7 @@ def parse_sweep_dirs(spec) -> list[Path]:
                          "separated by commas")
     out = []
     for p in parts:
+        check_path_name(p, "--sweeps")
         path = Path(p)
         file = path / "sweep.json" if path.is_dir() else path
         if not file.is_file():

@@ -272,6 +272,9 @@ def resolve_order(model: Model, order, method: str, max_order: int | None):
                          + (" (symbolic method; --method numeric goes to "
                             f"{ident.NUMERIC_MAX_ORDER})" if method == "symbolic" else "")
                          + f", not {order}")
+    if max_order is not None:  # it would be ignored: say so rather than run another order
+        raise InputError(f"--max-order bounds --order auto only, not the fixed order {order} "
+                         f"(give --order auto --max-order {max_order}, or --order alone)")
     return order, order
 
 
@@ -553,9 +556,12 @@ def _probe_dir(d: Path, option: str) -> None:
 
 def probe_file(path, option: str = "--out") -> None:
     """Refuse an output file that cannot be written, before any work or other output."""
+    from ..results import check_path_name
+
     path = Path(path)
     if str(path) == "":
         raise InputError(f"{option}: empty path")
+    check_path_name(path, option)
     if path.is_dir():
         raise InputError(f"{option}: {path} is a directory")
     if path.exists() and not path.is_file():
@@ -567,9 +573,12 @@ def probe_file(path, option: str = "--out") -> None:
 
 def probe_directory(path, option: str = "--emit") -> None:
     """Refuse an output directory that cannot be created or written; create nothing."""
+    from ..results import check_path_name
+
     d = Path(path)
     if str(path) == "":
         raise InputError(f"{option}: empty path")
+    check_path_name(d, option)
     if d.exists():
         if not d.is_dir():
             raise InputError(f"{option}: {d} exists and is not a directory")

@@ -201,6 +201,12 @@ def augment(model: Model, identify=(), order: int = 1) -> Augmented:
 
 # -- checks ------------------------------------------------------------------------------------
 
+def _shown(text, limit: int = 60) -> str:
+    """``repr(text)`` on one line, cut to about ``limit`` characters (echoed input)."""
+    r = repr(" ".join(text.split()) if isinstance(text, str) else text)
+    return r if len(r) <= limit else r[:limit - 4] + "...'"
+
+
 def parse_checks(model: Model, texts: Sequence[str]) -> list:
     """``--check`` texts through the model file's whitelisted AST parser (never eval).
 
@@ -216,15 +222,17 @@ def parse_checks(model: Model, texts: Sequence[str]) -> list:
     out = []
     for text in texts:
         if not isinstance(text, str):
-            raise InputError(f"--check: expected an expression string, not {text!r}")
+            raise InputError(f"--check: expected an expression string, not "
+                             f"{_shown(text)}")
         try:
             e = parse_expression(text, {**names, **{n: sp.Symbol(n, real=True)
-                                                    for n in inputs}}, f"--check {text!r}")
+                                                    for n in inputs}},
+                                 f"--check {_shown(text)}")
         except InputError as err:
             raise InputError(str(err).replace("undeclared name", "unknown name")) from None
         used = sorted(s.name for s in e.free_symbols if s.name in inputs)
         if used:
-            raise InputError(f"--check {text!r}: a check is a function of states and "
+            raise InputError(f"--check {_shown(text)}: a check is a function of states and "
                              f"parameters, not of the input(s) {', '.join(used)}")
         out.append((text, e))
     return out
@@ -394,8 +402,9 @@ def _evaluate_points(source, aug, field, order, checks, seed, n_points):
     while len(out) < n_points:
         tries += 1
         if tries > 10 * n_points + 10:
-            raise InputError("the model is undefined (or not real) at every random point "
-                             "tried")
+            what = "the model or a --check" if checks else "the model"
+            raise InputError(f"{what} is undefined (or not real, or too large to "
+                             "evaluate) at every random point tried")
         pt = draw_point(field, aug.variables, aug.model.inputs, order, rng)
         try:
             out.append(source.blocks(pt, field, order, [e for _, e in checks]))

@@ -304,8 +304,8 @@ def _eval_numeric(fun, values):
     try:
         with np.errstate(all="ignore"):
             out = fun(*values)
-    except (ZeroDivisionError, ValueError, OverflowError, TypeError):
-        return None
+    except (ZeroDivisionError, ValueError, OverflowError, TypeError, MemoryError):
+        return None  # MemoryError: mpmath's exp of a huge argument (exp(exp(exp(...))))
     out = [mpmath.mpf(v) if isinstance(v, (int, float)) else v for v in out]
     if isinstance(out, list) and all(_finite_real(v) for v in out):
         return out

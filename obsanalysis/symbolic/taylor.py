@@ -58,6 +58,11 @@ P = 2**61 - 1           # Mersenne prime of the exact field; P % 4 == 3
 DPS = 50                # digits of the real field
 
 
+EXP_MAX_ARG = 10_000
+"""Largest ``|g|`` of an ``exp(g)`` evaluated (``exp(1e4)`` has 4343 digits); beyond it
+the point is redrawn: a nested ``exp(exp(...))`` would need memory without bound."""
+
+
 class Resample(ObsError):
     """The random point is unusable (division by zero, no square root, outside a domain)."""
 
@@ -483,6 +488,8 @@ class Evaluator:
             if F.exact:
                 v0 = c.exp0(e.args[0])
             else:
+                if abs(a[0, 0]) > EXP_MAX_ARG:
+                    raise Resample("exp overflows at the random point")
                 v0 = mpmath.exp(a[0, 0])
             b0 = np.empty(c.N + 1, dtype=object)
             b0[0] = v0
@@ -566,6 +573,8 @@ class Evaluator:
               sp.log: mpmath.log, sp.atan: mpmath.atan, sp.asin: mpmath.asin,
               sp.acos: mpmath.acos, sp.sinh: mpmath.sinh, sp.cosh: mpmath.cosh,
               sp.tanh: mpmath.tanh, sp.Abs: abs}.get(type(e))
+        if isinstance(e, (sp.exp, sp.sinh, sp.cosh)) and abs(args[0]) > EXP_MAX_ARG:
+            raise Resample(f"{type(e).__name__} overflows at the random point")
         try:
             if fn is not None:
                 v = fn(*args)
@@ -579,8 +588,8 @@ class Evaluator:
                 v = max(args)
             else:
                 raise ObsError(f"no rule for {type(e).__name__}")  # pragma: no cover
-        except (ValueError, ZeroDivisionError) as err:
-            raise Resample(str(err)) from None
+        except (ValueError, ZeroDivisionError, OverflowError, MemoryError) as err:
+            raise Resample(str(err) or type(err).__name__) from None
         if isinstance(v, mpmath.mpc) or not mpmath.isfinite(v):
             raise Resample(f"{e} undefined or not real at the random point")
         return v
