@@ -376,3 +376,38 @@ def test_long_paths_and_values_give_one_short_line(tmp_path, capsys, args):
     code, err = call(capsys, ["unicycle", *args])
     assert code == 2 and one_line(err) and len(err) < 400, err[:500]
     assert list(tmp_path.iterdir()) == []
+
+
+PARTIAL = [("wheel_radius*(w_r - w_l)/track", "wheel_radius*(w_r - w_l)/track + "
+                                              "0.01*sqrt(theta - 5)")]
+
+
+@pytest.mark.parametrize("method", ["auto", "symbolic", "numeric"])
+@pytest.mark.parametrize("output", [None, "atan(sqrt(x - 50)) + log(y - 40)"])
+def test_model_defined_on_part_of_the_space_is_derived(tmp_path, capsys, method, output):
+    if output is None:
+        path = example(tmp_path, edits=PARTIAL)
+    else:
+        path = tmp_path / "d.toml"
+        path.write_text('name = "d"\nstates = ["x", "y"]\n[dynamics]\nx = "y"\ny = "-x"\n'
+                        f'[outputs]\nh = "{output}"\n')
+    code, err = call(capsys, [str(path), "--method", method])
+    assert code == 0, err
+
+
+def test_initial_state_outside_the_domain_is_refused_before_the_run(tmp_path, capsys):
+    from obsanalysis import api
+
+    path = example(tmp_path, edits=PARTIAL)
+    out = tmp_path / "run"
+    sim = ["simulate", "--model", str(path), "--target", "static", "--metric", "O1",
+           "--alpha", "0.5", "--duration", "2", "--out", str(out)]
+    code = main(sim)
+    err = capsys.readouterr().err
+    assert code == 2 and one_line(err) and "outside the model's domain: dynamics.theta" in err
+    assert not out.exists()
+    with pytest.raises(InputError, match="outside the model's domain"):
+        api.simulate(str(path), duration=2.0)
+    inside = example(tmp_path, edits=[*PARTIAL, ("theta = 0.5", "theta = 6.0")], file="i.toml")
+    sim[2] = str(inside)
+    assert main(sim) == 0, capsys.readouterr().err

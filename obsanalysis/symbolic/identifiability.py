@@ -398,14 +398,19 @@ def _field_for(aug: Augmented, checks, rng, source):
 def _evaluate_points(source, aug, field, order, checks, seed, n_points):
     """Blocks of O (and check gradients) at ``n_points`` points; redraws unusable ones."""
     rng = np.random.default_rng(seed)
-    out, tries = [], 0
+    out, tries, scales = [], 0, [1, *T.WIDER_SCALES]
     while len(out) < n_points:
         tries += 1
-        if tries > 10 * n_points + 10:
-            what = "the model or a --check" if checks else "the model"
-            raise InputError(f"{what} is undefined (or not real, or too large to "
-                             "evaluate) at every random point tried")
+        if tries > 10 * n_points + 10:  # none usable so far: a wider box (sqrt(psi - 5))
+            if out or len(scales) == 1 or field.exact:
+                what = "the model or a --check" if checks else "the model"
+                raise InputError(f"{what} is undefined (or not real, or too large to "
+                                 "evaluate) at every random point tried")
+            scales.pop(0)
+            tries = 1
         pt = draw_point(field, aug.variables, aug.model.inputs, order, rng)
+        if scales[0] != 1:
+            pt = PointSpec({s: v * scales[0] for s, v in pt.values.items()}, pt.atom_seed)
         try:
             out.append(source.blocks(pt, field, order, [e for _, e in checks]))
         except T.Resample:

@@ -318,13 +318,21 @@ def random_real_point(symbols, rng, positive=False):
     return [mpmath.mpf(float(rng.uniform(lo, 2.0))) for _ in symbols]
 
 
+WIDER_SCALES = (10.0, 100.0, 1000.0)
+"""Where no point of [-2, 2] is usable (a model defined on part of the space only, e.g.
+``sqrt(psi - 5)``), the points are drawn again from boxes this many times wider."""
+
+
 def evaluate_at_random(fun, symbols, rng, tries: int = 20):
     """Values of ``fun`` at a random real point where it is defined and real."""
-    for k in range(tries):
-        vals = _eval_numeric(fun, random_real_point(symbols, rng, positive=k >= tries // 2))
-        if vals is not None:
-            return vals
-    raise ObsError("could not find a random point where the expressions are defined and real")
+    for scale in (1.0, *WIDER_SCALES):
+        for k in range(tries):
+            point = random_real_point(symbols, rng, positive=k >= tries // 2)
+            vals = _eval_numeric(fun, [v * scale for v in point] if scale != 1 else point)
+            if vals is not None:
+                return vals
+    raise InputError("could not find a random point where the expressions are defined and "
+                     f"real (up to {WIDER_SCALES[-1]:g} times [-2, 2] in every variable)")
 
 
 def singular_values(rows) -> list:
