@@ -818,3 +818,44 @@ def test_long_paths_and_values_are_one_short_line(tmp_path, capsys, argv):
     err = one_line(capsys.readouterr().err)
     assert rc == 2 and len(err) < 400 and "internal error" not in err, err[:500]
     assert list(tmp_path.iterdir()) == []
+
+
+EVIL_SVGS = [
+    '<svg xmlns="http://www.w3.org/2000/svg"><script>alert(1)</script></svg>',
+    '<svg xmlns="http://www.w3.org/2000/svg" onload="alert(1)"><path d="M0 0"/></svg>',
+    '<svg xmlns="http://www.w3.org/2000/svg"><a href="javascript:alert(1)"><path/></a></svg>',
+    '<svg xmlns="http://www.w3.org/2000/svg"><foreignObject><p>alert(1)</p></foreignObject>'
+    '</svg>',
+    '<svg xmlns="http://www.w3.org/2000/svg"><use href="http://evil.example/x.svg#alert(1)"/>'
+    '</svg>',
+    '<svg xmlns="http://www.w3.org/2000/svg"><style>@import url(http://evil/alert(1));</style>'
+    '</svg>',
+    '<svg xmlns="http://www.w3.org/2000/svg"><SCRIPT >alert(1)</SCRIPT></svg>',
+]
+
+
+def test_figure_cache_refuses_markup_the_math_cache_refuses(tmp_path, small_study):
+    import base64
+    import re
+    import shutil
+
+    from obsanalysis.report.figures import safe_svg
+    from obsanalysis.report.render import render_report
+
+    for evil in EVIL_SVGS:
+        assert not safe_svg(evil), evil
+    st = tmp_path / "st"
+    shutil.copytree(small_study, st)
+    render_report(st, tmp_path / "r1", formats=("html",))
+    figs = sorted((st / "report-cache" / "figures").glob("*.svg"))
+    assert figs and all(safe_svg(DiskCache(st / "report-cache").get("figures", f.stem, "svg"))
+                        for f in figs)  # what matplotlib writes passes
+    cache = DiskCache(st / "report-cache")
+    for i, f in enumerate(figs):
+        cache.put("figures", f.stem, EVIL_SVGS[i % len(EVIL_SVGS)], "svg")
+    render_report(st, tmp_path / "r2", formats=("html",))
+    exported = list((tmp_path / "r2" / "figures").glob("*.svg"))
+    assert exported and not any("alert(" in p.read_text() for p in exported)
+    html = (tmp_path / "r2" / "report.html").read_text()
+    uris = re.findall(r"data:image/svg\+xml;base64,([A-Za-z0-9+/=]+)", html)
+    assert uris and not any(b"alert(" in base64.b64decode(u) for u in uris)

@@ -547,6 +547,28 @@ def to_svg(fig: Figure, salt: str) -> str:
     return buf.getvalue()
 
 
+# what matplotlib's SVG never holds: a cached figure holding any of it is drawn again (the
+# SVG is embedded in the report and exported beside it: the cache must not carry markup)
+_SVG_UNSAFE = re.compile(
+    r"<\s*(?:script|foreignObject|iframe|object|embed|audio|video|animate\w*|set|a|"
+    r"handler|listener)\b|\son\w+\s*=|javascript:|@import|url\(\s*['\"]?(?!#)|"
+    r"<!ENTITY|<!DOCTYPE[^>]*\[", re.IGNORECASE)
+_SVG_HREF = re.compile(r"""\bhref\s*=\s*(?:"([^"]*)"|'([^']*)'|([^\s>]+))""", re.IGNORECASE)
+
+
+def safe_svg(svg) -> bool:
+    """True for one SVG document of shapes, text and styles, whose links are to its own
+    ``#ids`` or embedded PNGs: what matplotlib writes (the math cache's test is
+    stricter: ziamath writes no ``<use>``)."""
+    if not isinstance(svg, str):
+        return False
+    s = svg.strip()
+    if s.count("<svg") != 1 or not s.endswith("</svg>") or _SVG_UNSAFE.search(s):
+        return False
+    return all(("".join(m)).startswith(("#", "data:image/png;base64,"))
+               for m in _SVG_HREF.findall(s))
+
+
 def svg_data_uri(svg: str) -> str:
     """``data:image/svg+xml;base64,...``: an image source that needs no file and no network."""
     return "data:image/svg+xml;base64," + base64.b64encode(svg.encode("utf-8")).decode("ascii")

@@ -126,7 +126,7 @@ class Context:
         for item, kind, args, kwargs, key in self._pending:
             svg = self.cache.get("figures", key, "svg")
             pdf = self.cache.get("figures", key, "pdf.b64") if self.pdf else None
-            if svg is not None and "<svg" in svg and (pdf or not self.pdf):
+            if F.safe_svg(svg) and (pdf or not self.pdf):  # else drawn again
                 item["src"], item["svg"], item["pdf"] = F.svg_data_uri(svg), svg, pdf
             else:
                 todo.append((item, kind, args, kwargs, key))
