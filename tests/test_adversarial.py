@@ -859,3 +859,54 @@ def test_figure_cache_refuses_markup_the_math_cache_refuses(tmp_path, small_stud
     html = (tmp_path / "r2" / "report.html").read_text()
     uris = re.findall(r"data:image/svg\+xml;base64,([A-Za-z0-9+/=]+)", html)
     assert uris and not any(b"alert(" in base64.b64decode(u) for u in uris)
+
+
+@pytest.mark.skipif(not Path("/proc/self").exists(), reason="needs /proc")
+def test_interrupted_build_stops_the_compiler_and_leaves_no_temporary(tmp_path):
+    """SIGINT while the C compiler runs: the compiler and its own children (cc1, as) are
+    killed, the build's temporary directory is removed, no library is left."""
+    marker = tmp_path / "pids"
+    fake = tmp_path / "fakecc"
+    fake.write_text('#!/bin/sh\nsleep 120 &\necho "$$ $!" > "$MARKER"\nwait\n')
+    fake.chmod(0o755)
+    cache = tmp_path / "cache"
+    code = ("from obsanalysis.nmpc.cache import compile_cached\n"
+            "compile_cached([('x', lambda fn: open(fn, 'w').write('int f(void){return 0;}'))],"
+            " ('-O1',))\n")
+    env = {**os.environ, "CC": str(fake), "MARKER": str(marker),
+           "OBSANALYSIS_CACHE": str(cache), "PYTHONPATH": str(Path(__file__).parent.parent)}
+    p = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (marker.exists() and marker.read_text()):
+            time.sleep(0.1)
+        pids = [int(x) for x in marker.read_text().split()]
+        assert all(_alive(q) for q in pids)
+        p.send_signal(signal.SIGINT)
+        p.wait(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(_alive(q) for q in pids):
+        time.sleep(0.1)
+    assert not any(_alive(q) for q in pids), pids
+    assert list((cache / "nmpc").iterdir()) == []
+
+
+def test_stale_build_directories_are_removed_by_the_next_build(tmp_path, monkeypatch):
+    from obsanalysis.nmpc import cache as C
+
+    monkeypatch.setenv("OBSANALYSIS_CACHE", str(tmp_path))
+    d = tmp_path / "nmpc"
+    old, fresh = d / "build-old", d / "build-fresh"
+    for p in (old, fresh):
+        (p / "sub").mkdir(parents=True)
+    past = time.time() - 2 * C.STALE_BUILD_S
+    os.utime(old, (past, past))
+    monkeypatch.setenv("CC", "/nonexistent-cc")
+    monkeypatch.setattr(C.shutil, "which", lambda name: "/bin/false")
+    C.compile_cached([("x", lambda fn: Path(fn).write_text("int f(void){return 0;}"))],
+                     ("-O1",))
+    assert not old.exists() and fresh.exists()

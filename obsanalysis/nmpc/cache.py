@@ -116,7 +116,9 @@ def compile_cached(sources, flags, link=()) -> dict | None:
     try:
         d = cache_dir()
         d.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=d) as tmp:
+        _remove_stale_builds(d)
+        with tempfile.TemporaryDirectory(dir=d, prefix="build-",
+                                         ignore_cleanup_errors=True) as tmp:
             cwd = os.getcwd()
             libs, todo = {}, []
             try:
@@ -134,27 +136,65 @@ def compile_cached(sources, flags, link=()) -> dict | None:
             finally:
                 os.chdir(cwd)
             jobs = max(1, os.cpu_count() or 1)
-            while todo or running:
-                while todo and len(running) < jobs:
-                    src, so = todo.pop(0)
-                    out = src.with_suffix(".so")
-                    running.append((subprocess.Popen(
-                        [cc, "-fPIC", "-shared", *flags, str(src), "-o", str(out), *link],
-                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL), out, so))
-                proc, out, so = running.pop(0)
-                if proc.wait(timeout=600) != 0:
-                    return None
-                os.replace(out, so)  # atomic: concurrent builders never see half a file
-                _seal(so)
-                built = True
+            try:
+                while todo or running:
+                    while todo and len(running) < jobs:
+                        src, so = todo.pop(0)
+                        out = src.with_suffix(".so")
+                        # its own process group: cc1, as and ld are stopped with it
+                        running.append((subprocess.Popen(
+                            [cc, "-fPIC", "-shared", *flags, str(src), "-o", str(out),
+                             *link], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True), out, so))
+                    proc, out, so = running[0]
+                    if proc.wait(timeout=600) != 0:
+                        return None
+                    running.pop(0)
+                    os.replace(out, so)  # atomic: concurrent builders never see half a file
+                    _seal(so)
+                    built = True
+            finally:  # interrupted, failed or timed out: stop the others before the
+                _stop(running)  # temporary directory is removed
         if built:
             prune()
         return libs
     except (OSError, subprocess.SubprocessError, RuntimeError):
         return None
     finally:
-        for proc, _, _ in running:  # a failed or timed-out build stops the others
-            proc.kill()
+        _stop(running)
+
+
+STALE_BUILD_S = 3600
+"""A build directory older than this was left by a process that was killed (a build
+waits at most 600 s for its compiler): removed by the next build."""
+
+
+def _remove_stale_builds(d: Path) -> None:
+    import time
+
+    now = time.time()
+    for p in [*d.glob("build-*"), *d.glob("tmp*")]:  # tmp*: before the prefix
+        try:
+            if p.is_dir() and now - p.stat().st_mtime > STALE_BUILD_S:
+                shutil.rmtree(p, ignore_errors=True)
+        except OSError:
+            pass
+
+
+def _stop(running: list) -> None:
+    """Kill each compiler's process group (the driver and what it started) and reap it."""
+    import signal
+
+    while running:
+        proc = running.pop()[0]
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except OSError:  # already gone
+            pass
+        try:
+            proc.wait(timeout=10)
+        except subprocess.SubprocessError:  # pragma: no cover - SIGKILL is not ignored
+            pass
 
 
 def load(name: str, so: Path, rebuild) -> ca.Function | None:
