@@ -910,3 +910,36 @@ def test_stale_build_directories_are_removed_by_the_next_build(tmp_path, monkeyp
     C.compile_cached([("x", lambda fn: Path(fn).write_text("int f(void){return 0;}"))],
                      ("-O1",))
     assert not old.exists() and fresh.exists()
+
+
+@pytest.mark.parametrize("value,match", [
+    ("abc", "OBSANALYSIS_CACHE_CAP must be a whole number of bytes"),
+    ("-5", "OBSANALYSIS_CACHE_CAP must be a whole number of bytes"),
+    ("1.5", "OBSANALYSIS_CACHE_CAP must be a whole number of bytes"),
+    ("1", "OBSANALYSIS_CACHE_CAP must be at least"),
+    ("nan", "OBSANALYSIS_CACHE_CAP must be a whole number of bytes"),
+])
+def test_cache_cap_is_checked_before_the_run(tmp_path, capsys, monkeypatch, value, match):
+    monkeypatch.setenv("OBSANALYSIS_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("OBSANALYSIS_CACHE_CAP", value)
+    out = tmp_path / "o"
+    refused(capsys, [*SIM, "--duration", "1", "--out", str(out)], match)
+    assert not out.exists() and not (tmp_path / "cache").exists()
+
+
+def test_prune_keeps_the_libraries_just_built(tmp_path, monkeypatch):
+    from obsanalysis.nmpc import cache as C
+
+    monkeypatch.setenv("OBSANALYSIS_CACHE", str(tmp_path))
+    d = tmp_path / "nmpc"
+    d.mkdir()
+    libs = []
+    for i in range(3):
+        so = d / f"lib{i}.so"
+        so.write_bytes(b"x" * 1000)
+        os.utime(so, (i, i))
+        libs.append(so)
+    assert C.prune(cap=1, keep={libs[0]}) == [libs[1], libs[2]]
+    assert libs[0].exists()
+    monkeypatch.setenv("OBSANALYSIS_CACHE_CAP", "5e9")
+    assert C.cache_cap() == 5 * 10**9

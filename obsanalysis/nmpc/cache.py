@@ -23,6 +23,33 @@ from ..diskcache import user_cache_root
 CACHE_CAP_BYTES = 2 * 1024**3
 """Size above which the oldest libraries are removed (``OBSANALYSIS_CACHE_CAP``, bytes)."""
 
+CACHE_CAP_MIN = 64 * 1024**2
+"""The smallest ``OBSANALYSIS_CACHE_CAP`` accepted (64 MiB: the fish's libraries)."""
+
+
+def cache_cap() -> int:
+    """``$OBSANALYSIS_CACHE_CAP`` (a whole number of bytes, ``2147483648`` or ``2e9``, at
+    least :data:`CACHE_CAP_MIN`), else :data:`CACHE_CAP_BYTES`; ConfigError naming the
+    variable otherwise."""
+    from ..errors import ConfigError
+
+    text = os.environ.get("OBSANALYSIS_CACHE_CAP")
+    if text is None or not text.strip():
+        return CACHE_CAP_BYTES
+    try:
+        value = float(text)
+        ok = value.is_integer() and value >= 0
+    except ValueError:
+        ok = False
+    if not ok:
+        shown = text if len(text) <= 40 else text[:37] + "..."
+        raise ConfigError(f"OBSANALYSIS_CACHE_CAP must be a whole number of bytes (e.g. "
+                          f"2e9), not {shown!r}")
+    if value < CACHE_CAP_MIN:
+        raise ConfigError(f"OBSANALYSIS_CACHE_CAP must be at least {CACHE_CAP_MIN} bytes "
+                          f"(64 MiB), not {text.strip()}")
+    return int(value)
+
 
 def cache_dir() -> Path:
     """Compiled NLPs: ``$OBSANALYSIS_CACHE/nmpc``, else ``~/.cache/obsanalysis/nmpc``."""
@@ -66,12 +93,13 @@ def library_intact(so: Path) -> bool:
         return False
 
 
-def prune(cap: int | None = None) -> list[Path]:
+def prune(cap: int | None = None, keep=()) -> list[Path]:
     """Remove the least recently used libraries (and sidecars) until the cache holds at
-    most ``cap`` bytes (default ``$OBSANALYSIS_CACHE_CAP`` or :data:`CACHE_CAP_BYTES`).
-    Returns the removed libraries."""
+    most ``cap`` bytes (default :func:`cache_cap`), never those in ``keep`` (the ones a
+    build just made, about to be loaded). Returns the removed libraries."""
     if cap is None:
-        cap = int(os.environ.get("OBSANALYSIS_CACHE_CAP", CACHE_CAP_BYTES))
+        cap = cache_cap()
+    keep = {Path(k) for k in keep}
     d = cache_dir()
     if not d.is_dir():
         return []
@@ -87,6 +115,8 @@ def prune(cap: int | None = None) -> list[Path]:
     for _, size, so in sorted(libs):
         if total <= cap:
             break
+        if so in keep:
+            continue
         for f in (so, so.with_name(so.name + ".sha256")):
             try:
                 f.unlink()
@@ -109,6 +139,7 @@ def compile_cached(sources, flags, link=()) -> dict | None:
     key the library by this machine's CPU (a cache shared between machines must not hand
     one CPU's instructions to another).
     """
+    cache_cap()  # a malformed OBSANALYSIS_CACHE_CAP is an error before any work
     cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
     if cc is None:
         return None
@@ -156,7 +187,7 @@ def compile_cached(sources, flags, link=()) -> dict | None:
             finally:  # interrupted, failed or timed out: stop the others before the
                 _stop(running)  # temporary directory is removed
         if built:
-            prune()
+            prune(keep=libs.values())
         return libs
     except (OSError, subprocess.SubprocessError, RuntimeError):
         return None

@@ -86,6 +86,9 @@ def resolve(config: Settings):
     if config.ekf.filter == "auto":  # recorded as the filter that ran
         changes["filter"] = plant(config.scenario.model).filter
     c = config.replace(**changes)
+    from ..nmpc.cache import cache_cap
+
+    cache_cap()  # OBSANALYSIS_CACHE_CAP checked before anything runs or is written
     _check_against_model(c, model)
     _supervisor(c)  # validates model-specific settings (fish: rotation in x0, depth band)
     return c, model
