@@ -213,6 +213,30 @@ def plant(name: str) -> PlantSpec:
                       "model file")
 
 
+def check_domain(model, x0, u0) -> None:
+    """Refuse an initial state (and input) where the model's dynamics or outputs are not
+    finite and real (``sqrt(psi - 5)`` at ``psi = 0``): the run would fail at its first
+    step. Parameters at their values."""
+    import sympy as sp
+
+    sub = {s: sp.Float(float(v), 30) for s, v in zip(model.states, x0)}
+    sub.update({s: sp.Float(float(v), 30) for s, v in zip(model.inputs, u0)})
+    sub.update({s: sp.Float(float(v), 30) for s, v in model.parameters.items()})
+    named = [*(("dynamics", s.name, e) for s, e in zip(model.states, model.f)),
+             *(("outputs", o, e) for o, e in zip(model.output_names, model.h))]
+    for table, name, e in named:
+        try:
+            v = complex(e.xreplace(sub).evalf(30))
+            ok = np.isfinite(v.real) and abs(v.imag) <= 1e-12 * (1 + abs(v.real))
+        except (TypeError, ValueError, ZeroDivisionError, OverflowError):
+            ok = False
+        if not ok:
+            at = ", ".join(f"{s.name} = {float(x):g}" for s, x in zip(model.states, x0))
+            raise ConfigError(f"the initial state ({at}) is outside the model's domain: "
+                              f"{table}.{name} is not a finite real number there (set "
+                              "[initial_state] in the model file or [scenario] x0)")
+
+
 FILE_DEFAULTS = {"duration": 60.0, "quick_duration": 20.0, "initial_std": 0.3}
 """A model file's run defaults where the file is silent (documented in examples/README)."""
 
@@ -284,4 +308,4 @@ def _file_plant(path: str, mtime_ns, size) -> PlantSpec:
                      unmeasured=unmeasured, output_std=output_std)
 
 
-__all__ = ["PLANTS", "PlantSpec", "plant"]
+__all__ = ["PLANTS", "PlantSpec", "check_domain", "plant"]

@@ -24,7 +24,7 @@ from .._version import SCHEMA_VERSION, __version__
 from ..codegen import ModelFunctions, model_functions
 from ..errors import ConfigError, SolverError
 from ..models import load_model
-from ..models.plants import plant
+from ..models.plants import check_domain, plant
 from ..nmpc import NMPC
 from ..nmpc.watchdog import drive
 from ..settings import ASSUMPTIONS, Settings
@@ -127,7 +127,7 @@ def _check_against_model(c: Settings, model):
         unknown = set(table) - set(model.state_names)
         if unknown:
             raise ConfigError(f"{name} names unknown state(s): {', '.join(sorted(unknown))}")
-    _check_domain(c, model)
+    check_domain(model, c.scenario.x0, c.scenario.u0)
     spec = plant(c.scenario.model)
     if c.ekf.filter == "position" and spec.unmeasured:
         raise ConfigError(f"[ekf] filter = 'position' needs every state but the position "
@@ -138,30 +138,6 @@ def _check_against_model(c: Settings, model):
     if missing or model.position is None:
         raise ConfigError(f"model {model.name!r} is not a relative-position tracker "
                           f"(needs position states and parameters {', '.join(velocity)})")
-
-
-def _check_domain(c: Settings, model) -> None:
-    """Refuse an initial state (and input) where the model's dynamics or outputs are not
-    finite and real (``sqrt(psi - 5)`` at ``psi = 0``): the run would fail at its first step."""
-    import sympy as sp
-
-    sub = {s: sp.Float(float(v), 30) for s, v in zip(model.states, c.scenario.x0)}
-    sub.update({s: sp.Float(float(v), 30) for s, v in zip(model.inputs, c.scenario.u0)})
-    sub.update({s: sp.Float(float(v), 30) for s, v in model.parameters.items()})
-    named = [*(("dynamics", s.name, e) for s, e in zip(model.states, model.f)),
-             *(("outputs", o, e) for o, e in zip(model.output_names, model.h))]
-    for table, name, e in named:
-        try:
-            v = complex(e.xreplace(sub).evalf(30))
-            ok = np.isfinite(v.real) and abs(v.imag) <= 1e-12 * (1 + abs(v.real))
-        except (TypeError, ValueError, ZeroDivisionError, OverflowError):
-            ok = False
-        if not ok:
-            x0 = ", ".join(f"{s.name} = {float(x):g}" for s, x in zip(model.states,
-                                                                        c.scenario.x0))
-            raise ConfigError(f"the initial state ({x0}) is outside the model's domain: "
-                              f"{table}.{name} is not a finite real number there (set "
-                              "[initial_state] in the model file or [scenario] x0)")
 
 
 def _build_key(c: Settings) -> tuple:
