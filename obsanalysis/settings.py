@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import ConfigError
+from .models.limits import LIMITS
 from .models.plants import plant
 
 METRICS = ("O1", "O2", "O3", "O4")
@@ -212,19 +213,8 @@ class Settings:
 
 
 # Documented limits (README, "Limits"): past them a value is refused with exit 2, so that
-# no configuration can make a run exhaust memory or time before its first step.
-LIMITS = {
-    "steps": 200_000,          # control steps per run (duration / dt)
-    "N": 200,                  # horizon stages
-    "plant_substeps": 1000,
-    "predict_substeps": 100,
-    "max_iter": 10_000,
-    "std": 1e3,                # any noise standard deviation (m, rad, ...)
-    "length": 1e6,             # m: |x0| entries, initial_range, x0_spread, target_radius
-    "speed": 1e3,              # m/s: target_speed
-    "solver_timeout": 3600.0,  # s
-    "seed": 2**32 - 1,
-}
+# no configuration can make a run exhaust memory or time before its first step. One table
+# with the model files': LIMITS, imported above from models/limits.py.
 
 
 def _number(name: str, v, *, lo=None, hi=None, lo_open=False) -> float:

@@ -943,3 +943,27 @@ def test_prune_keeps_the_libraries_just_built(tmp_path, monkeypatch):
     assert libs[0].exists()
     monkeypatch.setenv("OBSANALYSIS_CACHE_CAP", "5e9")
     assert C.cache_cap() == 5 * 10**9
+
+
+FILE_LIMITS = [
+    (("range = 0.1", "range = 5000.0"), "noise.range"),
+    (("compass = 0.02", "compass = 2000.0"), "noise.compass"),
+    (("theta = 0.5\n", "theta = 0.5\n\n[initial_std]\nx_r = 5000.0\n"), "initial_std.x_r"),
+    (("x_r = -5.0", "x_r = -2e6"), "initial_state.x_r"),
+    (("w_l = [-2.0, 6.0]", "w_l = [-2e7, 6.0]"), "input_limits.w_l"),
+    (("w_r = [-3.0, 3.0]", "w_r = [-3.0, 2e7]"), "input_rate_limits.w_r"),
+]
+
+
+@pytest.mark.parametrize("edit,key", FILE_LIMITS, ids=[k for _, k in FILE_LIMITS])
+def test_model_file_limits_are_the_run_limits_and_name_the_file_key(tmp_path, capsys, edit,
+                                                                     key):
+    path = example(tmp_path, edits=[edit])
+    out = tmp_path / "run"
+    rc = main(["simulate", "--model", str(path), "--target", "static", "--metric", "O1",
+               "--alpha", "0.5", "--duration", "1", "--out", str(out)])
+    err = one_line(capsys.readouterr().err)
+    assert rc == 2 and f"{key}:" in err, err
+    assert not any(w in err for w in ("range_std", "state_std", "x0[", "u_min", "u_max",
+                                      "du_max", "est_init_std")), err
+    assert not out.exists()

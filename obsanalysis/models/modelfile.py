@@ -51,6 +51,7 @@ import sympy as sp
 
 from ..errors import ModelError
 from ..model import Model
+from .limits import LIMITS
 
 try:  # Python >= 3.11
     import tomllib
@@ -431,9 +432,10 @@ def _string_table(data: Mapping, key: str, known: set[str]) -> dict[str, str]:
     return out
 
 
-def _number_table(data: Mapping, key: str, names, *, positive: bool) -> dict[str, float]:
-    """``[key]``: name -> finite number (>= 0, or > 0 with ``positive``), names from
-    ``names``."""
+def _number_table(data: Mapping, key: str, names, *, positive: bool,
+                  hi: float = 1e6) -> dict[str, float]:
+    """``[key]``: name -> finite number (>= 0, or > 0 with ``positive``) of at most ``hi``,
+    names from ``names``."""
     if key not in data:
         return {}
     out = {}
@@ -442,9 +444,9 @@ def _number_table(data: Mapping, key: str, names, *, positive: bool) -> dict[str
         if k not in names:
             raise ModelError(f"{label}: {k!r} is not one of {', '.join(names)}")
         if not _is_number(v) or not math.isfinite(v) or (v <= 0 if positive else v < 0) \
-                or abs(v) > 1e6:
+                or abs(v) > hi:
             sign = "positive" if positive else "non-negative"
-            raise ModelError(f"{label}: expected a finite {sign} number of at most 1e6, "
+            raise ModelError(f"{label}: expected a finite {sign} number of at most {hi:g}, "
                              f"got {v!r}")
         out[k] = float(v)
     return out
@@ -464,9 +466,12 @@ def _closed_loop(data: Mapping, states, params: Mapping, outputs, position) -> d
             raise ModelError(f"target_velocity: expected two parameters (the target's planar "
                              f"velocity), got {tv!r}")
         out["target_velocity"] = tuple(tv)
-    out["noise"] = _number_table(data, "noise", list(outputs), positive=True)
+    # the standard deviations become range_std, state_std, est_init_std: the run's limit
+    std = LIMITS["std"]
+    out["noise"] = _number_table(data, "noise", list(outputs), positive=True, hi=std)
     out["initial_state"] = {k: v for k, v in _initial(data, states).items()}
-    out["initial_std"] = _number_table(data, "initial_std", list(states), positive=False)
+    out["initial_std"] = _number_table(data, "initial_std", list(states), positive=False,
+                                       hi=std)
     return out
 
 
@@ -477,9 +482,9 @@ def _initial(data: Mapping, states) -> dict[str, float]:
     for k, v in _want(data, "initial_state", dict).items():
         if k not in states:
             raise ModelError(f"initial_state.{k}: {k!r} is not a state")
-        if not _is_number(v) or not math.isfinite(v) or abs(v) > 1e6:
-            raise ModelError(f"initial_state.{k}: expected a finite number of at most 1e6 in "
-                             f"magnitude, got {v!r}")
+        if not _is_number(v) or not math.isfinite(v) or abs(v) > LIMITS["length"]:
+            raise ModelError(f"initial_state.{k}: expected a finite number of at most "
+                             f"{LIMITS['length']:g} in magnitude, got {v!r}")
         out[k] = float(v)
     return out
 
@@ -498,6 +503,10 @@ def _limits(data: Mapping, key: str, inputs: set[str]) -> dict[str, tuple[float,
         lo, hi = (float(x) for x in v)
         if math.isnan(lo) or math.isnan(hi):
             raise ModelError(f"{label}: limits must not be nan")
+        big = [x for x in (lo, hi) if math.isfinite(x) and abs(x) > LIMITS["length"]]
+        if big:  # the run's bound on u_min, u_max, du_max (infinite: no limit)
+            raise ModelError(f"{label}: {big[0]:g} is larger than {LIMITS['length']:g} in "
+                             "magnitude (use inf for no limit)")
         if lo > hi:
             raise ModelError(f"{label}: lower limit {lo} is above upper limit {hi}")
         if key == "input_rate_limits" and not (lo <= 0 <= hi and lo < hi):
