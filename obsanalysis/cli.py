@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import warnings
 
 from .errors import BudgetExceeded, InputError, ObsError
 
@@ -76,7 +77,11 @@ def main(argv: list[str] | None = None) -> int:
 
         argv = sys.argv[1:] if argv is None else list(argv)
         args = _parse(argv)
-        return int(COMMANDS[args.command].run(args) or 0)
+        with warnings.catch_warnings():
+            # numpy's overflow/invalid-value warnings of a run that leaves the finite
+            # numbers: its result (or its one error line) says what happened
+            warnings.filterwarnings("ignore", r".* encountered in ", RuntimeWarning)
+            return int(COMMANDS[args.command].run(args) or 0)
     except SystemExit as e:  # --help and --version
         return int(e.code or 0)
     except InputError as e:

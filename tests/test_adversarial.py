@@ -967,3 +967,33 @@ def test_model_file_limits_are_the_run_limits_and_name_the_file_key(tmp_path, ca
     assert not any(w in err for w in ("range_std", "state_std", "x0[", "u_min", "u_max",
                                       "du_max", "est_init_std")), err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("solver", ["auto", "ipopt", "fatrop"])
+def test_a_failing_run_prints_its_one_error_line_only(tmp_path, solver):
+    """A model that leaves the finite numbers: the NLP evaluations at NaN points are
+    rejected quietly (no CasADi warning with a source path), then one error line."""
+    path = example(tmp_path, edits=[("wheel_radius*(w_r - w_l)/track",
+                                     "wheel_radius*(w_r - w_l)/track + 10*theta**3")])
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[nmpc]\nsolver = "{solver}"\n')
+    rc, out, err = cli("simulate", "--model", str(path), "--target", "static", "--metric",
+                       "O1", "--alpha", "0.5", "--duration", "10", "--config", str(cfg),
+                       "--out", str(tmp_path / "run"), timeout=300)
+    assert rc == 1 and "left the finite numbers" in one_line(err) and out == "", err
+    assert not (tmp_path / "run").exists()
+
+
+def test_numpy_warnings_do_not_precede_the_error_line(capsys, monkeypatch, tmp_path):
+    from obsanalysis.errors import SolverError
+    from obsanalysis.runtime import closed_loop
+
+    def noisy(config):
+        np.float64(1e308) * 10  # overflow: a RuntimeWarning with this file's path
+        np.log(np.float64(-1.0))
+        raise SolverError("the run failed")
+
+    monkeypatch.setattr(closed_loop, "simulate", noisy)
+    rc = main([*SIM, "--duration", "1", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 1 and one_line(err) == "error: the run failed", err

@@ -46,6 +46,7 @@ class FatropSolver:
         self.ms = ms
         mu_init = STAGED_MU_INIT if staged else 1e-3
         opts = {"expand": True, "print_time": False, "error_on_fail": False,
+                "show_eval_warnings": False,  # NaN trial points: rejected, counted
                 "calc_lam_p": False,  # unused; computing it costs a third of a solve
                 "structure_detection": "auto", "equality": ms.equality,
                 "fatrop": {"print_level": 0, "max_iter": int(max_iter), "tol": tol,

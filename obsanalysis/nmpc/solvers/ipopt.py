@@ -23,6 +23,9 @@ def options(max_iter: int, tol: float, time_limit: float | None = None) -> dict:
     checked every iteration)."""
     opts = {
         "expand": True, "print_time": False, "error_on_fail": False, "calc_lam_p": False,
+        # a trial point where the rollout is NaN is rejected by the line search (a solve
+        # that fails is counted): no CasADi warning on stderr each time
+        "show_eval_warnings": False,
         "ipopt": {"print_level": 0, "sb": "yes", "max_iter": int(max_iter), "tol": tol,
                   "warm_start_init_point": "yes", "mu_init": 1e-3,
                   "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6},
