@@ -167,10 +167,16 @@ def simulate(model="unicycle", target: str = "static", metric: str = "O1",
     tables = tables_of(settings.to_dict() if isinstance(settings, Settings) else settings or {})
     if not isinstance(model, str):
         model = getattr(model, "name", model)
-    flags = {"model": model, "target": target, "metric": metric, "alpha": float(alpha),
-             "seed": int(seed)}
+    from numbers import Integral, Real
+
+    def number(v, kind):  # numpy scalars welcome; a str, bool or 1.7 seed is refused below
+        return (float(v) if kind is Real else int(v)) if isinstance(v, kind) \
+            and not isinstance(v, bool) else v
+
+    flags = {"model": model, "target": target, "metric": metric,
+             "alpha": number(alpha, Real), "seed": number(seed, Integral)}
     if duration is not None:
-        flags["duration"] = float(duration)
+        flags["duration"] = number(duration, Real)
     summary, arrays = _simulate(make_settings(tables, **flags))
     return SimulationResult(summary, arrays)
 

@@ -248,7 +248,7 @@ def _check(c: Settings):
         raise ConfigError(f"unknown target {s.target!r}: choose static or moving")
     if isinstance(n.alpha, bool) or not isinstance(n.alpha, (int, float)) \
             or not 0.0 <= n.alpha <= 1.0:
-        raise ConfigError(f"alpha must be in [0, 1], not {n.alpha}")
+        raise ConfigError(f"alpha must be in [0, 1], not {n.alpha!r}")
     if isinstance(s.seed, bool) or not isinstance(s.seed, int) or s.seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, not {s.seed!r}")
     _integer("seed", s.seed, 0, LIMITS["seed"])

@@ -997,3 +997,51 @@ def test_numpy_warnings_do_not_precede_the_error_line(capsys, monkeypatch, tmp_p
     rc = main([*SIM, "--duration", "1", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert rc == 1 and one_line(err) == "error: the run failed", err
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"seed": 1.7}, "seed must be"),
+    ({"seed": True}, "seed must be"),
+    ({"seed": "3"}, "seed must be"),
+    ({"alpha": "0.5"}, "alpha must be"),
+    ({"alpha": True}, "alpha must be"),
+    ({"alpha": float("nan")}, "alpha must be"),
+    ({"duration": "5"}, "duration must be"),
+    ({"duration": True}, "duration must be"),
+])
+def test_api_simulate_refuses_lenient_conversions(kwargs, match):
+    from obsanalysis import api
+
+    with pytest.raises(InputError, match=match):
+        api.simulate("unicycle", **{"duration": 1.0, **kwargs})
+
+
+def test_api_simulate_takes_numpy_integers_and_integral_values():
+    from obsanalysis import api
+
+    r = api.simulate("unicycle", seed=np.int64(2), alpha=np.float64(0.5), duration=1)
+    assert r.summary["config"]["scenario"]["seed"] == 2
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"alphas": []}, "alphas: give at least one"),
+    ({"alphas": ()}, "alphas: give at least one"),
+    ({"alphas": [0.5, 0.5]}, "repeats a value"),
+    ({"alphas": ["0.5"]}, "alphas: '0.5' is not a number"),
+    ({"alphas": [True]}, "alphas: True is not a number"),
+    ({"alphas": [1.5]}, "outside [0, 1]"),
+    ({"alphas": 0.5}, "alphas must be"),
+    ({"alphas": [0.5], "ranges": [-1.0]}, "ranges: -1 is outside"),
+    ({"alphas": [0.5], "noises": ["x"]}, "noises: 'x' is not a number"),
+    ({"alphas": [0.5], "seeds": 1.5}, "seeds"),
+    ({"alphas": [0.5], "duration": "3"}, "duration must be"),
+])
+def test_api_sweep_refuses_empty_and_lenient_grids(tmp_path, kwargs, match):
+    from obsanalysis import api
+
+    out = tmp_path / "sw"
+    kw = {"duration": 1.0, **kwargs}
+    alphas = kw.pop("alphas")
+    with pytest.raises(InputError, match=match.replace("[", r"\[").replace("]", r"\]")):
+        api.run_sweep("unicycle", "static", "O1", alphas, out, **kw)
+    assert not out.exists()

@@ -264,11 +264,14 @@ def run_sweep(model, target, metric, alphas, out_dir, seeds=1, ranges=None, nois
               weights=None, jobs=None, scheduler=None, client=None, config_path=None,
               cache_dir=None, duration=None, progress=True) -> Path:
     """Run (or resume from the cache) a sweep and write ``out_dir/sweep.json``."""
-    from .sweep import front, parse_grid, parse_weights, sweep_configs
+    from .sweep import check_grid, front, parse_grid, parse_weights, sweep_configs
 
-    alphas = parse_grid(alphas, "--alphas", 0.0, 1.0) if isinstance(alphas, str) else alphas
-    ranges = parse_grid(ranges, "--ranges", 1e-9) if isinstance(ranges, str) else ranges
-    noises = parse_grid(noises, "--noise", 1e-9) if isinstance(noises, str) else noises
+    alphas = parse_grid(alphas, "--alphas", 0.0, 1.0) if isinstance(alphas, str) else \
+        check_grid(alphas, "alphas", 0.0, 1.0)
+    ranges = parse_grid(ranges, "--ranges", 1e-9) if isinstance(ranges, str) else \
+        None if ranges is None else check_grid(ranges, "ranges", 1e-9, empty=True)
+    noises = parse_grid(noises, "--noise", 1e-9) if isinstance(noises, str) else \
+        None if noises is None else check_grid(noises, "noises", 1e-9, empty=True)
     w = parse_weights(weights) if (weights is None or isinstance(weights, str)) else weights
     base = load_config_file(config_path) if config_path else {}
     configs = sweep_configs(model, target, metric, alphas, seeds, base, ranges, noises,

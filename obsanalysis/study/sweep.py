@@ -62,6 +62,38 @@ def parse_grid(spec: str, what: str, lo: float | None = None, hi: float | None =
     return values
 
 
+def check_grid(values, what: str, lo: float | None = None, hi: float | None = None,
+               empty: bool = False) -> list | None:
+    """A grid given as a list (the Python API) checked as :func:`parse_grid` checks a
+    string: real numbers (not bools or strings), within ``[lo, hi]``, no repeats, at least
+    one (``empty``: an empty list is None, no grid)."""
+    import math
+    from numbers import Real
+
+    if not isinstance(values, (list, tuple)) and not (
+            isinstance(values, np.ndarray) and values.ndim == 1):
+        raise InputError(f"{what} must be a list of numbers or a string such as 0:1:21, "
+                         f"not {values!r}")
+    values = list(values)
+    if not values:
+        if empty:
+            return None
+        raise InputError(f"{what}: give at least one value")
+    for v in values:
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, Real) or \
+                not math.isfinite(float(v)):
+            raise InputError(f"{what}: {v!r} is not a number")
+    out = [round(float(v), 12) for v in values]
+    for v in out:
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            lo_t = "-inf" if lo is None else f"{lo:g}"
+            hi_t = "inf" if hi is None else f"{hi:g}"
+            raise InputError(f"{what}: {v:g} is outside [{lo_t}, {hi_t}]")
+    if len(set(out)) != len(out):
+        raise InputError(f"{what}: {values!r} repeats a value")
+    return out
+
+
 def parse_weights(spec: str | None) -> dict:
     """``tracking=1,estimation=4`` -> weights of the combination to minimise."""
     w = {"tracking": 1.0, "estimation": 1.0}
@@ -100,8 +132,10 @@ def sweep_configs(model: str, target: str, metric: str, alphas, seeds: int, base
                         v["initial_range"] = float(r)
                     if sd is not None:
                         v["range_std"] = float(sd)
-                    if duration is not None:
-                        v["duration"] = float(duration)
+                    if duration is not None:  # a str or bool is the settings' to refuse
+                        v["duration"] = float(duration) if isinstance(
+                            duration, (int, float)) and not isinstance(duration, bool) \
+                            else duration
                     out.append(make_settings(base, **v))
     return out
 
