@@ -316,9 +316,18 @@ def write_run(directory, summary: dict, arrays: dict, *, replace_damaged: bool =
             if t.is_dir() and not t.is_symlink():
                 _clear(t)
     _check_run_layout(d)  # the place itself was probed before the run (check_run_dir)
-    data = _npz_bytes(arrays)
-    summary = finite_json({**summary, "files": {TRAJECTORY: sha256(data)}})
-    summary["content_hash"] = _content_hash(summary)
+    objects = [k for k, v in arrays.items() if np.asarray(v).dtype.hasobject]
+    problem = (f"arrays {', '.join(objects)} hold Python objects" if objects
+               else _arrays_problem(arrays))
+    if problem is None:
+        data = _npz_bytes(arrays)
+        summary = finite_json({**summary, "files": {TRAJECTORY: sha256(data)}})
+        summary["content_hash"] = _content_hash(summary)
+        problem = (f"schema_version is {summary.get('schema_version')!r}, not "
+                   f"{SCHEMA_VERSION}" if summary.get("schema_version") != SCHEMA_VERSION
+                   else schema_problem(summary))
+    if problem:  # what read_run would refuse is not written
+        raise InputError(f"run not written to {d}: {problem} (read_run would refuse it)")
     try:
         d.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -363,15 +372,23 @@ def read_trajectory(directory, summary: dict | None = None) -> dict:
             arrays = {k: z[k] for k in z.files}
     except Exception as e:  # noqa: BLE001 - zip and format errors all mean "corrupt"
         raise CorruptResult(f"{p}: {e}") from None
+    problem = _arrays_problem(arrays)
+    if problem:
+        raise CorruptResult(f"{p}: {problem}")
+    return arrays
+
+
+def _arrays_problem(arrays: dict) -> str | None:
+    """How ``arrays`` would fail :func:`read_trajectory` (a sentence), or None."""
     missing = [k for k in TRAJECTORY_KEYS if k not in arrays]
     if missing:
-        raise CorruptResult(f"{p}: arrays {', '.join(missing)} are missing")
-    n = len(arrays["t"])
+        return f"arrays {', '.join(missing)} are missing"
+    n = len(np.asarray(arrays["t"]))
     bad = [k for k in ("x_true", "x_est", "est_error", "track_error", "nees")
-           if arrays[k].shape[:1] != (n,)]
+           if np.shape(arrays[k])[:1] != (n,)]
     if bad:
-        raise CorruptResult(f"{p}: arrays {', '.join(bad)} do not match t in length")
-    return arrays
+        return f"arrays {', '.join(bad)} do not match t in length"
+    return None
 
 
 def read_run(directory, key: str | None = None) -> tuple[dict, dict]:

@@ -292,10 +292,12 @@ def test_damaged_cache_entry_is_refused(tmp_path, damage):
     elif damage == "truncated_trajectory":
         data = (d / "trajectory.npz").read_bytes()
         (d / "trajectory.npz").write_bytes(data[: len(data) // 2])
-    elif damage == "trajectory_missing_array":
+    elif damage == "trajectory_missing_array":  # forged: write_run refuses to write it
         a = _arrays()
         del a["nees"]
-        write_run(d, s, a)
+        data = results._npz_bytes(a)
+        (d / "trajectory.npz").write_bytes(data)
+        _rehash(d, lambda s: s["files"].update({"trajectory.npz": results.sha256(data)}))
     elif damage == "summary_is_directory":
         (d / "summary.json").unlink()
         (d / "summary.json").mkdir()
@@ -1045,3 +1047,50 @@ def test_api_sweep_refuses_empty_and_lenient_grids(tmp_path, kwargs, match):
     with pytest.raises(InputError, match=match.replace("[", r"\[").replace("]", r"\]")):
         api.run_sweep("unicycle", "static", "O1", alphas, out, **kw)
     assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def one_run():
+    from obsanalysis import api
+
+    return api.simulate("unicycle", duration=1.0)
+
+
+def _edited(r, summary_edit=None, arrays_edit=None):
+    import copy
+
+    from obsanalysis.api import SimulationResult
+
+    s, a = copy.deepcopy(r.summary), dict(r.trajectory)
+    if summary_edit:
+        summary_edit(s)
+    if arrays_edit:
+        arrays_edit(a)
+    return SimulationResult(s, a)
+
+
+@pytest.mark.parametrize("summary_edit,arrays_edit,match", [
+    (lambda s: s["estimation_error"].update(max=float("nan")), None, "estimation_error.max"),
+    (lambda s: s.pop("tracking_error"), None, "tracking_error is missing"),
+    (lambda s: s.update(schema_version=99), None, "schema_version"),
+    (lambda s: s["solver"].update(failures=1.5), None, "solver.failures"),
+    (None, lambda a: a.pop("nees"), "arrays nees are missing"),
+    (None, lambda a: a.update(est_error=a["est_error"][:-1]), "do not match t in length"),
+    (None, lambda a: a.update(extra=np.array([object()], dtype=object)), "extra"),
+])
+def test_save_refuses_what_its_reader_would_refuse(tmp_path, one_run, summary_edit,
+                                                   arrays_edit, match):
+    r = _edited(one_run, summary_edit, arrays_edit)
+    with pytest.raises(InputError, match=match):
+        r.save(tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_saved_run_reads_back(tmp_path, one_run):
+    from obsanalysis.api import SimulationResult
+
+    d = one_run.save(tmp_path / "run")
+    s, a = read_run(d)
+    assert s["key"] == one_run.summary["key"] and set(a) == set(one_run.trajectory)
+    SimulationResult(s, a).save(tmp_path / "again")  # a run read back saves again
+    read_run(tmp_path / "again")
