@@ -394,11 +394,30 @@ def make_settings(tables: dict | None = None, **overrides) -> Settings:
     for k in overrides:
         if k not in SECTION_OF and k != "supervisor":
             raise ConfigError(f"unknown setting {k!r}")
+    shadowed = {k: values[k] for k in overrides if k in values and values[k] != overrides[k]}
     values.update(overrides)
     model = values.get("model", ScenarioSettings.model)
     if not isinstance(model, str):
         raise ConfigError(f"model must be a name or a .toml path, not {model!r}")
-    return _build({**plant(model).defaults(), **values, "model": model})
+    built = _build({**plant(model).defaults(), **values, "model": model})
+    _check_shadowed(shadowed)
+    return built
+
+
+def _check_shadowed(shadowed: dict) -> None:
+    """A configuration value the command line overrides (``alpha`` under ``--alpha``) must
+    still be valid: a file that says ``alpha = 1979-05-27`` is wrong whatever runs."""
+    for k, v in shadowed.items():
+        try:
+            if k == "model":
+                if not isinstance(v, str):
+                    raise ConfigError(f"model must be a name or a .toml path, not {v!r}")
+                plant(v)
+            elif k != "supervisor":
+                _build({**plant("unicycle").defaults(), "model": "unicycle", k: v})
+        except ConfigError as e:
+            raise ConfigError(f"{e} (in the configuration: the command line overrides "
+                              "it, but it must be valid)") from None
 
 
 def _build(values: dict) -> Settings:

@@ -1094,3 +1094,25 @@ def test_a_saved_run_reads_back(tmp_path, one_run):
     assert s["key"] == one_run.summary["key"] and set(a) == set(one_run.trajectory)
     SimulationResult(s, a).save(tmp_path / "again")  # a run read back saves again
     read_run(tmp_path / "again")
+
+
+@pytest.mark.parametrize("text,match", [
+    ("[nmpc]\nalpha = 1979-05-27", "alpha must be in [0, 1]"),
+    ("[nmpc]\nalpha = 7.0", "alpha must be in [0, 1]"),
+    ('[nmpc]\nmetric = "O9"', "unknown metric 'O9'"),
+    ("[scenario]\ntarget = 5", "unknown target 5"),
+    ('[scenario]\nmodel = "nope"', "unknown model 'nope'"),
+    ("[simulation]\nduration = -1.0", "duration must be a positive number"),
+    ('[scenario]\nseed = 1.5', "seed must be"),
+])
+def test_config_values_the_flags_override_are_still_checked(tmp_path, capsys, text, match):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(text + "\n")
+    for argv in ([*SIM, "--seed", "1", "--duration", "1"],
+                 ["sweep", "--model", "unicycle", "--target", "static", "--metric", "O1",
+                  "--alphas", "0.5", "--duration", "1"]):
+        out = tmp_path / "out"
+        rc = main([*argv, "--config", str(cfg), "--out", str(out)])
+        err = one_line(capsys.readouterr().err)
+        assert rc == 2 and match in err and "overrides" in err, err
+        assert not out.exists()
