@@ -213,10 +213,15 @@ def render_report(study, out_dir="reports", formats=("html", "pdf"), **options
     """Render a study (a :class:`StudyResult` or its directory; None for a report of
     ``sweeps=[...]`` alone) as HTML and/or PDF; options as
     :func:`obsanalysis.report.render.render_report` (``sweeps``, ``derivations``, ...)."""
+    from .report.load import read_study
     from .report.render import render_report as _render
+    from .study.tables import recheck
 
     directory = (study.directory if isinstance(study, StudyResult)
                  else None if study is None else Path(study))
+    if directory is not None and "study_raw" not in options:
+        # the claims and intervals the report shows are recomputed from the runs
+        options["study_raw"] = recheck(read_study(directory), directory)
     return ReportResult(_render(directory, out_dir, formats=tuple(formats), **options))
 
 

@@ -763,6 +763,10 @@ MALFORMED_STUDIES = [
     (lambda d: d["tables"][0]["claims"][0].update(robustness="x"),
      "tables[0].claims[0].robustness: expected a finite number"),
     (lambda d: d.update(tables=[{"id": "I"}]), "tables[0]: no 'model' field"),
+    (lambda d: d["tables"][0]["claims"].append({"id": "C1", "text": "x"}),
+     "no 'evidence' field"),
+    (lambda d: d.update(claims=[{"id": "C1", "text": "x", "evidence": "y"}]),
+     "claims[0]: no 'table' field"),
 ]
 
 
@@ -1116,3 +1120,39 @@ def test_config_values_the_flags_override_are_still_checked(tmp_path, capsys, te
         err = one_line(capsys.readouterr().err)
         assert rc == 2 and match in err and "overrides" in err, err
         assert not out.exists()
+
+
+def test_report_shows_claims_recomputed_from_the_runs(tmp_path):
+    """A verdict or an interval edited in study.json (by hand, no run changed) is not what
+    the report (Python API) shows: the claims are judged again on the runs."""
+    import shutil
+
+    from obsanalysis import api
+    from obsanalysis.report.load import load_study, read_study
+    from obsanalysis.study.tables import recheck
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from report_fixture import make_study
+
+    st = tmp_path / "st"
+    make_study(st, tables=("I",), seeds=3, missing=())
+    judged = recheck(read_study(st), st)
+    truth = {c["id"]: c["verdict"] for c in judged["tables"][0]["claims"]}
+    ci = judged["tables"][0]["ensemble"]["ci95"]["tracking_error_mean"][0]
+    raw = read_study(st)
+    forged = {"holds": "does not hold", "does not hold": "holds",
+              "within noise": "holds", "not judged": "holds"}
+    raw["tables"][0]["claims"] = [dict(c, verdict=forged[c["verdict"]])
+                                  for c in judged["tables"][0]["claims"]]
+    raw["tables"][0]["ensemble"]["ci95"]["tracking_error_mean"][0] = [1e-160, 2e162]
+    (st / "study.json").write_text(json.dumps(raw))
+    again = recheck(read_study(st), st)
+    assert {c["id"]: c["verdict"] for c in again["tables"][0]["claims"]} == truth
+    assert again["tables"][0]["ensemble"]["ci95"]["tracking_error_mean"][0] == ci
+    shown = load_study(st, again)
+    assert {c["id"]: c["verdict"] for c in shown.claims} == truth
+    rep = api.render_report(st, tmp_path / "rep", formats=("html",))
+    import re
+
+    assert not re.search(r"\d{100}", rep.html.read_text())  # 2e162 prints in full
+    shutil.rmtree(tmp_path / "rep")

@@ -189,14 +189,8 @@ def empty_study() -> Study:
     return Study(path=Path("."), raw={}, tables=[], claims=[], config={}, versions={})
 
 
-def load_study(study_dir) -> Study:
-    """Read ``study_dir/study.json`` and the summaries of its runs.
-
-    Raises
-    ------
-    InputError
-        No study.json, unreadable JSON, another schema version or a malformed table.
-    """
+def read_study(study_dir) -> dict:
+    """``study_dir/study.json`` parsed and checked (:mod:`.schema`); InputError else."""
     path = Path(study_dir)
     file = path / "study.json"
     if not file.is_file():
@@ -210,6 +204,23 @@ def load_study(study_dir) -> Study:
         raise InputError(f"{file}: schema_version {got!r}, this report reads "
                          f"{SCHEMA_VERSION}")
     schema.check(raw, schema.STUDY, file)  # every field read below, before any is used
+    return raw
+
+
+def load_study(study_dir, raw: dict | None = None) -> Study:
+    """Read ``study_dir/study.json`` (or take ``raw``, its tables recomputed from the
+    runs, :func:`obsanalysis.study.tables.recheck`) and the summaries of its runs.
+
+    Raises
+    ------
+    InputError
+        No study.json, unreadable JSON, another schema version or a malformed table.
+    """
+    path = Path(study_dir)
+    if raw is None:
+        raw = read_study(path)
+    else:
+        schema.check(raw, schema.STUDY, path / "study.json")
     tables = [_table(t, path) for t in raw.get("tables", [])]
     claims = list(raw.get("claims") or [])
     for t in raw.get("tables", []):  # claims may also sit with their table

@@ -104,11 +104,11 @@ def render_html(study_dir, derivations: dict | None = None, sections=None,
 
 def _build(study_dir, derivations=None, sections=None, templates_dir: Path = TEMPLATES, *,
            sweeps=None, cache: bool = True, jobs=None, pdf_figures: bool = False,
-           progress=None, cache_root=None):
+           progress=None, cache_root=None, study_raw=None):
     """``(html, context)``: :func:`render_html` and what the exports need."""
     root = study_dir if study_dir is not None else cache_root
     store = DiskCache.for_study(root) if cache and root is not None else DiskCache()
-    study = load_study(study_dir) if study_dir is not None else empty_study()
+    study = load_study(study_dir, study_raw) if study_dir is not None else empty_study()
     ctx = Context(study=study, derivations=dict(derivations or {}),
                   math=MathRenderer(cache=store), cache=store, pdf=pdf_figures)
     if sweeps:
@@ -173,7 +173,8 @@ def _remove(*paths) -> None:
 
 def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None = None,
                   basename: str = "report", sections=None, *, sweeps=None, cache: bool = True,
-                  jobs: int | None = None, exports: bool = True, progress=None) -> dict:
+                  jobs: int | None = None, exports: bool = True, progress=None,
+                  study_raw: dict | None = None) -> dict:
     """Render the study in ``study_dir`` into ``out_dir``; return ``{format: path}`` written.
 
     With ``exports`` also every table as CSV and LaTeX (booktabs) under
@@ -209,6 +210,9 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
         Write ``tables/`` and ``figures/`` beside the report.
     progress : obsanalysis.study.pipeline.Progress, optional
         A progress bar to advance (figures, PDF, exports).
+    study_raw : dict, optional
+        ``study.json`` as the study layer recomputed it from the runs
+        (:func:`obsanalysis.study.tables.recheck`); the file itself otherwise.
 
     Raises
     ------
@@ -238,7 +242,7 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
     try:
         html, ctx = _build(study_dir, derivations, sections, sweeps=sweeps, cache=cache,
                            jobs=jobs, pdf_figures=exports, progress=progress,
-                           cache_root=out)  # InputError passes up
+                           cache_root=out, study_raw=study_raw)  # InputError passes up
     except InputError:  # a malformed study.json or sweep.json: leave nothing behind
         if created:
             try:

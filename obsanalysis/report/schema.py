@@ -195,11 +195,13 @@ COMPARISON = Fields({
     "factor": ONUM, "n": Opt(Int(0)), "mean": ONUM, "ci95": INTERVAL, "sign": Opt(Int()),
 })
 
-CLAIM = Fields({
-    "id": Opt(STR), "table": Opt(STR), "text": Opt(STR), "verdict": Opt(STR),
+_CLAIM_FIELDS = {
+    "id": STR, "table": STR, "text": STR, "verdict": Opt(STR),
     "holds": Opt(BOOL), "robustness": ONUM, "seeds": Opt(Int(1)), "held_in": Opt(List(ANY)),
-    "first_seed": Opt(STR), "evidence": Opt(STR), "comparisons": Opt(List(COMPARISON)),
-})
+    "first_seed": Opt(STR), "evidence": STR, "comparisons": Opt(List(COMPARISON)),
+}
+CLAIM = Fields(_CLAIM_FIELDS, required=("id", "text", "evidence"))  # what the page prints
+TOP_CLAIM = Fields(_CLAIM_FIELDS, required=("id", "table", "text", "evidence"))
 
 ROWS = Map(List(ONUM))
 RUN_REF = OneOf(Opt(STR), Map(ANY), what="a run directory (a string) or a table")
@@ -217,7 +219,7 @@ TABLE = Fields({
 }, required=("id", "model", "target", "metric", "alphas"))
 
 STUDY = Fields({
-    "tables": List(TABLE), "claims": Opt(List(CLAIM)), "models": Opt(Map(FACTS)),
+    "tables": List(TABLE), "claims": Opt(List(TOP_CLAIM)), "models": Opt(Map(FACTS)),
     "config": Opt(Map(ANY)), "versions": Opt(Map(ANY)), "seeds": Opt(Int(1)),
     "quick": Opt(BOOL), "paper_setting": Opt(List(Map(ANY))), "not_given": Opt(List(STR)),
     "default_configs": Opt(Map(Opt(Map(ANY)))), "base_config": Opt(Map(ANY)),

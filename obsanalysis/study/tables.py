@@ -187,6 +187,71 @@ def summarise_table(table: dict, configs, ex: dict, out_dir: Path, seeds: int) -
     }
 
 
+def _run_dir(study_dir: Path, ref) -> Path | None:
+    """A run reference of study.json (as :func:`obsanalysis.report.load` resolves it)."""
+    if not isinstance(ref, str) or not ref:
+        return None
+    p = Path(ref)
+    if p.is_absolute():
+        return p
+    return next((c for c in (study_dir / p, study_dir / "runs" / p) if c.is_dir()),
+                study_dir / p)
+
+
+def recheck(study: dict, study_dir) -> dict:
+    """``study`` (a parsed study.json) with each paper table's first-seed numbers,
+    ensemble means and intervals, divergence fractions and claims recomputed from the
+    runs it lists (verified by their hashes; a missing or damaged one counts as missing),
+    as :func:`summarise_table` computes them: a verdict or an interval edited in
+    study.json is not what the report shows. The hashes detect damage and accidental
+    edits, not a forger who recomputes them (README, docs/CONTRACTS.md)."""
+    import copy
+
+    from ..results import CorruptResult, read_run
+
+    study_dir = Path(study_dir)
+    by_id = {t["id"]: t for t in paper()["tables"]}
+    out = copy.deepcopy(study)
+    for t in out.get("tables") or []:
+        ref = by_id.get(t.get("id"))
+        runs = t.get("runs")
+        if ref is None or [float(a) for a in t.get("alphas") or []] != \
+                [float(a) for a in ref["alphas"]] or not isinstance(runs, list) \
+                or len(runs) != len(ref["alphas"]) or not all(isinstance(r, list) for r in runs):
+            continue  # not a table this package wrote: left as it is
+        data = {r: [] for r in (*ROWS, "path_deviation", "diverged")}
+        for row in runs:
+            vals = {r: [] for r in data}
+            for ref_run in row:
+                d = _run_dir(study_dir, ref_run)
+                try:  # verified: summary hash and schema, trajectory hash
+                    s, _ = read_run(d) if d is not None else (None, None)
+                    facts = None if s is None else {
+                        **{k: v[0] for k, v in _row_values([s]).items()},
+                        **_run_facts({"summary": s, "dir": d})}
+                except CorruptResult:
+                    facts = None
+                for r in data:
+                    vals[r].append(None if facts is None else facts[r])
+            for r in data:
+                data[r].append(vals[r])
+        mean, ci = {r: [] for r in ROWS}, {r: [] for r in ROWS}
+        for r in ROWS:
+            for vals in data[r]:
+                ok = [v for v in vals if v is not None]
+                m, lo, hi = positive_mean_ci(ok) if ok else (None, None, None)
+                mean[r].append(m if ok else None)
+                ci[r].append([lo, hi] if ok else None)
+        t["ours"] = {r: [v[0] if v else None for v in data[r]] for r in ROWS}
+        ens = t.get("ensemble") if isinstance(t.get("ensemble"), dict) else {}
+        t["ensemble"] = {**ens, "mean": mean, "ci95": ci, "per_seed": data}
+        t["divergence_fraction"] = [
+            float(np.mean(f)) if (f := [x for x in flags if x is not None]) else None
+            for flags in data["diverged"]]
+        t["claims"] = judge_claims(ref, data)
+    return out
+
+
 def _rel(path: Path, base: Path) -> str:
     try:
         return str(Path(path).resolve().relative_to(base.resolve()))
