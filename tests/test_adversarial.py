@@ -1156,3 +1156,19 @@ def test_report_shows_claims_recomputed_from_the_runs(tmp_path):
 
     assert not re.search(r"\d{100}", rep.html.read_text())  # 2e162 prints in full
     shutil.rmtree(tmp_path / "rep")
+
+
+@pytest.mark.parametrize("name", ["sweep.json", "study.json"])
+def test_deeply_nested_results_file_is_one_line(tmp_path, capsys, name):
+    from obsanalysis import api
+
+    d = tmp_path / "d"
+    d.mkdir()
+    (d / name).write_text("[" * 100000 + "]" * 100000)
+    out = tmp_path / "o"
+    if name == "sweep.json":
+        refused(capsys, ["report", "--sweeps", str(d), "--out", str(out)], "nest too deeply")
+    else:
+        with pytest.raises(InputError, match="nest too deeply"):
+            api.render_report(d, out, formats=("html",))
+    assert not out.exists()

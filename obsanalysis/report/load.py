@@ -104,7 +104,10 @@ class Study:
 
 def _read_json(path: Path) -> dict:
     with open(path, encoding="utf-8") as fh:
-        return json.load(fh)
+        try:
+            return json.load(fh)
+        except RecursionError:  # arrays nested thousands deep
+            raise ValueError("arrays or objects nest too deeply") from None
 
 
 def _run_path(study_dir: Path, key: str) -> Path:
