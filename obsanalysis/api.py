@@ -187,11 +187,17 @@ def simulate(model="unicycle", target: str = "static", metric: str = "O1",
                            else settings or {})
     if not isinstance(model, str):
         model = getattr(model, "name", model)
-    flags = {"model": model, "target": target, "metric": metric, "alpha": float(alpha)}
+    from numbers import Integral, Real
+
+    def number(v, kind):  # numpy scalars welcome; a str, bool or 1.7 seed is refused below
+        return (float(v) if kind is Real else int(v)) if isinstance(v, kind) \
+            and not isinstance(v, bool) else v
+
+    flags = {"model": model, "target": target, "metric": metric, "alpha": number(alpha, Real)}
     if seed is not None:
-        flags["seed"] = int(seed)
+        flags["seed"] = number(seed, Integral)
     if duration is not None:
-        flags["duration"] = float(duration)
+        flags["duration"] = number(duration, Real)
     run = resolve(make_settings(tables, **flags))  # model-dependent checks first
     if out_dir is not None:
         check_run_dir(out_dir)
@@ -275,10 +281,15 @@ def render_report(study, out_dir="reports", formats=("html", "pdf"), **options
     """Render a study (a :class:`StudyResult` or its directory; None for a report of
     ``sweeps=[...]`` alone) as HTML and/or PDF; options as
     :func:`obsanalysis.report.render.render_report` (``sweeps``, ``derivations``, ...)."""
+    from .report.load import read_study
     from .report.render import render_report as _render
+    from .study.tables import recheck
 
     directory = (study.directory if isinstance(study, StudyResult)
                  else None if study is None else Path(study))
+    if directory is not None and "study_raw" not in options:
+        # the claims and intervals the report shows are recomputed from the runs
+        options["study_raw"] = recheck(read_study(directory), directory)
     return ReportResult(_render(directory, out_dir, formats=tuple(formats), **options))
 
 

@@ -127,6 +127,17 @@ def _probe(directory: Path, what: str, target) -> None:
         raise OutputError(f"{what} {target} is not writable{why}") from None
 
 
+def check_path_name(path, what: str) -> None:
+    """Refuse a path the system cannot even look up (a component longer than NAME_MAX, a
+    symlink loop) with one line, instead of an OSError from the first ``exists()``."""
+    try:
+        os.stat(path)
+    except OSError as e:
+        if e.errno in (errno.ENAMETOOLONG, errno.ELOOP):
+            shown = str(path) if len(str(path)) <= 80 else f"{str(path)[:60]}..."
+            raise OutputError(f"{what} {shown}: {e.strerror.lower()}") from None
+
+
 def check_writable(directory, what: str = "output directory") -> Path:
     """Refuse, before any work, an output directory that cannot be created or written.
 
@@ -136,6 +147,7 @@ def check_writable(directory, what: str = "output directory") -> Path:
     """
     if directory is None or not str(directory).strip():
         raise OutputError(f"{what} must not be empty")
+    check_path_name(directory, what)
     d = Path(directory)
     probe = d
     while not probe.exists() and not probe.is_symlink():
@@ -152,6 +164,7 @@ def check_writable_file(path, what: str = "output file") -> Path:
     created. ``what`` names the file in the messages."""
     if path is None or not str(path).strip():
         raise OutputError(f"{what} must not be empty")
+    check_path_name(path, what)
     p = Path(path)
     if p.is_dir():
         raise OutputError(f"{what}: {p} is a directory")
@@ -327,9 +340,18 @@ def write_run(directory, summary: dict, arrays: dict, *, replace_damaged: bool =
             if t.is_dir() and not t.is_symlink():
                 _clear(t)
     _check_run_layout(d)  # the place itself was probed before the run (check_run_dir)
-    data = _npz_bytes(arrays)
-    summary = finite_json({**summary, "files": {TRAJECTORY: sha256(data)}})
-    summary["content_hash"] = _content_hash(summary)
+    objects = [k for k, v in arrays.items() if np.asarray(v).dtype.hasobject]
+    problem = (f"arrays {', '.join(objects)} hold Python objects" if objects
+               else _arrays_problem(arrays))
+    if problem is None:
+        data = _npz_bytes(arrays)
+        summary = finite_json({**summary, "files": {TRAJECTORY: sha256(data)}})
+        summary["content_hash"] = _content_hash(summary)
+        problem = (f"schema_version is {summary.get('schema_version')!r}, not "
+                   f"{SCHEMA_VERSION}" if summary.get("schema_version") != SCHEMA_VERSION
+                   else schema_problem(summary))
+    if problem:  # what read_run would refuse is not written
+        raise InputError(f"run not written to {d}: {problem} (read_run would refuse it)")
     try:
         d.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -374,15 +396,23 @@ def read_trajectory(directory, summary: dict | None = None) -> dict:
             arrays = {k: z[k] for k in z.files}
     except Exception as e:  # noqa: BLE001 - zip and format errors all mean "corrupt"
         raise CorruptResult(f"{p}: {e}") from None
+    problem = _arrays_problem(arrays)
+    if problem:
+        raise CorruptResult(f"{p}: {problem}")
+    return arrays
+
+
+def _arrays_problem(arrays: dict) -> str | None:
+    """How ``arrays`` would fail :func:`read_trajectory` (a sentence), or None."""
     missing = [k for k in TRAJECTORY_KEYS if k not in arrays]
     if missing:
-        raise CorruptResult(f"{p}: arrays {', '.join(missing)} are missing")
-    n = len(arrays["t"])
+        return f"arrays {', '.join(missing)} are missing"
+    n = len(np.asarray(arrays["t"]))
     bad = [k for k in ("x_true", "x_est", "est_error", "track_error", "nees")
-           if arrays[k].shape[:1] != (n,)]
+           if np.shape(arrays[k])[:1] != (n,)]
     if bad:
-        raise CorruptResult(f"{p}: arrays {', '.join(bad)} do not match t in length")
-    return arrays
+        return f"arrays {', '.join(bad)} do not match t in length"
+    return None
 
 
 def read_run(directory, key: str | None = None) -> tuple[dict, dict]:

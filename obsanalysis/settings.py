@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import ConfigError
+from .models.limits import LIMITS
 from .models.plants import PlantSpec, plant
 
 METRICS = ("O1", "O2", "O3", "O4")
@@ -260,19 +261,8 @@ def _new(parts: dict, spec: PlantSpec | None = None) -> Settings:
 
 
 # Documented limits (README, "Limits"): past them a value is refused with exit 2, so that
-# no configuration can make a run exhaust memory or time before its first step.
-LIMITS = {
-    "steps": 200_000,          # control steps per run (duration / dt)
-    "N": 200,                  # horizon stages
-    "plant_substeps": 1000,
-    "predict_substeps": 100,
-    "max_iter": 10_000,
-    "std": 1e3,                # any noise standard deviation (m, rad, ...)
-    "length": 1e6,             # m: |x0| entries, initial_range, x0_spread, target_radius
-    "speed": 1e3,              # m/s: target_speed
-    "solver_timeout": 3600.0,  # s
-    "seed": 2**32 - 1,
-}
+# no configuration can make a run exhaust memory or time before its first step. One table
+# with the model files': LIMITS, imported above from models/limits.py.
 
 
 def _number(name: str, v, *, lo=None, hi=None, lo_open=False) -> float:
@@ -308,7 +298,7 @@ def _check(c: Settings, spec: PlantSpec | None = None):
         raise ConfigError(f"unknown target {s.target!r}: choose static or moving")
     if isinstance(n.alpha, bool) or not isinstance(n.alpha, (int, float)) \
             or not 0.0 <= n.alpha <= 1.0:
-        raise ConfigError(f"alpha must be in [0, 1], not {n.alpha}")
+        raise ConfigError(f"alpha must be in [0, 1], not {n.alpha!r}")
     if isinstance(s.seed, bool) or not isinstance(s.seed, int) or s.seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, not {s.seed!r}")
     _integer("seed", s.seed, 0, LIMITS["seed"])
@@ -479,12 +469,32 @@ def make_settings(tables: dict | None = None, **overrides) -> Settings:
     for k in overrides:
         if k not in SECTION_OF and k != "supervisor":
             raise ConfigError(f"unknown setting {k!r}")
+    shadowed = {k: values[k] for k in overrides if k in values and values[k] != overrides[k]}
     values.update(overrides)
     model = values.get("model", ScenarioSettings.model)
     if not isinstance(model, str):
         raise ConfigError(f"model must be a name or a .toml path, not {model!r}")
     spec = plant(model)
-    return _build({**spec.defaults(), **values, "model": model}, spec)
+    built = _build({**spec.defaults(), **values, "model": model}, spec)
+    _check_shadowed(shadowed)
+    return built
+
+
+def _check_shadowed(shadowed: dict) -> None:
+    """A configuration value the command line overrides (``alpha`` under ``--alpha``) must
+    still be valid: a file that says ``alpha = 1979-05-27`` is wrong whatever runs."""
+    for k, v in shadowed.items():
+        try:
+            if k == "model":
+                if not isinstance(v, str):
+                    raise ConfigError(f"model must be a name or a .toml path, not {v!r}")
+                plant(v)
+            elif k != "supervisor":
+                spec = plant("unicycle")
+                _build({**spec.defaults(), "model": "unicycle", k: v}, spec)
+        except ConfigError as e:
+            raise ConfigError(f"{e} (in the configuration: the command line overrides "
+                              "it, but it must be valid)") from None
 
 
 def _build(values: dict, spec: PlantSpec | None = None) -> Settings:

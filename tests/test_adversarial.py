@@ -292,10 +292,12 @@ def test_damaged_cache_entry_is_refused(tmp_path, damage):
     elif damage == "truncated_trajectory":
         data = (d / "trajectory.npz").read_bytes()
         (d / "trajectory.npz").write_bytes(data[: len(data) // 2])
-    elif damage == "trajectory_missing_array":
+    elif damage == "trajectory_missing_array":  # forged: write_run refuses to write it
         a = _arrays()
         del a["nees"]
-        write_run(d, s, a)
+        data = results._npz_bytes(a)
+        (d / "trajectory.npz").write_bytes(data)
+        _rehash(d, lambda s: s["files"].update({"trajectory.npz": results.sha256(data)}))
     elif damage == "summary_is_directory":
         (d / "summary.json").unlink()
         (d / "summary.json").mkdir()
@@ -632,3 +634,542 @@ def test_jobs_is_bounded(tmp_path, capsys):
     refused(capsys, ["study", "--tables", "I", "--jobs", "100000", "--out",
                      str(tmp_path / "s")], "--jobs must be at most 256")
     assert not (tmp_path / "s").exists()
+
+
+# -- issue 16, second round ----------------------------------------------------------
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def example(tmp_path, name="diff_drive_compass.toml", edits=(), file="m.toml"):
+    """An example model file with ``(old, new)`` text replacements, written to tmp_path."""
+    text = (EXAMPLES / name).read_text()
+    for old, new in edits:
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp_path / file
+    path.write_text(text)
+    return path
+
+
+def _rates(w_l, w_r):
+    return [("w_l = [-3.0, 3.0]", f"w_l = {w_l}"), ("w_r = [-3.0, 3.0]", f"w_r = {w_r}")]
+
+
+def test_asymmetric_rate_limits_are_applied_both_ways(tmp_path, capsys):
+    path = example(tmp_path, edits=_rates("[-0.001, 3.0]", "[-3.0, 0.001]"))
+    out = tmp_path / "run"
+    assert main(["simulate", "--model", str(path), "--target", "static", "--metric", "O1",
+                 "--alpha", "0.5", "--duration", "5", "--out", str(out)]) == 0
+    z = np.load(out / "trajectory.npz")
+    rate = np.diff(z["u"], axis=0) / 0.2
+    assert rate[:, 0].min() >= -0.001 - 1e-9 and rate[:, 1].max() <= 0.001 + 1e-9, rate
+    assert rate[:, 0].max() > 1.0 and rate[:, 1].min() >= -3.0 - 1e-9   # the rest is free
+
+
+@pytest.mark.parametrize("w_l", ["[-0.2, -0.1]", "[0.1, 0.2]", "[0.0, 0.0]"])
+def test_rate_limits_that_exclude_standing_still_name_the_key(tmp_path, capsys, w_l):
+    path = example(tmp_path, edits=_rates(w_l, "[-3.0, 3.0]"))
+    out = tmp_path / "run"
+    rc = main(["simulate", "--model", str(path), "--target", "static", "--metric", "O1",
+               "--alpha", "0.5", "--duration", "1", "--out", str(out)])
+    err = one_line(capsys.readouterr().err)
+    assert rc == 2 and "input_rate_limits.w_l" in err and "du_max" not in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("solver", ["auto", "ipopt", "fatrop"])
+def test_asymmetric_rate_limits_bind_every_solver_plan(tmp_path, solver):
+    """The NLP itself has the asymmetric rate bounds (not only the clip of the loop):
+    the whole plan of a successful solve keeps them."""
+    from obsanalysis.runtime.closed_loop import build, resolve
+
+    path = example(tmp_path, edits=_rates("[-0.001, 3.0]", "[-3.0, 0.001]"))
+    c, model = resolve(make_settings({"nmpc": {"solver": solver}}, model=str(path),
+                                     target="static", metric="O1", alpha=0.5, seed=0))
+    nm = build(c, model).nmpc
+    p = np.repeat(np.asarray(nm.problem.mf.p_default, float)[:, None], c.N, axis=1)
+    u_prev = np.array([1.0, 1.0])
+    for x0 in ([5.0, 0.0, 0.0], [0.0, 5.0, 1.5]):   # w_l would fall at -3/s without them
+        res = nm.solve(x0=np.array(x0), u_prev=u_prev, alpha=0.5, p_stage=p)
+        assert res.ok, res.status
+        rate = np.diff(np.vstack([u_prev, res.plan]), axis=0) / c.simulation.dt
+        assert rate[:, 0].min() >= -0.001 - 1e-6 and rate[:, 1].max() <= 0.001 + 1e-6, rate
+        assert rate[:, 0].max() <= 3.0 + 1e-6 and rate[:, 1].min() >= -3.0 - 1e-6, rate
+
+
+def _sweep_json(**edits) -> dict:
+    point = {"alpha": 0.5, "runs": 1, "missing": 0, "tracking_mean": 1.0,
+             "tracking_ci95": [1.0, 1.0], "estimation_mean": 0.1,
+             "estimation_ci95": [0.1, 0.1], "divergence_fraction": 0.0, "pareto": True,
+             "objective": 1.1}
+    d = {"schema_version": results.SCHEMA_VERSION, "model": "unicycle", "target": "static",
+         "metric": "O1", "seeds": 1, "alphas": [0.5], "ranges": None, "noises": None,
+         "points": [point], "best": dict(point), "weights": {"tracking": 1.0,
+                                                            "estimation": 1.0},
+         "divergence_map": [{"alpha": 0.5, "initial_range": None, "range_std": 0.1,
+                             "runs": 1, "divergence_fraction": 0.0}]}
+    for k, v in edits.items():
+        if callable(v):
+            v(d)
+        else:
+            d[k] = v
+    return d
+
+
+MALFORMED_SWEEPS = [
+    ({"points": "x"}, "points: expected an array"),
+    ({"points": [1, 2]}, "points[0]: expected a table"),
+    ({"drop": lambda d: [p.pop("alpha") for p in d["points"]]}, "points[0]: no 'alpha' field"),
+    ({"alpha": lambda d: d["points"][0].update(alpha="zz")}, "points[0].alpha: expected a "
+                                                             "finite number"),
+    ({"nan": lambda d: d["points"][0].update(tracking_mean=float("nan"))},
+     "points[0].tracking_mean: expected a finite number"),
+    ({"divergence_map": "x"}, "divergence_map: expected an array"),
+    ({"weights": [1]}, "weights: expected a table"),
+    ({"seeds": "x"}, "seeds: expected an integer"),
+    ({"model": [1]}, "model: expected a string"),
+    ({"ranges": "x"}, "ranges: expected an array"),
+    ({"model_facts": {"states": 5}}, "model_facts.states: expected an array"),
+]
+
+
+@pytest.mark.parametrize("edits,match", MALFORMED_SWEEPS,
+                         ids=[m for _, m in MALFORMED_SWEEPS])
+def test_malformed_sweep_json_is_refused_before_anything_is_written(tmp_path, capsys, edits,
+                                                                    match):
+    sw = tmp_path / "sw"
+    sw.mkdir()
+    (sw / "sweep.json").write_text(json.dumps(_sweep_json(**edits)))
+    out = tmp_path / "rep"
+    rc = main(["report", "--sweeps", str(sw), "--out", str(out), "--format", "html"])
+    err = one_line(capsys.readouterr().err)
+    assert rc == 2 and "sweep.json: " + match in err, err
+    assert not out.exists() and sorted(p.name for p in sw.iterdir()) == ["sweep.json"]
+    from obsanalysis import api
+
+    with pytest.raises(InputError, match=match.replace("[", r"\[").replace("]", r"\]")):
+        api.render_report(None, out, formats=("html",), sweeps=[sw])
+    assert not out.exists() and sorted(p.name for p in sw.iterdir()) == ["sweep.json"]
+
+
+MALFORMED_STUDIES = [
+    (lambda d: d["tables"][0].update(claims=5), "tables[0].claims: expected an array"),
+    (lambda d: d.update(claims=5), "claims: expected an array"),
+    (lambda d: d["tables"][0].update(alphas="x"), "tables[0].alphas: expected an array"),
+    (lambda d: d["tables"][0].update(runs=5), "tables[0].runs: expected an array"),
+    (lambda d: d["tables"][0].update(ours=5), "tables[0].ours: expected a table"),
+    (lambda d: d.update(models=5), "models: expected a table"),
+    (lambda d: d.update(seeds="x"), "seeds: expected an integer"),
+    (lambda d: d["tables"][0]["claims"][0].update(robustness="x"),
+     "tables[0].claims[0].robustness: expected a finite number"),
+    (lambda d: d.update(tables=[{"id": "I"}]), "tables[0]: no 'model' field"),
+    (lambda d: d["tables"][0]["claims"].append({"id": "C1", "text": "x"}),
+     "no 'evidence' field"),
+    (lambda d: d.update(claims=[{"id": "C1", "text": "x", "evidence": "y"}]),
+     "claims[0]: no 'table' field"),
+]
+
+
+@pytest.mark.parametrize("edit,match", MALFORMED_STUDIES, ids=[m for _, m in MALFORMED_STUDIES])
+def test_malformed_study_json_is_refused_before_anything_is_written(tmp_path, small_study,
+                                                                    edit, match):
+    import shutil
+
+    from obsanalysis import api
+
+    st = tmp_path / "st"
+    shutil.copytree(small_study, st, ignore=shutil.ignore_patterns("report-cache"))
+    d = json.loads((st / "study.json").read_text())
+    edit(d)
+    (st / "study.json").write_text(json.dumps(d))
+    out = tmp_path / "rep"
+    with pytest.raises(InputError, match=match.replace("[", r"\[").replace("]", r"\]")):
+        api.render_report(st, out, formats=("html",))
+    assert not out.exists() and not (st / "report-cache").exists()
+
+
+@pytest.mark.parametrize("metric", ["O1", "O2", "O3"])
+@pytest.mark.parametrize("nx", [3, 8])
+def test_auto_with_solver_timeout_picks_the_isolated_solver(metric, nx):
+    from obsanalysis.nmpc import presets
+
+    assert presets.primary("auto", metric, nx, isolated=True) == list(presets.ISOLATED)
+    assert presets.primary("auto", metric, nx, isolated=False)[0] == "sqp"
+
+
+@pytest.mark.parametrize("model", ["unicycle", "file"])
+def test_solver_timeout_with_auto_runs_on_small_models(tmp_path, capsys, model):
+    spec = "unicycle" if model == "unicycle" else str(example(tmp_path))
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[nmpc]\nsolver = "auto"\nsolver_timeout = 5.0\n')
+    out = tmp_path / "run"
+    rc = main(["simulate", "--model", spec, "--target", "static", "--metric", "O1",
+               "--alpha", "0.5", "--duration", "2", "--config", str(cfg), "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    assert json.loads((out / "summary.json").read_text())["solver"]["name"] == "fatrop-stages"
+
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "--model", "unicycle", "--target", "static", "--metric", "O1",
+     "--alpha", "0.5", "--out", "{tmp}/" + "a" * 300],
+    ["simulate", "--model", "unicycle", "--target", "t" * 5000, "--metric", "O1",
+     "--alpha", "0.5", "--out", "{tmp}/o"],
+    ["sweep", "--model", "unicycle", "--target", "static", "--metric", "O1", "--alphas",
+     "0:1:2", "--out", "{tmp}/" + "a" * 300],
+    ["report", "--sweeps", "{tmp}/" + "a" * 300, "--out", "{tmp}/o"],
+    ["study", "--tables", "I", "--cache", "{tmp}/" + "a" * 300, "--out", "{tmp}/o"],
+])
+def test_long_paths_and_values_are_one_short_line(tmp_path, capsys, argv):
+    rc = main([a.replace("{tmp}", str(tmp_path)) for a in argv])
+    err = one_line(capsys.readouterr().err)
+    assert rc == 2 and len(err) < 400 and "internal error" not in err, err[:500]
+    assert list(tmp_path.iterdir()) == []
+
+
+EVIL_SVGS = [
+    '<svg xmlns="http://www.w3.org/2000/svg"><script>alert(1)</script></svg>',
+    '<svg xmlns="http://www.w3.org/2000/svg" onload="alert(1)"><path d="M0 0"/></svg>',
+    '<svg xmlns="http://www.w3.org/2000/svg"><a href="javascript:alert(1)"><path/></a></svg>',
+    '<svg xmlns="http://www.w3.org/2000/svg"><foreignObject><p>alert(1)</p></foreignObject>'
+    '</svg>',
+    '<svg xmlns="http://www.w3.org/2000/svg"><use href="http://evil.example/x.svg#alert(1)"/>'
+    '</svg>',
+    '<svg xmlns="http://www.w3.org/2000/svg"><style>@import url(http://evil/alert(1));</style>'
+    '</svg>',
+    '<svg xmlns="http://www.w3.org/2000/svg"><SCRIPT >alert(1)</SCRIPT></svg>',
+]
+
+
+def test_figure_cache_refuses_markup_the_math_cache_refuses(tmp_path, small_study):
+    import base64
+    import re
+    import shutil
+
+    from obsanalysis.report.figures import safe_svg
+    from obsanalysis.report.render import render_report
+
+    for evil in EVIL_SVGS:
+        assert not safe_svg(evil), evil
+    st = tmp_path / "st"
+    shutil.copytree(small_study, st)
+    render_report(st, tmp_path / "r1", formats=("html",))
+    figs = sorted((st / "report-cache" / "figures").glob("*.svg"))
+    assert figs and all(safe_svg(DiskCache(st / "report-cache").get("figures", f.stem, "svg"))
+                        for f in figs)  # what matplotlib writes passes
+    cache = DiskCache(st / "report-cache")
+    for i, f in enumerate(figs):
+        cache.put("figures", f.stem, EVIL_SVGS[i % len(EVIL_SVGS)], "svg")
+    render_report(st, tmp_path / "r2", formats=("html",))
+    exported = list((tmp_path / "r2" / "figures").glob("*.svg"))
+    assert exported and not any("alert(" in p.read_text() for p in exported)
+    html = (tmp_path / "r2" / "report.html").read_text()
+    uris = re.findall(r"data:image/svg\+xml;base64,([A-Za-z0-9+/=]+)", html)
+    assert uris and not any(b"alert(" in base64.b64decode(u) for u in uris)
+
+
+@pytest.mark.skipif(not Path("/proc/self").exists(), reason="needs /proc")
+def test_interrupted_build_stops_the_compiler_and_leaves_no_temporary(tmp_path):
+    """SIGINT while the C compiler runs: the compiler and its own children (cc1, as) are
+    killed, the build's temporary directory is removed, no library is left."""
+    marker = tmp_path / "pids"
+    fake = tmp_path / "fakecc"
+    fake.write_text('#!/bin/sh\nsleep 120 &\necho "$$ $!" > "$MARKER"\nwait\n')
+    fake.chmod(0o755)
+    cache = tmp_path / "cache"
+    code = ("from obsanalysis.nmpc.cache import compile_cached\n"
+            "compile_cached([('x', lambda fn: open(fn, 'w').write('int f(void){return 0;}'))],"
+            " ('-O1',))\n")
+    env = {**os.environ, "CC": str(fake), "MARKER": str(marker),
+           "OBSANALYSIS_CACHE": str(cache), "PYTHONPATH": str(Path(__file__).parent.parent)}
+    p = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (marker.exists() and marker.read_text()):
+            time.sleep(0.1)
+        pids = [int(x) for x in marker.read_text().split()]
+        assert all(_alive(q) for q in pids)
+        p.send_signal(signal.SIGINT)
+        p.wait(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(_alive(q) for q in pids):
+        time.sleep(0.1)
+    assert not any(_alive(q) for q in pids), pids
+    assert list((cache / "nmpc").iterdir()) == []
+
+
+def test_stale_build_directories_are_removed_by_the_next_build(tmp_path, monkeypatch):
+    from obsanalysis.nmpc import cache as C
+
+    monkeypatch.setenv("OBSANALYSIS_CACHE", str(tmp_path))
+    d = tmp_path / "nmpc"
+    old, fresh = d / "build-old", d / "build-fresh"
+    for p in (old, fresh):
+        (p / "sub").mkdir(parents=True)
+    past = time.time() - 2 * C.STALE_BUILD_S
+    os.utime(old, (past, past))
+    monkeypatch.setenv("CC", "/nonexistent-cc")
+    monkeypatch.setattr(C.shutil, "which", lambda name: "/bin/false")
+    C.compile_cached([("x", lambda fn: Path(fn).write_text("int f(void){return 0;}"))],
+                     ("-O1",))
+    assert not old.exists() and fresh.exists()
+
+
+@pytest.mark.parametrize("value,match", [
+    ("abc", "OBSANALYSIS_CACHE_CAP must be a whole number of bytes"),
+    ("-5", "OBSANALYSIS_CACHE_CAP must be a whole number of bytes"),
+    ("1.5", "OBSANALYSIS_CACHE_CAP must be a whole number of bytes"),
+    ("1", "OBSANALYSIS_CACHE_CAP must be at least"),
+    ("nan", "OBSANALYSIS_CACHE_CAP must be a whole number of bytes"),
+])
+def test_cache_cap_is_checked_before_the_run(tmp_path, capsys, monkeypatch, value, match):
+    monkeypatch.setenv("OBSANALYSIS_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("OBSANALYSIS_CACHE_CAP", value)
+    out = tmp_path / "o"
+    refused(capsys, [*SIM, "--duration", "1", "--out", str(out)], match)
+    assert not out.exists() and not (tmp_path / "cache").exists()
+
+
+def test_prune_keeps_the_libraries_just_built(tmp_path, monkeypatch):
+    from obsanalysis.nmpc import cache as C
+
+    monkeypatch.setenv("OBSANALYSIS_CACHE", str(tmp_path))
+    d = tmp_path / "nmpc"
+    d.mkdir()
+    libs = []
+    for i in range(3):
+        so = d / f"lib{i}.so"
+        so.write_bytes(b"x" * 1000)
+        os.utime(so, (i, i))
+        libs.append(so)
+    assert C.prune(cap=1, keep={libs[0]}) == [libs[1], libs[2]]
+    assert libs[0].exists()
+    monkeypatch.setenv("OBSANALYSIS_CACHE_CAP", "5e9")
+    assert C.cache_cap() == 5 * 10**9
+
+
+FILE_LIMITS = [
+    (("range = 0.1", "range = 5000.0"), "noise.range"),
+    (("compass = 0.02", "compass = 2000.0"), "noise.compass"),
+    (("theta = 0.5\n", "theta = 0.5\n\n[initial_std]\nx_r = 5000.0\n"), "initial_std.x_r"),
+    (("x_r = -5.0", "x_r = -2e6"), "initial_state.x_r"),
+    (("w_l = [-2.0, 6.0]", "w_l = [-2e7, 6.0]"), "input_limits.w_l"),
+    (("w_r = [-3.0, 3.0]", "w_r = [-3.0, 2e7]"), "input_rate_limits.w_r"),
+]
+
+
+@pytest.mark.parametrize("edit,key", FILE_LIMITS, ids=[k for _, k in FILE_LIMITS])
+def test_model_file_limits_are_the_run_limits_and_name_the_file_key(tmp_path, capsys, edit,
+                                                                     key):
+    path = example(tmp_path, edits=[edit])
+    out = tmp_path / "run"
+    rc = main(["simulate", "--model", str(path), "--target", "static", "--metric", "O1",
+               "--alpha", "0.5", "--duration", "1", "--out", str(out)])
+    err = one_line(capsys.readouterr().err)
+    assert rc == 2 and f"{key}:" in err, err
+    assert not any(w in err for w in ("range_std", "state_std", "x0[", "u_min", "u_max",
+                                      "du_max", "est_init_std")), err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("solver", ["auto", "ipopt", "fatrop"])
+def test_a_failing_run_prints_its_one_error_line_only(tmp_path, solver):
+    """A model that leaves the finite numbers: the NLP evaluations at NaN points are
+    rejected quietly (no CasADi warning with a source path), then one error line."""
+    path = example(tmp_path, edits=[("wheel_radius*(w_r - w_l)/track",
+                                     "wheel_radius*(w_r - w_l)/track + 10*theta**3")])
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[nmpc]\nsolver = "{solver}"\n')
+    rc, out, err = cli("simulate", "--model", str(path), "--target", "static", "--metric",
+                       "O1", "--alpha", "0.5", "--duration", "10", "--config", str(cfg),
+                       "--out", str(tmp_path / "run"), timeout=300)
+    assert rc == 1 and "left the finite numbers" in one_line(err) and out == "", err
+    assert not (tmp_path / "run").exists()
+
+
+def test_numpy_warnings_do_not_precede_the_error_line(capsys, monkeypatch, tmp_path):
+    from obsanalysis.errors import SolverError
+    from obsanalysis.runtime import closed_loop
+
+    def noisy(config):
+        np.float64(1e308) * 10  # overflow: a RuntimeWarning with this file's path
+        np.log(np.float64(-1.0))
+        raise SolverError("the run failed")
+
+    monkeypatch.setattr(closed_loop, "simulate", noisy)
+    rc = main([*SIM, "--duration", "1", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 1 and one_line(err) == "error: the run failed", err
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"seed": 1.7}, "seed must be"),
+    ({"seed": True}, "seed must be"),
+    ({"seed": "3"}, "seed must be"),
+    ({"alpha": "0.5"}, "alpha must be"),
+    ({"alpha": True}, "alpha must be"),
+    ({"alpha": float("nan")}, "alpha must be"),
+    ({"duration": "5"}, "duration must be"),
+    ({"duration": True}, "duration must be"),
+])
+def test_api_simulate_refuses_lenient_conversions(kwargs, match):
+    from obsanalysis import api
+
+    with pytest.raises(InputError, match=match):
+        api.simulate("unicycle", **{"duration": 1.0, **kwargs})
+
+
+def test_api_simulate_takes_numpy_integers_and_integral_values():
+    from obsanalysis import api
+
+    r = api.simulate("unicycle", seed=np.int64(2), alpha=np.float64(0.5), duration=1)
+    assert r.summary["config"]["scenario"]["seed"] == 2
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"alphas": []}, "alphas: give at least one"),
+    ({"alphas": ()}, "alphas: give at least one"),
+    ({"alphas": [0.5, 0.5]}, "repeats a value"),
+    ({"alphas": ["0.5"]}, "alphas: '0.5' is not a number"),
+    ({"alphas": [True]}, "alphas: True is not a number"),
+    ({"alphas": [1.5]}, "outside [0, 1]"),
+    ({"alphas": 0.5}, "alphas must be"),
+    ({"alphas": [0.5], "ranges": [-1.0]}, "ranges: -1 is outside"),
+    ({"alphas": [0.5], "noises": ["x"]}, "noises: 'x' is not a number"),
+    ({"alphas": [0.5], "seeds": 1.5}, "seeds"),
+    ({"alphas": [0.5], "duration": "3"}, "duration must be"),
+])
+def test_api_sweep_refuses_empty_and_lenient_grids(tmp_path, kwargs, match):
+    from obsanalysis import api
+
+    out = tmp_path / "sw"
+    kw = {"duration": 1.0, **kwargs}
+    alphas = kw.pop("alphas")
+    with pytest.raises(InputError, match=match.replace("[", r"\[").replace("]", r"\]")):
+        api.run_sweep("unicycle", "static", "O1", alphas, out, **kw)
+    assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def one_run():
+    from obsanalysis import api
+
+    return api.simulate("unicycle", duration=1.0)
+
+
+def _edited(r, summary_edit=None, arrays_edit=None):
+    import copy
+
+    from obsanalysis.api import SimulationResult
+
+    s, a = copy.deepcopy(r.summary), dict(r.trajectory)
+    if summary_edit:
+        summary_edit(s)
+    if arrays_edit:
+        arrays_edit(a)
+    return SimulationResult(s, a)
+
+
+@pytest.mark.parametrize("summary_edit,arrays_edit,match", [
+    (lambda s: s["estimation_error"].update(max=float("nan")), None, "estimation_error.max"),
+    (lambda s: s.pop("tracking_error"), None, "tracking_error is missing"),
+    (lambda s: s.update(schema_version=99), None, "schema_version"),
+    (lambda s: s["solver"].update(failures=1.5), None, "solver.failures"),
+    (None, lambda a: a.pop("nees"), "arrays nees are missing"),
+    (None, lambda a: a.update(est_error=a["est_error"][:-1]), "do not match t in length"),
+    (None, lambda a: a.update(extra=np.array([object()], dtype=object)), "extra"),
+])
+def test_save_refuses_what_its_reader_would_refuse(tmp_path, one_run, summary_edit,
+                                                   arrays_edit, match):
+    r = _edited(one_run, summary_edit, arrays_edit)
+    with pytest.raises(InputError, match=match):
+        r.save(tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_saved_run_reads_back(tmp_path, one_run):
+    from obsanalysis.api import SimulationResult
+
+    d = one_run.save(tmp_path / "run")
+    s, a = read_run(d)
+    assert s["key"] == one_run.summary["key"] and set(a) == set(one_run.trajectory)
+    SimulationResult(s, a).save(tmp_path / "again")  # a run read back saves again
+    read_run(tmp_path / "again")
+
+
+@pytest.mark.parametrize("text,match", [
+    ("[nmpc]\nalpha = 1979-05-27", "alpha must be in [0, 1]"),
+    ("[nmpc]\nalpha = 7.0", "alpha must be in [0, 1]"),
+    ('[nmpc]\nmetric = "O9"', "unknown metric 'O9'"),
+    ("[scenario]\ntarget = 5", "unknown target 5"),
+    ('[scenario]\nmodel = "nope"', "unknown model 'nope'"),
+    ("[simulation]\nduration = -1.0", "duration must be a positive number"),
+    ('[scenario]\nseed = 1.5', "seed must be"),
+])
+def test_config_values_the_flags_override_are_still_checked(tmp_path, capsys, text, match):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(text + "\n")
+    for argv in ([*SIM, "--seed", "1", "--duration", "1"],
+                 ["sweep", "--model", "unicycle", "--target", "static", "--metric", "O1",
+                  "--alphas", "0.5", "--duration", "1"]):
+        out = tmp_path / "out"
+        rc = main([*argv, "--config", str(cfg), "--out", str(out)])
+        err = one_line(capsys.readouterr().err)
+        assert rc == 2 and match in err and "overrides" in err, err
+        assert not out.exists()
+
+
+def test_report_shows_claims_recomputed_from_the_runs(tmp_path):
+    """A verdict or an interval edited in study.json (by hand, no run changed) is not what
+    the report (Python API) shows: the claims are judged again on the runs."""
+    import shutil
+
+    from obsanalysis import api
+    from obsanalysis.report.load import load_study, read_study
+    from obsanalysis.study.tables import recheck
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from report_fixture import make_study
+
+    st = tmp_path / "st"
+    make_study(st, tables=("I",), seeds=3, missing=())
+    judged = recheck(read_study(st), st)
+    truth = {c["id"]: c["verdict"] for c in judged["tables"][0]["claims"]}
+    ci = judged["tables"][0]["ensemble"]["ci95"]["tracking_error_mean"][0]
+    raw = read_study(st)
+    forged = {"holds": "does not hold", "does not hold": "holds",
+              "within noise": "holds", "not judged": "holds"}
+    raw["tables"][0]["claims"] = [dict(c, verdict=forged[c["verdict"]])
+                                  for c in judged["tables"][0]["claims"]]
+    raw["tables"][0]["ensemble"]["ci95"]["tracking_error_mean"][0] = [1e-160, 2e162]
+    (st / "study.json").write_text(json.dumps(raw))
+    again = recheck(read_study(st), st)
+    assert {c["id"]: c["verdict"] for c in again["tables"][0]["claims"]} == truth
+    assert again["tables"][0]["ensemble"]["ci95"]["tracking_error_mean"][0] == ci
+    shown = load_study(st, again)
+    assert {c["id"]: c["verdict"] for c in shown.claims} == truth
+    rep = api.render_report(st, tmp_path / "rep", formats=("html",))
+    import re
+
+    assert not re.search(r"\d{100}", rep.html.read_text())  # 2e162 prints in full
+    shutil.rmtree(tmp_path / "rep")
+
+
+@pytest.mark.parametrize("name", ["sweep.json", "study.json"])
+def test_deeply_nested_results_file_is_one_line(tmp_path, capsys, name):
+    from obsanalysis import api
+
+    d = tmp_path / "d"
+    d.mkdir()
+    (d / name).write_text("[" * 100000 + "]" * 100000)
+    out = tmp_path / "o"
+    if name == "sweep.json":
+        refused(capsys, ["report", "--sweeps", str(d), "--out", str(out)], "nest too deeply")
+    else:
+        with pytest.raises(InputError, match="nest too deeply"):
+            api.render_report(d, out, formats=("html",))
+    assert not out.exists()

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from obsanalysis.cli import main
+from obsanalysis.errors import InputError
 
 ROOT = Path(__file__).resolve().parent.parent
 BOUND_S = 60          # "within seconds" on a loaded 2-core machine (start-up included)
@@ -202,3 +203,211 @@ def test_model_undefined_everywhere_is_bad_input(tmp_path, capsys):
     out = tmp_path / "o.json"
     code, err = call(capsys, [str(path), "--method", "numeric", "--out", str(out)])
     assert code == 2 and one_line(err) and "undefined" in err and not out.exists()
+
+
+# -- issue 16, second round ----------------------------------------------------------
+
+EXAMPLES = ROOT / "examples"
+
+
+def example(tmp_path, name="diff_drive_compass.toml", edits=(), file="m.toml"):
+    """An example model file with ``(old, new)`` text replacements, written to tmp_path."""
+    text = (EXAMPLES / name).read_text()
+    for old, new in edits:
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp_path / file
+    path.write_text(text)
+    return path
+
+
+ZERO_OP = [
+    [('range_output = "range"', 'range_output = "compass"')],
+    [('range = "sqrt(x_r**2 + y_r**2)"', 'range = "1"')],
+    [('range = "sqrt(x_r**2 + y_r**2)"', 'range = "2*(x_r - x_r)"')],
+    [('range = "sqrt(x_r**2 + y_r**2)"', 'range = "sin(x_r)**2 + cos(x_r)**2"')],
+    [('range = "sqrt(x_r**2 + y_r**2)"', 'range = "theta + wheel_radius"')],
+]
+
+
+@pytest.mark.parametrize("edits", ZERO_OP, ids=["compass", "one", "x-x", "trig", "theta"])
+def test_range_output_with_zero_position_block_is_refused(tmp_path, capsys, edits):
+    path = example(tmp_path, edits=edits)
+    out = tmp_path / "o.json"
+    code, err = call(capsys, [str(path), "--out", str(out)])
+    assert code == 2 and one_line(err), err
+    assert "range_output" in err and "does not depend on the position" in err, err
+    run_dir = tmp_path / "run"
+    code = main(["simulate", "--model", str(path), "--target", "static", "--metric", "O1",
+                 "--alpha", "0.5", "--out", str(run_dir)])
+    err = capsys.readouterr().err
+    assert code == 2 and one_line(err) and "does not depend on the position" in err, err
+    assert not out.exists() and not run_dir.exists()
+
+
+AUTONOMOUS = [("inputs = [\"w_l\", \"w_r\"]\n", ""),
+              ("w_l = [-2.0, 6.0]\nw_r = [-2.0, 6.0]\n", ""),
+              ("w_l = [-3.0, 3.0]\nw_r = [-3.0, 3.0]\n", ""),
+              ("wheel_radius*(w_l + w_r)/2*cos(theta)", "0.1*cos(theta)"),
+              ("wheel_radius*(w_l + w_r)/2*sin(theta)", "0.1*sin(theta)"),
+              ("wheel_radius*(w_r - w_l)/track", "0.05"),
+              ('w_l = "rad/s"\nw_r = "rad/s"\n', "")]
+
+
+def test_autonomous_model_derives_and_simulate_refuses_it(tmp_path, capsys):
+    """No inputs: derive analyses it; simulate refuses it in one line (nothing to control);
+    unknown inputs alone are refused the same way, not sent to [input_limits]."""
+    path = example(tmp_path, edits=AUTONOMOUS)
+    code, err = call(capsys, [str(path)])
+    assert code == 0, err
+    run_dir = tmp_path / "run"
+    sim = ["simulate", "--model", str(path), "--target", "static", "--metric", "O1",
+           "--alpha", "0.5", "--duration", "1", "--out", str(run_dir)]
+    code = main(sim)
+    err = capsys.readouterr().err
+    assert code == 2 and one_line(err) and "no inputs" in err, err
+    assert not run_dir.exists()
+    ui = example(tmp_path, edits=[
+        ('inputs = ["w_l", "w_r"]', 'inputs = ["w_l", "w_r"]\nunknown_inputs = ["c1"]'),
+        ("- v_xta", "- v_xta + c1")], file="ui.toml")
+    sim[2] = str(ui)
+    code = main(sim)
+    err = capsys.readouterr().err
+    assert code == 2 and one_line(err) and "unknown_inputs (c1)" in err, err
+    assert not run_dir.exists()
+    from obsanalysis import api
+
+    with pytest.raises(InputError, match="no inputs"):
+        api.simulate(model=str(path), target="static", metric="O1", alpha=0.5,
+                     duration=1.0)
+    assert not run_dir.exists()
+
+
+def _strict_json(text: str):
+    import json
+
+    def refuse(token):
+        raise ValueError(f"non-strict JSON token {token}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.mark.parametrize("method", ["symbolic", "numeric"])
+@pytest.mark.parametrize("model", ["unicycle", "fileunicycle"])
+def test_derive_json_is_strict_at_a_singular_point(tmp_path, capsys, method, model):
+    spec = str(EXAMPLES / "unicycle.toml") if model == "fileunicycle" else model
+    out = tmp_path / "d.json"
+    code, err = call(capsys, [spec, "--format", "json", "--method", method, "--at",
+                              "x_r=0,y_r=0,psi=0,u1=0,u2=0", "--out", str(out)])
+    assert code == 0, err
+    d = _strict_json(out.read_text())
+    code = main(["derive", spec, "--format", "json", "--method", method, "--at",
+                 "x_r=0,y_r=0,psi=0,u1=0,u2=0"])
+    again = _strict_json(capsys.readouterr().out)
+    assert code == 0 and {k for k in again if again[k] != d[k]} <= {"timing_s", "timing_detail_s"}
+    if method == "symbolic":
+        assert d["at"]["metrics"]["inv_cond"] is None and d["at"]["metrics"]["O1"] is None
+
+
+@pytest.mark.parametrize("text", ["sqrt(-1)", "x_r + sqrt(-4)", "log(-1)*x_r", "(-1)**0.5",
+                                  "asin(2)", "acos(3)*psi", "x_r*(-8)**(1/3)"])
+def test_complex_constants_are_refused_like_1j(tmp_path, capsys, text):
+    out = tmp_path / "o.json"
+    code, err = call(capsys, ["unicycle", "--check", text, "--out", str(out)])
+    assert code == 2 and one_line(err) and "complex numbers are not allowed" in err, err
+    path = tmp_path / "m.toml"
+    path.write_text(GOOD.format(name="c").replace('heading = "psi"',
+                                                  f'heading = "psi + {text}"'))
+    code, err = call(capsys, [str(path), "--out", str(out)])
+    assert code == 2 and one_line(err) and "outputs.heading: complex numbers" in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("method", ["symbolic", "numeric"])
+def test_nested_exponentials_end_in_one_line(tmp_path, capsys, method):
+    for text in ("exp(exp(exp(exp(exp(x_r)))))", "exp(exp(exp(exp(exp(x_r**2 + 3)))))"):
+        code, err = call(capsys, ["unicycle", "--method", method, "--check", text])
+        assert code in (0, 2) and "internal error" not in err and "MemoryError" not in err
+        if code == 2:
+            assert one_line(err) and "too large to evaluate" in err, err
+    path = tmp_path / "e.toml"
+    path.write_text('name = "e"\nstates = ["x", "y"]\n[dynamics]\nx = "y"\ny = "-x"\n'
+                    '[outputs]\nh = "exp(exp(exp(exp(exp(x**2 + 3)))))"\n')
+    code, err = call(capsys, [str(path), "--method", method])
+    assert code == 2 and one_line(err) and "too large to evaluate" in err, err
+
+
+def test_long_check_is_not_echoed_whole(capsys):
+    for text in ["x_r+" * 2500 + "1", "x_r+" * 2000 + "q", "(" * 5000 + "x_r" + ")" * 5000]:
+        code, err = call(capsys, ["unicycle", "--check", text])
+        assert code == 2 and one_line(err) and len(err) < 400, err[:500]
+
+
+@pytest.mark.parametrize("layout", ["same", "emit_inside_out"])
+def test_emit_and_out_on_the_same_path_write_nothing(tmp_path, capsys, layout):
+    d = tmp_path / "D"
+    emit = d if layout == "same" else d / "sub"
+    code, err = call(capsys, ["unicycle", "--emit", str(emit), "--out", str(d)])
+    assert code == 2 and one_line(err) and "--out" in err and "--emit" in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("spec", ["unicycle", "file"])
+def test_max_order_with_a_fixed_order_is_refused(tmp_path, capsys, spec):
+    model = "unicycle" if spec == "unicycle" else str(EXAMPLES / "unicycle.toml")
+    out = tmp_path / "o.json"
+    for args in (["--order", "3", "--max-order", "1"], ["--max-order", "1"],
+                 ["--order", "1", "--max-order", "5"]):
+        code, err = call(capsys, [model, *args, "--out", str(out)])
+        assert code == 2 and one_line(err) and "--max-order bounds --order auto only" in err
+    assert not out.exists()
+    code, err = call(capsys, [model, "--order", "auto", "--max-order", "3"])
+    assert code == 0, err
+
+
+LONG = "a" * 300
+
+
+@pytest.mark.parametrize("args", [["--out", f"{{tmp}}/{LONG}"], ["--emit", f"{{tmp}}/{LONG}"],
+                                  ["--emit", f"{{tmp}}/{LONG}/x"], ["--identify", "b" * 5000],
+                                  ["--at", "x_r=" + "1" * 5000], ["--when", "c" * 5000 + "=1"]])
+def test_long_paths_and_values_give_one_short_line(tmp_path, capsys, args):
+    args = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    code, err = call(capsys, ["unicycle", *args])
+    assert code == 2 and one_line(err) and len(err) < 400, err[:500]
+    assert list(tmp_path.iterdir()) == []
+
+
+PARTIAL = [("wheel_radius*(w_r - w_l)/track", "wheel_radius*(w_r - w_l)/track + "
+                                              "0.01*sqrt(theta - 5)")]
+
+
+@pytest.mark.parametrize("method", ["auto", "symbolic", "numeric"])
+@pytest.mark.parametrize("output", [None, "atan(sqrt(x - 50)) + log(y - 40)"])
+def test_model_defined_on_part_of_the_space_is_derived(tmp_path, capsys, method, output):
+    if output is None:
+        path = example(tmp_path, edits=PARTIAL)
+    else:
+        path = tmp_path / "d.toml"
+        path.write_text('name = "d"\nstates = ["x", "y"]\n[dynamics]\nx = "y"\ny = "-x"\n'
+                        f'[outputs]\nh = "{output}"\n')
+    code, err = call(capsys, [str(path), "--method", method])
+    assert code == 0, err
+
+
+def test_initial_state_outside_the_domain_is_refused_before_the_run(tmp_path, capsys):
+    from obsanalysis import api
+
+    path = example(tmp_path, edits=PARTIAL)
+    out = tmp_path / "run"
+    sim = ["simulate", "--model", str(path), "--target", "static", "--metric", "O1",
+           "--alpha", "0.5", "--duration", "2", "--out", str(out)]
+    code = main(sim)
+    err = capsys.readouterr().err
+    assert code == 2 and one_line(err) and "outside the model's domain: dynamics.theta" in err
+    assert not out.exists()
+    with pytest.raises(InputError, match="outside the model's domain"):
+        api.simulate(str(path), duration=2.0)
+    inside = example(tmp_path, edits=[*PARTIAL, ("theta = 0.5", "theta = 6.0")], file="i.toml")
+    sim[2] = str(inside)
+    assert main(sim) == 0, capsys.readouterr().err

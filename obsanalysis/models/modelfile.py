@@ -51,6 +51,7 @@ import sympy as sp
 
 from ..errors import ModelError
 from ..model import Model
+from .limits import LIMITS
 
 try:  # Python >= 3.11
     import tomllib
@@ -181,6 +182,9 @@ class _Translator:
     def checked(self, value: sp.Expr, node: ast.AST) -> sp.Expr:
         if value in (sp.zoo, sp.nan, sp.oo, -sp.oo):
             raise self.fail("expression is infinite or undefined", node)
+        # sqrt(-1), log(-2), (-1)**0.5, asin(2): complex constants, refused as 1j is
+        if value.has(sp.I) or (value.is_number and value.is_extended_real is False):
+            raise self.fail("complex numbers are not allowed", node)
         if _number_too_large(value):
             raise self.fail(f"number too large (more than {MAX_NUMBER_BITS} bits)", node)
         return value
@@ -427,9 +431,10 @@ def _string_table(data: Mapping, key: str, known: set[str]) -> dict[str, str]:
     return out
 
 
-def _number_table(data: Mapping, key: str, names, *, positive: bool) -> dict[str, float]:
-    """``[key]``: name -> finite number (>= 0, or > 0 with ``positive``), names from
-    ``names``."""
+def _number_table(data: Mapping, key: str, names, *, positive: bool,
+                  hi: float = 1e6) -> dict[str, float]:
+    """``[key]``: name -> finite number (>= 0, or > 0 with ``positive``) of at most ``hi``,
+    names from ``names``."""
     if key not in data:
         return {}
     out = {}
@@ -438,9 +443,9 @@ def _number_table(data: Mapping, key: str, names, *, positive: bool) -> dict[str
         if k not in names:
             raise ModelError(f"{label}: {k!r} is not one of {', '.join(names)}")
         if not _is_number(v) or not math.isfinite(v) or (v <= 0 if positive else v < 0) \
-                or abs(v) > 1e6:
+                or abs(v) > hi:
             sign = "positive" if positive else "non-negative"
-            raise ModelError(f"{label}: expected a finite {sign} number of at most 1e6, "
+            raise ModelError(f"{label}: expected a finite {sign} number of at most {hi:g}, "
                              f"got {v!r}")
         out[k] = float(v)
     return out
@@ -460,9 +465,12 @@ def _closed_loop(data: Mapping, states, params: Mapping, outputs, position) -> d
             raise ModelError(f"target_velocity: expected two parameters (the target's planar "
                              f"velocity), got {tv!r}")
         out["target_velocity"] = tuple(tv)
-    out["noise"] = _number_table(data, "noise", list(outputs), positive=True)
+    # the standard deviations become range_std, state_std, est_init_std: the run's limit
+    std = LIMITS["std"]
+    out["noise"] = _number_table(data, "noise", list(outputs), positive=True, hi=std)
     out["initial_state"] = {k: v for k, v in _initial(data, states).items()}
-    out["initial_std"] = _number_table(data, "initial_std", list(states), positive=False)
+    out["initial_std"] = _number_table(data, "initial_std", list(states), positive=False,
+                                       hi=std)
     # the NMPC's soft state limits (an infinite bound is none), keep-out distance, weights
     out["state_limits"] = _limits(data, "state_limits", set(states), "state",
                                   infinite=True)
@@ -483,9 +491,9 @@ def _initial(data: Mapping, states) -> dict[str, float]:
     for k, v in _want(data, "initial_state", dict).items():
         if k not in states:
             raise ModelError(f"initial_state.{k}: {k!r} is not a state")
-        if not _is_number(v) or not math.isfinite(v) or abs(v) > 1e6:
-            raise ModelError(f"initial_state.{k}: expected a finite number of at most 1e6 in "
-                             f"magnitude, got {v!r}")
+        if not _is_number(v) or not math.isfinite(v) or abs(v) > LIMITS["length"]:
+            raise ModelError(f"initial_state.{k}: expected a finite number of at most "
+                             f"{LIMITS['length']:g} in magnitude, got {v!r}")
         out[k] = float(v)
     return out
 
@@ -510,8 +518,15 @@ def _limits(data: Mapping, key: str, inputs: set[str], what: str = "input",
         lo, hi = (float(x) for x in v)
         if math.isnan(lo) or math.isnan(hi):
             raise ModelError(f"{label}: limits must not be nan")
+        big = [x for x in (lo, hi) if math.isfinite(x) and abs(x) > LIMITS["length"]]
+        if big:  # the run's bound on u_min, u_max, du_max (infinite: no limit)
+            raise ModelError(f"{label}: {big[0]:g} is larger than {LIMITS['length']:g} in "
+                             "magnitude (use inf for no limit)")
         if lo > hi:
             raise ModelError(f"{label}: lower limit {lo} is above upper limit {hi}")
+        if key == "input_rate_limits" and not (lo <= 0 <= hi and lo < hi):
+            raise ModelError(f"{label}: [{lo:g}, {hi:g}] must contain 0 and not be [0, 0] "
+                             "(the input must be able to stay constant, and to move)")
         out[k] = (lo, hi)
     return out
 
@@ -524,6 +539,41 @@ def _expression(value, symbols: Mapping[str, sp.Symbol], label: str) -> sp.Expr:
     elif not isinstance(value, str):
         raise ModelError(f"{label}: expected an expression string, got {_type_name(value)}")
     return parse_expression(value, symbols, label)
+
+
+def _check_position_block(ro: str, hr, f, states, pos, params, symbols) -> None:
+    """Refuse a range output whose O_p (eq. 10: the gradients of ``hr`` and of its Lie
+    derivative along ``f`` with respect to the two position states) is identically zero:
+    C^-1 and the costs O1/O2 would be 0/0 at every point. Zero as SymPy writes it, or at
+    every one of a few random points (parameters at their values) where it is defined."""
+    lf = sum((sp.diff(hr, x) * fx for x, fx in zip(states, f)), sp.Integer(0))
+    entries = [sp.diff(e, p) for e in (hr, lf) for p in pos]
+    zero = all(e == 0 for e in entries)
+    if not zero:
+        import random
+
+        rng = random.Random(0)
+        fixed = {symbols[k]: sp.Rational(repr(v)) for k, v in params.items()}
+        free = sorted(set().union(*(e.free_symbols for e in entries)) - set(fixed),
+                      key=lambda s: s.name)
+        seen = 0
+        for _ in range(6):
+            at = {**fixed, **{s: sp.Rational(rng.randint(-300, 300), 100) for s in free}}
+            try:
+                vals = [complex(e.evalf(30, subs=at)) for e in entries]
+            except (TypeError, ValueError, ZeroDivisionError, OverflowError, ArithmeticError):
+                continue
+            if not all(math.isfinite(v.real) and abs(v.imag) < 1e-20 for v in vals):
+                continue
+            if any(abs(v) > 1e-20 for v in vals):
+                return
+            seen += 1
+        zero = seen > 0
+    if zero:
+        names = " and ".join(p.name for p in pos)
+        raise ModelError(f"range_output: {ro!r} does not depend on the position ({names}): "
+                         "its O_p (eq. 10) is identically zero, so C^-1, O1 and O2 are "
+                         "undefined; name a range-type output")
 
 
 def _build(data: dict) -> Model:
@@ -626,6 +676,9 @@ def _build(data: dict) -> Model:
             raise ModelError(f"range_output: {ro!r} is not an output "
                              f"(outputs: {', '.join(output_names)})")
         range_output = output_names.index(ro)
+        if position is not None:
+            _check_position_block(ro, h[range_output], f, [symbols[s] for s in states],
+                                  [symbols[p] for p in pos[:2]], params, symbols)
 
     known = set(kinds) | set(output_names)
     closed_loop = _closed_loop(data, states, params, output_names, pos)

@@ -222,6 +222,30 @@ def plant(name: str) -> PlantSpec:
                       "model file")
 
 
+def check_domain(model, x0, u0) -> None:
+    """Refuse an initial state (and input) where the model's dynamics or outputs are not
+    finite and real (``sqrt(psi - 5)`` at ``psi = 0``): the run would fail at its first
+    step. Parameters at their values."""
+    import sympy as sp
+
+    sub = {s: sp.Float(float(v), 30) for s, v in zip(model.states, x0)}
+    sub.update({s: sp.Float(float(v), 30) for s, v in zip(model.inputs, u0)})
+    sub.update({s: sp.Float(float(v), 30) for s, v in model.parameters.items()})
+    named = [*(("dynamics", s.name, e) for s, e in zip(model.states, model.f)),
+             *(("outputs", o, e) for o, e in zip(model.output_names, model.h))]
+    for table, name, e in named:
+        try:
+            v = complex(e.xreplace(sub).evalf(30))
+            ok = np.isfinite(v.real) and abs(v.imag) <= 1e-12 * (1 + abs(v.real))
+        except (TypeError, ValueError, ZeroDivisionError, OverflowError):
+            ok = False
+        if not ok:
+            at = ", ".join(f"{s.name} = {float(x):g}" for s, x in zip(model.states, x0))
+            raise ConfigError(f"the initial state ({at}) is outside the model's domain: "
+                              f"{table}.{name} is not a finite real number there (set "
+                              "[initial_state] in the model file or [scenario] x0)")
+
+
 FILE_DEFAULTS = {"duration": 60.0, "quick_duration": 20.0, "initial_std": 0.3}
 """A model file's run defaults where the file is silent (documented in examples/README)."""
 
@@ -247,6 +271,14 @@ def _file_plant(path: str, mtime_ns, size) -> PlantSpec:
 
     need(m.position is not None, "position", "the states of the relative position")
     need(m.range_output is not None, "range_output", "the range-type output")
+    unknown = tuple(getattr(m, "unknown_inputs", ()))
+    if unknown:
+        raise ConfigError(f"{where}: simulate cannot run a model with unknown_inputs "
+                          f"({', '.join(unknown)}): the closed loop has no values for them "
+                          "(derive analyses it)")
+    if not m.inputs:
+        raise ConfigError(f"{where}: simulate needs inputs: the model has no inputs (an "
+                          "autonomous model cannot be controlled; derive analyses it)")
     need("target_velocity" in cl, "target_velocity",
          "the parameters that hold the target's velocity")
     states, outs = [s.name for s in m.states], list(m.output_names)
@@ -290,4 +322,4 @@ def _file_plant(path: str, mtime_ns, size) -> PlantSpec:
                      unmeasured=unmeasured, output_std=output_std)
 
 
-__all__ = ["PLANTS", "PlantSpec", "plant"]
+__all__ = ["PLANTS", "PlantSpec", "check_domain", "plant"]

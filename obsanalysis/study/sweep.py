@@ -55,8 +55,10 @@ def sweep_configs(model: str, target: str, metric: str, alphas, seeds: int, base
                         v["initial_range"] = float(r)
                     if sd is not None:
                         v["range_std"] = float(sd)
-                    if duration is not None:
-                        v["duration"] = float(duration)
+                    if duration is not None:  # a str or bool is the settings' to refuse
+                        v["duration"] = float(duration) if isinstance(
+                            duration, (int, float)) and not isinstance(duration, bool) \
+                            else duration
                     out.append(make_settings(base, **v))
     return out
 

@@ -129,6 +129,33 @@ def judge_claims(table: dict, data: dict) -> list[dict]:
     return out
 
 
+ENSEMBLE_KEYS = ("mean", "ci95", "mean_all", "basis", "divergence")
+
+
+def _ensemble(data: dict) -> dict:
+    """Per cell of ``data[row][alpha][seed]``: the mean and 95 % interval of the runs whose
+    EKF did not diverge (:func:`obsanalysis.stats.split_divergence`), the mean over every
+    run, the interval's basis, the divergence count with its Wilson interval, and the
+    divergence fraction."""
+    mean, ci = {r: [] for r in ROWS}, {r: [] for r in ROWS}
+    mean_all, basis, divergence = {r: [] for r in ROWS}, [], []
+    for r in ROWS:
+        for i, vals in enumerate(data[r]):
+            sp = split_divergence(vals, data["diverged"][i])
+            ok = sp["used"] > 0
+            mean[r].append(sp["mean"] if ok else None)
+            ci[r].append(sp["ci95"] if ok else None)
+            mean_all[r].append(sp["mean_all"])
+            if r == ROWS[0]:
+                basis.append(sp["basis"] if ok else None)
+                divergence.append({k: sp[k] for k in ("runs", "diverged", "fraction",
+                                                      "wilson95")})
+    frac = [float(np.mean(f)) if (f := [x for x in flags if x is not None]) else None
+            for flags in data["diverged"]]
+    return {"mean": mean, "ci95": ci, "mean_all": mean_all, "basis": basis,
+            "divergence": divergence, "divergence_fraction": frac}
+
+
 def summarise_table(table: dict, configs, ex: dict, out_dir: Path, seeds: int) -> dict:
     """One table: our first seed beside the paper, the ensemble, and the claims judged.
 
@@ -142,25 +169,10 @@ def summarise_table(table: dict, configs, ex: dict, out_dir: Path, seeds: int) -
     """
     recs, data = _per_seed(table, configs, ex)
     first = {r: [v[0] for v in data[r]] for r in ROWS}
-    mean, ci = {r: [] for r in ROWS}, {r: [] for r in ROWS}
-    mean_all, basis = {r: [] for r in ROWS}, []
-    divergence = []
-    for r in ROWS:
-        for i, vals in enumerate(data[r]):
-            sp = split_divergence(vals, data["diverged"][i])
-            ok = sp["used"] > 0
-            mean[r].append(sp["mean"] if ok else None)
-            ci[r].append(sp["ci95"] if ok else None)
-            mean_all[r].append(sp["mean_all"])
-            if r == ROWS[0]:
-                basis.append(sp["basis"] if ok else None)
-                divergence.append({k: sp[k] for k in ("runs", "diverged", "fraction",
-                                                      "wilson95")})
-    div_frac, solver = [], []
-    for row, flags in zip(recs, data["diverged"]):
+    ens = _ensemble(data)
+    solver = []
+    for row in recs:
         ok = [rec["summary"] for rec in row if rec is not None]
-        f = [x for x in flags if x is not None]
-        div_frac.append(float(np.mean(f)) if f else None)
         solver.append(_solver_stats(ok) if ok else None)
     complete = all(rec is not None for row in recs for rec in row)
     claims = judge_claims(table, data)
@@ -169,14 +181,70 @@ def summarise_table(table: dict, configs, ex: dict, out_dir: Path, seeds: int) -
         "metric": table["metric"], "alphas": table["alphas"], "figure": table.get("figure"),
         "ours": first, "ours_seed": int(configs[0].scenario.seed) if configs else None,
         "ensemble": {"seeds": seeds, "seed_list": sorted({int(c.scenario.seed) for c in configs}),
-                     "mean": mean, "ci95": ci, "per_seed": data, "mean_all": mean_all,
-                     "basis": basis, "divergence": divergence,
+                     "per_seed": data, **{k: ens[k] for k in ENSEMBLE_KEYS},
                      "interval": ENSEMBLE_INTERVAL},
         "paper": {r: table[r] for r in ROWS},
         "runs": [[_rel(rec["dir"], out_dir) if rec else None for rec in row] for row in recs],
-        "divergence_fraction": div_frac, "solver": solver, "claims": claims,
+        "divergence_fraction": ens["divergence_fraction"], "solver": solver, "claims": claims,
         "complete": complete,
     }
+
+
+def _run_dir(study_dir: Path, ref) -> Path | None:
+    """A run reference of study.json (as :func:`obsanalysis.report.load` resolves it)."""
+    if not isinstance(ref, str) or not ref:
+        return None
+    p = Path(ref)
+    if p.is_absolute():
+        return p
+    return next((c for c in (study_dir / p, study_dir / "runs" / p) if c.is_dir()),
+                study_dir / p)
+
+
+def recheck(study: dict, study_dir) -> dict:
+    """``study`` (a parsed study.json) with each paper table's first-seed numbers,
+    ensemble means and intervals, divergence fractions and claims recomputed from the
+    runs it lists (verified by their hashes; a missing or damaged one counts as missing),
+    as :func:`summarise_table` computes them: a verdict or an interval edited in
+    study.json is not what the report shows. The hashes detect damage and accidental
+    edits, not a forger who recomputes them (README, docs/CONTRACTS.md)."""
+    import copy
+
+    from ..results import CorruptResult, read_run
+
+    study_dir = Path(study_dir)
+    by_id = {t["id"]: t for t in paper()["tables"]}
+    out = copy.deepcopy(study)
+    for t in out.get("tables") or []:
+        ref = by_id.get(t.get("id"))
+        runs = t.get("runs")
+        if ref is None or [float(a) for a in t.get("alphas") or []] != \
+                [float(a) for a in ref["alphas"]] or not isinstance(runs, list) \
+                or len(runs) != len(ref["alphas"]) or not all(isinstance(r, list) for r in runs):
+            continue  # not a table this package wrote: left as it is
+        data = {r: [] for r in (*ROWS, "path_deviation", "diverged")}
+        for row in runs:
+            vals = {r: [] for r in data}
+            for ref_run in row:
+                d = _run_dir(study_dir, ref_run)
+                try:  # verified: summary hash and schema, trajectory hash
+                    s, _ = read_run(d) if d is not None else (None, None)
+                    facts = None if s is None else {
+                        **{k: v[0] for k, v in _row_values([s]).items()},
+                        **_run_facts({"summary": s, "dir": d})}
+                except CorruptResult:
+                    facts = None
+                for r in data:
+                    vals[r].append(None if facts is None else facts[r])
+            for r in data:
+                data[r].append(vals[r])
+        t["ours"] = {r: [v[0] if v else None for v in data[r]] for r in ROWS}
+        ens = _ensemble(data)
+        old = t.get("ensemble") if isinstance(t.get("ensemble"), dict) else {}
+        t["ensemble"] = {**old, "per_seed": data, **{k: ens[k] for k in ENSEMBLE_KEYS}}
+        t["divergence_fraction"] = ens["divergence_fraction"]
+        t["claims"] = judge_claims(ref, data)
+    return out
 
 
 def _rel(path: Path, base: Path) -> str:

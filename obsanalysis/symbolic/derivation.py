@@ -261,6 +261,9 @@ def resolve_order(model: Model, order, method: str, max_order: int | None):
                          + (" (symbolic method; method='numeric' goes to "
                             f"{ident.NUMERIC_MAX_ORDER})" if symbolic else "")
                          + f", not {order}", param=("order", "method") if symbolic else "order")
+    if max_order is not None:  # it would be ignored: say so rather than run another order
+        raise InputError(f"max_order bounds order='auto' only, not a fixed order ({order})",
+                         param=("max_order", "order"))
     return order, order
 
 

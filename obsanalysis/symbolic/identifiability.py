@@ -201,6 +201,12 @@ def augment(model: Model, identify=(), order: int = 1) -> Augmented:
 
 # -- checks ------------------------------------------------------------------------------------
 
+def _shown(text, limit: int = 60) -> str:
+    """``repr(text)`` on one line, cut to about ``limit`` characters (echoed input)."""
+    r = repr(" ".join(text.split()) if isinstance(text, str) else text)
+    return r if len(r) <= limit else r[:limit - 4] + "...'"
+
+
 def parse_checks(model: Model, texts: Sequence[str]) -> list:
     """``checks`` texts through the model file's whitelisted AST parser (never eval).
 
@@ -216,17 +222,17 @@ def parse_checks(model: Model, texts: Sequence[str]) -> list:
     out = []
     for text in texts:
         if not isinstance(text, str):
-            raise InputError(f"checks: expected an expression string, not {text!r}",
+            raise InputError(f"checks: expected an expression string, not {_shown(text)}",
                              param="checks")
         try:
             e = parse_expression(text, {**names, **{n: sp.Symbol(n, real=True)
-                                                    for n in inputs}}, f"checks {text!r}")
+                                                    for n in inputs}}, f"checks {_shown(text)}")
         except InputError as err:
             raise InputError(str(err).replace("undeclared name", "unknown name"),
                              param="checks") from None
         used = sorted(s.name for s in e.free_symbols if s.name in inputs)
         if used:
-            raise InputError(f"checks {text!r}: a check is a function of states and "
+            raise InputError(f"checks {_shown(text)}: a check is a function of states and "
                              f"parameters, not of the input(s) {', '.join(used)}",
                              param="checks")
         out.append((text, e))
@@ -393,13 +399,19 @@ def _field_for(aug: Augmented, checks, rng, source):
 def _evaluate_points(source, aug, field, order, checks, seed, n_points):
     """Blocks of O (and check gradients) at ``n_points`` points; redraws unusable ones."""
     rng = np.random.default_rng(seed)
-    out, tries = [], 0
+    out, tries, scales = [], 0, [1, *T.WIDER_SCALES]
     while len(out) < n_points:
         tries += 1
-        if tries > 10 * n_points + 10:
-            raise InputError("the model is undefined (or not real) at every random point "
-                             "tried")
+        if tries > 10 * n_points + 10:  # none usable so far: a wider box (sqrt(psi - 5))
+            if out or len(scales) == 1 or field.exact:
+                what = "the model or a --check" if checks else "the model"
+                raise InputError(f"{what} is undefined (or not real, or too large to "
+                                 "evaluate) at every random point tried")
+            scales.pop(0)
+            tries = 1
         pt = draw_point(field, aug.variables, aug.model.inputs, order, rng)
+        if scales[0] != 1:
+            pt = PointSpec({s: v * scales[0] for s, v in pt.values.items()}, pt.atom_seed)
         try:
             out.append(source.blocks(pt, field, order, [e for _, e in checks]))
         except T.Resample:
