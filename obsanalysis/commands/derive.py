@@ -60,6 +60,10 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default=None, help="write to this file instead of stdout")
     p.add_argument("--emit", default=None, metavar="DIR",
                    help="also save the CasADi functions (Function.save) and C source to DIR")
+    p.add_argument("--crosscheck", action="store_true",
+                   help="also run the peer symident on the same system and print both answers "
+                        "side by side; exit code 4 when they disagree (pip install -e "
+                        "\".[crosscheck]\")")
 
 
 def run(args) -> int:
@@ -103,6 +107,9 @@ def run(args) -> int:
                    max_order=getattr(args, "max_order", None), budget=budget)
         text = render(d, args.format)
         budget.check()
+        disagree = False
+        if getattr(args, "crosscheck", False):
+            text, disagree = _crosscheck(d, text, args.format)
         if emit_dir:
             from ..codegen import emit
 
@@ -115,4 +122,24 @@ def run(args) -> int:
         atomic_write_text(Path(out), text)
     else:
         print(text, end="")
-    return 0
+    return 4 if disagree else 0
+
+
+def _crosscheck(d, text: str, fmt: str):
+    """``(text with the peer's answer beside ours, whether they disagree)``."""
+    import json
+
+    from ..symbolic import peer
+
+    if not peer.available():
+        from ..errors import InputError
+
+        raise InputError(peer.INSTALL_HINT)
+    cmp = peer.crosscheck(d)
+    if fmt == "json":
+        data = json.loads(text)
+        data["crosscheck"] = peer.to_dict(cmp)
+        text = json.dumps(data, indent=2) + "\n"
+    else:
+        text = text + "\n" + peer.render(cmp)
+    return text, cmp.agree is False
