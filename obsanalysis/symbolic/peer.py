@@ -183,6 +183,7 @@ class Comparison:
     ours_s: float | None = None
     peer: PeerAnswer | None = None
     described: str = ""
+    notes: list = field(default_factory=list)
 
     @property
     def disagreements(self) -> list:
@@ -277,6 +278,10 @@ def compare(d, peer: PeerAnswer) -> Comparison:
     cert = {True: "certified", False: "not certified", None: "?"}[peer.lie_certified]
     cmp.rows.append(("order", f"{st.order} ({how})", f"Lie order {peer.lie_order} ({cert})",
                      "info"))
+    if not st.auto and rank_status == "DISAGREE" and peer.rank is not None and \
+            peer.rank > st.rank:
+        cmp.notes.append(f"our order {st.order} was given, not chosen: a larger --order (or "
+                         "--order auto) may raise our rank")
     coords = set(peer.coordinates)
     chain = {s.name for ch in aug.chains for s in ch}
     for name, ok in st.observable.items():
@@ -304,7 +309,11 @@ def compare(d, peer: PeerAnswer) -> Comparison:
     theirs = [v for v in peer.directions if v is not None]
     ok_forms = (ours_dirs is not None and st.directions_complete and len(theirs) == n_peer
                 and all(e is not None for v in theirs for e in v.values()))
-    text_ours = "; ".join(_fmt_vec(v) for v in st.directions) or "none"
+    text_ours = "; ".join(_fmt_vec(v) for v in st.directions)
+    if n_ours > len(st.directions):
+        text_ours += ("; " if text_ours else "") + \
+            f"{n_ours - len(st.directions)} without closed form"
+    text_ours = text_ours or "none"
     text_peer = "; ".join(_fmt_peer(v, s) for v, s in zip(peer.directions, peer.supports)) \
         or "none"
     if dstat == "agree" and n_ours == n_peer and n_ours and ok_forms:
@@ -358,6 +367,7 @@ def render(cmp: Comparison) -> str:
         lines.append(f"  {item:{w0}}  {str(ours):{w1}}  {str(theirs):{w2}}  {status}")
     ours_t = f"{cmp.ours_s:.2f} s" if cmp.ours_s is not None else "?"
     lines.append(f"  {'time':{w0}}  {ours_t:{w1}}  {p.seconds:.2f} s")
+    lines += [f"  note: {n}" for n in cmp.notes]
     lines.append(f"verdict: {cmp.verdict}")
     return "\n".join(lines) + "\n"
 
@@ -369,7 +379,7 @@ def to_dict(cmp: Comparison) -> dict:
             "rows": [{"item": a, "obsanalysis": str(b), "symident": str(c), "status": s}
                      for a, b, c, s in cmp.rows],
             "seconds": {"obsanalysis": cmp.ours_s, "symident": p.seconds if p else None},
-            "peer_error": p.error if p else None}
+            "notes": list(cmp.notes), "peer_error": p.error if p else None}
 
 
 __all__ = ["Comparison", "PeerAnswer", "available", "compare", "crosscheck", "peer_model",

@@ -1,0 +1,91 @@
+"""The peer in the loop: symident on every published and example model (``--crosscheck``).
+
+CI installs the ``crosscheck`` extra; without symident these tests skip. Each model runs with
+``--order auto`` (a fixed order may legitimately stop below the rank the peer certifies),
+parameters known and inputs held constant; and, for the models with parameters, with every
+parameter identified, and with time-varying inputs where the model has inputs.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from obsanalysis.cli import main
+from obsanalysis.models import load_model
+from obsanalysis.symbolic import peer
+from obsanalysis.symbolic.derivation import derive
+
+ROOT = Path(__file__).resolve().parents[1]
+MODELS = sorted([*ROOT.glob("tests/models_published/*.toml"), *ROOT.glob("examples/*.toml")])
+
+pytestmark = pytest.mark.skipif(not peer.available(), reason=peer.INSTALL_HINT)
+
+
+def _variants():
+    for path in MODELS:
+        m = load_model(str(path))
+        yield pytest.param(path, None, False, id=f"{path.stem}")
+        if m.parameters:
+            yield pytest.param(path, "all", False, id=f"{path.stem}-identify-all")
+        known = [u for u in m.inputs if u.name not in getattr(m, "unknown_inputs", ())]
+        if known:
+            yield pytest.param(path, None, True, id=f"{path.stem}-input-derivatives")
+
+
+@pytest.mark.parametrize("path, identify, varying", list(_variants()))
+def test_the_peer_agrees(path, identify, varying):
+    d = derive(load_model(str(path)), order="auto", identify=identify,
+               input_derivatives=varying, timeout=300)
+    cmp = peer.crosscheck(d)
+    assert cmp.peer.error is None, cmp.peer.error
+    assert cmp.agree is True, peer.render(cmp)
+    assert not cmp.inconclusive, peer.render(cmp)
+
+
+def test_the_cli_prints_both_answers_side_by_side(capsys):
+    code = main(["derive", str(ROOT / "examples/range_only_unicycle.toml"), "--crosscheck"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "cross-check with symident" in out
+    for item in ("generic rank", "x_r", "y_r", "psi", "directions (1 / 1)", "verdict: agree"):
+        assert item in out
+
+
+def test_the_json_carries_the_comparison(capsys):
+    code = main(["derive", str(ROOT / "tests/models_published/goodwin.toml"), "--crosscheck",
+                 "--format", "json"])
+    data = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert data["crosscheck"]["agree"] is True
+    assert {r["item"] for r in data["crosscheck"]["rows"]} >= {"generic rank"}
+
+
+def test_a_disagreement_exits_nonzero(tmp_path, capsys):
+    """A fixed order too low for the rank: our truncated answer differs from the peer's
+    certified one, and the command says so with exit code 4."""
+    f = tmp_path / "chain.toml"
+    f.write_text('name = "chain"\nstates = ["a", "b", "c"]\n[dynamics]\na = "b"\nb = "c"\n'
+                 'c = "-a"\n[outputs]\ny = "a"\n')
+    code = main(["derive", str(f), "--order", "1", "--crosscheck"])
+    out = capsys.readouterr().out
+    assert code == 4
+    assert "DISAGREE" in out and "generic rank" in out
+
+
+def test_names_reach_the_peer_neutralised():
+    """Model names the peer's own parser would read otherwise (I, E, S: SymPy's imaginary
+    unit, Euler's number, a singleton registry) are handed over as v0, v1, ..."""
+    from obsanalysis.model import Model
+    import sympy as sp
+
+    I, S, E = sp.symbols("I S E", real=True)
+    m = Model(name="names", states=(I, S), inputs=(), parameters={E: 2},
+              f=sp.Matrix([-E * I * S, E * I * S - S]), h=sp.Matrix([I]), output_names=("y",))
+    pm = peer.peer_model(m, identified=(E,))
+    assert set(pm.odes) == {"v0", "v1"}
+    assert "I" not in " ".join(pm.odes.values())
+    d = derive(m, identify="all")
+    assert peer.crosscheck(d).agree is True
