@@ -435,8 +435,7 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
     explained = _explain_all(loss, rank, model, Op_num, symbols)
     if gave_up:
         explained = explained[:0 if rank.full_rank else 1] + (
-            f"rank-loss conditions not computed: factoring the maximal minors took more "
-            f"than {CONDITIONS_TIME_S:g} s of CPU time",)
+            f"rank-loss conditions not computed: {gave_up}",)
     if st.auto and "stationary" in st.stopping and not rank.full_rank:
         explained = tuple(e.replace("with this order (try a larger --order)",
                                     "at any order (the rank is stationary from order "
@@ -477,15 +476,26 @@ CONDITIONS_TIME_S = 5.0   # CPU-time limit of the rank-loss factoring (its cost 
 #                           0.01-1.5 s since the minors are taken in a polynomial ring)
 
 
+CONDITIONS_MAX_RANK = 8   # reduced ranks above this are not factored: one r x r minor of
+#                           polynomial entries can take minutes (HighDimNonLin of the SI.jl
+#                           suite, reduced rank 16, ran past 3 min); the published and
+#                           example models need at most 5
+
+
 def _conditions(rank, symbols, rng, budget):
     """Rank-loss conditions within :data:`CONDITIONS_TIME_S` of CPU time (and the wall-clock
-    budget); ``(loss, gave_up)``."""
+    budget); ``(loss, why not computed or None)``."""
+    none = ob.RankLoss((), 0, 0, 0, False, False)
+    if rank.reduced_rank > CONDITIONS_MAX_RANK:
+        return none, (f"the reduced matrix has rank {rank.reduced_rank} (more than "
+                      f"{CONDITIONS_MAX_RANK}): its maximal minors are too large to factor")
     try:
         with ident.cpu_time_limit(CONDITIONS_TIME_S):
-            return ob.rank_loss_conditions(rank, symbols, rng=rng, budget=budget), False
+            return ob.rank_loss_conditions(rank, symbols, rng=rng, budget=budget), None
     except BudgetExceeded:
         budget.check()   # the global budget spent: that is the error to report
-        return ob.RankLoss((), 0, 0, 0, False, False), True
+        return none, (f"factoring the maximal minors took more than {CONDITIONS_TIME_S:g} s "
+                      "of CPU time")
 
 
 def _numeric_rank_result(st) -> ob.RankResult:
