@@ -369,6 +369,9 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
     timing = {}
     if not isinstance(model, Model):
         raise InputError(f"derive needs a Model, not {type(model).__name__}")
+    from .names import check as check_names
+
+    check_names(model)   # a name a generated symbol could take never merges with it
     budget = budget if budget is not None else ident.Budget(timeout)
     order, limit = resolve_order(model, order, method, max_order)
     at_values = _checked_values(_as_values(at, "--at"), "--at")
