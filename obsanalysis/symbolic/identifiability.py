@@ -20,12 +20,29 @@ Geometry 7(1), 2023) answer, on the observability matrix O of an *augmented* sys
   ``span dL^0 h ⊆ span {dL^0 h, dL^1 h} ⊆ ...`` is stationary as soon as one step adds
   nothing (the next Lie derivative's differential is then a combination of the previous
   ones with function coefficients, and so are all later ones), so stopping there is exact,
-  and it happens at order at most N - 1 for N variables. With time-varying or unknown
-  inputs the dimension counted is that of the observable functions of the states,
-  parameters and unknown inputs (``rank O - rank O_w``, O_w the columns of the unknown
-  inputs' derivatives) and the order is raised
-  until it has not grown for :data:`PATIENCE` consecutive orders: a heuristic there,
-  reported as such.
+  and it happens at order at most N - 1 for N variables. The same one-step criterion is
+  exact in the two other cases, so ``auto`` certifies its order there too:
+
+  - *time-varying known inputs* (``--input-derivatives``): the input derivatives
+    ``u, u_d1, u_d2, ...`` are free symbols of the coefficient field and the gradients are
+    taken in the variables z only. If ``d_z L^(k+1) h`` lies in the span of
+    ``d_z L^j h`` (j <= k), then locally ``L^(k+1) h = phi(L^0 h, ..., L^k h, u, u_d1,
+    ...)`` (the map ``(z, u..) -> (L^0 h, ..., L^k h, u..)`` has constant rank, its
+    differential block-triangular), and ``L^(k+2) h = sum_j d_j phi L^(j+1) h + sum_i
+    d_(u_di) phi u_d(i+1)`` has its z-gradient in the same span: nothing is added at any
+    later order.
+  - *unknown inputs*: the dimension counted is that of the observable functions of the
+    states, parameters and unknown inputs, ``m_k = rank O_k - rank W_k`` (W_k the columns
+    of the unknown inputs' derivatives ``w_d1, w_d2, ...`` in O_k). Its increment is
+    ``delta_k - sigma_k``, where ``delta_k`` (the rank added by order k) is nonincreasing
+    (the argument above, with every variable differentiated) and ``sigma_k`` (the rank
+    added to W) is nondecreasing: the rank increments of the input-output map in the
+    input derivatives (Di Benedetto, Grizzle & Moog, "Rank invariants of nonlinear
+    systems", SIAM J. Control Optim. 27(3), 1989; for linear systems the Toeplitz matrix
+    of the Markov parameters). So the increments of ``m_k`` are nonincreasing and one
+    order without growth ends it. The derivative chains are long enough for the orders
+    examined (each chain has as many links as the largest order), so their truncation
+    never enters.
 
 O is evaluated at random points by either method, exactly over F_p where the expressions
 allow it (:mod:`.taylor`), else at 50 digits: ``symbolic`` evaluates the expanded Lie
@@ -53,7 +70,9 @@ from .points import PointSpec, draw_point
 from .symmetries import Direction, directions
 
 POINTS = 2            # independent random points for every rank
-PATIENCE = 3          # orders without growth before auto stops (time-varying/unknown inputs)
+PATIENCE = 1          # orders without growth before auto stops: one, exact in every case
+#                       (module docstring; it was 3, a heuristic, for time-varying and
+#                       unknown inputs)
 UNKNOWN_INPUT_ORDER = 12  # default largest order (chain length) with unknown inputs
 NUMERIC_MAX_ORDER = 50
 SYMBOLIC_MAX_ORDER = 12
@@ -432,6 +451,20 @@ def _measure(evals, aug, n, exact, k) -> int:
     return max(rs.rank(_rows(b, k), n, exact) for b, _ in evals)
 
 
+def stationary_statement(k: int, varying: bool, unknown: bool) -> str:
+    """Why ``auto`` stops at order ``k`` (module docstring): a certified order in every case."""
+    if unknown:
+        return (f"the dimension of observable functions of the states, parameters and unknown "
+                f"inputs did not grow from order {k} to {k + 1}: certified stationary from "
+                "there on (its increments are nonincreasing: Di Benedetto, Grizzle & Moog "
+                "1989)")
+    if varying:
+        return (f"the rank did not grow from order {k} to {k + 1}: certified stationary from "
+                "there on (exact criterion, also with time-varying inputs)")
+    return (f"the rank did not grow from order {k} to {k + 1}: stationary from there on "
+            "(exact criterion for constant inputs)")
+
+
 def choose_order(evals_at, aug: Augmented, n: int, exact: bool, limit: int, varying: bool,
                  budget: Budget, step: str = "double"):
     """``(order, values, stopping statement)`` for ``order="auto"`` (module docstring).
@@ -443,7 +476,7 @@ def choose_order(evals_at, aug: Augmented, n: int, exact: bool, limit: int, vary
     the same either way: the first order k at which the rank is full, or after which it
     stays for ``patience`` orders.
     """
-    patience = PATIENCE if varying or aug.unknown else 1
+    patience = PATIENCE
     full = len(aug.reported) if aug.unknown else n
     K = 0 if step == "one" else min(limit, patience + 1)
     values: list[int] = []
@@ -458,12 +491,7 @@ def choose_order(evals_at, aug: Augmented, n: int, exact: bool, limit: int, vary
                 return k, values, f"rank full at order {k}"
             if k + patience <= K and all(values[k + j] == values[k]
                                          for j in range(1, patience + 1)):
-                how = ("the rank did not grow from order {k} to {k1}: stationary from there "
-                       "on (exact criterion for constant inputs)" if patience == 1 else
-                       "the dimension of observable functions of the reported variables did "
-                       "not grow for {p} orders after order {k} (a heuristic with "
-                       "time-varying or unknown inputs)")
-                return k, values, how.format(k=k, k1=k + 1, p=patience)
+                return k, values, stationary_statement(k, bool(varying), bool(aug.unknown))
         if K >= limit:
             raise InputError(f"--order auto: the rank is still growing at order {limit}, the "
                              f"limit (ranks {'/'.join(map(str, values))}); give a larger "
