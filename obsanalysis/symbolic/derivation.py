@@ -414,16 +414,10 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
                           identities=None, at=point, when=None, timing=timing,
                           structure=st, augmented=aug, method_note=note)
 
-    lie = _lie_result(source, aug, order, input_derivatives)
-    ud_syms = tuple(s for ds in lie.input_derivatives for s in ds)
-    O = ob.stack_gradients(lie)
+    lie, ud_syms, O, O_num, symbols, all_syms = _symbolic_matrices(source, aug, order,
+                                                                   input_derivatives)
     timing["lie_s"] = time.perf_counter() - t0 - timing["structure_s"]
     budget.check(order)
-
-    # the source evaluated O with the parameters substituted already: reuse that matrix
-    O_num = ob.rationalise(sp.Matrix.vstack(*source.gradients(order)))
-    symbols = ob.ordered_symbols(am, O_num, ud_syms)
-    all_syms = [*am.states, *am.inputs, *ud_syms, *am.parameters]
     rank = ob.generic_rank(O_num, symbols, rng=rng)
     if rank.rank != st.rank:
         raise ObsError(f"internal inconsistency: generic rank {rank.rank} by reduction, "
@@ -433,9 +427,23 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
     Op = _position_block(am, lie)
     Op_num = ob.substitute_parameters(am, Op) if Op is not None else None
     loss, gave_up = _conditions(rank, symbols, rng, budget)
+    decided = None
+    if st.auto and gave_up is None and loss.conditions:
+        # the conditions of the order that decides, not of the first full-rank truncation
+        decided = _deciding_order(source, aug, order, rank, loss, input_derivatives, rng,
+                                  budget)
+        if decided.order != order:
+            order = decided.order
+            lie, ud_syms, O, O_num, symbols, all_syms = _symbolic_matrices(
+                source, aug, order, input_derivatives)
+            Op = _position_block(am, lie)
+            Op_num = ob.substitute_parameters(am, Op) if Op is not None else None
+        rank, loss = decided.rank, decided.loss
     # the model as written names the roles (an identified parameter is a state of the
     # augmented one)
     explained = _explain_all(loss, rank, model, Op_num, symbols)
+    if decided is not None:
+        explained += decided.notes
     if gave_up:
         explained = explained[:0 if rank.full_rank else 1] + (
             f"rank-loss conditions not computed: {gave_up}",)
@@ -472,6 +480,102 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
                       loss=loss, explained=explained, position_block=Op, metrics=metrics,
                       identities=identities, at=point, when=restriction, timing=timing,
                       structure=st, augmented=aug, method_note=note)
+
+
+def _symbolic_matrices(source, aug, order: int, input_derivatives: bool):
+    """``(lie, input-derivative symbols, O, O with parameters substituted, ordered symbols,
+    all symbols)`` at ``order`` from the symbolic source."""
+    am = aug.model
+    lie = _lie_result(source, aug, order, input_derivatives)
+    ud_syms = tuple(s for ds in lie.input_derivatives for s in ds)
+    O = ob.stack_gradients(lie)
+    # the source evaluated O with the parameters substituted already: reuse that matrix
+    O_num = ob.rationalise(sp.Matrix.vstack(*source.gradients(order)))
+    symbols = ob.ordered_symbols(am, O_num, ud_syms)
+    all_syms = [*am.states, *am.inputs, *ud_syms, *am.parameters]
+    return lie, ud_syms, O, O_num, symbols, all_syms
+
+
+EXTRA_CONDITION_ORDERS = 3   # orders past the chosen one at which the conditions are decided
+
+
+@dataclass(frozen=True)
+class Decided:
+    """The rank-loss conditions at the order that decides them (:func:`_deciding_order`)."""
+
+    order: int
+    rank: ob.RankResult
+    loss: ob.RankLoss
+    notes: tuple
+
+
+def _deciding_order(source, aug, k0: int, rank0, loss0, input_derivatives, rng, budget):
+    """Raise the order past ``k0`` (where the generic rank is reached and certified) until
+    the rank-loss conditions are decided.
+
+    A condition of O_k0 is only a candidate: more rows can restore the rank on its set (a
+    pendulum measured by its angle loses rank at ``sin(theta) = 0`` at order 2, not at
+    order 3). The conditions of O_K are recomputed for K = k0+1, ... (at most
+    :data:`EXTRA_CONDITION_ORDERS` more, within the symbolic limits); the order reported is
+    the lowest one with the final set. A condition that is an input held constant (``u = 0``)
+    is certified when, with it, the rank of O stops growing below the generic rank: the
+    restricted system is autonomous, so its one-step criterion is exact. The others that
+    remain are said to be those of the truncated matrix, with the order to look further.
+    """
+    from .lie import ExpansionTooLarge
+
+    r = rank0.rank
+    constant_inputs = set() if input_derivatives else set(aug.model.inputs)
+    best = (k0, rank0, loss0)
+    limit = min(k0 + EXTRA_CONDITION_ORDERS, ident.SYMBOLIC_MAX_ORDER)
+    prev = ob.rationalise(sp.Matrix.vstack(*source.gradients(k0)))
+    certified, stopped, reached = set(), None, k0
+    for K in range(k0 + 1, limit + 1):
+        try:
+            budget.check(K)
+            _, _, _, O_num, symbols, _ = _symbolic_matrices(source, aug, K, input_derivatives)
+        except ExpansionTooLarge:
+            stopped = "the symbolic expansion grows too large"
+            break
+        rank = ob.generic_rank(O_num, symbols, rng=rng)
+        loss, why = _conditions(rank, symbols, rng, budget)
+        if why is not None:
+            stopped = why
+            break
+        reached = K
+        if set(loss.conditions) != set(best[2].conditions):
+            best = (K, rank, loss)
+        if not best[2].conditions:
+            break
+        for c in best[2].conditions:
+            if c in constant_inputs and c not in certified:
+                lo = ob.generic_rank(ob.restrict(prev, {c: 0}), symbols, rng=rng).rank
+                hi = ob.generic_rank(ob.restrict(O_num, {c: 0}), symbols, rng=rng).rank
+                if lo == hi < r:
+                    certified.add(c)
+        if all(c in certified for c in best[2].conditions):
+            break
+        prev = O_num
+    order, rank, loss = best
+    notes = []
+    gone = [c for c in loss0.conditions if c not in set(loss.conditions)]
+    if gone:
+        notes.append(f"rank-loss conditions decided at order {order} (the generic rank is "
+                     f"reached at order {k0}): the rank is regained by order {order} where "
+                     + ", ".join(f"{c} = 0" for c in gone) + " (a condition of the truncated "
+                     f"matrix of order {k0} only)")
+    if certified:
+        notes.append(", ".join(f"{c} = 0" for c in sorted(certified, key=str)) +
+                     ": certified (with it the rank stops growing below the generic rank: "
+                     "the restricted system is autonomous, its one-step criterion exact)")
+    open_ = [c for c in loss.conditions if c not in certified]
+    if open_:
+        why = f" ({stopped})" if stopped else ""
+        notes.append(", ".join(f"{c} = 0" for c in open_) + f": conditions of the truncated "
+                     f"matrix up to order {reached}{why}; the rank may still be regained on "
+                     f"them at a larger order (look further with --order {reached + 1} or "
+                     "more)")
+    return Decided(order, rank, loss, tuple(notes))
 
 
 CONDITIONS_TIME_S = 5.0   # CPU-time limit of the rank-loss factoring (its cost can explode;
