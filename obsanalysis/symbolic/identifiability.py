@@ -52,6 +52,7 @@ expanding anything. Every rank is the maximum over :data:`POINTS` independent po
 
 from __future__ import annotations
 
+import math
 import signal
 import threading
 import time
@@ -74,7 +75,8 @@ PATIENCE = 1          # orders without growth before auto stops: one, exact in e
 #                       (module docstring; it was 3, a heuristic, for time-varying and
 #                       unknown inputs)
 UNKNOWN_INPUT_ORDER = 12  # default largest order (chain length) with unknown inputs
-NUMERIC_MAX_ORDER = 50
+NUMERIC_MAX_ORDER = 1000   # the exact vectorised series (.fastseries) go to 2047; the
+#                            general evaluator of .taylor is practical to about 50
 SYMBOLIC_MAX_ORDER = 12
 # characters of one order's evaluated gradient entries beyond which ``auto`` goes numeric:
 # measured (benchmarks/bench_identifiability.py models, this machine) evaluation costs about
@@ -344,13 +346,61 @@ class NumericSource:
     method = "numeric"
 
     def __init__(self, aug: Augmented, input_derivatives: bool, budget: Budget):
+        from . import fastseries
+
         self.aug = aug
         self.f, self.h = aug.numeric_f_h()
         self.input_derivatives = input_derivatives
         self.budget = budget
+        # rational models in the exact field: the vectorised, resumable evaluation
+        self.fast = fastseries.admissible([*self.f, *self.h])
+        self.memo: dict = {}
+
+    def _fast_blocks(self, point: PointSpec, order: int, checks):
+        from . import fastseries
+
+        aug = self.aug
+        states, inputs = list(aug.variables), list(aug.model.inputs)
+        vals = point.values
+        key = (point.atom_seed, tuple(int(vals[s]) for s in states),
+               tuple(int(vals[u]) for u in inputs))
+        ser = self.memo.get(key)
+        coefs = None
+        if self.input_derivatives and inputs:
+            coefs = []
+            for u in inputs:
+                c = [int(vals[u]) % T.P]
+                for j in range(1, order + 1):
+                    uj = vals.get(sp.Symbol(f"{u.name}_d{j}", real=True), 0)
+                    c.append(int(uj) * pow(math.factorial(j), -1, T.P) % T.P)
+                coefs.append(c)
+            if ser is not None and any(
+                    old[:len(new)] != new[:len(old)] for old, new in zip(ser.u_coef, coefs)):
+                ser = None
+        if ser is None:
+            ser = fastseries.Series(states, self.f, self.h, inputs,
+                                    {s: vals[s] for s in states},
+                                    {u: vals[u] for u in inputs}, coefs,
+                                    capacity=order + 1)
+            ser.cap_limit = max(order, len(states)) + 2
+            if len(self.memo) >= 2 * POINTS:   # histories of the points in use only
+                self.memo.pop(next(iter(self.memo)))
+            self.memo[key] = ser
+        elif coefs is not None:
+            ser.u_coef = coefs
+        ser.extend(order, tick=self.budget.check)
+        grads = []
+        if checks:
+            pt = T.observability_blocks(states, [0] * len(states), [0], inputs, T.ModP(),
+                                        np.random.default_rng(0), 0, atom_seed=point.atom_seed,
+                                        point=vals, checks=list(checks), point_in_field=True)
+            grads = pt.checks
+        return ser.blocks(order), grads
 
     def blocks(self, point: PointSpec, field, order: int, checks=()):
         aug = self.aug
+        if self.fast and field.exact and order < 2000:
+            return self._fast_blocks(point, order, checks)
 
         def tick(j):
             self.budget.check(j)
@@ -428,8 +478,25 @@ def _reported_columns(aug: Augmented) -> list[int]:
     return [idx[s] for s in aug.reported]
 
 
+_PROFILES: dict = {}   # id(blocks) -> (blocks, rank profile): one elimination per point
+
+
+def _profile(b, n, exact, cols=None):
+    """Ranks of the prefixes of blocks ``b`` (restricted to ``cols``), computed once."""
+    key = (id(b), None if cols is None else tuple(cols))
+    hit = _PROFILES.get(key)
+    if hit is None or hit[0] is not b:
+        bb = b if cols is None else [[[row[j] for j in cols] for row in blk] for blk in b]
+        hit = (b, rs.rank_profile(bb, n if cols is None else len(cols), exact))
+        if len(_PROFILES) > 16:
+            _PROFILES.clear()
+        _PROFILES[key] = hit
+    return hit[1]
+
+
 def rank_sequence(evals, n: int, exact: bool, upto: int) -> list[int]:
-    return [max(rs.rank(_rows(b, k), n, exact) for b, _ in evals) for k in range(upto + 1)]
+    profs = [_profile(b, n, exact) for b, _ in evals]
+    return [max(p[k] for p in profs) for k in range(upto + 1)]
 
 
 def _known_part(evals, aug, n, exact, k):
@@ -437,9 +504,8 @@ def _known_part(evals, aug, n, exact, k):
     wc = aug.chain_columns
     best = 0
     for b, _ in evals:
-        rows = _rows(b, k)
-        r = rs.rank(rows, n, exact)
-        rw = rs.rank([[row[j] for j in wc] for row in rows], len(wc), exact) if wc else 0
+        r = _profile(b, n, exact)[k]
+        rw = _profile(b, n, exact, wc)[k] if wc else 0
         best = max(best, r - rw)
     return best
 
@@ -448,7 +514,7 @@ def _measure(evals, aug, n, exact, k) -> int:
     """The dimension the order choice watches: rank O_k, or its known part."""
     if aug.unknown:
         return _known_part(evals, aug, n, exact, k)
-    return max(rs.rank(_rows(b, k), n, exact) for b, _ in evals)
+    return max(_profile(b, n, exact)[k] for b, _ in evals)
 
 
 def stationary_statement(k: int, varying: bool, unknown: bool) -> str:
@@ -496,7 +562,10 @@ def choose_order(evals_at, aug: Augmented, n: int, exact: bool, limit: int, vary
             raise InputError(f"--order auto: the rank is still growing at order {limit}, the "
                              f"limit (ranks {'/'.join(map(str, values))}); give a larger "
                              "--max-order or a fixed --order")
-        K = min(limit, K + 1 if step == "one" else 2 * K + 2)
+        # the measure grows by at least one per order until it stops: it has stopped by
+        # order `full`, so doubling never needs to go past it
+        nxt = min(limit, K + 1 if step == "one" else min(2 * K + 2, max(full, K + 1)))
+        K = nxt
 
 
 def analyse(source, aug: Augmented, order, checks, *, seed: int = 0, limit: int,

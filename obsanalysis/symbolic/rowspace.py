@@ -39,6 +39,8 @@ RANK_RTOL = 1e-30
 
 def _rref_modp(rows, ncols):
     """Reduced row echelon form over F_p: (rows, pivot columns)."""
+    if len(rows) > 16 and len(rows) * ncols > FAST_MIN_ENTRIES:
+        return rref_fast(rows, ncols)
     A = [[int(v) % P for v in r] for r in rows]
     piv, r = [], 0
     for c in range(ncols):
@@ -210,3 +212,83 @@ def analyse_rows(rows, ncols: int, exact: bool, grads=()):
             gflags.append(gn == 0 or all(abs(sum(mpmath.mpf(a) * b for a, b in zip(g, v)))
                                          / gn < ZERO_COMPONENT for v in basis))
         return r, basis, cols, gflags, marg
+
+
+# -- many rows over F_p: block-incremental elimination with exact matrix products ----------
+
+FAST_MIN_ENTRIES = 4000   # matrices with more entries than this take rref_fast
+
+
+class Echelon:
+    """The reduced row echelon form over F_p of a growing set of rows.
+
+    Rows are added a block at a time (:meth:`add`): the block is reduced against the basis
+    in one product ``B - B[:, pivots] E`` (exact, :func:`.fastseries.matmul_mod`), its
+    remaining rows are put in echelon form among themselves, and the basis is cleared in
+    the new pivot columns by a second product. The form is the unique RREF of the row space,
+    so ranks, pivots and kernels agree with :func:`_rref_modp`.
+    """
+
+    def __init__(self, ncols: int):
+        import numpy as np
+
+        self.n = ncols
+        self.E = np.zeros((0, ncols), dtype=np.uint64)
+        self.piv: list = []
+
+    @property
+    def rank(self) -> int:
+        return len(self.piv)
+
+    def add(self, rows) -> int:
+        import numpy as np
+
+        from . import fastseries as fs
+
+        B = np.array([[int(v) % P for v in r] for r in rows], dtype=np.uint64).reshape(
+            -1, self.n)
+        if B.shape[0] == 0:
+            return self.rank
+        if self.piv:
+            C = B[:, self.piv]
+            B = fs.add_mod(B, fs.neg_mod(fs.matmul_mod(fs._limbs(C), fs._limbs(self.E))))
+        new, npiv = _rref_modp([[int(v) for v in r] for r in B], self.n)
+        if not npiv:
+            return self.rank
+        Nw = np.array(new, dtype=np.uint64)
+        if self.piv:
+            C = self.E[:, npiv]
+            self.E = fs.add_mod(self.E, fs.neg_mod(fs.matmul_mod(fs._limbs(C),
+                                                                 fs._limbs(Nw))))
+        allrows = np.concatenate([self.E, Nw])
+        allpiv = self.piv + npiv
+        order = sorted(range(len(allpiv)), key=lambda i: allpiv[i])
+        self.E = allrows[order]
+        self.piv = [allpiv[i] for i in order]
+        return self.rank
+
+    def as_lists(self):
+        return [[int(v) for v in r] for r in self.E], list(self.piv)
+
+
+def rref_fast(rows, ncols: int, block: int = 16):
+    """:func:`_rref_modp` by :class:`Echelon` (for large matrices)."""
+    ech = Echelon(ncols)
+    rows = list(rows)
+    for i in range(0, len(rows), block):
+        ech.add(rows[i:i + block])
+        if ech.rank == ncols:
+            break
+    return ech.as_lists()
+
+
+def rank_profile(blocks, ncols: int, exact: bool) -> list[int]:
+    """Ranks of the prefixes ``blocks[0..k]`` for every k, by one incremental elimination
+    over F_p (exact) or prefix by prefix (reals)."""
+    if not exact:
+        return [rank([r for b in blocks[:k + 1] for r in b], ncols, False)
+                for k in range(len(blocks))]
+    ech, out = Echelon(ncols), []
+    for b in blocks:
+        out.append(ech.add(b) if ech.rank < ncols else ech.rank)
+    return out
