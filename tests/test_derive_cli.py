@@ -191,8 +191,8 @@ def test_emit_is_the_derive_path_that_imports_casadi(tmp_path):
 
 ERRORS = [
     (["nosuchmodel"], "unknown model 'nosuchmodel'"),
-    (["unicycle", "--order", "-1"], "order must be between 0 and 50, not -1"),
-    (["unicycle", "--order", "1000"], "order must be between 0 and 50, not 1000"),
+    (["unicycle", "--order", "-1"], "order must be between 0 and 1000, not -1"),
+    (["unicycle", "--order", "1001"], "order must be between 0 and 1000, not 1001"),
     (["unicycle", "--order", "two"], "invalid order 'two'"),
     (["unicycle", "--at", "x_r=1;y_r=0"], "value '1;y_r=0' of x_r is not a number"),
     (["unicycle", "--at", "x_r"], "--at: 'x_r' is not of the form name=value"),

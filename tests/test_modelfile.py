@@ -286,7 +286,7 @@ FILE_ERRORS = [
      r"outputs: at least one output"),
     ('order = "3"\n' + BASE, r"order: expected an integer, got string"),
     (BASE.replace('name = "unicycle"', 'name = "unicycle"\norder = -1'),
-     r"order: must be between 0 and 50, got -1"),
+     r"order: must be between 0 and 1000, got -1"),
     (BASE.replace('name = "unicycle"', 'name = "unicycle"\nposition = ["x_r", "u1"]'),
      r"position: expected two state names"),
     (BASE.replace('name = "unicycle"', 'name = "unicycle"\nrange_output = "rng"'),

@@ -39,7 +39,7 @@ def add_parser(sub) -> None:
                    help="largest Lie derivative order l of eq. (7), or 'auto' (raise it until "
                         "the rank stops growing; the default for a model file without order)")
     p.add_argument("--max-order", type=int, default=None,
-                   help="largest order --order auto may reach (default: 12 symbolic, 50 numeric)")
+                   help="largest order --order auto may reach (default: 12 symbolic, 1000 numeric)")
     p.add_argument("--method", choices=["auto", "symbolic", "numeric"], default="auto",
                    help="symbolic Lie derivatives, or numeric Taylor series without expansion; "
                         "auto: symbolic unless the expansion grows too large")

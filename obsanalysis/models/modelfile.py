@@ -96,7 +96,7 @@ _TOP_KEYS = {
     "input_rate_limits", "unknown_inputs", "target_velocity", "noise", "initial_state",
     "initial_std",
 }
-MAX_ORDER = 50  #: largest ``order`` a file may set (the numeric method's limit)
+MAX_ORDER = 1000  #: largest ``order`` a file may set (the numeric method's limit)
 
 
 @dataclass(frozen=True)

@@ -391,7 +391,7 @@ class NumericSource:
         ser.extend(order, tick=self.budget.check)
         grads = []
         if checks:
-            pt = T.observability_blocks(states, [0] * len(states), [0], inputs, T.ModP(),
+            pt = T.observability_blocks(states, [sp.Integer(0)] * len(states), [sp.Integer(0)], inputs, T.ModP(),
                                         np.random.default_rng(0), 0, atom_seed=point.atom_seed,
                                         point=vals, checks=list(checks), point_in_field=True)
             grads = pt.checks
@@ -470,6 +470,10 @@ def _evaluate_points(source, aug, field, order, checks, seed, n_points):
             out.append(source.blocks(pt, field, order, [e for _, e in checks]))
         except T.Resample:
             continue
+        n = len(aug.variables)
+        if len(out) == 1 and not aug.unknown and not checks and field.exact and \
+                _profile(out[0][0], n, True)[-1] == n:
+            break   # full rank at the first point: no other point can raise it
     return out
 
 
@@ -546,18 +550,34 @@ def choose_order(evals_at, aug: Augmented, n: int, exact: bool, limit: int, vary
     full = len(aug.reported) if aug.unknown else n
     K = 0 if step == "one" else min(limit, patience + 1)
     values: list[int] = []
-    while True:
-        budget.check(K)
-        evals = evals_at(K)
-        if step != "one":
-            values = []
-        values += [_measure(evals, aug, n, exact, k) for k in range(len(values), K + 1)]
+
+    def decide(values):
         for k in range(K + 1):
             if values[k] >= full:
                 return k, values, f"rank full at order {k}"
             if k + patience <= K and all(values[k + j] == values[k]
                                          for j in range(1, patience + 1)):
                 return k, values, stationary_statement(k, bool(varying), bool(aug.unknown))
+        return None
+
+    # explored at the first point alone (its rank is the generic one but with negligible
+    # probability); a decision is confirmed at all the points
+    one_point = step != "one" and "points" in getattr(evals_at, "__code__", None).co_varnames
+    while True:
+        budget.check(K)
+        if one_point:
+            ev1 = evals_at(K, points=1)
+            got = decide([_measure(ev1, aug, n, exact, k) for k in range(K + 1)])
+            if got is None and K < limit:
+                K = min(limit, min(2 * K + 2, max(full, K + 1)))
+                continue
+        evals = evals_at(K)
+        if step != "one":
+            values = []
+        values += [_measure(evals, aug, n, exact, k) for k in range(len(values), K + 1)]
+        got = decide(values)
+        if got is not None:
+            return got
         if K >= limit:
             raise InputError(f"--order auto: the rank is still growing at order {limit}, the "
                              f"limit (ranks {'/'.join(map(str, values))}); give a larger "
@@ -587,17 +607,18 @@ def _analyse(source, aug, order, checks, *, seed, limit, varying, budget, n_poin
     n = len(aug.variables)
     cache = {}
 
-    def evals_at(K):
-        if K not in cache:
-            cache[K] = _evaluate_points(source, aug, fld, K, checks, seed, n_points)
-        return cache[K]
+    def evals_at(K, points=None):
+        points = n_points if points is None else points
+        if (K, points) not in cache:
+            cache[(K, points)] = _evaluate_points(source, aug, fld, K, checks, seed, points)
+        return cache[(K, points)]
 
     auto = order == "auto"
     if auto:
         step = "one" if source.method == "symbolic" else "double"
         k, values, stopping = choose_order(evals_at, aug, n, fld.exact, limit, varying,
                                            budget, step)
-        evals = cache[max(cache)]
+        evals = cache[max(key for key in cache if key[1] == n_points)]
         order = k
     else:
         evals = evals_at(order)
