@@ -10,9 +10,9 @@ The conversion is textual and checked: every equation ``x'(t) = rhs`` becomes a 
 its dynamics, every ``y(t) = rhs`` an output; a name written ``u(t)`` that is no state is
 an input (SI.jl's inputs are known functions of time, so the benchmark runs them with
 ``--input-derivatives``); every other name is a parameter (SI.jl assesses all of them, so
-the benchmark runs ``--identify all``). ``name(t)`` becomes ``name``, ``^`` becomes ``**``, Julia's rational ``a // b`` becomes
-``a / b``, SI.jl's ``linear_compartment_model(...)`` is expanded by the rule of its
-``src/lincomp.jl``,
+the benchmark runs ``--identify all``). ``name(t)`` becomes ``name``, ``^`` becomes
+``**``, Julia's rational ``a // b`` becomes ``a / b``, SI.jl's
+``linear_compartment_model(...)`` is expanded by the rule of its ``src/lincomp.jl``,
 comments are dropped. Values that the Julia file fixes with ``set_parameter_values``
 (``QQ(a, b)``) are substituted as exact numbers. Parameters get default values
 (``0.5 + k/10``), unused under ``--identify all``. A name our format reserves (a Python

@@ -78,8 +78,9 @@ def test_a_disagreement_exits_nonzero(tmp_path, capsys):
 def test_names_reach_the_peer_neutralised():
     """Model names the peer's own parser would read otherwise (I, E, S: SymPy's imaginary
     unit, Euler's number, a singleton registry) are handed over as v0, v1, ..."""
-    from obsanalysis.model import Model
     import sympy as sp
+
+    from obsanalysis.model import Model
 
     I, S, E = sp.symbols("I S E", real=True)
     m = Model(name="names", states=(I, S), inputs=(), parameters={E: 2},

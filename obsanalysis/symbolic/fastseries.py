@@ -371,7 +371,7 @@ class Series:
             b = [nodes[i][1] for i in ids]
             if k == 0:
                 inv = []
-                for i, bi in zip(ids, b):
+                for bi in b:
                     v = int(cv[bi])
                     if v == 0:
                         raise Resample("division by zero at the random point")

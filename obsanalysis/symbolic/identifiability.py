@@ -391,7 +391,8 @@ class NumericSource:
         ser.extend(order, tick=self.budget.check)
         grads = []
         if checks:
-            pt = T.observability_blocks(states, [sp.Integer(0)] * len(states), [sp.Integer(0)], inputs, T.ModP(),
+            zero = sp.Integer(0)
+            pt = T.observability_blocks(states, [zero] * len(states), [zero], inputs, T.ModP(),
                                         np.random.default_rng(0), 0, atom_seed=point.atom_seed,
                                         point=vals, checks=list(checks), point_in_field=True)
             grads = pt.checks

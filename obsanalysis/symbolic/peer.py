@@ -21,9 +21,9 @@ symbols, time-varying inputs (``--input-derivatives``) as its ``known_inputs``; 
 inputs as its ``unknown_inputs``; ``atan2(a, b)`` as ``atan(a/b)`` (equal up to a locally
 constant multiple of pi, so with the same derivatives). The peer runs with its default
 ``positive=True`` (coordinates taken positive, an open set, which leaves generic ranks
-alone; it lets the peer take square roots such as a range). Every name is replaced by a neutral one (``v0, v1,
-...``) on the way in and mapped back on the way out, so no name of a model can mean
-something else to the peer.
+alone; it lets the peer take square roots such as a range). Every name is replaced by a
+neutral one (``v0, v1, ...``) on the way in and mapped back on the way out, so no name of
+a model can mean something else to the peer.
 
 Our answer and the peer's disagree when a compared item differs; where the peer says its
 rank is only a lower bound and ours is larger, the items that follow from the rank are
