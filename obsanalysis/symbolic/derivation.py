@@ -530,7 +530,12 @@ def _deciding_order(source, aug, k0: int, rank0, loss0, input_derivatives, rng, 
     limit = min(k0 + EXTRA_CONDITION_ORDERS, ident.SYMBOLIC_MAX_ORDER)
     prev = ob.rationalise(sp.Matrix.vstack(*source.gradients(k0)))
     certified, stopped, reached = set(), None, k0
+    cpu0 = time.process_time()   # all the further orders share one CONDITIONS_TIME_S
     for K in range(k0 + 1, limit + 1):
+        left = CONDITIONS_TIME_S - (time.process_time() - cpu0)
+        if left < 0.1:
+            stopped = f"the {CONDITIONS_TIME_S:g} s of CPU time for further orders are spent"
+            break
         try:
             budget.check(K)
             _, _, _, O_num, symbols, _ = _symbolic_matrices(source, aug, K, input_derivatives)
@@ -538,7 +543,7 @@ def _deciding_order(source, aug, k0: int, rank0, loss0, input_derivatives, rng, 
             stopped = "the symbolic expansion grows too large"
             break
         rank = ob.generic_rank(O_num, symbols, rng=rng)
-        loss, why = _conditions(rank, symbols, rng, budget)
+        loss, why = _conditions(rank, symbols, rng, budget, seconds=left)
         if why is not None:
             stopped = why
             break
@@ -571,7 +576,10 @@ def _deciding_order(source, aug, k0: int, rank0, loss0, input_derivatives, rng, 
     open_ = [c for c in loss.conditions if c not in certified]
     if open_:
         why = f" ({stopped})" if stopped else ""
-        notes.append(", ".join(f"{c} = 0" for c in open_) + f": conditions of the truncated "
+        named = ", ".join(f"{c} = 0" for c in open_)
+        if len(named) > 120:
+            named = "the conditions above" + (" not certified" if certified else "")
+        notes.append(named + f": conditions of the truncated "
                      f"matrix up to order {reached}{why}; the rank may still be regained on "
                      f"them at a larger order (look further with --order {reached + 1} or "
                      "more)")
@@ -589,7 +597,7 @@ CONDITIONS_MAX_RANK = 8   # reduced ranks above this are not factored: one r x r
 #                           example models need at most 5
 
 
-def _conditions(rank, symbols, rng, budget):
+def _conditions(rank, symbols, rng, budget, seconds: float | None = None):
     """Rank-loss conditions within :data:`CONDITIONS_TIME_S` of CPU time (and the wall-clock
     budget); ``(loss, why not computed or None)``."""
     none = ob.RankLoss((), 0, 0, 0, False, False)
@@ -597,12 +605,12 @@ def _conditions(rank, symbols, rng, budget):
         return none, (f"the reduced matrix has rank {rank.reduced_rank} (more than "
                       f"{CONDITIONS_MAX_RANK}): its maximal minors are too large to factor")
     try:
-        with ident.cpu_time_limit(CONDITIONS_TIME_S):
+        with ident.cpu_time_limit(CONDITIONS_TIME_S if seconds is None else seconds):
             return ob.rank_loss_conditions(rank, symbols, rng=rng, budget=budget), None
     except BudgetExceeded:
         budget.check()   # the global budget spent: that is the error to report
-        return none, (f"factoring the maximal minors took more than {CONDITIONS_TIME_S:g} s "
-                      "of CPU time")
+        return none, (f"factoring the maximal minors took more than "
+                      f"{CONDITIONS_TIME_S if seconds is None else seconds:.3g} s of CPU time")
 
 
 def _numeric_rank_result(st) -> ob.RankResult:
