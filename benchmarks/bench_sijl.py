@@ -211,6 +211,8 @@ def main(argv=None) -> int:
                      f"`y = x_0`) by `--order auto --method numeric`: rank {chain['rank']} of "
                      f"{chain['n']} at order {chain['order']} in {chain['ours_s']:.1f} s.")
         write_readme(table(rows), note)
+    if a.quick:   # CI: every model of the subset answered by both, and alike
+        return 0 if all(r.get("agree") is True for r in rows) else 1
     return 0 if agree == len(both) else 1
 
 
