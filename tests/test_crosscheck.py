@@ -27,12 +27,13 @@ pytestmark = pytest.mark.skipif(not peer.available(), reason=peer.INSTALL_HINT)
 def _variants():
     for path in MODELS:
         m = load_model(str(path))
-        yield pytest.param(path, None, False, id=f"{path.stem}")
+        name = f"{path.parent.name}/{path.stem}"
+        yield pytest.param(path, None, False, id=name)
         if m.parameters:
-            yield pytest.param(path, "all", False, id=f"{path.stem}-identify-all")
+            yield pytest.param(path, "all", False, id=f"{name}-identify-all")
         known = [u for u in m.inputs if u.name not in getattr(m, "unknown_inputs", ())]
         if known:
-            yield pytest.param(path, None, True, id=f"{path.stem}-input-derivatives")
+            yield pytest.param(path, None, True, id=f"{name}-input-derivatives")
 
 
 @pytest.mark.parametrize("path, identify, varying", list(_variants()))
@@ -88,5 +89,5 @@ def test_names_reach_the_peer_neutralised():
     pm = peer.peer_model(m, identified=(E,))
     assert set(pm.odes) == {"v0", "v1"}
     assert "I" not in " ".join(pm.odes.values())
-    d = derive(m, identify="all")
+    d = derive(m, order="auto", identify="all")
     assert peer.crosscheck(d).agree is True
