@@ -361,6 +361,9 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
     timing = {}
     if not isinstance(model, Model):
         raise InputError(f"derive needs a Model, not {type(model).__name__}")
+    from .names import check as check_names
+
+    check_names(model)   # a name a generated symbol could take never merges with it
     budget = budget if budget is not None else ident.Budget(timeout)
     order, limit = resolve_order(model, order, method, max_order)
     at_values = _checked_values(parse_values(at, "at"), "at")
@@ -403,16 +406,10 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
                           identities=None, at=point, when=None, timing=timing,
                           structure=st, augmented=aug, method_note=note)
 
-    lie = _lie_result(source, aug, order, input_derivatives)
-    ud_syms = tuple(s for ds in lie.input_derivatives for s in ds)
-    O = ob.stack_gradients(lie)
+    lie, ud_syms, O, O_num, symbols, all_syms = _symbolic_matrices(source, aug, order,
+                                                                   input_derivatives)
     timing["lie_s"] = time.perf_counter() - t0 - timing["structure_s"]
     budget.check(order)
-
-    # the source evaluated O with the parameters substituted already: reuse that matrix
-    O_num = ob.rationalise(sp.Matrix.vstack(*source.gradients(order)))
-    symbols = ob.ordered_symbols(am, O_num, ud_syms)
-    all_syms = [*am.states, *am.inputs, *ud_syms, *am.parameters]
     rank = ob.generic_rank(O_num, symbols, rng=rng)
     if rank.rank != st.rank:
         raise ObsError(f"internal inconsistency: generic rank {rank.rank} by reduction, "
@@ -422,13 +419,26 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
     Op = _position_block(am, lie)
     Op_num = ob.substitute_parameters(am, Op) if Op is not None else None
     loss, gave_up = _conditions(rank, symbols, rng, budget)
+    decided = None
+    if st.auto and gave_up is None and loss.conditions:
+        # the conditions of the order that decides, not of the first full-rank truncation
+        decided = _deciding_order(source, aug, order, rank, loss, input_derivatives, rng,
+                                  budget)
+        if decided.order != order:
+            order = decided.order
+            lie, ud_syms, O, O_num, symbols, all_syms = _symbolic_matrices(
+                source, aug, order, input_derivatives)
+            Op = _position_block(am, lie)
+            Op_num = ob.substitute_parameters(am, Op) if Op is not None else None
+        rank, loss = decided.rank, decided.loss
     # the model as written names the roles (an identified parameter is a state of the
     # augmented one)
     explained = _explain_all(loss, rank, model, Op_num, symbols)
+    if decided is not None:
+        explained += decided.notes
     if gave_up:
         explained = explained[:0 if rank.full_rank else 1] + (
-            f"rank-loss conditions not computed: factoring the maximal minors took more "
-            f"than {CONDITIONS_TIME_S:g} s of CPU time",)
+            f"rank-loss conditions not computed: {gave_up}",)
     if st.auto and "stationary" in st.stopping and not rank.full_rank:
         explained = tuple(e.replace("with this order (try a larger --order)",
                                     "at any order (the rank is stationary from order "
@@ -464,20 +474,135 @@ def derive(model: Model, order: int | str | None = None, at=None, when=None,
                       structure=st, augmented=aug, method_note=note)
 
 
+def _symbolic_matrices(source, aug, order: int, input_derivatives: bool):
+    """``(lie, input-derivative symbols, O, O with parameters substituted, ordered symbols,
+    all symbols)`` at ``order`` from the symbolic source."""
+    am = aug.model
+    lie = _lie_result(source, aug, order, input_derivatives)
+    ud_syms = tuple(s for ds in lie.input_derivatives for s in ds)
+    O = ob.stack_gradients(lie)
+    # the source evaluated O with the parameters substituted already: reuse that matrix
+    O_num = ob.rationalise(sp.Matrix.vstack(*source.gradients(order)))
+    symbols = ob.ordered_symbols(am, O_num, ud_syms)
+    all_syms = [*am.states, *am.inputs, *ud_syms, *am.parameters]
+    return lie, ud_syms, O, O_num, symbols, all_syms
+
+
+EXTRA_CONDITION_ORDERS = 3   # orders past the chosen one at which the conditions are decided
+
+
+@dataclass(frozen=True)
+class Decided:
+    """The rank-loss conditions at the order that decides them (:func:`_deciding_order`)."""
+
+    order: int
+    rank: ob.RankResult
+    loss: ob.RankLoss
+    notes: tuple
+
+
+def _deciding_order(source, aug, k0: int, rank0, loss0, input_derivatives, rng, budget):
+    """Raise the order past ``k0`` (where the generic rank is reached and certified) until
+    the rank-loss conditions are decided.
+
+    A condition of O_k0 is only a candidate: more rows can restore the rank on its set (a
+    pendulum measured by its angle loses rank at ``sin(theta) = 0`` at order 2, not at
+    order 3). The conditions of O_K are recomputed for K = k0+1, ... (at most
+    :data:`EXTRA_CONDITION_ORDERS` more, within the symbolic limits); the order reported is
+    the lowest one with the final set. A condition that is an input held constant (``u = 0``)
+    is certified when, with it, the rank of O stops growing below the generic rank: the
+    restricted system is autonomous, so its one-step criterion is exact. The others that
+    remain are said to be those of the truncated matrix, with the order to look further.
+    """
+    from .lie import ExpansionTooLarge
+
+    r = rank0.rank
+    constant_inputs = set() if input_derivatives else set(aug.model.inputs)
+    best = (k0, rank0, loss0)
+    limit = min(k0 + EXTRA_CONDITION_ORDERS, ident.SYMBOLIC_MAX_ORDER)
+    prev = ob.rationalise(sp.Matrix.vstack(*source.gradients(k0)))
+    certified, stopped, reached = set(), None, k0
+    cpu0 = time.process_time()   # all the further orders share one CONDITIONS_TIME_S
+    for K in range(k0 + 1, limit + 1):
+        left = CONDITIONS_TIME_S - (time.process_time() - cpu0)
+        if left < 0.1:
+            stopped = f"the {CONDITIONS_TIME_S:g} s of CPU time for further orders are spent"
+            break
+        try:
+            budget.check(K)
+            _, _, _, O_num, symbols, _ = _symbolic_matrices(source, aug, K, input_derivatives)
+        except ExpansionTooLarge:
+            stopped = "the symbolic expansion grows too large"
+            break
+        rank = ob.generic_rank(O_num, symbols, rng=rng)
+        loss, why = _conditions(rank, symbols, rng, budget, seconds=left)
+        if why is not None:
+            stopped = why
+            break
+        reached = K
+        if set(loss.conditions) != set(best[2].conditions):
+            best = (K, rank, loss)
+        if not best[2].conditions:
+            break
+        for c in best[2].conditions:
+            if c in constant_inputs and c not in certified:
+                lo = ob.generic_rank(ob.restrict(prev, {c: 0}), symbols, rng=rng).rank
+                hi = ob.generic_rank(ob.restrict(O_num, {c: 0}), symbols, rng=rng).rank
+                if lo == hi < r:
+                    certified.add(c)
+        if all(c in certified for c in best[2].conditions):
+            break
+        prev = O_num
+    order, rank, loss = best
+    notes = []
+    gone = [c for c in loss0.conditions if c not in set(loss.conditions)]
+    if gone:
+        notes.append(f"rank-loss conditions decided at order {order} (the generic rank is "
+                     f"reached at order {k0}): the rank is regained by order {order} where "
+                     + ", ".join(f"{c} = 0" for c in gone) + " (a condition of the truncated "
+                     f"matrix of order {k0} only)")
+    if certified:
+        notes.append(", ".join(f"{c} = 0" for c in sorted(certified, key=str)) +
+                     ": certified (with it the rank stops growing below the generic rank: "
+                     "the restricted system is autonomous, its one-step criterion exact)")
+    open_ = [c for c in loss.conditions if c not in certified]
+    if open_:
+        why = f" ({stopped})" if stopped else ""
+        named = ", ".join(f"{c} = 0" for c in open_)
+        if len(named) > 120:
+            named = "the conditions above" + (" not certified" if certified else "")
+        notes.append(named + f": conditions of the truncated "
+                     f"matrix up to order {reached}{why}; the rank may still be regained on "
+                     f"them at a larger order (look further with --order {reached + 1} or "
+                     "more)")
+    return Decided(order, rank, loss, tuple(notes))
+
+
 CONDITIONS_TIME_S = 5.0   # CPU-time limit of the rank-loss factoring (its cost can explode;
 #                           the unicycle, the fish and the example and published models
 #                           finish well inside it, the minors being taken in a ring)
 
 
-def _conditions(rank, symbols, rng, budget):
+CONDITIONS_MAX_RANK = 8   # reduced ranks above this are not factored: one r x r minor of
+#                           polynomial entries can take minutes (HighDimNonLin of the SI.jl
+#                           suite, reduced rank 16, ran past 3 min); the published and
+#                           example models need at most 5
+
+
+def _conditions(rank, symbols, rng, budget, seconds: float | None = None):
     """Rank-loss conditions within :data:`CONDITIONS_TIME_S` of CPU time (and the wall-clock
-    budget); ``(loss, gave_up)``."""
+    budget); ``(loss, why not computed or None)``."""
+    none = ob.RankLoss((), 0, 0, 0, False, False)
+    if rank.reduced_rank > CONDITIONS_MAX_RANK:
+        return none, (f"the reduced matrix has rank {rank.reduced_rank} (more than "
+                      f"{CONDITIONS_MAX_RANK}): its maximal minors are too large to factor")
     try:
-        with ident.cpu_time_limit(CONDITIONS_TIME_S):
-            return ob.rank_loss_conditions(rank, symbols, rng=rng, budget=budget), False
+        with ident.cpu_time_limit(CONDITIONS_TIME_S if seconds is None else seconds):
+            return ob.rank_loss_conditions(rank, symbols, rng=rng, budget=budget), None
     except BudgetExceeded:
         budget.check()   # the global budget spent: that is the error to report
-        return ob.RankLoss((), 0, 0, 0, False, False), True
+        return none, (f"factoring the maximal minors took more than "
+                      f"{CONDITIONS_TIME_S if seconds is None else seconds:.3g} s of CPU time")
 
 
 def _numeric_rank_result(st) -> ob.RankResult:
