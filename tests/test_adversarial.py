@@ -222,11 +222,14 @@ def _strict(text: str):
 
 def test_json_never_holds_nan(tmp_path):
     s = _summary()
-    s["ekf"]["nees_max"] = float("inf")
-    s["solver"]["median_ms"] = np.float64("nan")
+    s["ekf"]["nees_max"] = np.float64("inf")  # a number or null: written as null
     write_run(tmp_path / "r", s, _arrays())
     doc = _strict((tmp_path / "r" / "summary.json").read_text())
     assert doc["ekf"]["nees_max"] is None
+    s["solver"]["median_ms"] = np.float64("nan")  # must be a number: refused, not written
+    with pytest.raises(InputError, match="solver.median_ms"):
+        write_run(tmp_path / "r2", s, _arrays())
+    assert not (tmp_path / "r2").exists()
     assert _strict(results.dumps({"a": [1.0, float("nan")], "b": np.inf})) == {
         "a": [1.0, None], "b": None}
 
