@@ -2,4 +2,4 @@
 every module may import (nothing here imports the package)."""
 
 __version__ = "0.6.0"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2

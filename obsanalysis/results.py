@@ -35,6 +35,11 @@ class CorruptResult(ObsError):
     """A results file that cannot be read back, fails its hash or has the wrong schema."""
 
 
+class OlderSchema(CorruptResult):
+    """A results file of an older schema version: complete, but lacking what this version
+    records (the caches recompute it, the readers say what it lacks)."""
+
+
 class OutputError(InputError):
     """An output that cannot be written (unwritable place, no space left): exit code 2."""
 
@@ -238,6 +243,7 @@ _NUM, _OPT = "number", "number or null"
 SUMMARY_SCHEMA = {
     "schema_version": int, "package_version": str, "key": str, "config": dict,
     "estimation_error": {"max": _NUM, "mean": _NUM, "final": _NUM},
+    "estimation_error_by_state": dict,
     "tracking_error": {"min": _NUM, "mean": _NUM, "final": _NUM},
     "solver": {"name": str, "median_ms": _NUM, "p95_ms": _NUM, "failures": int,
                "retries": int, "killed": int, "mean_iterations": _NUM, "n_solves": int},
@@ -249,9 +255,27 @@ SUMMARY_SCHEMA = {
 }
 """Keys every run summary has, with their types (extra keys are allowed)."""
 
-TRAJECTORY_KEYS = ("t", "x_true", "x_est", "P", "u", "target", "tracker", "est_error",
-                   "track_error", "nees")
+TRAJECTORY_KEYS = ("t", "x_true", "x_est", "P", "pos_est", "P_pos", "y", "y_pred",
+                   "innovations", "u", "target", "tracker", "est_error", "track_error",
+                   "nees")
 """Arrays every ``trajectory.npz`` has; those of length K+1 share ``t``'s length."""
+
+SCHEMA_CHANGES = {
+    1: "the full estimate (x_est and P over every state, pos_est and P_pos the planar "
+       "position), the measurements y, y_pred and innovations, and "
+       "estimation_error_by_state",
+}
+"""Per older schema version of run files: what it lacks (said when one is read)."""
+
+
+def _older_schema(p: Path, found) -> str:
+    """The one line for a run summary of another schema version ``found``."""
+    if isinstance(found, int) and not isinstance(found, bool) and found < SCHEMA_VERSION:
+        lacks = "; ".join(SCHEMA_CHANGES[v] for v in range(found, SCHEMA_VERSION)
+                          if v in SCHEMA_CHANGES)
+        return (f"{p}: a schema-{found} run summary (written by an older version; this one "
+                f"reads schema {SCHEMA_VERSION}): it lacks {lacks}; run it again")
+    return f"{p}: not a schema-{SCHEMA_VERSION} run summary"
 
 
 def _fits(value, kind) -> bool:
@@ -348,7 +372,9 @@ def read_summary(directory) -> dict:
     except (OSError, ValueError) as e:
         raise CorruptResult(f"{p}: {e}") from None
     if not isinstance(s, dict) or s.get("schema_version") != SCHEMA_VERSION:
-        raise CorruptResult(f"{p}: not a schema-{SCHEMA_VERSION} run summary")
+        found = s.get("schema_version") if isinstance(s, dict) else None
+        kind = OlderSchema if isinstance(found, int) and found < SCHEMA_VERSION else CorruptResult
+        raise kind(_older_schema(p, found))
     if s.get("content_hash") != _content_hash(s):
         raise CorruptResult(f"{p}: content hash does not match (edited or damaged)")
     problem = schema_problem(s)
@@ -378,7 +404,8 @@ def read_trajectory(directory, summary: dict | None = None) -> dict:
     if missing:
         raise CorruptResult(f"{p}: arrays {', '.join(missing)} are missing")
     n = len(arrays["t"])
-    bad = [k for k in ("x_true", "x_est", "est_error", "track_error", "nees")
+    bad = [k for k in ("x_true", "x_est", "P", "pos_est", "P_pos", "y", "y_pred",
+                       "innovations", "est_error", "track_error", "nees")
            if arrays[k].shape[:1] != (n,)]
     if bad:
         raise CorruptResult(f"{p}: arrays {', '.join(bad)} do not match t in length")

@@ -98,6 +98,14 @@ class EKFSettings:
     # ("full" filter); a state not named gets none
     state_process_std: dict = field(default_factory=dict)
     predict_substeps: int = 1
+    # the filter's own noise model where it differs from the simulated one
+    # (obsanalysis.runtime.sensors.filter_noise_model): output name (or "range") -> std of
+    # its measurement in R, state name -> std per step of its process noise in Q (above
+    # process_std / state_process_std); a name that is both means the output
+    filter_noise: dict = field(default_factory=dict)
+    # state name -> std of the filter's initial covariance P0 (default: the std the
+    # initial estimate's error is drawn with, est_init_std / initial_std)
+    filter_initial_std: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -140,7 +148,12 @@ RENAMED = {"divergence_window": ("divergence", "window"),
 """Flat keys of older configuration files whose name changed with their move into a table."""
 
 _TUPLES = ("x0", "u0", "u_min", "u_max", "du_max")
-_TABLE_FIELDS = ("model_options", "state_std", "state_process_std", "initial_std")
+_TABLE_FIELDS = ("model_options", "state_std", "state_process_std", "initial_std",
+                 "filter_noise", "filter_initial_std")
+
+KEYLESS_DEFAULTS = {("ekf", "filter_noise"): {}, ("ekf", "filter_initial_std"): {}}
+"""Fields added after the first run files: at these values they are left out of
+:meth:`Settings.key`, so that the cache key of every earlier configuration stays."""
 
 
 @dataclass(frozen=True)
@@ -220,7 +233,11 @@ class Settings:
         """Cache key: hash of the settings, the package version and the model file's
         source (if any; from ``spec``, the model's plant spec, looked up if not given)."""
         source = (plant(self.scenario.model) if spec is None else spec).source
-        text = json.dumps({"config": self.to_dict(), "version": version,
+        config = self.to_dict()
+        for (part, name), default in KEYLESS_DEFAULTS.items():
+            if config[part].get(name) == default:
+                del config[part][name]
+        text = json.dumps({"config": config, "version": version,
                            "model_source": source}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
@@ -335,7 +352,9 @@ def _check(c: Settings, spec: PlantSpec | None = None):
                 continue
             _number(f"{name}[{i}]", a, lo=-LIMITS["length"], hi=LIMITS["length"])
     for name, table in (("state_std", s.state_std), ("initial_std", s.initial_std),
-                        ("state_process_std", e.state_process_std)):
+                        ("state_process_std", e.state_process_std),
+                        ("filter_noise", e.filter_noise),
+                        ("filter_initial_std", e.filter_initial_std)):
         if not isinstance(table, dict):
             raise ConfigError(f"{name} must be a table")
         for k, v in table.items():

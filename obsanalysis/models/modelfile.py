@@ -93,7 +93,7 @@ _TOP_KEYS = {
     "name", "description", "states", "inputs", "parameters", "dynamics", "outputs",
     "order", "position", "range_output", "units", "latex", "input_limits",
     "input_rate_limits", "unknown_inputs", "target_velocity", "noise", "initial_state",
-    "initial_std",
+    "initial_std", "angles", "filter_noise", "filter_initial_std",
 }
 MAX_ORDER = 50  #: largest ``order`` a file may set (the numeric method's limit)
 
@@ -105,11 +105,15 @@ class FileModel(Model):
     ``unknown_inputs`` are names of inputs (also listed at the end of ``inputs``) whose
     values are unknown and time-varying (disturbances): ``derive`` treats them and their
     derivatives as unknowns. ``order_auto`` is True when the file sets no ``order`` (or
-    ``order = "auto"``): ``derive`` then chooses the Lie order.
+    ``order = "auto"``): ``derive`` then chooses the Lie order. ``angles`` are the names
+    of the outputs that are angles (:func:`angle_outputs`): those marked in ``angles``
+    and every output that is ``atan2`` of something; their residuals are wrapped to
+    (-pi, pi].
     """
 
     unknown_inputs: tuple = ()
     order_auto: bool = False
+    angles: tuple = ()
     closed_loop: Mapping = None  # what simulate needs (see _closed_loop); {} if nothing
 
     def __post_init__(self):
@@ -463,6 +467,52 @@ def _closed_loop(data: Mapping, states, params: Mapping, outputs, position) -> d
     out["noise"] = _number_table(data, "noise", list(outputs), positive=True)
     out["initial_state"] = {k: v for k, v in _initial(data, states).items()}
     out["initial_std"] = _number_table(data, "initial_std", list(states), positive=False)
+    out["filter_noise"] = _filter_noise(data, states, outputs)
+    out["filter_initial_std"] = _number_table(data, "filter_initial_std", list(states),
+                                              positive=False)
+    return out
+
+
+def _filter_noise(data: Mapping, states, outputs) -> dict[str, float]:
+    """``[filter_noise]``: the noise the closed loop's filter assumes where it differs from
+    the simulated one. An output name -> the std of its measurement (its row of ``R``,
+    positive; default: its ``[noise]``); a state name -> the std per step of its process
+    noise (its entry of ``Q``, non-negative). A name that is both means the output."""
+    if "filter_noise" not in data:
+        return {}
+    outs = set(outputs)
+    known = [*outputs, *(s for s in states if s not in outs)]
+    table = _number_table(data, "filter_noise", known, positive=False)
+    for k, v in table.items():
+        if k in outs and not v > 0:
+            raise ModelError(f"filter_noise.{k}: the std of output {k!r} must be positive "
+                             f"(the filter divides by it), got {v!r}")
+    return table
+
+
+def atan2_outputs(h) -> tuple[int, ...]:
+    """Indices of the outputs whose expression is ``atan2`` of something: angles, whether
+    the file marks them or not."""
+    return tuple(j for j, e in enumerate(h) if isinstance(e, sp.atan2))
+
+
+def _angles(data: Mapping, output_names, h, range_output) -> tuple[str, ...]:
+    """``angles``: the outputs marked as angles, and every ``atan2`` output, in output
+    order; the range output cannot be one."""
+    marked = _want(data, "angles", list) if "angles" in data else []
+    for i, a in enumerate(marked):
+        if not isinstance(a, str):
+            raise ModelError(f"angles[{i}]: expected an output name, got {_type_name(a)}")
+        if a not in output_names:
+            raise ModelError(f"angles[{i}]: {a!r} is not an output "
+                             f"(outputs: {', '.join(output_names)})")
+    if len(set(marked)) != len(marked):
+        raise ModelError("angles: an output is named twice")
+    auto = {output_names[j] for j in atan2_outputs(h)}
+    out = tuple(o for o in output_names if o in marked or o in auto)
+    if range_output is not None and output_names[range_output] in out:
+        raise ModelError(f"angles: the range output {output_names[range_output]!r} cannot "
+                         "be an angle")
     return out
 
 
@@ -613,6 +663,7 @@ def _build(data: dict) -> Model:
 
     known = set(kinds) | set(output_names)
     closed_loop = _closed_loop(data, states, params, output_names, pos)
+    angles = _angles(data, output_names, h, range_output)
     return FileModel(
         name=name,
         states=tuple(symbols[s] for s in states),
@@ -632,6 +683,7 @@ def _build(data: dict) -> Model:
         unknown_inputs=tuple(unknown_inputs),
         order_auto=order_auto,
         closed_loop=closed_loop,
+        angles=angles,
     )
 
 

@@ -270,10 +270,22 @@ def _file_plant(path: str, mtime_ns, size) -> PlantSpec:
                 "range_std": noise[rng_out], "est_init_std": est,
                 "initial_std": {s: v for s, v in init_std.items() if s not in pos},
                 "duration": FILE_DEFAULTS["duration"]}
+    defaults.update(_file_filter_defaults(cl))
     return PlantSpec(path, lambda: dict(defaults), FILE_DEFAULTS["quick_duration"],
                      target_velocity=tuple(cl["target_velocity"]), measurement={},
                      source=hashlib.sha256(text.encode()).hexdigest(),
                      unmeasured=unmeasured, output_std=output_std)
+
+
+def _file_filter_defaults(cl) -> dict:
+    """A model file's ``[filter_noise]`` and ``[filter_initial_std]`` as run defaults
+    (``[ekf] filter_noise``, ``filter_initial_std``); none where the file is silent, so
+    that the settings (and the cache key) of a file without them stay as they were."""
+    out = {}
+    for key in ("filter_noise", "filter_initial_std"):
+        if cl.get(key):
+            out[key] = dict(cl[key])
+    return out
 
 
 __all__ = ["PLANTS", "PlantSpec", "plant"]

@@ -151,8 +151,8 @@ def errors_figure(traces: Sequence[Trace]) -> Figure:
         e = np.asarray(tr["est_error"], dtype=float)
         k = thin(e)
         top.plot(t[k], e[k], lw=1.3, label=label, **st)
-        if "P" in tr:
-            b = two_sigma(tr["P"])
+        if "P_pos" in tr:  # the position block of P (P itself is over every state)
+            b = two_sigma(tr["P_pos"])
             k = thin(b)
             # one polygon: the bound, then back along zero (two corners, not a second line)
             top.fill(np.r_[t[k], t[-1], t[0]], np.r_[b[k], 0.0, 0.0], color=st["color"],
@@ -214,10 +214,11 @@ def observability_figure(traces: Sequence[Trace]) -> Figure:
     axes = fig.subplots(2, 2, sharex=True).ravel()
     panels = [("C⁻¹ = −O₁", lambda tr: -np.asarray(tr["O1"]), False),
               ("det(Oₚ)² = −O₂", lambda tr: _positive(-np.asarray(tr["O2"])), True),
-              ("tr P  (O₃)", lambda tr: _positive(np.trace(tr["P"], axis1=1, axis2=2)), True),
+              ("tr P  (O₃)", lambda tr: _positive(np.trace(tr["P_pos"], axis1=1, axis2=2)),
+               True),
               ("σ_min(Oₚ)", lambda tr: _positive(tr["sigma_min"]), True)]
     units = ["C⁻¹ (1)", "det(Oₚ)² (m⁴/s²)", "tr P (m²)", "σ_min (m, m/s rows)"]
-    needed = {0: "O1", 1: "O2", 2: "P", 3: "sigma_min"}
+    needed = {0: "O1", 1: "O2", 2: "P_pos", 3: "sigma_min"}
     for k, (ax, (name, get, log)) in enumerate(zip(axes, panels)):
         for i, (label, tr) in enumerate(traces):
             if needed[k] in tr:

@@ -31,10 +31,10 @@ from ..nmpc import NMPC
 from ..nmpc.watchdog import drive
 from ..settings import ASSUMPTIONS, Settings
 from .dynamics import rk4_step
-from .ekf import EKF, ekf_functions, nees
+from .ekf import EKF, assemble_estimate, ekf_functions, nees
 from .fastcall import FastFunction
 from .scenarios import Target
-from .sensors import Sensors, sensors
+from .sensors import Sensors, check_filter_tables, sensors, wrap_angle
 
 if TYPE_CHECKING:
     from ..model import Model
@@ -96,6 +96,10 @@ class Built:
 
 
 _BUILT: dict = {}
+
+_WRAP_INNOVATIONS = True
+"""Wrap the innovations of angle outputs in the filter's update (tests turn it off to
+show what a bearing across +-pi does to a filter that does not; clear ``_BUILT`` then)."""
 
 
 def _supervisor(c: Settings, spec: PlantSpec):
@@ -167,6 +171,7 @@ def _check_against_model(c: Settings, model, spec: PlantSpec):
         unknown = set(table) - set(model.state_names)
         if unknown:
             raise ConfigError(f"{name} names unknown state(s): {', '.join(sorted(unknown))}")
+    check_filter_tables(c.ekf.filter_noise, c.ekf.filter_initial_std, model)
     if c.ekf.filter == "position" and spec.unmeasured:
         raise ConfigError(f"[ekf] filter = 'position' needs every state but the position "
                           f"measured directly; no output measures "
@@ -205,7 +210,8 @@ def build(run: Run) -> Built:
     F_pred = rk4_step(mf.f, c.simulation.dt, c.ekf.predict_substeps, "F_pred")
     F_plant = rk4_step(mf.f, c.simulation.dt, c.simulation.plant_substeps, "F_plant")
     sens = sensors(c.ekf.filter, model, mf, h_range, c, spec)
-    ekf = ekf_functions(F_pred, sens.h, sens.est, model.position)
+    ekf = ekf_functions(F_pred, sens.h, sens.est, model.position,
+                        angles=sens.angles if _WRAP_INNOVATIONS else ())
     Q, R = sens.Q, sens.R
     vel_idx = tuple(mf.parameter_names.index(v) for v in spec.target_velocity)
     fixed_p = np.asarray(mf.p_default, float).copy()
@@ -275,6 +281,8 @@ def _loop(run: Run, b: Built):
     t = np.arange(K + 1) * dt
     tgt = target.position(t)
     X, Z, P = np.zeros((K + 1, model.n)), np.zeros((K + 1, 2)), np.zeros((K + 1, 2, 2))
+    rec = _EstimateRecord(K, model.n, len(sens.names))
+    ang, ang_o = list(sens.angles), [k for k, i in enumerate(other) if i in sens.angle_states]
     U = np.zeros((K, model.m))
     innov, nees_k = np.zeros(K + 1), np.zeros(K + 1)
     solve_ms, solver_ok, iters = np.zeros(K), np.zeros(K, bool), np.zeros(K, int)
@@ -292,12 +300,19 @@ def _loop(run: Run, b: Built):
     for k in range(K + 1):
         y = h(x, p_default)[0].ravel() + noise_y[k]
         xo = x[other] + noise_o[k]
+        if ang:  # an angle sensor reads in (-pi, pi]
+            y[ang] = wrap_angle(y[ang])
+        if ang_o:
+            xo[ang_o] = wrap_angle(xo[ang_o])
         if healthy:
+            rec.predicted(k, h, model.n, est, other, filt.z, xo, p_default, ang)
             nu, _ = filt.update(xo, y, p_default)
             innov[k] = nu[0]  # of the range
+            rec.innovations[k] = nu
             healthy = filt.healthy
         X[k], Z[k], P[k] = x, filt.z[ipos], b.ekf.position_block(filt.P)
         nees_k[k] = nees(x[pos] - Z[k], P[k]) if healthy else np.inf
+        rec.estimate(k, x, y, est, other, filt, xo, healthy, sens.angle_states)
         if k == K:
             break
         x_hat = x.copy()
@@ -351,6 +366,8 @@ def _loop(run: Run, b: Built):
                    "state_names": model.state_names, "input_names": model.input_names,
                    "assumptions": ASSUMPTIONS},
         "estimation_error": _pick(_stats(est_err), "max", "mean", "final"),
+        "estimation_error_by_state": rec.error_stats(X, est, model.state_names,
+                                                     sens.angle_states),
         "tracking_error": _pick(_stats(track_err), "min", "mean", "final"),
         "solver": {"name": b.nmpc.solver_name, "requested": c.nmpc.solver,
                    "median_ms": float(np.median(solve_ms)) if K else 0.0,
@@ -373,17 +390,71 @@ def _loop(run: Run, b: Built):
                 "nees_max": float(np.max(nees_k)) if healthy else None,
                 "nees_bound": c.divergence.nees_bound,
                 "fraction_above_bound": float(np.mean(nees_k > c.divergence.nees_bound)),
-                "consistency": _consistency(nees_k, len(pos), c.divergence.nees_bound)},
+                "consistency": _consistency(nees_k, len(pos), c.divergence.nees_bound),
+                **rec.ekf_record(sens, healthy)},
         "wall_time_s": 0.0,  # set by simulate
     }
     arrays = {
-        "t": t, "x_true": X, "x_est": Z, "P": P, "u": U, "target": tgt,
+        "t": t, "x_true": X, "x_est": rec.x_est, "P": rec.P, "pos_est": Z, "P_pos": P,
+        "y": rec.y, "y_pred": rec.y_pred, "innovations": rec.innovations,
+        "nees_full": rec.nees_full, "u": U, "target": tgt,
         "tracker": X[:, list(pos)] + tgt, "est_error": est_err, "track_error": track_err,
         "O1": met[0], "O2": met[1], "sigma_min": met[2], "nees": nees_k, "innovation": innov,
         "u_lo": np.asarray(c.nmpc.u_min), "u_hi": np.asarray(c.nmpc.u_max), "solve_ms": solve_ms,
         "solver_ok": solver_ok, "solver_ran": ran,
     }
     return summary, arrays
+
+
+class _EstimateRecord:
+    """What a run keeps of its filter beyond the position (docs/CONTRACTS.md): the full
+    estimate and covariance, the measurements, the predicted measurements, the
+    innovations (angle rows wrapped) and the NEES over every estimated state."""
+
+    def __init__(self, K: int, n: int, ny: int):
+        self.x_est, self.P = np.zeros((K + 1, n)), np.zeros((K + 1, n, n))
+        self.y = np.zeros((K + 1, ny))
+        # after a filter failure there is no prediction and no update: NaN
+        self.y_pred, self.innovations = np.full((K + 1, ny), np.nan), np.full((K + 1, ny), np.nan)
+        self.nees_full = np.zeros(K + 1)
+
+    def predicted(self, k, h, n, est, other, z, xo, p, ang):
+        """The measurement the filter predicts before its update at step ``k``."""
+        xp, _ = assemble_estimate(n, est, other, z, np.zeros((len(est),) * 2), xo)
+        yp = h(xp, p)[0].ravel().copy()
+        if ang:
+            yp[ang] = wrap_angle(yp[ang])
+        self.y_pred[k] = yp
+
+    def estimate(self, k, x, y, est, other, filt, xo, healthy, angle_states):
+        """Record step ``k``'s measurement and (updated) estimate."""
+        self.y[k] = y
+        self.x_est[k], self.P[k] = assemble_estimate(x.size, est, other, filt.z, filt.P, xo)
+        e = x[est] - filt.z
+        wrapped = [m for m, i in enumerate(est) if i in angle_states]
+        e[wrapped] = wrap_angle(e[wrapped])
+        self.nees_full[k] = nees(e, filt.P) if healthy else np.inf
+
+    def error_stats(self, X, est, names, angle_states) -> dict:
+        """``{state: {max, mean, final, rms}}`` of the absolute estimation error of every
+        estimated state (angle states: wrapped to (-pi, pi] first)."""
+        out = {}
+        for i in est:
+            e = X[:, i] - self.x_est[:, i]
+            if i in angle_states:
+                e = wrap_angle(e)
+            a = np.abs(e)
+            out[names[i]] = {"max": float(a.max()), "mean": float(a.mean()),
+                             "final": float(a[-1]), "rms": float(np.sqrt(np.mean(e**2)))}
+        return out
+
+    def ekf_record(self, sens, healthy) -> dict:
+        """The summary's ``ekf`` entries about the full estimate and the noise model."""
+        v = self.nees_full[np.isfinite(self.nees_full)]
+        return {"angles": [sens.names[i] for i in sens.angles],
+                "nees_full_dof": len(sens.est),
+                "nees_full_mean": float(v.mean()) if healthy and v.size else None,
+                "noise_model": sens.noise_model}
 
 
 def _pick(d: dict, *keys) -> dict:

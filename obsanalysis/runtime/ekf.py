@@ -16,6 +16,11 @@ the covariance stays symmetric positive semi-definite:
     S   = H P- H^T + R,                K   = P- H^T S^-1,        H = dh/dz
     z+  = z- + K (y - h(x-)),          P+  = (I - K H) P- (I - K H)^T + K R K^T
 
+The rows of ``y`` that are angles (``angles``: a bearing ``atan2(.)``, a compass) have
+their innovation wrapped to (-pi, pi] inside the compiled update (:func:`wrap`): a
+bearing that crosses +-pi then moves the estimate by the small angle it turned, not by
+2 pi.
+
 The same CasADi Functions are called symbolically inside the NMPC for the metric
 O3 = Tr(P) (eq. 14), so the optimiser sees exactly the filter it will run.
 """
@@ -48,6 +53,7 @@ class EKFFunctions:
     est: tuple
     other: tuple
     position: tuple = (0, 1)  # where the planar position sits in z
+    angles: tuple = ()  # rows of y whose innovation is wrapped to (-pi, pi]
 
     @property
     def n_packed(self) -> int:
@@ -88,7 +94,15 @@ def unpack(v, n: int):
     return P
 
 
-def ekf_functions(F: ca.Function, h: ca.Function, est, position=None) -> EKFFunctions:
+def wrap(d):
+    """A CasADi expression ``d`` wrapped to (-pi, pi]: ``atan2(sin d, cos d)``, with -pi
+    sent to pi (smooth everywhere but on the cut itself)."""
+    w = ca.atan2(ca.sin(d), ca.cos(d))
+    return ca.if_else(w <= -np.pi, w + 2 * np.pi, w)
+
+
+def ekf_functions(F: ca.Function, h: ca.Function, est, position=None,
+                  angles=()) -> EKFFunctions:
     """Build the EKF's predict and update Functions once.
 
     Parameters
@@ -102,6 +116,10 @@ def ekf_functions(F: ca.Function, h: ca.Function, est, position=None) -> EKFFunc
         measured exactly).
     position : sequence of int, optional
         State indices of the planar position (all in ``est``); default: ``est`` itself.
+    angles : sequence of int, optional
+        Rows of ``h`` that are angles: their innovation ``y - h`` is wrapped to
+        (-pi, pi] (:func:`wrap`). Empty (the default): no row is wrapped, and the
+        Functions are those of a filter without angles.
     """
     nx, nu, npar = F.size1_in(0), F.size1_in(1), F.size1_in(2)
     est = tuple(est)
@@ -126,13 +144,17 @@ def ekf_functions(F: ca.Function, h: ca.Function, est, position=None) -> EKFFunc
     S = H @ P @ H.T + R
     K = P @ H.T @ ca.inv(S) if ny > 1 else P @ H.T / S
     innov = y - yhat
+    for i in sorted(set(int(a) for a in angles)):
+        if not 0 <= i < ny:
+            raise ValueError(f"angle row {i} is not a row of h (0..{ny - 1})")
+        innov[i] = wrap(innov[i])
     IKH = ca.SX.eye(ne) - K @ H
     Pu = IKH @ P @ IKH.T + K @ R @ K.T
     update = ca.Function("ekf_update", [z, P, xo, y, p, R],
                          [z + K @ innov, (Pu + Pu.T) / 2, innov, S],
                          ["z", "P", "xo", "y", "p", "R"], ["z_upd", "P_upd", "innovation", "S"])
     return EKFFunctions(predict=predict, update=update, est=est, other=other,
-                        position=pos_in_z)
+                        position=pos_in_z, angles=tuple(sorted(set(int(a) for a in angles))))
 
 
 class EKF:
@@ -163,6 +185,17 @@ class EKF:
         if not (np.all(np.isfinite(self.z)) and np.all(np.isfinite(self.P))):
             return False
         return bool(np.all(np.linalg.eigvalsh(self.P) > 0))
+
+
+def assemble_estimate(nx: int, est, other, z, P, xo) -> tuple[np.ndarray, np.ndarray]:
+    """The full state estimate and its covariance from the filter's ``z``, ``P`` (over
+    ``est``) and the states it takes as measured ``xo`` (over ``other``): those are the
+    measurements it used, with zero variance."""
+    x = np.empty(nx)
+    x[list(est)], x[list(other)] = z, xo
+    Pf = np.zeros((nx, nx))
+    Pf[np.ix_(list(est), list(est))] = P
+    return x, Pf
 
 
 def nees(error, P) -> float:

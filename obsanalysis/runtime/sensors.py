@@ -15,6 +15,12 @@ and ``x_o = x[other] + n_o`` (the states the filter takes as measured). Two layo
 
 Both draw their noise from the same streams in the same order, so a seed gives the same
 range noise and the same state-measurement noise under either filter.
+
+The filter's own noise model (``R``, ``Q``, ``P0``) is the simulated one unless
+``[ekf] filter_noise`` / ``filter_initial_std`` (a model file's ``[filter_noise]``,
+``[filter_initial_std]``) say otherwise (:func:`filter_noise_model`). Outputs that are
+angles (a model file's ``angles``, and every ``atan2`` output) read in (-pi, pi], and
+their residuals are wrapped there (:func:`wrap_angle`, ``ekf_functions(angles=...)``).
 """
 
 from __future__ import annotations
@@ -55,6 +61,15 @@ class Sensors:
     init_std : numpy.ndarray
         Std of the initial estimate's error of the estimated states that are not the
         position (drawn once per seed).
+    angles : tuple of int
+        Rows of ``y`` that are angles: measured in (-pi, pi], innovations wrapped there.
+    angle_states : tuple of int
+        State indices measured directly by an angle output: their measurements (``x_o``
+        too) read in (-pi, pi], their estimation errors are wrapped.
+    noise_model : dict
+        The filter's noise model as used, by name: ``measurement_std`` (rows of ``y``),
+        ``process_std`` and ``initial_std`` (estimated states), and ``as_simulated``
+        (``R`` and ``P0`` are the simulated noise and initial error).
     """
 
     kind: str
@@ -68,6 +83,9 @@ class Sensors:
     direct: tuple
     extra_std: np.ndarray
     init_std: np.ndarray
+    angles: tuple = ()
+    angle_states: tuple = ()
+    noise_model: dict = None
 
     def noise(self, rng, K: int, range_std: float, state_std: np.ndarray, position,
               est_init_std: float):
@@ -124,5 +142,101 @@ def sensors(kind: str, model, mf, h_range: ca.Function, settings, spec) -> Senso
     p0 = np.array([sd0[i] for i in est], float)
     out_names = ("range",) + tuple(names[i] for i in direct) + tuple(
         model.output_names[j] for j in extras)
-    return Sensors(kind, est, other, h, out_names, np.diag(y_std**2), np.diag(q**2),
-                   np.diag(np.maximum(p0, P0_FLOOR) ** 2), direct, extra_std, init)
+    row_of = _row_of_output(model, direct, extras)
+    y_std_f, q_f, p0_f, record = filter_noise_model(
+        model, e.filter_noise, e.filter_initial_std, row_of, out_names, est, y_std, q, p0)
+    ang_out = angle_outputs(model)
+    ang_rows = tuple(sorted({row_of[j] for j in ang_out if j in row_of}))
+    ang_states = tuple(sorted({names.index(str(model.h[j])) for j in ang_out
+                               if str(model.h[j]) in names}))
+    return Sensors(kind, est, other, h, out_names, np.diag(y_std_f**2), np.diag(q_f**2),
+                   np.diag(np.maximum(p0_f, P0_FLOOR) ** 2), direct, extra_std, init,
+                   ang_rows, ang_states, record)
+
+
+def wrap_angle(a):
+    """``a`` wrapped to (-pi, pi] (numbers or arrays; -pi itself goes to pi)."""
+    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2 * np.pi)
+
+
+def angle_outputs(model) -> tuple[int, ...]:
+    """Indices of the outputs of ``model`` that are angles: those a model file marks
+    (``angles``) and every output that is ``atan2`` of something."""
+    import sympy as sp
+
+    marked = set(getattr(model, "angles", ()) or ())
+    return tuple(j for j, (name, e) in enumerate(zip(model.output_names, model.h))
+                 if name in marked or isinstance(e, sp.atan2))
+
+
+def _row_of_output(model, direct, extras) -> dict[int, int]:
+    """``{output index: row of y}`` of the outputs the filter fuses: the range (row 0), a
+    state measured directly (its row among ``direct``) and the other outputs."""
+    names = model.state_names
+    rows = {model.range_output: 0}
+    for j, e in enumerate(model.h):
+        if str(e) in names and names.index(str(e)) in direct and j != model.range_output:
+            rows.setdefault(j, 1 + direct.index(names.index(str(e))))
+    for k, j in enumerate(extras):
+        rows[j] = 1 + len(direct) + k
+    return rows
+
+
+def filter_names(model) -> tuple[set, set]:
+    """The names ``filter_noise`` may use: ``(outputs, states)``. Outputs are the
+    model's output names and ``"range"``; a name in both means the output."""
+    outs = set(model.output_names) | {"range"}
+    return outs, set(model.state_names) - outs
+
+
+def check_filter_tables(filter_noise: dict, filter_initial_std: dict, model) -> None:
+    """Refuse names in ``[ekf] filter_noise`` / ``filter_initial_std`` that are neither
+    outputs nor states of ``model``, and a measurement std that is not positive
+    (:class:`~obsanalysis.errors.ConfigError`, one line)."""
+    from ..errors import ConfigError
+
+    outs, states = filter_names(model)
+    for k, v in filter_noise.items():
+        if k not in outs and k not in states:
+            raise ConfigError(f"filter_noise.{k}: {k!r} is neither an output "
+                              f"({', '.join(sorted(outs))}) nor a state "
+                              f"({', '.join(model.state_names)})")
+        if k in outs and not v > 0:
+            raise ConfigError(f"filter_noise.{k}: the std of a measurement must be "
+                              f"positive (the filter divides by it), not {v!r}")
+    unknown = sorted(set(filter_initial_std) - set(model.state_names))
+    if unknown:
+        raise ConfigError(f"filter_initial_std names unknown state(s): {', '.join(unknown)}")
+
+
+def filter_noise_model(model, filter_noise: dict, filter_initial_std: dict, rows: dict,
+                       out_names, est, y_std, q, p0):
+    """The filter's own ``(y_std, q, p0, record)``: the simulated measurement std
+    ``y_std`` (per row of ``y``), the process noise ``q`` and the initial std ``p0`` (per
+    estimated state), with what ``filter_noise`` and ``filter_initial_std`` change.
+
+    ``filter_noise`` maps an output name (or ``"range"``) to the std of its row of ``R``
+    and a state name to the std of its entry of ``Q``; ``filter_initial_std`` a state
+    name to the std of its entry of ``P0``. Names that this filter neither fuses nor
+    estimates (a direct measurement the position filter takes as a state) change
+    nothing; ``record`` says what was used. With both tables empty the three arrays are
+    the ones given, unchanged.
+    """
+    y_f, q_f, p0_f = (np.array(a, float, copy=True) for a in (y_std, q, p0))
+    outs, states = filter_names(model)
+    names = model.state_names
+    for k, v in filter_noise.items():
+        if k in outs:
+            j = model.range_output if k == "range" else model.output_names.index(k)
+            if j in rows:
+                y_f[rows[j]] = float(v)
+        elif names.index(k) in est:
+            q_f[est.index(names.index(k))] = float(v)
+    for k, v in filter_initial_std.items():
+        if names.index(k) in est:
+            p0_f[est.index(names.index(k))] = float(v)
+    record = {"measurement_std": dict(zip(out_names, map(float, y_f))),
+              "process_std": {names[i]: float(v) for i, v in zip(est, q_f)},
+              "initial_std": {names[i]: float(v) for i, v in zip(est, p0_f)},
+              "as_simulated": bool(np.array_equal(y_f, y_std) and np.array_equal(p0_f, p0))}
+    return y_f, q_f, p0_f, record

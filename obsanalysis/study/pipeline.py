@@ -22,7 +22,8 @@ from pathlib import Path
 from .._version import SCHEMA_VERSION, __version__
 from ..errors import InputError
 from ..models.plants import plant
-from ..results import CorruptResult, atomic_write_text, check_writable, dumps, read_run, write_run
+from ..results import (CorruptResult, OlderSchema, atomic_write_text, check_writable, dumps,
+                       read_run, write_run)
 from ..settings import ASSUMPTIONS, Settings, flat_values, flatten, load_config_file, make_settings
 from ..textvalues import parse_formats, parse_grid, parse_sweep_dirs, parse_tables, parse_weights
 from .executor import execute, prepare
@@ -122,7 +123,8 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
                 continue
             except CorruptResult as e:
                 corrupt.append({"key": k, "problem": str(e)})
-                print(f"warning: corrupted cache entry {k} ({e}); recomputing",
+                what = "older-schema" if isinstance(e, OlderSchema) else "corrupted"
+                print(f"warning: {what} cache entry {k} ({e}); recomputing",
                       file=sys.stderr)
         todo.append((c, k))
     own = not isinstance(progress, Progress)
