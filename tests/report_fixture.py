@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from obsanalysis import SCHEMA_VERSION
 from obsanalysis.results import write_run
 
 ROW_KEYS = ("estimation_error_max", "estimation_error_mean",
@@ -109,8 +110,12 @@ def _trajectory(rng, model, target, alpha, k, dt):
     solve_ms = rng.lognormal(math.log(12.0), 0.35, k)
     ok = rng.random(k) > 0.01
     nees = np.einsum("ki,kij,kj->k", e, np.linalg.inv(P), e)
+    x_est, P_full = x_true.copy(), np.zeros((k + 1, n, n))  # the other states as measured
+    x_est[:, :2], P_full[:, :2, :2] = rel + e, P
+    y = np.linalg.norm(rel, axis=1)[:, None]
     return {
-        "t": t, "x_true": x_true, "x_est": rel + e, "P": P, "u": u, "target": tgt,
+        "t": t, "x_true": x_true, "x_est": x_est, "P": P_full, "pos_est": rel + e,
+        "P_pos": P, "y": y, "y_pred": y, "innovations": np.zeros_like(y), "u": u, "target": tgt,
         "tracker": tracker, "est_error": np.linalg.norm(e, axis=1),
         "track_error": np.linalg.norm(rel, axis=1), "O1": -s[:, 1] / s[:, 0], "O2": -det**2,
         "sigma_min": s[:, 1], "nees": nees, "u_lo": u_lo, "u_hi": u_hi,
@@ -121,10 +126,12 @@ def _trajectory(rng, model, target, alpha, k, dt):
 def _summary(traj, config, key):
     ms = traj["solve_ms"]
     return {
-        "schema_version": 1, "package_version": "0.1.0", "key": key, "config": config,
+        "schema_version": SCHEMA_VERSION, "package_version": "0.1.0", "key": key,
+        "config": config,
         "estimation_error": {"max": float(traj["est_error"].max()),
                              "mean": float(traj["est_error"].mean()),
                              "final": float(traj["est_error"][-1])},
+        "estimation_error_by_state": {},
         "tracking_error": {"min": float(traj["track_error"].min()),
                            "mean": float(traj["track_error"].mean()),
                            "final": float(traj["track_error"][-1])},
@@ -288,7 +295,7 @@ def make_study(root, *, seed: int = 0, k: int = 120, dt: float = 0.2,
             "evidence": "min tracking error: α = 0.02 above α = 0.05: paired difference "
                         "+0.03 m", "robustness": robustness,
             "comparisons": _comparisons(holds, seeds)})
-    study = {"schema_version": 1, "tables": tables, "quick": quick, "seeds": seeds,
+    study = {"schema_version": SCHEMA_VERSION, "tables": tables, "quick": quick, "seeds": seeds,
              "base_config": {"note": f"fixture {EVIL}" if evil else "fixture"},
              "default_configs": {"unicycle": base, "fish": base},
              "assumptions": {"duration": "simulated time per run (paper: not given)",
@@ -402,7 +409,7 @@ def make_sweeps(root, scenarios=(("unicycle", "static"), ("fish", "static")), *,
                                      else frac})
             d = root / f"{model}_{target}_{metric}"
             d.mkdir(parents=True, exist_ok=True)
-            sweep = {"schema_version": 1, "package_version": "0.1.0", "model": label,
+            sweep = {"schema_version": SCHEMA_VERSION, "package_version": "0.1.0", "model": label,
                      "target": target, "metric": metric, "seeds": seeds,
                      "alphas": list(alphas), "ranges": list(ranges) if ranges else None,
                      "noises": list(noises) if noises else None, "points": pts,

@@ -235,9 +235,10 @@ def test_json_never_holds_nan(tmp_path):
 
 def _summary() -> dict:
     c = make_settings(**{"model": "unicycle", "duration": 1.0})
-    return {"schema_version": 1, "package_version": "x", "key": c.key("x"),
-            "config": c.to_dict(),
+    return {"schema_version": results.SCHEMA_VERSION, "package_version": "x",
+            "key": c.key("x"), "config": c.to_dict(),
             "estimation_error": {"max": 0.2, "mean": 0.1, "final": 0.1},
+            "estimation_error_by_state": {"x_r": {"max": 0.2, "mean": 0.1, "final": 0.1}},
             "tracking_error": {"min": 1.0, "mean": 2.0, "final": 1.5},
             "solver": {"name": "fatrop", "median_ms": 0.5, "p95_ms": 1.0, "failures": 0,
                        "retries": 0, "killed": 0, "mean_iterations": 5.0, "n_solves": 5},
@@ -248,8 +249,10 @@ def _summary() -> dict:
 
 
 def _arrays(n: int = 6) -> dict:
-    return {"t": np.arange(n) * 0.2, "x_true": np.zeros((n, 3)), "x_est": np.zeros((n, 2)),
-            "P": np.zeros((n, 2, 2)), "u": np.zeros((n - 1, 2)), "target": np.zeros((n, 2)),
+    return {"t": np.arange(n) * 0.2, "x_true": np.zeros((n, 3)), "x_est": np.zeros((n, 3)),
+            "P": np.zeros((n, 3, 3)), "pos_est": np.zeros((n, 2)), "P_pos": np.zeros((n, 2, 2)),
+            "y": np.zeros((n, 1)), "y_pred": np.zeros((n, 1)), "innovations": np.zeros((n, 1)),
+            "u": np.zeros((n - 1, 2)), "target": np.zeros((n, 2)),
             "tracker": np.zeros((n, 2)), "est_error": np.zeros(n), "track_error": np.ones(n),
             "nees": np.ones(n)}
 

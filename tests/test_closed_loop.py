@@ -81,7 +81,9 @@ def test_every_metric_and_target_runs(metric, target):
     summary, arrays = simulate(config)
     K = c.steps
     assert K == 50
-    shapes = {"t": (K + 1,), "x_true": (K + 1, 3), "x_est": (K + 1, 2), "P": (K + 1, 2, 2),
+    shapes = {"t": (K + 1,), "x_true": (K + 1, 3), "x_est": (K + 1, 3), "P": (K + 1, 3, 3),
+              "pos_est": (K + 1, 2), "P_pos": (K + 1, 2, 2), "y": (K + 1, 1),
+              "y_pred": (K + 1, 1), "innovations": (K + 1, 1), "nees_full": (K + 1,),
               "u": (K, 2), "target": (K + 1, 2), "tracker": (K + 1, 2), "est_error": (K + 1,),
               "track_error": (K + 1,), "O1": (K + 1,), "O2": (K + 1,), "sigma_min": (K + 1,),
               "nees": (K + 1,), "u_lo": (2,), "u_hi": (2,), "solve_ms": (K,),
@@ -95,7 +97,8 @@ def test_every_metric_and_target_runs(metric, target):
     assert not summary["ekf"]["diverged"]
     # the summary's numbers are the arrays' numbers
     e = arrays["est_error"]
-    np.testing.assert_allclose(e, np.linalg.norm(arrays["x_true"][:, :2] - arrays["x_est"], axis=1))
+    np.testing.assert_allclose(e, np.linalg.norm(arrays["x_true"][:, :2] - arrays["pos_est"],
+                                                 axis=1))
     assert summary["estimation_error"]["max"] == pytest.approx(e.max())
     assert summary["estimation_error"]["mean"] == pytest.approx(e.mean())
     assert summary["estimation_error"]["mean"] < 0.5
@@ -103,9 +106,22 @@ def test_every_metric_and_target_runs(metric, target):
     np.testing.assert_allclose(arrays["track_error"], tr)
     assert summary["tracking_error"]["mean"] == pytest.approx(tr.mean())
     # covariance stays symmetric positive definite along the run
-    P = arrays["P"]
+    P = arrays["P_pos"]
     np.testing.assert_array_equal(P, np.swapaxes(P, 1, 2))
     assert np.all(np.linalg.eigvalsh(P) > 0)
+    # the full estimate: the position filter's estimate and covariance, and psi as measured
+    # (std 0.01) with no variance
+    np.testing.assert_array_equal(arrays["x_est"][:, :2], arrays["pos_est"])
+    np.testing.assert_array_equal(arrays["P"][:, :2, :2], P)
+    assert np.all(arrays["P"][:, 2, :] == 0) and np.all(arrays["P"][:, :, 2] == 0)
+    d = arrays["x_est"][:, 2] - arrays["x_true"][:, 2]
+    assert 0.005 < d.std() < 0.02
+    # the innovation is the measurement minus its prediction; the range's is the old record
+    np.testing.assert_allclose(arrays["innovations"], arrays["y"] - arrays["y_pred"],
+                               atol=1e-12)
+    np.testing.assert_array_equal(arrays["innovations"][:, 0], arrays["innovation"])
+    assert set(summary["estimation_error_by_state"]) == {"x_r", "y_r"}
+    assert summary["estimation_error_by_state"]["x_r"]["max"] <= e.max() + 1e-12
 
 
 def test_metric_changes_the_behaviour():

@@ -15,7 +15,8 @@ from obsanalysis.errors import InputError
 from obsanalysis.settings import make_settings
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
-FILES = ["auv_dvl.toml", "diff_drive_compass.toml", "vehicle_3d_depth.toml", "vessel.toml"]
+FILES = ["auv_dvl.toml", "beacon_bearing_auv.toml", "diff_drive_compass.toml",
+         "vehicle_3d_depth.toml", "vessel.toml"]
 
 
 # The fast tier drives every example with the interpreted IPOPT path: the compiled

@@ -31,7 +31,7 @@ def test_full_filter_with_an_exact_heading_is_the_position_filter():
     exact = {"scenario": {"state_std": {"psi": 0.0}}}
     a, b = _run("position", **exact), _run("full", **exact)
     assert b.summary["ekf"]["states"] == ["x_r", "y_r"] and b.summary["ekf"]["fused"] == ["range"]
-    for k in ("x_true", "x_est", "P", "u", "nees"):
+    for k in ("x_true", "pos_est", "P_pos", "u", "nees", "y", "innovations"):
         np.testing.assert_array_equal(a.trajectory[k], b.trajectory[k])
 
 
@@ -51,7 +51,7 @@ def test_full_filter_fuses_the_heading():
 def test_the_filter_layout_follows_each_run_in_one_process():
     """Built functions are reused across runs; the initial covariance must not be."""
     p = [oa.simulate("unicycle", metric="O1", duration=0.4,
-                     settings={"scenario": {"est_init_std": s}}).trajectory["P"][0]
+                     settings={"scenario": {"est_init_std": s}}).trajectory["P_pos"][0]
          for s in (0.3, 1.0, 0.3)]
     assert p[1][0, 0] > 2 * p[0][0, 0]
     np.testing.assert_array_equal(p[0], p[2])

@@ -121,7 +121,8 @@ def test_cli_writes_the_npz_contract(tmp_path):
     assert summary["config"]["scenario"]["model"] == "fish"
     a = np.load(out / "trajectory.npz")
     K = 4
-    shapes = {"t": (K + 1,), "x_true": (K + 1, 18), "x_est": (K + 1, 2), "P": (K + 1, 2, 2),
+    shapes = {"t": (K + 1,), "x_true": (K + 1, 18), "x_est": (K + 1, 18),
+              "P": (K + 1, 18, 18), "pos_est": (K + 1, 2), "P_pos": (K + 1, 2, 2),
               "u": (K, 3), "target": (K + 1, 2), "tracker": (K + 1, 2),
               "est_error": (K + 1,), "track_error": (K + 1,), "O1": (K + 1,),
               "O2": (K + 1,), "sigma_min": (K + 1,), "nees": (K + 1,), "u_lo": (3,),

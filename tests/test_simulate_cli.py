@@ -13,8 +13,9 @@ from obsanalysis import SCHEMA_VERSION
 from obsanalysis.cli import main
 from obsanalysis.settings import flatten
 
-NPZ_KEYS = {"t", "x_true", "x_est", "P", "u", "target", "tracker", "est_error", "track_error",
-            "O1", "O2", "sigma_min", "nees", "u_lo", "u_hi", "solve_ms", "solver_ok"}
+NPZ_KEYS = {"t", "x_true", "x_est", "P", "pos_est", "P_pos", "y", "y_pred", "innovations",
+            "u", "target", "tracker", "est_error", "track_error", "O1", "O2", "sigma_min",
+            "nees", "u_lo", "u_hi", "solve_ms", "solver_ok"}
 
 
 def args(out, *extra, metric="O1", alpha="0.5", model="unicycle", target="static",
@@ -45,7 +46,8 @@ def check_run_dir(out, *, metric, alpha, target, seed, duration):
     assert NPZ_KEYS <= set(arrays)
     K = int(round(duration / c["dt"]))
     assert arrays["t"].shape == (K + 1,) and arrays["u"].shape == (K, 2)
-    assert arrays["x_true"].shape == (K + 1, 3) and arrays["P"].shape == (K + 1, 2, 2)
+    assert arrays["x_true"].shape == (K + 1, 3) and arrays["P"].shape == (K + 1, 3, 3)
+    assert arrays["pos_est"].shape == (K + 1, 2) and arrays["P_pos"].shape == (K + 1, 2, 2)
     assert summary["estimation_error"]["max"] == pytest.approx(arrays["est_error"].max())
     # nothing left behind by the atomic writes
     assert sorted(p.name for p in out.iterdir()) == ["summary.json", "trajectory.npz"]

@@ -22,8 +22,15 @@ from pathlib import Path
 from .._version import SCHEMA_VERSION, __version__
 from ..errors import InputError
 from ..models.plants import plant
-from ..results import (CorruptResult, OlderSchema, atomic_write_text, check_writable, dumps,
-                       read_run, write_run)
+from ..results import (
+    CorruptResult,
+    OlderSchema,
+    atomic_write_text,
+    check_writable,
+    dumps,
+    read_run,
+    write_run,
+)
 from ..settings import ASSUMPTIONS, Settings, flat_values, flatten, load_config_file, make_settings
 from ..textvalues import parse_formats, parse_grid, parse_sweep_dirs, parse_tables, parse_weights
 from .executor import execute, prepare
