@@ -20,8 +20,11 @@ expression string per state and the outputs h as named expression strings::
 Optional keys: ``description`` (str), ``order`` (int, the default Lie order),
 ``position = ["x_r", "y_r"]`` (two states), ``range_output = "range_sq"`` (an output), and
 the tables ``[units]``, ``[latex]`` (symbol or output name -> str), ``[input_limits]`` and
-``[input_rate_limits]`` (input name -> ``[lo, hi]``). ``inputs`` and ``[parameters]`` may
-be left out for an autonomous, parameter-free model.
+``[input_rate_limits]`` (input name -> ``[lo, hi]``), ``angles`` (output names that are
+angles; every ``atan2`` output is one anyway) and, for the closed loop's filter,
+``[filter_noise]`` (output -> std of its measurement, state -> std of its process noise)
+and ``[filter_initial_std]`` (state -> std of its initial covariance). ``inputs`` and
+``[parameters]`` may be left out for an autonomous, parameter-free model.
 
 Expressions are read with :func:`ast.parse` in ``"eval"`` mode and translated node by node;
 only numbers, declared names, ``pi``, unary ``+``/``-``, binary ``+ - * / **``, parentheses
@@ -494,6 +497,14 @@ def atan2_outputs(h) -> tuple[int, ...]:
     """Indices of the outputs whose expression is ``atan2`` of something: angles, whether
     the file marks them or not."""
     return tuple(j for j, e in enumerate(h) if isinstance(e, sp.atan2))
+
+
+def angle_outputs(model: Model) -> tuple[int, ...]:
+    """Indices of the outputs of any :class:`~obsanalysis.model.Model` that are angles:
+    those a model file marks (``angles``) and every ``atan2`` output."""
+    marked = set(getattr(model, "angles", ()) or ())
+    auto = set(atan2_outputs(model.h))
+    return tuple(j for j, name in enumerate(model.output_names) if name in marked or j in auto)
 
 
 def _angles(data: Mapping, output_names, h, range_output) -> tuple[str, ...]:

@@ -161,12 +161,11 @@ def wrap_angle(a):
 
 def angle_outputs(model) -> tuple[int, ...]:
     """Indices of the outputs of ``model`` that are angles: those a model file marks
-    (``angles``) and every output that is ``atan2`` of something."""
-    import sympy as sp
+    (``angles``) and every output that is ``atan2`` of something
+    (:func:`obsanalysis.models.modelfile.angle_outputs`)."""
+    from ..models.modelfile import angle_outputs as of_model
 
-    marked = set(getattr(model, "angles", ()) or ())
-    return tuple(j for j, (name, e) in enumerate(zip(model.output_names, model.h))
-                 if name in marked or isinstance(e, sp.atan2))
+    return of_model(model)
 
 
 def _row_of_output(model, direct, extras) -> dict[int, int]:
