@@ -20,8 +20,11 @@ expression string per state and the outputs h as named expression strings::
 Optional keys: ``description`` (str), ``order`` (int, the default Lie order),
 ``position = ["x_r", "y_r"]`` (two states), ``range_output = "range_sq"`` (an output), and
 the tables ``[units]``, ``[latex]`` (symbol or output name -> str), ``[input_limits]`` and
-``[input_rate_limits]`` (input name -> ``[lo, hi]``). ``inputs`` and ``[parameters]`` may
-be left out for an autonomous, parameter-free model.
+``[input_rate_limits]`` (input name -> ``[lo, hi]``), ``angles`` (output names that are
+angles; every ``atan2`` output is one anyway) and, for the closed loop's filter,
+``[filter_noise]`` (output -> std of its measurement, state -> std of its process noise)
+and ``[filter_initial_std]`` (state -> std of its initial covariance). ``inputs`` and
+``[parameters]`` may be left out for an autonomous, parameter-free model.
 
 Expressions are read with :func:`ast.parse` in ``"eval"`` mode and translated node by node;
 only numbers, declared names, ``pi``, unary ``+``/``-``, binary ``+ - * / **``, parentheses
@@ -95,6 +98,7 @@ _TOP_KEYS = {
     "order", "position", "range_output", "units", "latex", "input_limits",
     "input_rate_limits", "unknown_inputs", "target_velocity", "noise", "initial_state",
     "initial_std", "state_limits", "min_range", "effort_weight", "terminal_weight",
+    "angles", "filter_noise", "filter_initial_std",
 }
 MAX_ORDER = 1000  #: largest ``order`` a file may set (the numeric method's limit)
 
@@ -106,11 +110,15 @@ class FileModel(Model):
     ``unknown_inputs`` are names of inputs (also listed at the end of ``inputs``) whose
     values are unknown and time-varying (disturbances): ``derive`` treats them and their
     derivatives as unknowns. ``order_auto`` is True when the file sets no ``order`` (or
-    ``order = "auto"``): ``derive`` then chooses the Lie order.
+    ``order = "auto"``): ``derive`` then chooses the Lie order. ``angles`` are the names
+    of the outputs that are angles (:func:`angle_outputs`): those marked in ``angles``
+    and every output that is ``atan2`` of something; their residuals are wrapped to
+    (-pi, pi].
     """
 
     unknown_inputs: tuple = ()
     order_auto: bool = False
+    angles: tuple = ()
     closed_loop: Mapping = None  # what simulate needs (see _closed_loop); {} if nothing
 
     def __post_init__(self):
@@ -481,6 +489,60 @@ def _closed_loop(data: Mapping, states, params: Mapping, outputs, position) -> d
                 raise ModelError(f"{key}: expected a finite non-negative number of at most "
                                  f"1e6, got {v!r}")
             out[key] = float(v)
+    out["filter_noise"] = _filter_noise(data, states, outputs)
+    out["filter_initial_std"] = _number_table(data, "filter_initial_std", list(states),
+                                              positive=False, hi=std)
+    return out
+
+
+def _filter_noise(data: Mapping, states, outputs) -> dict[str, float]:
+    """``[filter_noise]``: the noise the closed loop's filter assumes where it differs from
+    the simulated one. An output name -> the std of its measurement (its row of ``R``,
+    positive; default: its ``[noise]``); a state name -> the std per step of its process
+    noise (its entry of ``Q``, non-negative). A name that is both means the output."""
+    if "filter_noise" not in data:
+        return {}
+    outs = set(outputs)
+    known = [*outputs, *(s for s in states if s not in outs)]
+    table = _number_table(data, "filter_noise", known, positive=False, hi=LIMITS["std"])
+    for k, v in table.items():
+        if k in outs and not v > 0:
+            raise ModelError(f"filter_noise.{k}: the std of output {k!r} must be positive "
+                             f"(the filter divides by it), got {v!r}")
+    return table
+
+
+def atan2_outputs(h) -> tuple[int, ...]:
+    """Indices of the outputs whose expression is ``atan2`` of something: angles, whether
+    the file marks them or not."""
+    return tuple(j for j, e in enumerate(h) if isinstance(e, sp.atan2))
+
+
+def angle_outputs(model: Model) -> tuple[int, ...]:
+    """Indices of the outputs of any :class:`~obsanalysis.model.Model` that are angles:
+    those a model file marks (``angles``) and every ``atan2`` output."""
+    marked = set(getattr(model, "angles", ()) or ())
+    auto = set(atan2_outputs(model.h))
+    return tuple(j for j, name in enumerate(model.output_names) if name in marked or j in auto)
+
+
+def _angles(data: Mapping, output_names, h, range_output) -> tuple[str, ...]:
+    """``angles``: the outputs marked as angles, and every ``atan2`` output, in output
+    order; the range output cannot be one."""
+    marked = _want(data, "angles", list) if "angles" in data else []
+    for i, a in enumerate(marked):
+        if not isinstance(a, str):
+            raise ModelError(f"angles[{i}]: expected an output name, got {_type_name(a)}")
+        if a not in output_names:
+            raise ModelError(f"angles[{i}]: {a!r} is not an output "
+                             f"(outputs: {', '.join(output_names)})")
+    if len(set(marked)) != len(marked):
+        raise ModelError("angles: an output is named twice")
+    auto = {output_names[j] for j in atan2_outputs(h)}
+    out = tuple(o for o in output_names if o in marked or o in auto)
+    if range_output is not None and output_names[range_output] in out:
+        raise ModelError(f"angles: the range output {output_names[range_output]!r} cannot "
+                         "be an angle")
     return out
 
 
@@ -682,6 +744,7 @@ def _build(data: dict) -> Model:
 
     known = set(kinds) | set(output_names)
     closed_loop = _closed_loop(data, states, params, output_names, pos)
+    angles = _angles(data, output_names, h, range_output)
     return FileModel(
         name=name,
         states=tuple(symbols[s] for s in states),
@@ -701,6 +764,7 @@ def _build(data: dict) -> Model:
         unknown_inputs=tuple(unknown_inputs),
         order_auto=order_auto,
         closed_loop=closed_loop,
+        angles=angles,
     )
 
 

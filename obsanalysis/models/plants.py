@@ -316,10 +316,22 @@ def _file_plant(path: str, mtime_ns, size) -> PlantSpec:
     for key in ("min_range", "effort_weight", "terminal_weight"):
         if key in cl:
             defaults[key] = cl[key]
+    defaults.update(_file_filter_defaults(cl))
     return PlantSpec(path, lambda: dict(defaults), FILE_DEFAULTS["quick_duration"],
                      target_velocity=tuple(cl["target_velocity"]), measurement={},
                      source=hashlib.sha256(text.encode()).hexdigest(),
                      unmeasured=unmeasured, output_std=output_std)
+
+
+def _file_filter_defaults(cl) -> dict:
+    """A model file's ``[filter_noise]`` and ``[filter_initial_std]`` as run defaults
+    (``[ekf] filter_noise``, ``filter_initial_std``); none where the file is silent, so
+    that the settings (and the cache key) of a file without them stay as they were."""
+    out = {}
+    for key in ("filter_noise", "filter_initial_std"):
+        if cl.get(key):
+            out[key] = dict(cl[key])
+    return out
 
 
 __all__ = ["PLANTS", "PlantSpec", "check_domain", "plant"]

@@ -24,6 +24,7 @@ from ..errors import InputError
 from ..models.plants import plant
 from ..results import (
     CorruptResult,
+    OlderSchema,
     atomic_write_text,
     check_writable,
     dumps,
@@ -136,7 +137,8 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
                 continue
             except CorruptResult as e:
                 corrupt.append({"key": k, "problem": str(e)})
-                print(f"warning: corrupted cache entry {k} ({e}); recomputing",
+                what = "older-schema" if isinstance(e, OlderSchema) else "corrupted"
+                print(f"warning: {what} cache entry {k} ({e}); recomputing",
                       file=sys.stderr)
         todo.append((c, k))
     own = not isinstance(progress, Progress)
