@@ -435,13 +435,16 @@ def run_settings(model=None, target=None, metric=None, alpha=None, seed=None, du
     for k, v in (("target", target), ("metric", metric)):
         if v is not None:
             flags[k] = v
-    for k, v, cast in (("alpha", alpha, float), ("seed", seed, int),
-                       ("duration", duration, float)):
+    from numbers import Integral, Real
+
+    def number(v, kind):  # numpy scalars welcome; a str, bool or 1.7 seed is refused below
+        return (float(v) if kind is Real else int(v)) if isinstance(v, kind) \
+            and not isinstance(v, bool) else v
+
+    for k, v, kind in (("alpha", alpha, Real), ("seed", seed, Integral),
+                       ("duration", duration, Real)):
         if v is not None:
-            try:
-                flags[k] = cast(v)
-            except (TypeError, ValueError):
-                raise InputError(f"{k} must be a number, not {v!r}", param=k) from None
+            flags[k] = number(v, kind)
     return make_settings(tables, **flags)
 
 
@@ -626,6 +629,12 @@ def render_report(study=None, out_dir="reports", formats=("html", "pdf"), *, swe
             raise
     elif derivations is False:
         derivations = None
+    if directory is not None and "study_raw" not in options:
+        from .report.load import read_study
+        from .study.tables import recheck
+
+        # the claims and intervals the report shows are recomputed from the runs
+        options["study_raw"] = recheck(read_study(directory), directory)
     return ReportResult(_render(directory, out_dir, formats=tuple(formats),
                                 derivations=derivations, sweeps=dirs or None, **options))
 
@@ -715,7 +724,7 @@ def _plot_sweep(w: SweepResult):
         e = np.array([p["estimation_mean"] for p in pts], dtype=float)
         t = np.array([p["tracking_mean"] for p in pts], dtype=float)
 
-        def bars(key, mean):
+        def bars(key, mean, pts=pts):
             ci = np.array([p.get(key) or [np.nan, np.nan] for p in pts], dtype=float)
             return np.clip(np.abs(ci - mean[:, None]).T, 0, None) if len(pts) else None
         ax.errorbar(e, t, xerr=bars("estimation_ci95", e), yerr=bars("tracking_ci95", t),

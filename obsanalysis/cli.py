@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import warnings
 
 from .errors import BudgetExceeded, InputError, ObsError
 
@@ -62,11 +63,20 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     return build_parser().parse_args(argv)
 
 
+def _line(text) -> str:
+    """``text`` on one line, with any echoed run of more than 120 non-blank characters (a
+    10 kB option value, say) cut to its ends."""
+    import re
+
+    text = " ".join(str(text).splitlines())
+    return re.sub(r"\S{121,}", lambda m: f"{m[0][:96]}...{m[0][-16:]}", text)
+
+
 def _message(error: ObsError) -> str:
     """The one line for ``error``: the library's parameter names spelled as flags."""
     from .commands.options import flag_message
 
-    return flag_message(error)
+    return _line(flag_message(error))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,7 +86,11 @@ def main(argv: list[str] | None = None) -> int:
 
         argv = sys.argv[1:] if argv is None else list(argv)
         args = _parse(argv)
-        return int(COMMANDS[args.command].run(args) or 0)
+        with warnings.catch_warnings():
+            # numpy's overflow/invalid-value warnings of a run that leaves the finite
+            # numbers: its result (or its one error line) says what happened
+            warnings.filterwarnings("ignore", r".* encountered in ", RuntimeWarning)
+            return int(COMMANDS[args.command].run(args) or 0)
     except SystemExit as e:  # --help and --version
         return int(e.code or 0)
     except InputError as e:
@@ -94,8 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 - the CLI must never show a traceback by default
         if os.environ.get("OBSANALYSIS_DEBUG"):
             raise
-        print(f"internal error: {type(e).__name__}: {e} (set OBSANALYSIS_DEBUG=1 for a traceback)",
-              file=sys.stderr)
+        print(f"internal error: {type(e).__name__}: {_line(e)} (set OBSANALYSIS_DEBUG=1 for "
+              "a traceback)", file=sys.stderr)
         return 1
 
 

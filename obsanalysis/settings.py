@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import ConfigError
+from .models.limits import LIMITS
 from .models.plants import PlantSpec, plant
 
 METRICS = ("O1", "O2", "O3", "O4")
@@ -42,6 +43,17 @@ SOLVERS = ("auto", "sqp", "sqp-stages", "rti", "fatrop", "fatrop-stages", "ipopt
 # other states taken from their measurements), "full" (every state not measured exactly,
 # every output fused) or "auto" (the plant's choice: position for the catalogue)
 FILTERS = ("auto", "position", "full")
+# the observability terms of the cost (obsanalysis.nmpc.information): the paper's O_p of
+# the range output, or the position information from every fused output given the other
+# unknown states; "auto" is the plant's choice (paper for the catalogue, information for
+# model files)
+METRIC_FORMS = ("auto", "paper", "information")
+# the cost's scaling: raw (the paper's), or each term divided by its scale on the first
+# plan of the run (obsanalysis.nmpc.controller.NMPC.normalisation); "auto": the plant's
+NORMALISE = ("auto", "none", "first_plan", "each_plan")
+# O4's Gramian: from the filter's current information ("filter", O4 with memory) or from
+# zero over the plan ("none")
+GRAMIAN_PRIORS = ("filter", "none")
 
 ASSUMPTIONS = {
     "duration": "simulated time per run (paper: not given)",
@@ -98,6 +110,14 @@ class EKFSettings:
     # ("full" filter); a state not named gets none
     state_process_std: dict = field(default_factory=dict)
     predict_substeps: int = 1
+    # the filter's own noise model where it differs from the simulated one
+    # (obsanalysis.runtime.sensors.filter_noise_model): output name (or "range") -> std of
+    # its measurement in R, state name -> std per step of its process noise in Q (above
+    # process_std / state_process_std); a name that is both means the output
+    filter_noise: dict = field(default_factory=dict)
+    # state name -> std of the filter's initial covariance P0 (default: the std the
+    # initial estimate's error is drawn with, est_init_std / initial_std)
+    filter_initial_std: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -116,6 +136,16 @@ class NMPCSettings:
     solver_timeout: float | None = None  # s; "fatrop-stages" in a child process (isolated.py)
     # s; every NMPC solve is bounded by it (watchdog.py): past it the step goes to IPOPT
     solve_time_limit: float = 20.0
+    metric_form: str = METRIC_FORMS[0]
+    normalise: str = NORMALISE[0]
+    gramian_prior: str = GRAMIAN_PRIORS[0]
+    # soft box on states: {state: [lower, upper]}, an infinite bound (TOML inf) or null is
+    # none (obsanalysis.nmpc.problem.StageCosts); the keep-out distance to the target (m)
+    state_limits: dict = field(default_factory=dict)
+    min_range: float = 0.0
+    effort_weight: float = 0.0     # weight of ||u_k||^2 in every stage
+    terminal_weight: float = 0.0   # weight of the last stage's ||tau_e||^2 (ipopt)
+    constraint_penalty: float = 1e4  # exact-penalty weight of a unit violation
 
 
 @dataclass(frozen=True)
@@ -140,7 +170,12 @@ RENAMED = {"divergence_window": ("divergence", "window"),
 """Flat keys of older configuration files whose name changed with their move into a table."""
 
 _TUPLES = ("x0", "u0", "u_min", "u_max", "du_max")
-_TABLE_FIELDS = ("model_options", "state_std", "state_process_std", "initial_std")
+_TABLE_FIELDS = ("model_options", "state_std", "state_process_std", "initial_std",
+                 "state_limits", "filter_noise", "filter_initial_std")
+
+KEYLESS_DEFAULTS = {("ekf", "filter_noise"): {}, ("ekf", "filter_initial_std"): {}}
+"""Fields added after the first run files: at these values they are left out of
+:meth:`Settings.key`, so that the cache key of every earlier configuration stays."""
 
 
 @dataclass(frozen=True)
@@ -220,7 +255,11 @@ class Settings:
         """Cache key: hash of the settings, the package version and the model file's
         source (if any; from ``spec``, the model's plant spec, looked up if not given)."""
         source = (plant(self.scenario.model) if spec is None else spec).source
-        text = json.dumps({"config": self.to_dict(), "version": version,
+        config = self.to_dict()
+        for (part, name), default in KEYLESS_DEFAULTS.items():
+            if config[part].get(name) == default:
+                del config[part][name]
+        text = json.dumps({"config": config, "version": version,
                            "model_source": source}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
@@ -238,19 +277,8 @@ def _new(parts: dict, spec: PlantSpec | None = None) -> Settings:
 
 
 # Documented limits (README, "Limits"): past them a value is refused with exit 2, so that
-# no configuration can make a run exhaust memory or time before its first step.
-LIMITS = {
-    "steps": 200_000,          # control steps per run (duration / dt)
-    "N": 200,                  # horizon stages
-    "plant_substeps": 1000,
-    "predict_substeps": 100,
-    "max_iter": 10_000,
-    "std": 1e3,                # any noise standard deviation (m, rad, ...)
-    "length": 1e6,             # m: |x0| entries, initial_range, x0_spread, target_radius
-    "speed": 1e3,              # m/s: target_speed
-    "solver_timeout": 3600.0,  # s
-    "seed": 2**32 - 1,
-}
+# no configuration can make a run exhaust memory or time before its first step. One table
+# with the model files': LIMITS, imported above from models/limits.py.
 
 
 def _number(name: str, v, *, lo=None, hi=None, lo_open=False) -> float:
@@ -286,7 +314,7 @@ def _check(c: Settings, spec: PlantSpec | None = None):
         raise ConfigError(f"unknown target {s.target!r}: choose static or moving")
     if isinstance(n.alpha, bool) or not isinstance(n.alpha, (int, float)) \
             or not 0.0 <= n.alpha <= 1.0:
-        raise ConfigError(f"alpha must be in [0, 1], not {n.alpha}")
+        raise ConfigError(f"alpha must be in [0, 1], not {n.alpha!r}")
     if isinstance(s.seed, bool) or not isinstance(s.seed, int) or s.seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, not {s.seed!r}")
     _integer("seed", s.seed, 0, LIMITS["seed"])
@@ -321,6 +349,11 @@ def _check(c: Settings, spec: PlantSpec | None = None):
     _number("divergence.error", d.error, lo=0, hi=LIMITS["length"])
     if n.solver not in SOLVERS:
         raise ConfigError(f"unknown solver {n.solver!r}: choose {', '.join(SOLVERS)}")
+    for name, value, allowed in (("metric_form", n.metric_form, METRIC_FORMS),
+                                 ("normalise", n.normalise, NORMALISE),
+                                 ("gramian_prior", n.gramian_prior, GRAMIAN_PRIORS)):
+        if value not in allowed:
+            raise ConfigError(f"unknown {name} {value!r}: choose {', '.join(allowed)}")
     if n.solver_timeout is not None:
         _number("solver_timeout", n.solver_timeout, lo=0, lo_open=True,
                 hi=LIMITS["solver_timeout"])
@@ -335,11 +368,33 @@ def _check(c: Settings, spec: PlantSpec | None = None):
                 continue
             _number(f"{name}[{i}]", a, lo=-LIMITS["length"], hi=LIMITS["length"])
     for name, table in (("state_std", s.state_std), ("initial_std", s.initial_std),
-                        ("state_process_std", e.state_process_std)):
+                        ("state_process_std", e.state_process_std),
+                        ("filter_noise", e.filter_noise),
+                        ("filter_initial_std", e.filter_initial_std)):
         if not isinstance(table, dict):
             raise ConfigError(f"{name} must be a table")
         for k, v in table.items():
             _number(f"{name}.{k}", v, lo=0, hi=LIMITS["std"])
+    if not isinstance(n.state_limits, dict):
+        raise ConfigError("state_limits must be a table")
+    for k, v in n.state_limits.items():
+        if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(
+                b is None or (isinstance(b, (int, float)) and not isinstance(b, bool))
+                for b in v)):
+            raise ConfigError(f"state_limits.{k}: expected [lower, upper] numbers (inf "
+                              f"for none), got {v!r}")
+        lo, hi = (None if b is None or math.isinf(b) and (b < 0) == (i == 0) else b
+                  for i, b in enumerate(v))
+        for side, b in (("lower", lo), ("upper", hi)):
+            if b is not None:
+                _number(f"state_limits.{k} {side}", b, lo=-LIMITS["length"],
+                        hi=LIMITS["length"])
+        if lo is not None and hi is not None and lo > hi:
+            raise ConfigError(f"state_limits.{k}: lower limit {lo} is above upper limit {hi}")
+    _number("min_range", n.min_range, lo=0, hi=LIMITS["length"])
+    for name in ("effort_weight", "terminal_weight"):
+        _number(name, getattr(n, name), lo=0, hi=1e9)
+    _number("constraint_penalty", n.constraint_penalty, lo=0, lo_open=True, hi=1e12)
     if s.initial_range is not None:
         _number("initial_range", s.initial_range, lo=0, lo_open=True, hi=LIMITS["length"])
     _number("x0_spread", s.x0_spread, lo=0, hi=LIMITS["length"])
@@ -432,12 +487,32 @@ def make_settings(tables: dict | None = None, **overrides) -> Settings:
     for k in overrides:
         if k not in SECTION_OF and k != "supervisor":
             raise ConfigError(f"unknown setting {k!r}")
+    shadowed = {k: values[k] for k in overrides if k in values and values[k] != overrides[k]}
     values.update(overrides)
     model = values.get("model", ScenarioSettings.model)
     if not isinstance(model, str):
         raise ConfigError(f"model must be a name or a .toml path, not {model!r}")
     spec = plant(model)
-    return _build({**spec.defaults(), **values, "model": model}, spec)
+    built = _build({**spec.defaults(), **values, "model": model}, spec)
+    _check_shadowed(shadowed)
+    return built
+
+
+def _check_shadowed(shadowed: dict) -> None:
+    """A configuration value the command line overrides (``alpha`` under ``--alpha``) must
+    still be valid: a file that says ``alpha = 1979-05-27`` is wrong whatever runs."""
+    for k, v in shadowed.items():
+        try:
+            if k == "model":
+                if not isinstance(v, str):
+                    raise ConfigError(f"model must be a name or a .toml path, not {v!r}")
+                plant(v)
+            elif k != "supervisor":
+                spec = plant("unicycle")
+                _build({**spec.defaults(), "model": "unicycle", k: v}, spec)
+        except ConfigError as e:
+            raise ConfigError(f"{e} (in the configuration: the command line overrides "
+                              "it, but it must be valid)") from None
 
 
 def _build(values: dict, spec: PlantSpec | None = None) -> Settings:

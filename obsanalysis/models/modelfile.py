@@ -20,8 +20,11 @@ expression string per state and the outputs h as named expression strings::
 Optional keys: ``description`` (str), ``order`` (int, the default Lie order),
 ``position = ["x_r", "y_r"]`` (two states), ``range_output = "range_sq"`` (an output), and
 the tables ``[units]``, ``[latex]`` (symbol or output name -> str), ``[input_limits]`` and
-``[input_rate_limits]`` (input name -> ``[lo, hi]``). ``inputs`` and ``[parameters]`` may
-be left out for an autonomous, parameter-free model.
+``[input_rate_limits]`` (input name -> ``[lo, hi]``), ``angles`` (output names that are
+angles; every ``atan2`` output is one anyway) and, for the closed loop's filter,
+``[filter_noise]`` (output -> std of its measurement, state -> std of its process noise)
+and ``[filter_initial_std]`` (state -> std of its initial covariance). ``inputs`` and
+``[parameters]`` may be left out for an autonomous, parameter-free model.
 
 Expressions are read with :func:`ast.parse` in ``"eval"`` mode and translated node by node;
 only numbers, declared names, ``pi``, unary ``+``/``-``, binary ``+ - * / **``, parentheses
@@ -51,6 +54,7 @@ import sympy as sp
 
 from ..errors import ModelError
 from ..model import Model
+from .limits import LIMITS
 
 try:  # Python >= 3.11
     import tomllib
@@ -93,9 +97,10 @@ _TOP_KEYS = {
     "name", "description", "states", "inputs", "parameters", "dynamics", "outputs",
     "order", "position", "range_output", "units", "latex", "input_limits",
     "input_rate_limits", "unknown_inputs", "target_velocity", "noise", "initial_state",
-    "initial_std",
+    "initial_std", "state_limits", "min_range", "effort_weight", "terminal_weight",
+    "angles", "filter_noise", "filter_initial_std",
 }
-MAX_ORDER = 50  #: largest ``order`` a file may set (the numeric method's limit)
+MAX_ORDER = 1000  #: largest ``order`` a file may set (the numeric method's limit)
 
 
 @dataclass(frozen=True)
@@ -105,11 +110,15 @@ class FileModel(Model):
     ``unknown_inputs`` are names of inputs (also listed at the end of ``inputs``) whose
     values are unknown and time-varying (disturbances): ``derive`` treats them and their
     derivatives as unknowns. ``order_auto`` is True when the file sets no ``order`` (or
-    ``order = "auto"``): ``derive`` then chooses the Lie order.
+    ``order = "auto"``): ``derive`` then chooses the Lie order. ``angles`` are the names
+    of the outputs that are angles (:func:`angle_outputs`): those marked in ``angles``
+    and every output that is ``atan2`` of something; their residuals are wrapped to
+    (-pi, pi].
     """
 
     unknown_inputs: tuple = ()
     order_auto: bool = False
+    angles: tuple = ()
     closed_loop: Mapping = None  # what simulate needs (see _closed_loop); {} if nothing
     # the file it was read from (absolute) and its text then: the model is that text,
     # whatever the path holds later (obsanalysis.api runs a changed file's text as loaded)
@@ -185,6 +194,9 @@ class _Translator:
     def checked(self, value: sp.Expr, node: ast.AST) -> sp.Expr:
         if value in (sp.zoo, sp.nan, sp.oo, -sp.oo):
             raise self.fail("expression is infinite or undefined", node)
+        # sqrt(-1), log(-2), (-1)**0.5, asin(2): complex constants, refused as 1j is
+        if value.has(sp.I) or (value.is_number and value.is_extended_real is False):
+            raise self.fail("complex numbers are not allowed", node)
         if _number_too_large(value):
             raise self.fail(f"number too large (more than {MAX_NUMBER_BITS} bits)", node)
         return value
@@ -440,9 +452,10 @@ def _string_table(data: Mapping, key: str, known: set[str]) -> dict[str, str]:
     return out
 
 
-def _number_table(data: Mapping, key: str, names, *, positive: bool) -> dict[str, float]:
-    """``[key]``: name -> finite number (>= 0, or > 0 with ``positive``), names from
-    ``names``."""
+def _number_table(data: Mapping, key: str, names, *, positive: bool,
+                  hi: float = 1e6) -> dict[str, float]:
+    """``[key]``: name -> finite number (>= 0, or > 0 with ``positive``) of at most ``hi``,
+    names from ``names``."""
     if key not in data:
         return {}
     out = {}
@@ -451,9 +464,9 @@ def _number_table(data: Mapping, key: str, names, *, positive: bool) -> dict[str
         if k not in names:
             raise ModelError(f"{label}: {k!r} is not one of {', '.join(names)}")
         if not _is_number(v) or not math.isfinite(v) or (v <= 0 if positive else v < 0) \
-                or abs(v) > 1e6:
+                or abs(v) > hi:
             sign = "positive" if positive else "non-negative"
-            raise ModelError(f"{label}: expected a finite {sign} number of at most 1e6, "
+            raise ModelError(f"{label}: expected a finite {sign} number of at most {hi:g}, "
                              f"got {v!r}")
         out[k] = float(v)
     return out
@@ -473,9 +486,76 @@ def _closed_loop(data: Mapping, states, params: Mapping, outputs, position) -> d
             raise ModelError(f"target_velocity: expected two parameters (the target's planar "
                              f"velocity), got {tv!r}")
         out["target_velocity"] = tuple(tv)
-    out["noise"] = _number_table(data, "noise", list(outputs), positive=True)
+    # the standard deviations become range_std, state_std, est_init_std: the run's limit
+    std = LIMITS["std"]
+    out["noise"] = _number_table(data, "noise", list(outputs), positive=True, hi=std)
     out["initial_state"] = {k: v for k, v in _initial(data, states).items()}
-    out["initial_std"] = _number_table(data, "initial_std", list(states), positive=False)
+    out["initial_std"] = _number_table(data, "initial_std", list(states), positive=False,
+                                       hi=std)
+    # the NMPC's soft state limits (an infinite bound is none), keep-out distance, weights
+    out["state_limits"] = _limits(data, "state_limits", set(states), "state",
+                                  infinite=True)
+    for key in ("min_range", "effort_weight", "terminal_weight"):
+        if key in data:
+            v = data[key]
+            if not _is_number(v) or not math.isfinite(v) or v < 0 or v > 1e6:
+                raise ModelError(f"{key}: expected a finite non-negative number of at most "
+                                 f"1e6, got {v!r}")
+            out[key] = float(v)
+    out["filter_noise"] = _filter_noise(data, states, outputs)
+    out["filter_initial_std"] = _number_table(data, "filter_initial_std", list(states),
+                                              positive=False, hi=std)
+    return out
+
+
+def _filter_noise(data: Mapping, states, outputs) -> dict[str, float]:
+    """``[filter_noise]``: the noise the closed loop's filter assumes where it differs from
+    the simulated one. An output name -> the std of its measurement (its row of ``R``,
+    positive; default: its ``[noise]``); a state name -> the std per step of its process
+    noise (its entry of ``Q``, non-negative). A name that is both means the output."""
+    if "filter_noise" not in data:
+        return {}
+    outs = set(outputs)
+    known = [*outputs, *(s for s in states if s not in outs)]
+    table = _number_table(data, "filter_noise", known, positive=False, hi=LIMITS["std"])
+    for k, v in table.items():
+        if k in outs and not v > 0:
+            raise ModelError(f"filter_noise.{k}: the std of output {k!r} must be positive "
+                             f"(the filter divides by it), got {v!r}")
+    return table
+
+
+def atan2_outputs(h) -> tuple[int, ...]:
+    """Indices of the outputs whose expression is ``atan2`` of something: angles, whether
+    the file marks them or not."""
+    return tuple(j for j, e in enumerate(h) if isinstance(e, sp.atan2))
+
+
+def angle_outputs(model: Model) -> tuple[int, ...]:
+    """Indices of the outputs of any :class:`~obsanalysis.model.Model` that are angles:
+    those a model file marks (``angles``) and every ``atan2`` output."""
+    marked = set(getattr(model, "angles", ()) or ())
+    auto = set(atan2_outputs(model.h))
+    return tuple(j for j, name in enumerate(model.output_names) if name in marked or j in auto)
+
+
+def _angles(data: Mapping, output_names, h, range_output) -> tuple[str, ...]:
+    """``angles``: the outputs marked as angles, and every ``atan2`` output, in output
+    order; the range output cannot be one."""
+    marked = _want(data, "angles", list) if "angles" in data else []
+    for i, a in enumerate(marked):
+        if not isinstance(a, str):
+            raise ModelError(f"angles[{i}]: expected an output name, got {_type_name(a)}")
+        if a not in output_names:
+            raise ModelError(f"angles[{i}]: {a!r} is not an output "
+                             f"(outputs: {', '.join(output_names)})")
+    if len(set(marked)) != len(marked):
+        raise ModelError("angles: an output is named twice")
+    auto = {output_names[j] for j in atan2_outputs(h)}
+    out = tuple(o for o in output_names if o in marked or o in auto)
+    if range_output is not None and output_names[range_output] in out:
+        raise ModelError(f"angles: the range output {output_names[range_output]!r} cannot "
+                         "be an angle")
     return out
 
 
@@ -486,14 +566,17 @@ def _initial(data: Mapping, states) -> dict[str, float]:
     for k, v in _want(data, "initial_state", dict).items():
         if k not in states:
             raise ModelError(f"initial_state.{k}: {k!r} is not a state")
-        if not _is_number(v) or not math.isfinite(v) or abs(v) > 1e6:
-            raise ModelError(f"initial_state.{k}: expected a finite number of at most 1e6 in "
-                             f"magnitude, got {v!r}")
+        if not _is_number(v) or not math.isfinite(v) or abs(v) > LIMITS["length"]:
+            raise ModelError(f"initial_state.{k}: expected a finite number of at most "
+                             f"{LIMITS['length']:g} in magnitude, got {v!r}")
         out[k] = float(v)
     return out
 
 
-def _limits(data: Mapping, key: str, inputs: set[str]) -> dict[str, tuple[float, float]]:
+def _limits(data: Mapping, key: str, inputs: set[str], what: str = "input",
+            infinite: bool = False) -> dict[str, tuple[float, float]]:
+    """``[key]``: ``name = [lower, upper]`` for declared ``what``s (inputs, or states);
+    ``infinite``: a bound may be ``inf`` (``-inf``) for none."""
     if key not in data:
         return {}
     table = _want(data, key, dict)
@@ -501,14 +584,24 @@ def _limits(data: Mapping, key: str, inputs: set[str]) -> dict[str, tuple[float,
     for k, v in table.items():
         label = f"{key}.{k}"
         if k not in inputs:
-            raise ModelError(f"{label}: {k!r} is not a declared input")
+            raise ModelError(f"{label}: {k!r} is not a declared {what}")
+        if infinite and isinstance(v, list) and len(v) == 2 and all(_is_number(x) for x in v) \
+                and (v[0] == math.inf or v[1] == -math.inf):
+            raise ModelError(f"{label}: a lower bound of inf or an upper of -inf is empty")
         if not (isinstance(v, list) and len(v) == 2 and all(_is_number(x) for x in v)):
             raise ModelError(f"{label}: expected [lower, upper] numbers, got {v!r}")
         lo, hi = (float(x) for x in v)
         if math.isnan(lo) or math.isnan(hi):
             raise ModelError(f"{label}: limits must not be nan")
+        big = [x for x in (lo, hi) if math.isfinite(x) and abs(x) > LIMITS["length"]]
+        if big:  # the run's bound on u_min, u_max, du_max (infinite: no limit)
+            raise ModelError(f"{label}: {big[0]:g} is larger than {LIMITS['length']:g} in "
+                             "magnitude (use inf for no limit)")
         if lo > hi:
             raise ModelError(f"{label}: lower limit {lo} is above upper limit {hi}")
+        if key == "input_rate_limits" and not (lo <= 0 <= hi and lo < hi):
+            raise ModelError(f"{label}: [{lo:g}, {hi:g}] must contain 0 and not be [0, 0] "
+                             "(the input must be able to stay constant, and to move)")
         out[k] = (lo, hi)
     return out
 
@@ -521,6 +614,41 @@ def _expression(value, symbols: Mapping[str, sp.Symbol], label: str) -> sp.Expr:
     elif not isinstance(value, str):
         raise ModelError(f"{label}: expected an expression string, got {_type_name(value)}")
     return parse_expression(value, symbols, label)
+
+
+def _check_position_block(ro: str, hr, f, states, pos, params, symbols) -> None:
+    """Refuse a range output whose O_p (eq. 10: the gradients of ``hr`` and of its Lie
+    derivative along ``f`` with respect to the two position states) is identically zero:
+    C^-1 and the costs O1/O2 would be 0/0 at every point. Zero as SymPy writes it, or at
+    every one of a few random points (parameters at their values) where it is defined."""
+    lf = sum((sp.diff(hr, x) * fx for x, fx in zip(states, f)), sp.Integer(0))
+    entries = [sp.diff(e, p) for e in (hr, lf) for p in pos]
+    zero = all(e == 0 for e in entries)
+    if not zero:
+        import random
+
+        rng = random.Random(0)
+        fixed = {symbols[k]: sp.Rational(repr(v)) for k, v in params.items()}
+        free = sorted(set().union(*(e.free_symbols for e in entries)) - set(fixed),
+                      key=lambda s: s.name)
+        seen = 0
+        for _ in range(6):
+            at = {**fixed, **{s: sp.Rational(rng.randint(-300, 300), 100) for s in free}}
+            try:
+                vals = [complex(e.evalf(30, subs=at)) for e in entries]
+            except (TypeError, ValueError, ZeroDivisionError, OverflowError, ArithmeticError):
+                continue
+            if not all(math.isfinite(v.real) and abs(v.imag) < 1e-20 for v in vals):
+                continue
+            if any(abs(v) > 1e-20 for v in vals):
+                return
+            seen += 1
+        zero = seen > 0
+    if zero:
+        names = " and ".join(p.name for p in pos)
+        raise ModelError(f"range_output: {ro!r} does not depend on the position ({names}): "
+                         "its O_p (eq. 10) is identically zero, so C^-1, O1 and O2 are "
+                         "undefined; name a range-type output")
 
 
 def _build(data: dict) -> Model:
@@ -623,9 +751,13 @@ def _build(data: dict) -> Model:
             raise ModelError(f"range_output: {ro!r} is not an output "
                              f"(outputs: {', '.join(output_names)})")
         range_output = output_names.index(ro)
+        if position is not None:
+            _check_position_block(ro, h[range_output], f, [symbols[s] for s in states],
+                                  [symbols[p] for p in pos[:2]], params, symbols)
 
     known = set(kinds) | set(output_names)
     closed_loop = _closed_loop(data, states, params, output_names, pos)
+    angles = _angles(data, output_names, h, range_output)
     return FileModel(
         name=name,
         states=tuple(symbols[s] for s in states),
@@ -645,6 +777,7 @@ def _build(data: dict) -> Model:
         unknown_inputs=tuple(unknown_inputs),
         order_auto=order_auto,
         closed_loop=closed_loop,
+        angles=angles,
     )
 
 

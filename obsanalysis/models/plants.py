@@ -76,6 +76,12 @@ class PlantSpec:
         Settings (by bare name) of the paper's own setting where this plant's defaults
         depart from it (the fish: the paper's 0.2 s step and 1 s horizon): the study runs
         one cell in that setting beside ours, as the evidence for the departure.
+    metric_form : {"paper", "information"}
+        What ``[nmpc] metric_form = "auto"`` means: the catalogue keeps the paper's O_p
+        (its tables do not move), a model file's planner sees every fused output.
+    normalise : {"none", "first_plan", "each_plan"}
+        What ``[nmpc] normalise = "auto"`` means: the paper's raw cost for the catalogue,
+        each step's scales for a model file (alpha means the same on any model).
     """
 
     name: str
@@ -96,6 +102,8 @@ class PlantSpec:
     departures: Callable[[dict, dict], list] | None = None
     not_given: tuple = ()
     paper_setting: dict = field(default_factory=dict)
+    metric_form: str = "information"
+    normalise: str = "each_plan"
 
 
 def _unicycle_defaults() -> dict:
@@ -181,13 +189,14 @@ PLANTS: dict[str, PlantSpec] = {
     # the paper's position filter: its Tables are judged with it (the full filter against
     # it on Tables I-VI: benchmarks/bench_filters.py, README "The filter")
     "unicycle": PlantSpec("unicycle", _unicycle_defaults, quick_duration=30.0,
-                          filter="position",
+                          filter="position", metric_form="paper", normalise="none",
                           input_labels=("u₁ speed (m/s)", "u₂ turn rate (rad/s)")),
     # the fish's rotation matrix is re-orthonormalised after each step, which an EKF on
     # its 18 states would not see: its filter stays on the position
     "fish": PlantSpec("fish", _fish_defaults, quick_duration=60.0,
                       post_step=_fish_post_step, supervisor=_fish_supervisor,
                       notes=_fish_notes, slow_build=True, filter="position",
+                      metric_form="paper", normalise="none",
                       front_metrics=("O1", "O2"),  # O3: not in the study
                       input_labels=("u₁ = m₀ (kg)", "u₂ = r_p1 (m)", "u₃ = δ (rad)"),
                       departures=_fish_departures,
@@ -211,6 +220,30 @@ def plant(name: str) -> PlantSpec:
         return _file_plant(str(p.resolve()), st and st.st_mtime_ns, st and st.st_size)
     raise ConfigError(f"unknown model {name!r}: choose {' or '.join(PLANTS)} or a .toml "
                       "model file")
+
+
+def check_domain(model, x0, u0) -> None:
+    """Refuse an initial state (and input) where the model's dynamics or outputs are not
+    finite and real (``sqrt(psi - 5)`` at ``psi = 0``): the run would fail at its first
+    step. Parameters at their values."""
+    import sympy as sp
+
+    sub = {s: sp.Float(float(v), 30) for s, v in zip(model.states, x0)}
+    sub.update({s: sp.Float(float(v), 30) for s, v in zip(model.inputs, u0)})
+    sub.update({s: sp.Float(float(v), 30) for s, v in model.parameters.items()})
+    named = [*(("dynamics", s.name, e) for s, e in zip(model.states, model.f)),
+             *(("outputs", o, e) for o, e in zip(model.output_names, model.h))]
+    for table, name, e in named:
+        try:
+            v = complex(e.xreplace(sub).evalf(30))
+            ok = np.isfinite(v.real) and abs(v.imag) <= 1e-12 * (1 + abs(v.real))
+        except (TypeError, ValueError, ZeroDivisionError, OverflowError):
+            ok = False
+        if not ok:
+            at = ", ".join(f"{s.name} = {float(x):g}" for s, x in zip(model.states, x0))
+            raise ConfigError(f"the initial state ({at}) is outside the model's domain: "
+                              f"{table}.{name} is not a finite real number there (set "
+                              "[initial_state] in the model file or [scenario] x0)")
 
 
 FILE_DEFAULTS = {"duration": 60.0, "quick_duration": 20.0, "initial_std": 0.3}
@@ -238,6 +271,14 @@ def _file_plant(path: str, mtime_ns, size) -> PlantSpec:
 
     need(m.position is not None, "position", "the states of the relative position")
     need(m.range_output is not None, "range_output", "the range-type output")
+    unknown = tuple(getattr(m, "unknown_inputs", ()))
+    if unknown:
+        raise ConfigError(f"{where}: simulate cannot run a model with unknown_inputs "
+                          f"({', '.join(unknown)}): the closed loop has no values for them "
+                          "(derive analyses it)")
+    if not m.inputs:
+        raise ConfigError(f"{where}: simulate needs inputs: the model has no inputs (an "
+                          "autonomous model cannot be controlled; derive analyses it)")
     need("target_velocity" in cl, "target_velocity",
          "the parameters that hold the target's velocity")
     states, outs = [s.name for s in m.states], list(m.output_names)
@@ -270,10 +311,27 @@ def _file_plant(path: str, mtime_ns, size) -> PlantSpec:
                 "range_std": noise[rng_out], "est_init_std": est,
                 "initial_std": {s: v for s, v in init_std.items() if s not in pos},
                 "duration": FILE_DEFAULTS["duration"]}
+    if cl.get("state_limits"):
+        defaults["state_limits"] = {k: list(v) for k, v in cl["state_limits"].items()}
+    for key in ("min_range", "effort_weight", "terminal_weight"):
+        if key in cl:
+            defaults[key] = cl[key]
+    defaults.update(_file_filter_defaults(cl))
     return PlantSpec(path, lambda: dict(defaults), FILE_DEFAULTS["quick_duration"],
                      target_velocity=tuple(cl["target_velocity"]), measurement={},
                      source=hashlib.sha256(text.encode()).hexdigest(),
                      unmeasured=unmeasured, output_std=output_std)
 
 
-__all__ = ["PLANTS", "PlantSpec", "plant"]
+def _file_filter_defaults(cl) -> dict:
+    """A model file's ``[filter_noise]`` and ``[filter_initial_std]`` as run defaults
+    (``[ekf] filter_noise``, ``filter_initial_std``); none where the file is silent, so
+    that the settings (and the cache key) of a file without them stay as they were."""
+    out = {}
+    for key in ("filter_noise", "filter_initial_std"):
+        if cl.get(key):
+            out[key] = dict(cl[key])
+    return out
+
+
+__all__ = ["PLANTS", "PlantSpec", "check_domain", "plant"]

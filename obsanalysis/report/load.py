@@ -20,6 +20,7 @@ from .._version import SCHEMA_VERSION
 from ..errors import InputError
 from ..results import CorruptResult, read_summary, read_trajectory
 from ..settings import flatten
+from . import schema
 
 ROW_KEYS = ("estimation_error_max", "estimation_error_mean",
             "tracking_error_min", "tracking_error_mean")
@@ -103,7 +104,10 @@ class Study:
 
 def _read_json(path: Path) -> dict:
     with open(path, encoding="utf-8") as fh:
-        return json.load(fh)
+        try:
+            return json.load(fh)
+        except RecursionError:  # arrays nested thousands deep
+            raise ValueError("arrays or objects nest too deeply") from None
 
 
 def _run_path(study_dir: Path, key: str) -> Path:
@@ -188,14 +192,8 @@ def empty_study() -> Study:
     return Study(path=Path("."), raw={}, tables=[], claims=[], config={}, versions={})
 
 
-def load_study(study_dir) -> Study:
-    """Read ``study_dir/study.json`` and the summaries of its runs.
-
-    Raises
-    ------
-    InputError
-        No study.json, unreadable JSON, another schema version or a malformed table.
-    """
+def read_study(study_dir) -> dict:
+    """``study_dir/study.json`` parsed and checked (:mod:`.schema`); InputError else."""
     path = Path(study_dir)
     file = path / "study.json"
     if not file.is_file():
@@ -204,9 +202,28 @@ def load_study(study_dir) -> Study:
         raw = _read_json(file)
     except (OSError, ValueError) as exc:
         raise InputError(f"{file}: unreadable study file ({exc})") from exc
-    if raw.get("schema_version") != SCHEMA_VERSION:
-        raise InputError(f"{file}: schema_version {raw.get('schema_version')!r}, "
-                         f"this report reads {SCHEMA_VERSION}")
+    if not isinstance(raw, dict) or raw.get("schema_version") != SCHEMA_VERSION:
+        got = raw.get("schema_version") if isinstance(raw, dict) else None
+        raise InputError(f"{file}: schema_version {got!r}, this report reads "
+                         f"{SCHEMA_VERSION}")
+    schema.check(raw, schema.STUDY, file)  # every field read below, before any is used
+    return raw
+
+
+def load_study(study_dir, raw: dict | None = None) -> Study:
+    """Read ``study_dir/study.json`` (or take ``raw``, its tables recomputed from the
+    runs, :func:`obsanalysis.study.tables.recheck`) and the summaries of its runs.
+
+    Raises
+    ------
+    InputError
+        No study.json, unreadable JSON, another schema version or a malformed table.
+    """
+    path = Path(study_dir)
+    if raw is None:
+        raw = read_study(path)
+    else:
+        schema.check(raw, schema.STUDY, path / "study.json")
     tables = [_table(t, path) for t in raw.get("tables", [])]
     claims = list(raw.get("claims") or [])
     for t in raw.get("tables", []):  # claims may also sit with their table
@@ -314,9 +331,7 @@ def load_sweep(path) -> Sweep:
         raise InputError(f"{file}: unreadable sweep file ({exc})") from exc
     if not isinstance(raw, dict) or raw.get("schema_version") != SCHEMA_VERSION:
         raise InputError(f"{file}: not a sweep file of schema_version {SCHEMA_VERSION}")
-    for name in ("model", "target", "metric", "points"):
-        if name not in raw:
-            raise InputError(f"{file}: no {name!r} field")
+    schema.check(raw, schema.SWEEP, file)  # every field read below, before any is used
     return Sweep(path=file.parent, model=str(raw["model"]), target=str(raw["target"]),
                  metric=str(raw["metric"]), seeds=int(raw.get("seeds") or 1),
                  alphas=[float(a) for a in raw.get("alphas") or []],

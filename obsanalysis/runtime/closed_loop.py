@@ -26,15 +26,17 @@ from .._version import SCHEMA_VERSION, __version__
 from ..codegen import ModelFunctions, model_functions
 from ..errors import ConfigError, SolverError
 from ..models import load_model
-from ..models.plants import PlantSpec, plant
+from ..models.plants import PlantSpec, check_domain, plant
 from ..nmpc import NMPC
+from ..nmpc.information import information_metrics, information_order
+from ..nmpc.problem import StageCosts
 from ..nmpc.watchdog import drive
 from ..settings import ASSUMPTIONS, Settings
 from .dynamics import rk4_step
-from .ekf import EKF, ekf_functions, nees
+from .ekf import EKF, assemble_estimate, ekf_functions, nees
 from .fastcall import FastFunction
 from .scenarios import Target
-from .sensors import Sensors, sensors
+from .sensors import Sensors, check_filter_tables, sensors, wrap_angle
 
 if TYPE_CHECKING:
     from ..model import Model
@@ -97,6 +99,10 @@ class Built:
 
 _BUILT: dict = {}
 
+_WRAP_INNOVATIONS = True
+"""Wrap the innovations of angle outputs in the filter's update (tests turn it off to
+show what a bearing across +-pi does to a filter that does not; clear ``_BUILT`` then)."""
+
 
 def _supervisor(c: Settings, spec: PlantSpec):
     """Extra per-step input bounds from the plant's supervisor (e.g. a depth band), or
@@ -112,7 +118,9 @@ def resolve(config: Settings) -> Run:
     names = model.input_names
     lo = [model.input_limits.get(n, (-np.inf, np.inf))[0] for n in names]
     hi = [model.input_limits.get(n, (-np.inf, np.inf))[1] for n in names]
-    du = [model.input_rate_limits.get(n, (-np.inf, np.inf))[1] for n in names]
+    # du_max caps |du/dt|; asymmetric rate limits are applied as they are (rate_bounds)
+    du = [max(-lo_, hi_) for lo_, hi_ in
+          (model.input_rate_limits.get(n, (-np.inf, np.inf)) for n in names)]
     changes = {}
     for key, val in (("u_min", lo), ("u_max", hi), ("du_max", du)):
         if getattr(config.nmpc, key) is None:
@@ -130,7 +138,14 @@ def resolve(config: Settings) -> Run:
         changes["x0"], changes["initial_range"] = tuple(float(v) for v in x0), None
     if config.ekf.filter == "auto":  # recorded as the filter that ran
         changes["filter"] = spec.filter
+    if config.nmpc.metric_form == "auto":  # likewise the planner's form and scaling
+        changes["metric_form"] = spec.metric_form
+    if config.nmpc.normalise == "auto":
+        changes["normalise"] = spec.normalise
     c = config.filled(spec, **changes)
+    from ..nmpc.cache import cache_cap
+
+    cache_cap()  # OBSANALYSIS_CACHE_CAP checked before anything runs or is written
     _check_against_model(c, model, spec)
     _supervisor(c, spec)  # validates model-specific settings (fish: rotation in x0, depth band)
     measurement = model if not spec.measurement else load_model(  # a file: as written
@@ -157,16 +172,23 @@ def _check_against_model(c: Settings, model, spec: PlantSpec):
         if not du[k] > 0:
             raise ConfigError(f"du_max of {name} must be positive")
         rl = model.input_rate_limits.get(name)
-        if rl and du[k] > rl[1] + 1e-12:
-            raise ConfigError(f"rate bound of {name} {du[k]} exceeds its limit {rl[1]}")
+        if rl and not rl[0] <= 0 <= rl[1]:
+            raise ConfigError(f"input_rate_limits.{name}: [{rl[0]:g}, {rl[1]:g}] must "
+                              "contain 0 (the input must be able to stay constant)")
+        if rl and du[k] > max(-rl[0], rl[1]) + 1e-12:
+            raise ConfigError(f"rate bound of {name} {du[k]} exceeds its limit "
+                              f"{max(-rl[0], rl[1])}")
         if not lo[k] - 1e-12 <= c.scenario.u0[k] <= hi[k] + 1e-12:
             raise ConfigError(f"initial input u0 of {name} is outside its bounds")
     for name, table in (("state_std", c.scenario.state_std),
                         ("initial_std", c.scenario.initial_std),
-                        ("state_process_std", c.ekf.state_process_std)):
+                        ("state_process_std", c.ekf.state_process_std),
+                        ("state_limits", c.nmpc.state_limits)):
         unknown = set(table) - set(model.state_names)
         if unknown:
             raise ConfigError(f"{name} names unknown state(s): {', '.join(sorted(unknown))}")
+    check_domain(model, c.scenario.x0, c.scenario.u0)
+    check_filter_tables(c.ekf.filter_noise, c.ekf.filter_initial_std, model)
     if c.ekf.filter == "position" and spec.unmeasured:
         raise ConfigError(f"[ekf] filter = 'position' needs every state but the position "
                           f"measured directly; no output measures "
@@ -186,7 +208,17 @@ def _build_key(c: Settings) -> tuple:
     nmpc = {k: v for k, v in s["nmpc"].items() if k != "alpha"}
     return json.dumps([d.model, d.model_options, d.range_std, d.state_std, d.est_init_std,
                        d.initial_std, nmpc, s["ekf"], c.simulation.dt,
-                       c.simulation.plant_substeps], sort_keys=True)
+                       c.simulation.plant_substeps, plant(d.model).source], sort_keys=True)
+
+
+def rate_bounds(c: Settings, model) -> tuple[np.ndarray, np.ndarray]:
+    """``(lower, upper)`` rate bounds per second: the model's ``input_rate_limits`` (which
+    may be asymmetric) within ``[-du_max, du_max]``."""
+    du = np.asarray(c.nmpc.du_max, float)
+    rl = [model.input_rate_limits.get(n, (-np.inf, np.inf)) for n in model.input_names]
+    lo = np.maximum(np.array([r[0] for r in rl], float), -du)
+    hi = np.minimum(np.array([r[1] for r in rl], float), du)
+    return lo, hi
 
 
 def build(run: Run) -> Built:
@@ -205,19 +237,62 @@ def build(run: Run) -> Built:
     F_pred = rk4_step(mf.f, c.simulation.dt, c.ekf.predict_substeps, "F_pred")
     F_plant = rk4_step(mf.f, c.simulation.dt, c.simulation.plant_substeps, "F_plant")
     sens = sensors(c.ekf.filter, model, mf, h_range, c, spec)
-    ekf = ekf_functions(F_pred, sens.h, sens.est, model.position)
+    ekf = ekf_functions(F_pred, sens.h, sens.est, model.position,
+                        angles=sens.angles if _WRAP_INNOVATIONS else ())
     Q, R = sens.Q, sens.R
     vel_idx = tuple(mf.parameter_names.index(v) for v in spec.target_velocity)
     fixed_p = np.asarray(mf.p_default, float).copy()
     fixed_p[list(vel_idx)] = np.nan  # the target velocity is set per stage
     n = c.nmpc
-    nmpc = NMPC(F_pred, mf, n.metric, c.N, c.simulation.dt, n.u_min, n.u_max, n.du_max,
+    info = None
+    if n.metric_form == "information" and n.metric != "O3":  # O3 already sees the filter
+        std = np.sqrt(np.diag(R))
+        order, _ = information_order(mf.f, sens.h, mf.nx, mf.nu, mf.np, std,
+                                     model.position, sens.est, mf.p_default)
+        info = information_metrics(mf.f, sens.h, mf.nx, mf.nu, mf.np, std, model.position,
+                                   sens.est, order)
+    costs = stage_costs(c, model)
+    du_lo, du_hi = rate_bounds(c, model)
+    nmpc = NMPC(F_pred, mf, n.metric, c.N, c.simulation.dt, n.u_min, n.u_max, du_hi,
                 ekf=ekf, Q=Q, R=R, max_iter=n.max_iter, tol=n.tol, solver=n.solver,
                 fixed_p=fixed_p, timeout=n.solver_timeout, time_limit=n.solve_time_limit,
-                h=sens.h)
+                h=sens.h, info=info, normalise=n.normalise,
+                prior=n.gramian_prior, costs=costs if costs.active else None,
+                du_min=du_lo)
     b = Built(mf, F_pred, F_plant, sens, ekf, nmpc, model, vel_idx)
     _BUILT[key] = b
     return b
+
+
+def stage_costs(c: Settings, model) -> StageCosts:
+    """The run's :class:`~obsanalysis.nmpc.problem.StageCosts` from ``[nmpc]``: state
+    limits by state index (an infinite bound is none), keep-out distance, weights."""
+    n, names = c.nmpc, model.state_names
+    limits = []
+    for k, (lo, hi) in n.state_limits.items():
+        lo = None if lo is None or lo == -np.inf else float(lo)
+        hi = None if hi is None or hi == np.inf else float(hi)
+        limits.append((names.index(k), lo, hi))
+    return StageCosts(tuple(limits), n.min_range, n.effort_weight, n.terminal_weight,
+                      n.constraint_penalty)
+
+
+def _constraint_record(costs: StageCosts, X: np.ndarray, names, position) -> dict:
+    """The largest violation of each state limit and of the keep-out distance over the
+    true states of a run (0 where it held), and the largest of all."""
+    per = {}
+    for i, lo, hi in costs.limits:
+        v = np.zeros(len(X))
+        if lo is not None:
+            v = np.maximum(v, lo - X[:, i])
+        if hi is not None:
+            v = np.maximum(v, X[:, i] - hi)
+        per[names[i]] = float(v.max())
+    if costs.min_range > 0:
+        r = np.linalg.norm(X[:, list(position[:2])], axis=1)
+        per["min_range"] = float(np.maximum(costs.min_range - r, 0).max())
+    return {"max_violation": max(per.values(), default=0.0), "violations": per,
+            "penalty": costs.rho if per else None}
 
 
 def _stats(values) -> dict:
@@ -275,6 +350,8 @@ def _loop(run: Run, b: Built):
     t = np.arange(K + 1) * dt
     tgt = target.position(t)
     X, Z, P = np.zeros((K + 1, model.n)), np.zeros((K + 1, 2)), np.zeros((K + 1, 2, 2))
+    rec = _EstimateRecord(K, model.n, len(sens.names))
+    ang, ang_o = list(sens.angles), [k for k, i in enumerate(other) if i in sens.angle_states]
     U = np.zeros((K, model.m))
     innov, nees_k = np.zeros(K + 1), np.zeros(K + 1)
     solve_ms, solver_ok, iters = np.zeros(K), np.zeros(K, bool), np.zeros(K, int)
@@ -292,12 +369,19 @@ def _loop(run: Run, b: Built):
     for k in range(K + 1):
         y = h(x, p_default)[0].ravel() + noise_y[k]
         xo = x[other] + noise_o[k]
+        if ang:  # an angle sensor reads in (-pi, pi]
+            y[ang] = wrap_angle(y[ang])
+        if ang_o:
+            xo[ang_o] = wrap_angle(xo[ang_o])
         if healthy:
+            rec.predicted(k, h, model.n, est, other, filt.z, xo, p_default, ang)
             nu, _ = filt.update(xo, y, p_default)
             innov[k] = nu[0]  # of the range
+            rec.innovations[k] = nu
             healthy = filt.healthy
         X[k], Z[k], P[k] = x, filt.z[ipos], b.ekf.position_block(filt.P)
         nees_k[k] = nees(x[pos] - Z[k], P[k]) if healthy else np.inf
+        rec.estimate(k, x, y, est, other, filt, xo, healthy, sens.angle_states)
         if k == K:
             break
         x_hat = x.copy()
@@ -310,10 +394,10 @@ def _loop(run: Run, b: Built):
             lo, hi = supervisor.bounds(t[k], x_hat, u_prev)
         res = yield {"x0": x_hat, "u_prev": u_prev, "alpha": c.nmpc.alpha, "p_stage": p_stage,
                      "P0": filt.P, "u_lo": lo, "u_hi": hi}
-        du = np.asarray(c.nmpc.du_max) * dt
-        u = np.clip(np.clip(res.u, u_prev - du, u_prev + du), c.nmpc.u_min, c.nmpc.u_max)
+        du_lo, du = b.nmpc.du_lo, b.nmpc.du  # per step (asymmetric rate limits too)
+        u = np.clip(np.clip(res.u, u_prev + du_lo, u_prev + du), c.nmpc.u_min, c.nmpc.u_max)
         if lo is not None:  # the supervisor's bounds, as far as the rate bounds allow
-            u = np.clip(u, np.minimum(lo, u_prev + du), np.maximum(hi, u_prev - du))
+            u = np.clip(u, np.minimum(lo, u_prev + du), np.maximum(hi, u_prev + du_lo))
         U[k], solve_ms[k], solver_ok[k], iters[k] = u, res.solve_ms, res.ok, res.iterations
         retried[k], killed[k], ran[k] = res.retried, res.killed, res.solver
         # plant, in absolute coordinates
@@ -351,6 +435,8 @@ def _loop(run: Run, b: Built):
                    "state_names": model.state_names, "input_names": model.input_names,
                    "assumptions": ASSUMPTIONS},
         "estimation_error": _pick(_stats(est_err), "max", "mean", "final"),
+        "estimation_error_by_state": rec.error_stats(X, est, model.state_names,
+                                                     sens.angle_states),
         "tracking_error": _pick(_stats(track_err), "min", "mean", "final"),
         "solver": {"name": b.nmpc.solver_name, "requested": c.nmpc.solver,
                    "median_ms": float(np.median(solve_ms)) if K else 0.0,
@@ -364,6 +450,12 @@ def _loop(run: Run, b: Built):
                    # which attempt's plan was applied (nmpc.controller), steps per name
                    "ran": {str(n): int(m) for n, m in zip(*np.unique(ran, return_counts=True))},
                    "failures_per_1000": float(1000 * (~solver_ok).mean()) if K else 0.0},
+        "constraints": _constraint_record(stage_costs(c, model), X, model.state_names,
+                                          model.position),
+        "cost": {"metric_form": c.nmpc.metric_form, "normalise": c.nmpc.normalise,
+                 "gramian_prior": c.nmpc.gramian_prior if c.nmpc.metric == "O4" else None,
+                 # (s_T, s_O) of the first plan: the cost is alpha T/s_T + (1-alpha) O/s_O
+                 "scales": None if b.nmpc.scales is None else list(b.nmpc.scales)},
         "ekf": {"filter": sens.kind, "states": [model.state_names[i] for i in est],
                 "fused": list(sens.names),
                 "diverged": bool(diverged), "divergence_time": t_div,
@@ -373,17 +465,71 @@ def _loop(run: Run, b: Built):
                 "nees_max": float(np.max(nees_k)) if healthy else None,
                 "nees_bound": c.divergence.nees_bound,
                 "fraction_above_bound": float(np.mean(nees_k > c.divergence.nees_bound)),
-                "consistency": _consistency(nees_k, len(pos), c.divergence.nees_bound)},
+                "consistency": _consistency(nees_k, len(pos), c.divergence.nees_bound),
+                **rec.ekf_record(sens, healthy)},
         "wall_time_s": 0.0,  # set by simulate
     }
     arrays = {
-        "t": t, "x_true": X, "x_est": Z, "P": P, "u": U, "target": tgt,
+        "t": t, "x_true": X, "x_est": rec.x_est, "P": rec.P, "pos_est": Z, "P_pos": P,
+        "y": rec.y, "y_pred": rec.y_pred, "innovations": rec.innovations,
+        "nees_full": rec.nees_full, "u": U, "target": tgt,
         "tracker": X[:, list(pos)] + tgt, "est_error": est_err, "track_error": track_err,
         "O1": met[0], "O2": met[1], "sigma_min": met[2], "nees": nees_k, "innovation": innov,
         "u_lo": np.asarray(c.nmpc.u_min), "u_hi": np.asarray(c.nmpc.u_max), "solve_ms": solve_ms,
         "solver_ok": solver_ok, "solver_ran": ran,
     }
     return summary, arrays
+
+
+class _EstimateRecord:
+    """What a run keeps of its filter beyond the position (docs/CONTRACTS.md): the full
+    estimate and covariance, the measurements, the predicted measurements, the
+    innovations (angle rows wrapped) and the NEES over every estimated state."""
+
+    def __init__(self, K: int, n: int, ny: int):
+        self.x_est, self.P = np.zeros((K + 1, n)), np.zeros((K + 1, n, n))
+        self.y = np.zeros((K + 1, ny))
+        # after a filter failure there is no prediction and no update: NaN
+        self.y_pred, self.innovations = np.full((K + 1, ny), np.nan), np.full((K + 1, ny), np.nan)
+        self.nees_full = np.zeros(K + 1)
+
+    def predicted(self, k, h, n, est, other, z, xo, p, ang):
+        """The measurement the filter predicts before its update at step ``k``."""
+        xp, _ = assemble_estimate(n, est, other, z, np.zeros((len(est),) * 2), xo)
+        yp = h(xp, p)[0].ravel().copy()
+        if ang:
+            yp[ang] = wrap_angle(yp[ang])
+        self.y_pred[k] = yp
+
+    def estimate(self, k, x, y, est, other, filt, xo, healthy, angle_states):
+        """Record step ``k``'s measurement and (updated) estimate."""
+        self.y[k] = y
+        self.x_est[k], self.P[k] = assemble_estimate(x.size, est, other, filt.z, filt.P, xo)
+        e = x[est] - filt.z
+        wrapped = [m for m, i in enumerate(est) if i in angle_states]
+        e[wrapped] = wrap_angle(e[wrapped])
+        self.nees_full[k] = nees(e, filt.P) if healthy else np.inf
+
+    def error_stats(self, X, est, names, angle_states) -> dict:
+        """``{state: {max, mean, final, rms}}`` of the absolute estimation error of every
+        estimated state (angle states: wrapped to (-pi, pi] first)."""
+        out = {}
+        for i in est:
+            e = X[:, i] - self.x_est[:, i]
+            if i in angle_states:
+                e = wrap_angle(e)
+            a = np.abs(e)
+            out[names[i]] = {"max": float(a.max()), "mean": float(a.mean()),
+                             "final": float(a[-1]), "rms": float(np.sqrt(np.mean(e**2)))}
+        return out
+
+    def ekf_record(self, sens, healthy) -> dict:
+        """The summary's ``ekf`` entries about the full estimate and the noise model."""
+        v = self.nees_full[np.isfinite(self.nees_full)]
+        return {"angles": [sens.names[i] for i in sens.angles],
+                "nees_full_dof": len(sens.est),
+                "nees_full_mean": float(v.mean()) if healthy and v.size else None,
+                "noise_model": sens.noise_model}
 
 
 def _pick(d: dict, *keys) -> dict:

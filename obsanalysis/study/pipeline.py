@@ -22,9 +22,24 @@ from pathlib import Path
 from .._version import SCHEMA_VERSION, __version__
 from ..errors import InputError, ObsError
 from ..models.plants import plant
-from ..results import CorruptResult, atomic_write_text, check_writable, dumps, read_run, write_run
+from ..results import (
+    CorruptResult,
+    OlderSchema,
+    atomic_write_text,
+    check_writable,
+    dumps,
+    read_run,
+    write_run,
+)
 from ..settings import ASSUMPTIONS, Settings, flat_values, flatten, load_config_file, make_settings
-from ..textvalues import parse_formats, parse_grid, parse_sweep_dirs, parse_tables, parse_weights
+from ..textvalues import (
+    check_grid,
+    parse_formats,
+    parse_grid,
+    parse_sweep_dirs,
+    parse_tables,
+    parse_weights,
+)
 from .executor import execute, prepare
 
 
@@ -122,7 +137,8 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
                 continue
             except CorruptResult as e:
                 corrupt.append({"key": k, "problem": str(e)})
-                print(f"warning: corrupted cache entry {k} ({e}); recomputing",
+                what = "older-schema" if isinstance(e, OlderSchema) else "corrupted"
+                print(f"warning: {what} cache entry {k} ({e}); recomputing",
                       file=sys.stderr)
         todo.append((c, k))
     own = not isinstance(progress, Progress)
@@ -264,9 +280,12 @@ def run_sweep(model, target, metric, alphas, out_dir, seeds=1, ranges=None, nois
     from .sweep import front, sweep_configs
 
     model = model_argument(model)
-    alphas = parse_grid(alphas, "alphas", 0.0, 1.0) if isinstance(alphas, str) else alphas
-    ranges = parse_grid(ranges, "ranges", 1e-9) if isinstance(ranges, str) else ranges
-    noises = parse_grid(noises, "noises", 1e-9) if isinstance(noises, str) else noises
+    alphas = parse_grid(alphas, "alphas", 0.0, 1.0) if isinstance(alphas, str) else \
+        check_grid(alphas, "alphas", 0.0, 1.0)
+    ranges = parse_grid(ranges, "ranges", 1e-9) if isinstance(ranges, str) else \
+        None if ranges is None else check_grid(ranges, "ranges", 1e-9, empty=True)
+    noises = parse_grid(noises, "noises", 1e-9) if isinstance(noises, str) else \
+        None if noises is None else check_grid(noises, "noises", 1e-9, empty=True)
     w = parse_weights(weights) if (weights is None or isinstance(weights, str)) else weights
     base = load_config_file(config_path) if config_path else {}
     configs = sweep_configs(model, target, metric, alphas, seeds, base, ranges, noises,
@@ -546,6 +565,9 @@ def run_report(tables=None, out_dir="reports", *, quick: bool = False, jobs=None
     formats = FORMATS if formats is None else parse_formats(
         formats if isinstance(formats, str) else ",".join(formats), FORMATS)
     sweeps = parse_sweep_dirs(sweeps)
+    from ..report.load import load_sweeps
+
+    load_sweeps(sweeps)  # a malformed sweep.json is refused before anything runs
     spec = tables if tables is not None else ("none" if sweeps else "all")
     if isinstance(spec, str):
         ids = [] if spec.strip().lower() == "none" else parse_tables(spec, TABLE_IDS)

@@ -143,7 +143,9 @@ def derivation_for(name: str, cache: DiskCache | None = None) -> dict:
         out["latex"]["rank_loss_conditions"] = latex_of(sym)["rank_loss_conditions"]
     elif why:
         out["rank_loss_explained"] = [*out["rank_loss_explained"], why]
-    out = json.loads(json.dumps(out, default=_plain))
+    from ..results import finite_json
+
+    out = json.loads(json.dumps(finite_json(out), default=_plain))
     cache.put_json("derivations", key, out)
     return out
 

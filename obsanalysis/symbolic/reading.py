@@ -223,7 +223,8 @@ def decisive(d) -> dict:
     else:
         words = (f"The columns of {', '.join(pivoted)} are pivoted by constant unit rows (each "
                  f"state measured directly or the derivative of a measured one), so they "
-                 f"add {len(pivoted)} to the rank; the block over {', '.join(block) or 'no column'} "
+                 f"add {len(pivoted)} to the rank; the block over "
+                 f"{', '.join(block) or 'no column'} "
                  f"decides the rest: rank {rank} = {len(pivoted)} + {block_rank} "
                  f"(the block has {len(block)} column{'s' if len(block) != 1 else ''}).")
         if block and pos and block == pos:

@@ -74,6 +74,6 @@ SECTIONS = [
 __all__ = ["SECTIONS", "Context", "Section", "alive_sentence", "build_configuration",
            "build_derivations", "build_discussion", "build_divergence", "build_ensembles",
            "build_fronts", "build_models", "build_notes", "build_solver", "build_summary",
-           "build_tables", "build_tradeoff", "build_trajectories", "claim_view", "config_rows", "model_facts",
-           "objective", "ours_rows", "parameter_tables", "rank_method_words", "recommend",
-           "scenario", "verdict"]
+           "build_tables", "build_tradeoff", "build_trajectories", "claim_view", "config_rows",
+           "model_facts", "objective", "ours_rows", "parameter_tables", "rank_method_words",
+           "recommend", "scenario", "verdict"]

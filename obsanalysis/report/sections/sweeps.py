@@ -220,7 +220,7 @@ def _front_item(ctx: Context, model: str, target: str, key: tuple, group: list,
         f"against mean estimation error over {'/'.join(map(str, seeds))} seed"
         f"{'s' if seeds != [1] else ''} per α (labelled), bars the 95 % intervals"
         + (f" ({prov})" if prov else "") + "; filled points are Pareto-optimal within "
-        f"their metric, ringed ones over all metrics, the square is the recommendation.",
+        "their metric, ringed ones over all metrics, the square is the recommendation.",
         "front_figure", {sw.metric: sw.points for sw in group},
         overall=rec["pareto"] if rec else None,
         best=(rec["metric"], rec["alpha"]) if rec else None)
