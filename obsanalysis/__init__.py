@@ -42,9 +42,9 @@ class _Root(_ModuleType):
 
 _sys.modules[__name__].__class__ = _Root
 
-__all__ = ["ReportResult", "SimulationResult", "StudyResult", "SweepResult", "derive",
-           "load_model", "render_report", "report", "run_study", "run_sweep", "simulate",
-           "__version__", "SCHEMA_VERSION"]
+__all__ = ["ReportResult", "SimulationResult", "Stats", "StudyResult", "SweepResult",
+           "derive", "load_model", "model_argument", "render_report", "report", "run_settings",
+           "run_study", "run_sweep", "simulate", "__version__", "SCHEMA_VERSION"]
 
 
 def __getattr__(name: str):

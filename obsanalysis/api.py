@@ -19,7 +19,7 @@ A model is given as a :class:`~obsanalysis.model.Model` (read from a file or the
 catalogue's), a catalogue name, or a model file path (``str`` or :class:`~pathlib.Path`,
 resolved against the working directory at the call). Errors name the keyword arguments
 (``jobs must be at least 1``); a study or sweep whose runs all fail raises
-:class:`~obsanalysis.study.pipeline.RunsFailed`, one whose runs partly fail says which
+:class:`~obsanalysis.errors.RunsFailed`, one whose runs partly fail says which
 and why in ``failures``.
 
 Heavy modules (SymPy, CasADi) are imported when a function is called, not on
@@ -455,7 +455,7 @@ def run_study(tables="all", out_dir="study", **options) -> StudyResult:
     :class:`~obsanalysis.settings.Settings` or tables, as for :func:`simulate`) instead of
     a ``config_path``.
 
-    Raises :class:`~obsanalysis.study.pipeline.RunsFailed` when every run failed; when
+    Raises :class:`~obsanalysis.errors.RunsFailed` when every run failed; when
     some did, :attr:`StudyResult.failures` says which and why.
     """
     from .study.pipeline import run_study as _run
@@ -475,7 +475,7 @@ def run_sweep(model, target: str = "static", metric: str = "O1", alphas="0:1:11"
     ``config_path``...) and ``settings`` instead of ``config_path``.
 
     The sweep directory keeps a copy of the model file (``model.toml``); a report of it
-    derives that copy. Raises :class:`~obsanalysis.study.pipeline.RunsFailed` when every
+    derives that copy. Raises :class:`~obsanalysis.errors.RunsFailed` when every
     run failed; when some did, :attr:`SweepResult.failures` says which and why.
     """
     from .study.pipeline import run_sweep as _run

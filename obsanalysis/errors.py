@@ -49,3 +49,13 @@ class SolverError(ObsError, RuntimeError):
 
 class BudgetExceeded(ObsError, TimeoutError):
     """A time budget (``derive --timeout``) was spent before the answer (exit code 3)."""
+
+
+class RunsFailed(ObsError, RuntimeError):
+    """Every run of a study or sweep failed (exit code 1). Its results file is written all
+    the same (``path``), with each run's error under ``failed``: which runs and why."""
+
+    def __init__(self, *args, path=None, failed=(), param=None):
+        super().__init__(*args, param=param)
+        self.path = path
+        self.failed = list(failed)

@@ -130,8 +130,10 @@ def prune(cap: int | None = None, keep=()) -> list[Path]:
 def compile_cached(sources, flags, link=()) -> dict | None:
     """C sources compiled to shared libraries in :func:`cache_dir`, cached by a hash.
 
-    ``sources`` lists ``(stem, generate)`` pairs; ``generate(filename)`` writes C into the
-    working directory (CasADi writes generated code nowhere else). Each library is keyed by
+    ``sources`` lists ``(stem, generate)`` pairs; ``generate(prefix)`` writes
+    ``<prefix><stem>.c`` (``prefix`` a build directory ending in the path separator:
+    :func:`generate_to`). Nothing changes the process's working directory, so builds in
+    other threads, and whatever they resolve against it, are undisturbed. Each library is keyed by
     a hash of its C, the flags (``flags`` before the source, ``link`` after it) and the
     CasADi version; missing ones are compiled in parallel, one job per core, moved into
     place atomically and sealed. Returns ``{stem: path}``, or ``None`` when there is no C
@@ -150,22 +152,18 @@ def compile_cached(sources, flags, link=()) -> dict | None:
         _remove_stale_builds(d)
         with tempfile.TemporaryDirectory(dir=d, prefix="build-",
                                          ignore_cleanup_errors=True) as tmp:
-            cwd = os.getcwd()
             libs, todo = {}, []
-            try:
-                os.chdir(tmp)
-                for stem, generate in sources:
-                    generate(f"{stem}.c")
-                    src = Path(tmp) / f"{stem}.c"
-                    cpu = _cpu_signature() if any("native" in f for f in flags) else ""
-                    key = hashlib.sha256(src.read_bytes() + repr(
-                        (tuple(flags), tuple(link), ca.__version__, cpu)).encode())
-                    so = d / f"{stem}_{key.hexdigest()[:20]}.so"
-                    libs[stem] = so
-                    if not library_intact(so):
-                        todo.append((src, so))
-            finally:
-                os.chdir(cwd)
+            prefix = str(Path(tmp).resolve()) + os.sep
+            for stem, generate in sources:
+                generate(prefix)
+                src = Path(tmp) / f"{stem}.c"
+                cpu = _cpu_signature() if any("native" in f for f in flags) else ""
+                key = hashlib.sha256(src.read_bytes() + repr(
+                    (tuple(flags), tuple(link), ca.__version__, cpu)).encode())
+                so = d / f"{stem}_{key.hexdigest()[:20]}.so"
+                libs[stem] = so
+                if not library_intact(so):
+                    todo.append((src, so))
             jobs = max(1, os.cpu_count() or 1)
             try:
                 while todo or running:
@@ -248,6 +246,26 @@ def load(name: str, so: Path, rebuild) -> ca.Function | None:
     return None
 
 
+def generate_to(stem: str, functions, opts: dict | None = None):
+    """A ``generate(prefix)`` for :func:`compile_cached`: ``functions`` (CasADi Functions)
+    in one C file ``<prefix><stem>.c``, written through CasADi's code generator with a
+    directory prefix (never the working directory)."""
+    def generate(prefix: str) -> None:
+        cg = ca.CodeGenerator(f"{stem}.c", dict(opts or {}))
+        for fn in functions() if callable(functions) else functions:
+            cg.add(fn)
+        cg.generate(prefix)
+
+    return generate
+
+
+def nlp_dependencies(solver: ca.Function) -> list:
+    """What ``solver.generate_dependencies`` writes, as Functions: the NLP's oracle and
+    its derived functions (objective, constraints and their derivatives), in CasADi's
+    order; :func:`generate_to` writes the same bytes without a working directory."""
+    return [solver.oracle(), *(solver.get_function(n) for n in solver.get_function())]
+
+
 def compiled_nlp(solver: ca.Function, flags=("-O1",)) -> Path | None:
     """The NLP functions of ``solver`` compiled to a shared library, cached by a hash.
 
@@ -257,7 +275,8 @@ def compiled_nlp(solver: ca.Function, flags=("-O1",)) -> Path | None:
     Returns ``None`` (and the caller keeps the interpreted functions) when no C compiler
     is found, the cache is not writable or compilation fails: never a prerequisite.
     """
-    libs = compile_cached([("nlp", solver.generate_dependencies)], flags)
+    libs = compile_cached([("nlp", generate_to("nlp", lambda: nlp_dependencies(solver)))],
+                          flags)
     return None if libs is None else libs["nlp"]
 
 
@@ -269,7 +288,7 @@ def compiled_functions(functions, flags=("-O1",)) -> dict | None:
     interpreted functions) when there is no C compiler or a build fails.
     """
     def sources():
-        return [(fn.name(), fn.generate) for fn in functions]
+        return [(fn.name(), generate_to(fn.name(), [fn])) for fn in functions]
 
     libs = compile_cached(sources(), flags)
     if libs is None:

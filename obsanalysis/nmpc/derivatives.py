@@ -21,7 +21,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .cache import compile_cached, compiled_functions
+from .cache import compile_cached, compiled_functions, generate_to
 from .problem import Layout
 
 
@@ -139,11 +139,7 @@ def staged_nlp_library(phi: ca.Function, stage_cost: ca.Function, N: int, nx: in
                     ["f", "g", "grad_gamma_x", "grad_gamma_p"]),
     ]
 
-    def generate(filename):
-        cg = ca.CodeGenerator(filename)
-        for fn in fns:
-            cg.add(fn)
-        cg.generate()
+    generate = generate_to("nlp_staged", fns)
 
     for fl in STAGED_FLAGS if flags is None else (flags,):
         libs = compile_cached([("nlp_staged", generate)], fl)

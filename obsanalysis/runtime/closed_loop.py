@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -98,6 +99,14 @@ class Built:
 
 
 _BUILT: dict = {}
+"""Built runs by :func:`_build_key` (build once, call many): used under :data:`_RUNNING`
+only, so no two runs share a built NMPC or filter at the same time."""
+
+_RUNNING = threading.RLock()
+"""Held while a run builds and drives its loop: runs started from several threads of one
+process (``obsanalysis.simulate`` in a thread pool) take their turns, each exactly as a
+serial run (IPOPT's MUMPS and a built NMPC's warm start are not to be shared between
+threads); parallel runs belong in processes (:mod:`obsanalysis.study.executor`)."""
 
 _WRAP_INNOVATIONS = True
 """Wrap the innovations of angle outputs in the filter's update (tests turn it off to
@@ -309,17 +318,18 @@ def simulate(config: Settings | Run) -> tuple[dict, dict]:
     :func:`watchdog.drive` bounds each by ``nmpc.solve_time_limit`` (a step past it is
     solved again by IPOPT and counted in ``killed``).
     """
-    wall0 = time.perf_counter()
     run = config if isinstance(config, Run) else resolve(config)
-    b = build(run)
-    try:
-        summary, arrays = drive(_loop(run, b), lambda req: b.nmpc.solve(**req),
-                                b.nmpc.rescue, run.settings.nmpc.solve_time_limit)
-    finally:
-        if b.nmpc.abandoned:  # its solver may still be held by an abandoned thread
-            _BUILT.pop(_build_key(run.settings), None)
-    summary["solver"]["abandoned_threads"] = int(b.nmpc.abandoned)
-    summary["wall_time_s"] = time.perf_counter() - wall0
+    with _RUNNING:  # one run at a time per process, whichever thread asks (_RUNNING)
+        wall0 = time.perf_counter()
+        b = build(run)
+        try:
+            summary, arrays = drive(_loop(run, b), lambda req: b.nmpc.solve(**req),
+                                    b.nmpc.rescue, run.settings.nmpc.solve_time_limit)
+        finally:
+            if b.nmpc.abandoned:  # its solver may still be held by an abandoned thread
+                _BUILT.pop(_build_key(run.settings), None)
+        summary["solver"]["abandoned_threads"] = int(b.nmpc.abandoned)
+        summary["wall_time_s"] = time.perf_counter() - wall0
     return summary, arrays
 
 

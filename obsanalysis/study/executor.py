@@ -11,10 +11,13 @@ function of its configuration, so every executor gives identical numbers.
 
 from __future__ import annotations
 
+import ast
 import multiprocessing as mp
 import os
+import sys
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
 
 from ..errors import InputError
 from ..settings import Settings
@@ -56,6 +59,7 @@ def _pool(configs, jobs: int, worker: Callable) -> Iterator:
     picklable top-level function of one config) is what each process runs."""
     from concurrent.futures.process import BrokenProcessPool
 
+    check_main_guard(jobs)  # before any process starts
     ctx = mp.get_context("spawn")  # no forked CasADi/IPOPT state
     todo, attempts = list(range(len(configs))), dict.fromkeys(range(len(configs)), 0)
     while todo:
@@ -159,6 +163,71 @@ def _dask(configs, client, worker: Callable) -> Iterator:
             yield i, None, f"{type(e).__name__}: {e}"
 
 
+def _is_main_test(test) -> bool:
+    """Whether an ``if`` test is ``__name__ == "__main__"`` (either way round)."""
+    if not (isinstance(test, ast.Compare) and len(test.ops) == 1
+            and isinstance(test.ops[0], ast.Eq)):
+        return False
+    sides = [test.left, test.comparators[0]]
+    return (any(isinstance(x, ast.Name) and x.id == "__name__" for x in sides)
+            and any(isinstance(x, ast.Constant) and x.value == "__main__" for x in sides))
+
+
+def unguarded_call(depth: int = 1) -> tuple[str, int] | None:
+    """``(script, line)`` when this call comes from a top-level statement of the script
+    being run (``__main__``) that is not inside an ``if __name__ == "__main__":`` block;
+    None otherwise (a guarded call, an interactive session or notebook, ``python -m``
+    of a package's ``__main__``, a script whose source cannot be read).
+
+    Spawned worker processes import the script again as ``__mp_main__``: an unguarded
+    call would run again in every worker. The script is parsed (:mod:`ast`), never run.
+    """
+    main = sys.modules.get("__main__")
+    path = getattr(main, "__file__", None)
+    spec = getattr(main, "__spec__", None)
+    if main is None or not path or (spec is not None
+                                    and str(spec.name).split(".")[-1] == "__main__"):
+        return None
+    frame = sys._getframe(depth)
+    while frame is not None and not (frame.f_code.co_name == "<module>"
+                                     and frame.f_globals is vars(main)):
+        frame = frame.f_back
+    if frame is None:
+        return None
+    line = frame.f_lineno
+    try:
+        guarded = is_guarded(Path(path).read_text(encoding="utf-8"), line)
+    except (OSError, SyntaxError, ValueError):
+        return None
+    return None if guarded else (str(path), line)
+
+
+def is_guarded(source: str, line: int) -> bool:
+    """Whether line ``line`` of Python ``source`` lies in the body of an
+    ``if __name__ == "__main__":`` block (the source is parsed, never run)."""
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.If) and _is_main_test(node.test) and any(
+                stmt.lineno <= line <= (stmt.end_lineno or stmt.lineno) for stmt in node.body):
+            return True
+    return False
+
+
+def check_main_guard(jobs) -> None:
+    """Refuse local worker processes (``jobs`` > 1) started from an unguarded top-level
+    statement of a script (:func:`unguarded_call`), in one line, before anything runs:
+    each worker would import the script and run it again, and every run would fail."""
+    n = default_jobs() if jobs is None else jobs
+    if n <= 1:
+        return
+    where = unguarded_call(2)
+    if where is not None:
+        raise InputError(
+            f"jobs: {n} worker processes cannot start from {where[0]} line {where[1]}, a "
+            "top-level statement outside an 'if __name__ == \"__main__\":' block (each "
+            "worker imports the script again and would run it again); put the call under "
+            "that block, or pass jobs=1", param="jobs")
+
+
 def check_jobs(jobs) -> None:
     """Refuse a bad ``jobs`` before anything is created."""
     if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
@@ -176,6 +245,8 @@ def prepare(jobs=None, scheduler: str | None = None, client=None):
     check_jobs(jobs)
     if client is None and scheduler:
         client = connect(scheduler)
+    if client is None:
+        check_main_guard(jobs)
     return client
 
 
@@ -202,4 +273,5 @@ def execute(configs: Iterable[Settings], *, worker: Callable, jobs: int | None =
     return _pool(configs, min(jobs, len(configs)), worker)
 
 
-__all__ = ["execute", "prepare", "check_jobs", "connect", "default_jobs"]
+__all__ = ["execute", "prepare", "check_jobs", "check_main_guard", "connect", "default_jobs",
+           "unguarded_call"]

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from .._version import SCHEMA_VERSION, __version__
-from ..errors import InputError, ObsError
+from ..errors import InputError, RunsFailed
 from ..models.plants import plant
 from ..results import (
     CorruptResult,
@@ -317,17 +317,14 @@ MODEL_COPY = "model.toml"
 """The copy of a sweep's model file beside its ``sweep.json`` (``model_file`` records it)."""
 
 
-class RunsFailed(ObsError):
-    """Every run of a study or sweep failed (its results file is written all the same)."""
-
-
 def _refuse_if_nothing_ran(ex: dict, path: Path, what: str) -> None:
     """Raise :class:`RunsFailed` when runs failed and none finished: a results file of
     failures only is no result (which runs failed and why are in ``path``)."""
     if ex["failed"] and not ex["records"]:
         first = ex["failed"][0]
         raise RunsFailed(f"all {len(ex['failed'])} runs of the {what} failed (listed under "
-                         f"'failed' in {path}); the first, {first['run']}: {first['error']}")
+                         f"'failed' in {path}); the first, {first['run']}: {first['error']}",
+                         path=path, failed=ex["failed"])
 
 
 def model_argument(model) -> str:
@@ -353,7 +350,7 @@ def _model_copy(model: str, out: Path) -> dict | None:
     from ..results import read_input_file
 
     spec = plant(model)
-    if spec.source is None:
+    if not spec.source:  # a catalogue model
         return None
     text = read_input_file(model, "model file")
     digest = hashlib.sha256(text.encode()).hexdigest()

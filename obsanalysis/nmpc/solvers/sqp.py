@@ -40,7 +40,7 @@ import casadi as ca
 import numpy as np
 
 from ...errors import ConfigError
-from ..cache import compile_cached, library_intact, load
+from ..cache import compile_cached, generate_to, library_intact, load
 from ..derivatives import _fold, convexified, gauss_newton, rollout_gradient, stage_hessian
 
 ITERATIONS = 30
@@ -365,11 +365,8 @@ class SQPSolver:
             if decrease_tol is None else float(decrease_tol)
         fn = sqp_function(nlp, self.iterations, name, oracle, **loop)
 
-        def generate(filename):
-            cg = ca.CodeGenerator(filename, {"with_header": False,
-                                             "avoid_stack": bool(avoid_stack)})
-            cg.add(fn)
-            cg.generate()
+        generate = generate_to(name, [fn], {"with_header": False,
+                                            "avoid_stack": bool(avoid_stack)})
 
         def build():
             extra = () if needs is None else needs()
@@ -506,11 +503,8 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
             if "args" in lib and library_intact(lib["so"]):
                 return lib["args"]
 
-            def generate(filename):
-                cg = ca.CodeGenerator(filename, {"with_header": False, "avoid_stack": True})
-                cg.add(hess)
-                cg.generate()
-
+            generate = generate_to(hess.name(), [hess], {"with_header": False,
+                                                         "avoid_stack": True})
             libs = compile_cached([(hess.name(), generate)], flags)
             if libs is None:
                 return None
