@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from ..report.format import alpha, measure
+from ..study.claims import MIN_SEEDS
 from .options import add_run_options, add_scenario_options, add_study_options
 
 
@@ -29,21 +31,44 @@ def run(args) -> int:
                        config_path=args.config, cache_dir=args.cache,
                        duration=args.duration, progress=True)
     path, res = result.path, result.data
-    print(f"{'alpha':>7} {'tracking mean (95% CI)':>28} {'estimation mean (95% CI)':>30} "
-          f"{'diverged':>9} pareto")
-    for p in res["points"]:
-        if not p["runs"]:
-            print(f"{p['alpha']:7.3f}  missing")
-            continue
-        t, e = p["tracking_ci95"], p["estimation_ci95"]
-        print(f"{p['alpha']:7.3f} {p['tracking_mean']:9.4f} [{t[0]:7.4f}, {t[1]:7.4f}] "
-              f"{p['estimation_mean']:11.4f} [{e[0]:7.4f}, {e[1]:7.4f}] "
-              f"{p['divergence_fraction']:9.2f} {'*' if p['pareto'] else ''}")
+    for cell in result.cells:
+        print_front(cell, res)
     b = res["best"]
-    if b:
+    if b and not result.pooled:
         print(f"best alpha for {res['weights']['tracking']:g}*tracking + "
-              f"{res['weights']['estimation']:g}*estimation: {b['alpha']:g} "
-              f"(objective {b['objective']:.4f})")
+              f"{res['weights']['estimation']:g}*estimation: {alpha(b['alpha'])} "
+              f"(objective {measure(b['objective'], 4)})")
+    seeds = int(res.get("seeds") or 1)
+    if seeds < MIN_SEEDS:
+        print(f"provisional: {seeds} seed{'s' if seeds != 1 else ''} per point, fewer than "
+              f"{MIN_SEEDS}: the intervals are wide and the ranking may change")
     print(f"wrote {path} ({res['cache']['computed']} runs computed, "
           f"{res['cache']['hits']} from the cache)")
     return 1 if res["failed"] else 0
+
+
+def print_front(cell: dict, res: dict) -> None:
+    """One grid cell's front as a table (its setting above it when the sweep has a grid)."""
+    where = [f"initial range {cell['initial_range']:g} m"
+             if cell.get("initial_range") is not None else "",
+             f"range noise {cell['range_std']:g} m" if cell.get("range_std") is not None
+             and (res.get("noises") or res.get("ranges")) else ""]
+    where = [w for w in where if w]
+    if res.get("ranges") or res.get("noises"):
+        b = cell.get("best")
+        label = ", ".join(where) or "the model's own setting"
+        print(f"-- {label}"
+              + (f": best alpha {alpha(b['alpha'])} (objective {measure(b['objective'], 4)})"
+                 if b else ""))
+    print(f"{'alpha':>9} {'tracking mean (95% CI)':>30} {'estimation mean (95% CI)':>32} "
+          f"{'diverged':>9} pareto")
+    for p in cell.get("points") or []:
+        if not p["runs"]:
+            print(f"{alpha(p['alpha']):>9}  missing")
+            continue
+        t, e = p["tracking_ci95"], p["estimation_ci95"]
+        print(f"{alpha(p['alpha']):>9} {measure(p['tracking_mean'], 4):>9} "
+              f"[{measure(t[0], 4):>8}, {measure(t[1], 4):>8}] "
+              f"{measure(p['estimation_mean'], 4):>11} "
+              f"[{measure(e[0], 4):>8}, {measure(e[1], 4):>8}] "
+              f"{p['divergence_fraction']:9.2f} {'*' if p['pareto'] else ''}")

@@ -137,11 +137,12 @@ def _grid_words(sw: Sweep) -> str:
 
 
 def _setting_key(sw: Sweep, cell: dict) -> tuple:
-    """What a front can be compared with: the same (initial range, range noise) cell,
-    or, for an older sweep that pooled its grid, the same grid pooled alike."""
+    """What a front can be compared with: the same (initial range, range noise) cell of a
+    sweep of the same kind (the same grid of ranges and noise levels, or none), or, for an
+    older sweep that pooled its grid, the same grid pooled alike."""
     if cell.get("pooled"):
         return ("pooled",) + sw.kind
-    return ("cell", cell.get("initial_range"), cell.get("range_std"))
+    return ("cell", cell.get("initial_range"), cell.get("range_std")) + sw.kind
 
 
 def setting_words(key: tuple) -> str:
@@ -158,6 +159,11 @@ def setting_words(key: tuple) -> str:
              else "the model's own initial state"]
     if key[2] is not None:
         parts.append(f"range noise {key[2]:g} m")
+    grid = [f"initial ranges {_alpha_list(key[3])} m" if len(key) > 3 and key[3] else "",
+            f"range noise {_alpha_list(key[4])} m" if len(key) > 4 and key[4] else ""]
+    grid = [g for g in grid if g]
+    if grid:
+        parts.append("one cell of a sweep over " + " × ".join(grid))
     return ", ".join(parts)
 
 
