@@ -36,3 +36,8 @@ def test_notebook_runs(name):
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
               if o.get("output_type") == "error"]
     assert not errors
+    if name == "your_own_model":  # it shows the run's and the sweep's figures and a table
+        shown = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+                 if o.get("output_type") in ("display_data", "execute_result")]
+        assert sum("image/png" in o.get("data", {}) for o in shown) >= 2
+        assert any("alpha" in str(o.get("data", {}).get("text/plain", "")) for o in shown)
