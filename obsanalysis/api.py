@@ -601,14 +601,16 @@ def _sweep_dirs(sweeps):
 
 
 def render_report(study=None, out_dir="reports", formats=("html", "pdf"), *, sweeps=None,
-                  derivations=True, **options) -> ReportResult:
+                  derivations=True, models=(), **options) -> ReportResult:
     """Render a study (a :class:`StudyResult` or its directory; None for a report of
     ``sweeps`` alone) and sweeps (:class:`SweepResult` objects or their directories) as
     HTML and/or PDF.
 
     ``derivations``: True (default) derives every model of the study and the sweeps as
     ``obsanalysis report`` does (a sweep's from the model copy it keeps), False leaves the
-    observability section out, or a dict ``{model: derivation}`` to use. A derivation or
+    observability section out, or a dict ``{model: derivation}`` to use. ``models``: more
+    models whose analysis the section shows (each a Model, a catalogue name or a model
+    file path, as :func:`model_argument` takes them). A derivation or
     section that fails raises, and no report is left behind. Other ``options`` as
     :func:`obsanalysis.report.render.render_report` (``jobs``, ``cache``, ...).
     """
@@ -626,9 +628,15 @@ def render_report(study=None, out_dir="reports", formats=("html", "pdf"), *, swe
         from .symbolic.latex import derivations_for
 
         try:
-            derivations = derivations_for(report_models(directory, dirs or []),
-                                          DiskCache.for_study(directory or Path(out_dir)))
-        except Exception:
+            derivations = derivations_for(
+                report_models(directory, dirs or []) + [
+                    model_argument(m, "models") for m in
+                    ([] if models is None else models if isinstance(models, (list, tuple))
+                     else [models])],
+                DiskCache.for_study(directory or Path(out_dir)))
+        except InputError:  # bad input: nothing already written is lost
+            raise
+        except Exception:  # a failed analysis: no older report passes for this one
             remove_reports(out_dir, tuple(formats))
             raise
     elif derivations is False:

@@ -15,6 +15,7 @@ from types import SimpleNamespace
 
 import pytest
 
+from obsanalysis import SCHEMA_VERSION
 from obsanalysis.cli import main
 from obsanalysis.errors import InputError
 from obsanalysis.report.format import alpha, measure
@@ -60,6 +61,22 @@ def test_a_sweeps_model_is_its_copy(tmp_path):
     with pytest.raises(InputError, match="recorded by a relative path and without a copy"):
         sweep_model(old)
     assert sweep_model(SimpleNamespace(path=d, model="unicycle", raw={})) == ("unicycle",) * 2
+
+
+@pytest.mark.parametrize("field, value, what", [
+    ("cells", "x", "cells"),
+    ("cells", [{"points": []}], "cells[0].points: expected an array (not empty)"),
+    ("runs", [{"alpha": 0.5}], "runs[0]"),
+    ("model_file", {"copy": 5, "sha256": "ab"}, "model_file.copy: expected a string"),
+    ("model_facts", {"position": 3}, "model_facts.position: expected an array")])
+def test_a_malformed_sweep_file_is_refused_by_field(tmp_path, field, value, what):
+    from obsanalysis.report.load import load_sweep
+
+    raw = {"schema_version": SCHEMA_VERSION, "model": "unicycle", "target": "static",
+           "metric": "O1", "points": [{"alpha": 0.5}], field: value}
+    (tmp_path / "sweep.json").write_text(json.dumps(raw))
+    with pytest.raises(InputError, match=re.escape(what)):
+        load_sweep(tmp_path)
 
 
 # -- slow: end to end ---------------------------------------------------------------------------

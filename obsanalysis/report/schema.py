@@ -169,7 +169,7 @@ FACTS = Fields({
     "name": Opt(STR), "description": Opt(STR), "states": Opt(List(STR)),
     "inputs": Opt(List(STR)), "outputs": Opt(List(STR)), "units": Opt(Map(STR)),
     "input_labels": Opt(List(Opt(STR))), "notes_key": Opt(STR), "departures": Opt(List(ANY)),
-    "not_given": Opt(List(STR)),
+    "not_given": Opt(List(STR)), "position": Opt(List(STR)),
 })
 
 POINT = Fields({
@@ -181,13 +181,26 @@ POINT = Fields({
 CELL = Fields({"alpha": NUM, "initial_range": ONUM, "range_std": ONUM, "runs": Opt(Int(0)),
                "divergence_fraction": ONUM}, required=("alpha",))
 
+FRONT = Fields({"initial_range": ONUM, "range_std": ONUM,
+                "points": List(POINT, nonempty=True), "best": Opt(POINT)},
+               required=("points",))
+"""One grid cell's front in ``sweep.json`` (``cells``)."""
+
+SWEEP_RUN = Fields({"alpha": NUM, "initial_range": ONUM, "range_std": ONUM, "seed": Opt(Int()),
+                    "key": Opt(STR), "dir": STR}, required=("alpha", "dir"))
+"""Where a finished run of a sweep lies (``runs``), relative to the sweep directory."""
+
+MODEL_FILE = Fields({"copy": STR, "sha256": STR, "source": Opt(STR)},
+                    required=("copy", "sha256"))
+
 SWEEP = Fields({
     "model": STR, "target": STR, "metric": STR, "seeds": Opt(Int(1)),
     "alphas": Opt(List(NUM)), "ranges": Opt(List(NUM)), "noises": Opt(List(NUM)),
     "points": List(POINT, nonempty=True), "best": Opt(POINT),
     "weights": Opt(Fields({"tracking": NUM, "estimation": NUM})),
     "divergence_map": Opt(List(CELL)), "model_facts": Opt(FACTS), "failed": Opt(List(ANY)),
-    "base_config": Opt(Map(ANY)),
+    "base_config": Opt(Map(ANY)), "cells": Opt(List(FRONT)), "pooled": Opt(BOOL),
+    "runs": Opt(List(SWEEP_RUN)), "model_file": Opt(MODEL_FILE),
 }, required=("model", "target", "metric", "points"))
 
 COMPARISON = Fields({
