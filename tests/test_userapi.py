@@ -229,3 +229,20 @@ def test_the_guard_is_read_from_the_script():
         False, False, True, False, False, True, True, False, False, False, False]
     # called from a test module (not the script being run): nothing to refuse
     assert unguarded_call() is None
+
+
+def test_settings_given_to_a_study_or_sweep_are_the_settings_run(tmp_path):
+    """run_study/run_sweep(settings=...) hand the pipeline a TOML file of exactly them
+    (removed afterwards)."""
+    from obsanalysis import api
+    from obsanalysis.settings import load_config_file, make_settings
+
+    s = oa.run_settings(EXAMPLES / "vessel.toml", target="moving", metric="O4", alpha=0.3,
+                        seed=3, settings={"nmpc": {"horizon": 2.0},
+                                          "scenario": {"initial_std": {"x_r": 0.2}}})
+    with api._settings_file({"settings": s, "jobs": 1}) as opts:
+        path = Path(opts["config_path"])
+        assert opts["jobs"] == 1 and "settings" not in opts
+        again = make_settings(load_config_file(path))
+    assert not path.exists()
+    assert again.to_dict() == s.to_dict()
