@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import obsanalysis as oa
-from obsanalysis.errors import ConfigError
+from obsanalysis.errors import ConfigError, InputError
 from obsanalysis.results import read_run
 
 
@@ -62,6 +62,13 @@ def test_study_and_report_objects(tmp_path):
     assert isinstance(s, oa.StudyResult) and s.path.name == "study.json"
     assert [t["id"] for t in s.tables] == ["I"] and not s.failed
     assert {c["id"] for c in s.claims} >= {"C1", "C2"}
+    t = s.table("I")  # a DataFrame with pandas, else plain rows
+    rows = t.to_dict("records") if hasattr(t, "to_dict") else t
+    assert [r["alpha"] for r in rows] == [float(a) for a in s.tables[0]["alphas"]]
+    assert all(r["table"] == "I" and "divergence_fraction" in r for r in rows)
+    with pytest.raises(InputError, match="no table 'IX'") as e:
+        s.table("IX")
+    assert e.value.param == "name"
     rep = oa.render_report(s, tmp_path / "report", formats=("html",))
     assert rep.pdf is None and rep.html.read_text(encoding="utf-8").startswith("<!DOCTYPE")
 
