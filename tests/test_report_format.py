@@ -7,7 +7,16 @@ import math
 import numpy as np
 
 from obsanalysis.report.compare import compare_cell, order_differs
-from obsanalysis.report.format import FILTERS, fixed, number, percent, ratio, table_number
+from obsanalysis.report.format import (
+    FILTERS,
+    alpha,
+    fixed,
+    measure,
+    number,
+    percent,
+    ratio,
+    table_number,
+)
 
 
 def test_number_reads_finite_numbers_and_nothing_else():
@@ -32,4 +41,5 @@ def test_the_exported_and_the_printed_numbers():
     assert table_number(0.1) == "0.1000" and table_number(math.nan) == "nan"
     assert ratio(17.2) == "×17" and ratio(0.26) == "×0.26" and ratio(None) == ""
     assert percent(0.25) == "25 %" and percent(None) == "–"
-    assert FILTERS == {"num": table_number, "ratio": ratio, "pct": percent}
+    assert FILTERS == {"num": table_number, "ratio": ratio, "pct": percent,
+                       "measure": measure, "alpha": alpha}

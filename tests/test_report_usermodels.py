@@ -198,20 +198,20 @@ def test_paths_and_per_state_estimates(user_report):
 
 @pytest.mark.slow
 def test_a_failing_section_fails_the_command(user_sweeps, tmp_path, monkeypatch, capsys):
-    from obsanalysis.report import sections
+    import dataclasses
+
+    from obsanalysis.report import render
 
     out = tmp_path / "rep"
     out.mkdir()
     (out / "report.html").write_text("an older report")
-    i = next(k for k, s in enumerate(sections.SECTIONS) if s.id == "trajectories")
 
     def broken(ctx):
         raise ValueError("a section that cannot be built")
 
-    import dataclasses
-
-    monkeypatch.setitem(sections.SECTIONS, i,
-                        dataclasses.replace(sections.SECTIONS[i], build=broken))
+    monkeypatch.setattr(render, "SECTIONS", [
+        dataclasses.replace(s, build=broken) if s.id == "trajectories" else s
+        for s in render.SECTIONS])
     rc = main(["report", "--sweeps", str(user_sweeps["point2d"]), "--format", "html",
                "--out", str(out)])
     err = capsys.readouterr().err

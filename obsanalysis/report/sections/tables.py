@@ -209,8 +209,10 @@ def build_ensembles(ctx: Context) -> dict | None:
                       "basis": (list(t.ensemble.get("basis") or []) + [None] * len(t.alphas))
                       [:len(t.alphas)]})
     claims = [claim_view(c, seeds) for c in ctx.study.claims]
+    from .sweeps import provisional_words
+
     return {"items": items, "seeds": seeds, "inside": n_in, "compared": n_cmp,
-            "claims": claims, "interval": tables[0].ensemble.get("interval")
+            "provisional": provisional_words(seeds), "claims": claims, "interval": tables[0].ensemble.get("interval")
             or "95 % interval", "rule": next((c["rule_words"] for c in claims
                                                if c.get("rule_words")), None)}
 
