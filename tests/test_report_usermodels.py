@@ -215,5 +215,8 @@ def test_a_failing_section_fails_the_command(user_sweeps, tmp_path, monkeypatch,
     rc = main(["report", "--sweeps", str(user_sweeps["point2d"]), "--format", "html",
                "--out", str(out)])
     err = capsys.readouterr().err
-    assert rc != 0 and err.count("\n") == 1 and "a section that cannot be built" in err
+    errors = [line for line in err.splitlines() if line.startswith("error:")]
+    assert rc == 1 and len(errors) == 1 and "Traceback" not in err
+    assert errors[0] == ("error: report section 'trajectories' failed: ValueError: a "
+                         "section that cannot be built")
     assert not (out / "report.html").exists()  # no older report passes for this one

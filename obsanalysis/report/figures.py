@@ -44,6 +44,7 @@ STYLES = [
 ]
 METRIC_COLOURS = {"O1": "#1f4e9c", "O2": "#c0392b", "O3": "#2e8b57"}
 TARGET_COLOUR = "#e67e22"
+TRUTH_COLOUR = "#9aa5b1"  # the true state under an estimate: a wide light line, any style on top
 
 Trace = tuple[str, Mapping[str, np.ndarray]]
 
@@ -641,7 +642,7 @@ def trajectory_figure(traces: Sequence[Trace], depth: int | None = None,
 def estimates_figure(traces: Sequence[Trace], names: Sequence[str],
                      units: Mapping[str, str] | None = None) -> Figure:
     """Every estimated state against the truth, one column per trace (alpha): the true
-    state (black), the EKF's estimate (colour) and its band ``estimate ± 2 sqrt(P_jj)``
+    state (a wide grey line), the EKF's estimate (colour) and its band ``estimate ± 2 sqrt(P_jj)``
     (shaded). The states drawn are those the run's arrays estimate
     (:func:`estimate_layout`: all of them, or the planar position)."""
     lays = [(label, tr, estimate_layout(tr)) for label, tr in traces]
@@ -671,7 +672,7 @@ def estimates_figure(traces: Sequence[Trace], names: Sequence[str],
             idx = thin(X[:, j], Z[:, r], lo, hi)
             if np.isfinite(sd).any():
                 ax.fill_between(t[idx], lo[idx], hi[idx], color=st["color"], alpha=0.18, lw=0)
-            ax.plot(t[idx], X[idx, j], color="black", lw=1.0)
+            ax.plot(t[idx], X[idx, j], color=TRUTH_COLOUR, lw=2.4, alpha=0.8)
             ax.plot(t[idx], Z[idx, r], color=st["color"], lw=1.1,
                     linestyle=st["linestyle"])
             name = names[j] if j < len(names) else f"x{j + 1}"
@@ -684,7 +685,7 @@ def estimates_figure(traces: Sequence[Trace], names: Sequence[str],
         for r in range(len(lay["columns"]), rows):
             axes[r, c].set_visible(False)
         axes[len(lay["columns"]) - 1, c].set_xlabel("t (s)", fontsize=8)
-    axes[0, 0].plot([], [], color="black", lw=1.0, label="truth")
+    axes[0, 0].plot([], [], color=TRUTH_COLOUR, lw=2.4, alpha=0.8, label="truth")
     axes[0, 0].plot([], [], color=style(0)["color"], label="estimate")
     axes[0, 0].fill_between([], [], [], color="0.5", alpha=0.25, label="± 2σ (from P)")
     axes[0, 0].legend(fontsize=6, loc="best", framealpha=0.85)

@@ -212,9 +212,9 @@ def build_ensembles(ctx: Context) -> dict | None:
     from .sweeps import provisional_words
 
     return {"items": items, "seeds": seeds, "inside": n_in, "compared": n_cmp,
-            "provisional": provisional_words(seeds), "claims": claims, "interval": tables[0].ensemble.get("interval")
-            or "95 % interval", "rule": next((c["rule_words"] for c in claims
-                                               if c.get("rule_words")), None)}
+            "provisional": provisional_words(seeds), "claims": claims,
+            "interval": tables[0].ensemble.get("interval") or "95 % interval",
+            "rule": next((c["rule_words"] for c in claims if c.get("rule_words")), None)}
 
 
 def _divergence_wilson(t: Table, div, runs) -> list:

@@ -78,7 +78,8 @@ def _item(ctx: Context, title: str, where: str, facts: dict, traces, missing, su
             + "." + note, "trajectory_figure", traces, depth, depth_label))
         figs.append(ctx.figure(
             f"Estimates against the truth, {where}: each estimated state (colour) with its "
-            f"band ± 2√P_jj from the filter's covariance (shaded) and the true state (black), "
+            f"band ± 2√P_jj from the filter's covariance (shaded) over the true state (wide grey "
+            f"line), "
             f"one column per α." + note, "estimates_figure", traces, names, units))
     return {"title": title, "figures": figs, "estimated": _estimated_words(traces, names)
             if traces else "", "missing": missing, "empty": not traces}
