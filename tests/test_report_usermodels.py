@@ -79,6 +79,41 @@ def test_a_malformed_sweep_file_is_refused_by_field(tmp_path, field, value, what
         load_sweep(tmp_path)
 
 
+def _trace(n: int, K: int = 20):
+    import numpy as np
+
+    t = np.linspace(0, 2, K + 1)
+    X = np.stack([np.cos(t + j) * (j + 1) for j in range(n)], axis=1)
+    P = np.repeat((0.01 * np.eye(n))[None], K + 1, axis=0)
+    return {"t": t, "x_true": X, "x_est": X + 0.05, "P": P, "tracker": X[:, :2],
+            "target": np.zeros((K + 1, 2))}
+
+
+def test_estimates_and_paths_figures_draw_every_state():
+    import numpy as np
+    from matplotlib.collections import PolyCollection
+
+    from obsanalysis.report import figures as F
+
+    traces = [("α = 0.5", _trace(3)), ("α = 1", _trace(3))]
+    fig = F.estimates_figure(traces, ["x_r", "y_r", "z"], {"x_r": "m"})
+    axes = [a for a in fig.axes if a.get_visible()]
+    assert len(axes) == 3 * 2 and axes[0].get_ylabel() == "x_r (m)"
+    bands = [c for a in axes for c in a.collections if isinstance(c, PolyCollection)
+             and any(len(p.vertices) for p in c.get_paths())]  # not the legend's empty one
+    assert len(bands) == 6  # one 2-sigma band per state and alpha
+    truth = axes[0].lines[0]
+    np.testing.assert_allclose(truth.get_ydata(), traces[0][1]["x_true"][:, 0])
+    assert truth.get_color() == F.TRUTH_COLOUR
+    assert all(F.TRUTH_COLOUR != F.style(i)["color"] for i in range(5))
+    lay = F.estimate_layout(traces[0][1])
+    assert lay["columns"] == [0, 1, 2] and lay["P"].shape == (21, 3, 3)
+    fig = F.trajectory_figure(traces, depth=2, depth_label="z (m)")
+    assert len(fig.axes) == 2 and fig.axes[1].yaxis_inverted()
+    assert fig.axes[1].get_ylabel() == "z (m)"
+    assert len(F.trajectory_figure(traces[:1]).axes) == 1  # no depth: the plane only
+
+
 # -- slow: end to end ---------------------------------------------------------------------------
 
 def _sweep(out: Path, model: str, metric: str, *extra) -> Path:
