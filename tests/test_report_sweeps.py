@@ -59,8 +59,12 @@ def test_report_of_a_file_models_sweeps(tmp_path, sweeps, capsys):
     # no study was run, and the paper's tables are not pretended
     assert not (tmp_path / "rep" / "study").exists()
     assert not re.search(r'id="table-[IVX]+"', html) and 'id="summary"' not in html
-    # one front figure for the scenario (both metrics), one divergence map per sweep
-    assert len(re.findall(r"<figcaption>Figure", html)) == 3
+    # one front figure per grid cell (initial range 3 m, 6 m; both metrics in each), one
+    # divergence map per sweep, a path and an estimates figure per sweep
+    assert len(re.findall(r"<figcaption>Figure", html)) == 2 + 2 + 4
+    titles = re.findall(r'<h3 id="front-\d+">([^<]*)</h3>', fronts)
+    assert [("initial range 3 m" in t, "initial range 6 m" in t) for t in titles] == [
+        (True, False), (False, True)]
 
 
 @pytest.mark.slow  # WeasyPrint lays out the whole report: half a minute

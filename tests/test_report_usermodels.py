@@ -79,6 +79,29 @@ def test_a_malformed_sweep_file_is_refused_by_field(tmp_path, field, value, what
         load_sweep(tmp_path)
 
 
+def test_a_grid_sweep_keeps_one_front_per_cell():
+    """Each (initial range, noise) cell's front is over that cell's runs alone; the
+    pooled points average all cells and say so (pooled)."""
+    from obsanalysis import __version__
+    from obsanalysis.study.sweep import front, sweep_configs
+
+    configs = sweep_configs("unicycle", "static", "O1", [0.2, 0.8], 1, {}, ranges=[3.0, 9.0])
+    records = {c.key(__version__): {"summary": {
+        "tracking_error": {"mean": c.scenario.initial_range + c.nmpc.alpha},
+        "estimation_error": {"mean": 0.1 * c.scenario.initial_range},
+        "ekf": {"diverged": False}}} for c in configs}
+    got = front(configs, records, {"tracking": 1.0, "estimation": 1.0})
+    assert got["pooled"] is True
+    by = {c["initial_range"]: c for c in got["cells"]}
+    assert set(by) == {3.0, 9.0}
+    assert [p["tracking_mean"] for p in by[3.0]["points"]] == pytest.approx([3.2, 3.8])
+    assert [p["tracking_mean"] for p in by[9.0]["points"]] == pytest.approx([9.2, 9.8])
+    assert by[3.0]["best"]["alpha"] == 0.2 and by[9.0]["best"]["alpha"] == 0.2
+    assert got["points"][0]["runs"] == 2  # the pooled point: both cells at alpha 0.2
+    plain = front(configs[:1], records, {"tracking": 1.0, "estimation": 1.0})
+    assert plain["pooled"] is False and plain["cells"][0]["points"] == plain["points"]
+
+
 def _trace(n: int, K: int = 20):
     import numpy as np
 
