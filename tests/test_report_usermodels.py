@@ -278,3 +278,16 @@ def test_a_failing_section_fails_the_command(user_sweeps, tmp_path, monkeypatch,
     assert errors[0] == ("error: report section 'trajectories' failed: ValueError: a "
                          "section that cannot be built")
     assert not (out / "report.html").exists()  # no older report passes for this one
+
+
+def test_each_rank_loss_condition_is_listed_once_with_all_its_explanations():
+    from obsanalysis.report.sections.models import _conditions
+
+    words = ["the generic rank is 2", "a = 0: a factor of det(O_p)",
+             "a = 0: conditions of the truncated matrix up to order 4", "b = 0: the speed"]
+    got = _conditions(words, ["a", "b"], ["A", None], lambda t: f"<{t}>")
+    assert got == [
+        {"words": "the generic rank is 2", "formula": None, "text": ""},
+        {"words": "a factor of det(O_p); conditions of the truncated matrix up to order 4",
+         "formula": "<A>", "text": "a"},
+        {"words": "b = 0: the speed", "formula": None, "text": "b"}]

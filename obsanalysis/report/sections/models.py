@@ -135,23 +135,21 @@ def _derivation(name: str, d: dict, math: MathRenderer) -> dict:
 
 
 def _conditions(words, plain, formulas, math) -> list:
-    """The rank-loss conditions as ``[{words, formula, text}]``: each condition with its
-    explanation (the entry of ``rank_loss_explained`` that starts ``"<condition> = 0:"``,
-    its prefix dropped where the formula is shown), and the explanations that belong to
-    no condition (the generic rank, a note) on their own."""
+    """The rank-loss conditions as ``[{words, formula, text}]``: each condition once, with
+    every explanation of it (the entries of ``rank_loss_explained`` that start
+    ``"<condition> = 0:"``, joined; their prefix dropped where the formula is shown), and
+    the explanations that belong to no condition (the generic rank, a note) on their own,
+    first."""
     out, used = [], set()
     for i, c in enumerate(plain):
         head = f"{c} = 0:"
-        j = next((k for k, w in enumerate(words) if k not in used and str(w).startswith(head)),
-                 None)
-        formula = math(formulas[i]) if i < len(formulas) else None
-        if j is not None:
-            used.add(j)
-            text = str(words[j])
-            words_i = text[len(head):].strip() if formula is not None else text
-        else:
-            words_i = ""
-        out.append({"words": words_i, "formula": formula, "text": c})
+        mine = [k for k, w in enumerate(words) if k not in used and str(w).startswith(head)]
+        used.update(mine)
+        formula = math(formulas[i]) if i < len(formulas) and formulas[i] else None
+        texts = [str(words[k])[len(head):].strip() for k in mine]
+        if formula is None and texts:
+            texts[0] = f"{head} {texts[0]}"
+        out.append({"words": "; ".join(texts), "formula": formula, "text": c})
     rest = [{"words": str(w), "formula": None, "text": ""} for k, w in enumerate(words)
             if k not in used]
     return rest + out
