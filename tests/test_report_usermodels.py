@@ -1,4 +1,4 @@
-"""The report of models nobody here wrote (issue 28): ``obsanalysis sweep`` then
+"""The report of models nobody here wrote: ``obsanalysis sweep`` then
 ``obsanalysis report --sweeps`` on model files with and without ``order``, of 2, 5 and 7
 states, with extra sensors; each model's own analysis (verdicts, unobservable
 directions, the block that decides the rank), its paths and per-state estimates, one

@@ -1,4 +1,4 @@
-"""The Python API as a user's script meets it (issue 28): models as objects and paths,
+"""The Python API as a user's script meets it: models as objects and paths,
 settings that repeat a run, failures that are not swallowed, errors in parameter names,
 threads, the working directory, and a script without a ``__main__`` guard."""
 
