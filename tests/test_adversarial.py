@@ -642,7 +642,7 @@ def test_jobs_is_bounded(tmp_path, capsys):
     assert not (tmp_path / "s").exists()
 
 
-# -- issue 16, second round ----------------------------------------------------------
+# -- hostile input, second round ------------------------------------------------------
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
@@ -691,9 +691,10 @@ def test_asymmetric_rate_limits_bind_every_solver_plan(tmp_path, solver):
     from obsanalysis.runtime.closed_loop import build, resolve
 
     path = example(tmp_path, edits=_rates("[-0.001, 3.0]", "[-3.0, 0.001]"))
-    c, model = resolve(make_settings({"nmpc": {"solver": solver}}, model=str(path),
-                                     target="static", metric="O1", alpha=0.5, seed=0))
-    nm = build(c, model).nmpc
+    run = resolve(make_settings({"nmpc": {"solver": solver}}, model=str(path),
+                                target="static", metric="O1", alpha=0.5, seed=0))
+    c = run.settings
+    nm = build(run).nmpc
     p = np.repeat(np.asarray(nm.problem.mf.p_default, float)[:, None], c.N, axis=1)
     u_prev = np.array([1.0, 1.0])
     for x0 in ([5.0, 0.0, 0.0], [0.0, 5.0, 1.5]):   # w_l would fall at -3/s without them

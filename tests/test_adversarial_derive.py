@@ -205,7 +205,7 @@ def test_model_undefined_everywhere_is_bad_input(tmp_path, capsys):
     assert code == 2 and one_line(err) and "undefined" in err and not out.exists()
 
 
-# -- issue 16, second round ----------------------------------------------------------
+# -- hostile input, second round ------------------------------------------------------
 
 EXAMPLES = ROOT / "examples"
 

@@ -58,8 +58,10 @@ def test_a_hint_names_its_parameter_too(tmp_path, capsys):
     ({"method": "numeric", "when": "u2=0"},
      "when needs the symbolic method (rank-loss conditions), not method='numeric'",
      ["--method", "numeric", "--when", "u2=0"]),
-    ({"max_order": 99}, "max_order must be an integer between 0 and 50",
-     ["--max-order", "99"]),
+    ({"max_order": 5000}, "max_order must be an integer between 0 and 1000",
+     ["--max-order", "5000"]),
+    ({"max_order": 5}, "max_order bounds order='auto' only, not a fixed order (3)",
+     ["--max-order", "5"]),
     ({"at": "x_r"}, "at: 'x_r' is not of the form name=value", ["--at", "x_r"]),
     ({"identify": "bogus"}, "identify: unknown parameter(s) bogus", ["--identify", "bogus"]),
 ])

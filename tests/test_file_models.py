@@ -24,9 +24,15 @@ FILES = ["auv_dvl.toml", "beacon_bearing_auv.toml", "diff_drive_compass.toml",
 # an empty cache. The slow tier runs the same checks with the default solver.
 IPOPT = {"nmpc": {"solver": "ipopt"}}
 
+# Model files default to the scale-free cost (metric_form = "information", normalise =
+# "each_plan"): alpha 0.5 then weighs the two terms' reachable variations equally, and a
+# vehicle may trade its approach for information (the vessel circles at alpha 0.5 and
+# 1e-2 alike). The checks that it approaches run at a tracking-heavy alpha.
+TRACKING_ALPHA = 0.9
+
 
 def _check_closed_loop(path, metric, target, settings=None):
-    r = oa.simulate(path, target=target, metric=metric, alpha=0.5, duration=12.0,
+    r = oa.simulate(path, target=target, metric=metric, alpha=TRACKING_ALPHA, duration=12.0,
                     settings=settings)
     s, z = r.summary, r.trajectory
     assert s["solver"]["failures"] == 0
@@ -60,8 +66,8 @@ def test_example_runs_closed_loop_with_the_default_solver(name, metric, target):
 
 @pytest.mark.parametrize("name", FILES)
 def test_example_approaches_the_target(name):
-    r = oa.simulate(str(EXAMPLES / name), target="static", metric="O2", alpha=0.5,
-                    duration=40.0, settings=IPOPT)
+    r = oa.simulate(str(EXAMPLES / name), target="static", metric="O2",
+                    alpha=TRACKING_ALPHA, duration=40.0, settings=IPOPT)
     e = r.trajectory["track_error"]
     assert e.min() < 0.5 * e[0]
 
@@ -141,7 +147,7 @@ def test_unmeasured_state_needs_the_full_filter(tmp_path, capsys):
 def test_full_filter_estimates_an_unmeasured_state(tmp_path):
     """v_y is not measured: the full filter estimates it from the range and the dynamics."""
     r = oa.simulate(str(_auv_without_dvl_y(tmp_path)), target="static", metric="O3",
-                    alpha=0.5, duration=30.0, settings=IPOPT)
+                    alpha=TRACKING_ALPHA, duration=30.0, settings=IPOPT)
     e = r.summary["ekf"]
     assert e["filter"] == "full" and e["states"] == ["x_r", "y_r", "v_x", "v_y"]
     assert e["fused"] == ["range", "v_x"]  # v_x by its DVL output

@@ -23,7 +23,10 @@ def test_lambda_min_closed_form():
 
 
 def test_o4_objective_matches_a_hand_computation():
-    c = make_settings(**{"model": "unicycle", "metric": "O4", "alpha": 0.0, "duration": 1.0})
+    # the plan's Gramian alone (gramian_prior = "none"; the default adds the filter's
+    # information, tested in tests/test_information.py)
+    c = make_settings({"nmpc": {"gramian_prior": "none"}},
+                      **{"model": "unicycle", "metric": "O4", "alpha": 0.0, "duration": 1.0})
     run = closed_loop.resolve(c)
     rc = run.settings
     b = closed_loop.build(run)

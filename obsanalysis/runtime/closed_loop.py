@@ -200,7 +200,7 @@ def _check_against_model(c: Settings, model, spec: PlantSpec):
                           f"(needs position states and parameters {', '.join(velocity)})")
 
 
-def _build_key(c: Settings) -> tuple:
+def _build_key(c: Settings, spec: PlantSpec) -> tuple:
     """What the built functions and the filter's layout (obsanalysis.runtime.sensors: noise, P0)
     depend on: everything but the run's own values (alpha, seed, initial state, target,
     duration)."""
@@ -208,7 +208,7 @@ def _build_key(c: Settings) -> tuple:
     nmpc = {k: v for k, v in s["nmpc"].items() if k != "alpha"}
     return json.dumps([d.model, d.model_options, d.range_std, d.state_std, d.est_init_std,
                        d.initial_std, nmpc, s["ekf"], c.simulation.dt,
-                       c.simulation.plant_substeps, plant(d.model).source], sort_keys=True)
+                       c.simulation.plant_substeps, spec.source], sort_keys=True)
 
 
 def rate_bounds(c: Settings, model) -> tuple[np.ndarray, np.ndarray]:
@@ -224,7 +224,7 @@ def rate_bounds(c: Settings, model) -> tuple[np.ndarray, np.ndarray]:
 def build(run: Run) -> Built:
     """Build (or reuse) the CasADi functions, filter and NLP for this run."""
     c, model, spec = run.settings, run.model, run.plant
-    key = _build_key(c)
+    key = _build_key(c, spec)
     if key in _BUILT:
         b = _BUILT[key]
         b.nmpc.reset()
@@ -317,7 +317,7 @@ def simulate(config: Settings | Run) -> tuple[dict, dict]:
                                 b.nmpc.rescue, run.settings.nmpc.solve_time_limit)
     finally:
         if b.nmpc.abandoned:  # its solver may still be held by an abandoned thread
-            _BUILT.pop(_build_key(run.settings), None)
+            _BUILT.pop(_build_key(run.settings, run.plant), None)
     summary["solver"]["abandoned_threads"] = int(b.nmpc.abandoned)
     summary["wall_time_s"] = time.perf_counter() - wall0
     return summary, arrays
