@@ -885,8 +885,8 @@ def test_interrupted_build_stops_the_compiler_and_leaves_no_temporary(tmp_path):
     fake.chmod(0o755)
     cache = tmp_path / "cache"
     code = ("from obsanalysis.nmpc.cache import compile_cached\n"
-            "compile_cached([('x', lambda fn: open(fn, 'w').write('int f(void){return 0;}'))],"
-            " ('-O1',))\n")
+            "compile_cached([('x', lambda d: open(d + 'x.c', 'w').write("
+            "'int f(void){return 0;}'))], ('-O1',))\n")
     env = {**os.environ, "CC": str(fake), "MARKER": str(marker),
            "OBSANALYSIS_CACHE": str(cache), "PYTHONPATH": str(Path(__file__).parent.parent)}
     p = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.DEVNULL,
@@ -921,7 +921,7 @@ def test_stale_build_directories_are_removed_by_the_next_build(tmp_path, monkeyp
     os.utime(old, (past, past))
     monkeypatch.setenv("CC", "/nonexistent-cc")
     monkeypatch.setattr(C.shutil, "which", lambda name: "/bin/false")
-    C.compile_cached([("x", lambda fn: Path(fn).write_text("int f(void){return 0;}"))],
+    C.compile_cached([("x", lambda d: Path(d, "x.c").write_text("int f(void){return 0;}"))],
                      ("-O1",))
     assert not old.exists() and fresh.exists()
 
