@@ -134,7 +134,7 @@ class SimulationResult:
         with their hashes); returns the directory, absolute."""
         from .results import check_run_dir, write_run
 
-        d = check_run_dir(Path(directory).absolute())
+        d = check_run_dir(_absolute(directory))
         write_run(d, self.summary, self.trajectory)
         return d
 
@@ -276,6 +276,15 @@ class ReportResult:
         return Path(self.paths["pdf"]) if "pdf" in self.paths else None
 
 
+def _absolute(path):
+    """``path`` made absolute against the working directory now (a later change of it, or
+    another thread's, cannot move the output); an empty or non-path value is returned as
+    it is, for the checks downstream to refuse by name."""
+    if isinstance(path, (str, os.PathLike)) and str(os.fspath(path)).strip():
+        return Path(os.fspath(path)).absolute()
+    return path
+
+
 # -- models as arguments ---------------------------------------------------------------------
 
 def load_model(name_or_path, **options):
@@ -404,7 +413,7 @@ def simulate(model=None, target: str | None = None, metric: str | None = None,
                           config_path=config_path)
     run = resolve(config)  # model-dependent checks first
     if out_dir is not None:
-        out_dir = Path(out_dir).absolute()  # where the caller meant, whatever happens next
+        out_dir = _absolute(out_dir)  # where the caller meant, whatever happens next
         check_run_dir(out_dir)
     summary, arrays = _simulate(run)
     if out_dir is not None:
@@ -465,7 +474,7 @@ def run_study(tables="all", out_dir="study", **options) -> StudyResult:
     from .study.pipeline import run_study as _run
 
     with _settings_file(options) as opts:
-        path = _run(tables, Path(out_dir).absolute(),
+        path = _run(tables, _absolute(out_dir),
                     progress=opts.pop("progress", False), **opts)
     return StudyResult.read(path)
 
@@ -486,7 +495,7 @@ def run_sweep(model, target: str = "static", metric: str = "O1", alphas="0:1:11"
 
     spec = model_argument(model)
     with _settings_file(options) as opts:
-        path = _run(spec, target, metric, alphas, Path(out_dir).absolute(),
+        path = _run(spec, target, metric, alphas, _absolute(out_dir),
                     progress=opts.pop("progress", False), **opts)
     return SweepResult.read(path)
 
