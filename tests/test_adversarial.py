@@ -454,7 +454,7 @@ def test_a_hung_solver_in_the_closed_loop_goes_to_ipopt(monkeypatch):
     s = summary["solver"]
     assert s["killed"] == 1 and s["abandoned_threads"] == 1 and s["name"] == "ipopt"
     assert s["failures"] == 0 and np.all(arrays["solver_ok"])
-    assert closed_loop._build_key(rc) not in closed_loop._BUILT  # rebuilt next time
+    assert closed_loop._build_key(rc, run.plant) not in closed_loop._BUILT  # rebuilt next time
 
 
 def test_non_finite_start_is_not_given_to_the_solver():

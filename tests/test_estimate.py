@@ -355,7 +355,17 @@ def test_an_older_run_file_says_what_it_lacks(tmp_path):
 def test_an_old_trajectory_without_the_full_estimate_is_named(tmp_path):
     r = oa.simulate("unicycle", metric="O1", duration=0.4)
     arrays = {k: v for k, v in r.trajectory.items() if k not in ("pos_est", "P_pos", "y")}
-    results.write_run(tmp_path / "run", r.summary, arrays)
+    with pytest.raises(InputError, match="arrays pos_est, P_pos, y are missing"):
+        results.write_run(tmp_path / "run", r.summary, arrays)  # today's writer refuses it
+    # an older writer's file, hashes and all
+    d = tmp_path / "run"
+    d.mkdir()
+    data = results._npz_bytes(arrays)
+    files = {results.TRAJECTORY: results.sha256(data)}
+    summary = results.finite_json({**r.summary, "files": files})
+    summary["content_hash"] = results._content_hash(summary)
+    (d / results.TRAJECTORY).write_bytes(data)
+    (d / results.SUMMARY).write_text(json.dumps(summary))
     with pytest.raises(results.CorruptResult,
                        match="arrays pos_est, P_pos, y are missing") as e:
         results.read_run(tmp_path / "run")

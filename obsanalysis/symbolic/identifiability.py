@@ -68,6 +68,7 @@ from ..model import Model
 from . import rowspace as rs
 from . import taylor as T
 from .points import PointSpec, draw_point
+from .precision import WIDER_SCALES
 from .symmetries import Direction, directions
 
 POINTS = 2            # independent random points for every rank
@@ -469,7 +470,7 @@ def _field_for(aug: Augmented, checks, rng, source):
 def _evaluate_points(source, aug, field, order, checks, seed, n_points):
     """Blocks of O (and check gradients) at ``n_points`` points; redraws unusable ones."""
     rng = np.random.default_rng(seed)
-    out, tries, scales = [], 0, [1, *T.WIDER_SCALES]
+    out, tries, scales = [], 0, [1, *WIDER_SCALES]
     while len(out) < n_points:
         tries += 1
         if tries > 10 * n_points + 10:  # none usable so far: a wider box (sqrt(psi - 5))

@@ -49,7 +49,7 @@ import numpy as np
 import sympy as sp
 
 from ..errors import InputError, ObsError
-from .precision import DPS, RANK_RTOL
+from .precision import DPS, RANK_RTOL, WIDER_SCALES
 
 RANK_POINTS = 3         # random points for the generic rank
 _NUM_RANGE = 10**6      # numerators of random rationals in [-_NUM_RANGE, _NUM_RANGE]
@@ -262,11 +262,6 @@ def random_real_point(symbols, rng, positive=False):
     """mpf values for ``symbols``: uniform in [-2, 2] (or [0.1, 2] if ``positive``)."""
     lo = 0.1 if positive else -2.0
     return [mpmath.mpf(float(rng.uniform(lo, 2.0))) for _ in symbols]
-
-
-WIDER_SCALES = (10.0, 100.0, 1000.0)
-"""Where no point of [-2, 2] is usable (a model defined on part of the space only, e.g.
-``sqrt(psi - 5)``), the points are drawn again from boxes this many times wider."""
 
 
 def evaluate_at_random(fun, symbols, rng, tries: int = 20):

@@ -58,10 +58,6 @@ from .precision import DPS
 P = 2**61 - 1           # Mersenne prime of the exact field; P % 4 == 3
 
 
-WIDER_SCALES = (10, 100, 1000)
-"""Where no point is usable, the real field's points are drawn again this many times
-larger (a model defined on part of the space only, e.g. ``sqrt(psi - 5)``)."""
-
 EXP_MAX_ARG = 10_000
 """Largest ``|g|`` of an ``exp(g)`` evaluated (``exp(1e4)`` has 4343 digits); beyond it
 the point is redrawn: a nested ``exp(exp(...))`` would need memory without bound."""
