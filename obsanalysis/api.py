@@ -630,6 +630,10 @@ def render_report(study=None, out_dir="reports", formats=("html", "pdf"), *, swe
                  else None if study is None else Path(study))
     dirs = _sweep_dirs(sweeps)
     dirs = parse_sweep_dirs(dirs) if isinstance(dirs, str) else dirs
+    from .report.load import load_sweeps, read_study
+
+    raw = read_study(directory) if directory is not None else None  # malformed: refused
+    load_sweeps(dirs or [])  # before anything is derived or written
     if derivations is True:
         from .diskcache import DiskCache
         from .report.render import remove_reports
@@ -651,11 +655,10 @@ def render_report(study=None, out_dir="reports", formats=("html", "pdf"), *, swe
     elif derivations is False:
         derivations = None
     if directory is not None and "study_raw" not in options:
-        from .report.load import read_study
         from .study.tables import recheck
 
         # the claims and intervals the report shows are recomputed from the runs
-        options["study_raw"] = recheck(read_study(directory), directory)
+        options["study_raw"] = recheck(raw, directory)
     return ReportResult(_render(directory, out_dir, formats=tuple(formats),
                                 derivations=derivations, sweeps=dirs or None, **options))
 
