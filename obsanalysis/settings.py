@@ -204,9 +204,11 @@ class Settings:
 
     @property
     def label(self) -> str:
-        """``model target metric alpha=.. seed=..``: the run in messages and progress."""
+        """``model target metric alpha=.. seed=..``: the run in messages and progress
+        (with ``r0=..`` when it sets its initial range: one cell of a sweep's grid)."""
         s, n = self.scenario, self.nmpc
-        return f"{s.model} {s.target} {n.metric} alpha={n.alpha:g} seed={s.seed}"
+        r0 = "" if s.initial_range is None else f" r0={s.initial_range:g}"
+        return f"{s.model} {s.target} {n.metric} alpha={n.alpha:g}{r0} seed={s.seed}"
 
     def replace(self, **changes) -> Settings:
         """A copy with fields changed, by bare name (``alpha=0.3``) or a whole part
