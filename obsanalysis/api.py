@@ -50,6 +50,7 @@ class Stats:
 
     @classmethod
     def of(cls, d) -> Stats:
+        """The statistics of a ``summary.json`` block (a dict; anything else: all None)."""
         d = d if isinstance(d, dict) else {}
         return cls(**{k: (None if d.get(k) is None else float(d[k]))
                       for k in ("mean", "min", "max", "final")})
@@ -115,10 +116,12 @@ class SimulationResult:
 
     @property
     def key(self) -> str:
+        """The run's cache key (of the request it ran, ``summary["key"]``)."""
         return str(self.summary.get("key"))
 
     @property
     def states(self) -> list:
+        """The model's state names, in the order of ``trajectory["x_true"]``'s columns."""
         return list(self.summary.get("config", {}).get("state_names") or [])
 
     def plot(self, what=("path", "errors", "inputs")):
@@ -229,6 +232,8 @@ class SweepResult(_Written):
 
     @property
     def pooled(self) -> bool:
+        """True when :attr:`points` pool several grid cells (a sweep over ranges or noise
+        levels): compare :attr:`cells`, never these, with another sweep."""
         return bool(self.data.get("pooled"))
 
     @property
