@@ -27,7 +27,11 @@ def build_models(ctx: Context) -> dict | None:
             seen.setdefault(str(facts.get("name") or t.model), (facts, t.model))
     for sw in ctx.extra.get("sweeps") or []:
         if sw.facts:
-            seen.setdefault(sw.label, (sw.facts, sw.model))
+            copy = sw.raw.get("model_file") if isinstance(sw.raw.get("model_file"), dict) \
+                else None  # the report analyses the copy kept beside the sweep
+            where = (f"{sw.model}, analysed from the copy {sw.path / copy['copy']} the sweep "
+                     "kept" if copy else sw.model)
+            seen.setdefault(sw.label, (sw.facts, where))
     items = []
     for name, (facts, source) in seen.items():
         units = facts.get("units") or {}
