@@ -291,3 +291,20 @@ def test_each_rank_loss_condition_is_listed_once_with_all_its_explanations():
         {"words": "a factor of det(O_p); conditions of the truncated matrix up to order 4",
          "formula": "<A>", "text": "a"},
         {"words": "b = 0: the speed", "formula": None, "text": "b"}]
+
+
+def test_the_sweep_command_prints_each_cell_with_alphas_apart(capsys):
+    from obsanalysis.commands.sweep import print_front
+
+    pt = {"runs": 2, "tracking_ci95": [6.6, 7.2], "estimation_ci95": [0.0034, 1.05],
+          "tracking_mean": 6.9, "estimation_mean": 0.0586, "divergence_fraction": 0.0,
+          "pareto": True}
+    cell = {"initial_range": 4.0, "range_std": 0.1, "best": dict(pt, alpha=1e-5, objective=7.0),
+            "points": [dict(pt, alpha=1e-5), dict(pt, alpha=1e-4),
+                       {"alpha": 0.5, "runs": 0}]}
+    print_front(cell, {"ranges": [4.0, 8.0], "noises": None})
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "-- initial range 4 m: best alpha 1e-05 (objective 7.0000)"
+    rows = out[2:]
+    assert [r.split()[0] for r in rows] == ["1e-05", "0.0001", "0.5"]
+    assert "0.003400" in rows[0] and rows[2].split()[1] == "missing"

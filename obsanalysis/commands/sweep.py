@@ -52,7 +52,7 @@ def print_front(cell: dict, res: dict) -> None:
     where = [f"initial range {cell['initial_range']:g} m"
              if cell.get("initial_range") is not None else "",
              f"range noise {cell['range_std']:g} m" if cell.get("range_std") is not None
-             and (res.get("noises") or res.get("ranges")) else ""]
+             and res.get("noises") else ""]
     where = [w for w in where if w]
     if res.get("ranges") or res.get("noises"):
         b = cell.get("best")
