@@ -42,4 +42,5 @@ def build_summary(ctx: Context) -> dict | None:
 def build_notes(ctx: Context) -> dict:
     """How to read the report, and what could not be rendered (math shown as text, bad runs)."""
     bad = [(t.id, r) for t in ctx.study.tables for r in t.runs if not r.ok or r.problem]
-    return {"math_failures": list(ctx.math.failures), "bad_runs": bad, "ratio": RATIO}
+    return {"math_failures": list(ctx.math.failures), "bad_runs": bad, "ratio": RATIO,
+            "paper": bool(ctx.study.tables)}  # the notes on the paper's tables need them
