@@ -22,6 +22,27 @@ def run(args) -> int:
     print(f"{r.settings.label}: "
           f"estimation error max {e['max']:.4f} mean {e['mean']:.4f} m, tracking error "
           f"min {tr['min']:.4f} mean {tr['mean']:.4f} m, solve median {s['median_ms']:.2f} ms, "
-          f"{s['failures']} failures, EKF {'DIVERGED' if summary['ekf']['diverged'] else 'ok'}"
-          f" -> {args.out}")
+          f"{solver_words(s)}{compiled_words(summary)}, "
+          f"EKF {'DIVERGED' if summary['ekf']['diverged'] else 'ok'} -> {args.out}")
     return 0
+
+
+def solver_words(s: dict) -> str:
+    """``"0 failures"``, and how many steps IPOPT solved when another solver handed them
+    over (``"0 failures, 128 of 200 steps by IPOPT"``), and an ``auto`` switch with its
+    reason, from a summary's ``solver`` block."""
+    words = f"{s['failures']} failures"
+    by_ipopt, n = int(s.get("ran", {}).get("ipopt", 0)), int(s.get("n_solves", 0))
+    d = s.get("auto_decision") or {}
+    if s.get("retries") or "switched" in d:
+        words += f", {by_ipopt} of {n} steps by IPOPT"
+    if "switched" in d:
+        words += (f" (auto: {d['picked']} switched to {d['switched']} at step "
+                  f"{d['at_step']}: {d['why']})")
+    return words
+
+
+def compiled_words(summary: dict) -> str:
+    """``", 14.2 s compiling (not in wall time)"`` when the run compiled libraries."""
+    c = float(summary.get("compile_time_s") or 0.0)
+    return f", {c:.1f} s compiling (not in wall time)" if c > 0 else ""

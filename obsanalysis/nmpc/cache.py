@@ -5,15 +5,25 @@ A library is keyed by a hash of its C source, the compiler flags, the CasADi ver
 ``.sha256`` sidecar (:func:`_seal`); a library whose sidecar does not match is rebuilt
 (:func:`library_intact`), and so is one that fails to load (:func:`load`). The cache is
 pruned to :data:`CACHE_CAP_BYTES`, oldest first, after each build.
+
+A compile (a library not in the cache) is announced before it starts, in one line on
+stderr naming what it is for (:func:`building`, e.g. the NMPC's model, metric, solver and
+stages) and the libraries; its seconds are added to that :class:`CompileRecord`, which the
+closed loop reports as ``compile_time_s``.
 """
 
 from __future__ import annotations
 
+import contextvars
 import hashlib
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import casadi as ca
@@ -27,6 +37,58 @@ CACHE_CAP_BYTES = 2 * 1024**3
 def cache_dir() -> Path:
     """Compiled NLPs: ``$OBSANALYSIS_CACHE/nmpc``, else ``~/.cache/obsanalysis/nmpc``."""
     return user_cache_root() / "nmpc"
+
+
+@dataclass
+class CompileRecord:
+    """What the compiles inside one :func:`building` are for, and what they cost."""
+
+    what: str
+    seconds: float = 0.0  # spent compiling libraries that were not in the cache
+    libraries: list = field(default_factory=list)  # their stems
+    parent: CompileRecord | None = field(default=None, repr=False)
+
+
+_BUILDING: contextvars.ContextVar = contextvars.ContextVar("obsanalysis_building",
+                                                           default=None)
+
+
+@contextmanager
+def building(what: str):
+    """Name what the compiles inside are for (``"auv_dvl O3: solver sqp, 20 stages"``);
+    yields the :class:`CompileRecord` that totals their time (an enclosing record gets
+    the time too)."""
+    rec = CompileRecord(what, parent=_BUILDING.get())
+    token = _BUILDING.set(rec)
+    try:
+        yield rec
+    finally:
+        _BUILDING.reset(token)
+
+
+def notice(what: str, where: str, how: str = "") -> str:
+    """The one line announcing a compile (also the study's, before its first runs)."""
+    return (f"compiling {what} to C once ({where}){': ' + how if how else ''}; "
+            f"later runs load them from the cache")
+
+
+@contextmanager
+def compiling(stems):
+    """Announce the compile of the libraries ``stems`` on stderr before it starts and add
+    its seconds to the current :func:`building` record (and the ones enclosing it)."""
+    rec = _BUILDING.get()
+    what = rec.what if rec is not None else "NMPC functions"
+    print(notice(f"{what} [{', '.join(stems)}]", f"not in the cache {cache_dir()}"),
+          file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        dt = time.perf_counter() - t0
+        while rec is not None:
+            rec.seconds += dt
+            rec.libraries.extend(stems)
+            rec = rec.parent
 
 
 def _cpu_signature() -> str:
@@ -134,19 +196,23 @@ def compile_cached(sources, flags, link=()) -> dict | None:
             finally:
                 os.chdir(cwd)
             jobs = max(1, os.cpu_count() or 1)
-            while todo or running:
-                while todo and len(running) < jobs:
-                    src, so = todo.pop(0)
-                    out = src.with_suffix(".so")
-                    running.append((subprocess.Popen(
-                        [cc, "-fPIC", "-shared", *flags, str(src), "-o", str(out), *link],
-                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL), out, so))
-                proc, out, so = running.pop(0)
-                if proc.wait(timeout=600) != 0:
-                    return None
-                os.replace(out, so)  # atomic: concurrent builders never see half a file
-                _seal(so)
-                built = True
+            if todo:
+                with compiling([src.stem for src, _ in todo]):
+                    while todo or running:
+                        while todo and len(running) < jobs:
+                            src, so = todo.pop(0)
+                            out = src.with_suffix(".so")
+                            running.append((subprocess.Popen(
+                                [cc, "-fPIC", "-shared", *flags, str(src), "-o", str(out),
+                                 *link],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
+                                out, so))
+                        proc, out, so = running.pop(0)
+                        if proc.wait(timeout=600) != 0:
+                            return None
+                        os.replace(out, so)  # atomic: concurrent builders never see half
+                        _seal(so)
+                        built = True
         if built:
             prune()
         return libs

@@ -10,8 +10,14 @@ attempts, from the same warm start (the shifted previous plan and multipliers):
 3. the shifted previous plan, clipped to the bounds (never fails).
 
 The step's :class:`SolveResult` names the attempt that produced its input (``solver``);
-the closed loop counts them per run. Solvers are not thread-safe (IPOPT with MUMPS): run
-closed loops in processes.
+the closed loop counts them per run. With ``solver = "auto"`` the primary solver is
+judged on the first :data:`~.presets.AUTO_WINDOW` solves of every run
+(:func:`.presets.auto_rule`): one that handed most of them to IPOPT is dropped for the rest
+of the run (:meth:`NMPC.auto_decision` says what was decided and why); the next run
+(:meth:`NMPC.reset`) starts with it again, so a run's numbers depend on its configuration
+only. Building the primary solver announces and times its compiles
+(:func:`.cache.building`; :attr:`NMPC.compile_time_s`). Solvers are not thread-safe
+(IPOPT with MUMPS): run closed loops in processes.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from ..errors import ConfigError
 from ..runtime.ekf import EKFFunctions
 from ..settings import SOLVERS
 from . import presets, solvers
+from .cache import building
 from .isolated import SolverTimeout
 from .problem import Problem
 from .solvers import ipopt as ipopt_solvers
@@ -110,18 +117,27 @@ class NMPC:
         self._epoch = 0  # bumped by abandon(): a late solve then changes nothing
         self.abandoned = 0
         self.solver, self.solver_name, self.compiled = self.ipopt, "ipopt", False
+        self.compile_time_s = 0.0  # compiling libraries the cache lacked (cache.building)
         for i, kind in enumerate(kinds):
             if kind == "ipopt":
                 break
             try:
-                self.solver, self.compiled = solvers.primary(kind, solvers.Build(
-                    self.problem, nlp, max_iter, tol, opts, self.fixed_p, timeout,
-                    solver == "auto"))
+                with building(f"{mf.name} {metric}: solver {kind}, {N} stages") as rec:
+                    try:
+                        self.solver, self.compiled = solvers.primary(kind, solvers.Build(
+                            self.problem, nlp, max_iter, tol, opts, self.fixed_p, timeout,
+                            solver == "auto"))
+                    finally:
+                        self.compile_time_s += rec.seconds
                 self.solver_name = kind
                 break
             except ConfigError:
                 if i == len(kinds) - 1 or solver != "auto":
                     raise
+        self.auto = solver == "auto"  # only then is the primary judged on the run
+        self._solves = self._handed = 0  # solves of this run; of them, primary failures
+        self._decision = None  # presets.auto_rule's, once made
+        self._switched_from = None  # (name, solver) the rule dropped in this run
         if timeout is not None and getattr(self.solver, "isolated", None) is None:
             able = " or ".join(repr(k) for k in presets.ISOLATED)
             raise ConfigError(f"solver_timeout needs the solver {able} (this NMPC "
@@ -174,8 +190,15 @@ class NMPC:
         with self._lock:
             self._epoch += 1
             self.abandoned += 1
+            if self.auto and self.solver is not self.ipopt:
+                self._decision = {
+                    "picked": self.solver_name, "switched": presets.FALLBACK,
+                    "why": f"the solve of step {self._solves} passed the time limit "
+                           f"({self.time_limit:g} s)", "at_step": int(self._solves),
+                    "window": presets.AUTO_WINDOW, "retried": int(self._handed)}
             self.ipopt = ipopt_solvers.make(*self._ipopt_build)
             self.solver, self.solver_name = self.ipopt, "ipopt"
+            self._switched_from = None  # never back to a solver a thread may hold
 
     def rescue(self, request: dict) -> SolveResult:
         """Solve ``request`` (the keywords of :meth:`solve`) after :meth:`abandon`, with
@@ -186,8 +209,42 @@ class NMPC:
         res.status = f"time limit {self.time_limit:g} s passed; ipopt: {res.status}"
         return res
 
+    def auto_decision(self) -> dict | None:
+        """What ``"auto"`` decided in this run about its primary solver, and why
+        (:func:`.presets.auto_rule`, or :func:`.presets.auto_undecided` before it decided);
+        None for an explicit solver (never switched)."""
+        if not self.auto:
+            return None
+        if self._decision is not None:
+            return dict(self._decision)
+        picked = self._switched_from[0] if self._switched_from else self.solver_name
+        return presets.auto_undecided(picked, self._solves, self._handed)
+
+    def _judge(self, handed: bool) -> None:
+        """Count one solve of this run for ``"auto"``'s rule; switch to IPOPT when it
+        says so (called under the lock)."""
+        if not self.auto or self.solver is self.ipopt:
+            return
+        self._solves += 1
+        self._handed += bool(handed)
+        if self._decision is not None:
+            return
+        d = presets.auto_rule(self.solver_name, self._solves, self._handed)
+        if d is None:
+            return
+        self._decision = d
+        if "switched" in d:
+            self._switched_from = (self.solver_name, self.solver)
+            self.solver, self.solver_name = self.ipopt, presets.FALLBACK
+
     def reset(self):
-        """Forget the warm start (a new run begins); solvers with a memory start anew."""
+        """Forget the warm start (a new run begins); solvers with a memory start anew.
+        A primary solver that ``"auto"`` dropped in the last run is tried again."""
+        if self._switched_from is not None:
+            self.solver_name, self.solver = self._switched_from
+            self._switched_from = None
+        self._solves = self._handed = 0
+        self._decision = None
         self._plan = None
         self._lam_x[:] = 0
         self._lam_g[:] = 0
@@ -279,6 +336,7 @@ class NMPC:
         with self._lock:
             if epoch != self._epoch:  # given up on by the watchdog: leave everything as is
                 raise Abandoned
+            self._judge(retried)
             if not ok:
                 return self._fallback(u_prev, iters, ms, status, retried, killed)
             self._plan = w

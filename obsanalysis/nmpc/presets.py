@@ -5,6 +5,12 @@ the controller tries it, then the robust IPOPT, then the shifted plan. ``"auto"`
 model size and metric; names of dropped options stay accepted and map to what replaced
 them.
 
+``"auto"`` is also judged on the run: after the first :data:`AUTO_WINDOW` solves, a primary
+solver that handed more than :data:`AUTO_SWITCH_SHARE` of them to the next attempt (IPOPT)
+is dropped for the rest of the run, which IPOPT solves alone (:func:`auto_rule`; the
+decision and its reason are in the run summary's ``solver.auto_decision``). An explicit
+name is never switched.
+
 =================  ===================================================================
 name               primary solver
 =================  ===================================================================
@@ -12,7 +18,8 @@ name               primary solver
                    metrics O1, O2, O3 (``fatrop`` without a C compiler or DAQP);
                    larger models (the fish): ``sqp-stages`` for O1 and O2
                    (``fatrop-stages`` with ``solver_timeout``, ``ipopt-stages``
-                   without a C compiler), ``ipopt`` for O3; O4: ``ipopt``
+                   without a C compiler), ``ipopt`` for O3; O4: ``ipopt``; kept only
+                   while it solves its steps (:func:`auto_rule`)
 ``sqp``            the compiled SQP (:mod:`.solvers.sqp`), CasADi's Hessian of the whole
                    rollout; needs a C compiler and DAQP
 ``sqp-stages``     the compiled SQP with the stage-assembled exact Hessian (first step,
@@ -96,3 +103,42 @@ def primary(name: str, metric: str, nx: int, isolated: bool = False) -> list[str
     if metric in STAGE_METRICS:
         return [k for k in AUTO_STAGES if not isolated or k in ISOLATED or k == "ipopt"]
     return ["ipopt"]
+
+
+AUTO_WINDOW = 20
+"""``"auto"`` judges its primary solver on this many solves at the start of every run."""
+
+AUTO_SWITCH_SHARE = 0.5
+"""... and drops it when more than this share of them went to the next attempt."""
+
+FALLBACK = "ipopt"
+"""The attempt after the primary solver, and what ``"auto"`` switches to."""
+
+
+def auto_rule(picked: str, solves: int, retried: int, window: int = AUTO_WINDOW,
+              share: float = AUTO_SWITCH_SHARE) -> dict | None:
+    """The decision on ``"auto"``'s primary ``picked`` after ``solves`` solves of a run,
+    ``retried`` of which the primary handed to :data:`FALLBACK`; None until ``window``
+    solves were made. ``{"picked", "switched" or "kept", "why", "at_step", "window",
+    "retried"}``: ``at_step`` is the first step the decision applies to."""
+    if solves < window:
+        return None
+    switch = retried > share * window
+    return {"picked": picked, ("switched" if switch else "kept"):
+            FALLBACK if switch else picked,
+            "why": f"{retried} of the first {window} steps went to {FALLBACK}"
+                   f" ({'more' if switch else 'not more'} than {share:.0%})",
+            "at_step": int(solves), "window": int(window), "retried": int(retried)}
+
+
+def auto_undecided(picked: str, solves: int, retried: int,
+                   window: int = AUTO_WINDOW) -> dict:
+    """The record of a run that ended before :func:`auto_rule` decided (or whose primary
+    is IPOPT itself, with nothing to hand over)."""
+    if picked == FALLBACK:
+        why = f"auto picked {FALLBACK} (no other attempt to hand steps to)"
+    else:
+        why = (f"the run's {solves} steps are fewer than the {window} the rule measures "
+               f"({retried} went to {FALLBACK})")
+    return {"picked": picked, "kept": picked, "why": why, "at_step": None,
+            "window": int(window), "retried": int(retried)}

@@ -233,10 +233,16 @@ def simulate(config: Settings | Run) -> tuple[dict, dict]:
     (:func:`resolve`). The loop (:func:`_loop`) yields its NMPC solves;
     :func:`watchdog.drive` bounds each by ``nmpc.solve_time_limit`` (a step past it is
     solved again by IPOPT and counted in ``killed``).
+
+    ``compile_time_s`` is what building this run compiled (the C libraries the compile
+    cache lacked; 0 when the build was cached or reused) and ``wall_time_s`` the run's
+    time without it.
     """
     wall0 = time.perf_counter()
     run = config if isinstance(config, Run) else resolve(config)
+    fresh = _build_key(run.settings) not in _BUILT
     b = build(run)
+    compile_s = float(b.nmpc.compile_time_s) if fresh else 0.0
     try:
         summary, arrays = drive(_loop(run, b), lambda req: b.nmpc.solve(**req),
                                 b.nmpc.rescue, run.settings.nmpc.solve_time_limit)
@@ -244,7 +250,9 @@ def simulate(config: Settings | Run) -> tuple[dict, dict]:
         if b.nmpc.abandoned:  # its solver may still be held by an abandoned thread
             _BUILT.pop(_build_key(run.settings), None)
     summary["solver"]["abandoned_threads"] = int(b.nmpc.abandoned)
-    summary["wall_time_s"] = time.perf_counter() - wall0
+    summary["solver"]["auto_decision"] = b.nmpc.auto_decision()  # after a time limit too
+    summary["compile_time_s"] = compile_s
+    summary["wall_time_s"] = max(0.0, time.perf_counter() - wall0 - compile_s)
     return summary, arrays
 
 
@@ -363,7 +371,9 @@ def _loop(run: Run, b: Built):
                    "n_solves": int(K),
                    # which attempt's plan was applied (nmpc.controller), steps per name
                    "ran": {str(n): int(m) for n, m in zip(*np.unique(ran, return_counts=True))},
-                   "failures_per_1000": float(1000 * (~solver_ok).mean()) if K else 0.0},
+                   "failures_per_1000": float(1000 * (~solver_ok).mean()) if K else 0.0,
+                   # "auto" only: its primary kept or switched to IPOPT, and why
+                   "auto_decision": b.nmpc.auto_decision()},
         "ekf": {"filter": sens.kind, "states": [model.state_names[i] for i in est],
                 "fused": list(sens.names),
                 "diverged": bool(diverged), "divergence_time": t_div,
@@ -374,6 +384,7 @@ def _loop(run: Run, b: Built):
                 "nees_bound": c.divergence.nees_bound,
                 "fraction_above_bound": float(np.mean(nees_k > c.divergence.nees_bound)),
                 "consistency": _consistency(nees_k, len(pos), c.divergence.nees_bound)},
+        "compile_time_s": 0.0,  # set by simulate
         "wall_time_s": 0.0,  # set by simulate
     }
     arrays = {

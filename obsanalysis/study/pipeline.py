@@ -87,18 +87,20 @@ def compile_notice(configs) -> str | None:
     """The line to print before runs that will compile the solver libraries, else None.
 
     The NMPC's C libraries live in one cache directory (``$OBSANALYSIS_CACHE/nmpc``);
-    when it holds none, the first runs compile them, which takes minutes.
+    when it holds none, the first runs compile them, which takes minutes. Each compile
+    of a library the cache lacks is also announced by the run that makes it, in the same
+    words (:func:`obsanalysis.nmpc.cache.notice`), naming its model, metric and solver.
     """
     from ..nmpc import cache_dir
+    from ..nmpc.cache import notice
 
     d = cache_dir()
     if any(d.glob("*.so")) if d.is_dir() else False:
-        return None
+        return None  # each compile still announces itself (nmpc.cache.compiling)
     models = dict.fromkeys(c.scenario.model for c in configs)
     slow = sorted(m for m in models if plant(m).slow_build)
     how = f"a few minutes, mostly the {', '.join(slow)} models" if slow else "about a minute"
-    return (f"compiling the NMPC solver libraries to C once (empty cache {d}): {how}; "
-            f"later runs load them from the cache")
+    return notice("the NMPC solver libraries", f"empty cache {d}", how)
 
 
 def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, scheduler=None,
