@@ -1,7 +1,8 @@
 """``solver = "auto"`` judged on the run (nmpc.presets.auto_rule), compile announcements
 and ``compile_time_s`` (nmpc.cache.building), and the summary line that counts retries.
 
-Fast: the primary solver is a fake (no compile); IPOPT, the next attempt, is real.
+Fast: the primary solver is a fake (no compile); IPOPT, the next attempt, is real; the
+rule's window is shortened to 20 steps so that the runs stay short.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ class FakePrimary:
 def fake(monkeypatch):
     """Install a FakePrimary as every primary solver of builds made from now on."""
     monkeypatch.setattr(closed_loop, "_BUILT", {})  # builds of this test only
+    monkeypatch.setattr(presets, "AUTO_WINDOW", 20)
     holder = {}
 
     def install(fail=(), delay=0.0):
@@ -69,12 +71,15 @@ def fake(monkeypatch):
 
 
 def test_the_rule_switches_above_half_of_the_window():
-    assert presets.auto_rule("sqp", presets.AUTO_WINDOW - 1, 19) is None
-    kept = presets.auto_rule("sqp", 20, 10)
-    assert kept["kept"] == "sqp" and "switched" not in kept
-    d = presets.auto_rule("sqp", 20, 11)
-    assert d["switched"] == "ipopt" and d["at_step"] == 20 and d["retried"] == 11
-    assert d["why"].startswith("11 of the first 20 steps went to ipopt")
+    w = presets.AUTO_WINDOW
+    assert w == 50 and presets.AUTO_SWITCH_SHARE == 0.5
+    assert presets.auto_rule("sqp", w - 1, w - 1) is None
+    kept = presets.auto_rule("sqp", w, w // 2)
+    assert kept["kept"] == "sqp" and "switched" not in kept and kept["at_step"] == w
+    d = presets.auto_rule("sqp", w, w // 2 + 1)
+    assert d["switched"] == "ipopt" and d["at_step"] == w and d["retried"] == w // 2 + 1
+    assert d["why"].startswith(f"{w // 2 + 1} of the first {w} steps went to ipopt")
+    assert presets.auto_rule("sqp", 20, 11, window=20)["switched"] == "ipopt"
 
 
 def test_auto_switches_a_primary_that_hands_most_steps_to_ipopt(fake):

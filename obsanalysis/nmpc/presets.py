@@ -105,22 +105,31 @@ def primary(name: str, metric: str, nx: int, isolated: bool = False) -> list[str
     return ["ipopt"]
 
 
-AUTO_WINDOW = 20
-"""``"auto"`` judges its primary solver on this many solves at the start of every run."""
+AUTO_WINDOW = 50
+"""``"auto"`` judges its primary solver on this many solves at the start of every run
+(10 s at the default 0.2 s step). Not fewer: a model file's SQP often hands the first
+steps of a run to IPOPT and then solves nearly all the others (the 3-D vehicle of
+``examples/vehicle_3d_depth.toml`` on O3, static target: 13 of the first 20 steps, 13 of
+the first 50, 23 of 300), and there it is ten times faster than IPOPT alone."""
 
 AUTO_SWITCH_SHARE = 0.5
-"""... and drops it when more than this share of them went to the next attempt."""
+"""... and drops it when more than this share of them went to the next attempt. The rule
+counts steps, not milliseconds, so that a run stays a function of its configuration (a
+timing rule would decide differently on a loaded machine)."""
 
 FALLBACK = "ipopt"
 """The attempt after the primary solver, and what ``"auto"`` switches to."""
 
 
-def auto_rule(picked: str, solves: int, retried: int, window: int = AUTO_WINDOW,
-              share: float = AUTO_SWITCH_SHARE) -> dict | None:
+def auto_rule(picked: str, solves: int, retried: int, window: int | None = None,
+              share: float | None = None) -> dict | None:
     """The decision on ``"auto"``'s primary ``picked`` after ``solves`` solves of a run,
     ``retried`` of which the primary handed to :data:`FALLBACK`; None until ``window``
-    solves were made. ``{"picked", "switched" or "kept", "why", "at_step", "window",
-    "retried"}``: ``at_step`` is the first step the decision applies to."""
+    (:data:`AUTO_WINDOW`) solves were made. ``{"picked", "switched" or "kept", "why",
+    "at_step", "window", "retried"}``: ``at_step`` is the first step the decision applies
+    to. Switches when more than ``share`` (:data:`AUTO_SWITCH_SHARE`) went to IPOPT."""
+    window = AUTO_WINDOW if window is None else window
+    share = AUTO_SWITCH_SHARE if share is None else share
     if solves < window:
         return None
     switch = retried > share * window
@@ -131,14 +140,13 @@ def auto_rule(picked: str, solves: int, retried: int, window: int = AUTO_WINDOW,
             "at_step": int(solves), "window": int(window), "retried": int(retried)}
 
 
-def auto_undecided(picked: str, solves: int, retried: int,
-                   window: int = AUTO_WINDOW) -> dict:
+def auto_undecided(picked: str, solves: int, retried: int) -> dict:
     """The record of a run that ended before :func:`auto_rule` decided (or whose primary
     is IPOPT itself, with nothing to hand over)."""
     if picked == FALLBACK:
         why = f"auto picked {FALLBACK} (no other attempt to hand steps to)"
     else:
-        why = (f"the run's {solves} steps are fewer than the {window} the rule measures "
-               f"({retried} went to {FALLBACK})")
+        why = (f"the run's {solves} steps are fewer than the {AUTO_WINDOW} the rule "
+               f"measures ({retried} went to {FALLBACK})")
     return {"picked": picked, "kept": picked, "why": why, "at_step": None,
-            "window": int(window), "retried": int(retried)}
+            "window": int(AUTO_WINDOW), "retried": int(retried)}
