@@ -35,6 +35,11 @@ class CorruptResult(ObsError):
     """A results file that cannot be read back, fails its hash or has the wrong schema."""
 
 
+class OlderSchema(CorruptResult):
+    """A results file of an older schema version: complete, but lacking what this version
+    records (the caches recompute it, the readers say what it lacks)."""
+
+
 class OutputError(InputError):
     """An output that cannot be written (unwritable place, no space left): exit code 2."""
 
@@ -127,6 +132,17 @@ def _probe(directory: Path, what: str, target) -> None:
         raise OutputError(f"{what} {target} is not writable{why}") from None
 
 
+def check_path_name(path, what: str) -> None:
+    """Refuse a path the system cannot even look up (a component longer than NAME_MAX, a
+    symlink loop) with one line, instead of an OSError from the first ``exists()``."""
+    try:
+        os.stat(path)
+    except OSError as e:
+        if e.errno in (errno.ENAMETOOLONG, errno.ELOOP):
+            shown = str(path) if len(str(path)) <= 80 else f"{str(path)[:60]}..."
+            raise OutputError(f"{what} {shown}: {e.strerror.lower()}") from None
+
+
 def check_writable(directory, what: str = "output directory") -> Path:
     """Refuse, before any work, an output directory that cannot be created or written.
 
@@ -136,6 +152,7 @@ def check_writable(directory, what: str = "output directory") -> Path:
     """
     if directory is None or not str(directory).strip():
         raise OutputError(f"{what} must not be empty")
+    check_path_name(directory, what)
     d = Path(directory)
     probe = d
     while not probe.exists() and not probe.is_symlink():
@@ -152,6 +169,7 @@ def check_writable_file(path, what: str = "output file") -> Path:
     created. ``what`` names the file in the messages."""
     if path is None or not str(path).strip():
         raise OutputError(f"{what} must not be empty")
+    check_path_name(path, what)
     p = Path(path)
     if p.is_dir():
         raise OutputError(f"{what}: {p} is a directory")
@@ -238,6 +256,7 @@ _NUM, _OPT = "number", "number or null"
 SUMMARY_SCHEMA = {
     "schema_version": int, "package_version": str, "key": str, "config": dict,
     "estimation_error": {"max": _NUM, "mean": _NUM, "final": _NUM},
+    "estimation_error_by_state": dict,
     "tracking_error": {"min": _NUM, "mean": _NUM, "final": _NUM},
     "solver": {"name": str, "median_ms": _NUM, "p95_ms": _NUM, "failures": int,
                "retries": int, "killed": int, "mean_iterations": _NUM, "n_solves": int},
@@ -249,9 +268,27 @@ SUMMARY_SCHEMA = {
 }
 """Keys every run summary has, with their types (extra keys are allowed)."""
 
-TRAJECTORY_KEYS = ("t", "x_true", "x_est", "P", "u", "target", "tracker", "est_error",
-                   "track_error", "nees")
+TRAJECTORY_KEYS = ("t", "x_true", "x_est", "P", "pos_est", "P_pos", "y", "y_pred",
+                   "innovations", "u", "target", "tracker", "est_error", "track_error",
+                   "nees")
 """Arrays every ``trajectory.npz`` has; those of length K+1 share ``t``'s length."""
+
+SCHEMA_CHANGES = {
+    1: "the full estimate (x_est and P over every state, pos_est and P_pos the planar "
+       "position), the measurements y, y_pred and innovations, and "
+       "estimation_error_by_state",
+}
+"""Per older schema version of run files: what it lacks (said when one is read)."""
+
+
+def _older_schema(p: Path, found) -> str:
+    """The one line for a run summary of another schema version ``found``."""
+    if isinstance(found, int) and not isinstance(found, bool) and found < SCHEMA_VERSION:
+        lacks = "; ".join(SCHEMA_CHANGES[v] for v in range(found, SCHEMA_VERSION)
+                          if v in SCHEMA_CHANGES)
+        return (f"{p}: a schema-{found} run summary (written by an older version; this one "
+                f"reads schema {SCHEMA_VERSION}): it lacks {lacks}; run it again")
+    return f"{p}: not a schema-{SCHEMA_VERSION} run summary"
 
 
 def _fits(value, kind) -> bool:
@@ -327,9 +364,18 @@ def write_run(directory, summary: dict, arrays: dict, *, replace_damaged: bool =
             if t.is_dir() and not t.is_symlink():
                 _clear(t)
     _check_run_layout(d)  # the place itself was probed before the run (check_run_dir)
-    data = _npz_bytes(arrays)
-    summary = finite_json({**summary, "files": {TRAJECTORY: sha256(data)}})
-    summary["content_hash"] = _content_hash(summary)
+    objects = [k for k, v in arrays.items() if np.asarray(v).dtype.hasobject]
+    problem = (f"arrays {', '.join(objects)} hold Python objects" if objects
+               else _arrays_problem(arrays))
+    if problem is None:
+        data = _npz_bytes(arrays)
+        summary = finite_json({**summary, "files": {TRAJECTORY: sha256(data)}})
+        summary["content_hash"] = _content_hash(summary)
+        problem = (f"schema_version is {summary.get('schema_version')!r}, not "
+                   f"{SCHEMA_VERSION}" if summary.get("schema_version") != SCHEMA_VERSION
+                   else schema_problem(summary))
+    if problem:  # what read_run would refuse is not written
+        raise InputError(f"run not written to {d}: {problem} (read_run would refuse it)")
     try:
         d.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -348,7 +394,9 @@ def read_summary(directory) -> dict:
     except (OSError, ValueError) as e:
         raise CorruptResult(f"{p}: {e}") from None
     if not isinstance(s, dict) or s.get("schema_version") != SCHEMA_VERSION:
-        raise CorruptResult(f"{p}: not a schema-{SCHEMA_VERSION} run summary")
+        found = s.get("schema_version") if isinstance(s, dict) else None
+        kind = OlderSchema if isinstance(found, int) and found < SCHEMA_VERSION else CorruptResult
+        raise kind(_older_schema(p, found))
     if s.get("content_hash") != _content_hash(s):
         raise CorruptResult(f"{p}: content hash does not match (edited or damaged)")
     problem = schema_problem(s)
@@ -374,15 +422,24 @@ def read_trajectory(directory, summary: dict | None = None) -> dict:
             arrays = {k: z[k] for k in z.files}
     except Exception as e:  # noqa: BLE001 - zip and format errors all mean "corrupt"
         raise CorruptResult(f"{p}: {e}") from None
+    problem = _arrays_problem(arrays)
+    if problem:
+        raise CorruptResult(f"{p}: {problem}")
+    return arrays
+
+
+def _arrays_problem(arrays: dict) -> str | None:
+    """How ``arrays`` would fail :func:`read_trajectory` (a sentence), or None."""
     missing = [k for k in TRAJECTORY_KEYS if k not in arrays]
     if missing:
-        raise CorruptResult(f"{p}: arrays {', '.join(missing)} are missing")
-    n = len(arrays["t"])
-    bad = [k for k in ("x_true", "x_est", "est_error", "track_error", "nees")
-           if arrays[k].shape[:1] != (n,)]
+        return f"arrays {', '.join(missing)} are missing"
+    n = len(np.asarray(arrays["t"]))
+    bad = [k for k in ("x_true", "x_est", "P", "pos_est", "P_pos", "y", "y_pred",
+                       "innovations", "est_error", "track_error", "nees")
+           if np.shape(arrays[k])[:1] != (n,)]
     if bad:
-        raise CorruptResult(f"{p}: arrays {', '.join(bad)} do not match t in length")
-    return arrays
+        return f"arrays {', '.join(bad)} do not match t in length"
+    return None
 
 
 def read_run(directory, key: str | None = None) -> tuple[dict, dict]:

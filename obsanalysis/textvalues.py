@@ -112,6 +112,39 @@ def parse_grid(spec: str, what: str, lo: float | None = None, hi: float | None =
     return values
 
 
+def check_grid(values, what: str, lo: float | None = None, hi: float | None = None,
+               empty: bool = False) -> list | None:
+    """A grid given as a list (the Python API) checked as :func:`parse_grid` checks a
+    string: real numbers (not bools or strings), within ``[lo, hi]``, no repeats, at least
+    one (``empty``: an empty list is None, no grid)."""
+    from numbers import Real
+
+    import numpy as np
+
+    if not isinstance(values, (list, tuple)) and not (
+            isinstance(values, np.ndarray) and values.ndim == 1):
+        raise InputError(f"{what} must be a list of numbers or a string such as 0:1:21, "
+                         f"not {values!r}", param=what)
+    values = list(values)
+    if not values:
+        if empty:
+            return None
+        raise InputError(f"{what}: give at least one value", param=what)
+    for v in values:
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, Real) or \
+                not math.isfinite(float(v)):
+            raise InputError(f"{what}: {v!r} is not a number", param=what)
+    out = [round(float(v), 12) for v in values]
+    for v in out:
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            lo_t = "-inf" if lo is None else f"{lo:g}"
+            hi_t = "inf" if hi is None else f"{hi:g}"
+            raise InputError(f"{what}: {v:g} is outside [{lo_t}, {hi_t}]", param=what)
+    if len(set(out)) != len(out):
+        raise InputError(f"{what}: {values!r} repeats a value", param=what)
+    return out
+
+
 def parse_weights(spec: str | None, what: str = "weights") -> dict:
     """``tracking=1,estimation=4`` -> weights of the combination to minimise (each 1 unless
     given; non-negative, not both zero)."""
@@ -179,8 +212,11 @@ def parse_sweep_dirs(spec, what: str = "sweeps") -> list[Path]:
     if not parts or any(not p for p in parts):
         raise InputError(f"{what} {spec!r}: give directories written by obsanalysis sweep, "
                          "separated by commas", param=what)
+    from .results import check_path_name
+
     out = []
     for p in parts:
+        check_path_name(p, what)
         path = Path(p)
         file = path / "sweep.json" if path.is_dir() else path
         if not file.is_file():

@@ -39,7 +39,7 @@ def add_parser(sub) -> None:
                    help="largest Lie derivative order l of eq. (7), or 'auto' (raise it until "
                         "the rank stops growing; the default for a model file without order)")
     p.add_argument("--max-order", type=int, default=None,
-                   help="largest order --order auto may reach (default: 12 symbolic, 50 numeric)")
+                   help="largest order --order auto may reach (default: 12 symbolic, 1000 numeric)")
     p.add_argument("--method", choices=["auto", "symbolic", "numeric"], default="auto",
                    help="symbolic Lie derivatives, or numeric Taylor series without expansion; "
                         "auto: symbolic unless the expansion grows too large")
@@ -60,6 +60,10 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default=None, help="write to this file instead of stdout")
     p.add_argument("--emit", default=None, metavar="DIR",
                    help="also save the CasADi functions (Function.save) and C source to DIR")
+    p.add_argument("--crosscheck", action="store_true",
+                   help="also run the peer symident on the same system and print both answers "
+                        "side by side; exit code 4 when they disagree (pip install -e "
+                        "\".[crosscheck]\")")
 
 
 DEFAULT_TIMEOUT_S = 600.0   # derive never runs longer than this without being asked
@@ -118,6 +122,11 @@ def run(args) -> int:
         check_writable_file(out, "--out")
     if emit_dir is not None:
         check_writable(emit_dir, "--emit directory")
+    if out is not None and emit_dir is not None:
+        o, e = Path(out).resolve(), Path(emit_dir).resolve()
+        if o == e or o in e.parents:
+            raise InputError(f"--out {out} is the --emit directory or contains it: --out "
+                             "names a file, --emit a directory")
     timeout = getattr(args, "timeout", None)
     timeout = DEFAULT_TIMEOUT_S if timeout is None else timeout
     if not (timeout > 0 and timeout < 1e7):
@@ -139,6 +148,9 @@ def run(args) -> int:
                    max_order=getattr(args, "max_order", None), budget=budget)
         text = render(d, args.format)
         budget.check()
+        disagree = False
+        if getattr(args, "crosscheck", False):
+            text, disagree = _crosscheck(d, text, args.format)
         if emit_dir:
             from ..codegen import emit
 
@@ -151,4 +163,24 @@ def run(args) -> int:
         atomic_write_text(Path(out), text)
     else:
         print(text, end="")
-    return 0
+    return 4 if disagree else 0
+
+
+def _crosscheck(d, text: str, fmt: str):
+    """``(text with the peer's answer beside ours, whether they disagree)``."""
+    import json
+
+    from ..symbolic import peer
+
+    if not peer.available():
+        from ..errors import InputError
+
+        raise InputError(peer.INSTALL_HINT)
+    cmp = peer.crosscheck(d)
+    if fmt == "json":
+        data = json.loads(text)
+        data["crosscheck"] = peer.to_dict(cmp)
+        text = json.dumps(data, indent=2) + "\n"
+    else:
+        text = text + "\n" + peer.render(cmp)
+    return text, cmp.agree is False

@@ -33,6 +33,33 @@ from ..diskcache import user_cache_root
 CACHE_CAP_BYTES = 2 * 1024**3
 """Size above which the oldest libraries are removed (``OBSANALYSIS_CACHE_CAP``, bytes)."""
 
+CACHE_CAP_MIN = 64 * 1024**2
+"""The smallest ``OBSANALYSIS_CACHE_CAP`` accepted (64 MiB: the fish's libraries)."""
+
+
+def cache_cap() -> int:
+    """``$OBSANALYSIS_CACHE_CAP`` (a whole number of bytes, ``2147483648`` or ``2e9``, at
+    least :data:`CACHE_CAP_MIN`), else :data:`CACHE_CAP_BYTES`; ConfigError naming the
+    variable otherwise."""
+    from ..errors import ConfigError
+
+    text = os.environ.get("OBSANALYSIS_CACHE_CAP")
+    if text is None or not text.strip():
+        return CACHE_CAP_BYTES
+    try:
+        value = float(text)
+        ok = value.is_integer() and value >= 0
+    except ValueError:
+        ok = False
+    if not ok:
+        shown = text if len(text) <= 40 else text[:37] + "..."
+        raise ConfigError(f"OBSANALYSIS_CACHE_CAP must be a whole number of bytes (e.g. "
+                          f"2e9), not {shown!r}")
+    if value < CACHE_CAP_MIN:
+        raise ConfigError(f"OBSANALYSIS_CACHE_CAP must be at least {CACHE_CAP_MIN} bytes "
+                          f"(64 MiB), not {text.strip()}")
+    return int(value)
+
 
 def cache_dir() -> Path:
     """Compiled NLPs: ``$OBSANALYSIS_CACHE/nmpc``, else ``~/.cache/obsanalysis/nmpc``."""
@@ -128,12 +155,13 @@ def library_intact(so: Path) -> bool:
         return False
 
 
-def prune(cap: int | None = None) -> list[Path]:
+def prune(cap: int | None = None, keep=()) -> list[Path]:
     """Remove the least recently used libraries (and sidecars) until the cache holds at
-    most ``cap`` bytes (default ``$OBSANALYSIS_CACHE_CAP`` or :data:`CACHE_CAP_BYTES`).
-    Returns the removed libraries."""
+    most ``cap`` bytes (default :func:`cache_cap`), never those in ``keep`` (the ones a
+    build just made, about to be loaded). Returns the removed libraries."""
     if cap is None:
-        cap = int(os.environ.get("OBSANALYSIS_CACHE_CAP", CACHE_CAP_BYTES))
+        cap = cache_cap()
+    keep = {Path(k) for k in keep}
     d = cache_dir()
     if not d.is_dir():
         return []
@@ -149,6 +177,8 @@ def prune(cap: int | None = None) -> list[Path]:
     for _, size, so in sorted(libs):
         if total <= cap:
             break
+        if so in keep:
+            continue
         for f in (so, so.with_name(so.name + ".sha256")):
             try:
                 f.unlink()
@@ -171,6 +201,7 @@ def compile_cached(sources, flags, link=()) -> dict | None:
     key the library by this machine's CPU (a cache shared between machines must not hand
     one CPU's instructions to another).
     """
+    cache_cap()  # a malformed OBSANALYSIS_CACHE_CAP is an error before any work
     cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
     if cc is None:
         return None
@@ -178,7 +209,9 @@ def compile_cached(sources, flags, link=()) -> dict | None:
     try:
         d = cache_dir()
         d.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=d) as tmp:
+        _remove_stale_builds(d)
+        with tempfile.TemporaryDirectory(dir=d, prefix="build-",
+                                         ignore_cleanup_errors=True) as tmp:
             cwd = os.getcwd()
             libs, todo = {}, []
             try:
@@ -197,30 +230,67 @@ def compile_cached(sources, flags, link=()) -> dict | None:
                 os.chdir(cwd)
             jobs = max(1, os.cpu_count() or 1)
             if todo:
-                with compiling([src.stem for src, _ in todo]):
-                    while todo or running:
-                        while todo and len(running) < jobs:
-                            src, so = todo.pop(0)
-                            out = src.with_suffix(".so")
-                            running.append((subprocess.Popen(
-                                [cc, "-fPIC", "-shared", *flags, str(src), "-o", str(out),
-                                 *link],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
-                                out, so))
-                        proc, out, so = running.pop(0)
-                        if proc.wait(timeout=600) != 0:
-                            return None
-                        os.replace(out, so)  # atomic: concurrent builders never see half
-                        _seal(so)
-                        built = True
+                try:
+                    with compiling([src.stem for src, _ in todo]):
+                        while todo or running:
+                            while todo and len(running) < jobs:
+                                src, so = todo.pop(0)
+                                out = src.with_suffix(".so")
+                                # its own process group: cc1, as and ld are stopped with it
+                                running.append((subprocess.Popen(
+                                    [cc, "-fPIC", "-shared", *flags, str(src), "-o",
+                                     str(out), *link], stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.DEVNULL, start_new_session=True),
+                                    out, so))
+                            proc, out, so = running[0]
+                            if proc.wait(timeout=600) != 0:
+                                return None
+                            running.pop(0)
+                            os.replace(out, so)  # atomic: concurrent builders never see half
+                            _seal(so)
+                            built = True
+                finally:  # interrupted, failed or timed out: stop the others before the
+                    _stop(running)  # temporary directory is removed
         if built:
-            prune()
+            prune(keep=libs.values())
         return libs
     except (OSError, subprocess.SubprocessError, RuntimeError):
         return None
     finally:
-        for proc, _, _ in running:  # a failed or timed-out build stops the others
-            proc.kill()
+        _stop(running)
+
+
+STALE_BUILD_S = 3600
+"""A build directory older than this was left by a process that was killed (a build
+waits at most 600 s for its compiler): removed by the next build."""
+
+
+def _remove_stale_builds(d: Path) -> None:
+    import time
+
+    now = time.time()
+    for p in [*d.glob("build-*"), *d.glob("tmp*")]:  # tmp*: before the prefix
+        try:
+            if p.is_dir() and now - p.stat().st_mtime > STALE_BUILD_S:
+                shutil.rmtree(p, ignore_errors=True)
+        except OSError:
+            pass
+
+
+def _stop(running: list) -> None:
+    """Kill each compiler's process group (the driver and what it started) and reap it."""
+    import signal
+
+    while running:
+        proc = running.pop()[0]
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except OSError:  # already gone
+            pass
+        try:
+            proc.wait(timeout=10)
+        except subprocess.SubprocessError:  # pragma: no cover - SIGKILL is not ignored
+            pass
 
 
 def load(name: str, so: Path, rebuild) -> ca.Function | None:

@@ -151,8 +151,8 @@ def errors_figure(traces: Sequence[Trace]) -> Figure:
         e = np.asarray(tr["est_error"], dtype=float)
         k = thin(e)
         top.plot(t[k], e[k], lw=1.3, label=label, **st)
-        if "P" in tr:
-            b = two_sigma(tr["P"])
+        if "P_pos" in tr:  # the position block of P (P itself is over every state)
+            b = two_sigma(tr["P_pos"])
             k = thin(b)
             # one polygon: the bound, then back along zero (two corners, not a second line)
             top.fill(np.r_[t[k], t[-1], t[0]], np.r_[b[k], 0.0, 0.0], color=st["color"],
@@ -214,10 +214,11 @@ def observability_figure(traces: Sequence[Trace]) -> Figure:
     axes = fig.subplots(2, 2, sharex=True).ravel()
     panels = [("C⁻¹ = −O₁", lambda tr: -np.asarray(tr["O1"]), False),
               ("det(Oₚ)² = −O₂", lambda tr: _positive(-np.asarray(tr["O2"])), True),
-              ("tr P  (O₃)", lambda tr: _positive(np.trace(tr["P"], axis1=1, axis2=2)), True),
+              ("tr P  (O₃)", lambda tr: _positive(np.trace(tr["P_pos"], axis1=1, axis2=2)),
+               True),
               ("σ_min(Oₚ)", lambda tr: _positive(tr["sigma_min"]), True)]
     units = ["C⁻¹ (1)", "det(Oₚ)² (m⁴/s²)", "tr P (m²)", "σ_min (m, m/s rows)"]
-    needed = {0: "O1", 1: "O2", 2: "P", 3: "sigma_min"}
+    needed = {0: "O1", 1: "O2", 2: "P_pos", 3: "sigma_min"}
     for k, (ax, (name, get, log)) in enumerate(zip(axes, panels)):
         for i, (label, tr) in enumerate(traces):
             if needed[k] in tr:
@@ -545,6 +546,28 @@ def to_svg(fig: Figure, salt: str) -> str:
                                 "font.family": ["DejaVu Sans", "sans-serif"]}):
         fig.savefig(buf, format="svg", metadata={"Date": None})
     return buf.getvalue()
+
+
+# what matplotlib's SVG never holds: a cached figure holding any of it is drawn again (the
+# SVG is embedded in the report and exported beside it: the cache must not carry markup)
+_SVG_UNSAFE = re.compile(
+    r"<\s*(?:script|foreignObject|iframe|object|embed|audio|video|animate\w*|set|a|"
+    r"handler|listener)\b|\son\w+\s*=|javascript:|@import|url\(\s*['\"]?(?!#)|"
+    r"<!ENTITY|<!DOCTYPE[^>]*\[", re.IGNORECASE)
+_SVG_HREF = re.compile(r"""\bhref\s*=\s*(?:"([^"]*)"|'([^']*)'|([^\s>]+))""", re.IGNORECASE)
+
+
+def safe_svg(svg) -> bool:
+    """True for one SVG document of shapes, text and styles, whose links are to its own
+    ``#ids`` or embedded PNGs: what matplotlib writes (the math cache's test is
+    stricter: ziamath writes no ``<use>``)."""
+    if not isinstance(svg, str):
+        return False
+    s = svg.strip()
+    if s.count("<svg") != 1 or not s.endswith("</svg>") or _SVG_UNSAFE.search(s):
+        return False
+    return all(("".join(m)).startswith(("#", "data:image/png;base64,"))
+               for m in _SVG_HREF.findall(s))
 
 
 def svg_data_uri(svg: str) -> str:

@@ -20,12 +20,29 @@ Geometry 7(1), 2023) answer, on the observability matrix O of an *augmented* sys
   ``span dL^0 h ⊆ span {dL^0 h, dL^1 h} ⊆ ...`` is stationary as soon as one step adds
   nothing (the next Lie derivative's differential is then a combination of the previous
   ones with function coefficients, and so are all later ones), so stopping there is exact,
-  and it happens at order at most N - 1 for N variables. With time-varying or unknown
-  inputs the dimension counted is that of the observable functions of the states,
-  parameters and unknown inputs (``rank O - rank O_w``, O_w the columns of the unknown
-  inputs' derivatives) and the order is raised
-  until it has not grown for :data:`PATIENCE` consecutive orders: a heuristic there,
-  reported as such.
+  and it happens at order at most N - 1 for N variables. The same one-step criterion is
+  exact in the two other cases, so ``auto`` certifies its order there too:
+
+  - *time-varying known inputs* (``--input-derivatives``): the input derivatives
+    ``u, u_d1, u_d2, ...`` are free symbols of the coefficient field and the gradients are
+    taken in the variables z only. If ``d_z L^(k+1) h`` lies in the span of
+    ``d_z L^j h`` (j <= k), then locally ``L^(k+1) h = phi(L^0 h, ..., L^k h, u, u_d1,
+    ...)`` (the map ``(z, u..) -> (L^0 h, ..., L^k h, u..)`` has constant rank, its
+    differential block-triangular), and ``L^(k+2) h = sum_j d_j phi L^(j+1) h + sum_i
+    d_(u_di) phi u_d(i+1)`` has its z-gradient in the same span: nothing is added at any
+    later order.
+  - *unknown inputs*: the dimension counted is that of the observable functions of the
+    states, parameters and unknown inputs, ``m_k = rank O_k - rank W_k`` (W_k the columns
+    of the unknown inputs' derivatives ``w_d1, w_d2, ...`` in O_k). Its increment is
+    ``delta_k - sigma_k``, where ``delta_k`` (the rank added by order k) is nonincreasing
+    (the argument above, with every variable differentiated) and ``sigma_k`` (the rank
+    added to W) is nondecreasing: the rank increments of the input-output map in the
+    input derivatives (Di Benedetto, Grizzle & Moog, "Rank invariants of nonlinear
+    systems", SIAM J. Control Optim. 27(3), 1989; for linear systems the Toeplitz matrix
+    of the Markov parameters). So the increments of ``m_k`` are nonincreasing and one
+    order without growth ends it. The derivative chains are long enough for the orders
+    examined (each chain has as many links as the largest order), so their truncation
+    never enters.
 
 O is evaluated at random points by either method, exactly over F_p where the expressions
 allow it (:mod:`.taylor`), else at 50 digits: ``symbolic`` evaluates the expanded Lie
@@ -35,6 +52,7 @@ expanding anything. Every rank is the maximum over :data:`POINTS` independent po
 
 from __future__ import annotations
 
+import math
 import signal
 import threading
 import time
@@ -53,9 +71,12 @@ from .points import PointSpec, draw_point
 from .symmetries import Direction, directions
 
 POINTS = 2            # independent random points for every rank
-PATIENCE = 3          # orders without growth before auto stops (time-varying/unknown inputs)
+PATIENCE = 1          # orders without growth before auto stops: one, exact in every case
+#                       (module docstring; it was 3, a heuristic, for time-varying and
+#                       unknown inputs)
 UNKNOWN_INPUT_ORDER = 12  # default largest order (chain length) with unknown inputs
-NUMERIC_MAX_ORDER = 50
+NUMERIC_MAX_ORDER = 1000   # the exact vectorised series (.fastseries) go to 2047; the
+#                            general evaluator of .taylor is practical to about 50
 SYMBOLIC_MAX_ORDER = 12
 # characters of one order's evaluated gradient entries beyond which ``auto`` goes numeric:
 # the symbolic evaluation's cost grows about linearly with that size (on the models of
@@ -201,6 +222,12 @@ def augment(model: Model, identify=(), order: int = 1) -> Augmented:
 
 # -- checks ------------------------------------------------------------------------------------
 
+def _shown(text, limit: int = 60) -> str:
+    """``repr(text)`` on one line, cut to about ``limit`` characters (echoed input)."""
+    r = repr(" ".join(text.split()) if isinstance(text, str) else text)
+    return r if len(r) <= limit else r[:limit - 4] + "...'"
+
+
 def parse_checks(model: Model, texts: Sequence[str]) -> list:
     """``checks`` texts through the model file's whitelisted AST parser (never eval).
 
@@ -216,17 +243,17 @@ def parse_checks(model: Model, texts: Sequence[str]) -> list:
     out = []
     for text in texts:
         if not isinstance(text, str):
-            raise InputError(f"checks: expected an expression string, not {text!r}",
+            raise InputError(f"checks: expected an expression string, not {_shown(text)}",
                              param="checks")
         try:
             e = parse_expression(text, {**names, **{n: sp.Symbol(n, real=True)
-                                                    for n in inputs}}, f"checks {text!r}")
+                                                    for n in inputs}}, f"checks {_shown(text)}")
         except InputError as err:
             raise InputError(str(err).replace("undeclared name", "unknown name"),
                              param="checks") from None
         used = sorted(s.name for s in e.free_symbols if s.name in inputs)
         if used:
-            raise InputError(f"checks {text!r}: a check is a function of states and "
+            raise InputError(f"checks {_shown(text)}: a check is a function of states and "
                              f"parameters, not of the input(s) {', '.join(used)}",
                              param="checks")
         out.append((text, e))
@@ -328,13 +355,62 @@ class NumericSource:
     method = "numeric"
 
     def __init__(self, aug: Augmented, input_derivatives: bool, budget: Budget):
+        from . import fastseries
+
         self.aug = aug
         self.f, self.h = aug.numeric_f_h()
         self.input_derivatives = input_derivatives
         self.budget = budget
+        # rational models in the exact field: the vectorised, resumable evaluation
+        self.fast = fastseries.admissible([*self.f, *self.h])
+        self.memo: dict = {}
+
+    def _fast_blocks(self, point: PointSpec, order: int, checks):
+        from . import fastseries
+
+        aug = self.aug
+        states, inputs = list(aug.variables), list(aug.model.inputs)
+        vals = point.values
+        key = (point.atom_seed, tuple(int(vals[s]) for s in states),
+               tuple(int(vals[u]) for u in inputs))
+        ser = self.memo.get(key)
+        coefs = None
+        if self.input_derivatives and inputs:
+            coefs = []
+            for u in inputs:
+                c = [int(vals[u]) % T.P]
+                for j in range(1, order + 1):
+                    uj = vals.get(sp.Symbol(f"{u.name}_d{j}", real=True), 0)
+                    c.append(int(uj) * pow(math.factorial(j), -1, T.P) % T.P)
+                coefs.append(c)
+            if ser is not None and any(
+                    old[:len(new)] != new[:len(old)] for old, new in zip(ser.u_coef, coefs)):
+                ser = None
+        if ser is None:
+            ser = fastseries.Series(states, self.f, self.h, inputs,
+                                    {s: vals[s] for s in states},
+                                    {u: vals[u] for u in inputs}, coefs,
+                                    capacity=order + 1)
+            ser.cap_limit = max(order, len(states)) + 2
+            if len(self.memo) >= 2 * POINTS:   # histories of the points in use only
+                self.memo.pop(next(iter(self.memo)))
+            self.memo[key] = ser
+        elif coefs is not None:
+            ser.u_coef = coefs
+        ser.extend(order, tick=self.budget.check)
+        grads = []
+        if checks:
+            zero = sp.Integer(0)
+            pt = T.observability_blocks(states, [zero] * len(states), [zero], inputs, T.ModP(),
+                                        np.random.default_rng(0), 0, atom_seed=point.atom_seed,
+                                        point=vals, checks=list(checks), point_in_field=True)
+            grads = pt.checks
+        return ser.blocks(order), grads
 
     def blocks(self, point: PointSpec, field, order: int, checks=()):
         aug = self.aug
+        if self.fast and field.exact and order < 2000:
+            return self._fast_blocks(point, order, checks)
 
         def tick(j):
             self.budget.check(j)
@@ -393,17 +469,27 @@ def _field_for(aug: Augmented, checks, rng, source):
 def _evaluate_points(source, aug, field, order, checks, seed, n_points):
     """Blocks of O (and check gradients) at ``n_points`` points; redraws unusable ones."""
     rng = np.random.default_rng(seed)
-    out, tries = [], 0
+    out, tries, scales = [], 0, [1, *T.WIDER_SCALES]
     while len(out) < n_points:
         tries += 1
-        if tries > 10 * n_points + 10:
-            raise InputError("the model is undefined (or not real) at every random point "
-                             "tried")
+        if tries > 10 * n_points + 10:  # none usable so far: a wider box (sqrt(psi - 5))
+            if out or len(scales) == 1 or field.exact:
+                what = "the model or a --check" if checks else "the model"
+                raise InputError(f"{what} is undefined (or not real, or too large to "
+                                 "evaluate) at every random point tried")
+            scales.pop(0)
+            tries = 1
         pt = draw_point(field, aug.variables, aug.model.inputs, order, rng)
+        if scales[0] != 1:
+            pt = PointSpec({s: v * scales[0] for s, v in pt.values.items()}, pt.atom_seed)
         try:
             out.append(source.blocks(pt, field, order, [e for _, e in checks]))
         except T.Resample:
             continue
+        n = len(aug.variables)
+        if len(out) == 1 and not aug.unknown and not checks and field.exact and \
+                _profile(out[0][0], n, True)[-1] == n:
+            break   # full rank at the first point: no other point can raise it
     return out
 
 
@@ -412,8 +498,25 @@ def _reported_columns(aug: Augmented) -> list[int]:
     return [idx[s] for s in aug.reported]
 
 
+_PROFILES: dict = {}   # id(blocks) -> (blocks, rank profile): one elimination per point
+
+
+def _profile(b, n, exact, cols=None):
+    """Ranks of the prefixes of blocks ``b`` (restricted to ``cols``), computed once."""
+    key = (id(b), None if cols is None else tuple(cols))
+    hit = _PROFILES.get(key)
+    if hit is None or hit[0] is not b:
+        bb = b if cols is None else [[[row[j] for j in cols] for row in blk] for blk in b]
+        hit = (b, rs.rank_profile(bb, n if cols is None else len(cols), exact))
+        if len(_PROFILES) > 16:
+            _PROFILES.clear()
+        _PROFILES[key] = hit
+    return hit[1]
+
+
 def rank_sequence(evals, n: int, exact: bool, upto: int) -> list[int]:
-    return [max(rs.rank(_rows(b, k), n, exact) for b, _ in evals) for k in range(upto + 1)]
+    profs = [_profile(b, n, exact) for b, _ in evals]
+    return [max(p[k] for p in profs) for k in range(upto + 1)]
 
 
 def _known_part(evals, aug, n, exact, k):
@@ -421,9 +524,8 @@ def _known_part(evals, aug, n, exact, k):
     wc = aug.chain_columns
     best = 0
     for b, _ in evals:
-        rows = _rows(b, k)
-        r = rs.rank(rows, n, exact)
-        rw = rs.rank([[row[j] for j in wc] for row in rows], len(wc), exact) if wc else 0
+        r = _profile(b, n, exact)[k]
+        rw = _profile(b, n, exact, wc)[k] if wc else 0
         best = max(best, r - rw)
     return best
 
@@ -432,7 +534,21 @@ def _measure(evals, aug, n, exact, k) -> int:
     """The dimension the order choice watches: rank O_k, or its known part."""
     if aug.unknown:
         return _known_part(evals, aug, n, exact, k)
-    return max(rs.rank(_rows(b, k), n, exact) for b, _ in evals)
+    return max(_profile(b, n, exact)[k] for b, _ in evals)
+
+
+def stationary_statement(k: int, varying: bool, unknown: bool) -> str:
+    """Why ``auto`` stops at order ``k`` (module docstring): a certified order in every case."""
+    if unknown:
+        return (f"the dimension of observable functions of the states, parameters and unknown "
+                f"inputs did not grow from order {k} to {k + 1}: certified stationary from "
+                "there on (its increments are nonincreasing: Di Benedetto, Grizzle & Moog "
+                "1989)")
+    if varying:
+        return (f"the rank did not grow from order {k} to {k + 1}: certified stationary from "
+                "there on (exact criterion, also with time-varying inputs)")
+    return (f"the rank did not grow from order {k} to {k + 1}: stationary from there on "
+            "(exact criterion for constant inputs)")
 
 
 def choose_order(evals_at, aug: Augmented, n: int, exact: bool, limit: int, varying: bool,
@@ -446,32 +562,45 @@ def choose_order(evals_at, aug: Augmented, n: int, exact: bool, limit: int, vary
     the same either way: the first order k at which the rank is full, or after which it
     stays for ``patience`` orders.
     """
-    patience = PATIENCE if varying or aug.unknown else 1
+    patience = PATIENCE
     full = len(aug.reported) if aug.unknown else n
     K = 0 if step == "one" else min(limit, patience + 1)
     values: list[int] = []
-    while True:
-        budget.check(K)
-        evals = evals_at(K)
-        if step != "one":
-            values = []
-        values += [_measure(evals, aug, n, exact, k) for k in range(len(values), K + 1)]
+
+    def decide(values):
         for k in range(K + 1):
             if values[k] >= full:
                 return k, values, f"rank full at order {k}"
             if k + patience <= K and all(values[k + j] == values[k]
                                          for j in range(1, patience + 1)):
-                how = ("the rank did not grow from order {k} to {k1}: stationary from there "
-                       "on (exact criterion for constant inputs)" if patience == 1 else
-                       "the dimension of observable functions of the reported variables did "
-                       "not grow for {p} orders after order {k} (a heuristic with "
-                       "time-varying or unknown inputs)")
-                return k, values, how.format(k=k, k1=k + 1, p=patience)
+                return k, values, stationary_statement(k, bool(varying), bool(aug.unknown))
+        return None
+
+    # explored at the first point alone (its rank is the generic one but with negligible
+    # probability); a decision is confirmed at all the points
+    one_point = step != "one" and "points" in getattr(evals_at, "__code__", None).co_varnames
+    while True:
+        budget.check(K)
+        if one_point:
+            ev1 = evals_at(K, points=1)
+            got = decide([_measure(ev1, aug, n, exact, k) for k in range(K + 1)])
+            if got is None and K < limit:
+                K = min(limit, min(2 * K + 2, max(full, K + 1)))
+                continue
+        evals = evals_at(K)
+        if step != "one":
+            values = []
+        values += [_measure(evals, aug, n, exact, k) for k in range(len(values), K + 1)]
+        got = decide(values)
+        if got is not None:
+            return got
         if K >= limit:
             raise InputError(f"order='auto': the rank is still growing at order {limit}, the "
                              f"limit (ranks {'/'.join(map(str, values))}); give a larger "
                              "max_order or a fixed order", param=("order", "max_order", "order"))
-        K = min(limit, K + 1 if step == "one" else 2 * K + 2)
+        # the measure grows by at least one per order until it stops: it has stopped by
+        # order `full`, so doubling never needs to go past it
+        K = min(limit, K + 1 if step == "one" else min(2 * K + 2, max(full, K + 1)))
 
 
 def analyse(source, aug: Augmented, order, checks, *, seed: int = 0, limit: int,
@@ -493,17 +622,18 @@ def _analyse(source, aug, order, checks, *, seed, limit, varying, budget, n_poin
     n = len(aug.variables)
     cache = {}
 
-    def evals_at(K):
-        if K not in cache:
-            cache[K] = _evaluate_points(source, aug, fld, K, checks, seed, n_points)
-        return cache[K]
+    def evals_at(K, points=None):
+        points = n_points if points is None else points
+        if (K, points) not in cache:
+            cache[(K, points)] = _evaluate_points(source, aug, fld, K, checks, seed, points)
+        return cache[(K, points)]
 
     auto = order == "auto"
     if auto:
         step = "one" if source.method == "symbolic" else "double"
         k, values, stopping = choose_order(evals_at, aug, n, fld.exact, limit, varying,
                                            budget, step)
-        evals = cache[max(cache)]
+        evals = cache[max(key for key in cache if key[1] == n_points)]
         order = k
     else:
         evals = evals_at(order)
