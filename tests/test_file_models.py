@@ -16,7 +16,7 @@ from obsanalysis.settings import make_settings
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 FILES = ["auv_dvl.toml", "beacon_bearing_auv.toml", "diff_drive_compass.toml",
-         "vehicle_3d_depth.toml", "vessel.toml"]
+         "survey_auv_two_transponders.toml", "vehicle_3d_depth.toml", "vessel.toml"]
 
 
 # The fast tier drives every example with the interpreted IPOPT path: the compiled
@@ -176,3 +176,104 @@ def test_full_filter_fuses_a_direct_measurement_of_a_position_state(tmp_path):
     r = oa.simulate(str(f), target="static", metric="O2", alpha=0.5, duration=6.0)
     assert r.summary["ekf"]["fused"] == ["range", "v_x", "v_y", "fix_x"]
     assert not r.summary["ekf"]["diverged"]
+
+
+# -- the survey AUV: two transponders, a relative bearing, a depth band, a keep-out -----
+
+SURVEY = str(EXAMPLES / "survey_auv_two_transponders.toml")
+
+
+def test_survey_auv_keeps_its_depth_band_and_keep_out_distance():
+    """Every sensor is fused and counted by the planner (information form); heading and
+    speed are estimated; the depth band and the speed limit hold on the true states to a
+    centimetre, the keep-out distance to 15 cm (soft limits; the vehicle coasts, and the
+    1 s horizon sees little of its stopping distance)."""
+    r = oa.simulate(SURVEY, target="static", metric="O2", alpha=0.5, duration=30.0,
+                    settings=IPOPT)
+    s, z = r.summary, r.trajectory
+    e = s["ekf"]
+    assert e["states"] == ["x_r", "y_r", "z", "psi", "v"]
+    assert e["fused"] == ["range", "z", "range_tow", "bearing"]  # direct ones first
+    assert set(e["angles"]) == {"bearing"}
+    assert s["cost"]["metric_form"] == "information" and s["cost"]["normalise"] == "each_plan"
+    assert set(s["constraints"]["violations"]) == {"z", "v", "min_range"}
+    v = s["constraints"]["violations"]
+    assert v["z"] < 0.01 and v["v"] < 0.01 and v["min_range"] < 0.15
+    x = z["x_true"]
+    assert x[:, 2].min() > 1.0 - 0.01 and x[:, 4].min() > -0.01 and x[:, 4].max() < 0.61
+    assert np.linalg.norm(x[:, :2], axis=1).min() > 2.0 - 0.15
+    assert not e["diverged"] and s["estimation_error"]["mean"] < 0.5
+
+
+# -- a range output declared half-squared (range_form) ----------------------------------
+
+def _half_squared(tmp_path, name="vehicle_3d_depth.toml"):
+    text = (EXAMPLES / name).read_text()
+    line = 'range_output = "range"\n'
+    assert line in text
+    f = tmp_path / "hs.toml"
+    f.write_text(text.replace(line, line + 'range_form = "half_squared"\n', 1))
+    return f
+
+
+def test_range_form_half_squared_is_the_papers_range(tmp_path):
+    import sympy as sp
+
+    m = oa.load_model(str(_half_squared(tmp_path)))
+    x, y, zz = m.states[:3]
+    assert sp.simplify(m.h[0] - (x**2 + y**2 + zz**2) / 2) == 0
+    assert m.closed_loop["range_form"] == "half_squared"
+    # the load option overrides the file, both ways, with the catalogue's names
+    as_written = oa.load_model(str(_half_squared(tmp_path)), range_output="range")
+    assert sp.simplify(as_written.h[0] - sp.sqrt(x**2 + y**2 + zz**2)) == 0
+    hs = oa.load_model(str(EXAMPLES / "vehicle_3d_depth.toml"), range_output="half_squared")
+    assert sp.simplify(hs.h[0] - m.h[0]) == 0
+
+
+def test_derive_range_output_applies_to_a_model_file(tmp_path, capsys):
+    assert main(["derive", str(EXAMPLES / "vehicle_3d_depth.toml"), "--order", "1",
+                 "--range-output", "half_squared"]) == 0
+    out = capsys.readouterr().out
+    assert "range: x_r**2/2 + y_r**2/2 + z**2/2" in out
+
+
+def test_a_half_squared_file_plans_as_the_paper_and_measures_the_range(tmp_path):
+    """The planner sees r^2/2 with the paper's defaults (paper form, raw cost), so the
+    paper's alphas apply; the sensor and the filter still measure the slant range."""
+    r = oa.simulate(str(_half_squared(tmp_path)), target="static", metric="O2", alpha=0.5,
+                    duration=6.0, settings=IPOPT)
+    s, z = r.summary, r.trajectory
+    assert s["cost"]["metric_form"] == "paper" and s["cost"]["normalise"] == "none"
+    assert s["cost"]["scales"] is None
+    rng = np.linalg.norm(z["x_true"][:, :3], axis=1)  # about 7.8 m; r^2/2 about 30
+    assert abs(np.median(z["y"][:, 0]) - np.median(rng)) < 0.5
+    assert not s["ekf"]["diverged"] and s["estimation_error"]["mean"] < 0.5
+
+
+@pytest.mark.parametrize("line,match", [
+    ('range_form = "squared"\n', "range_form: expected one of 'as_written', 'half_squared'"),
+    ("range_form = 2\n", "range_form"),
+])
+def test_bad_range_form_is_refused(tmp_path, line, match):
+    text = (EXAMPLES / "vehicle_3d_depth.toml").read_text()
+    f = tmp_path / "m.toml"
+    f.write_text(line + text)
+    with pytest.raises(InputError, match=match):
+        oa.load_model(str(f))
+
+
+def test_range_form_needs_a_range_output(tmp_path):
+    text = (EXAMPLES / "vehicle_3d_depth.toml").read_text()
+    f = tmp_path / "m.toml"
+    f.write_text('range_form = "half_squared"\n' + text.replace('range_output = "range"\n', ""))
+    with pytest.raises(InputError, match="range_form: needs a range_output"):
+        oa.load_model(str(f))
+
+
+def test_a_model_file_takes_no_other_model_option():
+    with pytest.raises(InputError, match=r"model_options \(foo\) apply to catalogue models "
+                                         r"only.*it takes range_output"):
+        oa.load_model(str(EXAMPLES / "vehicle_3d_depth.toml"), foo=1)
+    with pytest.raises(InputError, match="range_output option: expected 'half_squared' or "
+                                         "'range', not 'cubed'"):
+        oa.load_model(str(EXAMPLES / "vehicle_3d_depth.toml"), range_output="cubed")

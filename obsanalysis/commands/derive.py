@@ -55,7 +55,8 @@ def add_parser(sub) -> None:
     p.add_argument("--input-derivatives", action="store_true",
                    help="treat inputs as time-varying (their derivatives become symbols)")
     p.add_argument("--range-output", choices=["half_squared", "range"], default=None,
-                   help="catalogue models: measure ||tau||^2/2 (paper) or the range itself")
+                   help="measure ||tau||^2/2 (paper) or the range itself (catalogue models; a "
+                        "model file's range_output: r**2/2 or as written)")
     p.add_argument("--format", choices=["text", "latex", "markdown", "json"], default="text")
     p.add_argument("--out", default=None, help="write to this file instead of stdout")
     p.add_argument("--emit", default=None, metavar="DIR",
@@ -72,7 +73,7 @@ WATCHDOG_GRACE_S = 5.0      # after the budget, a stuck C-level call is cut off 
 
 def load_cli_model(spec: str, range_output: str | None):
     """The model named on the command line; ``--range-output`` for the catalogue models that
-    take that option."""
+    take that option and for model files (overriding the file's ``range_form``)."""
     from ..api import load_model
     from ..errors import InputError
     from ..models import REGISTRY, option_names
@@ -80,9 +81,9 @@ def load_cli_model(spec: str, range_output: str | None):
     if range_output is None:
         return load_model(spec)
     takes = [m for m in REGISTRY if "range_output" in option_names(m)]
-    if spec not in takes:
+    if spec not in takes and spec in REGISTRY:
         raise InputError(f"--range-output applies to the catalogue models "
-                         f"{' and '.join(takes)}, not {spec!r}")
+                         f"{' and '.join(takes)} and to model files, not {spec!r}")
     return load_model(spec, range_output=range_output)
 
 

@@ -43,9 +43,15 @@ def option_names(spec: str) -> tuple:
                  if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY))
 
 
+FILE_OPTIONS = ("range_output",)
+"""The one model option a model file takes: ``range_output = "half_squared"`` or
+``"range"`` (its ``range_form``, half-squared or as written), as the catalogue's."""
+
+
 def load_model(spec: str, **options) -> Model:
     """A catalogue model by name, or a user model from a ``.toml`` file path.
 
+    A model file takes the option ``range_output`` alone (:data:`FILE_OPTIONS`).
     Raises :class:`InputError` for options the model does not take, or of the wrong type.
     """
     if spec in REGISTRY:
@@ -58,13 +64,15 @@ def load_model(spec: str, **options) -> Model:
             return REGISTRY[spec](**options)
         except (TypeError, AttributeError, KeyError) as e:
             raise InputError(f"model_options of {spec!r}: {e}") from None
-    if options:
-        raise InputError(f"model_options ({', '.join(sorted(options))}) apply to catalogue "
-                         "models only; a model file sets its own values")
+    other = sorted(set(options) - set(FILE_OPTIONS))
+    if other:
+        raise InputError(f"model_options ({', '.join(other)}) apply to catalogue "
+                         "models only; a model file sets its own values (it takes "
+                         f"{', '.join(FILE_OPTIONS)})")
     if spec.endswith(".toml") or Path(spec).is_file():
         from .modelfile import load_toml
 
-        return load_toml(Path(spec))
+        return load_toml(Path(spec), **options)
     raise InputError(
         f"unknown model {spec!r}: choose one of {', '.join(REGISTRY)} or give a .toml model file"
     )

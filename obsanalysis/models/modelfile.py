@@ -18,7 +18,9 @@ expression string per state and the outputs h as named expression strings::
     heading = "psi"
 
 Optional keys: ``description`` (str), ``order`` (int, the default Lie order),
-``position = ["x_r", "y_r"]`` (two states), ``range_output = "range_sq"`` (an output), and
+``position = ["x_r", "y_r"]`` (two states), ``range_output = "range_sq"`` (an output),
+``range_form = "half_squared"`` (the range output ``r`` is read as the paper's ``r**2 / 2``
+by ``derive`` and the planner; the closed loop's sensor still measures ``r``), and
 the tables ``[units]``, ``[latex]`` (symbol or output name -> str), ``[input_limits]`` and
 ``[input_rate_limits]`` (input name -> ``[lo, hi]``), ``angles`` (output names that are
 angles; every ``atan2`` output is one anyway) and, for the closed loop's filter,
@@ -98,9 +100,17 @@ _TOP_KEYS = {
     "order", "position", "range_output", "units", "latex", "input_limits",
     "input_rate_limits", "unknown_inputs", "target_velocity", "noise", "initial_state",
     "initial_std", "state_limits", "min_range", "effort_weight", "terminal_weight",
-    "angles", "filter_noise", "filter_initial_std",
+    "angles", "filter_noise", "filter_initial_std", "range_form",
 }
 MAX_ORDER = 1000  #: largest ``order`` a file may set (the numeric method's limit)
+
+RANGE_FORMS = ("as_written", "half_squared")
+"""Values of a file's ``range_form``: the range output as written, or ``r**2 / 2`` of it
+(the paper's half-squared range, as the catalogue's ``range_output = "half_squared"``)."""
+
+RANGE_OUTPUT_OPTIONS = {"range": "as_written", "half_squared": "half_squared"}
+"""The ``range_output`` load option (the catalogue's names, ``derive --range-output``)
+-> the ``range_form`` it sets, overriding the file's."""
 
 
 @dataclass(frozen=True)
@@ -638,7 +648,7 @@ def _check_position_block(ro: str, hr, f, states, pos, params, symbols) -> None:
                          "undefined; name a range-type output")
 
 
-def _build(data: dict) -> Model:
+def _build(data: dict, range_form: str | None = None) -> Model:
     unknown = sorted(set(data) - _TOP_KEYS)
     if unknown:
         raise ModelError(f"unknown key(s) {', '.join(unknown)} (allowed: "
@@ -731,6 +741,7 @@ def _build(data: dict) -> Model:
             raise ModelError(f"position: the states must differ, got {pos!r}")
         position = tuple(states.index(p) for p in pos[:2])  # O_p and tracking: planar
 
+    form = _range_form(data, range_form)
     range_output = None
     if "range_output" in data:
         ro = _want(data, "range_output", str)
@@ -738,12 +749,16 @@ def _build(data: dict) -> Model:
             raise ModelError(f"range_output: {ro!r} is not an output "
                              f"(outputs: {', '.join(output_names)})")
         range_output = output_names.index(ro)
+        if form == "half_squared":  # the paper's ||tau||^2 / 2 of a range r: r**2 / 2
+            h[range_output] = h[range_output] ** 2 / 2
         if position is not None:
             _check_position_block(ro, h[range_output], f, [symbols[s] for s in states],
                                   [symbols[p] for p in pos[:2]], params, symbols)
 
     known = set(kinds) | set(output_names)
     closed_loop = _closed_loop(data, states, params, output_names, pos)
+    if range_output is not None:
+        closed_loop["range_form"] = form
     angles = _angles(data, output_names, h, range_output)
     return FileModel(
         name=name,
@@ -768,13 +783,37 @@ def _build(data: dict) -> Model:
     )
 
 
-def load_toml(path: str | Path) -> Model:
+def _range_form(data: Mapping, override: str | None) -> str:
+    """The form of the range output: ``override`` (a ``range_form`` value) when given,
+    else the file's ``range_form`` (default ``"as_written"``), which needs a
+    ``range_output``."""
+    form = "as_written"
+    if "range_form" in data:
+        form = _want(data, "range_form", str)
+        if form not in RANGE_FORMS:
+            raise ModelError(f"range_form: expected one of {', '.join(map(repr, RANGE_FORMS))}"
+                             f", got {_fragment(form, None)}")
+        if "range_output" not in data:
+            raise ModelError("range_form: needs a range_output (the output it applies to)")
+    if override is not None:
+        if override == "half_squared" and "range_output" not in data:
+            raise ModelError("range_output option 'half_squared': the file declares no "
+                             "range_output")
+        form = override
+    return form
+
+
+def load_toml(path: str | Path, range_output: str | None = None) -> Model:
     """Read a TOML model file into a :class:`~obsanalysis.model.Model`.
 
     Parameters
     ----------
     path : str or pathlib.Path
         The ``.toml`` file (format in the module docstring and ``examples/README.md``).
+    range_output : {"half_squared", "range"}, optional
+        Overrides the file's ``range_form`` as the catalogue's option of that name does:
+        ``"half_squared"`` makes the range output ``r`` the paper's ``r**2 / 2``,
+        ``"range"`` keeps it as written. None: the file's ``range_form``.
 
     Returns
     -------
@@ -792,8 +831,14 @@ def load_toml(path: str | Path) -> Model:
         and names the offending field.
     """
     path = Path(path)
+    form = None
+    if range_output is not None:
+        if range_output not in RANGE_OUTPUT_OPTIONS:
+            raise ModelError(f"{path}: range_output option: expected 'half_squared' or "
+                             f"'range', not {range_output!r}")
+        form = RANGE_OUTPUT_OPTIONS[range_output]
     data = _read(path)
     try:
-        return _build(data)
+        return _build(data, form)
     except ModelError as e:
         raise ModelError(f"{path}: {e}") from None

@@ -48,8 +48,9 @@ class PlantSpec:
     target_velocity : tuple of str
         Parameters the closed loop sets from the target's path at every stage.
     measurement : dict
-        Model options of the model the filter measures with (the catalogue measures the
-        range itself, ``range_output = "range"``; a file model its outputs as written).
+        Model options of the model the filter measures with: the range itself,
+        ``range_output = "range"`` (the catalogue's, and a file's as written, also when
+        its ``range_form`` is ``"half_squared"``).
     source : str
         SHA-256 of a model file (part of every run's cache key), or "".
     slow_build : bool
@@ -78,10 +79,12 @@ class PlantSpec:
         one cell in that setting beside ours, as the evidence for the departure.
     metric_form : {"paper", "information"}
         What ``[nmpc] metric_form = "auto"`` means: the catalogue keeps the paper's O_p
-        (its tables do not move), a model file's planner sees every fused output.
+        (its tables do not move), a model file's planner sees every fused output (a file
+        with ``range_form = "half_squared"``: the paper's).
     normalise : {"none", "first_plan", "each_plan"}
-        What ``[nmpc] normalise = "auto"`` means: the paper's raw cost for the catalogue,
-        each step's scales for a model file (alpha means the same on any model).
+        What ``[nmpc] normalise = "auto"`` means: the paper's raw cost for the catalogue
+        (and a half-squared file), each step's scales for a model file (alpha means the
+        same on any model).
     """
 
     name: str
@@ -317,10 +320,18 @@ def _file_plant(path: str, mtime_ns, size) -> PlantSpec:
         if key in cl:
             defaults[key] = cl[key]
     defaults.update(_file_filter_defaults(cl))
+    # a range output declared half-squared (range_form) is the paper's r^2/2 for derive
+    # and the planner, and the paper's defaults come with it (its alphas then mean what
+    # they mean on the catalogue); the sensor and the filter measure r as written either
+    # way (also under model_options range_output = "half_squared")
+    paper = cl.get("range_form") == "half_squared"
     return PlantSpec(path, lambda: dict(defaults), FILE_DEFAULTS["quick_duration"],
-                     target_velocity=tuple(cl["target_velocity"]), measurement={},
+                     target_velocity=tuple(cl["target_velocity"]),
+                     measurement={"range_output": "range"},
                      source=hashlib.sha256(text.encode()).hexdigest(),
-                     unmeasured=unmeasured, output_std=output_std)
+                     unmeasured=unmeasured, output_std=output_std,
+                     metric_form="paper" if paper else "information",
+                     normalise="none" if paper else "each_plan")
 
 
 def _file_filter_defaults(cl) -> dict:
