@@ -315,7 +315,7 @@ def simulate(config: Settings | Run) -> tuple[dict, dict]:
     """
     wall0 = time.perf_counter()
     run = config if isinstance(config, Run) else resolve(config)
-    fresh = _build_key(run.settings) not in _BUILT
+    fresh = _build_key(run.settings, run.plant) not in _BUILT
     b = build(run)
     compile_s = float(b.nmpc.compile_time_s) if fresh else 0.0
     try:
