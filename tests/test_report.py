@@ -76,7 +76,7 @@ def test_pdf_bookmarks_keep_the_metric(report):
         for x in items:
             walk(x) if isinstance(x, list) else titles.append(x.title)
     walk(PdfReader(report["paths"]["pdf"]).outline)
-    assert "Table II · unicycle, static target, O2 (determinant squared)" in titles
+    assert "Table II · unicycle, static target, O2 (determinant squared: D-optimal)" in titles
     assert "Table VII · fish, static target, O1 (inverse condition number)" in titles
 
 

@@ -25,9 +25,12 @@ from .equations import MathRenderer
 from .format import number
 from .load import Study, Table
 
-METRIC_WORDS = {"O1": "inverse condition number", "O2": "determinant squared",
-                "O3": "trace of the EKF covariance",
-                "O4": "smallest eigenvalue of the observability Gramian"}
+METRIC_WORDS = {"O1": "inverse condition number",
+                "O2": "determinant squared: D-optimal",
+                "O3": "trace of the EKF covariance: A-optimal",
+                "O4": "smallest eigenvalue of the information: E-optimal"}
+"""How the report names each metric, with its optimal-design criterion (Salaris et al.,
+ICRA 2017; :mod:`obsanalysis.nmpc.information`): O1 is the condition number's inverse."""
 
 
 def model_facts(study: Study, model: str) -> dict:
