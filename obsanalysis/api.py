@@ -125,7 +125,12 @@ class ReportResult:
 
 
 def load_model(name_or_path, **options):
-    """A :class:`~obsanalysis.model.Model`: a catalogue name or a ``.toml`` model file."""
+    """A :class:`~obsanalysis.model.Model`: a catalogue name or a ``.toml`` model file.
+
+    ``options`` are the catalogue model's (``range_output="half_squared"``, ...); a model
+    file takes ``range_output`` alone (``"half_squared"`` or ``"range"``, overriding its
+    ``range_form``).
+    """
     from .models import load_model as _load
 
     return _load(str(name_or_path), **options)
