@@ -101,15 +101,21 @@ def parse_grid(spec: str, what: str, lo: float | None = None, hi: float | None =
         values = [parse_number(p, what) for p in s.split(",") if p != ""]
         if not values or len(values) != len(s.split(",")):
             raise InputError(f"{what}: {spec!r} has an empty entry", param=what)
-    values = [round(float(v), 12) for v in values]
-    for v in values:
+    return _grid_values(values, what, lo, hi, spec)
+
+
+def _grid_values(values, what: str, lo, hi, given) -> list:
+    """``values`` rounded to 12 digits, each in ``[lo, hi]`` and none twice (``given``:
+    what the user wrote, echoed when a value repeats)."""
+    out = [round(float(v), 12) for v in values]
+    for v in out:
         if (lo is not None and v < lo) or (hi is not None and v > hi):
             lo_t = "-inf" if lo is None else f"{lo:g}"
             hi_t = "inf" if hi is None else f"{hi:g}"
             raise InputError(f"{what}: {v:g} is outside [{lo_t}, {hi_t}]", param=what)
-    if len(set(values)) != len(values):
-        raise InputError(f"{what}: {spec!r} repeats a value", param=what)
-    return values
+    if len(set(out)) != len(out):
+        raise InputError(f"{what}: {given!r} repeats a value", param=what)
+    return out
 
 
 def check_grid(values, what: str, lo: float | None = None, hi: float | None = None,
@@ -134,15 +140,7 @@ def check_grid(values, what: str, lo: float | None = None, hi: float | None = No
         if isinstance(v, (bool, np.bool_)) or not isinstance(v, Real) or \
                 not math.isfinite(float(v)):
             raise InputError(f"{what}: {v!r} is not a number", param=what)
-    out = [round(float(v), 12) for v in values]
-    for v in out:
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
-            lo_t = "-inf" if lo is None else f"{lo:g}"
-            hi_t = "inf" if hi is None else f"{hi:g}"
-            raise InputError(f"{what}: {v:g} is outside [{lo_t}, {hi_t}]", param=what)
-    if len(set(out)) != len(out):
-        raise InputError(f"{what}: {values!r} repeats a value", param=what)
-    return out
+    return _grid_values(values, what, lo, hi, values)
 
 
 def parse_weights(spec: str | None, what: str = "weights") -> dict:

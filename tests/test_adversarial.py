@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from model_files import example
 
 from obsanalysis import results
 from obsanalysis.cli import main
@@ -644,18 +645,6 @@ def test_jobs_is_bounded(tmp_path, capsys):
 
 # -- hostile input, second round ------------------------------------------------------
 
-EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
-
-
-def example(tmp_path, name="diff_drive_compass.toml", edits=(), file="m.toml"):
-    """An example model file with ``(old, new)`` text replacements, written to tmp_path."""
-    text = (EXAMPLES / name).read_text()
-    for old, new in edits:
-        assert old in text, old
-        text = text.replace(old, new)
-    path = tmp_path / file
-    path.write_text(text)
-    return path
 
 
 def _rates(w_l, w_r):

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from model_files import EXAMPLES, example
 
 from obsanalysis.cli import main
 from obsanalysis.errors import InputError
@@ -207,18 +208,6 @@ def test_model_undefined_everywhere_is_bad_input(tmp_path, capsys):
 
 # -- hostile input, second round ------------------------------------------------------
 
-EXAMPLES = ROOT / "examples"
-
-
-def example(tmp_path, name="diff_drive_compass.toml", edits=(), file="m.toml"):
-    """An example model file with ``(old, new)`` text replacements, written to tmp_path."""
-    text = (EXAMPLES / name).read_text()
-    for old, new in edits:
-        assert old in text, old
-        text = text.replace(old, new)
-    path = tmp_path / file
-    path.write_text(text)
-    return path
 
 
 ZERO_OP = [
