@@ -294,7 +294,13 @@ def _absolute(path):
 
 def load_model(name_or_path, **options):
     """A :class:`~obsanalysis.model.Model`: a catalogue name or a ``.toml`` model file
-    (``str`` or path-like, relative to the working directory)."""
+    (``str`` or path-like, relative to the working directory).
+
+    ``options`` are the catalogue model's (``range_output="half_squared"``, ...); a model
+    file takes ``range_output`` alone (``"half_squared"`` or ``"range"``, overriding its
+    ``range_form``). A model file's Model remembers the file, its text and the options, so
+    that passing it to :func:`simulate` or :func:`run_sweep` runs exactly that model.
+    """
     from .models import load_model as _load
 
     return _load(os.fspath(name_or_path) if isinstance(name_or_path, os.PathLike)
@@ -322,6 +328,33 @@ def model_argument(model, param: str = "model") -> str:
                      f"{type(model).__name__} {model!r}", param=param)
 
 
+def model_options(model) -> dict:
+    """The load options a model file's :class:`~obsanalysis.model.Model` was read with
+    (``{"range_output": ...}``, else empty): a run of it sets them as
+    ``scenario.model_options``."""
+    return dict(getattr(model, "source_options", None) or {})
+
+
+def _with_model_options(model, options: dict) -> dict:
+    """``options`` (of :func:`run_study`/:func:`run_sweep`) with ``model``'s load options
+    (:func:`model_options`) added to their ``settings``."""
+    extra = model_options(model)
+    if not extra:
+        return options
+    if options.get("config_path") is not None:
+        raise InputError("model was read with options "
+                         f"({', '.join(f'{k}={v!r}' for k, v in extra.items())}); give them "
+                         "in settings={'scenario': {'model_options': ...}} with the path, not "
+                         "with config_path", param=("model", "config_path"))
+    from .settings import Settings, tables_of
+
+    given = options.get("settings")
+    tables = tables_of(given.to_dict() if isinstance(given, Settings) else given or {})
+    scenario = dict(tables.get("scenario") or {})
+    scenario["model_options"] = {**dict(scenario.get("model_options") or {}), **extra}
+    return {**options, "settings": {**tables, "scenario": scenario}}
+
+
 def _model_object(model, param: str) -> str:
     import hashlib
 
@@ -333,7 +366,7 @@ def _model_object(model, param: str) -> str:
     if source and text is not None:
         from .models.modelfile import loads_toml
 
-        if model_hash(loads_toml(text, source)) != model_hash(model):
+        if model_hash(loads_toml(text, source, **model_options(model))) != model_hash(model):
             raise InputError(f"{param}: this Model was changed after it was read from "
                              f"{source}; write the changed model to a model file and pass "
                              "that", param=param)
@@ -446,6 +479,9 @@ def run_settings(model=None, target=None, metric=None, alpha=None, seed=None, du
     flags = {}
     if model is not None:
         flags["model"] = model_argument(model)
+        if model_options(model):
+            flags["model_options"] = {**dict((tables.get("scenario") or {}).get(
+                "model_options") or {}), **model_options(model)}
     else:
         given = (tables.get("scenario") or {}).get("model")
         if isinstance(given, str):
@@ -499,7 +535,7 @@ def run_sweep(model, target: str = "static", metric: str = "O1", alphas="0:1:11"
     from .study.pipeline import run_sweep as _run
 
     spec = model_argument(model)
-    with _settings_file(options) as opts:
+    with _settings_file(_with_model_options(model, options)) as opts:
         path = _run(spec, target, metric, alphas, _absolute(out_dir),
                     progress=opts.pop("progress", False), **opts)
     return SweepResult.read(path)
