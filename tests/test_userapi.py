@@ -246,3 +246,19 @@ def test_settings_given_to_a_study_or_sweep_are_the_settings_run(tmp_path):
         again = make_settings(load_config_file(path))
     assert not path.exists()
     assert again.to_dict() == s.to_dict()
+
+
+def test_a_model_read_with_options_runs_with_them():
+    from obsanalysis import api
+
+    m = oa.load_model(EXAMPLES / "auv_dvl.toml", range_output="half_squared")
+    assert oa.model_argument(m) == str((EXAMPLES / "auv_dvl.toml").resolve())
+    c = oa.run_settings(m)
+    assert c.scenario.model_options == {"range_output": "half_squared"}
+    assert api._with_model_options(m, {"jobs": 1}) == {
+        "jobs": 1, "settings": {"scenario": {"model_options": {"range_output": "half_squared"}}}}
+    with pytest.raises(InputError, match="not with config_path") as e:
+        api._with_model_options(m, {"config_path": "c.toml"})
+    assert e.value.params == ("model", "config_path")
+    plain = oa.load_model(EXAMPLES / "auv_dvl.toml")
+    assert oa.run_settings(plain).scenario.model_options == {}
