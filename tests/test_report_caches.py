@@ -80,7 +80,7 @@ def test_figure_and_math_caches_are_used_and_survive_corruption(tmp_path, monkey
     monkeypatch.setattr(F, "render_svg", lambda *a: drawn.append(a[0]) or real_svg(*a))
     monkeypatch.setattr(M, "_typeset", lambda *a: typeset.append(a[0]) or real_tex(*a))
     first = R.render_html(tmp_path / "s", DERIVATIONS, jobs=1)
-    n = 4 + 1  # four per table and the trade-off figure
+    n = 4 + 1 + 2  # four per table, the trade-off figure, the paths and the estimates
     assert len(drawn) == n and typeset
     n_tex = len(typeset)
     second = R.render_html(tmp_path / "s", DERIVATIONS, jobs=1)

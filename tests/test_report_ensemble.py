@@ -172,8 +172,8 @@ def test_extended_report_escapes_and_has_every_caption(extended):
     assert EVIL not in html and "<script" not in html.lower()
     assert "unicycle &lt;script&gt;alert(1)&lt;/script&gt;, static target" in html
     n = len(re.findall(r"Figure\s+(\d+):", html))
-    assert n == 3 * 4 + 2 + 3 + 3 + 8  # tables, the fish in the paper's setting, trade-off,
-    # fronts, maps
+    assert n == 3 * 4 + 2 + 3 + 3 + 8 + 3 * 2  # tables, the fish in the paper's setting,
+    # trade-off, fronts, maps, paths and estimates per scenario
     for i in range(1, n + 1):
         assert re.search(rf"Figure\s+{i}:", pdf), f"Figure {i} missing from the PDF"
     for t in ("I", "IV", "VII"):

@@ -32,6 +32,9 @@ def test_alphas_and_small_numbers_stay_apart():
     assert len({alpha(a) for a in (0.1, 0.15, 0.125, 0.1251)}) == 4
     assert measure(0.0002) == "0.000200" and measure(93.21) == "93.210"
     assert measure(0.0002) != measure(0.0003) and measure(None) == "–"
+    # the ensembles' intervals: 4 decimals as the paper prints, significant digits below 1e-3
+    assert measure(0.4536, 4, 0.001) == "0.4536" and measure(0.0536, 4, 0.001) == "0.0536"
+    assert measure(0.0002, 4, 0.001) == "0.0002000" and measure(2e-5, 4, 0.001) == "2.000e-05"
 
 
 def test_fewer_than_eight_seeds_are_provisional():

@@ -55,17 +55,17 @@ def percent(value) -> str:
     return "nan" if v != v else f"{100 * v:.0f} %"
 
 
-def measure(v, digits: int = 3) -> str:
+def measure(v, digits: int = 3, fixed_from: float = 0.1) -> str:
     """A measured value (an error in m, an objective, an interval end) with at least
-    ``digits`` significant digits: ``digits`` decimals from 0.1 up (``1.234``), else
-    ``digits`` significant ones (``0.0213``, ``0.000213``, ``2.13e-05``), so that small
-    values stay apart; ``–`` when :func:`number` reads it as missing."""
+    ``digits`` significant digits: ``digits`` decimals from ``fixed_from`` up (``1.234``),
+    else ``digits`` significant ones (``0.0213``, ``0.000213``, ``2.13e-05``), so that
+    small values stay apart; ``–`` when :func:`number` reads it as missing."""
     x = number(v)
     if x is None:
         return "–"
     if x == 0:
         return "0"
-    return f"{x:.{digits}f}" if abs(x) >= 0.1 else f"{x:#.{digits}g}"
+    return f"{x:.{digits}f}" if abs(x) >= fixed_from else f"{x:#.{digits}g}"
 
 
 def alpha(v) -> str:
