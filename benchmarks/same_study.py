@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-TIMING_ARRAYS = ("solve_ms", "step_ms", "wall_ms")
+TIMING_ARRAYS = ("solve_ms", "step_ms", "wall_ms", "estimator_ms")
 SKIP_KEYS = {"created", "elapsed_s", "wall_time_s", "compile_time_s", "executor", "cache",
              "versions", "package_version", "timing"}
 

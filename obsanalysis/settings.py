@@ -6,6 +6,7 @@ a table of a ``--config`` file::
     [scenario]    what is simulated: model, target, seed, initial state, sensor noise
     [simulation]  how long and how finely: duration, dt, plant_substeps
     [ekf]         the filter: which states it estimates, process noise, prediction steps
+    [estimator]   which estimator runs in the loop (EKF, UKF, MHE) and its own options
     [nmpc]        the controller: metric, alpha, horizon, input bounds, solver, tolerances
     [divergence]  when a run counts as diverged: NEES bound, window, error
     [supervisor]  a plant's own per-step supervisor (the fish's depth band), if it has one
@@ -48,6 +49,12 @@ FILTERS = ("auto", "position", "full")
 # unknown states; "auto" is the plant's choice (paper for the catalogue, information for
 # model files)
 METRIC_FORMS = ("auto", "paper", "information")
+# the estimator of the closed loop (obsanalysis.runtime.estimator): the EKF (the paper's),
+# an unscented Kalman filter or a moving-horizon estimator; all three use the [ekf]
+# layout (which states, Q, R, P0)
+ESTIMATORS = ("ekf", "ukf", "mhe")
+# how the MHE's least-squares problem is solved (obsanalysis.runtime.mhe)
+MHE_SOLVERS = ("gauss-newton", "ipopt")
 # the cost's scaling: raw (the paper's), or each term divided by its scale on the first
 # plan of the run (obsanalysis.nmpc.controller.NMPC.normalisation); "auto": the plant's
 NORMALISE = ("auto", "none", "first_plan", "each_plan")
@@ -121,6 +128,27 @@ class EKFSettings:
 
 
 @dataclass(frozen=True)
+class EstimatorSettings:
+    """The estimator of the closed loop (obsanalysis.runtime.estimator). Every kind uses
+    the ``[ekf]`` layout and noise model (``filter``, ``Q``, ``R``, ``P0``); ``ekf`` is
+    the paper's filter, unchanged."""
+
+    kind: str = ESTIMATORS[0]
+    # the UKF's scaled sigma points (obsanalysis.runtime.ukf): spread alpha, prior-shape
+    # beta (2 for a Gaussian), kappa; lambda = alpha^2 (n + kappa) - n
+    ukf_alpha: float = 1.0
+    ukf_beta: float = 2.0
+    ukf_kappa: float = 0.0
+    # the MHE (obsanalysis.runtime.mhe): measurements in its window, solver, and the
+    # bounds of every solve (past either the step falls back to the EKF's estimate)
+    mhe_window: int = 10
+    mhe_solver: str = MHE_SOLVERS[0]
+    mhe_max_iter: int = 20
+    mhe_tol: float = 1e-8
+    mhe_time_limit: float = 0.05  # s
+
+
+@dataclass(frozen=True)
 class NMPCSettings:
     """The controller: problem (4) and how it is solved (obsanalysis.nmpc)."""
 
@@ -158,7 +186,8 @@ class DivergenceSettings:
 
 
 SECTIONS = {"scenario": ScenarioSettings, "simulation": SimulationSettings,
-            "ekf": EKFSettings, "nmpc": NMPCSettings, "divergence": DivergenceSettings}
+            "ekf": EKFSettings, "estimator": EstimatorSettings, "nmpc": NMPCSettings,
+            "divergence": DivergenceSettings}
 TABLES = (*SECTIONS, "supervisor")
 """The tables of a configuration file, in the order of :class:`Settings`."""
 
@@ -177,6 +206,10 @@ KEYLESS_DEFAULTS = {("ekf", "filter_noise"): {}, ("ekf", "filter_initial_std"): 
 """Fields added after the first run files: at these values they are left out of
 :meth:`Settings.key`, so that the cache key of every earlier configuration stays."""
 
+KEYLESS_PARTS = ("estimator",)
+"""Parts added after the first run files: at their defaults they are left out of
+:meth:`Settings.key` (the EKF's runs keep their keys)."""
+
 
 @dataclass(frozen=True)
 class Settings:
@@ -185,6 +218,7 @@ class Settings:
     scenario: ScenarioSettings = field(default_factory=ScenarioSettings)
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
     ekf: EKFSettings = field(default_factory=EKFSettings)
+    estimator: EstimatorSettings = field(default_factory=EstimatorSettings)
     nmpc: NMPCSettings = field(default_factory=NMPCSettings)
     divergence: DivergenceSettings = field(default_factory=DivergenceSettings)
     supervisor: dict = field(default_factory=dict)  # a plant's supervisor (models.glider)
@@ -259,6 +293,9 @@ class Settings:
         for (part, name), default in KEYLESS_DEFAULTS.items():
             if config[part].get(name) == default:
                 del config[part][name]
+        for part in KEYLESS_PARTS:
+            if config.get(part) == dataclasses.asdict(SECTIONS[part]()):
+                del config[part]
         text = json.dumps({"config": config, "version": version,
                            "model_source": source}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:20]
@@ -343,6 +380,7 @@ def _check(c: Settings, spec: PlantSpec | None = None):
         raise ConfigError("range_std must be positive (the EKF divides by it)")
     if e.filter not in FILTERS:
         raise ConfigError(f"unknown filter {e.filter!r}: choose {', '.join(FILTERS)}")
+    _check_estimator(c.estimator)
     _number("target_speed", s.target_speed, lo=0, hi=LIMITS["speed"])
     _number("target_radius", s.target_radius, lo=0, lo_open=True, hi=LIMITS["length"])
     _number("nees_bound", d.nees_bound, lo=0, lo_open=True, hi=1e9)
@@ -405,6 +443,24 @@ def _check(c: Settings, spec: PlantSpec | None = None):
     if c.supervisor and spec.supervisor is None:
         raise ConfigError(f"supervisor: model {s.model!r} has no supervisor (keys given: "
                           f"{', '.join(sorted(c.supervisor))})")
+
+
+def _check_estimator(est: EstimatorSettings) -> None:
+    """Validate ``[estimator]`` (one-line :class:`ConfigError` naming the key)."""
+    if est.kind not in ESTIMATORS:
+        raise ConfigError(f"estimator.kind: unknown estimator {est.kind!r}: choose "
+                          f"{', '.join(ESTIMATORS)}")
+    if est.mhe_solver not in MHE_SOLVERS:
+        raise ConfigError(f"estimator.mhe_solver: unknown solver {est.mhe_solver!r}: "
+                          f"choose {', '.join(MHE_SOLVERS)}")
+    _number("estimator.ukf_alpha", est.ukf_alpha, lo=0, lo_open=True, hi=10.0)
+    _number("estimator.ukf_beta", est.ukf_beta, lo=0, hi=100.0)
+    _number("estimator.ukf_kappa", est.ukf_kappa, lo=-LIMITS["N"], hi=LIMITS["N"])
+    _integer("estimator.mhe_window", est.mhe_window, 1, LIMITS["N"])
+    _integer("estimator.mhe_max_iter", est.mhe_max_iter, 1, LIMITS["max_iter"])
+    _number("estimator.mhe_tol", est.mhe_tol, lo=0, lo_open=True, hi=1.0)
+    _number("estimator.mhe_time_limit", est.mhe_time_limit, lo=0, lo_open=True,
+            hi=LIMITS["solver_timeout"])
 
 
 def _clean(name: str, v):

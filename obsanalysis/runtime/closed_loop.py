@@ -1,14 +1,15 @@
-"""The one time loop: plant, measurement noise, EKF, NMPC -> results.
+"""The one time loop: plant, measurement noise, estimator, NMPC -> results.
 
 Per control step k (``t_k = k dt``):
 
 1. measure the range to the target and the other states, with noise drawn up front
    from the seeded generator (same seed, same noise, whatever alpha or metric);
-2. EKF update with that measurement;
-3. NMPC from the estimate (position from the EKF, other states as measured);
+2. estimator update with that measurement (the EKF, a UKF or an MHE: ``[estimator]
+   kind``, obsanalysis.runtime.estimator);
+3. NMPC from the estimate (the estimated states, other states as measured);
 4. apply the input for one step to the plant, integrated in absolute coordinates with
    finer RK4 sub-steps (relative state = absolute - target, exact for any target);
-5. EKF prediction with the applied input and the target's mean velocity over the step.
+5. estimator prediction with the applied input and the target's mean velocity over the step.
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ from ..nmpc.problem import StageCosts
 from ..nmpc.watchdog import drive
 from ..settings import ASSUMPTIONS, Settings
 from .dynamics import rk4_step
-from .ekf import EKF, assemble_estimate, ekf_functions, nees
+from .ekf import assemble_estimate, ekf_functions, nees
+from .estimator import describe, estimator_functions, make_estimator
 from .fastcall import FastFunction
 from .scenarios import Target
 from .sensors import Sensors, check_filter_tables, sensors, wrap_angle
@@ -95,6 +97,7 @@ class Built:
     nmpc: NMPC
     model: object
     vel_idx: tuple
+    estimator: object = None  # the functions of [estimator] kind (the EKF's for "ekf")
 
 
 _BUILT: dict = {}
@@ -207,7 +210,7 @@ def _build_key(c: Settings) -> tuple:
     s, d = c.to_dict(), c.scenario
     nmpc = {k: v for k, v in s["nmpc"].items() if k != "alpha"}
     return json.dumps([d.model, d.model_options, d.range_std, d.state_std, d.est_init_std,
-                       d.initial_std, nmpc, s["ekf"], c.simulation.dt,
+                       d.initial_std, nmpc, s["ekf"], s["estimator"], c.simulation.dt,
                        c.simulation.plant_substeps, plant(d.model).source], sort_keys=True)
 
 
@@ -240,6 +243,8 @@ def build(run: Run) -> Built:
     ekf = ekf_functions(F_pred, sens.h, sens.est, model.position,
                         angles=sens.angles if _WRAP_INNOVATIONS else ())
     Q, R = sens.Q, sens.R
+    estimator = estimator_functions(c.estimator, ekf, F_pred, sens.h, sens.est, Q,
+                                    model.position, ekf.angles)
     vel_idx = tuple(mf.parameter_names.index(v) for v in spec.target_velocity)
     fixed_p = np.asarray(mf.p_default, float).copy()
     fixed_p[list(vel_idx)] = np.nan  # the target velocity is set per stage
@@ -259,7 +264,7 @@ def build(run: Run) -> Built:
                 h=sens.h, info=info, normalise=n.normalise,
                 prior=n.gramian_prior, costs=costs if costs.active else None,
                 du_min=du_lo)
-    b = Built(mf, F_pred, F_plant, sens, ekf, nmpc, model, vel_idx)
+    b = Built(mf, F_pred, F_plant, sens, ekf, nmpc, model, vel_idx, estimator)
     _BUILT[key] = b
     return b
 
@@ -342,7 +347,8 @@ def _loop(run: Run, b: Built):
     if sc.x0_spread > 0:  # its own stream, so the noise sequence stays that of the seed
         x[pos] += np.random.default_rng([sc.seed, 1]).uniform(-sc.x0_spread, sc.x0_spread,
                                                               len(pos))
-    filt = EKF(b.ekf, x[est] + z0_err, sens.P0, sens.Q, sens.R)
+    filt = make_estimator(c.estimator, b.estimator, b.ekf, x[est] + z0_err, sens.P0, sens.Q,
+                          sens.R)
     h, F_plant = FastFunction(sens.h), FastFunction(b.F_plant)  # this run's own buffers
     hook = run.plant.post_step
     supervisor = _supervisor(c, run.plant)
@@ -354,6 +360,7 @@ def _loop(run: Run, b: Built):
     ang, ang_o = list(sens.angles), [k for k, i in enumerate(other) if i in sens.angle_states]
     U = np.zeros((K, model.m))
     innov, nees_k = np.zeros(K + 1), np.zeros(K + 1)
+    est_ms, est_ok = np.zeros(K + 1), np.ones(K + 1, bool)  # per step; ok: no fallback
     solve_ms, solver_ok, iters = np.zeros(K), np.zeros(K, bool), np.zeros(K, int)
     retried, killed = np.zeros(K, bool), np.zeros(K, bool)
     ran = np.full(K, "", dtype="<U16")  # the attempt whose plan was applied, per step
@@ -375,7 +382,14 @@ def _loop(run: Run, b: Built):
             xo[ang_o] = wrap_angle(xo[ang_o])
         if healthy:
             rec.predicted(k, h, model.n, est, other, filt.z, xo, p_default, ang)
+            t0 = time.perf_counter()
             nu, _ = filt.update(xo, y, p_default)
+            est_ms[k] += 1e3 * (time.perf_counter() - t0)
+            if getattr(filt, "y_pred", None) is not None:  # the UKF's sigma-point mean
+                rec.y_pred[k] = filt.y_pred
+                if ang:
+                    rec.y_pred[k, ang] = wrap_angle(filt.y_pred[ang])
+            est_ok[k] = getattr(filt, "status", "converged") == "converged"
             innov[k] = nu[0]  # of the range
             rec.innovations[k] = nu
             healthy = filt.healthy
@@ -409,7 +423,9 @@ def _loop(run: Run, b: Built):
         xa[list(pos)] -= tgt[k + 1]
         x = xa
         if healthy:
+            t0 = time.perf_counter()
             filt.predict(xo, u, p_with_velocity(target.mean_velocity(t[k], dt)))
+            est_ms[k] += 1e3 * (time.perf_counter() - t0)
             healthy = filt.healthy
         u_prev = u
 
@@ -456,6 +472,9 @@ def _loop(run: Run, b: Built):
                  "gramian_prior": c.nmpc.gramian_prior if c.nmpc.metric == "O4" else None,
                  # (s_T, s_O) of the first plan: the cost is alpha T/s_T + (1-alpha) O/s_O
                  "scales": None if b.nmpc.scales is None else list(b.nmpc.scales)},
+        # the estimator that ran ([estimator] kind), its cost per step and, for the MHE,
+        # its solves and EKF fallbacks; the "ekf" entry below is that estimator's record
+        "estimator": {**describe(c.estimator, filt), **_timing(est_ms)},
         "ekf": {"filter": sens.kind, "states": [model.state_names[i] for i in est],
                 "fused": list(sens.names),
                 "diverged": bool(diverged), "divergence_time": t_div,
@@ -476,7 +495,8 @@ def _loop(run: Run, b: Built):
         "tracker": X[:, list(pos)] + tgt, "est_error": est_err, "track_error": track_err,
         "O1": met[0], "O2": met[1], "sigma_min": met[2], "nees": nees_k, "innovation": innov,
         "u_lo": np.asarray(c.nmpc.u_min), "u_hi": np.asarray(c.nmpc.u_max), "solve_ms": solve_ms,
-        "solver_ok": solver_ok, "solver_ran": ran,
+        "solver_ok": solver_ok, "solver_ran": ran, "estimator_ms": est_ms,
+        "estimator_ok": est_ok,
     }
     return summary, arrays
 
@@ -530,6 +550,14 @@ class _EstimateRecord:
                 "nees_full_dof": len(sens.est),
                 "nees_full_mean": float(v.mean()) if healthy and v.size else None,
                 "noise_model": sens.noise_model}
+
+
+def _timing(ms) -> dict:
+    """Median, 95th percentile and mean of the estimator's milliseconds per step
+    (update and prediction)."""
+    v = np.asarray(ms, float)
+    return {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95)),
+            "mean_ms": float(v.mean())}
 
 
 def _pick(d: dict, *keys) -> dict:
