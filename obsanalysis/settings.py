@@ -54,7 +54,7 @@ METRIC_FORMS = ("auto", "paper", "information")
 # layout (which states, Q, R, P0)
 ESTIMATORS = ("ekf", "ukf", "mhe")
 # how the MHE's least-squares problem is solved (obsanalysis.runtime.mhe)
-MHE_SOLVERS = ("gauss-newton", "ipopt")
+MHE_SOLVERS = ("newton", "ipopt")
 # the cost's scaling: raw (the paper's), or each term divided by its scale on the first
 # plan of the run (obsanalysis.nmpc.controller.NMPC.normalisation); "auto": the plant's
 NORMALISE = ("auto", "none", "first_plan", "each_plan")
@@ -144,7 +144,9 @@ class EstimatorSettings:
     mhe_window: int = 10
     mhe_solver: str = MHE_SOLVERS[0]
     mhe_max_iter: int = 20
-    mhe_tol: float = 1e-8
+    # Gauss-Newton: stop when the step's d^T J^T J d (its squared length in posterior
+    # standard deviations) is at most this; IPOPT: its tol
+    mhe_tol: float = 1e-6
     mhe_time_limit: float = 0.05  # s
 
 

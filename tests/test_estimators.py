@@ -147,7 +147,7 @@ def test_a_singular_covariance_gives_finite_sigma_points_and_the_kalman_filter()
 
 # -- MHE ---------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("solver", ["gauss-newton", "ipopt"])
+@pytest.mark.parametrize("solver", ["newton", "ipopt"])
 @pytest.mark.parametrize("window", [1, 5])
 def test_mhe_with_the_kalman_prior_equals_the_kalman_filter(solver, window):
     """Growing window (steps 0..W-1), then sliding; a state without process noise
@@ -158,7 +158,7 @@ def test_mhe_with_the_kalman_prior_equals_the_kalman_filter(solver, window):
     Q, R = np.diag([0.1, 0.2, 0.0]) ** 2, np.diag([0.5, 0.4]) ** 2
     P0 = np.eye(3) * 0.7
     mhe = MHE(mhe_functions(F, h, est, Q), ekf_functions(F, h, est), np.zeros(3), P0, Q, R,
-              window=window, solver=solver, tol=1e-12 if solver == "ipopt" else 1e-9)
+              window=window, solver=solver, tol=1e-12 if solver == "ipopt" else 1e-12)
     dz, dP = _drive([mhe], _KF(A, B, C, est, np.zeros(3), P0, Q, R), rng, steps=25)
     assert dz < 1e-8 and dP < 1e-10
     assert mhe.stats["converged"] == mhe.stats["solves"] == 25
@@ -182,7 +182,7 @@ def _range_only(nx=2):
     return F, h
 
 
-@pytest.mark.parametrize("solver", ["gauss-newton", "ipopt"])
+@pytest.mark.parametrize("solver", ["newton", "ipopt"])
 def test_an_mhe_solve_that_fails_falls_back_to_the_ekf(solver):
     """One iteration allowed, from a start far from the window's optimum: the solve
     cannot converge, so the step takes the EKF's estimate and the outcome is counted."""
@@ -325,3 +325,22 @@ def test_the_default_estimator_keeps_the_cache_key_and_another_changes_it():
     c = make_settings({"estimator": {"kind": "ukf"}})
     assert a.key("v") == b.key("v") != c.key("v")
     assert "estimator" in a.to_dict() and a.estimator.kind == "ekf"
+
+
+def test_replaying_a_run_with_its_own_ekf_gives_its_estimates_bit_for_bit(unicycle_runs):
+    """The replay feeds the recorded measurements in the loop's order: with the EKF it
+    must reproduce the run's estimates exactly, or it is not the same measurements."""
+    from obsanalysis.runtime.closed_loop import resolve
+    from obsanalysis.runtime.replay import replay
+    from obsanalysis.settings import from_dict
+
+    r = unicycle_runs["ekf"]
+    run = resolve(from_dict(r.summary["config"]))
+    out = replay(run, r.trajectory, run.settings.estimator)
+    assert np.array_equal(out["x_est"], r.trajectory["x_est"])
+    assert np.array_equal(out["nees"], r.trajectory["nees"])
+    assert out["summary"]["ekf"]["diverged"] == r.summary["ekf"]["diverged"]
+    ukf = replay(run, r.trajectory, run.settings.replace(kind="ukf").estimator)
+    assert ukf["summary"]["estimator"]["kind"] == "ukf"
+    assert not np.array_equal(ukf["x_est"], r.trajectory["x_est"])
+    assert np.max(np.abs(ukf["x_est"] - r.trajectory["x_est"])) < 0.2

@@ -24,12 +24,19 @@ log-posterior of ``z_s .. z_k`` given ``y_s .. y_k`` and the Kalman filter's pri
 
 the Kalman filter's ``P_k|k``, to round-off (tests/test_estimators.py); on a nonlinear
 model ``P_k`` is the Gauss-Newton (Laplace) covariance of the estimate: the "covariance"
-the records, the NEES and the NMPC's O3 use.
+the records, the NEES and the NMPC's O3 use (``J^T J``, not the exact Hessian: positive
+semi-definite everywhere).
 
-Solvers (``[estimator] mhe_solver``): ``gauss-newton`` (default) runs Gauss-Newton steps
-``theta <- theta - t (J^T J)^-1 J^T r`` with a backtracking (Armijo) step ``t`` on one
-compiled CasADi Function of ``(r, J, z_k, D)`` per window length, until the step is below
-``mhe_tol`` (relative); ``ipopt`` solves ``min V / 2`` with CasADi's ``nlpsol``. Either is
+Solvers (``[estimator] mhe_solver``): ``newton`` (default) runs Newton steps
+``d = -H^-1 J^T r`` on the exact Hessian ``H`` of ``V / 2`` where it is positive definite
+and Gauss-Newton steps (``H ~ J^T J``) where it is not, ``theta <- theta + t d`` with a
+backtracking (Armijo) step ``t``, on CasADi Functions of ``(r, J, z_k, D)``, ``H`` and
+``V`` per window length, until the step's squared length in posterior standard
+deviations, ``d^T J^T J d``, is at most ``mhe_tol`` (1e-6: a thousandth of a standard
+deviation). Gauss-Newton alone converges only linearly where the window's residuals are
+large against its curvature (a range-only window along the unobservable direction:
+measured, 20 steps did not suffice at some unicycle steps); Newton's converges in 2-5.
+``ipopt`` solves ``min V / 2`` with CasADi's ``nlpsol``. Either is
 warm-started from the previous window (its first node moved one step along the window's
 own trajectory, its noises shifted, a zero noise appended) and bounded by
 ``mhe_max_iter`` iterations and ``mhe_time_limit`` seconds. A solve that does not
@@ -79,8 +86,9 @@ def noise_factor(Q: np.ndarray, rel: float = 1e-14) -> np.ndarray:
 class MHEFunctions:
     """The window's residual Functions, built per window length on first use.
 
-    ``window(L)(theta, zbar, Wa, G, Xo, U, Pp, Pm, Y, Wr) -> (r, J, z_k, D, Z)`` and
-    ``cost(L)(...) -> r``: ``theta`` as in the module docstring, ``Wa`` / ``Wr`` the
+    ``window(L)`` gives ``full(theta, zbar, Wa, G, Xo, U, Pp, Pm, Y, Wr) -> (r, J, z_k, D,
+    Z)``, ``hessian(...) -> H`` (of ``|r|^2 / 2``) and ``cost(...) -> |r|^2``: ``theta``
+    as in the module docstring, ``Wa`` / ``Wr`` the
     arrival / measurement weights (``W^T W = P^-1``, ``R^-1``), ``Xo`` (``n_o x L``) the
     measured other states, ``U`` (``nu x L-1``) the inputs, ``Pp`` (``np x L-1``) the
     prediction parameters, ``Pm`` (``np x L``) the measurement parameters, ``Y``
@@ -122,11 +130,17 @@ class MHEFunctions:
         args = [theta, zbar, Wa, G, Xo, U, Pp, Pm, Y, Wr]
         names = ["theta", "zbar", "Wa", "G", "Xo", "U", "Pp", "Pm", "Y", "Wr"]
         zk = nodes[-1]
+        # dense outputs: FastFunction's buffered call (a sparse one converts every call)
         full = ca.Function(f"mhe_window_{L}", args,
-                           [r, ca.jacobian(r, theta), zk, ca.jacobian(zk, theta),
-                            ca.horzcat(*nodes)], names, ["r", "J", "z", "D", "Z"])
-        cost = ca.Function(f"mhe_cost_{L}", args, [r], names, ["r"])
-        return full, cost, theta, args, r
+                           [r, ca.densify(ca.jacobian(r, theta)), zk,
+                            ca.densify(ca.jacobian(zk, theta)), ca.horzcat(*nodes)],
+                           names, ["r", "J", "z", "D", "Z"])
+        # the exact Hessian of |r|^2 / 2 (Newton's step) and the residual alone (line search)
+        hess = ca.Function(f"mhe_hessian_{L}", args,
+                           [ca.densify(ca.hessian(0.5 * ca.sumsqr(r), theta)[0])], names, ["H"])
+        cost = ca.Function(f"mhe_cost_{L}", args, [ca.sumsqr(r)], names, ["f"])
+        step = (hess, cost)
+        return full, step, theta, args, r
 
     def window(self, L: int):
         """``(full, cost, nlp parts)`` of window length ``L`` (built once)."""
@@ -152,7 +166,8 @@ def mhe_functions(F: ca.Function, h: ca.Function, est, Q, position=None,
     return MHEFunctions(F, h, est, other, pos, ang, noise_factor(Q).shape[1])
 
 
-STATUSES = ("converged", "iteration_limit", "time_limit", "not_finite", "solver_failed")
+STATUSES = ("converged", "iteration_limit", "time_limit", "no_descent", "not_finite",
+            "solver_failed")
 """Outcome of one MHE solve; every one but ``converged`` falls back to the EKF."""
 
 
@@ -169,16 +184,17 @@ class MHE:
         Initial estimate and covariance, process and measurement noise (as the EKF's).
     window : int
         ``W``, measurements in the window.
-    solver : {"gauss-newton", "ipopt"}
+    solver : {"newton", "ipopt"}
     max_iter, tol, time_limit :
-        Bounds of each solve: iterations, relative step (Gauss-Newton) or IPOPT's ``tol``,
+        Bounds of each solve: iterations, the last step's ``d^T J^T J d`` (Gauss-Newton) or
+        IPOPT's ``tol``,
         seconds.
     """
 
     kind = "mhe"
 
     def __init__(self, fns: MHEFunctions, ekf_fns: EKFFunctions, z0, P0, Q, R, window=10,
-                 solver="gauss-newton", max_iter=20, tol=1e-8, time_limit=0.05):
+                 solver="newton", max_iter=20, tol=1e-6, time_limit=0.05):
         self.fns, self.W = fns, int(window)
         self.ekf = EKF(ekf_fns, z0, P0, Q, R)
         self._predict, self._update = FastFunction(ekf_fns.predict), FastFunction(ekf_fns.update)
@@ -266,25 +282,21 @@ class MHE:
         t0 = time.perf_counter()
         args = self._args(L)
         theta = self._start(L)
+        out = None
         try:
             if self.solver == "ipopt":
                 status, theta, it = self._ipopt(L, theta, args)
+                out = self._fast[L](theta, *args) if status == "converged" else None
             else:
-                status, theta, it = self._gauss_newton(L, theta, args, t0)
-            out = self._eval(L)(theta, *args) if status == "converged" else None
+                status, theta, it, out = self._newton(L, theta, args, t0)
         except (RuntimeError, np.linalg.LinAlgError):
             status, it, out = "solver_failed", 0, None
-        if out is not None:
-            r, J, zk, D, Z = out
-            try:
-                Hinv = np.linalg.inv(J.T @ J)
-                Pk = D @ Hinv @ D.T
-            except np.linalg.LinAlgError:
-                status = "solver_failed"
-            else:
-                Pk = 0.5 * (Pk + Pk.T)
-                if not (np.all(np.isfinite(zk)) and np.all(np.isfinite(Pk))):
-                    status = "not_finite"
+        if status == "converged":
+            _, J, zk, D, Z = out
+            Pk = D @ np.linalg.solve(J.T @ J, D.T)  # Gauss-Newton (Laplace) covariance
+            Pk = 0.5 * (Pk + Pk.T)
+            if not (np.all(np.isfinite(zk)) and np.all(np.isfinite(Pk))):
+                status = "not_finite"
         self.status = status
         self.stats[status] += 1
         self.stats["solves"] += 1
@@ -297,37 +309,45 @@ class MHE:
 
     def _eval(self, L: int) -> FastFunction:
         if L not in self._fast:
-            full, cost, *_ = self.fns.window(L)
+            full, (hess, cost), *_ = self.fns.window(L)
             self._fast[L] = FastFunction(full)
-            self._fast[-L] = FastFunction(cost)
+            self._fast[-L] = (FastFunction(hess), FastFunction(cost))
         return self._fast[L]
 
-    def _gauss_newton(self, L, theta, args, t0):
-        """Gauss-Newton with an Armijo backtracking step; ``(status, theta, iterations)``."""
-        full, cost = self._eval(L), self._fast[-L]
+    def _newton(self, L, theta, args, t0):
+        """Newton steps on the exact Hessian where it is positive definite, Gauss-Newton
+        steps (``J^T J``) where it is not, each with an Armijo backtracking step;
+        ``(status, theta, iterations, full(theta))``."""
+        full, (hess, cost) = self._fast[L], self._fast[-L]
         for it in range(1, self.max_iter + 1):
-            r, J, *_ = full(theta, *args)
-            r = r.ravel()
+            out = full(theta, *args)
+            r, J = out[0].ravel(), out[1]
             if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
-                return "not_finite", theta, it
-            g = J.T @ r
-            d = -np.linalg.solve(J.T @ J, g)
-            if np.max(np.abs(d)) <= self.tol * (1.0 + np.max(np.abs(theta))):
-                return "converged", theta, it
-            f0, t = r @ r, 1.0
+                return "not_finite", theta, it, None
+            g, JJ = J.T @ r, J.T @ J
+            H = hess(theta, *args)[0]
+            try:
+                d = -np.linalg.solve(H, g)
+                np.linalg.cholesky(H)
+            except np.linalg.LinAlgError:
+                d = -np.linalg.solve(JJ, g)
+            if d @ JJ @ d <= self.tol:  # the step in posterior standard deviations, squared
+                return "converged", theta, it, out
+            f0, t, slope = r @ r, 1.0, 2.0 * (g @ d)
+            if not slope < 0:  # not a descent direction (cannot happen with JJ)
+                d = -np.linalg.solve(JJ, g)
+                slope = 2.0 * (g @ d)
             while True:
-                rn = cost(theta + t * d, *args)[0].ravel()
-                fn = rn @ rn
-                if np.isfinite(fn) and fn <= f0 + 1e-4 * t * (g @ d):
+                fc = float(cost(theta + t * d, *args)[0][0, 0])
+                if np.isfinite(fc) and fc <= f0 + 1e-4 * t * slope:
                     break
                 t *= 0.5
                 if t < 1e-6:
-                    return "not_finite" if not np.isfinite(fn) else "iteration_limit", \
-                        theta, it
+                    return ("no_descent" if np.isfinite(fc) else "not_finite"), theta, it, None
             theta = theta + t * d
             if time.perf_counter() - t0 > self.time_limit:
-                return "time_limit", theta, it
-        return "iteration_limit", theta, self.max_iter
+                return "time_limit", theta, it, None
+        return "iteration_limit", theta, self.max_iter, None
 
     def _ipopt_solver(self, L: int):
         """The ``nlpsol`` IPOPT solver of window length ``L`` (built once)."""
