@@ -92,6 +92,15 @@ class StudyResult(_Written):
     def claims(self) -> list:
         return [c for t in self.data["tables"] for c in t.get("claims", [])]
 
+    @property
+    def estimators(self) -> dict | None:
+        """``estimators.json`` beside the study (``run_study(estimators="ekf,ukf,mhe")``,
+        :mod:`obsanalysis.study.estimators`), or None when it was not run."""
+        import json
+
+        p = self.path.parent / "estimators.json"
+        return json.loads(p.read_text("utf-8")) if p.is_file() else None
+
 
 @dataclass(frozen=True)
 class SweepResult(_Written):

@@ -22,6 +22,8 @@ def run(args) -> int:
     print(f"{r.settings.label}: "
           f"estimation error max {e['max']:.4f} mean {e['mean']:.4f} m, tracking error "
           f"min {tr['min']:.4f} mean {tr['mean']:.4f} m, solve median {s['median_ms']:.2f} ms, "
-          f"{s['failures']} failures, EKF {'DIVERGED' if summary['ekf']['diverged'] else 'ok'}"
+          f"{s['failures']} failures, "
+          f"{summary.get('estimator', {}).get('kind', 'ekf').upper()} "
+          f"{'DIVERGED' if summary['ekf']['diverged'] else 'ok'}"
           f" -> {args.out}")
     return 0

@@ -9,6 +9,10 @@ def add_parser(sub) -> None:
     p = sub.add_parser("study", help="the paper's tables as runs, compared with the paper")
     add_study_options(p)
     add_run_options(p, single=False)
+    p.add_argument("--estimators", default=None,
+                   help="also run the paper's divergence cells with these estimators "
+                        "(ekf,ukf,mhe): closed loop and on the EKF's measurements, "
+                        "into OUT/estimators.json")
     p.add_argument("--out", required=True, help="output directory")
 
 
@@ -19,9 +23,16 @@ def run(args) -> int:
 
     result = run_study(args.tables, args.out, quick=args.quick, jobs=args.jobs,
                        scheduler=args.scheduler, seeds=args.seeds, config_path=args.config,
-                       cache_dir=args.cache, progress=True)
+                       cache_dir=args.cache, progress=True, estimators=args.estimators)
     study = result.data
     print(format_tables(study))
+    if args.estimators:
+        import json
+
+        from ..study.estimators import ESTIMATORS_FILE, format_estimators
+
+        with open(result.path.parent / ESTIMATORS_FILE, encoding="utf-8") as f:
+            print(format_estimators(json.load(f)))
     print(f"wrote {result.path} ({study['cache']['computed']} runs computed, "
           f"{study['cache']['hits']} from the cache)")
     return 1 if study["failed"] else 0

@@ -186,12 +186,15 @@ def _now() -> str:
 # -- study and sweep ------------------------------------------------------------------------
 
 def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=None,
-              config_path=None, cache_dir=None, progress=True, client=None) -> Path:
+              config_path=None, cache_dir=None, progress=True, client=None,
+              estimators=None) -> Path:
     """Run the chosen paper tables and write ``out_dir/study.json``; returns its path.
 
     ``seeds`` noise realisations per table cell (default
     :data:`obsanalysis.study.tables.DEFAULT_SEEDS`): the claims are judged on these paired seeds
-    (``paper_tables.json`` ``judging``).
+    (``paper_tables.json`` ``judging``). ``estimators`` (``"ekf,ukf,mhe"``): also run the
+    divergence cells with each estimator, closed loop and replayed on the EKF's
+    measurements, into ``out_dir/estimators.json`` (:mod:`obsanalysis.study.estimators`).
     """
     from . import tables as S
 
@@ -201,6 +204,10 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=Non
     for k in ("model", "target", "metric", "alpha"):
         if k in flat_values(base):
             raise InputError(f"a study config cannot set {k!r}: the tables define it")
+    if estimators is not None:
+        from .estimators import parse_estimators
+
+        estimators = parse_estimators(estimators)  # refused before anything runs
     out = check_writable(out_dir)
     data = S.paper()
     by_id = {t["id"]: t for t in data["tables"]}
@@ -233,6 +240,11 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=Non
             result[result["models"][m]["notes_key"]] = notes(flatten(first[m].to_dict()))
     path = out / "study.json"
     atomic_write_text(path, dumps(result))
+    if estimators is not None:
+        from .estimators import run_estimator_study
+
+        run_estimator_study(out, kinds=estimators, seeds=seeds, base=base, cache_dir=cache,
+                            jobs=jobs, quick=quick, progress=progress)
     return path
 
 

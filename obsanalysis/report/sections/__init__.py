@@ -9,6 +9,7 @@ module             sections (ids, in document order)             builds from
 ``models``         ``models``, ``derivations``                   model facts, derivations
 ``tables``         ``tables``, ``ensembles``, ``tradeoff``       the paper tables' runs
 ``sweeps``         ``fronts``, ``divergence``                    ``sweep.json`` files
+``estimators``     ``estimators``                                ``estimators.json``
 ``discussion``     ``discussion``                                claims and table runs
 ``solver``         ``solver``                                    the runs' solver statistics
 ``configuration``  ``configuration``                             configuration and notes
@@ -39,6 +40,7 @@ from __future__ import annotations
 from ..context import Context, Section, claim_view, model_facts, scenario, verdict
 from .configuration import build_configuration, config_rows, parameter_tables
 from .discussion import build_discussion
+from .estimators import build_estimators
 from .models import build_derivations, build_models, rank_method_words
 from .solver import build_solver
 from .summary import build_notes, build_summary
@@ -59,6 +61,8 @@ SECTIONS = [
             "partials/fronts.html.j2", build_fronts),
     Section("divergence", "Where estimation breaks down", "partials/divergence.html.j2",
             build_divergence),
+    Section("estimators", "Is the divergence the filter's fault? EKF, UKF and MHE",
+            "partials/estimators.html.j2", build_estimators),
     Section("discussion", "Discussion", "partials/discussion.html.j2", build_discussion),
     Section("solver", "Solver statistics", "partials/solver.html.j2", build_solver),
     Section("configuration", "Configuration and assumptions", "partials/configuration.html.j2",
@@ -69,6 +73,7 @@ SECTIONS = [
 
 __all__ = ["SECTIONS", "Context", "Section", "alive_sentence", "build_configuration",
            "build_derivations", "build_discussion", "build_divergence", "build_ensembles",
+           "build_estimators",
            "build_fronts", "build_models", "build_notes", "build_solver", "build_summary",
            "build_tables", "build_tradeoff", "claim_view", "config_rows", "model_facts",
            "objective", "ours_rows", "parameter_tables", "rank_method_words", "recommend",
