@@ -147,7 +147,9 @@ class EstimatorSettings:
     # Gauss-Newton: stop when the step's d^T J^T J d (its squared length in posterior
     # standard deviations) is at most this; IPOPT: its tol
     mhe_tol: float = 1e-6
-    mhe_time_limit: float = 0.05  # s
+    # s; a bound against a solve that runs away, not a real-time budget (a solve takes
+    # well under 1 ms on the unicycle): a tight one makes results depend on the machine
+    mhe_time_limit: float = 1.0
 
 
 @dataclass(frozen=True)

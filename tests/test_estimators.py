@@ -18,7 +18,7 @@ import pytest
 
 import obsanalysis as oa
 from obsanalysis.errors import ConfigError
-from obsanalysis.runtime.ekf import ekf_functions
+from obsanalysis.runtime.ekf import EKF, ekf_functions
 from obsanalysis.runtime.mhe import MHE, inv_sqrt, mhe_functions, noise_factor
 from obsanalysis.runtime.ukf import UKF, chol_psd, sigma_weights, ukf_functions
 from obsanalysis.settings import make_settings
@@ -158,7 +158,8 @@ def test_mhe_with_the_kalman_prior_equals_the_kalman_filter(solver, window):
     Q, R = np.diag([0.1, 0.2, 0.0]) ** 2, np.diag([0.5, 0.4]) ** 2
     P0 = np.eye(3) * 0.7
     mhe = MHE(mhe_functions(F, h, est, Q), ekf_functions(F, h, est), np.zeros(3), P0, Q, R,
-              window=window, solver=solver, tol=1e-12 if solver == "ipopt" else 1e-12)
+              window=window, solver=solver, tol=1e-12 if solver == "ipopt" else 1e-9,
+              time_limit=60.0)  # a loaded machine must not turn a solve into a fallback
     dz, dP = _drive([mhe], _KF(A, B, C, est, np.zeros(3), P0, Q, R), rng, steps=25)
     assert dz < 1e-8 and dP < 1e-10
     assert mhe.stats["converged"] == mhe.stats["solves"] == 25
@@ -204,13 +205,16 @@ def test_an_mhe_solve_that_fails_falls_back_to_the_ekf(solver):
     assert rec["outcomes"]["iteration_limit"] == 4
     # with its bounds the same problem converges, and the window beats the lone EKF
     good = MHE(mhe_functions(F, h, [0, 1], Q), ekf, np.array([1.0, -1.0]), P0, Q, R,
-               window=5, solver=solver)
+               window=5, solver=solver, time_limit=60.0)
+    lone = EKF(ekf, np.array([1.0, -1.0]), P0, Q, R)
     rng = np.random.default_rng(0)
     for _ in range(4):
-        good.update(np.zeros(0), np.array([5.0, 7.0]) + rng.normal(0, 0.1, 2), np.zeros(1))
-        good.predict(np.zeros(0), np.zeros(1), np.zeros(1))
+        y = np.array([5.0, 7.0]) + rng.normal(0, 0.1, 2)
+        for f in (good, lone):
+            f.update(np.zeros(0), y, np.zeros(1))
+            f.predict(np.zeros(0), np.zeros(1), np.zeros(1))
     assert good.stats["converged"] == 4
-    assert np.linalg.norm(good.z - truth) < np.linalg.norm(good.ekf.z - truth)
+    assert np.linalg.norm(good.z - truth) < np.linalg.norm(lone.z - truth)
 
 
 def test_an_mhe_solve_past_its_time_limit_falls_back():

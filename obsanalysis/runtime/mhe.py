@@ -16,7 +16,13 @@ The estimate minimises the least-squares cost
 
 whose arrival term ``(zbar_s, P_s)`` is the prediction of an EKF run alongside on the same
 measurements (its prior at step ``s``, before it folds in ``y_s``: the do-mpc request,
-"arrival cost from an EKF"). On a linear Gaussian model ``V`` is the negative
+"arrival cost from an EKF"). That EKF is restarted from the MHE's estimate and covariance
+after every converged solve, so its prediction ``zbar_{k+1} = F(z_k)``,
+``P_{k+1} = A P_k A^T + Q`` is linearised along the MHE's estimates rather than its own
+(the filtering update of the arrival cost, Rao, Rawlings and Lee 2001): an EKF left to
+run on its own would hand its divergence to the MHE through the arrival term (measured:
+on the unicycle's O3 seed that diverges, the MHE with an independent EKF's arrival cost
+diverged with it). On a linear Gaussian model ``V`` is the negative
 log-posterior of ``z_s .. z_k`` given ``y_s .. y_k`` and the Kalman filter's prior at
 ``s``, so the MHE's ``z_k`` is the Kalman filter's estimate and its covariance
 
@@ -194,7 +200,7 @@ class MHE:
     kind = "mhe"
 
     def __init__(self, fns: MHEFunctions, ekf_fns: EKFFunctions, z0, P0, Q, R, window=10,
-                 solver="newton", max_iter=20, tol=1e-6, time_limit=0.05):
+                 solver="newton", max_iter=20, tol=1e-6, time_limit=1.0):
         self.fns, self.W = fns, int(window)
         self.ekf = EKF(ekf_fns, z0, P0, Q, R)
         self._predict, self._update = FastFunction(ekf_fns.predict), FastFunction(ekf_fns.update)
@@ -303,6 +309,9 @@ class MHE:
         self.stats["iterations"] += int(it)
         if status == "converged":
             self.z, self.P, self._theta, self._Z = zk.ravel(), Pk, theta, Z
+            # the EKF beside goes on from this estimate: its next prediction is the arrival
+            # prior of the window that starts there (the filtering update of the arrival cost)
+            self.ekf.z, self.ekf.P = self.z.copy(), self.P.copy()
         else:  # the EKF's estimate; the next window starts from it again
             self.z, self.P, self._theta, self._Z = self.ekf.z.copy(), self.ekf.P.copy(), \
                 None, None
