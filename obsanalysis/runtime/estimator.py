@@ -45,7 +45,9 @@ def estimator_functions(settings, ekf: EKFFunctions, F: ca.Function, h: ca.Funct
     if settings.kind == "ukf":
         return ukf_functions(F, h, est, position, angles, settings.ukf_alpha,
                              settings.ukf_beta, settings.ukf_kappa)
-    return mhe_functions(F, h, est, Q, position, angles)
+    fns = mhe_functions(F, h, est, Q, position, angles)
+    fns.compiled(settings.mhe_window)  # the steady window's C, built here, not in the loop
+    return fns
 
 
 def make_estimator(settings, fns, ekf: EKFFunctions, z0, P0, Q, R):

@@ -45,6 +45,22 @@ class FastFunction:
         for i, a in enumerate(self._out):
             self._buf.set_res(i, memoryview(a))
 
+    def bind(self, *rest) -> None:
+        """Hold the inputs after the first at ``rest`` for the :meth:`first` calls that
+        follow (an iteration that changes only its unknowns writes only them)."""
+        self._rest = rest
+        if self._buf is not None:
+            for a, v in zip(self._in[1:], rest, strict=True):
+                a[:] = np.ravel(v, order="F")
+
+    def first(self, x) -> tuple:
+        """Evaluate with input 0 at ``x`` and the others as last :meth:`bind` set them."""
+        if self._buf is None:
+            return self(x, *self._rest)
+        self._in[0][:] = np.ravel(x, order="F")
+        self._eval()
+        return tuple(o.reshape(s, order="F").copy() for o, s in zip(self._out, self._shapes))
+
     def __call__(self, *args) -> tuple:
         if self._buf is None:
             res = self.fn(*args)

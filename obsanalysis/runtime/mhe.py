@@ -36,11 +36,16 @@ semi-definite everywhere).
 Solvers (``[estimator] mhe_solver``): ``newton`` (default) runs Newton steps
 ``d = -H^-1 J^T r`` on the exact Hessian ``H`` of ``V / 2`` where it is positive definite
 and Gauss-Newton steps (``H ~ J^T J``) where it is not, ``theta <- theta + t d`` with a
-backtracking (Armijo) step ``t``, on CasADi Functions of ``(r, J, z_k, D)``, ``H`` and
-``V`` per window length, until the step's squared length in posterior standard
-deviations, ``d^T J^T J d``, is at most ``mhe_tol`` (1e-6: a thousandth of a standard
-deviation). Gauss-Newton alone converges only linearly where the window's residuals are
-large against its curvature (a range-only window along the unobservable direction:
+backtracking (Armijo) step ``t``, on one CasADi Function of ``(r, J, H, z_k, D)`` and one
+of ``V`` per window length (the full window's generated as C, compiled and cached like the
+NMPC's, :func:`obsanalysis.nmpc.cache.compiled_functions`), until the step's squared
+length in posterior standard deviations, ``d^T J^T J d``, is at most ``mhe_tol`` (1e-6: a
+thousandth of a standard deviation). Where the cost is not smooth the line search finds no
+descent and the step falls back to the EKF: on the unicycle, at the steps where the
+tracker passes within about one range-noise std of the target (the range's cone at 0;
+measured: every fallback of a 60 s O3 run at a true range below 0.11 m). Gauss-Newton
+alone converges only linearly where the window's residuals are large against its
+curvature (a range-only window along the unobservable direction:
 measured, 20 steps did not suffice at some unicycle steps); Newton's converges in 2-5.
 ``ipopt`` solves ``min V / 2`` with CasADi's ``nlpsol``. Either is
 warm-started from the previous window (its first node moved one step along the window's
@@ -92,8 +97,8 @@ def noise_factor(Q: np.ndarray, rel: float = 1e-14) -> np.ndarray:
 class MHEFunctions:
     """The window's residual Functions, built per window length on first use.
 
-    ``window(L)`` gives ``full(theta, zbar, Wa, G, Xo, U, Pp, Pm, Y, Wr) -> (r, J, z_k, D,
-    Z)``, ``hessian(...) -> H`` (of ``|r|^2 / 2``) and ``cost(...) -> |r|^2``: ``theta``
+    ``window(L)`` gives ``full(theta, zbar, Wa, G, Xo, U, Pp, Pm, Y, Wr) -> (r, J, H, z_k,
+    D, Z)`` (``H`` the exact Hessian of ``|r|^2 / 2``) and ``cost(...) -> |r|^2``: ``theta``
     as in the module docstring, ``Wa`` / ``Wr`` the
     arrival / measurement weights (``W^T W = P^-1``, ``R^-1``), ``Xo`` (``n_o x L``) the
     measured other states, ``U`` (``nu x L-1``) the inputs, ``Pp`` (``np x L-1``) the
@@ -109,6 +114,7 @@ class MHEFunctions:
     angles: tuple
     nw: int
     _built: dict = field(default_factory=dict)
+    _compiled: dict = field(default_factory=dict)
 
     def _build(self, L: int):
         F, h, est, other = self.F, self.h, list(self.est), list(self.other)
@@ -136,23 +142,34 @@ class MHEFunctions:
         args = [theta, zbar, Wa, G, Xo, U, Pp, Pm, Y, Wr]
         names = ["theta", "zbar", "Wa", "G", "Xo", "U", "Pp", "Pm", "Y", "Wr"]
         zk = nodes[-1]
-        # dense outputs: FastFunction's buffered call (a sparse one converts every call)
+        # dense outputs: FastFunction's buffered call (a sparse one converts every call);
+        # with the exact Hessian of |r|^2 / 2 (Newton's step) in the same call
         full = ca.Function(f"mhe_window_{L}", args,
-                           [r, ca.densify(ca.jacobian(r, theta)), zk,
+                           [r, ca.densify(ca.jacobian(r, theta)),
+                            ca.densify(ca.hessian(0.5 * ca.sumsqr(r), theta)[0]), zk,
                             ca.densify(ca.jacobian(zk, theta)), ca.horzcat(*nodes)],
-                           names, ["r", "J", "z", "D", "Z"])
-        # the exact Hessian of |r|^2 / 2 (Newton's step) and the residual alone (line search)
-        hess = ca.Function(f"mhe_hessian_{L}", args,
-                           [ca.densify(ca.hessian(0.5 * ca.sumsqr(r), theta)[0])], names, ["H"])
-        cost = ca.Function(f"mhe_cost_{L}", args, [ca.sumsqr(r)], names, ["f"])
-        step = (hess, cost)
-        return full, step, theta, args, r
+                           names, ["r", "J", "H", "z", "D", "Z"])
+        cost = ca.Function(f"mhe_cost_{L}", args, [ca.sumsqr(r)], names, ["f"])  # line search
+        return full, cost, theta, args, r
 
     def window(self, L: int):
         """``(full, cost, nlp parts)`` of window length ``L`` (built once)."""
         if L not in self._built:
             self._built[L] = self._build(L)
         return self._built[L]
+
+    def compiled(self, L: int):
+        """``(full, cost)`` of window length ``L`` generated as C, compiled and cached on
+        disk (:func:`obsanalysis.nmpc.cache.compiled_functions`, as the NMPC's), or the
+        interpreted Functions when there is no C compiler."""
+        if L not in self._compiled:
+            from ..nmpc.cache import compiled_functions
+
+            full, cost, *_ = self.window(L)
+            ext = compiled_functions([full, cost])
+            self._compiled[L] = (full, cost) if ext is None else \
+                (ext[full.name()], ext[cost.name()])
+        return self._compiled[L]
 
 
 def mhe_functions(F: ca.Function, h: ca.Function, est, Q, position=None,
@@ -298,7 +315,7 @@ class MHE:
         except (RuntimeError, np.linalg.LinAlgError):
             status, it, out = "solver_failed", 0, None
         if status == "converged":
-            _, J, zk, D, Z = out
+            _, J, _, zk, D, Z = out
             Pk = D @ np.linalg.solve(J.T @ J, D.T)  # Gauss-Newton (Laplace) covariance
             Pk = 0.5 * (Pk + Pk.T)
             if not (np.all(np.isfinite(zk)) and np.all(np.isfinite(Pk))):
@@ -318,23 +335,25 @@ class MHE:
 
     def _eval(self, L: int) -> FastFunction:
         if L not in self._fast:
-            full, (hess, cost), *_ = self.fns.window(L)
+            # the steady window (L = W) is compiled; the first W - 1 steps are interpreted
+            full, cost = self.fns.compiled(L) if L == self.W else self.fns.window(L)[:2]
             self._fast[L] = FastFunction(full)
-            self._fast[-L] = (FastFunction(hess), FastFunction(cost))
+            self._fast[-L] = FastFunction(cost)
         return self._fast[L]
 
     def _newton(self, L, theta, args, t0):
         """Newton steps on the exact Hessian where it is positive definite, Gauss-Newton
         steps (``J^T J``) where it is not, each with an Armijo backtracking step;
         ``(status, theta, iterations, full(theta))``."""
-        full, (hess, cost) = self._fast[L], self._fast[-L]
+        full, cost = self._fast[L], self._fast[-L]
+        full.bind(*args)
+        cost.bind(*args)
         for it in range(1, self.max_iter + 1):
-            out = full(theta, *args)
-            r, J = out[0].ravel(), out[1]
+            out = full.first(theta)
+            r, J, H = out[0].ravel(), out[1], out[2]
             if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
                 return "not_finite", theta, it, None
             g, JJ = J.T @ r, J.T @ J
-            H = hess(theta, *args)[0]
             try:
                 d = -np.linalg.solve(H, g)
                 np.linalg.cholesky(H)
@@ -347,7 +366,7 @@ class MHE:
                 d = -np.linalg.solve(JJ, g)
                 slope = 2.0 * (g @ d)
             while True:
-                fc = float(cost(theta + t * d, *args)[0][0, 0])
+                fc = float(cost.first(theta + t * d)[0][0, 0])
                 if np.isfinite(fc) and fc <= f0 + 1e-4 * t * slope:
                     break
                 t *= 0.5
