@@ -10,7 +10,7 @@ process, and the best repeat's median milliseconds per step (update + prediction
 loop's own timer) is kept, with the estimate's mean and largest error, the mean position
 NEES and, for the MHE, its EKF fallbacks. The EKF's replay is the run's own filter (bit
 for bit), so the ratio ``UKF / EKF`` compares the two on the same steps. Targets
-(issue 31): UKF at most 3x the EKF's step, MHE at most 1 ms a step on the unicycle. The
+(the design targets): UKF at most 3x the EKF's step, MHE at most 1 ms a step on the unicycle. The
 MHE's window is chosen from the ``--windows`` rows: the smallest whose error is within
 noise of the largest's.
 """

@@ -1,4 +1,4 @@
-"""The estimator study (issue 31): verdicts from closed-loop and replayed runs, its file,
+"""The estimator study: verdicts from closed-loop and replayed runs, its file,
 the report's ``estimators`` section and the command line."""
 
 from __future__ import annotations
@@ -13,12 +13,8 @@ from obsanalysis.cli import main
 from obsanalysis.errors import InputError
 from obsanalysis.report.sections import SECTIONS
 from obsanalysis.stats import wilson
-from obsanalysis.study.estimators import (
-    format_estimators,
-    parse_estimators,
-    run_estimator_study,
-    verdict,
-)
+from obsanalysis.study.estimators import format_estimators, parse_estimators, verdict
+from obsanalysis.study.pipeline import run_estimator_study
 
 KINDS = ("ekf", "ukf", "mhe")
 

@@ -1,4 +1,4 @@
-"""The estimators beside the EKF (issue 31): a UKF and an MHE, against closed forms.
+"""The estimators beside the EKF: a UKF and an MHE, against closed forms.
 
 On a linear model with Gaussian noise the UKF is exact, so it equals the Kalman filter to
 round-off; the MHE with the Kalman filter's prior as its arrival cost minimises the

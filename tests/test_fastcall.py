@@ -59,3 +59,22 @@ def test_the_filter_and_plant_of_a_run_agree_with_ordinary_calls():
                      (b.F_plant, (rng.normal(size=3), u, p))):
         for g, w in zip(FastFunction(fn)(*args), _ordinary(fn, *args)):
             np.testing.assert_array_equal(g, w)
+
+
+def test_bound_inputs_then_first_equals_the_full_call():
+    """``bind`` holds inputs 1.. while ``first`` changes input 0 (the MHE's iterations);
+    a Function with a sparse output (called the ordinary way) keeps them too."""
+    A, x, b = ca.SX.sym("A", 2, 2), ca.SX.sym("x", 2), ca.SX.sym("b", 2)
+    fn = ca.Function("f", [x, A, b], [A @ x + b, ca.dot(x, x)])
+    fast = FastFunction(fn)
+    rng = np.random.default_rng(1)
+    a, bb = rng.normal(size=(2, 2)), rng.normal(size=2)
+    fast.bind(a, bb)
+    for _ in range(3):
+        v = rng.normal(size=2)
+        for g, w in zip(fast.first(v), _ordinary(fn, v, a, bb)):
+            np.testing.assert_array_equal(g, w)
+    sparse = ca.Function("s", [x, A, b], [ca.sparsify(ca.vertcat(x[0], 0))])
+    fs = FastFunction(sparse)
+    fs.bind(a, bb)  # the ordinary path keeps the bound inputs itself
+    np.testing.assert_array_equal(fs.first(np.array([3.0, 4.0]))[0].ravel(), [3.0, 0.0])

@@ -19,17 +19,14 @@ them (neither diverged nor inconsistent: the NEES never stays above its bound), 
 **unclear** otherwise. The cell's verdict is ``path`` or ``EKF`` when all of ``D``
 agree, ``within noise`` when they do not (or ``D`` is a single seed whose closed-loop
 divergence fractions of all estimators overlap), and ``no divergence`` when ``D`` is
-empty.
+empty. :func:`obsanalysis.study.pipeline.run_estimator_study` runs it.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from .._version import SCHEMA_VERSION, __version__
-from ..results import atomic_write_text, dumps, read_run
 from ..settings import ESTIMATORS, make_settings
 from ..stats import wilson
 from .tables import paper
@@ -132,54 +129,33 @@ def verdict(closed: dict, replay_seeds: list[dict], kinds) -> dict:
             "why": why, "intervals_overlap": bool(overlap)}
 
 
-def run_estimator_study(out_dir, cells=CELLS, kinds=ESTIMATORS, seeds: int = 8,
-                        base: dict | None = None, cache_dir=None, jobs=None, quick=False,
-                        progress=True) -> dict:
-    """Run (a) and (b) for every cell; write ``out_dir/estimators.json``; return it."""
-    from ..runtime.closed_loop import resolve
-    from ..runtime.replay import replay
-    from .pipeline import execute_cached
+def cell_record(tid: str, alpha: float, kinds, closed_summaries: dict,
+                seeds_out: list) -> dict:
+    """One cell of ``estimators.json``: ``closed_summaries`` ``{kind: [summary per seed or
+    None]}`` of the closed loops, ``seeds_out`` the per-seed rows (:func:`seed_row`)."""
+    closed = {k: _stats([s for s in closed_summaries[k] if s is not None]) for k in kinds}
+    replayed = {k: _stats([{"ekf": {**r[k]}, "estimation_error": {
+        "mean": r[k]["error_mean"], "max": r[k]["error_max"]}} for r in seeds_out])
+        for k in kinds}
+    return {"table": tid, "alpha": alpha, "closed_loop": closed, "replay": replayed,
+            "seeds": seeds_out, **verdict(closed, seeds_out, kinds)}
 
-    kinds = parse_estimators(kinds)
-    out = Path(out_dir)
-    cache = Path(cache_dir) if cache_dir else out / "runs"
-    plan = cell_configs(cells, seeds, kinds, base or {}, quick)
-    configs = [c for cs in plan.values() for c in cs]
-    ex = execute_cached(configs, cache, jobs=jobs, progress=progress)
-    cells_out = []
-    for tid, alpha in cells:
-        closed, sums = {}, {}
-        for kind in kinds:
-            recs = [ex["records"].get(c.key(__version__)) for c in plan[(tid, alpha, kind)]]
-            sums[kind] = [r["summary"] if r else None for r in recs]
-            closed[kind] = _stats([s for s in sums[kind] if s is not None])
-        seeds_out = []
-        for s, c in enumerate(plan[(tid, alpha, "ekf")]):
-            rec = ex["records"].get(c.key(__version__))
-            if rec is None:
-                continue
-            _, arrays = read_run(rec["dir"], c.key(__version__))
-            run = resolve(c)
-            row = {"seed": s, "ekf": _seed_facts(rec["summary"])}
-            for kind in kinds:
-                if kind != "ekf":
-                    r = replay(run, arrays, run.settings.replace(kind=kind).estimator)
-                    row[kind] = _seed_facts(r["summary"])
-            row["closed"] = {k: _seed_facts(sums[k][s]) if sums[k][s] else None for k in kinds}
-            seeds_out.append(row)
-        replayed = {k: _stats([{"ekf": {**r[k]}, "estimation_error": {
-            "mean": r[k]["error_mean"], "max": r[k]["error_max"]}} for r in seeds_out])
-            for k in kinds}
-        cells_out.append({"table": tid, "alpha": alpha, "closed_loop": closed,
-                          "replay": replayed, "seeds": seeds_out,
-                          **verdict(closed, seeds_out, kinds)})
-    result = {"schema_version": SCHEMA_VERSION, "package_version": __version__,
-              "kinds": list(kinds), "seeds": seeds, "quick": bool(quick),
-              "cells": cells_out, "failed": ex["failed"],
-              "method": __doc__.split("\n\n", 1)[1]}
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / ESTIMATORS_FILE, dumps(result))
-    return result
+
+def seed_row(seed: int, ekf_summary: dict, replays: dict, closed: dict) -> dict:
+    """A seed of a cell: the EKF-driven run's facts, each other kind's on its measurements
+    (``replays``: ``{kind: replay summary}``) and each kind's closed loop (``closed``:
+    ``{kind: summary or None}``)."""
+    row = {"seed": seed, "ekf": _seed_facts(ekf_summary)}
+    row |= {k: _seed_facts(v) for k, v in replays.items()}
+    row["closed"] = {k: _seed_facts(v) if v else None for k, v in closed.items()}
+    return row
+
+
+def study_record(cells: list, kinds, seeds: int, quick: bool, failed: list) -> dict:
+    """``estimators.json`` (docs/CONTRACTS.md) from its cells."""
+    return {"schema_version": SCHEMA_VERSION, "package_version": __version__,
+            "kinds": list(kinds), "seeds": seeds, "quick": bool(quick), "cells": cells,
+            "failed": failed, "method": __doc__.split("\n\n", 1)[1]}
 
 
 def _seed_facts(s: dict) -> dict:

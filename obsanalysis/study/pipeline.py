@@ -241,11 +241,53 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=Non
     path = out / "study.json"
     atomic_write_text(path, dumps(result))
     if estimators is not None:
-        from .estimators import run_estimator_study
-
         run_estimator_study(out, kinds=estimators, seeds=seeds, base=base, cache_dir=cache,
                             jobs=jobs, quick=quick, progress=progress)
     return path
+
+
+def run_estimator_study(out_dir, cells=None, kinds=("ekf", "ukf", "mhe"), seeds: int = 8,
+                        base: dict | None = None, cache_dir=None, jobs=None, quick=False,
+                        progress=True) -> dict:
+    """The divergence cells (:data:`obsanalysis.study.estimators.CELLS`) with each
+    estimator: (a) closed loops, run or taken from the cache, (b) every EKF-driven run's
+    measurements replayed through the other estimators
+    (:func:`obsanalysis.runtime.replay.replay`). Writes ``out_dir/estimators.json``
+    (:mod:`obsanalysis.study.estimators`) and returns it."""
+    from ..runtime.closed_loop import resolve
+    from ..runtime.replay import replay
+    from . import estimators as E
+
+    kinds = E.parse_estimators(kinds)
+    cells = E.CELLS if cells is None else tuple(cells)
+    out = Path(out_dir)
+    cache = Path(cache_dir) if cache_dir else out / "runs"
+    plan = E.cell_configs(cells, seeds, kinds, base or {}, quick)
+    ex = execute_cached([c for cs in plan.values() for c in cs], cache, jobs=jobs,
+                        progress=progress)
+
+    def summary(c):
+        rec = ex["records"].get(c.key(__version__))
+        return None if rec is None else rec["summary"]
+
+    out_cells = []
+    for tid, alpha in cells:
+        closed = {k: [summary(c) for c in plan[(tid, float(alpha), k)]] for k in kinds}
+        rows = []
+        for s, c in enumerate(plan[(tid, float(alpha), "ekf")]):
+            rec = ex["records"].get(c.key(__version__))
+            if rec is None:
+                continue
+            arrays = read_run(rec["dir"], c.key(__version__))[1]
+            run = resolve(c)
+            reps = {k: replay(run, arrays, run.settings.replace(kind=k).estimator)["summary"]
+                    for k in kinds if k != "ekf"}
+            rows.append(E.seed_row(s, rec["summary"], reps, {k: closed[k][s] for k in kinds}))
+        out_cells.append(E.cell_record(tid, float(alpha), kinds, closed, rows))
+    result = E.study_record(out_cells, kinds, seeds, quick, ex["failed"])
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / E.ESTIMATORS_FILE, dumps(result))
+    return result
 
 
 def paper_setting_plan(ids, plan: dict, by_id: dict) -> list[dict]:
