@@ -247,7 +247,7 @@ def report(tables=None, out_dir="reports", *, formats=("html", "pdf"), quick: bo
            seeds: int | None = None, jobs: int | None = None, scheduler: str | None = None,
            cache_dir=None, config_path=None, fronts: bool = False, alphas=None,
            ranges=None, noise=None, weights=None, sweeps=None,
-           progress: bool = False) -> ReportResult:
+           progress: bool = False, estimators=None) -> ReportResult:
     """Run (or resume) the study, then render it (the ``report`` command).
 
     Parameters
@@ -270,6 +270,8 @@ def report(tables=None, out_dir="reports", *, formats=("html", "pdf"), quick: bo
         Sweep directories written by :func:`run_sweep` to render too.
     progress : bool
         A progress bar (or log lines) on stderr.
+    estimators : str, optional
+        ``"ekf,ukf,mhe"``: the estimator section (:mod:`obsanalysis.study.estimators`).
 
     Notes
     -----
@@ -282,7 +284,7 @@ def report(tables=None, out_dir="reports", *, formats=("html", "pdf"), quick: bo
         tables, out_dir, quick=quick, jobs=jobs, scheduler=scheduler, seeds=seeds,
         cache_dir=cache_dir, config_path=config_path, formats=formats, fronts=fronts,
         alphas=alphas, ranges=ranges, noise=noise, weights=weights, sweeps=sweeps,
-        progress=progress))
+        progress=progress, estimators=estimators))
 
 
 def render_report(study, out_dir="reports", formats=("html", "pdf"), **options

@@ -85,8 +85,13 @@ def test_study_refuses_an_unknown_estimator_before_running(tmp_path, capsys):
     code = main(["study", "--tables", "VI", "--quick", "--seeds", "1", "--estimators",
                  "ukf,particle", "--out", str(tmp_path / "s")])
     err = capsys.readouterr().err
-    assert code == 2 and "estimators" in err and "particle" in err
+    assert code == 2 and "--estimators" in err and "particle" in err
+    assert len(err.strip().splitlines()) == 1
     assert not (tmp_path / "s" / "study.json").exists()
+    code = main(["report", "--tables", "VI", "--quick", "--seeds", "1", "--estimators",
+                 "pf", "--format", "html", "--out", str(tmp_path / "r")])
+    assert code == 2 and "--estimators" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
 
 
 def test_a_small_estimator_study_runs_and_replays(tmp_path):

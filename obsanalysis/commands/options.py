@@ -12,7 +12,7 @@ FLAGS = {
     "seeds": "--seeds", "cache_dir": "--cache", "config_path": "--config",
     "out_dir": "--out", "formats": "--format", "fronts": "--fronts", "alphas": "--alphas",
     "ranges": "--ranges", "noise": "--noise", "noises": "--noise", "weights": "--weights",
-    "sweeps": "--sweeps", "duration": "--duration",
+    "sweeps": "--sweeps", "duration": "--duration", "estimators": "--estimators",
     # derive (obsanalysis.symbolic.derivation.derive)
     "order": "--order", "max_order": "--max-order", "method": "--method", "at": "--at",
     "when": "--when", "identify": "--identify", "checks": "--check", "timeout": "--timeout",

@@ -26,6 +26,9 @@ def add_parser(sub) -> None:
     p.add_argument("--noise", default=None, help="range-noise levels of the divergence map, m")
     p.add_argument("--weights", default=None,
                    help="recommendation minimises tracking=W1,estimation=W2")
+    p.add_argument("--estimators", default=None,
+                   help="also run the paper's divergence cells with these estimators "
+                        "(ekf,ukf,mhe) for the report's estimator section")
     p.add_argument("--sweeps", default=None, metavar="DIR[,DIR...]",
                    help="also render these existing sweeps (directories written by "
                         "obsanalysis sweep, of any model); alone, without --tables, the "
@@ -40,7 +43,8 @@ def run(args) -> int:
                     seeds=args.seeds, jobs=args.jobs, scheduler=args.scheduler,
                     cache_dir=args.cache, config_path=args.config, fronts=args.fronts,
                     alphas=args.alphas, ranges=args.ranges, noise=args.noise,
-                    weights=args.weights, sweeps=args.sweeps, progress=True)
+                    weights=args.weights, sweeps=args.sweeps, progress=True,
+                    estimators=args.estimators)
     for fmt, path in result.paths.items():
         print(f"{fmt}: {path}")
     return 0

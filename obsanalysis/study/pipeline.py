@@ -462,7 +462,8 @@ def report_models(study_dir: Path | None, sweeps) -> list[str]:
 def run_report(tables=None, out_dir="reports", *, quick: bool = False, jobs=None,
                scheduler=None, seeds=None, cache_dir=None, config_path=None,
                formats=None, fronts: bool = False, alphas=None, ranges=None,
-               noise=None, weights=None, sweeps=None, progress=True) -> dict:
+               noise=None, weights=None, sweeps=None, progress=True,
+               estimators=None) -> dict:
     """``obsanalysis report``: the study (unless only ``sweeps`` are rendered), the
     ``fronts`` sweeps, the derivations, then HTML and/or PDF.
 
@@ -483,6 +484,10 @@ def run_report(tables=None, out_dir="reports", *, quick: bool = False, jobs=None
         and ``weights`` (``"tracking=1,estimation=2"`` or a dict) shape them.
     sweeps : str or sequence of path-like, optional
         Existing sweep directories (``"DIR,DIR"`` or a list) to render too.
+    estimators : str, optional
+        ``"ekf,ukf,mhe"``: also run the divergence cells with these estimators (closed
+        loop and replayed, :func:`run_estimator_study`) for the report's ``estimators``
+        section. Not by default: 120 more runs than the default report's.
     progress : bool or Progress
         One progress bar over the whole command (True), none (False), or a shared one.
 
@@ -511,6 +516,12 @@ def run_report(tables=None, out_dir="reports", *, quick: bool = False, jobs=None
         raise InputError("tables='none' leaves nothing to report: give sweeps DIR[,DIR...]",
                          param=("tables", "sweeps"))
     seeds = resolve_seeds(seeds)
+    if estimators is not None:
+        from .estimators import parse_estimators
+
+        estimators = parse_estimators(estimators)
+        if not ids:
+            raise InputError("estimators needs a study: give tables", param="estimators")
     plan = front_plan(ids, fronts=fronts, quick=quick, alphas=alphas, ranges=ranges,
                       noise=noise, weights=weights)
     check_jobs(jobs)
@@ -520,14 +531,14 @@ def run_report(tables=None, out_dir="reports", *, quick: bool = False, jobs=None
     try:
         return _report(Path(out_dir), ids, seeds, plan, sweeps, formats, bar, quick=quick,
                        jobs=jobs, scheduler=scheduler, cache_dir=cache_dir,
-                       config_path=config_path)
+                       config_path=config_path, estimators=estimators)
     finally:
         if own:
             bar.close()
 
 
 def _report(out: Path, tables, seeds, plan, sweeps, formats, bar, *, quick, jobs,
-            scheduler, cache_dir, config_path) -> dict:
+            scheduler, cache_dir, config_path, estimators=None) -> dict:
     """:func:`run_report` after its input is checked."""
     from ..diskcache import DiskCache
     from ..report.render import render_report
@@ -538,7 +549,7 @@ def _report(out: Path, tables, seeds, plan, sweeps, formats, bar, *, quick, jobs
     if tables:
         study_json = run_study(tables, out / "study", quick=bool(quick), jobs=jobs,
                                scheduler=scheduler, seeds=seeds, config_path=config_path,
-                               cache_dir=cache_dir, progress=shown)
+                               cache_dir=cache_dir, progress=shown, estimators=estimators)
         study_dir = Path(study_json).parent
     sweeps = list(sweeps)
     if plan is not None and study_dir is not None:
