@@ -348,3 +348,15 @@ def test_replaying_a_run_with_its_own_ekf_gives_its_estimates_bit_for_bit(unicyc
     assert ukf["summary"]["estimator"]["kind"] == "ukf"
     assert not np.array_equal(ukf["x_est"], r.trajectory["x_est"])
     assert np.max(np.abs(ukf["x_est"] - r.trajectory["x_est"])) < 0.2
+
+
+def test_a_sweep_runs_the_estimator_its_config_names(tmp_path):
+    cfg = tmp_path / "ukf.toml"
+    cfg.write_text('[estimator]\nkind = "ukf"\n', encoding="utf-8")
+    sw = oa.run_sweep("unicycle", "static", "O1", [0.5], tmp_path / "sw", seeds=1,
+                      duration=2.0, config_path=str(cfg))
+    runs = list((tmp_path / "sw").rglob("summary.json"))
+    assert sw.data["points"] and runs
+    import json
+
+    assert {json.loads(p.read_text())["estimator"]["kind"] for p in runs} == {"ukf"}
