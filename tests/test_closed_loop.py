@@ -12,7 +12,7 @@ from obsanalysis.runtime.closed_loop import resolve, simulate
 from obsanalysis.runtime.scenarios import Target
 from obsanalysis.settings import from_dict, make_settings
 
-TIMING = {"solve_ms"}  # wall-clock arrays: the only ones allowed to differ between runs
+TIMING = {"solve_ms", "estimator_ms"}  # wall-clock arrays: the only ones that may differ
 
 
 def cfg(**kw):
@@ -27,6 +27,8 @@ def _strip_timing(summary):
     s.pop("wall_time_s")
     for k in ("median_ms", "p95_ms"):
         s["solver"].pop(k)
+    for k in ("median_ms", "p95_ms", "mean_ms"):  # the estimator's wall-clock cost
+        s["estimator"].pop(k)
     return s
 
 

@@ -233,10 +233,12 @@ def test_by_default_the_filter_assumes_the_simulated_noise():
 
 
 def _key_without_the_new_fields(c, version):
-    """The key as computed before filter_noise and filter_initial_std existed."""
+    """The key as computed before filter_noise, filter_initial_std and [estimator]
+    existed."""
     cfg = c.to_dict()
     for name in ("filter_noise", "filter_initial_std"):
         del cfg["ekf"][name]
+    del cfg["estimator"]
     text = json.dumps({"config": cfg, "version": version,
                        "model_source": plant(c.scenario.model).source}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
