@@ -188,12 +188,15 @@ def _now() -> str:
 # -- study and sweep ------------------------------------------------------------------------
 
 def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=None,
-              config_path=None, cache_dir=None, progress=True, client=None) -> Path:
+              config_path=None, cache_dir=None, progress=True, client=None,
+              estimators=None) -> Path:
     """Run the chosen paper tables and write ``out_dir/study.json``; returns its path.
 
     ``seeds`` noise realisations per table cell (default
     :data:`obsanalysis.study.tables.DEFAULT_SEEDS`): the claims are judged on these paired seeds
-    (``paper_tables.json`` ``judging``).
+    (``paper_tables.json`` ``judging``). ``estimators`` (``"ekf,ukf,mhe"``): also run the
+    divergence cells with each estimator, closed loop and replayed on the EKF's
+    measurements, into ``out_dir/estimators.json`` (:mod:`obsanalysis.study.estimators`).
     """
     from . import tables as S
 
@@ -203,6 +206,10 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=Non
     for k in ("model", "target", "metric", "alpha"):
         if k in flat_values(base):
             raise InputError(f"a study config cannot set {k!r}: the tables define it")
+    if estimators is not None:
+        from .estimators import parse_estimators
+
+        estimators = parse_estimators(estimators)  # refused before anything runs
     out = check_writable(out_dir)
     data = S.paper()
     by_id = {t["id"]: t for t in data["tables"]}
@@ -235,7 +242,54 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=Non
             result[result["models"][m]["notes_key"]] = notes(flatten(first[m].to_dict()))
     path = out / "study.json"
     atomic_write_text(path, dumps(result))
+    if estimators is not None:
+        run_estimator_study(out, kinds=estimators, seeds=seeds, base=base, cache_dir=cache,
+                            jobs=jobs, quick=quick, progress=progress)
     return path
+
+
+def run_estimator_study(out_dir, cells=None, kinds=("ekf", "ukf", "mhe"), seeds: int = 8,
+                        base: dict | None = None, cache_dir=None, jobs=None, quick=False,
+                        progress=True) -> dict:
+    """The divergence cells (:data:`obsanalysis.study.estimators.CELLS`) with each
+    estimator: (a) closed loops, run or taken from the cache, (b) every EKF-driven run's
+    measurements replayed through the other estimators
+    (:func:`obsanalysis.runtime.replay.replay`). Writes ``out_dir/estimators.json``
+    (:mod:`obsanalysis.study.estimators`) and returns it."""
+    from ..runtime.closed_loop import resolve
+    from ..runtime.replay import replay
+    from . import estimators as E
+
+    kinds = E.parse_estimators(kinds)
+    cells = E.CELLS if cells is None else tuple(cells)
+    out = Path(out_dir)
+    cache = Path(cache_dir) if cache_dir else out / "runs"
+    plan = E.cell_configs(cells, seeds, kinds, base or {}, quick)
+    ex = execute_cached([c for cs in plan.values() for c in cs], cache, jobs=jobs,
+                        progress=progress)
+
+    def summary(c):
+        rec = ex["records"].get(c.key(__version__))
+        return None if rec is None else rec["summary"]
+
+    out_cells = []
+    for tid, alpha in cells:
+        closed = {k: [summary(c) for c in plan[(tid, float(alpha), k)]] for k in kinds}
+        rows = []
+        for s, c in enumerate(plan[(tid, float(alpha), "ekf")]):
+            rec = ex["records"].get(c.key(__version__))
+            if rec is None:
+                continue
+            arrays = read_run(rec["dir"], c.key(__version__))[1]
+            run = resolve(c)
+            reps = {k: replay(run, arrays, run.settings.replace(kind=k).estimator)["summary"]
+                    for k in kinds if k != "ekf"}
+            rows.append(E.seed_row(s, rec["summary"], reps, {k: closed[k][s] for k in kinds}))
+        out_cells.append(E.cell_record(tid, float(alpha), kinds, closed, rows))
+    result = E.study_record(out_cells, kinds, seeds, quick, ex["failed"])
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / E.ESTIMATORS_FILE, dumps(result))
+    return result
 
 
 def paper_setting_plan(ids, plan: dict, by_id: dict) -> list[dict]:
@@ -410,7 +464,8 @@ def report_models(study_dir: Path | None, sweeps) -> list[str]:
 def run_report(tables=None, out_dir="reports", *, quick: bool = False, jobs=None,
                scheduler=None, seeds=None, cache_dir=None, config_path=None,
                formats=None, fronts: bool = False, alphas=None, ranges=None,
-               noise=None, weights=None, sweeps=None, progress=True) -> dict:
+               noise=None, weights=None, sweeps=None, progress=True,
+               estimators=None) -> dict:
     """``obsanalysis report``: the study (unless only ``sweeps`` are rendered), the
     ``fronts`` sweeps, the derivations, then HTML and/or PDF.
 
@@ -431,6 +486,10 @@ def run_report(tables=None, out_dir="reports", *, quick: bool = False, jobs=None
         and ``weights`` (``"tracking=1,estimation=2"`` or a dict) shape them.
     sweeps : str or sequence of path-like, optional
         Existing sweep directories (``"DIR,DIR"`` or a list) to render too.
+    estimators : str, optional
+        ``"ekf,ukf,mhe"``: also run the divergence cells with these estimators (closed
+        loop and replayed, :func:`run_estimator_study`) for the report's ``estimators``
+        section. Not by default: 120 more runs than the default report's.
     progress : bool or Progress
         One progress bar over the whole command (True), none (False), or a shared one.
 
@@ -459,6 +518,12 @@ def run_report(tables=None, out_dir="reports", *, quick: bool = False, jobs=None
         raise InputError("tables='none' leaves nothing to report: give sweeps DIR[,DIR...]",
                          param=("tables", "sweeps"))
     seeds = resolve_seeds(seeds)
+    if estimators is not None:
+        from .estimators import parse_estimators
+
+        estimators = parse_estimators(estimators)
+        if not ids:
+            raise InputError("estimators needs a study: give tables", param="estimators")
     plan = front_plan(ids, fronts=fronts, quick=quick, alphas=alphas, ranges=ranges,
                       noise=noise, weights=weights)
     check_jobs(jobs)
@@ -468,14 +533,14 @@ def run_report(tables=None, out_dir="reports", *, quick: bool = False, jobs=None
     try:
         return _report(Path(out_dir), ids, seeds, plan, sweeps, formats, bar, quick=quick,
                        jobs=jobs, scheduler=scheduler, cache_dir=cache_dir,
-                       config_path=config_path)
+                       config_path=config_path, estimators=estimators)
     finally:
         if own:
             bar.close()
 
 
 def _report(out: Path, tables, seeds, plan, sweeps, formats, bar, *, quick, jobs,
-            scheduler, cache_dir, config_path) -> dict:
+            scheduler, cache_dir, config_path, estimators=None) -> dict:
     """:func:`run_report` after its input is checked."""
     from ..diskcache import DiskCache
     from ..report.render import render_report
@@ -486,7 +551,7 @@ def _report(out: Path, tables, seeds, plan, sweeps, formats, bar, *, quick, jobs
     if tables:
         study_json = run_study(tables, out / "study", quick=bool(quick), jobs=jobs,
                                scheduler=scheduler, seeds=seeds, config_path=config_path,
-                               cache_dir=cache_dir, progress=shown)
+                               cache_dir=cache_dir, progress=shown, estimators=estimators)
         study_dir = Path(study_json).parent
     sweeps = list(sweeps)
     if plan is not None and study_dir is not None:
