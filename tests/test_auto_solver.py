@@ -112,7 +112,7 @@ def test_the_next_run_of_the_same_build_starts_with_the_primary_again(fake):
     assert f.calls == 40
     assert first["solver"]["auto_decision"] == second["solver"]["auto_decision"]
     for k in a1:
-        if k != "solve_ms":
+        if k not in ("solve_ms", "estimator_ms"):  # wall-clock arrays
             np.testing.assert_array_equal(a1[k], a2[k], err_msg=k)
 
 
