@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-TIMING_ARRAYS = ("solve_ms", "step_ms", "wall_ms")
+TIMING_ARRAYS = ("solve_ms", "step_ms", "wall_ms", "estimator_ms")
 SCHEMA_1_NAMES = {"x_est": "pos_est", "P": "P_pos"}
 """Arrays of a schema-1 run under their schema-2 names (schema 2 keeps the full estimate in
 ``x_est`` and ``P``, the planar one in ``pos_est`` and ``P_pos``)."""

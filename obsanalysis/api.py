@@ -183,6 +183,15 @@ class StudyResult(_Written):
     def claims(self) -> list:
         return [c for t in self.data["tables"] for c in t.get("claims", [])]
 
+    @property
+    def estimators(self) -> dict | None:
+        """``estimators.json`` beside the study (``run_study(estimators="ekf,ukf,mhe")``,
+        :mod:`obsanalysis.study.estimators`), or None when it was not run."""
+        import json
+
+        p = self.path.parent / "estimators.json"
+        return json.loads(p.read_text("utf-8")) if p.is_file() else None
+
     def table(self, name: str):
         """Table ``name`` (``"I"``) per alpha: ours (first seed), the ensemble's mean and
         the paper's value of each row, and the EKF divergence fraction; a
@@ -604,7 +613,7 @@ def report(tables=None, out_dir="reports", *, formats=("html", "pdf"), quick: bo
            seeds: int | None = None, jobs: int | None = None, scheduler: str | None = None,
            cache_dir=None, config_path=None, fronts: bool = False, alphas=None,
            ranges=None, noise=None, weights=None, sweeps=None,
-           progress: bool = False) -> ReportResult:
+           progress: bool = False, estimators=None) -> ReportResult:
     """Run (or resume) the study, then render it (the ``report`` command).
 
     Parameters
@@ -627,6 +636,8 @@ def report(tables=None, out_dir="reports", *, formats=("html", "pdf"), quick: bo
         Sweep directories written by :func:`run_sweep` to render too.
     progress : bool
         A progress bar (or log lines) on stderr.
+    estimators : str, optional
+        ``"ekf,ukf,mhe"``: the estimator section (:mod:`obsanalysis.study.estimators`).
 
     Notes
     -----
@@ -639,7 +650,7 @@ def report(tables=None, out_dir="reports", *, formats=("html", "pdf"), quick: bo
         tables, out_dir, quick=quick, jobs=jobs, scheduler=scheduler, seeds=seeds,
         cache_dir=cache_dir, config_path=config_path, formats=formats, fronts=fronts,
         alphas=alphas, ranges=ranges, noise=noise, weights=weights,
-        sweeps=_sweep_dirs(sweeps), progress=progress))
+        sweeps=_sweep_dirs(sweeps), progress=progress, estimators=estimators))
 
 
 def _sweep_dirs(sweeps):

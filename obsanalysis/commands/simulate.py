@@ -23,7 +23,8 @@ def run(args) -> int:
           f"estimation error max {e['max']:.4f} mean {e['mean']:.4f} m, tracking error "
           f"min {tr['min']:.4f} mean {tr['mean']:.4f} m, solve median {s['median_ms']:.2f} ms, "
           f"{solver_words(s)}{compiled_words(summary)}, "
-          f"EKF {'DIVERGED' if summary['ekf']['diverged'] else 'ok'} -> {args.out}")
+          f"{summary.get('estimator', {}).get('kind', 'ekf').upper()} "
+          f"{'DIVERGED' if summary['ekf']['diverged'] else 'ok'} -> {args.out}")
     return 0
 
 

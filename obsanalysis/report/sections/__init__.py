@@ -10,6 +10,7 @@ module             sections (ids, in document order)             builds from
 ``tables``         ``tables``, ``ensembles``, ``tradeoff``       the paper tables' runs
 ``sweeps``         ``fronts``, ``divergence``                    ``sweep.json`` files
 ``trajectories``   ``trajectories``                              the runs' trajectory.npz
+``estimators``     ``estimators``                                ``estimators.json``
 ``discussion``     ``discussion``                                claims and table runs
 ``solver``         ``solver``                                    the runs' solver statistics
 ``configuration``  ``configuration``                             configuration and notes
@@ -40,6 +41,7 @@ from __future__ import annotations
 from ..context import Context, Section, claim_view, model_facts, scenario, verdict
 from .configuration import build_configuration, config_rows, parameter_tables
 from .discussion import build_discussion
+from .estimators import build_estimators
 from .models import build_derivations, build_models, rank_method_words
 from .solver import build_solver
 from .summary import build_notes, build_summary
@@ -63,6 +65,8 @@ SECTIONS = [
             build_divergence),
     Section("trajectories", "Paths and estimates", "partials/trajectories.html.j2",
             build_trajectories),
+    Section("estimators", "Is the divergence the filter's fault? EKF, UKF and MHE",
+            "partials/estimators.html.j2", build_estimators),
     Section("discussion", "Discussion", "partials/discussion.html.j2", build_discussion),
     Section("solver", "Solver statistics", "partials/solver.html.j2", build_solver),
     Section("configuration", "Configuration and assumptions", "partials/configuration.html.j2",
@@ -73,6 +77,7 @@ SECTIONS = [
 
 __all__ = ["SECTIONS", "Context", "Section", "alive_sentence", "build_configuration",
            "build_derivations", "build_discussion", "build_divergence", "build_ensembles",
+           "build_estimators",
            "build_fronts", "build_models", "build_notes", "build_solver", "build_summary",
            "build_tables", "build_tradeoff", "build_trajectories", "claim_view", "config_rows",
            "model_facts", "objective", "ours_rows", "parameter_tables", "rank_method_words",
