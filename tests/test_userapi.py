@@ -19,7 +19,7 @@ from obsanalysis.errors import InputError, RunsFailed
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
-TIMING = {"solve_ms"}  # arrays of wall-clock times: the only ones two runs may differ in
+TIMING = {"solve_ms", "estimator_ms"}  # wall-clock times: the only arrays runs may differ in
 
 
 def _same_run(a, b) -> None:
