@@ -5,10 +5,20 @@ A library is keyed by a hash of its C source, the compiler flags, the CasADi ver
 ``.sha256`` sidecar (:func:`_seal`); a library whose sidecar does not match is rebuilt
 (:func:`library_intact`), and so is one that fails to load (:func:`load`). The cache is
 pruned to :data:`CACHE_CAP_BYTES`, oldest first, after each build.
+
+Processes (pool workers, two commands on one machine) share the cache: each library is
+built under an exclusive ``fcntl`` lock of its own (:class:`_KeyLock`), taken before the
+build and held until the library is in place and sealed. A process that finds a library
+missing or unsealed takes its lock (waiting while another process builds it), looks
+again, and builds it only if it is still missing: so a library is built once, and nobody
+loads one that is half written. A killed builder's lock goes with its process; its
+compiler wrote into a temporary directory only, so no library is left half written.
+:data:`BUILDS` counts the libraries this process compiled (benchmarks and tests).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -167,25 +177,49 @@ def compile_cached(sources, flags, link=()) -> dict | None:
             finally:
                 os.chdir(cwd)
             jobs = max(1, os.cpu_count() or 1)
-            try:
-                while todo or running:
-                    while todo and len(running) < jobs:
-                        src, so = todo.pop(0)
-                        out = src.with_suffix(".so")
-                        # its own process group: cc1, as and ld are stopped with it
-                        running.append((subprocess.Popen(
-                            [cc, "-fPIC", "-shared", *flags, str(src), "-o", str(out),
-                             *link], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True), out, so))
-                    proc, out, so = running[0]
-                    if proc.wait(timeout=600) != 0:
-                        return None
-                    running.pop(0)
-                    os.replace(out, so)  # atomic: concurrent builders never see half a file
-                    _seal(so)
-                    built = True
-            finally:  # interrupted, failed or timed out: stop the others before the
-                _stop(running)  # temporary directory is removed
+            with contextlib.ExitStack() as locks:
+                try:
+                    waiting = []  # (src, so) that another process is building
+                    while todo or running or waiting:
+                        while todo and len(running) < jobs:
+                            src, so = todo.pop(0)
+                            lock = _KeyLock(so)
+                            if not lock.acquire(block=False):
+                                waiting.append((src, so))
+                                continue
+                            locks.enter_context(lock)
+                            if library_intact(so):  # built while we generated its C
+                                lock.release()
+                                continue
+                            out = src.with_suffix(".so")
+                            # its own process group: cc1, as and ld are stopped with it
+                            running.append((subprocess.Popen(
+                                [cc, "-fPIC", "-shared", *flags, str(src), "-o", str(out),
+                                 *link], stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL, start_new_session=True),
+                                out, so, lock))
+                        if not running:
+                            if waiting:  # nothing of our own to build: wait for the others
+                                src, so = waiting.pop(0)
+                                lock = _KeyLock(so)
+                                lock.acquire(block=True, timeout=LOCK_WAIT_S)
+                                if library_intact(so):
+                                    lock.release()
+                                else:  # its builder failed or died: build it here
+                                    lock.release()
+                                    todo.append((src, so))
+                            continue
+                        proc, out, so, lock = running[0]
+                        if proc.wait(timeout=600) != 0:
+                            return None
+                        running.pop(0)
+                        os.replace(out, so)  # atomic: readers never see half a file
+                        _seal(so)
+                        lock.release()  # sealed: others may load it now
+                        built = True
+                        _count_build(so)
+                finally:  # interrupted, failed or timed out: stop the others before the
+                    _stop(running)  # temporary directory is removed (and the locks go)
         if built:
             prune(keep=libs.values())
         return libs
@@ -193,6 +227,86 @@ def compile_cached(sources, flags, link=()) -> dict | None:
         return None
     finally:
         _stop(running)
+
+
+LOCK_WAIT_S = 1800
+"""How long a process waits for another one's build of a library (the longest builds,
+the fish's stage Hessians under load, take minutes) before it gives up on the cache."""
+
+BUILDS: list[str] = []
+"""The libraries this process compiled, in order (names; for benchmarks and tests)."""
+
+
+def _count_build(so: Path) -> None:
+    BUILDS.append(so.name)
+    log = os.environ.get("OBSANALYSIS_BUILD_LOG")
+    if log:  # one line per library built, appended (tests count builds across processes)
+        with open(log, "a", encoding="utf-8") as f:
+            f.write(f"{os.getpid()} {so.name}\n")
+
+
+class _KeyLock:
+    """An exclusive ``fcntl.flock`` on ``<library>.lock`` beside a library, removed on
+    release.
+
+    Removing a lock file while others wait on it is safe because a process that got the
+    lock checks that the file it locked is still the one at the path (else it locks the
+    new one): at most one process holds the lock of a key at a time. Without ``fcntl``
+    (not POSIX) the lock is a no-op and concurrent builders rely on the atomic rename.
+    """
+
+    def __init__(self, so: Path):
+        self.path = so.with_name(so.name + ".lock")
+        self.fd: int | None = None
+
+    def acquire(self, block: bool = True, timeout: float = LOCK_WAIT_S) -> bool:
+        """Take the lock (``block``: waiting at most ``timeout`` s, then TimeoutError);
+        False when not blocking and another process holds it."""
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX
+            return True
+        import time
+
+        deadline = time.monotonic() + timeout
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                if not block:
+                    return False
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"waited {timeout:g} s for the build of "
+                                       f"{self.path.stem}") from None
+                time.sleep(0.05)
+                continue
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:  # removed by its last holder meanwhile
+                same = False
+            if same:
+                self.fd = fd
+                return True
+            os.close(fd)  # a stale file: lock the one at the path now
+
+    def release(self) -> None:
+        """Remove the lock file and drop the lock (idempotent)."""
+        if self.fd is None:
+            return
+        try:
+            os.unlink(self.path)
+        except OSError:
+            pass
+        os.close(self.fd)
+        self.fd = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
 
 
 STALE_BUILD_S = 3600

@@ -1,0 +1,127 @@
+"""The compile cache's lock: processes sharing an empty cache build each library once, and
+a build killed half-way leaves no library behind (obsanalysis.nmpc.cache)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).parent.parent
+pytestmark = pytest.mark.skipif(shutil.which("gcc") is None or sys.platform == "win32",
+                                reason="needs gcc and fcntl")
+
+BUILD = ("from obsanalysis.nmpc.cache import compile_cached, library_intact\n"
+         "libs = compile_cached([('x', lambda fn: open(fn, 'w').write("
+         "'int f(void){return 42;}'))], ('-O1',))\n"
+         "print('ok' if libs and library_intact(libs['x']) else 'none')\n")
+
+
+def _slow_cc(tmp_path: Path, seconds: float) -> Path:
+    """A C compiler that takes ``seconds`` longer than gcc (so two builds overlap)."""
+    cc = tmp_path / "slowcc"
+    cc.write_text(f'#!/bin/sh\nsleep {seconds}\nexec gcc "$@"\n')
+    cc.chmod(0o755)
+    return cc
+
+
+def _env(tmp_path: Path, **extra) -> dict:
+    return {**os.environ, "OBSANALYSIS_CACHE": str(tmp_path / "cache"),
+            "PYTHONPATH": str(ROOT), **extra}
+
+
+def test_two_processes_on_an_empty_cache_build_a_library_once(tmp_path):
+    log = tmp_path / "builds.log"
+    env = _env(tmp_path, CC=str(_slow_cc(tmp_path, 1.5)), OBSANALYSIS_BUILD_LOG=str(log))
+    procs = [subprocess.Popen([sys.executable, "-c", BUILD], env=env, text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+             for _ in range(2)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [o[0].strip() for o in outs] == ["ok", "ok"], outs
+    lines = log.read_text().splitlines()
+    assert len(lines) == 1, lines  # one compile between the two processes
+    libs = list((tmp_path / "cache" / "nmpc").glob("*.so"))
+    assert len(libs) == 1
+    assert not list((tmp_path / "cache" / "nmpc").glob("*.lock"))  # removed on release
+
+
+def test_a_process_waits_for_a_build_in_progress_instead_of_loading_it(tmp_path):
+    """The second process starts while the first one's compiler runs: it neither builds
+    nor loads before the library is sealed."""
+    from obsanalysis.nmpc import cache as C
+
+    log = tmp_path / "builds.log"
+    env = _env(tmp_path, CC=str(_slow_cc(tmp_path, 3)), OBSANALYSIS_BUILD_LOG=str(log))
+    first = subprocess.Popen([sys.executable, "-c", BUILD], env=env, text=True,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    d = tmp_path / "cache" / "nmpc"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not list(d.glob("*.lock")):
+        time.sleep(0.05)
+    assert list(d.glob("*.lock")), "the first build never took its lock"
+    second = subprocess.run([sys.executable, "-c", BUILD], env=env, text=True,
+                            capture_output=True, timeout=120)
+    assert second.stdout.strip() == "ok", second.stderr
+    assert first.communicate(timeout=120)[0].strip() == "ok"
+    assert len(log.read_text().splitlines()) == 1
+    so = next(d.glob("*.so"))
+    assert C.library_intact(so)
+
+
+def test_a_killed_build_leaves_no_library_and_the_next_build_succeeds(tmp_path):
+    """SIGKILL while the compiler has written half its output: no library in the cache
+    (the output is in the build's own directory), and the lock dies with the process."""
+    marker = tmp_path / "pid"
+    fake = tmp_path / "halfcc"
+    # writes half a library to its -o argument, then hangs
+    fake.write_text('#!/bin/sh\nwhile [ "$1" != "-o" ]; do shift; done\n'
+                    'head -c 5000 /dev/urandom > "$2"\necho $$ > "$MARKER"\nexec sleep 120\n')
+    fake.chmod(0o755)
+    env = _env(tmp_path, CC=str(fake), MARKER=str(marker))
+    p = subprocess.Popen([sys.executable, "-c", BUILD], env=env, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (marker.exists() and marker.read_text()):
+            time.sleep(0.05)
+        cc_pid = int(marker.read_text())
+        p.send_signal(signal.SIGKILL)
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        if marker.exists() and marker.read_text():
+            try:
+                os.killpg(int(marker.read_text()), signal.SIGKILL)  # the orphaned "compiler"
+            except OSError:
+                pass
+    d = tmp_path / "cache" / "nmpc"
+    assert not list(d.glob("*.so"))  # the half output never reached the cache
+    assert cc_pid > 0
+    log = tmp_path / "builds.log"
+    again = subprocess.run([sys.executable, "-c", BUILD], text=True, capture_output=True,
+                           timeout=120, env=_env(tmp_path, OBSANALYSIS_BUILD_LOG=str(log)))
+    assert again.stdout.strip() == "ok", again.stderr  # the dead process's lock is gone
+    assert len(log.read_text().splitlines()) == 1
+
+
+def test_the_lock_is_exclusive_and_survives_removal_by_its_holder(tmp_path):
+    from obsanalysis.nmpc.cache import _KeyLock
+
+    so = tmp_path / "lib.so"
+    a, b = _KeyLock(so), _KeyLock(so)
+    assert a.acquire(block=False)
+    assert not b.acquire(block=False)
+    with pytest.raises(TimeoutError, match="waited"):
+        b.acquire(block=True, timeout=0.2)
+    a.release()
+    assert not a.path.exists()
+    assert b.acquire(block=False)
+    b.release()
+    a.release()  # idempotent
