@@ -222,6 +222,7 @@ def compile_cached(sources, flags, link=()) -> dict | None:
                     _stop(running)  # temporary directory is removed (and the locks go)
         if built:
             prune(keep=libs.values())
+        USED.extend(so.name for so in libs.values())
         return libs
     except (OSError, subprocess.SubprocessError, RuntimeError):
         return None
@@ -235,6 +236,44 @@ the fish's stage Hessians under load, take minutes) before it gives up on the ca
 
 BUILDS: list[str] = []
 """The libraries this process compiled, in order (names; for benchmarks and tests)."""
+
+USED: list[str] = []
+"""Every library :func:`compile_cached` handed out in this process, in order (names):
+what a build used (:func:`record_build`)."""
+
+
+def _manifest(key: str) -> Path:
+    digest = hashlib.sha256(repr((key, ca.__version__)).encode()).hexdigest()[:24]
+    return cache_dir() / "builds" / f"{digest}.json"
+
+
+def record_build(key: str, names) -> None:
+    """Note that the build named ``key`` (a closed loop's build key with the package
+    version) uses the libraries ``names`` (:data:`USED`); :func:`build_ready` reads it.
+    Best effort: an unwritable cache records nothing."""
+    import json
+
+    from ..results import atomic_write_text
+
+    try:
+        path = _manifest(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, json.dumps(sorted(set(names))) + "\n")
+    except OSError:
+        pass
+
+
+def build_ready(key: str) -> bool:
+    """Whether the build named ``key`` was recorded (:func:`record_build`) and all its
+    libraries are in the cache and intact: then it compiles nothing."""
+    import json
+
+    try:
+        names = json.loads(_manifest(key).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    d = cache_dir()
+    return isinstance(names, list) and all(library_intact(d / str(n)) for n in names)
 
 
 def _count_build(so: Path) -> None:

@@ -107,7 +107,8 @@ class NMPC:
                  costs=None, du_min=None):
         if solver not in SOLVERS:
             raise ConfigError(f"unknown NMPC solver {solver!r}: choose {', '.join(SOLVERS)}")
-        kinds = presets.primary(solver, metric, mf.nx, isolated=timeout is not None)
+        kinds = presets.primary(solver, metric, mf.nx, isolated=timeout is not None, N=N,
+                                nu=mf.nu)
         if costs is not None and costs.terminal > 0:  # a last-stage term: single shooting
             if solver not in ("auto", "ipopt"):
                 raise ConfigError(f"terminal_weight is solved by 'ipopt' (single shooting), "
@@ -135,7 +136,21 @@ class NMPC:
         opts = ipopt_solvers.options(max_iter, tol, time_limit)
         self.time_limit = time_limit
         self._ipopt_build = (nlp, opts)
-        self.ipopt = ipopt_solvers.make(nlp, opts)
+        # a long horizon (presets.past_budget): the IPOPT retry on the stage-ordered NLP,
+        # whose build is linear in the stages (single shooting's Hessian is not)
+        long = presets.past_budget(N, mf.nu) and kinds[0] != "ipopt"
+        self.note = None  # why "auto" left its usual pick (long horizons), else None
+        if long and solver == "auto":
+            self.note = presets.budget_note(N, mf.nu, kinds[0])
+        if long:
+            from .solvers.fatrop import FatropSolver
+            from .transcriptions import MultipleShooting
+
+            ms = MultipleShooting(self.problem)
+            self._make_ipopt = lambda: FatropSolver(ms, max_iter, tol, ipopt=opts)
+        else:
+            self._make_ipopt = lambda: ipopt_solvers.make(nlp, opts)
+        self.ipopt = self._make_ipopt()
         self._lock = threading.Lock()
         self._epoch = 0  # bumped by abandon(): a late solve then changes nothing
         self.abandoned = 0
@@ -146,7 +161,7 @@ class NMPC:
             try:
                 self.solver, self.compiled = solvers.primary(kind, solvers.Build(
                     self.problem, nlp, max_iter, tol, opts, self.fixed_p, timeout,
-                    solver == "auto"))
+                    solver == "auto" and self.note is None))
                 self.solver_name = kind
                 break
             except ConfigError:
@@ -204,7 +219,7 @@ class NMPC:
         with self._lock:
             self._epoch += 1
             self.abandoned += 1
-            self.ipopt = ipopt_solvers.make(*self._ipopt_build)
+            self.ipopt = self._make_ipopt()
             self.solver, self.solver_name = self.ipopt, "ipopt"
 
     def rescue(self, request: dict) -> SolveResult:

@@ -34,6 +34,18 @@ name               primary solver
                    Hessian leaves out the dynamics' curvature, which dominates on the
                    fish (many more IPOPT iterations, a failed quality check)
 =================  ===================================================================
+
+Long horizons: the compiled SQP (``sqp``, ``sqp-stages``, ``rti``) works on the dense
+single-shooting Hessian, whose code grows faster than the square of the number of
+decision variables ``N nu`` (the whole-rollout Hessian, the ``n^3 / 6`` factorisation),
+and so does the build of single-shooting IPOPT's exact Hessian. Past
+:data:`AUTO_DENSE_MAX_VARS` decision variables ``"auto"`` therefore picks FATROP on the
+stage-ordered NLP, whose build is linear in the stages (:func:`past_budget`, the
+summary's ``solver.note`` and one stderr line say so): ``fatrop`` interpreted (no
+compile at all) on small models, ``fatrop-stages`` (its stage functions compiled once,
+whatever ``N``) on large ones; and every solver's IPOPT retry is IPOPT on the same
+stage-ordered NLP (sparse exact Hessian). A compiled SQP asked for by name past
+:data:`DENSE_MAX_VARS` is refused. Build times: ``benchmarks/bench_build.py``.
 """
 
 from __future__ import annotations
@@ -75,18 +87,62 @@ pair of correct solvers fails the check (IPOPT 1e-9 against 1e-6 included), and 
 is judged by its per-step optimality."""
 
 
-def primary(name: str, metric: str, nx: int, isolated: bool = False) -> list[str]:
+AUTO_DENSE_MAX_VARS = 30
+"""``"auto"`` uses the dense, compiled SQP (and single-shooting IPOPT as its retry) up to
+this many decision variables ``N nu``: the default unicycle (5 stages x 2 inputs) and
+fish (10 x 3) problems. Measured (``python -m benchmarks.bench_build``, unicycle O1, in
+one run on a loaded 2-core machine): the SQP builds in about 8 s at 5 stages, 35 s at 10,
+and was still compiling after 300 s at 20 stages, while FATROP interpreted on the
+stage-ordered NLP builds in under 3 s at 200 stages. Past the budget: :func:`past_budget`."""
+
+DENSE_MAX_VARS = 60
+"""A compiled SQP asked for by name (``sqp``, ``sqp-stages``, ``rti``) is refused past
+this many decision variables: its build would not finish in any useful time."""
+
+DENSE = ("sqp", "sqp-stages", "rti")
+"""The primary solvers built on the dense single-shooting Hessian."""
+
+
+def past_budget(N: int, nu: int) -> bool:
+    """Whether ``N`` stages of ``nu`` inputs are past :data:`AUTO_DENSE_MAX_VARS`."""
+    return N * nu > AUTO_DENSE_MAX_VARS
+
+
+def budget_note(N: int, nu: int, picked: str) -> str:
+    """The sentence the summary (``solver.note``) and stderr carry when ``"auto"`` left the
+    dense solvers for a long horizon."""
+    return (f"solver 'auto': {N} stages x {nu} inputs = {N * nu} decision variables, past "
+            f"the dense solvers' build budget of {AUTO_DENSE_MAX_VARS}: using {picked!r} "
+            f"on the stage-ordered NLP (build linear in the stages; IPOPT retries on the "
+            f"same NLP)")
+
+
+def primary(name: str, metric: str, nx: int, isolated: bool = False,
+            N: int | None = None, nu: int | None = None) -> list[str]:
     """The primary solvers to try building for ``name``, best first (a later one is used
     when an earlier one cannot be built here, e.g. without a C compiler); ``isolated``
-    (a ``solver_timeout``): ``"auto"`` picks only among :data:`ISOLATED`."""
+    (a ``solver_timeout``): ``"auto"`` picks only among :data:`ISOLATED`. With the
+    horizon ``N`` and the inputs per stage ``nu``: past :data:`AUTO_DENSE_MAX_VARS`,
+    ``"auto"`` picks FATROP on the stage-ordered NLP, and a dense solver asked for by
+    name past :data:`DENSE_MAX_VARS` is refused."""
     if name not in SOLVER_NAMES:
         raise ConfigError(f"unknown NMPC solver {name!r}: choose {', '.join(SOLVER_NAMES)}")
     asked, name = name, ALIASES.get(name, name)
+    long = N is not None and nu is not None and past_budget(N, nu)
+    if name in DENSE and N is not None and nu is not None and N * nu > DENSE_MAX_VARS:
+        raise ConfigError(f"solver {asked!r} builds a dense Hessian of {N} stages x {nu} "
+                          f"inputs = {N * nu} decision variables, more than "
+                          f"{DENSE_MAX_VARS} (its build would not finish): use 'auto' or "
+                          f"'fatrop'", param="solver")
     if metric == "O4":
         if name not in ("auto", "ipopt"):
             raise ConfigError(f"metric O4 (the Gramian) is solved by 'ipopt' (single "
                               f"shooting), not {name!r}")
         return ["ipopt"]
+    if name == "auto" and long and (nx <= AUTO_MAX_NX or metric in STAGE_METRICS):
+        if isolated:
+            return list(ISOLATED)
+        return ["fatrop"] if nx <= AUTO_MAX_NX else ["fatrop-stages", "fatrop"]
     if name in ("ipopt-stages", "sqp-stages") and metric not in STAGE_METRICS:
         raise ConfigError(f"solver {asked!r} supports the metrics "
                           f"{', '.join(STAGE_METRICS)}, not {metric!r}: use 'ipopt'")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -28,6 +29,7 @@ from ..errors import ConfigError, SolverError
 from ..models import load_model
 from ..models.plants import PlantSpec, check_domain, plant
 from ..nmpc import NMPC
+from ..nmpc import cache as nmpc_cache
 from ..nmpc.information import information_metrics, information_order
 from ..nmpc.problem import StageCosts
 from ..nmpc.watchdog import drive
@@ -229,6 +231,7 @@ def build(run: Run) -> Built:
         b = _BUILT[key]
         b.nmpc.reset()
         return b
+    used = len(nmpc_cache.USED)
     mf = model_functions(model)
     mfm = model_functions(run.measurement)
     x, p = ca.SX.sym("x", mf.nx), ca.SX.sym("p", mf.np)
@@ -259,9 +262,31 @@ def build(run: Run) -> Built:
                 h=sens.h, info=info, normalise=n.normalise,
                 prior=n.gramian_prior, costs=costs if costs.active else None,
                 du_min=du_lo)
+    if nmpc.note:  # auto left its usual pick (a long horizon): said once per build
+        print(f"note: {nmpc.note}", file=sys.stderr, flush=True)
     b = Built(mf, F_pred, F_plant, sens, ekf, nmpc, model, vel_idx)
     _BUILT[key] = b
+    nmpc_cache.record_build(key + __version__, nmpc_cache.USED[used:])
     return b
+
+
+def build_ready(config: Settings) -> bool:
+    """Whether building ``config``'s run compiles nothing: a build of the same key was
+    recorded and its libraries are cached (:func:`obsanalysis.nmpc.cache.build_ready`)."""
+    run = resolve(config)
+    return nmpc_cache.build_ready(_build_key(run.settings) + __version__)
+
+
+def prebuild(config: Settings) -> dict:
+    """Build ``config``'s functions, filter and NMPC (compiling its solver libraries into
+    the cache) without running it: the worker of a study's build phase
+    (:mod:`obsanalysis.study.builds`). Returns ``{"solver", "compiled", "seconds"}``:
+    the primary solver and the libraries this call compiled."""
+    t0 = time.perf_counter()
+    mark = len(nmpc_cache.BUILDS)
+    b = build(resolve(config))
+    return {"solver": b.nmpc.solver_name, "compiled": nmpc_cache.BUILDS[mark:],
+            "seconds": time.perf_counter() - t0}
 
 
 def stage_costs(c: Settings, model) -> StageCosts:
@@ -449,7 +474,9 @@ def _loop(run: Run, b: Built):
                    "n_solves": int(K),
                    # which attempt's plan was applied (nmpc.controller), steps per name
                    "ran": {str(n): int(m) for n, m in zip(*np.unique(ran, return_counts=True))},
-                   "failures_per_1000": float(1000 * (~solver_ok).mean()) if K else 0.0},
+                   "failures_per_1000": float(1000 * (~solver_ok).mean()) if K else 0.0,
+                   # why auto left its usual pick (a long horizon); only then
+                   **({"note": b.nmpc.note} if b.nmpc.note else {})},
         "constraints": _constraint_record(stage_costs(c, model), X, model.state_names,
                                           model.position),
         "cost": {"metric_form": c.nmpc.metric_form, "normalise": c.nmpc.normalise,

@@ -40,6 +40,7 @@ from ..textvalues import (
     parse_tables,
     parse_weights,
 )
+from .builds import run_builds
 from .executor import execute, prepare
 
 
@@ -120,6 +121,10 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
                    client=None, progress=True) -> dict:
     """Run what the cache lacks; returns per-config records and cache bookkeeping.
 
+    Before the runs, on the local executors, the distinct solver builds that the compile
+    cache lacks are built once each, costliest first (:func:`~.builds.run_builds`; one
+    progress step each, recorded under ``builds``).
+
     A cached run is used when complete, untampered (hashes), of the summary schema and
     of the same key (:func:`obsanalysis.results.read_run`); otherwise it is recomputed.
     ``progress``: True for a bar of its own, False for none, or a :class:`Progress`
@@ -150,9 +155,11 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
         print(notice, file=sys.stderr, flush=True)
     from ..runtime.closed_loop import simulate  # the worker, shipped by reference
 
-    failed = []
+    failed, builds = [], []
     t0 = time.perf_counter()
     try:
+        if todo and client is None and not scheduler:  # each distinct build once, first
+            builds = run_builds([c for c, _ in todo], jobs=jobs, bar=bar)
         for i, result, err in execute([c for c, _ in todo], worker=simulate, jobs=jobs,
                                       scheduler=scheduler, client=client):
             c, k = todo[i]
@@ -171,7 +178,7 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
             bar.close()
     return {"records": records, "keys": keys, "failed": failed, "corrupt": corrupt,
             "computed": len(todo) - len(failed), "hits": len(configs) - len(todo),
-            "elapsed_s": time.perf_counter() - t0}
+            "builds": builds, "elapsed_s": time.perf_counter() - t0}
 
 
 def _cache_record(cache: Path, ex: dict) -> dict:

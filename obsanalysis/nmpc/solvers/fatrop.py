@@ -42,7 +42,10 @@ class FatropSolver:
     """FATROP behind the single-shooting interface (see :mod:`obsanalysis.nmpc.solvers`)."""
 
     def __init__(self, ms: MultipleShooting, max_iter: int, tol: float, *, staged=False,
-                 compile_nlp=False, fixed_p=None, timeout=None):
+                 compile_nlp=False, fixed_p=None, timeout=None, ipopt: dict | None = None):
+        """``ipopt``: the robust IPOPT's ``nlpsol`` options (:func:`.ipopt.options`)
+        instead of FATROP, on the same stage-ordered NLP (the IPOPT retry of long
+        horizons, :mod:`obsanalysis.nmpc.presets`; its build is linear in the stages)."""
         self.ms = ms
         mu_init = STAGED_MU_INIT if staged else 1e-3
         opts = {"expand": True, "print_time": False, "error_on_fail": False,
@@ -51,6 +54,10 @@ class FatropSolver:
                 "structure_detection": "auto", "equality": ms.equality,
                 "fatrop": {"print_level": 0, "max_iter": int(max_iter), "tol": tol,
                            "mu_init": mu_init, "bound_push": 1e-6}}
+        plugin = "fatrop"
+        if ipopt is not None:
+            plugin, staged, compile_nlp, timeout = "ipopt", False, False, None
+            opts = dict(ipopt)
         self.compiled, self.isolated = False, None
         nlp = ms.nlp
         if staged:
@@ -71,7 +78,7 @@ class FatropSolver:
             if timeout is not None:
                 self.isolated = IsolatedSolver(*self._make, timeout)
         else:
-            self._make = ("nmpc_fatrop", "fatrop", nlp, opts)
+            self._make = (f"nmpc_{plugin}_ms", plugin, nlp, opts)
             solver = ca.nlpsol(*self._make)
             if compile_nlp:
                 so = compiled_nlp(solver)
@@ -84,8 +91,9 @@ class FatropSolver:
         # finite gradient and constraint Jacobian at the start (the solver's own functions)
         wv, pv = ca.MX.sym("w", nlp["x"].numel()), ca.MX.sym("p", nlp["p"].numel())
         jac = solver.get_function("nlp_jac_g")(wv, pv)[1]
-        self.check = ca.Function("check", [wv, pv], [
-            ca.sum1(solver.get_function("nlp_grad_f")(wv, pv)) + ca.sum1(ca.sum2(jac))])
+        grad = solver.get_function("nlp_grad_f")(wv, pv)
+        grad = grad[-1] if isinstance(grad, (tuple, list)) else grad  # IPOPT's: (f, grad)
+        self.check = ca.Function("check", [wv, pv], [ca.sum1(grad) + ca.sum1(ca.sum2(jac))])
         self._stats: dict = {}
         self.forget()
 
