@@ -192,7 +192,36 @@ def test_a_one_time_compile_is_announced(tmp_path, monkeypatch, capsys):
     (tmp_path / "nmpc" / "nlp_0.so").unlink()
     execute_cached(configs, tmp_path / "runs", jobs=1, progress=True)
     err = capsys.readouterr().err
-    assert err.index("compiling the NMPC") < err.index("[1/1]")
+    assert err.index("compiling the NMPC") < err.index("[1/")  # before the build phase
+
+
+def test_the_build_phase_builds_each_distinct_setup_once_costliest_first(tmp_path,
+                                                                         monkeypatch):
+    """The fish's builds first, builds that share the stage Hessian apart; what the
+    compile cache has (a recorded build whose libraries are intact) is not rebuilt."""
+    from obsanalysis.nmpc import cache
+    from obsanalysis.runtime import closed_loop as cl
+    from obsanalysis.study import builds
+    from obsanalysis.study.tables import table_configs
+
+    monkeypatch.setenv("OBSANALYSIS_CACHE", str(tmp_path))
+    uni = sweep_configs("unicycle", "static", "O1", [0.2, 0.5], 2, {}, duration=0.4)
+    fish = [c for m in ("O1", "O2") for c in table_configs(
+        {"alphas": [0.5], "model": "fish", "target": "static", "metric": m}, 2, True, {})]
+    slow = fish[0].replace(dt=0.2, horizon=1.0)
+    plan = builds.build_plan(uni + fish + [slow])
+    got = [(c.scenario.model, c.nmpc.metric, c.simulation.dt) for c in plan]
+    assert got == [("fish", "O1", fish[0].simulation.dt), ("fish", "O1", 0.2),
+                   ("unicycle", "O1", 0.2), ("fish", "O2", fish[0].simulation.dt)]
+    run = cl.resolve(uni[0])
+    key = cl._build_key(run.settings) + cl.__version__
+    cache.record_build(key, [])  # a build that compiles nothing
+    assert cl.build_ready(uni[0])
+    assert [c.scenario.model for c in builds.build_plan(uni)] == []
+    so = tmp_path / "nmpc" / "x.so"
+    so.write_bytes(b"lib")
+    cache.record_build(key, [so.name])
+    assert not cl.build_ready(uni[0])  # not sealed: built again
 
 
 def test_default_seeds_are_eight_for_study_and_report_one_for_sweep():
