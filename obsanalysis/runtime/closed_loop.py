@@ -277,6 +277,13 @@ def build_ready(config: Settings) -> bool:
     return nmpc_cache.build_ready(_build_key(run.settings) + __version__)
 
 
+def run_task(task: tuple) -> object:
+    """The worker of a study with a build phase: ``("build", config)`` is
+    :func:`prebuild`, ``("run", config)`` :func:`simulate`."""
+    kind, config = task
+    return prebuild(config) if kind == "build" else simulate(config)
+
+
 def prebuild(config: Settings) -> dict:
     """Build ``config``'s functions, filter and NMPC (compiling its solver libraries into
     the cache) without running it: the worker of a study's build phase

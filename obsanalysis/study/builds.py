@@ -6,13 +6,17 @@ the default report, eight compiled libraries). Left to the runs, the first run o
 build compiles its libraries in whichever order the runs come, so the fish's stage
 Hessians, the longest compiles, may start last with one core idle. Here one
 representative run of each build that is not yet in the compile cache
-(:func:`obsanalysis.runtime.closed_loop.build_ready`) is built, without running, by the
-executor's workers (:func:`obsanalysis.runtime.closed_loop.prebuild`): the costliest
+(:func:`obsanalysis.runtime.closed_loop.build_ready`) is built, without running, as the
+first tasks of the executor's workers (:func:`obsanalysis.runtime.closed_loop.run_task`,
+:func:`~obsanalysis.runtime.closed_loop.prebuild`), the runs queued behind them: the
+costliest
 first (the plant spec's ``slow_build``, then the number of states), the builds that share
 a library (the O1 and the O2 build of one model and step share the stage Hessian)
 spread apart so that two workers do not wait on one library's lock
-(:mod:`obsanalysis.nmpc.cache`). The runs then load what was built. Nothing is built for
-a Dask cluster (its workers have caches of their own).
+(:mod:`obsanalysis.nmpc.cache`). A worker done with the builds goes on with runs (the
+runs of cheap builds come first in a study) while the other finishes the long ones; a run
+whose build is still going waits on its library's lock. Nothing is built for a Dask
+cluster (its workers have caches of their own).
 """
 
 from __future__ import annotations
@@ -59,40 +63,32 @@ def build_plan(configs) -> list[Settings]:
     return out
 
 
-def run_builds(configs, *, jobs=None, client=None, bar=None) -> list[dict]:
-    """Build what :func:`build_plan` lists on the local executor (``jobs`` processes,
-    one build each at a time; in this process with ``jobs = 1``), announcing it on
-    stderr and stepping ``bar`` (a :class:`~obsanalysis.study.pipeline.Progress`) once
-    per build. Returns one record per build (``label``, ``solver``, ``compiled``,
-    ``seconds`` or ``error``). A build that fails is left to its runs, which report it."""
-    if client is not None:
-        return []
-    plan = build_plan(configs)
-    if not plan:
-        return []
-    from ..runtime.closed_loop import prebuild  # the worker, shipped by reference
-    from .executor import default_jobs, execute
-
-    jobs = default_jobs() if jobs is None else jobs
+def announce(plan, jobs: int, bar=None) -> None:
+    """Say on stderr what the build phase of ``plan`` (:func:`build_plan`) does, and add
+    one step per build to ``bar`` (a :class:`~obsanalysis.study.pipeline.Progress`)."""
     if bar is not None:
         bar.add(len(plan))
     if bar is None or bar.enabled:
         slow = sorted({c.scenario.model for c in plan if plant(c.scenario.model).slow_build})
-        more = f" (the {', '.join(slow)} builds first, the longest)" if slow else ""
-        print(f"building the NMPC solvers of {len(plan)} distinct setups once before the "
-              f"runs, {min(jobs, len(plan))} at a time{more}", file=sys.stderr, flush=True)
-    out = []
-    for i, result, err in execute(plan, worker=prebuild, jobs=jobs):
-        c = plan[i]
-        label = f"{c.scenario.model} {c.nmpc.metric} N={c.N} dt={c.simulation.dt:g}"
-        if err is not None:
-            out.append({"label": label, "error": err})
-            text = f"build {label}: FAILED (left to its runs) {err}"
-        else:
-            out.append({"label": label, **result})
-            n = len(result["compiled"])
-            text = (f"built {label}: {result['solver']}, {n} librar{'y' if n == 1 else 'ies'}"
-                    f" compiled ({result['seconds']:.0f} s)")
-        if bar is not None:
-            bar.step(text)
-    return out
+        more = f" (the {', '.join(slow)} first, the longest)" if slow else ""
+        print(f"building the NMPC solvers of {len(plan)} distinct setups once, before "
+              f"their runs, {min(jobs, len(plan))} at a time{more}", file=sys.stderr,
+              flush=True)
+
+
+def record(c: Settings, result, err, bar=None) -> dict:
+    """The record of one finished build (``label``, ``solver``, ``compiled``,
+    ``seconds``, or ``error``: a build that fails is left to its runs, which report it),
+    stepped on ``bar``."""
+    label = f"{c.scenario.model} {c.nmpc.metric} N={c.N} dt={c.simulation.dt:g}"
+    if err is not None:
+        rec = {"label": label, "error": err}
+        text = f"build {label}: FAILED (left to its runs) {err}"
+    else:
+        rec = {"label": label, **result}
+        n = len(result["compiled"])
+        text = (f"built {label}: {result['solver']}, {n} librar{'y' if n == 1 else 'ies'} "
+                f"compiled ({result['seconds']:.0f} s)")
+    if bar is not None:
+        bar.step(text)
+    return rec

@@ -40,8 +40,8 @@ from ..textvalues import (
     parse_tables,
     parse_weights,
 )
-from .builds import run_builds
-from .executor import execute, prepare
+from . import builds as builds_
+from .executor import default_jobs, execute, prepare
 
 
 class Progress:
@@ -122,8 +122,8 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
     """Run what the cache lacks; returns per-config records and cache bookkeeping.
 
     Before the runs, on the local executors, the distinct solver builds that the compile
-    cache lacks are built once each, costliest first (:func:`~.builds.run_builds`; one
-    progress step each, recorded under ``builds``).
+    cache lacks are built once each, costliest first, as the first tasks of the same
+    workers (:mod:`.builds`; one progress step each, recorded under ``builds``).
 
     A cached run is used when complete, untampered (hashes), of the summary schema and
     of the same key (:func:`obsanalysis.results.read_run`); otherwise it is recomputed.
@@ -153,16 +153,26 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
     notice = compile_notice([c for c, _ in todo]) if todo and progress else None
     if notice:
         print(notice, file=sys.stderr, flush=True)
-    from ..runtime.closed_loop import simulate  # the worker, shipped by reference
+    from ..runtime.closed_loop import run_task, simulate  # workers, shipped by reference
 
     failed, builds = [], []
+    local = client is None and not scheduler
+    plan = builds_.build_plan([c for c, _ in todo]) if todo and local else []
+    if plan:  # each distinct build once, first; the runs queued behind them
+        builds_.announce(plan, default_jobs() if jobs is None else jobs,
+                         bar)
+        tasks, worker = [("build", c) for c in plan] + [("run", c) for c, _ in todo], run_task
+    else:
+        tasks, worker = [c for c, _ in todo], simulate
     t0 = time.perf_counter()
     try:
-        if todo and client is None and not scheduler:  # each distinct build once, first
-            builds = run_builds([c for c, _ in todo], jobs=jobs, bar=bar)
-        for i, result, err in execute([c for c, _ in todo], worker=simulate, jobs=jobs,
+        for i, result, err in execute(tasks, worker=worker, jobs=jobs,
                                       scheduler=scheduler, client=client):
-            c, k = todo[i]
+            if i < len(plan):
+                builds.append(builds_.record(plan[i], result, err,
+                                             bar))
+                continue
+            c, k = todo[i - len(plan)]
             if err is not None:
                 failed.append({"key": k, "run": c.label, "error": err})
                 bar.step(f"{c.label}: FAILED {err}")
