@@ -112,6 +112,12 @@ def flags(duration_fish: float = 300.0, log=print) -> list[dict]:
                 "from obsanalysis.nmpc import cache\n"
                 "from obsanalysis.nmpc.solvers import sqp\n"
                 f"sqp.FLAGS = ({opt!r},)\n"
+                # the default is bound at definition: the unicycle's solver passes none
+                "init = sqp.SQPSolver.__init__\n"
+                "def patched(self, *a, **k):\n"
+                "    k.setdefault('flags', sqp.FLAGS)\n"
+                "    init(self, *a, **k)\n"
+                "sqp.SQPSolver.__init__ = patched\n"
                 f"sqp.STAGES_FLAGS = (({opt!r}, '-march=native'), ({opt!r},))\n"
                 "from obsanalysis.runtime import closed_loop as cl\n"
                 "from obsanalysis.settings import make_settings\n"
