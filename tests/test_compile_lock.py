@@ -1,5 +1,8 @@
 """The compile cache's lock: processes sharing an empty cache build each library once, and
-a build killed half-way leaves no library behind (obsanalysis.nmpc.cache)."""
+a build killed half-way leaves no library behind (obsanalysis.nmpc.cache).
+
+The fast tier keeps the two-process count and the lock's own semantics; the tests that
+start more processes are in the slow tier."""
 
 from __future__ import annotations
 
@@ -51,6 +54,7 @@ def test_two_processes_on_an_empty_cache_build_a_library_once(tmp_path):
     assert not list((tmp_path / "cache" / "nmpc").glob("*.lock"))  # removed on release
 
 
+@pytest.mark.slow  # three Python processes with CasADi: 10-20 s on a loaded machine
 def test_a_process_waits_for_a_build_in_progress_instead_of_loading_it(tmp_path):
     """The second process starts while the first one's compiler runs: it neither builds
     nor loads before the library is sealed."""
@@ -74,6 +78,7 @@ def test_a_process_waits_for_a_build_in_progress_instead_of_loading_it(tmp_path)
     assert C.library_intact(so)
 
 
+@pytest.mark.slow  # two Python processes with CasADi
 def test_a_killed_build_leaves_no_library_and_the_next_build_succeeds(tmp_path):
     """SIGKILL while the compiler has written half its output: no library in the cache
     (the output is in the build's own directory), and the lock dies with the process."""
