@@ -60,7 +60,14 @@ inaccurate solves: they remain at 1e-9."""
 VIOL_TOL = 1e-9
 """An iterate is accepted only within this distance of the bounds and rate bounds."""
 
-FLAGS = ("-O2",)
+FLAGS = ("-O1",)
+"""Compiler flags of the SQP on CasADi's own derivatives (the unicycle's default). Chosen
+by build against run time (``python -m benchmarks.bench_build --flags``, one run on a
+loaded 2-core machine, unicycle O1, 600 steps): ``-O0`` builds in 6.2 s and solves in
+0.170 ms (median), ``-O1`` 11.7 s and 0.089 ms, ``-O2`` 16.0 s and 0.120 ms: ``-O1``
+builds in 0.73x the time of ``-O2`` and solves no slower (a report's 144 unicycle runs
+spend about 9 s in these solves, its three libraries 35-50 s in the compiler). Without
+``-march=native`` (no fused multiply-add) ``-O1`` and ``-O2`` give the same bits."""
 
 STAGES_FLAGS = (("-O1", "-march=native"), ("-O1",))
 """Compiler flags of :func:`make_stages` (with CasADi's ``avoid_stack``), tried in order
