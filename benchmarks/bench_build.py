@@ -44,7 +44,7 @@ if args["today"]:  # the dense path whatever the horizon (what main did)
 from obsanalysis.runtime import closed_loop as cl
 from obsanalysis.settings import make_settings
 c = make_settings({"nmpc": {"horizon": args["N"] * 0.2, "max_iter": args["max_iter"]},
-                   "simulation": {"duration": args["duration"]}}, model="unicycle")
+                   "simulation": {"duration": args["duration"] or 1.0}}, model="unicycle")
 t0 = time.perf_counter()
 b = cl.build(cl.resolve(c))
 build_s = time.perf_counter() - t0
