@@ -157,7 +157,8 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
 
     failed, builds = [], []
     local = client is None and not scheduler
-    plan = builds_.build_plan([c for c, _ in todo]) if todo and local else []
+    # one run builds what it needs itself (in this process): no phase of its own
+    plan = builds_.build_plan([c for c, _ in todo]) if len(todo) > 1 and local else []
     if plan:  # each distinct build once, first; the runs queued behind them
         builds_.announce(plan, default_jobs() if jobs is None else jobs,
                          bar)
