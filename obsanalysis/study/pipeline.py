@@ -160,8 +160,7 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
     # one run builds what it needs itself (in this process): no phase of its own
     plan = builds_.build_plan([c for c, _ in todo]) if len(todo) > 1 and local else []
     if plan:  # each distinct build once, first; the runs queued behind them
-        builds_.announce(plan, default_jobs() if jobs is None else jobs,
-                         bar)
+        builds_.announce(plan, default_jobs() if jobs is None else jobs, bar)
         tasks, worker = [("build", c) for c in plan] + [("run", c) for c, _ in todo], run_task
     else:
         tasks, worker = [c for c, _ in todo], simulate
@@ -170,8 +169,7 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
         for i, result, err in execute(tasks, worker=worker, jobs=jobs,
                                       scheduler=scheduler, client=client):
             if i < len(plan):
-                builds.append(builds_.record(plan[i], result, err,
-                                             bar))
+                builds.append(builds_.record(plan[i], result, err, bar))
                 continue
             c, k = todo[i - len(plan)]
             if err is not None:
