@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -29,6 +30,7 @@ from ..errors import ConfigError, SolverError
 from ..models import load_model
 from ..models.plants import PlantSpec, check_domain, plant
 from ..nmpc import NMPC
+from ..nmpc import cache as nmpc_cache
 from ..nmpc.information import information_metrics, information_order
 from ..nmpc.problem import StageCosts
 from ..nmpc.watchdog import drive
@@ -232,6 +234,7 @@ def build(run: Run) -> Built:
         b = _BUILT[key]
         b.nmpc.reset()
         return b
+    used = len(nmpc_cache.USED)
     mf = model_functions(model)
     mfm = model_functions(run.measurement)
     x, p = ca.SX.sym("x", mf.nx), ca.SX.sym("p", mf.np)
@@ -264,9 +267,38 @@ def build(run: Run) -> Built:
                 h=sens.h, info=info, normalise=n.normalise,
                 prior=n.gramian_prior, costs=costs if costs.active else None,
                 du_min=du_lo)
+    if nmpc.note:  # auto left its usual pick (a long horizon): said once per build
+        print(f"note: {nmpc.note}", file=sys.stderr, flush=True)
     b = Built(mf, F_pred, F_plant, sens, ekf, nmpc, model, vel_idx, estimator)
     _BUILT[key] = b
+    nmpc_cache.record_build(key + __version__, nmpc_cache.USED[used:])
     return b
+
+
+def build_ready(config: Settings) -> bool:
+    """Whether building ``config``'s run compiles nothing: a build of the same key was
+    recorded and its libraries are cached (:func:`obsanalysis.nmpc.cache.build_ready`)."""
+    run = resolve(config)
+    return nmpc_cache.build_ready(_build_key(run.settings) + __version__)
+
+
+def run_task(task: tuple) -> object:
+    """The worker of a study with a build phase: ``("build", config)`` is
+    :func:`prebuild`, ``("run", config)`` :func:`simulate`."""
+    kind, config = task
+    return prebuild(config) if kind == "build" else simulate(config)
+
+
+def prebuild(config: Settings) -> dict:
+    """Build ``config``'s functions, filter and NMPC (compiling its solver libraries into
+    the cache) without running it: the worker of a study's build phase
+    (:mod:`obsanalysis.study.builds`). Returns ``{"solver", "compiled", "seconds"}``:
+    the primary solver and the libraries this call compiled."""
+    t0 = time.perf_counter()
+    mark = len(nmpc_cache.BUILDS)
+    b = build(resolve(config))
+    return {"solver": b.nmpc.solver_name, "compiled": nmpc_cache.BUILDS[mark:],
+            "seconds": time.perf_counter() - t0}
 
 
 def stage_costs(c: Settings, model) -> StageCosts:
@@ -475,7 +507,9 @@ def _loop(run: Run, b: Built):
                    "ran": {str(n): int(m) for n, m in zip(*np.unique(ran, return_counts=True))},
                    "failures_per_1000": float(1000 * (~solver_ok).mean()) if K else 0.0,
                    # "auto" only: its primary kept or switched to IPOPT, and why
-                   "auto_decision": b.nmpc.auto_decision()},
+                   "auto_decision": b.nmpc.auto_decision(),
+                   # why auto left its usual pick (a long horizon); only then
+                   **({"note": b.nmpc.note} if b.nmpc.note else {})},
         "constraints": _constraint_record(stage_costs(c, model), X, model.state_names,
                                           model.position),
         "cost": {"metric_form": c.nmpc.metric_form, "normalise": c.nmpc.normalise,
