@@ -205,7 +205,7 @@ def _check_against_model(c: Settings, model, spec: PlantSpec):
                           f"(needs position states and parameters {', '.join(velocity)})")
 
 
-def _build_key(c: Settings, spec: PlantSpec) -> tuple:
+def _build_key(c: Settings, spec: PlantSpec | None = None) -> str:
     """What the built functions and the filter's layout (obsanalysis.runtime.sensors: noise, P0)
     depend on: everything but the run's own values (alpha, seed, initial state, target,
     duration)."""
@@ -213,7 +213,8 @@ def _build_key(c: Settings, spec: PlantSpec) -> tuple:
     nmpc = {k: v for k, v in s["nmpc"].items() if k != "alpha"}
     return json.dumps([d.model, d.model_options, d.range_std, d.state_std, d.est_init_std,
                        d.initial_std, nmpc, s["ekf"], s["estimator"], c.simulation.dt,
-                       c.simulation.plant_substeps, spec.source], sort_keys=True)
+                       c.simulation.plant_substeps,
+                       (plant(d.model) if spec is None else spec).source], sort_keys=True)
 
 
 def rate_bounds(c: Settings, model) -> tuple[np.ndarray, np.ndarray]:
@@ -279,7 +280,7 @@ def build_ready(config: Settings) -> bool:
     """Whether building ``config``'s run compiles nothing: a build of the same key was
     recorded and its libraries are cached (:func:`obsanalysis.nmpc.cache.build_ready`)."""
     run = resolve(config)
-    return nmpc_cache.build_ready(_build_key(run.settings) + __version__)
+    return nmpc_cache.build_ready(_build_key(run.settings, run.plant) + __version__)
 
 
 def run_task(task: tuple) -> object:
