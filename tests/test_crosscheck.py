@@ -41,6 +41,10 @@ def test_the_peer_agrees(path, identify, varying):
     d = derive(load_model(str(path)), order="auto", identify=identify,
                input_derivatives=varying, timeout=300)
     cmp = peer.crosscheck(d)
+    if cmp.peer.error is not None and "anything else is not rational" in cmp.peer.error:
+        # the peer's engine takes rational systems only (fractional powers of arguments
+        # it cannot prove positive are refused): nothing to compare, not a disagreement
+        pytest.skip(f"symident cannot express this system: {cmp.peer.error[:80]}")
     assert cmp.peer.error is None, cmp.peer.error
     assert cmp.agree is True, peer.render(cmp)
     assert not cmp.inconclusive, peer.render(cmp)

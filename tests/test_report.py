@@ -219,7 +219,8 @@ def test_run_cli_refuses_bad_input_before_running(tmp_path, capsys):
         report_cmd.run(argparse.Namespace(
             tables="all", quick=True, jobs=1, scheduler=None, seeds=1, cache=None,
             config=None, out=str(blocker / "rep"), format="htm", fronts=False,
-            alphas=None, ranges=None, noise=None, weights=None, sweeps=None))
+            alphas=None, ranges=None, noise=None, weights=None, sweeps=None,
+            estimators=None))
 
 
 def test_pdf_failure_leaves_no_report(tmp_path, monkeypatch):
@@ -353,7 +354,8 @@ def test_paper_setting_costs_one_run_per_departing_model():
 def _namespace(out, **kw):
     base = dict(tables="I,VII", quick=True, jobs=1, scheduler=None, seeds=2, cache=None,
                 config=None, out=str(out), format="html", fronts=True, alphas=None,
-                ranges=None, noise=None, weights="tracking=1,estimation=2", sweeps=None)
+                ranges=None, noise=None, weights="tracking=1,estimation=2", sweeps=None,
+                estimators=None)
     return argparse.Namespace(**(base | kw))
 
 
