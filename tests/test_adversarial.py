@@ -983,6 +983,8 @@ def test_a_failing_run_prints_its_one_error_line_only(tmp_path, solver):
     rc, out, err = cli("simulate", "--model", str(path), "--target", "static", "--metric",
                        "O1", "--alpha", "0.5", "--duration", "10", "--config", str(cfg),
                        "--out", str(tmp_path / "run"), timeout=300)
+    # a first build announces its compile in one line of its own (nmpc.cache.building)
+    err = "\n".join(ln for ln in err.splitlines() if not ln.startswith("compiling "))
     assert rc == 1 and "left the finite numbers" in one_line(err) and out == "", err
     assert not (tmp_path / "run").exists()
 

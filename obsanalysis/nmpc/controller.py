@@ -142,6 +142,7 @@ class NMPC:
         self.rescale = normalise == "each_plan"
         opts = ipopt_solvers.options(max_iter, tol, time_limit)
         self.time_limit = time_limit
+        self._ipopt_build = (nlp, opts)  # the single-shooting NLP (reference solves, tests)
         # a long horizon (presets.past_budget): the IPOPT retry on the stage-ordered NLP,
         # whose build is linear in the stages (single shooting's Hessian is not)
         long = presets.past_budget(N, mf.nu) and kinds[0] != "ipopt"
