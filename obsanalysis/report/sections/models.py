@@ -283,6 +283,33 @@ det O_p in the paper's closed forms) and the NMPC cost J; a report shows those o
 metrics its runs used."""
 
 
+INFORMATION_DEFINITIONS = (
+    ("O1", r"O_1 = -\sqrt{\lambda_{\min}(J_p) / \lambda_{\max}(J_p)}"),
+    ("O2", r"O_2 = -\det J_p"),
+    ("O4", r"O_4 = -\lambda_{\min}(J_0 + W_o)"),
+    ("J_p", r"J_p = J_{pp} - J_{pq} J_{qq}^{-1} J_{qp}, \quad J = \sum_i "
+            r"\frac{1}{\sigma_i^2} \nabla L^k h_i^\top \nabla L^k h_i \text{ (every fused "
+            r"output } h_i\text{, position } p \text{ given the other unknown states } q)"))
+"""``metric_form = "information"`` (a model file's default): the metrics of the position
+information ``J_p``, the Schur complement of the noise-weighted Lie rows of every fused
+output (:mod:`obsanalysis.nmpc.information`); O4 starts from the filter's information
+``J_0`` (``gramian_prior = "filter"``)."""
+
+
+def metric_forms(ctx: Context) -> set:
+    """The ``metric_form`` values the report's runs planned with (each table's and sweep's
+    first finished run, as its summary records it)."""
+    runs = [t.run_for(t.alphas[0]) for t in ctx.study.tables if t.alphas]
+    for sw in ctx.extra.get("sweeps") or []:
+        refs = sw.run_refs()
+        runs.append(refs[0] if refs else None)
+    forms = set()
+    for r in runs:
+        if r is not None and r.ok and isinstance(r.summary, dict):
+            forms.add(((r.summary.get("config") or {}).get("nmpc") or {}).get("metric_form"))
+    return {f for f in forms if f}
+
+
 def metrics_run(ctx: Context) -> list:
     """The metrics the report's runs used (its tables', then its sweeps'), in order."""
     found = [t.metric for t in ctx.study.tables]
@@ -301,8 +328,12 @@ def build_derivations(ctx: Context) -> dict | None:
     shown = [m for m in run if m in known] or [k for k in known if k != "cost"]
     defs = [(k, ctx.math(v, display=True)) for k, v in DEFINITIONS
             if k in shown or k == "cost"]
+    information = "information" in metric_forms(ctx)  # a model file's planner: J_p
+    info_defs = [(k, ctx.math(v, display=True)) for k, v in INFORMATION_DEFINITIONS
+                 if k in shown or k == "J_p"] if information else []
     models = [_derivation(k, v, ctx.math) for k, v in ctx.derivations.items()]
     for i, m in enumerate(models):
         m["verdicts_id"] = "verdicts" if i == 0 else f"verdicts-{m['slug']}"
     return {"models": models, "definitions": defs, "metrics": run,
+            "information_definitions": info_defs,
             "metric_words": [f"{m} ({METRIC_WORDS.get(m, m)})" for m in run]}
