@@ -9,6 +9,14 @@ templates), ``cache`` (rendered figures, equations and derivations kept in
 (jinja2 -> HTML, WeasyPrint -> PDF, with sweeps the fronts and divergence maps).
 """
 
-from .render import render_report
-
 __all__ = ["render_report"]
+
+
+def __getattr__(name):
+    # render_report on first use: importing obsanalysis.report.format (the command line's
+    # number printing) must not load jinja2, WeasyPrint or matplotlib
+    if name == "render_report":
+        from .render import render_report
+
+        return render_report
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
