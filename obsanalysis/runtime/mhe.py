@@ -5,11 +5,11 @@ At step ``k`` the window holds the last ``L = min(k + 1, W)`` measurements ``y_s
 eigenvectors of ``Q`` with a positive eigenvalue, scaled by its square root, so a state
 without process noise follows the model exactly), the unknowns are the first node and
 the normalised noises, ``theta = (z_s, omega_s .. omega_{k-1})``, and the nodes follow by
-single shooting:
+single shooting: ::
 
     z_{j+1} = F(z_j, x_o,j, u_j, p_j)[est] + G omega_j
 
-The estimate minimises the least-squares cost
+The estimate minimises the least-squares cost ::
 
     V(theta) = |P_s^-1/2 (z_s - zbar_s)|^2 + sum_j |omega_j|^2
                + sum_{j=s..k} |R^-1/2 wrap(y_j - h(z_j, x_o,j))|^2
