@@ -182,9 +182,15 @@ class EKF:
     @property
     def healthy(self) -> bool:
         """Finite estimate and a positive-definite covariance."""
-        if not (np.all(np.isfinite(self.z)) and np.all(np.isfinite(self.P))):
-            return False
-        return bool(np.all(np.linalg.eigvalsh(self.P) > 0))
+        return healthy(self.z, self.P)
+
+
+def healthy(z, P) -> bool:
+    """Whether an estimate ``z`` is finite and its covariance ``P`` positive definite (the
+    check every estimator's step ends with)."""
+    if not (np.all(np.isfinite(z)) and np.all(np.isfinite(P))):
+        return False
+    return bool(np.all(np.linalg.eigvalsh(P) > 0))
 
 
 def assemble_estimate(nx: int, est, other, z, P, xo) -> tuple[np.ndarray, np.ndarray]:

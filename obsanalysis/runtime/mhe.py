@@ -65,7 +65,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .ekf import EKF, EKFFunctions, _assemble, wrap
+from .ekf import EKF, EKFFunctions, _assemble, healthy, wrap
 from .fastcall import FastFunction
 
 EIG_FLOOR = 1e-12
@@ -263,9 +263,7 @@ class MHE:
     @property
     def healthy(self) -> bool:
         """Finite estimate and a positive-definite covariance."""
-        if not (np.all(np.isfinite(self.z)) and np.all(np.isfinite(self.P))):
-            return False
-        return bool(np.all(np.linalg.eigvalsh(self.P) > 0))
+        return healthy(self.z, self.P)
 
     # -- the window ------------------------------------------------------------------
     def _shift(self):
