@@ -297,6 +297,8 @@ class NMPC:
         for _, s in self.attempts():
             if hasattr(s, "renew"):
                 s.renew()
+            if hasattr(s, "forget"):  # the SQP's kept Hessian is the last run's
+                s.forget()
 
     def _shift(self, a: np.ndarray) -> np.ndarray:
         """A stacked plan (or its multipliers) one stage on, the last stage repeated."""

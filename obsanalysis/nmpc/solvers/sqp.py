@@ -413,8 +413,10 @@ class SQPSolver:
         return self._stats
 
     def forget(self):
-        """Drop the kept Hessian (the controller's warm start was dropped)."""
+        """Drop the kept Hessian (the controller's warm start was dropped, or a new run
+        begins: a run must not depend on the runs before it)."""
         self._kept = False
+        self._age = 0
 
     def _keep(self):
         """The Hessian just used, shifted one stage on (the last stage's block repeated)."""
