@@ -38,6 +38,7 @@ import sympy as sp
 
 from ..errors import ModelError
 from ..model import Model
+from .limits import rate_limits_ok
 
 STATE_NAMES = (
     "x_r", "y_r", "z_r", "v1", "v2", "v3", "w1", "w2", "w3",
@@ -213,7 +214,7 @@ def _limits(name: str, given, default) -> dict[str, tuple[float, float]]:
             raise ModelError(f"fish: {name}[{key}] must be a pair of numbers") from None
         if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
             raise ModelError(f"fish: {name}[{key}] = ({lo}, {hi}) is not a finite interval")
-        if name == "input_rate_limits" and not (lo <= 0 <= hi and lo < hi):
+        if name == "input_rate_limits" and not rate_limits_ok(lo, hi):
             raise ModelError(f"fish: {name}[{key}] = ({lo}, {hi}) must contain 0 and not be "
                              "(0, 0) (the input must be able to stay constant, and to move)")
         out[key] = (lo, hi)

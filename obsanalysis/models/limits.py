@@ -22,3 +22,9 @@ LIMITS = {
     "solver_timeout": 3600.0,  # s
     "seed": 2**32 - 1,
 }
+
+
+def rate_limits_ok(lo: float, hi: float) -> bool:
+    """Whether an input's rate limits ``[lo, hi]`` let it stay constant and move: they
+    contain 0 and are not ``[0, 0]`` (model files, the fish's options and the run check)."""
+    return lo <= 0 <= hi and lo < hi

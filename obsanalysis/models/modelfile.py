@@ -56,7 +56,7 @@ import sympy as sp
 
 from ..errors import ModelError
 from ..model import Model
-from .limits import LIMITS
+from .limits import LIMITS, rate_limits_ok
 
 try:  # Python >= 3.11
     import tomllib
@@ -610,7 +610,7 @@ def _limits(data: Mapping, key: str, inputs: set[str], what: str = "input",
                              "magnitude (use inf for no limit)")
         if lo > hi:
             raise ModelError(f"{label}: lower limit {lo} is above upper limit {hi}")
-        if key == "input_rate_limits" and not (lo <= 0 <= hi and lo < hi):
+        if key == "input_rate_limits" and not rate_limits_ok(lo, hi):
             raise ModelError(f"{label}: [{lo:g}, {hi:g}] must contain 0 and not be [0, 0] "
                              "(the input must be able to stay constant, and to move)")
         out[k] = (lo, hi)

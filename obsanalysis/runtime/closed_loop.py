@@ -29,6 +29,7 @@ from .._version import SCHEMA_VERSION, __version__
 from ..codegen import ModelFunctions, model_functions
 from ..errors import ConfigError, SolverError
 from ..models import load_model
+from ..models.limits import rate_limits_ok
 from ..models.plants import PlantSpec, check_domain, plant
 from ..nmpc import NMPC
 from ..nmpc import cache as nmpc_cache
@@ -186,9 +187,10 @@ def _check_against_model(c: Settings, model, spec: PlantSpec):
         if not du[k] > 0:
             raise ConfigError(f"du_max of {name} must be positive")
         rl = model.input_rate_limits.get(name)
-        if rl and not rl[0] <= 0 <= rl[1]:
+        if rl and not rate_limits_ok(*rl):
             raise ConfigError(f"input_rate_limits.{name}: [{rl[0]:g}, {rl[1]:g}] must "
-                              "contain 0 (the input must be able to stay constant)")
+                              "contain 0 and not be [0, 0] (the input must be able to stay "
+                              "constant, and to move)")
         if rl and du[k] > max(-rl[0], rl[1]) + 1e-12:
             raise ConfigError(f"rate bound of {name} {du[k]} exceeds its limit "
                               f"{max(-rl[0], rl[1])}")
