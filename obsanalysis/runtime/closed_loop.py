@@ -38,11 +38,12 @@ from ..nmpc.problem import StageCosts
 from ..nmpc.watchdog import drive
 from ..settings import ASSUMPTIONS, Settings
 from .dynamics import rk4_step
-from .ekf import assemble_estimate, ekf_functions, nees
+from .ekf import ekf_functions
 from .estimator import describe, estimator_functions, make_estimator
 from .fastcall import FastFunction
 from .scenarios import Target
 from .sensors import Sensors, check_filter_tables, sensors, wrap_angle
+from .trace import Trace
 
 if TYPE_CHECKING:
     from ..model import Model
@@ -383,131 +384,150 @@ def simulate(config: Settings | Run) -> tuple[dict, dict]:
     return summary, arrays
 
 
+class _Setup:
+    """What both loops draw up front from a run: the noise (a fixed order, so it depends
+    on the seed only), the initial state and estimate, the target and the parameters per
+    step and stage."""
+
+    def __init__(self, run: Run, b: Built):
+        c, model, sens, sc = run.settings, run.model, b.sensors, run.settings.scenario
+        pos = list(model.position)
+        self.K, self.N, dt = K, N, dt = c.steps, c.N, c.simulation.dt
+        self.target = target = Target(sc.target, sc.target_speed, sc.target_radius)
+        self.p_default = p_default = np.asarray(b.mf.p_default, float)
+        std = np.array([0.0 if i in pos else sc.state_std.get(s, 0.0)
+                        for i, s in enumerate(model.state_names)])
+        z0_err, self.noise_y, self.noise_o = sens.noise(
+            np.random.default_rng(sc.seed), K, sc.range_std, std, pos, sc.est_init_std)
+        x = np.asarray(sc.x0, float)
+        if sc.x0_spread > 0:  # its own stream, so the noise sequence stays that of the seed
+            x[pos] += np.random.default_rng([sc.seed, 1]).uniform(-sc.x0_spread,
+                                                                  sc.x0_spread, len(pos))
+        self.x0, self.z0 = x, x[list(sens.est)] + z0_err
+        self.t = t = np.arange(K + 1) * dt
+        self.tgt = target.position(t)
+        vel = list(b.vel_idx)
+        self.p_plant = p_default.copy()  # the plant integrates absolute coordinates
+        self.p_plant[vel] = 0.0
+        # the filter's prediction over step k: the target's mean velocity over it; the
+        # NMPC's stages: the mean velocity over each of its N steps (static: zero)
+        self.p_pred = np.repeat(p_default[None, :], max(K, 1), axis=0)
+        self.p_stage = np.repeat(p_default[None, :, None], max(K, 1), axis=0).repeat(N, 2)
+        self.p_pred[:, vel], self.p_stage[:, vel, :] = 0.0, 0.0
+        if target.kind != "static":
+            for k in range(K):
+                self.p_pred[k, vel] = target.mean_velocity(t[k], dt)
+                self.p_stage[k][vel] = target.mean_velocity(t[k] + dt * np.arange(N), dt).T
+
+
 def _loop(run: Run, b: Built):
     """The time loop as a generator: yields each NMPC solve's keywords, receives its
-    :class:`~obsanalysis.nmpc.SolveResult`, returns ``(summary, arrays)``."""
+    :class:`~obsanalysis.nmpc.SolveResult`, returns ``(summary, arrays)``. Runs every
+    configuration (any estimator, plant hook or supervisor, and solvers that need the
+    watchdog); :mod:`.compiled_step` runs the common ones faster, with the same numbers."""
     c, model = run.settings, run.model
-    mf, pos, sens, sc = b.mf, list(model.position), b.sensors, c.scenario
-    est, other, ipos = list(sens.est), list(sens.other), list(b.ekf.position)
-    K, N, dt = c.steps, c.N, c.simulation.dt
-    target = Target(sc.target, sc.target_speed, sc.target_radius)
-    p_default = np.asarray(mf.p_default, float)
-    # all noise drawn up front, in a fixed order, so it depends on the seed only
-    std = np.array([0.0 if i in pos else sc.state_std.get(s, 0.0)
-                    for i, s in enumerate(model.state_names)])
-    z0_err, noise_y, noise_o = sens.noise(np.random.default_rng(sc.seed), K, sc.range_std,
-                                          std, pos, sc.est_init_std)
-
-    x = np.asarray(sc.x0, float)
-    if sc.x0_spread > 0:  # its own stream, so the noise sequence stays that of the seed
-        x[pos] += np.random.default_rng([sc.seed, 1]).uniform(-sc.x0_spread, sc.x0_spread,
-                                                              len(pos))
-    filt = make_estimator(c.estimator, b.estimator, b.ekf, x[est] + z0_err, sens.P0, sens.Q,
-                          sens.R)
+    pos, sens = list(model.position), b.sensors
+    est, other = list(sens.est), list(sens.other)
+    su = _Setup(run, b)
+    K, p_default = su.K, su.p_default
+    x = su.x0.copy()
+    filt = make_estimator(c.estimator, b.estimator, b.ekf, su.z0, sens.P0, sens.Q, sens.R)
     h, F_plant = FastFunction(sens.h), FastFunction(b.F_plant)  # this run's own buffers
     hook = run.plant.post_step
     supervisor = _supervisor(c, run.plant)
-
-    t = np.arange(K + 1) * dt
-    tgt = target.position(t)
-    X, Z, P = np.zeros((K + 1, model.n)), np.zeros((K + 1, 2)), np.zeros((K + 1, 2, 2))
-    rec = _EstimateRecord(K, model.n, len(sens.names))
+    tr = Trace(K, model.n, model.m, len(est), len(other), len(sens.names))
     ang, ang_o = list(sens.angles), [k for k, i in enumerate(other) if i in sens.angle_states]
-    U = np.zeros((K, model.m))
-    innov, nees_k = np.zeros(K + 1), np.zeros(K + 1)
-    est_ms, est_ok = np.zeros(K + 1), np.ones(K + 1, bool)  # per step; ok: no fallback
-    solve_ms, solver_ok, iters = np.zeros(K), np.zeros(K, bool), np.zeros(K, int)
-    retried, killed = np.zeros(K, bool), np.zeros(K, bool)
-    ran = np.full(K, "", dtype="<U16")  # the attempt whose plan was applied, per step
     u_prev = np.asarray(c.scenario.u0, float)
     healthy = True
-
-    def p_with_velocity(v):
-        p = p_default.copy()
-        p[list(b.vel_idx)] = v
-        return p
-
-    p_plant = p_with_velocity([0.0, 0.0])  # the plant integrates absolute coordinates
     for k in range(K + 1):
-        y = h(x, p_default)[0].ravel() + noise_y[k]
-        xo = x[other] + noise_o[k]
+        y = h(x, p_default)[0].ravel() + su.noise_y[k]
+        xo = x[other] + su.noise_o[k]
         if ang:  # an angle sensor reads in (-pi, pi]
             y[ang] = wrap_angle(y[ang])
         if ang_o:
             xo[ang_o] = wrap_angle(xo[ang_o])
         if healthy:
-            rec.predicted(k, h, model.n, est, other, filt.z, xo, p_default, ang)
+            tr.updated[k] = True
+            tr.z_prior[k] = filt.z
             t0 = time.perf_counter()
             nu, _ = filt.update(xo, y, p_default)
-            est_ms[k] += 1e3 * (time.perf_counter() - t0)
+            tr.estimator_ms[k] += 1e3 * (time.perf_counter() - t0)
             if getattr(filt, "y_pred", None) is not None:  # the UKF's sigma-point mean
-                rec.y_pred[k] = filt.y_pred
-                if ang:
-                    rec.y_pred[k, ang] = wrap_angle(filt.y_pred[ang])
-            est_ok[k] = getattr(filt, "status", "converged") == "converged"
-            innov[k] = nu[0]  # of the range
-            rec.innovations[k] = nu
+                if tr.y_pred is None:
+                    tr.y_pred = np.full_like(tr.y, np.nan)
+                tr.y_pred[k] = filt.y_pred
+            tr.estimator_ok[k] = getattr(filt, "status", "converged") == "converged"
+            tr.innovations[k] = nu
             healthy = filt.healthy
-        X[k], Z[k], P[k] = x, filt.z[ipos], b.ekf.position_block(filt.P)
-        nees_k[k] = nees(x[pos] - Z[k], P[k]) if healthy else np.inf
-        rec.estimate(k, x, y, est, other, filt, xo, healthy, sens.angle_states)
+        tr.x[k], tr.y[k], tr.xo[k], tr.z[k], tr.P[k] = x, y, xo, filt.z, filt.P
+        tr.healthy[k] = healthy
         if k == K:
             break
         x_hat = x.copy()
         x_hat[est] = filt.z
         x_hat[other] = xo
-        v_stage = target.mean_velocity(t[k] + dt * np.arange(N), dt)  # (N, 2)
-        p_stage = np.stack([p_with_velocity(v) for v in v_stage], axis=1)
         lo = hi = None
         if supervisor is not None:
-            lo, hi = supervisor.bounds(t[k], x_hat, u_prev)
-        res = yield {"x0": x_hat, "u_prev": u_prev, "alpha": c.nmpc.alpha, "p_stage": p_stage,
-                     "P0": filt.P, "u_lo": lo, "u_hi": hi}
+            lo, hi = supervisor.bounds(su.t[k], x_hat, u_prev)
+        res = yield {"x0": x_hat, "u_prev": u_prev, "alpha": c.nmpc.alpha,
+                     "p_stage": su.p_stage[k], "P0": filt.P, "u_lo": lo, "u_hi": hi}
         du_lo, du = b.nmpc.du_lo, b.nmpc.du  # per step (asymmetric rate limits too)
         u = np.clip(np.clip(res.u, u_prev + du_lo, u_prev + du), c.nmpc.u_min, c.nmpc.u_max)
         if lo is not None:  # the supervisor's bounds, as far as the rate bounds allow
             u = np.clip(u, np.minimum(lo, u_prev + du), np.maximum(hi, u_prev + du_lo))
-        U[k], solve_ms[k], solver_ok[k], iters[k] = u, res.solve_ms, res.ok, res.iterations
-        retried[k], killed[k], ran[k] = res.retried, res.killed, res.solver
+        tr.u[k], tr.solve_ms[k], tr.solver_ok[k], tr.iterations[k] = \
+            u, res.solve_ms, res.ok, res.iterations
+        tr.retried[k], tr.killed[k], tr.ran[k] = res.retried, res.killed, res.solver
         # plant, in absolute coordinates
         xa = x.copy()
-        xa[list(pos)] += tgt[k]
-        xa = F_plant(xa, u, p_plant)[0].ravel()
+        xa[pos] += su.tgt[k]
+        xa = F_plant(xa, u, su.p_plant)[0].ravel()
         if hook is not None:
             xa = hook(xa)
-        xa[list(pos)] -= tgt[k + 1]
+        xa[pos] -= su.tgt[k + 1]
         x = xa
         if healthy:
             t0 = time.perf_counter()
-            filt.predict(xo, u, p_with_velocity(target.mean_velocity(t[k], dt)))
-            est_ms[k] += 1e3 * (time.perf_counter() - t0)
+            filt.predict(xo, u, su.p_pred[k])
+            tr.estimator_ms[k] += 1e3 * (time.perf_counter() - t0)
             healthy = filt.healthy
         u_prev = u
+    return summarise(run, b, su, tr, describe(c.estimator, filt))
 
-    est_err = np.linalg.norm(X[:, list(pos)] - Z, axis=1)
-    track_err = np.linalg.norm(X[:, list(pos)], axis=1)
+
+def summarise(run: Run, b: Built, su: _Setup, tr: Trace, estimator: dict) -> tuple[dict, dict]:
+    """``(summary, arrays)`` of a run from its :class:`~.trace.Trace` (either loop's)."""
+    c, model, mf, sens = run.settings, run.model, b.mf, b.sensors
+    pos, est, K, t = list(model.position), list(sens.est), su.K, su.t
+    healthy = bool(tr.healthy[-1])
+    rec = tr.records(sens, b.ekf.position, model.position, su.p_default, list(sens.angles))
+    X, Z, U = tr.x, rec["pos_est"], tr.u
+    nees_k = rec["nees"]
+    est_err = np.linalg.norm(X[:, pos] - Z, axis=1)
+    track_err = np.linalg.norm(X[:, pos], axis=1)
     if not (np.all(np.isfinite(est_err)) and np.all(np.isfinite(track_err))):
         k = int(np.argmin(np.isfinite(est_err) & np.isfinite(track_err)))
         raise SolverError(f"the plant or the filter left the finite numbers at t = "
                           f"{t[k]:g} s ({c.label})")
     U_ext = np.vstack([U, U[-1:]]) if K else np.tile(c.scenario.u0, (1, 1))
-    Pm = np.repeat(p_default[:, None], K + 1, axis=1)
+    Pm = np.repeat(su.p_default[:, None], K + 1, axis=1)
     met = np.asarray(mf.metrics.map(K + 1)(X.T, U_ext.T, Pm))
     inconsistent, t_inc = _divergence(nees_k, c.divergence.nees_bound, c.divergence.window, t)
     diverged, t_div = _divergence(np.where(est_err > c.divergence.error, nees_k, 0.0),
                                   c.divergence.nees_bound, c.divergence.window, t)
     if not healthy:
         diverged, t_div = True, t_div if t_div is not None else float(t[-1])
+    solve_ms, solver_ok, ran = tr.solve_ms, tr.solver_ok, tr.ran
     summary = {
         "schema_version": SCHEMA_VERSION,
         "package_version": __version__,
         "key": run.key,  # of the requested config: the cache looks it up
-        "config": {**c.to_dict(), "target_trajectory": target.describe(),
+        "config": {**c.to_dict(), "target_trajectory": su.target.describe(),
                    "state_names": model.state_names, "input_names": model.input_names,
                    "assumptions": ASSUMPTIONS},
         "estimation_error": _pick(_stats(est_err), "max", "mean", "final"),
-        "estimation_error_by_state": rec.error_stats(X, est, model.state_names,
-                                                     sens.angle_states),
+        "estimation_error_by_state": _error_stats(X, rec["x_est"], est, model.state_names,
+                                                  sens.angle_states),
         "tracking_error": _pick(_stats(track_err), "min", "mean", "final"),
         "solver": {"name": b.nmpc.solver_name, "requested": c.nmpc.solver,
                    "median_ms": float(np.median(solve_ms)) if K else 0.0,
@@ -515,8 +535,8 @@ def _loop(run: Run, b: Built):
                    "failures": int((~solver_ok).sum()),
                    # steps where the fast solver failed and IPOPT solved instead; of
                    # them, those stopped at the time limit (config solver_timeout)
-                   "retries": int(retried.sum()), "killed": int(killed.sum()),
-                   "mean_iterations": float(iters.mean()) if K else 0.0,
+                   "retries": int(tr.retried.sum()), "killed": int(tr.killed.sum()),
+                   "mean_iterations": float(tr.iterations.mean()) if K else 0.0,
                    "n_solves": int(K),
                    # which attempt's plan was applied (nmpc.controller), steps per name
                    "ran": {str(n): int(m) for n, m in zip(*np.unique(ran, return_counts=True))},
@@ -533,7 +553,7 @@ def _loop(run: Run, b: Built):
                  "scales": None if b.nmpc.scales is None else list(b.nmpc.scales)},
         # the estimator that ran ([estimator] kind), its cost per step and, for the MHE,
         # its solves and EKF fallbacks; the "ekf" entry below is that estimator's record
-        "estimator": {**describe(c.estimator, filt), **_timing(est_ms)},
+        "estimator": {**estimator, **_timing(tr.estimator_ms)},
         "ekf": {"filter": sens.kind, "states": [model.state_names[i] for i in est],
                 "fused": list(sens.names),
                 "diverged": bool(diverged), "divergence_time": t_div,
@@ -544,72 +564,45 @@ def _loop(run: Run, b: Built):
                 "nees_bound": c.divergence.nees_bound,
                 "fraction_above_bound": float(np.mean(nees_k > c.divergence.nees_bound)),
                 "consistency": _consistency(nees_k, len(pos), c.divergence.nees_bound),
-                **rec.ekf_record(sens, healthy)},
+                **_ekf_record(sens, rec["nees_full"], healthy)},
         "compile_time_s": 0.0,  # set by simulate
         "wall_time_s": 0.0,  # set by simulate
     }
     arrays = {
-        "t": t, "x_true": X, "x_est": rec.x_est, "P": rec.P, "pos_est": Z, "P_pos": P,
-        "y": rec.y, "y_pred": rec.y_pred, "innovations": rec.innovations,
-        "nees_full": rec.nees_full, "u": U, "target": tgt,
-        "tracker": X[:, list(pos)] + tgt, "est_error": est_err, "track_error": track_err,
-        "O1": met[0], "O2": met[1], "sigma_min": met[2], "nees": nees_k, "innovation": innov,
-        "u_lo": np.asarray(c.nmpc.u_min), "u_hi": np.asarray(c.nmpc.u_max), "solve_ms": solve_ms,
-        "solver_ok": solver_ok, "solver_ran": ran, "estimator_ms": est_ms,
-        "estimator_ok": est_ok,
+        "t": t, "x_true": X, "x_est": rec["x_est"], "P": rec["P"], "pos_est": Z,
+        "P_pos": rec["P_pos"], "y": tr.y, "y_pred": rec["y_pred"],
+        "innovations": tr.innovations, "nees_full": rec["nees_full"], "u": U,
+        "target": su.tgt, "tracker": X[:, pos] + su.tgt, "est_error": est_err,
+        "track_error": track_err, "O1": met[0], "O2": met[1], "sigma_min": met[2],
+        "nees": nees_k, "innovation": rec["innovation"],
+        "u_lo": np.asarray(c.nmpc.u_min), "u_hi": np.asarray(c.nmpc.u_max),
+        "solve_ms": solve_ms, "solver_ok": solver_ok, "solver_ran": ran,
+        "estimator_ms": tr.estimator_ms, "estimator_ok": tr.estimator_ok,
     }
     return summary, arrays
 
 
-class _EstimateRecord:
-    """What a run keeps of its filter beyond the position (docs/CONTRACTS.md): the full
-    estimate and covariance, the measurements, the predicted measurements, the
-    innovations (angle rows wrapped) and the NEES over every estimated state."""
+def _error_stats(X, x_est, est, names, angle_states) -> dict:
+    """``{state: {max, mean, final, rms}}`` of the absolute estimation error of every
+    estimated state (angle states: wrapped to (-pi, pi] first)."""
+    out = {}
+    for i in est:
+        e = X[:, i] - x_est[:, i]
+        if i in angle_states:
+            e = wrap_angle(e)
+        a = np.abs(e)
+        out[names[i]] = {"max": float(a.max()), "mean": float(a.mean()),
+                         "final": float(a[-1]), "rms": float(np.sqrt(np.mean(e**2)))}
+    return out
 
-    def __init__(self, K: int, n: int, ny: int):
-        self.x_est, self.P = np.zeros((K + 1, n)), np.zeros((K + 1, n, n))
-        self.y = np.zeros((K + 1, ny))
-        # after a filter failure there is no prediction and no update: NaN
-        self.y_pred, self.innovations = np.full((K + 1, ny), np.nan), np.full((K + 1, ny), np.nan)
-        self.nees_full = np.zeros(K + 1)
 
-    def predicted(self, k, h, n, est, other, z, xo, p, ang):
-        """The measurement the filter predicts before its update at step ``k``."""
-        xp, _ = assemble_estimate(n, est, other, z, np.zeros((len(est),) * 2), xo)
-        yp = h(xp, p)[0].ravel().copy()
-        if ang:
-            yp[ang] = wrap_angle(yp[ang])
-        self.y_pred[k] = yp
-
-    def estimate(self, k, x, y, est, other, filt, xo, healthy, angle_states):
-        """Record step ``k``'s measurement and (updated) estimate."""
-        self.y[k] = y
-        self.x_est[k], self.P[k] = assemble_estimate(x.size, est, other, filt.z, filt.P, xo)
-        e = x[est] - filt.z
-        wrapped = [m for m, i in enumerate(est) if i in angle_states]
-        e[wrapped] = wrap_angle(e[wrapped])
-        self.nees_full[k] = nees(e, filt.P) if healthy else np.inf
-
-    def error_stats(self, X, est, names, angle_states) -> dict:
-        """``{state: {max, mean, final, rms}}`` of the absolute estimation error of every
-        estimated state (angle states: wrapped to (-pi, pi] first)."""
-        out = {}
-        for i in est:
-            e = X[:, i] - self.x_est[:, i]
-            if i in angle_states:
-                e = wrap_angle(e)
-            a = np.abs(e)
-            out[names[i]] = {"max": float(a.max()), "mean": float(a.mean()),
-                             "final": float(a[-1]), "rms": float(np.sqrt(np.mean(e**2)))}
-        return out
-
-    def ekf_record(self, sens, healthy) -> dict:
-        """The summary's ``ekf`` entries about the full estimate and the noise model."""
-        v = self.nees_full[np.isfinite(self.nees_full)]
-        return {"angles": [sens.names[i] for i in sens.angles],
-                "nees_full_dof": len(sens.est),
-                "nees_full_mean": float(v.mean()) if healthy and v.size else None,
-                "noise_model": sens.noise_model}
+def _ekf_record(sens, nees_full, healthy) -> dict:
+    """The summary's ``ekf`` entries about the full estimate and the noise model."""
+    v = nees_full[np.isfinite(nees_full)]
+    return {"angles": [sens.names[i] for i in sens.angles],
+            "nees_full_dof": len(sens.est),
+            "nees_full_mean": float(v.mean()) if healthy and v.size else None,
+            "noise_model": sens.noise_model}
 
 
 def _timing(ms) -> dict:
