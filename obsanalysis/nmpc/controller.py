@@ -146,6 +146,7 @@ class NMPC:
         # a long horizon (presets.past_budget): the IPOPT retry on the stage-ordered NLP,
         # whose build is linear in the stages (single shooting's Hessian is not)
         long = presets.past_budget(N, mf.nu) and kinds[0] != "ipopt"
+        self.ipopt_single_shooting = not long  # the retry (else FATROP's stage-ordered NLP)
         self.note = None  # why "auto" left its usual pick (long horizons), else None
         if long and solver == "auto":
             self.note = presets.budget_note(N, mf.nu, kinds[0])
@@ -350,22 +351,49 @@ class NMPC:
         else:
             guess = np.clip(self._shift(self._plan), self.lbx, self.ubx)
         J0 = self._prior(P0) if self.layout.nj else None
-        if self._objective is not None:
-            if self.scales is None or self.rescale:
-                plan = None if self._plan is None else guess
-                self.scales = self.normalisation(x0, u_prev, p_stage, P0, J0, lo, hi, plan)
-            weights = (alpha / self.scales[0], (1 - alpha) / self.scales[1])
-        p = self.layout.pack(x0, u_prev, weights if self._objective is not None else alpha,
-                             p_stage, P0 if self.layout.covariance else None, J0)
+        weights = self.cost_weights(x0, u_prev, alpha, p_stage, P0, J0, lo, hi,
+                                    None if self._plan is None else guess)
+        p = self.layout.pack(x0, u_prev, weights, p_stage,
+                             P0 if self.layout.covariance else None, J0)
         # kept so that a benchmark can solve the same step with another solver
         self.last_args = args = dict(x0=guess, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg,
                                      ubg=self.ubg, lam_x0=self._shift(self._lam_x),
                                      lam_g0=self._shift(self._lam_g))
+        return self.solve_prepared(args, u_prev)
+
+    def cost_weights(self, x0, u_prev, alpha: float, p_stage, P0, J0, lo, hi, plan):
+        """The cost's weights as the NLP parameter takes them: ``alpha``, or with a
+        normalised cost ``(alpha / s_T, (1 - alpha) / s_O)`` with the scales of
+        :meth:`normalisation` (taken at the first solve of a run, ``plan`` None, or at
+        every solve with ``normalise = "each_plan"``)."""
+        if self._objective is None:
+            return alpha
+        if self.scales is None or self.rescale:
+            self.scales = self.normalisation(x0, u_prev, p_stage, P0, J0, lo, hi, plan)
+        return (alpha / self.scales[0], (1 - alpha) / self.scales[1])
+
+    def solve_prepared(self, args: dict, u_prev, primary=None) -> SolveResult:
+        """The attempts of :meth:`solve` from its prepared solver arguments ``args``
+        (``x0`` the warm start, ``p``, the bounds and the shifted multipliers).
+
+        ``primary``: ``(status, iterations, ms)`` of an attempt of the primary solver
+        that the caller made itself and that failed (the compiled step,
+        :mod:`obsanalysis.runtime.compiled_step`): the attempts then start after it,
+        exactly as if this call had made it.
+        """
         epoch = self._epoch
         t0 = time.perf_counter()
         iters, status, killed, tried, ok = 0, "", False, [], False
         why = []  # each failed attempt and its status, for the step's record
-        for name, solver in self._attempts:
+        attempts, ms0 = self._attempts, 0.0
+        if primary is not None:
+            (name, solver), attempts = attempts[0], attempts[1:]
+            status, iters, ms0 = primary
+            tried.append(name)
+            why.append(f"{name} {status}")
+            if hasattr(solver, "forget"):
+                solver.forget()
+        for name, solver in attempts:
             tried.append(name)
             try:
                 sol = solver(**args)
@@ -383,7 +411,7 @@ class NMPC:
             why.append(f"{name} {status}")
             if hasattr(solver, "forget"):
                 solver.forget()
-        ms = (time.perf_counter() - t0) * 1e3
+        ms = ms0 + (time.perf_counter() - t0) * 1e3
         retried = len(tried) > 1
         if retried:
             status = f"{tried[-1]} retry ({'; '.join(why[:len(tried) - 1])}): {status}"

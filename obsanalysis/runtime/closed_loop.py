@@ -37,6 +37,7 @@ from ..nmpc.information import information_metrics, information_order
 from ..nmpc.problem import StageCosts
 from ..nmpc.watchdog import drive
 from ..settings import ASSUMPTIONS, Settings
+from . import compiled_step
 from .dynamics import rk4_step
 from .ekf import ekf_functions
 from .estimator import describe, estimator_functions, make_estimator
@@ -103,6 +104,7 @@ class Built:
     model: object
     vel_idx: tuple
     estimator: object = None  # the functions of [estimator] kind (the EKF's for "ekf")
+    step: object = None  # the compiled step and its buffers (compiled_step.compiled)
 
 
 _BUILT: dict = {}
@@ -114,6 +116,10 @@ _RUNNING = threading.RLock()
 process (``obsanalysis.simulate`` in a thread pool) take their turns, each exactly as a
 serial run (IPOPT's MUMPS and a built NMPC's warm start are not to be shared between
 threads); parallel runs belong in processes (:mod:`obsanalysis.study.executor`)."""
+
+COMPILED_STEP = True
+"""Run the runs :func:`compiled_step.supports` takes with the compiled step (tests turn it
+off to compare with the Python loop, which gives the same numbers)."""
 
 _WRAP_INNOVATIONS = True
 """Wrap the innovations of angle outputs in the filter's update (tests turn it off to
@@ -372,8 +378,16 @@ def simulate(config: Settings | Run) -> tuple[dict, dict]:
         b = build(run)
         compile_s = float(b.nmpc.compile_time_s) if fresh else 0.0
         try:
-            summary, arrays = drive(_loop(run, b), lambda req: b.nmpc.solve(**req),
-                                    b.nmpc.rescue, run.settings.nmpc.solve_time_limit)
+            if COMPILED_STEP and compiled_step.supports(run, b):
+                su = _Setup(run, b)
+                tr = Trace(su.K, run.model.n, run.model.m, len(b.sensors.est),
+                           len(b.sensors.other), len(b.sensors.names))
+                compiled_step.run(run, b, su, tr)
+                summary, arrays = summarise(run, b, su, tr, describe(run.settings.estimator,
+                                                                     None))
+            else:
+                summary, arrays = drive(_loop(run, b), lambda req: b.nmpc.solve(**req),
+                                        b.nmpc.rescue, run.settings.nmpc.solve_time_limit)
         finally:
             if b.nmpc.abandoned:  # its solver may still be held by an abandoned thread
                 _BUILT.pop(_build_key(run.settings, run.plant), None)

@@ -1,0 +1,377 @@
+"""The closed loop's step around the solve as one CasADi Function: the loop at the floor.
+
+Between two NMPC solves the loop applies the plan's first input (clipped to the rate
+bounds and the bounds), steps the plant, predicts with the filter, measures, updates the
+filter and prepares the next solve (its warm start, parameter vector and bounds). Done in
+Python, each of these costs a few NumPy and CasADi calls of microseconds each, ten times
+the arithmetic: on the unicycle about 0.5 ms a step, five times the solve. Here they are
+one CasADi Function (:func:`step_function`), built once per :class:`~.closed_loop.Built`
+from the very Functions the Python loop calls (the plant's RK4 step, the EKF's predict
+and update, ``h``), so the arithmetic is the same operation by operation, and evaluated
+through its buffer with the per-step rows precomputed (:func:`run`):
+
+    measure_0, update_0 -> solve_0 -> [apply, plant, predict, measure, update] -> solve_1 ...
+
+The solver reads its inputs from the step's output arrays and the step reads the plan
+and multipliers from the solver's output arrays (no copies); the Python loop only copies
+three rows per step (the state, the step's inputs, the record) and decides what it must:
+a failed solve goes to the controller's remaining attempts
+(:meth:`obsanalysis.nmpc.NMPC.solve_prepared`: IPOPT, then the shifted plan), whose plan
+and multipliers are written back; the first solve's cost scales, O4's prior from the
+filter. A run is bit-identical to the same run through the Python loop
+(``tests/test_compiled_step.py``).
+
+Runs it does not take (:func:`supports`): another estimator than the EKF, a plant hook or
+a supervisor (the fish), and primary solvers that can hang (FATROP; they need the
+watchdog, :mod:`obsanalysis.nmpc.watchdog`): those run the Python loop. The compiled SQP
+is bounded by its iteration count and the IPOPT retry by its wall-time limit, so these
+runs need no watchdog thread.
+"""
+
+from __future__ import annotations
+
+import time
+
+import casadi as ca
+import numpy as np
+
+from ..nmpc.solvers.sqp import SQPSolver
+from ..nmpc.watchdog import Abandoned
+
+FAST_SOLVERS = ("sqp", "rti", "ipopt")
+"""Primary solvers the compiled step drives (bounded without the watchdog)."""
+
+
+def supports(run, b) -> bool:
+    """Whether :func:`run` takes this run: the EKF, no plant hook, no supervisor, a
+    primary solver of :data:`FAST_SOLVERS` (the compiled SQP without a kept Hessian, or
+    IPOPT on single shooting) and IPOPT retries on single shooting."""
+    n = b.nmpc
+    sqp = n.solver if isinstance(n.solver, SQPSolver) else None
+    return (run.settings.estimator.kind == "ekf" and run.plant.post_step is None
+            and run.plant.supervisor is None and n.solver_name in FAST_SOLVERS
+            and (sqp is None or not sqp.reuse) and n.ipopt_single_shooting
+            and (sqp is not None or n.solver is n.ipopt))
+
+
+def _wrap(a):
+    """NumPy's ``pi - mod(pi - a, 2 pi)`` (:func:`~.sensors.wrap_angle`) in CasADi:
+    ``fmod`` with NumPy's sign rule, so the bits are NumPy's."""
+    r = ca.fmod(np.pi - a, 2 * np.pi)
+    r = ca.if_else(r < 0, r + 2 * np.pi, r)
+    return np.pi - r
+
+
+def _finite(v) -> ca.SX:
+    """1 when every entry of ``v`` is finite (``0 * inf`` and ``0 * NaN`` are NaN)."""
+    return ca.sum1(ca.vec(v) * 0) == 0
+
+
+def _positive_definite(P) -> ca.SX:
+    """1 when the symmetric ``P`` is positive definite: every pivot of its Cholesky
+    factorisation positive (NaN pivots, after a negative one, fail too)."""
+    n = P.shape[0]
+    L = ca.SX(n, n)
+    ok = ca.SX(1)
+    for j in range(n):
+        d = P[j, j] - sum((L[j, k] ** 2 for k in range(j)), ca.SX(0))
+        ok = ca.logic_and(ok, d > 0)
+        L[j, j] = ca.sqrt(d)
+        for i in range(j + 1, n):
+            L[i, j] = (P[i, j] - sum((L[i, k] * L[j, k] for k in range(j)), ca.SX(0))) / L[j, j]
+    return ok
+
+
+def _healthy(z, P) -> ca.SX:
+    """:func:`obsanalysis.runtime.ekf.healthy` in CasADi."""
+    return ca.logic_and(ca.logic_and(_finite(z), _finite(P)), _positive_definite(P))
+
+
+class Layout:
+    """Where each quantity sits in the step's vectors: the state ``s`` (``x``, ``z``,
+    ``P``, ``x_o``, ``u``, ``on``), the per-step inputs ``e`` and the record ``r``."""
+
+    def __init__(self, **sizes):
+        self.sizes, start, self.slices = sizes, 0, {}
+        for k, n in sizes.items():
+            self.slices[k] = slice(start, start + n)
+            start += n
+        self.size = start
+
+    def split(self, v):
+        return {k: v[s] for k, s in self.slices.items()}
+
+
+def step_function(b, settings, model) -> tuple[ca.Function, dict]:
+    """The step Function of a built run ``b`` and its layouts.
+
+    Inputs: ``s`` (state), ``e`` (this step's row), the constants ``c`` (``Q``, ``R``,
+    the model's parameters, the plant's, the bounds), the last plan and multipliers.
+    Outputs: the next state, the record row, the next solve's ``x0``, ``p``, ``lbx``,
+    ``ubx``, ``lam_x0``, ``lam_g0``, a copy of the last plan (for the shifted-plan
+    fallback) and whether the solve's start is finite.
+    """
+    sens, mf, ekf, n = b.sensors, b.mf, b.ekf, b.nmpc
+    nx, nu, npar, N = mf.nx, mf.nu, mf.np, n.N
+    est, other, pos = list(sens.est), list(sens.other), list(model.position)
+    ne, no, ny = len(est), len(other), len(sens.names)
+    lay = n.layout
+    S = Layout(x=nx, z=ne, P=ne * ne, xo=no, u=nu, on=1)
+    E = Layout(tgt0=len(pos), tgt1=len(pos), p_pred=npar, noise_y=ny, noise_o=no,
+               p_stage=npar * N, first=1)
+    C = Layout(Q=ne * ne, R=ny * ny, p=npar, p_plant=npar, weights=lay.na,
+               lo=nu, hi=nu, du_lo=nu, du=nu)
+    R = Layout(x=nx, y=ny, xo=no, z_prior=ne, z=ne, P=ne * ne, nu=ny, updated=1,
+               healthy=1, u=nu)
+    s, e, c = ca.SX.sym("s", S.size), ca.SX.sym("e", E.size), ca.SX.sym("c", C.size)
+    plan, lamx, lamg = (ca.SX.sym(k, N * nu) for k in ("plan", "lam_x", "lam_g"))
+    sv, ev, cv = S.split(s), E.split(e), C.split(c)
+    x, z, xo, u_prev, on = sv["x"], sv["z"], sv["xo"], sv["u"], sv["on"]
+    P = ca.reshape(sv["P"], ne, ne)
+    Q, Rm = ca.reshape(cv["Q"], ne, ne), ca.reshape(cv["R"], ny, ny)
+    first = ev["first"]
+    lo, hi, du_lo, du = cv["lo"], cv["hi"], cv["du_lo"], cv["du"]
+
+    # apply the plan's first input (the loop's two clips), step the plant in absolute
+    # coordinates, predict: skipped (selected away) at the first measurement
+    u_new = ca.fmin(ca.fmax(ca.fmin(ca.fmax(plan[:nu], u_prev + du_lo), u_prev + du), lo), hi)
+    xa = ca.SX(x)
+    for j, i in enumerate(pos):
+        xa[i] = xa[i] + ev["tgt0"][j]
+    xa = b.F_plant(xa, u_new, cv["p_plant"])
+    for j, i in enumerate(pos):
+        xa[i] = xa[i] - ev["tgt1"][j]
+    zp, Pp = ekf.predict(z, P, xo, u_new, ev["p_pred"], Q)
+    moved = ca.logic_and(ca.logic_not(first), on)  # predicted (the filter was healthy)
+    u1 = ca.if_else(first, u_prev, u_new)
+    x1 = ca.if_else(first, x, xa)
+    z1, P1 = ca.if_else(moved, zp, z), ca.if_else(moved, Pp, P)
+    h2 = ca.if_else(first, on, ca.logic_and(on, _healthy(zp, Pp)))
+
+    # measure and update
+    y = sens.h(x1, cv["p"]) + ev["noise_y"]
+    xo1 = x1[other] + ev["noise_o"]
+    for r in sens.angles:
+        y[r] = _wrap(y[r])
+    for k, i in enumerate(other):
+        if i in sens.angle_states:
+            xo1[k] = _wrap(xo1[k])
+    zu, Pu, innov, _ = ekf.update(z1, P1, xo1, y, cv["p"], Rm)
+    z2, P2 = ca.if_else(h2, zu, z1), ca.if_else(h2, Pu, P1)
+    h3 = ca.logic_and(h2, _healthy(zu, Pu))
+
+    # the next solve: its bounds, warm start (the shifted plan) and parameter vector
+    lo_t, hi_t = ca.fmin(lo, u1 + du), ca.fmax(hi, u1 + du_lo)
+    lbx, ubx = ca.repmat(lo_t, N, 1), ca.repmat(hi_t, N, 1)
+
+    def shift(a):
+        return ca.vertcat(a[nu:], a[-nu:])
+
+    start = ca.repmat(ca.fmin(ca.fmax(u1, lo_t), hi_t), N, 1)
+    guess = ca.if_else(first, start, ca.fmin(ca.fmax(shift(plan), lbx), ubx))
+    x_hat = ca.SX(nx, 1)
+    for k, i in enumerate(est):
+        x_hat[i] = z2[k]
+    for k, i in enumerate(other):
+        x_hat[i] = xo1[k]
+    parts = [x_hat, u1, cv["weights"], ev["p_stage"]]
+    if lay.covariance:
+        parts.append(ca.vec(P2))
+    if lay.nj:
+        parts.append(ca.SX.zeros(lay.nj * lay.nj))  # O4's prior: set by the loop
+    p_nlp = ca.vertcat(*parts)
+    finite = ca.logic_and(_finite(x_hat), _finite(P2))
+
+    s_next = ca.vertcat(x1, z2, ca.vec(P2), xo1, u1, h3)
+    rec = ca.vertcat(x1, y, xo1, z1, z2, ca.vec(P2), innov, h2, h3, u1)
+    fn = ca.Function("closed_loop_step", [s, e, c, plan, lamx, lamg],
+                     [s_next, rec, guess, p_nlp, lbx, ubx, shift(lamx), shift(lamg), plan,
+                      finite],
+                     ["s", "e", "c", "plan", "lam_x", "lam_g"],
+                     ["s_next", "record", "x0", "p", "lbx", "ubx", "lam_x0", "lam_g0",
+                      "plan_prev", "finite"])
+    return fn, {"s": S, "e": E, "c": C, "r": R}
+
+
+class _Buffers:
+    """The step Function's buffer, wired to the solver's arrays."""
+
+    def __init__(self, fn: ca.Function, solver_in: dict, solver_out: dict):
+        self.buf, self.eval = fn.buffer()
+        self.inp = {k: np.zeros(fn.nnz_in(i)) for i, k in enumerate(fn.name_in())}
+        self.out = {k: np.zeros(fn.nnz_out(i)) for i, k in enumerate(fn.name_out())}
+        for k in ("plan", "lam_x", "lam_g"):  # read from the solver's outputs in place
+            self.inp[k] = solver_out["x" if k == "plan" else k]
+        for k in ("x0", "p", "lbx", "ubx", "lam_x0", "lam_g0"):  # written into its inputs
+            self.out[k] = solver_in[k]
+        for i, k in enumerate(fn.name_in()):
+            self.buf.set_arg(i, memoryview(self.inp[k]))
+        for i, k in enumerate(fn.name_out()):
+            self.buf.set_res(i, memoryview(self.out[k]))
+
+
+def compiled(b, settings, model):
+    """The step Function, layouts and buffers of ``b``, built once and kept on it."""
+    if b.step is None:
+        fn, lay = step_function(b, settings, model)
+        n = b.nmpc
+        sqp = n.solver if isinstance(n.solver, SQPSolver) else None
+        size = {"x0": n.N * n.nu, "p": n.layout.size, "lbx": n.N * n.nu, "ubx": n.N * n.nu,
+                "lam_x0": n.N * n.nu, "lam_g0": n.N * n.nu, "lbg": n.N * n.nu,
+                "ubg": n.N * n.nu}
+        if sqp is not None:
+            s_in, s_out = sqp._in, sqp._out
+        else:  # IPOPT: arrays of our own, in the SQP's layout
+            s_in = {k: np.zeros(v) for k, v in size.items()}
+            s_out = {k: np.zeros(n.N * n.nu) for k in ("x", "lam_x", "lam_g")}
+        b.step = (fn, lay, _Buffers(fn, s_in, s_out), s_in, s_out)
+    return b.step
+
+
+def run(run, b, su, trace):
+    """Drive the run with the compiled step, filling ``trace`` (:class:`~.trace.Trace`).
+
+    ``su`` is the run's :class:`~.closed_loop._Setup` (noise, targets, parameters per
+    step). Returns nothing: the caller summarises the trace.
+    """
+    c, model, n, sens = run.settings, run.model, b.nmpc, b.sensors
+    fn, lay, bufs, s_in, s_out = compiled(b, c, model)
+    S, E, C, R = lay["s"], lay["e"], lay["c"], lay["r"]
+    K, nu = su.K, n.nu
+    sqp = n.solver if isinstance(n.solver, SQPSolver) else None
+    inp, out = bufs.inp, bufs.out
+
+    # constants of the run, and every step's row, up front
+    cst = inp["c"]
+    cst[C.slices["Q"]] = np.asarray(sens.Q, float).ravel(order="F")
+    cst[C.slices["R"]] = np.asarray(sens.R, float).ravel(order="F")
+    cst[C.slices["p"]], cst[C.slices["p_plant"]] = su.p_default, su.p_plant
+    cst[C.slices["weights"]] = c.nmpc.alpha
+    cst[C.slices["lo"]], cst[C.slices["hi"]] = n.u_lo, n.u_hi
+    cst[C.slices["du_lo"]], cst[C.slices["du"]] = n.du_lo, n.du
+    rows = np.zeros((K + 1, E.size))
+    rows[:, E.slices["noise_y"]], rows[:, E.slices["noise_o"]] = su.noise_y, su.noise_o
+    rows[0, E.slices["first"]] = 1.0
+    rows[0, E.slices["tgt0"]] = rows[0, E.slices["tgt1"]] = su.tgt[0]
+    rows[1:, E.slices["tgt0"]], rows[1:, E.slices["tgt1"]] = su.tgt[:-1], su.tgt[1:]
+    rows[0, E.slices["p_pred"]] = su.p_pred[0]
+    rows[1:, E.slices["p_pred"]] = su.p_pred[:K]
+    ps = su.p_stage.transpose(0, 2, 1).reshape(len(su.p_stage), -1)  # stage after stage
+    rows[:K, E.slices["p_stage"]] = ps[:K]
+    if K:
+        rows[K, E.slices["p_stage"]] = ps[K - 1]  # not solved: any finite row
+    state = inp["s"]
+    state[S.slices["x"]], state[S.slices["z"]] = su.x0, su.z0
+    state[S.slices["P"]] = np.asarray(sens.P0, float).ravel(order="F")
+    state[S.slices["u"]] = np.asarray(c.scenario.u0, float)
+    state[S.slices["on"]] = 1.0
+    s_out["x"][:] = s_out["lam_x"][:] = s_out["lam_g"][:] = 0.0
+    s_in["lbg"][:], s_in["ubg"][:] = n.lbg, n.ubg
+    record = np.zeros((K + 1, R.size))
+    ev, e_in, s_next, rec_out, finite = bufs.eval, inp["e"], out["s_next"], out["record"], \
+        out["finite"]
+    p_nlp, weights = s_in["p"], n.layout.slice("alpha")
+    J0 = n.layout.slice("J0") if n.layout.nj else None
+    ne = len(sens.est)
+    tol = sqp.decrease_tol if sqp is not None else None
+    sqp_eval, sqp_ret, rel, its = (sqp._eval, sqp._buf.ret, sqp._out["rel"],
+                                   sqp._out["iter"]) if sqp is not None else (None,) * 4
+    name = n.solver_name
+    u_prev = np.asarray(c.scenario.u0, float)
+    for k in range(K + 1):
+        e_in[:] = rows[k]
+        t1 = time.perf_counter()
+        ev()
+        trace.estimator_ms[k] = 1e3 * (time.perf_counter() - t1)
+        record[k] = rec_out
+        state[:] = s_next
+        if k == K:
+            break
+        if k:
+            u_prev = record[k, R.slices["u"]]
+        if not finite[0]:  # a solver must never start from NaN
+            res = _not_finite(n, record, k, R, c, u_prev, s_out)
+            _write_back(n, s_out)
+            _record(trace, k, res.ok, res.solve_ms, res.iterations, res.retried, res.killed,
+                    res.solver)
+            continue
+        if J0 is not None:  # O4's prior: the filter's information, from its covariance
+            P = state[S.slices["P"]].reshape(ne, ne, order="F")
+            p_nlp[J0] = n._prior(P).ravel(order="F")
+        if n._objective is not None and (k == 0 or n.rescale):
+            lo_t, hi_t = s_in["lbx"][:nu], s_in["ubx"][:nu]
+            P = state[S.slices["P"]].reshape(ne, ne, order="F")
+            p_stage = su.p_stage[k]
+            Jm = None if J0 is None else p_nlp[J0].reshape(n.layout.nj, n.layout.nj, order="F")
+            w = n.cost_weights(p_nlp[n.layout.slice("x0")].copy(), u_prev, c.nmpc.alpha,
+                               p_stage, P, Jm, lo_t.copy(), hi_t.copy(),
+                               None if k == 0 else s_in["x0"].copy())
+            cst[C.slices["weights"]] = p_nlp[weights] = w
+        if sqp is not None and n.solver is sqp:
+            t1 = time.perf_counter()
+            sqp_eval()
+            flag = sqp_ret()
+            ms = 1e3 * (time.perf_counter() - t1)
+            if flag == 0 and rel[0] <= tol:
+                n._judge(False)
+                _record(trace, k, True, ms, int(its[0]), False, False, name)
+                continue
+            status = sqp._why(flag, float(rel[0]))
+            res = _attempts(n, k, s_in, out, u_prev, (status, int(its[0]), ms))
+        else:
+            res = _attempts(n, k, s_in, out, u_prev, None)
+        _write_back(n, s_out)
+        _record(trace, k, res.ok, res.solve_ms, res.iterations, res.retried, res.killed,
+                res.solver)
+    _fill(trace, record, R, K)
+
+
+def _attempts(n, k, s_in, out, u_prev, primary):
+    """The controller's attempts at step ``k`` after (or, ``primary`` None, including)
+    its primary, from the step's prepared arguments."""
+    args = {k: s_in[k].copy() for k in ("x0", "p", "lbx", "ubx", "lbg", "ubg", "lam_x0",
+                                        "lam_g0")}
+    n.lbx, n.ubx = args["lbx"], args["ubx"]  # as NMPC.solve leaves them
+    n._plan = out["plan_prev"].copy() if k else None  # the shifted-plan fallback's source
+    n.last_args = args
+    try:
+        return n.solve_prepared(args, u_prev, primary)
+    except Abandoned:  # pragma: no cover - no watchdog drives this loop
+        raise
+
+
+def _not_finite(n, record, k, R, c, u_prev, s_out):
+    """The step :meth:`NMPC.solve` takes from a non-finite start: the shifted plan, with
+    the bounds of the last solve it prepared."""
+    u0 = np.asarray(c.scenario.u0, float)
+    up = record[k - 1, R.slices["u"]] if k >= 2 else u0  # the last prepared solve's u_prev
+    if k:
+        lo, hi = np.minimum(n.u_lo, up + n.du), np.maximum(n.u_hi, up + n.du_lo)
+        n.lbx, n.ubx = n._tile(lo), n._tile(hi)
+    else:
+        n.lbx, n.ubx = np.tile(n.u_lo, n.N), np.tile(n.u_hi, n.N)
+    n._plan = s_out["x"].copy() if k else None  # the last plan applied
+    return n._fallback(u_prev, 0, 0.0, "not solved: non-finite state or covariance")
+
+
+def _write_back(n, s_out):
+    """The plan and multipliers the controller kept, into the arrays the step reads."""
+    s_out["x"][:] = n._plan
+    s_out["lam_x"][:], s_out["lam_g"][:] = n._lam_x, n._lam_g
+
+
+def _record(trace, k, ok, ms, iters, retried, killed, name):
+    trace.solver_ok[k], trace.solve_ms[k], trace.iterations[k] = ok, ms, iters
+    trace.retried[k], trace.killed[k], trace.ran[k] = retried, killed, name
+
+
+def _fill(trace, record, R, K):
+    """The trace's rows from the step's records."""
+    r = R.split(record.T)
+    ne = trace.z.shape[1]
+    trace.x[:], trace.y[:], trace.xo[:] = r["x"].T, r["y"].T, r["xo"].T
+    trace.z_prior[:], trace.z[:] = r["z_prior"].T, r["z"].T
+    trace.P[:] = r["P"].T.reshape(K + 1, ne, ne).transpose(0, 2, 1)
+    trace.updated[:], trace.healthy[:] = r["updated"][0] > 0, r["healthy"][0] > 0
+    trace.innovations[:] = np.where(trace.updated[:, None], r["nu"].T, np.nan)
+    trace.u[:] = r["u"].T[1:]
