@@ -6,8 +6,10 @@ configuration (:mod:`.presets`). Each :meth:`NMPC.solve` makes an ordered list o
 attempts, from the same warm start (the shifted previous plan and multipliers):
 
 1. the primary solver;
-2. IPOPT (when the primary is another solver);
-3. the shifted previous plan, clipped to the bounds (never fails).
+2. with the compiled SQP (``sqp``): the same SQP resumed from where an unaccepted solve
+   stopped (:class:`~.solvers.sqp.Resumed`);
+3. IPOPT (when the primary is another solver);
+4. the shifted previous plan, clipped to the bounds (never fails).
 
 The step's :class:`SolveResult` names the attempt that produced its input (``solver``);
 the closed loop counts them per run. With ``solver = "auto"`` the primary solver is
@@ -39,12 +41,15 @@ from .cache import building
 from .isolated import SolverTimeout
 from .problem import Problem
 from .solvers import ipopt as ipopt_solvers
+from .solvers.sqp import Resumed, SQPSolver
 from .transcriptions import single_shooting
 from .watchdog import Abandoned
 
 DEFAULT_SOLVER = "auto"
 SHIFTED_PLAN = "shifted-plan"
 """The name of the last attempt (no solver: the previous plan shifted and clipped)."""
+RESUMED = "sqp-resumed"
+"""The name of the compiled SQP's second attempt (:class:`~.solvers.sqp.Resumed`)."""
 
 
 @dataclass
@@ -202,6 +207,8 @@ class NMPC:
     def attempts(self) -> list[tuple[str, object]]:
         """``[(name, solver), ...]`` tried in order before the shifted plan."""
         out = [(self.solver_name, self.solver)]
+        if self.solver_name == "sqp" and isinstance(self.solver, SQPSolver):
+            out.append((RESUMED, Resumed(self.solver)))  # an unaccepted solve, resumed
         if self.solver is not self.ipopt:
             out.append(("ipopt", self.ipopt))
         return out
@@ -418,7 +425,7 @@ class NMPC:
         with self._lock:
             if epoch != self._epoch:  # given up on by the watchdog: leave everything as is
                 raise Abandoned
-            self._judge(retried)
+            self._judge("ipopt" in tried[1:])  # handed to IPOPT (a resumed SQP is not)
             if not ok:
                 return self._fallback(u_prev, iters, ms, status, retried, killed)
             self._plan = w

@@ -22,8 +22,9 @@ filter. A run is bit-identical to the same run through the Python loop
 (``tests/test_compiled_step.py``).
 
 Runs it does not take (:func:`supports`): another estimator than the EKF, a plant hook or
-a supervisor (the fish), and primary solvers that can hang (FATROP; they need the
-watchdog, :mod:`obsanalysis.nmpc.watchdog`): those run the Python loop. The compiled SQP
+a supervisor (the fish), primary solvers that can hang (FATROP; they need the watchdog,
+:mod:`obsanalysis.nmpc.watchdog`) and controllers whose ``solve`` was replaced (a
+benchmark's baseline, a test's spy): those run the Python loop. The compiled SQP
 is bounded by its iteration count and the IPOPT retry by its wall-time limit, so these
 runs need no watchdog thread.
 """
@@ -51,7 +52,9 @@ def supports(run, b) -> bool:
     return (run.settings.estimator.kind == "ekf" and run.plant.post_step is None
             and run.plant.supervisor is None and n.solver_name in FAST_SOLVERS
             and (sqp is None or not sqp.reuse) and n.ipopt_single_shooting
-            and (sqp is not None or n.solver is n.ipopt))
+            and (sqp is not None or n.solver is n.ipopt)
+            # a replaced solve (a spy, a baseline) is called: the Python loop calls it
+            and getattr(n.solve, "__func__", None) is type(n).solve)
 
 
 def _wrap(a):
@@ -63,8 +66,9 @@ def _wrap(a):
 
 
 def _finite(v) -> ca.SX:
-    """1 when every entry of ``v`` is finite (``0 * inf`` and ``0 * NaN`` are NaN)."""
-    return ca.sum1(ca.vec(v) * 0) == 0
+    """1 when every entry of ``v`` is finite (``|v| < inf`` is false for inf and NaN;
+    not ``0 * v``, which CasADi's SX simplifies to 0)."""
+    return ca.mmin(ca.fabs(ca.vec(v)) < np.inf) == 1
 
 
 def _positive_definite(P) -> ca.SX:

@@ -57,6 +57,14 @@ plans that fall short of IPOPT's, a tighter one sends more steps to IPOPT. The O
 that remain worse than IPOPT's are other local minima (the cost is non-convex), not
 inaccurate solves: they remain at 1e-9."""
 
+RESUME_ROUNDS = 3
+"""A solve that ran its :data:`ITERATIONS` steps unaccepted is resumed from where it
+stopped (its iterate and multipliers) up to this many more times before IPOPT is asked
+(:class:`Resumed`). On the unicycle's default O2 run (static, 600 steps, seed 0), 56 steps
+went to IPOPT without it, 17 after one round and 6 after three: most unaccepted solves
+were still converging (their predicted relative decrease was 1e-6 to 1e-5 at the last
+step), and a resumed round costs a few hundredths of an IPOPT solve."""
+
 VIOL_TOL = 1e-9
 """An iterate is accepted only within this distance of the bounds and rate bounds."""
 
@@ -475,6 +483,39 @@ class SQPSolver:
             return f"infeasible iterate after {self.iterations} iterations"
         return (f"not converged in {self.iterations} iterations (predicted relative "
                 f"decrease {rel:.2g})")
+
+
+class Resumed:
+    """The attempt after an unaccepted solve of :class:`SQPSolver` ``sqp``: the same
+    solver from the iterate and multipliers where that solve stopped, up to ``rounds``
+    more calls of :data:`ITERATIONS` steps each, until one is accepted (the same test, so
+    an accepted plan is a KKT point as any). Not resumed: a solve that stopped at a
+    non-finite or infeasible iterate (nothing to go on from)."""
+
+    def __init__(self, sqp: SQPSolver, rounds: int = RESUME_ROUNDS):
+        self.sqp, self.rounds = sqp, int(rounds)
+        self._stats: dict = {}
+
+    def stats(self) -> dict:
+        return self._stats
+
+    def __call__(self, *, x0, p, lbx, ubx, lbg, ubg, lam_x0=None, lam_g0=None) -> dict:
+        o, iters = self.sqp._out, 0
+        st = {"success": False, "iter_count": 0,
+              "return_status": "not resumed (no finite iterate to go on from)"}
+        sol = {"x": o["x"].copy(), "f": float(o["f"][0]), "lam_x": o["lam_x"].copy(),
+               "lam_g": o["lam_g"].copy()}
+        for _ in range(self.rounds):
+            if not np.isfinite(o["rel"][0]) or not np.isfinite(o["x"]).all():
+                break
+            sol = self.sqp(x0=o["x"].copy(), p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg,
+                           lam_x0=o["lam_x"].copy(), lam_g0=o["lam_g"].copy())
+            st = self.sqp.stats()
+            iters += st["iter_count"]
+            if st["success"]:
+                break
+        self._stats = {**st, "iter_count": iters}
+        return sol
 
 
 def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:

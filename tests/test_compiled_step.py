@@ -1,0 +1,132 @@
+"""The compiled step (obsanalysis.runtime.compiled_step) gives the Python loop's numbers.
+
+Each run below is run twice, through the compiled step and through the Python loop
+(``closed_loop.COMPILED_STEP = False``), and every array of ``trajectory.npz`` and every
+entry of the summary but the timings must be identical, bit for bit: the step is built
+from the very Functions the Python loop calls. The configurations cover the paths the
+step takes: the range-only position filter, a full filter with a bearing (angle rows
+wrapped), a moving target, O3's covariance, a normalised cost, O4's prior from the
+filter, IPOPT as the primary, and failed SQP solves (the resumed SQP, IPOPT, the shifted
+plan).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from obsanalysis.api import run_settings
+from obsanalysis.runtime import closed_loop, compiled_step
+from obsanalysis.runtime.ekf import healthy
+from obsanalysis.runtime.sensors import wrap_angle
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+CASES = {
+    "O2 static": ("unicycle", "static", "O2", {}),  # 120 s: resumed and IPOPT steps
+    "O3 moving": ("unicycle", "moving", "O3", {"duration": 20.0}),
+    "O1 normalised": ("unicycle", "static", "O1",
+                      {"duration": 20.0, "settings": {"nmpc": {"normalise": "first_plan"}}}),
+    "O4 filter prior": ("unicycle", "static", "O4",
+                        {"duration": 6.0, "settings": {"nmpc": {"gramian_prior": "filter"}}}),
+    "bearing, full filter": (str(EXAMPLES / "beacon_bearing_auv.toml"), "static", "O1",
+                             {"duration": 40.0}),
+}
+
+
+def _timeless(summary: dict) -> dict:
+    s = json.loads(json.dumps(summary))
+    for k in ("wall_time_s", "compile_time_s"):
+        s.pop(k)
+    for k in ("median_ms", "p95_ms"):
+        s["solver"].pop(k)
+    for k in ("median_ms", "p95_ms", "mean_ms"):
+        s["estimator"].pop(k)
+    return s
+
+
+def _both(model, target, metric, kw, monkeypatch):
+    c = run_settings(model, target, metric, **kw)
+    run = closed_loop.resolve(c)
+    assert compiled_step.supports(run, closed_loop.build(run))
+    fast = closed_loop.simulate(c)
+    monkeypatch.setattr(closed_loop, "COMPILED_STEP", False)
+    slow = closed_loop.simulate(c)
+    return fast, slow
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_the_compiled_step_gives_the_python_loops_numbers(case, monkeypatch):
+    (s1, a1), (s2, a2) = _both(*CASES[case], monkeypatch)
+    assert _timeless(s1) == _timeless(s2)
+    assert set(a1) == set(a2)
+    for k in a1:
+        if k in ("solve_ms", "estimator_ms"):
+            continue
+        u, v = np.asarray(a1[k]), np.asarray(a2[k])
+        if u.dtype.kind == "f":
+            assert u.shape == v.shape and np.array_equal(u, v, equal_nan=True), k
+        else:
+            assert np.array_equal(u, v), k
+
+
+def test_failed_solves_take_the_same_attempts_in_both_loops(monkeypatch):
+    """O2's unaccepted SQP solves (resumed, then IPOPT) and a bearing model's shifted
+    plans: the same attempts ran on the same steps."""
+    (s1, a1), (s2, a2) = _both(*CASES["O2 static"], monkeypatch)
+    ran = s1["solver"]["ran"]
+    assert ran.get("sqp-resumed", 0) > 0  # the case exercises the resumed SQP
+    assert np.array_equal(a1["solver_ran"], a2["solver_ran"])
+    assert s1["solver"]["retries"] == s2["solver"]["retries"] > 0
+
+
+def test_runs_it_does_not_take_run_the_python_loop():
+    c = run_settings("unicycle", "static", "O1", duration=2.0,
+                     settings={"estimator": {"kind": "ukf"}})
+    run = closed_loop.resolve(c)
+    assert not compiled_step.supports(run, closed_loop.build(run))
+    c = run_settings("unicycle", "static", "O1", duration=2.0)
+    run = closed_loop.resolve(c)
+    b = closed_loop.build(run)
+    b.nmpc.solve = lambda **kw: None  # a replaced solve is called, not bypassed
+    try:
+        assert not compiled_step.supports(run, b)
+    finally:
+        del b.nmpc.solve
+
+
+def test_the_compiled_angle_wrap_is_numpys_bit_for_bit():
+    import casadi as ca
+
+    a = ca.SX.sym("a")
+    f = ca.Function("w", [a], [compiled_step._wrap(a)])
+    rng = np.random.default_rng(0)
+    v = np.concatenate([rng.uniform(-50, 50, 2000), [np.pi, -np.pi, 3 * np.pi, -3 * np.pi,
+                                                      0.0, -0.0, 2 * np.pi, 1e-300]])
+    got = np.asarray(f.map(v.size)(v[None, :])).ravel()
+    assert np.array_equal(got, wrap_angle(v))
+
+
+def test_the_compiled_health_check_agrees_with_the_filters():
+    import casadi as ca
+
+    rng = np.random.default_rng(1)
+    for n in (1, 2, 3, 5):
+        z, P = ca.SX.sym("z", n), ca.SX.sym("P", n, n)
+        f = ca.Function("h", [z, P], [compiled_step._healthy(z, P)])
+        cases = []
+        for _ in range(40):
+            M = rng.normal(size=(n, n))
+            cases.append(M @ M.T + 0.1 * np.eye(n))  # definite
+            S = M + M.T
+            cases.append(S)  # indefinite (as a rule)
+        bad = np.eye(n)
+        bad[0, 0] = np.nan
+        cases += [bad, np.where(np.eye(n) > 0, np.inf, 0.0), np.zeros((n, n)), -np.eye(n)]
+        for Pm in cases:
+            zz = np.ones(n)
+            assert bool(float(f(zz, Pm))) == healthy(zz, Pm), (n, Pm)
+        assert not bool(float(f(np.array([np.nan] + [0.0] * (n - 1)), np.eye(n))))
