@@ -1,4 +1,4 @@
-"""``python -m benchmarks.same_study A B``: are two study directories the same results?
+"""``python -m benchmarks.same_study A B``: are two study (or sweep) directories the same results?
 
 Compares every run's ``trajectory.npz`` array by array (bit for bit; NaN equals NaN) and
 ``study.json`` value by value, leaving out what measures time or names the machine
@@ -108,8 +108,9 @@ def compare(a: Path, b: Path, by_table: bool = False) -> list[str]:
             _walk(ta[tid]["ensemble"].get("per_seed"), tb[tid]["ensemble"].get("per_seed"),
                   [tid, "per_seed"], out)
         return out
-    _walk(_strip(json.loads((a / "study.json").read_text())),
-          _strip(json.loads((b / "study.json").read_text())), [], out)
+    name = "study.json" if (a / "study.json").exists() else "sweep.json"  # or a sweep's
+    _walk(_strip(json.loads((a / name).read_text())),
+          _strip(json.loads((b / name).read_text())), [], out)
     return out
 
 

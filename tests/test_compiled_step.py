@@ -130,3 +130,44 @@ def test_the_compiled_health_check_agrees_with_the_filters():
             zz = np.ones(n)
             assert bool(float(f(zz, Pm))) == healthy(zz, Pm), (n, Pm)
         assert not bool(float(f(np.array([np.nan] + [0.0] * (n - 1)), np.eye(n))))
+
+
+def _same_run(a, b):
+    (s1, a1), (s2, a2) = a, b
+    assert _timeless(s1) == _timeless(s2)
+    for k in a1:
+        if k in ("solve_ms", "estimator_ms"):
+            continue
+        u, v = np.asarray(a1[k]), np.asarray(a2[k])
+        assert u.shape == v.shape and np.array_equal(u, v, equal_nan=u.dtype.kind == "f"), k
+
+
+@pytest.mark.parametrize("metric", ["O2", "O4"])
+def test_runs_in_lockstep_are_the_runs_one_by_one(metric):
+    """A batch of runs of one build (seeds, alphas, targets differ) advanced together by
+    the mapped step gives each run's numbers exactly as when it runs alone, including its
+    own failed solves and ``auto``'s decision (O4: IPOPT as the primary)."""
+    configs = [run_settings("unicycle", t, metric, alpha=a, seed=s, duration=d)
+               for t, a, s, d in (("static", 0.4, 0, 40.0), ("moving", 0.9, 1, 40.0),
+                                  ("static", 0.1, 2, 40.0), ("static", 0.4, 3, 40.0))]
+    if metric == "O4":
+        configs = [c.replace(duration=4.0) for c in configs]
+    batch = closed_loop.simulate_batch(configs)
+    for c, got in zip(configs, batch):
+        assert isinstance(got, tuple), got
+        _same_run(got, closed_loop.simulate(c))
+
+
+def test_a_batch_runs_mixed_builds_and_unsupported_runs_alone():
+    """Configs of different builds or steps, and runs the compiled step does not take
+    (the UKF), are grouped or run alone; a bad config is its own error."""
+    cs = [run_settings("unicycle", "static", "O1", seed=0, duration=4.0),
+          run_settings("unicycle", "static", "O1", seed=1, duration=6.0),
+          run_settings("unicycle", "static", "O1", seed=2, duration=4.0,
+                       settings={"estimator": {"kind": "ukf"}}),
+          run_settings("unicycle", "static", "O3", seed=3, duration=4.0)]
+    bad = cs[0].replace(x0=(1.0, 2.0))  # a wrong length: refused when resolved
+    out = closed_loop.simulate_batch(cs + [bad])
+    for c, got in zip(cs, out):
+        _same_run(got, closed_loop.simulate(c))
+    assert isinstance(out[-1], Exception) and "x0" in str(out[-1])

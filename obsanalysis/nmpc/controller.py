@@ -24,6 +24,7 @@ only. Building the primary solver announces and times its compiles
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import threading
 import time
@@ -307,6 +308,27 @@ class NMPC:
                 s.renew()
             if hasattr(s, "forget"):  # the SQP's kept Hessian is the last run's
                 s.forget()
+
+    def fork(self, inputs: dict | None = None, outputs: dict | None = None) -> NMPC:
+        """This controller for one run of a batch, as :meth:`reset` leaves it: the same
+        problem and solvers, the compiled SQP forked (a buffer of its own, reading its
+        inputs from ``inputs`` and writing its outputs into ``outputs``,
+        :meth:`~.solvers.sqp.SQPSolver.fork`), and the per-run state (warm start,
+        multipliers, cost scales, ``auto``'s counts) its own."""
+        other = copy.copy(self)
+        if self._switched_from is not None:  # auto dropped it in the last run: back
+            other.solver_name, other.solver = self._switched_from
+        if isinstance(other.solver, SQPSolver):
+            other.solver = other.solver.fork(inputs, outputs)
+        other._lock = threading.Lock()
+        other._epoch = other.abandoned = 0
+        other._solves = other._handed = 0
+        other._decision = other._switched_from = other._plan = other.scales = None
+        other.last_args = None
+        other._attempts_key, other._attempts_list = None, []
+        other._lam_x, other._lam_g = np.zeros_like(self._lam_x), np.zeros_like(self._lam_g)
+        other.lbx, other.ubx = np.tile(self.u_lo, self.N), np.tile(self.u_hi, self.N)
+        return other
 
     def _shift(self, a: np.ndarray) -> np.ndarray:
         """A stacked plan (or its multipliers) one stage on, the last stage repeated."""

@@ -302,10 +302,17 @@ def build_ready(config: Settings) -> bool:
 
 
 def run_task(task: tuple) -> object:
-    """The worker of a study with a build phase: ``("build", config)`` is
-    :func:`prebuild`, ``("run", config)`` :func:`simulate`."""
+    """The worker of a study: ``("build", config)`` is :func:`prebuild`, ``("run",
+    config)`` :func:`simulate` and ``("batch", configs)`` :func:`simulate_batch`, whose
+    failed runs come back as the line ``"ErrorType: message"`` in their place (the
+    executor's own form of a run's error)."""
     kind, config = task
-    return prebuild(config) if kind == "build" else simulate(config)
+    if kind == "build":
+        return prebuild(config)
+    if kind == "batch":
+        return [r if isinstance(r, tuple) else f"{type(r).__name__}: {r}"
+                for r in simulate_batch(config)]
+    return simulate(config)
 
 
 def prebuild(config: Settings) -> dict:
@@ -361,9 +368,11 @@ def simulate(config: Settings | Run) -> tuple[dict, dict]:
     """Run one closed loop; returns ``(summary, arrays)`` (docs/CONTRACTS.md).
 
     ``config``: the settings, or their :class:`Run` if already resolved
-    (:func:`resolve`). The loop (:func:`_loop`) yields its NMPC solves;
-    :func:`watchdog.drive` bounds each by ``nmpc.solve_time_limit`` (a step past it is
-    solved again by IPOPT and counted in ``killed``).
+    (:func:`resolve`). Runs that :func:`compiled_step.supports` takes run the compiled
+    step (:mod:`.compiled_step`); the others the Python loop (:func:`_loop`), which yields
+    its NMPC solves to :func:`watchdog.drive`: it bounds each by
+    ``nmpc.solve_time_limit`` (a step past it is solved again by IPOPT and counted in
+    ``killed``).
 
     ``compile_time_s`` is what building this run compiled (the C libraries the compile
     cache lacked; 0 when the build was cached or reused) and ``wall_time_s`` the run's
@@ -377,25 +386,86 @@ def simulate(config: Settings | Run) -> tuple[dict, dict]:
         fresh = _build_key(run.settings, run.plant) not in _BUILT
         b = build(run)
         compile_s = float(b.nmpc.compile_time_s) if fresh else 0.0
-        try:
-            if COMPILED_STEP and compiled_step.supports(run, b):
-                su = _Setup(run, b)
-                tr = Trace(su.K, run.model.n, run.model.m, len(b.sensors.est),
-                           len(b.sensors.other), len(b.sensors.names))
-                compiled_step.run(run, b, su, tr)
-                summary, arrays = summarise(run, b, su, tr, describe(run.settings.estimator,
-                                                                     None))
-            else:
+        if COMPILED_STEP and compiled_step.supports(run, b):
+            (summary, arrays), = _lockstep([run], b)
+        else:
+            try:
                 summary, arrays = drive(_loop(run, b), lambda req: b.nmpc.solve(**req),
                                         b.nmpc.rescue, run.settings.nmpc.solve_time_limit)
-        finally:
-            if b.nmpc.abandoned:  # its solver may still be held by an abandoned thread
-                _BUILT.pop(_build_key(run.settings, run.plant), None)
-        summary["solver"]["abandoned_threads"] = int(b.nmpc.abandoned)
-        summary["solver"]["auto_decision"] = b.nmpc.auto_decision()  # after a time limit too
+            finally:
+                if b.nmpc.abandoned:  # its solver may still be held by an abandoned thread
+                    _BUILT.pop(_build_key(run.settings, run.plant), None)
+            summary["solver"]["abandoned_threads"] = int(b.nmpc.abandoned)
+            # after a time limit too
+            summary["solver"]["auto_decision"] = b.nmpc.auto_decision()
     summary["compile_time_s"] = compile_s
     summary["wall_time_s"] = max(0.0, time.perf_counter() - wall0 - compile_s)
     return summary, arrays
+
+
+def _lockstep(runs: list, b: Built) -> list:
+    """``(summary, arrays)`` of each of ``runs`` (one build, the same steps) driven
+    together by the compiled step; a run whose summary cannot be made (the plant or the
+    filter left the finite numbers) has the exception in its place."""
+    setups = [_Setup(r, b) for r in runs]
+    m, sens = runs[0].model, b.sensors
+    traces = [Trace(su.K, m.n, m.m, len(sens.est), len(sens.other), len(sens.names))
+              for su in setups]
+    nmpcs = compiled_step.run(runs, b, setups, traces)
+    out = []
+    for r, su, tr, nm in zip(runs, setups, traces, nmpcs):
+        try:
+            summary, arrays = summarise(r, b, su, tr, describe(r.settings.estimator, None), nm)
+        except SolverError as e:
+            out.append(e)
+            continue
+        summary["solver"]["abandoned_threads"] = 0  # no watchdog: nothing to abandon
+        out.append((summary, arrays))
+    if len(runs) == 1 and isinstance(out[0], Exception):
+        raise out[0]
+    return out
+
+
+def simulate_batch(configs: list) -> list:
+    """Run ``configs`` in lockstep where they share a build and a number of steps and the
+    compiled step takes them (a batch of a study or sweep, :mod:`obsanalysis.study`);
+    any other run of them alone. Returns, per config, ``(summary, arrays)`` exactly as
+    :func:`simulate` returns it (but for the timings: ``wall_time_s`` is the batch's wall
+    time shared equally), or the exception that :func:`simulate` raises for it."""
+    out: list = [None] * len(configs)
+    groups: dict = {}
+    for i, c in enumerate(configs):
+        try:
+            run = c if isinstance(c, Run) else resolve(c)
+        except Exception as e:  # noqa: BLE001 - recorded per run, the batch goes on
+            out[i] = e
+            continue
+        groups.setdefault((_build_key(run.settings, run.plant), run.settings.steps),
+                          []).append((i, run))
+    for members in groups.values():
+        t0 = time.perf_counter()
+        with _RUNNING:
+            key = _build_key(members[0][1].settings, members[0][1].plant)
+            fresh = key not in _BUILT
+            b = build(members[0][1])
+            compile_s = float(b.nmpc.compile_time_s) if fresh else 0.0
+            batch = len(members) > 1 and COMPILED_STEP and all(
+                compiled_step.supports(r, b) for _, r in members)
+            results = _lockstep([r for _, r in members], b) if batch else None
+        if results is None:
+            for i, r in members:
+                try:
+                    out[i] = simulate(r)
+                except Exception as e:  # noqa: BLE001 - recorded per run
+                    out[i] = e
+            continue
+        wall = max(0.0, time.perf_counter() - t0 - compile_s) / len(members)
+        for j, ((i, _), res) in enumerate(zip(members, results)):
+            if isinstance(res, tuple):
+                res[0]["compile_time_s"] = compile_s if j == 0 else 0.0
+                res[0]["wall_time_s"] = wall
+            out[i] = res
+    return out
 
 
 class _Setup:
@@ -509,9 +579,12 @@ def _loop(run: Run, b: Built):
     return summarise(run, b, su, tr, describe(c.estimator, filt))
 
 
-def summarise(run: Run, b: Built, su: _Setup, tr: Trace, estimator: dict) -> tuple[dict, dict]:
-    """``(summary, arrays)`` of a run from its :class:`~.trace.Trace` (either loop's)."""
+def summarise(run: Run, b: Built, su: _Setup, tr: Trace, estimator: dict,
+              nmpc=None) -> tuple[dict, dict]:
+    """``(summary, arrays)`` of a run from its :class:`~.trace.Trace` (either loop's);
+    ``nmpc`` the run's controller when it is not ``b``'s own (a run of a batch)."""
     c, model, mf, sens = run.settings, run.model, b.mf, b.sensors
+    nm = b.nmpc if nmpc is None else nmpc
     pos, est, K, t = list(model.position), list(sens.est), su.K, su.t
     healthy = bool(tr.healthy[-1])
     rec = tr.records(sens, b.ekf.position, model.position, su.p_default, list(sens.angles))
@@ -543,7 +616,7 @@ def summarise(run: Run, b: Built, su: _Setup, tr: Trace, estimator: dict) -> tup
         "estimation_error_by_state": _error_stats(X, rec["x_est"], est, model.state_names,
                                                   sens.angle_states),
         "tracking_error": _pick(_stats(track_err), "min", "mean", "final"),
-        "solver": {"name": b.nmpc.solver_name, "requested": c.nmpc.solver,
+        "solver": {"name": nm.solver_name, "requested": c.nmpc.solver,
                    "median_ms": float(np.median(solve_ms)) if K else 0.0,
                    "p95_ms": float(np.percentile(solve_ms, 95)) if K else 0.0,
                    "failures": int((~solver_ok).sum()),
@@ -556,15 +629,15 @@ def summarise(run: Run, b: Built, su: _Setup, tr: Trace, estimator: dict) -> tup
                    "ran": {str(n): int(m) for n, m in zip(*np.unique(ran, return_counts=True))},
                    "failures_per_1000": float(1000 * (~solver_ok).mean()) if K else 0.0,
                    # "auto" only: its primary kept or switched to IPOPT, and why
-                   "auto_decision": b.nmpc.auto_decision(),
+                   "auto_decision": nm.auto_decision(),
                    # why auto left its usual pick (a long horizon); only then
-                   **({"note": b.nmpc.note} if b.nmpc.note else {})},
+                   **({"note": nm.note} if nm.note else {})},
         "constraints": _constraint_record(stage_costs(c, model), X, model.state_names,
                                           model.position),
         "cost": {"metric_form": c.nmpc.metric_form, "normalise": c.nmpc.normalise,
                  "gramian_prior": c.nmpc.gramian_prior if c.nmpc.metric == "O4" else None,
                  # (s_T, s_O) of the first plan: the cost is alpha T/s_T + (1-alpha) O/s_O
-                 "scales": None if b.nmpc.scales is None else list(b.nmpc.scales)},
+                 "scales": None if nm.scales is None else list(nm.scales)},
         # the estimator that ran ([estimator] kind), its cost per step and, for the MHE,
         # its solves and EKF fallbacks; the "ekf" entry below is that estimator's record
         "estimator": {**estimator, **_timing(tr.estimator_ms)},

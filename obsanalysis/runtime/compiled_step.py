@@ -37,7 +37,6 @@ import casadi as ca
 import numpy as np
 
 from ..nmpc.solvers.sqp import SQPSolver
-from ..nmpc.watchdog import Abandoned
 
 FAST_SOLVERS = ("sqp", "rti", "ipopt")
 """Primary solvers the compiled step drives (bounded without the watchdog)."""
@@ -106,7 +105,7 @@ class Layout:
         return {k: v[s] for k, s in self.slices.items()}
 
 
-def step_function(b, settings, model) -> tuple[ca.Function, dict]:
+def step_function(b, model) -> tuple[ca.Function, dict]:
     """The step Function of a built run ``b`` and its layouts.
 
     Inputs: ``s`` (state), ``e`` (this step's row), the constants ``c`` (``Q``, ``R``,
@@ -197,180 +196,188 @@ def step_function(b, settings, model) -> tuple[ca.Function, dict]:
     return fn, {"s": S, "e": E, "c": C, "r": R}
 
 
-class _Buffers:
-    """The step Function's buffer, wired to the solver's arrays."""
+SOLVER_IN = ("x0", "p", "lbx", "ubx", "lam_x0", "lam_g0")
+"""The step's outputs that are the next solve's inputs (``lbg``, ``ubg`` are constant)."""
 
-    def __init__(self, fn: ca.Function, solver_in: dict, solver_out: dict):
-        self.buf, self.eval = fn.buffer()
-        self.inp = {k: np.zeros(fn.nnz_in(i)) for i, k in enumerate(fn.name_in())}
-        self.out = {k: np.zeros(fn.nnz_out(i)) for i, k in enumerate(fn.name_out())}
-        for k in ("plan", "lam_x", "lam_g"):  # read from the solver's outputs in place
-            self.inp[k] = solver_out["x" if k == "plan" else k]
-        for k in ("x0", "p", "lbx", "ubx", "lam_x0", "lam_g0"):  # written into its inputs
-            self.out[k] = solver_in[k]
+
+def compiled(b, model):
+    """The step Function and layouts of ``b`` (:func:`step_function`), built once and
+    kept on it."""
+    if b.step is None:
+        b.step = step_function(b, model)
+    return b.step
+
+
+class _Batch:
+    """The arrays of ``B`` runs in lockstep: every input and output of the step Function
+    as a ``(B, size)`` array (CasADi's ``size x B`` matrix, a run per column), the
+    Function mapped over them (itself for one run) behind one buffer, and each run's
+    controller forked (:meth:`obsanalysis.nmpc.NMPC.fork`) with its solver reading its
+    inputs from the run's rows of the step's outputs and writing its plan and
+    multipliers into the run's rows of the step's inputs: no copies between the two."""
+
+    def __init__(self, fn: ca.Function, B: int, nmpc):
+        self.fn = fn if B == 1 else fn.map(B)  # serial: each column the same evaluation
+        self.buf, self.eval = self.fn.buffer()
+        self.inp = {k: np.zeros((B, fn.nnz_in(i))) for i, k in enumerate(fn.name_in())}
+        self.out = {k: np.zeros((B, fn.nnz_out(i))) for i, k in enumerate(fn.name_out())}
         for i, k in enumerate(fn.name_in()):
             self.buf.set_arg(i, memoryview(self.inp[k]))
         for i, k in enumerate(fn.name_out()):
             self.buf.set_res(i, memoryview(self.out[k]))
+        lbg, ubg = np.tile(nmpc.lbg, (B, 1)), np.tile(nmpc.ubg, (B, 1))
+        self.solver_in = [{**{k: self.out[k][r] for k in SOLVER_IN}, "lbg": lbg[r],
+                           "ubg": ubg[r]} for r in range(B)]
+        self.solver_out = [{"x": self.inp["plan"][r], "lam_x": self.inp["lam_x"][r],
+                            "lam_g": self.inp["lam_g"][r]} for r in range(B)]
+        self.nmpcs = [nmpc.fork(self.solver_in[r], self.solver_out[r]) for r in range(B)]
 
 
-def compiled(b, settings, model):
-    """The step Function, layouts and buffers of ``b``, built once and kept on it."""
-    if b.step is None:
-        fn, lay = step_function(b, settings, model)
-        n = b.nmpc
-        sqp = n.solver if isinstance(n.solver, SQPSolver) else None
-        size = {"x0": n.N * n.nu, "p": n.layout.size, "lbx": n.N * n.nu, "ubx": n.N * n.nu,
-                "lam_x0": n.N * n.nu, "lam_g0": n.N * n.nu, "lbg": n.N * n.nu,
-                "ubg": n.N * n.nu}
-        if sqp is not None:
-            s_in, s_out = sqp._in, sqp._out
-        else:  # IPOPT: arrays of our own, in the SQP's layout
-            s_in = {k: np.zeros(v) for k, v in size.items()}
-            s_out = {k: np.zeros(n.N * n.nu) for k in ("x", "lam_x", "lam_g")}
-        b.step = (fn, lay, _Buffers(fn, s_in, s_out), s_in, s_out)
-    return b.step
-
-
-def run(run, b, su, trace):
-    """Drive the run with the compiled step, filling ``trace`` (:class:`~.trace.Trace`).
-
-    ``su`` is the run's :class:`~.closed_loop._Setup` (noise, targets, parameters per
-    step). Returns nothing: the caller summarises the trace.
-    """
-    c, model, n, sens = run.settings, run.model, b.nmpc, b.sensors
-    fn, lay, bufs, s_in, s_out = compiled(b, c, model)
+def run(runs, b, setups, traces) -> list:
+    """Drive the runs ``runs`` of one build ``b`` in lockstep with the compiled step,
+    filling each run's :class:`~.trace.Trace` (``traces``); ``setups`` are their
+    :class:`~.closed_loop._Setup` (noise, targets, parameters per step), all with the same
+    number of steps. One call of the step Function advances every run by a step; each
+    run's solve is then its own (its forked controller, its failures handled for it
+    alone), so a run's numbers are those it has when run alone. Returns each run's
+    controller (the summary reads its solver, decision and scales)."""
+    model = runs[0].model
+    fn, lay = compiled(b, model)
     S, E, C, R = lay["s"], lay["e"], lay["c"], lay["r"]
-    K, nu = su.K, n.nu
-    sqp = n.solver if isinstance(n.solver, SQPSolver) else None
-    inp, out = bufs.inp, bufs.out
+    B, K = len(runs), setups[0].K
+    if any(su.K != K for su in setups):
+        raise ValueError("a batch runs in lockstep: every run needs the same steps")
+    bt = _Batch(fn, B, b.nmpc)
+    n0, sens = b.nmpc, b.sensors
+    nu, ne = n0.nu, len(sens.est)
 
-    # constants of the run, and every step's row, up front
-    cst = inp["c"]
-    cst[C.slices["Q"]] = np.asarray(sens.Q, float).ravel(order="F")
-    cst[C.slices["R"]] = np.asarray(sens.R, float).ravel(order="F")
-    cst[C.slices["p"]], cst[C.slices["p_plant"]] = su.p_default, su.p_plant
-    cst[C.slices["weights"]] = c.nmpc.alpha
-    cst[C.slices["lo"]], cst[C.slices["hi"]] = n.u_lo, n.u_hi
-    cst[C.slices["du_lo"]], cst[C.slices["du"]] = n.du_lo, n.du
-    rows = np.zeros((K + 1, E.size))
-    rows[:, E.slices["noise_y"]], rows[:, E.slices["noise_o"]] = su.noise_y, su.noise_o
-    rows[0, E.slices["first"]] = 1.0
-    rows[0, E.slices["tgt0"]] = rows[0, E.slices["tgt1"]] = su.tgt[0]
-    rows[1:, E.slices["tgt0"]], rows[1:, E.slices["tgt1"]] = su.tgt[:-1], su.tgt[1:]
-    rows[0, E.slices["p_pred"]] = su.p_pred[0]
-    rows[1:, E.slices["p_pred"]] = su.p_pred[:K]
-    ps = su.p_stage.transpose(0, 2, 1).reshape(len(su.p_stage), -1)  # stage after stage
-    rows[:K, E.slices["p_stage"]] = ps[:K]
-    if K:
-        rows[K, E.slices["p_stage"]] = ps[K - 1]  # not solved: any finite row
-    state = inp["s"]
-    state[S.slices["x"]], state[S.slices["z"]] = su.x0, su.z0
-    state[S.slices["P"]] = np.asarray(sens.P0, float).ravel(order="F")
-    state[S.slices["u"]] = np.asarray(c.scenario.u0, float)
-    state[S.slices["on"]] = 1.0
-    s_out["x"][:] = s_out["lam_x"][:] = s_out["lam_g"][:] = 0.0
-    s_in["lbg"][:], s_in["ubg"][:] = n.lbg, n.ubg
-    record = np.zeros((K + 1, R.size))
-    ev, e_in, s_next, rec_out, finite = bufs.eval, inp["e"], out["s_next"], out["record"], \
-        out["finite"]
-    p_nlp, weights = s_in["p"], n.layout.slice("alpha")
-    J0 = n.layout.slice("J0") if n.layout.nj else None
-    ne = len(sens.est)
-    tol = sqp.decrease_tol if sqp is not None else None
-    sqp_eval, sqp_ret, rel, its = (sqp._eval, sqp._buf.ret, sqp._out["rel"],
-                                   sqp._out["iter"]) if sqp is not None else (None,) * 4
-    name = n.solver_name
-    u_prev = np.asarray(c.scenario.u0, float)
+    # constants of each run, and every step's row, up front
+    cst, state = bt.inp["c"], bt.inp["s"]
+    rows = np.zeros((K + 1, B, E.size))
+    u0 = np.zeros((B, nu))
+    for r, (rn, su) in enumerate(zip(runs, setups)):
+        c = rn.settings
+        cst[r, C.slices["Q"]] = np.asarray(sens.Q, float).ravel(order="F")
+        cst[r, C.slices["R"]] = np.asarray(sens.R, float).ravel(order="F")
+        cst[r, C.slices["p"]], cst[r, C.slices["p_plant"]] = su.p_default, su.p_plant
+        cst[r, C.slices["weights"]] = c.nmpc.alpha
+        cst[r, C.slices["lo"]], cst[r, C.slices["hi"]] = n0.u_lo, n0.u_hi
+        cst[r, C.slices["du_lo"]], cst[r, C.slices["du"]] = n0.du_lo, n0.du
+        e = rows[:, r]
+        e[:, E.slices["noise_y"]], e[:, E.slices["noise_o"]] = su.noise_y, su.noise_o
+        e[0, E.slices["first"]] = 1.0
+        e[0, E.slices["tgt0"]] = e[0, E.slices["tgt1"]] = su.tgt[0]
+        e[1:, E.slices["tgt0"]], e[1:, E.slices["tgt1"]] = su.tgt[:-1], su.tgt[1:]
+        e[0, E.slices["p_pred"]] = su.p_pred[0]
+        e[1:, E.slices["p_pred"]] = su.p_pred[:K]
+        ps = su.p_stage.transpose(0, 2, 1).reshape(len(su.p_stage), -1)  # stage by stage
+        e[:K, E.slices["p_stage"]] = ps[:K]
+        if K:
+            e[K, E.slices["p_stage"]] = ps[K - 1]  # not solved: any finite row
+        u0[r] = np.asarray(c.scenario.u0, float)
+        state[r, S.slices["x"]], state[r, S.slices["z"]] = su.x0, su.z0
+        state[r, S.slices["P"]] = np.asarray(sens.P0, float).ravel(order="F")
+        state[r, S.slices["u"]], state[r, S.slices["on"]] = u0[r], 1.0
+    record = np.zeros((K + 1, B, R.size))
+    ev, e_in, s_next, rec_out, finite = (bt.eval, bt.inp["e"], bt.out["s_next"],
+                                         bt.out["record"], bt.out["finite"])
+    lay_n = n0.layout
+    weights, x0_slot = lay_n.slice("alpha"), lay_n.slice("x0")
+    J0 = lay_n.slice("J0") if lay_n.nj else None
+    P_at, u_at = S.slices["P"], R.slices["u"]
+    solvers = []
+    for n in bt.nmpcs:
+        sq = n.solver if isinstance(n.solver, SQPSolver) else None
+        solvers.append(None if sq is None else (sq, sq._eval, sq._buf.ret, sq._out["rel"],
+                                                sq._out["iter"], sq.decrease_tol))
     for k in range(K + 1):
         e_in[:] = rows[k]
         t1 = time.perf_counter()
         ev()
-        trace.estimator_ms[k] = 1e3 * (time.perf_counter() - t1)
+        share = 1e3 * (time.perf_counter() - t1) / B  # the step's time, per run
         record[k] = rec_out
         state[:] = s_next
+        for tr in traces:
+            tr.estimator_ms[k] = share
         if k == K:
             break
-        if k:
-            u_prev = record[k, R.slices["u"]]
-        if not finite[0]:  # a solver must never start from NaN
-            res = _not_finite(n, record, k, R, c, u_prev, s_out)
-            _write_back(n, s_out)
-            _record(trace, k, res.ok, res.solve_ms, res.iterations, res.retried, res.killed,
-                    res.solver)
-            continue
-        if J0 is not None:  # O4's prior: the filter's information, from its covariance
-            P = state[S.slices["P"]].reshape(ne, ne, order="F")
-            p_nlp[J0] = n._prior(P).ravel(order="F")
-        if n._objective is not None and (k == 0 or n.rescale):
-            lo_t, hi_t = s_in["lbx"][:nu], s_in["ubx"][:nu]
-            P = state[S.slices["P"]].reshape(ne, ne, order="F")
-            p_stage = su.p_stage[k]
-            Jm = None if J0 is None else p_nlp[J0].reshape(n.layout.nj, n.layout.nj, order="F")
-            w = n.cost_weights(p_nlp[n.layout.slice("x0")].copy(), u_prev, c.nmpc.alpha,
-                               p_stage, P, Jm, lo_t.copy(), hi_t.copy(),
-                               None if k == 0 else s_in["x0"].copy())
-            cst[C.slices["weights"]] = p_nlp[weights] = w
-        if sqp is not None and n.solver is sqp:
-            t1 = time.perf_counter()
-            sqp_eval()
-            flag = sqp_ret()
-            ms = 1e3 * (time.perf_counter() - t1)
-            if flag == 0 and rel[0] <= tol:
-                n._judge(False)
-                _record(trace, k, True, ms, int(its[0]), False, False, name)
+        for r in range(B):
+            n, tr, sin, sout = bt.nmpcs[r], traces[r], bt.solver_in[r], bt.solver_out[r]
+            u_prev = record[k, r, u_at] if k else u0[r]
+            if not finite[r, 0]:  # a solver must never start from NaN
+                res = _not_finite(n, record[:, r], k, u_at, u0[r], u_prev, sout)
+                _write_back(n, sout)
+                _record(tr, k, res)
                 continue
-            status = sqp._why(flag, float(rel[0]))
-            res = _attempts(n, k, s_in, out, u_prev, (status, int(its[0]), ms))
-        else:
-            res = _attempts(n, k, s_in, out, u_prev, None)
-        _write_back(n, s_out)
-        _record(trace, k, res.ok, res.solve_ms, res.iterations, res.retried, res.killed,
-                res.solver)
-    _fill(trace, record, R, K)
+            p_nlp = sin["p"]
+            if J0 is not None:  # O4's prior: the filter's information, from its covariance
+                p_nlp[J0] = n._prior(state[r, P_at].reshape(ne, ne, order="F")).ravel(order="F")
+            if n._objective is not None and (k == 0 or n.rescale):
+                Jm = None if J0 is None else p_nlp[J0].reshape(lay_n.nj, lay_n.nj, order="F")
+                w = n.cost_weights(p_nlp[x0_slot].copy(), u_prev, runs[r].settings.nmpc.alpha,
+                                   setups[r].p_stage[k],
+                                   state[r, P_at].reshape(ne, ne, order="F"), Jm,
+                                   sin["lbx"][:nu].copy(), sin["ubx"][:nu].copy(),
+                                   None if k == 0 else sin["x0"].copy())
+                cst[r, C.slices["weights"]] = p_nlp[weights] = w
+            sq = solvers[r]
+            if sq is not None and n.solver is sq[0]:
+                t1 = time.perf_counter()
+                sq[1]()
+                flag = sq[2]()
+                ms = 1e3 * (time.perf_counter() - t1)
+                rel, its = float(sq[3][0]), int(sq[4][0])
+                if flag == 0 and rel <= sq[5]:
+                    n._judge(False)
+                    tr.solver_ok[k], tr.solve_ms[k], tr.iterations[k] = True, ms, its
+                    tr.ran[k] = n.solver_name
+                    continue
+                res = _attempts(n, k, sin, bt.out["plan_prev"][r], u_prev,
+                                (sq[0]._why(flag, rel), its, ms))
+            else:
+                res = _attempts(n, k, sin, bt.out["plan_prev"][r], u_prev, None)
+            _write_back(n, sout)
+            _record(tr, k, res)
+    for r, tr in enumerate(traces):
+        _fill(tr, record[:, r], R, K)
+    return bt.nmpcs
 
 
-def _attempts(n, k, s_in, out, u_prev, primary):
+def _attempts(n, k, solver_in, plan_prev, u_prev, primary):
     """The controller's attempts at step ``k`` after (or, ``primary`` None, including)
     its primary, from the step's prepared arguments."""
-    args = {k: s_in[k].copy() for k in ("x0", "p", "lbx", "ubx", "lbg", "ubg", "lam_x0",
-                                        "lam_g0")}
+    args = {key: v.copy() for key, v in solver_in.items()}
     n.lbx, n.ubx = args["lbx"], args["ubx"]  # as NMPC.solve leaves them
-    n._plan = out["plan_prev"].copy() if k else None  # the shifted-plan fallback's source
+    n._plan = plan_prev.copy() if k else None  # the shifted-plan fallback's source
     n.last_args = args
-    try:
-        return n.solve_prepared(args, u_prev, primary)
-    except Abandoned:  # pragma: no cover - no watchdog drives this loop
-        raise
+    return n.solve_prepared(args, u_prev, primary)
 
 
-def _not_finite(n, record, k, R, c, u_prev, s_out):
+def _not_finite(n, record, k, u_at, u0, u_prev, solver_out):
     """The step :meth:`NMPC.solve` takes from a non-finite start: the shifted plan, with
-    the bounds of the last solve it prepared."""
-    u0 = np.asarray(c.scenario.u0, float)
-    up = record[k - 1, R.slices["u"]] if k >= 2 else u0  # the last prepared solve's u_prev
+    the bounds of the last solve it prepared (that of step ``k - 1``)."""
     if k:
+        up = record[k - 1, u_at] if k >= 2 else u0  # that solve's u_prev
         lo, hi = np.minimum(n.u_lo, up + n.du), np.maximum(n.u_hi, up + n.du_lo)
         n.lbx, n.ubx = n._tile(lo), n._tile(hi)
-    else:
-        n.lbx, n.ubx = np.tile(n.u_lo, n.N), np.tile(n.u_hi, n.N)
-    n._plan = s_out["x"].copy() if k else None  # the last plan applied
+    n._plan = solver_out["x"].copy() if k else None  # the last plan applied
     return n._fallback(u_prev, 0, 0.0, "not solved: non-finite state or covariance")
 
 
-def _write_back(n, s_out):
+def _write_back(n, solver_out):
     """The plan and multipliers the controller kept, into the arrays the step reads."""
-    s_out["x"][:] = n._plan
-    s_out["lam_x"][:], s_out["lam_g"][:] = n._lam_x, n._lam_g
+    solver_out["x"][:] = n._plan
+    solver_out["lam_x"][:], solver_out["lam_g"][:] = n._lam_x, n._lam_g
 
 
-def _record(trace, k, ok, ms, iters, retried, killed, name):
-    trace.solver_ok[k], trace.solve_ms[k], trace.iterations[k] = ok, ms, iters
-    trace.retried[k], trace.killed[k], trace.ran[k] = retried, killed, name
+def _record(trace, k, res):
+    trace.solver_ok[k], trace.solve_ms[k], trace.iterations[k] = res.ok, res.solve_ms, \
+        res.iterations
+    trace.retried[k], trace.killed[k], trace.ran[k] = res.retried, res.killed, res.solver
 
 
 def _fill(trace, record, R, K):
-    """The trace's rows from the step's records."""
+    """The trace's rows from one run's step records ``(K + 1, R.size)``."""
     r = R.split(record.T)
     ne = trace.z.shape[1]
     trace.x[:], trace.y[:], trace.xo[:] = r["x"].T, r["y"].T, r["xo"].T

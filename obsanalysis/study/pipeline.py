@@ -40,6 +40,7 @@ from ..textvalues import (
     parse_tables,
     parse_weights,
 )
+from . import batches as batches_
 from . import builds as builds_
 from .executor import default_jobs, execute, prepare
 
@@ -155,35 +156,49 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
     notice = compile_notice([c for c, _ in todo]) if todo and progress else None
     if notice:
         print(notice, file=sys.stderr, flush=True)
-    from ..runtime.closed_loop import run_task, simulate  # workers, shipped by reference
+    from ..runtime.closed_loop import run_task  # the worker, shipped by reference
 
     failed, builds = [], []
     local = client is None and not scheduler
+    workers = (len(client.nthreads()) if client is not None else 4) if not local else \
+        (default_jobs() if jobs is None else jobs)
     # one run builds what it needs itself (in this process): no phase of its own
     plan = builds_.build_plan([c for c, _ in todo]) if len(todo) > 1 and local else []
     if plan:  # each distinct build once, first; the runs queued behind them
-        builds_.announce(plan, default_jobs() if jobs is None else jobs, bar)
-        tasks, worker = [("build", c) for c in plan] + [("run", c) for c, _ in todo], run_task
-    else:
-        tasks, worker = [c for c, _ in todo], simulate
+        builds_.announce(plan, workers, bar)
+    # runs of one build in lockstep, a batch a task (study/batches.py)
+    groups = batches_.batches([c for c, _ in todo], workers)
+    tasks = [("build", c) for c in plan] + [
+        ("run", todo[g[0]][0]) if len(g) == 1 else ("batch", [todo[i][0] for i in g])
+        for g in groups]
     t0 = time.perf_counter()
+
+    def finished(j, result, err):
+        c, k = todo[j]
+        if err is not None:
+            failed.append({"key": k, "run": c.label, "error": err})
+            bar.step(f"{c.label}: FAILED {err}")
+            return
+        summary, arrays = result
+        summary = write_run(cache_dir / k, summary, arrays, replace_damaged=True)
+        records[k] = {"summary": summary, "dir": cache_dir / k, "cached": False}
+        e, tr = summary["estimation_error"], summary["tracking_error"]
+        bar.step(f"{c.label}: est mean {e['mean']:.3f} m, track mean "
+                 f"{tr['mean']:.3f} m ({summary['wall_time_s']:.1f} s)")
+
     try:
-        for i, result, err in execute(tasks, worker=worker, jobs=jobs,
+        for i, result, err in execute(tasks, worker=run_task, jobs=jobs,
                                       scheduler=scheduler, client=client):
             if i < len(plan):
                 builds.append(builds_.record(plan[i], result, err, bar))
                 continue
-            c, k = todo[i - len(plan)]
-            if err is not None:
-                failed.append({"key": k, "run": c.label, "error": err})
-                bar.step(f"{c.label}: FAILED {err}")
+            g = groups[i - len(plan)]
+            if len(g) == 1:
+                finished(g[0], result, err)
                 continue
-            summary, arrays = result
-            summary = write_run(cache_dir / k, summary, arrays, replace_damaged=True)
-            records[k] = {"summary": summary, "dir": cache_dir / k, "cached": False}
-            e, tr = summary["estimation_error"], summary["tracking_error"]
-            bar.step(f"{c.label}: est mean {e['mean']:.3f} m, track mean "
-                     f"{tr['mean']:.3f} m ({summary['wall_time_s']:.1f} s)")
+            for j, res in zip(g, result if err is None else [err] * len(g)):
+                finished(j, None if isinstance(res, str) else res,
+                         res if isinstance(res, str) else None)
     finally:
         if own:
             bar.close()

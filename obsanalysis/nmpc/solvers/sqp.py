@@ -33,6 +33,7 @@ of a unicycle run failed).
 
 from __future__ import annotations
 
+import copy
 import hashlib
 from pathlib import Path
 
@@ -398,14 +399,7 @@ class SQPSolver:
                               "be built or loaded)")
         self.function = ext
         self.compiled = True
-        self._buf, self._eval = ext.buffer()
-        self._in = {k: np.zeros(ext.nnz_in(i)) for i, k in enumerate(ext.name_in())}
-        self._out = {k: np.zeros(ext.nnz_out(i)) for i, k in enumerate(ext.name_out())}
-        for i, k in enumerate(ext.name_in()):
-            self._buf.set_arg(i, memoryview(self._in[k]))
-        for i, k in enumerate(ext.name_out()):
-            self._buf.set_res(i, memoryview(self._out[k]))
-        self._in["tol"][0] = self.decrease_tol if np.isfinite(self.decrease_tol) else 0.0
+        self.bind()
         self._stats: dict = {}
         self.reuse = "H0" in self._in
         if self.reuse and not nu:
@@ -416,6 +410,33 @@ class SQPSolver:
         self.fresh_count = 0  # solves that evaluated the exact Hessian
         self.stale_failed = 0  # ... of them because the kept one did not do
         self.stale_why: dict = {}  # ... and why not (the failure status, counted)
+
+    def bind(self, inputs: dict | None = None, outputs: dict | None = None) -> None:
+        """A buffer of its own for the compiled function, reading its inputs from and
+        writing its outputs into the arrays ``inputs`` and ``outputs`` (by name; the
+        others, and all when None, are new arrays): a batch of runs binds each run's
+        solver to its row of the batch's arrays (:mod:`obsanalysis.runtime.compiled_step`)."""
+        ext = self.function
+        self._buf, self._eval = ext.buffer()
+        self._in = {k: np.zeros(ext.nnz_in(i)) for i, k in enumerate(ext.name_in())}
+        self._out = {k: np.zeros(ext.nnz_out(i)) for i, k in enumerate(ext.name_out())}
+        self._in.update(inputs or {})
+        self._out.update(outputs or {})
+        for i, k in enumerate(ext.name_in()):
+            self._buf.set_arg(i, memoryview(self._in[k]))
+        for i, k in enumerate(ext.name_out()):
+            self._buf.set_res(i, memoryview(self._out[k]))
+        self._in["tol"][0] = self.decrease_tol if np.isfinite(self.decrease_tol) else 0.0
+
+    def fork(self, inputs: dict | None = None, outputs: dict | None = None) -> SQPSolver:
+        """The same compiled solver with a buffer and a memory of its own (:meth:`bind`):
+        one per run of a batch, so that runs solved in turn share nothing but the code."""
+        other = copy.copy(self)
+        other.bind(inputs, outputs)
+        other._stats, other.stale_why = {}, {}
+        other._kept, other._age = False, 0
+        other.fresh_count = other.stale_failed = 0
+        return other
 
     def stats(self) -> dict:
         return self._stats
