@@ -18,9 +18,10 @@ from .sensors import wrap_angle
 
 
 class Trace:
-    """The per-step rows of one run of ``K`` control steps (``K + 1`` measurements).
+    """The per-step rows of one run of ``K`` control steps (``K + 1`` measurements):
+    rows ``k = 0 .. K`` unless said.
 
-    Attributes (rows ``k = 0 .. K`` unless said)
+    Attributes
     ----------
     x : (K+1, n)
         True state at the measurement of step ``k``.

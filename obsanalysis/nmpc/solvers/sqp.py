@@ -58,6 +58,10 @@ plans that fall short of IPOPT's, a tighter one sends more steps to IPOPT. The O
 that remain worse than IPOPT's are other local minima (the cost is non-convex), not
 inaccurate solves: they remain at 1e-9."""
 
+BACKTRACK = (0.5, 0.25, 0.125, 0.0625)
+"""The step multipliers the compiled SQP on CasADi's own derivatives (``sqp``) tries when a
+full QP step does not lower the objective (:func:`_backtracked`)."""
+
 RESUME_ROUNDS = 3
 """A solve that ran its :data:`ITERATIONS` steps unaccepted is resumed from where it
 stopped (its iterate and multipliers) up to this many more times before IPOPT is asked
@@ -151,6 +155,33 @@ def _extrapolated(objective, U, d, P, lo, hi, D, off, lbg, ubg, factors):
     return U + t_best * d
 
 
+def _backtracked(objective, U, d, Un, f0, P, factors):
+    """``Un`` (the step's iterate) when it lowers the objective below ``f0`` (its value
+    at ``U``), else ``U + t d`` with ``t`` the best of ``factors`` (all below 1) by the
+    objective: a short-circuit switch, so a step that descends costs one evaluation
+    more and nothing else. Shorter steps stay inside the (linear) constraints, which
+    ``U`` and ``U + d`` satisfy.
+
+    Without it, the full QP steps can cycle where the convexified model overestimates
+    how far to go: on the unicycle's O1 at alpha 0.95 (seed 0, 300 steps) a fifth of the
+    solves ran their :data:`ITERATIONS` steps between two iterates of the same objective
+    (predicted decrease 2-30 %), and every resumed round returned to them."""
+    f_full = objective(Un, P)
+    no_descent = ca.logic_not(f_full <= f0)  # NaN too
+
+    def shorter(U, d, P):
+        t_best, f_best = ca.MX(factors[0]), objective(U + factors[0] * d, P)
+        for a in factors[1:]:
+            f = objective(U + a * d, P)
+            lower = f < f_best
+            t_best, f_best = ca.if_else(lower, a, t_best), ca.if_else(lower, f, f_best)
+        return U + t_best * d
+
+    sU, sd, sP = ca.MX.sym("U", U.shape), ca.MX.sym("d", d.shape), ca.MX.sym("P", P.shape)
+    short = ca.Function("backtracked", [sU, sd, sP], [shorter(sU, sd, sP)])
+    return ca.if_else(no_descent, short(U, d, P), Un, True)
+
+
 def _pushed(U, H, lo, hi, frac):
     """``U`` with its entries that sit at a bound where ``H`` curves down (negative
     diagonal) moved ``frac`` of their range into the interior; and whether any moved.
@@ -192,7 +223,8 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
                  oracle: ca.Function | None = None, gradient: ca.Function | None = None,
                  extrapolate=(), scaled: bool = False, viol_tol: float = VIOL_TOL,
                  push: float = 0.0, active_rho: float = 0.0,
-                 reuse: bool = False, rate_guard: bool = False) -> ca.Function:
+                 reuse: bool = False, rate_guard: bool = False,
+                 backtrack=()) -> ca.Function:
     """The SQP loop as one Function ``(x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0, tol) ->
     (x, f, lam_x, lam_g, step, rel, iter)``.
 
@@ -224,6 +256,8 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
     ``rate_guard``: the acceptance test divides the predicted decrease by ``(1 - q)^2``,
     ``q`` the ratio of the last two step lengths (a slowly, linearly converging loop,
     as with a kept Hessian far from the current one, is not accepted early).
+    ``backtrack``: step multipliers below 1 tried, the best by the objective kept, when
+    the full step does not lower the objective (:func:`_backtracked`).
     ``name`` must be a C identifier.
     """
     U, P, g = nlp["x"], nlp["p"], nlp["g"]
@@ -268,6 +302,8 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
         if extrapolate:
             Un = _extrapolated(objective, Uc, r["x"], sP, slbx, subx, Dm, soff, slbg, subg,
                                extrapolate)
+        if backtrack:
+            Un = _backtracked(objective, Uc, r["x"], Un, fk, sP, backtrack)
         DUn = ca.mtimes(Dm, Un) + soff
         # how far the new iterate is outside the (linear) constraints: DAQP, warm-started,
         # now and then returns a step that violates a rate bound by ~1e-4 with a tiny
@@ -600,5 +636,7 @@ def primary(name: str, build) -> tuple[SQPSolver, bool]:
     step per control step) or ``"sqp-stages"`` (:func:`make_stages`) as a primary solver
     (:func:`obsanalysis.nmpc.solvers.primary`)."""
     if name in ("sqp", "rti"):
-        return SQPSolver(build.nlp, iterations=1 if name == "rti" else ITERATIONS), True
+        if name == "rti":
+            return SQPSolver(build.nlp, iterations=1), True
+        return SQPSolver(build.nlp, iterations=ITERATIONS, backtrack=BACKTRACK), True
     return make_stages(build.problem, build.nlp, build.fixed_p), True
