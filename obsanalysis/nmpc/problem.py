@@ -272,6 +272,10 @@ class Problem:
     du_lo : numpy.ndarray, optional
         The lower rate bound per step (``u_k - u_{k-1} >= du_lo``, at most 0); ``-du`` if
         None (symmetric rate bounds).
+    step : tuple, optional
+        ``(dt, substeps)`` of ``F`` when it is :func:`~obsanalysis.runtime.dynamics.rk4_step`
+        of ``mf.f``: the stage Hessian is then compiled once for every ``dt``
+        (:func:`~.solvers.sqp.make_stages`).
     """
 
     F: ca.Function
@@ -288,6 +292,7 @@ class Problem:
     prior: str = "none"
     costs: StageCosts | None = None
     du_lo: np.ndarray | None = None
+    step: tuple | None = None
 
     def extra(self, x, u):
         """The state limits' penalty at ``x_k`` and the effort of ``u_{k-1}`` (0 without

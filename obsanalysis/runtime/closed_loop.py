@@ -285,7 +285,7 @@ def build(run: Run) -> Built:
                 fixed_p=fixed_p, timeout=n.solver_timeout, time_limit=n.solve_time_limit,
                 h=sens.h, info=info, normalise=n.normalise,
                 prior=n.gramian_prior, costs=costs if costs.active else None,
-                du_min=du_lo)
+                du_min=du_lo, substeps=c.ekf.predict_substeps)
     if nmpc.note:  # auto left its usual pick (a long horizon): said once per build
         print(f"note: {nmpc.note}", file=sys.stderr, flush=True)
     b = Built(mf, F_pred, F_plant, sens, ekf, nmpc, model, vel_idx, estimator)

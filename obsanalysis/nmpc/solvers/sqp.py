@@ -41,6 +41,7 @@ import casadi as ca
 import numpy as np
 
 from ...errors import ConfigError
+from ...runtime.dynamics import rk4_step_dt
 from ..cache import compile_cached, generate_to, library_intact, load
 from ..derivatives import _fold, convexified, gauss_newton, rollout_gradient, stage_hessian
 
@@ -82,7 +83,15 @@ builds in 0.73x the time of ``-O2`` and solves no slower (a report's 144 unicycl
 spend about 9 s in these solves, its three libraries 35-50 s in the compiler). Without
 ``-march=native`` (no fused multiply-add) ``-O1`` and ``-O2`` give the same bits."""
 
-STAGES_FLAGS = (("-O1", "-march=native"), ("-O1",))
+ALIAS_LIMITS = ("--param=dse-max-alias-queries-per-store=16",
+                "--param=sccvn-max-alias-queries-per-access=64")
+"""gcc's alias queries per store and per access capped (defaults 256 and 1000): in the
+fish's stage Hessian (a hundred thousand loads and stores of the work array) a third of
+gcc's time went to walking aliases (``-ftime-report``). Capped, the library builds in
+0.71x the time (30 s against 42 s, the same machine and load), gives the same bits and
+evaluates as fast (0.100 against 0.101 ms a call)."""
+
+STAGES_FLAGS = (("-O1", "-march=native", *ALIAS_LIMITS), ("-O1",))
 """Compiler flags of :func:`make_stages` (with CasADi's ``avoid_stack``), tried in order
 (the second for compilers without ``-march=native``). The fish's stage Hessian is one
 straight-line function of about 99 000 lines, and gcc's register allocation grows faster
@@ -90,8 +99,11 @@ than linearly in such a function's live values: with the values in local variabl
 (CasADi's default) it compiles several times slower than with them in the work array
 (``avoid_stack``), which also runs faster; ``-O2`` compiles slower still and runs no
 faster. The stage Hessian (the metric's cost does not enter it) is a library of its own
-that the O1 and O2 libraries call, so an empty cache compiles it once for both.
-Build times: ``benchmarks/README.md``."""
+that the O1 and O2 libraries call, so an empty cache compiles it once for both, and with
+the step length a parameter (:func:`~obsanalysis.runtime.dynamics.rk4_step_dt`) once for
+every ``dt`` (the tables' 1 s and the paper's 0.2 s). The second flags also serve
+compilers that do not take gcc's ``--param`` (:data:`ALIAS_LIMITS`). Build times:
+``benchmarks/README.md``."""
 
 STAGES_DECREASE_TOL = 1e-6
 """The SQP's acceptance test (:data:`DECREASE_TOL`) in :func:`make_stages`. With the
@@ -597,9 +609,16 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
     grad = rollout_gradient(F, L, pb.N)
     name = loop.pop("name", "nmpc_sqp_stages")
     # named by the dynamics it differentiates (a short hash, where the Hessian's own
-    # serialisation is megabytes): the same model's O1 and O2 libraries share one build
-    hess = stage_hessian(F, "stage_hess_" + hashlib.sha256(
-        F.serialize().encode()).hexdigest()[:16])
+    # serialisation is megabytes): the same model's O1 and O2 libraries share one build,
+    # and with the step length a parameter (pb.step) so do builds of every dt
+    Fh, dt = F, None
+    if pb.step is not None:
+        dt, substeps = pb.step
+        Fh = rk4_step_dt(pb.mf.f, substeps)
+        if fixed_p is not None:
+            Fh = _fold(Fh, 2, np.append(np.asarray(fixed_p, float), np.nan))
+    hess = stage_hessian(Fh, "stage_hess_" + hashlib.sha256(
+        Fh.serialize().encode()).hexdigest()[:16])
     for i, flags in enumerate(STAGES_FLAGS):
         lib = {}
 
@@ -623,12 +642,25 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
             if needs() is None:
                 raise ConfigError("the stage Hessian could not be compiled")
             gn = gauss_newton(F, L, pb.N, exact=True,
-                              hess_dyn=ca.external(hess.name(), str(lib["so"])))
+                              hess_dyn=_at_step(ca.external(hess.name(), str(lib["so"])), dt))
             return SQPSolver(nlp, oracle=gn.oracle, gradient=grad, name=name, flags=flags,
                              avoid_stack=True, nu=pb.nu, needs=needs, **loop)
         except ConfigError:
             if i == len(STAGES_FLAGS) - 1:
                 raise
+
+
+def _at_step(hess: ca.Function, dt: float | None) -> ca.Function:
+    """``(x, u, p, lam) ->`` the stage Hessian ``hess`` at step length ``dt`` (the last
+    parameter of a Hessian generated from :func:`~obsanalysis.runtime.dynamics.rk4_step_dt`);
+    ``hess`` itself when ``dt`` is None (generated with the step built in)."""
+    if dt is None:
+        return hess
+    args = [ca.MX.sym(hess.name_in(i), hess.size_in(i) if i != 2 else
+                      (hess.size1_in(2) - 1, 1)) for i in range(4)]
+    x, u, p, lam = args
+    return ca.Function(hess.name() + "_at_step", args,
+                       [hess(x, u, ca.vertcat(p, ca.MX(float(dt))), lam)])
 
 
 def primary(name: str, build) -> tuple[SQPSolver, bool]:
