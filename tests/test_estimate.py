@@ -216,7 +216,11 @@ def _wrapped_rows(d, rows):
 # -- the filter's own noise model --------------------------------------------------------
 
 def _sensors(model, **tables):
-    run = cl.resolve(make_settings({"ekf": tables} if tables else None, model=model))
+    # the interpreted IPOPT NLP: the filter's tables do not depend on the planner's solver,
+    # and the compiled default would build a C library per model and table (20-70 s each
+    # on an empty cache) for a test that reads the filter only
+    run = cl.resolve(make_settings({**IPOPT, **({"ekf": tables} if tables else {})},
+                                   model=model))
     return cl.build(run).sensors
 
 
