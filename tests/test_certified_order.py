@@ -24,7 +24,10 @@ ROOT = Path(__file__).resolve().parents[1]
 CASES = [("examples/unknown_current.toml", None, False),
          ("examples/unknown_disturbance.toml", "all", False),
          ("tests/models_published/range_current.toml", None, False),
-         ("tests/models_published/llw1987.toml", "all", True),
+         # 9 s: the slow tier's; unicycle below is the same case (all identified, inputs
+         # varying) in 1 s
+         pytest.param("tests/models_published/llw1987.toml", "all", True,
+                      marks=pytest.mark.slow),
          ("examples/unicycle.toml", "all", True)]
 
 

@@ -24,16 +24,40 @@ MODELS = sorted([*ROOT.glob("tests/models_published/*.toml"), *ROOT.glob("exampl
 pytestmark = pytest.mark.skipif(not peer.available(), reason=peer.INSTALL_HINT)
 
 
+# The variants that take 2-15 s each (both derivations: ours and the peer's): the slow
+# tier's. Every model keeps a cheaper variant in the fast tier, and so does every kind of
+# variant (parameters identified, inputs varying).
+SLOW_VARIANTS = {
+    "models_published/three_compartment-identify-all",
+    "models_published/llw1987-identify-all",
+    "models_published/two_compartment-identify-all",
+    "examples/unknown_current-input-derivatives",
+    "examples/beacon_bearing_auv-identify-all",
+    "examples/unknown_disturbance-identify-all",
+    "examples/vehicle_3d_depth-identify-all",
+    "examples/survey_auv_two_transponders-identify-all",
+    "examples/vessel-input-derivatives",
+}
+
+
 def _variants():
+    def param(*values, id):
+        return pytest.param(*values, id=id,
+                            marks=[pytest.mark.slow] if id in SLOW_VARIANTS else [])
+
     for path in MODELS:
         m = load_model(str(path))
         name = f"{path.parent.name}/{path.stem}"
-        yield pytest.param(path, None, False, id=name)
+        yield param(path, None, False, id=name)
         if m.parameters:
-            yield pytest.param(path, "all", False, id=f"{name}-identify-all")
+            yield param(path, "all", False, id=f"{name}-identify-all")
         known = [u for u in m.inputs if u.name not in getattr(m, "unknown_inputs", ())]
         if known:
-            yield pytest.param(path, None, True, id=f"{name}-input-derivatives")
+            yield param(path, None, True, id=f"{name}-input-derivatives")
+
+
+def test_every_slow_variant_exists():
+    assert SLOW_VARIANTS <= {p.id for p in _variants()}
 
 
 @pytest.mark.parametrize("path, identify, varying", list(_variants()))

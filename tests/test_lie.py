@@ -69,7 +69,10 @@ def test_bad_orders(order, message):
         lie_derivatives(load_model("unicycle"), order)
 
 
-def test_the_one_pass_conversion_from_symengine_is_symengines_own():
+# the fish's gradients up to order 1 hold every kind of node its order-2 ones hold (sums,
+# products, powers, halves, rationals) at 1 s instead of 17 s; order 2 is the slow tier's
+@pytest.mark.parametrize("fish_order", [1, pytest.param(2, marks=pytest.mark.slow)])
+def test_the_one_pass_conversion_from_symengine_is_symengines_own(fish_order):
     """``lie._to_sympy`` rebuilds sums, products and powers itself: node for node the same
     SymPy expression as SymEngine's ``_sympy_`` with the symbols' assumptions restored, on
     every gradient of the fish (sqrt, sin, cos, rationals) and the unicycle."""
@@ -79,7 +82,7 @@ def test_the_one_pass_conversion_from_symengine_is_symengines_own():
     from obsanalysis.models import load_model
     from obsanalysis.symbolic import lie
 
-    for name, order in (("fish", 2), ("unicycle", 3)):
+    for name, order in (("fish", fish_order), ("unicycle", 3)):
         m = load_model(name)
         syms = [*m.states, *m.inputs, *m.parameters]
         names, back = {s.name: s for s in syms}, {sp.Symbol(s.name): s for s in syms}
