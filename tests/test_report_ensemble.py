@@ -46,14 +46,14 @@ def extended(tmp_path_factory):
     (study / "study.json").write_text(json.dumps(raw))
     sweeps = make_sweeps(study / "sweeps", SCENARIOS, weights=WEIGHTS, evil=True,
                          missing=(("O2", 0.5),))
-    # jobs=1: the tier runs on two workers already (a figure pool would only add start-up)
-    paths = R.render_report(study, root / "out", sweeps=sweeps, jobs=1, exports=False)
+    # jobs=1: the tier runs on two workers already (a figure pool would only add start-up);
+    # HTML only: its PDF (half the rendering) is test_extended_report_pdf_has_every_caption's
+    # in the slow tier, and the default report's PDF is checked in tests/test_report.py
+    paths = R.render_report(study, root / "out", formats=("html",), sweeps=sweeps, jobs=1,
+                            exports=False)
     html = Path(paths["html"]).read_text(encoding="utf-8")
-    from pypdf import PdfReader
-
-    text = " ".join(p.extract_text() or "" for p in PdfReader(paths["pdf"]).pages)
-    return {"root": root, "study": raw, "sweeps": [load_sweep(d) for d in sweeps],
-            "html": html, "pdf_text": re.sub(r"\s+", " ", text)}
+    return {"root": root, "study_dir": study, "sweep_dirs": sweeps, "study": raw,
+            "sweeps": [load_sweep(d) for d in sweeps], "html": html}
 
 
 def test_ensemble_cells_show_intervals_and_where_the_paper_falls(extended):
@@ -167,19 +167,38 @@ def test_divergence_heat_maps_and_sentences(extended):
             f"{len(cells)} grid cells" in text
 
 
+N_FIGURES = 3 * 4 + 2 + 3 + 3 + 8 + 3 * 2  # tables, the fish in the paper's setting,
+# trade-off, fronts, maps, paths and estimates per scenario
+
+
 def test_extended_report_escapes_and_has_every_caption(extended):
-    html, pdf = extended["html"], extended["pdf_text"]
+    html = extended["html"]
     assert EVIL not in html and "<script" not in html.lower()
     assert "unicycle &lt;script&gt;alert(1)&lt;/script&gt;, static target" in html
-    n = len(re.findall(r"Figure\s+(\d+):", html))
-    assert n == 3 * 4 + 2 + 3 + 3 + 8 + 3 * 2  # tables, the fish in the paper's setting,
-    # trade-off, fronts, maps, paths and estimates per scenario
-    for i in range(1, n + 1):
+    numbers = [int(i) for i in re.findall(r"Figure\s+(\d+):", html)]
+    assert numbers == list(range(1, N_FIGURES + 1))
+    text = re.sub(r"<[^>]+>", " ", html)
+    for t in ("I", "IV", "VII"):
+        assert re.search(rf"Table\s+{t}\s+over\s+3\s+seeds", text)
+    assert "Recommendation." in text and "Where estimation breaks down" in text
+    assert not re.findall(r'(?:src|href)\s*=\s*["\']?\s*(?:https?:)?//', html)
+
+
+@pytest.mark.slow
+def test_extended_report_pdf_has_every_caption(extended, tmp_path):
+    """The extended sections reach the PDF: every figure and table caption (the figures
+    come from the fixture's report cache; the PDF is what takes the time)."""
+    from pypdf import PdfReader
+
+    paths = R.render_report(extended["study_dir"], tmp_path / "out", formats=("pdf",),
+                            sweeps=extended["sweep_dirs"], jobs=1, exports=False)
+    pdf = re.sub(r"\s+", " ", " ".join(p.extract_text() or ""
+                                       for p in PdfReader(paths["pdf"]).pages))
+    for i in range(1, N_FIGURES + 1):
         assert re.search(rf"Figure\s+{i}:", pdf), f"Figure {i} missing from the PDF"
     for t in ("I", "IV", "VII"):
         assert re.search(rf"Table\s+{t}\s+over\s+3\s+seeds", pdf)
     assert "Recommendation." in pdf and "Where estimation breaks down" in pdf
-    assert not re.findall(r'(?:src|href)\s*=\s*["\']?\s*(?:https?:)?//', html)
 
 
 # ------------------------------------------ verdicts, intervals, discussion, departures
