@@ -31,9 +31,9 @@ IPOPT = {"nmpc": {"solver": "ipopt"}}
 TRACKING_ALPHA = 0.9
 
 
-def _check_closed_loop(path, metric, target, settings=None):
-    r = oa.simulate(path, target=target, metric=metric, alpha=TRACKING_ALPHA, duration=12.0,
-                    settings=settings)
+def _check_closed_loop(path, metric, target, settings=None, duration=12.0):
+    r = oa.simulate(path, target=target, metric=metric, alpha=TRACKING_ALPHA,
+                    duration=duration, settings=settings)
     s, z = r.summary, r.trajectory
     assert s["solver"]["failures"] == 0
     assert not s["ekf"]["diverged"] and not s["ekf"]["filter_failed"]
@@ -52,7 +52,8 @@ def _check_closed_loop(path, metric, target, settings=None):
 @pytest.mark.parametrize("metric", ["O1", "O2", "O3", "O4"])
 @pytest.mark.parametrize("target", ["static", "moving"])
 def test_example_runs_closed_loop(name, metric, target):
-    s = _check_closed_loop(str(EXAMPLES / name), metric, target, IPOPT)
+    # 6 s (30 steps) of the 48 loops: the same checks as the slow tier's 12 s, in half the time
+    s = _check_closed_loop(str(EXAMPLES / name), metric, target, IPOPT, duration=6.0)
     assert s["solver"]["name"] == "ipopt"
 
 
@@ -66,8 +67,9 @@ def test_example_runs_closed_loop_with_the_default_solver(name, metric, target):
 
 @pytest.mark.parametrize("name", FILES)
 def test_example_approaches_the_target(name):
+    # the slowest example halves its distance after 20 s (the survey AUV after 9 s)
     r = oa.simulate(str(EXAMPLES / name), target="static", metric="O2",
-                    alpha=TRACKING_ALPHA, duration=40.0, settings=IPOPT)
+                    alpha=TRACKING_ALPHA, duration=25.0, settings=IPOPT)
     e = r.trajectory["track_error"]
     assert e.min() < 0.5 * e[0]
 

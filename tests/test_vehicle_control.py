@@ -32,9 +32,11 @@ def test_unknown_cost_options_are_refused(key, value):
         make_settings({"nmpc": {key: value}})
 
 
-def _run(alpha, metric="O2", **nmpc):
-    cfg = make_settings({"nmpc": {"solver": "ipopt", **nmpc}}, model=VESSEL, target="static",
-                        metric=metric, alpha=alpha, duration=40.0)
+def _run(alpha, metric="O2", duration=40.0, **scenario_or_nmpc):
+    scenario = {k: scenario_or_nmpc.pop(k) for k in ("initial_range",) if k in scenario_or_nmpc}
+    cfg = make_settings({"nmpc": {"solver": "ipopt", **scenario_or_nmpc}}, model=VESSEL,
+                        target="static", metric=metric, alpha=alpha, duration=duration,
+                        **scenario)
     return simulate(resolve(cfg))
 
 
@@ -81,10 +83,15 @@ def test_a_depth_limit_keeps_the_vehicle_below_the_surface():
 
 
 def test_a_keep_out_distance_is_kept():
-    s, a = _run(0.9, min_range=3.0, horizon=4.0)  # the vessel needs ~3 s to stop
+    # from 7 m instead of the file's 10 m, for 16 s instead of 40 s: the 4 s horizon costs
+    # ~1 s a simulated second; the vessel reaches the keep-out distance after 13 s, and
+    # without it gets within 2 m after 14 s
+    short = {"initial_range": 7.0, "duration": 16.0}
+    s, a = _run(0.9, min_range=3.0, horizon=4.0, **short)  # the vessel needs ~3 s to stop
     r = a["track_error"]
+    assert r[0] > 6.9
     assert r.min() >= 3.0 - 0.05 and s["constraints"]["violations"]["min_range"] <= 0.05
-    _, free = _run(0.9)
+    _, free = _run(0.9, **short)
     assert free["track_error"].min() < 2.0
 
 
