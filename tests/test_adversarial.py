@@ -1150,7 +1150,10 @@ def test_report_shows_claims_recomputed_from_the_runs(tmp_path):
     assert again["tables"][0]["ensemble"]["ci95"]["tracking_error_mean"][0] == ci
     shown = load_study(st, again)
     assert {c["id"]: c["verdict"] for c in shown.claims} == truth
-    rep = api.render_report(st, tmp_path / "rep", formats=("html",))
+    # no derivations, no exports: neither shows a claim (the unicycle's symbolic derivation
+    # cost most of this test)
+    rep = api.render_report(st, tmp_path / "rep", formats=("html",), derivations=False,
+                            exports=False)
     import re
 
     assert not re.search(r"\d{100}", rep.html.read_text())  # 2e162 prints in full

@@ -299,10 +299,12 @@ def test_each_estimator_runs_the_loop_and_records_the_same_fields(unicycle_runs)
 
 
 def test_the_ukf_and_mhe_run_a_model_file_with_an_angle_output():
-    for kind in ("ukf", "mhe"):
+    # a 3-step MHE window: the default 10 steps' C library of this 5-output model takes
+    # 8 s to compile on an empty cache, 3 steps' 1 s, and the 20-step run fills either
+    for kind, more in (("ukf", {}), ("mhe", {"mhe_window": 3})):
         r = oa.simulate(str(EXAMPLES / "beacon_bearing_auv.toml"), target="static",
                         metric="O1", alpha=0.5, seed=3, duration=4.0,
-                        settings={**IPOPT, "estimator": {"kind": kind}})
+                        settings={**IPOPT, "estimator": {"kind": kind, **more}})
         assert r.summary["estimator"]["kind"] == kind
         assert r.summary["ekf"]["angles"] and not r.summary["ekf"]["filter_failed"]
         assert np.all(np.isfinite(r.trajectory["x_est"]))

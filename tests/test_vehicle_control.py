@@ -70,6 +70,9 @@ def _depth_run(limits: bool, metric="O3", alpha=0.5, **nmpc):
     return simulate(resolve(cfg))
 
 
+# two 60 s loops (the unconstrained one rises through the surface after 42 s): the slow
+# tier's; tests/test_file_models.py's survey AUV checks a declared depth band in the fast one
+@pytest.mark.slow
 def test_a_depth_limit_keeps_the_vehicle_below_the_surface():
     """vehicle_3d_depth.toml declares [state_limits] z = [0, inf]: under O3 it stays below
     the surface; with the limit removed the same loop rises through it."""
