@@ -1,0 +1,87 @@
+"""A fresh machine's first ``obsanalysis report``: empty compile and run caches.
+
+``python -m benchmarks.bench_first_report [--repeats 1] [--baseline DIR] [--json FILE]``
+
+The README's main command, ``obsanalysis report --out DIR``, run as a new user's first
+run: a new, empty compile cache (``OBSANALYSIS_CACHE``) and a new output directory (so an
+empty run cache), in a fresh process. Paths, interleaved repeat by repeat: ``today`` (this
+checkout) and, with ``--baseline DIR``, the package of another checkout (a ``git
+worktree`` of an earlier commit). Per path: wall time, the process tree's CPU time (user +
+sys, steadier on a shared machine), the libraries compiled, the load average before and
+after, and the ratio to the baseline. No timing is asserted anywhere: this is a
+measurement.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _run(root: Path | None, tmp: Path, tag: str) -> dict:
+    env = dict(os.environ)
+    cache, out = tmp / f"cache-{tag}", tmp / f"report-{tag}"
+    env["OBSANALYSIS_CACHE"] = str(cache)
+    cwd = str(ROOT)
+    if root is not None:  # the other checkout's package first on the path
+        env["PYTHONPATH"], cwd = str(root), str(root)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    load = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "obsanalysis", "report", "--out", str(out)],
+                       env=env, cwd=cwd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if p.returncode != 0:
+        raise SystemExit(f"{tag}: exit {p.returncode}: {p.stderr.strip().splitlines()[-1:]}")
+    libs = sorted(x.name for x in (cache / "nmpc").glob("*.so")) if (cache / "nmpc").is_dir() \
+        else []
+    return {"wall_s": wall, "cpu_s": (after.ru_utime - before.ru_utime)
+            + (after.ru_stime - before.ru_stime), "libraries": libs,
+            "load_before": load, "load_after": os.getloadavg()[0]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--baseline", type=Path, help="another checkout's root (git worktree)")
+    ap.add_argument("--json")
+    a = ap.parse_args(argv)
+    paths = ["today"] + (["baseline"] if a.baseline else [])
+    runs = {p: [] for p in paths}
+    with tempfile.TemporaryDirectory() as tmp:
+        for rep in range(a.repeats):
+            for p in paths:
+                r = _run(a.baseline.resolve() if p == "baseline" else None, Path(tmp),
+                         f"{p}-{rep}")
+                runs[p].append(r)
+                print(f"{p}: {r['wall_s']:.0f} s wall, {r['cpu_s']:.0f} s CPU, "
+                      f"{len(r['libraries'])} libraries, load {r['load_before']:.1f} -> "
+                      f"{r['load_after']:.1f}", flush=True)
+    out = {"cores": os.cpu_count(), "runs": runs}
+    if a.baseline:
+        import statistics
+
+        w = {p: statistics.median(r["wall_s"] for r in rs) for p, rs in runs.items()}
+        c = {p: statistics.median(r["cpu_s"] for r in rs) for p, rs in runs.items()}
+        out["wall_ratio_baseline_over_today"] = w["baseline"] / w["today"]
+        out["cpu_ratio_baseline_over_today"] = c["baseline"] / c["today"]
+        print(f"today {w['today']:.0f} s against the baseline's {w['baseline']:.0f} s "
+              f"({out['wall_ratio_baseline_over_today']:.2f}x); CPU "
+              f"{c['today']:.0f} against {c['baseline']:.0f} s")
+    if a.json:
+        Path(a.json).write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
