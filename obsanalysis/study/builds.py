@@ -11,7 +11,7 @@ first tasks of the executor's workers (:func:`obsanalysis.runtime.closed_loop.ru
 :func:`~obsanalysis.runtime.closed_loop.prebuild`), the runs queued behind them: the
 costliest
 first (the plant spec's ``slow_build``, then the number of states), the builds that share
-a library (the O1 and the O2 build of one model and step share the stage Hessian)
+a library (the builds of one model share the stage Hessian, whatever their step)
 spread apart so that two workers do not wait on one library's lock
 (:mod:`obsanalysis.nmpc.cache`). A worker done with the builds goes on with runs (the
 runs of cheap builds come first in a study) while the other finishes the long ones; a run
@@ -30,10 +30,11 @@ from ..settings import Settings
 
 def _dynamics(c: Settings) -> str:
     """What the libraries a build shares with others depend on (the stage Hessian of
-    the prediction step): the model, its options and the step."""
+    the prediction step, generated for every step length): the model, its options and
+    the prediction's sub-steps."""
     s = c.scenario
-    return json.dumps([s.model, s.model_options, c.simulation.dt, c.ekf.predict_substeps],
-                      sort_keys=True, default=str)
+    return json.dumps([s.model, s.model_options, c.ekf.predict_substeps], sort_keys=True,
+                      default=str)
 
 
 def _cost(c: Settings) -> tuple:
@@ -60,6 +61,33 @@ def build_plan(configs) -> list[Settings]:
         for g in order:
             if g:
                 out.append(g.pop(0))
+    return out
+
+
+def schedule(plan: list[Settings], runs: list[list[Settings]]) -> list[tuple[str, int]]:
+    """The order of a study's tasks: ``("build", i)`` for ``plan[i]`` and ``("runs", j)``
+    for the task of runs ``runs[j]`` (a batch, or one run).
+
+    First the first build of every dynamics group (:func:`_dynamics`; costliest group
+    first), so that each library shared within a group starts compiling at once; then,
+    group by group from the cheapest, the group's other builds and its runs. A worker
+    done with the cheap groups' builds runs their runs while the costly group's shared
+    library compiles, instead of waiting on its lock with a build of the same group;
+    runs of a group not in the plan (built already) come first.
+    """
+    key = {}
+    for i, c in enumerate(plan):
+        key.setdefault(_dynamics(c), []).append(i)
+    groups = sorted(key.values(), key=lambda g: _cost(plan[g[0]]))  # costliest first
+    out = [("build", g[0]) for g in groups]
+    by_group: dict = {}
+    for j, r in enumerate(runs):
+        by_group.setdefault(_dynamics(r[0]), []).append(j)
+    done = set(key)
+    out += [("runs", j) for k, js in by_group.items() if k not in done for j in js]
+    for g in reversed(groups):  # the cheapest group first
+        k = _dynamics(plan[g[0]])
+        out += [("build", i) for i in g[1:]] + [("runs", j) for j in by_group.get(k, [])]
     return out
 
 

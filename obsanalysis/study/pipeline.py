@@ -168,9 +168,10 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
         builds_.announce(plan, workers, bar)
     # runs of one build in lockstep, a batch a task (study/batches.py)
     groups = batches_.batches([c for c, _ in todo], workers)
-    tasks = [("build", c) for c in plan] + [
-        ("run", todo[g[0]][0]) if len(g) == 1 else ("batch", [todo[i][0] for i in g])
-        for g in groups]
+    order = builds_.schedule(plan, [[todo[i][0] for i in g] for g in groups])
+    tasks = [("build", plan[i]) if kind == "build" else
+             ("run", todo[groups[i][0]][0]) if len(groups[i]) == 1 else
+             ("batch", [todo[j][0] for j in groups[i]]) for kind, i in order]
     t0 = time.perf_counter()
 
     def finished(j, result, err):
@@ -189,10 +190,11 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
     try:
         for i, result, err in execute(tasks, worker=run_task, jobs=jobs,
                                       scheduler=scheduler, client=client):
-            if i < len(plan):
-                builds.append(builds_.record(plan[i], result, err, bar))
+            kind, n = order[i]
+            if kind == "build":
+                builds.append(builds_.record(plan[n], result, err, bar))
                 continue
-            g = groups[i - len(plan)]
+            g = groups[n]
             if len(g) == 1:
                 finished(g[0], result, err)
                 continue
