@@ -197,8 +197,11 @@ def test_a_one_time_compile_is_announced(tmp_path, monkeypatch, capsys):
 
 def test_the_build_phase_builds_each_distinct_setup_once_costliest_first(tmp_path,
                                                                          monkeypatch):
-    """The fish's builds first, builds that share the stage Hessian apart; what the
-    compile cache has (a recorded build whose libraries are intact) is not rebuilt."""
+    """The fish's builds first, builds that share the stage Hessian (every fish build,
+    whatever its step) apart; what the compile cache has (a recorded build whose
+    libraries are intact) is not rebuilt. The tasks: the first build of each model, then
+    the cheap model's runs before the fish's other builds (a worker runs them while the
+    shared library compiles, instead of waiting on its lock)."""
     from obsanalysis.nmpc import cache
     from obsanalysis.runtime import closed_loop as cl
     from obsanalysis.study import builds
@@ -211,8 +214,14 @@ def test_the_build_phase_builds_each_distinct_setup_once_costliest_first(tmp_pat
     slow = fish[0].replace(dt=0.2, horizon=1.0)
     plan = builds.build_plan(uni + fish + [slow])
     got = [(c.scenario.model, c.nmpc.metric, c.simulation.dt) for c in plan]
-    assert got == [("fish", "O1", fish[0].simulation.dt), ("fish", "O1", 0.2),
-                   ("unicycle", "O1", 0.2), ("fish", "O2", fish[0].simulation.dt)]
+    assert got == [("fish", "O1", fish[0].simulation.dt), ("unicycle", "O1", 0.2),
+                   ("fish", "O2", fish[0].simulation.dt), ("fish", "O1", 0.2)]
+    runs = [[uni[0], uni[1]], [fish[0]], [slow]]
+    order = builds.schedule(plan, runs)
+    assert order[:2] == [("build", 0), ("build", 1)]  # the first of each model
+    assert order.index(("runs", 0)) < order.index(("build", 2)) < order.index(("runs", 1))
+    assert sorted(order) == sorted([("build", i) for i in range(4)]
+                                   + [("runs", j) for j in range(3)])
     run = cl.resolve(uni[0])
     key = cl._build_key(run.settings) + cl.__version__
     cache.record_build(key, [])  # a build that compiles nothing
