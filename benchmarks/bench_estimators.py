@@ -72,7 +72,9 @@ def run(seeds=(0, 1), duration=120.0, repeats=3, windows=(5, 10, 20), model="uni
     rows = [_row(name, outs[name], ref) for name, _ in kinds]
     return {"case": f"{model} {target} {metric} alpha={alpha:g}, seeds {list(seeds)}, "
                     f"{duration:g} s", "repeats": repeats,
-            "ekf_in_the_loop_median_ms": float(np.median(loop_ms)), "rows": rows}
+            # None: the EKF's closed loop took the compiled step (not timed apart)
+            "ekf_in_the_loop_median_ms": None if None in loop_ms else float(np.median(loop_ms)),
+            "rows": rows}
 
 
 def _table(res: dict) -> str:

@@ -280,7 +280,10 @@ def test_each_estimator_runs_the_loop_and_records_the_same_fields(unicycle_runs)
     base = unicycle_runs["ekf"]
     for kind, r in unicycle_runs.items():
         s, a = r.summary, r.trajectory
-        assert s["estimator"]["kind"] == kind and s["estimator"]["median_ms"] > 0
+        ms = s["estimator"]["median_ms"]
+        assert s["estimator"]["kind"] == kind
+        # the EKF's run takes the compiled step, where the filter is not timed apart
+        assert ms is None if kind == "ekf" else ms > 0
         assert set(a) == set(base.trajectory)
         K1 = a["t"].size
         for k in ("x_est", "P", "nees_full", "y", "y_pred", "innovations", "estimator_ok"):

@@ -694,8 +694,10 @@ def _ekf_record(sens, nees_full, healthy) -> dict:
 
 def _timing(ms) -> dict:
     """Median, 95th percentile and mean of the estimator's milliseconds per step
-    (update and prediction)."""
+    (update and prediction); None where it was not timed apart (the compiled step)."""
     v = np.asarray(ms, float)
+    if not np.isfinite(v).all():
+        return {"median_ms": None, "p95_ms": None, "mean_ms": None}
     return {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95)),
             "mean_ms": float(v.mean())}
 

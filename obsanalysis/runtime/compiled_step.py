@@ -292,13 +292,9 @@ def run(runs, b, setups, traces) -> list:
                                                 sq._out["iter"], sq.decrease_tol))
     for k in range(K + 1):
         e_in[:] = rows[k]
-        t1 = time.perf_counter()
         ev()
-        share = 1e3 * (time.perf_counter() - t1) / B  # the step's time, per run
         record[k] = rec_out
         state[:] = s_next
-        for tr in traces:
-            tr.estimator_ms[k] = share
         if k == K:
             break
         for r in range(B):
@@ -340,6 +336,8 @@ def run(runs, b, setups, traces) -> list:
             _record(tr, k, res)
     for r, tr in enumerate(traces):
         _fill(tr, record[:, r], R, K)
+        # the filter ran inside the step's one call, with the plant: not timed apart
+        tr.estimator_ms[:] = np.nan
     return bt.nmpcs
 
 

@@ -80,7 +80,8 @@ def _stats(summaries: list[dict]) -> dict:
     mean = [s["estimation_error"]["mean"] for s in summaries]
     mx = [s["estimation_error"]["max"] for s in summaries]
     nees = [s["ekf"]["nees_mean"] for s in summaries if s["ekf"].get("nees_mean") is not None]
-    ms = [s["estimator"]["median_ms"] for s in summaries if "estimator" in s]
+    ms = [s["estimator"]["median_ms"] for s in summaries
+          if s.get("estimator", {}).get("median_ms") is not None]  # None: not timed apart
     fb = [s["estimator"].get("fallbacks") for s in summaries
           if s.get("estimator", {}).get("fallbacks") is not None]
     return {"runs": n, "diverged": k, "fraction": k / n if n else None, "wilson95": [lo, hi],
