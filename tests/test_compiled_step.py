@@ -171,3 +171,40 @@ def test_a_batch_runs_mixed_builds_and_unsupported_runs_alone():
     for c, got in zip(cs, out):
         _same_run(got, closed_loop.simulate(c))
     assert isinstance(out[-1], Exception) and "x0" in str(out[-1])
+
+
+def test_a_filter_that_fails_mid_run_fails_alike_in_both_loops(monkeypatch):
+    """A measurement that is not a number at step 20: the filter turns unhealthy there,
+    stops predicting and updating, every later solve starts from a non-finite state (the
+    shifted plan) and the run ends in the same error; up to it both loops kept the same
+    rows (the health flags, the estimates, the inputs, the attempts)."""
+    from obsanalysis.errors import SolverError
+
+    c = run_settings("unicycle", "static", "O1", duration=8.0)
+    real = closed_loop._Setup.__init__
+
+    def poisoned(self, run, b):
+        real(self, run, b)
+        self.noise_y = self.noise_y.copy()
+        self.noise_y[20, 0] = np.nan
+
+    monkeypatch.setattr(closed_loop._Setup, "__init__", poisoned)
+    kept = []
+    summarise = closed_loop.summarise
+
+    def keep(run, b, su, tr, *a, **k):
+        kept.append(tr)
+        return summarise(run, b, su, tr, *a, **k)
+
+    monkeypatch.setattr(closed_loop, "summarise", keep)
+    for flag in (True, False):
+        monkeypatch.setattr(closed_loop, "COMPILED_STEP", flag)
+        with pytest.raises(SolverError, match="finite numbers"):
+            closed_loop.simulate(c)
+    fast, slow = kept
+    assert fast.healthy[:20].all() and not fast.healthy[20:].any()
+    assert fast.ran[20:].tolist() == ["shifted-plan"] * (fast.K - 20)
+    for k in ("x", "y", "xo", "z", "P", "updated", "healthy", "u", "solver_ok", "ran",
+              "iterations", "retried"):
+        assert np.array_equal(getattr(fast, k), getattr(slow, k), equal_nan=k in (
+            "x", "y", "xo", "z", "P", "u")), k
