@@ -21,6 +21,12 @@ and multipliers are written back; the first solve's cost scales, O4's prior from
 filter. A run is bit-identical to the same run through the Python loop
 (``tests/test_compiled_step.py``).
 
+:func:`run` drives a batch of runs of one build in lockstep (a study's or sweep's batch,
+:mod:`obsanalysis.study.batches`): the step Function mapped over the batch is one call per
+control step for all of them, each run's solve its own (a forked controller and solver,
+bound to the run's rows), so every run gets the numbers it gets alone
+(``tests/test_compiled_step.py``, ``tests/test_batches.py``).
+
 Runs it does not take (:func:`supports`): another estimator than the EKF, a plant hook or
 a supervisor (the fish), primary solvers that can hang (FATROP; they need the watchdog,
 :mod:`obsanalysis.nmpc.watchdog`) and controllers whose ``solve`` was replaced (a
