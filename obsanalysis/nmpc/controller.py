@@ -86,10 +86,10 @@ class NMPC:
     du_min : array_like, optional
         The lower rate bound (per second, at most 0) where it is not ``-du_max``
         (asymmetric ``input_rate_limits``).
-    substeps : int, optional
-        The RK4 sub-steps of ``F`` when it is ``rk4_step(mf.f, dt, substeps)``
-        (:mod:`obsanalysis.runtime.dynamics`): code generated for the dynamics then serves
-        every ``dt`` (:class:`~.problem.Problem` ``step``).
+    F_dt : casadi.Function, optional
+        ``F`` with the step length as its last parameter, ``F_dt(x, u, [p; dt]) = F(x, u,
+        p)`` (:func:`obsanalysis.runtime.dynamics.rk4_step_dt`): code generated for the
+        dynamics then serves every ``dt`` (:class:`~.problem.Problem` ``step``).
     ekf, Q, R, h
         For O3 (planned covariance) and O4 (Gramian of ``h``).
     max_iter, tol : int, float
@@ -121,7 +121,7 @@ class NMPC:
                  max_iter: int = 100, tol: float = 1e-6, solver: str = DEFAULT_SOLVER,
                  fixed_p=None, timeout: float | None = None, time_limit: float | None = None,
                  h=None, info=None, normalise: str = "none", prior: str = "none",
-                 costs=None, du_min=None, substeps: int | None = None):
+                 costs=None, du_min=None, F_dt: ca.Function | None = None):
         if solver not in SOLVERS:
             raise ConfigError(f"unknown NMPC solver {solver!r}: choose {', '.join(SOLVERS)}")
         kinds = presets.primary(solver, metric, mf.nx, isolated=timeout is not None, N=N,
@@ -142,7 +142,7 @@ class NMPC:
         self.du_lo = -self.du if du_min is None else np.asarray(du_min, float) * dt
         self.problem = Problem(F, mf, metric, N, self.du, ekf, Q, R, h, info,
                                normalise != "none", prior, costs, du_lo=self.du_lo,
-                               step=None if substeps is None else (float(dt), int(substeps)))
+                               step=None if F_dt is None else (F_dt, float(dt)))
         self.layout = self.problem.layout
         nlp = single_shooting(self.problem)
         self._objective = None

@@ -273,9 +273,9 @@ class Problem:
         The lower rate bound per step (``u_k - u_{k-1} >= du_lo``, at most 0); ``-du`` if
         None (symmetric rate bounds).
     step : tuple, optional
-        ``(dt, substeps)`` of ``F`` when it is :func:`~obsanalysis.runtime.dynamics.rk4_step`
-        of ``mf.f``: the stage Hessian is then compiled once for every ``dt``
-        (:func:`~.solvers.sqp.make_stages`).
+        ``(F_dt, dt)``: ``F`` with the step length as its last parameter and that length
+        (``F_dt(x, u, [p; dt]) = F(x, u, p)``): the stage Hessian is then compiled once
+        for every ``dt`` (:func:`~.solvers.sqp.make_stages`).
     """
 
     F: ca.Function

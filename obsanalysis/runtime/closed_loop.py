@@ -38,7 +38,7 @@ from ..nmpc.problem import StageCosts
 from ..nmpc.watchdog import drive
 from ..settings import ASSUMPTIONS, Settings
 from . import compiled_step
-from .dynamics import rk4_step
+from .dynamics import rk4_step, rk4_step_dt
 from .ekf import ekf_functions
 from .estimator import describe, estimator_functions, make_estimator
 from .fastcall import FastFunction
@@ -285,7 +285,7 @@ def build(run: Run) -> Built:
                 fixed_p=fixed_p, timeout=n.solver_timeout, time_limit=n.solve_time_limit,
                 h=sens.h, info=info, normalise=n.normalise,
                 prior=n.gramian_prior, costs=costs if costs.active else None,
-                du_min=du_lo, substeps=c.ekf.predict_substeps)
+                du_min=du_lo, F_dt=rk4_step_dt(mf.f, c.ekf.predict_substeps))
     if nmpc.note:  # auto left its usual pick (a long horizon): said once per build
         print(f"note: {nmpc.note}", file=sys.stderr, flush=True)
     b = Built(mf, F_pred, F_plant, sens, ekf, nmpc, model, vel_idx, estimator)

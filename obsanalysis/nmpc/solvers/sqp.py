@@ -41,7 +41,6 @@ import casadi as ca
 import numpy as np
 
 from ...errors import ConfigError
-from ...runtime.dynamics import rk4_step_dt
 from ..cache import compile_cached, generate_to, library_intact, load
 from ..derivatives import _fold, convexified, gauss_newton, rollout_gradient, stage_hessian
 
@@ -613,8 +612,7 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
     # and with the step length a parameter (pb.step) so do builds of every dt
     Fh, dt = F, None
     if pb.step is not None:
-        dt, substeps = pb.step
-        Fh = rk4_step_dt(pb.mf.f, substeps)
+        Fh, dt = pb.step
         if fixed_p is not None:
             Fh = _fold(Fh, 2, np.append(np.asarray(fixed_p, float), np.nan))
     hess = stage_hessian(Fh, "stage_hess_" + hashlib.sha256(
