@@ -24,16 +24,12 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from .checkout import checkout_env
 
 
 def _run(root: Path | None, tmp: Path, tag: str) -> dict:
-    env = dict(os.environ)
     cache, out = tmp / f"cache-{tag}", tmp / f"report-{tag}"
-    env["OBSANALYSIS_CACHE"] = str(cache)
-    cwd = str(ROOT)
-    if root is not None:  # the other checkout's package first on the path
-        env["PYTHONPATH"], cwd = str(root), str(root)
+    env, cwd = checkout_env(root, OBSANALYSIS_CACHE=str(cache))
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     load = os.getloadavg()[0]
     t0 = time.perf_counter()

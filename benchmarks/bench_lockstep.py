@@ -32,7 +32,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from .checkout import ROOT, checkout_env
 
 
 def _command(what: str, out: Path, seeds: int) -> list[str]:
@@ -54,12 +54,9 @@ sys.exit(main(sys.argv[2:]))
 
 
 def _timed(args: list[str], root: Path | None, batched: bool) -> float:
-    env = dict(os.environ)
     code = CHILD if root is None else \
         "import sys\nfrom obsanalysis.cli import main\nsys.exit(main(sys.argv[2:]))\n"
-    cwd = str(ROOT)
-    if root is not None:  # the other checkout's package first on the path
-        env["PYTHONPATH"], cwd = str(root), str(root)
+    env, cwd = checkout_env(root)
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-c", code, "1" if batched else "0", *args], env=env,
                    cwd=cwd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -29,6 +29,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from .checkout import checkout_env
+
 CHILD = r'''
 import json, sys
 import numpy as np
@@ -46,11 +48,7 @@ print(json.dumps({"wall_s": s["wall_time_s"], "solve_s": float(np.sum(a["solve_m
 
 
 def _child(metric: str, compiled: bool, root: Path | None) -> dict:
-    env = dict(os.environ)
-    cwd = None
-    if root is not None:  # the other checkout's package first on the path
-        env["PYTHONPATH"] = str(root)
-        cwd = str(root)
+    env, cwd = checkout_env(root)
     out = subprocess.run([sys.executable, "-c", CHILD, metric, "1" if compiled else "0"],
                          capture_output=True, text=True, env=env, cwd=cwd, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
