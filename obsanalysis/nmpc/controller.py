@@ -375,11 +375,7 @@ class NMPC:
             const, block = self._fixed_block
             if not np.array_equal(np.asarray(p_stage, float)[const], block):
                 raise ValueError("p_stage changes parameters this NMPC was built constant")
-        lo = self.u_lo if u_lo is None else np.maximum(self.u_lo, u_lo)
-        hi = self.u_hi if u_hi is None else np.minimum(self.u_hi, u_hi)
-        # never tighter than what the rate bounds let the first input reach (feasibility)
-        lo, hi = np.minimum(lo, u_prev + self.du), np.maximum(hi, u_prev + self.du_lo)
-        self.lbx, self.ubx = self._tile(lo), self._tile(hi)
+        lo, hi = self.prepare_bounds(u_prev, u_lo, u_hi)
         if self._plan is None:
             guess = self._tile(np.clip(u_prev, lo, hi))
         else:
@@ -394,6 +390,16 @@ class NMPC:
                                      ubg=self.ubg, lam_x0=self._shift(self._lam_x),
                                      lam_g0=self._shift(self._lam_g))
         return self.solve_prepared(args, u_prev)
+
+    def prepare_bounds(self, u_prev, u_lo=None, u_hi=None) -> tuple[np.ndarray, np.ndarray]:
+        """The first input's bounds ``(lo, hi)`` of a solve from ``u_prev`` (tightened by
+        ``u_lo``, ``u_hi`` where given), set as every stage's (``lbx``, ``ubx``)."""
+        lo = self.u_lo if u_lo is None else np.maximum(self.u_lo, u_lo)
+        hi = self.u_hi if u_hi is None else np.minimum(self.u_hi, u_hi)
+        # never tighter than what the rate bounds let the first input reach (feasibility)
+        lo, hi = np.minimum(lo, u_prev + self.du), np.maximum(hi, u_prev + self.du_lo)
+        self.lbx, self.ubx = self._tile(lo), self._tile(hi)
+        return lo, hi
 
     def cost_weights(self, x0, u_prev, alpha: float, p_stage, P0, J0, lo, hi, plan):
         """The cost's weights as the NLP parameter takes them: ``alpha``, or with a

@@ -361,9 +361,7 @@ def _not_finite(n, record, k, u_at, u0, u_prev, solver_out):
     """The step :meth:`NMPC.solve` takes from a non-finite start: the shifted plan, with
     the bounds of the last solve it prepared (that of step ``k - 1``)."""
     if k:
-        up = record[k - 1, u_at] if k >= 2 else u0  # that solve's u_prev
-        lo, hi = np.minimum(n.u_lo, up + n.du), np.maximum(n.u_hi, up + n.du_lo)
-        n.lbx, n.ubx = n._tile(lo), n._tile(hi)
+        n.prepare_bounds(record[k - 1, u_at] if k >= 2 else u0)  # that solve's u_prev
     n._plan = solver_out["x"].copy() if k else None  # the last plan applied
     return n._fallback(u_prev, 0, 0.0, "not solved: non-finite state or covariance")
 
