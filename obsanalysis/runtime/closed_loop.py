@@ -383,9 +383,7 @@ def simulate(config: Settings | Run) -> tuple[dict, dict]:
     waited = time.perf_counter()
     with _RUNNING:  # one run at a time per process, whichever thread asks (_RUNNING)
         wall0 += time.perf_counter() - waited  # its wall time leaves out the wait for a turn
-        fresh = _build_key(run.settings, run.plant) not in _BUILT
-        b = build(run)
-        compile_s = float(b.nmpc.compile_time_s) if fresh else 0.0
+        b, compile_s = _build_timed(run)
         if COMPILED_STEP and compiled_step.supports(run, b):
             (summary, arrays), = _lockstep([run], b)
         else:
@@ -401,6 +399,14 @@ def simulate(config: Settings | Run) -> tuple[dict, dict]:
     summary["compile_time_s"] = compile_s
     summary["wall_time_s"] = max(0.0, time.perf_counter() - wall0 - compile_s)
     return summary, arrays
+
+
+def _build_timed(run: Run) -> tuple[Built, float]:
+    """:func:`build` of ``run`` and the seconds it compiled (0 when the build was
+    reused: the process built it before)."""
+    fresh = _build_key(run.settings, run.plant) not in _BUILT
+    b = build(run)
+    return b, float(b.nmpc.compile_time_s) if fresh else 0.0
 
 
 def _lockstep(runs: list, b: Built) -> list:
@@ -445,10 +451,7 @@ def simulate_batch(configs: list) -> list:
     for members in groups.values():
         t0 = time.perf_counter()
         with _RUNNING:
-            key = _build_key(members[0][1].settings, members[0][1].plant)
-            fresh = key not in _BUILT
-            b = build(members[0][1])
-            compile_s = float(b.nmpc.compile_time_s) if fresh else 0.0
+            b, compile_s = _build_timed(members[0][1])
             batch = len(members) > 1 and COMPILED_STEP and all(
                 compiled_step.supports(r, b) for _, r in members)
             results = _lockstep([r for _, r in members], b) if batch else None
@@ -458,6 +461,10 @@ def simulate_batch(configs: list) -> list:
                     out[i] = simulate(r)
                 except Exception as e:  # noqa: BLE001 - recorded per run
                     out[i] = e
+                    continue
+                # the build above compiled what the first run would have: it is its time
+                out[i][0]["compile_time_s"] += compile_s
+                compile_s = 0.0
             continue
         wall = max(0.0, time.perf_counter() - t0 - compile_s) / len(members)
         for j, ((i, _), res) in enumerate(zip(members, results)):
