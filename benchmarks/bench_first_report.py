@@ -8,7 +8,8 @@ empty run cache), in a fresh process. Paths, interleaved repeat by repeat: ``tod
 checkout) and, with ``--baseline DIR``, the package of another checkout (a ``git
 worktree`` of an earlier commit). Per path: wall time, the process tree's CPU time (user +
 sys, steadier on a shared machine), the libraries compiled, the load average before and
-after, and the ratio to the baseline. No timing is asserted anywhere: this is a
+after, when each phase's last progress line came (:func:`timeline`), and the ratio to
+the baseline. No timing is asserted anywhere: this is a
 measurement.
 """
 
@@ -33,17 +34,39 @@ def _run(root: Path | None, tmp: Path, tag: str) -> dict:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "obsanalysis", "report", "--out", str(out)],
-                       env=env, cwd=cwd, capture_output=True, text=True)
+    p = subprocess.Popen([sys.executable, "-m", "obsanalysis", "report", "--out", str(out)],
+                         env=env, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         text=True)
+    lines = [(time.perf_counter() - t0, line.rstrip()) for line in p.stderr]
+    rc = p.wait()
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    if p.returncode != 0:
-        raise SystemExit(f"{tag}: exit {p.returncode}: {p.stderr.strip().splitlines()[-1:]}")
+    if rc != 0:
+        raise SystemExit(f"{tag}: exit {rc}: {[x for _, x in lines][-1:]}")
     libs = sorted(x.name for x in (cache / "nmpc").glob("*.so")) if (cache / "nmpc").is_dir() \
         else []
     return {"wall_s": wall, "cpu_s": (after.ru_utime - before.ru_utime)
             + (after.ru_stime - before.ru_stime), "libraries": libs,
-            "load_before": load, "load_after": os.getloadavg()[0]}
+            "load_before": load, "load_after": os.getloadavg()[0],
+            "timeline_s": timeline(lines)}
+
+
+PHASES = (("builds", "built "), ("unicycle runs", "unicycle "), ("fish runs", "fish "),
+          ("figures", "figure"), ("PDF", "PDF"))
+"""Phases of the report's progress lines (``[i/N] text``): the last line of each, by its
+text's start (a build's line starts ``built``; a run's with its model)."""
+
+
+def timeline(lines) -> dict:
+    """When (s from the start) the last progress line of each of :data:`PHASES` came,
+    from the report's own stderr lines ``[(t, line)]``."""
+    out = {}
+    for t, line in lines:
+        text = line.split("] ", 1)[1] if line.startswith("[") and "] " in line else line
+        for name, start in PHASES:
+            if text.startswith(start):
+                out[name] = round(t, 1)
+    return out
 
 
 def main(argv=None) -> int:
@@ -62,7 +85,8 @@ def main(argv=None) -> int:
                 runs[p].append(r)
                 print(f"{p}: {r['wall_s']:.0f} s wall, {r['cpu_s']:.0f} s CPU, "
                       f"{len(r['libraries'])} libraries, load {r['load_before']:.1f} -> "
-                      f"{r['load_after']:.1f}", flush=True)
+                      f"{r['load_after']:.1f}; last line of each phase at "
+                      f"{r['timeline_s']} s", flush=True)
     out = {"cores": os.cpu_count(), "runs": runs}
     if a.baseline:
         import statistics

@@ -62,6 +62,25 @@ BACKTRACK = (0.5, 0.25, 0.125, 0.0625)
 """The step multipliers the compiled SQP on CasADi's own derivatives (``sqp``) tries when a
 full QP step does not lower the objective (:func:`_backtracked`)."""
 
+QP_PRIMAL_TOL = 1e-10
+"""DAQP's primal tolerance in ``sqp``: a tenth of :data:`VIOL_TOL`. At DAQP's default
+(1e-6) a QP whose solution sits on a bound may return it up to 1e-6 outside, every step
+afresh, and the SQP, which accepts iterates only within :data:`VIOL_TOL`, then ran all
+its steps unaccepted: on the unicycle's O1 at alpha 0 (16 seeds, 60 s) 19 solves went to
+IPOPT that way, none with this tolerance."""
+
+SQP_LOOP = {"backtrack": BACKTRACK, "active_rho": 10.0, "qp_primal_tol": QP_PRIMAL_TOL}
+"""The :func:`sqp_function` options of ``sqp``. ``active_rho`` (:func:`_augmented`), as in
+:data:`STAGES_LOOP`: where the convexification of an indefinite Hessian also changed the
+curvature along the active set, the unicycle's O1 solves converged linearly, many of
+them not within :data:`ITERATIONS` steps. On O1 (16 seeds each at alpha 0, 0.25, 0.5,
+0.75, 1; 60 s runs) the mean SQP steps a solve fell from 2.7-6.6 to 2.2-4.7, the solves
+resumed (:class:`Resumed`) from 652 to 107 and those handed to IPOPT from 138 to 73
+(``python -m benchmarks.bench_fallbacks``, ``benchmarks/results_fallbacks.json``). What
+remains is mostly at alpha 1, where a plan creeps along a direction of nearly constant
+slope (steps of about 4e-5 a step); extrapolating along the steps (``extrapolate``)
+halved the iterations there but sent more solves to IPOPT at alpha 0.75."""
+
 RESUME_ROUNDS = 3
 """A solve that ran its :data:`ITERATIONS` steps unaccepted is resumed from where it
 stopped (its iterate and multipliers) up to this many more times before IPOPT is asked
@@ -166,19 +185,22 @@ def _extrapolated(objective, U, d, P, lo, hi, D, off, lbg, ubg, factors):
     return U + t_best * d
 
 
-def _backtracked(objective, U, d, Un, f0, P, factors):
+def _backtracked(objective, U, d, Un, f0, P, factors, feasible):
     """``Un`` (the step's iterate) when it lowers the objective below ``f0`` (its value
-    at ``U``), else ``U + t d`` with ``t`` the best of ``factors`` (all below 1) by the
-    objective: a short-circuit switch, so a step that descends costs one evaluation
-    more and nothing else. Shorter steps stay inside the (linear) constraints, which
-    ``U`` and ``U + d`` satisfy.
+    at ``U``) or ``U`` is not ``feasible``, else ``U + t d`` with ``t`` the best of
+    ``factors`` (all below 1) by the objective: a short-circuit switch, so a step that
+    descends costs one evaluation more and nothing else. Shorter steps stay inside the
+    (linear) constraints when ``U`` and ``U + d`` satisfy them; from an infeasible ``U``
+    they do not (the full step is what restores feasibility: backtracking from there kept
+    every iterate of some unicycle solves outside a rate bound for all
+    :data:`ITERATIONS` steps, and IPOPT solved them).
 
     Without it, the full QP steps can cycle where the convexified model overestimates
     how far to go: on the unicycle's O1 at alpha 0.95 (seed 0, 300 steps) a fifth of the
     solves ran their :data:`ITERATIONS` steps between two iterates of the same objective
     (predicted decrease 2-30 %), and every resumed round returned to them."""
     f_full = objective(Un, P)
-    no_descent = ca.logic_not(f_full <= f0)  # NaN too
+    no_descent = ca.logic_and(ca.logic_not(f_full <= f0), feasible)  # NaN too
 
     def shorter(U, d, P):
         t_best, f_best = ca.MX(factors[0]), objective(U + factors[0] * d, P)
@@ -235,7 +257,7 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
                  extrapolate=(), scaled: bool = False, viol_tol: float = VIOL_TOL,
                  push: float = 0.0, active_rho: float = 0.0,
                  reuse: bool = False, rate_guard: bool = False,
-                 backtrack=()) -> ca.Function:
+                 backtrack=(), qp_primal_tol: float | None = None) -> ca.Function:
     """The SQP loop as one Function ``(x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0, tol) ->
     (x, f, lam_x, lam_g, step, rel, iter)``.
 
@@ -257,9 +279,9 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
     ``push`` (with ``gradient``): the first step starts from the warm start with its
     entries at bounds of negative curvature moved this fraction of their range inside
     (:func:`_pushed`; the first Hessian, taken at the warm start, is kept).
-    ``active_rho`` (with ``gradient``): each step's Hessian is the kept exact one
+    ``active_rho``: each step's Hessian (with ``gradient`` the kept exact one) is
     stiffened along the constraints the previous QP had active (:func:`_augmented`)
-    before it is convexified, instead of convexified once.
+    before it is convexified.
     ``reuse`` (with ``gradient``): two more inputs, ``H0`` (n x n) and ``fresh``, and one
     more output, ``H``: the first step takes the exact Hessian only where ``fresh`` is
     nonzero (a CasADi switch: otherwise the oracle, the dominant cost, is not evaluated)
@@ -269,6 +291,7 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
     as with a kept Hessian far from the current one, is not accepted early).
     ``backtrack``: step multipliers below 1 tried, the best by the objective kept, when
     the full step does not lower the objective (:func:`_backtracked`).
+    ``qp_primal_tol``: DAQP's primal feasibility tolerance (None: DAQP's default, 1e-6).
     ``name`` must be a C identifier.
     """
     U, P, g = nlp["x"], nlp["p"], nlp["g"]
@@ -291,7 +314,9 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
     D = ca.DM(ca.evalf(D))
     g0 = ca.Function(f"{name}_g0", [P], [ca.substitute(g, U, ca.DM.zeros(n))])
     qp = ca.conic(f"{name}_qp", "daqp", {"h": ca.Sparsity.dense(n, n), "a": D.sparsity()},
-                  {"error_on_fail": False})
+                  {"error_on_fail": False,
+                   **({} if qp_primal_tol is None else
+                      {"daqp": {"primal_tol": float(qp_primal_tol)}})})
     sizes = (("x0", n), ("p", P.numel()), ("lbx", n), ("ubx", n), ("lbg", m), ("ubg", m),
              ("lam_x0", n), ("lam_g0", m))
     ins = [ca.MX.sym(k, s) for k, s in sizes]
@@ -304,6 +329,10 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
     sU, sP, slbx, subx, slbg, subg, slx, slg, soff, sstep, srel = S
     Dm = ca.MX(D)
 
+    def violation(Ui, DUi):
+        """How far ``Ui`` (with ``DUi = D Ui + off``) is outside the linear constraints."""
+        return ca.mmax(ca.vertcat(slbx - Ui, Ui - subx, slbg - DUi, DUi - subg, 0))
+
     def step(fk, gk, Hm, Uc=sU):
         """One QP step from ``Uc`` (the state's iterate unless the first step moved it)."""
         DU = ca.mtimes(Dm, Uc) + soff
@@ -314,12 +343,14 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
             Un = _extrapolated(objective, Uc, r["x"], sP, slbx, subx, Dm, soff, slbg, subg,
                                extrapolate)
         if backtrack:
-            Un = _backtracked(objective, Uc, r["x"], Un, fk, sP, backtrack)
-        DUn = ca.mtimes(Dm, Un) + soff
+            # only from a feasible iterate: from one outside the constraints (a warm start
+            # off a rate bound) a shorter step stays outside, and the full step is the repair
+            Un = _backtracked(objective, Uc, r["x"], Un, fk, sP, backtrack,
+                              violation(Uc, DU) <= viol_tol)
         # how far the new iterate is outside the (linear) constraints: DAQP, warm-started,
         # now and then returns a step that violates a rate bound by ~1e-4 with a tiny
         # predicted decrease; the next QP, whose constraints are exact, repairs it
-        viol = ca.mmax(ca.vertcat(slbx - Un, Un - subx, slbg - DUn, DUn - subg, 0))
+        viol = violation(Un, ca.mtimes(Dm, Un) + soff)
         # the decrease is made non-acceptable (+inf) while the iterate is infeasible
         rel = (-r["cost"] / ca.fmax(ca.fabs(fk), 1e-12)
                + ca.if_else(viol > viol_tol, ca.inf, 0))
@@ -338,7 +369,7 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
 
     fk, gk, Hk = oracle(sU, sP)
     if gradient is None:
-        first = advance = ca.Function(f"{name}_step", S, step(fk, gk, convex(Hk)))
+        first = advance = ca.Function(f"{name}_step", S, step(fk, gk, model(Hk)))
         kept = []
     else:  # the first step's Hessian is carried through the chord steps
         f1, g1, H1, extra = fk, gk, Hk, []
@@ -668,5 +699,5 @@ def primary(name: str, build) -> tuple[SQPSolver, bool]:
     if name in ("sqp", "rti"):
         if name == "rti":
             return SQPSolver(build.nlp, iterations=1), True
-        return SQPSolver(build.nlp, iterations=ITERATIONS, backtrack=BACKTRACK), True
+        return SQPSolver(build.nlp, iterations=ITERATIONS, **SQP_LOOP), True
     return make_stages(build.problem, build.nlp, build.fixed_p), True

@@ -1,0 +1,97 @@
+"""How often the SQP's solves fall back, per alpha, today against another checkout.
+
+``python -m benchmarks.bench_fallbacks [--metric O1] [--alphas 0,0.25,0.5,0.75,1]
+[--seeds 16] [--duration 60] [--baseline DIR] [--json FILE]``
+
+The sweep's own runs (:func:`obsanalysis.study.sweep.sweep_configs`: the unicycle, static
+target, ``solver = "auto"``): per alpha, ``--seeds`` runs advanced in lockstep
+(:func:`obsanalysis.runtime.closed_loop.simulate_batch`), after one warm-up run that
+compiles. Per alpha and checkout: the solves by the attempt that decided them
+(``solver_ran``: ``sqp``, ``sqp-resumed``, ``ipopt``, the shifted plan), the mean SQP
+steps a solve, the seconds of solving and of the whole run per run, and the mean tracking
+and estimation errors. Each checkout runs in a child process (``--baseline``: a ``git
+worktree`` of an earlier commit, :mod:`benchmarks.checkout`), the alphas interleaved.
+No timing is asserted anywhere: this is a measurement.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from .checkout import checkout_env
+
+CHILD = r'''
+import collections, json, sys, time
+import numpy as np
+from obsanalysis.runtime.closed_loop import simulate_batch
+from obsanalysis.study.sweep import sweep_configs
+metric, alpha = sys.argv[1], float(sys.argv[2])
+seeds, duration = int(sys.argv[3]), float(sys.argv[4])
+cs = sweep_configs("unicycle", "static", metric, [alpha], seeds, {}, duration=duration)
+simulate_batch(cs[:1])  # compile and warm up
+t = time.perf_counter()
+out = simulate_batch(cs)
+wall = time.perf_counter() - t
+ok = [r for r in out if isinstance(r, tuple)]
+ran = collections.Counter(str(x) for r in ok for x in r[1]["solver_ran"])
+print(json.dumps({
+    "runs": len(ok), "failed": len(out) - len(ok), "ran": dict(ran),
+    "mean_iterations": float(np.mean([r[0]["solver"]["mean_iterations"] for r in ok])),
+    "solve_ms_per_run": float(np.mean([np.sum(r[1]["solve_ms"]) for r in ok])),
+    "wall_ms_per_run": wall / len(cs) * 1e3,
+    "tracking_mean": float(np.mean([r[0]["tracking_error"]["mean"] for r in ok])),
+    "estimation_mean": float(np.mean([r[0]["estimation_error"]["mean"] for r in ok]))}))
+'''
+
+
+def _child(root, metric, alpha, seeds, duration) -> dict:
+    env, cwd = checkout_env(root)
+    out = subprocess.run([sys.executable, "-c", CHILD, metric, str(alpha), str(seeds),
+                          str(duration)], capture_output=True, text=True, env=env, cwd=cwd,
+                         check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--metric", default="O1")
+    ap.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
+    ap.add_argument("--seeds", type=int, default=16)
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--baseline", type=Path, help="another checkout's root (git worktree)")
+    ap.add_argument("--json")
+    a = ap.parse_args(argv)
+    alphas = [float(x) for x in a.alphas.split(",")]
+    paths = {"today": None, **({"baseline": a.baseline.resolve()} if a.baseline else {})}
+    res: dict = {"metric": a.metric, "seeds": a.seeds, "duration_s": a.duration,
+                 "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                 "alphas": {}}
+    for alpha in alphas:
+        row = res["alphas"][str(alpha)] = {}
+        for name, root in paths.items():
+            row[name] = r = _child(root, a.metric, alpha, a.seeds, a.duration)
+            handed = sum(v for k, v in r["ran"].items() if k != "sqp")
+            print(f"alpha {alpha:<5g} {name:<9} not first-SQP {handed:5d}  "
+                  f"ipopt {r['ran'].get('ipopt', 0):4d}  iters {r['mean_iterations']:.2f}  "
+                  f"solve {r['solve_ms_per_run']:6.1f} ms/run  wall "
+                  f"{r['wall_ms_per_run']:6.1f} ms/run  track {r['tracking_mean']:.3f}  "
+                  f"est {r['estimation_mean']:.3f}", flush=True)
+    tot = {n: {k: sum(res["alphas"][str(al)][n]["ran"].get(k, 0) for al in alphas)
+               for k in ("sqp-resumed", "ipopt", "shifted-plan")} for n in paths}
+    res["totals"] = tot
+    for n in paths:
+        res["totals"][n]["wall_ms_per_run"] = sum(
+            res["alphas"][str(al)][n]["wall_ms_per_run"] for al in alphas) / len(alphas)
+    print(json.dumps(res["totals"], indent=1))
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
