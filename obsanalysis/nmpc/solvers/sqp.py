@@ -79,7 +79,9 @@ resumed (:class:`Resumed`) from 652 to 107 and those handed to IPOPT from 138 to
 (``python -m benchmarks.bench_fallbacks``, ``benchmarks/results_fallbacks.json``). What
 remains is mostly at alpha 1, where a plan creeps along a direction of nearly constant
 slope (steps of about 4e-5 a step); extrapolating along the steps (``extrapolate``)
-halved the iterations there but sent more solves to IPOPT at alpha 0.75."""
+halved the iterations there but sent more solves to IPOPT at alpha 0.75; the Jacobi-scaled
+convexification (``scaled``, the fish's) sent fewer, but its plans were worse than IPOPT's
+more often (at alpha 0.75 by up to 6e-3 where these are within 6e-6)."""
 
 RESUME_ROUNDS = 3
 """A solve that ran its :data:`ITERATIONS` steps unaccepted is resumed from where it
