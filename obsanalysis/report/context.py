@@ -76,6 +76,8 @@ class Context:
     pdf: bool = False  # also draw every figure as PDF (``item["pdf"]``, base64)
     on_figure: Callable | None = None  # called with each figure drawn (progress)
     _pending: list = field(default_factory=list, repr=False)
+    _drawn: list = field(default_factory=list, repr=False)  # after draw_figures
+    _pdf_todo: list = field(default_factory=list, repr=False)
 
     def figure(self, caption: str, kind: str, *args, key=None, **kwargs) -> dict:
         """Number a figure ``kind(*args, **kwargs)`` (a function of :mod:`.figures`).
@@ -97,56 +99,99 @@ class Context:
 
         Figures not in the cache are drawn in up to ``jobs`` worker processes (default:
         the number of cores) when there are at least :data:`PARALLEL_MIN` of them, else
-        here; each drawn SVG is written to the cache.
+        here; each drawn SVG is written to the cache. The PDFs of the exports (``pdf``)
+        are not drawn here but by :meth:`draw_pdfs`, which can run beside the report's
+        own PDF: embedding a figure's fonts (Type 42, subset by fontTools) costs about
+        three times drawing its SVG.
         """
         todo = []
         for item, kind, args, kwargs, key in self._pending:
             svg = self.cache.get("figures", key, "svg")
-            pdf = self.cache.get("figures", key, "pdf.b64") if self.pdf else None
-            if F.safe_svg(svg) and (pdf or not self.pdf):  # else drawn again
-                item["src"], item["svg"], item["pdf"] = F.svg_data_uri(svg), svg, pdf
+            item["pdf"] = self.cache.get("figures", key, "pdf.b64") if self.pdf else None
+            if F.safe_svg(svg):  # else drawn again
+                item["src"], item["svg"] = F.svg_data_uri(svg), svg
             else:
                 todo.append((item, kind, args, kwargs, key))
+        self._drawn += self._pending
         self._pending = []
-        for (item, *_rest, key), got in zip(todo, _draw_all(todo, jobs, self.pdf)):
-            svg, pdf = got if self.pdf else (got, None)
+        calls = [(kind, args, kwargs, key[:16]) for _item, kind, args, kwargs, key in todo]
+        for (item, *_rest, key), svg in zip(todo, Started(F.render_svg, calls, jobs).results()):
             self.cache.put("figures", key, svg, "svg")
-            if pdf is not None:
-                self.cache.put("figures", key, pdf, "pdf.b64")
-            item["src"], item["svg"], item["pdf"] = F.svg_data_uri(svg), svg, pdf
+            item["src"], item["svg"] = F.svg_data_uri(svg), svg
             if self.on_figure is not None:
                 self.on_figure(item)
         return {"cached": len(self.figures) - len(todo), "drawn": len(todo)}
+
+    def draw_pdfs(self, jobs: int | None = None, beside: bool = False) -> Started:
+        """Start drawing the export PDFs that the cache lacks (``pdf`` only), in up to
+        ``jobs`` worker processes, after :meth:`draw_figures`; :meth:`put_pdfs` waits for
+        them and files them. ``beside``: this process has work of its own meanwhile (the
+        report's PDF), so one core fewer is used, and a pool even of one worker."""
+        todo = [t for t in self._drawn if self.pdf and not t[0].get("pdf")]
+        self._pdf_todo = todo
+        calls = [(kind, args, kwargs) for _i, kind, args, kwargs, _k in todo]
+        if beside:
+            jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
+            return Started(F.render_pdf, calls, max(1, jobs - 1), pool_of_one=True)
+        return Started(F.render_pdf, calls, jobs)
+
+    def put_pdfs(self, started: Started) -> None:
+        """Wait for :meth:`draw_pdfs`' ``started``, then fill in each figure's ``pdf``
+        (base64) and write it to the cache."""
+        for (item, *_rest, key), pdf in zip(self._pdf_todo, started.results()):
+            self.cache.put("figures", key, pdf, "pdf.b64")
+            item["pdf"] = pdf
 
 
 PARALLEL_MIN = 4  # fewer figures than this are drawn here
 
 
-def _draw_all(todo: list, jobs: int | None, pdf: bool = False) -> list:
-    """SVG text of each ``(item, kind, args, kwargs, key)``, in order, in parallel if worth it.
+class Started:
+    """``fn(*call)`` for each of ``calls``, started at once in up to ``jobs`` worker
+    processes (default: the cores) when there are at least :data:`PARALLEL_MIN` (and
+    ``jobs`` is above 1, or ``pool_of_one``: the caller works meanwhile): :meth:`results`
+    waits for them and gives them in order; :meth:`cancel` drops what has not run.
 
     Workers are forked (they start in milliseconds and need no importable ``__main__``),
-    and only from a single-threaded process, where forking is safe; otherwise, or if
-    no pool can be made, the figures are drawn here.
+    and only from a single-threaded process, where forking is safe; otherwise, or if no
+    pool can be made or it breaks, :meth:`results` computes them here.
     """
-    import multiprocessing as mp
-    import threading
 
-    jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
-    calls = [(kind, args, kwargs, key[:16], *((True,) if pdf else ()))
-             for _item, kind, args, kwargs, key in todo]
-    if (jobs > 1 and len(calls) >= PARALLEL_MIN and threading.active_count() == 1
-            and "fork" in mp.get_all_start_methods()):
-        from concurrent.futures import ProcessPoolExecutor
+    def __init__(self, fn: Callable, calls: list, jobs: int | None,
+                 pool_of_one: bool = False):
+        import multiprocessing as mp
+        import threading
+
+        self.fn, self.calls, self.ex = fn, calls, None
+        jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
+        if ((jobs > 1 or pool_of_one) and len(calls) >= PARALLEL_MIN
+                and threading.active_count() == 1
+                and "fork" in mp.get_all_start_methods()):
+            from concurrent.futures import ProcessPoolExecutor
+
+            try:
+                self.ex = ProcessPoolExecutor(max_workers=min(jobs, len(calls)),
+                                              mp_context=mp.get_context("fork"))
+                self.futures = [self.ex.submit(fn, *c) for c in calls]
+            except OSError:  # no pool here: computed serially
+                self.cancel()
+
+    def results(self) -> list:
+        if self.ex is None:
+            return [self.fn(*c) for c in self.calls]
         from concurrent.futures.process import BrokenProcessPool
 
         try:
-            with ProcessPoolExecutor(max_workers=min(jobs, len(calls)),
-                                     mp_context=mp.get_context("fork")) as ex:
-                return list(ex.map(F.render_svg, *zip(*calls)))
-        except (OSError, BrokenProcessPool):  # no pool here: draw serially
-            pass
-    return [F.render_svg(*c) for c in calls]
+            return [f.result() for f in self.futures]
+        except BrokenProcessPool:  # a worker died: computed here
+            return [self.fn(*c) for c in self.calls]
+        finally:
+            self.cancel()
+
+    def cancel(self) -> None:
+        if self.ex is not None:
+            self.ex.shutdown(wait=True, cancel_futures=True)
+            self.ex = None
 
 
 def _mpl_version() -> str:

@@ -850,6 +850,17 @@ def render_svg(kind: str, args: tuple = (), kwargs: dict | None = None,
     return svg, base64.b64encode(to_pdf(fig)).decode("ascii")
 
 
+def render_pdf(kind: str, args: tuple = (), kwargs: dict | None = None) -> str:
+    """``kind(*args, **kwargs)`` as a base64-encoded vector PDF (:func:`to_pdf`), drawn
+    as :func:`render_svg` draws it: the export of a figure whose SVG is already made."""
+    import matplotlib
+
+    fn = FIGURES[kind]
+    with matplotlib.rc_context({"axes.titley": 1.0}):
+        fig = fn(*args, **(kwargs or {}))
+    return base64.b64encode(to_pdf(fig)).decode("ascii")
+
+
 FIGURES = {f.__name__: f for f in (paths_figure, errors_figure, observability_figure,
                                    inputs_figure, tradeoff_figure, front_figure,
                                    divergence_figure, trajectory_figure, estimates_figure)}

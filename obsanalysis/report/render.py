@@ -231,6 +231,9 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
         raise
     if progress is not None:
         progress.add(int("pdf" in targets) + int(exports))
+    # the exports' figure PDFs are drawn in worker processes while WeasyPrint writes
+    # the report's PDF here (both take seconds, each on its own cores)
+    pdfs = ctx.draw_pdfs(jobs, beside="pdf" in targets) if exports else None
     tmp_html = tmp_pdf = None
     try:
         fd, tmp_html = tempfile.mkstemp(prefix=_temp_prefix(basename), suffix=".html",
@@ -252,6 +255,8 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
             os.replace(tmp_html, targets["html"])
             tmp_html = None
     except BaseException as exc:
+        if pdfs is not None:
+            pdfs.cancel()
         _remove(tmp_html, tmp_pdf, *targets.values())
         if isinstance(exc, OSError) and exc.errno in WRITE_ERRNOS:  # disk full, ...: exit 2
             raise write_error(out, exc) from None
@@ -261,6 +266,11 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
     _remove(tmp_html)
     written = {f: str(p) for f, p in targets.items()}
     if exports:
+        try:
+            ctx.put_pdfs(pdfs)
+        except Exception as exc:  # noqa: BLE001 - the report stands; its exports cannot
+            raise ReportError(f"could not draw the figures as PDF: {type(exc).__name__}: "
+                              f"{exc}") from exc
         _export(ctx, out)
         written.update(tables=str(out / "tables"), figures=str(out / "figures"))
         if progress is not None:
