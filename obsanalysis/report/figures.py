@@ -827,38 +827,31 @@ def to_pdf(fig: Figure) -> bytes:
     return buf.getvalue()
 
 
-def render_svg(kind: str, args: tuple = (), kwargs: dict | None = None,
-               salt: str = "fig", pdf: bool = False):
-    """SVG text of ``kind(*args, **kwargs)`` (a figure function of this module), lightened.
-
-    With ``pdf`` returns ``(svg, pdf)``, ``pdf`` the same figure as a base64-encoded
-    vector PDF (for ``OUT/figures/``). A plain function of picklable arguments, so
-    report figures can be drawn in worker processes.
-    """
+def _drawn(kind: str, args: tuple, kwargs: dict | None) -> Figure:
     import matplotlib
 
-    fn = FIGURES[kind]
     # titles at a fixed height: otherwise matplotlib lays out every axis's ticks once more
     # to see whether any stands above the axes (none of ours does; a good part of a figure)
     with matplotlib.rc_context({"axes.titley": 1.0}):
-        fig = fn(*args, **(kwargs or {}))
+        return FIGURES[kind](*args, **(kwargs or {}))
+
+
+def render_svg(kind: str, args: tuple = (), kwargs: dict | None = None,
+               salt: str = "fig") -> str:
+    """SVG text of ``kind(*args, **kwargs)`` (a figure function of this module), lightened.
+    A plain function of picklable arguments, so report figures can be drawn in worker
+    processes."""
+    fig = _drawn(kind, args, kwargs)
     svg = to_svg(fig, salt=salt)
     if not getattr(fig, "text_as_paths", False):  # lighten would space out glyph outlines
         svg = lighten(svg)
-    if not pdf:
-        return svg
-    return svg, base64.b64encode(to_pdf(fig)).decode("ascii")
+    return svg
 
 
 def render_pdf(kind: str, args: tuple = (), kwargs: dict | None = None) -> str:
-    """``kind(*args, **kwargs)`` as a base64-encoded vector PDF (:func:`to_pdf`), drawn
-    as :func:`render_svg` draws it: the export of a figure whose SVG is already made."""
-    import matplotlib
-
-    fn = FIGURES[kind]
-    with matplotlib.rc_context({"axes.titley": 1.0}):
-        fig = fn(*args, **(kwargs or {}))
-    return base64.b64encode(to_pdf(fig)).decode("ascii")
+    """The same figure as :func:`render_svg`'s, as a base64-encoded vector PDF
+    (:func:`to_pdf`; for ``OUT/figures/``)."""
+    return base64.b64encode(to_pdf(_drawn(kind, args, kwargs))).decode("ascii")
 
 
 FIGURES = {f.__name__: f for f in (paths_figure, errors_figure, observability_figure,
