@@ -24,16 +24,23 @@ def number(v) -> float | None:
     return v if v is not None and math.isfinite(v) else None
 
 
-def table_number(value, digits: int = 4) -> str:
-    """A table number as the paper prints it (4 decimals; fewer above 100); None -> missing."""
+def _printable(value, missing: str) -> tuple[float | None, str | None]:
+    """``(v, None)`` with ``v`` the float ``value`` is, or ``(None, text)`` when it prints
+    as is: ``missing`` for None, ``nan`` for NaN, ``str(value)`` when not a number."""
     if value is None:
-        return "missing"
+        return None, missing
     try:
         v = float(value)
     except (TypeError, ValueError):
-        return str(value)
-    if v != v:
-        return "nan"
+        return None, str(value)
+    return (None, "nan") if v != v else (v, None)
+
+
+def table_number(value, digits: int = 4) -> str:
+    """A table number as the paper prints it (4 decimals; fewer above 100); None -> missing."""
+    v, text = _printable(value, "missing")
+    if text is not None:
+        return text
     return f"{v:.1f}" if abs(v) >= 100 else f"{v:.{digits}f}"
 
 
@@ -46,13 +53,8 @@ def ratio(r) -> str:
 
 def percent(value) -> str:
     """A fraction as a percentage (``0.25`` -> ``25 %``); None -> ``–``."""
-    if value is None:
-        return "–"
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        return str(value)
-    return "nan" if v != v else f"{100 * v:.0f} %"
+    v, text = _printable(value, "–")
+    return text if text is not None else f"{100 * v:.0f} %"
 
 
 def measure(v, digits: int = 3, fixed_from: float = 0.1) -> str:
