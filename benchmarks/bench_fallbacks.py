@@ -1,7 +1,8 @@
 """How often the SQP's solves fall back, per alpha, today against another checkout.
 
 ``python -m benchmarks.bench_fallbacks [--metric O1] [--alphas 0,0.25,0.5,0.75,1]
-[--seeds 16] [--duration 60] [--baseline DIR] [--json FILE]``
+[--seeds 16] [--duration 60] [--baseline DIR] [--json FILE]``, or with ``--tables VII,VIII
+--seeds 2`` the paper's tables' own runs (the fish's), one by one.
 
 The sweep's own runs (:func:`obsanalysis.study.sweep.sweep_configs`: the unicycle, static
 target, ``solver = "auto"``): per alpha, ``--seeds`` runs advanced in lockstep
@@ -49,6 +50,34 @@ print(json.dumps({
 '''
 
 
+TABLES_CHILD = r'''
+import collections, json, sys, time
+from obsanalysis.runtime.closed_loop import simulate
+from obsanalysis.study.tables import paper, table_configs
+ids, seeds = sys.argv[1].split(","), int(sys.argv[2])
+by_id = {t["id"]: t for t in paper()["tables"]}
+ran, wall, runs, track = collections.Counter(), 0.0, 0, {}
+for tid in ids:
+    for c in table_configs(by_id[tid], seeds, False, {}):
+        simulate(c.replace(duration=5 * c.simulation.dt))  # compile and warm up
+        t = time.perf_counter()
+        s, a = simulate(c)
+        wall += time.perf_counter() - t
+        runs += 1
+        ran.update(s["solver"]["ran"])
+        track[f"{tid} {c.nmpc.alpha:g} {c.scenario.seed}"] = s["tracking_error"]["mean"]
+print(json.dumps({"runs": runs, "ran": dict(ran), "wall_s": wall, "tracking_mean": track}))
+'''
+"""``--tables``: the paper's tables' own runs (e.g. the fish's VII and VIII), one by one."""
+
+
+def _tables_child(root, tables, seeds) -> dict:
+    env, cwd = checkout_env(root)
+    out = subprocess.run([sys.executable, "-c", TABLES_CHILD, tables, str(seeds)],
+                         capture_output=True, text=True, env=env, cwd=cwd, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def _child(root, metric, alpha, seeds, duration) -> dict:
     env, cwd = checkout_env(root)
     out = subprocess.run([sys.executable, "-c", CHILD, metric, str(alpha), str(seeds),
@@ -64,8 +93,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=16)
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--baseline", type=Path, help="another checkout's root (git worktree)")
+    ap.add_argument("--tables", help="instead: these paper tables' runs (e.g. VII,VIII), "
+                    "--seeds of each cell")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
+    if a.tables:
+        return _tables(a)
     alphas = [float(x) for x in a.alphas.split(",")]
     paths = {"today": None, **({"baseline": a.baseline.resolve()} if a.baseline else {})}
     res: dict = {"metric": a.metric, "seeds": a.seeds, "duration_s": a.duration,
@@ -88,6 +121,22 @@ def main(argv=None) -> int:
         res["totals"][n]["wall_ms_per_run"] = sum(
             res["alphas"][str(al)][n]["wall_ms_per_run"] for al in alphas) / len(alphas)
     print(json.dumps(res["totals"], indent=1))
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
+def _tables(a) -> int:
+    """``--tables``: each checkout's runs of the tables, the attempts counted, timed."""
+    paths = {"today": None, **({"baseline": a.baseline.resolve()} if a.baseline else {})}
+    res = {"tables": a.tables, "seeds": a.seeds,
+           "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    for name, root in paths.items():
+        res[name] = r = _tables_child(root, a.tables, a.seeds)
+        print(f"{name:<9} {r['runs']} runs  {r['ran']}  {r['wall_s']:.1f} s", flush=True)
+    if a.baseline:
+        res["wall_ratio_today_over_baseline"] = res["today"]["wall_s"] / res["baseline"]["wall_s"]
+        print(f"today / baseline: {res['wall_ratio_today_over_baseline']:.2f}")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
     return 0

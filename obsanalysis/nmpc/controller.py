@@ -6,8 +6,8 @@ configuration (:mod:`.presets`). Each :meth:`NMPC.solve` makes an ordered list o
 attempts, from the same warm start (the shifted previous plan and multipliers):
 
 1. the primary solver;
-2. with the compiled SQP (``sqp``): the same SQP resumed from where an unaccepted solve
-   stopped (:class:`~.solvers.sqp.Resumed`);
+2. with the compiled SQP (``sqp``, ``sqp-stages``): the same SQP resumed from where an
+   unaccepted solve stopped (:class:`~.solvers.sqp.Resumed`);
 3. IPOPT (when the primary is another solver);
 4. the shifted previous plan, clipped to the bounds (never fails).
 
@@ -213,7 +213,7 @@ class NMPC:
     def attempts(self) -> list[tuple[str, object]]:
         """``[(name, solver), ...]`` tried in order before the shifted plan."""
         out = [(self.solver_name, self.solver)]
-        if self.solver_name == "sqp" and isinstance(self.solver, SQPSolver):
+        if self.solver_name in ("sqp", "sqp-stages") and isinstance(self.solver, SQPSolver):
             out.append((RESUMED, Resumed(self.solver)))  # an unaccepted solve, resumed
         if self.solver is not self.ipopt:
             out.append(("ipopt", self.ipopt))

@@ -89,7 +89,10 @@ stopped (its iterate and multipliers) up to this many more times before IPOPT is
 (:class:`Resumed`). On the unicycle's default O2 run (static, 600 steps, seed 0), 56 steps
 went to IPOPT without it, 17 after one round and 6 after three: most unaccepted solves
 were still converging (their predicted relative decrease was 1e-6 to 1e-5 at the last
-step), and a resumed round costs a few hundredths of an IPOPT solve."""
+step), and a resumed round costs a few hundredths of an IPOPT solve. Since 0.9.0 the
+fish's SQP (``sqp-stages``) is resumed too: on Tables VII and VIII (2 seeds each, 300 s
+runs) the 38 solves it handed to IPOPT (about 60 ms each) all passed on resuming, and the
+runs took 0.77x as long."""
 
 VIOL_TOL = 1e-9
 """An iterate is accepted only within this distance of the bounds and rate bounds."""
