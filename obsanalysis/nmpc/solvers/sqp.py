@@ -92,7 +92,7 @@ were still converging (their predicted relative decrease was 1e-6 to 1e-5 at the
 step), and a resumed round costs a few hundredths of an IPOPT solve. Since 0.9.0 the
 fish's SQP (``sqp-stages``) is resumed too: on Tables VII and VIII (2 seeds each, 300 s
 runs) the 38 solves it handed to IPOPT (about 60 ms each) all passed on resuming, and the
-runs took 0.77x as long."""
+runs took 0.65x as long (``benchmarks/results_fallbacks_fish.json``)."""
 
 VIOL_TOL = 1e-9
 """An iterate is accepted only within this distance of the bounds and rate bounds."""
