@@ -1,0 +1,61 @@
+"""The report's figure exports (``OUT/figures/*.pdf``), drawn beside the report's PDF.
+
+Since 0.9.0 ``draw_figures`` draws the SVGs only and ``draw_pdfs`` the exports' PDFs
+afterwards (in a worker while WeasyPrint writes the report's PDF). The PDFs are those
+:func:`obsanalysis.report.figures.render_pdf` draws, whichever process drew them; a
+second render takes them from the figure cache; a figure that cannot be drawn as PDF is
+one error naming it, the report already written stays.
+"""
+
+from __future__ import annotations
+
+import base64
+import sys
+from pathlib import Path
+
+import pytest
+
+from obsanalysis.report import figures as F
+from obsanalysis.report import render as R
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from report_fixture import make_study  # noqa: E402
+
+
+@pytest.fixture
+def study(tmp_path):
+    make_study(tmp_path / "s", tables=("I",), k=20, missing=())
+    return tmp_path / "s"
+
+
+def _pdfs(out: Path) -> dict:
+    return {p.name: p.read_bytes() for p in sorted((out / "figures").glob("*.pdf"))}
+
+
+def test_exported_pdfs_are_render_pdfs_and_cached(study, tmp_path, monkeypatch):
+    R.render_report(study, tmp_path / "a", formats=("html",), jobs=2)
+    first = _pdfs(tmp_path / "a")
+    assert first and all(b.startswith(b"%PDF") for b in first.values())
+    # the same bytes as render_pdf draws here, figure by figure
+    html, ctx = R._build(study, cache=False, pdf_figures=True, jobs=1)
+    started = ctx.draw_pdfs(jobs=1)
+    ctx.put_pdfs(started)
+    here = [base64.b64decode(f["pdf"]) for f in ctx.figures]
+    assert sorted(here) == sorted(first.values())
+    # a second render draws no PDF: the cache has them
+    drawn = []
+    real = F.render_pdf
+    monkeypatch.setattr(F, "render_pdf", lambda *a: drawn.append(a[0]) or real(*a))
+    R.render_report(study, tmp_path / "b", formats=("html",), jobs=1)
+    assert drawn == [] and _pdfs(tmp_path / "b") == first
+
+
+def test_a_figure_that_cannot_be_drawn_as_pdf_is_one_error(study, tmp_path, monkeypatch):
+    def broken(*a):
+        raise ValueError("no PDF today")
+
+    monkeypatch.setattr(F, "render_pdf", broken)
+    with pytest.raises(R.ReportError, match="could not draw the figures as PDF: ValueError"):
+        R.render_report(study, tmp_path / "o", formats=("html",), jobs=1, cache=False)
+    assert (tmp_path / "o" / "report.html").is_file()  # the report itself is written
