@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from obsanalysis.nmpc.controller import RESUMED, NMPC
+from obsanalysis.nmpc.controller import NMPC, RESUMED
 from obsanalysis.nmpc.solvers import sqp as S
 from obsanalysis.runtime.closed_loop import simulate
 from obsanalysis.study.sweep import sweep_configs
