@@ -59,3 +59,21 @@ def test_a_figure_that_cannot_be_drawn_as_pdf_is_one_error(study, tmp_path, monk
     with pytest.raises(R.ReportError, match="could not draw the figures as PDF: ValueError"):
         R.render_report(study, tmp_path / "o", formats=("html",), jobs=1, cache=False)
     assert (tmp_path / "o" / "report.html").is_file()  # the report itself is written
+
+
+def test_a_progress_bar_on_a_terminal_starts_no_thread(monkeypatch):
+    """The figure workers fork only from a single-threaded process (report/context.Started);
+    tqdm's monitor thread made a report run in a terminal draw every figure serially."""
+    import threading
+
+    from obsanalysis.study.pipeline import Progress
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    before = threading.active_count()
+    bar = Progress(3, unit="step")
+    try:
+        assert bar.bar is not None  # a tqdm bar, as on a terminal
+        bar.step("one")
+        assert threading.active_count() == before
+    finally:
+        bar.close()

@@ -58,6 +58,10 @@ class Progress:
         if enabled and sys.stderr.isatty():
             from tqdm import tqdm
 
+            # no monitor thread: the report forks its figure workers only from a
+            # single-threaded process (report/context.Started), and with tqdm's monitor
+            # alive a report run in a terminal drew every figure serially
+            tqdm.monitor_interval = 0
             self.bar = tqdm(total=total, unit=unit, file=sys.stderr)
 
     def add(self, n: int) -> None:
