@@ -24,6 +24,7 @@ from obsanalysis.runtime.ekf import healthy
 from obsanalysis.runtime.sensors import wrap_angle
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+USER = Path(__file__).resolve().parent / "models_user"
 
 CASES = {
     "O2 static": ("unicycle", "static", "O2", {}),  # 120 s: resumed and IPOPT steps
@@ -32,9 +33,17 @@ CASES = {
                       {"duration": 20.0, "settings": {"nmpc": {"normalise": "first_plan"}}}),
     "O4 filter prior": ("unicycle", "static", "O4",
                         {"duration": 6.0, "settings": {"nmpc": {"gramian_prior": "filter"}}}),
-    "bearing, full filter": (str(EXAMPLES / "beacon_bearing_auv.toml"), "static", "O1",
-                             {"duration": 40.0}),
+    # a range, a bearing on its branch cut and a compass, all fused by the full filter
+    # (wrapped rows, its own noise model), with resumed SQP solves and a shifted plan: a
+    # 3-state model at order 2 whose O1 library compiles in ~10 s
+    "bearing, full filter": (str(USER / "bearing_unicycle.toml"), "static", "O1",
+                             {"duration": 30.0}),
+    # the same path on the 3-D AUV with two beacons and depth (4 states, 5 outputs, order
+    # 3): its O1 library alone takes 35-60 s to compile on an empty cache
+    "beacon AUV, full filter": (str(EXAMPLES / "beacon_bearing_auv.toml"), "static", "O1",
+                                {"duration": 40.0}),
 }
+SLOW_CASES = ("beacon AUV, full filter",)  # the slow tier's; "bearing, full filter" is fast
 
 
 def _timeless(summary: dict) -> dict:
@@ -58,9 +67,12 @@ def _both(model, target, metric, kw, monkeypatch):
     return fast, slow
 
 
-@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c in SLOW_CASES
+                                  else c for c in CASES])
 def test_the_compiled_step_gives_the_python_loops_numbers(case, monkeypatch):
     (s1, a1), (s2, a2) = _both(*CASES[case], monkeypatch)
+    if "bearing" in case:  # the angle rows (after the range) read on both sides of +-pi
+        assert (a1["y"][:, 1:] > 3.0).any() and (a1["y"][:, 1:] < -3.0).any()
     assert _timeless(s1) == _timeless(s2)
     assert set(a1) == set(a2)
     for k in a1:
