@@ -85,7 +85,13 @@ def test_a_depth_limit_keeps_the_vehicle_below_the_surface():
     assert s0["constraints"]["violations"] == {}
 
 
+# a 4 s horizon (20 stages, a distance constraint each) at ~1 s of CPU a simulated second
+@pytest.mark.slow
 def test_a_keep_out_distance_is_kept():
+    """A keep-out distance (min_range) under a horizon long enough to stop in holds to 5 cm;
+    without it the same loop closes in to under 2 m. Slow tier; the fast tier's check of
+    min_range on the true states (IPOPT, a model file's own key) is
+    tests/test_file_models.py::test_survey_auv_keeps_its_depth_band_and_keep_out_distance."""
     # from 7 m instead of the file's 10 m, for 16 s instead of 40 s: the 4 s horizon costs
     # ~1 s a simulated second; the vessel reaches the keep-out distance after 13 s, and
     # without it gets within 2 m after 14 s
