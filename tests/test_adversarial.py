@@ -617,8 +617,9 @@ def test_report_on_a_full_disk_is_one_line(tmp_path, small_study, monkeypatch):
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(render.os, "replace", full)
-    with pytest.raises(InputError, match="no space left on device"):
-        render.render_report(small_study, tmp_path, formats=("html",))
+    with pytest.raises(InputError, match="no space left on device"):  # the HTML's write:
+        render.render_report(small_study, tmp_path, formats=("html",), exports=False,
+                             jobs=1)  # the exports would come after it
     assert [p.name for p in tmp_path.iterdir()] in ([], ["report-cache"])
 
 
@@ -849,14 +850,14 @@ def test_figure_cache_refuses_markup_the_math_cache_refuses(tmp_path, small_stud
         assert not safe_svg(evil), evil
     st = tmp_path / "st"
     shutil.copytree(small_study, st)
-    render_report(st, tmp_path / "r1", formats=("html",))
+    render_report(st, tmp_path / "r1", formats=("html",), jobs=1)
     figs = sorted((st / "report-cache" / "figures").glob("*.svg"))
     assert figs and all(safe_svg(DiskCache(st / "report-cache").get("figures", f.stem, "svg"))
                         for f in figs)  # what matplotlib writes passes
     cache = DiskCache(st / "report-cache")
     for i, f in enumerate(figs):
         cache.put("figures", f.stem, EVIL_SVGS[i % len(EVIL_SVGS)], "svg")
-    render_report(st, tmp_path / "r2", formats=("html",))
+    render_report(st, tmp_path / "r2", formats=("html",), jobs=1)
     exported = list((tmp_path / "r2" / "figures").glob("*.svg"))
     assert exported and not any("alert(" in p.read_text() for p in exported)
     html = (tmp_path / "r2" / "report.html").read_text()
@@ -1153,7 +1154,7 @@ def test_report_shows_claims_recomputed_from_the_runs(tmp_path):
     # no derivations, no exports: neither shows a claim (the unicycle's symbolic derivation
     # cost most of this test)
     rep = api.render_report(st, tmp_path / "rep", formats=("html",), derivations=False,
-                            exports=False)
+                            exports=False, jobs=1)
     import re
 
     assert not re.search(r"\d{100}", rep.html.read_text())  # 2e162 prints in full

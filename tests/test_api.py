@@ -69,7 +69,8 @@ def test_study_and_report_objects(tmp_path):
     with pytest.raises(InputError, match="no table 'IX'") as e:
         s.table("IX")
     assert e.value.param == "name"
-    rep = oa.render_report(s, tmp_path / "report", formats=("html",))
+    # HTML, no exports, no figure pool: the exports are tests/test_report_caches.py's
+    rep = oa.render_report(s, tmp_path / "report", formats=("html",), exports=False, jobs=1)
     assert rep.pdf is None and rep.html.read_text(encoding="utf-8").startswith("<!DOCTYPE")
 
 
