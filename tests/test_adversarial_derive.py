@@ -399,4 +399,6 @@ def test_initial_state_outside_the_domain_is_refused_before_the_run(tmp_path, ca
         api.simulate(str(path), duration=2.0)
     inside = example(tmp_path, edits=[*PARTIAL, ("theta = 0.5", "theta = 6.0")], file="i.toml")
     sim[2] = str(inside)
-    assert main(sim) == 0, capsys.readouterr().err
+    cfg = tmp_path / "ipopt.toml"  # interpreted IPOPT: this edited model's SQP library
+    cfg.write_text('[nmpc]\nsolver = "ipopt"\n')  # would be compiled for this run alone
+    assert main([*sim, "--config", str(cfg)]) == 0, capsys.readouterr().err

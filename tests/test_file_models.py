@@ -181,7 +181,10 @@ def test_full_filter_fuses_a_direct_measurement_of_a_position_state(tmp_path):
     f = tmp_path / "m.toml"
     f.write_text(text.replace('dvl_y = "v_y"\n', 'dvl_y = "v_y"\nfix_x = "x_r"\n')
                  .replace("dvl_y = 0.01\n", "dvl_y = 0.01\nfix_x = 0.05\n"))
-    r = oa.simulate(str(f), target="static", metric="O2", alpha=0.5, duration=6.0)
+    # interpreted IPOPT: the filter's layout is the check, the edited model's SQP library
+    # would be compiled for this test alone
+    r = oa.simulate(str(f), target="static", metric="O2", alpha=0.5, duration=6.0,
+                    settings=IPOPT)
     assert r.summary["ekf"]["fused"] == ["range", "v_x", "v_y", "fix_x"]
     assert not r.summary["ekf"]["diverged"]
 

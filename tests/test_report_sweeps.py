@@ -15,10 +15,10 @@ from obsanalysis.cli import main
 EXAMPLE = str(Path(__file__).resolve().parent.parent / "examples" / "auv_dvl.toml")
 
 
-def _sweep(out: Path, metric: str) -> Path:
+def _sweep(out: Path, metric: str, *more: str) -> Path:
     assert main(["sweep", "--model", EXAMPLE, "--target", "static", "--metric", metric,
                  "--alphas", "0.5,1", "--ranges", "3,6", "--duration", "4", "--jobs", "1",
-                 "--out", str(out)]) == 0
+                 *more, "--out", str(out)]) == 0
     return out
 
 
@@ -35,8 +35,13 @@ def _report(out: Path, sweeps, fmt: str) -> str:
     return (out / "report.html").read_text(encoding="utf-8")
 
 
-def test_sweep_records_the_models_own_names(sweeps):
-    facts = json.loads((sweeps[0] / "sweep.json").read_text())["model_facts"]
+def test_sweep_records_the_models_own_names(tmp_path):
+    # one sweep on interpreted IPOPT: the model's facts need no compiled library (the
+    # module's `sweeps`, with the default solver, are the slow tier's report tests')
+    cfg = tmp_path / "ipopt.toml"
+    cfg.write_text('[nmpc]\nsolver = "ipopt"\n')
+    sweep = _sweep(tmp_path / "O1", "O1", "--config", str(cfg))
+    facts = json.loads((sweep / "sweep.json").read_text())["model_facts"]
     assert facts["name"] == "auv_dvl"
     assert facts["states"] == ["x_r", "y_r", "v_x", "v_y"]
     assert facts["inputs"] == ["a_x", "a_y"] and facts["outputs"] == ["range", "dvl_x", "dvl_y"]
