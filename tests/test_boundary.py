@@ -199,9 +199,11 @@ def test_report_with_typed_arguments(tmp_path, monkeypatch):
     html = rep.html.read_text(encoding="utf-8")
     assert 'id="fronts"' in html and 'id="divergence"' in html
     assert not (tmp_path / "rep" / "study").exists()  # no study: the sweeps alone
-    again = oa.report(out_dir=tmp_path / "rep2", formats="html", sweeps=",".join(map(str, sweeps)),
+    rep.html.unlink()  # the same directory again: its figure cache spares the drawing
+    again = oa.report(out_dir=tmp_path / "rep", formats="html", sweeps=",".join(map(str, sweeps)),
                       jobs=1)  # the command line's strings work too; tables default to none
-    assert again.html.is_file()
+    assert again.html == rep.html and again.html.is_file()
+    assert 'id="fronts"' in again.html.read_text(encoding="utf-8")
 
 
 def test_report_refuses_bad_typed_arguments_before_anything(tmp_path):
