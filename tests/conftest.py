@@ -49,14 +49,15 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=_module_rank)  # stable: the order inside a module is kept
 
 
-# The modules that take longest in the fast tier (closed loops, cross-checks, reports
-# rendered, subprocesses), longest first as measured with an empty cache (30-90 s each on a
-# loaded 2-core machine). With --dist loadfile a module runs whole on one worker, so these
+# The modules that take longest in the fast tier (report renders, closed loops,
+# cross-checks, subprocesses), longest first as measured with an empty cache (10-35 s of
+# CPU each, 2026-12-23). With --dist loadfile a module runs whole on one worker, so these
 # go first: started last, one of them would leave the other worker idle at the end.
-LONGEST_FIRST = ("test_file_models.py", "test_crosscheck.py", "test_adversarial.py",
-                 "test_report.py", "test_vehicle_control.py", "test_report_caches.py",
-                 "test_derive_cli.py", "test_identifiability.py", "test_adversarial_derive.py",
-                 "test_estimators.py", "test_report_ensemble.py")
+LONGEST_FIRST = ("test_report.py", "test_adversarial.py", "test_crosscheck.py",
+                 "test_file_models.py", "test_report_caches.py", "test_compiled_step.py",
+                 "test_derive_cli.py", "test_architecture.py", "test_adversarial_derive.py",
+                 "test_estimators.py", "test_vehicle_control.py", "test_identifiability.py",
+                 "test_report_ensemble.py")
 
 
 def _module_rank(item) -> int:
