@@ -308,7 +308,9 @@ def test_quick_notice_on_top_of_quick_reports_only(report, tmp_path):
     assert "Quick look, not the study" in first
     assert "Contents" in first  # the title page holds the table of contents
     make_study(tmp_path / "s", tables=("I",), k=10, missing=(), quick=False)
-    assert 'id="quick-notice"' not in R.render_html(tmp_path / "s", jobs=1)
+    # the notice is the page's, not a section's: the page alone, no figure drawn
+    full = R.render_html(tmp_path / "s", sections=[], jobs=1)
+    assert "<h1>" in full and 'id="quick-notice"' not in full
 
 
 def test_fish_departures_stand_beside_the_fish_tables(report):
