@@ -37,18 +37,17 @@ def test_exported_pdfs_are_render_pdfs_and_cached(study, tmp_path, monkeypatch):
     R.render_report(study, tmp_path / "a", formats=("html",), jobs=2)
     first = _pdfs(tmp_path / "a")
     assert first and all(b.startswith(b"%PDF") for b in first.values())
-    # the same bytes as render_pdf draws here, figure by figure
-    html, ctx = R._build(study, cache=False, pdf_figures=True, jobs=1)
-    started = ctx.draw_pdfs(jobs=1)
-    ctx.put_pdfs(started)
-    here = [base64.b64decode(f["pdf"]) for f in ctx.figures]
-    assert sorted(here) == sorted(first.values())
-    # a second render draws no PDF: the cache has them
+    # a second render draws no PDF (the cache has them) and exports the same bytes
     drawn = []
     real = F.render_pdf
     monkeypatch.setattr(F, "render_pdf", lambda *a: drawn.append(a[0]) or real(*a))
-    R.render_report(study, tmp_path / "b", formats=("html",), jobs=1)
-    assert drawn == [] and _pdfs(tmp_path / "b") == first
+    _html, ctx = R._build(study, pdf_figures=True, jobs=1)
+    ctx.put_pdfs(ctx.draw_pdfs(jobs=1))
+    assert drawn == []
+    assert sorted(base64.b64decode(f["pdf"]) for f in ctx.figures) == sorted(first.values())
+    # ... which are render_pdf's own, drawn here (two of them: a PDF costs about 0.5 s)
+    for item, kind, args, kwargs, _key in ctx._drawn[:2]:
+        assert base64.b64decode(real(kind, args, kwargs)) == base64.b64decode(item["pdf"])
 
 
 def test_a_figure_that_cannot_be_drawn_as_pdf_is_one_error(study, tmp_path, monkeypatch):
