@@ -874,7 +874,11 @@ def test_interrupted_build_stops_the_compiler_and_leaves_no_temporary(tmp_path):
     fake.write_text('#!/bin/sh\nsleep 120 &\necho "$$ $!" > "$MARKER"\nwait\n')
     fake.chmod(0o755)
     cache = tmp_path / "cache"
-    code = ("from obsanalysis.nmpc.cache import compile_cached\n"
+    # Python's own SIGINT handler whatever this process inherited: a shell that starts
+    # its tests in the background (job control off) hands them SIGINT ignored, and
+    # Python keeps an inherited SIG_IGN (the child then never saw the interrupt)
+    code = ("import signal\nsignal.signal(signal.SIGINT, signal.default_int_handler)\n"
+            "from obsanalysis.nmpc.cache import compile_cached\n"
             "compile_cached([('x', lambda d: open(d + 'x.c', 'w').write("
             "'int f(void){return 0;}'))], ('-O1',))\n")
     env = {**os.environ, "CC": str(fake), "MARKER": str(marker),
