@@ -66,8 +66,10 @@ QP_PRIMAL_TOL = 1e-10
 """DAQP's primal tolerance in ``sqp``: a tenth of :data:`VIOL_TOL`. At DAQP's default
 (1e-6) a QP whose solution sits on a bound may return it up to 1e-6 outside, every step
 afresh, and the SQP, which accepts iterates only within :data:`VIOL_TOL`, then ran all
-its steps unaccepted: on the unicycle's O1 at alpha 0 (16 seeds, 60 s) 19 solves went to
-IPOPT that way, none with this tolerance."""
+its steps unaccepted. On the unicycle's O1 at alpha 0 (16 seeds, 60 s runs) the solves
+handed to IPOPT had stopped at such an infeasible iterate; with this tolerance (and the
+backtracking from feasible iterates only) none went to IPOPT, against 25 in 0.8.0
+(``benchmarks/results_fallbacks.json``)."""
 
 SQP_LOOP = {"backtrack": BACKTRACK, "active_rho": 10.0, "qp_primal_tol": QP_PRIMAL_TOL}
 """The :func:`sqp_function` options of ``sqp``. ``active_rho`` (:func:`_augmented`), as in
