@@ -19,12 +19,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-from .checkout import checkout_env
+from .checkout import child_json
 
 CHILD = r'''
 import collections, json, sys, time
@@ -72,18 +71,11 @@ print(json.dumps({"runs": runs, "ran": dict(ran), "wall_s": wall, "tracking_mean
 
 
 def _tables_child(root, tables, seeds) -> dict:
-    env, cwd = checkout_env(root)
-    out = subprocess.run([sys.executable, "-c", TABLES_CHILD, tables, str(seeds)],
-                         capture_output=True, text=True, env=env, cwd=cwd, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return child_json(TABLES_CHILD, [tables, seeds], root)
 
 
 def _child(root, metric, alpha, seeds, duration) -> dict:
-    env, cwd = checkout_env(root)
-    out = subprocess.run([sys.executable, "-c", CHILD, metric, str(alpha), str(seeds),
-                          str(duration)], capture_output=True, text=True, env=env, cwd=cwd,
-                         check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return child_json(CHILD, [metric, alpha, seeds, duration], root)
 
 
 def main(argv=None) -> int:

@@ -25,11 +25,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
-from .checkout import checkout_env
+from .checkout import child_json
 
 CHILD = r'''
 import json, sys
@@ -48,10 +47,7 @@ print(json.dumps({"wall_s": s["wall_time_s"], "solve_s": float(np.sum(a["solve_m
 
 
 def _child(metric: str, compiled: bool, root: Path | None) -> dict:
-    env, cwd = checkout_env(root)
-    out = subprocess.run([sys.executable, "-c", CHILD, metric, "1" if compiled else "0"],
-                         capture_output=True, text=True, env=env, cwd=cwd, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return child_json(CHILD, [metric, "1" if compiled else "0"], root)
 
 
 def _here(metric: str, compiled: bool) -> dict:
