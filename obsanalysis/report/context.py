@@ -77,7 +77,6 @@ class Context:
     on_figure: Callable | None = None  # called with each figure drawn (progress)
     _pending: list = field(default_factory=list, repr=False)
     _drawn: list = field(default_factory=list, repr=False)  # after draw_figures
-    _pdf_todo: list = field(default_factory=list, repr=False)
 
     def figure(self, caption: str, kind: str, *args, key=None, **kwargs) -> dict:
         """Number a figure ``kind(*args, **kwargs)`` (a function of :mod:`.figures`).
@@ -122,23 +121,22 @@ class Context:
                 self.on_figure(item)
         return {"cached": len(self.figures) - len(todo), "drawn": len(todo)}
 
+    def _pdfs_missing(self) -> list:
+        """The drawn figures whose export PDF the cache lacked (``pdf`` only)."""
+        return [t for t in self._drawn if self.pdf and not t[0].get("pdf")]
+
     def draw_pdfs(self, jobs: int | None = None, beside: bool = False) -> Started:
         """Start drawing the export PDFs that the cache lacks (``pdf`` only), in up to
         ``jobs`` worker processes, after :meth:`draw_figures`; :meth:`put_pdfs` waits for
         them and files them. ``beside``: this process has work of its own meanwhile (the
-        report's PDF), so one core fewer is used, and a pool even of one worker."""
-        todo = [t for t in self._drawn if self.pdf and not t[0].get("pdf")]
-        self._pdf_todo = todo
-        calls = [(kind, args, kwargs) for _i, kind, args, kwargs, _k in todo]
-        if beside:
-            jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
-            return Started(F.render_pdf, calls, max(1, jobs - 1), pool_of_one=True)
-        return Started(F.render_pdf, calls, jobs)
+        report's PDF), so one core fewer is used (:class:`Started`)."""
+        return Started(F.render_pdf, [(kind, args, kwargs) for _i, kind, args, kwargs, _k
+                                      in self._pdfs_missing()], jobs, beside=beside)
 
     def put_pdfs(self, started: Started) -> None:
         """Wait for :meth:`draw_pdfs`' ``started``, then fill in each figure's ``pdf``
         (base64) and write it to the cache."""
-        for (item, *_rest, key), pdf in zip(self._pdf_todo, started.results()):
+        for (item, *_rest, key), pdf in zip(self._pdfs_missing(), started.results()):
             self.cache.put("figures", key, pdf, "pdf.b64")
             item["pdf"] = pdf
 
@@ -148,23 +146,25 @@ PARALLEL_MIN = 4  # fewer figures than this are drawn here
 
 class Started:
     """``fn(*call)`` for each of ``calls``, started at once in up to ``jobs`` worker
-    processes (default: the cores) when there are at least :data:`PARALLEL_MIN` (and
-    ``jobs`` is above 1, or ``pool_of_one``: the caller works meanwhile): :meth:`results`
-    waits for them and gives them in order; :meth:`cancel` drops what has not run.
+    processes (default: the cores) when there are at least :data:`PARALLEL_MIN` and
+    ``jobs`` is above 1: :meth:`results` waits for them and gives them in order;
+    :meth:`cancel` drops what has not run. ``beside``: the caller works meanwhile, so the
+    pool leaves it one of the ``jobs`` cores and is made even of one worker.
 
     Workers are forked (they start in milliseconds and need no importable ``__main__``),
     and only from a single-threaded process, where forking is safe; otherwise, or if no
     pool can be made or it breaks, :meth:`results` computes them here.
     """
 
-    def __init__(self, fn: Callable, calls: list, jobs: int | None,
-                 pool_of_one: bool = False):
+    def __init__(self, fn: Callable, calls: list, jobs: int | None, beside: bool = False):
         import multiprocessing as mp
         import threading
 
         self.fn, self.calls, self.ex = fn, calls, None
         jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
-        if ((jobs > 1 or pool_of_one) and len(calls) >= PARALLEL_MIN
+        if beside:
+            jobs = max(1, jobs - 1)
+        if ((jobs > 1 or beside) and len(calls) >= PARALLEL_MIN
                 and threading.active_count() == 1
                 and "fork" in mp.get_all_start_methods()):
             from concurrent.futures import ProcessPoolExecutor
