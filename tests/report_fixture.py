@@ -465,3 +465,23 @@ def section_html(html, sid):
 # the extended report's sweeps: scenarios and the weights of the recommendation
 WEIGHTS = {"tracking": 1.0, "estimation": 4.0}
 SCENARIOS = (("unicycle", "static"), ("unicycle", "moving"), ("fish", "static"))
+
+
+def pdf_text(path, pages=None) -> str:
+    """The text of a PDF's pages (all, or the indices ``pages``), whitespace collapsed.
+
+    pdfium's text layer (``pypdfium2``), not pypdf's: pypdf re-reads every figure's font
+    resources in each form XObject, 7 s for the test report's 30 pages against 0.2 s
+    here. pdfium marks a hyphen at a line break with U+FFFE; it is the hyphen.
+    """
+    import re
+
+    import pypdfium2
+
+    doc = pypdfium2.PdfDocument(str(path))
+    try:
+        idx = range(len(doc)) if pages is None else pages
+        text = " ".join(doc[i].get_textpage().get_text_range() for i in idx)
+    finally:
+        doc.close()
+    return re.sub(r"\s+", " ", text.replace("\ufffe", "-"))

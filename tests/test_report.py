@@ -28,6 +28,7 @@ from report_fixture import (  # noqa: E402
     SCENARIOS,
     make_study,
     make_sweeps,
+    pdf_text,
     table_html,
 )
 
@@ -55,10 +56,7 @@ def report(tmp_path_factory):
     paths = R.render_report(root / "study", root / "out", derivations=DERIVATIONS,
                             exports=False, jobs=1)  # exports: test_report_caches.py
     html = Path(paths["html"]).read_text(encoding="utf-8")
-    from pypdf import PdfReader
-
-    text = " ".join(p.extract_text() or "" for p in PdfReader(paths["pdf"]).pages)
-    return {"root": root, "paths": paths, "html": html, "pdf_text": re.sub(r"\s+", " ", text)}
+    return {"root": root, "paths": paths, "html": html, "pdf_text": pdf_text(paths["pdf"])}
 
 
 def test_writes_html_and_pdf_and_nothing_else(report):
@@ -302,9 +300,7 @@ def test_quick_notice_on_top_of_quick_reports_only(report, tmp_path):
     html = report["html"]
     assert 'id="quick-notice"' in html
     assert html.index('id="quick-notice"') < html.index("<h1>") < html.index('<nav class="toc"')
-    from pypdf import PdfReader
-
-    first = PdfReader(report["paths"]["pdf"]).pages[0].extract_text()
+    first = pdf_text(report["paths"]["pdf"], pages=[0])
     assert "Quick look, not the study" in first
     assert "Contents" in first  # the title page holds the table of contents
     make_study(tmp_path / "s", tables=("I",), k=10, missing=(), quick=False)

@@ -26,6 +26,7 @@ from report_fixture import (  # noqa: E402
     WEIGHTS,
     make_study,
     make_sweeps,
+    pdf_text,
     section_html,
 )
 
@@ -188,12 +189,9 @@ def test_extended_report_escapes_and_has_every_caption(extended):
 def test_extended_report_pdf_has_every_caption(extended, tmp_path):
     """The extended sections reach the PDF: every figure and table caption (the figures
     come from the fixture's report cache; the PDF is what takes the time)."""
-    from pypdf import PdfReader
-
     paths = R.render_report(extended["study_dir"], tmp_path / "out", formats=("pdf",),
                             sweeps=extended["sweep_dirs"], jobs=1, exports=False)
-    pdf = re.sub(r"\s+", " ", " ".join(p.extract_text() or ""
-                                       for p in PdfReader(paths["pdf"]).pages))
+    pdf = pdf_text(paths["pdf"])
     for i in range(1, N_FIGURES + 1):
         assert re.search(rf"Figure\s+{i}:", pdf), f"Figure {i} missing from the PDF"
     for t in ("I", "IV", "VII"):
