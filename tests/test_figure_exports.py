@@ -1,7 +1,8 @@
 """The report's figure exports (``OUT/figures/*.pdf``), drawn beside the report's PDF.
 
-Since 0.9.0 ``draw_figures`` draws the SVGs only and ``draw_pdfs`` the exports' PDFs
-afterwards (in a worker while WeasyPrint writes the report's PDF). The PDFs are those
+``draw_figures`` waits for the SVGs only; the exports' PDFs are queued in the same
+workers behind them and drawn while WeasyPrint writes the report's PDF (``put_pdfs``
+waits for them). The PDFs are those
 :func:`obsanalysis.report.figures.render_pdf` draws, whichever process drew them; a
 second render takes them from the figure cache; a figure that cannot be drawn as PDF is
 one error naming it, the report already written stays.
@@ -42,7 +43,7 @@ def test_exported_pdfs_are_render_pdfs_and_cached(study, tmp_path, monkeypatch):
     real = F.render_pdf
     monkeypatch.setattr(F, "render_pdf", lambda *a: drawn.append(a[0]) or real(*a))
     _html, ctx = R._build(study, pdf_figures=True, jobs=1)
-    ctx.put_pdfs(ctx.draw_pdfs(jobs=1))
+    ctx.put_pdfs()
     assert drawn == []
     assert sorted(base64.b64decode(f["pdf"]) for f in ctx.figures) == sorted(first.values())
     # ... which are render_pdf's own, drawn here (two of them: a PDF costs about 0.5 s)

@@ -77,6 +77,7 @@ class Context:
     on_figure: Callable | None = None  # called with each figure drawn (progress)
     _pending: list = field(default_factory=list, repr=False)
     _drawn: list = field(default_factory=list, repr=False)  # after draw_figures
+    _started: object = field(default=None, repr=False)  # the exports' PDFs being drawn
 
     def figure(self, caption: str, kind: str, *args, key=None, **kwargs) -> dict:
         """Number a figure ``kind(*args, **kwargs)`` (a function of :mod:`.figures`).
@@ -98,10 +99,11 @@ class Context:
 
         Figures not in the cache are drawn in up to ``jobs`` worker processes (default:
         the number of cores) when there are at least :data:`PARALLEL_MIN` of them, else
-        here; each drawn SVG is written to the cache. The PDFs of the exports (``pdf``)
-        are not drawn here but by :meth:`draw_pdfs`, which can run beside the report's
-        own PDF: embedding a figure's fonts (Type 42, subset by fontTools) costs about
-        three times drawing its SVG.
+        here; each drawn SVG is written to the cache. With ``pdf`` the exports' PDFs that
+        the cache lacks are queued in the same workers behind the SVGs, and go on being
+        drawn after this returns, while the report's own PDF is written (embedding a
+        figure's fonts, Type 42 subset by fontTools, costs about three times drawing its
+        SVG); :meth:`put_pdfs` waits for them.
         """
         todo = []
         for item, kind, args, kwargs, key in self._pending:
@@ -113,8 +115,20 @@ class Context:
                 todo.append((item, kind, args, kwargs, key))
         self._drawn += self._pending
         self._pending = []
-        calls = [(kind, args, kwargs, key[:16]) for _item, kind, args, kwargs, key in todo]
-        for (item, *_rest, key), svg in zip(todo, Started(F.render_svg, calls, jobs).results()):
+        self.cancel_pdfs()  # a second call: the PDFs are queued again, with the new ones
+        groups = [(F.render_svg, [(kind, args, kwargs, key[:16])
+                                  for _item, kind, args, kwargs, key in todo])]
+        if self.pdf:
+            groups.append((F.render_pdf, [(kind, args, kwargs) for _i, kind, args, kwargs, _k
+                                          in self._pdfs_missing()]))
+        started = Started(groups, jobs)
+        try:
+            svgs = started.results(0)
+        except BaseException:
+            started.cancel()
+            raise
+        self._started = started if self.pdf else None
+        for (item, *_rest, key), svg in zip(todo, svgs):
             self.cache.put("figures", key, svg, "svg")
             item["src"], item["svg"] = F.svg_data_uri(svg), svg
             if self.on_figure is not None:
@@ -125,68 +139,76 @@ class Context:
         """The drawn figures whose export PDF the cache lacked (``pdf`` only)."""
         return [t for t in self._drawn if self.pdf and not t[0].get("pdf")]
 
-    def draw_pdfs(self, jobs: int | None = None, beside: bool = False) -> Started:
-        """Start drawing the export PDFs that the cache lacks (``pdf`` only), in up to
-        ``jobs`` worker processes, after :meth:`draw_figures`; :meth:`put_pdfs` waits for
-        them and files them. ``beside``: this process has work of its own meanwhile (the
-        report's PDF), so one core fewer is used (:class:`Started`)."""
-        return Started(F.render_pdf, [(kind, args, kwargs) for _i, kind, args, kwargs, _k
-                                      in self._pdfs_missing()], jobs, beside=beside)
-
-    def put_pdfs(self, started: Started) -> None:
-        """Wait for :meth:`draw_pdfs`' ``started``, then fill in each figure's ``pdf``
-        (base64) and write it to the cache."""
-        for (item, *_rest, key), pdf in zip(self._pdfs_missing(), started.results()):
+    def put_pdfs(self) -> None:
+        """Wait for the exports' PDFs queued by :meth:`draw_figures` (``pdf`` only), then
+        fill in each figure's ``pdf`` (base64) and write it to the cache."""
+        started, self._started = self._started, None
+        if started is None:
+            return
+        for (item, *_rest, key), pdf in zip(self._pdfs_missing(), started.results(1)):
             self.cache.put("figures", key, pdf, "pdf.b64")
             item["pdf"] = pdf
+
+    def cancel_pdfs(self) -> None:
+        """Drop the exports' PDFs still queued (a render that failed or was interrupted)."""
+        started, self._started = self._started, None
+        if started is not None:
+            started.cancel()
 
 
 PARALLEL_MIN = 4  # fewer figures than this are drawn here
 
 
 class Started:
-    """``fn(*call)`` for each of ``calls``, started at once in up to ``jobs`` worker
-    processes (default: the cores) when there are at least :data:`PARALLEL_MIN` and
-    ``jobs`` is above 1: :meth:`results` waits for them and gives them in order;
-    :meth:`cancel` drops what has not run. ``beside``: the caller works meanwhile, so the
-    pool leaves it one of the ``jobs`` cores and is made even of one worker.
+    """Calls started at once in up to ``jobs`` worker processes (default: the cores) when
+    there are at least :data:`PARALLEL_MIN` of them and ``jobs`` is above 1.
+
+    ``groups`` lists ``(fn, calls)``: ``fn(*call)`` for each call, submitted group after
+    group, so the workers take the first group's first. :meth:`results` waits for one
+    group and gives its results in order; the pool stops once the last group has been
+    taken, or at :meth:`cancel`, which drops what has not run.
 
     Workers are forked (they start in milliseconds and need no importable ``__main__``),
     and only from a single-threaded process, where forking is safe; otherwise, or if no
-    pool can be made or it breaks, :meth:`results` computes them here.
+    pool can be made or it breaks, :meth:`results` computes a group here, when asked.
     """
 
-    def __init__(self, fn: Callable, calls: list, jobs: int | None, beside: bool = False):
+    def __init__(self, groups: list, jobs: int | None):
         import multiprocessing as mp
         import threading
 
-        self.fn, self.calls, self.ex = fn, calls, None
+        self.groups, self.ex, self.futures = groups, None, []
+        self._left = len(groups)
         jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
-        if beside:
-            jobs = max(1, jobs - 1)
-        if ((jobs > 1 or beside) and len(calls) >= PARALLEL_MIN
-                and threading.active_count() == 1
+        n = sum(len(calls) for _fn, calls in groups)
+        if (jobs > 1 and n >= PARALLEL_MIN and threading.active_count() == 1
                 and "fork" in mp.get_all_start_methods()):
             from concurrent.futures import ProcessPoolExecutor
 
             try:
-                self.ex = ProcessPoolExecutor(max_workers=min(jobs, len(calls)),
+                self.ex = ProcessPoolExecutor(max_workers=min(jobs, n),
                                               mp_context=mp.get_context("fork"))
-                self.futures = [self.ex.submit(fn, *c) for c in calls]
+                self.futures = [[self.ex.submit(fn, *c) for c in calls]
+                                for fn, calls in groups]
             except OSError:  # no pool here: computed serially
                 self.cancel()
 
-    def results(self) -> list:
+    def results(self, i: int = 0) -> list:
+        """Group ``i``'s results, in order (computed here without a pool)."""
+        fn, calls = self.groups[i]
+        self._left -= 1
         if self.ex is None:
-            return [self.fn(*c) for c in self.calls]
+            return [fn(*c) for c in calls]
         from concurrent.futures.process import BrokenProcessPool
 
         try:
-            return [f.result() for f in self.futures]
-        except BrokenProcessPool:  # a worker died: computed here
-            return [self.fn(*c) for c in self.calls]
-        finally:
+            return [f.result() for f in self.futures[i]]
+        except BrokenProcessPool:  # a worker died: this group computed here, and the rest
             self.cancel()
+            return [fn(*c) for c in calls]
+        finally:
+            if self._left <= 0:
+                self.cancel()
 
     def cancel(self) -> None:
         if self.ex is not None:

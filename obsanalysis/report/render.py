@@ -97,15 +97,19 @@ def _build(study_dir, derivations=None, sections=None, templates_dir: Path = TEM
     if progress is not None:
         progress.add(len(ctx.figures))
         ctx.on_figure = lambda item: progress.step(f"figure {item['number']}")
-    stats = ctx.draw_figures(jobs)
-    if progress is not None:
-        for _ in range(stats["cached"]):
-            progress.step("figure (cached)")
-    env = environment(templates_dir)
-    html = env.get_template("report.html.j2").render(
-        sections=built, study=ctx.study, version=__version__, n_figures=len(ctx.figures),
-        quick=quick_notice(ctx.study),
-        generated=_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"))
+    stats = ctx.draw_figures(jobs)  # with pdf_figures the exports' PDFs go on being drawn
+    try:
+        if progress is not None:
+            for _ in range(stats["cached"]):
+                progress.step("figure (cached)")
+        env = environment(templates_dir)
+        html = env.get_template("report.html.j2").render(
+            sections=built, study=ctx.study, version=__version__, n_figures=len(ctx.figures),
+            quick=quick_notice(ctx.study),
+            generated=_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"))
+    except BaseException:
+        ctx.cancel_pdfs()
+        raise
     ctx.extra["built"] = built
     return html, ctx
 
@@ -231,9 +235,8 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
         raise
     if progress is not None:
         progress.add(int("pdf" in targets) + int(exports))
-    # the exports' figure PDFs are drawn in worker processes while WeasyPrint writes
-    # the report's PDF here (both take seconds, each on its own cores)
-    pdfs = ctx.draw_pdfs(jobs, beside="pdf" in targets) if exports else None
+    # the exports' figure PDFs, queued behind the SVGs (Context.draw_figures), are drawn
+    # in the figure workers while WeasyPrint writes the report's PDF here
     tmp_html = tmp_pdf = None
     try:
         fd, tmp_html = tempfile.mkstemp(prefix=_temp_prefix(basename), suffix=".html",
@@ -255,8 +258,7 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
             os.replace(tmp_html, targets["html"])
             tmp_html = None
     except BaseException as exc:
-        if pdfs is not None:
-            pdfs.cancel()
+        ctx.cancel_pdfs()
         _remove(tmp_html, tmp_pdf, *targets.values())
         if isinstance(exc, OSError) and exc.errno in WRITE_ERRNOS:  # disk full, ...: exit 2
             raise write_error(out, exc) from None
@@ -267,7 +269,7 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
     written = {f: str(p) for f, p in targets.items()}
     if exports:
         try:
-            ctx.put_pdfs(pdfs)
+            ctx.put_pdfs()
         except Exception as exc:  # noqa: BLE001 - the report stands; its exports cannot
             raise ReportError(f"could not draw the figures as PDF: {type(exc).__name__}: "
                               f"{exc}") from exc

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from .._version import SCHEMA_VERSION, __version__
-from ..errors import InputError, RunsFailed
+from ..errors import InputError, ObsError, RunsFailed
 from ..models.plants import plant
 from ..results import (
     CorruptResult,
@@ -125,7 +125,7 @@ def compile_notice(configs) -> str | None:
 
 
 def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, scheduler=None,
-                   client=None, progress=True) -> dict:
+                   client=None, progress=True, meanwhile=None) -> dict:
     """Run what the cache lacks; returns per-config records and cache bookkeeping.
 
     Before the runs, on the local executors, the distinct solver builds that the compile
@@ -135,7 +135,10 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
     A cached run is used when complete, untampered (hashes), of the summary schema and
     of the same key (:func:`obsanalysis.results.read_run`); otherwise it is recomputed.
     ``progress``: True for a bar of its own, False for none, or a :class:`Progress`
-    shared with the rest of a command.
+    shared with the rest of a command. ``meanwhile``: a function called once in this
+    process while the runs execute (after the first task finished, every task handed
+    to the workers; their results wait), e.g. the report's derivations: work that would
+    otherwise wait for the runs, with one core idle.
     """
     keys = [c.key(__version__) for c in configs]
     records, todo, corrupt = {}, [], []
@@ -194,6 +197,9 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
     try:
         for i, result, err in execute(tasks, worker=run_task, jobs=jobs,
                                       scheduler=scheduler, client=client):
+            if meanwhile is not None:
+                meanwhile, now = None, meanwhile
+                now()
             kind, n = order[i]
             if kind == "build":
                 builds.append(builds_.record(plan[n], result, err, bar))
@@ -226,7 +232,7 @@ def _now() -> str:
 
 def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=None,
               config_path=None, cache_dir=None, progress=True, client=None,
-              estimators=None) -> Path:
+              estimators=None, meanwhile=None) -> Path:
     """Run the chosen paper tables and write ``out_dir/study.json``; returns its path.
 
     ``seeds`` noise realisations per table cell (default
@@ -257,8 +263,9 @@ def run_study(tables, out_dir, quick=False, jobs=None, scheduler=None, seeds=Non
     check_runs(configs)
     client = prepare(jobs, scheduler, client)  # all input checked: now create things
     out.mkdir(parents=True, exist_ok=True)
-    ex = execute_cached(configs, cache, jobs=jobs, client=client, progress=progress)
-    models = list(dict.fromkeys(by_id[t]["model"] for t in ids))
+    ex = execute_cached(configs, cache, jobs=jobs, client=client, progress=progress,
+                        meanwhile=meanwhile)
+    models = S.table_models(ids)
     result = {
         "schema_version": SCHEMA_VERSION, "package_version": __version__, "created": _now(),
         "quick": bool(quick), "seeds": seeds, "base_config": base,
@@ -703,9 +710,21 @@ def _report(out: Path, tables, seeds, plan, sweeps, formats, bar, *, quick, jobs
     shown = bar if bar.enabled else False
     study_dir = None
     if tables:
+        from .tables import table_models
+
+        def derive_meanwhile():
+            """The tables' derivations while their runs execute, into the study's report
+            cache, where :func:`derivations_for` below finds them; a failure is left to
+            that call, which says it."""
+            try:
+                derivations_for(table_models(tables), DiskCache.for_study(out / "study"))
+            except ObsError:
+                pass
+
         study_json = run_study(tables, out / "study", quick=bool(quick), jobs=jobs,
                                scheduler=scheduler, seeds=seeds, config_path=config_path,
-                               cache_dir=cache_dir, progress=shown, estimators=estimators)
+                               cache_dir=cache_dir, progress=shown, estimators=estimators,
+                               meanwhile=derive_meanwhile)
         study_dir = Path(study_json).parent
     sweeps = list(sweeps)
     if plan is not None and study_dir is not None:

@@ -47,6 +47,12 @@ def paper() -> dict:
     return json.loads(text)
 
 
+def table_models(ids) -> list[str]:
+    """The models of the paper's tables ``ids`` (each once, in order)."""
+    by_id = {t["id"]: t["model"] for t in paper()["tables"]}
+    return list(dict.fromkeys(by_id[t] for t in ids))
+
+
 def table_configs(table: dict, seeds: int, quick: bool, base: dict) -> list[Settings]:
     """One configuration per (alpha, seed) of a paper table."""
     out = []
