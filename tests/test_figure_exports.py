@@ -77,3 +77,38 @@ def test_a_progress_bar_on_a_terminal_starts_no_thread(monkeypatch):
         assert threading.active_count() == before
     finally:
         bar.close()
+
+
+def test_figures_start_drawing_as_they_are_asked_for(study, monkeypatch):
+    """With workers (``jobs`` > 1) a figure not in the cache is submitted when a section
+    asks for it, so figures are drawn while the other sections are built; the SVGs are
+    those drawn here, one by one."""
+    from obsanalysis.report.context import PARALLEL_MIN, Started
+
+    pool = Started(2)
+    for i in range(PARALLEL_MIN - 1):
+        pool.submit(0, pow, (2, i))
+    assert pool.ex is None  # too few to start workers for
+    pool.submit(0, pow, (2, PARALLEL_MIN - 1))
+    pool.submit(1, pow, (3, 2))
+    assert pool.ex is not None  # started: the calls run while the caller goes on
+    assert pool.results(0) == [2 ** i for i in range(PARALLEL_MIN)]
+    assert pool.results(1) == [9]
+    pool.cancel()
+    serial = Started(1)
+    serial.submit(0, pow, (2, 5))
+    assert serial.ex is None and serial.results(0) == [32]
+
+    seen = {}
+    real = R.Context.draw_figures
+
+    def draw_figures(self, jobs=None):
+        seen["started"] = self._pool is not None and self._pool.ex is not None
+        return real(self, jobs)
+
+    monkeypatch.setattr(R.Context, "draw_figures", draw_figures)
+    _html, ctx = R._build(study, jobs=2, cache=False)
+    monkeypatch.undo()
+    assert seen["started"] and ctx._pool is None  # drawn, and the workers stopped
+    _one, ctx1 = R._build(study, jobs=1, cache=False)
+    assert [f["svg"] for f in ctx.figures] == [f["svg"] for f in ctx1.figures]

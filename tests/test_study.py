@@ -17,6 +17,7 @@ import pytest
 from obsanalysis import __version__
 from obsanalysis.cli import main
 from obsanalysis.errors import InputError
+from obsanalysis.settings import make_settings
 from obsanalysis.stats import mean_ci, t975
 from obsanalysis.study.pipeline import run_study, run_sweep
 from obsanalysis.study.sweep import sweep_configs
@@ -427,3 +428,52 @@ def test_sweep_front_leaves_out_a_point_without_finite_means():
     got = front(configs, records, {"tracking": 1.0, "estimation": 1.0})
     assert [p["pareto"] for p in got["points"]] == [False, False, True]
     assert got["best"]["alpha"] == 1.0
+
+
+def test_meanwhile_runs_once_while_runs_are_outstanding_and_not_on_a_full_cache(tmp_path):
+    """execute_cached's ``meanwhile`` (the report's derivations during its runs): called
+    once, in this process, after the first run and before any is recorded; not at all
+    when the cache holds every run (nothing to overlap)."""
+    from obsanalysis.study.pipeline import execute_cached
+
+    configs = [make_settings(model="unicycle", duration=0.4, alpha=a) for a in (0.2, 0.5, 0.8)]
+    runs, seen = tmp_path / "runs", []
+
+    def meanwhile():
+        seen.append(len(list(runs.glob("*/summary.json"))))
+
+    ex = execute_cached(configs, runs, jobs=1, progress=False, meanwhile=meanwhile)
+    assert ex["computed"] == 3 and seen == [0]  # once, before the runs were written
+    again = execute_cached(configs, runs, jobs=1, progress=False,
+                           meanwhile=lambda: seen.append("again"))
+    assert again["hits"] == 3 and seen == [0]
+
+
+def test_the_report_derives_its_models_while_the_study_runs(tmp_path, monkeypatch):
+    """run_report hands the derivations of the tables' models to the study as its
+    ``meanwhile``; after the runs the report reads them from the study's report cache
+    (derived once)."""
+    from obsanalysis.report import render
+    from obsanalysis.study import pipeline as P
+    from obsanalysis.symbolic import latex
+
+    derived, real_latex = [], latex.latex_of
+    monkeypatch.setattr(latex, "latex_of", lambda d: derived.append(d.model.name)
+                        or real_latex(d))
+    real, order = P.execute_cached, []
+
+    def execute_cached(configs, cache_dir, **kw):
+        order.append(kw.get("meanwhile") is not None and not derived)
+        out = real(configs, cache_dir, **kw)
+        order.append(list(derived))
+        return out
+
+    monkeypatch.setattr(P, "execute_cached", execute_cached)
+    got = {}
+    monkeypatch.setattr(render, "render_report",
+                        lambda *a, derivations=None, **kw: got.update(derivations) or {})
+    cfg = _config_file(tmp_path, "[simulation]\nduration = 0.6\n")
+    P.run_report("I", tmp_path / "rep", seeds=1, jobs=1, config_path=cfg, formats="html",
+                 progress=False)
+    assert order == [True, ["unicycle"]]  # derived during the study's runs
+    assert derived == ["unicycle"] and list(got) == ["unicycle"]  # and not again after

@@ -61,10 +61,11 @@ def _hashable(obj):
 class Context:
     """What builders share: the study, the math typesetter, the figures and the caches.
 
-    Figures are drawn after all builders ran (:meth:`draw_figures`): a builder asks for
-    one with :meth:`figure`, gets its number and caption at once and its ``src`` filled
-    in later, from the on-disk cache when the same inputs were drawn before, else in
-    worker processes when there are several to draw.
+    A builder asks for a figure with :meth:`figure` and gets its number and caption at
+    once; its ``src`` comes from the on-disk cache when the same inputs were drawn
+    before, else it is drawn in worker processes, started as soon as it is asked for
+    (with ``jobs`` set: the figures are drawn while the other sections are built), and
+    :meth:`draw_figures` waits for them after all builders ran.
     """
 
     study: Study
@@ -75,59 +76,71 @@ class Context:
     cache: DiskCache = field(default_factory=DiskCache)
     pdf: bool = False  # also draw every figure as PDF (``item["pdf"]``, base64)
     on_figure: Callable | None = None  # called with each figure drawn (progress)
-    _pending: list = field(default_factory=list, repr=False)
+    jobs: int | None = None  # worker processes for the figures (None: drawn in draw_figures)
+    _pending: list = field(default_factory=list, repr=False)  # (item, kind, args, kwargs, key)
+    _todo: list = field(default_factory=list, repr=False)  # ... of them not in the cache
     _drawn: list = field(default_factory=list, repr=False)  # after draw_figures
-    _started: object = field(default=None, repr=False)  # the exports' PDFs being drawn
+    _pool: object = field(default=None, repr=False)  # Started: the SVGs, then the PDFs
 
     def figure(self, caption: str, kind: str, *args, key=None, **kwargs) -> dict:
         """Number a figure ``kind(*args, **kwargs)`` (a function of :mod:`.figures`).
 
         ``key`` is what the drawing depends on beyond the arguments' values; by default
         the arguments themselves (arrays by the digest of their bytes). Returns
-        ``{number, caption, src, id}``; ``src`` is set by :meth:`draw_figures`.
+        ``{number, caption, src, id}``; ``src`` is set from the cache here, or by
+        :meth:`draw_figures`.
         """
         n = len(self.figures) + 1
         item = {"number": n, "caption": caption, "src": None, "id": f"figure-{n}"}
         self.figures.append(item)
         parts = _hashable([kind, args, kwargs] if key is None else [kind, key, kwargs])
         cache_key = digest("figure", parts, _FIGURE_CODE, _mpl_version())
-        self._pending.append((item, kind, args, kwargs, cache_key))
+        entry = (item, kind, args, kwargs, cache_key)
+        self._pending.append(entry)
+        svg = self.cache.get("figures", cache_key, "svg")
+        item["pdf"] = self.cache.get("figures", cache_key, "pdf.b64") if self.pdf else None
+        if F.safe_svg(svg):  # else drawn again
+            item["src"], item["svg"] = F.svg_data_uri(svg), svg
+        else:
+            self._todo.append(entry)
+            if self.jobs is not None:
+                self._started().submit(0, F.render_svg, (kind, args, kwargs, cache_key[:16]))
         return item
+
+    def _started(self, jobs: int | None = None) -> Started:
+        if self._pool is None:
+            self._pool = Started(self.jobs if jobs is None else jobs)
+        return self._pool
 
     def draw_figures(self, jobs: int | None = None) -> dict:
         """Fill in every pending figure's ``src``; returns ``{"cached", "drawn"}`` counts.
 
-        Figures not in the cache are drawn in up to ``jobs`` worker processes (default:
-        the number of cores) when there are at least :data:`PARALLEL_MIN` of them, else
-        here; each drawn SVG is written to the cache. With ``pdf`` the exports' PDFs that
-        the cache lacks are queued in the same workers behind the SVGs, and go on being
-        drawn after this returns, while the report's own PDF is written (embedding a
-        figure's fonts, Type 42 subset by fontTools, costs about three times drawing its
-        SVG); :meth:`put_pdfs` waits for them.
+        The figures not in the cache are drawn in up to ``jobs`` (or the context's
+        ``jobs``; default: the number of cores) worker processes when there are at least
+        :data:`PARALLEL_MIN` of them, else here; each drawn SVG is written to the cache.
+        With ``pdf`` the exports' PDFs that the cache lacks are queued in the same
+        workers behind the SVGs, and go on being drawn after this returns, while the
+        report's own PDF is written (embedding a figure's fonts, Type 42 subset by
+        fontTools, costs about three times drawing its SVG); :meth:`put_pdfs` waits for
+        them.
         """
-        todo = []
-        for item, kind, args, kwargs, key in self._pending:
-            svg = self.cache.get("figures", key, "svg")
-            item["pdf"] = self.cache.get("figures", key, "pdf.b64") if self.pdf else None
-            if F.safe_svg(svg):  # else drawn again
-                item["src"], item["svg"] = F.svg_data_uri(svg), svg
-            else:
-                todo.append((item, kind, args, kwargs, key))
+        todo, self._todo = self._todo, []
+        pool = self._started(jobs)
+        if self.jobs is None:  # not started as they were asked for: all of them now
+            for _item, kind, args, kwargs, key in todo:
+                pool.submit(0, F.render_svg, (kind, args, kwargs, key[:16]))
         self._drawn += self._pending
         self._pending = []
-        self.cancel_pdfs()  # a second call: the PDFs are queued again, with the new ones
-        groups = [(F.render_svg, [(kind, args, kwargs, key[:16])
-                                  for _item, kind, args, kwargs, key in todo])]
         if self.pdf:
-            groups.append((F.render_pdf, [(kind, args, kwargs) for _i, kind, args, kwargs, _k
-                                          in self._pdfs_missing()]))
-        started = Started(groups, jobs)
+            for _item, kind, args, kwargs, _key in self._pdfs_missing():
+                pool.submit(1, F.render_pdf, (kind, args, kwargs))
         try:
-            svgs = started.results(0)
+            svgs = pool.results(0)
         except BaseException:
-            started.cancel()
+            self.stop_drawing()
             raise
-        self._started = started if self.pdf else None
+        if not self.pdf:
+            self.stop_drawing()
         for (item, *_rest, key), svg in zip(todo, svgs):
             self.cache.put("figures", key, svg, "svg")
             item["src"], item["svg"] = F.svg_data_uri(svg), svg
@@ -142,75 +155,95 @@ class Context:
     def put_pdfs(self) -> None:
         """Wait for the exports' PDFs queued by :meth:`draw_figures` (``pdf`` only), then
         fill in each figure's ``pdf`` (base64) and write it to the cache."""
-        started, self._started = self._started, None
-        if started is None:
+        pool, self._pool = self._pool, None
+        if pool is None:
             return
-        for (item, *_rest, key), pdf in zip(self._pdfs_missing(), started.results(1)):
+        try:
+            pdfs = pool.results(1)
+        finally:
+            pool.cancel()
+        for (item, *_rest, key), pdf in zip(self._pdfs_missing(), pdfs):
             self.cache.put("figures", key, pdf, "pdf.b64")
             item["pdf"] = pdf
 
-    def cancel_pdfs(self) -> None:
-        """Drop the exports' PDFs still queued (a render that failed or was interrupted)."""
-        started, self._started = self._started, None
-        if started is not None:
-            started.cancel()
+    def stop_drawing(self) -> None:
+        """Stop the figure workers and drop what they have not drawn (a render that
+        failed or was interrupted, or one without exports once its SVGs are in)."""
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.cancel()
 
 
 PARALLEL_MIN = 4  # fewer figures than this are drawn here
 
 
 class Started:
-    """Calls started at once in up to ``jobs`` worker processes (default: the cores) when
-    there are at least :data:`PARALLEL_MIN` of them and ``jobs`` is above 1.
+    """Calls run in up to ``jobs`` worker processes (default: the cores), each started as
+    it is submitted, once at least :data:`PARALLEL_MIN` have been, when ``jobs`` is
+    above 1; fewer are computed here when their results are asked for.
 
-    ``groups`` lists ``(fn, calls)``: ``fn(*call)`` for each call, submitted group after
-    group, so the workers take the first group's first. :meth:`results` waits for one
-    group and gives its results in order; the pool stops once the last group has been
-    taken, or at :meth:`cancel`, which drops what has not run.
+    Calls are submitted to numbered groups (:meth:`submit`); the workers take them in
+    the order submitted, and :meth:`results` waits for one group and gives its results
+    in that order. :meth:`cancel` stops the pool and drops what has not run.
 
     Workers are forked (they start in milliseconds and need no importable ``__main__``),
     and only from a single-threaded process, where forking is safe; otherwise, or if no
     pool can be made or it breaks, :meth:`results` computes a group here, when asked.
     """
 
-    def __init__(self, groups: list, jobs: int | None):
+    def __init__(self, jobs: int | None):
         import multiprocessing as mp
         import threading
 
-        self.groups, self.ex, self.futures = groups, None, []
-        self._left = len(groups)
-        jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
-        n = sum(len(calls) for _fn, calls in groups)
-        if (jobs > 1 and n >= PARALLEL_MIN and threading.active_count() == 1
-                and "fork" in mp.get_all_start_methods()):
+        self.jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
+        self.calls: dict = {}  # group -> [(fn, call)]
+        self.futures: dict = {}  # group -> [future], with a pool
+        self.ex = None
+        self._waiting: list = []  # (group, fn, call) before the pool starts
+        self._can = (self.jobs > 1 and threading.active_count() == 1
+                     and "fork" in mp.get_all_start_methods())
+
+    def submit(self, group: int, fn: Callable, call: tuple) -> None:
+        self.calls.setdefault(group, []).append((fn, call))
+        if self.ex is not None:
+            self.futures.setdefault(group, []).append(self.ex.submit(fn, *call))
+            return
+        if not self._can:
+            return
+        self._waiting.append((group, fn, call))
+        if len(self._waiting) >= PARALLEL_MIN:
+            import multiprocessing as mp
+            import threading
             from concurrent.futures import ProcessPoolExecutor
 
+            self._can = False  # one attempt
+            if threading.active_count() != 1:
+                return
             try:
-                self.ex = ProcessPoolExecutor(max_workers=min(jobs, n),
+                self.ex = ProcessPoolExecutor(max_workers=self.jobs,
                                               mp_context=mp.get_context("fork"))
-                self.futures = [[self.ex.submit(fn, *c) for c in calls]
-                                for fn, calls in groups]
+                for g, f, c in self._waiting:
+                    self.futures.setdefault(g, []).append(self.ex.submit(f, *c))
             except OSError:  # no pool here: computed serially
                 self.cancel()
+            self._waiting = []
 
-    def results(self, i: int = 0) -> list:
-        """Group ``i``'s results, in order (computed here without a pool)."""
-        fn, calls = self.groups[i]
-        self._left -= 1
+    def results(self, group: int = 0) -> list:
+        """Group ``group``'s results, in the order submitted (computed here without a
+        pool)."""
+        calls = self.calls.get(group, [])
         if self.ex is None:
-            return [fn(*c) for c in calls]
+            return [fn(*c) for fn, c in calls]
         from concurrent.futures.process import BrokenProcessPool
 
         try:
-            return [f.result() for f in self.futures[i]]
+            return [f.result() for f in self.futures.get(group, [])]
         except BrokenProcessPool:  # a worker died: this group computed here, and the rest
             self.cancel()
-            return [fn(*c) for c in calls]
-        finally:
-            if self._left <= 0:
-                self.cancel()
+            return [fn(*c) for fn, c in calls]
 
     def cancel(self) -> None:
+        self._can, self._waiting = False, []
         if self.ex is not None:
             self.ex.shutdown(wait=True, cancel_futures=True)
             self.ex = None

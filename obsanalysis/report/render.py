@@ -79,21 +79,26 @@ def _build(study_dir, derivations=None, sections=None, templates_dir: Path = TEM
     store = DiskCache.for_study(root) if cache and root is not None else DiskCache()
     study = load_study(study_dir, study_raw) if study_dir is not None else empty_study()
     ctx = Context(study=study, derivations=dict(derivations or {}),
-                  math=MathRenderer(cache=store), cache=store, pdf=pdf_figures)
+                  math=MathRenderer(cache=store), cache=store, pdf=pdf_figures,
+                  jobs=(os.cpu_count() or 1) if jobs is None else jobs)
     if sweeps:
         ctx.extra["sweeps"] = load_sweeps(sweeps)
     built = []
-    for sec in SECTIONS if sections is None else sections:
-        try:
-            data = sec.build(ctx)
-        except ObsError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - one line naming the section, never a half report
-            raise ReportError(f"report section {sec.id!r} failed: {type(exc).__name__}: "
-                              f"{exc}") from exc
-        if data is not None:
-            built.append({"id": sec.id, "title": sec.title, "template": sec.template,
-                          "data": data})
+    try:  # the figures are drawn in workers as the sections ask for them
+        for sec in SECTIONS if sections is None else sections:
+            try:
+                data = sec.build(ctx)
+            except ObsError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - one line naming the section
+                raise ReportError(f"report section {sec.id!r} failed: "
+                                  f"{type(exc).__name__}: {exc}") from exc
+            if data is not None:
+                built.append({"id": sec.id, "title": sec.title, "template": sec.template,
+                              "data": data})
+    except BaseException:
+        ctx.stop_drawing()
+        raise
     if progress is not None:
         progress.add(len(ctx.figures))
         ctx.on_figure = lambda item: progress.step(f"figure {item['number']}")
@@ -108,7 +113,7 @@ def _build(study_dir, derivations=None, sections=None, templates_dir: Path = TEM
             quick=quick_notice(ctx.study),
             generated=_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"))
     except BaseException:
-        ctx.cancel_pdfs()
+        ctx.stop_drawing()
         raise
     ctx.extra["built"] = built
     return html, ctx
@@ -258,7 +263,7 @@ def render_report(study_dir, out_dir, formats=FORMATS, derivations: dict | None 
             os.replace(tmp_html, targets["html"])
             tmp_html = None
     except BaseException as exc:
-        ctx.cancel_pdfs()
+        ctx.stop_drawing()
         _remove(tmp_html, tmp_pdf, *targets.values())
         if isinstance(exc, OSError) and exc.errno in WRITE_ERRNOS:  # disk full, ...: exit 2
             raise write_error(out, exc) from None
