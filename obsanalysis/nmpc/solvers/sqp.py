@@ -160,7 +160,10 @@ rate. ``reuse``: the exact Hessian is most of a solve's cost and chord steps are
 it is kept across control steps (:class:`SQPSolver`), fresh every ``refresh_every``-th
 solve or when the kept one fails. ``rate_guard`` is off: with it more of the fish's solves
 ran their :data:`ITERATIONS` steps unaccepted and went to IPOPT, and the ensemble check
-failed all the same."""
+failed all the same. DAQP's primal tolerance stays at its default (1e-6) here: at a tenth
+of ``viol_tol``, as :data:`QP_PRIMAL_TOL` in ``sqp``, the kept-Hessian solves that ended
+at an infeasible iterate fell only from 28 to 24 while 6 QPs failed (Tables VII and
+VIII, 2 seeds each, 3,600 solves; the 8-seed check still passed)."""
 
 def daqp_link() -> tuple[tuple, tuple] | None:
     """Compiler and linker arguments for CasADi's bundled DAQP (headers, static library),
