@@ -432,21 +432,22 @@ def test_sweep_front_leaves_out_a_point_without_finite_means():
 
 def test_meanwhile_runs_once_while_runs_are_outstanding_and_not_on_a_full_cache(tmp_path):
     """execute_cached's ``meanwhile`` (the report's derivations during its runs): called
-    once, in this process, after the first run and before any is recorded; not at all
-    when the cache holds every run (nothing to overlap)."""
+    once, in this process, when the second run finished (the first one recorded, the
+    others waiting); not at all when the cache holds every run (nothing to overlap)."""
     from obsanalysis.study.pipeline import execute_cached
 
-    configs = [make_settings(model="unicycle", duration=0.4, alpha=a) for a in (0.2, 0.5, 0.8)]
+    # three metrics: three builds, so three tasks (runs of one build go as one batch)
+    configs = [make_settings(model="unicycle", duration=0.4, metric=m) for m in ("O1", "O2", "O3")]
     runs, seen = tmp_path / "runs", []
 
     def meanwhile():
         seen.append(len(list(runs.glob("*/summary.json"))))
 
     ex = execute_cached(configs, runs, jobs=1, progress=False, meanwhile=meanwhile)
-    assert ex["computed"] == 3 and seen == [0]  # once, before the runs were written
+    assert ex["computed"] == 3 and seen == [1]  # once, while two runs wait to be written
     again = execute_cached(configs, runs, jobs=1, progress=False,
                            meanwhile=lambda: seen.append("again"))
-    assert again["hits"] == 3 and seen == [0]
+    assert again["hits"] == 3 and seen == [1]
 
 
 def test_the_report_derives_its_models_while_the_study_runs(tmp_path, monkeypatch):
@@ -473,7 +474,7 @@ def test_the_report_derives_its_models_while_the_study_runs(tmp_path, monkeypatc
     monkeypatch.setattr(render, "render_report",
                         lambda *a, derivations=None, **kw: got.update(derivations) or {})
     cfg = _config_file(tmp_path, "[simulation]\nduration = 0.6\n")
-    P.run_report("I", tmp_path / "rep", seeds=1, jobs=1, config_path=cfg, formats="html",
-                 progress=False)
+    P.run_report("I,II", tmp_path / "rep", seeds=1, jobs=1, config_path=cfg, formats="html",
+                 progress=False)  # two builds: two tasks
     assert order == [True, ["unicycle"]]  # derived during the study's runs
     assert derived == ["unicycle"] and list(got) == ["unicycle"]  # and not again after

@@ -136,9 +136,9 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
     of the same key (:func:`obsanalysis.results.read_run`); otherwise it is recomputed.
     ``progress``: True for a bar of its own, False for none, or a :class:`Progress`
     shared with the rest of a command. ``meanwhile``: a function called once in this
-    process while the runs execute (after the first task finished, every task handed
-    to the workers; their results wait), e.g. the report's derivations: work that would
-    otherwise wait for the runs, with one core idle.
+    process while the runs execute (when the second task finished, every task handed to
+    the workers; their results wait), e.g. the report's derivations: work that would
+    otherwise wait for the runs, with one core idle. Not called for fewer than two tasks.
     """
     keys = [c.key(__version__) for c in configs]
     records, todo, corrupt = {}, [], []
@@ -195,11 +195,10 @@ def execute_cached(configs: list[Settings], cache_dir: Path, jobs=None, schedule
                  f"{tr['mean']:.3f} m ({summary['wall_time_s']:.1f} s)")
 
     try:
-        for i, result, err in execute(tasks, worker=run_task, jobs=jobs,
-                                      scheduler=scheduler, client=client):
-            if meanwhile is not None:
-                meanwhile, now = None, meanwhile
-                now()
+        for seen, (i, result, err) in enumerate(execute(tasks, worker=run_task, jobs=jobs,
+                                                        scheduler=scheduler, client=client)):
+            if seen == 1 and meanwhile is not None:  # the first task's result shown first
+                meanwhile()
             kind, n = order[i]
             if kind == "build":
                 builds.append(builds_.record(plan[n], result, err, bar))
