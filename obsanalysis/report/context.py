@@ -178,9 +178,9 @@ PARALLEL_MIN = 4  # fewer figures than this are drawn here
 
 
 class Started:
-    """Calls run in up to ``jobs`` worker processes (default: the cores), each started as
-    it is submitted, once at least :data:`PARALLEL_MIN` have been, when ``jobs`` is
-    above 1; fewer are computed here when their results are asked for.
+    """Calls run in up to ``jobs`` worker processes (default, and at most: the cores), each
+    started as it is submitted, once at least :data:`PARALLEL_MIN` have been, when
+    ``jobs`` is above 1; fewer are computed here when their results are asked for.
 
     Calls are submitted to numbered groups (:meth:`submit`); the workers take them in
     the order submitted, and :meth:`results` waits for one group and gives its results
@@ -220,7 +220,8 @@ class Started:
             if threading.active_count() != 1:
                 return
             try:
-                self.ex = ProcessPoolExecutor(max_workers=self.jobs,
+                # all forked at once: no more than the cores (the calls are CPU-bound)
+                self.ex = ProcessPoolExecutor(max_workers=min(self.jobs, os.cpu_count() or 1),
                                               mp_context=mp.get_context("fork"))
                 for g, f, c in self._waiting:
                     self.futures.setdefault(g, []).append(self.ex.submit(f, *c))
