@@ -74,6 +74,11 @@ def _tables_child(root, tables, seeds) -> dict:
     return child_json(TABLES_CHILD, [tables, seeds], root)
 
 
+def _checkouts(a) -> dict:
+    """``{"today": None, "baseline": root}`` (the baseline with ``--baseline`` only)."""
+    return {"today": None, **({"baseline": a.baseline.resolve()} if a.baseline else {})}
+
+
 def _child(root, metric, alpha, seeds, duration) -> dict:
     return child_json(CHILD, [metric, alpha, seeds, duration], root)
 
@@ -92,7 +97,7 @@ def main(argv=None) -> int:
     if a.tables:
         return _tables(a)
     alphas = [float(x) for x in a.alphas.split(",")]
-    paths = {"today": None, **({"baseline": a.baseline.resolve()} if a.baseline else {})}
+    paths = _checkouts(a)
     res: dict = {"metric": a.metric, "seeds": a.seeds, "duration_s": a.duration,
                  "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                  "alphas": {}}
@@ -120,7 +125,7 @@ def main(argv=None) -> int:
 
 def _tables(a) -> int:
     """``--tables``: each checkout's runs of the tables, the attempts counted, timed."""
-    paths = {"today": None, **({"baseline": a.baseline.resolve()} if a.baseline else {})}
+    paths = _checkouts(a)
     res = {"tables": a.tables, "seeds": a.seeds,
            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     for name, root in paths.items():

@@ -102,9 +102,9 @@ def test_figures_start_drawing_as_they_are_asked_for(study, monkeypatch):
     seen = {}
     real = R.Context.draw_figures
 
-    def draw_figures(self, jobs=None):
+    def draw_figures(self):
         seen["started"] = self._pool is not None and self._pool.ex is not None
-        return real(self, jobs)
+        return real(self)
 
     monkeypatch.setattr(R.Context, "draw_figures", draw_figures)
     _html, ctx = R._build(study, jobs=2, cache=False)

@@ -63,9 +63,9 @@ class Context:
 
     A builder asks for a figure with :meth:`figure` and gets its number and caption at
     once; its ``src`` comes from the on-disk cache when the same inputs were drawn
-    before, else it is drawn in worker processes, started as soon as it is asked for
-    (with ``jobs`` set: the figures are drawn while the other sections are built), and
-    :meth:`draw_figures` waits for them after all builders ran.
+    before, else it is drawn in up to ``jobs`` worker processes (:class:`Started`),
+    started as soon as it is asked for, so the figures are drawn while the other
+    sections are built; :meth:`draw_figures` waits for them after all builders ran.
     """
 
     study: Study
@@ -76,7 +76,7 @@ class Context:
     cache: DiskCache = field(default_factory=DiskCache)
     pdf: bool = False  # also draw every figure as PDF (``item["pdf"]``, base64)
     on_figure: Callable | None = None  # called with each figure drawn (progress)
-    jobs: int | None = None  # worker processes for the figures (None: drawn in draw_figures)
+    jobs: int | None = None  # worker processes for the figures (None: the cores)
     _pending: list = field(default_factory=list, repr=False)  # (item, kind, args, kwargs, key)
     _todo: list = field(default_factory=list, repr=False)  # ... of them not in the cache
     _drawn: list = field(default_factory=list, repr=False)  # after draw_figures
@@ -103,20 +103,18 @@ class Context:
             item["src"], item["svg"] = F.svg_data_uri(svg), svg
         else:
             self._todo.append(entry)
-            if self.jobs is not None:
-                self._started().submit(0, F.render_svg, (kind, args, kwargs, cache_key[:16]))
+            self._started().submit(0, F.render_svg, (kind, args, kwargs, cache_key[:16]))
         return item
 
-    def _started(self, jobs: int | None = None) -> Started:
+    def _started(self) -> Started:
         if self._pool is None:
-            self._pool = Started(self.jobs if jobs is None else jobs)
+            self._pool = Started(self.jobs)
         return self._pool
 
-    def draw_figures(self, jobs: int | None = None) -> dict:
+    def draw_figures(self) -> dict:
         """Fill in every pending figure's ``src``; returns ``{"cached", "drawn"}`` counts.
 
-        The figures not in the cache are drawn in up to ``jobs`` (or the context's
-        ``jobs``; default: the number of cores) worker processes when there are at least
+        The figures not in the cache are drawn in the workers when there are at least
         :data:`PARALLEL_MIN` of them, else here; each drawn SVG is written to the cache.
         With ``pdf`` the exports' PDFs that the cache lacks are queued in the same
         workers behind the SVGs, and go on being drawn after this returns, while the
@@ -125,20 +123,13 @@ class Context:
         them.
         """
         todo, self._todo = self._todo, []
-        pool = self._started(jobs)
-        if self.jobs is None:  # not started as they were asked for: all of them now
-            for _item, kind, args, kwargs, key in todo:
-                pool.submit(0, F.render_svg, (kind, args, kwargs, key[:16]))
+        pool = self._started()
         self._drawn += self._pending
         self._pending = []
         if self.pdf:
             for _item, kind, args, kwargs, _key in self._pdfs_missing():
                 pool.submit(1, F.render_pdf, (kind, args, kwargs))
-        try:
-            svgs = pool.results(0)
-        except BaseException:
-            self.stop_drawing()
-            raise
+        svgs = pool.results(0)  # on failure the caller stops the workers (stop_drawing)
         if not self.pdf:
             self.stop_drawing()
         for (item, *_rest, key), svg in zip(todo, svgs):
@@ -193,41 +184,38 @@ class Started:
 
     def __init__(self, jobs: int | None):
         import multiprocessing as mp
-        import threading
 
         self.jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
-        self.calls: dict = {}  # group -> [(fn, call)]
+        self.calls: dict = {}  # group -> [(fn, call)], in the order submitted
         self.futures: dict = {}  # group -> [future], with a pool
         self.ex = None
-        self._waiting: list = []  # (group, fn, call) before the pool starts
-        self._can = (self.jobs > 1 and threading.active_count() == 1
-                     and "fork" in mp.get_all_start_methods())
+        self._can = self.jobs > 1 and "fork" in mp.get_all_start_methods()
 
     def submit(self, group: int, fn: Callable, call: tuple) -> None:
         self.calls.setdefault(group, []).append((fn, call))
         if self.ex is not None:
             self.futures.setdefault(group, []).append(self.ex.submit(fn, *call))
-            return
-        if not self._can:
-            return
-        self._waiting.append((group, fn, call))
-        if len(self._waiting) >= PARALLEL_MIN:
-            import multiprocessing as mp
-            import threading
-            from concurrent.futures import ProcessPoolExecutor
+        elif self._can and sum(map(len, self.calls.values())) >= PARALLEL_MIN:
+            self._start()
 
-            self._can = False  # one attempt
-            if threading.active_count() != 1:
-                return
-            try:
-                # all forked at once: no more than the cores (the calls are CPU-bound)
-                self.ex = ProcessPoolExecutor(max_workers=min(self.jobs, os.cpu_count() or 1),
-                                              mp_context=mp.get_context("fork"))
-                for g, f, c in self._waiting:
-                    self.futures.setdefault(g, []).append(self.ex.submit(f, *c))
-            except OSError:  # no pool here: computed serially
-                self.cancel()
-            self._waiting = []
+    def _start(self) -> None:
+        """The pool, once (forked only from a single-threaded process), and every call so
+        far submitted to it, group by group."""
+        import multiprocessing as mp
+        import threading
+        from concurrent.futures import ProcessPoolExecutor
+
+        self._can = False  # one attempt
+        if threading.active_count() != 1:
+            return
+        try:
+            # all forked at once: no more than the cores (the calls are CPU-bound)
+            self.ex = ProcessPoolExecutor(max_workers=min(self.jobs, os.cpu_count() or 1),
+                                          mp_context=mp.get_context("fork"))
+            self.futures = {g: [self.ex.submit(fn, *c) for fn, c in calls]
+                            for g, calls in sorted(self.calls.items())}
+        except OSError:  # no pool here: computed serially
+            self.cancel()
 
     def results(self, group: int = 0) -> list:
         """Group ``group``'s results, in the order submitted (computed here without a
@@ -244,7 +232,7 @@ class Started:
             return [fn(*c) for fn, c in calls]
 
     def cancel(self) -> None:
-        self._can, self._waiting = False, []
+        self._can = False
         if self.ex is not None:
             self.ex.shutdown(wait=True, cancel_futures=True)
             self.ex = None

@@ -79,8 +79,7 @@ def _build(study_dir, derivations=None, sections=None, templates_dir: Path = TEM
     store = DiskCache.for_study(root) if cache and root is not None else DiskCache()
     study = load_study(study_dir, study_raw) if study_dir is not None else empty_study()
     ctx = Context(study=study, derivations=dict(derivations or {}),
-                  math=MathRenderer(cache=store), cache=store, pdf=pdf_figures,
-                  jobs=(os.cpu_count() or 1) if jobs is None else jobs)
+                  math=MathRenderer(cache=store), cache=store, pdf=pdf_figures, jobs=jobs)
     if sweeps:
         ctx.extra["sweeps"] = load_sweeps(sweeps)
     built = []
@@ -96,14 +95,10 @@ def _build(study_dir, derivations=None, sections=None, templates_dir: Path = TEM
             if data is not None:
                 built.append({"id": sec.id, "title": sec.title, "template": sec.template,
                               "data": data})
-    except BaseException:
-        ctx.stop_drawing()
-        raise
-    if progress is not None:
-        progress.add(len(ctx.figures))
-        ctx.on_figure = lambda item: progress.step(f"figure {item['number']}")
-    stats = ctx.draw_figures(jobs)  # with pdf_figures the exports' PDFs go on being drawn
-    try:
+        if progress is not None:
+            progress.add(len(ctx.figures))
+            ctx.on_figure = lambda item: progress.step(f"figure {item['number']}")
+        stats = ctx.draw_figures()  # with pdf_figures the exports' PDFs go on being drawn
         if progress is not None:
             for _ in range(stats["cached"]):
                 progress.step("figure (cached)")
