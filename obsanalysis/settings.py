@@ -24,6 +24,7 @@ Field names are unique across the parts, so code may address a field by its bare
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
@@ -282,8 +283,10 @@ class Settings:
         return out
 
     def to_dict(self) -> dict:
-        """Plain nested values (tuples as lists), as written to results files."""
-        d = dataclasses.asdict(self)
+        """Plain nested values (tuples as lists), as written to results files: what
+        ``dataclasses.asdict`` gives, with each part's tuples made lists (:func:`_plain`;
+        ``asdict`` deep-copies every value, a tenth of a sweep's bookkeeping)."""
+        d = {t: _plain(getattr(self, t)) for t in TABLES}
         for part in d.values():
             if isinstance(part, dict):
                 for k, v in part.items():
@@ -293,18 +296,39 @@ class Settings:
 
     def key(self, version: str, spec: PlantSpec | None = None) -> str:
         """Cache key: hash of the settings, the package version and the model file's
-        source (if any; from ``spec``, the model's plant spec, looked up if not given)."""
+        source (if any; from ``spec``, the model's plant spec, looked up if not given).
+        Computed once per settings object, version and source (the settings are frozen)."""
         source = (plant(self.scenario.model) if spec is None else spec).source
-        config = self.to_dict()
-        for (part, name), default in KEYLESS_DEFAULTS.items():
-            if config[part].get(name) == default:
-                del config[part][name]
-        for part in KEYLESS_PARTS:
-            if config.get(part) == dataclasses.asdict(SECTIONS[part]()):
-                del config[part]
-        text = json.dumps({"config": config, "version": version,
-                           "model_source": source}, sort_keys=True)
-        return hashlib.sha256(text.encode()).hexdigest()[:20]
+        memo = self.__dict__.setdefault("_keys", {})
+        if (version, source) not in memo:
+            config = self.to_dict()
+            for (part, name), default in KEYLESS_DEFAULTS.items():
+                if config[part].get(name) == default:
+                    del config[part][name]
+            for part in KEYLESS_PARTS:
+                if config.get(part) == _plain(SECTIONS[part]()):
+                    del config[part]
+            text = json.dumps({"config": config, "version": version,
+                               "model_source": source}, sort_keys=True)
+            memo[version, source] = hashlib.sha256(text.encode()).hexdigest()[:20]
+        return memo[version, source]
+
+
+_SCALARS = (str, int, float, bool, type(None))
+
+
+def _plain(v):
+    """``dataclasses.asdict``'s copy of ``v`` (dataclasses as dicts, containers copied,
+    other objects deep-copied) without its per-value ``deepcopy`` of immutable scalars."""
+    if isinstance(v, _SCALARS):
+        return v
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return {f.name: _plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+    if isinstance(v, dict):
+        return type(v)((_plain(k), _plain(x)) for k, x in v.items())
+    if isinstance(v, (list, tuple)) and not hasattr(v, "_fields"):
+        return type(v)(_plain(x) for x in v)
+    return copy.deepcopy(v)
 
 
 def _new(parts: dict, spec: PlantSpec | None = None) -> Settings:

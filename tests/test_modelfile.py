@@ -421,3 +421,18 @@ def test_unknown_inputs_are_inputs_marked_unknown(tmp_path):
 def test_model_name_is_an_identifier(tmp_path, name):
     with pytest.raises(ModelError, match="name:"):
         load_toml(write(tmp_path, BASE.replace('name = "unicycle"', f'name = "{name}"')))
+
+
+def test_models_are_built_once_and_a_file_again_when_its_bytes_change(tmp_path):
+    assert load_model("unicycle") is load_model("unicycle")
+    assert load_model("unicycle", range_output="range") is not load_model("unicycle")
+    f = tmp_path / "m.toml"
+    f.write_text(BASE, encoding="utf-8")
+    m = load_model(str(f))
+    assert load_model(str(f)) is m
+    # an edit of the same size, within the same clock tick: its bytes tell
+    f.write_text(BASE.replace('psi = "u2"', 'psi = "u1"'), encoding="utf-8")
+    m2 = load_model(str(f))
+    assert m2 is not m and m2.f[2] == sp.Symbol("u1", real=True)
+    with pytest.raises(InputError, match="not an option"):
+        load_model("unicycle", colour=1)

@@ -187,6 +187,40 @@ def test_a_kept_hessian_is_shifted_and_refreshed():
     assert not S[:-k, -k:].any() and not S[-k:, :-k].any()
 
 
+def test_a_kept_hessian_gets_a_budget_of_steps_then_a_fresh_one():
+    """``stale_iterations``: a solve with the kept Hessian stops after that many steps
+    (a switch in the compiled loop), and one that was not accepted by then is solved
+    again from its start with a fresh Hessian and the whole budget (unicycle O2, 8 s)."""
+    from obsanalysis.nmpc.solvers.sqp import SQPSolver, make_stages
+
+    run = resolve(make_settings(**{"model": "unicycle", "metric": "O2", "alpha": 0.4,
+                                   "duration": 8.0, "solver": "sqp-stages"}))
+    nm = build(run).nmpc
+    nm.solver = sv = make_stages(nm.problem, nm._ipopt_build[0], nm.fixed_p,
+                                 refresh_every=1000, stale_iterations=2)
+    calls = []
+    run_once = SQPSolver._run
+
+    def spy(self, fresh):
+        out = run_once(self, fresh)
+        calls.append((fresh, out[2], out[0] == 0 and out[1] <= self.decrease_tol))
+        return out
+
+    SQPSolver._run = spy
+    try:
+        s, _ = simulate(run.settings)
+    finally:
+        SQPSolver._run = run_once
+    stale = [(its, ok) for fresh, its, ok in calls if not fresh]
+    assert stale and max(its for its, _ in stale) == 2  # the budget, and no more
+    assert any(not ok for _, ok in stale) and any(ok for _, ok in stale)
+    assert sv.stale_failed == sum(not ok for _, ok in stale)
+    assert set(sv.stale_why) <= {"not converged in 2 iterations",
+                                 "infeasible iterate after 2 iterations"}
+    assert max(its for fresh, its, _ in calls if fresh) > 2  # a fresh one: the whole budget
+    assert s["solver"]["failures"] == 0
+
+
 def test_the_staged_sqp_is_the_fishs_default_and_can_be_asked_for_by_name():
     """``auto``'s pick above :data:`~obsanalysis.nmpc.presets.AUTO_MAX_NX` states on O1
     and O2 (presets.AUTO_STAGES), FATROP and IPOPT after it; by name on any model."""

@@ -78,6 +78,37 @@ def test_round_trip_through_a_results_record():
     assert flatten({"alpha": 0.3}) == {"alpha": 0.3}  # an older, flat record
 
 
+def _asdict_record(s: Settings) -> dict:
+    """The record as ``dataclasses.asdict`` makes it (each part's tuples as lists)."""
+    d = dataclasses.asdict(s)
+    for part in d.values():
+        for k, v in part.items():
+            if isinstance(v, tuple):
+                part[k] = list(v)
+    return d
+
+
+def test_the_record_is_asdicts_and_the_key_is_computed_once():
+    s = make_settings({"nmpc": {"state_limits": {"psi": (-1.0, 1.0)}, "u_max": [0.2, 0.5]},
+                       "scenario": {"state_std": {"psi": 0.01}},
+                       "ekf": {"filter_noise": {"r": 0.2}}},
+                      model="unicycle", target="moving", alpha=0.3)
+    for c in (s, Settings(), s.replace(seed=4)):
+        d = c.to_dict()
+        assert d == _asdict_record(c)  # == tells a tuple from a list
+        assert all(type(d[t]) is dict for t in TABLES)
+    d = s.to_dict()
+    d["nmpc"]["state_limits"]["psi"] = (0.0, 0.0)  # a copy: the settings are untouched
+    assert s.nmpc.state_limits["psi"] == (-1.0, 1.0)
+    k = s.key("1.0")
+    assert s.key("1.0") == k and s.key("2.0") != k
+    assert s.replace(seed=4).key("1.0") != k
+    assert make_settings({"nmpc": {"state_limits": {"psi": (-1.0, 1.0)}, "u_max": [0.2, 0.5]},
+                          "scenario": {"state_std": {"psi": 0.01}},
+                          "ekf": {"filter_noise": {"r": 0.2}}},
+                         model="unicycle", target="moving", alpha=0.3).key("1.0") == k
+
+
 @pytest.mark.parametrize("tables,match", [
     ({"dt": 0.1}, "'dt' belongs in a table: write it under [simulation]"),
     ({"divergence_window": 3}, "moved: write it as window = ... under [divergence]"),

@@ -6,6 +6,8 @@ by the configuration and the report, lives here too.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import inspect
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -53,7 +55,35 @@ def load_model(spec: str, **options) -> Model:
 
     A model file takes the option ``range_output`` alone (:data:`FILE_OPTIONS`).
     Raises :class:`InputError` for options the model does not take, or of the wrong type.
+    Models are immutable, so each is built once per process and options (a file: while
+    its bytes are unchanged, :func:`_cached`): the runs of a study's batch share theirs.
     """
+    try:
+        frozen = tuple(sorted(options.items()))
+        hash(frozen)
+    except TypeError:  # an unhashable option value: built afresh (and refused there)
+        return _build(spec, options)
+    stamp = None
+    if spec not in REGISTRY:
+        from ..results import read_input_file
+
+        try:  # the file's bytes, not its time stamp (an edit within a clock tick)
+            path = Path(spec).resolve()
+            text = read_input_file(path, "model file")
+        except (InputError, OSError, ValueError):  # _build says what is wrong, in order
+            return _build(spec, options)
+        stamp = (str(path), hashlib.sha256(text.encode()).hexdigest())
+    return _cached(spec, stamp, frozen)
+
+
+@functools.lru_cache(maxsize=64)
+def _cached(spec: str, stamp, options: tuple) -> Model:
+    """:func:`_build` once per catalogue name and options, or model file (``stamp``: its
+    resolved path and a hash of its bytes) and options."""
+    return _build(spec, dict(options))
+
+
+def _build(spec: str, options: dict) -> Model:
     if spec in REGISTRY:
         known = option_names(spec)
         unknown = sorted(set(options) - set(known))

@@ -225,12 +225,21 @@ def plant(name: str) -> PlantSpec:
                       "model file")
 
 
+_IN_DOMAIN: dict = {}
+"""``(id(model), x0, u0) -> model`` for the points :func:`check_domain` passed (the model
+kept, so that its id is not reused): the runs of a batch share their model and start."""
+
+
 def check_domain(model, x0, u0) -> None:
     """Refuse an initial state (and input) where the model's dynamics or outputs are not
     finite and real (``sqrt(psi - 5)`` at ``psi = 0``): the run would fail at its first
-    step. Parameters at their values."""
+    step. Parameters at their values. A point that passed is not evaluated again for
+    the same model object (30-digit evaluation: 2 ms a run)."""
     import sympy as sp
 
+    key = (id(model), tuple(float(v) for v in x0), tuple(float(v) for v in u0))
+    if _IN_DOMAIN.get(key) is model:
+        return
     sub = {s: sp.Float(float(v), 30) for s, v in zip(model.states, x0)}
     sub.update({s: sp.Float(float(v), 30) for s, v in zip(model.inputs, u0)})
     sub.update({s: sp.Float(float(v), 30) for s, v in model.parameters.items()})
@@ -247,6 +256,9 @@ def check_domain(model, x0, u0) -> None:
             raise ConfigError(f"the initial state ({at}) is outside the model's domain: "
                               f"{table}.{name} is not a finite real number there (set "
                               "[initial_state] in the model file or [scenario] x0)")
+    if len(_IN_DOMAIN) >= 1024:
+        _IN_DOMAIN.clear()
+    _IN_DOMAIN[key] = model
 
 
 FILE_DEFAULTS = {"duration": 60.0, "quick_duration": 20.0, "initial_std": 0.3}

@@ -110,8 +110,8 @@ class Trace:
 
 def _nees(E: np.ndarray, P: np.ndarray, ok: np.ndarray) -> np.ndarray:
     """``e_k^T P_k^-1 e_k`` per row where ``ok`` (inf elsewhere, and where ``P_k`` is
-    singular): batched solves, then one dot product per row (as
-    :func:`obsanalysis.runtime.ekf.nees` computes it, bit for bit)."""
+    singular): batched solves, then the dot products, batched (as
+    :func:`obsanalysis.runtime.ekf.nees` computes them, bit for bit)."""
     out = np.full(len(E), np.inf)
     rows = np.flatnonzero(ok)
     if not rows.size:
@@ -128,8 +128,8 @@ def _nees(E: np.ndarray, P: np.ndarray, ok: np.ndarray) -> np.ndarray:
             except np.linalg.LinAlgError:
                 pass
         S = np.array(S).reshape(len(good), E.shape[1])
-    for j, k in enumerate(good):
-        out[k] = float(E[k] @ S[j])
+    if len(good):  # stacked 1 x n @ n x 1: each row numpy's dot, as e @ s is
+        out[good] = np.matmul(E[good][:, None, :], S[:, :, None])[:, 0, 0]
     return out
 
 

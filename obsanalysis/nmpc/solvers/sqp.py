@@ -139,7 +139,8 @@ steps) a chord step needs no new Hessian, so the tighter test is cheap; against 
 plans often enough to fail the ensemble check on the final tracking error."""
 
 STAGES_LOOP = {"extrapolate": (2.0, 4.0, 8.0), "scaled": True, "viol_tol": 1e-7,
-               "push": 0.5, "active_rho": 10.0, "reuse": True, "refresh_every": 10}
+               "push": 0.5, "active_rho": 10.0, "reuse": True, "refresh_every": 10,
+               "stale_iterations": 10}
 """The :func:`sqp_function` and :class:`SQPSolver` options of :func:`make_stages`.
 
 ``push``: where the cost first rises from a bound into the interior (gradient > 0) and then
@@ -158,7 +159,13 @@ reduced Hessian too and the steps converge only linearly, passing the predicted-
 test early; stiffening the active directions first (:func:`_augmented`) restores Newton's
 rate. ``reuse``: the exact Hessian is most of a solve's cost and chord steps are cheap, so
 it is kept across control steps (:class:`SQPSolver`), fresh every ``refresh_every``-th
-solve or when the kept one fails. ``rate_guard`` is off: with it more of the fish's solves
+solve or when the kept one fails. ``stale_iterations``: a solve with the kept Hessian
+that is not accepted within 10 steps is solved again with a fresh one (before 0.9.1,
+after all 30). On Tables VII and VIII (seed 0, 1,800 solves) 505 kept-Hessian solves ran
+their 30 steps unaccepted, 43 % of the solver's time in a run (a chord step 0.13 ms, a
+fresh Hessian 1.6 ms), while 90 % of those accepted took at most 10 steps; with the
+budget at 10 the solver's time fell by about a quarter (modelled from the steps and
+Hessians counted: 8 and 10 alike, 6 and 15 above them). ``rate_guard`` is off: with it more of the fish's solves
 ran their :data:`ITERATIONS` steps unaccepted and went to IPOPT, and the ensemble check
 failed all the same. DAQP's primal tolerance stays at its default (1e-6) here: at a tenth
 of ``viol_tol``, as :data:`QP_PRIMAL_TOL` in ``sqp``, the kept-Hessian solves that ended
@@ -292,10 +299,11 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
     ``active_rho``: each step's Hessian (with ``gradient`` the kept exact one) is
     stiffened along the constraints the previous QP had active (:func:`_augmented`)
     before it is convexified.
-    ``reuse`` (with ``gradient``): two more inputs, ``H0`` (n x n) and ``fresh``, and one
-    more output, ``H``: the first step takes the exact Hessian only where ``fresh`` is
-    nonzero (a CasADi switch: otherwise the oracle, the dominant cost, is not evaluated)
-    and else ``H0``; ``H`` is the exact Hessian the solve used (see :class:`SQPSolver`).
+    ``reuse`` (with ``gradient``): three more inputs, ``H0`` (n x n), ``fresh`` and
+    ``budget``, and one more output, ``H``: the first step takes the exact Hessian only
+    where ``fresh`` is nonzero (a CasADi switch: otherwise the oracle, the dominant cost,
+    is not evaluated) and else ``H0``; the loop takes at most ``budget`` steps (at most
+    ``iterations``); ``H`` is the exact Hessian the solve used (see :class:`SQPSolver`).
     ``rate_guard``: the acceptance test divides the predicted decrease by ``(1 - q)^2``,
     ``q`` the ratio of the last two step lengths (a slowly, linearly converging loop,
     as with a kept Hessian far from the current one, is not accepted early).
@@ -415,12 +423,15 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
 
     off = g0(Pm)
     extra_in = [ca.MX.sym("H0", n, n), ca.MX.sym("fresh")] if reuse else []
+    budget = ca.MX.sym("budget") if reuse else None
     state = list(first(Uk, Pm, lbx, ubx, lbg, ubg, lx, lg, off, 0, 0, *extra_in))
     extra_out = [state.pop()] if reuse else []
     count = ca.MX(1)
     for _ in range(iterations - 1):
         Ui, lxi, lgi, stepi, rel, *Hi = state
         done = ca.logic_or(rel <= tol, rel != rel)  # accepted, or no use going on
+        if reuse:  # this call's budget of steps spent
+            done = ca.logic_or(done, count >= budget)
         state = maybe(done, Ui, Pm, lbx, ubx, lbg, ubg, lxi, lgi, off, stepi, rel, *Hi)
         count = count + 1 - done
     Uk, lx, lg, step_size, rel = state[:5]
@@ -428,9 +439,10 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
     # NaN when any output is not finite (0 * inf and 0 * NaN are NaN; no fast-math flags,
     # so the compiler keeps them)
     rel = rel + 0 * (ca.sum1(Uk) + ca.sum1(lx) + ca.sum1(lg) + f)
-    return ca.Function(name, ins + [tol] + extra_in,
+    return ca.Function(name, ins + [tol] + extra_in + ([budget] if reuse else []),
                        [Uk, f, lx, lg, step_size, rel, count] + extra_out,
-                       [str(v.name()) for v in ins] + ["tol"] + (["H0", "fresh"] if reuse else []),
+                       [str(v.name()) for v in ins] + ["tol"]
+                       + (["H0", "fresh", "budget"] if reuse else []),
                        ["x", "f", "lam_x", "lam_g", "step", "rel", "iter"]
                        + (["H"] if reuse else []))
 
@@ -442,21 +454,23 @@ class SQPSolver:
     previous one, shifted by a stage like the plan (the controller calls the solver once
     per control step with the shifted plan; :meth:`forget` drops it), and takes a fresh
     one only every ``refresh_every``-th solve, after a solve that needed more than
-    ``refresh_after`` steps, or when the solve with the kept one failed (then it is
-    solved again from the same start; ``iter_count`` counts the steps of both). The chord
-    steps converge to the same KKT point whichever positive definite Hessian they keep;
-    the Hessian only sets how fast.
+    ``refresh_after`` steps, or when the solve with the kept one failed within
+    ``stale_iterations`` steps (then it is solved again from the same start;
+    ``iter_count`` counts the steps of both). The chord steps converge to the same KKT
+    point whichever positive definite Hessian they keep; the Hessian only sets how fast.
     """
 
     def __init__(self, nlp: dict, iterations: int = ITERATIONS,
                  decrease_tol: float | None = None, oracle: ca.Function | None = None,
                  name: str | None = None, flags=FLAGS, avoid_stack: bool = False,
                  nu: int | None = None, refresh_every: int = 1, refresh_after: int = 0,
-                 needs=None, **loop):
+                 stale_iterations: int | None = None, needs=None, **loop):
         """``loop``: the other keywords of :func:`sqp_function`; ``flags``: the compiler's;
         ``avoid_stack``: CasADi's code generator keeps work values in its work array, not
         in local variables (see :data:`STAGES_FLAGS`); ``nu``: inputs per stage (the
-        shift of a kept Hessian, with ``reuse``); ``needs``: ``() -> tuple | None``, the
+        shift of a kept Hessian, with ``reuse``); ``stale_iterations``: the steps a solve
+        with a kept Hessian may take before it is solved again with a fresh one (default
+        ``iterations``); ``needs``: ``() -> tuple | None``, the
         libraries the generated code calls into (linker arguments; built on demand, also
         when the cached library has to be rebuilt), None if they cannot be built."""
         link = daqp_link()
@@ -493,6 +507,8 @@ class SQPSolver:
         if self.reuse and not nu:
             raise ConfigError("an SQP that keeps its Hessian needs nu (the shift)")
         self.nu, self.refresh_every, self.refresh_after = nu, refresh_every, refresh_after
+        self.stale_iterations = self.iterations if stale_iterations is None else \
+            min(int(stale_iterations), self.iterations)
         self._kept = False  # with reuse: H0 holds the previous solve's Hessian, shifted
         self._age = 0  # solves since the last fresh Hessian
         self.fresh_count = 0  # solves that evaluated the exact Hessian
@@ -547,6 +563,7 @@ class SQPSolver:
 
     def _run(self, fresh: bool):
         self._in["fresh"][0] = float(fresh)
+        self._in["budget"][0] = float(self.iterations if fresh else self.stale_iterations)
         self._eval()
         return self._buf.ret(), float(self._out["rel"][0]), int(self._out["iter"][0])
 
@@ -564,7 +581,7 @@ class SQPSolver:
             flag, rel, iters = self._run(fresh)
             if not fresh and not (flag == 0 and rel <= self.decrease_tol):
                 # the kept Hessian did not do: again from the same start with the exact one
-                why = self._why(flag, rel).split(" (")[0]
+                why = self._why(flag, rel, self.stale_iterations).split(" (")[0]
                 self.stale_why[why] = self.stale_why.get(why, 0) + 1
                 flag, rel, more = self._run(True)
                 iters, fresh = iters + more, True
@@ -583,14 +600,16 @@ class SQPSolver:
         return {"x": o["x"].copy(), "f": float(o["f"][0]), "lam_x": o["lam_x"].copy(),
                 "lam_g": o["lam_g"].copy()}
 
-    def _why(self, flag: int, rel: float) -> str:
+    def _why(self, flag: int, rel: float, steps: int | None = None) -> str:
+        """Why a solve of ``steps`` steps (default ``iterations``) was not accepted."""
+        steps = self.iterations if steps is None else steps
         if flag:
             return f"QP failed (flag {flag})"
         if rel != rel:
             return "non-finite iterate"
         if rel == np.inf:
-            return f"infeasible iterate after {self.iterations} iterations"
-        return (f"not converged in {self.iterations} iterations (predicted relative "
+            return f"infeasible iterate after {steps} iterations"
+        return (f"not converged in {steps} iterations (predicted relative "
                 f"decrease {rel:.2g})")
 
 
