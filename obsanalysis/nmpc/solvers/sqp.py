@@ -165,12 +165,13 @@ after all 30). On Tables VII and VIII (seed 0, 1,800 solves) 505 kept-Hessian so
 their 30 steps unaccepted, 43 % of the solver's time in a run (a chord step 0.13 ms, a
 fresh Hessian 1.6 ms), while 90 % of those accepted took at most 10 steps; with the
 budget at 10 the solver's time fell by about a quarter (modelled from the steps and
-Hessians counted: 8 and 10 alike, 6 and 15 above them). ``rate_guard`` is off: with it more of the fish's solves
-ran their :data:`ITERATIONS` steps unaccepted and went to IPOPT, and the ensemble check
-failed all the same. DAQP's primal tolerance stays at its default (1e-6) here: at a tenth
-of ``viol_tol``, as :data:`QP_PRIMAL_TOL` in ``sqp``, the kept-Hessian solves that ended
-at an infeasible iterate fell only from 28 to 24 while 6 QPs failed (Tables VII and
-VIII, 2 seeds each, 3,600 solves; the 8-seed check still passed)."""
+Hessians counted: 8 and 10 alike, 6 and 15 above them). ``rate_guard`` is off: with it
+more of the fish's solves ran their :data:`ITERATIONS` steps unaccepted and went to IPOPT,
+and the ensemble check failed all the same. DAQP's primal tolerance stays at its default
+(1e-6) here: at a tenth of ``viol_tol``, as :data:`QP_PRIMAL_TOL` in ``sqp``, the
+kept-Hessian solves that ended at an infeasible iterate fell only from 28 to 24 while 6
+QPs failed (Tables VII and VIII, 2 seeds each, 3,600 solves; the 8-seed check still
+passed)."""
 
 def daqp_link() -> tuple[tuple, tuple] | None:
     """Compiler and linker arguments for CasADi's bundled DAQP (headers, static library),
