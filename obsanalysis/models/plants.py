@@ -273,10 +273,10 @@ def _file_plant(path: str, mtime_ns, size) -> PlantSpec:
     import sympy as sp
 
     from ..results import read_input_file
-    from .modelfile import load_toml
+    from . import load_model
 
     text = read_input_file(path, "model file")
-    m = load_toml(path)
+    m = load_model(path)  # the model the runs build (parsed once per process and bytes)
     cl = dict(getattr(m, "closed_loop", {}) or {})
     where = f"{Path(path).name}"
 
