@@ -47,3 +47,30 @@ def test_bench_fish_reuses_a_recorded_reference_only_if_seed_0_reproduces(tmp_pa
         bench_fish.recorded_reference(str(path), "O1", c, 4)
     with pytest.raises(ValueError, match="settings differ"):
         bench_fish.recorded_reference(str(path), "O1", c.replace(duration=60.0), 3)
+
+
+@pytest.mark.slow
+def test_kept_hessian_diagnosis_replays_the_recorded_solves(tmp_path):
+    """``benchmarks.fish_kept_hessian`` on a 60 s run (in the first 20 s every kept
+    Hessian is redone with a fresh one): every solve is recorded, and a
+    replayed kept-Hessian solve ends where the run's own solve ended (the compiled loop,
+    given the recorded inputs and kept Hessian, is deterministic), so its diagnosis is
+    about the solve the run made. With ``--gap -1`` every accepted kept-Hessian plan is
+    replayed."""
+    import numpy as np
+
+    from benchmarks import fish_kept_hessian as K
+
+    recs, sq, ipopt = K.record("O1", 0.6, 0, 60.0)
+    assert len(recs) >= 60 and any(r["kept"] for r in recs)
+    r = next(r for r in recs if r["kept"] and r["ok"] and not r["redone"])
+    x, *_ = K._evaluate(sq, r, r["kw"]["x0"], False, r["iters"])
+    assert np.array_equal(x, r["x"])
+    d = K.replay(sq, ipopt, r)
+    assert d["kept_steps"] and d["fresh_steps"] >= 1
+    assert d["pushed_kept"] == sum(v < 0 for v in d["diag_kept"])
+    assert d["pushed_fresh"] == sum(v < 0 for v in d["diag_fresh"])
+    out = tmp_path / "k.json"
+    assert K.main(["--duration", "60", "--gap", "-1", "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["solves"] == len(recs) and rep["kept"] >= 1 and rep["worse"]

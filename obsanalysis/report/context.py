@@ -12,6 +12,7 @@ matplotlib version.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 from collections.abc import Callable, Mapping
@@ -238,7 +239,10 @@ class Started:
             self.ex = None
 
 
+@functools.lru_cache(maxsize=1)
 def _mpl_version() -> str:
+    """matplotlib's version (a figure's cache key; read once: the package metadata lookup
+    took 15 ms a figure, 0.6 s of a 43-figure render)."""
     from importlib import metadata
 
     try:
