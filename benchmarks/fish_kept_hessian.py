@@ -128,7 +128,13 @@ def main(argv=None) -> int:
     ap.add_argument("--gap", type=float, default=1e-3)
     ap.add_argument("--json")
     a = ap.parse_args(argv)
-    recs, sq, ipopt = record(a.metric, a.alpha, a.seed, a.duration)
+    from obsanalysis.errors import ObsError
+
+    try:
+        recs, sq, ipopt = record(a.metric, a.alpha, a.seed, a.duration)
+    except ObsError as e:  # bad settings: one line, as the command line says it
+        print(f"fish_kept_hessian: {e}", file=sys.stderr)
+        return 2
     f = ipopt.get_function("nlp_f")
     kept = [i for i, r in enumerate(recs) if r["kept"]]
     worse = []
@@ -146,10 +152,15 @@ def main(argv=None) -> int:
                                                     recs[i]["kw"]["ubx"]).any() for i in kept)),
            "worse": worse}
     text = json.dumps(out, indent=1)
-    if a.json:
-        with open(a.json, "w", encoding="utf-8") as fh:
-            fh.write(text + "\n")
     print(text)
+    if a.json:
+        try:
+            with open(a.json, "w", encoding="utf-8") as fh:
+                fh.write(text + "\n")
+        except OSError as e:
+            print(f"fish_kept_hessian: cannot write {a.json}: {e.strerror or e}",
+                  file=sys.stderr)
+            return 2
     return 0
 
 
