@@ -55,8 +55,8 @@ def test_kept_hessian_diagnosis_replays_the_recorded_solves(tmp_path):
     Hessian is redone with a fresh one): every solve is recorded, and a
     replayed kept-Hessian solve ends where the run's own solve ended (the compiled loop,
     given the recorded inputs and kept Hessian, is deterministic), so its diagnosis is
-    about the solve the run made. With ``--gap -1`` every accepted kept-Hessian plan is
-    replayed."""
+    about the solve the run made, and the step-by-step replay takes the same steps. With
+    ``--gap -1`` every accepted kept-Hessian plan is replayed."""
     import numpy as np
 
     from benchmarks import fish_kept_hessian as K
@@ -66,10 +66,11 @@ def test_kept_hessian_diagnosis_replays_the_recorded_solves(tmp_path):
     r = next(r for r in recs if r["kept"] and r["ok"] and not r["redone"])
     x, *_ = K._evaluate(sq, r, r["kw"]["x0"], False, r["iters"])
     assert np.array_equal(x, r["x"])
+    # step by step, the replay is accepted after as many steps as the run's solve took
     d = K.replay(sq, ipopt, r)
-    assert d["kept_steps"] and d["fresh_steps"] >= 1
-    assert d["pushed_kept"] == sum(v < 0 for v in d["diag_kept"])
-    assert d["pushed_fresh"] == sum(v < 0 for v in d["diag_fresh"])
+    assert len(d["kept_steps"]) == r["iters"]
+    assert d["kept_steps"][-1]["rel"] <= sq.decrease_tol
+    assert all(s["rel"] > sq.decrease_tol for s in d["kept_steps"][:-1])
     out = tmp_path / "k.json"
     assert K.main(["--duration", "60", "--gap", "-1", "--json", str(out)]) == 0
     rep = json.loads(out.read_text())
