@@ -32,10 +32,22 @@ import sys
 import numpy as np
 
 
-def _at_bound(x, lo, hi):
-    span = hi - lo
-    eps = 1e-9 * np.maximum(span, 1)
-    return ((x <= lo + eps) | (x >= hi - eps)) & (span > eps)
+def _pushed(x, H, lo, hi) -> np.ndarray:
+    """Which inputs of ``x`` the SQP's first step moves off their bound with the Hessian
+    ``H`` (:func:`obsanalysis.nmpc.solvers.sqp._pushed` itself, evaluated on numbers)."""
+    import casadi as ca
+
+    from obsanalysis.nmpc.solvers.sqp import STAGES_LOOP
+    from obsanalysis.nmpc.solvers.sqp import _pushed as pushed
+
+    moved, _ = pushed(ca.DM(x), ca.DM(H), ca.DM(lo), ca.DM(hi), STAGES_LOOP["push"])
+    return np.asarray(moved).ravel() != x
+
+
+def _at_bound(x, lo, hi) -> np.ndarray:
+    """The inputs of ``x`` at a bound (of a nonzero range): those :func:`_pushed` moves
+    where every curvature is negative."""
+    return _pushed(x, -np.eye(len(x)), lo, hi)
 
 
 def record(metric: str, alpha: float, seed: int, duration: float):
@@ -111,12 +123,13 @@ def replay(sq, ipopt, r, steps: int = 30) -> dict:
     lo, hi = r["kw"]["lbx"], r["kw"]["ubx"]
     at = np.flatnonzero(_at_bound(r["kw"]["x0"], lo, hi))
     exact = _evaluate(sq, r, r["kw"]["x0"], True, 1, lam=False)[3].reshape(n, n, order="F")
+    x0 = r["kw"]["x0"]
     return {"kept_steps": trace, "fresh_f": fresh[until][0], "fresh_steps": until + 1,
             "start_at_bound": at.tolist(),
             "diag_kept": np.diag(H)[at].round(5).tolist(),
             "diag_fresh": np.diag(exact)[at].round(5).tolist(),
-            "pushed_kept": int((np.diag(H)[at] < 0).sum()),
-            "pushed_fresh": int((np.diag(exact)[at] < 0).sum())}
+            "pushed_kept": int(_pushed(x0, H, lo, hi).sum()),
+            "pushed_fresh": int(_pushed(x0, exact, lo, hi).sum())}
 
 
 def main(argv=None) -> int:
