@@ -112,3 +112,59 @@ def test_figures_start_drawing_as_they_are_asked_for(study, monkeypatch):
     assert seen["started"] and ctx._pool is None  # drawn, and the workers stopped
     _one, ctx1 = R._build(study, jobs=1, cache=False)
     assert [f["svg"] for f in ctx.figures] == [f["svg"] for f in ctx1.figures]
+
+
+def _embedded_fonts(pdf: bytes) -> list:
+    """The TrueType fonts a PDF embeds (``FontFile2``), parsed by fontTools."""
+    import io
+
+    import pypdf
+    from fontTools.ttLib import TTFont
+
+    fonts = []
+    for obj in pypdf.PdfReader(io.BytesIO(pdf)).pages[0]["/Resources"]["/Font"].values():
+        font = obj.get_object()
+        desc = font.get("/FontDescriptor") or font["/DescendantFonts"][0].get_object()[
+            "/FontDescriptor"]
+        fonts.append(TTFont(io.BytesIO(desc.get_object()["/FontFile2"].get_data())))
+    return fonts
+
+
+def test_exported_fonts_leave_out_the_layout_tables_and_draw_the_same():
+    """A figure's PDF embeds DejaVu subsets without GSUB/GPOS/GDEF (a PDF never reads
+    them) and draws, pixel for pixel, with the same text, what matplotlib's own export
+    of the same figure draws."""
+    import io
+
+    import matplotlib
+    import pypdfium2 as pdfium
+    from matplotlib.backends import _backend_pdf_ps
+    from matplotlib.figure import Figure
+    from PIL import ImageChops
+
+    fig = Figure(figsize=(5, 4))
+    for i, ax in enumerate(fig.subplots(2, 1)):
+        ax.plot(range(50), [((-1) ** i) * k * k for k in range(50)], label="estimate ± 2σ")
+        ax.set_xlabel("t (s), α = 0.5, −x̂")
+        ax.legend()
+    ours = F.to_pdf(fig)
+    buf = io.BytesIO()
+    with matplotlib.rc_context({"pdf.fonttype": 42,
+                                "font.family": ["DejaVu Sans", "sans-serif"]}):
+        fig.savefig(buf, format="pdf", metadata={"CreationDate": None, "ModDate": None})
+    theirs = buf.getvalue()
+
+    def page(pdf):
+        p = pdfium.PdfDocument(pdf)[0]
+        return p.get_textpage().get_text_range(), p.render(scale=2).to_pil().convert("RGB")
+
+    (t1, img1), (t2, img2) = page(ours), page(theirs)
+    assert t1 == t2 and "α = 0.5" in t1
+    assert ImageChops.difference(img1, img2).getbbox() is None
+    assert any("GSUB" in f for f in _embedded_fonts(theirs))
+    if hasattr(_backend_pdf_ps, "subset"):  # the matplotlib this was written for
+        assert not any(t in f for f in _embedded_fonts(ours) for t in F.LAYOUT_TABLES)
+    import fontTools.subset
+
+    # put back afterwards
+    assert getattr(_backend_pdf_ps, "subset", fontTools.subset) is fontTools.subset

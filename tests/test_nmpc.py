@@ -331,3 +331,24 @@ def test_nlp_objective_and_constraints_are_problem_4(monkeypatch, metric):
     np.testing.assert_allclose(float(f(other.ravel(), p1)),
                                _problem4_cost("O1", other, x0, 1.0, v_stage, P0, dt, 0, 1),
                                rtol=1e-9)
+
+
+def test_ipopt_is_built_when_first_handed_a_solve(monkeypatch):
+    """The robust IPOPT costs nothing to a run that never hands it a solve: it is built on
+    the first retry (and shared by the controller's forks), solves as one built up front,
+    and is built with the controller when the solve time limit is too short for its build."""
+    from obsanalysis.nmpc.controller import DEFER_IPOPT_LIMIT_S
+
+    monkeypatch.setattr(closed_loop, "_BUILT", {})  # a controller of its own, not reused
+    n = build(resolve(cfg(duration=2.0))).nmpc
+    assert n._ipopt_cell[0] is None and n.solver_name == "sqp"
+    twin = n.fork()
+    monkeypatch.setattr(n, "solver", FlakySolver(n.solver, {0}))
+    p_stage = np.zeros((2, n.N))
+    res = n.solve([-2.0, 1.0, 0.3], np.array([0.1, 0.0]), 0.5, p_stage, np.eye(2) * 0.1)
+    assert res.ok and res.solver == "ipopt" and n._ipopt_cell[0] is not None
+    assert twin.ipopt is n.ipopt  # one build for the batch
+    fresh = n._make_ipopt()(**n.last_args)  # an IPOPT built up front, the same arguments
+    np.testing.assert_array_equal(res.plan.ravel(), np.asarray(fresh["x"]).ravel())
+    tight = build(resolve(cfg(duration=2.0, solve_time_limit=DEFER_IPOPT_LIMIT_S / 2))).nmpc
+    assert tight._ipopt_cell[0] is not None

@@ -37,6 +37,8 @@ class _Fake:
 
     def __init__(self, name, solver, ipopt):
         self.solver_name, self.solver, self.ipopt = name, solver, ipopt
+        self._ipopt_cell, self._make_ipopt = [ipopt], None
+        self.on_ipopt = solver is ipopt
 
 
 def test_both_compiled_sqps_are_resumed_before_ipopt():

@@ -47,6 +47,11 @@ from .transcriptions import single_shooting
 from .watchdog import Abandoned
 
 DEFAULT_SOLVER = "auto"
+DEFER_IPOPT_LIMIT_S = 10.0
+"""The robust IPOPT is built on first use only with a solve time limit of at least this
+(the default is 20 s): its build (1.5 s for the fish on a quiet machine, several under
+load) then counts into the first solve handed to it without passing the watchdog's
+deadline. A shorter limit builds it with the controller."""
 SHIFTED_PLAN = "shifted-plan"
 """The name of the last attempt (no solver: the previous plan shifted and clipped)."""
 RESUMED = "sqp-resumed"
@@ -169,11 +174,17 @@ class NMPC:
             self._make_ipopt = lambda: FatropSolver(ms, max_iter, tol, ipopt=opts)
         else:
             self._make_ipopt = lambda: ipopt_solvers.make(nlp, opts)
-        self.ipopt = self._make_ipopt()
+        # IPOPT is built when first asked for (1.5 s for the fish's expanded rollout, and
+        # most runs never hand it a solve), unless the watchdog's limit is too short to
+        # cover its build inside a solve (then it is built here; see DEFER_IPOPT_LIMIT_S)
+        self._ipopt_cell = [None]  # shared with fork()'s copies: built once for a batch
+        if kinds[0] == "ipopt" or (time_limit is not None
+                                   and time_limit < DEFER_IPOPT_LIMIT_S):
+            self._ipopt_cell[0] = self._make_ipopt()
         self._lock = threading.Lock()
         self._epoch = 0  # bumped by abandon(): a late solve then changes nothing
         self.abandoned = 0
-        self.solver, self.solver_name, self.compiled = self.ipopt, "ipopt", False
+        self.solver, self.solver_name, self.compiled = None, "ipopt", False
         self.compile_time_s = 0.0  # compiling libraries the cache lacked (cache.building)
         for i, kind in enumerate(kinds):
             if kind == "ipopt":
@@ -191,6 +202,8 @@ class NMPC:
             except ConfigError:
                 if i == len(kinds) - 1 or solver != "auto":
                     raise
+        if self.solver is None:  # the primary is IPOPT
+            self.solver = self.ipopt
         self.auto = solver == "auto"  # only then is the primary judged on the run
         self._solves = self._handed = 0  # solves of this run; of them, primary failures
         self._decision = None  # presets.auto_rule's, once made
@@ -210,13 +223,29 @@ class NMPC:
 
     # -- the ordered attempts ---------------------------------------------------------------
 
+    @property
+    def ipopt(self):
+        """The robust IPOPT (the retry of every other primary), built on first use."""
+        if self._ipopt_cell[0] is None:
+            self._ipopt_cell[0] = self._make_ipopt()
+        return self._ipopt_cell[0]
+
+    @ipopt.setter
+    def ipopt(self, solver):
+        self._ipopt_cell = [solver]  # this controller's alone (tests, benchmarks)
+
+    @property
+    def on_ipopt(self) -> bool:
+        """Whether the solver in use is the robust IPOPT (never builds it)."""
+        return self.solver is not None and self.solver is self._ipopt_cell[0]
+
     def attempts(self) -> list[tuple[str, object]]:
         """``[(name, solver), ...]`` tried in order before the shifted plan."""
         out = [(self.solver_name, self.solver)]
         if self.solver_name in ("sqp", "sqp-stages") and isinstance(self.solver, SQPSolver):
             out.append((RESUMED, Resumed(self.solver)))  # an unaccepted solve, resumed
-        if self.solver is not self.ipopt:
-            out.append(("ipopt", self.ipopt))
+        if not self.on_ipopt:
+            out.append(("ipopt", _Deferred(self._ipopt_cell, self._make_ipopt)))
         return out
 
     @property
@@ -234,7 +263,7 @@ class NMPC:
     @property
     def _attempts(self) -> list[tuple[str, object]]:
         """:meth:`attempts`, rebuilt only when a solver was swapped (benchmarks, abandon)."""
-        key = (self.solver_name, id(self.solver), id(self.ipopt))
+        key = (self.solver_name, id(self.solver), id(self._ipopt_cell))
         if self._attempts_key != key:
             self._attempts_key, self._attempts_list = key, self.attempts()
         return self._attempts_list
@@ -249,13 +278,13 @@ class NMPC:
         with self._lock:
             self._epoch += 1
             self.abandoned += 1
-            if self.auto and self.solver is not self.ipopt:
+            if self.auto and not self.on_ipopt:
                 self._decision = {
                     "picked": self.solver_name, "switched": presets.FALLBACK,
                     "why": f"the solve of step {self._solves} passed the time limit "
                            f"({self.time_limit:g} s)", "at_step": int(self._solves),
                     "window": presets.AUTO_WINDOW, "retried": int(self._handed)}
-            self.ipopt = self._make_ipopt()
+            self._ipopt_cell = [self._make_ipopt()]  # this controller's alone
             self.solver, self.solver_name = self.ipopt, "ipopt"
             self._switched_from = None  # never back to a solver a thread may hold
 
@@ -282,7 +311,7 @@ class NMPC:
     def _judge(self, handed: bool) -> None:
         """Count one solve of this run for ``"auto"``'s rule; switch to IPOPT when it
         says so (called under the lock)."""
-        if not self.auto or self.solver is self.ipopt:
+        if not self.auto or self.on_ipopt:
             return
         self._solves += 1
         self._handed += bool(handed)
@@ -522,3 +551,35 @@ class NMPC:
         return SolveResult(u=plan[0].copy(), plan=plan, ok=False, iterations=iters,
                            solve_ms=ms, status=status, retried=retried, killed=killed,
                            solver=SHIFTED_PLAN)
+
+
+class _Deferred:
+    """The robust IPOPT as an attempt, built the first time it is called.
+
+    ``cell`` is the controller's one-element list holding the solver once built (shared
+    by the controller's forks, so a batch builds it once); ``make`` builds it.
+    """
+
+    def __init__(self, cell: list, make):
+        self.cell, self.make = cell, make
+
+    def solver(self):
+        if self.cell[0] is None:
+            self.cell[0] = self.make()
+        return self.cell[0]
+
+    def __call__(self, **args):
+        return self.solver()(**args)
+
+    def stats(self) -> dict:
+        return self.solver().stats()
+
+    def forget(self):
+        s = self.cell[0]
+        if s is not None and hasattr(s, "forget"):
+            s.forget()
+
+    def renew(self):
+        s = self.cell[0]
+        if s is not None and hasattr(s, "renew"):
+            s.renew()

@@ -20,9 +20,11 @@ A *trace* is a pair ``(label, arrays)`` where ``arrays`` maps the contract's nam
 from __future__ import annotations
 
 import base64
+import contextlib
 import io
 import math
 import re
+import types
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
@@ -816,13 +818,51 @@ def lighten(svg: str) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
+LAYOUT_TABLES = ("GSUB", "GPOS", "GDEF")
+"""OpenType layout tables, left out of the fonts a figure's PDF embeds (:func:`to_pdf`)."""
+
+
+@contextlib.contextmanager
+def _subsets_without_layout():
+    """matplotlib's Type 42 font subsets without :data:`LAYOUT_TABLES`.
+
+    A PDF places glyphs by their ids and never reads a font's substitution or positioning
+    tables (matplotlib has laid the text out with the whole font before it subsets), but
+    fontTools decompiles them to subset them: two thirds of a figure's subsetting time
+    (0.12 s against 0.05 s a font on DejaVu Sans). Where matplotlib's PDF backend does not
+    reach fontTools as ``_backend_pdf_ps.subset`` (another version), nothing changes.
+    """
+    from matplotlib.backends import _backend_pdf_ps as pdf_ps
+
+    fonttools = getattr(pdf_ps, "subset", None)
+    if fonttools is None or not hasattr(fonttools, "Options"):
+        yield
+        return
+
+    class Options(fonttools.Options):
+        def __init__(self, **kwargs):
+            super().__init__(**kwargs)
+            self.drop_tables = [*self.drop_tables, *LAYOUT_TABLES]
+
+    proxy = types.SimpleNamespace(**{k: getattr(fonttools, k) for k in dir(fonttools)
+                                     if not k.startswith("__")})
+    proxy.Options = Options
+    pdf_ps.subset = proxy
+    try:
+        yield
+    finally:
+        pdf_ps.subset = fonttools
+
+
 def to_pdf(fig: Figure) -> bytes:
-    """A vector PDF of ``fig`` (fonts embedded as Type 42, reproducible: no date)."""
+    """A vector PDF of ``fig`` (fonts embedded as Type 42 subsets without their layout
+    tables, :func:`_subsets_without_layout`; reproducible: no date)."""
     import matplotlib
 
     buf = io.BytesIO()
     with matplotlib.rc_context({"pdf.fonttype": 42,
-                                "font.family": ["DejaVu Sans", "sans-serif"]}):
+                                "font.family": ["DejaVu Sans", "sans-serif"]}), \
+            _subsets_without_layout():
         fig.savefig(buf, format="pdf", metadata={"CreationDate": None, "ModDate": None})
     return buf.getvalue()
 

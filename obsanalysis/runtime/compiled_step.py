@@ -57,7 +57,7 @@ def supports(run, b) -> bool:
     return (run.settings.estimator.kind == "ekf" and run.plant.post_step is None
             and run.plant.supervisor is None and n.solver_name in FAST_SOLVERS
             and (sqp is None or not sqp.reuse) and n.ipopt_single_shooting
-            and (sqp is not None or n.solver is n.ipopt)
+            and (sqp is not None or n.on_ipopt)
             # a replaced solve (a spy, a baseline) is called: the Python loop calls it
             and getattr(n.solve, "__func__", None) is type(n).solve)
 
