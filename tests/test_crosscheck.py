@@ -37,6 +37,14 @@ SLOW_VARIANTS = {
     "examples/vehicle_3d_depth-identify-all",
     "examples/survey_auv_two_transponders-identify-all",
     "examples/vessel-input-derivatives",
+    # 1-2 s each, with a cheaper variant of the same model, and of the same kind, in the
+    # fast tier (kept under its 150 s: issue 29)
+    "examples/range_only_unicycle-input-derivatives",
+    "models_published/range_only_unicycle-input-derivatives",
+    "models_published/sir-identify-all",
+    "models_published/lotka_volterra-identify-all",
+    "models_published/goodwin",
+    "models_published/range_current",
 }
 
 

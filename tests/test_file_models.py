@@ -48,9 +48,21 @@ def _check_closed_loop(path, metric, target, settings=None, duration=12.0):
     return s
 
 
-@pytest.mark.parametrize("name", FILES)
-@pytest.mark.parametrize("metric", ["O1", "O2", "O3", "O4"])
-@pytest.mark.parametrize("target", ["static", "moving"])
+METRICS, TARGETS = ["O1", "O2", "O3", "O4"], ["static", "moving"]
+
+
+def _half_matrix():
+    """Every (file, metric, target) of the examples; the fast tier's half is a checkerboard
+    (every file with every metric, and with both targets; every metric with both), the
+    other half runs in the slow tier (as does the whole matrix with the default solver)."""
+    for t, target in enumerate(TARGETS):
+        for m, metric in enumerate(METRICS):
+            for f, name in enumerate(FILES):
+                yield pytest.param(name, metric, target, id=f"{target}-{metric}-{name}",
+                                   marks=[pytest.mark.slow] if (f + m + t) % 2 else [])
+
+
+@pytest.mark.parametrize("name, metric, target", list(_half_matrix()))
 def test_example_runs_closed_loop(name, metric, target):
     # 6 s (30 steps) of the 48 loops: the same checks as the slow tier's 12 s, in half the time
     s = _check_closed_loop(str(EXAMPLES / name), metric, target, IPOPT, duration=6.0)
