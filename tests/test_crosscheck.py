@@ -38,7 +38,7 @@ SLOW_VARIANTS = {
     "examples/survey_auv_two_transponders-identify-all",
     "examples/vessel-input-derivatives",
     # 1-2 s each, with a cheaper variant of the same model, and of the same kind, in the
-    # fast tier (kept under its 150 s: issue 29)
+    # fast tier (which is to stay under 150 s)
     "examples/range_only_unicycle-input-derivatives",
     "models_published/range_only_unicycle-input-derivatives",
     "models_published/sir-identify-all",
