@@ -177,9 +177,11 @@ class NMPC:
         # IPOPT is built when first asked for (1.5 s for the fish's expanded rollout, and
         # most runs never hand it a solve), unless the watchdog's limit is too short to
         # cover its build inside a solve (then it is built here; see DEFER_IPOPT_LIMIT_S)
+        # or the retry is IPOPT on a long horizon's stage-ordered NLP (its expansion grows
+        # with the stages, up to the documented 200)
         self._ipopt_cell = [None]  # shared with fork()'s copies: built once for a batch
-        if kinds[0] == "ipopt" or (time_limit is not None
-                                   and time_limit < DEFER_IPOPT_LIMIT_S):
+        if kinds[0] == "ipopt" or long or (time_limit is not None
+                                           and time_limit < DEFER_IPOPT_LIMIT_S):
             self._ipopt_cell[0] = self._make_ipopt()
         self._lock = threading.Lock()
         self._epoch = 0  # bumped by abandon(): a late solve then changes nothing
