@@ -50,14 +50,16 @@ def pytest_collection_modifyitems(config, items):
 
 
 # The modules that take longest in the fast tier (report renders, closed loops,
-# cross-checks, subprocesses), longest first as measured with an empty cache (10-35 s of
-# CPU each, 2026-12-23). With --dist loadfile a module runs whole on one worker, so these
-# go first: started last, one of them would leave the other worker idle at the end.
-LONGEST_FIRST = ("test_report.py", "test_adversarial.py", "test_crosscheck.py",
-                 "test_file_models.py", "test_report_caches.py", "test_compiled_step.py",
-                 "test_derive_cli.py", "test_architecture.py", "test_adversarial_derive.py",
-                 "test_estimators.py", "test_vehicle_control.py", "test_identifiability.py",
-                 "test_report_ensemble.py")
+# cross-checks, subprocesses), longest first as measured with an empty cache (9-35 s of
+# test time each, 2026-12-24). With --dist loadfile a module runs whole on one worker, so
+# these go first (pyproject.toml's --no-loadscope-reorder keeps this order): started
+# last, one of them would leave the other worker idle at the end.
+LONGEST_FIRST = ("test_adversarial.py", "test_crosscheck.py", "test_report_caches.py",
+                 "test_file_models.py", "test_report.py", "test_compiled_step.py",
+                 "test_architecture.py", "test_derive_cli.py", "test_adversarial_derive.py",
+                 "test_notebooks.py", "test_vehicle_control.py", "test_estimators.py",
+                 "test_figure_exports.py", "test_report_ensemble.py",
+                 "test_identifiability.py", "test_estimate.py")
 
 
 def _module_rank(item) -> int:
