@@ -131,7 +131,7 @@ def _embedded_fonts(pdf: bytes) -> list:
 
 
 def test_exported_fonts_leave_out_the_layout_tables_and_draw_the_same():
-    """A figure's PDF embeds DejaVu subsets without GSUB/GPOS/GDEF (a PDF never reads
+    """A figure's PDF embeds DejaVu subsets without their layout tables (a PDF never reads
     them) and draws, pixel for pixel, with the same text, what matplotlib's own export
     of the same figure draws."""
     import io

@@ -818,8 +818,9 @@ def lighten(svg: str) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
-LAYOUT_TABLES = ("GSUB", "GPOS", "GDEF")
-"""OpenType layout tables, left out of the fonts a figure's PDF embeds (:func:`to_pdf`)."""
+LAYOUT_TABLES = ("GSUB", "GPOS", "GDEF", "MATH")
+"""OpenType layout tables (substitution, positioning, glyph classes, math layout), left out
+of the fonts a figure's PDF embeds (:func:`to_pdf`)."""
 
 
 @contextlib.contextmanager
