@@ -270,12 +270,21 @@ def _augmented(H, lam_x, lam_g, D, rho):
     return H + ca.diag(on_x) + ca.mtimes([D.T, ca.diag(w), D])
 
 
+def convexify_function(n: int, scaled: bool, name: str) -> ca.Function:
+    """``H -> `` the convexification (:func:`~obsanalysis.nmpc.derivatives.convexified`) of
+    the symmetric part of the ``n x n`` matrix ``H``, as the SQP's QP Hessian takes it."""
+    Hs = ca.SX.sym("H", n, n)
+    return ca.Function(name, [Hs], [convexified((Hs + Hs.T) / 2, scaled=scaled)],
+                       {"cse": True})
+
+
 def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
                  oracle: ca.Function | None = None, gradient: ca.Function | None = None,
                  extrapolate=(), scaled: bool = False, viol_tol: float = VIOL_TOL,
                  push: float = 0.0, active_rho: float = 0.0,
                  reuse: bool = False, rate_guard: bool = False,
-                 backtrack=(), qp_primal_tol: float | None = None) -> ca.Function:
+                 backtrack=(), qp_primal_tol: float | None = None,
+                 convex: ca.Function | None = None) -> ca.Function:
     """The SQP loop as one Function ``(x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0, tol) ->
     (x, f, lam_x, lam_g, step, rel, iter)``.
 
@@ -311,6 +320,8 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
     ``backtrack``: step multipliers below 1 tried, the best by the objective kept, when
     the full step does not lower the objective (:func:`_backtracked`).
     ``qp_primal_tol``: DAQP's primal feasibility tolerance (None: DAQP's default, 1e-6).
+    ``convex``: the convexification as a Function of its own (:func:`convexify_function`,
+    e.g. compiled into a library shared by several SQPs); by default built here.
     ``name`` must be a C identifier.
     """
     U, P, g = nlp["x"], nlp["p"], nlp["g"]
@@ -320,9 +331,8 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
         # common subexpressions eliminated: 28 % fewer operations on the unicycle, and
         # the code is run cold (the closed loop's Python evicts it between steps)
         oracle = ca.Function(f"{name}_oracle", [U, P], [nlp["f"], grad, H], {"cse": True})
-    Hs = ca.SX.sym("H", n, n)
-    convex = ca.Function(f"{name}_convexify", [Hs],
-                         [convexified((Hs + Hs.T) / 2, scaled=scaled)], {"cse": True})
+    if convex is None:
+        convex = convexify_function(n, scaled, f"{name}_convexify")
     # the objective alone (an oracle call would evaluate its Hessian too, the fish's
     # dominant cost, to report f)
     objective = ca.Function(f"{name}_f", [U, P], [nlp["f"]], {"cse": True})
@@ -678,32 +688,44 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
             Fh = _fold(Fh, 2, np.append(np.asarray(fixed_p, float), np.nan))
     hess = stage_hessian(Fh, "stage_hess_" + hashlib.sha256(
         Fh.serialize().encode()).hexdigest()[:16])
+    # the convexification depends on the plan's size only: one library for every metric
+    # (the fish's O1 and O2 share its 30 x 30 factorisation, a third of each SQP's C)
+    convex = convexify_function(pb.N * pb.nu, loop.get("scaled", False), "convexify")
+    convex = convexify_function(pb.N * pb.nu, loop.get("scaled", False), "sqp_convexify_"
+                                + hashlib.sha256(convex.serialize().encode()).hexdigest()[:16])
+    shared = (hess, convex)
     for i, flags in enumerate(STAGES_FLAGS):
         lib = {}
 
         def needs(flags=flags, lib=lib):
-            """The stage Hessian's own library (compiled once, cached; linked by path).
-            Generated again only when the library it built is gone or damaged (generating
-            its C is not free for the fish)."""
-            if "args" in lib and library_intact(lib["so"]):
+            """The libraries of the stage Hessian and of the convexification (each
+            compiled once, cached; linked by path). Generated again only when a library
+            it built is gone or damaged (generating the stage Hessian's C is not free
+            for the fish)."""
+            if "args" in lib and all(library_intact(so) for so in lib["so"].values()):
                 return lib["args"]
-
-            generate = generate_to(hess.name(), [hess], {"with_header": False,
+            lib["so"] = {}
+            for fn in shared:
+                generate = generate_to(fn.name(), [fn], {"with_header": False,
                                                          "avoid_stack": True})
-            libs = compile_cached([(hess.name(), generate)], flags)
-            if libs is None:
-                return None
-            lib["so"] = so = libs[hess.name()]
-            lib["args"] = (str(so), f"-Wl,-rpath,{so.parent}")
+                libs = compile_cached([(fn.name(), generate)], flags)
+                if libs is None:
+                    return None
+                lib["so"][fn.name()] = libs[fn.name()]
+            sos = list(lib["so"].values())
+            lib["args"] = (*map(str, sos), f"-Wl,-rpath,{sos[0].parent}")
             return lib["args"]
 
         try:
             if needs() is None:
                 raise ConfigError("the stage Hessian could not be compiled")
+            ext = {fn.name(): ca.external(fn.name(), str(lib["so"][fn.name()]))
+                   for fn in shared}
             gn = gauss_newton(F, L, pb.N, exact=True,
-                              hess_dyn=_at_step(ca.external(hess.name(), str(lib["so"])), dt))
+                              hess_dyn=_at_step(ext[hess.name()], dt))
             return SQPSolver(nlp, oracle=gn.oracle, gradient=grad, name=name, flags=flags,
-                             avoid_stack=True, nu=pb.nu, needs=needs, **loop)
+                             avoid_stack=True, nu=pb.nu, needs=needs,
+                             convex=ext[convex.name()], **loop)
         except ConfigError:
             if i == len(STAGES_FLAGS) - 1:
                 raise
