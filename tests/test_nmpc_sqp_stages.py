@@ -251,3 +251,43 @@ def test_fish_sqp_stages_accepts_local_minima(metric, alpha):
     # a solve whose kept Hessian did not do is solved again with a fresh one: both count
     assert max(it for *_, it in records) <= nm.solver.iterations * (1 + nm.solver.reuse)
     _check_local_minima(nm, records, 4, 1e-4, 10 * STAGES_LOOP["viol_tol"])
+
+
+def test_the_metrics_of_one_plan_size_share_the_convexification_library():
+    """The convexification is a library of its own, named by its content: the O1 and the
+    O2 SQP (unicycle, sqp-stages) compile it once and both link that one, and its compiled
+    result is the interpreted one's (a positive definite matrix from an indefinite one)."""
+    import subprocess
+
+    from obsanalysis.nmpc import cache
+    from obsanalysis.nmpc.solvers.sqp import STAGES_LOOP, convexify_function, make_stages
+
+    used = {}
+    for metric in ("O1", "O2"):
+        run = resolve(make_settings(**{"model": "unicycle", "metric": metric, "alpha": 0.4,
+                                       "duration": 2.0, "solver": "sqp-stages"}))
+        nm = build(run).nmpc
+        start = len(cache.USED)
+        make_stages(nm.problem, nm._ipopt_build[0], nm.fixed_p)
+        used[metric] = set(cache.USED[start:])
+    convex = {m: {n for n in names if n.startswith("sqp_convexify_")} for m, names in
+              used.items()}
+    assert len(convex["O1"]) == 1 and convex["O1"] == convex["O2"]
+    sqps = {m: [n for n in names if n.startswith("nmpc_sqp_stages_")] for m, names in
+            used.items()}
+    assert len(sqps["O1"]) == len(sqps["O2"]) == 1 and sqps["O1"] != sqps["O2"]
+    (lib,) = convex["O1"]
+    for m in ("O1", "O2"):  # each SQP library calls into the shared one
+        dyn = subprocess.run(["readelf", "-d", str(cache.cache_dir() / sqps[m][0])],
+                             capture_output=True, text=True, check=True).stdout
+        assert any(lib in ln for ln in dyn.splitlines() if "(NEEDED)" in ln), dyn
+    n = nm.N * nm.nu
+    fn = convexify_function(n, STAGES_LOOP["scaled"])
+    ext = ca.external(fn.name(), str(cache.cache_dir() / lib))
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(n, n))
+    H = A + A.T - 2 * np.eye(n)  # indefinite
+    assert np.linalg.eigvalsh(H).min() < 0
+    M = np.asarray(ext(H))
+    np.testing.assert_allclose(M, np.asarray(fn(H)), rtol=1e-12, atol=1e-12)
+    assert np.linalg.eigvalsh((M + M.T) / 2).min() > 0

@@ -270,12 +270,16 @@ def _augmented(H, lam_x, lam_g, D, rho):
     return H + ca.diag(on_x) + ca.mtimes([D.T, ca.diag(w), D])
 
 
-def convexify_function(n: int, scaled: bool, name: str) -> ca.Function:
+def convexify_function(n: int, scaled: bool, name: str | None = None) -> ca.Function:
     """``H -> `` the convexification (:func:`~obsanalysis.nmpc.derivatives.convexified`) of
-    the symmetric part of the ``n x n`` matrix ``H``, as the SQP's QP Hessian takes it."""
+    the symmetric part of the ``n x n`` matrix ``H``, as the SQP's QP Hessian takes it;
+    named ``name``, or by its content (``sqp_convexify_<hash>``, a library's name)."""
     Hs = ca.SX.sym("H", n, n)
-    return ca.Function(name, [Hs], [convexified((Hs + Hs.T) / 2, scaled=scaled)],
-                       {"cse": True})
+    out = [convexified((Hs + Hs.T) / 2, scaled=scaled)]
+    if name is None:
+        probe = ca.Function("convexify", [Hs], out, {"cse": True})
+        name = "sqp_convexify_" + hashlib.sha256(probe.serialize().encode()).hexdigest()[:16]
+    return ca.Function(name, [Hs], out, {"cse": True})
 
 
 def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
@@ -690,9 +694,7 @@ def make_stages(pb, nlp: dict, fixed_p=None, **options) -> SQPSolver:
         Fh.serialize().encode()).hexdigest()[:16])
     # the convexification depends on the plan's size only: one library for every metric
     # (the fish's O1 and O2 share its 30 x 30 factorisation, a third of each SQP's C)
-    convex = convexify_function(pb.N * pb.nu, loop.get("scaled", False), "convexify")
-    convex = convexify_function(pb.N * pb.nu, loop.get("scaled", False), "sqp_convexify_"
-                                + hashlib.sha256(convex.serialize().encode()).hexdigest()[:16])
+    convex = convexify_function(pb.N * pb.nu, loop.get("scaled", False))
     shared = (hess, convex)
     for i, flags in enumerate(STAGES_FLAGS):
         lib = {}
