@@ -228,9 +228,7 @@ class NMPC:
     @property
     def ipopt(self):
         """The robust IPOPT (the retry of every other primary), built on first use."""
-        if self._ipopt_cell[0] is None:
-            self._ipopt_cell[0] = self._make_ipopt()
-        return self._ipopt_cell[0]
+        return _Deferred(self._ipopt_cell, self._make_ipopt).solver()
 
     @ipopt.setter
     def ipopt(self, solver):
@@ -566,6 +564,7 @@ class _Deferred:
         self.cell, self.make = cell, make
 
     def solver(self):
+        """The solver, built now if it was not yet (:attr:`NMPC.ipopt` too)."""
         if self.cell[0] is None:
             self.cell[0] = self.make()
         return self.cell[0]
