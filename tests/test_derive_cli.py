@@ -169,7 +169,9 @@ def test_derive_path_does_not_import_casadi(tmp_path):
     runs = [["derive", "unicycle", "--order", "3"], ["derive", "unicycle", "--format", "json"],
             ["derive", "fish"],
             ["derive", str(lv), "--identify", "all", "--check", "b*x2", "--method", "numeric"],
-            ["derive", str(lv), "--identify", "all", "--method", "symbolic",
+            # one parameter: the symbolic path's imports are the same, its rank-loss
+            # conditions of all four (6 states) take 8 s (test_identifiability's)
+            ["derive", str(lv), "--identify", "c", "--method", "symbolic",
              "--format", "markdown"]]
     code = ("import io, contextlib\n"
             "from obsanalysis.cli import main\n"

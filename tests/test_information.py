@@ -167,18 +167,25 @@ def test_normalisation_scales_are_the_spread_of_the_terms_over_the_probes():
     x0, u0 = np.array([8.0, -6.0, 0.3]), np.array([0.0, 0.0])
     ps = np.zeros((2, nm.N))
     sT, sO = nm.normalisation(x0, u0, ps)
-    # by hand: the objective at each probe with the weights (1, 0) and (0, 1)
+    # by hand: the bare single-shooting objective at each probe with the weights (1, 0)
+    # and (0, 1); the controller's one rollout of both terms gives the same bits
+    import dataclasses
+
+    import casadi as ca
+
+    from obsanalysis.nmpc.transcriptions import single_shooting
+
+    nlp = single_shooting(dataclasses.replace(nm.problem, costs=None))
+    f = ca.Function("f", [nlp["x"], nlp["p"]], [nlp["f"]])
     lo, hi = nm.u_lo, nm.u_hi
     probes = [u0, (lo + hi) / 2] + [np.array([(lo, hi)[a][0], (lo, hi)[b][1]])
                                     for a in (0, 1) for b in (0, 1)]
-    T = [float(nm._objective(nm._tile(u), nm.layout.pack(x0, u0, (1, 0), ps)))
-         for u in probes]
-    O = [float(nm._objective(nm._tile(u), nm.layout.pack(x0, u0, (0, 1), ps)))
-         for u in probes]
-    assert sT == pytest.approx(max(T) - min(T)) and sO == pytest.approx(max(O) - min(O))
+    T = [float(f(nm._tile(u), nm.layout.pack(x0, u0, (1, 0), ps))) for u in probes]
+    O = [float(f(nm._tile(u), nm.layout.pack(x0, u0, (0, 1), ps))) for u in probes]
+    assert (sT, sO) == (max(T) - min(T), max(O) - min(O))
     assert sT > 0 and sO > 0
 
 
 def test_raw_cost_keeps_the_papers_layout():
     nm = _nmpc(metric="O1", prior="none")
-    assert nm.layout.na == 1 and nm.layout.nj == 0 and nm._objective is None
+    assert nm.layout.na == 1 and nm.layout.nj == 0 and nm._terms is None

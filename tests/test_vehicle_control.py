@@ -153,3 +153,39 @@ def test_a_model_file_declares_limits_and_weights(tmp_path):
 
     with pytest.raises(ModelError, match="state_limits.zz: 'zz' is not a declared state"):
         load_model(str(bad))
+
+
+@pytest.mark.parametrize("model,metric", [(VESSEL, "O1"), (VESSEL, "O3"),
+                                          (str(ROOT / "examples" / "diff_drive_compass.toml"),
+                                           "O4")])
+def test_the_cost_terms_are_the_objective_at_unit_weights_bit_for_bit(model, metric):
+    """normalise's scales come from one rollout a plan (transcriptions.cost_terms) that
+    gives both terms; each is exactly the bare single-shooting objective at the weights
+    (1, 0) and (0, 1), which the scales were taken from before, so the runs are the same."""
+    import dataclasses
+
+    import casadi as ca
+
+    from obsanalysis.nmpc.transcriptions import cost_terms, single_shooting
+    from obsanalysis.runtime.closed_loop import build
+
+    cfg = make_settings({"nmpc": {"solver": "ipopt"}}, model=model, target="static",
+                        metric=metric, alpha=0.5, duration=1.0)
+    n = build(resolve(cfg)).nmpc
+    bare = dataclasses.replace(n.problem, costs=None)
+    nlp = single_shooting(bare)
+    f = ca.Function("f", [nlp["x"], nlp["p"]], [nlp["f"]])
+    terms = cost_terms(bare)
+    rng = np.random.default_rng(3)
+    lay = n.layout
+    for _ in range(5):
+        x0 = rng.normal(size=n.nx) * 3
+        U = rng.uniform(np.tile(n.u_lo, n.N), np.tile(n.u_hi, n.N))
+        p_stage = np.repeat(np.nan_to_num(n.fixed_p if n.fixed_p is not None
+                                          else np.zeros(n.np))[:, None], n.N, 1)
+        P0 = np.eye(lay.ne) * 0.3 if lay.covariance else None
+        J0 = np.eye(lay.nj) * 2.0 if lay.nj else None
+        ps = [lay.pack(x0, U[:n.nu], w, p_stage, P0, J0) for w in ((1.0, 0.0), (0.0, 1.0))]
+        T, O = (float(t) for t in terms(U, ps[0]))
+        assert np.isfinite([T, O]).all()
+        assert (T, O) == (float(f(U, ps[0])), float(f(U, ps[1])))

@@ -43,7 +43,7 @@ from .isolated import SolverTimeout
 from .problem import Problem
 from .solvers import ipopt as ipopt_solvers
 from .solvers.sqp import Resumed, SQPSolver
-from .transcriptions import single_shooting
+from .transcriptions import cost_terms, single_shooting
 from .watchdog import Abandoned
 
 DEFAULT_SOLVER = "auto"
@@ -150,10 +150,10 @@ class NMPC:
                                step=None if F_dt is None else (F_dt, float(dt)))
         self.layout = self.problem.layout
         nlp = single_shooting(self.problem)
-        self._objective = None
-        if normalise != "none":  # the scales are of the two terms alone, without the limits
-            bare = single_shooting(dataclasses.replace(self.problem, costs=None))
-            self._objective = ca.Function("objective", [bare["x"], bare["p"]], [bare["f"]])
+        self._terms = None  # (U, p) -> (T, O), the two terms alone (without the limits)
+        if normalise != "none":
+            self._terms = cost_terms(dataclasses.replace(self.problem, costs=None))
+        self._mapped = (None, None)  # (n, _terms mapped over n plans)
         self.scales = None  # (s_T, s_O) of this run's first plan (normalise)
         self.rescale = normalise == "each_plan"
         opts = ipopt_solvers.options(max_iter, tol, time_limit)
@@ -435,7 +435,7 @@ class NMPC:
         normalised cost ``(alpha / s_T, (1 - alpha) / s_O)`` with the scales of
         :meth:`normalisation` (taken at the first solve of a run, ``plan`` None, or at
         every solve with ``normalise = "each_plan"``)."""
-        if self._objective is None:
+        if self._terms is None:
             return alpha
         if self.scales is None or self.rescale:
             self.scales = self.normalisation(x0, u_prev, p_stage, P0, J0, lo, hi, plan)
@@ -531,16 +531,23 @@ class NMPC:
             probes.append(self._tile(np.array([box[c][i] for i, c in enumerate(corner)])))
         if plan is not None:  # each_plan: the warm start of this step too
             probes.append(np.asarray(plan, float))
-        T, O = [], []
-        for U in probes:
-            for w, out in (((1.0, 0.0), T), ((0.0, 1.0), O)):
-                p = self.layout.pack(x0, u_prev, w, p_stage,
-                                     P0 if self.layout.covariance else None, J0)
-                out.append(float(self._objective(U, p)))
+        # one rollout a probe gives both terms, and one call of the mapped function all of
+        # them (the weights in p are not read)
+        p = self.layout.pack(x0, u_prev, (1.0, 0.0), p_stage,
+                             P0 if self.layout.covariance else None, J0)
+        terms = self._terms_map(len(probes))
+        T, O = (list(np.asarray(t, float).ravel())
+                for t in terms(np.column_stack([np.ravel(U) for U in probes]), p))
         sT, sO = max(T) - min(T), max(O) - min(O)
         finite = np.isfinite([sT, sO])
         return (float(sT) if finite[0] and sT > 1e-12 else 1.0,
                 float(sO) if finite[1] and sO > 1e-12 else 1.0)
+
+    def _terms_map(self, n: int) -> ca.Function:
+        """:func:`~.transcriptions.cost_terms` mapped over ``n`` plans of one ``p``."""
+        if self._mapped[0] != n:
+            self._mapped = (n, self._terms.map("cost_terms_map", "serial", n, [1], []))
+        return self._mapped[1]
 
     def _fallback(self, u_prev, iters, ms, status, retried=False, killed=False):
         """The last attempt: the shifted plan; the warm start is dropped."""

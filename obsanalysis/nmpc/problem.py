@@ -67,10 +67,15 @@ def weighted_cost(alpha, x, position, O):
     ``w_T = alpha / s_T`` and ``w_O = (1 - alpha) / s_O`` with the scales of the first
     plan (:func:`obsanalysis.nmpc.controller.NMPC.normalisation`).
     """
-    i, j = position
     if alpha.numel() == 2:
-        return alpha[0] * (x[i] ** 2 + x[j] ** 2) + alpha[1] * O
-    return alpha * (x[i] ** 2 + x[j] ** 2) + (1 - alpha) * O
+        return alpha[0] * tracking_term(x, position) + alpha[1] * O
+    return alpha * tracking_term(x, position) + (1 - alpha) * O
+
+
+def tracking_term(x, position):
+    """``||tau_e(x)||^2``: the squared planar distance to the target of problem (4)."""
+    i, j = position
+    return x[i] ** 2 + x[j] ** 2
 
 
 def smooth_O1(Op):

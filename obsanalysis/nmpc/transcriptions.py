@@ -17,34 +17,55 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from .problem import Problem, planned_covariance, weighted_cost
+from .problem import Problem, planned_covariance, tracking_term, weighted_cost
 
 
-def single_shooting(pb: Problem) -> dict:
-    """Problem (4) in U only: ``{"x", "p", "f", "g"}`` as SX for ``nlpsol``."""
-    nu, N = pb.nu, pb.N
-    U = ca.SX.sym("U", nu, N)
-    p, v = pb.layout.symbols()
-    x0, up, alpha, Pm = v["x0"], v["u_prev"], v["alpha"], v["p_stage"]
-    P, W = (v["P0"] if pb.metric == "O3" else None), None
-    cost, x = 0, x0
-    for k in range(N):
-        uk, pk = U[:, k], Pm[:, k]
+def _rollout(pb: Problem, U, v):
+    """Per stage ``k`` of the rollout from ``x0``: ``(x_{k+1}, u_k, O_k)``, the metric as
+    problem (4) takes it (O3 the planned covariance's trace, O4 the Gramian's)."""
+    x, P, W = v["x0"], (v["P0"] if pb.metric == "O3" else None), None
+    for k in range(pb.N):
+        uk, pk = U[:, k], v["p_stage"][:, k]
         xn = pb.F(x, uk, pk)
         if pb.metric == "O3":
             P = planned_covariance(pb.ekf, x, xn, P, uk, pk, pb.Q, pb.R)
             O = pb.ekf.position_trace(P)  # of the position block
         elif pb.metric == "O4":  # -lambda_min of the position information up to stage k
-            W, O = pb.gramian_metric(W, xn, pk, x0, v.get("J0"))
+            W, O = pb.gramian_metric(W, xn, pk, x0=v["x0"], J0=v.get("J0"))
         else:
             O = pb.stage_metric(xn, uk, pk)
         x = xn
-        cost = cost + weighted_cost(alpha, x, pb.mf.position, O) + pb.extra(x, uk)
+        yield x, uk, O
+
+
+def single_shooting(pb: Problem) -> dict:
+    """Problem (4) in U only: ``{"x", "p", "f", "g"}`` as SX for ``nlpsol``."""
+    U = ca.SX.sym("U", pb.nu, pb.N)
+    p, v = pb.layout.symbols()
+    cost, x = 0, v["x0"]
+    for x, uk, O in _rollout(pb, U, v):
+        cost = cost + weighted_cost(v["alpha"], x, pb.mf.position, O) + pb.extra(x, uk)
     if pb.costs is not None and pb.costs.terminal > 0:
         i, j = pb.mf.position[:2]
         cost = cost + pb.costs.terminal * (x[i] ** 2 + x[j] ** 2)
-    g = ca.vec(ca.horzcat(U[:, 0] - up, U[:, 1:] - U[:, :-1]))
+    g = ca.vec(ca.horzcat(U[:, 0] - v["u_prev"], U[:, 1:] - U[:, :-1]))
     return {"x": ca.vec(U), "p": p, "f": cost, "g": g}
+
+
+def cost_terms(pb: Problem) -> ca.Function:
+    """``(U, p) -> (T, O)``: the two terms of problem (4)'s cost over a plan, the tracking
+    ``sum_k ||tau_e(x_k)||^2`` and the metric ``sum_k O_k``, in one rollout (the weights
+    in ``p`` are not read; the stage and terminal costs are left out).
+
+    Where both are finite, each is bit for bit the cost of :func:`single_shooting` without
+    those costs at the weights ``(1, 0)`` and ``(0, 1)``: ``1 T_k + 0 O_k`` is ``T_k``.
+    """
+    U = ca.SX.sym("U", pb.nu, pb.N)
+    p, v = pb.layout.symbols()
+    T = O_sum = 0
+    for x, _, O in _rollout(pb, U, v):
+        T, O_sum = T + tracking_term(x, pb.mf.position), O_sum + O
+    return ca.Function("cost_terms", [ca.vec(U), p], [T, O_sum])
 
 
 class MultipleShooting:

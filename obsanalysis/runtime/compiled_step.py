@@ -314,7 +314,7 @@ def run(runs, b, setups, traces) -> list:
             p_nlp = sin["p"]
             if J0 is not None:  # O4's prior: the filter's information, from its covariance
                 p_nlp[J0] = n._prior(state[r, P_at].reshape(ne, ne, order="F")).ravel(order="F")
-            if n._objective is not None and (k == 0 or n.rescale):
+            if n._terms is not None and (k == 0 or n.rescale):
                 Jm = None if J0 is None else p_nlp[J0].reshape(lay_n.nj, lay_n.nj, order="F")
                 w = n.cost_weights(p_nlp[x0_slot].copy(), u_prev, runs[r].settings.nmpc.alpha,
                                    setups[r].p_stage[k],
