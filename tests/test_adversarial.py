@@ -984,7 +984,11 @@ def test_a_failing_run_prints_its_one_error_line_only(tmp_path, solver):
     path = example(tmp_path, edits=[("wheel_radius*(w_r - w_l)/track",
                                      "wheel_radius*(w_r - w_l)/track + 10*theta**3")])
     cfg = tmp_path / "c.toml"
-    cfg.write_text(f'[nmpc]\nsolver = "{solver}"\n')
+    # auto: two stages, the same paths, and the SQP library of this new model compiles in
+    # a quarter of the default horizon's time (FATROP's two-stage solves of this model run
+    # to the 20 s limit: it keeps the default)
+    horizon = "horizon = 0.4\n" if solver == "auto" else ""
+    cfg.write_text(f'[nmpc]\nsolver = "{solver}"\n{horizon}')
     rc, out, err = cli("simulate", "--model", str(path), "--target", "static", "--metric",
                        "O1", "--alpha", "0.5", "--duration", "10", "--config", str(cfg),
                        "--out", str(tmp_path / "run"), timeout=300)
