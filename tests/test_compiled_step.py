@@ -170,6 +170,19 @@ def test_runs_in_lockstep_are_the_runs_one_by_one(metric):
         _same_run(got, closed_loop.simulate(c))
 
 
+def test_normalised_runs_in_lockstep_are_the_runs_one_by_one():
+    """A model file's cost is normalised on every plan (each run's own scales, each fork
+    its own mapped cost terms): in a batch each run's numbers are its own alone."""
+    configs = [run_settings(str(EXAMPLES / "vessel.toml"), t, "O2", alpha=a, seed=s,
+                            duration=12.0)
+               for t, a, s in (("static", 0.2, 0), ("moving", 0.8, 1), ("static", 0.5, 2))]
+    batch = closed_loop.simulate_batch(configs)
+    for c, got in zip(configs, batch):
+        assert isinstance(got, tuple), got
+        assert got[0]["cost"]["scales"] is not None
+        _same_run(got, closed_loop.simulate(c))
+
+
 def test_a_batch_runs_mixed_builds_and_unsupported_runs_alone():
     """Configs of different builds or steps, and runs the compiled step does not take
     (the UKF), are grouped or run alone; a bad config is its own error."""

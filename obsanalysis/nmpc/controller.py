@@ -36,6 +36,7 @@ import numpy as np
 from ..codegen import ModelFunctions
 from ..errors import ConfigError
 from ..runtime.ekf import EKFFunctions
+from ..runtime.fastcall import FastFunction
 from ..settings import SOLVERS
 from . import presets, solvers
 from .cache import building
@@ -359,6 +360,7 @@ class NMPC:
         other._solves = other._handed = 0
         other._decision = other._switched_from = other._plan = other.scales = None
         other.last_args = None
+        other._mapped = (None, None)  # the mapped cost terms' buffer: its own
         other._attempts_key, other._attempts_list = None, []
         other._lam_x, other._lam_g = np.zeros_like(self._lam_x), np.zeros_like(self._lam_g)
         other.lbx, other.ubx = np.tile(self.u_lo, self.N), np.tile(self.u_hi, self.N)
@@ -536,17 +538,19 @@ class NMPC:
         p = self.layout.pack(x0, u_prev, (1.0, 0.0), p_stage,
                              P0 if self.layout.covariance else None, J0)
         terms = self._terms_map(len(probes))
-        T, O = (list(np.asarray(t, float).ravel())
+        T, O = (t.ravel().tolist()
                 for t in terms(np.column_stack([np.ravel(U) for U in probes]), p))
         sT, sO = max(T) - min(T), max(O) - min(O)
         finite = np.isfinite([sT, sO])
         return (float(sT) if finite[0] and sT > 1e-12 else 1.0,
                 float(sO) if finite[1] and sO > 1e-12 else 1.0)
 
-    def _terms_map(self, n: int) -> ca.Function:
-        """:func:`~.transcriptions.cost_terms` mapped over ``n`` plans of one ``p``."""
+    def _terms_map(self, n: int) -> FastFunction:
+        """:func:`~.transcriptions.cost_terms` mapped over ``n`` plans of one ``p``,
+        called through its buffer (a fork builds its own, :meth:`fork`)."""
         if self._mapped[0] != n:
-            self._mapped = (n, self._terms.map("cost_terms_map", "serial", n, [1], []))
+            self._mapped = (n, FastFunction(
+                self._terms.map("cost_terms_map", "serial", n, [1], [])))
         return self._mapped[1]
 
     def _fallback(self, u_prev, iters, ms, status, retried=False, killed=False):
