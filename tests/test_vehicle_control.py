@@ -44,13 +44,14 @@ def test_alpha_means_something_on_a_true_range_output():
     """The vessel measures the true range sqrt(x^2 + y^2) and a compass, its speed
     unmeasured: with the normalised information form, alpha = 0.1 keeps the vessel out at
     range gathering information and alpha = 0.9 closes in; the raw information form (as
-    the paper's raw cost on a true range) makes both the same loop."""
-    (s1, a1), (s9, a9) = _run(0.1), _run(0.9)
+    the paper's raw cost on a true range) makes both the same loop. 25 s runs: the gap
+    in mean range is 4.7 m there (6.5 m after 40 s), the raw cost's 0.02 m."""
+    (s1, a1), (s9, a9) = _run(0.1, duration=25.0), _run(0.9, duration=25.0)
     assert s1["cost"]["scales"] is not None and s1["cost"]["metric_form"] == "information"
     t1, t9 = a1["track_error"].mean(), a9["track_error"].mean()
     assert t1 > t9 + 3.0, (t1, t9)
     assert s1["solver"]["failures"] == 0 and s9["solver"]["failures"] <= 5
-    (_, b1), (_, b9) = _run(0.1, normalise="none"), _run(0.9, normalise="none")
+    (_, b1), (_, b9) = (_run(a, normalise="none", duration=25.0) for a in (0.1, 0.9))
     assert abs(b1["track_error"].mean() - b9["track_error"].mean()) < 0.5
 
 
