@@ -171,10 +171,12 @@ def test_runs_in_lockstep_are_the_runs_one_by_one(metric):
 
 
 def test_normalised_runs_in_lockstep_are_the_runs_one_by_one():
-    """A model file's cost is normalised on every plan (each run's own scales, each fork
-    its own mapped cost terms): in a batch each run's numbers are its own alone."""
-    configs = [run_settings(str(EXAMPLES / "vessel.toml"), t, "O2", alpha=a, seed=s,
-                            duration=12.0)
+    """A cost normalised on every plan (a model file's default; each run's own scales,
+    each fork its own mapped cost terms): in a batch each run's numbers are its own alone.
+    The unicycle's: its library is the "O1 normalised" case's, compiled once."""
+    each = {"nmpc": {"normalise": "each_plan"}}
+    configs = [run_settings("unicycle", t, "O1", alpha=a, seed=s, duration=12.0,
+                            settings=each)
                for t, a, s in (("static", 0.2, 0), ("moving", 0.8, 1), ("static", 0.5, 2))]
     batch = closed_loop.simulate_batch(configs)
     for c, got in zip(configs, batch):
