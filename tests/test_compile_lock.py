@@ -130,3 +130,56 @@ def test_the_lock_is_exclusive_and_survives_removal_by_its_holder(tmp_path):
     assert b.acquire(block=False)
     b.release()
     a.release()  # idempotent
+
+
+# ----------------------------------------------------------------------- recipe memos
+
+
+def _source(calls: list, body: str = "int f(void){return 42;}"):
+    def generate(prefix):
+        calls.append(prefix)
+        Path(prefix + "x.c").write_text(body)
+    return generate
+
+
+def test_a_recipe_built_before_is_handed_out_without_generating_its_c(tmp_path, monkeypatch):
+    """The SQP's set-up builds its Function and generates its C only to find its library;
+    with a recipe (what the C is generated from) the second time needs neither, and a
+    different recipe, flags or NMPC sources never reuse the memo."""
+    from obsanalysis.nmpc import cache
+
+    monkeypatch.setenv("OBSANALYSIS_CACHE", str(tmp_path / "cache"))
+    calls = []
+    first = cache.compile_cached([("x", _source(calls), b"recipe 1")], ("-O1",))
+    assert len(calls) == 1 and cache.library_intact(first["x"])
+    again = cache.compile_cached([("x", _source(calls), b"recipe 1")], ("-O1",))
+    assert again == first and len(calls) == 1  # not generated again
+    cache.compile_cached([("x", _source(calls), b"recipe 2")], ("-O1",))
+    cache.compile_cached([("x", _source(calls), b"recipe 1")], ("-O0",))
+    assert len(calls) == 3
+    monkeypatch.setattr(cache, "_FINGERPRINT", b"other sources")
+    cache.compile_cached([("x", _source(calls), b"recipe 1")], ("-O1",))
+    assert len(calls) == 4
+
+
+def test_a_memo_of_a_missing_or_damaged_library_or_naming_another_file_is_no_memo(
+        tmp_path, monkeypatch):
+    from obsanalysis.nmpc import cache
+
+    monkeypatch.setenv("OBSANALYSIS_CACHE", str(tmp_path / "cache"))
+    calls = []
+    so = cache.compile_cached([("x", _source(calls), b"r")], ("-O1",))["x"]
+    so.write_bytes(so.read_bytes() + b"\0")  # damaged: its seal no longer matches
+    again = cache.compile_cached([("x", _source(calls), b"r")], ("-O1",))["x"]
+    assert len(calls) == 2 and again == so and cache.library_intact(so)  # built again
+    (memo,) = (tmp_path / "cache" / "nmpc" / "recipes").iterdir()
+    outside = tmp_path / "x_evil.so"
+    outside.write_bytes(b"not a library")
+    for name in ("../../x_evil.so", "y_1234.so", "x_1234.txt", ""):
+        memo.write_text(name)
+        assert cache.recalled(memo, "x") is None, name
+        cache.compile_cached([("x", _source(calls), b"r")], ("-O1",))
+    assert memo.read_text().strip() == so.name  # each time put right
+    so.unlink()
+    assert cache.compile_cached([("x", _source(calls), b"r")], ("-O1",))["x"] == so
+    assert so.is_file() and len(calls) == 7

@@ -182,3 +182,30 @@ def test_cache_is_pruned_to_its_cap_oldest_first(tmp_path, monkeypatch):
     assert [p.name for p in removed] == ["lib0.so", "lib1.so"]
     assert sorted(p.name for p in d.glob("*.so")) == ["lib2.so", "lib3.so"]
     assert not (d / "lib0.so.sha256").exists()
+
+
+def test_a_cached_sqp_library_is_loaded_without_building_its_function(monkeypatch):
+    """The second set-up of the same SQP (another process, another run's build) finds its
+    library by its recipe: it neither builds the SQP Function nor generates its C, loads
+    the very library, and solves alike."""
+    from obsanalysis.nmpc import cache
+    from obsanalysis.nmpc.solvers import sqp
+
+    run = resolve(make_settings(model="unicycle", target="static", metric="O2", alpha=0.4,
+                                seed=0, duration=2.0))
+    first = build(run).nmpc.solver
+    built = []
+    real = sqp.sqp_function
+    monkeypatch.setattr(sqp, "sqp_function", lambda *a, **k: built.append(1) or real(*a, **k))
+    nlp = build(run).nmpc._ipopt_build[0]
+    used = len(cache.USED)
+    second = sqp.SQPSolver(nlp, iterations=sqp.ITERATIONS, **sqp.SQP_LOOP)
+    assert built == [] and len(cache.USED) == used + 1
+    assert cache.USED[-1] in cache.USED[:used]  # the library the first set-up loaded
+    rng = np.random.default_rng(0)
+    n = build(run).nmpc
+    args = dict(x0=np.tile((n.u_lo + n.u_hi) / 2, n.N), p=rng.normal(size=n.layout.size),
+                lbx=n.lbx, ubx=n.ubx, lbg=n.lbg, ubg=n.ubg)
+    args["p"][n.layout.slice("alpha")] = 0.4
+    a, b = first(**args), second(**args)
+    assert all(np.array_equal(a[k], b[k]) for k in ("x", "lam_x", "lam_g"))

@@ -204,14 +204,18 @@ def compile_cached(sources, flags, link=()) -> dict | None:
 
     ``sources`` lists ``(stem, generate)`` pairs; ``generate(prefix)`` writes
     ``<prefix><stem>.c`` (``prefix`` a build directory ending in the path separator:
-    :func:`generate_to`). Nothing changes the process's working directory, so builds in
-    other threads, and whatever they resolve against it, are undisturbed. Each library is keyed by
-    a hash of its C, the flags (``flags`` before the source, ``link`` after it) and the
-    CasADi version; missing ones are compiled in parallel, one job per core, moved into
-    place atomically and sealed. Returns ``{stem: path}``, or ``None`` when there is no C
-    compiler, the cache is not writable or a build fails. Flags naming ``native`` also
-    key the library by this machine's CPU (a cache shared between machines must not hand
-    one CPU's instructions to another).
+    :func:`generate_to`). A triple ``(stem, generate, recipe)`` also names what the C is
+    generated from (``recipe``: bytes, see :func:`recalled`): when a library built from
+    the same recipe is in the cache and intact, it is handed out without generating the C
+    again (for the SQP loops, building the Function and generating its C is most of a
+    set-up's time once the library exists). Nothing changes the process's working
+    directory, so builds in other threads, and whatever they resolve against it, are
+    undisturbed. Each library is keyed by a hash of its C, the flags (``flags`` before
+    the source, ``link`` after it) and the CasADi version; missing ones are compiled in
+    parallel, one job per core, moved into place atomically and sealed. Returns ``{stem:
+    path}``, or ``None`` when there is no C compiler, the cache is not writable or a build
+    fails. Flags naming ``native`` also key the library by this machine's CPU (a cache
+    shared between machines must not hand one CPU's instructions to another).
     """
     cache_cap()  # a malformed OBSANALYSIS_CACHE_CAP is an error before any work
     cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
@@ -226,10 +230,19 @@ def compile_cached(sources, flags, link=()) -> dict | None:
                                          ignore_cleanup_errors=True) as tmp:
             libs, todo = {}, []
             prefix = str(Path(tmp).resolve()) + os.sep
-            for stem, generate in sources:
+            memos = []  # (memo, stem) of the recipes to remember once built
+            for stem, generate, *recipe in sources:
+                cpu = _cpu_signature() if any("native" in f for f in flags) else ""
+                memo = _memo(d, stem, recipe[0], flags, link, cpu) if recipe and \
+                    recipe[0] is not None else None
+                if memo is not None:
+                    so = recalled(memo, stem)
+                    if so is not None:
+                        libs[stem] = so
+                        continue
+                    memos.append((memo, stem))
                 generate(prefix)
                 src = Path(tmp) / f"{stem}.c"
-                cpu = _cpu_signature() if any("native" in f for f in flags) else ""
                 key = hashlib.sha256(src.read_bytes() + repr(
                     (tuple(flags), tuple(link), ca.__version__, cpu)).encode())
                 so = d / f"{stem}_{key.hexdigest()[:20]}.so"
@@ -284,12 +297,67 @@ def compile_cached(sources, flags, link=()) -> dict | None:
                     _stop(running)  # temporary directory is removed (and the locks go)
         if built:
             prune(keep=libs.values())
+        for memo, stem in memos:
+            _remember(memo, libs[stem])
         USED.extend(so.name for so in libs.values())
         return libs
     except (OSError, subprocess.SubprocessError, RuntimeError):
         return None
     finally:
         _stop(running)
+
+
+def _sources_fingerprint() -> bytes:
+    """A hash of this package's NMPC sources (``nmpc/**/*.py``): a recipe's memo holds only
+    while the code that turns a recipe into C is the same."""
+    global _FINGERPRINT
+    if _FINGERPRINT is None:
+        h = hashlib.sha256()
+        root = Path(__file__).resolve().parent
+        for f in sorted(root.rglob("*.py")):
+            h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes())
+        _FINGERPRINT = h.digest()
+    return _FINGERPRINT
+
+
+_FINGERPRINT: bytes | None = None
+
+
+def _memo(d: Path, stem: str, recipe: bytes, flags, link, cpu: str) -> Path:
+    digest = hashlib.sha256(recipe + repr((tuple(flags), tuple(link), ca.__version__, cpu))
+                            .encode() + _sources_fingerprint()).hexdigest()[:24]
+    return d / "recipes" / f"{stem}_{digest}"
+
+
+def recalled(memo: Path, stem: str) -> Path | None:
+    """The library a recipe's memo names, if it is in the cache and intact; else None.
+
+    A memo is a one-line file named by a hash of the recipe (what the caller builds its
+    Functions from: the NLP's serialisation, the options), the flags, the CasADi version,
+    the CPU where the flags name ``native`` and the package's NMPC sources
+    (:func:`_sources_fingerprint`); it holds the library's file name, which is itself keyed
+    by the hash of its C. A memo that names anything else, or a library that is gone or
+    damaged, is no memo: the C is generated and hashed as without one."""
+    try:
+        name = memo.read_text(encoding="utf-8").strip()
+    except (OSError, UnicodeDecodeError):
+        return None
+    if not (name.startswith(f"{stem}_") and name.endswith(".so")) or "/" in name \
+            or os.sep in name:
+        return None
+    so = memo.parent.parent / name
+    return so if library_intact(so) else None
+
+
+def _remember(memo: Path, so: Path) -> None:
+    """Write a recipe's memo (best effort: an unwritable cache remembers nothing)."""
+    from ..results import OutputError, atomic_write_text
+
+    try:
+        memo.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(memo, so.name + "\n")
+    except (OSError, OutputError):
+        pass
 
 
 LOCK_WAIT_S = 1800

@@ -496,16 +496,18 @@ class SQPSolver:
         self.iterations = int(iterations)
         self.decrease_tol = (DECREASE_TOL if iterations > 1 else np.inf) \
             if decrease_tol is None else float(decrease_tol)
-        fn = sqp_function(nlp, self.iterations, name, oracle, **loop)
-
-        generate = generate_to(name, [fn], {"with_header": False,
-                                            "avoid_stack": bool(avoid_stack)})
+        opts = {"with_header": False, "avoid_stack": bool(avoid_stack)}
+        # built only when its C is to be generated: a library of the same recipe in the
+        # cache is loaded without it (cache.recalled)
+        generate = generate_to(name, lambda: [sqp_function(nlp, self.iterations, name,
+                                                           oracle, **loop)], opts)
+        recipe = _recipe(nlp, self.iterations, name, oracle, loop, opts)
 
         def build():
             extra = () if needs is None else needs()
             if extra is None:
                 return None
-            libs = compile_cached([(name, generate)], tuple(flags) + link[0],
+            libs = compile_cached([(name, generate, recipe)], tuple(flags) + link[0],
                                   tuple(link[1]) + tuple(extra))
             return None if libs is None else libs[name]
 
@@ -626,6 +628,31 @@ class SQPSolver:
             return f"infeasible iterate after {steps} iterations"
         return (f"not converged in {steps} iterations (predicted relative "
                 f"decrease {rel:.2g})")
+
+
+def _recipe(nlp: dict, iterations: int, name: str, oracle, loop: dict,
+            opts: dict) -> bytes | None:
+    """What :func:`sqp_function`'s C is generated from, as one hash: the NLP's and the
+    oracle's serialisations, the loop's options (a Function by its serialisation, else its
+    name: the convexification's library is named by its content) and the code generator's
+    options. None when a piece cannot be serialised (then the C itself is the key)."""
+    def piece(v) -> bytes:
+        if isinstance(v, ca.Function):
+            try:
+                return v.serialize().encode()
+            except RuntimeError:
+                return ("function " + v.name()).encode()
+        return repr(v).encode()
+
+    try:
+        h = hashlib.sha256(piece(ca.Function("nlp", [nlp["x"], nlp["p"]],
+                                             [nlp["f"], nlp["g"]])))
+        for k, v in sorted({**loop, "oracle": oracle}.items()):
+            h.update(f"\0{k}=".encode() + piece(v))
+        h.update(repr((int(iterations), name, sorted(opts.items()))).encode())
+    except (RuntimeError, TypeError, KeyError):
+        return None
+    return h.digest()
 
 
 class Resumed:
