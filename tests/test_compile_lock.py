@@ -183,3 +183,4 @@ def test_a_memo_of_a_missing_or_damaged_library_or_naming_another_file_is_no_mem
     so.unlink()
     assert cache.compile_cached([("x", _source(calls), b"r")], ("-O1",))["x"] == so
     assert so.is_file() and len(calls) == 7
+    assert cache.prune(cap=0) == [so] and not memo.exists()  # pruned with its library

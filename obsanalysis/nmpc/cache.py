@@ -196,6 +196,13 @@ def prune(cap: int | None = None, keep=()) -> list[Path]:
                 pass
         total -= size
         removed.append(so)
+    gone = {so.name for so in removed}
+    for memo in (d / "recipes").glob("*") if gone else ():  # memos of removed libraries
+        try:
+            if memo.read_text(encoding="utf-8").strip() in gone:
+                memo.unlink()
+        except (OSError, UnicodeDecodeError):
+            pass
     return removed
 
 
