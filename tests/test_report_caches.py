@@ -31,9 +31,19 @@ from obsanalysis.report.load import load_study  # noqa: E402
 from obsanalysis.study import pipeline as P  # noqa: E402
 
 
-def test_every_table_as_csv_and_booktabs_and_every_figure_as_svg_and_pdf(tmp_path):
+def test_every_table_as_csv_and_booktabs_and_every_figure_as_svg_and_pdf(tmp_path,
+                                                                        monkeypatch):
+    from obsanalysis.report import figures as F
+
     make_study(tmp_path / "study", tables=("I", "VII"), k=20, missing=(), evil=True)
+    built = []
+    real = F._drawn
+    monkeypatch.setattr(F, "_drawn", lambda *a: built.append(a) or real(*a))
     paths = R.render_report(tmp_path / "study", tmp_path / "out", formats=("html",), jobs=1)
+    # drawn in one process, each figure is built once: the figure its SVG drew is kept for
+    # its PDF (F.KEEP_FIGURES), then released
+    assert len(built) == len(list((tmp_path / "out" / "figures").glob("*.pdf")))
+    assert not F._KEPT
     out = tmp_path / "out"
     assert sorted(p.name for p in out.iterdir()) == ["figures", "report.html", "tables"]
     assert paths["tables"] == str(out / "tables")
@@ -64,6 +74,11 @@ def test_every_table_as_csv_and_booktabs_and_every_figure_as_svg_and_pdf(tmp_pat
     for i in (1, n):
         assert (out / "figures" / f"figure_{i:02d}.pdf").read_bytes().startswith(b"%PDF")
         ET.fromstring((out / "figures" / f"figure_{i:02d}.svg").read_text(encoding="utf-8"))
+    # ... and the PDF of a kept figure is byte for byte that of one built afresh
+    import base64
+
+    assert base64.b64decode(F.render_pdf(*built[0])) == \
+        (out / "figures" / "figure_01.pdf").read_bytes()
 
 
 # ---------------------------------------------------------------- caches and thinning

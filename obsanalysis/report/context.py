@@ -104,7 +104,9 @@ class Context:
             item["src"], item["svg"] = F.svg_data_uri(svg), svg
         else:
             self._todo.append(entry)
-            self._started().submit(0, F.render_svg, (kind, args, kwargs, cache_key[:16]))
+            # kept for the export's PDF when the same worker draws it (F.KEEP_FIGURES)
+            self._started().submit(0, F.render_svg, (kind, args, kwargs, cache_key[:16],
+                                                     self.pdf))
         return item
 
     def _started(self) -> Started:
@@ -128,8 +130,8 @@ class Context:
         self._drawn += self._pending
         self._pending = []
         if self.pdf:
-            for _item, kind, args, kwargs, _key in self._pdfs_missing():
-                pool.submit(1, F.render_pdf, (kind, args, kwargs))
+            for _item, kind, args, kwargs, key in self._pdfs_missing():
+                pool.submit(1, F.render_pdf, (kind, args, kwargs, key[:16]))
         svgs = pool.results(0)  # on failure the caller stops the workers (stop_drawing)
         if not self.pdf:
             self.stop_drawing()
@@ -154,6 +156,7 @@ class Context:
             pdfs = pool.results(1)
         finally:
             pool.cancel()
+            F.forget_kept()
         for (item, *_rest, key), pdf in zip(self._pdfs_missing(), pdfs):
             self.cache.put("figures", key, pdf, "pdf.b64")
             item["pdf"] = pdf
@@ -164,6 +167,7 @@ class Context:
         pool, self._pool = self._pool, None
         if pool is not None:
             pool.cancel()
+        F.forget_kept()
 
 
 PARALLEL_MIN = 4  # fewer figures than this are drawn here

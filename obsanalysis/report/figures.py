@@ -20,6 +20,7 @@ A *trace* is a pair ``(label, arrays)`` where ``arrays`` maps the contract's nam
 from __future__ import annotations
 
 import base64
+import collections
 import contextlib
 import io
 import math
@@ -877,22 +878,46 @@ def _drawn(kind: str, args: tuple, kwargs: dict | None) -> Figure:
         return FIGURES[kind](*args, **(kwargs or {}))
 
 
+KEEP_FIGURES = 64
+"""Figures a process keeps, once their SVG is drawn, for the export PDF asked for next
+(:func:`render_svg` ``keep``, :func:`render_pdf` ``salt``): the PDF is then written without
+building and drawing the figure again, 0.16 s of the 0.45 s a figure's export took (the
+same bytes: tests/test_figure_exports.py). About 2 MB each; the oldest goes first."""
+
+_KEPT: collections.OrderedDict = collections.OrderedDict()  # salt -> Figure
+
+
 def render_svg(kind: str, args: tuple = (), kwargs: dict | None = None,
-               salt: str = "fig") -> str:
+               salt: str = "fig", keep: bool = False) -> str:
     """SVG text of ``kind(*args, **kwargs)`` (a figure function of this module), lightened.
     A plain function of picklable arguments, so report figures can be drawn in worker
-    processes."""
+    processes. ``keep``: hold the figure (by ``salt``, :data:`KEEP_FIGURES`) for
+    :func:`render_pdf` in this process."""
     fig = _drawn(kind, args, kwargs)
     svg = to_svg(fig, salt=salt)
+    if keep:
+        _KEPT[salt] = fig
+        while len(_KEPT) > KEEP_FIGURES:
+            _KEPT.popitem(last=False)
     if not getattr(fig, "text_as_paths", False):  # lighten would space out glyph outlines
         svg = lighten(svg)
     return svg
 
 
-def render_pdf(kind: str, args: tuple = (), kwargs: dict | None = None) -> str:
+def render_pdf(kind: str, args: tuple = (), kwargs: dict | None = None,
+               salt: str | None = None) -> str:
     """The same figure as :func:`render_svg`'s, as a base64-encoded vector PDF
-    (:func:`to_pdf`; for ``OUT/figures/``)."""
-    return base64.b64encode(to_pdf(_drawn(kind, args, kwargs))).decode("ascii")
+    (:func:`to_pdf`; for ``OUT/figures/``): the figure kept by ``salt`` when this process
+    drew its SVG, else drawn here."""
+    fig = _KEPT.pop(salt, None) if salt is not None else None
+    if fig is None:
+        fig = _drawn(kind, args, kwargs)
+    return base64.b64encode(to_pdf(fig)).decode("ascii")
+
+
+def forget_kept() -> None:
+    """Drop the figures :func:`render_svg` kept (a render's end: what no PDF asked for)."""
+    _KEPT.clear()
 
 
 FIGURES = {f.__name__: f for f in (paths_figure, errors_figure, observability_figure,
