@@ -209,3 +209,26 @@ def test_a_cached_sqp_library_is_loaded_without_building_its_function(monkeypatc
     args["p"][n.layout.slice("alpha")] = 0.4
     a, b = first(**args), second(**args)
     assert all(np.array_equal(a[k], b[k]) for k in ("x", "lam_x", "lam_g"))
+
+
+def test_an_sqp_recipe_changes_with_everything_its_c_is_generated_from():
+    from obsanalysis.nmpc.solvers.sqp import _recipe
+
+    x, p = ca.SX.sym("x", 2), ca.SX.sym("p")
+    nlp = {"x": x, "p": p, "f": ca.sumsqr(x - p), "g": x[0] - x[1]}
+    oracle = ca.Function("o", [x, p], [ca.sumsqr(x)])
+    base = _recipe(nlp, 30, "n", oracle, {"active_rho": 10.0}, {"avoid_stack": False})
+    assert base == _recipe(dict(nlp), 30, "n", oracle, {"active_rho": 10.0},
+                           {"avoid_stack": False})  # deterministic
+    others = [
+        _recipe({**nlp, "f": ca.sumsqr(x + p)}, 30, "n", oracle, {"active_rho": 10.0},
+                {"avoid_stack": False}),
+        _recipe(nlp, 29, "n", oracle, {"active_rho": 10.0}, {"avoid_stack": False}),
+        _recipe(nlp, 30, "m", oracle, {"active_rho": 10.0}, {"avoid_stack": False}),
+        _recipe(nlp, 30, "n", ca.Function("o", [x, p], [ca.sumsqr(2 * x)]),
+                {"active_rho": 10.0}, {"avoid_stack": False}),
+        _recipe(nlp, 30, "n", oracle, {"active_rho": 9.0}, {"avoid_stack": False}),
+        _recipe(nlp, 30, "n", oracle, {"active_rho": 10.0}, {"avoid_stack": True}),
+        _recipe(nlp, 30, "n", None, {"active_rho": 10.0}, {"avoid_stack": False}),
+    ]
+    assert base is not None and len({base, *others}) == 1 + len(others)

@@ -633,16 +633,13 @@ class SQPSolver:
 def _recipe(nlp: dict, iterations: int, name: str, oracle, loop: dict,
             opts: dict) -> bytes | None:
     """What :func:`sqp_function`'s C is generated from, as one hash: the NLP's and the
-    oracle's serialisations, the loop's options (a Function by its serialisation, else its
-    name: the convexification's library is named by its content) and the code generator's
-    options. None when a piece cannot be serialised (then the C itself is the key)."""
+    oracle's serialisations, the loop's options (a Function, the stage libraries' external
+    ones too, by its serialisation) and the code generator's options. None when a piece
+    cannot be serialised: then there is no memo, and the C itself is the key (a name would
+    not do: the stage functions fold a run's constant parameters in, which the NLP's
+    serialisation does not show)."""
     def piece(v) -> bytes:
-        if isinstance(v, ca.Function):
-            try:
-                return v.serialize().encode()
-            except RuntimeError:
-                return ("function " + v.name()).encode()
-        return repr(v).encode()
+        return v.serialize().encode() if isinstance(v, ca.Function) else repr(v).encode()
 
     try:
         h = hashlib.sha256(piece(ca.Function("nlp", [nlp["x"], nlp["p"]],
