@@ -104,9 +104,11 @@ class Context:
             item["src"], item["svg"] = F.svg_data_uri(svg), svg
         else:
             self._todo.append(entry)
-            # kept for the export's PDF when the same worker draws it (F.KEEP_FIGURES)
+            # drawn in this one process, kept for the export's PDF (F.KEEP_FIGURES); in a
+            # pool a PDF lands in the worker that drew its SVG only about half the time,
+            # which measured no faster than drawing again
             self._started().submit(0, F.render_svg, (kind, args, kwargs, cache_key[:16],
-                                                     self.pdf))
+                                                     self.pdf and self.jobs == 1))
         return item
 
     def _started(self) -> Started:

@@ -880,9 +880,10 @@ def _drawn(kind: str, args: tuple, kwargs: dict | None) -> Figure:
 
 KEEP_FIGURES = 64
 """Figures a process keeps, once their SVG is drawn, for the export PDF asked for next
-(:func:`render_svg` ``keep``, :func:`render_pdf` ``salt``): the PDF is then written without
-building and drawing the figure again, 0.16 s of the 0.45 s a figure's export took (the
-same bytes: tests/test_figure_exports.py). About 2 MB each; the oldest goes first."""
+(:func:`render_svg` ``keep``, :func:`render_pdf` ``salt``; a render in one process,
+``jobs = 1``): the PDF is then written without building and drawing the figure again, 0.16
+s of the 0.45 s a figure's export took (the same bytes: tests/test_report_caches.py). About
+2 MB each; the oldest goes first."""
 
 _KEPT: collections.OrderedDict = collections.OrderedDict()  # salt -> Figure
 
