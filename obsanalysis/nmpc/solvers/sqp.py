@@ -71,7 +71,15 @@ handed to IPOPT had stopped at such an infeasible iterate; with this tolerance (
 backtracking from feasible iterates only) none went to IPOPT, against 25 in 0.8.0
 (``benchmarks/results_fallbacks.json``)."""
 
-SQP_LOOP = {"backtrack": BACKTRACK, "active_rho": 10.0, "qp_primal_tol": QP_PRIMAL_TOL}
+BACKTRACK_DEEPER = tuple(0.5 ** k for k in range(5, 11))
+"""The step multipliers (1/32 to 1/1024) tried after :data:`BACKTRACK` when none of those
+lowers the objective (:func:`_backtracked`): before, the best of them was taken all the
+same, and at high alpha the iterates then wandered up and down without converging (the
+QP, on a Hessian whose eigenvalues span -2 to 1e3, predicting decreases of 4-17 % a step
+that never came). Solves where a :data:`BACKTRACK` step descends are unchanged."""
+
+SQP_LOOP = {"backtrack": BACKTRACK, "backtrack_deeper": BACKTRACK_DEEPER,
+            "active_rho": 10.0, "qp_primal_tol": QP_PRIMAL_TOL}
 """The :func:`sqp_function` options of ``sqp``. ``active_rho`` (:func:`_augmented`), as in
 :data:`STAGES_LOOP`: where the convexification of an indefinite Hessian also changed the
 curvature along the active set, the unicycle's O1 solves converged linearly, many of
@@ -203,10 +211,11 @@ def _extrapolated(objective, U, d, P, lo, hi, D, off, lbg, ubg, factors):
     return U + t_best * d
 
 
-def _backtracked(objective, U, d, Un, f0, P, factors, feasible):
+def _backtracked(objective, U, d, Un, f0, P, factors, feasible, deeper=()):
     """``Un`` (the step's iterate) when it lowers the objective below ``f0`` (its value
     at ``U``) or ``U`` is not ``feasible``, else ``U + t d`` with ``t`` the best of
-    ``factors`` (all below 1) by the objective: a short-circuit switch, so a step that
+    ``factors`` (all below 1) by the objective, and when none of them lowers it either,
+    the best of ``deeper`` (shorter still): short-circuit switches, so a step that
     descends costs one evaluation more and nothing else. Shorter steps stay inside the
     (linear) constraints when ``U`` and ``U + d`` satisfy them; from an infeasible ``U``
     they do not (the full step is what restores feasibility: backtracking from there kept
@@ -216,21 +225,29 @@ def _backtracked(objective, U, d, Un, f0, P, factors, feasible):
     Without it, the full QP steps can cycle where the convexified model overestimates
     how far to go: on the unicycle's O1 at alpha 0.95 (seed 0, 300 steps) a fifth of the
     solves ran their :data:`ITERATIONS` steps between two iterates of the same objective
-    (predicted decrease 2-30 %), and every resumed round returned to them."""
+    (predicted decrease 2-30 %), and every resumed round returned to them. Without
+    ``deeper`` the best of ``factors`` is taken even when it is no lower than ``f0``, and
+    at high alpha the iterates then wander (see :data:`BACKTRACK_DEEPER`)."""
     f_full = objective(Un, P)
     no_descent = ca.logic_and(ca.logic_not(f_full <= f0), feasible)  # NaN too
 
-    def shorter(U, d, P):
-        t_best, f_best = ca.MX(factors[0]), objective(U + factors[0] * d, P)
-        for a in factors[1:]:
+    def best(U, d, P, ts):
+        """The best of the multipliers ``ts`` along ``d`` from ``U``, and its objective."""
+        t_best, f_best = ca.MX(ts[0]), objective(U + ts[0] * d, P)
+        for a in ts[1:]:
             f = objective(U + a * d, P)
             lower = f < f_best
             t_best, f_best = ca.if_else(lower, a, t_best), ca.if_else(lower, f, f_best)
-        return U + t_best * d
+        return t_best, f_best
 
-    sU, sd, sP = ca.MX.sym("U", U.shape), ca.MX.sym("d", d.shape), ca.MX.sym("P", P.shape)
-    short = ca.Function("backtracked", [sU, sd, sP], [shorter(sU, sd, sP)])
-    return ca.if_else(no_descent, short(U, d, P), Un, True)
+    sU, sd, sP, sf = (ca.MX.sym("U", U.shape), ca.MX.sym("d", d.shape),
+                      ca.MX.sym("P", P.shape), ca.MX.sym("f0"))
+    t, f = best(sU, sd, sP, factors)
+    if deeper:
+        t_deep = ca.Function("backtracked_deeper", [sU, sd, sP], [best(sU, sd, sP, deeper)[0]])
+        t = ca.if_else(ca.logic_not(f < sf), t_deep(sU, sd, sP), t, True)  # NaN too
+    short = ca.Function("backtracked", [sU, sd, sP, sf], [sU + t * sd])
+    return ca.if_else(no_descent, short(U, d, P, f0), Un, True)
 
 
 def _pushed(U, H, lo, hi, frac):
@@ -287,7 +304,7 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
                  extrapolate=(), scaled: bool = False, viol_tol: float = VIOL_TOL,
                  push: float = 0.0, active_rho: float = 0.0,
                  reuse: bool = False, rate_guard: bool = False,
-                 backtrack=(), qp_primal_tol: float | None = None,
+                 backtrack=(), backtrack_deeper=(), qp_primal_tol: float | None = None,
                  convex: ca.Function | None = None) -> ca.Function:
     """The SQP loop as one Function ``(x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0, tol) ->
     (x, f, lam_x, lam_g, step, rel, iter)``.
@@ -322,7 +339,8 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
     ``q`` the ratio of the last two step lengths (a slowly, linearly converging loop,
     as with a kept Hessian far from the current one, is not accepted early).
     ``backtrack``: step multipliers below 1 tried, the best by the objective kept, when
-    the full step does not lower the objective (:func:`_backtracked`).
+    the full step does not lower the objective (:func:`_backtracked`);
+    ``backtrack_deeper``: shorter multipliers still, tried when none of those lowers it.
     ``qp_primal_tol``: DAQP's primal feasibility tolerance (None: DAQP's default, 1e-6).
     ``convex``: the convexification as a Function of its own (:func:`convexify_function`,
     e.g. compiled into a library shared by several SQPs); by default built here.
@@ -379,7 +397,7 @@ def sqp_function(nlp: dict, iterations: int, name: str = "nmpc_sqp",
             # only from a feasible iterate: from one outside the constraints (a warm start
             # off a rate bound) a shorter step stays outside, and the full step is the repair
             Un = _backtracked(objective, Uc, r["x"], Un, fk, sP, backtrack,
-                              violation(Uc, DU) <= viol_tol)
+                              violation(Uc, DU) <= viol_tol, backtrack_deeper)
         # how far the new iterate is outside the (linear) constraints: DAQP, warm-started,
         # now and then returns a step that violates a rate bound by ~1e-4 with a tiny
         # predicted decrease; the next QP, whose constraints are exact, repairs it
