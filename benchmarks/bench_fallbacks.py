@@ -1,8 +1,8 @@
 """How often the SQP's solves fall back, per alpha, today against another checkout.
 
 ``python -m benchmarks.bench_fallbacks [--metric O1] [--alphas 0,0.25,0.5,0.75,1]
-[--seeds 16] [--duration 60] [--baseline DIR] [--json FILE]``, or with ``--tables VII,VIII
---seeds 2`` the paper's tables' own runs (the fish's), one by one.
+[--seeds 16] [--duration 60] [--gaps K] [--baseline DIR] [--json FILE]``, or with
+``--tables VII,VIII --seeds 2`` the paper's tables' own runs (the fish's), one by one.
 
 The sweep's own runs (:func:`obsanalysis.study.sweep.sweep_configs`: the unicycle, static
 target, ``solver = "auto"``): per alpha, ``--seeds`` runs advanced in lockstep
@@ -12,6 +12,15 @@ compiles. Per alpha and checkout: the solves by the attempt that decided them
 steps a solve, the seconds of solving and of the whole run per run, and the mean tracking
 and estimation errors. Each checkout runs in a child process (``--baseline``: a ``git
 worktree`` of an earlier commit, :mod:`benchmarks.checkout`), the alphas interleaved.
+
+``--gaps K``: per alpha and checkout, the per-step optimality of the SQP's plans on the
+first ``K`` seeds (run one by one): at every step decided by the SQP, first call or
+resumed, the same NLP from the same start (``last_args``) also solved by the robust IPOPT
+at tol 1e-6, both plans valued by problem (4)'s objective; the relative gaps
+``(f - f_ipopt) / |f_ipopt|`` counted (how many steps, the largest, how many above 1e-4
+and 1e-3, how many below IPOPT's by more than 1e-8). The resumed steps are the ones a
+change of the SQP's globalisation moves, so they are in (``benchmarks.common.step_gaps``
+leaves out every retried step).
 No timing is asserted anywhere: this is a measurement.
 """
 
@@ -47,6 +56,48 @@ print(json.dumps({
     "tracking_mean": float(np.mean([r[0]["tracking_error"]["mean"] for r in ok])),
     "estimation_mean": float(np.mean([r[0]["estimation_error"]["mean"] for r in ok]))}))
 '''
+
+
+GAPS_CHILD = r'''
+import json, sys
+import numpy as np
+from obsanalysis.runtime.closed_loop import build, resolve, simulate
+from obsanalysis.study.sweep import sweep_configs
+metric, alpha = sys.argv[1], float(sys.argv[2])
+seeds, duration = int(sys.argv[3]), float(sys.argv[4])
+gaps, by = [], {}
+for c in sweep_configs("unicycle", "static", metric, [alpha], seeds, {}, duration=duration):
+    run = resolve(c)
+    nm = build(run).nmpc
+    ref = build(run.replace(solver="ipopt", tol=1e-6)).nmpc.ipopt  # the same NLP
+    nlp_f = ref.get_function("nlp_f")
+    solve = nm.solve
+
+    def both(*a, **k):
+        res = solve(*a, **k)
+        if res.ok and res.solver in ("sqp", "sqp-resumed"):
+            args = nm.last_args
+            sol = ref(**args)
+            if ref.stats()["success"]:
+                f_ref = float(sol["f"])
+                g = (float(nlp_f(res.plan.ravel(), args["p"])) - f_ref) / max(abs(f_ref), 1e-12)
+                gaps.append(g)
+                by.setdefault(res.solver, []).append(g)
+        return res
+
+    nm.solve = both
+    try:
+        simulate(c)
+    finally:
+        del nm.solve
+g = np.asarray(gaps)
+print(json.dumps({"steps": int(g.size), "max": float(g.max()),
+                  "above_1e-4": int(np.sum(g > 1e-4)), "above_1e-3": int(np.sum(g > 1e-3)),
+                  "below": int(np.sum(g < -1e-8)),
+                  "resumed": {"steps": len(by.get("sqp-resumed", [])),
+                              "max": float(max(by.get("sqp-resumed", [0.0])))}}))
+'''
+"""``--gaps``: the per-step optimality of one checkout's SQP plans (first or resumed)."""
 
 
 TABLES_CHILD = r'''
@@ -90,6 +141,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=16)
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--baseline", type=Path, help="another checkout's root (git worktree)")
+    ap.add_argument("--gaps", type=int, default=0, metavar="K",
+                    help="also the per-step gaps against IPOPT on the first K seeds")
     ap.add_argument("--tables", help="instead: these paper tables' runs (e.g. VII,VIII), "
                     "--seeds of each cell")
     ap.add_argument("--json")
@@ -111,6 +164,12 @@ def main(argv=None) -> int:
                   f"solve {r['solve_ms_per_run']:6.1f} ms/run  wall "
                   f"{r['wall_ms_per_run']:6.1f} ms/run  track {r['tracking_mean']:.3f}  "
                   f"est {r['estimation_mean']:.3f}", flush=True)
+            if a.gaps:
+                r["gaps"] = gp = child_json(GAPS_CHILD, [a.metric, alpha, a.gaps, a.duration],
+                                            root)
+                print(f"{'':16} gaps: {gp['steps']} SQP steps ({gp['resumed']['steps']} "
+                      f"resumed), max {gp['max']:+.1e}, >1e-4 {gp['above_1e-4']}, >1e-3 "
+                      f"{gp['above_1e-3']}, below IPOPT {gp['below']}", flush=True)
     tot = {n: {k: sum(res["alphas"][str(al)][n]["ran"].get(k, 0) for al in alphas)
                for k in ("sqp-resumed", "ipopt", "shifted-plan")} for n in paths}
     res["totals"] = tot
