@@ -76,7 +76,11 @@ BACKTRACK_DEEPER = tuple(0.5 ** k for k in range(5, 11))
 lowers the objective (:func:`_backtracked`): before, the best of them was taken all the
 same, and at high alpha the iterates then wandered up and down without converging (the
 QP, on a Hessian whose eigenvalues span -2 to 1e3, predicting decreases of 4-17 % a step
-that never came). Solves where a :data:`BACKTRACK` step descends are unchanged."""
+that never came) until IPOPT took over. Solves where a :data:`BACKTRACK` step descends are
+unchanged. On the unicycle's O1 sweep (8 alphas from 0 to 1, 16 seeds each, 60 s runs) 52
+solves went to IPOPT where 216 did, a run at alpha 0.9 takes 32 ms where it took 92, and
+the plans, first or resumed, are as close to IPOPT's per step as before (``python -m
+benchmarks.bench_fallbacks --gaps 4``, ``benchmarks/results_fallbacks_deeper.json``)."""
 
 SQP_LOOP = {"backtrack": BACKTRACK, "backtrack_deeper": BACKTRACK_DEEPER,
             "active_rho": 10.0, "qp_primal_tol": QP_PRIMAL_TOL}
