@@ -432,8 +432,9 @@ def test_sweep_front_leaves_out_a_point_without_finite_means():
 
 def test_meanwhile_runs_once_while_runs_are_outstanding_and_not_on_a_full_cache(tmp_path):
     """execute_cached's ``meanwhile`` (the report's derivations during its runs): called
-    once, in this process, when the second run finished (the first one recorded, the
-    others waiting); not at all when the cache holds every run (nothing to overlap)."""
+    once, in this process, when the second task finished (on an empty compile cache the
+    first tasks are builds, so none or one run is recorded by then, the others waiting);
+    not at all when the cache holds every run (nothing to overlap)."""
     from obsanalysis.study.pipeline import execute_cached
 
     # three metrics: three builds, so three tasks (runs of one build go as one batch)
@@ -444,10 +445,11 @@ def test_meanwhile_runs_once_while_runs_are_outstanding_and_not_on_a_full_cache(
         seen.append(len(list(runs.glob("*/summary.json"))))
 
     ex = execute_cached(configs, runs, jobs=1, progress=False, meanwhile=meanwhile)
-    assert ex["computed"] == 3 and seen == [1]  # once, while two runs wait to be written
+    # once, while at least two runs wait to be written
+    assert ex["computed"] == 3 and len(seen) == 1 and seen[0] <= 1
     again = execute_cached(configs, runs, jobs=1, progress=False,
                            meanwhile=lambda: seen.append("again"))
-    assert again["hits"] == 3 and seen == [1]
+    assert again["hits"] == 3 and len(seen) == 1
 
 
 def test_the_report_derives_its_models_while_the_study_runs(tmp_path, monkeypatch):
