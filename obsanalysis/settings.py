@@ -164,6 +164,8 @@ class NMPCSettings:
     u_max: tuple | None = None
     du_max: tuple | None = None
     solver: str = SOLVERS[0]
+    # IPOPT's and FATROP's iteration limit; when not set, max(100, 5 N) for N stages
+    # (default_max_iter): a long horizon's cold first solve needs more than 100
     max_iter: int = 100
     tol: float = 1e-6
     solver_timeout: float | None = None  # s; "fatrop-stages" in a child process (isolated.py)
@@ -601,9 +603,32 @@ def _check_shadowed(shadowed: dict) -> None:
                               "it, but it must be valid)") from None
 
 
+ITERATIONS_PER_STAGE = 5
+"""The default iteration limit's growth with the horizon (:func:`default_max_iter`)."""
+
+
+def default_max_iter(horizon, dt) -> int:
+    """The iteration limit of IPOPT and FATROP when ``max_iter`` is not set:
+    ``max(100, 5 N)`` for ``N = horizon / dt`` stages (100 up to 20 stages).
+
+    Measured on the unicycle (O1, alpha 0.5, 2026-12-24): at 200 stages every one of the
+    first 50 solves stopped at 100 iterations and applied the shifted plan, with 1000 none
+    did; at 50 stages 11 of 100 steps failed at 100 iterations and none at 250.
+    """
+    try:
+        n = round(float(horizon) / float(dt))
+    except (TypeError, ValueError, ZeroDivisionError, OverflowError):
+        return NMPCSettings.max_iter  # a bad horizon or step is refused by validation
+    return max(NMPCSettings.max_iter, ITERATIONS_PER_STAGE * n)
+
+
 def _build(values: dict, spec: PlantSpec | None = None) -> Settings:
-    """Settings from ``{bare field name: value}`` (unnamed fields keep their defaults);
+    """Settings from ``{bare field name: value}`` (unnamed fields keep their defaults;
+    an unset ``max_iter`` grows with the horizon, :func:`default_max_iter`);
     ``spec``: the model's plant spec if already looked up."""
+    if "max_iter" not in values:
+        values = {**values, "max_iter": default_max_iter(
+            values.get("horizon", NMPCSettings.horizon), values.get("dt", SimulationSettings.dt))}
     parts: dict = {s: {} for s in SECTIONS}
     for k, v in values.items():
         if k != "supervisor":

@@ -145,9 +145,14 @@ def test_an_explicit_solver_never_switches(fake):
     assert solver_words(s) == f"0 failures, {c.steps} of {c.steps} steps by IPOPT"
 
 
-def test_no_retries_say_failures_only():
+def test_no_retries_say_failures_and_the_shifted_plans():
     assert solver_words({"failures": 2, "retries": 0, "n_solves": 50,
-                         "ran": {"sqp": 48, "shifted-plan": 2}}) == "2 failures"
+                         "ran": {"sqp": 48, "shifted-plan": 2}}) == (
+        "2 failures, 2 of 50 steps on the shifted plan (no solver succeeded)")
+    assert solver_words({"failures": 3, "retries": 3, "n_solves": 50,
+                         "ran": {"sqp": 47, "ipopt": 1, "shifted-plan": 2}}) == (
+        "3 failures, 1 of 50 steps by IPOPT, 2 of 50 steps on the shifted plan (no solver "
+        "succeeded)")
 
 
 def test_the_simulate_line_counts_the_steps_by_ipopt(fake, tmp_path, capsys):

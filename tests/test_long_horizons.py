@@ -60,3 +60,26 @@ def test_a_50_stage_unicycle_builds_without_compiling_and_says_so(tmp_path, monk
     assert "past the dense solvers' build budget" in summary["solver"]["note"]
     assert capsys.readouterr().err.count("note: solver 'auto': 50 stages") == 1
     assert summary["solver"]["ran"] == {"fatrop": 5}  # a cold start needs > 100 iterations
+
+
+def test_the_iteration_limit_grows_with_the_horizon_unless_set():
+    from obsanalysis.settings import ITERATIONS_PER_STAGE, default_max_iter, from_dict, \
+        make_settings
+
+    assert ITERATIONS_PER_STAGE == 5
+    assert [default_max_iter(h, 0.2) for h in (0.2, 1.0, 4.0, 4.2, 10.0, 40.0)] == [
+        100, 100, 100, 105, 250, 1000]
+    assert make_settings().nmpc.max_iter == 100  # the paper's 5 stages: as before
+    assert make_settings(model="fish").nmpc.max_iter == 100  # 10 stages of 1 s
+    assert make_settings({"nmpc": {"horizon": 40.0}}).nmpc.max_iter == 1000
+    assert make_settings({"simulation": {"dt": 0.1}, "nmpc": {"horizon": 10.0}}
+                         ).nmpc.max_iter == 500
+    assert make_settings({"nmpc": {"horizon": 40.0, "max_iter": 60}}).nmpc.max_iter == 60
+    assert make_settings({"nmpc": {"horizon": 40.0}}, max_iter=7).nmpc.max_iter == 7
+    # a results file records the limit it ran with: read back, it is that limit
+    c = make_settings({"nmpc": {"horizon": 10.0}})
+    assert from_dict(c.to_dict()).nmpc.max_iter == 250
+    assert from_dict({**c.to_dict(), "nmpc": {**c.to_dict()["nmpc"], "max_iter": 100}}
+                     ).nmpc.max_iter == 100
+    with pytest.raises(ConfigError, match="horizon"):
+        make_settings({"nmpc": {"horizon": "long"}})

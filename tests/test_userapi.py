@@ -219,6 +219,24 @@ def test_a_script_without_a_main_guard_is_told_so(tmp_path):
     assert not (tmp_path / "sweep").exists()
 
 
+def test_a_script_read_from_stdin_is_told_so(tmp_path):
+    """``python - < script``: spawned workers have no file to import the script from (each
+    would die before its first run); refused in one line before any process starts."""
+    src = textwrap.dedent("""
+        import obsanalysis as oa
+        if __name__ == "__main__":
+            oa.run_sweep("unicycle", "static", "O1", [0.2, 0.8], "sweep", jobs=2, duration=1.0)
+    """).lstrip("\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run([sys.executable, "-"], input=src, capture_output=True, text=True,
+                       cwd=tmp_path, env=env, timeout=300)
+    assert p.returncode != 0
+    last = p.stderr.strip().splitlines()[-1]
+    assert "InputError: jobs: 2 worker processes cannot start from a script read from " \
+        "<stdin>" in last and "pass jobs=1" in last
+    assert not (tmp_path / "sweep").exists()
+
+
 def test_the_guard_is_read_from_the_script():
     from obsanalysis.study.executor import is_guarded, unguarded_call
 

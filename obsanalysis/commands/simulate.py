@@ -31,7 +31,10 @@ def run(args) -> int:
 def solver_words(s: dict) -> str:
     """``"0 failures"``, and how many steps IPOPT solved when another solver handed them
     over (``"0 failures, 128 of 200 steps by IPOPT"``), and an ``auto`` switch with its
-    reason, from a summary's ``solver`` block."""
+    reason, and the steps on which every solver failed, from a summary's ``solver``
+    block."""
+    from ..nmpc.controller import SHIFTED_PLAN
+
     words = f"{s['failures']} failures"
     by_ipopt, n = int(s.get("ran", {}).get("ipopt", 0)), int(s.get("n_solves", 0))
     d = s.get("auto_decision") or {}
@@ -40,6 +43,9 @@ def solver_words(s: dict) -> str:
     if "switched" in d:
         words += (f" (auto: {d['picked']} switched to {d['switched']} at step "
                   f"{d['at_step']}: {d['why']})")
+    kept = int(s.get("ran", {}).get(SHIFTED_PLAN, 0))
+    if kept:  # every solver of those steps failed: the previous plan, shifted, was applied
+        words += f", {kept} of {n} steps on the shifted plan (no solver succeeded)"
     return words
 
 

@@ -202,6 +202,20 @@ def unguarded_call(depth: int = 1) -> tuple[str, int] | None:
     return None if guarded else (str(path), line)
 
 
+def unimportable_main() -> str | None:
+    """The ``__file__`` of the script being run when spawned workers cannot import it
+    again (``python - < script.py`` gives ``<stdin>``), else None.
+
+    A spawned worker re-runs ``__main__`` from its ``__file__`` when it has no module
+    spec; a name that is no file makes every worker die before its first run.
+    """
+    main = sys.modules.get("__main__")
+    path = getattr(main, "__file__", None)
+    if main is None or not path or getattr(main, "__spec__", None) is not None:
+        return None
+    return None if Path(path).is_file() else str(path)
+
+
 def is_guarded(source: str, line: int) -> bool:
     """Whether line ``line`` of Python ``source`` lies in the body of an
     ``if __name__ == "__main__":`` block (the source is parsed, never run)."""
@@ -219,6 +233,13 @@ def check_main_guard(jobs) -> None:
     n = default_jobs() if jobs is None else jobs
     if n <= 1:
         return
+    unreadable = unimportable_main()
+    if unreadable is not None:
+        raise InputError(
+            f"jobs: {n} worker processes cannot start from a script read from "
+            f"{unreadable} (each worker imports the script again from its file, and there "
+            "is none); run it from a file, with the call under 'if __name__ == "
+            "\"__main__\":', or pass jobs=1", param="jobs")
     where = unguarded_call(2)
     if where is not None:
         raise InputError(
@@ -274,4 +295,4 @@ def execute(configs: Iterable[Settings], *, worker: Callable, jobs: int | None =
 
 
 __all__ = ["execute", "prepare", "check_jobs", "check_main_guard", "connect", "default_jobs",
-           "unguarded_call"]
+           "unguarded_call", "unimportable_main"]

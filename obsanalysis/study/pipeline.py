@@ -108,7 +108,7 @@ def compile_notice(configs) -> str | None:
     """The line to print before runs that will compile the solver libraries, else None.
 
     The NMPC's C libraries live in one cache directory (``$OBSANALYSIS_CACHE/nmpc``);
-    when it holds none, the first runs compile them, which takes minutes. Each compile
+    when it holds none, the first runs compile them, which takes a minute or two. Each compile
     of a library the cache lacks is also announced by the run that makes it, in the same
     words (:func:`obsanalysis.nmpc.cache.notice`), naming its model, metric and solver.
     """
@@ -120,7 +120,9 @@ def compile_notice(configs) -> str | None:
         return None  # each compile still announces itself (nmpc.cache.compiling)
     models = dict.fromkeys(c.scenario.model for c in configs)
     slow = sorted(m for m in models if plant(m).slow_build)
-    how = f"a few minutes, mostly the {', '.join(slow)} models" if slow else "about a minute"
+    # measured on 2 cores: the fish's libraries 15-30 s a build, the unicycle's 1-3 s
+    how = (f"a minute or two, mostly the {', '.join(slow)} models" if slow
+           else "seconds to a minute")
     return notice("the NMPC solver libraries", f"empty cache {d}", how)
 
 
