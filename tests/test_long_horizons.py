@@ -63,8 +63,12 @@ def test_a_50_stage_unicycle_builds_without_compiling_and_says_so(tmp_path, monk
 
 
 def test_the_iteration_limit_grows_with_the_horizon_unless_set():
-    from obsanalysis.settings import ITERATIONS_PER_STAGE, default_max_iter, from_dict, \
-        make_settings
+    from obsanalysis.settings import (
+        ITERATIONS_PER_STAGE,
+        default_max_iter,
+        from_dict,
+        make_settings,
+    )
 
     assert ITERATIONS_PER_STAGE == 5
     assert [default_max_iter(h, 0.2) for h in (0.2, 1.0, 4.0, 4.2, 10.0, 40.0)] == [
