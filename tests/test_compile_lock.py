@@ -79,9 +79,21 @@ def test_a_process_waits_for_a_build_in_progress_instead_of_loading_it(tmp_path)
 
 
 @pytest.mark.slow  # two Python processes with CasADi
-def test_a_killed_build_leaves_no_library_and_the_next_build_succeeds(tmp_path):
-    """SIGKILL while the compiler has written half its output: no library in the cache
-    (the output is in the build's own directory), and the lock dies with the process."""
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_a_killed_build_leaves_no_compiler_no_library_and_the_next_build_succeeds(
+        tmp_path, sig):
+    """SIGKILL or SIGTERM (neither runs any clean-up) while the compiler has written half
+    its output: the compiler dies with its builder (nmpc/ccguard.py), no library is in the
+    cache (the output is in the build's own directory), and the lock dies with the
+    process."""
     marker = tmp_path / "pid"
     fake = tmp_path / "halfcc"
     # writes half a library to its -o argument, then hangs
@@ -91,29 +103,54 @@ def test_a_killed_build_leaves_no_library_and_the_next_build_succeeds(tmp_path):
     env = _env(tmp_path, CC=str(fake), MARKER=str(marker))
     p = subprocess.Popen([sys.executable, "-c", BUILD], env=env, stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)
+    cc_pid = 0
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not (marker.exists() and marker.read_text()):
             time.sleep(0.05)
         cc_pid = int(marker.read_text())
-        p.send_signal(signal.SIGKILL)
+        assert _alive(cc_pid)
+        p.send_signal(sig)
         p.wait(timeout=30)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and _alive(cc_pid):
+            time.sleep(0.05)
+        assert not _alive(cc_pid), "the compiler outlived its killed builder"
     finally:
         if p.poll() is None:
             p.kill()
-        if marker.exists() and marker.read_text():
-            try:
-                os.killpg(int(marker.read_text()), signal.SIGKILL)  # the orphaned "compiler"
-            except OSError:
-                pass
+        if cc_pid and _alive(cc_pid):
+            os.kill(cc_pid, signal.SIGKILL)
     d = tmp_path / "cache" / "nmpc"
     assert not list(d.glob("*.so"))  # the half output never reached the cache
-    assert cc_pid > 0
     log = tmp_path / "builds.log"
     again = subprocess.run([sys.executable, "-c", BUILD], text=True, capture_output=True,
                            timeout=120, env=_env(tmp_path, OBSANALYSIS_BUILD_LOG=str(log)))
     assert again.stdout.strip() == "ok", again.stderr  # the dead process's lock is gone
     assert len(log.read_text().splitlines()) == 1
+
+
+def test_the_guard_returns_the_compilers_status(tmp_path):
+    """The guard passes the compiler's exit status through (0, a failure, a signal) and,
+    its stdin closed by a dead builder, kills the compiler's group."""
+    from obsanalysis.nmpc.cache import GUARD
+
+    def guard(*argv):  # its stdin held open, as the builder holds it
+        g = subprocess.Popen([sys.executable, "-I", str(GUARD), *argv],
+                             stdin=subprocess.PIPE, start_new_session=True)
+        try:
+            return g.wait(timeout=60)
+        finally:
+            g.stdin.close()
+
+    assert guard("true") == 0 and guard("sh", "-c", "exit 3") == 3
+    assert guard("sh", "-c", "kill -9 $$") == 1
+    # stdin at end of file from the start: the builder is gone, the group is killed
+    t0 = time.monotonic()
+    g = subprocess.Popen([sys.executable, "-I", str(GUARD), "sleep", "60"],
+                         stdin=subprocess.PIPE, start_new_session=True)
+    g.stdin.close()
+    assert g.wait(timeout=30) == -signal.SIGKILL and time.monotonic() - t0 < 30
 
 
 def test_the_lock_is_exclusive_and_survives_removal_by_its_holder(tmp_path):

@@ -17,7 +17,9 @@ build and held until the library is in place and sealed. A process that finds a 
 missing or unsealed takes its lock (waiting while another process builds it), looks
 again, and builds it only if it is still missing: so a library is built once, and nobody
 loads one that is half written. A killed builder's lock goes with its process; its
-compiler wrote into a temporary directory only, so no library is left half written.
+compiler, run under a guard that kills it when the builder exits however it dies
+(:mod:`.ccguard`), wrote into a temporary directory only: no compiler is left running
+and no library half written.
 :data:`BUILDS` counts the libraries this process compiled (benchmarks and tests).
 """
 
@@ -274,12 +276,9 @@ def compile_cached(sources, flags, link=()) -> dict | None:
                                 lock.release()
                                 continue
                             out = src.with_suffix(".so")
-                            # its own process group: cc1, as and ld are stopped with it
-                            running.append((subprocess.Popen(
+                            running.append((_start_compiler(
                                 [cc, "-fPIC", "-shared", *flags, str(src), "-o", str(out),
-                                 *link], stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL, start_new_session=True),
-                                out, so, lock))
+                                 *link]), out, so, lock))
                         if not running:
                             if waiting:  # nothing of our own to build: wait for the others
                                 src, so = waiting.pop(0)
@@ -294,6 +293,7 @@ def compile_cached(sources, flags, link=()) -> dict | None:
                         proc, out, so, lock = running[0]
                         if proc.wait(timeout=600) != 0:
                             return None
+                        proc.stdin.close()  # its guard has exited
                         running.pop(0)
                         os.replace(out, so)  # atomic: readers never see half a file
                         _seal(so)
@@ -502,6 +502,20 @@ def _remove_stale_builds(d: Path) -> None:
             pass
 
 
+GUARD = Path(__file__).with_name("ccguard.py")
+"""The compiler's guard (:mod:`obsanalysis.nmpc.ccguard`), run as a script."""
+
+
+def _start_compiler(argv: list[str]) -> subprocess.Popen:
+    """Start ``argv`` under its guard, in a session of its own: the guard's stdin is a
+    pipe that only this process holds, so when this process exits, killed or not, the
+    guard kills the compiler's process group (no compiler outlives its builder);
+    :func:`_stop` kills the same group on an interrupt or a failed sibling build."""
+    return subprocess.Popen([sys.executable, "-I", str(GUARD), *argv],
+                            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+
+
 def _stop(running: list) -> None:
     """Kill each compiler's process group (the driver and what it started) and reap it."""
     import signal
@@ -516,6 +530,8 @@ def _stop(running: list) -> None:
             proc.wait(timeout=10)
         except subprocess.SubprocessError:  # pragma: no cover - SIGKILL is not ignored
             pass
+        if proc.stdin is not None:
+            proc.stdin.close()
 
 
 def load(name: str, so: Path, rebuild) -> ca.Function | None:
