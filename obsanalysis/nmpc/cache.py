@@ -511,8 +511,9 @@ def _start_compiler(argv: list[str]) -> subprocess.Popen:
     pipe that only this process holds, so when this process exits, killed or not, the
     guard kills the compiler's process group (no compiler outlives its builder);
     :func:`_stop` kills the same group on an interrupt or a failed sibling build."""
-    return subprocess.Popen([sys.executable, "-I", str(GUARD), *argv],
-                            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+    # an embedded interpreter has no executable to run the guard: the compiler alone
+    guarded = [sys.executable, "-I", str(GUARD), *argv] if sys.executable else argv
+    return subprocess.Popen(guarded, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
 
 

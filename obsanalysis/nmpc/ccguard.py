@@ -3,11 +3,11 @@
 The compile cache (:mod:`obsanalysis.nmpc.cache`) starts this file as a script, in a
 session of its own, with its stdin a pipe from the builder that nobody writes:
 ``python -I ccguard.py CC ARGS...``. It runs the compiler in that session's process
-group and waits for whichever comes first: the compiler's exit (its return code is returned), or
-end of file on stdin, which is the builder's end of the pipe closing when the builder
-exits, however it dies (SIGKILL and SIGTERM included, which run no clean-up). Then the
-guard kills the whole process group (the driver, ``cc1``, ``as``, ``ld`` and itself), so
-a killed build leaves no compiler running. Its output went to the build's temporary
+group and waits for whichever comes first: the compiler's exit (its return code is
+returned), or end of file on stdin, which is the builder's end of the pipe closing when
+the builder exits, however it dies (SIGKILL and SIGTERM included, which run no clean-up).
+Then the guard kills the whole process group (the driver, ``cc1``, ``as``, ``ld`` and
+itself), so a killed build leaves no compiler running. Its output went to the build's temporary
 directory only, so it leaves no half-written library either.
 
 It is run as a file, not as a module of the package: it imports only the standard
