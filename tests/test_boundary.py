@@ -140,8 +140,9 @@ def test_no_library_error_spells_a_flag():
 
 def test_only_the_command_line_ends_the_process():
     """No library module ends the caller's process (derive's watchdog is the command
-    line's); the executor's pool workers end themselves when orphaned, which is theirs."""
-    workers = {PACKAGE / "study" / "executor.py"}
+    line's); the executor's pool workers end themselves when orphaned, which is theirs,
+    and the compiler's guard is a script of its own process (never imported)."""
+    workers = {PACKAGE / "study" / "executor.py", PACKAGE / "nmpc" / "ccguard.py"}
     bad = []
     for p in _library_sources():
         if p in workers:
