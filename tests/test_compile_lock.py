@@ -78,7 +78,6 @@ def test_a_process_waits_for_a_build_in_progress_instead_of_loading_it(tmp_path)
     assert C.library_intact(so)
 
 
-@pytest.mark.slow  # two Python processes with CasADi
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -87,6 +86,7 @@ def _alive(pid: int) -> bool:
     return True
 
 
+@pytest.mark.slow  # two Python processes with CasADi, for each signal
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
 def test_a_killed_build_leaves_no_compiler_no_library_and_the_next_build_succeeds(
         tmp_path, sig):
